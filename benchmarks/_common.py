@@ -1,0 +1,58 @@
+"""Shared helpers of the benchmark scripts: machine facts, commit, JSON output."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def machine_info() -> dict[str, Any]:
+    import gymnasium
+    import mujoco
+    import tensordict
+    import torch
+    import torchrl
+
+    return {
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "cpu_count": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "torchrl": torchrl.__version__,
+        "tensordict": tensordict.__version__,
+        "gymnasium": gymnasium.__version__,
+        "mujoco": mujoco.__version__,
+    }
+
+
+def commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, cwd=Path(__file__).parent
+        ).stdout.strip()
+        return out + ("-dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def write_result(name: str, payload: dict[str, Any]) -> Path:
+    """Write ``benchmarks/results/NAME.json``: the ratio first, then the rest."""
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    ordered = {"ratio": payload.pop("ratio"), **payload}
+    ordered["machine"] = machine_info()
+    ordered["commit"] = commit()
+    ordered["date"] = time.strftime("%Y-%m-%d %H:%M:%S")
+    path = RESULTS / f"{name}.json"
+    path.write_text(json.dumps(ordered, indent=2))
+    return path

@@ -1,0 +1,84 @@
+"""Learning check for the core issue: ERL on Hopper-v5 vs a random policy.
+
+Runs ERL for a fixed frame budget on several seeds (sequentially, one torch thread) and a
+uniform-random-action policy on the same env, and writes
+``benchmarks/results/erl_learning[_quick].json``: the ratio of ERL's mean final champion
+test return to the random policy's mean return first, then per-seed figures (best and final
+champion test return, frames/s, share of wall time in env stepping, gradient updates,
+evolution and test episodes).
+
+    python benchmarks/erl_learning.py                 # 100k frames, seeds 0 1 2
+    python benchmarks/erl_learning.py --quick         # smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+
+import torch
+
+from _common import write_result
+
+from torchrl_sc import PopulationCollector, make_erl_trainer
+from torchrl_sc.cli import summarize
+
+
+def random_policy_return(env: str, episodes: int, seed: int) -> list[float]:
+    collector = PopulationCollector(env, seed=seed)
+    env_ = collector._get_env(1)
+    low, high = env_.action_spec.space.low[0], env_.action_spec.space.high[0]
+    gen = torch.Generator().manual_seed(seed)
+
+    def act(obs: torch.Tensor) -> torch.Tensor:
+        u = torch.rand((obs.shape[0], low.numel()), generator=gen)
+        return low + u * (high - low)
+
+    res = collector.rollout(act, episodes, store=False)
+    return res.returns.flatten().tolist()
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="Hopper-v5")
+    parser.add_argument("--frames", type=int, default=100_000)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--quick", action="store_true", help="3k frames, one seed")
+    args = parser.parse_args()
+    if args.quick:
+        args.frames, args.seeds = 3_000, [0]
+
+    runs = []
+    for seed in args.seeds:
+        trainer = make_erl_trainer(env=args.env, frames=args.frames, seed=seed, progress_bar=False)
+        t0 = time.perf_counter()
+        trainer.train()
+        summary = summarize(trainer, time.perf_counter() - t0)
+        print(f"seed {seed}: final {summary['final_test_return']:.1f} best {summary['best_test_return']:.1f} "
+              f"{summary['frames_per_s']:.0f} frames/s {summary['time_share']}", flush=True)
+        runs.append(summary)
+
+    rand = random_policy_return(args.env, 30, seed=12345)
+    final = [r["final_test_return"] for r in runs]
+    rand_mean = statistics.fmean(rand)
+    payload = {
+        "ratio": statistics.fmean(final) / rand_mean if rand_mean else None,
+        "ratio_definition": "mean final ERL champion test return / mean random-policy return",
+        "env": args.env,
+        "frames": args.frames,
+        "erl_final_test_return": {"mean": statistics.fmean(final), "std": statistics.pstdev(final), "per_seed": final},
+        "erl_best_test_return": [r["best_test_return"] for r in runs],
+        "random_policy_return": {"mean": rand_mean, "std": statistics.pstdev(rand), "episodes": len(rand)},
+        "frames_per_s": [r["frames_per_s"] for r in runs],
+        "time_share": [r["time_share"] for r in runs],
+        "runs": runs,
+    }
+    path = write_result("erl_learning_quick" if args.quick else "erl_learning", payload)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

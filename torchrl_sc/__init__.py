@@ -1,0 +1,56 @@
+"""torchrl_sc: the Surrogate-assisted Controller for evolutionary RL, on TorchRL.
+
+Wang et al., "A surrogate-assisted controller for expensive evolutionary reinforcement
+learning", Information Sciences 616 (2022).
+"""
+
+from torchrl_sc.agents.ddpg import DDPGAgent, DDPGOptimizationStepper, make_critic
+from torchrl_sc.collectors.population import EvaluationResult, OUNoise, PopulationCollector
+from torchrl_sc.configs.presets import ENV_PRESETS, TABLE2, env_preset
+from torchrl_sc.configs.train import ConfigError, TrainConfig
+from torchrl_sc.envs.batched import BatchedGymEnv
+from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult
+from torchrl_sc.population import Population, make_actor, make_actor_net
+from torchrl_sc.trainers.erl import make_ddpg_trainer, make_erl_trainer, make_ga_trainer, make_trainer
+from torchrl_sc.trainers.hybrid import (
+    EvolutionHook,
+    GenerationCollector,
+    GenerationLogHook,
+    GenerationState,
+    HybridTrainer,
+    RLSyncHook,
+    TestEpisodesHook,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "BatchedGymEnv",
+    "ConfigError",
+    "DDPGAgent",
+    "DDPGOptimizationStepper",
+    "ENV_PRESETS",
+    "ERLGeneticAlgorithm",
+    "EvaluationResult",
+    "EvolutionHook",
+    "GAResult",
+    "GenerationCollector",
+    "GenerationLogHook",
+    "GenerationState",
+    "HybridTrainer",
+    "OUNoise",
+    "Population",
+    "PopulationCollector",
+    "RLSyncHook",
+    "TABLE2",
+    "TestEpisodesHook",
+    "TrainConfig",
+    "env_preset",
+    "make_actor",
+    "make_actor_net",
+    "make_critic",
+    "make_ddpg_trainer",
+    "make_erl_trainer",
+    "make_ga_trainer",
+    "make_trainer",
+]

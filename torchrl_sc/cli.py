@@ -1,0 +1,166 @@
+"""``torchrl-sc``: the command-line entry point.
+
+``torchrl-sc train [key=value ...]`` validates every value, creates the run directory
+``{log_dir}/{env}__{algo}__{seed}__{time}``, trains with a progress bar and ends with a
+summary (also written to ``summary.json``). With no overrides it runs the embedded default:
+a short ERL run on Hopper-v5.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from torchrl_sc.configs.train import ALGOS, ConfigError, TrainConfig, parse_overrides
+
+__all__ = ["main", "train", "summarize"]
+
+USAGE = "usage: torchrl-sc train [key=value ...]   (torchrl-sc --help for every option)"
+
+
+def _help() -> str:
+    lines = [
+        "torchrl-sc: evolutionary RL with a Surrogate-assisted Controller, on TorchRL.",
+        "",
+        USAGE,
+        "",
+        "commands:",
+        "  train      train one run; prints progress and a summary, writes logs to the run dir",
+        "",
+        "algorithms (algo=...):",
+        *[f"  {name:<8} {text}" for name, text in ALGOS.items()],
+        "",
+        "options (key=value, defaults shown; None = from the paper's Table 3 for the env):",
+        *TrainConfig.help_lines(),
+        "",
+        "metrics: train/frames, train/generation, train/pop_frames, train/rl_frames,",
+        "  train/updates, pop/best_fitness, pop/mean_fitness, eval/champion_return,",
+        "  eval/rl_return, rl/explore_return, rl/{elite,selected,discarded}_rate, time/*.",
+        "",
+        "example: torchrl-sc train algo=erl env=Hopper-v5 frames=100000 seed=1",
+    ]
+    return "\n".join(lines)
+
+
+def _make_logger(cfg: TrainConfig, run_name: str) -> Any:
+    if cfg.logger == "none":
+        return None
+    if cfg.logger == "csv":
+        from torchrl.record.loggers.csv import CSVLogger
+
+        return CSVLogger(exp_name=run_name, log_dir=cfg.log_dir)
+    if cfg.logger == "tensorboard":
+        from torchrl.record.loggers.tensorboard import TensorboardLogger
+
+        return TensorboardLogger(exp_name=run_name, log_dir=cfg.log_dir)
+    from torchrl.record.loggers.wandb import WandbLogger
+
+    return WandbLogger(exp_name=run_name, save_dir=os.path.join(cfg.log_dir, run_name))
+
+
+def _run_dir(cfg: TrainConfig) -> tuple[str, Path]:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    base = f"{cfg.env}__{cfg.algo}__{cfg.seed}__{stamp}"
+    name, k = base, 1
+    while (Path(cfg.log_dir) / name).exists():
+        k += 1
+        name = f"{base}-{k}"
+    return name, Path(cfg.log_dir) / name
+
+
+def summarize(trainer: Any, wall_time: float) -> dict[str, Any]:
+    """The end-of-run summary of a :class:`~torchrl_sc.trainers.hybrid.HybridTrainer`."""
+    st = trainer.state
+    hist = trainer.test_hook.history
+    timings = {k: round(v, 3) for k, v in st.timings.items()}
+    parts = sum(v for k, v in st.timings.items())
+    return {
+        "algo": trainer.config.algo,
+        "env": trainer.config.env,
+        "seed": trainer.config.seed,
+        "frames": int(trainer.collected_frames),
+        "pop_frames": trainer.log_hook.total_pop_frames,
+        "rl_frames": trainer.log_hook.total_rl_frames,
+        "test_frames": int(trainer.test_frames),
+        "generations": st.generation,
+        "updates": trainer.updates_done,
+        "best_test_return": trainer.test_hook.best_champion_return if hist else None,
+        "final_test_return": hist[-1].get("eval/champion_return") if hist else None,
+        "final_rl_return": hist[-1].get("eval/rl_return") if hist else None,
+        "wall_time_s": round(wall_time, 2),
+        "frames_per_s": round(trainer.collected_frames / max(wall_time, 1e-9), 1),
+        "time_s": timings,
+        "time_share": {k: round(v / wall_time, 3) for k, v in st.timings.items()},
+        "untimed_s": round(wall_time - parts, 3),
+        "rl_selection": dict(st.rl_roles),
+    }
+
+
+def train(cfg: TrainConfig) -> dict[str, Any]:
+    """Validate ``cfg``, train, write ``config.json``/``summary.json``; return the summary."""
+    cfg = cfg.validate().resolved()
+    from torchrl_sc.trainers.erl import make_trainer
+
+    run_name, run_dir = _run_dir(cfg)
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    logger = _make_logger(cfg, run_name)
+    trainer = make_trainer(cfg, logger=logger, run_dir=run_dir)
+    t0 = time.perf_counter()
+    trainer.train()
+    summary = summarize(trainer, time.perf_counter() - t0)
+    summary["run_dir"] = str(run_dir)
+    summary["python"] = platform.python_version()
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _print_summary(summary: dict[str, Any]) -> None:
+    def fmt(v: Any) -> str:
+        return "n/a" if v is None else f"{v:.1f}"
+
+    share = summary["time_share"]
+    print(
+        "\n".join(
+            [
+                f"== {summary['algo']} on {summary['env']}, seed {summary['seed']} ==",
+                f"frames           {summary['frames']} (population {summary['pop_frames']}, RL {summary['rl_frames']}; test episodes {summary['test_frames']}, not counted)",
+                f"generations      {summary['generations']}   gradient updates {summary['updates']}",
+                f"best test return {fmt(summary['best_test_return'])}   final {fmt(summary['final_test_return'])}   RL actor {fmt(summary['final_rl_return'])}",
+                f"time             {summary['wall_time_s']:.1f} s   {summary['frames_per_s']:.0f} frames/s   "
+                + "  ".join(f"{k} {100 * v:.0f}%" for k, v in share.items()),
+                f"logs             {summary['run_dir']}  (progress.csv, scalars/, summary.json)",
+            ]
+        )
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_help())
+        return 0 if argv else 2
+    command, rest = argv[0], argv[1:]
+    if command != "train":
+        print(f"error: unknown command {command!r}; {USAGE}", file=sys.stderr)
+        return 2
+    if any(a in ("-h", "--help") for a in rest):
+        print(_help())
+        return 0
+    try:
+        cfg = parse_overrides(rest).validate()
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    summary = train(cfg)
+    _print_summary(summary)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,329 @@
+"""ERL's genetic algorithm (SSNE) on a stacked-parameter population.
+
+Khadka & Tumer, "Evolution-Guided Policy Gradient in Reinforcement Learning" (NeurIPS 2018),
+``core/mod_neuro_evo.py`` of the official ERL code and of the authors' SERL scripts. One
+:meth:`ERLGeneticAlgorithm.step` is one ``SSNE.epoch``: rank, tournament-select, copy elites,
+refill the unselected slots from (elite, offspring) pairs and cross them over, mutate
+everyone but the new elites.
+
+All parameter work is batched over individuals: elite copies and clones are one indexed
+gather/scatter per leaf, crossover runs on all pairs at once, mutation on all individuals
+at once. Only the bookkeeping of *indices* (ten integers) is Python, as in the reference.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.population import Population
+
+__all__ = ["ERLGeneticAlgorithm", "GAResult", "num_elites", "crossover_rows", "ssne_mutate"]
+
+
+def num_elites(population_size: int, elite_fraction: float) -> int:
+    """ERL's elite count: ``int(elite_fraction * n)``, at least 1."""
+    return max(1, int(elite_fraction * population_size))
+
+
+@dataclass
+class GAResult:
+    """What one GA step did, in slot indices.
+
+    Attributes:
+        elite_sources: pre-step indices ranked as elites (best first).
+        elites: post-step slots that hold the unchanged copies of ``elite_sources``
+            (``elites[i]`` holds ``elite_sources[i]``). These slots are never mutated.
+        selected: pre-step indices that won a tournament (unique).
+        discarded: pre-step indices neither elite nor selected; their slots were refilled.
+        mutated: post-step slots that were mutated.
+    """
+
+    elite_sources: list[int]
+    elites: list[int]
+    selected: list[int]
+    discarded: list[int]
+    mutated: list[int] = field(default_factory=list)
+
+    def role_of(self, index: int) -> str:
+        """``"elite"``, ``"selected"`` or ``"discarded"`` for a pre-step index (ERL's RL
+        selection-rate bookkeeping, Fig. 8)."""
+        if index in self.elite_sources:
+            return "elite"
+        if index in self.selected:
+            return "selected"
+        return "discarded"
+
+
+def _randint(high: int, size: tuple[int, ...], generator: torch.Generator | None) -> torch.Tensor:
+    # ``fastrand.pcg32bounded(high)`` draws from [0, high); high == 0 means "no draws".
+    if high <= 0:
+        return torch.zeros(size, dtype=torch.long)
+    return torch.randint(high, size, generator=generator)
+
+
+def crossover_rows(
+    a: TensorDictBase, b: TensorDictBase, *, generator: torch.Generator | None = None
+) -> None:
+    """ERL's ``crossover_inplace`` on a batch of pairs, in place.
+
+    For each pair and each leaf, ``c ~ U{0, .., 2R-1}`` (weights, ``R`` rows) or
+    ``U{0, .., R-1}`` (1-D leaves) exchange events are drawn; each picks a random row and a
+    random receiver, which gets the other parent's row. The reference applies the events
+    one after the other; once a row has been exchanged both parents hold the same row, so
+    only the *first* event that touches a row matters. This is computed for all rows,
+    pairs and events at once, which gives the same distribution of outcomes.
+
+    Args:
+        a, b: parameter TensorDicts of batch size ``[P]`` (pair ``p`` is ``a[p], b[p]``).
+    """
+    num_pairs = a.batch_size[0]
+    for key in a.keys(True, True):
+        wa, wb = a.get(key), b.get(key)
+        rows = wa.shape[1]
+        max_events = 2 * rows if wa.ndim >= 3 else rows
+        counts = _randint(max_events, (num_pairs,), generator)
+        event_rows = _randint(rows, (num_pairs, max_events), generator)
+        a_receives = torch.rand((num_pairs, max_events), generator=generator) < 0.5
+        valid = torch.arange(max_events) < counts[:, None]
+        # hit[p, e, r]: event e of pair p is valid and touches row r
+        hit = valid[..., None] & (event_rows[..., None] == torch.arange(rows))
+        touched = hit.any(1)  # [P, R]
+        first = hit.to(torch.uint8).argmax(1)  # first event touching each row
+        a_first = torch.gather(a_receives, 1, first) & touched
+        b_first = ~torch.gather(a_receives, 1, first) & touched
+        shape = (num_pairs, rows) + (1,) * (wa.ndim - 2)
+        a_first, b_first = a_first.view(shape), b_first.view(shape)
+        new_a = torch.where(a_first, wb, wa)
+        new_b = torch.where(b_first, wa, wb)
+        wa.copy_(new_a)
+        wb.copy_(new_b)
+
+
+def ssne_mutate(
+    params: TensorDictBase,
+    mask: torch.Tensor,
+    *,
+    mutation_frac: float = 0.1,
+    mutation_strength: float = TABLE2.mutation_strength,
+    super_mutation_prob: float = 0.05,
+    super_mutation_strength: float = 10.0,
+    reset_prob: float = 0.05,
+    weight_limit: float = 1e6,
+    generator: torch.Generator | None = None,
+) -> None:
+    """ERL's ``mutate_inplace`` for the individuals where ``mask`` is true, in place.
+
+    For each weight matrix (2-D leaf per individual; biases and LayerNorm are left alone as
+    in ERL), with probability ``U(0, 1) * 2`` (so about 3/4 of the time):
+    ``m ~ U{0, .., ceil(mutation_frac * N) - 1}`` entries are drawn with replacement; each is
+    super-mutated ``w += N(0, (10 |w|)^2)`` with probability 0.05, reset ``w = N(0, 1)`` with
+    probability 0.05, else ``w += N(0, (0.1 |w|)^2)``; then clamped to ``±weight_limit``.
+    An entry drawn twice is mutated twice, in draw order (applied in rounds of first,
+    second, ... occurrence, each round batched over all individuals).
+
+    Args:
+        params: stacked parameters, batch size ``[n]``.
+        mask: ``[n]`` boolean, which individuals to mutate.
+    """
+    n = params.batch_size[0]
+    mask = mask.to(torch.bool)
+    if not mask.any():
+        return
+    for key in sorted(params.keys(True, True), key=str):
+        w = params.get(key)
+        if w.ndim != 3:
+            continue
+        numel = w[0].numel()
+        max_mut = int(math.ceil(mutation_frac * numel))
+        tensor_prob = torch.rand(n, generator=generator) * 2
+        active = mask & (torch.rand(n, generator=generator) < tensor_prob)
+        counts = _randint(max_mut, (n,), generator)
+        entries = _randint(numel, (n, max_mut), generator)
+        kind = torch.rand((n, max_mut), generator=generator)
+        noise = torch.randn((n, max_mut), generator=generator)
+        valid = active[:, None] & (torch.arange(max_mut) < counts[:, None])
+        if not valid.any():
+            continue
+        flat_index = (torch.arange(n)[:, None] * numel + entries)[valid]
+        kind, noise = kind[valid], noise[valid]
+        # occurrence rank of each draw among draws of the same entry (draw order kept)
+        order = torch.sort(flat_index, stable=True).indices
+        sorted_idx = flat_index[order]
+        new_group = torch.ones_like(sorted_idx, dtype=torch.bool)
+        new_group[1:] = sorted_idx[1:] != sorted_idx[:-1]
+        pos = torch.arange(len(sorted_idx))
+        group_start = torch.cummax(torch.where(new_group, pos, 0), 0).values
+        rank = torch.empty_like(pos)
+        rank[order] = pos - group_start
+        flat_w = w.view(-1)
+        for r in range(int(rank.max()) + 1):
+            sel = rank == r
+            idx, k, z = flat_index[sel], kind[sel], noise[sel]
+            cur = flat_w[idx]
+            super_mut = cur + z * super_mutation_strength * cur.abs()
+            normal = cur + z * mutation_strength * cur.abs()
+            new = torch.where(
+                k < super_mutation_prob,
+                super_mut,
+                torch.where(k < super_mutation_prob + reset_prob, z, normal),
+            )
+            flat_w[idx] = new.clamp(-weight_limit, weight_limit)
+
+
+class ERLGeneticAlgorithm:
+    """The SSNE genetic algorithm of ERL, as an ask/tell-free ``step(population, fitness)``.
+
+    Fitness is maximised. Every call mutates ``population.params`` in place and returns a
+    :class:`GAResult` naming which indices were elites, selected and discarded.
+
+    Args:
+        population_size: ``n``, at least 2.
+        elite_fraction: fraction of elites in ``(0, 1)`` (Table 3); ``int(f * n)``, min 1.
+
+    Keyword Args:
+        tournament_size: rank-based tournament size (ERL: 3).
+        mutation_prob: probability that a non-elite individual is mutated (Table 2: 0.9).
+        crossover_prob: probability that a pair of selected individuals is crossed over
+            (ERL's ``crossover_prob``; 0.0 in ERL and SERL).
+        mutation_strength: std factor of the normal mutation (Table 2: 0.1).
+        generator: a :class:`torch.Generator` for reproducible steps.
+
+    Examples:
+        >>> from torchrl_sc.population import Population, make_actor
+        >>> pop = Population.from_factory(lambda: make_actor(3, 1), n=10)
+        >>> ga = ERLGeneticAlgorithm(10, 0.3)
+        >>> res = ga.step(pop, torch.arange(10.0))
+        >>> res.elite_sources
+        [9, 8, 7]
+    """
+
+    def __init__(
+        self,
+        population_size: int,
+        elite_fraction: float,
+        *,
+        tournament_size: int = 3,
+        mutation_prob: float = TABLE2.mutation_prob,
+        crossover_prob: float = 0.0,
+        mutation_strength: float = TABLE2.mutation_strength,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        if population_size < 2:
+            raise ValueError(f"population_size must be >= 2, got {population_size}")
+        if not 0.0 < elite_fraction < 1.0:
+            raise ValueError(f"elite_fraction must be in (0, 1), got {elite_fraction}")
+        if tournament_size < 1:
+            raise ValueError(f"tournament_size must be >= 1, got {tournament_size}")
+        for name, value in (("mutation_prob", mutation_prob), ("crossover_prob", crossover_prob)):
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {value}")
+        self.population_size = population_size
+        self.num_elites = num_elites(population_size, elite_fraction)
+        self.tournament_size = tournament_size
+        self.mutation_prob = mutation_prob
+        self.crossover_prob = crossover_prob
+        self.mutation_strength = mutation_strength
+        self.generator = generator
+
+    def _choice(self, options: list[int]) -> int:
+        return options[int(_randint(len(options), (1,), self.generator))]
+
+    def select(self, fitness: torch.Tensor) -> tuple[list[int], list[int], list[int]]:
+        """Rank, elites and tournament selection: ``(elites, selected, unselected)``."""
+        n = self.population_size
+        rank = torch.argsort(fitness, descending=True, stable=True).tolist()
+        elites = rank[: self.num_elites]
+        draws = _randint(n, (n - self.num_elites, self.tournament_size), self.generator)
+        winners = draws.min(1).values.tolist()
+        selected = sorted({rank[w] for w in winners})
+        if len(selected) % 2:
+            selected.append(self._choice(selected))
+        unselected = [i for i in range(n) if i not in selected and i not in elites]
+        perm = torch.randperm(len(unselected), generator=self.generator).tolist()
+        return elites, selected, [unselected[p] for p in perm]
+
+    @torch.no_grad()
+    def step(self, population: Population, fitness: torch.Tensor) -> GAResult:
+        """One generation of SSNE on ``population`` (in place), ranked by ``fitness``."""
+        n = self.population_size
+        if len(population) != n:
+            raise ValueError(f"population has {len(population)} individuals, expected {n}")
+        fitness = torch.as_tensor(fitness, dtype=torch.float64).reshape(-1)
+        if fitness.numel() != n:
+            raise ValueError(f"fitness must have {n} entries, got {fitness.numel()}")
+        if not torch.isfinite(fitness).all():
+            raise ValueError("fitness must be finite")
+        params = population.params
+        elites, selected, unselected = self.select(fitness)
+        discarded = list(unselected)
+        offspring = list(selected)
+        pool = list(unselected)
+
+        # Elitism: copy each elite into a free (unselected, else selected) slot. Sources are
+        # gathered before any write, so no elite is overwritten before it is copied.
+        elite_slots = [pool.pop(0) if pool else offspring.pop(0) for _ in elites]
+        params[torch.tensor(elite_slots)] = params[torch.tensor(elites)].clone()
+
+        # Refill the remaining unselected slots: pairs cloned from (new elite, offspring)
+        # and crossed over. With an odd count the reference pairs the last slot with a
+        # duplicate slot; here that duplicate's second result is dropped.
+        if pool:
+            dest_a = pool[0::2]
+            dest_b = pool[1::2]
+            if len(dest_b) < len(dest_a):
+                dest_b.append(self._choice(pool))
+                keep_last_b = False
+            else:
+                keep_last_b = True
+            src_a = [self._choice(elite_slots) for _ in dest_a]
+            src_b = [self._choice(offspring) if offspring else self._choice(elite_slots) for _ in dest_b]
+            child_a = params[torch.tensor(src_a)].clone()
+            child_b = params[torch.tensor(src_b)].clone()
+            crossover_rows(child_a, child_b, generator=self.generator)
+            params[torch.tensor(dest_a)] = child_a
+            if not keep_last_b:
+                dest_b, child_b = dest_b[:-1], child_b[:-1]
+            if dest_b:
+                params[torch.tensor(dest_b)] = child_b
+
+        # Optional crossover among selected pairs (ERL: crossover_prob = 0).
+        if self.crossover_prob > 0 and len(offspring) >= 2:
+            pa, pb = offspring[0::2], offspring[1::2]
+            m = min(len(pa), len(pb))
+            do = (torch.rand(m, generator=self.generator) < self.crossover_prob).tolist()
+            pa = [p for p, d in zip(pa[:m], do) if d]
+            pb = [p for p, d in zip(pb[:m], do) if d]
+            if pa:
+                ca, cb = params[torch.tensor(pa)].clone(), params[torch.tensor(pb)].clone()
+                crossover_rows(ca, cb, generator=self.generator)
+                params[torch.tensor(pa)] = ca
+                params[torch.tensor(pb)] = cb
+
+        # Mutate everyone but the new elites.
+        mask = torch.rand(n, generator=self.generator) < self.mutation_prob
+        mask[torch.tensor(elite_slots)] = False
+        ssne_mutate(
+            params,
+            mask,
+            mutation_strength=self.mutation_strength,
+            generator=self.generator,
+        )
+        return GAResult(
+            elite_sources=elites,
+            elites=elite_slots,
+            selected=selected,
+            discarded=discarded,
+            mutated=mask.nonzero().flatten().tolist(),
+        )
+
+    def state_dict(self) -> dict:
+        return {"generator": self.generator.get_state() if self.generator is not None else None}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        if self.generator is not None and state_dict.get("generator") is not None:
+            self.generator.set_state(state_dict["generator"])

@@ -1,0 +1,343 @@
+"""A population of actors stored as one stacked-parameter TensorDict.
+
+The genetic population of ERL / PDERL / CEM-RL is ``n`` actors of identical architecture.
+Instead of ``n`` modules, :class:`Population` keeps
+
+* ``params``: one :class:`~tensordict.TensorDict` with batch size ``[n]`` whose leaves are
+  the stacked parameters (and buffers) of all individuals, and
+* ``template``: a stateless copy of the architecture on the ``meta`` device,
+
+and evaluates every individual in one :func:`torch.vmap` call over the stacked parameters
+(the tensordict "model ensembling" pattern, also used by TorchRL's ``_vmap_func``).
+Evolution operators work on ``params`` (or on its flat-vector view) as batched tensors.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable, Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from torchrl_sc.configs.presets import TABLE2
+
+__all__ = ["Population", "make_actor_net", "make_actor"]
+
+
+def make_actor_net(
+    obs_dim: int,
+    action_dim: int,
+    *,
+    hidden: Sequence[int] = TABLE2.actor_hidden,
+    layer_norm: bool = True,
+    out_scale: float | None = None,
+) -> nn.Sequential:
+    """The actor of the paper (Section 5.2): ``obs -> 64 -> 64 -> action``, tanh everywhere.
+
+    Args:
+        obs_dim: observation size.
+        action_dim: action size; outputs lie in ``[-1, 1]``.
+
+    Keyword Args:
+        hidden: hidden layer widths (Table 2: ``(64, 64)``).
+        layer_norm: put a LayerNorm after each hidden linear layer, before tanh, as the
+            authors' (and ERL's) code does. Default ``True``: the paper's results were
+            produced by that code, and LayerNorm keeps GA mutations from saturating tanh.
+        out_scale: multiply the output layer's initial weights and bias by this factor
+            (ERL scales the RL actor's output layer by 0.1; population actors are unscaled).
+
+    Examples:
+        >>> net = make_actor_net(11, 3)
+        >>> net(torch.zeros(2, 11)).shape
+        torch.Size([2, 3])
+    """
+    layers: list[nn.Module] = []
+    last = obs_dim
+    for width in hidden:
+        layers.append(nn.Linear(last, width))
+        if layer_norm:
+            layers.append(nn.LayerNorm(width, eps=1e-6))
+        layers.append(nn.Tanh())
+        last = width
+    out = nn.Linear(last, action_dim)
+    if out_scale is not None:
+        with torch.no_grad():
+            out.weight.mul_(out_scale)
+            out.bias.mul_(out_scale)
+    layers += [out, nn.Tanh()]
+    return nn.Sequential(*layers)
+
+
+def make_actor(
+    obs_dim: int,
+    action_dim: int,
+    *,
+    hidden: Sequence[int] = TABLE2.actor_hidden,
+    layer_norm: bool = True,
+    out_scale: float | None = None,
+    observation_key: str = "observation",
+    action_key: str = "action",
+) -> TensorDictModule:
+    """:func:`make_actor_net` wrapped as a TorchRL actor (``observation -> action``).
+
+    Examples:
+        >>> actor = make_actor(11, 3)
+        >>> actor(TensorDict(observation=torch.zeros(11)))["action"].shape
+        torch.Size([3])
+    """
+    net = make_actor_net(
+        obs_dim, action_dim, hidden=hidden, layer_norm=layer_norm, out_scale=out_scale
+    )
+    return TensorDictModule(net, in_keys=[observation_key], out_keys=[action_key])
+
+
+def _as_net(module: nn.Module) -> nn.Module:
+    return module.module if isinstance(module, TensorDictModule) else module
+
+
+class Population:
+    """``n`` actors of one architecture as stacked parameters and a stateless template.
+
+    Args:
+        template: the architecture, an :class:`~torch.nn.Module` mapping observations to
+            actions (or a :class:`~tensordict.nn.TensorDictModule` wrapping one; its keys
+            are reused by :meth:`individual`). Its own weights are not used.
+        params: stacked parameters, a TensorDict of batch size ``[n]`` whose structure is
+            ``TensorDict.from_module(template)``.
+
+    Use :meth:`from_factory` to build a freshly initialised population.
+
+    Examples:
+        >>> pop = Population.from_factory(lambda: make_actor(11, 3), n=4)
+        >>> pop(torch.zeros(11)).shape              # shared observation
+        torch.Size([4, 3])
+        >>> pop(torch.zeros(4, 7, 11)).shape        # one batch of observations per individual
+        torch.Size([4, 7, 3])
+        >>> pop.flat().shape[0]
+        4
+    """
+
+    def __init__(self, template: nn.Module, params: TensorDictBase) -> None:
+        if params.batch_dims != 1:
+            raise ValueError(
+                f"params must have batch size [n], got {tuple(params.batch_size)}"
+            )
+        if params.batch_size[0] < 1:
+            raise ValueError("params must hold at least one individual (n >= 1)")
+        self._wrapper = template if isinstance(template, TensorDictModule) else None
+        net = copy.deepcopy(_as_net(template))
+        expected = set(TensorDict.from_module(net).keys(True, True))
+        got = set(params.keys(True, True))
+        if expected != got:
+            raise ValueError(
+                f"params keys {sorted(map(str, got))} do not match the template's "
+                f"{sorted(map(str, expected))}"
+            )
+        TensorDict.from_module(net).data.to("meta").to_module(net)
+        self.template = net
+        self.params = params.detach()
+        self._vmapped_shared = torch.vmap(self._call, (0, None))
+        self._vmapped_each = torch.vmap(self._call, (0, 0))
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_factory(cls, factory: Callable[[], nn.Module], n: int) -> Population:
+        """Build ``n`` independently initialised individuals from ``factory()``.
+
+        Args:
+            factory: returns a freshly initialised actor module each call.
+            n: population size, ``n >= 1``.
+        """
+        if not isinstance(n, int) or n < 1:
+            raise ValueError(f"n must be an integer >= 1, got {n!r}")
+        modules = [factory() for _ in range(n)]
+        params = TensorDict.from_modules(*[_as_net(m) for m in modules]).data.clone()
+        return cls(modules[0], params)
+
+    @classmethod
+    def from_modules(cls, *modules: nn.Module) -> Population:
+        """Stack the parameters of existing modules (all of one architecture)."""
+        if not modules:
+            raise ValueError("from_modules needs at least one module")
+        params = TensorDict.from_modules(*[_as_net(m) for m in modules]).data.clone()
+        return cls(modules[0], params)
+
+    # ------------------------------------------------------------------ basic protocol
+    def __len__(self) -> int:
+        return self.params.batch_size[0]
+
+    @property
+    def n(self) -> int:
+        """Population size."""
+        return len(self)
+
+    def clone(self) -> Population:
+        """A deep copy (parameters copied, template shared)."""
+        return self._new(self.params.clone())
+
+    def _new(self, params: TensorDictBase) -> Population:
+        out = Population.__new__(Population)
+        out._wrapper = self._wrapper
+        out.template = self.template
+        out.params = params
+        out._vmapped_shared = torch.vmap(out._call, (0, None))
+        out._vmapped_each = torch.vmap(out._call, (0, 0))
+        return out
+
+    def __getitem__(self, index: int | slice | Sequence[int] | torch.Tensor) -> Population:
+        """Index selection: a new population holding a copy of the selected rows."""
+        if isinstance(index, int):
+            index = [index]
+        return self._new(self.params[index].clone())
+
+    def replace(
+        self,
+        index: int | Sequence[int] | torch.Tensor,
+        source: Population | nn.Module | TensorDictBase,
+    ) -> None:
+        """Overwrite individuals in place.
+
+        Args:
+            index: slot(s) to overwrite.
+            source: a :class:`Population` with as many individuals as ``index`` (or one,
+                broadcast), a module of the template's architecture (e.g. the RL actor), or
+                a parameter TensorDict (batched like ``index`` or unbatched).
+        """
+        idx = torch.as_tensor(index, dtype=torch.long).reshape(-1)
+        if isinstance(source, Population):
+            new = source.params
+        elif isinstance(source, nn.Module):
+            new = TensorDict.from_module(_as_net(source)).data
+        else:
+            new = source
+        if new.batch_dims == 0:
+            new = new.expand(len(idx))
+        elif new.batch_size[0] == 1 and len(idx) > 1:
+            new = new.expand(len(idx))
+        self.params[idx] = new.detach().to(self.params.device)
+
+    def cat(self, other: Population) -> Population:
+        """A new population: ``self`` followed by ``other``."""
+        return self._new(torch.cat([self.params, other.params], 0))
+
+    # ------------------------------------------------------------------ flat views
+    def flat(self) -> torch.Tensor:
+        """Each individual's parameters as one flat vector: a ``[n, num_params]`` tensor.
+
+        The order is that of ``params.keys(True, True)`` (sorted, deterministic). This is a
+        copy; write it back with :meth:`set_flat`.
+        """
+        leaves = [v.reshape(len(self), -1) for v in self._leaves()]
+        return torch.cat(leaves, -1)
+
+    def set_flat(self, flat: torch.Tensor, index: Sequence[int] | torch.Tensor | None = None) -> None:
+        """Write flat vectors (``[n, num_params]`` or ``[len(index), num_params]``) back."""
+        rows = torch.arange(len(self)) if index is None else torch.as_tensor(index).reshape(-1)
+        if flat.shape != (len(rows), self.num_params):
+            raise ValueError(
+                f"flat must have shape ({len(rows)}, {self.num_params}), got {tuple(flat.shape)}"
+            )
+        offset = 0
+        for key in self._leaf_keys():
+            leaf = self.params.get(key)
+            size = leaf[0].numel()
+            leaf[rows] = flat[:, offset : offset + size].reshape(len(rows), *leaf.shape[1:]).to(leaf.dtype)
+            offset += size
+
+    @property
+    def num_params(self) -> int:
+        """Number of parameters (and buffers) of one individual."""
+        return sum(v[0].numel() for v in self._leaves())
+
+    def _leaf_keys(self) -> list:
+        return sorted(self.params.keys(True, True), key=str)
+
+    def _leaves(self) -> list[torch.Tensor]:
+        return [self.params.get(k) for k in self._leaf_keys()]
+
+    # ------------------------------------------------------------------ forward
+    def _call(self, params: TensorDictBase, obs: torch.Tensor) -> torch.Tensor:
+        with params.to_module(self.template):
+            return self.template(obs)
+
+    @torch.no_grad()
+    def forward(
+        self,
+        obs: torch.Tensor,
+        index: Sequence[int] | torch.Tensor | None = None,
+        *,
+        per_individual: bool | None = None,
+    ) -> torch.Tensor:
+        """Actions of every individual (or of ``index``) in one vmapped call.
+
+        Args:
+            obs: ``[m, ..., obs_dim]`` with one leading entry per (selected) individual
+                (recognised when ``obs.ndim >= 2`` and ``obs.shape[0] == m``), otherwise
+                ``[..., obs_dim]`` observations shared by all individuals.
+            index: individuals to run (default all); their parameters are gathered first.
+
+        Keyword Args:
+            per_individual: force (``True``) or forbid (``False``) reading the leading dim of
+                ``obs`` as one entry per individual; ``None`` infers it from the shape.
+
+        Returns:
+            ``[m, ..., action_dim]`` actions, ``m = len(index)`` or ``n``.
+        """
+        params = self.params if index is None else self.params[torch.as_tensor(index)]
+        m = params.batch_size[0]
+        if per_individual is None:
+            per_individual = obs.ndim >= 2 and obs.shape[0] == m
+        if per_individual:
+            if obs.shape[0] != m:
+                raise ValueError(
+                    f"obs has leading dim {obs.shape[0]}, expected one entry per individual ({m})"
+                )
+            return self._vmapped_each(params, obs)
+        return self._vmapped_shared(params, obs)
+
+    __call__ = forward
+
+    # ------------------------------------------------------------------ export
+    def individual(self, i: int) -> nn.Module:
+        """Individual ``i`` as an ordinary module (a TorchRL actor if the template was one).
+
+        The module owns a copy of the parameters: changing it does not change the
+        population.
+        """
+        if not 0 <= i < len(self):
+            raise IndexError(f"individual index must be in [0, {len(self)}), got {i}")
+        net = _rebuild_parameters(copy.deepcopy(self.template), self.params[i])
+        if self._wrapper is not None:
+            return TensorDictModule(
+                net, in_keys=self._wrapper.in_keys, out_keys=self._wrapper.out_keys
+            )
+        return net
+
+    def state_dict(self) -> dict:
+        return {"params": self.params.clone()}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        params = state_dict["params"]
+        if params.batch_size != self.params.batch_size:
+            raise ValueError(
+                f"state_dict population size {params.batch_size[0]} != {len(self)}"
+            )
+        self.params.update_(params)
+
+
+def _rebuild_parameters(net: nn.Module, params: TensorDictBase) -> nn.Module:
+    """Copy ``params`` into ``net`` as real :class:`~torch.nn.Parameter` objects."""
+    for key, value in params.items(True, True):
+        key = key if isinstance(key, tuple) else (key,)
+        owner = net
+        for part in key[:-1]:
+            owner = getattr(owner, part)
+        name = key[-1]
+        if name in owner._buffers:
+            owner._buffers[name] = value.detach().clone()
+        else:
+            owner._parameters[name] = nn.Parameter(value.detach().clone())
+    return net

@@ -1,0 +1,600 @@
+"""Hybrid evolutionary-RL trainers on TorchRL's :class:`~torchrl.trainers.Trainer`.
+
+One trainer iteration is one *generation*. TorchRL's loop is::
+
+    for batch in collector:            # GenerationCollector: population eval + RL episode
+        batch_process hooks            # replay-buffer extend, evolution step (GA)
+        pre_steps_log hooks            # generation metrics
+        optim_steps(batch)             # one gradient update per frame of this generation
+        post_steps hooks               # sync the RL actor into the population
+        post_steps_log hooks           # champion / RL actor test episodes, learning curve
+
+The generation's behaviour is assembled from :class:`~torchrl.trainers.TrainerHookBase`
+hooks defined here; the only change to TorchRL's ``Trainer`` (:class:`HybridTrainer`) is
+that the number of gradient updates follows the frames collected in each generation
+(ERL's ``frac_frames_train = 1``) instead of a fixed ``optim_steps_per_batch``.
+
+ERL ranks, evolves, then runs the RL actor's exploration episode; here the exploration
+episode is collected together with the population's episodes, *before* the GA step. Neither
+depends on the other's result, so the order does not change the algorithm.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from collections import defaultdict
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from torchrl.trainers import Trainer, TrainerHookBase
+
+from torchrl_sc.collectors.population import EvaluationResult, OUNoise, PopulationCollector
+from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult
+from torchrl_sc.population import Population
+
+__all__ = [
+    "GenerationState",
+    "GenerationCollector",
+    "HybridTrainer",
+    "EvolutionHook",
+    "RLSyncHook",
+    "TestEpisodesHook",
+    "GenerationLogHook",
+]
+
+
+@dataclass
+class GenerationState:
+    """What the hooks of one trainer share about the current generation.
+
+    Attributes:
+        generation: 1-based index of the current generation.
+        fitness: ``[n]`` fitness used for selection this generation (real or surrogate).
+        real: whether ``fitness`` came from real episodes.
+        champion: copy of the best individual of the latest *real* evaluation.
+        champion_fitness: its real fitness.
+        ga: the latest :class:`GAResult`.
+        rl_slot: population slot holding the RL actor's last synchronised copy (or None).
+        pop_frames / rl_frames: training frames of this generation by source.
+        timings: accumulated seconds per stage (``env``, ``updates``, ``evolution``,
+            ``test``, ``logging``).
+        rl_roles: how often the synchronised RL actor was ranked elite / selected /
+            discarded by the GA (ERL's selection rates, Fig. 8).
+    """
+
+    generation: int = 0
+    fitness: torch.Tensor | None = None
+    real: bool = True
+    champion: Population | None = None
+    champion_fitness: float = float("-inf")
+    ga: GAResult | None = None
+    rl_slot: int | None = None
+    pop_frames: int = 0
+    rl_frames: int = 0
+    rl_explore_return: float | None = None
+    timings: dict[str, float] = field(default_factory=lambda: defaultdict(float))
+    rl_roles: dict[str, int] = field(
+        default_factory=lambda: {"elite": 0, "selected": 0, "discarded": 0}
+    )
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "generation": self.generation,
+            "champion": None if self.champion is None else self.champion.params.clone(),
+            "champion_fitness": self.champion_fitness,
+            "rl_slot": self.rl_slot,
+            "rl_roles": dict(self.rl_roles),
+            "timings": dict(self.timings),
+        }
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.generation = int(state_dict["generation"])
+        self.champion_fitness = float(state_dict["champion_fitness"])
+        self.rl_slot = state_dict["rl_slot"]
+        self.rl_roles.update(state_dict["rl_roles"])
+        self.timings.update(state_dict["timings"])
+        if state_dict["champion"] is not None and self.champion is not None:
+            self.champion.params.update_(state_dict["champion"])
+
+
+class GenerationCollector:
+    """The trainer's data source: each iteration runs one generation's training episodes.
+
+    It evaluates the population for real (all ``n`` individuals x ``trials`` episodes in one
+    batched env, via :class:`PopulationCollector`) and runs the RL actor's noisy
+    exploration episode(s), and yields all their transitions as one flat TensorDict, so
+    TorchRL's trainer counts them as this generation's frames.
+
+    Args:
+        state: the shared :class:`GenerationState`.
+        evaluator: the :class:`PopulationCollector` used for training episodes.
+
+    Keyword Args:
+        population: the genetic population (``None`` for RL alone).
+        trials: episodes per individual (Table 3).
+        rl_actor: the RL actor (``None`` for EA alone).
+        noise: exploration noise of the RL actor's episodes.
+        rl_episodes: exploration episodes of the RL actor per generation (ERL: 1).
+    """
+
+    init_random_frames = 0  # read by torchrl's Trainer
+
+    def __init__(
+        self,
+        state: GenerationState,
+        evaluator: PopulationCollector,
+        *,
+        population: Population | None = None,
+        trials: int = 1,
+        rl_actor: TensorDictModule | None = None,
+        noise: OUNoise | None = None,
+        rl_episodes: int = 1,
+    ) -> None:
+        if population is None and rl_actor is None:
+            raise ValueError("GenerationCollector needs a population, an RL actor, or both")
+        if trials < 1:
+            raise ValueError(f"trials must be >= 1, got {trials}")
+        if rl_episodes < 1:
+            raise ValueError(f"rl_episodes must be >= 1, got {rl_episodes}")
+        self.state = state
+        self.evaluator = evaluator
+        self.population = population
+        self.trials = trials
+        self.rl_actor = rl_actor
+        self.noise = noise
+        self.rl_episodes = rl_episodes
+        self.last_evaluation: EvaluationResult | None = None
+
+    def evaluate_population(self) -> TensorDictBase | None:
+        """Real evaluation of the whole population; records fitness and the champion."""
+        assert self.population is not None
+        st = self.state
+        res = self.evaluator.evaluate(self.population, self.trials)
+        self.last_evaluation = res
+        st.fitness = res.fitness
+        st.real = True
+        best = int(torch.argmax(res.fitness))
+        st.champion = self.population[best]
+        st.champion_fitness = float(res.fitness[best])
+        st.pop_frames = res.frames
+        return res.transitions
+
+    def collect(self) -> TensorDictBase:
+        """Run one generation's training episodes and return their transitions."""
+        st = self.state
+        st.generation += 1
+        st.pop_frames = st.rl_frames = 0
+        parts = []
+        t0 = time.perf_counter()
+        if self.population is not None:
+            pop_td = self.evaluate_population()
+            if pop_td is not None and pop_td.numel():
+                parts.append(pop_td)
+        if self.rl_actor is not None:
+            res = self.evaluator.rollout(self.rl_actor, self.rl_episodes, noise=self.noise)
+            st.rl_frames = res.frames
+            st.rl_explore_return = float(res.fitness.mean())
+            parts.append(res.transitions)
+        st.timings["env"] += time.perf_counter() - t0
+        return torch.cat(parts, 0)
+
+    def __iter__(self) -> Iterator[TensorDictBase]:
+        while True:
+            yield self.collect()
+
+    def set_seed(self, seed: int | None, static_seed: bool = False) -> int | None:
+        return seed
+
+    def shutdown(self) -> None:
+        self.evaluator.shutdown()
+
+    def state_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"evaluator": self.evaluator.state_dict()}
+        if self.population is not None:
+            out["population"] = self.population.state_dict()
+        return out
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.evaluator.load_state_dict(state_dict["evaluator"])
+        if self.population is not None:
+            self.population.load_state_dict(state_dict["population"])
+
+
+class HybridTrainer(Trainer):
+    """TorchRL's :class:`~torchrl.trainers.Trainer` with per-generation update counts.
+
+    ERL performs as many gradient updates as frames were collected in the generation
+    (population evaluation plus the RL episode), once the replay buffer holds more than
+    ``learning_starts`` transitions. That count changes every generation, which TorchRL's
+    fixed ``optim_steps_per_batch`` cannot express; this subclass overrides only
+    :meth:`optim_steps` to pass it. Everything else is TorchRL's loop and hooks.
+
+    Args:
+        collector: the :class:`GenerationCollector`.
+        total_frames: training-frame budget (the run stops after the generation that
+            reaches it).
+        state: the shared :class:`GenerationState`.
+
+    Keyword Args:
+        loss_module, optimization_stepper, replay_buffer: the RL part (``None`` for EA alone).
+        updates_per_frame: gradient updates per collected frame (ERL: 1.0).
+        learning_starts: no updates while the buffer holds at most this many transitions
+            (ERL: ``5 * batch_size``).
+        logger, progress_bar: as in TorchRL.
+    """
+
+    def __init__(
+        self,
+        *,
+        collector: GenerationCollector,
+        total_frames: int,
+        state: GenerationState,
+        loss_module: Any = None,
+        optimization_stepper: Any = None,
+        replay_buffer: Any = None,
+        updates_per_frame: float = 1.0,
+        learning_starts: int = 0,
+        logger: Any = None,
+        progress_bar: bool = True,
+    ) -> None:
+        super().__init__(
+            collector=collector,  # type: ignore[arg-type]
+            total_frames=total_frames,
+            frame_skip=1,
+            optim_steps_per_batch=1,
+            loss_module=loss_module if loss_module is not None else _no_loss,
+            optimization_stepper=optimization_stepper,
+            logger=logger,
+            progress_bar=progress_bar,
+            log_interval=0,
+            save_trainer_interval=0,
+            auto_log_optim_steps=False,
+        )
+        self.state = state
+        self.replay_buffer = replay_buffer
+        self.updates_per_frame = updates_per_frame
+        self.learning_starts = learning_starts
+        self.updates_done = 0
+        self.updates_this_generation = 0
+        self.test_frames = 0  # test episodes: never added to collected_frames
+
+    def optim_steps(self, batch: TensorDictBase, **kwargs: Any) -> None:  # type: ignore[override]
+        self.updates_this_generation = 0
+        if self.optimization_stepper is None or self.replay_buffer is None:
+            return
+        if len(self.replay_buffer) <= self.learning_starts:
+            return
+        num = int(round(batch.numel() * self.updates_per_frame))
+        if num <= 0:
+            return
+        t0 = time.perf_counter()
+        super().optim_steps(batch, optim_steps_per_batch=num)
+        self.state.timings["updates"] += time.perf_counter() - t0
+        self.updates_this_generation = num
+        self.updates_done += num
+
+    def log(self, log_pbar: bool = False, **metrics: Any) -> None:
+        """Log ``metrics`` at the current frame count (public wrapper of ``_log``)."""
+        self._log(log_pbar=log_pbar, **metrics)
+
+
+def _no_loss(batch: TensorDictBase) -> TensorDictBase:  # EA alone: never called
+    raise RuntimeError("this trainer has no RL loss")
+
+
+class EvolutionHook(TrainerHookBase):
+    """``batch_process``: one step of the evolutionary algorithm on this generation's fitness.
+
+    Also keeps ERL's RL selection statistics: after a real evaluation, the role the GA gave
+    to the slot holding the RL actor's latest copy (elite / selected / discarded).
+
+    Args:
+        state: the shared :class:`GenerationState`.
+        population: the population evolved in place.
+        algorithm: an object with ``step(population, fitness) -> GAResult``.
+    """
+
+    def __init__(self, state: GenerationState, population: Population, algorithm: ERLGeneticAlgorithm) -> None:
+        self.state = state
+        self.population = population
+        self.algorithm = algorithm
+
+    def __call__(self, batch: TensorDictBase) -> None:
+        st = self.state
+        if st.fitness is None:
+            return
+        t0 = time.perf_counter()
+        st.ga = self.algorithm.step(self.population, st.fitness)
+        if st.real and st.rl_slot is not None:
+            st.rl_roles[st.ga.role_of(st.rl_slot)] += 1
+        st.rl_slot = None  # the slot's content changed (or is an unchanged elite copy elsewhere)
+        st.timings["evolution"] += time.perf_counter() - t0
+
+    def register(self, trainer: Trainer, name: str = "evolution") -> None:
+        trainer.register_op("batch_process", self)
+        trainer.register_module(name, self)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"algorithm": self.algorithm.state_dict()}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.algorithm.load_state_dict(state_dict["algorithm"])
+
+
+class RLSyncHook(TrainerHookBase):
+    """``post_steps``: every ``period`` generations, copy the RL actor into the population.
+
+    The copy replaces the individual with the worst fitness (of this generation's ranking)
+    whose slot does not hold one of the GA's new elites, so the RL actor never overwrites an
+    elite. Following the paper (Alg. 4, line 10) it only happens after a *real* evaluation,
+    and (as in ERL) only once the agent has started learning.
+
+    Args:
+        state: the shared :class:`GenerationState`.
+        population: the population.
+        actor: the RL actor.
+        period: sync period in generations (Table 3).
+    """
+
+    def __init__(self, state: GenerationState, population: Population, actor: TensorDictModule, period: int, trainer: HybridTrainer | None = None) -> None:
+        if period < 1:
+            raise ValueError(f"sync period must be >= 1, got {period}")
+        self.state = state
+        self.population = population
+        self.actor = actor
+        self.period = period
+        self.trainer = trainer
+        self.num_syncs = 0
+
+    def target_slot(self) -> int:
+        """The slot the RL actor would replace now."""
+        st = self.state
+        assert st.fitness is not None
+        protected = set(st.ga.elites) if st.ga is not None else set()
+        for slot in torch.argsort(st.fitness, stable=True).tolist():
+            if slot not in protected:
+                return slot
+        raise RuntimeError("every slot holds an elite; cannot sync the RL actor")
+
+    def __call__(self) -> None:
+        st = self.state
+        if not st.real or st.fitness is None or st.generation % self.period:
+            return
+        if self.trainer is not None and self.trainer.updates_done == 0:
+            return
+        slot = self.target_slot()
+        self.population.replace(slot, self.actor)
+        st.rl_slot = slot
+        self.num_syncs += 1
+
+    def register(self, trainer: Trainer, name: str = "rl_sync") -> None:
+        if isinstance(trainer, HybridTrainer):
+            self.trainer = trainer
+        trainer.register_op("post_steps", self)
+        trainer.register_module(name, self)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"num_syncs": self.num_syncs}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.num_syncs = int(state_dict["num_syncs"])
+
+
+class TestEpisodesHook(TrainerHookBase):
+    """``post_steps_log``: test episodes of the champion and of the RL actor.
+
+    Every ``every`` generations, the champion of the latest real evaluation and the RL
+    actor (without noise) each run ``episodes`` episodes (ERL / the paper: 5) on a separate
+    :class:`PopulationCollector`. Test episodes are not stored and not counted as training
+    frames. Logs ``eval/champion_return`` and ``eval/rl_return`` and keeps the best.
+
+    Args:
+        state: the shared :class:`GenerationState`.
+        collector: a :class:`PopulationCollector` reserved for tests.
+
+    Keyword Args:
+        rl_actor: the RL actor (``None`` for EA alone).
+        episodes: test episodes per policy.
+        every: test period in generations (the last generation is always tested).
+    """
+
+    def __init__(self, state: GenerationState, collector: PopulationCollector, *, rl_actor: TensorDictModule | None = None, episodes: int = 5, every: int = 1) -> None:
+        if episodes < 1:
+            raise ValueError(f"test episodes must be >= 1, got {episodes}")
+        if every < 1:
+            raise ValueError(f"test period must be >= 1, got {every}")
+        self.state = state
+        self.collector = collector
+        self.rl_actor = rl_actor
+        self.episodes = episodes
+        self.every = every
+        self.trainer: HybridTrainer | None = None
+        self.history: list[dict[str, float]] = []
+        self.best_champion_return = float("-inf")
+        self.last: dict[str, float] = {}
+
+    def due(self) -> bool:
+        st = self.state
+        last_gen = self.trainer is not None and self.trainer.collected_frames >= self.trainer.total_frames
+        return st.generation % self.every == 0 or last_gen
+
+    def run(self) -> dict[str, float]:
+        """Run the test episodes now and return ``{metric: value}``."""
+        st = self.state
+        out: dict[str, float] = {}
+        t0 = time.perf_counter()
+        frames = 0
+        if st.champion is not None:
+            res = self.collector.evaluate(st.champion, self.episodes, store=False)
+            out["eval/champion_return"] = float(res.fitness[0])
+            frames += res.frames
+        if self.rl_actor is not None:
+            res = self.collector.rollout(self.rl_actor, self.episodes, store=False)
+            out["eval/rl_return"] = float(res.fitness[0])
+            frames += res.frames
+            if st.champion is None:  # RL alone: the RL actor is the champion
+                out["eval/champion_return"] = out["eval/rl_return"]
+        st.timings["test"] += time.perf_counter() - t0
+        if self.trainer is not None:
+            self.trainer.test_frames += frames
+        return out
+
+    def __call__(self, batch: TensorDictBase) -> dict[str, Any] | None:
+        if not self.due():
+            return None
+        out = self.run()
+        self.last = out
+        champ = out.get("eval/champion_return")
+        if champ is not None:
+            self.best_champion_return = max(self.best_champion_return, champ)
+        row = {"generation": self.state.generation, **out}
+        if self.trainer is not None:
+            row["frames"] = self.trainer.collected_frames
+        self.history.append(row)
+        metrics: dict[str, Any] = dict(out)
+        if champ is not None and self.trainer is not None and self.trainer.progress_bar:
+            self.trainer._pbar_str["test"] = champ  # type: ignore[attr-defined]
+        return metrics
+
+    def register(self, trainer: Trainer, name: str = "test_episodes") -> None:
+        if isinstance(trainer, HybridTrainer):
+            self.trainer = trainer
+        trainer.register_op("post_steps_log", self)
+        trainer.register_module(name, self)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"collector": self.collector.state_dict(), "best": self.best_champion_return, "history": list(self.history)}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.collector.load_state_dict(state_dict["collector"])
+        self.best_champion_return = float(state_dict["best"])
+        self.history = list(state_dict["history"])
+
+
+class GenerationLogHook(TrainerHookBase):
+    """``post_steps_log``: the generation's metrics, the progress bar and a CSV curve.
+
+    Metric names are fixed: ``train/frames``, ``train/generation``, ``train/pop_frames``,
+    ``train/rl_frames``, ``train/updates``, ``pop/best_fitness``, ``pop/mean_fitness``,
+    ``rl/explore_return``, ``rl/elite_rate``, ``rl/selected_rate``, ``rl/discarded_rate``,
+    ``time/{env,updates,evolution,test,total}`` (accumulated seconds) and ``time/fps``.
+
+    Args:
+        state: the shared :class:`GenerationState`.
+
+    Keyword Args:
+        csv_path: where to write one row per generation (``None``: no file).
+        test_hook: the :class:`TestEpisodesHook` whose latest results go in the CSV row.
+    """
+
+    CSV_FIELDS = (
+        "generation",
+        "frames",
+        "pop_frames",
+        "rl_frames",
+        "updates",
+        "best_fitness",
+        "champion_return",
+        "rl_return",
+        "wall_time",
+    )
+
+    def __init__(self, state: GenerationState, *, csv_path: str | Path | None = None, test_hook: TestEpisodesHook | None = None) -> None:
+        self.state = state
+        self.csv_path = Path(csv_path) if csv_path is not None else None
+        self.test_hook = test_hook
+        self.trainer: HybridTrainer | None = None
+        self.t_start = time.perf_counter()
+        self.total_pop_frames = 0
+        self.total_rl_frames = 0
+        self._csv_file = None
+        self._writer: csv.DictWriter | None = None
+
+    def __call__(self, batch: TensorDictBase) -> dict[str, Any]:
+        st = self.state
+        t0 = time.perf_counter()
+        self.total_pop_frames += st.pop_frames
+        self.total_rl_frames += st.rl_frames
+        trainer = self.trainer
+        frames = trainer.collected_frames if trainer is not None else 0
+        elapsed = time.perf_counter() - self.t_start
+        metrics: dict[str, Any] = {
+            "train/frames": frames,
+            "train/generation": st.generation,
+            "train/pop_frames": self.total_pop_frames,
+            "train/rl_frames": self.total_rl_frames,
+            "time/total": elapsed,
+            "time/fps": frames / max(elapsed, 1e-9),
+        }
+        if trainer is not None:
+            metrics["train/updates"] = trainer.updates_done
+        for key in ("env", "updates", "evolution", "test", "logging"):
+            metrics[f"time/{key}"] = st.timings.get(key, 0.0)
+        if st.fitness is not None:
+            metrics["pop/best_fitness"] = float(st.fitness.max())
+            metrics["pop/mean_fitness"] = float(st.fitness.mean())
+        if st.rl_explore_return is not None:
+            metrics["rl/explore_return"] = st.rl_explore_return
+        total_roles = sum(st.rl_roles.values())
+        if total_roles:
+            for role, count in st.rl_roles.items():
+                metrics[f"rl/{role}_rate"] = count / total_roles
+        if trainer is not None and trainer.progress_bar:
+            trainer._pbar_str["gen"] = st.generation  # type: ignore[attr-defined]
+            if st.fitness is not None:
+                trainer._pbar_str["best"] = float(st.fitness.max())  # type: ignore[attr-defined]
+        self._write_csv(metrics)
+        st.timings["logging"] += time.perf_counter() - t0
+        return metrics
+
+    def _write_csv(self, metrics: dict[str, Any]) -> None:
+        if self.csv_path is None:
+            return
+        if self._writer is None:
+            self.csv_path.parent.mkdir(parents=True, exist_ok=True)
+            self._csv_file = open(self.csv_path, "w", newline="")  # noqa: SIM115
+            self._writer = csv.DictWriter(self._csv_file, fieldnames=self.CSV_FIELDS)
+            self._writer.writeheader()
+        last = self.test_hook.last if self.test_hook is not None else {}
+        tested = self.test_hook is not None and self.test_hook.history and self.test_hook.history[-1]["generation"] == self.state.generation
+        self._writer.writerow(
+            {
+                "generation": metrics["train/generation"],
+                "frames": metrics["train/frames"],
+                "pop_frames": metrics["train/pop_frames"],
+                "rl_frames": metrics["train/rl_frames"],
+                "updates": metrics.get("train/updates", 0),
+                "best_fitness": metrics.get("pop/best_fitness", ""),
+                "champion_return": last.get("eval/champion_return", "") if tested else "",
+                "rl_return": last.get("eval/rl_return", "") if tested else "",
+                "wall_time": round(metrics["time/total"], 3),
+            }
+        )
+        assert self._csv_file is not None
+        self._csv_file.flush()
+
+    def close(self) -> None:
+        if self._csv_file is not None:
+            self._csv_file.close()
+            self._csv_file = None
+            self._writer = None
+
+    def register(self, trainer: Trainer, name: str = "generation_log") -> None:
+        if isinstance(trainer, HybridTrainer):
+            self.trainer = trainer
+        trainer.register_op("post_steps_log", self)
+        trainer.register_op("shutdown", self.close)
+        trainer.register_module(name, self)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"pop_frames": self.total_pop_frames, "rl_frames": self.total_rl_frames}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.total_pop_frames = int(state_dict["pop_frames"])
+        self.total_rl_frames = int(state_dict["rl_frames"])
