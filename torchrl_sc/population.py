@@ -129,13 +129,20 @@ class Population:
             raise ValueError("params must hold at least one individual (n >= 1)")
         self._wrapper = template if isinstance(template, TensorDictModule) else None
         net = copy.deepcopy(_as_net(template))
-        expected = set(TensorDict.from_module(net).keys(True, True))
+        reference = TensorDict.from_module(net)
+        expected = set(reference.keys(True, True))
         got = set(params.keys(True, True))
         if expected != got:
             raise ValueError(
                 f"params keys {sorted(map(str, got))} do not match the template's "
                 f"{sorted(map(str, expected))}"
             )
+        for key in expected:
+            if params.get(key).shape[1:] != reference.get(key).shape:
+                raise ValueError(
+                    f"params[{key!r}] has per-individual shape {tuple(params.get(key).shape[1:])}, "
+                    f"the template's is {tuple(reference.get(key).shape)} (they do not match)"
+                )
         TensorDict.from_module(net).data.to("meta").to_module(net)
         self.template = net
         self.params = params.detach()

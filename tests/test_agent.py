@@ -1,0 +1,50 @@
+import torch
+from tensordict import TensorDict
+
+from torchrl_sc import DDPGAgent, make_critic
+
+
+def _batch(n=64, obs=5, act=2):
+    return TensorDict(
+        {
+            "observation": torch.randn(n, obs),
+            "action": torch.rand(n, act) * 2 - 1,
+            ("next", "observation"): torch.randn(n, obs),
+            ("next", "reward"): torch.randn(n, 1),
+            ("next", "done"): torch.zeros(n, 1, dtype=torch.bool),
+            ("next", "terminated"): torch.zeros(n, 1, dtype=torch.bool),
+        },
+        batch_size=[n],
+    )
+
+
+def test_update_moves_networks_and_targets_by_tau():
+    agent = DDPGAgent(5, 2, tau=0.01)
+    loss = agent.loss
+    actor0 = loss.actor_network_params.clone()
+    critic0 = loss.value_network_params.clone()
+    target_critic0 = loss.target_value_network_params.clone()
+    agent.update(_batch())
+    critic1 = loss.value_network_params
+    assert not (actor0 == loss.actor_network_params).all()
+    assert not (critic0 == critic1).all()
+    # soft update: target <- (1 - tau) target + tau * online (after the step)
+    expected = target_critic0.apply(lambda t, o: 0.99 * t + 0.01 * o, critic1)
+    for key in expected.keys(True, True):
+        torch.testing.assert_close(loss.target_value_network_params.get(key), expected.get(key))
+    assert agent.stepper.num_updates == 1
+
+
+def test_actor_loss_does_not_train_the_critic():
+    agent = DDPGAgent(5, 2, critic_lr=1e-30)
+    out = agent.loss(_batch())
+    agent.critic_optim.zero_grad()
+    out["loss_actor"].backward()
+    grads = [p.grad for p in agent.loss.value_network_params.values(True, True)]
+    assert all(g is None or g.abs().sum() == 0 for g in grads)
+
+
+def test_critic_shape_and_scaled_output():
+    q = make_critic(4, 2)
+    td = q(TensorDict(observation=torch.zeros(3, 4), action=torch.zeros(3, 2), batch_size=[3]))
+    assert td["state_action_value"].shape == (3, 1)

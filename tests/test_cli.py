@@ -1,0 +1,77 @@
+import csv
+import json
+import subprocess
+import sys
+from dataclasses import fields
+
+import pytest
+
+from torchrl_sc.cli import main
+from torchrl_sc.configs.train import ConfigError, TrainConfig, parse_overrides
+
+
+def test_help_documents_every_option(capsys):
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    for f in fields(TrainConfig):
+        assert f"{f.name}=" in out
+
+
+def test_console_script_help():
+    proc = subprocess.run([sys.executable, "-m", "torchrl_sc.cli", "--help"], capture_output=True, text=True, check=False)
+    assert proc.returncode == 0 and "algo=" in proc.stdout
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("frames=-5", "frames: must be an integer > 0"),
+        ("pop_size=1", "pop_size: must be an integer >= 2"),
+        ("elite_fraction=1.5", "elite_fraction: must be a number in (0, 1)"),
+        ("elite_fraction=0", "elite_fraction: must be a number in (0, 1)"),
+        ("env=NoSuchEnv-v0", "env: unknown gymnasium id"),
+        ("env=CartPole-v1", "only continuous (Box) action spaces"),
+        ("bogus=1", "unknown option 'bogus'"),
+        ("frames=abc", "frames: must be an integer"),
+        ("gamma=0", "gamma: must be a number in (0, 1]"),
+        ("algo=ppo", "algo: must be one of"),
+        ("layer_norm=maybe", "layer_norm: must be true or false"),
+    ],
+)
+def test_bad_values_fail_with_one_line_and_write_nothing(tmp_path, capsys, override, message):
+    log_dir = tmp_path / "runs"
+    rc = main(["train", override, f"log_dir={log_dir}"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert message in err
+    assert len(err.strip().splitlines()) == 1
+    assert not log_dir.exists()
+
+
+def test_overrides_parse_types():
+    cfg = parse_overrides(["frames=1e4", "layer_norm=false", "trials=none", "actor_lr=1e-4"])
+    assert cfg.frames == 10_000 and cfg.layer_norm is False and cfg.trials is None and cfg.actor_lr == 1e-4
+    with pytest.raises(ConfigError, match="expected key=value"):
+        parse_overrides(["frames"])
+
+
+def test_train_writes_logs_and_summary(tmp_path, capsys):
+    log_dir = tmp_path / "runs"
+    rc = main(["train", "frames=600", "pop_size=3", "trials=1", "batch_size=32", "learning_starts=0",
+               "test_episodes=1", "progress_bar=false", f"log_dir={log_dir}", "seed=2"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    (run_dir,) = list(log_dir.iterdir())
+    assert run_dir.name.startswith("Hopper-v5__erl__2__")
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["frames"] >= 600 and summary["generations"] >= 1
+    assert summary["best_test_return"] is not None
+    assert "best test return" in out and "frames/s" in out
+    rows = list(csv.DictReader(open(run_dir / "progress.csv")))
+    assert len(rows) == summary["generations"]
+    assert int(rows[-1]["frames"]) == summary["frames"]
+    scalars = run_dir / "scalars"
+    for name in ("train/frames", "train/generation", "eval/champion_return", "eval/rl_return", "pop/best_fitness"):
+        assert (scalars / f"{name}.csv").exists(), name  # torchrl CSVLogger: one file per metric
+    cfg = json.loads((run_dir / "config.json").read_text())
+    assert cfg["trials"] == 1 and cfg["elite_fraction"] == 0.3  # Table 3 default for Hopper

@@ -1,0 +1,87 @@
+import gymnasium as gym
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_sc import BatchedGymEnv, OUNoise, Population, PopulationCollector, make_actor
+
+
+def _gym_return(actor, env_id, seed, **make_kwargs):
+    env = gym.make(env_id, **make_kwargs)
+    obs, _ = env.reset(seed=int(seed))
+    total, steps = 0.0, 0
+    while True:
+        with torch.no_grad():
+            a = actor(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+        obs, r, term, trunc, _ = env.step(a)
+        total += r
+        steps += 1
+        if term or trunc:
+            return total, steps
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "Swimmer-v5"])
+def test_fitness_equals_plain_gymnasium_rollout(env_id):
+    obs_dim = gym.make(env_id).observation_space.shape[0]
+    act_dim = gym.make(env_id).action_space.shape[0]
+    pop = Population.from_factory(lambda: make_actor(obs_dim, act_dim), 3)
+    # Swimmer never terminates: cap its episodes (TimeLimit truncation) to keep this short
+    kwargs = {"max_episode_steps": 60} if env_id == "Swimmer-v5" else {}
+    collector = PopulationCollector(
+        lambda b: BatchedGymEnv(env_id, b, env_fn=lambda i: gym.make(i, **kwargs)), seed=11
+    )
+    res = collector.evaluate(pop, trials=2)
+    for i in range(3):
+        net = pop.individual(i).module
+        for k in range(2):
+            total, steps = _gym_return(net, env_id, res.seeds[i, k], **kwargs)
+            assert steps == int(res.lengths[i, k])
+            assert abs(total - float(res.returns[i, k])) < 1e-4 * max(1.0, abs(total))
+        assert abs(float(res.fitness[i]) - float(res.returns[i].mean())) < 1e-9
+
+
+def test_frames_are_counted_and_test_episodes_are_not():
+    pop = Population.from_factory(lambda: make_actor(11, 3), 3)
+    collector = PopulationCollector("Hopper-v5", seed=0)
+    res = collector.evaluate(pop, trials=2)
+    assert res.frames == int(res.lengths.sum()) == res.transitions.numel() == collector.frames
+    keys = set(res.transitions.keys(True, True))
+    assert {"observation", "action", ("next", "observation"), ("next", "reward"), ("next", "terminated"), ("next", "truncated"), ("next", "done")} <= keys
+    # each episode ends with exactly one done transition
+    assert int(res.transitions["next", "done"].sum()) == 6
+    test = collector.evaluate(pop, trials=2, store=False)
+    assert test.transitions is None
+    assert collector.frames == res.frames, "test episodes were counted as training frames"
+
+
+def test_limited_envs_run_in_waves_with_identical_results():
+    pop = Population.from_factory(lambda: make_actor(11, 3), 3)
+    wide = PopulationCollector("Hopper-v5", seed=4).evaluate(pop, trials=2)
+    narrow_collector = PopulationCollector("Hopper-v5", seed=4, num_envs=2)
+    narrow = narrow_collector.evaluate(pop, trials=2)
+    assert narrow_collector.env.batch_size[0] == 2
+    torch.testing.assert_close(narrow.returns, wide.returns)
+    assert torch.equal(narrow.lengths, wide.lengths)
+
+
+def test_subset_and_rollout_with_noise_stay_in_bounds():
+    pop = Population.from_factory(lambda: make_actor(11, 3), 4)
+    collector = PopulationCollector("Hopper-v5", seed=1)
+    res = collector.evaluate(pop, trials=1, index=[3, 0])
+    assert res.fitness.shape == (2,)
+    actor = make_actor(11, 3)
+    out = collector.rollout(actor, 2, noise=OUNoise(3, scale=5.0))
+    act = out.transitions["action"]
+    assert act.abs().max() <= 1.0 + 1e-6 and act.abs().max() > 0.99  # big noise is clamped
+    assert out.frames == int(out.lengths.sum())
+
+
+def test_batched_env_specs_and_partial_steps():
+    env = BatchedGymEnv("Hopper-v5", 3)
+    check_env_specs(env)
+    td = env.reset()
+    td["action"] = env.action_spec.rand()
+    td["_step"] = torch.tensor([True, False, True])
+    out = env.step(td)["next"]
+    assert out["reward"][1] == 0 and bool(out["done"][1]) and not bool(out["done"][0])
+    env.close()

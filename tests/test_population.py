@@ -1,0 +1,82 @@
+import copy
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_sc import Population, make_actor, make_actor_net
+
+
+@pytest.mark.parametrize("layer_norm", [True, False])
+def test_batched_forward_matches_each_module(layer_norm):
+    modules = [make_actor(7, 2, layer_norm=layer_norm) for _ in range(5)]
+    pop = Population.from_modules(*modules)
+    shared = torch.randn(9, 7)
+    out = pop(shared)
+    assert out.shape == (5, 9, 2)
+    each = torch.randn(5, 4, 7)
+    out_each = pop(each)
+    for i, m in enumerate(modules):
+        ref = m(TensorDict(observation=shared, batch_size=[9]))["action"]
+        torch.testing.assert_close(out[i], ref, rtol=1e-6, atol=1e-6)
+        ref_each = m(TensorDict(observation=each[i], batch_size=[4]))["action"]
+        torch.testing.assert_close(out_each[i], ref_each, rtol=1e-6, atol=1e-6)
+    # per_individual=False forces shared semantics even when the leading dim equals n
+    five = torch.randn(5, 7)
+    assert pop(five, per_individual=False).shape == (5, 5, 2)
+    assert pop(five).shape == (5, 2)
+
+
+def test_index_forward_and_selection():
+    pop = Population.from_factory(lambda: make_actor(3, 1), 6)
+    obs = torch.randn(2, 3)
+    torch.testing.assert_close(pop(obs, index=[4, 1], per_individual=True), torch.stack([pop(obs[0])[4], pop(obs[1])[1]]))
+    sub = pop[[4, 1]]
+    assert len(sub) == 2
+    torch.testing.assert_close(sub.flat(), pop.flat()[[4, 1]])
+    sub.params.apply_(lambda t: t.zero_())  # a selection is a copy
+    assert pop.flat().abs().sum() > 0
+
+
+def test_flat_roundtrip_and_replace():
+    pop = Population.from_factory(lambda: make_actor(4, 2), 3)
+    flat = pop.flat()
+    assert flat.shape == (3, pop.num_params)
+    new = flat + torch.randn_like(flat)
+    pop.set_flat(new)
+    torch.testing.assert_close(pop.flat(), new)
+    pop.set_flat(flat[:1] * 0, index=[2])
+    assert pop.flat()[2].abs().sum() == 0
+    with pytest.raises(ValueError, match="flat must have shape"):
+        pop.set_flat(flat[:, :-1])
+    actor = make_actor(4, 2)
+    pop.replace(1, actor)
+    ref = torch.cat([p.flatten() for _, p in sorted(TensorDict.from_module(actor.module).items(True, True), key=lambda kv: str(kv[0]))])
+    torch.testing.assert_close(pop.flat()[1], ref)
+
+
+def test_individual_export_is_an_independent_torchrl_actor():
+    pop = Population.from_factory(lambda: make_actor(5, 2), 4)
+    actor = pop.individual(3)
+    obs = torch.randn(6, 5)
+    torch.testing.assert_close(actor(TensorDict(observation=obs, batch_size=[6]))["action"], pop(obs)[3])
+    assert all(isinstance(p, torch.nn.Parameter) for p in actor.parameters())
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.add_(1.0)
+    assert not torch.allclose(actor(TensorDict(observation=obs, batch_size=[6]))["action"], pop(obs)[3])
+    with pytest.raises(IndexError):
+        pop.individual(4)
+
+
+def test_state_dict_roundtrip_and_bad_params():
+    pop = Population.from_factory(lambda: make_actor(3, 1), 3)
+    before = pop.flat()
+    sd = copy.deepcopy(pop.state_dict())
+    pop.set_flat(torch.zeros(3, pop.num_params))
+    pop.load_state_dict(sd)
+    torch.testing.assert_close(pop.flat(), before)
+    with pytest.raises(ValueError, match="do not match"):
+        Population(make_actor_net(3, 2), pop.params)
+    with pytest.raises(ValueError, match="n must be"):
+        Population.from_factory(lambda: make_actor(3, 1), 0)

@@ -1,0 +1,120 @@
+import torch
+
+from torchrl_sc import (
+    GenerationState,
+    Population,
+    RLSyncHook,
+    make_actor,
+    make_ddpg_trainer,
+    make_erl_trainer,
+    make_ga_trainer,
+)
+from torchrl_sc.evolution.ga import GAResult
+
+TINY = dict(env="Hopper-v5", pop_size=4, trials=1, batch_size=32, learning_starts=0, test_episodes=1, progress_bar=False)
+
+
+class _Recorder:
+    def __init__(self, trainer):
+        self.trainer = trainer
+        self.rows = []
+        self._frames = None
+        trainer.register_op("pre_steps_log", self.pre)
+        trainer.register_op("post_steps_log", self.post)
+
+    def pre(self, batch):
+        self._frames = batch.numel()
+
+    def post(self, batch):
+        st = self.trainer.state
+        self.rows.append(
+            dict(
+                frames=self._frames,
+                updates=self.trainer.updates_this_generation,
+                rl_slot=st.rl_slot,
+                elites=list(st.ga.elites) if st.ga else [],
+                pop_size=len(self.trainer.population) if self.trainer.population is not None else None,
+                buffer=len(self.trainer.replay_buffer) if self.trainer.replay_buffer is not None else None,
+                collected=self.trainer.collected_frames,
+            )
+        )
+
+
+def test_erl_generation_invariants():
+    trainer = make_erl_trainer(frames=1200, seed=3, **TINY)
+    rec = _Recorder(trainer)
+    trainer.train()
+    rows = rec.rows
+    assert len(rows) == trainer.state.generation >= 2
+    total = 0
+    for row in rows:
+        total += row["frames"]
+        # one gradient update per frame collected in this generation (learning_starts=0)
+        assert row["updates"] == row["frames"]
+        assert row["pop_size"] == 4
+        assert row["collected"] == total
+        assert row["buffer"] == total
+        # the RL actor never overwrites a new elite's slot
+        if row["rl_slot"] is not None:
+            assert row["rl_slot"] not in row["elites"]
+    assert trainer.collected_frames == total >= 1200
+    assert trainer.agent.stepper.num_updates == trainer.updates_done == total
+    # test episodes ran but were neither counted nor stored
+    assert trainer.test_frames > 0
+    assert len(trainer.replay_buffer) == trainer.collected_frames
+    assert trainer.log_hook.total_pop_frames + trainer.log_hook.total_rl_frames == trainer.collected_frames
+    assert trainer.rl_sync.num_syncs >= 1
+    assert "eval/champion_return" in trainer.test_hook.history[-1]
+
+
+def test_no_updates_before_learning_starts():
+    trainer = make_erl_trainer(frames=300, seed=0, **{**TINY, "learning_starts": 10**6})
+    trainer.train()
+    assert trainer.updates_done == 0
+    assert trainer.rl_sync.num_syncs == 0  # ERL syncs only once the agent has learned
+
+
+def test_rl_sync_skips_elites_and_surrogate_generations():
+    pop = Population.from_factory(lambda: make_actor(3, 1), 5)
+    actor = make_actor(3, 1)
+    state = GenerationState(generation=1, fitness=torch.tensor([0.0, 5.0, 3.0, 1.0, 4.0]), real=True)
+    # slot 0 is the worst but now holds an elite copy: the next worst (3) is replaced
+    state.ga = GAResult(elite_sources=[1], elites=[0], selected=[1, 4], discarded=[0, 2, 3])
+    hook = RLSyncHook(state, pop, actor, period=1)
+    before = pop.flat()
+    hook()
+    assert state.rl_slot == 3
+    after = pop.flat()
+    assert torch.equal(after[0], before[0])
+    assert not torch.equal(after[3], before[3])
+    # after a surrogate-ranked generation nothing is synchronised
+    state.real = False
+    state.rl_slot = None
+    hook()
+    assert state.rl_slot is None
+    # period: only every `period` generations
+    state.real, state.generation = True, 3
+    RLSyncHook(state, pop, actor, period=2)()
+    assert state.rl_slot is None
+
+
+def test_ddpg_and_ga_baselines_run():
+    ddpg = make_ddpg_trainer(frames=400, seed=1, **TINY)
+    ddpg.train()
+    assert ddpg.population is None and ddpg.updates_done == ddpg.collected_frames
+    assert "eval/champion_return" in ddpg.test_hook.history[-1]
+    ga = make_ga_trainer(frames=300, seed=1, **TINY)
+    ga.train()
+    assert ga.agent is None and ga.updates_done == 0 and ga.collected_frames >= 300
+    assert "eval/rl_return" not in ga.test_hook.history[-1]
+
+
+import pytest  # noqa: E402
+
+
+@pytest.mark.slow
+def test_erl_learns_on_hopper_beyond_a_random_policy():
+    # a random-action policy scores ~10-20 on Hopper-v5; 15k frames of ERL reach well past it
+    trainer = make_erl_trainer(env="Hopper-v5", frames=15_000, seed=0, progress_bar=False)
+    trainer.train()
+    assert trainer.test_hook.best_champion_return > 150
