@@ -7,11 +7,20 @@ learning", Information Sciences 616 (2022).
 from torchrl_sc.agents.ddpg import DDPGAgent, DDPGOptimizationStepper, make_critic
 from torchrl_sc.collectors.population import EvaluationResult, OUNoise, PopulationCollector
 from torchrl_sc.configs.presets import ENV_PRESETS, TABLE2, env_preset
-from torchrl_sc.configs.train import ConfigError, TrainConfig
+from torchrl_sc.configs.train import ConfigError, SCConfig, TrainConfig
+from torchrl_sc.control.controls import GenerationControl, IndividualControl, SurrogateControl, population_td
+from torchrl_sc.fitness.critic import CriticFitness
+from torchrl_sc.fitness.rank import spearman
 from torchrl_sc.envs.batched import BatchedGymEnv
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult
 from torchrl_sc.population import Population, make_actor, make_actor_net
-from torchrl_sc.trainers.erl import make_ddpg_trainer, make_erl_trainer, make_ga_trainer, make_trainer
+from torchrl_sc.trainers.erl import (
+    make_ddpg_trainer,
+    make_erl_trainer,
+    make_ga_trainer,
+    make_serl_trainer,
+    make_trainer,
+)
 from torchrl_sc.trainers.hybrid import (
     EvolutionHook,
     GenerationCollector,
@@ -27,6 +36,14 @@ __version__ = "0.1.0"
 __all__ = [
     "BatchedGymEnv",
     "ConfigError",
+    "CriticFitness",
+    "GenerationControl",
+    "IndividualControl",
+    "SCConfig",
+    "SurrogateControl",
+    "population_td",
+    "spearman",
+    "make_serl_trainer",
     "DDPGAgent",
     "DDPGOptimizationStepper",
     "ENV_PRESETS",

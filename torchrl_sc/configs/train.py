@@ -15,10 +15,12 @@ from typing import Any, Literal, get_args
 
 from torchrl_sc.configs.presets import SUPPORTED_ENVS, TABLE2, env_preset
 
-__all__ = ["TrainConfig", "ConfigError", "ALGOS", "parse_overrides"]
+__all__ = ["TrainConfig", "SCConfig", "ConfigError", "ALGOS", "parse_overrides"]
 
 Algo = Literal["erl", "ddpg", "ga"]
 ALGOS: dict[str, str] = {
+    "serl-i": "SERL-I: ERL + individual-based control, Alg. 3 (Wang et al., 2022)",
+    "serl-g": "SERL-G: ERL + generation-based control, Alg. 2 (Wang et al., 2022)",
     "erl": "ERL: SSNE genetic algorithm + DDPG (Khadka & Tumer, NeurIPS 2018)",
     "ddpg": "DDPG alone (Lillicrap et al., ICLR 2016), the paper's RL baseline",
     "ga": "the ERL genetic algorithm alone, the paper's EA baseline",
@@ -35,6 +37,19 @@ def _f(default: Any, help: str, **kw: Any) -> Any:
 
 
 @dataclass
+class SCConfig:
+    """Surrogate-assisted Controller settings (Section 5.2); used by the S-variants."""
+
+    x: float = _f(TABLE2.gc_x, "GC: probability of a surrogate-ranked generation, in [0, 1) (paper: 0.6)")
+    alpha: float = _f(TABLE2.ic_alpha, "IC: candidates per generation = round(alpha * pop_size), > 0 (paper: 1.0)")
+    sigma: float = _f(TABLE2.ic_sigma, "IC: std of the candidates' Gaussian perturbation, > 0 (paper: 0.01)")
+    k: int = _f(TABLE2.eval_memory_k, "evaluation memory: the k newest replay states, >= 1 (paper: 50000)")
+    elite_protection: bool = _f(True, "keep the best actor of the latest real evaluation (Section 4.2.3)")
+    candidates: str | None = _f(None, "IC: perturb the rl actor or the best actor: rl or best (default: best on Swimmer, Appendix B, else rl)")
+    min_real_buffer: int = _f(1_000, "real evaluation while the buffer holds at most this many transitions, >= 0 (authors' code: 1000)")
+
+
+@dataclass
 class TrainConfig:
     """One training run. Field docs are the CLI's ``--help``.
 
@@ -44,9 +59,9 @@ class TrainConfig:
         (5, 0.3)
     """
 
-    algo: str = _f("erl", "algorithm: " + ", ".join(ALGOS))
+    algo: str = _f("serl-i", "algorithm: " + ", ".join(ALGOS))
     env: str = _f("Hopper-v5", "gymnasium id with a continuous action space (presets: " + ", ".join(SUPPORTED_ENVS) + ")")
-    frames: int = _f(30_000, "training-frame budget (population + RL exploration episodes; test episodes excluded), > 0")
+    frames: int = _f(20_000, "training-frame budget (population + RL exploration episodes; test episodes excluded), > 0")
     seed: int = _f(0, "random seed, >= 0")
     pop_size: int = _f(TABLE2.population_size, "population size n, >= 2 (Table 2: 10)")
     elite_fraction: float | None = _f(None, "elite fraction in (0, 1) (default: Table 3 for the env)")
@@ -68,6 +83,7 @@ class TrainConfig:
     log_dir: str = _f("runs", "parent folder of the run directory {env}__{algo}__{seed}__{time}")
     progress_bar: bool = _f(True, "show a tqdm progress bar")
     threads: int = _f(1, "torch intra-op threads, >= 1 (1 is fastest for these small networks on 2 cores)")
+    sc: SCConfig = field(default_factory=SCConfig, metadata={"help": "SC settings, set as sc.NAME=value"})
 
     # ------------------------------------------------------------------ validation
     def validate(self) -> TrainConfig:
@@ -110,6 +126,19 @@ class TrainConfig:
         need(isinstance(self.log_dir, str) and bool(self.log_dir), "log_dir", "a non-empty path")
         need(isinstance(self.progress_bar, bool), "progress_bar", "true or false")
         need(is_int(self.threads) and self.threads >= 1, "threads", "an integer >= 1")
+        sc = self.sc
+
+        def need_sc(ok: bool, name: str, accepted: str) -> None:
+            if not ok:
+                raise ConfigError(f"sc.{name}: must be {accepted}, got {getattr(sc, name)!r}")
+
+        need_sc(is_num(sc.x) and 0 <= sc.x < 1, "x", "a number in [0, 1)")
+        need_sc(is_num(sc.alpha) and sc.alpha > 0, "alpha", "a number > 0")
+        need_sc(is_num(sc.sigma) and sc.sigma > 0, "sigma", "a number > 0")
+        need_sc(is_int(sc.k) and sc.k >= 1, "k", "an integer >= 1")
+        need_sc(isinstance(sc.elite_protection, bool), "elite_protection", "true or false")
+        need_sc(sc.candidates in (None, "rl", "best"), "candidates", "rl or best")
+        need_sc(is_int(sc.min_real_buffer) and sc.min_real_buffer >= 0, "min_real_buffer", "an integer >= 0")
         need(isinstance(self.env, str) and bool(self.env), "env", "a gymnasium id")
         try:
             check_env_id(self.env)
@@ -127,8 +156,10 @@ class TrainConfig:
         """A copy with the env-dependent defaults (Table 3) filled in."""
         family = "erl"
         preset = env_preset(self.env, family)
+        sc = dataclasses.replace(self.sc, candidates=self.sc.candidates or preset.candidates)
         return dataclasses.replace(
             self,
+            sc=sc,
             elite_fraction=preset.elite_fraction if self.elite_fraction is None else self.elite_fraction,
             trials=preset.trials if self.trials is None else self.trials,
             sync_period=preset.sync_period if self.sync_period is None else self.sync_period,
@@ -142,8 +173,11 @@ class TrainConfig:
         """``name (type, default): help`` for every option (used by ``--help``)."""
         lines = []
         for f in fields(cls):
-            default = f.default
-            lines.append(f"  {f.name + '=' + str(default):<26} {f.metadata['help']}")
+            if f.name == "sc":
+                for g in fields(SCConfig):
+                    lines.append(f"  {'sc.' + g.name + '=' + str(g.default):<26} {g.metadata['help']}")
+                continue
+            lines.append(f"  {f.name + '=' + str(f.default):<26} {f.metadata['help']}")
         return lines
 
 
@@ -183,15 +217,24 @@ def parse_overrides(args: list[str], base: TrainConfig | None = None) -> TrainCo
         5000
     """
     cfg = base or TrainConfig()
-    by_name = {f.name: f for f in fields(TrainConfig)}
+    by_name = {f.name: f for f in fields(TrainConfig) if f.name != "sc"}
+    sc_by_name = {f.name: f for f in fields(SCConfig)}
     updates: dict[str, Any] = {}
+    sc_updates: dict[str, Any] = {}
     for arg in args:
         if "=" not in arg:
             raise ConfigError(f"override {arg!r}: expected key=value (see torchrl-sc --help)")
         key, text = arg.split("=", 1)
         key = key.strip().lstrip("+")
+        if key.startswith("sc.") and key[3:] in sc_by_name:
+            g = sc_by_name[key[3:]]
+            sc_updates[g.name] = _parse_value(key, text.strip(), g.default, str(g.type))
+            continue
         if key not in by_name:
-            raise ConfigError(f"unknown option {key!r}; valid options: {', '.join(by_name)}")
+            valid = list(by_name) + [f"sc.{n}" for n in sc_by_name]
+            raise ConfigError(f"unknown option {key!r}; valid options: {', '.join(valid)}")
         f = by_name[key]
         updates[key] = _parse_value(key, text.strip(), f.default, str(f.type))
+    if sc_updates:
+        updates["sc"] = dataclasses.replace(cfg.sc, **sc_updates)
     return dataclasses.replace(cfg, **updates)

@@ -31,7 +31,7 @@ from torchrl_sc.trainers.hybrid import (
     TestEpisodesHook,
 )
 
-__all__ = ["make_erl_trainer", "make_ddpg_trainer", "make_ga_trainer", "make_trainer"]
+__all__ = ["make_erl_trainer", "make_serl_trainer", "make_ddpg_trainer", "make_ga_trainer", "make_trainer"]
 
 
 def _config(config: TrainConfig | None, algo: str, overrides: dict[str, Any]) -> TrainConfig:
@@ -193,6 +193,36 @@ def make_ga_trainer(
     return _build(cfg, use_population=True, use_rl=False, logger=logger, run_dir=run_dir)
 
 
+def make_serl_trainer(
+    config: TrainConfig | None = None,
+    *,
+    control: str = "individual",
+    logger: Any = None,
+    run_dir: str | Path | None = None,
+    **overrides: Any,
+) -> HybridTrainer:
+    """SERL (Wang et al., 2022, Alg. 4): ERL with the Surrogate-assisted Controller.
+
+    ``control="generation"`` attaches :class:`~torchrl_sc.control.GenerationControl`
+    (SERL-G), ``"individual"`` attaches :class:`~torchrl_sc.control.IndividualControl`
+    (SERL-I), configured from ``config.sc``. Other arguments as in :func:`make_erl_trainer`.
+    """
+    from torchrl_sc.control.controls import GenerationControl, IndividualControl
+
+    if control not in ("generation", "individual"):
+        raise ValueError(f"control must be 'generation' or 'individual', got {control!r}")
+    algo = "serl-g" if control == "generation" else "serl-i"
+    cfg = _config(config, algo, overrides)
+    trainer = _build(cfg, use_population=True, use_rl=True, logger=logger, run_dir=run_dir)
+    common = dict(k=cfg.sc.k, min_real_buffer=cfg.sc.min_real_buffer, elite_protection=cfg.sc.elite_protection, seed=cfg.seed + 11)
+    if control == "generation":
+        trainer.control = GenerationControl(cfg.sc.x, **common)
+    else:
+        trainer.control = IndividualControl(cfg.sc.alpha, cfg.sc.sigma, candidates=cfg.sc.candidates or "rl", **common)
+    trainer.control.register(trainer)
+    return trainer
+
+
 _FACTORIES = {"erl": make_erl_trainer, "ddpg": make_ddpg_trainer, "ga": make_ga_trainer}
 
 
@@ -200,4 +230,7 @@ def make_trainer(
     config: TrainConfig, *, logger: Any = None, run_dir: str | Path | None = None
 ) -> HybridTrainer:
     """The trainer for ``config.algo``."""
+    if config.algo in ("serl-g", "serl-i"):
+        control = "generation" if config.algo == "serl-g" else "individual"
+        return make_serl_trainer(config, control=control, logger=logger, run_dir=run_dir)
     return _FACTORIES[config.algo](config, logger=logger, run_dir=run_dir)

@@ -46,6 +46,7 @@ __all__ = [
     "RLSyncHook",
     "TestEpisodesHook",
     "GenerationLogHook",
+    "worst_unprotected_slot",
 ]
 
 
@@ -62,6 +63,8 @@ class GenerationState:
         ga: the latest :class:`GAResult`.
         rl_slot: population slot holding the RL actor's last synchronised copy (or None).
         pop_frames / rl_frames: training frames of this generation by source.
+        protected_slot: slot where elite protection put the recorded elite back (or None).
+        metrics: extra metrics of this generation (e.g. ``sc/*``), logged and cleared.
         timings: accumulated seconds per stage (``env``, ``updates``, ``evolution``,
             ``test``, ``logging``).
         rl_roles: how often the synchronised RL actor was ranked elite / selected /
@@ -78,6 +81,8 @@ class GenerationState:
     pop_frames: int = 0
     rl_frames: int = 0
     rl_explore_return: float | None = None
+    protected_slot: int | None = None
+    metrics: dict[str, float] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=lambda: defaultdict(float))
     rl_roles: dict[str, int] = field(
         default_factory=lambda: {"elite": 0, "selected": 0, "discarded": 0}
@@ -150,8 +155,15 @@ class GenerationCollector:
         self.noise = noise
         self.rl_episodes = rl_episodes
         self.last_evaluation: EvaluationResult | None = None
+        self.control: Any = None  # a surrogate control (GenerationControl / IndividualControl)
 
     def evaluate_population(self) -> TensorDictBase | None:
+        """Rank this generation's population: by the attached control if any, else real."""
+        if self.control is not None:
+            return self.control.evaluate_population(self)
+        return self.real_evaluation()
+
+    def real_evaluation(self) -> TensorDictBase | None:
         """Real evaluation of the whole population; records fitness and the champion."""
         assert self.population is not None
         st = self.state
@@ -170,6 +182,8 @@ class GenerationCollector:
         st = self.state
         st.generation += 1
         st.pop_frames = st.rl_frames = 0
+        st.protected_slot = None
+        st.metrics.clear()
         parts = []
         t0 = time.perf_counter()
         if self.population is not None:
@@ -327,6 +341,19 @@ class EvolutionHook(TrainerHookBase):
         self.algorithm.load_state_dict(state_dict["algorithm"])
 
 
+def worst_unprotected_slot(state: GenerationState) -> int:
+    """The worst-ranked slot (this generation's fitness) that holds neither a new elite of
+    the last GA step nor the elite put back by elite protection."""
+    assert state.fitness is not None
+    protected = set(state.ga.elites) if state.ga is not None else set()
+    if state.protected_slot is not None:
+        protected.add(state.protected_slot)
+    for slot in torch.argsort(state.fitness, stable=True).tolist():
+        if slot not in protected:
+            return slot
+    raise RuntimeError("every slot is protected (elites); nothing can be replaced")
+
+
 class RLSyncHook(TrainerHookBase):
     """``post_steps``: every ``period`` generations, copy the RL actor into the population.
 
@@ -354,13 +381,7 @@ class RLSyncHook(TrainerHookBase):
 
     def target_slot(self) -> int:
         """The slot the RL actor would replace now."""
-        st = self.state
-        assert st.fitness is not None
-        protected = set(st.ga.elites) if st.ga is not None else set()
-        for slot in torch.argsort(st.fitness, stable=True).tolist():
-            if slot not in protected:
-                return slot
-        raise RuntimeError("every slot holds an elite; cannot sync the RL actor")
+        return worst_unprotected_slot(self.state)
 
     def __call__(self) -> None:
         st = self.state
@@ -541,6 +562,7 @@ class GenerationLogHook(TrainerHookBase):
             metrics["pop/mean_fitness"] = float(st.fitness.mean())
         if st.rl_explore_return is not None:
             metrics["rl/explore_return"] = st.rl_explore_return
+        metrics.update(st.metrics)
         total_roles = sum(st.rl_roles.values())
         if total_roles:
             for role, count in st.rl_roles.items():

@@ -1,0 +1,108 @@
+"""Learning-quality runs: several algorithms x seeds on one env, for a fixed frame budget.
+
+For each (algo, seed) it trains with the library's defaults (paper presets) and records the
+final and best champion test return, the real env frames spent on population evaluation,
+the surrogate share of generations (S-variants), Spearman accuracy, frames/s and the share
+of wall time per stage. Also measures a uniform-random-action policy on the same env. Writes
+``benchmarks/results/NAME.json`` (ratio first: mean final test return of the first algo /
+random policy's mean return).
+
+    python benchmarks/learning.py --algos serl-g serl-i --name sc_learning
+    python benchmarks/learning.py --algos erl --quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+
+import torch
+
+from _common import write_result
+
+from torchrl_sc import PopulationCollector, TrainConfig, make_trainer
+from torchrl_sc.cli import summarize
+
+
+def random_policy_returns(env: str, episodes: int, seed: int) -> list[float]:
+    collector = PopulationCollector(env, seed=seed)
+    spec = collector._get_env(1).action_spec.space
+    low, high = spec.low[0], spec.high[0]
+    gen = torch.Generator().manual_seed(seed)
+
+    def act(obs: torch.Tensor) -> torch.Tensor:
+        return low + torch.rand((obs.shape[0], low.numel()), generator=gen) * (high - low)
+
+    return collector.rollout(act, episodes, store=False).returns.flatten().tolist()
+
+
+def run_one(algo: str, env: str, frames: int, seed: int) -> dict:
+    cfg = TrainConfig(algo=algo, env=env, frames=frames, seed=seed, progress_bar=False).validate().resolved()
+    trainer = make_trainer(cfg)
+    t0 = time.perf_counter()
+    trainer.train()
+    summary = summarize(trainer, time.perf_counter() - t0)
+    control = getattr(trainer, "control", None)
+    if control is not None:
+        total = control.surrogate_generations + control.real_generations
+        summary["surrogate_share"] = control.surrogate_generations / max(1, total)
+        summary["surrogate_generations"] = control.surrogate_generations
+        summary["real_frames_saved_estimate"] = control.frames_saved
+        summary["last_spearman"] = control.last_spearman
+        summary["surrogate_eval_time_s"] = round(control.eval_time, 3)
+    else:
+        summary["surrogate_share"] = 0.0
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--algos", nargs="+", default=["erl", "serl-g", "serl-i"])
+    parser.add_argument("--env", default="Hopper-v5")
+    parser.add_argument("--frames", type=int, default=100_000)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--name", default="learning")
+    parser.add_argument("--quick", action="store_true", help="3k frames, one seed")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.frames, args.seeds, args.name = 3_000, [0], args.name + "_quick"
+
+    per_algo: dict[str, dict] = {}
+    for algo in args.algos:
+        runs = []
+        for seed in args.seeds:
+            s = run_one(algo, args.env, args.frames, seed)
+            print(f"{algo} seed {seed}: final {s['final_test_return']:.1f} best {s['best_test_return']:.1f} "
+                  f"pop frames {s['pop_frames']} surrogate share {s['surrogate_share']:.2f} "
+                  f"{s['frames_per_s']:.0f} frames/s", flush=True)
+            runs.append(s)
+        final = [r["final_test_return"] for r in runs]
+        per_algo[algo] = {
+            "final_test_return": {"mean": statistics.fmean(final), "std": statistics.pstdev(final), "per_seed": final},
+            "best_test_return": [r["best_test_return"] for r in runs],
+            "pop_frames": [r["pop_frames"] for r in runs],
+            "surrogate_share": [r["surrogate_share"] for r in runs],
+            "wall_time_s": [r["wall_time_s"] for r in runs],
+            "runs": runs,
+        }
+    rand = random_policy_returns(args.env, 30, seed=12345)
+    rand_mean = statistics.fmean(rand)
+    first = per_algo[args.algos[0]]["final_test_return"]["mean"]
+    payload = {
+        "ratio": first / rand_mean if rand_mean else None,
+        "ratio_definition": f"mean final {args.algos[0]} champion test return / mean random-policy return",
+        "env": args.env,
+        "frames": args.frames,
+        "seeds": args.seeds,
+        "random_policy_return": {"mean": rand_mean, "std": statistics.pstdev(rand), "episodes": len(rand)},
+        "algos": per_algo,
+    }
+    path = write_result(args.name, payload)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

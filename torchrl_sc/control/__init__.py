@@ -1,0 +1,1 @@
+"""Model-management strategies of SC: generation- and individual-based control."""

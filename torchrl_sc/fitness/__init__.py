@@ -1,0 +1,1 @@
+"""Surrogate fitness (Eq. 5) and rank correlation (Eq. 6)."""

@@ -1,0 +1,184 @@
+"""Critic-based surrogate fitness (Wang et al., 2022, Eq. 5 and Algorithm 1).
+
+``f_i = 1/k * sum_j Q(s_j, mu_i(s_j))`` over the ``k`` *latest* states of the replay buffer
+(the evaluation memory, Section 4.3), with the critic's current weights.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+
+from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.population import Population
+
+__all__ = ["CriticFitness", "latest_indices"]
+
+
+def latest_indices(write_count: int, size: int, capacity: int, k: int) -> tuple[torch.Tensor | slice, int]:
+    """Storage positions of the ``min(k, size)`` newest items of a circular buffer.
+
+    Items are written round-robin, so the newest is at ``(write_count - 1) % capacity``.
+    Returns a ``slice`` when those positions are contiguous (a view, no copy), else an index
+    tensor, and the number of items. The order is oldest to newest.
+
+    Examples:
+        >>> latest_indices(write_count=12, size=10, capacity=10, k=4)
+        (tensor([8, 9, 0, 1]), 4)
+        >>> latest_indices(write_count=6, size=6, capacity=10, k=4)
+        (slice(2, 6, None), 4)
+    """
+    m = min(k, size)
+    if m <= 0:
+        return slice(0, 0), 0
+    end = write_count % capacity if size == capacity else size  # one past the newest
+    if end == 0:
+        end = capacity
+    start = end - m
+    if start >= 0:
+        return slice(start, end), m
+    idx = torch.arange(start, end) % capacity
+    return idx, m
+
+
+class CriticFitness(nn.Module):
+    """Surrogate fitness of a population from the RL critic (Eq. 5, Alg. 1).
+
+    Each individual acts on the same ``k`` latest replay states; its fitness is the mean of
+    the critic's value of those state-action pairs. Computed without gradients, with the
+    critic's current weights, in chunks of ``chunk_size`` states so that memory stays
+    bounded for any ``k``; all individuals are evaluated together in each chunk (one
+    vmapped actor call, one critic call).
+
+    Args:
+        critic: a TensorDict module reading ``observation`` and ``action`` and writing
+            ``state_action_value`` (e.g. the DDPG critic), or a sequence of such critics
+            (TD3's twins).
+        replay_buffer: a TorchRL replay buffer whose storage holds ``observation`` entries
+            (written round-robin); may be given later per call.
+
+    Keyword Args:
+        k: evaluation-memory size (Section 5.2: 50,000); fewer when the buffer holds fewer.
+        chunk_size: states per chunk.
+        twin_reduce: how several critics are combined per state: ``"min"`` (TD3's
+            pessimistic target, the default) or ``"mean"``.
+        dtype: compute dtype (e.g. ``torch.bfloat16``); ``None`` keeps the critic's.
+
+    Examples:
+        >>> from torchrl_sc.agents.ddpg import make_critic
+        >>> from torchrl_sc.population import make_actor
+        >>> pop = Population.from_factory(lambda: make_actor(4, 2), 3)
+        >>> surrogate = CriticFitness(make_critic(4, 2), k=100)
+        >>> surrogate(pop, states=torch.randn(50, 4)).shape
+        torch.Size([3])
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Renamable keys (see :meth:`set_keys`)."""
+
+        observation: str = "observation"
+        action: str = "action"
+        state_action_value: str = "state_action_value"
+
+    def __init__(
+        self,
+        critic: nn.Module | Sequence[nn.Module],
+        replay_buffer=None,
+        *,
+        k: int = TABLE2.eval_memory_k,
+        chunk_size: int = 4096,
+        twin_reduce: Literal["min", "mean"] = "min",
+        dtype: torch.dtype | None = None,
+    ) -> None:
+        super().__init__()
+        if not isinstance(k, int) or k < 1:
+            raise ValueError(f"k must be an integer >= 1, got {k!r}")
+        if not isinstance(chunk_size, int) or chunk_size < 1:
+            raise ValueError(f"chunk_size must be an integer >= 1, got {chunk_size!r}")
+        if twin_reduce not in ("min", "mean"):
+            raise ValueError(f"twin_reduce must be 'min' or 'mean', got {twin_reduce!r}")
+        critics = list(critic) if isinstance(critic, (list, tuple)) else [critic]
+        if not critics:
+            raise ValueError("critic: at least one critic is needed")
+        self.critics = critics  # not registered as submodules: we never own their weights
+        self.replay_buffer = replay_buffer
+        self.k = k
+        self.chunk_size = chunk_size
+        self.twin_reduce = twin_reduce
+        self.dtype = dtype
+        self.tensor_keys = self._AcceptedKeys()
+
+    def set_keys(self, **kwargs: str) -> CriticFitness:
+        """Rename the keys read from the buffer and the critic (TorchRL convention)."""
+        for key, value in kwargs.items():
+            if not hasattr(self.tensor_keys, key):
+                raise ValueError(f"{key} is not an accepted key; accepted: observation, action, state_action_value")
+            setattr(self.tensor_keys, key, value)
+        return self
+
+    # ------------------------------------------------------------------ evaluation memory
+    def evaluation_memory(self, replay_buffer=None) -> torch.Tensor:
+        """The ``min(k, len(buffer))`` newest states, oldest first (a view when they are
+        contiguous in the storage, else a gather of just those ``k`` rows)."""
+        rb = replay_buffer if replay_buffer is not None else self.replay_buffer
+        if rb is None:
+            raise ValueError("replay_buffer: none given to CriticFitness")
+        size = len(rb)
+        if size == 0:
+            raise ValueError("replay_buffer: is empty, no states to evaluate on")
+        storage = rb.storage
+        index, _ = latest_indices(int(rb.write_count), size, int(storage.max_size), self.k)
+        column = _storage_column(storage, self.tensor_keys.observation)
+        return column[index]
+
+    # ------------------------------------------------------------------ surrogate fitness
+    @torch.no_grad()
+    def forward(
+        self,
+        population: Population,
+        states: torch.Tensor | None = None,
+        replay_buffer=None,
+    ) -> torch.Tensor:
+        """Surrogate fitness ``[n]`` of ``population`` (Eq. 5).
+
+        Args:
+            population: the actors.
+            states: evaluation states ``[k, obs]`` (default: :meth:`evaluation_memory`).
+            replay_buffer: overrides the buffer given at construction.
+        """
+        if states is None:
+            states = self.evaluation_memory(replay_buffer)
+        if states.ndim != 2 or states.shape[0] == 0:
+            raise ValueError(f"states must be a non-empty [k, obs] tensor, got {tuple(states.shape)}")
+        n = len(population)
+        keys = self.tensor_keys
+        total = torch.zeros(n, dtype=torch.float64)
+        ctx = torch.autocast("cpu", dtype=self.dtype) if self.dtype is not None else contextlib.nullcontext()
+        with ctx:
+            for start in range(0, states.shape[0], self.chunk_size):
+                obs = states[start : start + self.chunk_size]
+                actions = population(obs, per_individual=False)  # [n, c, act]
+                td = TensorDict(
+                    {keys.observation: obs.expand(n, *obs.shape), keys.action: actions},
+                    batch_size=[n, obs.shape[0]],
+                )
+                values = torch.stack([critic(td.clone(False)).get(keys.state_action_value) for critic in self.critics], 0)
+                values = values.amin(0) if self.twin_reduce == "min" else values.mean(0)
+                total += values.reshape(n, -1).sum(1, dtype=torch.float64)
+        return (total / states.shape[0]).to(torch.float32)
+
+
+def _storage_column(storage, key: str) -> torch.Tensor:
+    """One column of a TorchRL tensor storage, without materialising the other keys."""
+    data = getattr(storage, "_storage", None)
+    if isinstance(data, TensorDictBase):
+        return data.get(key)
+    # Generic fallback (other storages): index the whole storage.
+    return storage[: len(storage)].get(key)
