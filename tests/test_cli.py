@@ -7,14 +7,19 @@ from dataclasses import fields
 import pytest
 
 from torchrl_sc.cli import main
-from torchrl_sc.configs.train import ConfigError, TrainConfig, parse_overrides
+from torchrl_sc.configs.train import ConfigError, SCConfig, TrainConfig, parse_overrides
 
 
 def test_help_documents_every_option(capsys):
     assert main(["--help"]) == 0
     out = capsys.readouterr().out
     for f in fields(TrainConfig):
-        assert f"{f.name}=" in out
+        if f.name != "sc":
+            assert f"{f.name}=" in out
+    for f in fields(SCConfig):
+        assert f"sc.{f.name}=" in out
+    for algo in ("erl", "serl-g", "serl-i", "ddpg", "ga"):
+        assert f"  {algo} " in out
 
 
 def test_console_script_help():
@@ -36,6 +41,13 @@ def test_console_script_help():
         ("gamma=0", "gamma: must be a number in (0, 1]"),
         ("algo=ppo", "algo: must be one of"),
         ("layer_norm=maybe", "layer_norm: must be true or false"),
+        ("sc.x=1.0", "sc.x: must be a number in [0, 1)"),
+        ("sc.alpha=0", "sc.alpha: must be a number > 0"),
+        ("sc.sigma=-1", "sc.sigma: must be a number > 0"),
+        ("sc.k=0", "sc.k: must be an integer >= 1"),
+        ("sc.candidates=worst", "sc.candidates: must be rl or best"),
+        ("sc.elite_protection=2", "sc.elite_protection: must be true or false"),
+        ("sc.bogus=1", "unknown option 'sc.bogus'"),
     ],
 )
 def test_bad_values_fail_with_one_line_and_write_nothing(tmp_path, capsys, override, message):
@@ -49,15 +61,19 @@ def test_bad_values_fail_with_one_line_and_write_nothing(tmp_path, capsys, overr
 
 
 def test_overrides_parse_types():
-    cfg = parse_overrides(["frames=1e4", "layer_norm=false", "trials=none", "actor_lr=1e-4"])
+    cfg = parse_overrides(["frames=1e4", "layer_norm=false", "trials=none", "actor_lr=1e-4", "sc.x=0.3", "sc.candidates=best"])
     assert cfg.frames == 10_000 and cfg.layer_norm is False and cfg.trials is None and cfg.actor_lr == 1e-4
+    assert cfg.sc.x == 0.3 and cfg.sc.candidates == "best"
+    assert TrainConfig(env="Swimmer-v5").resolved().sc.candidates == "best"  # Appendix B
+    assert TrainConfig(env="Hopper-v5").resolved().sc.candidates == "rl"
+    assert TrainConfig().algo == "serl-i"  # the default job
     with pytest.raises(ConfigError, match="expected key=value"):
         parse_overrides(["frames"])
 
 
 def test_train_writes_logs_and_summary(tmp_path, capsys):
     log_dir = tmp_path / "runs"
-    rc = main(["train", "frames=600", "pop_size=3", "trials=1", "batch_size=32", "learning_starts=0",
+    rc = main(["train", "algo=erl", "frames=600", "pop_size=3", "trials=1", "batch_size=32", "learning_starts=0",
                "test_episodes=1", "progress_bar=false", f"log_dir={log_dir}", "seed=2"])
     out = capsys.readouterr().out
     assert rc == 0
@@ -75,3 +91,14 @@ def test_train_writes_logs_and_summary(tmp_path, capsys):
         assert (scalars / f"{name}.csv").exists(), name  # torchrl CSVLogger: one file per metric
     cfg = json.loads((run_dir / "config.json").read_text())
     assert cfg["trials"] == 1 and cfg["elite_fraction"] == 0.3  # Table 3 default for Hopper
+
+
+@pytest.mark.parametrize("algo", ["serl-g", "serl-i"])
+def test_sc_algos_run_from_the_cli(tmp_path, capsys, algo):
+    log_dir = tmp_path / "runs"
+    rc = main(["train", f"algo={algo}", "frames=1500", "pop_size=3", "trials=1", "batch_size=32", "learning_starts=0",
+               "test_episodes=1", "progress_bar=false", f"log_dir={log_dir}", "sc.min_real_buffer=200", "sc.x=0.5"])
+    assert rc == 0
+    (run_dir,) = list(log_dir.iterdir())
+    assert (run_dir / "scalars" / "sc" / "real_frames_saved.csv").exists()
+    assert (run_dir / "scalars" / "sc" / "surrogate_generation.csv").exists()

@@ -1,10 +1,15 @@
-"""Build an ERL trainer from torchrl_sc's parts, hook by hook.
+"""Build a hybrid (ERL) trainer from torchrl_sc's parts, hook by hook, then attach SC.
 
-This is what ``make_erl_trainer`` does, written out so that a TorchRL user can see where
-each piece plugs into TorchRL's ``Trainer`` and swap any of them. Run it with
+This is what ``make_serl_trainer(control="individual")`` does, written out so that a
+TorchRL user can see where each piece plugs into TorchRL's ``Trainer`` and swap any of
+them. Run it with
 
-    python examples/erl_step_by_step.py            # ~3k frames on Hopper-v5, a minute or two
+    python examples/hybrid_step_by_step.py          # SERL-I, ~3k frames on Hopper-v5
+    python examples/hybrid_step_by_step.py --erl    # the same trainer without SC
 """
+
+import sys
+
 
 import torch
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -18,6 +23,7 @@ from torchrl_sc import (
     GenerationLogHook,
     GenerationState,
     HybridTrainer,
+    IndividualControl,
     OUNoise,
     Population,
     PopulationCollector,
@@ -29,6 +35,7 @@ from torchrl_sc import (
 
 ENV, FRAMES, SEED, N = "Hopper-v5", 3_000, 0, 10
 torch.manual_seed(SEED)
+torch.set_num_threads(1)  # small networks: one thread is fastest, and avoids oversubscription
 preset = env_preset(ENV)  # Table 3: elite fraction, trials, sync period
 obs_dim, act_dim = 11, 3
 
@@ -71,6 +78,11 @@ RLSyncHook(state, population, agent.actor, preset.sync_period).register(trainer)
 tests = TestEpisodesHook(state, PopulationCollector(ENV, seed=SEED + 1), rl_actor=agent.actor)
 tests.register(trainer)
 GenerationLogHook(state, test_hook=tests).register(trainer)
+
+# 6. SC: one call turns ERL into SERL-I (Alg. 3); GenerationControl(x=0.6) gives SERL-G
+if "--erl" not in sys.argv:
+    trainer.agent = agent  # the control finds the critic and the RL actor here
+    IndividualControl(alpha=1.0, sigma=0.01, k=50_000).register(trainer)
 
 trainer.train()
 print(f"generations {state.generation}, frames {trainer.collected_frames}, "
