@@ -6,7 +6,7 @@ from dataclasses import fields
 
 import pytest
 
-from torchrl_sc.cli import main
+from torchrl_sc.cli import DEMO_JOB, job_overrides, main
 from torchrl_sc.configs.train import ConfigError, SCConfig, TrainConfig, parse_overrides
 
 
@@ -102,3 +102,11 @@ def test_sc_algos_run_from_the_cli(tmp_path, capsys, algo):
     (run_dir,) = list(log_dir.iterdir())
     assert (run_dir / "scalars" / "sc" / "real_frames_saved.csv").exists()
     assert (run_dir / "scalars" / "sc" / "surrogate_generation.csv").exists()
+
+
+def test_no_options_runs_the_short_demo_job():
+    cfg = parse_overrides(job_overrides([])).validate().resolved()
+    assert (cfg.algo, cfg.env, cfg.frames, cfg.trials) == ("serl-i", "Hopper-v5", 20_000, 1)
+    assert job_overrides(["seed=1"]) == ["seed=1"]  # any option: plain defaults (Table 3)
+    assert parse_overrides(job_overrides(["seed=1"])).resolved().trials == 5
+    assert DEMO_JOB[0] == "algo=serl-i"

@@ -22,6 +22,12 @@ __all__ = ["main", "train", "summarize"]
 
 USAGE = "usage: torchrl-sc train [key=value ...]   (torchrl-sc --help for every option)"
 
+# ``torchrl-sc train`` with no options: a short demo that finishes in a few minutes on a
+# 2-core CPU. Table 3 uses 5 trials per individual on Hopper; once the population stands up
+# (1,000-step episodes) one generation is then ~50k frames, i.e. ~50k gradient updates. The
+# demo evaluates each individual once; any option given switches to the plain defaults.
+DEMO_JOB = ["algo=serl-i", "env=Hopper-v5", "frames=20000", "trials=1"]
+
 
 def _help() -> str:
     lines = [
@@ -30,7 +36,9 @@ def _help() -> str:
         USAGE,
         "",
         "commands:",
-        "  train      train one run; prints progress and a summary, writes logs to the run dir",
+        "  train      train one run; prints progress and a summary, writes logs to the run dir.",
+        "             With no options it runs the demo job: " + " ".join(DEMO_JOB) + ";",
+        "             with any option, unset options take the defaults below (Table 3 presets).",
         "",
         "algorithms (algo=...):",
         *[f"  {name:<8} {text}" for name, text in ALGOS.items()],
@@ -60,7 +68,7 @@ def _make_logger(cfg: TrainConfig, run_name: str) -> Any:
         return TensorboardLogger(exp_name=run_name, log_dir=cfg.log_dir)
     from torchrl.record.loggers.wandb import WandbLogger
 
-    return WandbLogger(exp_name=run_name, save_dir=os.path.join(cfg.log_dir, run_name))
+    return WandbLogger(exp_name=run_name, save_dir=os.path.join(cfg.log_dir, run_name), project="torchrl_sc")
 
 
 def _run_dir(cfg: TrainConfig) -> tuple[str, Path]:
@@ -140,6 +148,11 @@ def _print_summary(summary: dict[str, Any]) -> None:
     )
 
 
+def job_overrides(options: list[str]) -> list[str]:
+    """The overrides ``train`` runs with: the demo job when no option is given."""
+    return list(options) if options else list(DEMO_JOB)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
@@ -152,6 +165,9 @@ def main(argv: list[str] | None = None) -> int:
     if any(a in ("-h", "--help") for a in rest):
         print(_help())
         return 0
+    if not rest:
+        print("demo job: " + " ".join(DEMO_JOB) + "  (give any option for the paper presets)")
+    rest = job_overrides(rest)
     try:
         cfg = parse_overrides(rest).validate()
     except ConfigError as err:
