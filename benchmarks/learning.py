@@ -69,39 +69,50 @@ def main(argv: list[str] | None = None) -> int:
     if args.quick:
         args.frames, args.seeds, args.name = 3_000, [0], args.name + "_quick"
 
-    per_algo: dict[str, dict] = {}
+    rand = random_policy_returns(args.env, 30, seed=12345)
+    runs: dict[str, list[dict]] = {algo: [] for algo in args.algos}
+    path = None
+    # The JSON is rewritten after every run, so a long sweep that is stopped keeps what ran.
     for algo in args.algos:
-        runs = []
         for seed in args.seeds:
             s = run_one(algo, args.env, args.frames, seed)
             print(f"{algo} seed {seed}: final {s['final_test_return']:.1f} best {s['best_test_return']:.1f} "
-                  f"pop frames {s['pop_frames']} surrogate share {s['surrogate_share']:.2f} "
+                  f"frames {s['frames']} pop frames {s['pop_frames']} surrogate share {s['surrogate_share']:.2f} "
                   f"{s['frames_per_s']:.0f} frames/s", flush=True)
-            runs.append(s)
-        final = [r["final_test_return"] for r in runs]
+            runs[algo].append(s)
+            path = write_result(args.name, _payload(args, runs, rand))
+    print(f"wrote {path}")
+    return 0
+
+
+def _payload(args: argparse.Namespace, runs: dict[str, list[dict]], rand: list[float]) -> dict:
+    per_algo = {}
+    for algo, algo_runs in runs.items():
+        if not algo_runs:
+            continue
+        final = [r["final_test_return"] for r in algo_runs]
         per_algo[algo] = {
             "final_test_return": {"mean": statistics.fmean(final), "std": statistics.pstdev(final), "per_seed": final},
-            "best_test_return": [r["best_test_return"] for r in runs],
-            "pop_frames": [r["pop_frames"] for r in runs],
-            "surrogate_share": [r["surrogate_share"] for r in runs],
-            "wall_time_s": [r["wall_time_s"] for r in runs],
-            "runs": runs,
+            "best_test_return": [r["best_test_return"] for r in algo_runs],
+            "frames": [r["frames"] for r in algo_runs],
+            "pop_frames": [r["pop_frames"] for r in algo_runs],
+            "surrogate_share": [r["surrogate_share"] for r in algo_runs],
+            "wall_time_s": [r["wall_time_s"] for r in algo_runs],
+            "seeds_done": [r["seed"] for r in algo_runs],
+            "runs": algo_runs,
         }
-    rand = random_policy_returns(args.env, 30, seed=12345)
     rand_mean = statistics.fmean(rand)
-    first = per_algo[args.algos[0]]["final_test_return"]["mean"]
-    payload = {
+    first = next(iter(per_algo.values()))["final_test_return"]["mean"]
+    return {
         "ratio": first / rand_mean if rand_mean else None,
-        "ratio_definition": f"mean final {args.algos[0]} champion test return / mean random-policy return",
+        "ratio_definition": f"mean final {next(iter(per_algo))} champion test return / mean random-policy return",
         "env": args.env,
         "frames": args.frames,
         "seeds": args.seeds,
+        "complete": all(len(r) == len(args.seeds) for r in runs.values()),
         "random_policy_return": {"mean": rand_mean, "std": statistics.pstdev(rand), "episodes": len(rand)},
         "algos": per_algo,
     }
-    path = write_result(args.name, payload)
-    print(f"wrote {path}")
-    return 0
 
 
 if __name__ == "__main__":

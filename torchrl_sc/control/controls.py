@@ -112,7 +112,10 @@ class SurrogateControl(TrainerHookBase):
         assert self.critic_fitness is not None
         t0 = time.perf_counter()
         f = self.critic_fitness(population)
-        self.eval_time += time.perf_counter() - t0
+        elapsed = time.perf_counter() - t0
+        self.eval_time += elapsed
+        if self.collector is not None:
+            self.collector.state.timings["surrogate"] += elapsed
         return f
 
     def _track_accuracy(self, surrogate_fitness: torch.Tensor, real_fitness: torch.Tensor) -> None:

@@ -65,8 +65,8 @@ class GenerationState:
         pop_frames / rl_frames: training frames of this generation by source.
         protected_slot: slot where elite protection put the recorded elite back (or None).
         metrics: extra metrics of this generation (e.g. ``sc/*``), logged and cleared.
-        timings: accumulated seconds per stage (``env``, ``updates``, ``evolution``,
-            ``test``, ``logging``).
+        timings: accumulated seconds per stage (``env``, ``surrogate``, ``updates``,
+            ``evolution``, ``test``, ``logging``).
         rl_roles: how often the synchronised RL actor was ranked elite / selected /
             discarded by the GA (ERL's selection rates, Fig. 8).
     """
@@ -186,6 +186,7 @@ class GenerationCollector:
         st.metrics.clear()
         parts = []
         t0 = time.perf_counter()
+        surrogate_before = st.timings.get("surrogate", 0.0)
         if self.population is not None:
             pop_td = self.evaluate_population()
             if pop_td is not None and pop_td.numel():
@@ -195,7 +196,9 @@ class GenerationCollector:
             st.rl_frames = res.frames
             st.rl_explore_return = float(res.fitness.mean())
             parts.append(res.transitions)
-        st.timings["env"] += time.perf_counter() - t0
+        # surrogate evaluation done by a control inside this stage is timed on its own
+        surrogate = st.timings.get("surrogate", 0.0) - surrogate_before
+        st.timings["env"] += time.perf_counter() - t0 - surrogate
         return torch.cat(parts, 0)
 
     def __iter__(self) -> Iterator[TensorDictBase]:
@@ -504,7 +507,8 @@ class GenerationLogHook(TrainerHookBase):
     Metric names are fixed: ``train/frames``, ``train/generation``, ``train/pop_frames``,
     ``train/rl_frames``, ``train/updates``, ``pop/best_fitness``, ``pop/mean_fitness``,
     ``rl/explore_return``, ``rl/elite_rate``, ``rl/selected_rate``, ``rl/discarded_rate``,
-    ``time/{env,updates,evolution,test,total}`` (accumulated seconds) and ``time/fps``.
+    ``time/{env,surrogate,updates,evolution,test,logging,total}`` (accumulated seconds) and
+    ``time/fps``.
 
     Args:
         state: the shared :class:`GenerationState`.
@@ -555,7 +559,7 @@ class GenerationLogHook(TrainerHookBase):
         }
         if trainer is not None:
             metrics["train/updates"] = trainer.updates_done
-        for key in ("env", "updates", "evolution", "test", "logging"):
+        for key in ("env", "surrogate", "updates", "evolution", "test", "logging"):
             metrics[f"time/{key}"] = st.timings.get(key, 0.0)
         if st.fitness is not None:
             metrics["pop/best_fitness"] = float(st.fitness.max())
