@@ -46,12 +46,19 @@ def commit() -> str:
         return "unknown"
 
 
+START_COMMIT = commit()
+
+
 def write_result(name: str, payload: dict[str, Any]) -> Path:
-    """Write ``benchmarks/results/NAME.json``: the ratio first, then the rest."""
+    """Write ``benchmarks/results/NAME.json``: the ratio first, then the rest.
+
+    ``commit`` is the checkout when the script *started* (the code that ran), not when the
+    file is written, which matters for sweeps that run for hours.
+    """
     RESULTS.mkdir(parents=True, exist_ok=True)
     ordered = {"ratio": payload.pop("ratio"), **payload}
     ordered["machine"] = machine_info()
-    ordered["commit"] = commit()
+    ordered["commit"] = START_COMMIT
     ordered["date"] = time.strftime("%Y-%m-%d %H:%M:%S")
     path = RESULTS / f"{name}.json"
     path.write_text(json.dumps(ordered, indent=2))
