@@ -2,7 +2,6 @@ import math
 
 import pytest
 import torch
-from tensordict import TensorDict
 
 from torchrl_sc import ERLGeneticAlgorithm, Population, make_actor
 from torchrl_sc.evolution.ga import crossover_rows, num_elites, ssne_mutate
