@@ -200,7 +200,7 @@ class PopulationCollector:
 
     def rollout(
         self,
-        actor: nn.Module,
+        actor: nn.Module | Callable[[torch.Tensor], torch.Tensor],
         episodes: int = 1,
         *,
         noise: OUNoise | None = None,
@@ -209,8 +209,8 @@ class PopulationCollector:
         """Run ``episodes`` episodes of one actor (e.g. the RL actor's exploration episode).
 
         Args:
-            actor: a TorchRL actor (``observation -> action`` TensorDictModule) or a plain
-                module mapping observations to actions.
+            actor: a TorchRL actor (``observation -> action`` TensorDictModule) or any
+                callable mapping a batch of observations ``[B, obs]`` to actions ``[B, act]``.
             episodes: number of episodes.
 
         Keyword Args:
