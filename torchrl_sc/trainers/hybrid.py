@@ -296,10 +296,6 @@ class HybridTrainer(Trainer):
         self.updates_this_generation = num
         self.updates_done += num
 
-    def log(self, log_pbar: bool = False, **metrics: Any) -> None:
-        """Log ``metrics`` at the current frame count (public wrapper of ``_log``)."""
-        self._log(log_pbar=log_pbar, **metrics)
-
 
 def _no_loss(batch: TensorDictBase) -> TensorDictBase:  # EA alone: never called
     raise RuntimeError("this trainer has no RL loss")
