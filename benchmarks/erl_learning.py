@@ -18,26 +18,11 @@ import statistics
 import sys
 import time
 
-import torch
-
 from _common import write_result
+from learning import random_policy_returns
 
-from torchrl_sc import PopulationCollector, make_erl_trainer
+from torchrl_sc import make_erl_trainer
 from torchrl_sc.cli import summarize
-
-
-def random_policy_return(env: str, episodes: int, seed: int) -> list[float]:
-    collector = PopulationCollector(env, seed=seed)
-    env_ = collector._get_env(1)
-    low, high = env_.action_spec.space.low[0], env_.action_spec.space.high[0]
-    gen = torch.Generator().manual_seed(seed)
-
-    def act(obs: torch.Tensor) -> torch.Tensor:
-        u = torch.rand((obs.shape[0], low.numel()), generator=gen)
-        return low + u * (high - low)
-
-    res = collector.rollout(act, episodes, store=False)
-    return res.returns.flatten().tolist()
 
 
 def main() -> int:
@@ -60,7 +45,7 @@ def main() -> int:
               f"{summary['frames_per_s']:.0f} frames/s {summary['time_share']}", flush=True)
         runs.append(summary)
 
-    rand = random_policy_return(args.env, 30, seed=12345)
+    rand = random_policy_returns(args.env, 30, seed=12345)
     final = [r["final_test_return"] for r in runs]
     rand_mean = statistics.fmean(rand)
     payload = {
