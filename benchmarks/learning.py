@@ -9,6 +9,8 @@ random policy's mean return).
 
     python benchmarks/learning.py --algos serl-g serl-i --name sc_learning
     python benchmarks/learning.py --algos erl --quick
+    python benchmarks/learning.py --algos pderl spderl-g spderl-i --name pderl_learning
+    python benchmarks/learning.py --algos cemrl scemrl-g scemrl-i --name cemrl_learning
 """
 
 from __future__ import annotations
@@ -65,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--name", default="learning")
     parser.add_argument("--quick", action="store_true", help="3k frames, one seed")
+    parser.add_argument("--seed-major", action="store_true", help="run every algo on a seed before the next seed")
     args = parser.parse_args(argv)
     if args.quick:
         args.frames, args.seeds, args.name = 3_000, [0], args.name + "_quick"
@@ -73,14 +76,14 @@ def main(argv: list[str] | None = None) -> int:
     runs: dict[str, list[dict]] = {algo: [] for algo in args.algos}
     path = None
     # The JSON is rewritten after every run, so a long sweep that is stopped keeps what ran.
-    for algo in args.algos:
-        for seed in args.seeds:
-            s = run_one(algo, args.env, args.frames, seed)
-            print(f"{algo} seed {seed}: final {s['final_test_return']:.1f} best {s['best_test_return']:.1f} "
-                  f"frames {s['frames']} pop frames {s['pop_frames']} surrogate share {s['surrogate_share']:.2f} "
-                  f"{s['frames_per_s']:.0f} frames/s", flush=True)
-            runs[algo].append(s)
-            path = write_result(args.name, _payload(args, runs, rand))
+    order = [(a, s) for s in args.seeds for a in args.algos] if args.seed_major else [(a, s) for a in args.algos for s in args.seeds]
+    for algo, seed in order:
+        s = run_one(algo, args.env, args.frames, seed)
+        print(f"{algo} seed {seed}: final {s['final_test_return']:.1f} best {s['best_test_return']:.1f} "
+              f"frames {s['frames']} pop frames {s['pop_frames']} surrogate share {s['surrogate_share']:.2f} "
+              f"{s['frames_per_s']:.0f} frames/s {s['wall_time_s']:.0f} s", flush=True)
+        runs[algo].append(s)
+        path = write_result(args.name, _payload(args, runs, rand))
     print(f"wrote {path}")
     return 0
 
@@ -94,6 +97,7 @@ def _payload(args: argparse.Namespace, runs: dict[str, list[dict]], rand: list[f
         per_algo[algo] = {
             "final_test_return": {"mean": statistics.fmean(final), "std": statistics.pstdev(final), "per_seed": final},
             "best_test_return": [r["best_test_return"] for r in algo_runs],
+            "final_mu_return": [r.get("final_mu_return") for r in algo_runs],
             "frames": [r["frames"] for r in algo_runs],
             "pop_frames": [r["pop_frames"] for r in algo_runs],
             "surrogate_share": [r["surrogate_share"] for r in algo_runs],

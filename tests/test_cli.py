@@ -7,18 +7,20 @@ from dataclasses import fields
 import pytest
 
 from torchrl_sc.cli import DEMO_JOB, job_overrides, main
-from torchrl_sc.configs.train import ConfigError, SCConfig, TrainConfig, parse_overrides
+from torchrl_sc.configs.train import ALGOS, NESTED, ConfigError, TrainConfig, parse_overrides
 
 
 def test_help_documents_every_option(capsys):
     assert main(["--help"]) == 0
     out = capsys.readouterr().out
     for f in fields(TrainConfig):
-        if f.name != "sc":
+        if f.name not in NESTED:
             assert f"{f.name}=" in out
-    for f in fields(SCConfig):
-        assert f"sc.{f.name}=" in out
-    for algo in ("erl", "serl-g", "serl-i", "ddpg", "ga"):
+    for group, kind in NESTED.items():
+        for f in fields(kind):
+            assert f"{group}.{f.name}=" in out
+    assert len(ALGOS) == 13
+    for algo in ALGOS:
         assert f"  {algo} " in out
 
 

@@ -5,15 +5,20 @@ learning", Information Sciences 616 (2022).
 """
 
 from torchrl_sc.agents.ddpg import DDPGAgent, DDPGOptimizationStepper, make_critic
-from torchrl_sc.collectors.population import EvaluationResult, OUNoise, PopulationCollector
+from torchrl_sc.agents.td3 import TD3Agent, TD3Stepper
+from torchrl_sc.collectors.population import EvaluationResult, GaussianNoise, OUNoise, PopulationCollector
 from torchrl_sc.configs.presets import ENV_PRESETS, TABLE2, env_preset
 from torchrl_sc.configs.train import ConfigError, SCConfig, TrainConfig
 from torchrl_sc.control.controls import GenerationControl, IndividualControl, SurrogateControl, population_td
 from torchrl_sc.fitness.critic import CriticFitness
 from torchrl_sc.fitness.rank import spearman
 from torchrl_sc.envs.batched import BatchedGymEnv
+from torchrl_sc.evolution.cem import SepCEM
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult
-from torchrl_sc.population import Population, make_actor, make_actor_net
+from torchrl_sc.evolution.pderl import PDERLGeneticAlgorithm, distillation_crossover, proximal_mutation
+from torchrl_sc.population import GeneticMemory, Population, make_actor, make_actor_net
+from torchrl_sc.trainers.cemrl import make_cem_trainer, make_cemrl_trainer, make_scemrl_trainer, make_td3_trainer
+from torchrl_sc.trainers.pderl import make_pderl_trainer, make_spderl_trainer
 from torchrl_sc.trainers.erl import (
     make_ddpg_trainer,
     make_erl_trainer,
@@ -70,4 +75,18 @@ __all__ = [
     "make_erl_trainer",
     "make_ga_trainer",
     "make_trainer",
+    "TD3Agent",
+    "TD3Stepper",
+    "GaussianNoise",
+    "SepCEM",
+    "PDERLGeneticAlgorithm",
+    "distillation_crossover",
+    "proximal_mutation",
+    "GeneticMemory",
+    "make_pderl_trainer",
+    "make_spderl_trainer",
+    "make_cemrl_trainer",
+    "make_scemrl_trainer",
+    "make_td3_trainer",
+    "make_cem_trainer",
 ]

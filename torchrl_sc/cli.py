@@ -100,6 +100,7 @@ def summarize(trainer: Any, wall_time: float) -> dict[str, Any]:
         "best_test_return": trainer.test_hook.best_champion_return if hist else None,
         "final_test_return": hist[-1].get("eval/champion_return") if hist else None,
         "final_rl_return": hist[-1].get("eval/rl_return") if hist else None,
+        "final_mu_return": hist[-1].get("eval/mu_return") if hist else None,
         "wall_time_s": round(wall_time, 2),
         "frames_per_s": round(trainer.collected_frames / max(wall_time, 1e-9), 1),
         "time_s": timings,

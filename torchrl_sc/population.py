@@ -24,7 +24,7 @@ from torch import nn
 
 from torchrl_sc.configs.presets import TABLE2
 
-__all__ = ["Population", "make_actor_net", "make_actor"]
+__all__ = ["Population", "GeneticMemory", "make_actor_net", "make_actor"]
 
 
 def make_actor_net(
@@ -146,6 +146,7 @@ class Population:
         TensorDict.from_module(net).data.to("meta").to_module(net)
         self.template = net
         self.params = params.detach()
+        self.memory: GeneticMemory | None = None
         self._vmapped_shared = torch.vmap(self._call, (0, None))
         self._vmapped_each = torch.vmap(self._call, (0, 0))
 
@@ -182,14 +183,15 @@ class Population:
         return len(self)
 
     def clone(self) -> Population:
-        """A deep copy (parameters copied, template shared)."""
-        return self._new(self.params.clone())
+        """A deep copy (parameters and genetic memory copied, template shared)."""
+        return self._new(self.params.clone(), None if self.memory is None else self.memory.clone())
 
-    def _new(self, params: TensorDictBase) -> Population:
+    def _new(self, params: TensorDictBase, memory: GeneticMemory | None = None) -> Population:
         out = Population.__new__(Population)
         out._wrapper = self._wrapper
         out.template = self.template
         out.params = params
+        out.memory = memory
         out._vmapped_shared = torch.vmap(out._call, (0, None))
         out._vmapped_each = torch.vmap(out._call, (0, 0))
         return out
@@ -198,7 +200,8 @@ class Population:
         """Index selection: a new population holding a copy of the selected rows."""
         if isinstance(index, int):
             index = [index]
-        return self._new(self.params[index].clone())
+        memory = None if self.memory is None else self.memory[index]
+        return self._new(self.params[index].clone(), memory)
 
     def replace(
         self,
@@ -214,10 +217,14 @@ class Population:
                 a parameter TensorDict (batched like ``index`` or unbatched).
         """
         idx = torch.as_tensor(index, dtype=torch.long).reshape(-1)
+        source_memory = None
         if isinstance(source, Population):
             new = source.params
+            source_memory = source.memory
         elif isinstance(source, nn.Module):
             new = TensorDict.from_module(_as_net(source)).data
+            if self.memory is not None:
+                source_memory = self.memory.source_of(source)
         else:
             new = source
         if new.batch_dims == 0:
@@ -225,10 +232,24 @@ class Population:
         elif new.batch_size[0] == 1 and len(idx) > 1:
             new = new.expand(len(idx))
         self.params[idx] = new.detach().to(self.params.device)
+        if self.memory is not None:
+            self.memory.assign(idx, source_memory)
+
+    def assign(self, other: Population) -> None:
+        """Make this population (in place) a copy of ``other`` (same size): parameters and,
+        when both have one, genetic memory."""
+        if len(other) != len(self):
+            raise ValueError(f"assign needs a population of {len(self)} individuals, got {len(other)}")
+        self.params.update_(other.params)
+        if self.memory is not None:
+            self.memory.assign(torch.arange(len(self)), other.memory)
 
     def cat(self, other: Population) -> Population:
         """A new population: ``self`` followed by ``other``."""
-        return self._new(torch.cat([self.params, other.params], 0))
+        memory = None
+        if self.memory is not None:
+            memory = self.memory.cat(other.memory if other.memory is not None else self.memory.empty(len(other)))
+        return self._new(torch.cat([self.params, other.params], 0), memory)
 
     # ------------------------------------------------------------------ flat views
     def flat(self) -> torch.Tensor:
@@ -269,6 +290,12 @@ class Population:
     def _call(self, params: TensorDictBase, obs: torch.Tensor) -> torch.Tensor:
         with params.to_module(self.template):
             return self.template(obs)
+
+    def apply(self, params: TensorDictBase, obs: torch.Tensor) -> torch.Tensor:
+        """Differentiable forward of stacked ``params`` ``[m]`` (not necessarily this
+        population's) on per-individual observations ``[m, ..., obs_dim]``: the batched
+        operators (distillation, proximal mutation, CEM-RL actor steps) train through it."""
+        return self._vmapped_each(params, obs)
 
     @torch.no_grad()
     def forward(
@@ -348,3 +375,128 @@ def _rebuild_parameters(net: nn.Module, params: TensorDictBase) -> nn.Module:
         else:
             owner._parameters[name] = nn.Parameter(value.detach().clone())
     return net
+
+
+class GeneticMemory:
+    """PDERL's per-individual genetic memory: the newest ``capacity`` states each individual
+    visited, for all ``n`` individuals as one ``[n, capacity, obs_dim]`` tensor.
+
+    Rows are right-aligned (oldest valid state first, newest last): individual ``i`` holds
+    ``states[i, capacity - count[i]:]``. Only states are kept: PDERL's operators (Q-filtered
+    distillation, proximal mutation) read states alone, and the actions they need are
+    recomputed by the actors. A :class:`Population` with ``memory`` set carries it through
+    indexing, :meth:`Population.cat`, :meth:`Population.replace` and
+    :meth:`Population.assign`, so every way an individual is copied copies its memory.
+
+    Args:
+        n: number of individuals.
+        capacity: states per individual (Table 2: 8,000).
+        obs_dim: observation size.
+
+    Examples:
+        >>> mem = GeneticMemory(2, capacity=4, obs_dim=1)
+        >>> mem.push(torch.tensor([0, 1, 0]), torch.tensor([[1.0], [2.0], [3.0]]))
+        >>> mem.count.tolist(), mem.valid(0).flatten().tolist()
+        ([2, 1], [1.0, 3.0])
+    """
+
+    def __init__(self, n: int, capacity: int, obs_dim: int, *, dtype: torch.dtype = torch.float32) -> None:
+        if not isinstance(capacity, int) or capacity < 1:
+            raise ValueError(f"capacity must be an integer >= 1, got {capacity!r}")
+        self.states = torch.zeros(n, capacity, obs_dim, dtype=dtype)
+        self.count = torch.zeros(n, dtype=torch.long)
+        self._sources: dict[int, GeneticMemory] = {}
+
+    @classmethod
+    def _wrap(cls, states: torch.Tensor, count: torch.Tensor, sources: dict) -> GeneticMemory:
+        out = cls.__new__(cls)
+        out.states, out.count, out._sources = states, count, sources
+        return out
+
+    def __len__(self) -> int:
+        return self.states.shape[0]
+
+    @property
+    def capacity(self) -> int:
+        return self.states.shape[1]
+
+    def clone(self) -> GeneticMemory:
+        return self._wrap(self.states.clone(), self.count.clone(), self._sources)
+
+    def empty(self, n: int) -> GeneticMemory:
+        """``n`` empty rows of the same shape."""
+        return self._wrap(self.states.new_zeros(n, *self.states.shape[1:]), self.count.new_zeros(n), self._sources)
+
+    def __getitem__(self, index) -> GeneticMemory:
+        idx = torch.as_tensor(index, dtype=torch.long).reshape(-1)
+        return self._wrap(self.states[idx].clone(), self.count[idx].clone(), self._sources)
+
+    def cat(self, other: GeneticMemory) -> GeneticMemory:
+        return self._wrap(torch.cat([self.states, other.states]), torch.cat([self.count, other.count]), self._sources)
+
+    def assign(self, index: torch.Tensor, source: GeneticMemory | None) -> None:
+        """Rows ``index`` become copies of ``source`` (one row broadcast, or one per index);
+        ``None`` empties them."""
+        idx = torch.as_tensor(index, dtype=torch.long).reshape(-1)
+        if source is None:
+            self.count[idx] = 0
+            return
+        if len(source) not in (1, len(idx)):
+            raise ValueError(f"source memory has {len(source)} rows, expected 1 or {len(idx)}")
+        states, count = source.states, source.count
+        if len(source) == 1:
+            states, count = states.expand(len(idx), *states.shape[1:]), count.expand(len(idx))
+        self.states[idx] = states.clone()
+        self.count[idx] = count.clone()
+
+    def register_source(self, module: nn.Module, memory: GeneticMemory) -> None:
+        """Copying ``module`` into the population (:meth:`Population.replace`) copies
+        ``memory`` (one row) with it: PDERL's RL actor brings its own recent states."""
+        self._sources[id(module)] = memory
+
+    def source_of(self, module: nn.Module) -> GeneticMemory | None:
+        return self._sources.get(id(module))
+
+    @torch.no_grad()
+    def push(self, owner: torch.Tensor, states: torch.Tensor) -> None:
+        """Append ``states`` ``[T, obs_dim]`` (time order) to the rows named by ``owner``
+        ``[T]``; each row keeps its newest ``capacity`` states."""
+        owner = torch.as_tensor(owner, dtype=torch.long).reshape(-1)
+        if owner.numel() != states.shape[0]:
+            raise ValueError(f"owner has {owner.numel()} entries for {states.shape[0]} states")
+        # one slice per individual present (at most n, bookkeeping only)
+        for i in torch.unique(owner).tolist():
+            new = states[owner == i][-self.capacity :].to(self.states.dtype)
+            m = new.shape[0]
+            row = self.states[i]
+            row[: self.capacity - m] = row[m:].clone()
+            row[self.capacity - m :] = new
+            self.count[i] = min(self.capacity, int(self.count[i]) + m)
+
+    def valid(self, i: int) -> torch.Tensor:
+        """Row ``i``'s states, oldest first."""
+        return self.states[i, self.capacity - int(self.count[i]) :]
+
+    def latest(self, rows: torch.Tensor, k: int) -> GeneticMemory:
+        """The newest ``min(k, count)`` states of each of ``rows``, as a new memory whose
+        capacity is ``k``."""
+        rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
+        return self._wrap(self.states[rows, -k:].clone(), self.count[rows].clamp_max(k), self._sources)
+
+    def sample(self, rows: torch.Tensor, batch: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """``[len(rows), batch, obs_dim]`` states drawn without replacement from each row's
+        valid states (with replacement where a row holds fewer than ``batch``). Rows must
+        not be empty."""
+        rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
+        count = self.count[rows]
+        if (count == 0).any():
+            raise ValueError("cannot sample from an empty genetic memory row")
+        cap = self.capacity
+        keys = torch.rand(len(rows), cap, generator=generator)
+        keys[torch.arange(cap) < (cap - count)[:, None]] = 2.0  # invalid slots sort last
+        pick = keys.argsort(1)[:, :batch]
+        short = pick < (cap - count)[:, None]
+        if short.any():
+            fill = cap - 1 - (torch.randint(0, 2**31 - 1, pick.shape, generator=generator) % count[:, None])
+            pick = torch.where(short, fill, pick)
+        return self.states[rows[:, None], pick]

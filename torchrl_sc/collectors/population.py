@@ -22,7 +22,7 @@ from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.envs.batched import SEED_KEY, BatchedGymEnv
 from torchrl_sc.population import Population
 
-__all__ = ["PopulationCollector", "EvaluationResult", "OUNoise"]
+__all__ = ["PopulationCollector", "EvaluationResult", "OUNoise", "GaussianNoise"]
 
 
 class OUNoise:
@@ -76,6 +76,32 @@ class OUNoise:
         return self.scale * self.state
 
 
+class GaussianNoise:
+    """Gaussian exploration noise ``N(0, sigma^2)`` per action entry (TD3, CEM-RL's
+    ``GaussianNoise``; TD3 paper: ``sigma = 0.1``). Same interface as :class:`OUNoise`.
+
+    Examples:
+        >>> noise = GaussianNoise(3, sigma=0.1)
+        >>> noise.reset(2)
+        >>> noise.sample(torch.ones(2, dtype=torch.bool)).shape
+        torch.Size([2, 3])
+    """
+
+    def __init__(self, action_dim: int, *, sigma: float = 0.1, generator: torch.Generator | None = None) -> None:
+        if not sigma >= 0:
+            raise ValueError(f"sigma must be >= 0, got {sigma!r}")
+        self.action_dim = action_dim
+        self.sigma = sigma
+        self.generator = generator
+        self.batch = 1
+
+    def reset(self, batch: int, mask: torch.Tensor | None = None) -> None:
+        self.batch = batch
+
+    def sample(self, active: torch.Tensor) -> torch.Tensor:
+        return self.sigma * torch.randn((active.shape[0], self.action_dim), generator=self.generator)
+
+
 @dataclass
 class EvaluationResult:
     """Outcome of :meth:`PopulationCollector.evaluate` / :meth:`PopulationCollector.rollout`.
@@ -86,7 +112,8 @@ class EvaluationResult:
         lengths: ``[m, trials]`` steps of each episode.
         seeds: ``[m, trials]`` the ``reset(seed=...)`` of each episode.
         transitions: flat TensorDict ``[frames]`` of every step taken (``None`` when not
-            stored), TorchRL layout: ``observation``, ``action``, ``("next", ...)``.
+            stored), TorchRL layout: ``observation``, ``action``, ``("next", ...)``, and
+            ``individual``: the index (in this call) of the policy that took the step.
         frames: number of env steps taken.
     """
 
@@ -312,6 +339,7 @@ class PopulationCollector:
                 columns["done"].append(nxt.get("done")[active])
                 columns["terminated"].append(nxt.get("terminated")[active])
                 columns["truncated"].append(nxt.get("truncated")[active])
+                columns["individual"].append(owner[active])
             finished = active & done
             td = nxt.exclude("reward", "done", "terminated", "truncated")
             if finished.any():
@@ -351,7 +379,7 @@ class PopulationCollector:
         self.frames = int(state_dict["frames"])
 
 
-_COLUMNS = ("observation", "action", "next_observation", "reward", "done", "terminated", "truncated")
+_COLUMNS = ("observation", "action", "next_observation", "reward", "done", "terminated", "truncated", "individual")
 
 
 def _to_transitions(columns: dict[str, list[torch.Tensor]]) -> TensorDictBase:
@@ -361,6 +389,7 @@ def _to_transitions(columns: dict[str, list[torch.Tensor]]) -> TensorDictBase:
         {
             "observation": cat["observation"],
             "action": cat["action"],
+            "individual": cat["individual"],
             "next": TensorDict(
                 {
                     "observation": cat["next_observation"],

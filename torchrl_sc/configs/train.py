@@ -15,16 +15,37 @@ from typing import Any, Literal, get_args
 
 from torchrl_sc.configs.presets import SUPPORTED_ENVS, TABLE2, env_preset
 
-__all__ = ["TrainConfig", "SCConfig", "ConfigError", "ALGOS", "parse_overrides"]
+__all__ = ["TrainConfig", "SCConfig", "PDERLConfig", "CEMConfig", "TD3Config", "ConfigError", "ALGOS", "FAMILY", "parse_overrides"]
 
-Algo = Literal["erl", "ddpg", "ga"]
 ALGOS: dict[str, str] = {
     "serl-i": "SERL-I: ERL + individual-based control, Alg. 3 (Wang et al., 2022)",
     "serl-g": "SERL-G: ERL + generation-based control, Alg. 2 (Wang et al., 2022)",
     "erl": "ERL: SSNE genetic algorithm + DDPG (Khadka & Tumer, NeurIPS 2018)",
     "ddpg": "DDPG alone (Lillicrap et al., ICLR 2016), the paper's RL baseline",
     "ga": "the ERL genetic algorithm alone, the paper's EA baseline",
+    "spderl-i": "SPDERL-I: PDERL + individual-based control (Wang et al., 2022, Section 5)",
+    "spderl-g": "SPDERL-G: PDERL + generation-based control (Wang et al., 2022, Section 5)",
+    "pderl": "PDERL: distillation crossover + proximal mutation + DDPG (Bodnar et al., AAAI 2020)",
+    "scemrl-i": "SCEM-RL-I: CEM-RL + individual-based control (Wang et al., 2022, Appendix D)",
+    "scemrl-g": "SCEM-RL-G: CEM-RL + generation-based control (Wang et al., 2022, Appendix D)",
+    "cemrl": "CEM-RL: sep-CEM + TD3, half the population takes gradient steps (Pourchot & Sigaud, ICLR 2019)",
+    "td3": "TD3 alone (Fujimoto et al., ICML 2018), CEM-RL's RL baseline",
+    "cem": "sep-CEM alone (CEM-RL's EA baseline)",
 }
+# Which hyperparameter family (Table 3 column / reference code) each algorithm uses.
+FAMILY: dict[str, str] = {
+    "serl-i": "erl", "serl-g": "erl", "erl": "erl", "ddpg": "erl", "ga": "erl",
+    "spderl-i": "pderl", "spderl-g": "pderl", "pderl": "pderl",
+    "scemrl-i": "cem", "scemrl-g": "cem", "cemrl": "cem", "td3": "cem", "cem": "cem",
+}
+# Family-dependent defaults of the shared RL settings (Table 2 for ERL / PDERL, CEM-RL's
+# es_grad.py for the CEM family).
+FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {
+    "erl": {"actor_lr": TABLE2.actor_lr, "critic_lr": TABLE2.critic_lr, "tau": TABLE2.tau,
+            "batch_size": TABLE2.batch_size, "learning_starts": TABLE2.learning_starts},
+    "cem": {"actor_lr": 1e-3, "critic_lr": 1e-3, "tau": 0.005, "batch_size": 100, "learning_starts": 10_000},
+}
+FAMILY_DEFAULTS["pderl"] = FAMILY_DEFAULTS["erl"]
 LoggerName = Literal["csv", "tensorboard", "wandb", "none"]
 
 
@@ -45,8 +66,45 @@ class SCConfig:
     sigma: float = _f(TABLE2.ic_sigma, "IC: std of the candidates' Gaussian perturbation, > 0 (paper: 0.01)")
     k: int = _f(TABLE2.eval_memory_k, "evaluation memory: the k newest replay states, >= 1 (paper: 50000)")
     elite_protection: bool = _f(True, "keep the best actor of the latest real evaluation (Section 4.2.3)")
-    candidates: str | None = _f(None, "IC: perturb the rl actor or the best actor: rl or best (default: best on Swimmer, Appendix B, else rl)")
+    candidates: str | None = _f(None, "IC candidates: rl (perturb the RL actor), best (perturb the best actor) or distribution (sample the CEM distribution); default: distribution for CEM-RL, best on Swimmer (Appendix B), else rl")
     min_real_buffer: int = _f(1_000, "real evaluation while the buffer holds at most this many transitions, >= 0 (authors' code: 1000)")
+
+
+@dataclass
+class PDERLConfig:
+    """PDERL operator settings (Table 2, PDERL rows); used by pderl / spderl-g / spderl-i."""
+
+    memory: int = _f(TABLE2.genetic_memory_size, "genetic memory: newest states kept per individual, >= 2 (Table 2: 8000)")
+    distill_epochs: int = _f(TABLE2.distillation_epochs, "distillation crossover epochs, >= 1 (Table 2: 12)")
+    distill_batch: int = _f(TABLE2.crossover_batch_size, "distillation crossover batch size, >= 1 (Table 2: 128)")
+    distill_lr: float = _f(TABLE2.genetic_actor_lr, "genetic actor (distillation) learning rate, > 0 (Table 2: 1e-3)")
+    mutation_batch: int = _f(TABLE2.mutation_batch_size, "proximal mutation batch of own states, >= 1 (Table 2: 256)")
+    mutation_mag: float = _f(0.05, "proximal mutation magnitude, > 0 (PDERL: 0.05)")
+
+
+@dataclass
+class CEMConfig:
+    """sep-CEM settings (CEM-RL's es_grad.py); used by cemrl / scemrl-g / scemrl-i / cem."""
+
+    sigma_init: float = _f(1e-3, "initial variance of every parameter, > 0 (CEM-RL: 1e-3)")
+    damp: float = _f(1e-3, "initial variance noise, decays towards damp_limit, > 0 (CEM-RL: 1e-3)")
+    damp_limit: float = _f(1e-5, "floor of the variance noise, > 0 (CEM-RL: 1e-5)")
+    parents: int | None = _f(None, "parents of the CEM update, in [1, pop_size] (default: pop_size // 2)")
+    grad_actors: int | None = _f(None, "population members that take TD3 gradient steps each generation, in [0, pop_size) (default: pop_size // 2)")
+    elitism: bool = _f(False, "the last sample is the previous best solution (CEM-RL option, off)")
+
+
+@dataclass
+class TD3Config:
+    """TD3 settings (CEM-RL / TD3 defaults); used by the CEM family and td3."""
+
+    policy_noise: float = _f(0.2, "target policy smoothing noise std, >= 0 (TD3: 0.2)")
+    noise_clip: float = _f(0.5, "target policy smoothing noise clip, >= 0 (TD3: 0.5)")
+    policy_delay: int = _f(2, "actor and target update every this many critic updates, >= 1 (TD3: 2)")
+    explore_sigma: float = _f(0.1, "td3 exploration noise std, >= 0 (TD3: 0.1)")
+
+
+NESTED = {"sc": SCConfig, "pderl": PDERLConfig, "cem": CEMConfig, "td3": TD3Config}
 
 
 @dataclass
@@ -70,13 +128,13 @@ class TrainConfig:
     mutation_prob: float = _f(TABLE2.mutation_prob, "probability that a non-elite is mutated, in [0, 1] (Table 2: 0.9)")
     layer_norm: bool = _f(True, "LayerNorm in the actor's hidden layers (authors' code: true)")
     buffer_size: int = _f(TABLE2.buffer_size, "replay buffer capacity, >= batch_size (Table 2: 1e6)")
-    batch_size: int = _f(TABLE2.batch_size, "RL batch size, >= 1 (Table 2: 128)")
-    actor_lr: float = _f(TABLE2.actor_lr, "RL actor learning rate, > 0 (Table 2: 5e-5)")
-    critic_lr: float = _f(TABLE2.critic_lr, "critic learning rate, > 0 (Table 2: 5e-4)")
+    batch_size: int | None = _f(None, "RL batch size, >= 1 (default: Table 2's 128; CEM-RL 100)")
+    actor_lr: float | None = _f(None, "RL actor learning rate, > 0 (default: Table 2's 5e-5; CEM-RL 1e-3)")
+    critic_lr: float | None = _f(None, "critic learning rate, > 0 (default: Table 2's 5e-4; CEM-RL 1e-3)")
     gamma: float = _f(TABLE2.gamma, "discount in (0, 1] (Table 2: 0.99)")
-    tau: float = _f(TABLE2.tau, "target-network soft-update weight in (0, 1] (Table 2: 0.001)")
+    tau: float | None = _f(None, "target-network soft-update weight in (0, 1] (default: Table 2's 0.001; CEM-RL 0.005)")
     updates_per_frame: float = _f(1.0, "gradient updates per collected frame, >= 0 (ERL: 1)")
-    learning_starts: int = _f(TABLE2.learning_starts, "no updates until the buffer holds more transitions than this, >= 0 (ERL: 5 * 128)")
+    learning_starts: int | None = _f(None, "no updates until the buffer holds more transitions than this, >= 0 (default: ERL's 5 * 128; CEM-RL 10000)")
     test_episodes: int = _f(5, "test episodes of the champion and RL actor, >= 1 (paper: 5)")
     eval_every: int = _f(1, "run test episodes every this many generations, >= 1")
     logger: str = _f("csv", "metric logger: csv, tensorboard, wandb or none")
@@ -84,6 +142,14 @@ class TrainConfig:
     progress_bar: bool = _f(True, "show a tqdm progress bar")
     threads: int = _f(1, "torch intra-op threads, >= 1 (1 is fastest for these small networks on 2 cores)")
     sc: SCConfig = field(default_factory=SCConfig, metadata={"help": "SC settings, set as sc.NAME=value"})
+    pderl: PDERLConfig = field(default_factory=PDERLConfig, metadata={"help": "PDERL settings, set as pderl.NAME=value"})
+    cem: CEMConfig = field(default_factory=CEMConfig, metadata={"help": "sep-CEM settings, set as cem.NAME=value"})
+    td3: TD3Config = field(default_factory=TD3Config, metadata={"help": "TD3 settings, set as td3.NAME=value"})
+
+    @property
+    def family(self) -> str:
+        """``"erl"``, ``"pderl"`` or ``"cem"``: whose defaults and Table 3 column apply."""
+        return FAMILY.get(self.algo, "erl")
 
     # ------------------------------------------------------------------ validation
     def validate(self) -> TrainConfig:
@@ -112,14 +178,19 @@ class TrainConfig:
             need(is_int(self.sync_period) and self.sync_period >= 1, "sync_period", "an integer >= 1")
         need(is_num(self.mutation_prob) and 0 <= self.mutation_prob <= 1, "mutation_prob", "a number in [0, 1]")
         need(isinstance(self.layer_norm, bool), "layer_norm", "true or false")
-        need(is_int(self.batch_size) and self.batch_size >= 1, "batch_size", "an integer >= 1")
-        need(is_int(self.buffer_size) and self.buffer_size >= self.batch_size, "buffer_size", f"an integer >= batch_size ({self.batch_size})")
+        if self.batch_size is not None:
+            need(is_int(self.batch_size) and self.batch_size >= 1, "batch_size", "an integer >= 1")
+        batch = self.batch_size or FAMILY_DEFAULTS[self.family]["batch_size"]
+        need(is_int(self.buffer_size) and self.buffer_size >= batch, "buffer_size", f"an integer >= batch_size ({batch})")
         for name in ("actor_lr", "critic_lr"):
-            need(is_num(getattr(self, name)) and getattr(self, name) > 0, name, "a number > 0")
+            if getattr(self, name) is not None:
+                need(is_num(getattr(self, name)) and getattr(self, name) > 0, name, "a number > 0")
         need(is_num(self.gamma) and 0 < self.gamma <= 1, "gamma", "a number in (0, 1]")
-        need(is_num(self.tau) and 0 < self.tau <= 1, "tau", "a number in (0, 1]")
+        if self.tau is not None:
+            need(is_num(self.tau) and 0 < self.tau <= 1, "tau", "a number in (0, 1]")
         need(is_num(self.updates_per_frame) and self.updates_per_frame >= 0, "updates_per_frame", "a number >= 0")
-        need(is_int(self.learning_starts) and self.learning_starts >= 0, "learning_starts", "an integer >= 0")
+        if self.learning_starts is not None:
+            need(is_int(self.learning_starts) and self.learning_starts >= 0, "learning_starts", "an integer >= 0")
         need(is_int(self.test_episodes) and self.test_episodes >= 1, "test_episodes", "an integer >= 1")
         need(is_int(self.eval_every) and self.eval_every >= 1, "eval_every", "an integer >= 1")
         need(self.logger in get_args(LoggerName), "logger", "one of csv, tensorboard, wandb, none")
@@ -137,8 +208,34 @@ class TrainConfig:
         need_sc(is_num(sc.sigma) and sc.sigma > 0, "sigma", "a number > 0")
         need_sc(is_int(sc.k) and sc.k >= 1, "k", "an integer >= 1")
         need_sc(isinstance(sc.elite_protection, bool), "elite_protection", "true or false")
-        need_sc(sc.candidates in (None, "rl", "best"), "candidates", "rl or best")
+        if self.family == "cem":
+            need_sc(sc.candidates in (None, "rl", "distribution"), "candidates", "rl or distribution (CEM-RL)")
+        else:
+            need_sc(sc.candidates in (None, "rl", "best"), "candidates", "rl or best")
         need_sc(is_int(sc.min_real_buffer) and sc.min_real_buffer >= 0, "min_real_buffer", "an integer >= 0")
+
+        def need_in(group: str, ok: bool, name: str, accepted: str) -> None:
+            if not ok:
+                raise ConfigError(f"{group}.{name}: must be {accepted}, got {getattr(getattr(self, group), name)!r}")
+
+        pd = self.pderl
+        need_in("pderl", is_int(pd.memory) and pd.memory >= 2, "memory", "an integer >= 2")
+        for name in ("distill_epochs", "distill_batch", "mutation_batch"):
+            need_in("pderl", is_int(getattr(pd, name)) and getattr(pd, name) >= 1, name, "an integer >= 1")
+        for name in ("distill_lr", "mutation_mag"):
+            need_in("pderl", is_num(getattr(pd, name)) and getattr(pd, name) > 0, name, "a number > 0")
+        cm = self.cem
+        for name in ("sigma_init", "damp", "damp_limit"):
+            need_in("cem", is_num(getattr(cm, name)) and getattr(cm, name) > 0, name, "a number > 0")
+        if cm.parents is not None:
+            need_in("cem", is_int(cm.parents) and 1 <= cm.parents <= self.pop_size, "parents", f"an integer in [1, pop_size={self.pop_size}]")
+        if cm.grad_actors is not None:
+            need_in("cem", is_int(cm.grad_actors) and 0 <= cm.grad_actors < self.pop_size, "grad_actors", f"an integer in [0, pop_size={self.pop_size})")
+        need_in("cem", isinstance(cm.elitism, bool), "elitism", "true or false")
+        t3 = self.td3
+        for name in ("policy_noise", "noise_clip", "explore_sigma"):
+            need_in("td3", is_num(getattr(t3, name)) and getattr(t3, name) >= 0, name, "a number >= 0")
+        need_in("td3", is_int(t3.policy_delay) and t3.policy_delay >= 1, "policy_delay", "an integer >= 1")
         need(isinstance(self.env, str) and bool(self.env), "env", "a gymnasium id")
         try:
             check_env_id(self.env)
@@ -154,12 +251,23 @@ class TrainConfig:
 
     def resolved(self) -> TrainConfig:
         """A copy with the env-dependent defaults (Table 3) filled in."""
-        family = "erl"
-        preset = env_preset(self.env, family)
+        family = self.family
+        preset = env_preset(self.env, "erl" if family == "cem" else family)  # type: ignore[arg-type]
+        if family == "cem":
+            # CEM-RL has no Table 3 row: one episode per individual, no elites, no sync.
+            preset = dataclasses.replace(preset, trials=1, candidates="distribution")
         sc = dataclasses.replace(self.sc, candidates=self.sc.candidates or preset.candidates)
+        shared = {k: (v if getattr(self, k) is None else getattr(self, k)) for k, v in FAMILY_DEFAULTS[family].items()}
+        cem = dataclasses.replace(
+            self.cem,
+            parents=self.cem.parents if self.cem.parents is not None else self.pop_size // 2,
+            grad_actors=self.cem.grad_actors if self.cem.grad_actors is not None else self.pop_size // 2,
+        )
         return dataclasses.replace(
             self,
             sc=sc,
+            cem=cem,
+            **shared,
             elite_fraction=preset.elite_fraction if self.elite_fraction is None else self.elite_fraction,
             trials=preset.trials if self.trials is None else self.trials,
             sync_period=preset.sync_period if self.sync_period is None else self.sync_period,
@@ -173,9 +281,9 @@ class TrainConfig:
         """``name (type, default): help`` for every option (used by ``--help``)."""
         lines = []
         for f in fields(cls):
-            if f.name == "sc":
-                for g in fields(SCConfig):
-                    lines.append(f"  {'sc.' + g.name + '=' + str(g.default):<26} {g.metadata['help']}")
+            if f.name in NESTED:
+                for g in fields(NESTED[f.name]):
+                    lines.append(f"  {f.name + '.' + g.name + '=' + str(g.default):<26} {g.metadata['help']}")
                 continue
             lines.append(f"  {f.name + '=' + str(f.default):<26} {f.metadata['help']}")
         return lines
@@ -217,24 +325,26 @@ def parse_overrides(args: list[str], base: TrainConfig | None = None) -> TrainCo
         5000
     """
     cfg = base or TrainConfig()
-    by_name = {f.name: f for f in fields(TrainConfig) if f.name != "sc"}
-    sc_by_name = {f.name: f for f in fields(SCConfig)}
+    by_name = {f.name: f for f in fields(TrainConfig) if f.name not in NESTED}
+    nested_by_name = {group: {f.name: f for f in fields(kind)} for group, kind in NESTED.items()}
     updates: dict[str, Any] = {}
-    sc_updates: dict[str, Any] = {}
+    nested_updates: dict[str, dict[str, Any]] = {group: {} for group in NESTED}
     for arg in args:
         if "=" not in arg:
             raise ConfigError(f"override {arg!r}: expected key=value (see torchrl-sc --help)")
         key, text = arg.split("=", 1)
         key = key.strip().lstrip("+")
-        if key.startswith("sc.") and key[3:] in sc_by_name:
-            g = sc_by_name[key[3:]]
-            sc_updates[g.name] = _parse_value(key, text.strip(), g.default, str(g.type))
+        group, _, sub = key.partition(".")
+        if sub and group in nested_by_name and sub in nested_by_name[group]:
+            g = nested_by_name[group][sub]
+            nested_updates[group][g.name] = _parse_value(key, text.strip(), g.default, str(g.type))
             continue
         if key not in by_name:
-            valid = list(by_name) + [f"sc.{n}" for n in sc_by_name]
+            valid = list(by_name) + [f"{grp}.{n}" for grp, names in nested_by_name.items() for n in names]
             raise ConfigError(f"unknown option {key!r}; valid options: {', '.join(valid)}")
         f = by_name[key]
         updates[key] = _parse_value(key, text.strip(), f.default, str(f.type))
-    if sc_updates:
-        updates["sc"] = dataclasses.replace(cfg.sc, **sc_updates)
+    for group, values in nested_updates.items():
+        if values:
+            updates[group] = dataclasses.replace(getattr(cfg, group), **values)
     return dataclasses.replace(cfg, **updates)

@@ -5,7 +5,8 @@
   surrogate-driven evolution step the best actor of the latest real evaluation is put back
   (elite protection, Section 4.2.3).
 * :class:`IndividualControl` (Alg. 3, Appendix B): every generation ``round(alpha * n)``
-  candidates are sampled around the RL actor (or the best actor); the surrogate keeps the
+  candidates are sampled around the RL actor (or the best actor, or, for CEM-RL, from the
+  CEM search distribution); the surrogate keeps the
   best ``n - 1`` of population + candidates, the recorded elite is added, and that
   population is evaluated for real.
 
@@ -301,8 +302,11 @@ class IndividualControl(SurrogateControl):
         critic_fitness: see :class:`SurrogateControl`.
 
     Keyword Args:
-        candidates: ``"rl"`` (default) or ``"best"``.
+        candidates: ``"rl"`` (default), ``"best"``, or ``"distribution"``: ``m`` samples of
+            the search distribution (CEM-RL; its default, see ``docs/cemrl.md``).
         rl_actor: the actor to perturb for ``"rl"`` (taken from the trainer when attached).
+        sampler: ``m -> [m, num_params]`` flat samples for ``"distribution"`` (taken from
+            the trainer's CEM when attached).
         see also :class:`SurrogateControl`.
     """
 
@@ -314,35 +318,45 @@ class IndividualControl(SurrogateControl):
         sigma: float = TABLE2.ic_sigma,
         critic_fitness: CriticFitness | None = None,
         *,
-        candidates: Literal["rl", "best"] = "rl",
+        candidates: Literal["rl", "best", "distribution"] = "rl",
         rl_actor: nn.Module | None = None,
+        sampler: Callable[[int], torch.Tensor] | None = None,
         **kwargs: Any,
     ) -> None:
         if not isinstance(alpha, (int, float)) or isinstance(alpha, bool) or not alpha > 0:
             raise ValueError(f"sc.alpha must be a number > 0, got {alpha!r}")
         if not isinstance(sigma, (int, float)) or isinstance(sigma, bool) or not sigma > 0:
             raise ValueError(f"sc.sigma must be a number > 0, got {sigma!r}")
-        if candidates not in ("rl", "best"):
-            raise ValueError(f"sc.candidates must be 'rl' or 'best', got {candidates!r}")
+        if candidates not in ("rl", "best", "distribution"):
+            raise ValueError(f"sc.candidates must be 'rl', 'best' or 'distribution', got {candidates!r}")
         super().__init__(critic_fitness, **kwargs)
         self.alpha = float(alpha)
         self.sigma = float(sigma)
         self.candidates = candidates
         self.rl_actor = rl_actor
+        self.sampler = sampler
         self.last_kept_candidates = 0
         self.preselections = 0
 
-    def make_candidates(self, population: Population, base: Population | nn.Module) -> Population:
-        """``round(alpha * n)`` perturbed copies of ``base`` (Alg. 3, lines 1-4)."""
+    def make_candidates(self, population: Population, base: Population | nn.Module | None) -> Population:
+        """``round(alpha * n)`` candidates (Alg. 3, lines 1-4): perturbed copies of ``base``
+        (each carries ``base``'s genetic memory where the population keeps one), or, for
+        ``candidates="distribution"``, samples of the search distribution."""
         m = max(1, round(self.alpha * len(population)))
+        if self.candidates == "distribution":
+            if self.sampler is None:
+                raise RuntimeError("candidates='distribution' needs a sampler (attach to a CEM trainer or pass sampler=)")
+            out = population[[0] * m]
+            out.set_flat(self.sampler(m).to(torch.float32))
+            return out
         if isinstance(base, Population):
-            flat = base.flat()[:1]
+            src = base[[0]]
         else:
-            probe = population[[0]]
-            probe.replace(0, base)
-            flat = probe.flat()
+            src = population[[0]]
+            src.replace(0, base)
+        flat = src.flat()
         noise = torch.randn((m, flat.shape[1]), generator=self.generator)
-        out = population[[0] * m]
+        out = src[[0] * m]
         out.set_flat(flat + self.sigma * noise)
         return out
 
@@ -365,6 +379,8 @@ class IndividualControl(SurrogateControl):
     # --------------------------------------------------------------- trainer path
     def _base(self, st) -> Population | nn.Module | None:
         # "best": the champion of the latest real evaluation, as in the authors' SERL-I.py
+        if self.candidates == "distribution":
+            return st.champion  # unused: candidates are sampled; only checks readiness
         return st.champion if self.candidates == "best" else self.rl_actor
 
     def evaluate_population(self, collector) -> TensorDictBase | None:
@@ -376,7 +392,7 @@ class IndividualControl(SurrogateControl):
             cands = self.make_candidates(pop, base)
             elite = st.champion if self.elite_protection else None
             new, fit, top = self.preselect(pop, cands, elite)
-            pop.params.update_(new.params)
+            pop.assign(new)  # parameters and, for PDERL, genetic memories
             self.preselections += 1
             self.last_kept_candidates = int((top >= n).sum())
             st.metrics["sc/kept_candidates"] = self.last_kept_candidates
@@ -392,7 +408,13 @@ class IndividualControl(SurrogateControl):
         return td
 
     def register(self, trainer: Trainer, name: str | None = None) -> None:
+        if self.candidates == "distribution" and self.sampler is None:
+            algorithm = getattr(getattr(trainer, "evolution", None), "algorithm", None)
+            if not hasattr(algorithm, "sample"):
+                raise TypeError("candidates='distribution' needs a trainer whose evolution samples a distribution (CEM)")
         super().register(trainer, name)
+        if self.candidates == "distribution" and self.sampler is None:
+            self.sampler = trainer.evolution.algorithm.sample
         if self.rl_actor is None and getattr(trainer, "agent", None) is not None:
             self.rl_actor = trainer.agent.actor
 
@@ -417,7 +439,7 @@ class IndividualControl(SurrogateControl):
             if torch.isfinite(fit).any():
                 elite = population[[int(torch.argmax(fit))]]
         base = population[[0]] if self.rl_actor is None and self.candidates == "rl" else (self.rl_actor if self.candidates == "rl" else elite)
-        if base is None:
+        if base is None and self.candidates == "best":
             raise ValueError("IndividualControl: candidates='best' needs an elite (real fitness or elite=)")
         cands = self.make_candidates(population, base)
         new, fit, _ = self.preselect(population, cands, elite if self.elite_protection else None)

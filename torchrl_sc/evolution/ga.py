@@ -41,6 +41,8 @@ class GAResult:
         selected: pre-step indices that won a tournament (unique).
         discarded: pre-step indices neither elite nor selected; their slots were refilled.
         mutated: post-step slots that were mutated.
+        replace_order: post-step slots in the order they should be overwritten by an
+            outside copy (RL sync, elite protection); ``None``: worst fitness first.
     """
 
     elite_sources: list[int]
@@ -48,6 +50,7 @@ class GAResult:
     selected: list[int]
     discarded: list[int]
     mutated: list[int] = field(default_factory=list)
+    replace_order: list[int] | None = None
 
     def role_of(self, index: int) -> str:
         """``"elite"``, ``"selected"`` or ``"discarded"`` for a pre-step index (ERL's RL

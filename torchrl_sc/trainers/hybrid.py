@@ -24,7 +24,7 @@ from __future__ import annotations
 import csv
 import time
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -60,6 +60,7 @@ class GenerationState:
         real: whether ``fitness`` came from real episodes.
         champion: copy of the best individual of the latest *real* evaluation.
         champion_fitness: its real fitness.
+        champion_slot: its slot at that evaluation.
         ga: the latest :class:`GAResult`.
         rl_slot: population slot holding the RL actor's last synchronised copy (or None).
         pop_frames / rl_frames: training frames of this generation by source.
@@ -76,6 +77,7 @@ class GenerationState:
     real: bool = True
     champion: Population | None = None
     champion_fitness: float = float("-inf")
+    champion_slot: int | None = None
     ga: GAResult | None = None
     rl_slot: int | None = None
     pop_frames: int = 0
@@ -155,6 +157,8 @@ class GenerationCollector:
         self.noise = noise
         self.rl_episodes = rl_episodes
         self.last_evaluation: EvaluationResult | None = None
+        self.last_rollout: EvaluationResult | None = None
+        self._empty: TensorDictBase | None = None  # a 0-row batch, for frame-less generations
         self.control: Any = None  # a surrogate control (GenerationControl / IndividualControl)
 
     def evaluate_population(self) -> TensorDictBase | None:
@@ -174,6 +178,7 @@ class GenerationCollector:
         best = int(torch.argmax(res.fitness))
         st.champion = self.population[best]
         st.champion_fitness = float(res.fitness[best])
+        st.champion_slot = best
         st.pop_frames = res.frames
         return res.transitions
 
@@ -193,13 +198,23 @@ class GenerationCollector:
                 parts.append(pop_td)
         if self.rl_actor is not None:
             res = self.evaluator.rollout(self.rl_actor, self.rl_episodes, noise=self.noise)
+            self.last_rollout = res
             st.rl_frames = res.frames
             st.rl_explore_return = float(res.fitness.mean())
             parts.append(res.transitions)
         # surrogate evaluation done by a control inside this stage is timed on its own
         surrogate = st.timings.get("surrogate", 0.0) - surrogate_before
         st.timings["env"] += time.perf_counter() - t0 - surrogate
-        return torch.cat(parts, 0)
+        if not parts:
+            # a surrogate generation of a trainer without RL exploration episodes (SCEM-RL-G)
+            # collects nothing: an empty batch of the usual layout, so nothing is counted
+            if self._empty is None:
+                raise RuntimeError("the first generation must be evaluated for real")
+            return self._empty.clone()
+        out = torch.cat(parts, 0)
+        if self._empty is None:
+            self._empty = out[:0].clone()
+        return out
 
     def __iter__(self) -> Iterator[TensorDictBase]:
         while True:
@@ -291,6 +306,9 @@ class HybridTrainer(Trainer):
         if num <= 0:
             return
         t0 = time.perf_counter()
+        start = getattr(self.optimization_stepper, "start_generation", None)
+        if start is not None:
+            start(num)
         super().optim_steps(batch, optim_steps_per_batch=num)
         self.state.timings["updates"] += time.perf_counter() - t0
         self.updates_this_generation = num
@@ -342,12 +360,16 @@ class EvolutionHook(TrainerHookBase):
 
 def worst_unprotected_slot(state: GenerationState) -> int:
     """The worst-ranked slot (this generation's fitness) that holds neither a new elite of
-    the last GA step nor the elite put back by elite protection."""
+    the last GA step nor the elite put back by elite protection. When the evolution step
+    gives a ``replace_order`` (CEM: fresh samples have no fitness), its order is used."""
     assert state.fitness is not None
     protected = set(state.ga.elites) if state.ga is not None else set()
     if state.protected_slot is not None:
         protected.add(state.protected_slot)
-    for slot in torch.argsort(state.fitness, stable=True).tolist():
+    order = state.ga.replace_order if state.ga is not None else None
+    if order is None:
+        order = torch.argsort(state.fitness, stable=True).tolist()
+    for slot in order:
         if slot not in protected:
             return slot
     raise RuntimeError("every slot is protected (elites); nothing can be replaced")
@@ -422,9 +444,20 @@ class TestEpisodesHook(TrainerHookBase):
         rl_actor: the RL actor (``None`` for EA alone).
         episodes: test episodes per policy.
         every: test period in generations (the last generation is always tested).
+        mean_policy: returns the search distribution's mean as a one-individual
+            population (CEM: logged as ``eval/mu_return``, CEM-RL's reported score).
     """
 
-    def __init__(self, state: GenerationState, collector: PopulationCollector, *, rl_actor: TensorDictModule | None = None, episodes: int = 5, every: int = 1) -> None:
+    def __init__(
+        self,
+        state: GenerationState,
+        collector: PopulationCollector,
+        *,
+        rl_actor: TensorDictModule | None = None,
+        episodes: int = 5,
+        every: int = 1,
+        mean_policy: Callable[[], Population] | None = None,
+    ) -> None:
         if episodes < 1:
             raise ValueError(f"test episodes must be >= 1, got {episodes}")
         if every < 1:
@@ -434,6 +467,7 @@ class TestEpisodesHook(TrainerHookBase):
         self.rl_actor = rl_actor
         self.episodes = episodes
         self.every = every
+        self.mean_policy = mean_policy
         self.trainer: HybridTrainer | None = None
         self.history: list[dict[str, float]] = []
         self.best_champion_return = float("-inf")
@@ -460,6 +494,10 @@ class TestEpisodesHook(TrainerHookBase):
             frames += res.frames
             if st.champion is None:  # RL alone: the RL actor is the champion
                 out["eval/champion_return"] = out["eval/rl_return"]
+        if self.mean_policy is not None:
+            res = self.collector.evaluate(self.mean_policy(), self.episodes, store=False)
+            out["eval/mu_return"] = float(res.fitness[0])
+            frames += res.frames
         st.timings["test"] += time.perf_counter() - t0
         if self.trainer is not None:
             self.trainer.test_frames += frames
@@ -523,6 +561,7 @@ class GenerationLogHook(TrainerHookBase):
         "best_fitness",
         "champion_return",
         "rl_return",
+        "mu_return",
         "wall_time",
     )
 
@@ -595,6 +634,7 @@ class GenerationLogHook(TrainerHookBase):
                 "best_fitness": metrics.get("pop/best_fitness", ""),
                 "champion_return": last.get("eval/champion_return", "") if tested else "",
                 "rl_return": last.get("eval/rl_return", "") if tested else "",
+                "mu_return": last.get("eval/mu_return", "") if tested else "",
                 "wall_time": round(metrics["time/total"], 3),
             }
         )

@@ -1,0 +1,223 @@
+"""The TD3 agent of CEM-RL (and the ``td3`` baseline), assembled from TorchRL objectives.
+
+Fujimoto et al., "Addressing Function Approximation Error in Actor-Critic Methods" (ICML
+2018), as used by CEM-RL (``apourchot/CEM-RL``, ``es_grad.py --use_td3``):
+
+* actor: :func:`~torchrl_sc.population.make_actor` (the population's architecture, so the
+  actor and the population can exchange parameters);
+* twin critics: :func:`~torchrl_sc.agents.ddpg.make_critic`, stacked by
+  :class:`torchrl.objectives.TD3Loss` (``num_qvalue_nets=2``), target policy smoothing
+  (noise 0.2 clipped at 0.5), clipped double-Q targets, MSE loss, TD(0), ``gamma = 0.99``;
+* delayed policy updates: :class:`TD3Stepper` is TorchRL's
+  :class:`~torchrl.trainers.algorithms.td3.TD3OptimizationStepper` (critic every step, actor
+  every ``policy_delay`` steps) and also moves the target networks (``tau = 0.005``) only on
+  actor steps, as in the TD3 paper;
+* optimisers: Adam, CEM-RL's learning rates (1e-3 / 1e-3).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
+from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
+
+from torchrl_sc.agents.ddpg import make_critic
+from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.population import make_actor
+
+__all__ = ["TD3Agent", "TD3Stepper", "TD3_DEFAULTS", "BoundCritic"]
+
+# CEM-RL's es_grad.py / TD3 defaults
+TD3_DEFAULTS = {
+    "actor_lr": 1e-3,
+    "critic_lr": 1e-3,
+    "tau": 0.005,
+    "batch_size": 100,
+    "policy_noise": 0.2,
+    "noise_clip": 0.5,
+    "policy_delay": 2,
+    "explore_sigma": 0.1,
+    "learning_starts": 10_000,
+}
+
+
+class BoundCritic(nn.Module):
+    """One critic of a stacked ensemble as an ordinary TensorDict module: runs the loss's
+    ``qvalue_network`` with ``params`` (a view of one row of the stacked parameters, so it
+    always sees the current weights). Used by :class:`~torchrl_sc.fitness.CriticFitness`
+    (twin critics, min) and by CEM-RL's actor steps."""
+
+    def __init__(self, network: TensorDictModule, params: TensorDictBase, *, detach: bool = True) -> None:
+        super().__init__()
+        self.network = network
+        self._params = params
+        self.detach = detach
+        self.in_keys = list(network.in_keys)
+        self.out_keys = list(network.out_keys)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        params = self._params.detach() if self.detach else self._params
+        with params.to_module(self.network):
+            return self.network(td)
+
+
+class _Shim:
+    """What :class:`TD3OptimizationStepper` reads from a trainer, for use without one."""
+
+    clip_grad_norm = True
+    clip_norm = None
+    replay_buffer = None
+
+    def __init__(self, loss: TD3Loss) -> None:
+        self.loss_module = loss
+
+    def compute_loss(self, sub_batch: TensorDictBase, method: str | None = None) -> Any:
+        return self.loss_module(sub_batch) if method is None else getattr(self.loss_module, method)(sub_batch)
+
+
+class TD3Stepper(TD3OptimizationStepper):
+    """TorchRL's TD3 stepper, plus the target-network update on actor steps only.
+
+    Args:
+        optimizer_actor, optimizer_critic: the optimisers.
+        target_updater: the :class:`~torchrl.objectives.SoftUpdate` of the loss.
+
+    Keyword Args:
+        policy_delay: actor (and target) update every this many critic updates (TD3: 2).
+    """
+
+    def __init__(self, optimizer_actor, optimizer_critic, target_updater: SoftUpdate, *, policy_delay: int = 2) -> None:
+        if not isinstance(policy_delay, int) or policy_delay < 1:
+            raise ValueError(f"policy_delay must be an integer >= 1, got {policy_delay!r}")
+        super().__init__(optimizer_actor, optimizer_critic, policy_update_delay=policy_delay)
+        self.target_updater = target_updater
+        self.actor_updates = 0
+
+    @property
+    def num_updates(self) -> int:
+        return self._update_counter
+
+    def step(self, trainer, sub_batch: TensorDictBase) -> TensorDictBase:
+        out = super().step(trainer, sub_batch)
+        if self._update_counter % self.policy_update_delay == 0:
+            self.actor_updates += 1
+            self.target_updater.step()
+        return out
+
+
+class TD3Agent:
+    """TD3 built from TorchRL parts, with CEM-RL's settings.
+
+    Args:
+        obs_dim, action_dim: env dimensions.
+
+    Keyword Args:
+        actor_lr, critic_lr, gamma, tau: optimiser and target settings (CEM-RL: 1e-3,
+            1e-3, 0.99, 0.005).
+        policy_noise, noise_clip: target policy smoothing (0.2, 0.5).
+        policy_delay: delayed policy updates (2).
+        layer_norm: actor LayerNorm (must match the population for parameter exchange).
+        critic_hidden: critic widths (400, 300).
+
+    Attributes:
+        actor, loss (:class:`~torchrl.objectives.TD3Loss`), target_updater, stepper
+        (:class:`TD3Stepper`), critics (the two critics as :class:`BoundCritic`).
+
+    Examples:
+        >>> agent = TD3Agent(11, 3)
+        >>> batch = TensorDict({
+        ...     "observation": torch.randn(4, 11), "action": torch.rand(4, 3) * 2 - 1,
+        ...     ("next", "observation"): torch.randn(4, 11), ("next", "reward"): torch.randn(4, 1),
+        ...     ("next", "done"): torch.zeros(4, 1, dtype=torch.bool),
+        ...     ("next", "terminated"): torch.zeros(4, 1, dtype=torch.bool)}, batch_size=[4])
+        >>> _ = agent.update(batch); _ = agent.update(batch)
+        >>> agent.stepper.num_updates, agent.stepper.actor_updates
+        (2, 1)
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        *,
+        actor_lr: float = TD3_DEFAULTS["actor_lr"],
+        critic_lr: float = TD3_DEFAULTS["critic_lr"],
+        gamma: float = TABLE2.gamma,
+        tau: float = TD3_DEFAULTS["tau"],
+        policy_noise: float = TD3_DEFAULTS["policy_noise"],
+        noise_clip: float = TD3_DEFAULTS["noise_clip"],
+        policy_delay: int = TD3_DEFAULTS["policy_delay"],
+        layer_norm: bool = True,
+        critic_hidden: Sequence[int] = TABLE2.critic_hidden,
+    ) -> None:
+        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.actor: TensorDictModule = make_actor(obs_dim, action_dim, layer_norm=layer_norm)
+        critic = make_critic(obs_dim, action_dim, hidden=critic_hidden)
+        spec = Bounded(-1.0, 1.0, shape=(action_dim,))
+        self.loss = TD3Loss(
+            self.actor,
+            critic,
+            action_spec=spec,
+            num_qvalue_nets=2,
+            policy_noise=policy_noise,
+            noise_clip=noise_clip,
+            loss_function="l2",
+            delay_actor=True,
+            delay_qvalue=True,
+        )
+        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+        self.target_updater = SoftUpdate(self.loss, tau=tau)
+        self.actor_lr = actor_lr
+        self.actor_optim = torch.optim.Adam(self.loss.actor_network_params.values(True, True), lr=actor_lr)
+        self.critic_optim = torch.optim.Adam(self.loss.qvalue_network_params.values(True, True), lr=critic_lr)
+        self.stepper = TD3Stepper(self.actor_optim, self.critic_optim, self.target_updater, policy_delay=policy_delay)
+        self.critics = [BoundCritic(self.loss.qvalue_network, self.loss.qvalue_network_params[i]) for i in range(2)]
+        self._shim = _Shim(self.loss)
+
+    @property
+    def critic(self) -> BoundCritic:
+        """The first critic (the one TD3's actor loss follows)."""
+        return self.critics[0]
+
+    def update(self, batch: TensorDictBase) -> TensorDictBase:
+        """One TD3 step on ``batch`` (critic; actor and targets every ``policy_delay``)."""
+        return self.stepper.step(self._shim, batch)
+
+    def critic_update(self, batch: TensorDictBase) -> torch.Tensor:
+        """One critic-only step (CEM-RL's ``critic.update``) and a soft target update."""
+        loss, _ = self.loss.value_loss(batch)
+        self.critic_optim.zero_grad(set_to_none=True)
+        loss.backward()
+        self.critic_optim.step()
+        self.critic_optim.zero_grad(set_to_none=True)
+        self.target_updater.step()
+        return loss.detach()
+
+    def set_target_policy(self, params: TensorDictBase) -> None:
+        """Use ``params`` (one actor's, unbatched) as the target policy of the critic's TD
+        targets (CEM-RL trains the critic towards each gradient actor in turn)."""
+        target = self.loss.target_actor_network_params
+        if "module" in target.keys() and "module" not in params.keys():
+            target = target.get("module")  # the actor is a TensorDictModule around the net
+        target.data.update_(params.data)
+
+    def state_dict(self) -> dict:
+        return {"loss": self.loss.state_dict(), "stepper": self.stepper.state_dict()}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.loss.load_state_dict(state_dict["loss"])
+        self.stepper.load_state_dict(state_dict["stepper"])
+
+
+def stacked_params(values: TensorDictBase) -> tuple[TensorDictBase, list[torch.Tensor]]:
+    """Leaf copies of stacked parameters that require grad, and the list of them (for an
+    optimiser over several individuals at once)."""
+    leaves = {k: v.detach().clone().requires_grad_(True) for k, v in values.items(True, True)}
+    return TensorDict(leaves, batch_size=values.batch_size), list(leaves.values())

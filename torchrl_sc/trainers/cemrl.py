@@ -1,0 +1,248 @@
+"""CEM-RL (Pourchot & Sigaud, ICLR 2019), SCEM-RL-G / SCEM-RL-I (Wang et al., 2022,
+Appendix D), and CEM-RL's two baselines, sep-CEM alone and TD3 alone.
+
+One generation (``es_grad.py``), mapped onto the trainer's stages:
+
+1. ``collect``: every individual (sampled by sep-CEM, half of them then trained by TD3's
+   critic) runs one real episode; all transitions go to the replay buffer;
+2. ``batch_process``: sep-CEM ``tell`` with the fitness, ``ask`` a new population;
+3. ``optim_steps``: as many critic updates as frames were collected; the critic's TD target
+   policy is, in turn, each of the ``grad_actors`` first new samples
+   (:class:`CEMRLCriticStepper`);
+4. ``post_steps``: the ``grad_actors`` first samples each take as many actor steps (TD3's
+   deterministic policy gradient through the first critic, fresh Adam) as frames were
+   collected, all of them in one batched step (:class:`CEMRLActorHook`).
+
+The evolution step sees the population *after* the gradient steps, as in the reference
+(Lamarckian: the CEM learns from the improved actors).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
+
+from torchrl_sc.agents.td3 import TD3Agent, stacked_params
+from torchrl_sc.configs.train import TrainConfig
+from torchrl_sc.population import Population
+
+__all__ = [
+    "CEMRLCriticStepper",
+    "CEMRLActorHook",
+    "make_cemrl_trainer",
+    "make_scemrl_trainer",
+    "make_td3_trainer",
+    "make_cem_trainer",
+]
+
+
+class CEMRLCriticStepper(OptimizationStepper):
+    """CEM-RL's critic phase: one TD3 critic update per call (twin critics, clipped
+    double-Q, target policy smoothing) with the target policy switched every
+    ``ceil(num / grad_actors)`` calls to the next gradient actor of the population.
+
+    Args:
+        agent: the :class:`~torchrl_sc.agents.td3.TD3Agent`.
+        population: the population whose first ``grad_actors`` slots are the gradient actors.
+        grad_actors: how many (CEM-RL: ``pop_size // 2``).
+    """
+
+    def __init__(self, agent: TD3Agent, population: Population, grad_actors: int) -> None:
+        if grad_actors < 0 or grad_actors >= len(population):
+            raise ValueError(f"grad_actors must be in [0, {len(population)}), got {grad_actors}")
+        self.agent = agent
+        self.population = population
+        self.grad_actors = grad_actors
+        self.chunk = 1
+        self.calls = 0
+        self.num_updates = 0
+        self.target_switches: list[int] = []
+
+    def start_generation(self, num: int) -> None:
+        """Called by the trainer before this generation's ``num`` updates."""
+        self.calls = 0
+        self.chunk = max(1, math.ceil(num / max(1, self.grad_actors)))
+        self.target_switches = []
+
+    def step(self, trainer: Trainer | None, sub_batch: TensorDictBase) -> TensorDictBase:
+        if self.grad_actors and self.calls % self.chunk == 0:
+            i = min(self.calls // self.chunk, self.grad_actors - 1)
+            self.agent.set_target_policy(self.population.params[i])
+            self.target_switches.append(i)
+        self.calls += 1
+        self.num_updates += 1
+        loss = self.agent.critic_update(sub_batch)
+        return TensorDict(loss_qvalue=loss)
+
+    def state_dict(self) -> dict:
+        return {"num_updates": self.num_updates, "agent": self.agent.state_dict()}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.num_updates = int(state_dict["num_updates"])
+        self.agent.load_state_dict(state_dict["agent"])
+
+
+class CEMRLActorHook(TrainerHookBase):
+    """``post_steps``: CEM-RL's actor phase, batched over the gradient actors.
+
+    Each of the first ``grad_actors`` individuals takes as many Adam steps (fresh optimiser,
+    the agent's actor learning rate) on ``-Q_1(s, pi_i(s))`` as the critic took this
+    generation, each on its own batch of replay states, and is written back into the
+    population. All actors step together: one vmapped forward/backward per step, one Adam
+    over their stacked parameters (element-wise, so identical to one Adam per actor).
+
+    Args:
+        state: the shared generation state (timings).
+        population: the population.
+        agent: the :class:`~torchrl_sc.agents.td3.TD3Agent` (its first critic, detached).
+        replay_buffer: the shared replay buffer.
+        grad_actors: how many individuals take gradient steps.
+
+    Keyword Args:
+        batch_size: states per actor per step (CEM-RL: 100).
+    """
+
+    def __init__(self, state, population: Population, agent: TD3Agent, replay_buffer, grad_actors: int, *, batch_size: int = 100) -> None:
+        self.state = state
+        self.population = population
+        self.agent = agent
+        self.replay_buffer = replay_buffer
+        self.grad_actors = grad_actors
+        self.batch_size = batch_size
+        self.trainer: Any = None
+        self.actor_steps = 0
+
+    def train_actors(self, steps: int) -> float:
+        """Run ``steps`` batched actor steps now; returns the last mean actor loss."""
+        g = self.grad_actors
+        if g == 0 or steps <= 0:
+            return float("nan")
+        idx = torch.arange(g)
+        params, leaves = stacked_params(self.population.params[idx])
+        optim = torch.optim.Adam(leaves, lr=self.agent.actor_lr)
+        critic = self.agent.critic
+        last = float("nan")
+        for _ in range(steps):
+            obs = self.replay_buffer.sample(batch_size=g * self.batch_size).get("observation")
+            obs = obs.reshape(g, self.batch_size, -1)
+            action = self.population.apply(params, obs)
+            td = TensorDict({"observation": obs, "action": action}, batch_size=[g, self.batch_size])
+            q = critic(td).get("state_action_value").squeeze(-1)
+            loss = -q.mean(1).sum()
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            optim.step()
+            last = float(loss.detach()) / g
+        with torch.no_grad():
+            self.population.params[idx] = params.detach()
+        self.actor_steps += steps
+        return last
+
+    def __call__(self) -> None:
+        steps = self.trainer.updates_this_generation if self.trainer is not None else 0
+        if not steps:
+            return
+        t0 = time.perf_counter()
+        loss = self.train_actors(steps)
+        self.state.timings["updates"] += time.perf_counter() - t0
+        self.state.metrics["cem/actor_loss"] = loss
+
+    def register(self, trainer: Trainer, name: str = "cem_actor_steps") -> None:
+        self.trainer = trainer
+        trainer.register_op("post_steps", self)
+        trainer.register_module(name, self)
+
+    def state_dict(self) -> dict:
+        return {"actor_steps": self.actor_steps}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.actor_steps = int(state_dict["actor_steps"])
+
+
+def make_cemrl_trainer(
+    config: TrainConfig | None = None,
+    *,
+    logger: Any = None,
+    run_dir: str | Path | None = None,
+    **overrides: Any,
+):
+    """CEM-RL (Pourchot & Sigaud, 2019): sep-CEM over the actors' flat parameters, a TD3
+    critic trained on every transition, and TD3 actor steps for half the population each
+    generation (``cem.grad_actors``). Defaults: CEM-RL's ``es_grad.py``.
+
+    Args:
+        config: a :class:`TrainConfig`; ``algo`` is forced to ``"cemrl"``.
+
+    Keyword Args:
+        logger, run_dir, **overrides: as in :func:`~torchrl_sc.trainers.erl.make_erl_trainer`.
+
+    Examples:
+        >>> trainer = make_cemrl_trainer(env="Hopper-v5", frames=1_500, pop_size=4,
+        ...     learning_starts=0, batch_size=32, progress_bar=False)
+        >>> trainer.train()
+        >>> trainer.cem_actor_steps.actor_steps > 0
+        True
+    """
+    from torchrl_sc.trainers.erl import _build, _config
+
+    cfg = _config(config, "cemrl", overrides)
+    return _build(cfg, use_population=True, use_rl=True, logger=logger, run_dir=run_dir, agent_kind="td3", evolution="cem", rl_explores=False)
+
+
+def make_scemrl_trainer(
+    config: TrainConfig | None = None,
+    *,
+    control: str = "individual",
+    logger: Any = None,
+    run_dir: str | Path | None = None,
+    **overrides: Any,
+):
+    """SCEM-RL-G / SCEM-RL-I (Wang et al., 2022, Appendix D): CEM-RL with SC. In surrogate
+    generations (GC) the surrogate ranking drives the CEM update; IC's candidates are
+    samples of the current CEM distribution by default (``sc.candidates=distribution``;
+    ``rl`` perturbs the TD3 actor slot instead). Other arguments as in
+    :func:`make_cemrl_trainer`."""
+    from torchrl_sc.trainers.erl import _attach_control, _build, _config
+
+    if control not in ("generation", "individual"):
+        raise ValueError(f"control must be 'generation' or 'individual', got {control!r}")
+    cfg = _config(config, "scemrl-g" if control == "generation" else "scemrl-i", overrides)
+    trainer = _build(cfg, use_population=True, use_rl=True, logger=logger, run_dir=run_dir, agent_kind="td3", evolution="cem", rl_explores=False)
+    return _attach_control(trainer, cfg, control)
+
+
+def make_td3_trainer(
+    config: TrainConfig | None = None,
+    *,
+    logger: Any = None,
+    run_dir: str | Path | None = None,
+    **overrides: Any,
+):
+    """TD3 alone (CEM-RL's RL baseline): one episode per iteration with Gaussian
+    exploration noise (``td3.explore_sigma``), one update per frame, delayed policy and
+    target updates. Arguments as in :func:`make_cemrl_trainer`."""
+    from torchrl_sc.trainers.erl import _build, _config
+
+    cfg = _config(config, "td3", overrides)
+    return _build(cfg, use_population=False, use_rl=True, logger=logger, run_dir=run_dir, agent_kind="td3", evolution="cem")
+
+
+def make_cem_trainer(
+    config: TrainConfig | None = None,
+    *,
+    logger: Any = None,
+    run_dir: str | Path | None = None,
+    **overrides: Any,
+):
+    """sep-CEM alone (CEM-RL's EA baseline): no critic, no buffer. Arguments as in
+    :func:`make_cemrl_trainer`."""
+    from torchrl_sc.trainers.erl import _build, _config
+
+    cfg = _config(config, "cem", overrides)
+    return _build(cfg, use_population=True, use_rl=False, logger=logger, run_dir=run_dir, agent_kind="td3", evolution="cem", rl_explores=False)
