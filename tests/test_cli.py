@@ -106,6 +106,42 @@ def test_sc_algos_run_from_the_cli(tmp_path, capsys, algo):
     assert (run_dir / "scalars" / "sc" / "surrogate_generation.csv").exists()
 
 
+@pytest.mark.parametrize("algo", ["pderl", "spderl-g", "spderl-i", "cemrl", "scemrl-g", "scemrl-i", "td3", "cem"])
+def test_every_issue4_algo_runs_from_the_cli(tmp_path, algo):
+    log_dir = tmp_path / "runs"
+    rc = main(["train", f"algo={algo}", "frames=500", "pop_size=4", "trials=1", "batch_size=32", "learning_starts=0",
+               "updates_per_frame=0.25", "test_episodes=1", "progress_bar=false", f"log_dir={log_dir}",
+               "sc.min_real_buffer=150", "sc.x=0.5", "seed=1"])
+    assert rc == 0
+    (run_dir,) = list(log_dir.iterdir())
+    assert run_dir.name.startswith(f"Hopper-v5__{algo}__1__")
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["algo"] == algo and summary["generations"] >= 2 and summary["frames"] >= 500
+    cfg = json.loads((run_dir / "config.json").read_text())
+    if algo in ("cemrl", "scemrl-g", "scemrl-i", "td3"):
+        assert (cfg["actor_lr"], cfg["critic_lr"], cfg["tau"]) == (1e-3, 1e-3, 0.005)  # CEM-RL's defaults
+    if algo.startswith(("pderl", "spderl")):
+        assert cfg["elite_fraction"] == 0.2  # Table 3, PDERL column (Hopper)
+    if algo.startswith(("cem", "scem")):
+        assert summary["final_mu_return"] is not None  # the CEM mean is tested too
+    if algo.startswith("s"):
+        assert (run_dir / "scalars" / "sc" / "surrogate_share.csv").exists()
+
+
+def test_family_defaults_resolve_per_algorithm():
+    assert TrainConfig(algo="pderl").resolved().trials == 3  # Table 3, PDERL column (Hopper)
+    assert TrainConfig(algo="erl").resolved().trials == 5
+    cem = TrainConfig(algo="scemrl-i").resolved()
+    assert (cem.trials, cem.batch_size, cem.learning_starts, cem.sc.candidates) == (1, 100, 10_000, "distribution")
+    assert (cem.cem.parents, cem.cem.grad_actors) == (5, 5)
+    with pytest.raises(ConfigError, match=r"sc.candidates: must be rl or distribution"):
+        parse_overrides(["algo=scemrl-i", "sc.candidates=best"]).validate()
+    with pytest.raises(ConfigError, match=r"cem.grad_actors: must be an integer in \[0, pop_size=10\)"):
+        parse_overrides(["algo=cemrl", "cem.grad_actors=10"]).validate()
+    with pytest.raises(ConfigError, match="pderl.memory: must be an integer >= 2"):
+        parse_overrides(["algo=pderl", "pderl.memory=1"]).validate()
+
+
 def test_no_options_runs_the_short_demo_job():
     cfg = parse_overrides(job_overrides([])).validate().resolved()
     assert (cfg.algo, cfg.env, cfg.frames, cfg.trials) == ("serl-i", "Hopper-v5", 20_000, 1)

@@ -30,6 +30,7 @@ from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
 
 from torchrl_sc.agents.td3 import TD3Agent, stacked_params
 from torchrl_sc.configs.train import TrainConfig
+from torchrl_sc.fitness.critic import _storage_column
 from torchrl_sc.population import Population
 
 __all__ = [
@@ -118,6 +119,17 @@ class CEMRLActorHook(TrainerHookBase):
         self.trainer: Any = None
         self.actor_steps = 0
 
+    def _sample_states(self, m: int) -> torch.Tensor:
+        """``m`` states drawn uniformly with replacement (CEM-RL's ``memory.sample``). A
+        TorchRL tensor storage is read directly: the buffer's own ``sample`` is built for
+        its configured batch size and would copy every key of the transitions."""
+        rb = self.replay_buffer
+        column = _storage_column(rb.storage, "observation") if hasattr(rb, "storage") else None
+        if column is None or not isinstance(column, torch.Tensor):
+            return rb.sample(batch_size=m).get("observation")
+        idx = torch.randint(len(rb), (m,))
+        return column[idx]
+
     def train_actors(self, steps: int) -> float:
         """Run ``steps`` batched actor steps now; returns the last mean actor loss."""
         g = self.grad_actors
@@ -129,8 +141,7 @@ class CEMRLActorHook(TrainerHookBase):
         critic = self.agent.critic
         last = float("nan")
         for _ in range(steps):
-            obs = self.replay_buffer.sample(batch_size=g * self.batch_size).get("observation")
-            obs = obs.reshape(g, self.batch_size, -1)
+            obs = self._sample_states(g * self.batch_size).reshape(g, self.batch_size, -1)
             action = self.population.apply(params, obs)
             td = TensorDict({"observation": obs, "action": action}, batch_size=[g, self.batch_size])
             q = critic(td).get("state_action_value").squeeze(-1)
@@ -183,8 +194,8 @@ def make_cemrl_trainer(
         logger, run_dir, **overrides: as in :func:`~torchrl_sc.trainers.erl.make_erl_trainer`.
 
     Examples:
-        >>> trainer = make_cemrl_trainer(env="Hopper-v5", frames=1_500, pop_size=4,
-        ...     learning_starts=0, batch_size=32, progress_bar=False)
+        >>> trainer = make_cemrl_trainer(env="Hopper-v5", frames=600, pop_size=4,
+        ...     learning_starts=0, batch_size=32, updates_per_frame=0.25, progress_bar=False)
         >>> trainer.train()
         >>> trainer.cem_actor_steps.actor_steps > 0
         True

@@ -99,8 +99,8 @@ def make_pderl_trainer(
         logger, run_dir, **overrides: as in :func:`~torchrl_sc.trainers.erl.make_erl_trainer`.
 
     Examples:
-        >>> trainer = make_pderl_trainer(env="Hopper-v5", frames=1_500, pop_size=4, trials=1,
-        ...     learning_starts=0, batch_size=32, progress_bar=False)
+        >>> trainer = make_pderl_trainer(env="Hopper-v5", frames=600, pop_size=4, trials=1,
+        ...     learning_starts=0, batch_size=32, updates_per_frame=0.25, progress_bar=False)
         >>> trainer.train()
         >>> int(trainer.population.memory.count.max()) > 0
         True
