@@ -251,10 +251,10 @@ def make_erl_trainer(
         **overrides: any :class:`TrainConfig` field, e.g. ``env="Hopper-v5", frames=1e5``.
 
     Examples:
-        >>> trainer = make_erl_trainer(env="Hopper-v5", frames=2_000, pop_size=3, trials=1,
-        ...                            progress_bar=False)
+        >>> trainer = make_erl_trainer(env="Hopper-v5", frames=1_000, pop_size=3, trials=1,
+        ...                            updates_per_frame=0.25, progress_bar=False)
         >>> trainer.train()
-        >>> trainer.collected_frames >= 2_000
+        >>> trainer.collected_frames >= 1_000
         True
     """
     cfg = _config(config, "erl", overrides)
