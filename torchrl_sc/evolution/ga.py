@@ -250,9 +250,8 @@ class ERLGeneticAlgorithm:
         perm = torch.randperm(len(unselected), generator=self.generator).tolist()
         return elites, selected, [unselected[p] for p in perm]
 
-    @torch.no_grad()
-    def step(self, population: Population, fitness: torch.Tensor) -> GAResult:
-        """One generation of SSNE on ``population`` (in place), ranked by ``fitness``."""
+    def check(self, population: Population, fitness: torch.Tensor) -> torch.Tensor:
+        """Validate a step's inputs; return the fitness as a float64 ``[n]`` tensor."""
         n = self.population_size
         if len(population) != n:
             raise ValueError(f"population has {len(population)} individuals, expected {n}")
@@ -261,6 +260,13 @@ class ERLGeneticAlgorithm:
             raise ValueError(f"fitness must have {n} entries, got {fitness.numel()}")
         if not torch.isfinite(fitness).all():
             raise ValueError("fitness must be finite")
+        return fitness
+
+    @torch.no_grad()
+    def step(self, population: Population, fitness: torch.Tensor) -> GAResult:
+        """One generation of SSNE on ``population`` (in place), ranked by ``fitness``."""
+        n = self.population_size
+        fitness = self.check(population, fitness)
         params = population.params
         elites, selected, unselected = self.select(fitness)
         discarded = list(unselected)

@@ -332,13 +332,9 @@ class PDERLGeneticAlgorithm(ERLGeneticAlgorithm):
     def step(self, population: Population, fitness: torch.Tensor) -> GAResult:  # type: ignore[override]
         """One PDERL generation on ``population`` (in place), ranked by ``fitness``."""
         n = self.population_size
-        if len(population) != n:
-            raise ValueError(f"population has {len(population)} individuals, expected {n}")
         if population.memory is None:
             raise ValueError("PDERL needs a population with a genetic memory (population.memory)")
-        fitness = torch.as_tensor(fitness, dtype=torch.float64).reshape(-1)
-        if fitness.numel() != n or not torch.isfinite(fitness).all():
-            raise ValueError(f"fitness must have {n} finite entries")
+        fitness = self.check(population, fitness)
         elites, selected, unselected = self.select(fitness)
         discarded = list(unselected)
         offspring = list(selected)

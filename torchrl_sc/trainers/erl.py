@@ -82,28 +82,23 @@ def _build(
     agent: Any = None
     replay_buffer = None
     if use_rl:
+        shared = dict(
+            actor_lr=cfg.actor_lr,
+            critic_lr=cfg.critic_lr,
+            gamma=cfg.gamma,
+            tau=cfg.tau,
+            layer_norm=cfg.layer_norm,
+        )
         if agent_kind == "ddpg":
-            agent = DDPGAgent(
-                obs_dim,
-                action_dim,
-                actor_lr=cfg.actor_lr,  # type: ignore[arg-type]
-                critic_lr=cfg.critic_lr,  # type: ignore[arg-type]
-                gamma=cfg.gamma,
-                tau=cfg.tau,  # type: ignore[arg-type]
-                layer_norm=cfg.layer_norm,
-            )
+            agent = DDPGAgent(obs_dim, action_dim, **shared)  # type: ignore[arg-type]
         else:
             agent = TD3Agent(
                 obs_dim,
                 action_dim,
-                actor_lr=cfg.actor_lr,  # type: ignore[arg-type]
-                critic_lr=cfg.critic_lr,  # type: ignore[arg-type]
-                gamma=cfg.gamma,
-                tau=cfg.tau,  # type: ignore[arg-type]
                 policy_noise=cfg.td3.policy_noise,
                 noise_clip=cfg.td3.noise_clip,
                 policy_delay=cfg.td3.policy_delay,
-                layer_norm=cfg.layer_norm,
+                **shared,  # type: ignore[arg-type]
             )
         replay_buffer = TensorDictReplayBuffer(
             storage=LazyTensorStorage(cfg.buffer_size), batch_size=cfg.batch_size
