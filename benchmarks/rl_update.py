@@ -1,0 +1,216 @@
+"""RL update throughput: our DDPG and TD3 update steps vs hand-written PyTorch updates of
+the same networks, batch and optimiser, in the same process (updates/s).
+
+Ours: ``DDPGAgent.update`` (TorchRL ``DDPGLoss`` + our stepper + ``SoftUpdate``) and
+``TD3Agent.update`` (TorchRL ``TD3Loss`` + ``TD3OptimizationStepper`` + ``SoftUpdate``).
+Baseline: the same architectures as plain ``nn.Module`` s with a CleanRL-style update loop
+(eager PyTorch, Adam, per-parameter soft update). Both sample their batch from the same
+pre-filled tensors, so sampling cost is equal and small. The script also reports each rate
+as a fraction of the GEMM-bound rate: the update's matmul FLOPs divided by this machine's
+fp32 GEMM throughput measured here (4096 x 400 x 300).
+
+Repeats alternate ours / baseline so that load changes hit both; medians are reported.
+
+    python benchmarks/rl_update.py            # ~2 minutes
+    python benchmarks/rl_update.py --quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import statistics
+import sys
+import time
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from _common import write_result
+
+from torchrl_sc import DDPGAgent, TD3Agent
+from torchrl_sc.population import make_actor_net
+
+OBS, ACT = 11, 3  # Hopper-v5
+
+
+def gemm_gflops(repeats: int = 20) -> float:
+    a, b = torch.randn(4096, 400), torch.randn(400, 300)
+    for _ in range(3):
+        a @ b
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * 4096 * 400 * 300 * repeats / (time.perf_counter() - t0) / 1e9
+
+
+def critic_macs() -> int:
+    return (OBS + ACT) * 400 + 400 * 300 + 300
+
+
+def actor_macs() -> int:
+    return OBS * 64 + 64 * 64 + 64 * ACT
+
+
+def update_flops(batch: int, twin: bool, actor_step: float) -> float:
+    """Matmul FLOPs of one update (2 per MAC). Critic step: target actor fwd, target
+    critic fwd, critic fwd, critic bwd (2x fwd: input and weight grads), per critic. Actor
+    step: actor fwd + critic fwd, critic bwd to the input (1x) + actor bwd (2x)."""
+    c, a = critic_macs(), actor_macs()
+    k = 2 if twin else 1
+    critic_step = a + k * c + k * c + k * 2 * c
+    actor = a + c + c + 2 * a
+    return 2 * batch * (critic_step + actor_step * actor)
+
+
+class HandCritic(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(OBS + ACT, 400), nn.ELU(), nn.Linear(400, 300), nn.ELU(), nn.Linear(300, 1))
+
+    def forward(self, s, a):
+        return self.net(torch.cat([s, a], -1))
+
+
+class HandDDPG:
+    """CleanRL-style DDPG update (ddpg_continuous_action.py), ERL's critic clipping."""
+
+    def __init__(self, twin: bool = False, policy_delay: int = 1, tau: float = 0.001) -> None:
+        self.actor = make_actor_net(OBS, ACT)
+        self.actor_t = copy.deepcopy(self.actor)
+        self.qs = nn.ModuleList([HandCritic() for _ in range(2 if twin else 1)])
+        self.qs_t = copy.deepcopy(self.qs)
+        self.a_opt = torch.optim.Adam(self.actor.parameters(), lr=5e-5)
+        self.q_opt = torch.optim.Adam(self.qs.parameters(), lr=5e-4)
+        self.twin, self.delay, self.tau, self.n = twin, policy_delay, tau, 0
+
+    def update(self, s, a, r, s2, term):
+        with torch.no_grad():
+            a2 = self.actor_t(s2)
+            if self.twin:
+                a2 = (a2 + (torch.randn_like(a2) * 0.2).clamp(-0.5, 0.5)).clamp(-1, 1)
+            q2 = torch.stack([q(s2, a2) for q in self.qs_t]).min(0).values
+            y = r + 0.99 * (1 - term) * q2
+        q_loss = sum(((q(s, a) - y) ** 2).mean() for q in self.qs)
+        self.q_opt.zero_grad()
+        q_loss.backward()
+        if not self.twin:
+            nn.utils.clip_grad_norm_(self.qs.parameters(), 10)
+        self.q_opt.step()
+        self.n += 1
+        if self.n % self.delay == 0:
+            a_loss = -self.qs[0](s, self.actor(s)).mean()
+            self.a_opt.zero_grad()
+            a_loss.backward()
+            self.a_opt.step()
+            with torch.no_grad():
+                for p, tp in zip(self.actor.parameters(), self.actor_t.parameters()):
+                    tp.data.copy_(self.tau * p.data + (1 - self.tau) * tp.data)
+                for p, tp in zip(self.qs.parameters(), self.qs_t.parameters()):
+                    tp.data.copy_(self.tau * p.data + (1 - self.tau) * tp.data)
+
+
+def make_data(n: int = 20_000) -> dict[str, torch.Tensor]:
+    return {
+        "s": torch.randn(n, OBS),
+        "a": torch.rand(n, ACT) * 2 - 1,
+        "r": torch.randn(n, 1),
+        "s2": torch.randn(n, OBS),
+        "term": (torch.rand(n, 1) < 0.01).float(),
+    }
+
+
+def td_batch(data, idx) -> TensorDict:
+    b = len(idx)
+    return TensorDict(
+        {
+            "observation": data["s"][idx],
+            "action": data["a"][idx],
+            ("next", "observation"): data["s2"][idx],
+            ("next", "reward"): data["r"][idx],
+            ("next", "done"): data["term"][idx].bool(),
+            ("next", "terminated"): data["term"][idx].bool(),
+        },
+        batch_size=[b],
+    )
+
+
+def time_updates(step, n: int) -> float:
+    t0 = time.perf_counter()
+    for _ in range(n):
+        step()
+    return n / (time.perf_counter() - t0)
+
+
+def bench(kind: str, batch: int, n: int, repeats: int, data) -> dict:
+    gen = torch.Generator().manual_seed(0)
+    size = data["s"].shape[0]
+    if kind == "ddpg":
+        ours = DDPGAgent(OBS, ACT)
+        hand = HandDDPG(twin=False, policy_delay=1, tau=0.001)
+    else:
+        ours = TD3Agent(OBS, ACT)
+        hand = HandDDPG(twin=True, policy_delay=2, tau=0.005)
+
+    def ours_step():
+        idx = torch.randint(size, (batch,), generator=gen)
+        ours.update(td_batch(data, idx))
+
+    def hand_step():
+        idx = torch.randint(size, (batch,), generator=gen)
+        hand.update(data["s"][idx], data["a"][idx], data["r"][idx], data["s2"][idx], data["term"][idx])
+
+    time_updates(ours_step, 20)
+    time_updates(hand_step, 20)
+    ours_rates, hand_rates = [], []
+    for _ in range(repeats):
+        ours_rates.append(time_updates(ours_step, n))
+        hand_rates.append(time_updates(hand_step, n))
+    o, h = statistics.median(ours_rates), statistics.median(hand_rates)
+    return {"ours_updates_per_s": o, "hand_updates_per_s": h, "ratio": o / h,
+            "ours_runs": ours_rates, "hand_runs": hand_rates}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    n, repeats = (30, 2) if args.quick else (300, 5)
+    data = make_data()
+    gemm = statistics.median(gemm_gflops() for _ in range(5))
+    out: dict = {}
+    for kind, batch, twin, actor_step in (("ddpg", 128, False, 1.0), ("td3", 100, True, 0.5)):
+        res = bench(kind, batch, n, repeats, data)
+        flops = update_flops(batch, twin, actor_step)
+        bound = gemm * 1e9 / flops
+        res.update({
+            "batch": batch,
+            "mflop_per_update": flops / 1e6,
+            "gemm_bound_updates_per_s": bound,
+            "ours_fraction_of_gemm_bound": res["ours_updates_per_s"] / bound,
+            "hand_fraction_of_gemm_bound": res["hand_updates_per_s"] / bound,
+        })
+        out[kind] = res
+        print(f"{kind}: ours {res['ours_updates_per_s']:.0f}/s, hand-written {res['hand_updates_per_s']:.0f}/s, "
+              f"ratio {res['ratio']:.2f}, GEMM-bound {bound:.0f}/s", flush=True)
+    payload = {
+        "ratio": out["ddpg"]["ratio"],
+        "ratio_definition": "our DDPG updates/s / hand-written eager PyTorch DDPG updates/s (same nets, batch 128, Adam); target >= 1.5",
+        "td3_ratio": out["td3"]["ratio"],
+        "fp32_gemm_gflops": gemm,
+        "updates_per_repeat": n,
+        "repeats": repeats,
+        "threads": args.threads,
+        **out,
+    }
+    path = write_result("rl_update_quick" if args.quick else "rl_update", payload)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
