@@ -97,6 +97,7 @@ class SurrogateControl(TrainerHookBase):
         self.real_generations = 0
         self.frames_saved = 0.0
         self.eval_time = 0.0
+        self.surrogate_calls = 0
         self.last_spearman = float("nan")
         self._real_eval_frames: list[int] = []
 
@@ -115,6 +116,7 @@ class SurrogateControl(TrainerHookBase):
         f = self.critic_fitness(population)
         elapsed = time.perf_counter() - t0
         self.eval_time += elapsed
+        self.surrogate_calls += 1
         if self.collector is not None:
             self.collector.state.timings["surrogate"] += elapsed
         return f

@@ -1,0 +1,240 @@
+"""Population evaluation throughput: real episodes of n = 10 actors, env steps per second.
+
+For each env (Hopper-v5, HalfCheetah-v5) one population of 10 randomly initialised actors
+(``make_actor``: obs -> 64 -> 64 -> act, LayerNorm, tanh) is evaluated, one episode per
+actor, three ways, all in this process, with the *same* actors (same parameters):
+
+* ours: ``PopulationCollector(env_id, seed=...).evaluate(pop, trials=1, store=True)``: all
+  10 episodes side by side in one ``BatchedGymEnv``, one vmapped policy call per step, the
+  transitions assembled in TorchRL layout (as the trainers store them).
+* plain gymnasium loop: for each individual ``i``, its own ``gymnasium.make(env_id)``
+  (created once, outside the timing), ``reset(seed=...)`` with the seed that ours used for
+  that individual's episode, then ``net(torch.as_tensor(obs)).numpy()`` under ``no_grad``
+  and ``env.step`` until terminated or truncated. ``net`` is ``pop.individual(i).module``.
+* naive TorchRL: one ``TransformedEnv(GymEnv(env_id), DoubleToFloat())`` (created once;
+  MuJoCo observations are float64, the actors float32), then for each
+  individual ``env.rollout(max_steps=1000, policy=pop.individual(i),
+  break_when_any_done=True)`` under ``no_grad``; steps = the rollout's numel.
+
+Random actors on Hopper fall after ~20-100 steps while HalfCheetah episodes always last
+1,000 steps, so the rate is steps actually taken / seconds. A repeat is ``calls`` evaluation
+calls of each method (Hopper needs several to take a measurable number of steps); the
+methods alternate inside every repeat so load changes hit all of them; medians over repeats
+are reported. The plain loop replays ours' episode seeds, so its returns should equal ours'
+fitness: ``same_returns`` records that (``np.allclose``, ``atol=1e-3``). It holds on short
+Hopper episodes; over 1,000 HalfCheetah steps the ~1-ulp difference between the vmapped
+population forward and ``net(obs)`` is amplified by the dynamics, so ``replay_check`` also
+replays ours' stored actions in plain gymnasium (which must reproduce ours' returns).
+
+Ratio first: ours steps/s / plain gymnasium loop steps/s on Hopper-v5 (target >= 1.5 on the
+2-core reference machine). Writes ``benchmarks/results/population_eval[_quick].json``.
+
+    python benchmarks/population_eval.py           # a few minutes
+    python benchmarks/population_eval.py --quick   # smoke run, < 1 minute
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+
+import gymnasium
+import numpy as np
+import torch
+from torchrl.envs import DoubleToFloat, EnvBase, GymEnv, TransformedEnv
+
+from _common import write_result
+
+from torchrl_sc import Population, PopulationCollector, make_actor
+from torchrl_sc.envs.batched import check_env_id
+
+N = 10
+
+
+def plain_loop(envs, nets, seeds: list[int]) -> tuple[int, list[float], list[int]]:
+    """One episode per individual with plain gymnasium; returns (steps, returns, lengths)."""
+    steps, returns, lengths = 0, [], []
+    with torch.no_grad():
+        for env, net, seed in zip(envs, nets, seeds):
+            obs, _ = env.reset(seed=seed)
+            total, length = 0.0, 0
+            while True:
+                action = net(torch.as_tensor(obs, dtype=torch.float32)).detach().numpy()
+                obs, reward, terminated, truncated, _ = env.step(action)
+                total += float(reward)
+                length += 1
+                if terminated or truncated:
+                    break
+            steps += length
+            returns.append(total)
+            lengths.append(length)
+    return steps, returns, lengths
+
+
+def naive_torchrl(env: EnvBase, actors) -> tuple[int, int]:
+    """One ``env.rollout`` per individual; returns (steps, episodes)."""
+    steps = 0
+    with torch.no_grad():
+        for actor in actors:
+            td = env.rollout(max_steps=1000, policy=actor, break_when_any_done=True)
+            steps += td.numel()
+    return steps, len(actors)
+
+
+def replay_check(env, nets, res) -> dict:
+    """Untimed: replay ours' stored actions in plain gymnasium with ours' seeds (the env side
+    must reproduce ours' returns exactly), and compare ours' first action of each episode
+    with ``net(obs)`` on the same first observation (the policy arithmetic)."""
+    tr = res.transitions
+    replay_returns, first_action_diff = [], 0.0
+    with torch.no_grad():
+        for i, net in enumerate(nets):
+            mine = tr[tr["individual"] == i]
+            env.reset(seed=int(res.seeds[i, 0]))
+            total = 0.0
+            for a in mine["action"].numpy():
+                total += float(env.step(a)[1])
+            replay_returns.append(total)
+            d = (net(mine["observation"][0]) - mine["action"][0]).abs().max()
+            first_action_diff = max(first_action_diff, float(d))
+    ours = res.returns[:, 0].numpy()
+    return {
+        "replayed_actions_same_returns": bool(np.allclose(ours, np.asarray(replay_returns), atol=1e-3)),
+        "max_abs_replay_return_diff": float(np.abs(ours - np.asarray(replay_returns)).max()),
+        "max_abs_first_action_diff_vs_net": first_action_diff,
+    }
+
+
+def bench_env(env_id: str, calls: int, repeats: int, seed: int) -> dict:
+    obs_dim, act_dim = check_env_id(env_id)
+    torch.manual_seed(seed)
+    pop = Population.from_factory(lambda: make_actor(obs_dim, act_dim), N)
+    actors = [pop.individual(i) for i in range(N)]
+    nets = [a.module for a in actors]
+    collector = PopulationCollector(env_id, seed=seed)
+    gym_envs = [gymnasium.make(env_id) for _ in range(N)]
+    # MuJoCo observations are float64; DoubleToFloat is TorchRL's standard cast for float32 actors.
+    trl_env = TransformedEnv(GymEnv(env_id), DoubleToFloat())
+    trl_env.set_seed(seed)
+
+    # Warm-up, cheap: build the collector's batched env of N sub-envs, run the vmapped
+    # forward once, one plain forward + reset, one short TorchRL rollout.
+    collector._get_env(N)
+    with torch.no_grad():
+        pop(torch.zeros(N, obs_dim), per_individual=True)
+        nets[0](torch.zeros(obs_dim))
+    gym_envs[0].reset(seed=seed)
+    with torch.no_grad():
+        trl_env.rollout(max_steps=5, policy=actors[0])
+
+    runs = {"ours": [], "plain_gymnasium": [], "naive_torchrl": []}
+    same, max_diff, same_lengths, first = True, 0.0, True, None
+    for _ in range(repeats):
+        # ours
+        t0 = time.perf_counter()
+        results = [collector.evaluate(pop, trials=1, store=True) for _ in range(calls)]
+        dt = time.perf_counter() - t0
+        steps = sum(r.frames for r in results)
+        runs["ours"].append({"steps": steps, "episodes": N * calls, "seconds": dt, "steps_per_s": steps / dt})
+        first = first if first is not None else results[0]
+        # plain gymnasium loop, on the same episode seeds
+        steps, rets, lens, dt = 0, [], [], 0.0
+        for r in results:
+            t0 = time.perf_counter()
+            s, ret, ln = plain_loop(gym_envs, nets, r.seeds[:, 0].tolist())
+            dt += time.perf_counter() - t0
+            steps += s
+            rets.append(ret)
+            lens.append(ln)
+        runs["plain_gymnasium"].append({"steps": steps, "episodes": N * calls, "seconds": dt, "steps_per_s": steps / dt})
+        for r, ret, ln in zip(results, rets, lens):
+            ours_ret = r.fitness.double().numpy()
+            same &= bool(np.allclose(ours_ret, np.asarray(ret), atol=1e-3))
+            max_diff = max(max_diff, float(np.abs(ours_ret - np.asarray(ret)).max()))
+            same_lengths &= r.lengths[:, 0].tolist() == ln
+        # naive TorchRL rollouts
+        t0 = time.perf_counter()
+        steps = episodes = 0
+        for _ in range(calls):
+            s, e = naive_torchrl(trl_env, actors)
+            steps += s
+            episodes += e
+        dt = time.perf_counter() - t0
+        runs["naive_torchrl"].append({"steps": steps, "episodes": episodes, "seconds": dt, "steps_per_s": steps / dt})
+
+    replay = replay_check(gym_envs[0], nets, first)
+    collector.shutdown()
+    for e in gym_envs:
+        e.close()
+    trl_env.close()
+    med = {k: statistics.median(r["steps_per_s"] for r in v) for k, v in runs.items()}
+    per_repeat_ratio = [o["steps_per_s"] / p["steps_per_s"] for o, p in zip(runs["ours"], runs["plain_gymnasium"])]
+    return {
+        "obs_dim": obs_dim,
+        "action_dim": act_dim,
+        "calls_per_repeat": calls,
+        "episodes_per_repeat": N * calls,
+        "steps_per_s": med,
+        "ours_over_plain_gymnasium": med["ours"] / med["plain_gymnasium"],
+        "ours_over_naive_torchrl": med["ours"] / med["naive_torchrl"],
+        "ours_over_plain_per_repeat": per_repeat_ratio,
+        "mean_episode_length_ours": statistics.fmean(r["steps"] / r["episodes"] for r in runs["ours"]),
+        "mean_episode_length_naive_torchrl": statistics.fmean(r["steps"] / r["episodes"] for r in runs["naive_torchrl"]),
+        "same_returns": same,
+        "same_returns_note": "plain loop on ours' episode seeds vs ours' fitness; long episodes can differ because "
+                             "the vmapped per-individual forward and net(obs) differ by ~1 ulp and the dynamics "
+                             "amplify it, see replay_check",
+        "replay_check": replay,
+        "same_lengths": same_lengths,
+        "max_abs_return_diff": max_diff,
+        "runs": runs,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="2 repeats, fewer calls per repeat")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    calls = {"Hopper-v5": 20, "HalfCheetah-v5": 2}
+    if args.quick:
+        args.repeats, calls = 2, {"Hopper-v5": 3, "HalfCheetah-v5": 1}
+    out = {}
+    for env_id, c in calls.items():
+        res = bench_env(env_id, c, args.repeats, args.seed)
+        out[env_id] = res
+        m = res["steps_per_s"]
+        print(f"{env_id}: ours {m['ours']:.0f} steps/s, plain gymnasium {m['plain_gymnasium']:.0f}, "
+              f"naive TorchRL {m['naive_torchrl']:.0f}; ours/plain {res['ours_over_plain_gymnasium']:.2f}, "
+              f"ours/naive {res['ours_over_naive_torchrl']:.2f}; mean episode length "
+              f"{res['mean_episode_length_ours']:.0f}; same returns {res['same_returns']}", flush=True)
+    payload = {
+        "ratio": out["Hopper-v5"]["ours_over_plain_gymnasium"],
+        "ratio_definition": "Hopper-v5, n=10 actors, 1 episode each: PopulationCollector.evaluate env-steps/s / "
+                            "plain per-individual gymnasium loop env-steps/s (medians); target >= 1.5 on 2 cores",
+        "ours_over_naive_torchrl_hopper": out["Hopper-v5"]["ours_over_naive_torchrl"],
+        "halfcheetah_ours_over_plain_gymnasium": out["HalfCheetah-v5"]["ours_over_plain_gymnasium"],
+        "halfcheetah_ours_over_naive_torchrl": out["HalfCheetah-v5"]["ours_over_naive_torchrl"],
+        "note": "ours and the plain gymnasium loop run the same actors (same parameters: pop.individual(i).module) "
+                "and the plain loop resets each episode with the seed ours used (res.seeds), so the episodes "
+                "are the same; same_returns checks ours' fitness == the plain loop's return (atol 1e-3). The "
+                "naive TorchRL rollouts use the same actors but their own (seeded GymEnv) episodes. "
+                "Rates are steps actually taken / seconds; ours includes assembling the stored transitions.",
+        "population_size": N,
+        "trials": 1,
+        "repeats": args.repeats,
+        "seed": args.seed,
+        "threads": torch.get_num_threads(),
+        **out,
+    }
+    path = write_result("population_eval_quick" if args.quick else "population_eval", payload)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
