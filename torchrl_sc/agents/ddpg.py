@@ -26,6 +26,7 @@ from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 from torchrl.trainers import OptimizationStepper, Trainer
 
 from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.optim import make_adam
 from torchrl_sc.population import make_actor
 
 __all__ = ["DDPGAgent", "DDPGOptimizationStepper", "make_critic"]
@@ -172,8 +173,8 @@ class DDPGAgent:
         self.loss = DDPGLoss(self.actor, self.critic, delay_actor=True, delay_value=True)
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
         self.target_updater = SoftUpdate(self.loss, tau=tau)
-        self.actor_optim = torch.optim.Adam(self.loss.actor_network_params.values(True, True), lr=actor_lr)
-        self.critic_optim = torch.optim.Adam(self.loss.value_network_params.values(True, True), lr=critic_lr)
+        self.actor_optim = make_adam(self.loss.actor_network_params.values(True, True), lr=actor_lr)
+        self.critic_optim = make_adam(self.loss.value_network_params.values(True, True), lr=critic_lr)
         self.stepper = DDPGOptimizationStepper(
             self.loss, self.actor_optim, self.critic_optim, critic_grad_clip=critic_grad_clip
         )

@@ -30,6 +30,7 @@ from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
 from torchrl_sc.agents.ddpg import make_critic
 from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.optim import make_adam
 from torchrl_sc.population import make_actor
 
 __all__ = ["TD3Agent", "TD3Stepper", "TD3_DEFAULTS", "BoundCritic"]
@@ -175,8 +176,8 @@ class TD3Agent:
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
         self.target_updater = SoftUpdate(self.loss, tau=tau)
         self.actor_lr = actor_lr
-        self.actor_optim = torch.optim.Adam(self.loss.actor_network_params.values(True, True), lr=actor_lr)
-        self.critic_optim = torch.optim.Adam(self.loss.qvalue_network_params.values(True, True), lr=critic_lr)
+        self.actor_optim = make_adam(self.loss.actor_network_params.values(True, True), lr=actor_lr)
+        self.critic_optim = make_adam(self.loss.qvalue_network_params.values(True, True), lr=critic_lr)
         self.stepper = TD3Stepper(self.actor_optim, self.critic_optim, self.target_updater, policy_delay=policy_delay)
         self.critics = [BoundCritic(self.loss.qvalue_network, self.loss.qvalue_network_params[i]) for i in range(2)]
         self._shim = _Shim(self.loss)

@@ -32,6 +32,7 @@ from torch import nn
 
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult
+from torchrl_sc.optim import make_adam
 from torchrl_sc.population import GeneticMemory, Population
 
 __all__ = [
@@ -161,7 +162,7 @@ def distillation_crossover(
     )
     leaves = {k: v.detach().clone().requires_grad_(True) for k, v in children.params.items(True, True)}
     params = TensorDict(leaves, batch_size=[K])
-    optim = torch.optim.Adam(list(leaves.values()), lr=lr)
+    optim = make_adam(leaves.values(), lr=lr)
     batch = int(bs.max())
     cap = merged.capacity
     first = last = float("nan")

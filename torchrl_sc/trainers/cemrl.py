@@ -31,6 +31,7 @@ from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
 from torchrl_sc.agents.td3 import TD3Agent, stacked_params
 from torchrl_sc.configs.train import TrainConfig
 from torchrl_sc.fitness.critic import _storage_column
+from torchrl_sc.optim import make_adam
 from torchrl_sc.population import Population
 
 __all__ = [
@@ -137,7 +138,7 @@ class CEMRLActorHook(TrainerHookBase):
             return float("nan")
         idx = torch.arange(g)
         params, leaves = stacked_params(self.population.params[idx])
-        optim = torch.optim.Adam(leaves, lr=self.agent.actor_lr)
+        optim = make_adam(leaves, lr=self.agent.actor_lr)
         critic = self.agent.critic
         last = float("nan")
         for _ in range(steps):
