@@ -173,3 +173,20 @@ def test_ic_distribution_candidates_come_from_the_cem():
     assert len(cands) == 4
     z = (cands.flat().double() - cem.mu) / cem.cov.sqrt()
     assert z.abs().max() < 6 and z.std() == pytest.approx(1.0, rel=0.1)
+
+
+def test_the_td3_actor_mirrors_the_first_gradient_actor():
+    trainer = make_cemrl_trainer(**TINY, seed=7)
+    seen = []
+    # runs right after the actor phase (same stage, registered later)
+    trainer.register_op("post_steps", lambda: seen.append(trainer.population.params[0].clone()))
+    trainer.train()
+    assert trainer.cem_actor_steps.actor_steps > 0
+    actor = TensorDict.from_module(trainer.agent.actor.module)
+    for key, value in seen[-1].items(True, True):
+        torch.testing.assert_close(actor.get(key), value)  # the latest trained gradient actor
+    rl = IndividualControl(candidates="rl", sigma=0.01, seed=0)
+    cands = rl.make_candidates(trainer.population, trainer.agent.actor)
+    base = trainer.population[[0]]
+    base.replace(0, trainer.agent.actor)
+    assert 0 < (cands.flat() - base.flat()).abs().max() < 0.1  # small perturbations of it

@@ -201,13 +201,21 @@ class TD3Agent:
         self.target_updater.step()
         return loss.detach()
 
+    @staticmethod
+    def _copy_policy(dest: TensorDictBase, params: TensorDictBase) -> None:
+        if "module" in dest.keys() and "module" not in params.keys():
+            dest = dest.get("module")  # the actor is a TensorDictModule around the net
+        dest.data.update_(params.data)
+
     def set_target_policy(self, params: TensorDictBase) -> None:
         """Use ``params`` (one actor's, unbatched) as the target policy of the critic's TD
         targets (CEM-RL trains the critic towards each gradient actor in turn)."""
-        target = self.loss.target_actor_network_params
-        if "module" in target.keys() and "module" not in params.keys():
-            target = target.get("module")  # the actor is a TensorDictModule around the net
-        target.data.update_(params.data)
+        self._copy_policy(self.loss.target_actor_network_params, params)
+
+    def set_policy(self, params: TensorDictBase) -> None:
+        """Load ``params`` (one actor's, unbatched) into the agent's actor (CEM-RL: the
+        latest gradient-trained population member is "the TD3 actor")."""
+        self._copy_policy(self.loss.actor_network_params, params)
 
     def state_dict(self) -> dict:
         return {"loss": self.loss.state_dict(), "stepper": self.stepper.state_dict()}

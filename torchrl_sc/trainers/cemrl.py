@@ -97,7 +97,8 @@ class CEMRLActorHook(TrainerHookBase):
     the agent's actor learning rate) on ``-Q_1(s, pi_i(s))`` as the critic took this
     generation, each on its own batch of replay states, and is written back into the
     population. All actors step together: one vmapped forward/backward per step, one Adam
-    over their stacked parameters (element-wise, so identical to one Adam per actor).
+    over their stacked parameters (element-wise, so identical to one Adam per actor). The
+    agent's own actor is then set to the first of them (the TD3 actor of ``sc.candidates=rl``).
 
     Args:
         state: the shared generation state (timings).
@@ -153,6 +154,9 @@ class CEMRLActorHook(TrainerHookBase):
             last = float(loss.detach()) / g
         with torch.no_grad():
             self.population.params[idx] = params.detach()
+        # the agent's actor mirrors the first gradient actor: "the TD3 actor" that IC's
+        # candidates="rl" perturbs and that checkpoints export
+        self.agent.set_policy(self.population.params[0])
         self.actor_steps += steps
         return last
 
