@@ -27,7 +27,6 @@ import sys
 import time
 
 import torch
-
 from _common import write_result
 
 from torchrl_sc import TrainConfig, make_trainer

@@ -43,9 +43,8 @@ import time
 import gymnasium
 import numpy as np
 import torch
-from torchrl.envs import DoubleToFloat, EnvBase, GymEnv, TransformedEnv
-
 from _common import write_result
+from torchrl.envs import DoubleToFloat, EnvBase, GymEnv, TransformedEnv
 
 from torchrl_sc import Population, PopulationCollector, make_actor
 from torchrl_sc.envs.batched import check_env_id

@@ -24,10 +24,9 @@ import sys
 import time
 
 import torch
+from _common import write_result
 from tensordict import TensorDict
 from torch import nn
-
-from _common import write_result
 
 from torchrl_sc import DDPGAgent, TD3Agent
 from torchrl_sc.population import make_actor_net

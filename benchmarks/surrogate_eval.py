@@ -25,11 +25,18 @@ import sys
 import time
 
 import torch
+from _common import write_result
 from tensordict import TensorDict
 
-from _common import write_result
-
-from torchrl_sc import CriticFitness, DDPGAgent, Population, PopulationCollector, make_actor, make_critic, spearman
+from torchrl_sc import (
+    CriticFitness,
+    DDPGAgent,
+    Population,
+    PopulationCollector,
+    make_actor,
+    make_critic,
+    spearman,
+)
 
 DIMS = {"Hopper-v5": (11, 3), "Ant-v5": (105, 8)}
 

@@ -4,7 +4,13 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_sc import GenerationControl, IndividualControl, SepCEM, TD3Agent, make_cemrl_trainer
+from torchrl_sc import (
+    GenerationControl,
+    IndividualControl,
+    SepCEM,
+    TD3Agent,
+    make_cemrl_trainer,
+)
 from torchrl_sc.population import Population, make_actor
 from torchrl_sc.trainers.cemrl import CEMRLActorHook
 

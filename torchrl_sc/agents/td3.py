@@ -33,7 +33,7 @@ from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.optim import make_adam
 from torchrl_sc.population import make_actor
 
-__all__ = ["TD3Agent", "TD3Stepper", "TD3_DEFAULTS", "BoundCritic"]
+__all__ = ["TD3_DEFAULTS", "BoundCritic", "TD3Agent", "TD3Stepper"]
 
 # CEM-RL's es_grad.py / TD3 defaults
 TD3_DEFAULTS = {

@@ -27,7 +27,7 @@ import torch
 from torchrl_sc.evolution.ga import GAResult
 from torchrl_sc.population import Population
 
-__all__ = ["SepCEM", "CEM_DEFAULTS"]
+__all__ = ["CEM_DEFAULTS", "SepCEM"]
 
 # es_grad.py defaults (the reference's CEM-RL runs)
 CEM_DEFAULTS = {"sigma_init": 1e-3, "damp": 1e-3, "damp_limit": 1e-5, "tau": 0.95}

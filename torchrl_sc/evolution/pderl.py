@@ -36,12 +36,12 @@ from torchrl_sc.optim import make_adam
 from torchrl_sc.population import GeneticMemory, Population
 
 __all__ = [
+    "DistillationStats",
     "PDERLGeneticAlgorithm",
     "distillation_crossover",
-    "q_filter_targets",
     "proximal_mutation",
     "proximal_scale",
-    "DistillationStats",
+    "q_filter_targets",
 ]
 
 # PDERL's mutation magnitude (``run_pderl.py -mut_mag``, default and paper value).

@@ -35,12 +35,12 @@ from torchrl_sc.optim import make_adam
 from torchrl_sc.population import Population
 
 __all__ = [
-    "CEMRLCriticStepper",
     "CEMRLActorHook",
+    "CEMRLCriticStepper",
+    "make_cem_trainer",
     "make_cemrl_trainer",
     "make_scemrl_trainer",
     "make_td3_trainer",
-    "make_cem_trainer",
 ]
 
 
