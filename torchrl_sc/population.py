@@ -147,6 +147,7 @@ class Population:
         self.template = net
         self.params = params.detach()
         self.memory: GeneticMemory | None = None
+        self._plan = _mlp_plan(net)
         self._vmapped_shared = torch.vmap(self._call, (0, None))
         self._vmapped_each = torch.vmap(self._call, (0, 0))
 
@@ -192,6 +193,7 @@ class Population:
         out.template = self.template
         out.params = params
         out.memory = memory
+        out._plan = self._plan
         out._vmapped_shared = torch.vmap(out._call, (0, None))
         out._vmapped_each = torch.vmap(out._call, (0, 0))
         return out
@@ -294,7 +296,9 @@ class Population:
     def apply(self, params: TensorDictBase, obs: torch.Tensor) -> torch.Tensor:
         """Differentiable forward of stacked ``params`` ``[m]`` (not necessarily this
         population's) on per-individual observations ``[m, ..., obs_dim]``: the batched
-        operators (distillation, proximal mutation, CEM-RL actor steps) train through it."""
+        operators (distillation, CEM-RL actor steps) train through it."""
+        if self._plan is not None:
+            return _mlp_forward(self._plan, params, obs, per_individual=True)
         return self._vmapped_each(params, obs)
 
     @torch.no_grad()
@@ -324,11 +328,13 @@ class Population:
         m = params.batch_size[0]
         if per_individual is None:
             per_individual = obs.ndim >= 2 and obs.shape[0] == m
+        if per_individual and obs.shape[0] != m:
+            raise ValueError(
+                f"obs has leading dim {obs.shape[0]}, expected one entry per individual ({m})"
+            )
+        if self._plan is not None:
+            return _mlp_forward(self._plan, params, obs, per_individual=per_individual)
         if per_individual:
-            if obs.shape[0] != m:
-                raise ValueError(
-                    f"obs has leading dim {obs.shape[0]}, expected one entry per individual ({m})"
-                )
             return self._vmapped_each(params, obs)
         return self._vmapped_shared(params, obs)
 
@@ -360,6 +366,71 @@ class Population:
                 f"state_dict population size {params.batch_size[0]} != {len(self)}"
             )
         self.params.update_(params)
+
+
+_ACTIVATIONS = {nn.Tanh: torch.tanh, nn.ReLU: torch.relu, nn.ELU: torch.nn.functional.elu}
+
+
+def _mlp_plan(net: nn.Module) -> list[tuple] | None:
+    """The layers of an ``nn.Sequential`` of ``Linear`` / 1-D ``LayerNorm`` / Tanh / ReLU /
+    ELU (default arguments), or ``None`` for any other architecture (then the population
+    runs through ``torch.vmap``)."""
+    if not isinstance(net, nn.Sequential):
+        return None
+    plan: list[tuple] = []
+    for name, layer in net.named_children():
+        if isinstance(layer, nn.Linear):
+            plan.append(("linear", name, layer.bias is not None))
+        elif isinstance(layer, nn.LayerNorm):
+            if len(layer.normalized_shape) != 1 or not layer.elementwise_affine or getattr(layer, "bias", None) is None:
+                return None
+            plan.append(("layer_norm", name, layer.normalized_shape[0], layer.eps))
+        elif type(layer) in _ACTIVATIONS and not getattr(layer, "inplace", False):
+            if isinstance(layer, nn.ELU) and layer.alpha != 1.0:
+                return None
+            plan.append(("act", _ACTIVATIONS[type(layer)]))
+        else:
+            return None
+    return plan
+
+
+def _mlp_forward(plan: list[tuple], params: TensorDictBase, obs: torch.Tensor, *, per_individual: bool) -> torch.Tensor:
+    """Every individual's MLP as batched matrix products over the stacked weights.
+
+    Same result as the vmapped ``functional_call`` (up to float rounding) with a handful
+    of kernels per layer and no per-call vmap set-up, which dominates for the small actors
+    and batches of population evaluation (and keeps autograd simple for the batched
+    operators). ``obs``: ``[m, ..., d]`` (per individual) or ``[..., d]`` (shared).
+    """
+    m = params.batch_size[0]
+    if per_individual:
+        lead = obs.shape[1:-1]
+        h = obs.reshape(m, -1, obs.shape[-1])
+    else:
+        lead = obs.shape[:-1]
+        h = obs.reshape(-1, obs.shape[-1])  # [T, d], broadcast against [m, d, o] below
+    for step in plan:
+        kind = step[0]
+        if kind == "linear":
+            w = params.get((step[1], "weight"))
+            if step[2]:
+                bias = params.get((step[1], "bias"))[:, None, :]
+                h = torch.baddbmm(bias, h, w.transpose(1, 2)) if h.ndim == 3 else torch.matmul(h, w.transpose(1, 2)) + bias
+            else:
+                h = torch.matmul(h, w.transpose(1, 2))
+        elif kind == "layer_norm":
+            if h.ndim == 2:
+                h = h.expand(m, *h.shape)
+            g = params.get((step[1], "weight"))[:, None, :]
+            b = params.get((step[1], "bias"))[:, None, :]
+            h = torch.nn.functional.layer_norm(h, (step[2],), eps=step[3]) * g + b
+        else:
+            if h.ndim == 2:
+                h = h.expand(m, *h.shape)
+            h = step[1](h)
+    if h.ndim == 2:
+        h = h.expand(m, *h.shape)
+    return h.reshape(m, *lead, h.shape[-1])
 
 
 def _rebuild_parameters(net: nn.Module, params: TensorDictBase) -> nn.Module:
