@@ -1,3 +1,4 @@
+import pytest
 import torch
 from tensordict import TensorDict
 
@@ -48,3 +49,18 @@ def test_critic_shape_and_scaled_output():
     q = make_critic(4, 2)
     td = q(TensorDict(observation=torch.zeros(3, 4), action=torch.zeros(3, 2), batch_size=[3]))
     assert td["state_action_value"].shape == (3, 1)
+
+
+@pytest.mark.slow
+def test_compiled_ddpg_update_matches_eager():
+    torch.manual_seed(0)
+    eager = DDPGAgent(5, 2)
+    fast = DDPGAgent(5, 2, compile=True)
+    fast.loss.load_state_dict(eager.loss.state_dict())
+    for _ in range(3):
+        batch = _batch(64)
+        a = eager.update(batch.clone())
+        b = fast.update(batch.clone())
+        torch.testing.assert_close(a["loss_value"], b["loss_value"], rtol=1e-4, atol=1e-5)
+    for x, y in zip(eager.loss.actor_network_params.values(True, True), fast.loss.actor_network_params.values(True, True)):
+        torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-6)

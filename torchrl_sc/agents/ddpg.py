@@ -18,7 +18,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import MLP, ValueOperator
@@ -79,6 +79,11 @@ class DDPGOptimizationStepper(OptimizationStepper):
 
     Keyword Args:
         critic_grad_clip: max gradient norm of the critic (``None``: no clipping).
+        compile: run the whole update (loss, backward, clipping, both Adam steps) through
+            ``torch.compile``, as TorchRL's sota scripts do. Opt-in: the first update
+            compiles for one to two minutes (cached in ``TORCHINDUCTOR_CACHE_DIR``); then
+            ~1.2x the eager rate on the reference CPU (``docs/performance.md``). The eager
+            path is the default and the reference.
     """
 
     def __init__(
@@ -88,6 +93,7 @@ class DDPGOptimizationStepper(OptimizationStepper):
         critic_optim: torch.optim.Optimizer,
         *,
         critic_grad_clip: float | None = TABLE2.critic_grad_clip,
+        compile: bool = False,
     ) -> None:
         self.loss = loss
         self.actor_optim = actor_optim
@@ -95,18 +101,25 @@ class DDPGOptimizationStepper(OptimizationStepper):
         self.critic_grad_clip = critic_grad_clip
         self._critic_params = list(loss.value_network_params.values(True, True))
         self.num_updates = 0
+        self.compiled = bool(compile)
+        self._update = torch.compile(self._eager_update) if compile else self._eager_update
 
-    def step(self, trainer: Trainer | None, sub_batch: TensorDictBase) -> TensorDictBase:
+    def _eager_update(self, sub_batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         losses = self.loss(sub_batch)
-        self.actor_optim.zero_grad(set_to_none=True)
-        self.critic_optim.zero_grad(set_to_none=True)
-        (losses.get("loss_actor") + losses.get("loss_value")).backward()
+        loss_actor, loss_value = losses.get("loss_actor"), losses.get("loss_value")
+        (loss_actor + loss_value).backward()
         if self.critic_grad_clip is not None:
             nn.utils.clip_grad_norm_(self._critic_params, self.critic_grad_clip)
         self.critic_optim.step()
         self.actor_optim.step()
+        self.actor_optim.zero_grad(set_to_none=True)
+        self.critic_optim.zero_grad(set_to_none=True)
+        return loss_actor.detach(), loss_value.detach(), losses.get("pred_value").detach()
+
+    def step(self, trainer: Trainer | None, sub_batch: TensorDictBase) -> TensorDictBase:
+        loss_actor, loss_value, pred_value = self._update(sub_batch)
         self.num_updates += 1
-        return losses.select("loss_actor", "loss_value", "pred_value").detach()
+        return TensorDict(loss_actor=loss_actor, loss_value=loss_value, pred_value=pred_value)
 
     def state_dict(self) -> dict:
         return {
@@ -132,6 +145,7 @@ class DDPGAgent:
         layer_norm: actor LayerNorm (must match the population's actors for syncing).
         critic_hidden: critic widths (Table 2: 400, 300).
         critic_grad_clip: ERL clips the critic gradient norm at 10.
+        compile: ``torch.compile`` the update (see :class:`DDPGOptimizationStepper`).
 
     Attributes:
         actor: the RL actor (TensorDictModule ``observation -> action``).
@@ -164,6 +178,7 @@ class DDPGAgent:
         layer_norm: bool = True,
         critic_hidden: Sequence[int] = TABLE2.critic_hidden,
         critic_grad_clip: float | None = TABLE2.critic_grad_clip,
+        compile: bool = False,
     ) -> None:
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.actor: TensorDictModule = make_actor(
@@ -176,7 +191,7 @@ class DDPGAgent:
         self.actor_optim = make_adam(self.loss.actor_network_params.values(True, True), lr=actor_lr)
         self.critic_optim = make_adam(self.loss.value_network_params.values(True, True), lr=critic_lr)
         self.stepper = DDPGOptimizationStepper(
-            self.loss, self.actor_optim, self.critic_optim, critic_grad_clip=critic_grad_clip
+            self.loss, self.actor_optim, self.critic_optim, critic_grad_clip=critic_grad_clip, compile=compile
         )
 
     def update(self, batch: TensorDictBase) -> TensorDictBase:

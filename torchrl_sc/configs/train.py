@@ -141,6 +141,7 @@ class TrainConfig:
     log_dir: str = _f("runs", "parent folder of the run directory {env}__{algo}__{seed}__{time}")
     progress_bar: bool = _f(True, "show a tqdm progress bar")
     threads: int = _f(1, "torch intra-op threads, >= 1 (1 is fastest for these small networks on 2 cores)")
+    compile: bool = _f(False, "torch.compile the DDPG update (ERL / PDERL families; first update compiles 1-2 min, cached)")
     sc: SCConfig = field(default_factory=SCConfig, metadata={"help": "SC settings, set as sc.NAME=value"})
     pderl: PDERLConfig = field(default_factory=PDERLConfig, metadata={"help": "PDERL settings, set as pderl.NAME=value"})
     cem: CEMConfig = field(default_factory=CEMConfig, metadata={"help": "sep-CEM settings, set as cem.NAME=value"})
@@ -197,6 +198,7 @@ class TrainConfig:
         need(isinstance(self.log_dir, str) and bool(self.log_dir), "log_dir", "a non-empty path")
         need(isinstance(self.progress_bar, bool), "progress_bar", "true or false")
         need(is_int(self.threads) and self.threads >= 1, "threads", "an integer >= 1")
+        need(isinstance(self.compile, bool), "compile", "true or false")
         sc = self.sc
 
         def need_sc(ok: bool, name: str, accepted: str) -> None:

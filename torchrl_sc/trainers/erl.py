@@ -90,7 +90,7 @@ def _build(
             layer_norm=cfg.layer_norm,
         )
         if agent_kind == "ddpg":
-            agent = DDPGAgent(obs_dim, action_dim, **shared)  # type: ignore[arg-type]
+            agent = DDPGAgent(obs_dim, action_dim, compile=cfg.compile, **shared)  # type: ignore[arg-type]
         else:
             agent = TD3Agent(
                 obs_dim,
