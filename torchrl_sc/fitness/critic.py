@@ -65,7 +65,10 @@ class CriticFitness(nn.Module):
 
     Keyword Args:
         k: evaluation-memory size (Section 5.2: 50,000); fewer when the buffer holds fewer.
-        chunk_size: states per chunk.
+        chunk_size: states per chunk (each chunk runs ``n * chunk_size`` critic rows). The
+            default, 256, keeps the activations (``n * 256 x 400`` floats) in cache: with
+            4,096 the element-wise layers ran from DRAM and the call was 25-30% slower
+            (``docs/performance.md``).
         twin_reduce: how several critics are combined per state: ``"min"`` (TD3's
             pessimistic target, the default) or ``"mean"``.
         dtype: compute dtype (e.g. ``torch.bfloat16``); ``None`` keeps the critic's.
@@ -93,7 +96,7 @@ class CriticFitness(nn.Module):
         replay_buffer=None,
         *,
         k: int = TABLE2.eval_memory_k,
-        chunk_size: int = 4096,
+        chunk_size: int = 256,
         twin_reduce: Literal["min", "mean"] = "min",
         dtype: torch.dtype | None = None,
     ) -> None:
