@@ -49,6 +49,21 @@ def commit() -> str:
 START_COMMIT = commit()
 
 
+def gemm_gflops(dtype=None, repeats: int = 10) -> float:
+    """This machine's matmul throughput for a 4096 x 400 x 300 product (the critic's
+    largest layer on a 4,096-row batch), in GFLOP/s; ``dtype`` defaults to float32."""
+    import torch
+
+    dtype = dtype or torch.float32
+    a, b = torch.randn(4096, 400, dtype=dtype), torch.randn(400, 300, dtype=dtype)
+    for _ in range(3):
+        a @ b
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * 4096 * 400 * 300 * repeats / (time.perf_counter() - t0) / 1e9
+
+
 def write_result(name: str, payload: dict[str, Any]) -> Path:
     """Write ``benchmarks/results/NAME.json``: the ratio first, then the rest.
 

@@ -24,7 +24,7 @@ import sys
 import time
 
 import torch
-from _common import write_result
+from _common import gemm_gflops, write_result
 from tensordict import TensorDict
 from torch import nn
 
@@ -32,16 +32,6 @@ from torchrl_sc import DDPGAgent, TD3Agent
 from torchrl_sc.population import make_actor_net
 
 OBS, ACT = 11, 3  # Hopper-v5
-
-
-def gemm_gflops(repeats: int = 20) -> float:
-    a, b = torch.randn(4096, 400), torch.randn(400, 300)
-    for _ in range(3):
-        a @ b
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        a @ b
-    return 2 * 4096 * 400 * 300 * repeats / (time.perf_counter() - t0) / 1e9
 
 
 def critic_macs() -> int:

@@ -25,7 +25,7 @@ import sys
 import time
 
 import torch
-from _common import write_result
+from _common import gemm_gflops, write_result
 from tensordict import TensorDict
 
 from torchrl_sc import (
@@ -39,16 +39,6 @@ from torchrl_sc import (
 )
 
 DIMS = {"Hopper-v5": (11, 3), "Ant-v5": (105, 8)}
-
-
-def gemm_gflops(dtype: torch.dtype, repeats: int = 10) -> float:
-    a, b = torch.randn(4096, 400, dtype=dtype), torch.randn(400, 300, dtype=dtype)
-    for _ in range(3):
-        a @ b
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        a @ b
-    return 2 * 4096 * 400 * 300 * repeats / (time.perf_counter() - t0) / 1e9
 
 
 def flops(n: int, k: int, obs: int, act: int) -> float:
