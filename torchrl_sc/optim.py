@@ -5,8 +5,9 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 import torch
+from tensordict import TensorDict, TensorDictBase
 
-__all__ = ["make_adam"]
+__all__ = ["make_adam", "stacked_params"]
 
 
 def make_adam(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
@@ -27,3 +28,11 @@ def make_adam(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
         return torch.optim.Adam(params, lr=lr, fused=True)
     except (RuntimeError, ValueError, TypeError):  # pragma: no cover - builds without fused Adam
         return torch.optim.Adam(params, lr=lr)
+
+
+def stacked_params(values: TensorDictBase) -> tuple[TensorDictBase, list[torch.Tensor]]:
+    """Leaf copies of stacked parameters ``[m]`` that require grad, as a TensorDict (for
+    :meth:`~torchrl_sc.population.Population.apply`) and as the list an optimiser takes:
+    several individuals trained at once (distillation children, CEM-RL gradient actors)."""
+    leaves = {k: v.detach().clone().requires_grad_(True) for k, v in values.items(True, True)}
+    return TensorDict(leaves, batch_size=values.batch_size), list(leaves.values())

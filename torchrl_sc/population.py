@@ -554,6 +554,15 @@ class GeneticMemory:
         rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
         return self._wrap(self.states[rows, -k:].clone(), self.count[rows].clamp_max(k), self._sources)
 
+    def random_order(self, rows: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """``[len(rows), capacity]`` slot indices per row: its valid slots in a random
+        order first, then the empty slots."""
+        rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
+        cap = self.capacity
+        keys = torch.rand(len(rows), cap, generator=generator)
+        keys[torch.arange(cap) < (cap - self.count[rows])[:, None]] = 2.0  # empty slots sort last
+        return keys.argsort(1)
+
     def sample(self, rows: torch.Tensor, batch: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """``[len(rows), batch, obs_dim]`` states drawn without replacement from each row's
         valid states (with replacement where a row holds fewer than ``batch``). Rows must
@@ -563,9 +572,7 @@ class GeneticMemory:
         if (count == 0).any():
             raise ValueError("cannot sample from an empty genetic memory row")
         cap = self.capacity
-        keys = torch.rand(len(rows), cap, generator=generator)
-        keys[torch.arange(cap) < (cap - count)[:, None]] = 2.0  # invalid slots sort last
-        pick = keys.argsort(1)[:, :batch]
+        pick = self.random_order(rows, generator)[:, :batch]
         short = pick < (cap - count)[:, None]
         if short.any():
             fill = cap - 1 - (torch.randint(0, 2**31 - 1, pick.shape, generator=generator) % count[:, None])

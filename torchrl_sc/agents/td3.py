@@ -21,7 +21,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase  # noqa: F401 (TensorDict: used by the doctests)
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.data import Bounded
@@ -224,9 +224,3 @@ class TD3Agent:
         self.loss.load_state_dict(state_dict["loss"])
         self.stepper.load_state_dict(state_dict["stepper"])
 
-
-def stacked_params(values: TensorDictBase) -> tuple[TensorDictBase, list[torch.Tensor]]:
-    """Leaf copies of stacked parameters that require grad, and the list of them (for an
-    optimiser over several individuals at once)."""
-    leaves = {k: v.detach().clone().requires_grad_(True) for k, v in values.items(True, True)}
-    return TensorDict(leaves, batch_size=values.batch_size), list(leaves.values())

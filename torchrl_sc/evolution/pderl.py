@@ -32,7 +32,7 @@ from torch import nn
 
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult
-from torchrl_sc.optim import make_adam
+from torchrl_sc.optim import make_adam, stacked_params
 from torchrl_sc.population import GeneticMemory, Population
 
 __all__ = [
@@ -154,15 +154,11 @@ def distillation_crossover(
         return children, DistillationStats(0, float("nan"), float("nan"))
 
     rows = torch.arange(K)
-    has = counts > 0
-    # Q-filtered targets of every stored state, computed once
-    targets = torch.zeros(K, merged.capacity, population.apply(children.params[:1], merged.states[:1, :1]).shape[-1])
-    targets[has] = q_filter_targets(
-        population, population.params[a[has]], population.params[b[has]], merged.states[has], critic
-    )
-    leaves = {k: v.detach().clone().requires_grad_(True) for k, v in children.params.items(True, True)}
-    params = TensorDict(leaves, batch_size=[K])
-    optim = make_adam(leaves.values(), lr=lr)
+    # Q-filtered targets of every stored state, computed once (rows and slots without
+    # states get targets too; they are never trained on)
+    targets = q_filter_targets(population, population.params[a], population.params[b], merged.states, critic)
+    params, leaves = stacked_params(children.params)
+    optim = make_adam(leaves, lr=lr)
     batch = int(bs.max())
     cap = merged.capacity
     first = last = float("nan")
@@ -171,9 +167,7 @@ def distillation_crossover(
     for step in range(total):
         if step % per_epoch == 0:
             # one pass per epoch over a fresh random order of each child's valid states
-            keys = torch.rand(K, cap, generator=generator)
-            keys[torch.arange(cap) < (cap - counts)[:, None]] = 2.0  # invalid slots sort last
-            perm = keys.argsort(1)
+            perm = merged.random_order(rows, generator)
         j = (step % per_epoch) * batch
         pick = perm[:, j : j + batch]
         active = (step < steps).to(torch.float32)

@@ -28,10 +28,10 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
 
-from torchrl_sc.agents.td3 import TD3Agent, stacked_params
+from torchrl_sc.agents.td3 import TD3Agent
 from torchrl_sc.configs.train import TrainConfig
 from torchrl_sc.fitness.critic import _storage_column
-from torchrl_sc.optim import make_adam
+from torchrl_sc.optim import make_adam, stacked_params
 from torchrl_sc.population import Population
 
 __all__ = [
