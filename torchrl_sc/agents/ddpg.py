@@ -7,7 +7,8 @@
 * loss: :class:`torchrl.objectives.DDPGLoss` with a target actor and a target critic, TD(0)
   targets with ``gamma = 0.99``, bootstrapping cut only on *termination* (not time-limit
   truncation);
-* targets: :class:`torchrl.objectives.SoftUpdate` with ``tau = 0.001``;
+* targets: :class:`torchrl.objectives.SoftUpdate` with ``tau = 0.001`` (as one foreach lerp,
+  :class:`~torchrl_sc.optim.ForeachSoftUpdate`);
 * optimisers: Adam, actor lr 5e-5, critic lr 5e-4, critic gradient norm clipped at 10 (ERL);
 * updates go through :class:`DDPGOptimizationStepper`, a TorchRL
   :class:`~torchrl.trainers.OptimizationStepper`.
@@ -25,8 +26,9 @@ from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 from torchrl.trainers import OptimizationStepper, Trainer
 
+from torchrl_sc.agents.fused import FusedActorCritic
 from torchrl_sc.configs.presets import TABLE2
-from torchrl_sc.optim import make_adam
+from torchrl_sc.optim import ForeachSoftUpdate, make_adam
 from torchrl_sc.population import make_actor
 
 __all__ = ["DDPGAgent", "DDPGOptimizationStepper", "make_critic"]
@@ -79,11 +81,18 @@ class DDPGOptimizationStepper(OptimizationStepper):
 
     Keyword Args:
         critic_grad_clip: max gradient norm of the critic (``None``: no clipping).
-        compile: run the whole update (loss, backward, clipping, both Adam steps) through
-            ``torch.compile``, as TorchRL's sota scripts do. Opt-in: the first update
-            compiles for one to two minutes (cached in ``TORCHINDUCTOR_CACHE_DIR``); then
-            ~1.2x the eager rate on the reference CPU (``docs/performance.md``). The eager
-            path is the default and the reference.
+        fused: run the update through :class:`~torchrl_sc.agents.fused.FusedActorCritic`
+            (the same losses on the same parameters, with a hand-written critic backward and
+            the critic evaluated on replayed and actor actions in one call; ~1.5-2x faster
+            on CPU, ``docs/performance.md``). ``None`` (default): fused when the loss's
+            networks are supported MLPs and ``compile`` is off; ``False``: the TorchRL loss.
+        compile: run the TorchRL-loss update (loss, backward, clipping, both Adam steps)
+            through ``torch.compile``, as TorchRL's sota scripts do. Opt-in: the first
+            update compiles for one to two minutes (cached in ``TORCHINDUCTOR_CACHE_DIR``).
+
+    Raises:
+        ValueError: ``fused=True`` with networks the fused path does not support, or
+            together with ``compile=True``.
     """
 
     def __init__(
@@ -93,6 +102,7 @@ class DDPGOptimizationStepper(OptimizationStepper):
         critic_optim: torch.optim.Optimizer,
         *,
         critic_grad_clip: float | None = TABLE2.critic_grad_clip,
+        fused: bool | None = None,
         compile: bool = False,
     ) -> None:
         self.loss = loss
@@ -102,7 +112,47 @@ class DDPGOptimizationStepper(OptimizationStepper):
         self._critic_params = list(loss.value_network_params.values(True, True))
         self.num_updates = 0
         self.compiled = bool(compile)
+        if fused and compile:
+            raise ValueError("fused must be False or None when compile=True (compile applies to the TorchRL-loss update)")
+        self._fused = None if (fused is False or compile) else FusedActorCritic.from_loss(loss, loss.value_network)
+        if fused and self._fused is None:
+            raise ValueError("fused=True needs an MLP actor (Linear/LayerNorm/activations) and a Linear/ELU|ReLU|Tanh critic on (observation, action)")
         self._update = torch.compile(self._eager_update) if compile else self._eager_update
+
+    @property
+    def fused(self) -> bool:
+        """Whether updates run through the fused path."""
+        return self._fused is not None
+
+    def _fused_update(self, parts: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+        """``DDPGLoss`` + backward + clipping + both Adam steps, fused (same math: the actor
+        loss sees the critic before this update's critic step, as in the summed backward)."""
+        f, loss = self._fused, self.loss
+        obs, action, next_obs, reward, terminated = parts
+        batch = obs.shape[0]
+        with torch.no_grad():
+            next_action = f.actor(loss.target_actor_network_params, next_obs)
+            target = f.td_target(loss.target_value_network_params, next_obs, next_action, reward, terminated)
+        actor_action = f.actor(loss.actor_network_params, obs)
+        weights = f.critic.weights(loss.value_network_params)
+        x = torch.cat([torch.cat([obs, action], -1), torch.cat([obs, actor_action.detach()], -1)])
+        q_all, cache = f.critic.forward(weights, x)
+        q, q_actor = q_all[:batch], q_all[batch:]
+        diff = q - target
+        grad_q = torch.cat([diff * (2.0 / batch), torch.full_like(q_actor, -1.0 / batch)])
+        grads, grad_x = f.critic.backward(
+            weights, cache, grad_q, weight_rows=batch, input_rows=slice(batch, None), input_cols=slice(f.obs_dim, None)
+        )
+        f.set_grads(weights, grads)
+        actor_action.backward(grad_x)
+        if self.critic_grad_clip is not None:
+            nn.utils.clip_grad_norm_(self._critic_params, self.critic_grad_clip)
+        self.critic_optim.step()
+        self.actor_optim.step()
+        self.actor_optim.zero_grad(set_to_none=True)
+        self.critic_optim.zero_grad(set_to_none=True)
+        td_error = diff.squeeze(-1).pow(2)
+        return -q_actor.mean(), td_error.mean(), q.squeeze(-1), td_error
 
     def _eager_update(self, sub_batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         losses = self.loss(sub_batch)
@@ -117,7 +167,12 @@ class DDPGOptimizationStepper(OptimizationStepper):
         return loss_actor.detach(), loss_value.detach(), losses.get("pred_value").detach()
 
     def step(self, trainer: Trainer | None, sub_batch: TensorDictBase) -> TensorDictBase:
-        loss_actor, loss_value, pred_value = self._update(sub_batch)
+        parts = self._fused.unpack(sub_batch) if self._fused is not None else None
+        if parts is not None:
+            loss_actor, loss_value, pred_value, td_error = self._fused_update(parts)
+            sub_batch.set(self.loss.tensor_keys.priority, td_error, inplace=True)  # as DDPGLoss does
+        else:
+            loss_actor, loss_value, pred_value = self._update(sub_batch)
         self.num_updates += 1
         return TensorDict(loss_actor=loss_actor, loss_value=loss_value, pred_value=pred_value)
 
@@ -145,13 +200,14 @@ class DDPGAgent:
         layer_norm: actor LayerNorm (must match the population's actors for syncing).
         critic_hidden: critic widths (Table 2: 400, 300).
         critic_grad_clip: ERL clips the critic gradient norm at 10.
-        compile: ``torch.compile`` the update (see :class:`DDPGOptimizationStepper`).
+        fused, compile: how updates run (see :class:`DDPGOptimizationStepper`; default:
+            the fused path for the paper's networks).
 
     Attributes:
         actor: the RL actor (TensorDictModule ``observation -> action``).
         critic: the critic (``ValueOperator`` ``(observation, action) -> state_action_value``).
         loss: :class:`~torchrl.objectives.DDPGLoss`.
-        target_updater: :class:`~torchrl.objectives.SoftUpdate`.
+        target_updater: :class:`~torchrl_sc.optim.ForeachSoftUpdate` (a TorchRL ``SoftUpdate``).
         stepper: :class:`DDPGOptimizationStepper`.
 
     Examples:
@@ -178,6 +234,7 @@ class DDPGAgent:
         layer_norm: bool = True,
         critic_hidden: Sequence[int] = TABLE2.critic_hidden,
         critic_grad_clip: float | None = TABLE2.critic_grad_clip,
+        fused: bool | None = None,
         compile: bool = False,
     ) -> None:
         self.obs_dim, self.action_dim = obs_dim, action_dim
@@ -187,11 +244,11 @@ class DDPGAgent:
         self.critic = make_critic(obs_dim, action_dim, hidden=critic_hidden)
         self.loss = DDPGLoss(self.actor, self.critic, delay_actor=True, delay_value=True)
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
-        self.target_updater = SoftUpdate(self.loss, tau=tau)
+        self.target_updater = ForeachSoftUpdate(self.loss, tau=tau)
         self.actor_optim = make_adam(self.loss.actor_network_params.values(True, True), lr=actor_lr)
         self.critic_optim = make_adam(self.loss.value_network_params.values(True, True), lr=critic_lr)
         self.stepper = DDPGOptimizationStepper(
-            self.loss, self.actor_optim, self.critic_optim, critic_grad_clip=critic_grad_clip, compile=compile
+            self.loss, self.actor_optim, self.critic_optim, critic_grad_clip=critic_grad_clip, fused=fused, compile=compile
         )
 
     def update(self, batch: TensorDictBase) -> TensorDictBase:

@@ -29,8 +29,9 @@ from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
 from torchrl_sc.agents.ddpg import make_critic
+from torchrl_sc.agents.fused import FusedActorCritic
 from torchrl_sc.configs.presets import TABLE2
-from torchrl_sc.optim import make_adam
+from torchrl_sc.optim import ForeachSoftUpdate, make_adam
 from torchrl_sc.population import make_actor
 
 __all__ = ["TD3_DEFAULTS", "BoundCritic", "TD3Agent", "TD3Stepper"]
@@ -88,25 +89,106 @@ class TD3Stepper(TD3OptimizationStepper):
 
     Args:
         optimizer_actor, optimizer_critic: the optimisers.
-        target_updater: the :class:`~torchrl.objectives.SoftUpdate` of the loss.
+        target_updater: the :class:`~torchrl.objectives.SoftUpdate` of the loss (its
+            ``loss_module`` is the :class:`~torchrl.objectives.TD3Loss`).
 
     Keyword Args:
         policy_delay: actor (and target) update every this many critic updates (TD3: 2).
+        fused: run the critic and actor steps through
+            :class:`~torchrl_sc.agents.fused.FusedActorCritic` (``TD3Loss``'s value and
+            actor losses on the same parameters, hand-written critic backward, the twin
+            critics as batched matmuls, the actor loss evaluating only the first critic,
+            which is all ``TD3Loss`` uses of it). ``None`` (default): fused when the
+            networks are supported; ``False``: TorchRL's ``TD3OptimizationStepper`` path.
     """
 
-    def __init__(self, optimizer_actor, optimizer_critic, target_updater: SoftUpdate, *, policy_delay: int = 2) -> None:
+    def __init__(
+        self, optimizer_actor, optimizer_critic, target_updater: SoftUpdate, *, policy_delay: int = 2,
+        fused: bool | None = None,
+    ) -> None:
         if not isinstance(policy_delay, int) or policy_delay < 1:
             raise ValueError(f"policy_delay must be an integer >= 1, got {policy_delay!r}")
         super().__init__(optimizer_actor, optimizer_critic, policy_update_delay=policy_delay)
         self.target_updater = target_updater
         self.actor_updates = 0
+        loss = target_updater.loss_module
+        self.loss = loss
+        self._fused = None if fused is False else FusedActorCritic.from_loss(loss, loss.qvalue_network)
+        if fused and self._fused is None:
+            raise ValueError("fused=True needs an MLP actor (Linear/LayerNorm/activations) and Linear/ELU|ReLU|Tanh critics on (observation, action)")
 
     @property
     def num_updates(self) -> int:
         return self._update_counter
 
+    @property
+    def fused(self) -> bool:
+        """Whether steps run through the fused path."""
+        return self._fused is not None
+
+    def _clip(self, trainer, params: list[torch.Tensor]) -> None:
+        clip_norm = getattr(trainer, "clip_norm", None)
+        if clip_norm is None:
+            return
+        if getattr(trainer, "clip_grad_norm", True):
+            torch.nn.utils.clip_grad_norm_(params, clip_norm)
+        else:
+            torch.nn.utils.clip_grad_value_(params, clip_norm)
+
+    def fused_critic_step(self, parts: tuple[torch.Tensor, ...], trainer=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``TD3Loss.value_loss`` (target smoothing, clipped double-Q, summed MSE of both
+        critics) + backward + critic Adam step. Returns the loss and the per-sample TD
+        error ``[2, B]``."""
+        f, loss = self._fused, self.loss
+        obs, action, next_obs, reward, terminated = parts
+        noise = (torch.randn_like(action) * loss.policy_noise).clamp(-loss.noise_clip, loss.noise_clip)
+        with torch.no_grad():
+            next_action = f.actor(loss.target_actor_network_params, next_obs)
+            next_action = (next_action + noise).clamp(loss.min_action, loss.max_action)
+            target = f.td_target(loss.target_qvalue_network_params, next_obs, next_action, reward, terminated)
+        weights = f.critic.weights(loss.qvalue_network_params)
+        q, cache = f.critic.forward(weights, torch.cat([obs, action], -1))
+        diff = q - target  # [2, B, 1]
+        grads, _ = f.critic.backward(weights, cache, diff * (2.0 / obs.shape[0]))
+        f.set_grads(weights, grads)
+        self._clip(trainer, list(self._params(self.optimizer_critic)))
+        self.optimizer_critic.step()
+        self.optimizer_critic.zero_grad(set_to_none=self.zero_grad_set_to_none)
+        td_error = diff.squeeze(-1).pow(2)
+        return td_error.mean(-1).sum(), td_error
+
+    def fused_actor_step(self, obs: torch.Tensor, trainer=None) -> torch.Tensor:
+        """``TD3Loss.actor_loss`` (``-Q_1(s, pi(s))`` with the critic detached) + backward +
+        actor Adam step."""
+        f, loss = self._fused, self.loss
+        actor_action = f.actor(loss.actor_network_params, obs)
+        weights = [w[0] if w is not None else None for w in f.critic.weights(loss.qvalue_network_params)]
+        q, cache = f.critic.forward(weights, torch.cat([obs, actor_action.detach()], -1))
+        _, grad_x = f.critic.backward(
+            weights, cache, torch.full_like(q, -1.0 / obs.shape[0]),
+            input_rows=slice(None), input_cols=slice(f.obs_dim, None), weight_grads=False,
+        )
+        actor_action.backward(grad_x)
+        self._clip(trainer, list(self._params(self.optimizer_actor)))
+        self.optimizer_actor.step()
+        self.optimizer_actor.zero_grad(set_to_none=self.zero_grad_set_to_none)
+        return -q.mean()
+
     def step(self, trainer, sub_batch: TensorDictBase) -> TensorDictBase:
-        out = super().step(trainer, sub_batch)
+        parts = self._fused.unpack(sub_batch) if self._fused is not None else None
+        if parts is None:
+            out = super().step(trainer, sub_batch)
+        else:
+            self._update_counter += 1
+            q_loss, td_error = self.fused_critic_step(parts, trainer)
+            actor_loss = q_loss.new_zeros(())
+            if self._update_counter % self.policy_update_delay == 0:
+                actor_loss = self.fused_actor_step(parts[0], trainer)
+            replay_buffer = getattr(trainer, "replay_buffer", None)
+            if replay_buffer is not None and hasattr(replay_buffer, "update_tensordict_priority"):
+                sub_batch.set(self.loss.tensor_keys.priority, td_error.max(0)[0])
+                replay_buffer.update_tensordict_priority(sub_batch)
+            out = TensorDict({self.critic_loss_key: q_loss.detach(), self.actor_loss_key: actor_loss.detach()}, batch_size=[])
         if self._update_counter % self.policy_update_delay == 0:
             self.actor_updates += 1
             self.target_updater.step()
@@ -126,6 +208,8 @@ class TD3Agent:
         policy_delay: delayed policy updates (2).
         layer_norm: actor LayerNorm (must match the population for parameter exchange).
         critic_hidden: critic widths (400, 300).
+        fused: fused critic / actor steps (see :class:`TD3Stepper`; default: fused for the
+            paper's networks).
 
     Attributes:
         actor, loss (:class:`~torchrl.objectives.TD3Loss`), target_updater, stepper
@@ -157,6 +241,7 @@ class TD3Agent:
         policy_delay: int = TD3_DEFAULTS["policy_delay"],
         layer_norm: bool = True,
         critic_hidden: Sequence[int] = TABLE2.critic_hidden,
+        fused: bool | None = None,
     ) -> None:
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.actor: TensorDictModule = make_actor(obs_dim, action_dim, layer_norm=layer_norm)
@@ -174,11 +259,13 @@ class TD3Agent:
             delay_qvalue=True,
         )
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
-        self.target_updater = SoftUpdate(self.loss, tau=tau)
+        self.target_updater = ForeachSoftUpdate(self.loss, tau=tau)
         self.actor_lr = actor_lr
         self.actor_optim = make_adam(self.loss.actor_network_params.values(True, True), lr=actor_lr)
         self.critic_optim = make_adam(self.loss.qvalue_network_params.values(True, True), lr=critic_lr)
-        self.stepper = TD3Stepper(self.actor_optim, self.critic_optim, self.target_updater, policy_delay=policy_delay)
+        self.stepper = TD3Stepper(
+            self.actor_optim, self.critic_optim, self.target_updater, policy_delay=policy_delay, fused=fused
+        )
         self.critics = [BoundCritic(self.loss.qvalue_network, self.loss.qvalue_network_params[i]) for i in range(2)]
         self._shim = _Shim(self.loss)
 
@@ -193,6 +280,11 @@ class TD3Agent:
 
     def critic_update(self, batch: TensorDictBase) -> torch.Tensor:
         """One critic-only step (CEM-RL's ``critic.update``) and a soft target update."""
+        parts = self.stepper._fused.unpack(batch) if self.stepper.fused else None
+        if parts is not None:
+            loss, _ = self.stepper.fused_critic_step(parts)
+            self.target_updater.step()
+            return loss.detach()
         loss, _ = self.loss.value_loss(batch)
         self.critic_optim.zero_grad(set_to_none=True)
         loss.backward()

@@ -1,0 +1,176 @@
+"""The hand-written MLP kernels and the fused DDPG / TD3 updates against autograd and the
+TorchRL losses they replace on the hot path."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from torchrl_sc import DDPGAgent, TD3Agent
+from torchrl_sc.agents.ddpg import make_critic
+from torchrl_sc.kernels import MLPKernel, elu
+from torchrl_sc.optim import ForeachSoftUpdate, LeanAdam
+
+OBS, ACT = 11, 3
+
+
+def _batch(n: int, seed: int) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict(
+        {
+            "observation": torch.randn(n, OBS, generator=g),
+            "action": torch.rand(n, ACT, generator=g) * 2 - 1,
+            ("next", "observation"): torch.randn(n, OBS, generator=g),
+            ("next", "reward"): torch.randn(n, 1, generator=g),
+            ("next", "done"): torch.rand(n, 1, generator=g) < 0.1,
+            ("next", "terminated"): torch.rand(n, 1, generator=g) < 0.1,
+        },
+        batch_size=[n],
+    )
+
+
+def test_elu_matches_torch_elu_and_its_gradient():
+    z = torch.cat([torch.linspace(-20, 20, 10_001), torch.tensor([0.0, -1e-8, 1e-8, 30.0, -100.0])])
+    assert (elu(z) - nn.functional.elu(z)).abs().max() < 2e-7
+    assert torch.equal(elu(z)[z >= 0], z[z >= 0])
+    zr = z.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(elu(zr).sum(), zr)
+    zt = z.clone().requires_grad_(True)
+    (gt,) = torch.autograd.grad(nn.functional.elu(zt).sum(), zt)
+    assert (g - gt).abs().max() < 2e-7
+
+
+def test_kernel_forward_and_backward_match_autograd_on_selected_rows():
+    torch.manual_seed(0)
+    critic = make_critic(OBS, ACT)
+    kernel = MLPKernel.from_module(critic)
+    weights = kernel.weights(TensorDict.from_module(critic))
+    b = 7
+    x = torch.randn(2 * b, OBS + ACT)
+    grad_q = torch.randn(2 * b, 1)
+    q, cache = kernel.forward(weights, x)
+    grads, grad_x = kernel.backward(
+        weights, cache, grad_q, weight_rows=b, input_rows=slice(b, None), input_cols=slice(OBS, None)
+    )
+    xr = x.clone().requires_grad_(True)
+    qr = critic.module(xr)
+    torch.testing.assert_close(q, qr, rtol=1e-5, atol=1e-6)
+    # weight gradients only from the first b rows, input gradients only for the last b rows
+    ref_w = torch.autograd.grad((qr[:b] * grad_q[:b]).sum(), list(critic.parameters()), retain_graph=True)
+    ref_x = torch.autograd.grad((qr * grad_q).sum(), xr)[0][b:, OBS:]
+    for ours, ref in zip(grads, ref_w):
+        torch.testing.assert_close(ours, ref, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(grad_x, ref_x, rtol=1e-4, atol=1e-7)
+    _, only_x = kernel.backward(weights, cache, grad_q, input_rows=slice(b, None), input_cols=slice(OBS, None), weight_grads=False)
+    torch.testing.assert_close(only_x, ref_x, rtol=1e-4, atol=1e-7)
+
+
+def test_kernel_runs_a_stack_of_critics_like_each_critic_alone():
+    torch.manual_seed(1)
+    critics = [make_critic(OBS, ACT) for _ in range(2)]
+    kernel = MLPKernel.from_module(critics[0])
+    stacked = torch.stack([TensorDict.from_module(c) for c in critics]).contiguous()
+    weights = kernel.weights(stacked)
+    x = torch.randn(9, OBS + ACT)
+    q, cache = kernel.forward(weights, x)
+    grad_q = torch.randn(2, 9, 1)
+    grads, _ = kernel.backward(weights, cache, grad_q)
+    for i, critic in enumerate(critics):
+        qi = critic.module(x)
+        torch.testing.assert_close(q[i], qi, rtol=1e-5, atol=1e-6)
+        ref = torch.autograd.grad((qi * grad_q[i]).sum(), list(critic.parameters()))
+        for ours, r in zip(grads, ref):
+            torch.testing.assert_close(ours[i], r, rtol=1e-4, atol=1e-6)
+
+
+def test_kernel_refuses_unsupported_architectures():
+    assert MLPKernel.from_module(nn.Sequential(nn.Linear(3, 4), nn.LayerNorm(4), nn.Linear(4, 1))) is None
+    assert MLPKernel.from_module(nn.Sequential(nn.Linear(3, 4), nn.ELU(alpha=0.5), nn.Linear(4, 1))) is None
+    assert MLPKernel.from_module(nn.Linear(3, 4)) is None
+    with pytest.raises(ValueError, match="fused"):
+        DDPGAgent(OBS, ACT, fused=True, compile=True)
+
+
+@pytest.mark.parametrize("kind", ["ddpg", "td3"])
+def test_fused_update_matches_the_torchrl_loss_update(kind):
+    torch.manual_seed(2)
+    make = DDPGAgent if kind == "ddpg" else TD3Agent
+    ref, fused = make(OBS, ACT, fused=False), make(OBS, ACT)
+    assert fused.stepper.fused and not ref.stepper.fused
+    fused.load_state_dict(ref.state_dict())
+    initial = {k: v.clone() for k, v in ref.loss.state_dict().items()}
+    for i in range(30):
+        batch = _batch(64, seed=i)
+        torch.manual_seed(100 + i)  # TD3's target smoothing noise: same draws on both paths
+        out_ref = ref.update(batch.clone())
+        torch.manual_seed(100 + i)
+        out_fused = fused.update(batch.clone())
+        for key in out_ref.keys():
+            torch.testing.assert_close(out_fused[key], out_ref[key], rtol=1e-4, atol=1e-6)
+    if kind == "td3":
+        for i in range(5):  # CEM-RL's critic-only steps
+            batch = _batch(64, seed=50 + i)
+            torch.manual_seed(i)
+            a = ref.critic_update(batch.clone())
+            torch.manual_seed(i)
+            b = fused.critic_update(batch.clone())
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+        assert fused.stepper.actor_updates == ref.stepper.actor_updates == 15
+    sd_ref, sd_fused = ref.loss.state_dict(), fused.loss.state_dict()
+    for key, value in sd_ref.items():
+        # float rounding of near-zero gradients is amplified by Adam's normalisation: a few
+        # elements differ by ~1e-6 after 30 steps at lr 1e-3
+        torch.testing.assert_close(sd_fused[key], value, rtol=1e-4, atol=1e-5)
+    # every actor, critic and target parameter moved (so the comparison is not vacuous)
+    assert all(not torch.equal(sd_fused[key], value) for key, value in initial.items() if "weight" in key)
+
+
+def test_fused_ddpg_writes_the_td_error_priority_like_ddpgloss():
+    agent = DDPGAgent(OBS, ACT)
+    batch = _batch(16, seed=0)
+    agent.update(batch)
+    assert batch.get("td_error").shape == (16,) and bool((batch.get("td_error") >= 0).all())
+
+
+def test_lean_adam_is_adam():
+    torch.manual_seed(3)
+    a = [torch.randn(5, 4, requires_grad=True), torch.randn(4, requires_grad=True)]
+    b = [p.detach().clone().requires_grad_(True) for p in a]
+    lean, ref = LeanAdam(a, lr=1e-2, fused=True), torch.optim.Adam(b, lr=1e-2)
+    for step in range(12):
+        for p, q in zip(a, b):
+            g = torch.randn_like(p)
+            p.grad, q.grad = g.clone(), g.clone()
+        lean.step()
+        ref.step()
+        if step == 5:  # state replaced from a state_dict: still the same optimiser
+            lean.load_state_dict(lean.state_dict())
+    for p, q in zip(a, b):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+    assert int(lean.state[a[0]]["step"]) == 12
+
+
+def test_foreach_soft_update_is_soft_update():
+    from torchrl.objectives import SoftUpdate
+
+    torch.manual_seed(4)
+    ours_agent, ref_agent = DDPGAgent(OBS, ACT), DDPGAgent(OBS, ACT)
+    ref_agent.load_state_dict(ours_agent.state_dict())
+    assert isinstance(ours_agent.target_updater, ForeachSoftUpdate)
+    ref_updater = SoftUpdate(ref_agent.loss, tau=0.3)
+    ours_updater = ForeachSoftUpdate(ours_agent.loss, tau=0.3)
+    for agent in (ours_agent, ref_agent):
+        with torch.no_grad():
+            for p in agent.loss.actor_network_params.values(True, True):
+                p.add_(1.0)
+    before = ours_agent.loss.target_actor_network_params.clone()
+    ours_updater.step()
+    ref_updater.step()
+    target = ours_agent.loss.target_actor_network_params
+    source = ours_agent.loss.actor_network_params
+    for key, value in ref_agent.loss.target_actor_network_params.items(True, True):
+        torch.testing.assert_close(target.get(key), value)
+        # 0.3 of the way from the old target to the moved source
+        torch.testing.assert_close(target.get(key), before.get(key).lerp(source.get(key).detach(), 0.3))

@@ -1,0 +1,111 @@
+"""Fused actor-critic updates: the TorchRL DDPG / TD3 losses' math on their own parameters,
+without the per-call module and TensorDict plumbing (``docs/performance.md``).
+
+:class:`FusedActorCritic` is built from a TorchRL loss (``DDPGLoss`` or ``TD3Loss``) whose
+actor is an ``nn.Sequential`` MLP (``Linear`` / ``LayerNorm`` / activations) and whose
+critic(s) are ``Linear`` / ELU / ReLU / Tanh MLPs reading ``(observation, action)``, the
+architectures of the paper. It reads and writes the loss's parameter TensorDicts (the same
+``nn.Parameter`` objects the optimisers, target updaters, population sync and surrogate
+use), so the fused steppers in :mod:`~torchrl_sc.agents.ddpg` / :mod:`~torchrl_sc.agents.td3`
+are drop-in: ``fused=False`` runs the TorchRL loss instead, and the tests check that both
+give the same parameters after the same updates.
+
+The critic runs through :class:`~torchrl_sc.kernels.MLPKernel` (hand-written backward,
+weight gradients only from the rows that need them); the actor goes through autograd
+(:func:`~torchrl_sc.kernels.mlp_apply`), with the critic's input gradient fed into its
+backward, which is what the TorchRL losses do with detached critic parameters.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from torchrl_sc.kernels import MLPKernel, _sequential, mlp_apply
+
+__all__ = ["FusedActorCritic"]
+
+_ACTOR_LAYERS = (nn.Linear, nn.LayerNorm, nn.Tanh, nn.ReLU, nn.ELU)
+
+
+class FusedActorCritic:
+    """The pieces of a fused update for one TorchRL actor-critic loss.
+
+    Use :meth:`from_loss`; it returns ``None`` when the loss's networks are not supported
+    (the steppers then use the TorchRL loss).
+
+    Attributes:
+        critic: the critic's :class:`~torchrl_sc.kernels.MLPKernel`.
+        obs_dim: observation width (the action columns of the critic input follow it).
+        gamma: the loss's TD(0) discount.
+    """
+
+    def __init__(self, loss, actor: nn.Sequential, actor_prefix: tuple, critic: MLPKernel, obs_dim: int) -> None:
+        self.loss = loss
+        self.actor_net, self.actor_prefix = actor, actor_prefix
+        self.critic = critic
+        self.obs_dim = obs_dim
+        est_keys = loss.value_estimator.tensor_keys
+        self.obs_key = loss.actor_network.in_keys[0]
+        self.action_key = loss.tensor_keys.action if hasattr(loss.tensor_keys, "action") else "action"
+        self.reward_key = ("next", est_keys.reward)
+        self.terminated_key = ("next", est_keys.terminated)
+        self.next_obs_key = ("next", self.obs_key)
+        self.gamma = float(loss.value_estimator.gamma)
+
+    @classmethod
+    def from_loss(cls, loss, critic_network: nn.Module) -> FusedActorCritic | None:
+        """The fused pieces of ``loss`` (its ``critic_network``: ``value_network`` for
+        DDPG, ``qvalue_network`` for TD3), or ``None`` if an architecture is not supported."""
+        actor = loss.actor_network
+        found = _sequential(actor)
+        kernel = MLPKernel.from_module(critic_network)
+        if found is None or kernel is None:
+            return None
+        seq, prefix = found
+        layers = list(seq.children())
+        if not layers or not isinstance(layers[0], nn.Linear) or not all(isinstance(m, _ACTOR_LAYERS) for m in layers):
+            return None
+        if list(actor.in_keys) != ["observation"] or list(actor.out_keys) != ["action"]:
+            return None
+        if list(critic_network.in_keys) != ["observation", "action"]:
+            return None
+        if getattr(loss, "loss_function", "l2") != "l2" or getattr(loss, "_value_estimator", None) is None:
+            return None
+        obs_dim = layers[0].in_features
+        return cls(loss, seq, prefix, kernel, obs_dim)
+
+    def unpack(self, batch: TensorDictBase) -> tuple[torch.Tensor, ...] | None:
+        """``(obs, action, next_obs, reward, terminated)`` of a flat ``[B]`` batch, or
+        ``None`` if the batch has another layout (then the TorchRL loss runs)."""
+        if batch.batch_dims != 1:
+            return None
+        return (
+            batch.get(self.obs_key),
+            batch.get(self.action_key),
+            batch.get(self.next_obs_key),
+            batch.get(self.reward_key),
+            batch.get(self.terminated_key),
+        )
+
+    def actor(self, params: TensorDictBase, obs: torch.Tensor) -> torch.Tensor:
+        """The actor's actions with ``params`` (differentiable)."""
+        return mlp_apply(self.actor_net, params, obs, self.actor_prefix)
+
+    def td_target(
+        self, critic_params: TensorDictBase, next_obs: torch.Tensor, next_action: torch.Tensor,
+        reward: torch.Tensor, terminated: torch.Tensor,
+    ) -> torch.Tensor:
+        """TD(0) target ``r + gamma * (1 - terminated) * Q'(s', a')`` (min over stacked
+        critics), as TorchRL's ``td0_return_estimate``. Shape ``[B, 1]``."""
+        q2, _ = self.critic.forward(self.critic.weights(critic_params), torch.cat([next_obs, next_action], -1), save=False)
+        if q2.ndim == 3:
+            q2 = q2.min(0).values
+        return reward + self.gamma * (~terminated).to(q2.dtype) * q2
+
+    @staticmethod
+    def set_grads(weights: list[torch.Tensor], grads: list[torch.Tensor | None]) -> None:
+        for p, g in zip(weights, grads):
+            if p is not None:
+                p.grad = g

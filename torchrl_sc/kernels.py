@@ -1,0 +1,254 @@
+"""Hand-written forward and backward passes of small MLPs, for the hot gradient updates.
+
+The DDPG / TD3 updates of ERL, PDERL and CEM-RL run one small-batch update per env frame
+(ERL) or several (CEM-RL), so on a CPU their cost is dominated by per-op overhead rather
+than by FLOPs: autograd bookkeeping, ``TensorDict`` plumbing and module calls cost as much
+as the matmuls themselves (``docs/performance.md``). :class:`MLPKernel` runs a critic made
+of ``Linear`` layers and ELU / ReLU / Tanh activations (the paper's ``400-300`` ELU critic,
+:func:`~torchrl_sc.agents.ddpg.make_critic`) as a fixed sequence of ``addmm`` / ``bmm``
+calls with its own backward pass, which
+
+* computes weight gradients only for the rows that need them (the DDPG update evaluates the
+  critic on the replayed actions and on the actor's actions in *one* call, but only the
+  first half of the rows contributes to the critic's gradient, only the second half to the
+  actor's: :meth:`MLPKernel.backward`'s ``weight_rows`` / ``input_rows``);
+* evaluates a stack of critics (TD3's twin critics, ``[2, ...]`` parameters) with batched
+  matrix products;
+* computes ELU as ``max(z, exp(min(z, 0)) - 1)`` (:func:`elu`): the same function (max
+  abs. deviation ~6e-8 from :func:`torch.nn.functional.elu`), 2-3x faster on CPU, where
+  torch's ELU kernel goes through ``expm1``, ~8x slower than ``exp`` on the reference
+  machine.
+
+The TorchRL losses (``DDPGLoss`` / ``TD3Loss``) stay the specification: the agents' fused
+steppers read and write the losses' own parameter TensorDicts, and tests check each fused
+update against the TorchRL loss path (``tests/test_kernels.py``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+__all__ = ["MLPKernel", "elu", "mlp_apply"]
+
+
+def elu(z: torch.Tensor) -> torch.Tensor:
+    """ELU (``alpha = 1``) as ``max(z, exp(min(z, 0)) - 1)``.
+
+    The same function (``e^z - 1 >= z``), equal to :func:`torch.nn.functional.elu` up to
+    ~6e-8 absolute (``exp(z) - 1`` instead of ``expm1(z)`` for ``z < 0``; exact for
+    ``z >= 0``), and 2-3x faster on CPU for the ``[128..2560, 300..400]`` activations of
+    the critic, where torch's ELU kernel goes through a slow ``expm1``. When ``z`` needs a
+    gradient, :func:`torch.nn.functional.elu` runs instead (the kernels' own backward uses
+    the output, ``elu'(z) = elu(z) + 1`` for ``z < 0``).
+
+    Examples:
+        >>> z = torch.linspace(-3, 3, 7)
+        >>> torch.allclose(elu(z), torch.nn.functional.elu(z), atol=1e-6)
+        True
+    """
+    if z.requires_grad and torch.is_grad_enabled():
+        return torch.nn.functional.elu(z)
+    m = z.clamp_max(0).exp_().sub_(1)
+    return torch.maximum(m, z, out=m)
+
+
+def _elu_backward(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    return torch.ops.aten.elu_backward(grad, 1.0, 1, 1, True, out)
+
+
+def _tanh_backward(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    return torch.ops.aten.tanh_backward(grad, out)
+
+
+def _relu_backward(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    return torch.ops.aten.threshold_backward(grad, out, 0)
+
+
+# activation module -> (forward, backward from the forward's output)
+_ACTS: dict[type, tuple[Callable, Callable]] = {
+    nn.ELU: (elu, _elu_backward),
+    nn.Tanh: (torch.tanh, _tanh_backward),
+    nn.ReLU: (torch.relu, _relu_backward),
+}
+
+
+def _sequential(module: nn.Module) -> tuple[nn.Sequential, tuple[str, ...]] | None:
+    """The ``nn.Sequential`` inside a TensorDictModule / ValueOperator (or the module
+    itself), with the key prefix of its parameters in the module's parameter TensorDict."""
+    prefix: tuple[str, ...] = ()
+    while not isinstance(module, nn.Sequential):
+        inner = getattr(module, "module", None)
+        if not isinstance(inner, nn.Module):
+            return None
+        module, prefix = inner, (*prefix, "module")
+    return module, prefix
+
+
+class MLPKernel:
+    """Forward and backward of a ``Linear`` / activation MLP, computed by hand.
+
+    Built from a module with :meth:`from_module` (``None`` when the architecture is not a
+    plain ``nn.Sequential`` of ``Linear`` and ELU(alpha=1) / ReLU / Tanh layers; callers then
+    keep the autograd path). Works on one network (``weight [out, in]``) or a stack of them
+    (``weight [m, out, in]``, TD3's twin critics) and reads the parameters from the
+    network's parameter TensorDict (``loss.value_network_params`` ...).
+
+    Args:
+        layers: ``(weight_key, bias_key | None, activation_type | None)`` per linear layer.
+
+    Examples:
+        >>> from torchrl_sc.agents.ddpg import make_critic
+        >>> from tensordict import TensorDict
+        >>> critic = make_critic(11, 3)
+        >>> kernel = MLPKernel.from_module(critic)
+        >>> params = TensorDict.from_module(critic)
+        >>> x = torch.randn(5, 14)
+        >>> q, cache = kernel.forward(kernel.weights(params), x)
+        >>> torch.allclose(q, critic.module(x), atol=1e-5)
+        True
+    """
+
+    def __init__(self, layers: list[tuple[tuple, tuple | None, type | None]]) -> None:
+        self.layers = layers
+
+    @classmethod
+    def from_module(cls, module: nn.Module) -> MLPKernel | None:
+        """The kernel of ``module`` (an ``nn.Sequential`` or a TensorDict module around one),
+        or ``None`` if it has other layers (LayerNorm, dropout, custom modules ...)."""
+        found = _sequential(module)
+        if found is None:
+            return None
+        seq, prefix = found
+        layers: list[list] = []
+        for name, layer in seq.named_children():
+            if isinstance(layer, nn.Linear):
+                bias = (*prefix, name, "bias") if layer.bias is not None else None
+                layers.append([(*prefix, name, "weight"), bias, None])
+            elif type(layer) in _ACTS and layers and layers[-1][2] is None and not getattr(layer, "inplace", False):
+                if isinstance(layer, nn.ELU) and layer.alpha != 1.0:
+                    return None
+                layers[-1][2] = type(layer)
+            else:
+                return None
+        if not layers:
+            return None
+        return cls([tuple(entry) for entry in layers])
+
+    def weights(self, params: TensorDictBase) -> list[torch.Tensor]:
+        """``[w0, b0, w1, b1, ...]`` (``None`` for a missing bias), views into ``params``."""
+        out = []
+        for w, b, _ in self.layers:
+            out.append(params.get(w))
+            out.append(params.get(b) if b is not None else None)
+        return out
+
+    def forward(
+        self, weights: list[torch.Tensor], x: torch.Tensor, *, save: bool = True
+    ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """Output for inputs ``x`` (``[B, in]``, or ``[m, B, in]`` for stacked weights; a
+        2-D ``x`` is shared by all ``m`` networks) and the activations the backward needs
+        (empty when ``save=False``). No autograd graph is built."""
+        cache: list[torch.Tensor] = []
+        h = x
+        with torch.no_grad():
+            for i, (_, _, act) in enumerate(self.layers):
+                w, b = weights[2 * i], weights[2 * i + 1]
+                if save:
+                    cache.append(h)
+                if w.ndim == 3:
+                    if h.ndim == 2:
+                        h = h.expand(w.shape[0], *h.shape)
+                    h = torch.baddbmm(b.unsqueeze(-2), h, w.transpose(1, 2)) if b is not None else torch.bmm(h, w.transpose(1, 2))
+                else:
+                    h = torch.addmm(b, h, w.t()) if b is not None else h @ w.t()
+                if act is not None:
+                    h = _ACTS[act][0](h)
+        if save:
+            cache.append(h)
+        return h, cache
+
+    def backward(
+        self,
+        weights: list[torch.Tensor],
+        cache: list[torch.Tensor],
+        grad_out: torch.Tensor,
+        *,
+        weight_rows: int | None = None,
+        input_rows: slice | None = None,
+        input_cols: slice | None = None,
+        weight_grads: bool = True,
+    ) -> tuple[list[torch.Tensor | None], torch.Tensor | None]:
+        """Gradients of ``sum(out * grad_out)`` for a :meth:`forward` with ``save=True``.
+
+        Args:
+            weights, cache: as passed to / returned by :meth:`forward`.
+            grad_out: gradient w.r.t. the output, same shape.
+
+        Keyword Args:
+            weight_rows: only the first ``weight_rows`` rows (along the batch dim) count
+                towards the weight gradients (``None``: all rows).
+            input_rows, input_cols: rows / input columns whose input gradient is returned
+                (``None`` rows: no input gradient).
+            weight_grads: ``False`` computes only the input gradient.
+
+        Returns:
+            the weight gradients (same layout as ``weights``; ``None`` when not computed) and
+            the input gradient (or ``None``).
+        """
+        n = len(self.layers)
+        grads: list[torch.Tensor | None] = [None] * (2 * n)
+        # without weight gradients only the input rows are carried through the layers
+        sel = slice(None) if weight_grads or input_rows is None else input_rows
+        g = grad_out if weight_grads else grad_out[..., sel, :]
+        rows = slice(None) if weight_rows is None else slice(0, weight_rows)
+        with torch.no_grad():
+            for i in range(n - 1, -1, -1):
+                act = self.layers[i][2]
+                if act is not None:
+                    out = cache[i + 1] if weight_grads else cache[i + 1][..., sel, :]
+                    g = _ACTS[act][1](g, out)
+                w, b = weights[2 * i], weights[2 * i + 1]
+                if weight_grads:
+                    gz, hin = g[..., rows, :], cache[i][..., rows, :]
+                    if w.ndim == 3:
+                        if hin.ndim == 2:
+                            hin = hin.expand(w.shape[0], *hin.shape)
+                        grads[2 * i] = torch.bmm(gz.transpose(1, 2), hin)
+                        if b is not None:
+                            grads[2 * i + 1] = gz.sum(-2)
+                    else:
+                        grads[2 * i] = gz.t() @ hin
+                        if b is not None:
+                            grads[2 * i + 1] = gz.sum(0)
+                if i > 0:
+                    g = torch.bmm(g, w) if w.ndim == 3 else g @ w
+            if input_rows is None:
+                return grads, None
+            gi = g[..., input_rows, :] if weight_grads else g
+            w0 = weights[0] if input_cols is None else weights[0][..., input_cols]
+            gx = torch.bmm(gi, w0) if w0.ndim == 3 else gi @ w0
+        return grads, gx
+
+
+def mlp_apply(net: nn.Sequential, params: TensorDictBase, x: torch.Tensor, prefix: tuple[str, ...] = ()) -> torch.Tensor:
+    """Differentiable forward of an ``nn.Sequential`` MLP with the parameters in ``params``
+    (``Linear``, 1-D ``LayerNorm``, activations), as direct ``torch.nn.functional`` calls:
+    no module / TensorDict plumbing per call. Used for the actor in the fused updates."""
+    h = x
+    for name, layer in net.named_children():
+        if isinstance(layer, nn.Linear):
+            b = params.get((*prefix, name, "bias")) if layer.bias is not None else None
+            h = torch.nn.functional.linear(h, params.get((*prefix, name, "weight")), b)
+        elif isinstance(layer, nn.LayerNorm):
+            h = torch.nn.functional.layer_norm(
+                h, layer.normalized_shape, params.get((*prefix, name, "weight")), params.get((*prefix, name, "bias")), layer.eps
+            )
+        elif type(layer) in _ACTS:
+            h = _ACTS[type(layer)][0](h)
+        else:
+            h = layer(h)
+    return h
