@@ -1,8 +1,10 @@
 """RL update throughput: our DDPG and TD3 update steps vs hand-written PyTorch updates of
 the same networks, batch and optimiser, in the same process (updates/s).
 
-Ours: ``DDPGAgent.update`` (TorchRL ``DDPGLoss`` + our stepper + ``SoftUpdate``) and
-``TD3Agent.update`` (TorchRL ``TD3Loss`` + ``TD3OptimizationStepper`` + ``SoftUpdate``).
+Ours: ``DDPGAgent.update`` and ``TD3Agent.update`` as the trainers run them (the fused path
+on the TorchRL losses' parameters, ``torchrl_sc.agents.fused``), and, as a third figure,
+the same agents with ``fused=False`` (TorchRL ``DDPGLoss`` / ``TD3Loss`` +
+``TD3OptimizationStepper`` + ``SoftUpdate`` executed as written).
 Baseline: the same architectures as plain ``nn.Module`` s with a CleanRL-style update loop
 (eager PyTorch, Adam, per-parameter soft update). Both sample their batch from the same
 pre-filled tensors, so sampling cost is equal and small. The script also reports each rate
@@ -136,29 +138,36 @@ def bench(kind: str, batch: int, n: int, repeats: int, data) -> dict:
     gen = torch.Generator().manual_seed(0)
     size = data["s"].shape[0]
     if kind == "ddpg":
-        ours = DDPGAgent(OBS, ACT)
+        ours, loss_path = DDPGAgent(OBS, ACT), DDPGAgent(OBS, ACT, fused=False)
         hand = HandDDPG(twin=False, policy_delay=1, tau=0.001)
     else:
-        ours = TD3Agent(OBS, ACT)
+        ours, loss_path = TD3Agent(OBS, ACT), TD3Agent(OBS, ACT, fused=False)
         hand = HandDDPG(twin=True, policy_delay=2, tau=0.005)
+    assert ours.stepper.fused and not loss_path.stepper.fused
 
     def ours_step():
         idx = torch.randint(size, (batch,), generator=gen)
         ours.update(td_batch(data, idx))
 
+    def loss_path_step():
+        idx = torch.randint(size, (batch,), generator=gen)
+        loss_path.update(td_batch(data, idx))
+
     def hand_step():
         idx = torch.randint(size, (batch,), generator=gen)
         hand.update(data["s"][idx], data["a"][idx], data["r"][idx], data["s2"][idx], data["term"][idx])
 
-    time_updates(ours_step, 20)
-    time_updates(hand_step, 20)
-    ours_rates, hand_rates = [], []
+    for step in (ours_step, loss_path_step, hand_step):
+        time_updates(step, 20)
+    ours_rates, loss_rates, hand_rates = [], [], []
     for _ in range(repeats):
         ours_rates.append(time_updates(ours_step, n))
+        loss_rates.append(time_updates(loss_path_step, n))
         hand_rates.append(time_updates(hand_step, n))
-    o, h = statistics.median(ours_rates), statistics.median(hand_rates)
-    return {"ours_updates_per_s": o, "hand_updates_per_s": h, "ratio": o / h,
-            "ours_runs": ours_rates, "hand_runs": hand_rates}
+    o, lp, h = (statistics.median(r) for r in (ours_rates, loss_rates, hand_rates))
+    return {"ratio": o / h, "ours_updates_per_s": o, "hand_updates_per_s": h,
+            "torchrl_loss_path_updates_per_s": lp, "torchrl_loss_path_ratio": lp / h,
+            "ours_runs": ours_rates, "torchrl_loss_path_runs": loss_rates, "hand_runs": hand_rates}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -184,8 +193,8 @@ def main(argv: list[str] | None = None) -> int:
             "hand_fraction_of_gemm_bound": res["hand_updates_per_s"] / bound,
         })
         out[kind] = res
-        print(f"{kind}: ours {res['ours_updates_per_s']:.0f}/s, hand-written {res['hand_updates_per_s']:.0f}/s, "
-              f"ratio {res['ratio']:.2f}, GEMM-bound {bound:.0f}/s", flush=True)
+        print(f"{kind}: ours {res['ours_updates_per_s']:.0f}/s, TorchRL loss path {res['torchrl_loss_path_updates_per_s']:.0f}/s, "
+              f"hand-written {res['hand_updates_per_s']:.0f}/s, ratio {res['ratio']:.2f}, GEMM-bound {bound:.0f}/s", flush=True)
     payload = {
         "ratio": out["ddpg"]["ratio"],
         "ratio_definition": "our DDPG updates/s / hand-written eager PyTorch DDPG updates/s (same nets, batch 128, Adam); target >= 1.5",

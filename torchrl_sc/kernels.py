@@ -171,6 +171,27 @@ class MLPKernel:
             cache.append(h)
         return h, cache
 
+    def forward_shared_prefix(self, weights: list[torch.Tensor], shared: torch.Tensor, per: torch.Tensor) -> torch.Tensor:
+        """Output for the inputs ``cat([shared, per[i]], -1)`` of ``m`` groups at once, with
+        the first layer's part for ``shared`` computed once: ``shared`` ``[B, s]`` (e.g. the
+        evaluation states, the same for every actor), ``per`` ``[m, B, p]`` (each actor's
+        actions). Returns ``[m, B, out]``; no autograd, no cache (surrogate fitness)."""
+        w0, b0 = weights[0], weights[1]
+        if w0.ndim != 2:
+            raise ValueError("forward_shared_prefix needs unstacked weights")
+        split = shared.shape[-1]
+        m, rows = per.shape[0], per.shape[1]
+        with torch.no_grad():
+            base = torch.addmm(b0, shared, w0[:, :split].t()) if b0 is not None else shared @ w0[:, :split].t()
+            z = torch.matmul(per.reshape(m * rows, -1), w0[:, split:].t()).view(m, rows, -1).add_(base)
+            h = z.view(m * rows, -1)
+            act = self.layers[0][2]
+            if act is not None:
+                h = _ACTS[act][0](h)
+            if len(self.layers) > 1:
+                h, _ = MLPKernel(self.layers[1:]).forward(weights[2:], h, save=False)
+        return h.view(m, rows, -1)
+
     def backward(
         self,
         weights: list[torch.Tensor],

@@ -104,6 +104,28 @@ class FusedActorCritic:
             q2 = q2.min(0).values
         return reward + self.gamma * (~terminated).to(q2.dtype) * q2
 
+    def first_critic_weights(self, critic_params: TensorDictBase) -> list[torch.Tensor]:
+        """The weights of the critic (of the first one, for stacked critics)."""
+        weights = self.critic.weights(critic_params)
+        if weights[0].ndim == 3:
+            weights = [w[0] if w is not None else None for w in weights]
+        return weights
+
+    def action_gradient(
+        self, weights: list[torch.Tensor], obs: torch.Tensor, action: torch.Tensor, grad_q: float
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``Q(obs, action)`` and ``d(grad_q * sum Q) / d action`` with the critic fixed
+        (what backpropagating an actor loss through a detached critic gives). ``obs`` /
+        ``action``: ``[..., d]``; the outputs keep the leading dims."""
+        lead = obs.shape[:-1]
+        x = torch.cat([obs, action.detach()], -1).reshape(-1, obs.shape[-1] + action.shape[-1])
+        q, cache = self.critic.forward(weights, x)
+        _, grad_action = self.critic.backward(
+            weights, cache, torch.full_like(q, grad_q), input_rows=slice(None),
+            input_cols=slice(self.obs_dim, None), weight_grads=False,
+        )
+        return q.reshape(*lead, 1), grad_action.reshape(*lead, -1)
+
     @staticmethod
     def set_grads(weights: list[torch.Tensor], grads: list[torch.Tensor | None]) -> None:
         for p, g in zip(weights, grads):

@@ -64,6 +64,11 @@ class BoundCritic(nn.Module):
         self.in_keys = list(network.in_keys)
         self.out_keys = list(network.out_keys)
 
+    @property
+    def params(self) -> TensorDictBase:
+        """This critic's parameters (a view of its row of the stacked parameters)."""
+        return self._params
+
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         params = self._params.detach() if self.detach else self._params
         with params.to_module(self.network):
@@ -162,12 +167,8 @@ class TD3Stepper(TD3OptimizationStepper):
         actor Adam step."""
         f, loss = self._fused, self.loss
         actor_action = f.actor(loss.actor_network_params, obs)
-        weights = [w[0] if w is not None else None for w in f.critic.weights(loss.qvalue_network_params)]
-        q, cache = f.critic.forward(weights, torch.cat([obs, actor_action.detach()], -1))
-        _, grad_x = f.critic.backward(
-            weights, cache, torch.full_like(q, -1.0 / obs.shape[0]),
-            input_rows=slice(None), input_cols=slice(f.obs_dim, None), weight_grads=False,
-        )
+        weights = f.first_critic_weights(loss.qvalue_network_params)
+        q, grad_x = f.action_gradient(weights, obs, actor_action, -1.0 / obs.shape[0])
         actor_action.backward(grad_x)
         self._clip(trainer, list(self._params(self.optimizer_actor)))
         self.optimizer_actor.step()

@@ -16,6 +16,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
 from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.kernels import MLPKernel
 from torchrl_sc.population import Population
 
 __all__ = ["CriticFitness", "latest_indices"]
@@ -54,7 +55,10 @@ class CriticFitness(nn.Module):
     the critic's value of those state-action pairs. Computed without gradients, with the
     critic's current weights, in chunks of ``chunk_size`` states so that memory stays
     bounded for any ``k``; all individuals are evaluated together in each chunk (one
-    vmapped actor call, one critic call).
+    batched actor call, one critic call). Critics that are ``Linear`` / ELU / ReLU / Tanh
+    MLPs on ``(observation, action)`` (the paper's) run through
+    :class:`~torchrl_sc.kernels.MLPKernel`: the first layer's state part is computed once
+    per chunk for all individuals, ELU takes the fast path; other critics run as modules.
 
     Args:
         critic: a TensorDict module reading ``observation`` and ``action`` and writing
@@ -66,12 +70,14 @@ class CriticFitness(nn.Module):
     Keyword Args:
         k: evaluation-memory size (Section 5.2: 50,000); fewer when the buffer holds fewer.
         chunk_size: states per chunk (each chunk runs ``n * chunk_size`` critic rows). The
-            default, 256, keeps the activations (``n * 256 x 400`` floats) in cache: with
-            4,096 the element-wise layers ran from DRAM and the call was 25-30% slower
-            (``docs/performance.md``).
+            default, 128, keeps the activations (``n * 128 x 400`` floats) in the 2 MB
+            per-core L2 of the reference machine: with 4,096 the element-wise layers ran
+            from DRAM and the call was 25-30% slower (``docs/performance.md``).
         twin_reduce: how several critics are combined per state: ``"min"`` (TD3's
             pessimistic target, the default) or ``"mean"``.
-        dtype: compute dtype (e.g. ``torch.bfloat16``); ``None`` keeps the critic's.
+        dtype: compute dtype (e.g. ``torch.bfloat16``: weights, states and actions cast
+            once per call, matmuls and activations in that dtype; autocast for critics
+            that run as modules); ``None`` keeps the critic's.
 
     Examples:
         >>> from torchrl_sc.agents.ddpg import make_critic
@@ -96,7 +102,7 @@ class CriticFitness(nn.Module):
         replay_buffer=None,
         *,
         k: int = TABLE2.eval_memory_k,
-        chunk_size: int = 256,
+        chunk_size: int = 128,
         twin_reduce: Literal["min", "mean"] = "min",
         dtype: torch.dtype | None = None,
     ) -> None:
@@ -160,6 +166,45 @@ class CriticFitness(nn.Module):
             states = self.evaluation_memory(replay_buffer)
         if states.ndim != 2 or states.shape[0] == 0:
             raise ValueError(f"states must be a non-empty [k, obs] tensor, got {tuple(states.shape)}")
+        kernels = self._kernels()
+        if kernels is not None:
+            return self._forward_kernels(population, states, kernels)
+        return self._forward_modules(population, states)
+
+    def _kernels(self) -> list[tuple[MLPKernel, list[torch.Tensor]]] | None:
+        """Each critic's :class:`~torchrl_sc.kernels.MLPKernel` with its current weights,
+        or ``None`` if one of them is not a supported MLP on ``(observation, action)``."""
+        out = []
+        keys = self.tensor_keys
+        for critic in self.critics:
+            network = getattr(critic, "network", critic)  # BoundCritic: a row of stacked params
+            kernel = MLPKernel.from_module(network)
+            if kernel is None or list(getattr(network, "in_keys", [])) != [keys.observation, keys.action]:
+                return None
+            if list(getattr(network, "out_keys", [])) != [keys.state_action_value]:
+                return None
+            params = critic.params if network is not critic else TensorDict.from_module(critic)
+            out.append((kernel, [w.detach() if w is not None else None for w in kernel.weights(params)]))
+        return out
+
+    def _forward_kernels(self, population: Population, states: torch.Tensor, kernels) -> torch.Tensor:
+        n = len(population)
+        total = torch.zeros(n, dtype=torch.float64)
+        if self.dtype is not None:
+            kernels = [(k, [w.to(self.dtype) if w is not None else None for w in ws]) for k, ws in kernels]
+        for start in range(0, states.shape[0], self.chunk_size):
+            obs = states[start : start + self.chunk_size]
+            actions = population(obs, per_individual=False)  # [n, c, act]
+            if self.dtype is not None:
+                obs, actions = obs.to(self.dtype), actions.to(self.dtype)
+            values = [k.forward_shared_prefix(ws, obs, actions) for k, ws in kernels]
+            value = values[0] if len(values) == 1 else (
+                torch.stack(values).amin(0) if self.twin_reduce == "min" else torch.stack(values).mean(0)
+            )
+            total += value.reshape(n, -1).sum(1, dtype=torch.float64)
+        return (total / states.shape[0]).to(torch.float32)
+
+    def _forward_modules(self, population: Population, states: torch.Tensor) -> torch.Tensor:
         n = len(population)
         keys = self.tensor_keys
         total = torch.zeros(n, dtype=torch.float64)

@@ -141,17 +141,23 @@ class CEMRLActorHook(TrainerHookBase):
         params, leaves = stacked_params(self.population.params[idx])
         optim = make_adam(leaves, lr=self.agent.actor_lr)
         critic = self.agent.critic
-        last = float("nan")
+        fused = self.agent.stepper._fused
+        weights = fused.first_critic_weights(self.agent.loss.qvalue_network_params) if fused is not None else None
+        q = torch.full((), float("nan"))
         for _ in range(steps):
             obs = self._sample_states(g * self.batch_size).reshape(g, self.batch_size, -1)
             action = self.population.apply(params, obs)
-            td = TensorDict({"observation": obs, "action": action}, batch_size=[g, self.batch_size])
-            q = critic(td).get("state_action_value").squeeze(-1)
-            loss = -q.mean(1).sum()
             optim.zero_grad(set_to_none=True)
-            loss.backward()
+            if fused is not None:
+                # loss = -sum_i mean_b Q(s, pi_i(s)): d loss / d Q = -1 / batch, critic fixed
+                q, grad_action = fused.action_gradient(weights, obs, action, -1.0 / self.batch_size)
+                action.backward(grad_action)
+            else:
+                td = TensorDict({"observation": obs, "action": action}, batch_size=[g, self.batch_size])
+                q = critic(td).get("state_action_value")
+                (-q.squeeze(-1).mean(1).sum()).backward()
             optim.step()
-            last = float(loss.detach()) / g
+        last = float(-q.detach().mean())
         with torch.no_grad():
             self.population.params[idx] = params.detach()
         # the agent's actor mirrors the first gradient actor: "the TD3 actor" that IC's

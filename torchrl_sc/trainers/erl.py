@@ -13,7 +13,6 @@ from typing import Any
 import numpy as np
 import torch
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.trainers import ReplayBufferTrainer
 
 from torchrl_sc.agents.ddpg import DDPGAgent
 from torchrl_sc.agents.td3 import TD3Agent
@@ -32,6 +31,7 @@ from torchrl_sc.trainers.hybrid import (
     GenerationLogHook,
     GenerationState,
     HybridTrainer,
+    PrefetchReplayBufferTrainer,
     RLSyncHook,
     TestEpisodesHook,
 )
@@ -100,9 +100,9 @@ def _build(
                 policy_delay=cfg.td3.policy_delay,
                 **shared,  # type: ignore[arg-type]
             )
-        replay_buffer = TensorDictReplayBuffer(
-            storage=LazyTensorStorage(cfg.buffer_size), batch_size=cfg.batch_size
-        )
+        # no buffer-level batch size: every sample names its own (update batches, CEM-RL's
+        # actor-step states), so TorchRL does not warn about conflicting sizes
+        replay_buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size))
     rl_memory = None
     if population is not None and evolution == "pderl":
         population.memory = GeneticMemory(cfg.pop_size, cfg.pderl.memory, obs_dim)
@@ -149,7 +149,7 @@ def _build(
 
     # --- hooks, in the order they run within a stage
     if replay_buffer is not None:
-        rb_hook = ReplayBufferTrainer(replay_buffer, batch_size=cfg.batch_size)
+        rb_hook = PrefetchReplayBufferTrainer(replay_buffer, batch_size=cfg.batch_size)
         trainer.register_op("batch_process", rb_hook.extend)
         trainer.register_op("process_optim_batch", rb_hook.sample)
         trainer.register_module("replay_buffer", rb_hook)

@@ -32,7 +32,8 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
-from torchrl.trainers import Trainer, TrainerHookBase
+from torchrl.data.replay_buffers.samplers import RandomSampler
+from torchrl.trainers import ReplayBufferTrainer, Trainer, TrainerHookBase
 
 from torchrl_sc.collectors.population import EvaluationResult, OUNoise, PopulationCollector
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult
@@ -46,6 +47,7 @@ __all__ = [
     "RLSyncHook",
     "TestEpisodesHook",
     "GenerationLogHook",
+    "PrefetchReplayBufferTrainer",
     "worst_unprotected_slot",
 ]
 
@@ -313,6 +315,66 @@ class HybridTrainer(Trainer):
         self.state.timings["updates"] += time.perf_counter() - t0
         self.updates_this_generation = num
         self.updates_done += num
+
+
+class PrefetchReplayBufferTrainer(ReplayBufferTrainer):
+    """TorchRL's :class:`~torchrl.trainers.ReplayBufferTrainer`, drawing ``prefetch``
+    update batches per call to the buffer's ``sample``.
+
+    One ``sample`` of a ``TensorDictReplayBuffer`` costs ~0.5 ms of bookkeeping on the
+    reference CPU whatever its size, about as much as a tenth of a DDPG update; drawing
+    ``prefetch * batch_size`` rows at once and handing them out as ``[batch_size]`` views
+    costs ~0.1 ms per batch. With the buffer's uniform ``RandomSampler`` (sampling with
+    replacement) and the buffer unchanged between the updates of a generation, that is
+    the same distribution as one call per update; the prefetched rows are dropped whenever
+    the buffer is extended. Any other sampler (prioritized, slice ...) or a buffer
+    transform keeps TorchRL's one call per update.
+
+    Args:
+        replay_buffer: the TorchRL replay buffer.
+        batch_size: rows per update batch.
+
+    Keyword Args:
+        prefetch: batches drawn per buffer call (>= 1; 1 is TorchRL's behaviour).
+        **kwargs: :class:`~torchrl.trainers.ReplayBufferTrainer` options.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100))
+        >>> hook = PrefetchReplayBufferTrainer(rb, batch_size=4, prefetch=8)
+        >>> _ = hook.extend(TensorDict(x=torch.arange(10.0), batch_size=[10]))
+        >>> hook.sample(None)["x"].shape
+        torch.Size([4])
+    """
+
+    def __init__(self, replay_buffer, batch_size: int, *, prefetch: int = 64, **kwargs: Any) -> None:
+        if not isinstance(prefetch, int) or prefetch < 1:
+            raise ValueError(f"prefetch must be an integer >= 1, got {prefetch!r}")
+        super().__init__(replay_buffer, batch_size=batch_size, **kwargs)
+        self.prefetch = prefetch
+        self._queue: list[TensorDictBase] = []
+        transform = getattr(replay_buffer, "_transform", None)
+        self.prefetches = (
+            prefetch > 1
+            and type(getattr(replay_buffer, "sampler", None)) is RandomSampler
+            and (transform is None or len(transform) == 0)
+            and not getattr(self, "iterate", False)
+        )
+
+    def extend(self, batch: TensorDictBase) -> TensorDictBase:
+        self._queue.clear()
+        return super().extend(batch)
+
+    def sample(self, batch: TensorDictBase) -> TensorDictBase:
+        if not self.prefetches:
+            return super().sample(batch)
+        if not self._queue:
+            rows = self.replay_buffer.sample(batch_size=self.batch_size * self.prefetch)
+            self._queue = list(rows.reshape(self.prefetch, self.batch_size).unbind(0))
+            self._queue.reverse()
+        sample = self._queue.pop()
+        return sample.to(self.device) if self.device is not None else sample
 
 
 def _no_loss(batch: TensorDictBase) -> TensorDictBase:  # EA alone: never called

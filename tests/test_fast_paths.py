@@ -1,5 +1,7 @@
-"""The hand-written MLP kernels and the fused DDPG / TD3 updates against autograd and the
-TorchRL losses they replace on the hot path."""
+"""The hot-path implementations against what they replace: the hand-written MLP kernels
+against autograd, the fused DDPG / TD3 updates against the TorchRL losses, LeanAdam against
+Adam, ForeachSoftUpdate against SoftUpdate, CriticFitness' kernel path against its module
+path, and the prefetching replay-buffer hook's batches."""
 
 from __future__ import annotations
 
@@ -174,3 +176,49 @@ def test_foreach_soft_update_is_soft_update():
         torch.testing.assert_close(target.get(key), value)
         # 0.3 of the way from the old target to the moved source
         torch.testing.assert_close(target.get(key), before.get(key).lerp(source.get(key).detach(), 0.3))
+
+
+@pytest.mark.parametrize("twin", [False, True])
+def test_critic_fitness_kernel_path_matches_the_module_path(twin):
+    from torchrl_sc.fitness.critic import CriticFitness
+    from torchrl_sc.population import Population, make_actor
+
+    torch.manual_seed(5)
+    pop = Population.from_factory(lambda: make_actor(OBS, ACT), 6)
+    critic = TD3Agent(OBS, ACT).critics if twin else DDPGAgent(OBS, ACT).critic
+    states = torch.randn(300, OBS)
+    fast = CriticFitness(critic, k=300, chunk_size=64)
+    assert fast._kernels() is not None
+    slow = CriticFitness(critic, k=300, chunk_size=64)
+    slow._kernels = lambda: None  # force the module path (TensorDict critic calls)
+    torch.testing.assert_close(fast(pop, states), slow(pop, states), rtol=1e-5, atol=1e-6)
+    # a hand computation for one actor: mean_s Q(s, pi(s)) (min over the twins)
+    actions = pop(states, per_individual=False)[2]
+    td = TensorDict(observation=states, action=actions, batch_size=[300])
+    critics = critic if twin else [critic]
+    q = torch.stack([c(td.clone()).get("state_action_value") for c in critics]).amin(0)
+    torch.testing.assert_close(fast(pop, states)[2], q.mean(), rtol=1e-5, atol=1e-6)
+
+
+def test_prefetching_sampler_serves_fresh_uniform_batches():
+    from torchrl.data import LazyTensorStorage, TensorDictPrioritizedReplayBuffer, TensorDictReplayBuffer
+
+    from torchrl_sc.trainers.hybrid import PrefetchReplayBufferTrainer
+
+    torch.manual_seed(6)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000))
+    hook = PrefetchReplayBufferTrainer(rb, batch_size=8, prefetch=16)
+    assert hook.prefetches
+    hook.extend(TensorDict(x=torch.zeros(100), batch_size=[100]))
+    first = [hook.sample(None) for _ in range(3)]
+    assert all(b.batch_size == (8,) and bool((b["x"] == 0).all()) for b in first)
+    # rows already drawn are dropped on extend: the next batches can see the new data
+    hook.extend(TensorDict(x=torch.ones(900), batch_size=[900]))
+    seen = torch.cat([hook.sample(None)["x"] for _ in range(50)])
+    assert 0.8 < seen.mean() < 0.98  # 900 of 1000 rows are ones
+    # 50 batches from 4 buffer calls, not 50
+    assert len(hook._queue) == 14
+    with pytest.raises(ValueError, match="prefetch"):
+        PrefetchReplayBufferTrainer(rb, batch_size=8, prefetch=0)
+    prb = TensorDictPrioritizedReplayBuffer(alpha=0.7, beta=0.5, storage=LazyTensorStorage(100))
+    assert not PrefetchReplayBufferTrainer(prb, batch_size=8).prefetches
