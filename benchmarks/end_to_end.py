@@ -45,7 +45,7 @@ def per_frame_env_seconds(trainer, trials: int, repeats: int = 3) -> float:
 
 def per_update_seconds(trainer, n: int = 200) -> float:
     rb, agent = trainer.replay_buffer, trainer.agent
-    batches = [rb.sample() for _ in range(n)]
+    batches = [rb.sample(batch_size=trainer.config.batch_size) for _ in range(n)]
     t0 = time.perf_counter()
     for b in batches:
         agent.update(b)

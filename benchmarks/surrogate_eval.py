@@ -3,8 +3,9 @@
 For n actors and an evaluation memory of k states, Eq. 5 costs ``n * k`` actor and critic
 forward passes. Measured, in the same process, medians of repeats:
 
-* ours: ``CriticFitness(critic, k=k, chunk_size=4096)`` (one vmapped actor call and one
-  critic call per chunk of states, all actors at once), in fp32 and in bf16 (autocast);
+* ours: ``CriticFitness(critic, k=k)`` with its defaults (128-state chunks, one batched
+  actor call and one critic-kernel call per chunk, all actors at once, the first layer's
+  state part once per chunk), in fp32 and in bf16 (``dtype=torch.bfloat16``);
 * baseline: the authors' SERL scripts' method, a Python loop over actors, each scoring
   the states in batches of 1,024 (``actor(s)`` then ``critic(s, a)``), fp32 and bf16;
 * the machine's GEMM throughput (4096 x 400 x 300, fp32 and bf16) turned into the time

@@ -171,25 +171,49 @@ class MLPKernel:
             cache.append(h)
         return h, cache
 
-    def forward_shared_prefix(self, weights: list[torch.Tensor], shared: torch.Tensor, per: torch.Tensor) -> torch.Tensor:
+    def forward_shared_prefix(
+        self, weights: list[torch.Tensor], shared: torch.Tensor, per: torch.Tensor, *, workspace: dict | None = None
+    ) -> torch.Tensor:
         """Output for the inputs ``cat([shared, per[i]], -1)`` of ``m`` groups at once, with
         the first layer's part for ``shared`` computed once: ``shared`` ``[B, s]`` (e.g. the
         evaluation states, the same for every actor), ``per`` ``[m, B, p]`` (each actor's
-        actions). Returns ``[m, B, out]``; no autograd, no cache (surrogate fitness)."""
+        actions). Returns ``[m, B, out]``; no autograd, no cache (surrogate fitness).
+
+        ``workspace``: a dict kept by the caller across calls of the same shapes; the
+        activations are then written into buffers allocated once and the activations run in
+        place. Fresh multi-MB tensors per call cost page faults that made the element-wise
+        layers ~2x slower on the reference machine. The returned tensor is one of those
+        buffers: use it before the next call with the same workspace.
+        """
         w0, b0 = weights[0], weights[1]
         if w0.ndim != 2:
             raise ValueError("forward_shared_prefix needs unstacked weights")
+        ws = workspace if workspace is not None else {}
+
+        def buffer(name: str, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+            key = (name, shape, dtype)
+            buf = ws.get(key)
+            if buf is None:
+                buf = ws[key] = torch.empty(shape, dtype=dtype)
+            return buf
+
         split = shared.shape[-1]
         m, rows = per.shape[0], per.shape[1]
         with torch.no_grad():
             base = torch.addmm(b0, shared, w0[:, :split].t()) if b0 is not None else shared @ w0[:, :split].t()
-            z = torch.matmul(per.reshape(m * rows, -1), w0[:, split:].t()).view(m, rows, -1).add_(base)
-            h = z.view(m * rows, -1)
-            act = self.layers[0][2]
-            if act is not None:
-                h = _ACTS[act][0](h)
-            if len(self.layers) > 1:
-                h, _ = MLPKernel(self.layers[1:]).forward(weights[2:], h, save=False)
+            h = buffer("z0", (m * rows, w0.shape[0]), base.dtype)
+            torch.mm(per.reshape(m * rows, -1), w0[:, split:].t(), out=h)
+            h.view(m, rows, -1).add_(base)
+            _activate_(self.layers[0][2], h, buffer)
+            for i in range(1, len(self.layers)):
+                w, b = weights[2 * i], weights[2 * i + 1]
+                out = buffer(f"z{i}", (m * rows, w.shape[0]), h.dtype)
+                if b is not None:
+                    torch.addmm(b, h, w.t(), out=out)
+                else:
+                    torch.mm(h, w.t(), out=out)
+                h = out
+                _activate_(self.layers[i][2], h, buffer)
         return h.view(m, rows, -1)
 
     def backward(
@@ -253,6 +277,21 @@ class MLPKernel:
             w0 = weights[0] if input_cols is None else weights[0][..., input_cols]
             gx = torch.bmm(gi, w0) if w0.ndim == 3 else gi @ w0
         return grads, gx
+
+
+def _activate_(act: type | None, h: torch.Tensor, buffer: Callable) -> None:
+    """Apply an activation in place (ELU through a reusable scratch buffer)."""
+    if act is None:
+        return
+    if act is nn.ELU:
+        scratch = buffer("elu", tuple(h.shape), h.dtype)
+        torch.clamp_max(h, 0, out=scratch)
+        scratch.exp_().sub_(1)
+        torch.maximum(h, scratch, out=h)
+    elif act is nn.Tanh:
+        h.tanh_()
+    else:
+        h.relu_()
 
 
 def mlp_apply(net: nn.Sequential, params: TensorDictBase, x: torch.Tensor, prefix: tuple[str, ...] = ()) -> torch.Tensor:

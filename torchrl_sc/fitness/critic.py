@@ -192,12 +192,13 @@ class CriticFitness(nn.Module):
         total = torch.zeros(n, dtype=torch.float64)
         if self.dtype is not None:
             kernels = [(k, [w.to(self.dtype) if w is not None else None for w in ws]) for k, ws in kernels]
+        workspaces: list[dict] = [{} for _ in kernels]  # activation buffers reused across chunks
         for start in range(0, states.shape[0], self.chunk_size):
             obs = states[start : start + self.chunk_size]
             actions = population(obs, per_individual=False)  # [n, c, act]
             if self.dtype is not None:
                 obs, actions = obs.to(self.dtype), actions.to(self.dtype)
-            values = [k.forward_shared_prefix(ws, obs, actions) for k, ws in kernels]
+            values = [k.forward_shared_prefix(ws, obs, actions, workspace=w) for (k, ws), w in zip(kernels, workspaces)]
             value = values[0] if len(values) == 1 else (
                 torch.stack(values).amin(0) if self.twin_reduce == "min" else torch.stack(values).mean(0)
             )
