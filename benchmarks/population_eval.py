@@ -7,6 +7,9 @@ actor, three ways, all in this process, with the *same* actors (same parameters)
 * ours: ``PopulationCollector(env_id, seed=...).evaluate(pop, trials=1, store=True)``: all
   10 episodes side by side in one ``BatchedGymEnv``, one vmapped policy call per step, the
   transitions assembled in TorchRL layout (as the trainers store them).
+* ours with worker processes: the same with ``PopulationCollector(env_id, seed=...,
+  workers=W)`` (``--workers``, default 1: the sub-envs split between this process and W
+  forked workers that step at the same time; same episodes).
 * plain gymnasium loop: for each individual ``i``, its own ``gymnasium.make(env_id)``
   (created once, outside the timing), ``reset(seed=...)`` with the seed that ours used for
   that individual's episode, then ``net(torch.as_tensor(obs)).numpy()`` under ``no_grad``
@@ -26,8 +29,8 @@ Hopper episodes; over 1,000 HalfCheetah steps the ~1-ulp difference between the 
 population forward and ``net(obs)`` is amplified by the dynamics, so ``replay_check`` also
 replays ours' stored actions in plain gymnasium (which must reproduce ours' returns).
 
-Ratio first: ours steps/s / plain gymnasium loop steps/s on Hopper-v5 (target >= 1.5 on the
-2-core reference machine). Writes ``benchmarks/results/population_eval[_quick].json``.
+Ratio first: ours (with workers, the trainers' default) steps/s / plain gymnasium loop
+steps/s on Hopper-v5 (target >= 1.5 on the 2-core reference machine). Writes ``benchmarks/results/population_eval[_quick].json``.
 
     python benchmarks/population_eval.py           # a few minutes
     python benchmarks/population_eval.py --quick   # smoke run, < 1 minute
@@ -106,13 +109,14 @@ def replay_check(env, nets, res) -> dict:
     }
 
 
-def bench_env(env_id: str, calls: int, repeats: int, seed: int) -> dict:
+def bench_env(env_id: str, calls: int, repeats: int, seed: int, workers: int = 1) -> dict:
     obs_dim, act_dim = check_env_id(env_id)
     torch.manual_seed(seed)
     pop = Population.from_factory(lambda: make_actor(obs_dim, act_dim), N)
     actors = [pop.individual(i) for i in range(N)]
     nets = [a.module for a in actors]
     collector = PopulationCollector(env_id, seed=seed)
+    collector_w = PopulationCollector(env_id, seed=seed, workers=workers)
     gym_envs = [gymnasium.make(env_id) for _ in range(N)]
     # MuJoCo observations are float64; DoubleToFloat is TorchRL's standard cast for float32 actors.
     trl_env = TransformedEnv(GymEnv(env_id), DoubleToFloat())
@@ -121,6 +125,7 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int) -> dict:
     # Warm-up, cheap: build the collector's batched env of N sub-envs, run the vmapped
     # forward once, one plain forward + reset, one short TorchRL rollout.
     collector._get_env(N)
+    collector_w._get_env(N)
     with torch.no_grad():
         pop(torch.zeros(N, obs_dim), per_individual=True)
         nets[0](torch.zeros(obs_dim))
@@ -128,8 +133,8 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int) -> dict:
     with torch.no_grad():
         trl_env.rollout(max_steps=5, policy=actors[0])
 
-    runs = {"ours": [], "plain_gymnasium": [], "naive_torchrl": []}
-    same, max_diff, same_lengths, first = True, 0.0, True, None
+    runs = {"ours": [], "ours_workers": [], "plain_gymnasium": [], "naive_torchrl": []}
+    same, max_diff, same_lengths, first, same_w = True, 0.0, True, None, True
     for _ in range(repeats):
         # ours
         t0 = time.perf_counter()
@@ -138,6 +143,13 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int) -> dict:
         steps = sum(r.frames for r in results)
         runs["ours"].append({"steps": steps, "episodes": N * calls, "seconds": dt, "steps_per_s": steps / dt})
         first = first if first is not None else results[0]
+        # ours, with worker processes (same seed stream: the same episodes)
+        t0 = time.perf_counter()
+        results_w = [collector_w.evaluate(pop, trials=1, store=True) for _ in range(calls)]
+        dt = time.perf_counter() - t0
+        steps = sum(r.frames for r in results_w)
+        runs["ours_workers"].append({"steps": steps, "episodes": N * calls, "seconds": dt, "steps_per_s": steps / dt})
+        same_w &= all(torch.equal(a.returns, b.returns) for a, b in zip(results, results_w))
         # plain gymnasium loop, on the same episode seeds
         steps, rets, lens, dt = 0, [], [], 0.0
         for r in results:
@@ -165,12 +177,16 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int) -> dict:
 
     replay = replay_check(gym_envs[0], nets, first)
     collector.shutdown()
+    collector_w.shutdown()
     for e in gym_envs:
         e.close()
     trl_env.close()
     med = {k: statistics.median(r["steps_per_s"] for r in v) for k, v in runs.items()}
-    per_repeat_ratio = [o["steps_per_s"] / p["steps_per_s"] for o, p in zip(runs["ours"], runs["plain_gymnasium"])]
+    per_repeat_ratio = [o["steps_per_s"] / p["steps_per_s"] for o, p in zip(runs["ours_workers"], runs["plain_gymnasium"])]
     return {
+        "ours_workers_over_plain_gymnasium": med["ours_workers"] / med["plain_gymnasium"],
+        "workers": workers,
+        "workers_same_returns_as_in_process": same_w,
         "obs_dim": obs_dim,
         "action_dim": act_dim,
         "calls_per_repeat": calls,
@@ -178,7 +194,7 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int) -> dict:
         "steps_per_s": med,
         "ours_over_plain_gymnasium": med["ours"] / med["plain_gymnasium"],
         "ours_over_naive_torchrl": med["ours"] / med["naive_torchrl"],
-        "ours_over_plain_per_repeat": per_repeat_ratio,
+        "ours_workers_over_plain_per_repeat": per_repeat_ratio,
         "mean_episode_length_ours": statistics.fmean(r["steps"] / r["episodes"] for r in runs["ours"]),
         "mean_episode_length_naive_torchrl": statistics.fmean(r["steps"] / r["episodes"] for r in runs["naive_torchrl"]),
         "same_returns": same,
@@ -197,6 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="2 repeats, fewer calls per repeat")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=1)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     calls = {"Hopper-v5": 20, "HalfCheetah-v5": 2}
@@ -204,17 +221,20 @@ def main(argv: list[str] | None = None) -> int:
         args.repeats, calls = 2, {"Hopper-v5": 3, "HalfCheetah-v5": 1}
     out = {}
     for env_id, c in calls.items():
-        res = bench_env(env_id, c, args.repeats, args.seed)
+        res = bench_env(env_id, c, args.repeats, args.seed, args.workers)
         out[env_id] = res
         m = res["steps_per_s"]
-        print(f"{env_id}: ours {m['ours']:.0f} steps/s, plain gymnasium {m['plain_gymnasium']:.0f}, "
+        print(f"{env_id}: ours {m['ours']:.0f} steps/s, with {args.workers} worker(s) {m['ours_workers']:.0f} "
+              f"(/plain {res['ours_workers_over_plain_gymnasium']:.2f}, same returns {res['workers_same_returns_as_in_process']}), plain gymnasium {m['plain_gymnasium']:.0f}, "
               f"naive TorchRL {m['naive_torchrl']:.0f}; ours/plain {res['ours_over_plain_gymnasium']:.2f}, "
               f"ours/naive {res['ours_over_naive_torchrl']:.2f}; mean episode length "
               f"{res['mean_episode_length_ours']:.0f}; same returns {res['same_returns']}", flush=True)
     payload = {
-        "ratio": out["Hopper-v5"]["ours_over_plain_gymnasium"],
-        "ratio_definition": "Hopper-v5, n=10 actors, 1 episode each: PopulationCollector.evaluate env-steps/s / "
-                            "plain per-individual gymnasium loop env-steps/s (medians); target >= 1.5 on 2 cores",
+        "ratio": out["Hopper-v5"]["ours_workers_over_plain_gymnasium"],
+        "ratio_definition": f"Hopper-v5, n=10 actors, 1 episode each: PopulationCollector(workers={args.workers}).evaluate "
+                            "env-steps/s / plain per-individual gymnasium loop env-steps/s (medians); target >= 1.5 on 2 cores",
+        "in_process_ours_over_plain_gymnasium": out["Hopper-v5"]["ours_over_plain_gymnasium"],
+        "halfcheetah_ours_workers_over_plain_gymnasium": out["HalfCheetah-v5"]["ours_workers_over_plain_gymnasium"],
         "ours_over_naive_torchrl_hopper": out["Hopper-v5"]["ours_over_naive_torchrl"],
         "halfcheetah_ours_over_plain_gymnasium": out["HalfCheetah-v5"]["ours_over_plain_gymnasium"],
         "halfcheetah_ours_over_naive_torchrl": out["HalfCheetah-v5"]["ours_over_naive_torchrl"],

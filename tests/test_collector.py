@@ -85,3 +85,23 @@ def test_batched_env_specs_and_partial_steps():
     out = env.step(td)["next"]
     assert out["reward"][1] == 0 and bool(out["done"][1]) and not bool(out["done"][0])
     env.close()
+
+
+def test_worker_processes_give_the_same_episodes_and_exit_on_close():
+    import multiprocessing as mp
+
+    torch.manual_seed(0)
+    pop = Population.from_factory(lambda: make_actor(11, 3), 5)
+    results = []
+    for workers in (0, 2):
+        collector = PopulationCollector(lambda b, w=workers: BatchedGymEnv("Hopper-v5", b, workers=w), seed=3)
+        results.append(collector.evaluate(pop, trials=2))
+        assert collector.env.workers == workers
+        collector.shutdown()
+    a, b = results
+    assert torch.equal(a.returns, b.returns) and torch.equal(a.lengths, b.lengths)
+    assert torch.equal(a.transitions["next", "observation"], b.transitions["next", "observation"])
+    assert a.frames == b.frames > 10 * 10
+    assert not [p for p in mp.active_children() if p.name.startswith("Fork")]
+    with pytest.raises(ValueError, match="workers"):
+        BatchedGymEnv("Hopper-v5", 2, workers=-1)

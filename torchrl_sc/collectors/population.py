@@ -142,6 +142,9 @@ class PopulationCollector:
             demand). Extra episodes wait for a free sub-env.
         seed: seeds the episode-seed stream; each episode is reset with its own seed,
             reported in :attr:`EvaluationResult.seeds`.
+        workers: for a gymnasium id, worker processes of the
+            :class:`~torchrl_sc.envs.BatchedGymEnv` (``0``: all sub-envs in this process).
+            Same episodes either way.
 
     Examples:
         >>> from torchrl_sc.population import make_actor
@@ -160,12 +163,15 @@ class PopulationCollector:
         *,
         num_envs: int | None = None,
         seed: int | None = None,
+        workers: int = 0,
     ) -> None:
         if num_envs is not None and num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if not isinstance(workers, int) or workers < 0:
+            raise ValueError(f"workers must be an integer >= 0, got {workers!r}")
         if isinstance(env, str):
             env_id = env
-            env = lambda b: BatchedGymEnv(env_id, b)  # noqa: E731
+            env = lambda b: BatchedGymEnv(env_id, b, workers=workers)  # noqa: E731
         self._make_env = env
         self._fixed_num_envs = num_envs
         self._env: EnvBase | None = None

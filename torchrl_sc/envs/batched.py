@@ -9,10 +9,19 @@ with batch size ``[B]`` that builds *one* TensorDict per step for all ``B`` sub-
 steps only the sub-envs named by the ``"_step"`` mask (the partial-step convention of
 TorchRL's batched envs), and resets sub-envs individually with an explicit per-episode
 seed, so an episode can be reproduced exactly with plain gymnasium.
+
+With ``workers=w`` the sub-envs are split into ``w + 1`` contiguous groups: the first is
+stepped in this process, each other group in a forked worker process, all at the same
+time (actions, observations, rewards and flags go through shared memory, one pipe message
+per worker per step). The episodes are identical to ``workers=0``; on the 2-core
+reference machine one worker makes real population evaluation ~1.5-1.8x faster
+(``benchmarks/population_eval.py``, ``docs/performance.md``).
 """
 
 from __future__ import annotations
 
+import multiprocessing as mp
+import os
 from collections.abc import Callable, Sequence
 
 import gymnasium as gym
@@ -60,6 +69,62 @@ def check_env_id(env_id: str) -> tuple[int, int]:
         env.close()
 
 
+class _Shared:
+    """The step buffers of a :class:`BatchedGymEnv`, in shared memory when workers run."""
+
+    def __init__(self, num_envs: int, obs_dim: int, action_dim: int, shared: bool) -> None:
+        def array(shape: tuple[int, ...], dtype) -> np.ndarray:
+            if not shared:
+                return np.zeros(shape, dtype=dtype)
+            raw = mp.RawArray("b", int(np.prod(shape)) * np.dtype(dtype).itemsize)
+            return np.frombuffer(raw, dtype=dtype).reshape(shape)
+
+        self.obs = array((num_envs, obs_dim), np.float32)
+        self.action = array((num_envs, action_dim), np.float32)
+        self.reward = array((num_envs,), np.float32)
+        self.terminated = array((num_envs,), np.bool_)
+        self.truncated = array((num_envs,), np.bool_)
+
+
+def _step_envs(envs: dict[int, gym.Env], buf: _Shared, indices: Sequence[int]) -> None:
+    for i in indices:
+        obs, r, term, trunc, _ = envs[i].step(buf.action[i])
+        buf.obs[i] = obs
+        buf.reward[i] = r
+        buf.terminated[i] = term
+        buf.truncated[i] = trunc
+
+
+def _reset_envs(envs: dict[int, gym.Env], buf: _Shared, todo: Sequence[tuple[int, int]]) -> None:
+    for i, seed in todo:
+        obs, _ = envs[i].reset(seed=seed)
+        buf.obs[i] = obs
+
+
+def _worker(conn, env_fn: Callable[[str], gym.Env], env_id: str, indices: list[int], buf: _Shared) -> None:
+    """Worker process: owns the sub-envs ``indices``; steps / resets them on command."""
+    envs = {i: env_fn(env_id) for i in indices}
+    conn.send(("ready", None))
+    try:
+        while True:
+            cmd, arg = conn.recv()
+            if cmd == "step":
+                _step_envs(envs, buf, arg)
+            elif cmd == "reset":
+                _reset_envs(envs, buf, arg)
+            elif cmd == "seed_spaces":
+                for i, env in envs.items():
+                    env.action_space.seed(None if arg is None else arg + i)
+            elif cmd == "close":
+                break
+            conn.send(("ok", None))
+    except (EOFError, KeyboardInterrupt):  # parent gone
+        pass
+    finally:
+        for env in envs.values():
+            env.close()
+
+
 class BatchedGymEnv(EnvBase):
     """``num_envs`` gymnasium environments behind one TorchRL env of batch size ``[num_envs]``.
 
@@ -70,6 +135,10 @@ class BatchedGymEnv(EnvBase):
     Keyword Args:
         env_fn: factory ``env_id -> gymnasium.Env`` (default :func:`make_gym_env`).
         device: device of the produced tensors (default CPU).
+        workers: extra processes stepping sub-envs in parallel (``0``: all in this
+            process; at most ``num_envs - 1``). Workers are forked (Linux / macOS with the
+            ``fork`` start method available), so ``env_fn`` need not be picklable; they
+            exit with :meth:`close` or with this process.
 
     Partial steps: if the input TensorDict holds a boolean ``"_step"`` entry of shape
     ``[B]``, only those sub-envs are stepped; the others return their last observation,
@@ -95,14 +164,22 @@ class BatchedGymEnv(EnvBase):
         *,
         env_fn: Callable[[str], gym.Env] = make_gym_env,
         device: torch.device | str | None = None,
+        workers: int = 0,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if not isinstance(workers, int) or workers < 0:
+            raise ValueError(f"workers must be an integer >= 0, got {workers!r}")
+        workers = min(workers, num_envs - 1)
+        if workers and "fork" not in mp.get_all_start_methods():  # pragma: no cover - Windows
+            workers = 0
         super().__init__(device=device or "cpu", batch_size=torch.Size([num_envs]))
         self.env_id = env_id
-        self.envs = [env_fn(env_id) for _ in range(num_envs)]
-        space = self.envs[0].action_space
-        obs_space = self.envs[0].observation_space
+        groups = np.array_split(np.arange(num_envs), workers + 1)
+        self._local = [int(i) for i in groups[0]]
+        probe = env_fn(env_id)
+        space = probe.action_space
+        obs_space = probe.observation_space
         if not isinstance(space, gym.spaces.Box):
             raise ValueError(f"env: {env_id!r} must have a Box action space, got {space}")
         self.obs_dim = int(obs_space.shape[0])
@@ -122,17 +199,65 @@ class BatchedGymEnv(EnvBase):
             truncated=Categorical(2, (B, 1), dtype=torch.bool, device=self.device),
             shape=(B,),
         )
-        self._obs = np.zeros((B, self.obs_dim), dtype=np.float32)
+        self._buf = _Shared(B, self.obs_dim, self.action_dim, shared=workers > 0)
+        self._obs = self._buf.obs
         self._rng = np.random.default_rng()
+        self.envs: dict[int, gym.Env] = {self._local[0]: probe}
+        for i in self._local[1:]:
+            self.envs[i] = env_fn(env_id)
+        self._workers: list[tuple[mp.Process, object, list[int]]] = []
+        if workers:
+            ctx = mp.get_context("fork")
+            for group in groups[1:]:
+                idx = [int(i) for i in group]
+                parent, child = ctx.Pipe()
+                proc = ctx.Process(target=_worker, args=(child, env_fn, env_id, idx, self._buf), daemon=True)
+                proc.start()
+                child.close()
+                self._workers.append((proc, parent, idx))
+            for _, conn, _ in self._workers:
+                conn.recv()  # "ready"
+        self._owner = np.full(B, -1, dtype=np.int64)  # -1: this process, else worker index
+        for w, (_, _, idx) in enumerate(self._workers):
+            self._owner[idx] = w
+        self.is_closed = False  # EnvBase starts "closed" for non-wrapper envs; we own resources
 
     @property
     def num_envs(self) -> int:
         return self.batch_size[0]
 
+    @property
+    def workers(self) -> int:
+        """Number of worker processes."""
+        return len(self._workers)
+
+    def _dispatch(self, cmd: str, per_index: Sequence, key=lambda item: item) -> None:
+        """Run ``cmd`` for the items of ``per_index`` (indices, or ``(index, ...)`` pairs):
+        workers' items are sent first, this process's are done meanwhile, then wait."""
+        if not self._workers:
+            (_step_envs if cmd == "step" else _reset_envs)(self.envs, self._buf, list(per_index))
+            return
+        buckets: list[list] = [[] for _ in self._workers]
+        local = []
+        for item in per_index:
+            owner = self._owner[key(item)]
+            (local if owner < 0 else buckets[owner]).append(item)
+        busy = []
+        for (_, conn, _), items in zip(self._workers, buckets):
+            if items:
+                conn.send((cmd, items))
+                busy.append(conn)
+        (_step_envs if cmd == "step" else _reset_envs)(self.envs, self._buf, local)
+        for conn in busy:
+            conn.recv()
+
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)
-        for i, env in enumerate(self.envs):
+        for i, env in self.envs.items():
             env.action_space.seed(None if seed is None else seed + i)
+        for _, conn, _ in self._workers:
+            conn.send(("seed_spaces", seed))
+            conn.recv()
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         B = self.num_envs
@@ -144,10 +269,8 @@ class BatchedGymEnv(EnvBase):
             if SEED_KEY in tensordict.keys():
                 seeds = tensordict.get(SEED_KEY).reshape(B).tolist()
         todo = range(B) if mask is None else mask.nonzero().flatten().tolist()
-        for i in todo:
-            seed = int(seeds[i]) if seeds is not None else int(self._rng.integers(2**31 - 1))
-            obs, _ = self.envs[i].reset(seed=seed)
-            self._obs[i] = obs
+        pairs = [(i, int(seeds[i]) if seeds is not None else int(self._rng.integers(2**31 - 1))) for i in todo]
+        self._dispatch("reset", pairs, key=lambda item: item[0])
         false = torch.zeros((B, 1), dtype=torch.bool, device=self.device)
         return TensorDict(
             observation=torch.from_numpy(self._obs.copy()).to(self.device),
@@ -160,22 +283,18 @@ class BatchedGymEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         B = self.num_envs
-        actions = tensordict.get("action").detach().cpu().numpy()
+        buf = self._buf
+        buf.action[:] = tensordict.get("action").detach().cpu().numpy()
         step_mask = tensordict.get("_step", None)
-        active = range(B) if step_mask is None else step_mask.reshape(B).nonzero().flatten().tolist()
+        active = list(range(B)) if step_mask is None else step_mask.reshape(B).nonzero().flatten().tolist()
+        self._dispatch("step", active)
         reward = np.zeros((B, 1), dtype=np.float32)
         terminated = np.ones((B, 1), dtype=bool) if step_mask is not None else np.zeros((B, 1), dtype=bool)
         truncated = np.zeros((B, 1), dtype=bool)
-        for i in active:
-            obs, r, term, trunc, _ = self.envs[i].step(actions[i])
-            self._obs[i] = obs
-            reward[i, 0] = r
-            terminated[i, 0] = term
-            truncated[i, 0] = trunc
-        if step_mask is not None:
-            # sub-envs that were not stepped report done (terminated) and no reward
-            inactive = ~step_mask.reshape(B).cpu().numpy()
-            truncated[inactive] = False
+        reward[active, 0] = buf.reward[active]
+        terminated[active, 0] = buf.terminated[active]
+        truncated[active, 0] = buf.truncated[active]
+        # sub-envs that were not stepped report done (terminated), no reward, their last obs
         done = terminated | truncated
         return TensorDict(
             observation=torch.from_numpy(self._obs.copy()).to(self.device),
@@ -188,7 +307,17 @@ class BatchedGymEnv(EnvBase):
         )
 
     def close(self, *, raise_if_closed: bool = True) -> None:
-        for env in getattr(self, "envs", []):
+        for proc, conn, _ in getattr(self, "_workers", []):
+            try:
+                conn.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+            proc.join(timeout=5)
+            if proc.is_alive():  # pragma: no cover - a stuck env
+                proc.kill()
+        if hasattr(self, "_workers"):
+            self._workers = []
+        for env in getattr(self, "envs", {}).values():
             env.close()
         try:
             super().close(raise_if_closed=raise_if_closed)

@@ -70,8 +70,8 @@ def _build(
     torch.set_num_threads(cfg.threads)
     obs_dim, action_dim = check_env_id(cfg.env)
     state = GenerationState()
-    evaluator = PopulationCollector(cfg.env, seed=cfg.seed)
-    tester = PopulationCollector(cfg.env, seed=cfg.seed + 1_000_003)
+    evaluator = PopulationCollector(cfg.env, seed=cfg.seed, workers=cfg.env_workers)
+    tester = PopulationCollector(cfg.env, seed=cfg.seed + 1_000_003, workers=cfg.env_workers)
     assert cfg.batch_size is not None and cfg.learning_starts is not None
 
     population = None
@@ -219,6 +219,7 @@ def _build(
         mean_policy=mean_policy,
     )
     trainer.test_hook.register(trainer)
+    trainer.register_op("shutdown", tester.shutdown)  # the evaluator is the collector's (closed by TorchRL)
     csv_path = trainer.run_dir / "progress.csv" if trainer.run_dir is not None else None
     trainer.log_hook = GenerationLogHook(state, csv_path=csv_path, test_hook=trainer.test_hook)
     trainer.log_hook.register(trainer)
