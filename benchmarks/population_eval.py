@@ -29,8 +29,9 @@ Hopper episodes; over 1,000 HalfCheetah steps the ~1-ulp difference between the 
 population forward and ``net(obs)`` is amplified by the dynamics, so ``replay_check`` also
 replays ours' stored actions in plain gymnasium (which must reproduce ours' returns).
 
-Ratio first: ours (with workers, the trainers' default) steps/s / plain gymnasium loop
-steps/s on Hopper-v5 (target >= 1.5 on the 2-core reference machine). Writes ``benchmarks/results/population_eval[_quick].json``.
+Ratio first: ours (in-process, the trainers' default ``env_workers=0``) steps/s / plain
+gymnasium loop steps/s on Hopper-v5 (target >= 1.5 on the 2-core reference machine); the
+worker figures follow. Writes ``benchmarks/results/population_eval[_quick].json``.
 
     python benchmarks/population_eval.py           # a few minutes
     python benchmarks/population_eval.py --quick   # smoke run, < 1 minute
@@ -182,7 +183,7 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int, workers: int = 1
         e.close()
     trl_env.close()
     med = {k: statistics.median(r["steps_per_s"] for r in v) for k, v in runs.items()}
-    per_repeat_ratio = [o["steps_per_s"] / p["steps_per_s"] for o, p in zip(runs["ours_workers"], runs["plain_gymnasium"])]
+    per_repeat_ratio = [o["steps_per_s"] / p["steps_per_s"] for o, p in zip(runs["ours"], runs["plain_gymnasium"])]
     return {
         "ours_workers_over_plain_gymnasium": med["ours_workers"] / med["plain_gymnasium"],
         "workers": workers,
@@ -194,7 +195,7 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int, workers: int = 1
         "steps_per_s": med,
         "ours_over_plain_gymnasium": med["ours"] / med["plain_gymnasium"],
         "ours_over_naive_torchrl": med["ours"] / med["naive_torchrl"],
-        "ours_workers_over_plain_per_repeat": per_repeat_ratio,
+        "ours_over_plain_per_repeat": per_repeat_ratio,
         "mean_episode_length_ours": statistics.fmean(r["steps"] / r["episodes"] for r in runs["ours"]),
         "mean_episode_length_naive_torchrl": statistics.fmean(r["steps"] / r["episodes"] for r in runs["naive_torchrl"]),
         "same_returns": same,
@@ -230,10 +231,11 @@ def main(argv: list[str] | None = None) -> int:
               f"ours/naive {res['ours_over_naive_torchrl']:.2f}; mean episode length "
               f"{res['mean_episode_length_ours']:.0f}; same returns {res['same_returns']}", flush=True)
     payload = {
-        "ratio": out["Hopper-v5"]["ours_workers_over_plain_gymnasium"],
-        "ratio_definition": f"Hopper-v5, n=10 actors, 1 episode each: PopulationCollector(workers={args.workers}).evaluate "
-                            "env-steps/s / plain per-individual gymnasium loop env-steps/s (medians); target >= 1.5 on 2 cores",
-        "in_process_ours_over_plain_gymnasium": out["Hopper-v5"]["ours_over_plain_gymnasium"],
+        "ratio": out["Hopper-v5"]["ours_over_plain_gymnasium"],
+        "ratio_definition": "Hopper-v5, n=10 actors, 1 episode each: PopulationCollector.evaluate (in-process, the trainers' "
+                            "default) env-steps/s / plain per-individual gymnasium loop env-steps/s (medians); target >= 1.5 on 2 cores",
+        "workers": args.workers,
+        "hopper_ours_workers_over_plain_gymnasium": out["Hopper-v5"]["ours_workers_over_plain_gymnasium"],
         "halfcheetah_ours_workers_over_plain_gymnasium": out["HalfCheetah-v5"]["ours_workers_over_plain_gymnasium"],
         "ours_over_naive_torchrl_hopper": out["Hopper-v5"]["ours_over_naive_torchrl"],
         "halfcheetah_ours_over_plain_gymnasium": out["HalfCheetah-v5"]["ours_over_plain_gymnasium"],
