@@ -201,7 +201,11 @@ def test_critic_fitness_kernel_path_matches_the_module_path(twin):
 
 
 def test_prefetching_sampler_serves_fresh_uniform_batches():
-    from torchrl.data import LazyTensorStorage, TensorDictPrioritizedReplayBuffer, TensorDictReplayBuffer
+    from torchrl.data import (
+        LazyTensorStorage,
+        TensorDictPrioritizedReplayBuffer,
+        TensorDictReplayBuffer,
+    )
 
     from torchrl_sc.trainers.hybrid import PrefetchReplayBufferTrainer
 

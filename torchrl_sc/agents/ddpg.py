@@ -23,7 +23,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import MLP, ValueOperator
-from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+from torchrl.objectives import DDPGLoss, ValueEstimators
 from torchrl.trainers import OptimizationStepper, Trainer
 
 from torchrl_sc.agents.fused import FusedActorCritic
@@ -124,6 +124,15 @@ class DDPGOptimizationStepper(OptimizationStepper):
         """Whether updates run through the fused path."""
         return self._fused is not None
 
+    def _apply_gradients(self) -> None:
+        """Clip the critic's gradient norm (ERL), step both optimisers, drop the grads."""
+        if self.critic_grad_clip is not None:
+            nn.utils.clip_grad_norm_(self._critic_params, self.critic_grad_clip)
+        self.critic_optim.step()
+        self.actor_optim.step()
+        self.actor_optim.zero_grad(set_to_none=True)
+        self.critic_optim.zero_grad(set_to_none=True)
+
     def _fused_update(self, parts: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
         """``DDPGLoss`` + backward + clipping + both Adam steps, fused (same math: the actor
         loss sees the critic before this update's critic step, as in the summed backward)."""
@@ -145,12 +154,7 @@ class DDPGOptimizationStepper(OptimizationStepper):
         )
         f.set_grads(weights, grads)
         actor_action.backward(grad_x)
-        if self.critic_grad_clip is not None:
-            nn.utils.clip_grad_norm_(self._critic_params, self.critic_grad_clip)
-        self.critic_optim.step()
-        self.actor_optim.step()
-        self.actor_optim.zero_grad(set_to_none=True)
-        self.critic_optim.zero_grad(set_to_none=True)
+        self._apply_gradients()
         td_error = diff.squeeze(-1).pow(2)
         return -q_actor.mean(), td_error.mean(), q.squeeze(-1), td_error
 
@@ -158,12 +162,7 @@ class DDPGOptimizationStepper(OptimizationStepper):
         losses = self.loss(sub_batch)
         loss_actor, loss_value = losses.get("loss_actor"), losses.get("loss_value")
         (loss_actor + loss_value).backward()
-        if self.critic_grad_clip is not None:
-            nn.utils.clip_grad_norm_(self._critic_params, self.critic_grad_clip)
-        self.critic_optim.step()
-        self.actor_optim.step()
-        self.actor_optim.zero_grad(set_to_none=True)
-        self.critic_optim.zero_grad(set_to_none=True)
+        self._apply_gradients()
         return loss_actor.detach(), loss_value.detach(), losses.get("pred_value").detach()
 
     def step(self, trainer: Trainer | None, sub_batch: TensorDictBase) -> TensorDictBase:

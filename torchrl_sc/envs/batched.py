@@ -21,7 +21,6 @@ reference machine one worker makes real population evaluation ~1.5-1.8x faster
 from __future__ import annotations
 
 import multiprocessing as mp
-import os
 from collections.abc import Callable, Sequence
 
 import gymnasium as gym

@@ -35,7 +35,11 @@ from tensordict.nn import TensorDictModule
 from torchrl.data.replay_buffers.samplers import RandomSampler
 from torchrl.trainers import ReplayBufferTrainer, Trainer, TrainerHookBase
 
-from torchrl_sc.collectors.population import EvaluationResult, OUNoise, PopulationCollector
+from torchrl_sc.collectors.population import (
+    EvaluationResult,
+    OUNoise,
+    PopulationCollector,
+)
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult
 from torchrl_sc.population import Population
 
