@@ -22,7 +22,8 @@ class LeanAdam(torch.optim.Adam):
     same fused kernel (``torch._fused_adam_``) directly: identical update rule, state and
     ``state_dict``. It falls back to the parent's ``step`` whenever the cache cannot be
     used (closure, a parameter without ``.grad``, AMSGrad / maximize / weight decay /
-    capturable / differentiable settings, states replaced by ``load_state_dict``).
+    capturable / differentiable settings, states replaced by ``load_state_dict``, inside
+    ``torch.compile``).
 
     Examples:
         >>> p = torch.zeros(3, requires_grad=True)
@@ -56,7 +57,8 @@ class LeanAdam(torch.optim.Adam):
 
     @torch.no_grad()
     def step(self, closure=None):  # type: ignore[override]
-        if closure is None and self._lean is not None:
+        # under torch.compile the parent's step is what dynamo knows how to trace
+        if closure is None and self._lean is not None and not torch.compiler.is_compiling():
             grads = [[p.grad for p in entry[1]] for entry in self._lean]
             if all(g is not None for gs in grads for g in gs) and self._states_unchanged():
                 for (group, params, exp_avgs, exp_avg_sqs, steps), gs in zip(self._lean, grads):
