@@ -226,3 +226,18 @@ def test_prefetching_sampler_serves_fresh_uniform_batches():
         PrefetchReplayBufferTrainer(rb, batch_size=8, prefetch=0)
     prb = TensorDictPrioritizedReplayBuffer(alpha=0.7, beta=0.5, storage=LazyTensorStorage(100))
     assert not PrefetchReplayBufferTrainer(prb, batch_size=8).prefetches
+
+
+def test_fused_path_follows_a_replaced_value_estimator():
+    from torchrl.objectives import ValueEstimators
+
+    torch.manual_seed(7)
+    ref, fused = DDPGAgent(OBS, ACT, fused=False), DDPGAgent(OBS, ACT)
+    fused.load_state_dict(ref.state_dict())
+    for agent in (ref, fused):  # a new discount after construction
+        agent.loss.make_value_estimator(ValueEstimators.TD0, gamma=0.5)
+    batch = _batch(32, seed=0)
+    torch.testing.assert_close(fused.update(batch.clone())["loss_value"], ref.update(batch.clone())["loss_value"])
+    # an estimator the fused path does not implement: the TorchRL loss runs instead
+    fused.loss.make_value_estimator(ValueEstimators.TDLambda, gamma=0.9, lmbda=0.9)
+    assert fused.stepper.fused_actor_critic.unpack(batch) is None

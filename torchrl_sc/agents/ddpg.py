@@ -120,6 +120,11 @@ class DDPGOptimizationStepper(OptimizationStepper):
         self._update = torch.compile(self._eager_update) if compile else self._eager_update
 
     @property
+    def fused_actor_critic(self) -> FusedActorCritic | None:
+        """The fused path's pieces (``None`` when the TorchRL loss path runs)."""
+        return self._fused
+
+    @property
     def fused(self) -> bool:
         """Whether updates run through the fused path."""
         return self._fused is not None

@@ -21,6 +21,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from torch import nn
+from torchrl.objectives.value import TD0Estimator
 
 from torchrl_sc.kernels import MLPKernel, _sequential, mlp_apply
 
@@ -38,7 +39,7 @@ class FusedActorCritic:
     Attributes:
         critic: the critic's :class:`~torchrl_sc.kernels.MLPKernel`.
         obs_dim: observation width (the action columns of the critic input follow it).
-        gamma: the loss's TD(0) discount.
+        gamma: the loss's TD(0) discount (read from the loss on every use).
     """
 
     def __init__(self, loss, actor: nn.Sequential, actor_prefix: tuple, critic: MLPKernel, obs_dim: int) -> None:
@@ -52,7 +53,11 @@ class FusedActorCritic:
         self.reward_key = ("next", est_keys.reward)
         self.terminated_key = ("next", est_keys.terminated)
         self.next_obs_key = ("next", self.obs_key)
-        self.gamma = float(loss.value_estimator.gamma)
+
+    @property
+    def gamma(self) -> float:
+        """The loss's current TD(0) discount (read per call: the estimator can be replaced)."""
+        return float(self.loss.value_estimator.gamma)
 
     @classmethod
     def from_loss(cls, loss, critic_network: nn.Module) -> FusedActorCritic | None:
@@ -71,15 +76,16 @@ class FusedActorCritic:
             return None
         if list(critic_network.in_keys) != ["observation", "action"]:
             return None
-        if getattr(loss, "loss_function", "l2") != "l2" or getattr(loss, "_value_estimator", None) is None:
+        if getattr(loss, "loss_function", "l2") != "l2" or not isinstance(getattr(loss, "_value_estimator", None), TD0Estimator):
             return None
         obs_dim = layers[0].in_features
         return cls(loss, seq, prefix, kernel, obs_dim)
 
     def unpack(self, batch: TensorDictBase) -> tuple[torch.Tensor, ...] | None:
         """``(obs, action, next_obs, reward, terminated)`` of a flat ``[B]`` batch, or
-        ``None`` if the batch has another layout (then the TorchRL loss runs)."""
-        if batch.batch_dims != 1:
+        ``None`` if the batch has another layout or the loss's value estimator is no longer
+        TD(0) (then the TorchRL loss runs)."""
+        if batch.batch_dims != 1 or not isinstance(self.loss.value_estimator, TD0Estimator):
             return None
         return (
             batch.get(self.obs_key),

@@ -127,6 +127,11 @@ class TD3Stepper(TD3OptimizationStepper):
         return self._update_counter
 
     @property
+    def fused_actor_critic(self) -> FusedActorCritic | None:
+        """The fused path's pieces (``None`` when the TorchRL loss path runs)."""
+        return self._fused
+
+    @property
     def fused(self) -> bool:
         """Whether steps run through the fused path."""
         return self._fused is not None
@@ -281,7 +286,7 @@ class TD3Agent:
 
     def critic_update(self, batch: TensorDictBase) -> torch.Tensor:
         """One critic-only step (CEM-RL's ``critic.update``) and a soft target update."""
-        parts = self.stepper._fused.unpack(batch) if self.stepper.fused else None
+        parts = self.stepper.fused_actor_critic.unpack(batch) if self.stepper.fused else None
         if parts is not None:
             loss, _ = self.stepper.fused_critic_step(parts)
             self.target_updater.step()

@@ -141,7 +141,7 @@ class CEMRLActorHook(TrainerHookBase):
         params, leaves = stacked_params(self.population.params[idx])
         optim = make_adam(leaves, lr=self.agent.actor_lr)
         critic = self.agent.critic
-        fused = self.agent.stepper._fused
+        fused = self.agent.stepper.fused_actor_critic
         weights = fused.first_critic_weights(self.agent.loss.qvalue_network_params) if fused is not None else None
         q = torch.full((), float("nan"))
         for _ in range(steps):
