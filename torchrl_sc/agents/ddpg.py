@@ -26,7 +26,7 @@ from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import DDPGLoss, ValueEstimators
 from torchrl.trainers import OptimizationStepper, Trainer
 
-from torchrl_sc.agents.fused import FusedActorCritic
+from torchrl_sc.agents.fused import FusedStepperMixin
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.optim import ForeachSoftUpdate, make_adam
 from torchrl_sc.population import make_actor
@@ -67,7 +67,7 @@ def make_critic(
     return ValueOperator(net, in_keys=["observation", "action"])
 
 
-class DDPGOptimizationStepper(OptimizationStepper):
+class DDPGOptimizationStepper(FusedStepperMixin, OptimizationStepper):
     """One DDPG update: critic and actor Adam steps from one :class:`DDPGLoss` call.
 
     The actor loss is computed by TorchRL with the critic's parameters detached, so the
@@ -114,20 +114,8 @@ class DDPGOptimizationStepper(OptimizationStepper):
         self.compiled = bool(compile)
         if fused and compile:
             raise ValueError("fused must be False or None when compile=True (compile applies to the TorchRL-loss update)")
-        self._fused = None if (fused is False or compile) else FusedActorCritic.from_loss(loss, loss.value_network)
-        if fused and self._fused is None:
-            raise ValueError("fused=True needs an MLP actor (Linear/LayerNorm/activations) and a Linear/ELU|ReLU|Tanh critic on (observation, action)")
+        self._init_fused(loss, loss.value_network, False if compile else fused)
         self._update = torch.compile(self._eager_update) if compile else self._eager_update
-
-    @property
-    def fused_actor_critic(self) -> FusedActorCritic | None:
-        """The fused path's pieces (``None`` when the TorchRL loss path runs)."""
-        return self._fused
-
-    @property
-    def fused(self) -> bool:
-        """Whether updates run through the fused path."""
-        return self._fused is not None
 
     def _apply_gradients(self) -> None:
         """Clip the critic's gradient norm (ERL), step both optimisers, drop the grads."""

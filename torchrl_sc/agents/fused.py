@@ -25,7 +25,7 @@ from torchrl.objectives.value import TD0Estimator
 
 from torchrl_sc.kernels import MLPKernel, _sequential, mlp_apply
 
-__all__ = ["FusedActorCritic"]
+__all__ = ["FusedActorCritic", "FusedStepperMixin"]
 
 _ACTOR_LAYERS = (nn.Linear, nn.LayerNorm, nn.Tanh, nn.ReLU, nn.ELU)
 
@@ -137,3 +137,28 @@ class FusedActorCritic:
         for p, g in zip(weights, grads):
             if p is not None:
                 p.grad = g
+
+
+class FusedStepperMixin:
+    """What the DDPG and TD3 steppers share about choosing the fused path."""
+
+    _fused: FusedActorCritic | None = None
+
+    def _init_fused(self, loss, critic_network: nn.Module, fused: bool | None) -> None:
+        """``fused=None``: the fused path when supported; ``False``: never; ``True``: required."""
+        self._fused = None if fused is False else FusedActorCritic.from_loss(loss, critic_network)
+        if fused and self._fused is None:
+            raise ValueError(
+                "fused=True needs an MLP actor (Linear/LayerNorm/activations) and Linear/ELU|ReLU|Tanh "
+                "critics on (observation, action)"
+            )
+
+    @property
+    def fused_actor_critic(self) -> FusedActorCritic | None:
+        """The fused path's pieces (``None`` when the TorchRL loss path runs)."""
+        return self._fused
+
+    @property
+    def fused(self) -> bool:
+        """Whether updates run through the fused path."""
+        return self._fused is not None

@@ -29,7 +29,7 @@ from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
 from torchrl_sc.agents.ddpg import make_critic
-from torchrl_sc.agents.fused import FusedActorCritic
+from torchrl_sc.agents.fused import FusedStepperMixin
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.optim import ForeachSoftUpdate, make_adam
 from torchrl_sc.population import make_actor
@@ -89,7 +89,7 @@ class _Shim:
         return self.loss_module(sub_batch) if method is None else getattr(self.loss_module, method)(sub_batch)
 
 
-class TD3Stepper(TD3OptimizationStepper):
+class TD3Stepper(FusedStepperMixin, TD3OptimizationStepper):
     """TorchRL's TD3 stepper, plus the target-network update on actor steps only.
 
     Args:
@@ -118,28 +118,17 @@ class TD3Stepper(TD3OptimizationStepper):
         self.actor_updates = 0
         loss = target_updater.loss_module
         self.loss = loss
-        self._fused = None if fused is False else FusedActorCritic.from_loss(loss, loss.qvalue_network)
-        if fused and self._fused is None:
-            raise ValueError("fused=True needs an MLP actor (Linear/LayerNorm/activations) and Linear/ELU|ReLU|Tanh critics on (observation, action)")
+        self._init_fused(loss, loss.qvalue_network, fused)
 
     @property
     def num_updates(self) -> int:
         return self._update_counter
 
-    @property
-    def fused_actor_critic(self) -> FusedActorCritic | None:
-        """The fused path's pieces (``None`` when the TorchRL loss path runs)."""
-        return self._fused
-
-    @property
-    def fused(self) -> bool:
-        """Whether steps run through the fused path."""
-        return self._fused is not None
-
-    def _clip(self, trainer, params: list[torch.Tensor]) -> None:
+    def _clip(self, trainer, optimizer: torch.optim.Optimizer) -> None:
         clip_norm = getattr(trainer, "clip_norm", None)
         if clip_norm is None:
             return
+        params = list(self._params(optimizer))
         if getattr(trainer, "clip_grad_norm", True):
             torch.nn.utils.clip_grad_norm_(params, clip_norm)
         else:
@@ -161,7 +150,7 @@ class TD3Stepper(TD3OptimizationStepper):
         diff = q - target  # [2, B, 1]
         grads, _ = f.critic.backward(weights, cache, diff * (2.0 / obs.shape[0]))
         f.set_grads(weights, grads)
-        self._clip(trainer, list(self._params(self.optimizer_critic)))
+        self._clip(trainer, self.optimizer_critic)
         self.optimizer_critic.step()
         self.optimizer_critic.zero_grad(set_to_none=self.zero_grad_set_to_none)
         td_error = diff.squeeze(-1).pow(2)
@@ -175,7 +164,7 @@ class TD3Stepper(TD3OptimizationStepper):
         weights = f.first_critic_weights(loss.qvalue_network_params)
         q, grad_x = f.action_gradient(weights, obs, actor_action, -1.0 / obs.shape[0])
         actor_action.backward(grad_x)
-        self._clip(trainer, list(self._params(self.optimizer_actor)))
+        self._clip(trainer, self.optimizer_actor)
         self.optimizer_actor.step()
         self.optimizer_actor.zero_grad(set_to_none=self.zero_grad_set_to_none)
         return -q.mean()
