@@ -5,11 +5,16 @@ For each env (Hopper-v5, HalfCheetah-v5) one population of 10 randomly initialis
 actor, three ways, all in this process, with the *same* actors (same parameters):
 
 * ours: ``PopulationCollector(env_id, seed=...).evaluate(pop, trials=1, store=True)``: all
-  10 episodes side by side in one ``BatchedGymEnv``, one vmapped policy call per step, the
-  transitions assembled in TorchRL layout (as the trainers store them).
+  10 episodes side by side in one ``BatchedGymEnv``, one batched policy call per step, the
+  loop on the env's numpy step buffers, the transitions assembled in TorchRL layout (as the
+  trainers store them).
 * ours with worker processes: the same with ``PopulationCollector(env_id, seed=...,
   workers=W)`` (``--workers``, default 1: the sub-envs split between this process and W
-  forked workers that step at the same time; same episodes).
+  forked workers that step at the same time; same episodes). ``ours_workers``: the workers
+  poll shared memory while a call runs (``spin=True``, the default);
+  ``ours_workers_pipe``: woken through a pipe at every step (``spin=False``).
+* ours, TensorDict path: in-process, through ``EnvBase.step`` / ``reset`` with TensorDicts
+  at every step (the path any other TorchRL env takes).
 * plain gymnasium loop: for each individual ``i``, its own ``gymnasium.make(env_id)``
   (created once, outside the timing), ``reset(seed=...)`` with the seed that ours used for
   that individual's episode, then ``net(torch.as_tensor(obs)).numpy()`` under ``no_grad``
@@ -116,8 +121,16 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int, workers: int = 1
     pop = Population.from_factory(lambda: make_actor(obs_dim, act_dim), N)
     actors = [pop.individual(i) for i in range(N)]
     nets = [a.module for a in actors]
-    collector = PopulationCollector(env_id, seed=seed)
-    collector_w = PopulationCollector(env_id, seed=seed, workers=workers)
+    # ours: the trainers' default (in-process, numpy step buffers); with workers polling
+    # shared memory (spin, the collector's default with workers) or woken by pipes; and
+    # the TorchRL path (EnvBase.step + TensorDicts per step) that other envs take.
+    variants = {
+        "ours": PopulationCollector(env_id, seed=seed),
+        "ours_workers": PopulationCollector(env_id, seed=seed, workers=workers),
+        "ours_workers_pipe": PopulationCollector(env_id, seed=seed, workers=workers, spin=False),
+        "ours_tensordict_path": PopulationCollector(env_id, seed=seed),
+    }
+    variants["ours_tensordict_path"]._array_path = False
     gym_envs = [gymnasium.make(env_id) for _ in range(N)]
     # MuJoCo observations are float64; DoubleToFloat is TorchRL's standard cast for float32 actors.
     trl_env = TransformedEnv(GymEnv(env_id), DoubleToFloat())
@@ -125,8 +138,8 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int, workers: int = 1
 
     # Warm-up, cheap: build the collector's batched env of N sub-envs, run the vmapped
     # forward once, one plain forward + reset, one short TorchRL rollout.
-    collector._get_env(N)
-    collector_w._get_env(N)
+    for c in variants.values():
+        c._get_env(N)
     with torch.no_grad():
         pop(torch.zeros(N, obs_dim), per_individual=True)
         nets[0](torch.zeros(obs_dim))
@@ -134,23 +147,25 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int, workers: int = 1
     with torch.no_grad():
         trl_env.rollout(max_steps=5, policy=actors[0])
 
-    runs = {"ours": [], "ours_workers": [], "plain_gymnasium": [], "naive_torchrl": []}
-    same, max_diff, same_lengths, first, same_w = True, 0.0, True, None, True
+    runs = {k: [] for k in variants} | {"plain_gymnasium": [], "naive_torchrl": []}
+    same, max_diff, same_lengths, first = True, 0.0, True, None
+    same_variants = {k: True for k in variants if k != "ours"}
     for _ in range(repeats):
-        # ours
-        t0 = time.perf_counter()
-        results = [collector.evaluate(pop, trials=1, store=True) for _ in range(calls)]
-        dt = time.perf_counter() - t0
-        steps = sum(r.frames for r in results)
-        runs["ours"].append({"steps": steps, "episodes": N * calls, "seconds": dt, "steps_per_s": steps / dt})
+        # ours, each variant on the same seed stream: the same episodes
+        for name, collector in variants.items():
+            t0 = time.perf_counter()
+            res = [collector.evaluate(pop, trials=1, store=True) for _ in range(calls)]
+            dt = time.perf_counter() - t0
+            steps = sum(r.frames for r in res)
+            runs[name].append({"steps": steps, "episodes": N * calls, "seconds": dt, "steps_per_s": steps / dt})
+            if name == "ours":
+                results = res
+            else:
+                same_variants[name] &= all(
+                    torch.equal(a.returns, b.returns) and (a.transitions == b.transitions).all()
+                    for a, b in zip(results, res)
+                )
         first = first if first is not None else results[0]
-        # ours, with worker processes (same seed stream: the same episodes)
-        t0 = time.perf_counter()
-        results_w = [collector_w.evaluate(pop, trials=1, store=True) for _ in range(calls)]
-        dt = time.perf_counter() - t0
-        steps = sum(r.frames for r in results_w)
-        runs["ours_workers"].append({"steps": steps, "episodes": N * calls, "seconds": dt, "steps_per_s": steps / dt})
-        same_w &= all(torch.equal(a.returns, b.returns) for a, b in zip(results, results_w))
         # plain gymnasium loop, on the same episode seeds
         steps, rets, lens, dt = 0, [], [], 0.0
         for r in results:
@@ -177,8 +192,8 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int, workers: int = 1
         runs["naive_torchrl"].append({"steps": steps, "episodes": episodes, "seconds": dt, "steps_per_s": steps / dt})
 
     replay = replay_check(gym_envs[0], nets, first)
-    collector.shutdown()
-    collector_w.shutdown()
+    for c in variants.values():
+        c.shutdown()
     for e in gym_envs:
         e.close()
     trl_env.close()
@@ -187,7 +202,9 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int, workers: int = 1
     return {
         "ours_workers_over_plain_gymnasium": med["ours_workers"] / med["plain_gymnasium"],
         "workers": workers,
-        "workers_same_returns_as_in_process": same_w,
+        "ours_workers_pipe_over_plain_gymnasium": med["ours_workers_pipe"] / med["plain_gymnasium"],
+        "ours_tensordict_path_over_plain_gymnasium": med["ours_tensordict_path"] / med["plain_gymnasium"],
+        "variants_same_transitions_as_ours": same_variants,
         "obs_dim": obs_dim,
         "action_dim": act_dim,
         "calls_per_repeat": calls,
@@ -226,7 +243,8 @@ def main(argv: list[str] | None = None) -> int:
         out[env_id] = res
         m = res["steps_per_s"]
         print(f"{env_id}: ours {m['ours']:.0f} steps/s, with {args.workers} worker(s) {m['ours_workers']:.0f} "
-              f"(/plain {res['ours_workers_over_plain_gymnasium']:.2f}, same returns {res['workers_same_returns_as_in_process']}), plain gymnasium {m['plain_gymnasium']:.0f}, "
+              f"(/plain {res['ours_workers_over_plain_gymnasium']:.2f}), pipe workers {m['ours_workers_pipe']:.0f}, "
+              f"TensorDict path {m['ours_tensordict_path']:.0f}, same transitions {res['variants_same_transitions_as_ours']}, plain gymnasium {m['plain_gymnasium']:.0f}, "
               f"naive TorchRL {m['naive_torchrl']:.0f}; ours/plain {res['ours_over_plain_gymnasium']:.2f}, "
               f"ours/naive {res['ours_over_naive_torchrl']:.2f}; mean episode length "
               f"{res['mean_episode_length_ours']:.0f}; same returns {res['same_returns']}", flush=True)

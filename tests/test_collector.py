@@ -1,4 +1,7 @@
+import time
+
 import gymnasium as gym
+import numpy as np
 import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
@@ -105,3 +108,104 @@ def test_worker_processes_give_the_same_episodes_and_exit_on_close():
     assert not [p for p in mp.active_children() if p.name.startswith("Fork")]
     with pytest.raises(ValueError, match="workers"):
         BatchedGymEnv("Hopper-v5", 2, workers=-1)
+
+
+def _same_result(a, b):
+    return (
+        torch.equal(a.returns, b.returns)
+        and torch.equal(a.lengths, b.lengths)
+        and torch.equal(a.seeds, b.seeds)
+        and a.frames == b.frames
+        and set(a.transitions.keys(True, True)) == set(b.transitions.keys(True, True))
+        and all(torch.equal(a.transitions[k], b.transitions[k]) for k in a.transitions.keys(True, True))
+    )
+
+
+@pytest.mark.parametrize("workers,spin", [(0, False), (1, False), (2, True)])
+def test_array_path_gives_the_same_transitions_as_the_tensordict_path(workers, spin):
+    """The loop on BatchedGymEnv's numpy buffers (the default) against the TorchRL path
+    (EnvBase.step / reset with TensorDicts): same episodes, same transitions in the same
+    order, for population evaluation (with slots reused: num_envs < episodes) and for a
+    noisy single-actor rollout; also with workers, polled (spin) or woken by pipes."""
+    torch.manual_seed(0)
+    pop = Population.from_factory(lambda: make_actor(11, 3), 4)
+    actor = make_actor(11, 3)
+    out = []
+    for array_path in (False, True):
+        collector = PopulationCollector("Hopper-v5", seed=5, num_envs=3, workers=workers, spin=spin)
+        collector._array_path = array_path
+        res = collector.evaluate(pop, trials=2, index=[3, 0, 3])
+        noisy = collector.rollout(actor, 2, noise=OUNoise(3, generator=torch.Generator().manual_seed(2)))
+        test = collector.evaluate(pop, trials=1, store=False)
+        out.append((res, noisy, test, collector.frames))
+        assert collector.env.workers == workers
+        collector.shutdown()
+    (a, an, at, af), (b, bn, bt, bf) = out
+    assert _same_result(a, b) and _same_result(an, bn)
+    assert torch.equal(at.returns, bt.returns) and bt.transitions is None
+    assert af == bf == a.frames + an.frames
+    # individual 3 was asked for twice: both copies ran their own episodes
+    assert set(b.transitions["individual"].tolist()) == {0, 1, 2}
+
+
+def test_spinning_sessions_repeat_and_end_cleanly():
+    """Many spinning sessions in a row (a worker that entered its polling loop after the
+    parent posted a command used to wait forever), seeding and closing inside one."""
+    import multiprocessing as mp
+
+    env = BatchedGymEnv("Hopper-v5", 4, workers=1)
+    plain = BatchedGymEnv("Hopper-v5", 4)
+    idx = np.arange(4)
+    for session in range(30):
+        with env.spinning():
+            env.reset_indices(idx, idx + session)
+            env.buffers.action[:] = 0.3
+            env.step_indices(idx[1:])
+        plain.reset_indices(idx, idx + session)
+        plain.buffers.action[:] = 0.3
+        plain.step_indices(idx[1:])
+        assert np.array_equal(env.buffers.obs, plain.buffers.obs)
+        assert np.array_equal(env.buffers.reward[1:], plain.buffers.reward[1:])
+    with env.spinning():
+        env.set_seed(3)  # ends the polling: the workers read their pipe again
+        env.step_indices(idx)
+    with env.spinning():
+        env.step_indices(idx)
+        env.close()
+    plain.close()
+    assert not [p for p in mp.active_children() if p.name.startswith("Fork")]
+
+
+def test_evaluate_rejects_bad_index_before_running():
+    pop = Population.from_factory(lambda: make_actor(11, 3), 3)
+    collector = PopulationCollector("Hopper-v5", seed=0)
+    with pytest.raises(ValueError, match=r"index must hold integer indices in \[0, 2\]"):
+        collector.evaluate(pop, index=[0, 3])
+    assert collector.env is None and collector.frames == 0
+
+
+def test_worker_polling_sees_a_command_posted_before_it_started():
+    """The parent may post a command between the worker's "ok" and its first look at the
+    control block; the worker must still run it (it once waited for the next one)."""
+    import threading
+
+    from torchrl_sc.envs import batched
+
+    buf = batched._Shared(1, 11, 3, shared=False, workers=1)
+    env = gym.make("Hopper-v5")
+    buf.args[0, 0] = 0
+    buf.seeds[0, 0] = 7
+    ctl = buf.control[0]
+    ctl[batched._CMD], ctl[batched._COUNT] = batched._RESET, 1
+    ctl[batched._SEQ] += 1  # posted before the worker polls
+    thread = threading.Thread(target=batched._spin, args=({0: env}, buf, 0), daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 10
+    while ctl[batched._DONE] != ctl[batched._SEQ] and time.monotonic() < deadline:
+        time.sleep(0.001)
+    assert ctl[batched._DONE] == ctl[batched._SEQ] == 1, "the command posted first was never run"
+    assert np.array_equal(buf.obs[0], gym.make("Hopper-v5").reset(seed=7)[0].astype(np.float32))
+    ctl[batched._CMD], ctl[batched._COUNT] = batched._END_SPIN, 0
+    ctl[batched._SEQ] += 1
+    thread.join(timeout=10)
+    assert not thread.is_alive()

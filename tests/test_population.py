@@ -113,3 +113,19 @@ def test_other_architectures_fall_back_to_vmap():
     pop = Population.from_factory(Odd, 4)
     assert pop._plan is None
     assert pop(torch.randn(3)).shape == (4, 2)
+    x = torch.randn(2, 3)
+    assert torch.equal(pop.batched_policy([1, 1])(x), pop(x, [1, 1], per_individual=True))
+
+
+def test_batched_policy_equals_forward_and_gathers_once():
+    pop = Population.from_factory(lambda: make_actor(11, 3), 4)
+    obs = torch.randn(5, 7, 11)
+    index = torch.tensor([3, 0, 3, 1, 2])
+    policy = pop.batched_policy(index)
+    assert torch.equal(policy(obs), pop(obs, index, per_individual=True))
+    assert torch.equal(pop.batched_policy()(obs[:4, 0]), pop(obs[:4, 0], per_individual=True))
+    # the parameters were gathered (copied) at construction: later updates are not seen
+    before = policy(obs)
+    pop.set_flat(torch.zeros_like(pop.flat()))
+    assert torch.equal(policy(obs), before)
+    assert not torch.equal(pop.batched_policy(index)(obs), before)

@@ -340,6 +340,33 @@ class Population:
 
     __call__ = forward
 
+    def batched_policy(self, index: Sequence[int] | torch.Tensor | None = None) -> Callable[[torch.Tensor], torch.Tensor]:
+        """A no-grad function ``obs [m, ..., obs_dim] -> actions [m, ..., action_dim]``
+        (one entry of ``obs`` per individual) with the parameters looked up once, for a
+        loop that calls the same population at every env step (population evaluation).
+        Same operations, so the same results, as ``self(obs, index,
+        per_individual=True)``.
+
+        Args:
+            index: individuals, one per row of ``obs`` (repeats allowed; default all,
+                ``m = n``). Their parameters are gathered (copied) here, so later changes
+                to this population are not seen. Without ``index`` the policy reads the
+                population's parameter tensors themselves. Either way, build a new policy
+                after the population changes.
+
+        Examples:
+            >>> pop = Population.from_factory(lambda: make_actor(11, 3), n=4)
+            >>> policy = pop.batched_policy()
+            >>> obs = torch.randn(4, 11)
+            >>> torch.equal(policy(obs), pop(obs, per_individual=True))
+            True
+        """
+        if index is not None:
+            index = torch.as_tensor(index)
+        if self._plan is None:
+            return lambda obs: self(obs, index, per_individual=True)
+        return _mlp_inference(self._plan, self.params if index is None else self.params[index])
+
     # ------------------------------------------------------------------ export
     def individual(self, i: int) -> nn.Module:
         """Individual ``i`` as an ordinary module (a TorchRL actor if the template was one).
@@ -431,6 +458,38 @@ def _mlp_forward(plan: list[tuple], params: TensorDictBase, obs: torch.Tensor, *
     if h.ndim == 2:
         h = h.expand(m, *h.shape)
     return h.reshape(m, *lead, h.shape[-1])
+
+
+def _mlp_inference(plan: list[tuple], params: TensorDictBase) -> Callable[[torch.Tensor], torch.Tensor]:
+    """:func:`_mlp_forward` for per-individual observations with the parameter lookups
+    (TensorDict gets, broadcast views) done once: a batched env step calls the population's
+    policy with ~10 rows, where each lookup costs as much as the arithmetic."""
+    m = params.batch_size[0]
+    ops: list[tuple] = []
+    for step in plan:
+        if step[0] == "linear":
+            wt = params.get((step[1], "weight")).transpose(1, 2)
+            bias = params.get((step[1], "bias"))[:, None, :] if step[2] else None
+            ops.append(("linear", wt, bias))
+        elif step[0] == "layer_norm":
+            ops.append(("layer_norm", (step[2],), step[3], params.get((step[1], "weight"))[:, None, :], params.get((step[1], "bias"))[:, None, :]))
+        else:
+            ops.append(("act", step[1]))
+
+    def policy(obs: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            lead = obs.shape[1:-1]
+            h = obs.reshape(m, -1, obs.shape[-1])
+            for op in ops:
+                if op[0] == "linear":
+                    h = torch.matmul(h, op[1]) if op[2] is None else torch.baddbmm(op[2], h, op[1])
+                elif op[0] == "layer_norm":
+                    h = torch.nn.functional.layer_norm(h, op[1], eps=op[2]) * op[3] + op[4]
+                else:
+                    h = op[1](h)
+            return h.reshape(m, *lead, h.shape[-1])
+
+    return policy
 
 
 def _rebuild_parameters(net: nn.Module, params: TensorDictBase) -> nn.Module:

@@ -145,6 +145,15 @@ class PopulationCollector:
         workers: for a gymnasium id, worker processes of the
             :class:`~torchrl_sc.envs.BatchedGymEnv` (``0``: all sub-envs in this process).
             Same episodes either way.
+        spin: with workers, let them poll shared memory during each call
+            (:meth:`~torchrl_sc.envs.BatchedGymEnv.spinning`) instead of waking them
+            through a pipe at every step; they keep a core busy only while a call runs.
+
+    With a :class:`~torchrl_sc.envs.BatchedGymEnv` (a gymnasium id, or a factory that
+    returns one) the loop runs on the env's numpy step buffers
+    (:meth:`~torchrl_sc.envs.BatchedGymEnv.step_indices`): no TensorDict per step, the
+    transitions are assembled once at the end. Other envs go through TorchRL's
+    ``env.step`` / ``env.reset``. Both give the same episodes (tested).
 
     Examples:
         >>> from torchrl_sc.population import make_actor
@@ -164,6 +173,7 @@ class PopulationCollector:
         num_envs: int | None = None,
         seed: int | None = None,
         workers: int = 0,
+        spin: bool = True,
     ) -> None:
         if num_envs is not None and num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -176,7 +186,9 @@ class PopulationCollector:
         self._fixed_num_envs = num_envs
         self._env: EnvBase | None = None
         self._rng = np.random.default_rng(seed)
+        self.spin = bool(spin)
         self.frames = 0  # env steps stored for training (store=True calls only)
+        self._array_path = True  # BatchedGymEnv: run on its numpy buffers (tests turn it off)
 
     # ------------------------------------------------------------------ envs
     def _get_env(self, wanted: int) -> EnvBase:
@@ -218,7 +230,8 @@ class PopulationCollector:
                 test episodes, which are neither stored nor counted).
         """
         idx = torch.arange(len(population)) if index is None else torch.as_tensor(index).reshape(-1)
-        sub = population if index is None else population[idx]
+        if index is not None and idx.numel() and (idx.dtype == torch.bool or idx.is_floating_point() or idx.min() < 0 or idx.max() >= len(population)):
+            raise ValueError(f"index must hold integer indices in [0, {len(population) - 1}], got {idx.tolist()}")
         cache: dict[str, object] = {}
 
         def policy(obs: torch.Tensor, owner: torch.Tensor) -> torch.Tensor:
@@ -226,8 +239,8 @@ class PopulationCollector:
             # assignment changes (normally once per call).
             if cache.get("owner") is None or not torch.equal(cache["owner"], owner):
                 cache["owner"] = owner.clone()
-                cache["pop"] = sub[owner]
-            return cache["pop"](obs, per_individual=True)  # type: ignore[operator]
+                cache["policy"] = population.batched_policy(idx[owner])
+            return cache["policy"](obs)  # type: ignore[operator]
 
         return self._run(policy, len(idx), trials, store=store, noise=None)
 
@@ -285,6 +298,15 @@ class PopulationCollector:
         env = self._get_env(total)
         B = env.batch_size[0]
         seeds = torch.as_tensor(self._rng.integers(0, 2**31 - 1, size=total), dtype=torch.int64)
+        if self._array_path and isinstance(env, BatchedGymEnv):
+            if self.spin:
+                with env.spinning():
+                    out = _run_arrays(env, policy, num_policies, trials, seeds, store=store, noise=noise)
+            else:
+                out = _run_arrays(env, policy, num_policies, trials, seeds, store=store, noise=noise)
+            if store:
+                self.frames += out.frames
+            return out
         returns = torch.zeros(total, dtype=torch.float64)
         lengths = torch.zeros(total, dtype=torch.int64)
         owner_of_episode = torch.arange(total) // trials
@@ -383,6 +405,105 @@ class PopulationCollector:
     def load_state_dict(self, state_dict: dict) -> None:
         self._rng.bit_generator.state = state_dict["rng"]
         self.frames = int(state_dict["frames"])
+
+
+def _run_arrays(
+    env: BatchedGymEnv,
+    policy: PolicyFn,
+    num_policies: int,
+    trials: int,
+    seeds: torch.Tensor,
+    *,
+    store: bool,
+    noise: OUNoise | GaussianNoise | None,
+) -> EvaluationResult:
+    """:meth:`PopulationCollector._run` on a :class:`BatchedGymEnv`'s numpy buffers.
+
+    The same slots, seeds, policy inputs and order of operations as the TorchRL path, so the
+    same episodes; per step it costs a few numpy index operations instead of an
+    ``EnvBase.step`` and ~10 TensorDict operations (~0.5 ms per batched step here)."""
+    total = num_policies * trials
+    B = env.num_envs
+    buf = env.buffers
+    seeds_np = seeds.numpy()
+    returns = np.zeros(total, dtype=np.float64)
+    lengths = np.zeros(total, dtype=np.int64)
+    owner_of_episode = np.arange(total, dtype=np.int64) // trials
+    slot_episode = np.full(B, -1, dtype=np.int64)
+    low = env.action_spec.space.low.numpy()
+    high = env.action_spec.space.high.numpy()
+    next_episode = 0
+
+    def assign(free: np.ndarray) -> np.ndarray:
+        """Give waiting episodes to ``free`` slots (in order); return the slots reset."""
+        nonlocal next_episode
+        take = free[: max(0, min(free.size, total - next_episode))]
+        slot_episode[take] = np.arange(next_episode, next_episode + take.size)
+        next_episode += take.size
+        return take
+
+    slots = assign(np.arange(B))
+    env.reset_indices(slots, seeds_np[slot_episode[slots]])
+    if noise is not None:
+        noise.reset(B)
+    # Whole [B] rows are recorded at every step (plain copies) with the mask of the slots
+    # that stepped; the rows of finished slots are dropped once, at the end.
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in _COLUMNS if k != "done"} | {"stepped": []}
+    obs_buf = torch.from_numpy(buf.obs)
+    while True:
+        stepped = slot_episode >= 0
+        act = np.flatnonzero(stepped)
+        if act.size == 0:
+            break
+        obs = obs_buf.clone()  # the policy and the stored transitions get their own copy
+        owner = owner_of_episode[np.maximum(slot_episode, 0)]
+        action = policy(obs, torch.from_numpy(owner))
+        if noise is not None:
+            action = action + noise.sample(torch.from_numpy(stepped)).to(action.dtype)
+        np.clip(action.numpy(), low, high, out=buf.action)
+        env.step_indices(act)
+        ep = slot_episode[act]
+        returns[ep] += buf.reward[act]
+        lengths[ep] += 1
+        done = buf.terminated[act] | buf.truncated[act]
+        if store:
+            for key, value in (
+                ("observation", obs.numpy()),
+                ("action", buf.action),
+                ("next_observation", buf.obs),
+                ("reward", buf.reward),
+                ("terminated", buf.terminated),
+                ("truncated", buf.truncated),
+            ):
+                rows[key].append(value.copy())
+            rows["individual"].append(owner)
+            rows["stepped"].append(stepped)
+        if done.any():
+            finished = act[done]
+            slot_episode[finished] = -1
+            slots = assign(finished)
+            if slots.size:
+                env.reset_indices(slots, seeds_np[slot_episode[slots]])
+                if noise is not None:
+                    mask = np.zeros(B, dtype=bool)
+                    mask[slots] = True
+                    noise.reset(B, torch.from_numpy(mask))
+
+    frames = int(lengths.sum())
+    transitions = None
+    if store:
+        keep = np.concatenate(rows.pop("stepped"))
+        cols = {k: np.concatenate(v, 0)[keep] for k, v in rows.items()}
+        for key in ("reward", "terminated", "truncated"):
+            cols[key] = cols[key][:, None]
+        cols["done"] = cols["terminated"] | cols["truncated"]
+        transitions = _to_transitions({k: [torch.from_numpy(v)] for k, v in cols.items()})
+    shape = (num_policies, trials)
+    returns_t = torch.from_numpy(returns).view(shape)
+    lengths_t = torch.from_numpy(lengths).view(shape)
+    return EvaluationResult(
+        fitness=returns_t.mean(1), returns=returns_t, lengths=lengths_t, seeds=seeds.view(shape), transitions=transitions, frames=frames
+    )
 
 
 _COLUMNS = ("observation", "action", "next_observation", "reward", "done", "terminated", "truncated", "individual")

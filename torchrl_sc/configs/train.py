@@ -141,7 +141,7 @@ class TrainConfig:
     log_dir: str = _f("runs", "parent folder of the run directory {env}__{algo}__{seed}__{time}")
     progress_bar: bool = _f(True, "show a tqdm progress bar")
     threads: int = _f(1, "torch intra-op threads, >= 1 (1 is fastest for these small networks on 2 cores)")
-    env_workers: int = _f(0, "worker processes stepping the population's sub-envs in parallel with this one, >= 0 (same episodes; see docs/performance.md)")
+    env_workers: int = _f(0, "worker processes stepping the population's sub-envs in parallel with this one, >= 0; they poll shared memory during evaluations, so use 1 on a machine with a free core (same episodes; docs/performance.md)")
     compile: bool = _f(False, "torch.compile the DDPG update (ERL / PDERL families; first update compiles 1-2 min, cached)")
     sc: SCConfig = field(default_factory=SCConfig, metadata={"help": "SC settings, set as sc.NAME=value"})
     pderl: PDERLConfig = field(default_factory=PDERLConfig, metadata={"help": "PDERL settings, set as pderl.NAME=value"})

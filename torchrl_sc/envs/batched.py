@@ -13,15 +13,19 @@ seed, so an episode can be reproduced exactly with plain gymnasium.
 With ``workers=w`` the sub-envs are split into ``w + 1`` contiguous groups: the first is
 stepped in this process, each other group in a forked worker process, all at the same
 time (actions, observations, rewards and flags go through shared memory, one pipe message
-per worker per step). The episodes are identical to ``workers=0``; on the 2-core
-reference machine one worker makes real population evaluation ~1.5-1.8x faster
-(``benchmarks/population_eval.py``, ``docs/performance.md``).
+per worker per step, or none within :meth:`BatchedGymEnv.spinning`, where the workers poll
+shared memory). The episodes are identical to ``workers=0``. Whether workers pay depends
+on the machine and the episode lengths (``benchmarks/population_eval.py``,
+``docs/performance.md``).
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
-from collections.abc import Callable, Sequence
+import os
+import platform
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 
 import gymnasium as gym
 import numpy as np
@@ -69,20 +73,38 @@ def check_env_id(env_id: str) -> tuple[int, int]:
 
 
 class _Shared:
-    """The step buffers of a :class:`BatchedGymEnv`, in shared memory when workers run."""
+    """The step buffers of a :class:`BatchedGymEnv`, in shared memory when workers run.
 
-    def __init__(self, num_envs: int, obs_dim: int, action_dim: int, shared: bool) -> None:
+    ``control[w]`` is worker ``w``'s command block for the spinning protocol
+    (:meth:`BatchedGymEnv.spinning`): ``[seq, cmd, count, done]``; ``args[w]`` holds its
+    sub-env indices and ``seeds[w]`` their reset seeds for the current command.
+    """
+
+    def __init__(self, num_envs: int, obs_dim: int, action_dim: int, shared: bool, workers: int = 0) -> None:
         def array(shape: tuple[int, ...], dtype) -> np.ndarray:
+            size = int(np.prod(shape))
             if not shared:
                 return np.zeros(shape, dtype=dtype)
-            raw = mp.RawArray("b", int(np.prod(shape)) * np.dtype(dtype).itemsize)
-            return np.frombuffer(raw, dtype=dtype).reshape(shape)
+            raw = mp.RawArray("b", max(size, 1) * np.dtype(dtype).itemsize)
+            return np.frombuffer(raw, dtype=dtype)[:size].reshape(shape)
 
         self.obs = array((num_envs, obs_dim), np.float32)
         self.action = array((num_envs, action_dim), np.float32)
         self.reward = array((num_envs,), np.float32)
         self.terminated = array((num_envs,), np.bool_)
         self.truncated = array((num_envs,), np.bool_)
+        self.control = array((workers, 4), np.int64)
+        self.args = array((workers, num_envs), np.int64)
+        self.seeds = array((workers, num_envs), np.int64)
+
+
+# The spinning protocol's control block fields and commands.
+_SEQ, _CMD, _COUNT, _DONE = range(4)
+_STEP, _RESET, _END_SPIN = 1, 2, 3
+# Spinning relies on stores becoming visible to the other process in program order (x86's
+# total store order): a command's arguments are written before its sequence number, the
+# results before the done number. Elsewhere the workers keep the pipe protocol.
+_SPIN_OK = platform.machine().lower() in ("x86_64", "amd64", "i386", "i686")
 
 
 def _step_envs(envs: dict[int, gym.Env], buf: _Shared, indices: Sequence[int]) -> None:
@@ -100,8 +122,29 @@ def _reset_envs(envs: dict[int, gym.Env], buf: _Shared, todo: Sequence[tuple[int
         buf.obs[i] = obs
 
 
-def _worker(conn, env_fn: Callable[[str], gym.Env], env_id: str, indices: list[int], buf: _Shared) -> None:
-    """Worker process: owns the sub-envs ``indices``; steps / resets them on command."""
+def _spin(envs: dict[int, gym.Env], buf: _Shared, w: int) -> None:
+    """Worker side of :meth:`BatchedGymEnv.spinning`: poll the shared command block instead
+    of blocking on the pipe, so a command costs no process wake-up."""
+    ctl, args, seeds = buf.control[w], buf.args[w], buf.seeds[w]
+    last = int(ctl[_DONE])  # not _SEQ: the parent may post a command before we get here
+    while True:
+        seq = int(ctl[_SEQ])
+        if seq == last:
+            os.sched_yield()
+            continue
+        last = seq
+        cmd, n = int(ctl[_CMD]), int(ctl[_COUNT])
+        if cmd == _STEP:
+            _step_envs(envs, buf, args[:n].tolist())
+        elif cmd == _RESET:
+            _reset_envs(envs, buf, list(zip(args[:n].tolist(), seeds[:n].tolist())))
+        ctl[_DONE] = seq
+        if cmd == _END_SPIN:
+            return
+
+
+def _worker(conn, env_fn: Callable[[str], gym.Env], env_id: str, indices: list[int], buf: _Shared, w: int) -> None:
+    """Worker process ``w``: owns the sub-envs ``indices``; steps / resets them on command."""
     envs = {i: env_fn(env_id) for i in indices}
     conn.send(("ready", None))
     try:
@@ -114,6 +157,10 @@ def _worker(conn, env_fn: Callable[[str], gym.Env], env_id: str, indices: list[i
             elif cmd == "seed_spaces":
                 for i, env in envs.items():
                     env.action_space.seed(None if arg is None else arg + i)
+            elif cmd == "spin":
+                conn.send(("ok", None))
+                _spin(envs, buf, w)
+                continue
             elif cmd == "close":
                 break
             conn.send(("ok", None))
@@ -198,7 +245,7 @@ class BatchedGymEnv(EnvBase):
             truncated=Categorical(2, (B, 1), dtype=torch.bool, device=self.device),
             shape=(B,),
         )
-        self._buf = _Shared(B, self.obs_dim, self.action_dim, shared=workers > 0)
+        self._buf = _Shared(B, self.obs_dim, self.action_dim, shared=workers > 0, workers=workers)
         self._obs = self._buf.obs
         self._rng = np.random.default_rng()
         self.envs: dict[int, gym.Env] = {self._local[0]: probe}
@@ -207,10 +254,10 @@ class BatchedGymEnv(EnvBase):
         self._workers: list[tuple[mp.Process, object, list[int]]] = []
         if workers:
             ctx = mp.get_context("fork")
-            for group in groups[1:]:
+            for w, group in enumerate(groups[1:]):
                 idx = [int(i) for i in group]
                 parent, child = ctx.Pipe()
-                proc = ctx.Process(target=_worker, args=(child, env_fn, env_id, idx, self._buf), daemon=True)
+                proc = ctx.Process(target=_worker, args=(child, env_fn, env_id, idx, self._buf, w), daemon=True)
                 proc.start()
                 child.close()
                 self._workers.append((proc, parent, idx))
@@ -219,6 +266,7 @@ class BatchedGymEnv(EnvBase):
         self._owner = np.full(B, -1, dtype=np.int64)  # -1: this process, else worker index
         for w, (_, _, idx) in enumerate(self._workers):
             self._owner[idx] = w
+        self._spinning = False
         self.is_closed = False  # EnvBase starts "closed" for non-wrapper envs; we own resources
 
     @property
@@ -230,27 +278,109 @@ class BatchedGymEnv(EnvBase):
         """Number of worker processes."""
         return len(self._workers)
 
-    def _dispatch(self, cmd: str, per_index: Sequence, key=lambda item: item) -> None:
-        """Run ``cmd`` for the items of ``per_index`` (indices, or ``(index, ...)`` pairs):
-        workers' items are sent first, this process's are done meanwhile, then wait."""
-        if not self._workers:
-            (_step_envs if cmd == "step" else _reset_envs)(self.envs, self._buf, list(per_index))
+    @property
+    def buffers(self) -> _Shared:
+        """The step buffers (numpy, shared with the workers): ``obs [B, obs_dim]``,
+        ``action [B, action_dim]``, ``reward``, ``terminated``, ``truncated`` ``[B]``.
+        The array-level API (:meth:`step_indices`, :meth:`reset_indices`) reads actions from
+        and writes results to these arrays."""
+        return self._buf
+
+    def step_indices(self, indices: np.ndarray) -> None:
+        """Step the sub-envs ``indices`` (int array) with the actions in
+        ``buffers.action``; their results land in :attr:`buffers`. The array-level twin of
+        a partial :meth:`step`, without TensorDicts (:class:`PopulationCollector` uses it)."""
+        self._dispatch(_STEP, np.asarray(indices, dtype=np.int64))
+
+    def reset_indices(self, indices: np.ndarray, seeds: np.ndarray) -> None:
+        """Reset the sub-envs ``indices`` with ``reset(seed=seeds[j])``; their first
+        observations land in ``buffers.obs``."""
+        self._dispatch(_RESET, np.asarray(indices, dtype=np.int64), np.asarray(seeds, dtype=np.int64))
+
+    @contextmanager
+    def spinning(self) -> Iterator[BatchedGymEnv]:
+        """Within this context the workers poll shared memory for commands instead of
+        blocking on their pipes: a step costs no process wake-up, but every worker keeps
+        a core busy for the whole context. Meant around a burst of steps (one population
+        evaluation) on a machine with a core per process. No-op without workers or off
+        x86 (the protocol relies on x86's store order; the pipes are used there).
+
+        Examples:
+            >>> env = BatchedGymEnv("Hopper-v5", 4, workers=1)
+            >>> with env.spinning():
+            ...     env.reset_indices(np.arange(4), np.arange(4))
+            >>> env.close()
+        """
+        if not self._workers or self._spinning or not _SPIN_OK:
+            yield self
             return
-        buckets: list[list] = [[] for _ in self._workers]
-        local = []
-        for item in per_index:
-            owner = self._owner[key(item)]
-            (local if owner < 0 else buckets[owner]).append(item)
-        busy = []
-        for (_, conn, _), items in zip(self._workers, buckets):
-            if items:
-                conn.send((cmd, items))
-                busy.append(conn)
-        (_step_envs if cmd == "step" else _reset_envs)(self.envs, self._buf, local)
-        for conn in busy:
+        for _, conn, _ in self._workers:
+            conn.send(("spin", None))
+        for _, conn, _ in self._workers:
             conn.recv()
+        self._spinning = True
+        try:
+            yield self
+        finally:
+            self._end_spin()
+
+    def _end_spin(self) -> None:
+        if not self._spinning:
+            return
+        self._spinning = False
+        for w in range(len(self._workers)):
+            self._post(w, _END_SPIN, 0)
+        for w in range(len(self._workers)):
+            self._wait(w)
+
+    def _post(self, w: int, cmd: int, n: int) -> None:
+        ctl = self._buf.control[w]
+        ctl[_CMD] = cmd
+        ctl[_COUNT] = n
+        ctl[_SEQ] += 1  # written last: the worker reads the command once it sees the new seq
+
+    def _wait(self, w: int) -> None:
+        ctl = self._buf.control[w]
+        spins = 0
+        while ctl[_DONE] != ctl[_SEQ]:
+            os.sched_yield()
+            spins += 1
+            if spins % 100_000 == 0 and not self._workers[w][0].is_alive():
+                raise RuntimeError(f"BatchedGymEnv worker {w} died (exit code {self._workers[w][0].exitcode})")
+
+    def _dispatch(self, cmd: int, indices: np.ndarray, seeds: np.ndarray | None = None) -> None:
+        """Run ``cmd`` (step or reset) for the sub-envs ``indices``: workers' sub-envs are
+        handed over first, this process's are done meanwhile, then wait for the workers."""
+        local_fn = _step_envs if cmd == _STEP else _reset_envs
+        if not self._workers:
+            local_fn(self.envs, self._buf, indices.tolist() if cmd == _STEP else list(zip(indices.tolist(), seeds.tolist())))
+            return
+        owner = self._owner[indices]
+        busy = []
+        for w, (_, conn, _) in enumerate(self._workers):
+            mine = owner == w
+            if not mine.any():
+                continue
+            idx = indices[mine]
+            if self._spinning:
+                self._buf.args[w, : idx.size] = idx
+                if seeds is not None:
+                    self._buf.seeds[w, : idx.size] = seeds[mine]
+                self._post(w, cmd, idx.size)
+            else:
+                items = idx.tolist() if cmd == _STEP else list(zip(idx.tolist(), seeds[mine].tolist()))
+                conn.send(("step" if cmd == _STEP else "reset", items))
+            busy.append(w)
+        mine = owner < 0
+        local_fn(self.envs, self._buf, indices[mine].tolist() if cmd == _STEP else list(zip(indices[mine].tolist(), seeds[mine].tolist())))
+        for w in busy:
+            if self._spinning:
+                self._wait(w)
+            else:
+                self._workers[w][1].recv()
 
     def _set_seed(self, seed: int | None) -> None:
+        self._end_spin()  # the workers read their pipes again
         self._rng = np.random.default_rng(seed)
         for i, env in self.envs.items():
             env.action_space.seed(None if seed is None else seed + i)
@@ -269,7 +399,7 @@ class BatchedGymEnv(EnvBase):
                 seeds = tensordict.get(SEED_KEY).reshape(B).tolist()
         todo = range(B) if mask is None else mask.nonzero().flatten().tolist()
         pairs = [(i, int(seeds[i]) if seeds is not None else int(self._rng.integers(2**31 - 1))) for i in todo]
-        self._dispatch("reset", pairs, key=lambda item: item[0])
+        self._dispatch(_RESET, np.array([i for i, _ in pairs], dtype=np.int64), np.array([s for _, s in pairs], dtype=np.int64))
         false = torch.zeros((B, 1), dtype=torch.bool, device=self.device)
         return TensorDict(
             observation=torch.from_numpy(self._obs.copy()).to(self.device),
@@ -286,7 +416,7 @@ class BatchedGymEnv(EnvBase):
         buf.action[:] = tensordict.get("action").detach().cpu().numpy()
         step_mask = tensordict.get("_step", None)
         active = list(range(B)) if step_mask is None else step_mask.reshape(B).nonzero().flatten().tolist()
-        self._dispatch("step", active)
+        self._dispatch(_STEP, np.asarray(active, dtype=np.int64))
         reward = np.zeros((B, 1), dtype=np.float32)
         terminated = np.ones((B, 1), dtype=bool) if step_mask is not None else np.zeros((B, 1), dtype=bool)
         truncated = np.zeros((B, 1), dtype=bool)
@@ -306,6 +436,11 @@ class BatchedGymEnv(EnvBase):
         )
 
     def close(self, *, raise_if_closed: bool = True) -> None:
+        if getattr(self, "_spinning", False):
+            try:
+                self._end_spin()
+            except RuntimeError:  # pragma: no cover - a dead worker
+                pass
         for proc, conn, _ in getattr(self, "_workers", []):
             try:
                 conn.send(("close", None))
