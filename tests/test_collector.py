@@ -166,6 +166,10 @@ def test_spinning_sessions_repeat_and_end_cleanly():
         plain.step_indices(idx[1:])
         assert np.array_equal(env.buffers.obs, plain.buffers.obs)
         assert np.array_equal(env.buffers.reward[1:], plain.buffers.reward[1:])
+    with pytest.raises(ValueError, match=r"indices must lie in \[0, 3\]"):
+        env.step_indices([0, 4])
+    with pytest.raises(ValueError, match="one seed per index"):
+        env.reset_indices(idx, idx[:2])
     with env.spinning():
         env.set_seed(3)  # ends the polling: the workers read their pipe again
         env.step_indices(idx)

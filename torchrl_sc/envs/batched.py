@@ -290,12 +290,22 @@ class BatchedGymEnv(EnvBase):
         """Step the sub-envs ``indices`` (int array) with the actions in
         ``buffers.action``; their results land in :attr:`buffers`. The array-level twin of
         a partial :meth:`step`, without TensorDicts (:class:`PopulationCollector` uses it)."""
-        self._dispatch(_STEP, np.asarray(indices, dtype=np.int64))
+        self._dispatch(_STEP, self._check_indices(indices))
 
     def reset_indices(self, indices: np.ndarray, seeds: np.ndarray) -> None:
         """Reset the sub-envs ``indices`` with ``reset(seed=seeds[j])``; their first
         observations land in ``buffers.obs``."""
-        self._dispatch(_RESET, np.asarray(indices, dtype=np.int64), np.asarray(seeds, dtype=np.int64))
+        indices = self._check_indices(indices)
+        seeds = np.asarray(seeds, dtype=np.int64).reshape(-1)
+        if seeds.shape != indices.shape:
+            raise ValueError(f"seeds must hold one seed per index ({indices.size}), got {seeds.size}")
+        self._dispatch(_RESET, indices, seeds)
+
+    def _check_indices(self, indices: np.ndarray) -> np.ndarray:
+        indices = np.asarray(indices, dtype=np.int64).reshape(-1)
+        if indices.size and (indices.min() < 0 or indices.max() >= self.num_envs):
+            raise ValueError(f"indices must lie in [0, {self.num_envs - 1}], got {indices.tolist()}")
+        return indices
 
     @contextmanager
     def spinning(self) -> Iterator[BatchedGymEnv]:
