@@ -365,7 +365,13 @@ class Population:
             index = torch.as_tensor(index)
         if self._plan is None:
             return lambda obs: self(obs, index, per_individual=True)
-        return _mlp_inference(self._plan, self.params if index is None else self.params[index])
+        forward = _mlp_inference(self._plan, self.params if index is None else self.params[index])
+
+        def policy(obs: torch.Tensor) -> torch.Tensor:
+            with torch.no_grad():
+                return forward(obs)
+
+        return policy
 
     # ------------------------------------------------------------------ export
     def individual(self, i: int) -> nn.Module:
@@ -429,13 +435,11 @@ def _mlp_forward(plan: list[tuple], params: TensorDictBase, obs: torch.Tensor, *
     and batches of population evaluation (and keeps autograd simple for the batched
     operators). ``obs``: ``[m, ..., d]`` (per individual) or ``[..., d]`` (shared).
     """
-    m = params.batch_size[0]
     if per_individual:
-        lead = obs.shape[1:-1]
-        h = obs.reshape(m, -1, obs.shape[-1])
-    else:
-        lead = obs.shape[:-1]
-        h = obs.reshape(-1, obs.shape[-1])  # [T, d], broadcast against [m, d, o] below
+        return _mlp_inference(plan, params)(obs)
+    m = params.batch_size[0]
+    lead = obs.shape[:-1]
+    h = obs.reshape(-1, obs.shape[-1])  # [T, d], broadcast against [m, d, o] below
     for step in plan:
         kind = step[0]
         if kind == "linear":
@@ -461,9 +465,10 @@ def _mlp_forward(plan: list[tuple], params: TensorDictBase, obs: torch.Tensor, *
 
 
 def _mlp_inference(plan: list[tuple], params: TensorDictBase) -> Callable[[torch.Tensor], torch.Tensor]:
-    """:func:`_mlp_forward` for per-individual observations with the parameter lookups
-    (TensorDict gets, broadcast views) done once: a batched env step calls the population's
-    policy with ~10 rows, where each lookup costs as much as the arithmetic."""
+    """:func:`_mlp_forward` for per-individual observations ``[m, ..., d]`` as a function
+    with the parameter lookups (TensorDict gets, broadcast views) done once: a batched env
+    step calls the population's policy with ~10 rows, where each lookup costs as much as the
+    arithmetic. Differentiable (the batched operators train through it)."""
     m = params.batch_size[0]
     ops: list[tuple] = []
     for step in plan:
@@ -477,17 +482,16 @@ def _mlp_inference(plan: list[tuple], params: TensorDictBase) -> Callable[[torch
             ops.append(("act", step[1]))
 
     def policy(obs: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
-            lead = obs.shape[1:-1]
-            h = obs.reshape(m, -1, obs.shape[-1])
-            for op in ops:
-                if op[0] == "linear":
-                    h = torch.matmul(h, op[1]) if op[2] is None else torch.baddbmm(op[2], h, op[1])
-                elif op[0] == "layer_norm":
-                    h = torch.nn.functional.layer_norm(h, op[1], eps=op[2]) * op[3] + op[4]
-                else:
-                    h = op[1](h)
-            return h.reshape(m, *lead, h.shape[-1])
+        lead = obs.shape[1:-1]
+        h = obs.reshape(m, -1, obs.shape[-1])
+        for op in ops:
+            if op[0] == "linear":
+                h = torch.matmul(h, op[1]) if op[2] is None else torch.baddbmm(op[2], h, op[1])
+            elif op[0] == "layer_norm":
+                h = torch.nn.functional.layer_norm(h, op[1], eps=op[2]) * op[3] + op[4]
+            else:
+                h = op[1](h)
+        return h.reshape(m, *lead, h.shape[-1])
 
     return policy
 

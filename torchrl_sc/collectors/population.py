@@ -8,6 +8,7 @@ for every running episode (Population's vmapped forward), not one call per indiv
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -299,10 +300,7 @@ class PopulationCollector:
         B = env.batch_size[0]
         seeds = torch.as_tensor(self._rng.integers(0, 2**31 - 1, size=total), dtype=torch.int64)
         if self._array_path and isinstance(env, BatchedGymEnv):
-            if self.spin:
-                with env.spinning():
-                    out = _run_arrays(env, policy, num_policies, trials, seeds, store=store, noise=noise)
-            else:
+            with env.spinning() if self.spin else contextlib.nullcontext():
                 out = _run_arrays(env, policy, num_policies, trials, seeds, store=store, noise=noise)
             if store:
                 self.frames += out.frames
@@ -382,21 +380,10 @@ class PopulationCollector:
                     if noise is not None:
                         noise.reset(B, reset_mask)
 
-        frames = int(lengths.sum())
-        transitions = None
+        transitions = _to_transitions(columns) if store else None
         if store:
-            transitions = _to_transitions(columns)
-            self.frames += frames
-        shape = (num_policies, trials)
-        returns, lengths, seeds = returns.view(shape), lengths.view(shape), seeds.view(shape)
-        return EvaluationResult(
-            fitness=returns.mean(1),
-            returns=returns,
-            lengths=lengths,
-            seeds=seeds,
-            transitions=transitions,
-            frames=frames,
-        )
+            self.frames += int(lengths.sum())
+        return _result(returns, lengths, seeds, num_policies, trials, transitions)
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:
@@ -467,8 +454,8 @@ def _run_arrays(
         lengths[ep] += 1
         done = buf.terminated[act] | buf.truncated[act]
         if store:
+            rows["observation"].append(obs.numpy())  # already this step's own copy
             for key, value in (
-                ("observation", obs.numpy()),
                 ("action", buf.action),
                 ("next_observation", buf.obs),
                 ("reward", buf.reward),
@@ -489,7 +476,6 @@ def _run_arrays(
                     mask[slots] = True
                     noise.reset(B, torch.from_numpy(mask))
 
-    frames = int(lengths.sum())
     transitions = None
     if store:
         keep = np.concatenate(rows.pop("stepped"))
@@ -498,11 +484,19 @@ def _run_arrays(
             cols[key] = cols[key][:, None]
         cols["done"] = cols["terminated"] | cols["truncated"]
         transitions = _to_transitions({k: [torch.from_numpy(v)] for k, v in cols.items()})
+    return _result(torch.from_numpy(returns), torch.from_numpy(lengths), seeds, num_policies, trials, transitions)
+
+
+def _result(
+    returns: torch.Tensor, lengths: torch.Tensor, seeds: torch.Tensor, num_policies: int, trials: int,
+    transitions: TensorDictBase | None,
+) -> EvaluationResult:
+    """Per-episode ``[num_policies * trials]`` figures as an :class:`EvaluationResult`."""
     shape = (num_policies, trials)
-    returns_t = torch.from_numpy(returns).view(shape)
-    lengths_t = torch.from_numpy(lengths).view(shape)
+    returns, lengths, seeds = returns.view(shape), lengths.view(shape), seeds.view(shape)
     return EvaluationResult(
-        fitness=returns_t.mean(1), returns=returns_t, lengths=lengths_t, seeds=seeds.view(shape), transitions=transitions, frames=frames
+        fitness=returns.mean(1), returns=returns, lengths=lengths, seeds=seeds, transitions=transitions,
+        frames=int(lengths.sum()),
     )
 
 

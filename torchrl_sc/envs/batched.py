@@ -24,7 +24,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import platform
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 import gymnasium as gym
@@ -107,19 +107,20 @@ _STEP, _RESET, _END_SPIN = 1, 2, 3
 _SPIN_OK = platform.machine().lower() in ("x86_64", "amd64", "i386", "i686")
 
 
-def _step_envs(envs: dict[int, gym.Env], buf: _Shared, indices: Sequence[int]) -> None:
-    for i in indices:
-        obs, r, term, trunc, _ = envs[i].step(buf.action[i])
-        buf.obs[i] = obs
-        buf.reward[i] = r
-        buf.terminated[i] = term
-        buf.truncated[i] = trunc
-
-
-def _reset_envs(envs: dict[int, gym.Env], buf: _Shared, todo: Sequence[tuple[int, int]]) -> None:
-    for i, seed in todo:
-        obs, _ = envs[i].reset(seed=seed)
-        buf.obs[i] = obs
+def _run_command(envs: dict[int, gym.Env], buf: _Shared, cmd: int, indices: np.ndarray, seeds: np.ndarray | None) -> None:
+    """Step (``cmd == _STEP``, actions from ``buf.action``) or reset (with ``seeds``) the
+    sub-envs ``indices`` of ``envs``; results into ``buf``. The one loop over gymnasium envs,
+    run by this process and by the workers alike."""
+    if cmd == _STEP:
+        for i in indices.tolist():
+            obs, r, term, trunc, _ = envs[i].step(buf.action[i])
+            buf.obs[i] = obs
+            buf.reward[i] = r
+            buf.terminated[i] = term
+            buf.truncated[i] = trunc
+    else:
+        for i, seed in zip(indices.tolist(), seeds.tolist()):
+            buf.obs[i] = envs[i].reset(seed=seed)[0]
 
 
 def _spin(envs: dict[int, gym.Env], buf: _Shared, w: int) -> None:
@@ -134,10 +135,8 @@ def _spin(envs: dict[int, gym.Env], buf: _Shared, w: int) -> None:
             continue
         last = seq
         cmd, n = int(ctl[_CMD]), int(ctl[_COUNT])
-        if cmd == _STEP:
-            _step_envs(envs, buf, args[:n].tolist())
-        elif cmd == _RESET:
-            _reset_envs(envs, buf, list(zip(args[:n].tolist(), seeds[:n].tolist())))
+        if cmd in (_STEP, _RESET):
+            _run_command(envs, buf, cmd, args[:n], seeds[:n])
         ctl[_DONE] = seq
         if cmd == _END_SPIN:
             return
@@ -150,10 +149,8 @@ def _worker(conn, env_fn: Callable[[str], gym.Env], env_id: str, indices: list[i
     try:
         while True:
             cmd, arg = conn.recv()
-            if cmd == "step":
-                _step_envs(envs, buf, arg)
-            elif cmd == "reset":
-                _reset_envs(envs, buf, arg)
+            if cmd == "run":
+                _run_command(envs, buf, *arg)
             elif cmd == "seed_spaces":
                 for i, env in envs.items():
                     env.action_space.seed(None if arg is None else arg + i)
@@ -361,9 +358,8 @@ class BatchedGymEnv(EnvBase):
     def _dispatch(self, cmd: int, indices: np.ndarray, seeds: np.ndarray | None = None) -> None:
         """Run ``cmd`` (step or reset) for the sub-envs ``indices``: workers' sub-envs are
         handed over first, this process's are done meanwhile, then wait for the workers."""
-        local_fn = _step_envs if cmd == _STEP else _reset_envs
         if not self._workers:
-            local_fn(self.envs, self._buf, indices.tolist() if cmd == _STEP else list(zip(indices.tolist(), seeds.tolist())))
+            _run_command(self.envs, self._buf, cmd, indices, seeds)
             return
         owner = self._owner[indices]
         busy = []
@@ -372,17 +368,17 @@ class BatchedGymEnv(EnvBase):
             if not mine.any():
                 continue
             idx = indices[mine]
+            sub_seeds = None if seeds is None else seeds[mine]
             if self._spinning:
                 self._buf.args[w, : idx.size] = idx
-                if seeds is not None:
-                    self._buf.seeds[w, : idx.size] = seeds[mine]
+                if sub_seeds is not None:
+                    self._buf.seeds[w, : idx.size] = sub_seeds
                 self._post(w, cmd, idx.size)
             else:
-                items = idx.tolist() if cmd == _STEP else list(zip(idx.tolist(), seeds[mine].tolist()))
-                conn.send(("step" if cmd == _STEP else "reset", items))
+                conn.send(("run", (cmd, idx, sub_seeds)))
             busy.append(w)
         mine = owner < 0
-        local_fn(self.envs, self._buf, indices[mine].tolist() if cmd == _STEP else list(zip(indices[mine].tolist(), seeds[mine].tolist())))
+        _run_command(self.envs, self._buf, cmd, indices[mine], None if seeds is None else seeds[mine])
         for w in busy:
             if self._spinning:
                 self._wait(w)
@@ -401,15 +397,18 @@ class BatchedGymEnv(EnvBase):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         B = self.num_envs
         mask = None
-        seeds: Sequence[int] | None = None
+        seeds: np.ndarray | None = None
         if tensordict is not None:
             if "_reset" in tensordict.keys():
                 mask = tensordict.get("_reset").reshape(B)
             if SEED_KEY in tensordict.keys():
-                seeds = tensordict.get(SEED_KEY).reshape(B).tolist()
-        todo = range(B) if mask is None else mask.nonzero().flatten().tolist()
-        pairs = [(i, int(seeds[i]) if seeds is not None else int(self._rng.integers(2**31 - 1))) for i in todo]
-        self._dispatch(_RESET, np.array([i for i, _ in pairs], dtype=np.int64), np.array([s for _, s in pairs], dtype=np.int64))
+                seeds = tensordict.get(SEED_KEY).reshape(B).cpu().numpy()
+        todo = np.arange(B) if mask is None else mask.nonzero().flatten().cpu().numpy()
+        if seeds is not None:
+            todo_seeds = seeds[todo].astype(np.int64)
+        else:  # one draw per sub-env, in order (the stream set_seed fixes)
+            todo_seeds = np.array([self._rng.integers(2**31 - 1) for _ in todo], dtype=np.int64)
+        self._dispatch(_RESET, todo.astype(np.int64), todo_seeds)
         false = torch.zeros((B, 1), dtype=torch.bool, device=self.device)
         return TensorDict(
             observation=torch.from_numpy(self._obs.copy()).to(self.device),
