@@ -6,6 +6,8 @@ import torch
 
 # Keep torch.compile / inductor caches out of the system temp folder and the repo.
 os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", os.path.join(tempfile.gettempdir(), "torchrl_sc_inductor"))
+# ... and torchrl_sc's compiled kernels (torchrl_sc.native) out of the user's cache folder.
+os.environ.setdefault("TORCHRL_SC_CACHE_DIR", os.path.join(tempfile.gettempdir(), "torchrl_sc_native"))
 
 
 @pytest.fixture(autouse=True)

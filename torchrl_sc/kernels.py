@@ -32,6 +32,8 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from torchrl_sc.native import bias_elu_
+
 __all__ = ["MLPKernel", "elu", "mlp_apply"]
 
 
@@ -159,9 +161,14 @@ class MLPKernel:
                 w, b = weights[2 * i], weights[2 * i + 1]
                 if save:
                     cache.append(h)
-                if w.ndim == 3:
-                    if h.ndim == 2:
-                        h = h.expand(w.shape[0], *h.shape)
+                stacked = w.ndim == 3
+                if stacked and h.ndim == 2:
+                    h = h.expand(w.shape[0], *h.shape)
+                if act is nn.ELU:  # product, then bias + ELU in one pass (torchrl_sc.native)
+                    h = torch.bmm(h, w.transpose(1, 2)) if stacked else h @ w.t()
+                    bias_elu_(h, None if b is None else b.unsqueeze(-2) if stacked else b)
+                    continue
+                if stacked:
                     h = torch.baddbmm(b.unsqueeze(-2), h, w.transpose(1, 2)) if b is not None else torch.bmm(h, w.transpose(1, 2))
                 else:
                     h = torch.addmm(b, h, w.t()) if b is not None else h @ w.t()
@@ -203,17 +210,25 @@ class MLPKernel:
             base = torch.addmm(b0, shared, w0[:, :split].t()) if b0 is not None else shared @ w0[:, :split].t()
             h = buffer("z0", (m * rows, w0.shape[0]), base.dtype)
             torch.mm(per.reshape(m * rows, -1), w0[:, split:].t(), out=h)
-            h.view(m, rows, -1).add_(base)
-            _activate_(self.layers[0][2], h, buffer)
+            if self.layers[0][2] is nn.ELU:
+                bias_elu_(h.view(m, rows, -1), base, scratch=buffer("elu", tuple(h.shape), h.dtype).view(m, rows, -1))
+            else:
+                h.view(m, rows, -1).add_(base)
+                _activate_(self.layers[0][2], h, buffer)
             for i in range(1, len(self.layers)):
                 w, b = weights[2 * i], weights[2 * i + 1]
                 out = buffer(f"z{i}", (m * rows, w.shape[0]), h.dtype)
-                if b is not None:
-                    torch.addmm(b, h, w.t(), out=out)
-                else:
+                act = self.layers[i][2]
+                if act is nn.ELU:  # the product, then bias + ELU in one pass
                     torch.mm(h, w.t(), out=out)
+                    bias_elu_(out, b, scratch=buffer("elu", tuple(out.shape), out.dtype))
+                else:
+                    if b is not None:
+                        torch.addmm(b, h, w.t(), out=out)
+                    else:
+                        torch.mm(h, w.t(), out=out)
+                    _activate_(act, out, buffer)
                 h = out
-                _activate_(self.layers[i][2], h, buffer)
         return h.view(m, rows, -1)
 
     def backward(
@@ -284,10 +299,7 @@ def _activate_(act: type | None, h: torch.Tensor, buffer: Callable) -> None:
     if act is None:
         return
     if act is nn.ELU:
-        scratch = buffer("elu", tuple(h.shape), h.dtype)
-        torch.clamp_max(h, 0, out=scratch)
-        scratch.exp_().sub_(1)
-        torch.maximum(h, scratch, out=h)
+        bias_elu_(h, None, scratch=buffer("elu", tuple(h.shape), h.dtype))
     elif act is nn.Tanh:
         h.tanh_()
     else:

@@ -23,6 +23,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.native import layer_norm_tanh
 
 __all__ = ["Population", "GeneticMemory", "make_actor_net", "make_actor"]
 
@@ -440,7 +441,8 @@ def _mlp_forward(plan: list[tuple], params: TensorDictBase, obs: torch.Tensor, *
     m = params.batch_size[0]
     lead = obs.shape[:-1]
     h = obs.reshape(-1, obs.shape[-1])  # [T, d], broadcast against [m, d, o] below
-    for step in plan:
+    fused_tanh = _fused_tanh_steps(plan)
+    for i, step in enumerate(plan):
         kind = step[0]
         if kind == "linear":
             w = params.get((step[1], "weight"))
@@ -454,8 +456,8 @@ def _mlp_forward(plan: list[tuple], params: TensorDictBase, obs: torch.Tensor, *
                 h = h.expand(m, *h.shape)
             g = params.get((step[1], "weight"))[:, None, :]
             b = params.get((step[1], "bias"))[:, None, :]
-            h = torch.nn.functional.layer_norm(h, (step[2],), eps=step[3]) * g + b
-        else:
+            h = layer_norm_tanh(h, g, b, step[3], tanh=i + 1 in fused_tanh)  # native without autograd
+        elif i not in fused_tanh:
             if h.ndim == 2:
                 h = h.expand(m, *h.shape)
             h = step[1](h)
@@ -471,14 +473,16 @@ def _mlp_inference(plan: list[tuple], params: TensorDictBase) -> Callable[[torch
     arithmetic. Differentiable (the batched operators train through it)."""
     m = params.batch_size[0]
     ops: list[tuple] = []
-    for step in plan:
+    fused_tanh = _fused_tanh_steps(plan)
+    for i, step in enumerate(plan):
         if step[0] == "linear":
             wt = params.get((step[1], "weight")).transpose(1, 2)
             bias = params.get((step[1], "bias"))[:, None, :] if step[2] else None
             ops.append(("linear", wt, bias))
         elif step[0] == "layer_norm":
-            ops.append(("layer_norm", (step[2],), step[3], params.get((step[1], "weight"))[:, None, :], params.get((step[1], "bias"))[:, None, :]))
-        else:
+            w, b = params.get((step[1], "weight"))[:, None, :], params.get((step[1], "bias"))[:, None, :]
+            ops.append(("layer_norm", step[2], step[3], w, b, i + 1 in fused_tanh))
+        elif i not in fused_tanh:
             ops.append(("act", step[1]))
 
     def policy(obs: torch.Tensor) -> torch.Tensor:
@@ -488,12 +492,22 @@ def _mlp_inference(plan: list[tuple], params: TensorDictBase) -> Callable[[torch
             if op[0] == "linear":
                 h = torch.matmul(h, op[1]) if op[2] is None else torch.baddbmm(op[2], h, op[1])
             elif op[0] == "layer_norm":
-                h = torch.nn.functional.layer_norm(h, op[1], eps=op[2]) * op[3] + op[4]
+                h = layer_norm_tanh(h, op[3], op[4], op[2], tanh=op[5])
             else:
                 h = op[1](h)
         return h.reshape(m, *lead, h.shape[-1])
 
     return policy
+
+
+def _fused_tanh_steps(plan: list[tuple]) -> set[int]:
+    """Indices of the tanh steps that directly follow a LayerNorm (the paper's actor:
+    ``Linear -> LayerNorm -> Tanh``): :func:`torchrl_sc.native.layer_norm_tanh` applies them
+    with the LayerNorm, in one native pass when no gradient is needed."""
+    return {
+        i for i in range(1, len(plan))
+        if plan[i][0] == "act" and plan[i][1] is torch.tanh and plan[i - 1][0] == "layer_norm"
+    }
 
 
 def _rebuild_parameters(net: nn.Module, params: TensorDictBase) -> nn.Module:

@@ -1,0 +1,245 @@
+"""The native fused bias + ELU kernel (torchrl_sc.native) against PyTorch, its fallbacks,
+and the surrogate / update paths that use it."""
+
+import os
+import subprocess
+import sys
+import textwrap
+import warnings
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from torchrl_sc import native
+from torchrl_sc.agents.ddpg import make_critic
+from torchrl_sc.fitness.critic import CriticFitness
+from torchrl_sc.kernels import MLPKernel
+from torchrl_sc.population import Population, make_actor
+
+needs_native = pytest.mark.skipif(not native.available(), reason="no C compiler on this machine")
+
+LAYOUTS = {
+    "vector": ((7, 300), (300,)),
+    "periodic": ((3, 5, 40), (5, 40)),
+    "stacked": ((2, 6, 40), (2, 1, 40)),
+    "none": ((4, 33), None),
+}
+
+
+def _reference(h, bias):
+    z = h.double() + (0 if bias is None else bias.double())
+    return F.elu(z)
+
+
+def _rel_err(out, expected):
+    """Error relative to max(|expected|, 1): float32 rounding of h + bias is ~6e-8 of it."""
+    return ((out.double() - expected).abs() / expected.abs().clamp_min(1)).max().item()
+
+
+@needs_native
+@pytest.mark.parametrize("layout", list(LAYOUTS))
+def test_native_bias_elu_matches_torch_elu_in_every_layout(layout):
+    h_shape, b_shape = LAYOUTS[layout]
+    h = torch.randn(h_shape) * 4
+    bias = None if b_shape is None else torch.randn(b_shape)
+    expected = _reference(h, bias)
+    out = native.bias_elu_(h, bias)
+    assert out.data_ptr() == h.data_ptr()  # in place
+    assert _rel_err(h, expected) < 2e-7
+
+
+@needs_native
+def test_native_bias_elu_covers_the_float_range_without_overflow():
+    z = torch.linspace(-1e4, 1e4, 200_001)[None]
+    expected = F.elu(z.double())
+    native.bias_elu_(z, None)
+    assert torch.isfinite(z).all()
+    assert ((z.double() - expected).abs() / expected.abs().clamp_min(1)).max() < 1e-6
+
+
+@needs_native
+def test_native_bias_elu_bf16_is_the_rounded_fp32_result():
+    h = (torch.randn(64, 300) * 3).bfloat16()
+    bias = torch.randn(300).bfloat16()
+    expected = F.elu(h.float() + bias.float()).bfloat16().float()
+    native.bias_elu_(h, bias)
+    # one bfloat16 rounding of (nearly) the same float: at most one unit in the last place
+    assert ((h.float() - expected).abs() <= expected.abs() * 2**-7 + 1e-6).all()
+    assert (h.float() == expected).float().mean() > 0.99
+
+
+@pytest.mark.parametrize("layout", list(LAYOUTS))
+def test_fallback_gives_the_native_result(layout, monkeypatch):
+    h_shape, b_shape = LAYOUTS[layout]
+    h = torch.randn(h_shape) * 4
+    bias = None if b_shape is None else torch.randn(b_shape)
+    expected = _reference(h, bias)
+    # non-contiguous activations always take the PyTorch path
+    h_t = h.transpose(-1, -2).contiguous().transpose(-1, -2)
+    native.bias_elu_(h_t, bias)
+    assert _rel_err(h_t, expected) < 2e-7
+    monkeypatch.setitem(native._state, "lib", None)  # as if no compiler were found
+    h2 = h.clone()
+    native.bias_elu_(h2, bias)
+    assert _rel_err(h2, expected) < 2e-7
+
+
+def test_bias_with_the_wrong_width_is_refused_before_any_work():
+    h = torch.randn(4, 10)
+    before = h.clone()
+    with pytest.raises(ValueError, match="bias: last dim must match h's \\(10\\)"):
+        native.bias_elu_(h, torch.randn(9))
+    assert torch.equal(h, before)
+
+
+def test_a_library_that_fails_its_self_check_is_not_used(monkeypatch):
+    class Wrong:  # a "compiled" kernel that leaves its input alone
+        def __getattr__(self, name):
+            return lambda *args: None
+
+    monkeypatch.setattr(native, "_state", {})
+    monkeypatch.setattr(native, "_load", lambda: Wrong())
+    with pytest.warns(RuntimeWarning, match="self-check failed"):
+        assert native.available() is False
+    h = torch.tensor([[-1.0, 2.0]])
+    native.bias_elu_(h, None)
+    assert torch.allclose(h, F.elu(torch.tensor([[-1.0, 2.0]])))
+
+
+def _run(code: str, env: dict) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True,
+                          env={**os.environ, **env}, timeout=120)
+
+
+def test_without_a_compiler_it_warns_once_and_falls_back(tmp_path):
+    proc = _run(
+        """
+        import warnings, torch
+        from torchrl_sc import native
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            ok = native.available()
+            native.bias_elu_(torch.randn(3, 4), None)
+            native.available()
+        print(ok, len(caught), caught[0].message if caught else "")
+        """,
+        {"CC": str(tmp_path / "no-such-cc"), "TORCHRL_SC_CACHE_DIR": str(tmp_path / "cache")},
+    )
+    assert proc.returncode == 0, proc.stderr
+    ok, count, message = proc.stdout.strip().split(" ", 2)
+    assert (ok, count) == ("False", "1")
+    assert "using PyTorch ops instead" in message
+
+
+def test_the_switch_turns_it_off_silently(tmp_path):
+    proc = _run(
+        """
+        import warnings
+        from torchrl_sc import native
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            print(native.available())
+        """,
+        {"TORCHRL_SC_NATIVE": "0", "TORCHRL_SC_CACHE_DIR": str(tmp_path / "cache")},
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "False"
+    assert not (tmp_path / "cache").exists()
+
+
+@needs_native
+def test_compiled_library_is_cached_and_reused(tmp_path):
+    code = """
+        import time
+        from torchrl_sc import native
+        t0 = time.perf_counter()
+        assert native.available()
+        print(time.perf_counter() - t0)
+        """
+    env = {"TORCHRL_SC_CACHE_DIR": str(tmp_path / "cache")}
+    first = _run(code, env)
+    assert first.returncode == 0, first.stderr
+    libs = sorted((tmp_path / "cache").glob("activations-*.so"))
+    assert len(libs) == 1
+    mtime = libs[0].stat().st_mtime_ns
+    second = _run(code, env)
+    assert second.returncode == 0, second.stderr
+    assert sorted((tmp_path / "cache").glob("*")) == libs  # no temp files left, nothing rebuilt
+    assert libs[0].stat().st_mtime_ns == mtime
+
+
+@pytest.mark.parametrize("dtype", [None, torch.bfloat16])
+def test_surrogate_is_the_same_with_and_without_the_native_kernel(dtype, monkeypatch):
+    pop = Population.from_factory(lambda: make_actor(11, 3), 6)
+    critic = make_critic(11, 3)
+    states = torch.randn(700, 11)
+    fitness = CriticFitness(critic, k=700, chunk_size=128, dtype=dtype)
+    with_native = fitness(pop, states=states)
+    monkeypatch.setitem(native._state, "lib", None)
+    without = fitness(pop, states=states)
+    tol = 1e-6 if dtype is None else 2e-2
+    assert torch.allclose(with_native, without, atol=tol, rtol=0)
+    # and both agree with the critic module itself (autograd-free reference)
+    ref = torch.stack([critic.module(torch.cat([states, pop.individual(i).module(states)], -1)).mean() for i in range(6)])
+    assert torch.allclose(without, ref, atol=1e-5 if dtype is None else 5e-2)
+
+
+def test_update_kernel_forward_is_the_same_with_and_without_the_native_kernel(monkeypatch):
+    critic = make_critic(11, 3)
+    kernel = MLPKernel.from_module(critic)
+    from tensordict import TensorDict
+
+    weights = kernel.weights(TensorDict.from_module(critic))
+    stacked = [torch.stack([w, w * 0.5]) for w in weights]
+    x = torch.randn(256, 14)
+    out, cache = kernel.forward(weights, x)
+    out2, cache2 = kernel.forward(stacked, x)
+    monkeypatch.setitem(native._state, "lib", None)
+    ref, ref_cache = kernel.forward(weights, x)
+    ref2, _ = kernel.forward(stacked, x)
+    assert torch.allclose(out, ref, atol=1e-6) and torch.allclose(out2, ref2, atol=1e-6)
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(cache, ref_cache))
+    assert torch.allclose(out, critic.module(x), atol=1e-5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        native.bias_elu_(torch.randn(2, 3), None)  # the fallback never warns
+
+
+@needs_native
+@pytest.mark.parametrize("width", [64, 70, 5])
+@pytest.mark.parametrize("tanh", [True, False])
+def test_native_layer_norm_tanh_matches_torch(width, tanh):
+    h = torch.randn(3, 9, width) * 5 + 2
+    w, b = torch.randn(3, width), torch.randn(3, width)
+    y = F.layer_norm(h.double(), (width,), eps=1e-6) * w.double()[:, None] + b.double()[:, None]
+    expected = torch.tanh(y) if tanh else y
+    out = native.layer_norm_tanh(h, w, b, 1e-6, tanh=tanh)
+    assert out.data_ptr() == h.data_ptr()  # native: in place
+    assert _rel_err(out, expected) < 2e-6
+
+
+def test_layer_norm_tanh_keeps_autograd_and_refuses_bad_shapes():
+    h = torch.randn(2, 4, 8, requires_grad=True)
+    w = torch.randn(2, 8, requires_grad=True)
+    b = torch.zeros(2, 8)
+    out = native.layer_norm_tanh(h, w, b, 1e-5)
+    assert out.data_ptr() != h.data_ptr()  # PyTorch path, out of place
+    out.sum().backward()
+    assert h.grad is not None and w.grad is not None and w.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="weight and bias of m \\* C elements"):
+        native.layer_norm_tanh(torch.randn(2, 4, 8), torch.randn(3, 8), torch.randn(3, 8), 1e-5)
+
+
+def test_population_forward_is_the_same_with_and_without_the_native_kernels(monkeypatch):
+    pop = Population.from_factory(lambda: make_actor(11, 3), 5)
+    shared, each = torch.randn(33, 11), torch.randn(5, 7, 11)
+    with torch.no_grad():
+        fast = pop(shared, per_individual=False), pop(each), pop.batched_policy()(each)
+    monkeypatch.setitem(native._state, "lib", None)
+    with torch.no_grad():
+        slow = pop(shared, per_individual=False), pop(each), pop.batched_policy()(each)
+    for a, b in zip(fast, slow):
+        assert torch.allclose(a, b, atol=2e-6, rtol=0)
+    module = pop.individual(2).module
+    assert torch.allclose(fast[0][2], module(shared), atol=2e-6, rtol=0)

@@ -1,0 +1,147 @@
+/* Fused element-wise kernels for the population's no-gradient forward passes:
+ *   bias + ELU (alpha = 1), in place, for the critic's hidden layers;
+ *   LayerNorm + per-network affine + tanh, in place, for the actors' hidden layers.
+ *
+ * torchrl_sc/native.py compiles this file with the system C compiler on first use and
+ * calls it through ctypes; nothing here depends on Python or PyTorch headers. The loops
+ * are written so that the compiler vectorises them (no calls, no branches in the body):
+ * one pass over the activations instead of the four element-wise passes (bias, clamp,
+ * exp, max) that the PyTorch ops need.
+ *
+ * Row i of the [rows, cols] activations gets bias row (i / repeat) % period:
+ *   period = 1                 one bias vector for all rows (nn.Linear);
+ *   repeat = 1, period = P     a [P, cols] matrix repeated over groups of P rows (the
+ *                              first layer's state part, shared by every actor);
+ *   repeat = B, period = m     one bias vector per stacked network of B rows (TD3's twins).
+ */
+#include <stdint.h>
+#include <string.h>
+
+/* e^x for x <= 0: Cody-Waite reduction to r in [-ln2/2, ln2/2], degree-7 Taylor
+ * polynomial (truncation error < 1e-8 relative), scale by 2^n through the exponent bits.
+ * x is clamped to -87 (e^-87 ~ 1.6e-38, the smallest normal float's order). */
+static inline float exp_nonpositive(float x) {
+    const float magic = 12582912.0f; /* 1.5 * 2^23: adding it rounds to an integer */
+    x = x < -87.0f ? -87.0f : x;
+    float t = x * 1.44269504088896341f + magic;
+    float n = t - magic;
+    int32_t ti;
+    memcpy(&ti, &t, sizeof ti);
+    int32_t ni = ti - 0x4B400000; /* the integer n, from t's mantissa */
+    float r = x - n * 0.693145751953125f;  /* ln2, high part (exact product) */
+    r = r - n * 1.428606765330187045e-06f; /* ln2, low part */
+    float p = 1.0f / 5040.0f;
+    p = p * r + 1.0f / 720.0f;
+    p = p * r + 1.0f / 120.0f;
+    p = p * r + 1.0f / 24.0f;
+    p = p * r + 1.0f / 6.0f;
+    p = p * r + 0.5f;
+    p = p * r + 1.0f;
+    p = p * r + 1.0f;
+    int32_t bits = (ni + 127) << 23;
+    float scale;
+    memcpy(&scale, &bits, sizeof scale);
+    return p * scale;
+}
+
+static inline float elu1(float z) {
+    float e = exp_nonpositive(z < 0.0f ? z : 0.0f) - 1.0f;
+    return z > 0.0f ? z : e;
+}
+
+static inline float bf16_to_f32(uint16_t v) {
+    uint32_t u = (uint32_t)v << 16;
+    float f;
+    memcpy(&f, &u, sizeof f);
+    return f;
+}
+
+/* tanh with a relative error of ~1e-7: (1 - e^-2|y|) / (1 + e^-2|y|), and an odd
+ * Taylor polynomial below |y| = 1/16 where that quotient would cancel. */
+static inline float tanh1(float y) {
+    float a = __builtin_fabsf(y);
+    float t = exp_nonpositive(-2.0f * a);
+    float big = (1.0f - t) / (1.0f + t);
+    float y2 = a * a;
+    float small = a * (1.0f + y2 * (-1.0f / 3.0f + y2 * (2.0f / 15.0f + y2 * (-17.0f / 315.0f))));
+    return __builtin_copysignf(a < 0.0625f ? small : big, y);
+}
+
+/* round to nearest even (the activations are finite: no NaN handling needed) */
+static inline uint16_t f32_to_bf16(float f) {
+    uint32_t u;
+    memcpy(&u, &f, sizeof u);
+    u += 0x7FFFu + ((u >> 16) & 1u);
+    return (uint16_t)(u >> 16);
+}
+
+int torchrl_sc_abi_version(void) { return 2; }
+
+void torchrl_sc_bias_elu_f32(float *restrict h, const float *restrict bias, int64_t rows, int64_t cols,
+                             int64_t repeat, int64_t period) {
+    for (int64_t i = 0; i < rows; ++i) {
+        float *restrict row = h + i * cols;
+        const float *restrict b = bias + ((i / repeat) % period) * cols;
+        for (int64_t j = 0; j < cols; ++j)
+            row[j] = elu1(row[j] + b[j]);
+    }
+}
+
+void torchrl_sc_bias_elu_bf16(uint16_t *restrict h, const uint16_t *restrict bias, int64_t rows, int64_t cols,
+                              int64_t repeat, int64_t period) {
+    for (int64_t i = 0; i < rows; ++i) {
+        uint16_t *restrict row = h + i * cols;
+        const uint16_t *restrict b = bias + ((i / repeat) % period) * cols;
+        for (int64_t j = 0; j < cols; ++j)
+            row[j] = f32_to_bf16(elu1(bf16_to_f32(row[j]) + bf16_to_f32(b[j])));
+    }
+}
+
+/* Sum of 16 partial sums as a tree (a serial chain of 16 dependent adds would cost more
+ * than the rest of a 64-wide row). */
+static inline float sum16(float *a) {
+    for (int s = 8; s > 0; s >>= 1)
+        for (int l = 0; l < s; ++l)
+            a[l] += a[l + s];
+    return a[0];
+}
+
+/* Row i of the [rows, cols] activations belongs to network i / repeat: y = LayerNorm(x)
+ * (two-pass biased variance, like torch.nn.LayerNorm) * weight[net] + bias[net], then
+ * tanh when apply_tanh, as a second pass over the whole block (a long loop vectorises
+ * better than one 64-wide row at a time). The row sums use 16 partial accumulators. */
+void torchrl_sc_layer_norm_tanh_f32(float *restrict h, const float *restrict weight, const float *restrict bias,
+                                    int64_t rows, int64_t cols, int64_t repeat, float eps, int apply_tanh) {
+    enum { L = 16 };
+    for (int64_t i = 0; i < rows; ++i) {
+        float *restrict row = h + i * cols;
+        const float *restrict w = weight + (i / repeat) * cols;
+        const float *restrict b = bias + (i / repeat) * cols;
+        float acc[L] = {0};
+        int64_t j = 0;
+        for (; j + L <= cols; j += L)
+            for (int l = 0; l < L; ++l)
+                acc[l] += row[j + l];
+        for (int64_t t = j; t < cols; ++t)
+            acc[t - j] += row[t];
+        float mean = sum16(acc) / (float)cols;
+        float sq[L] = {0};
+        for (j = 0; j + L <= cols; j += L)
+            for (int l = 0; l < L; ++l) {
+                float d = row[j + l] - mean;
+                sq[l] += d * d;
+            }
+        for (int64_t t = j; t < cols; ++t) {
+            float d = row[t] - mean;
+            sq[t - j] += d * d;
+        }
+        float inv = 1.0f / __builtin_sqrtf(sum16(sq) / (float)cols + eps);
+        for (j = 0; j < cols; ++j)
+            row[j] = (row[j] - mean) * inv * w[j] + b[j];
+    }
+    if (apply_tanh) {
+        int64_t n = rows * cols;
+        for (int64_t j = 0; j < n; ++j)
+            h[j] = tanh1(h[j]);
+    }
+}
