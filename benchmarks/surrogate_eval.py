@@ -8,8 +8,9 @@ forward passes. Measured, in the same process, medians of repeats:
   state part once per chunk), in fp32 and in bf16 (``dtype=torch.bfloat16``);
 * baseline: the authors' SERL scripts' method, a Python loop over actors, each scoring
   the states in batches of 1,024 (``actor(s)`` then ``critic(s, a)``), fp32 and bf16;
-* the machine's GEMM throughput (4096 x 400 x 300, fp32 and bf16) turned into the time
-  the same matmul FLOPs would take.
+* the machine's GEMM throughput (4096 x 400 x 300, fp32 and bf16), measured for 0.25 s
+  right before and right after each repeat of ours, turned into the time its FLOPs would
+  take; the fraction of the GEMM rate is the median over repeats of those paired ratios.
 
 The bf16 ranking is compared with fp32 (Spearman) on a critic trained for a few thousand
 DDPG updates on real Hopper-v5 transitions of a random population (``--train-updates``).
@@ -29,6 +30,7 @@ import torch
 from _common import gemm_gflops, write_result
 from tensordict import TensorDict
 
+from torchrl_sc import native
 from torchrl_sc import (
     CriticFitness,
     DDPGAgent,
@@ -73,6 +75,36 @@ def timed(fn, repeats: int) -> tuple[float, object]:
     return statistics.median(times), value
 
 
+def gemm_rate(dtype: torch.dtype | None, seconds: float = 0.25) -> float:
+    """GFLOP/s of the 4096 x 400 x 300 product, timed for ``seconds``."""
+    dtype = dtype or torch.float32
+    a, b = torch.randn(4096, 400, dtype=dtype), torch.randn(400, 300, dtype=dtype)
+    a @ b
+    count, t0 = 0, time.perf_counter()
+    while (elapsed := time.perf_counter() - t0) < seconds:
+        a @ b
+        count += 1
+    return 2 * 4096 * 400 * 300 * count / elapsed / 1e9
+
+
+def timed_against_gemm(fn, gflop: float, dtype, repeats: int) -> tuple[float, object, list[float], list[float]]:
+    """Median time of ``fn`` and, per repeat, the fraction of the GEMM rate it reaches,
+    with the rate measured right before and right after that repeat: this VM's speed drifts
+    by up to 2x within minutes, so a rate taken once per run can be off by as much."""
+    fn()  # warm-up
+    times, fractions, rates, value = [], [], [], None
+    for _ in range(repeats):
+        before = gemm_rate(dtype)
+        t0 = time.perf_counter()
+        value = fn()
+        elapsed = time.perf_counter() - t0
+        rate = (before + gemm_rate(dtype)) / 2
+        times.append(elapsed)
+        rates.append(rate)
+        fractions.append(gflop / rate / elapsed)
+    return statistics.median(times), value, fractions, rates
+
+
 def trained_critic(updates: int, seed: int = 0):
     """A DDPG critic trained on real Hopper-v5 transitions of a random population."""
     torch.manual_seed(seed)
@@ -112,14 +144,17 @@ def main(argv: list[str] | None = None) -> int:
                 row = {"env": env, "n": n, "k": k, "gflop": flops(n, k, obs, act) / 1e9}
                 for name, dtype in (("fp32", None), ("bf16", torch.bfloat16)):
                     ours = CriticFitness(critic, k=k, dtype=dtype)
-                    t_ours, f_ours = timed(lambda: ours(pop, states=states), repeats)
+                    t_ours, f_ours, fractions, rates = timed_against_gemm(
+                        lambda: ours(pop, states=states), row["gflop"], dtype, repeats
+                    )
                     t_loop, f_loop = timed(lambda: per_actor_loop(pop, critic, states, dtype), repeats)
-                    t_gemm = row["gflop"] / gemm[name]
                     row[name] = {
                         "ours_s": t_ours,
                         "loop_1024_s": t_loop,
-                        "gemm_bound_s": t_gemm,
-                        "ours_fraction_of_gemm": t_gemm / t_ours,
+                        "gemm_gflops": statistics.median(rates),
+                        "gemm_bound_s": row["gflop"] / statistics.median(rates),
+                        "ours_fraction_of_gemm": statistics.median(fractions),
+                        "ours_fraction_of_gemm_per_repeat": fractions,
                         "speedup_vs_loop": t_loop / t_ours,
                         "max_abs_diff_vs_loop": float((f_ours - f_loop).abs().max()),
                     }
@@ -140,8 +175,12 @@ def main(argv: list[str] | None = None) -> int:
         "bf16_fraction_of_gemm": headline["bf16"]["ours_fraction_of_gemm"],
         "speedup_vs_loop_fp32": headline["fp32"]["speedup_vs_loop"],
         "bf16_vs_fp32_spearman": rho,
+        "fp32_fraction_of_gemm_min": min(r["fp32"]["ours_fraction_of_gemm"] for r in cases),
+        "bf16_fraction_of_gemm_min": min(r["bf16"]["ours_fraction_of_gemm"] for r in cases),
+        "speedup_vs_loop_min": {d: min(r[d]["speedup_vs_loop"] for r in cases) for d in ("fp32", "bf16")},
+        "native_kernels": native.available(),
         "spearman_setup": {"critic_updates": 200 if args.quick else args.train_updates, "actors": len(pop), "states": states.shape[0]},
-        "gemm_gflops": gemm,
+        "gemm_gflops_at_start": gemm,
         "repeats": repeats,
         "cases": cases,
     }

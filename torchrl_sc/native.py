@@ -40,7 +40,7 @@ import torch
 __all__ = ["available", "bias_elu_", "layer_norm_tanh"]
 
 _SOURCE = Path(__file__).resolve().parent / "_csrc" / "activations.c"
-_ABI_VERSION = 2
+_ABI_VERSION = 3
 # -march=native: the library is built on, and cached for, the machine that runs it (the
 # CPU's flags are part of the cache key); the second set is for compilers without it.
 _FLAG_SETS = (

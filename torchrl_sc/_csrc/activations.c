@@ -17,35 +17,46 @@
 #include <stdint.h>
 #include <string.h>
 
-/* e^x for x <= 0: Cody-Waite reduction to r in [-ln2/2, ln2/2], degree-7 Taylor
- * polynomial (truncation error < 1e-8 relative), scale by 2^n through the exponent bits.
- * x is clamped to -87 (e^-87 ~ 1.6e-38, the smallest normal float's order). */
-static inline float exp_nonpositive(float x) {
+/* e^x for x <= 0, as 2^n * e^r with n = round(x / ln2) and r = x - n ln2 in
+ * [-ln2/2, ln2/2], e^r by a Taylor polynomial of the given degree: 6 gives a relative
+ * error of ~1e-7 (float32), 4 gives ~4e-5 (enough for bfloat16's 4e-3). One fused
+ * multiply-add computes r: its error, n * 2e-9, only matters where e^x < 2^-100. x is
+ * clamped to -87 (e^-87 ~ 1.6e-38, the smallest normal float's order). */
+static inline float exp_nonpositive_deg(float x, int degree) {
     const float magic = 12582912.0f; /* 1.5 * 2^23: adding it rounds to an integer */
     x = x < -87.0f ? -87.0f : x;
     float t = x * 1.44269504088896341f + magic;
     float n = t - magic;
     int32_t ti;
     memcpy(&ti, &t, sizeof ti);
-    int32_t ni = ti - 0x4B400000; /* the integer n, from t's mantissa */
-    float r = x - n * 0.693145751953125f;  /* ln2, high part (exact product) */
-    r = r - n * 1.428606765330187045e-06f; /* ln2, low part */
-    float p = 1.0f / 5040.0f;
-    p = p * r + 1.0f / 720.0f;
-    p = p * r + 1.0f / 120.0f;
-    p = p * r + 1.0f / 24.0f;
+    float r = x - n * 0.693147180559945309f;
+    float p;
+    if (degree >= 6) {
+        p = 1.0f / 720.0f;
+        p = p * r + 1.0f / 120.0f;
+        p = p * r + 1.0f / 24.0f;
+    } else {
+        p = 1.0f / 24.0f;
+    }
     p = p * r + 1.0f / 6.0f;
     p = p * r + 0.5f;
     p = p * r + 1.0f;
     p = p * r + 1.0f;
-    int32_t bits = (ni + 127) << 23;
+    int32_t bits = (ti - 0x4B400000 + 127) << 23; /* 2^n from t's mantissa, which holds n */
     float scale;
     memcpy(&scale, &bits, sizeof scale);
     return p * scale;
 }
 
+static inline float exp_nonpositive(float x) { return exp_nonpositive_deg(x, 6); }
+
 static inline float elu1(float z) {
     float e = exp_nonpositive(z < 0.0f ? z : 0.0f) - 1.0f;
+    return z > 0.0f ? z : e;
+}
+
+static inline float elu1_bf16(float z) {
+    float e = exp_nonpositive_deg(z < 0.0f ? z : 0.0f, 4) - 1.0f;
     return z > 0.0f ? z : e;
 }
 
@@ -75,25 +86,40 @@ static inline uint16_t f32_to_bf16(float f) {
     return (uint16_t)(u >> 16);
 }
 
-int torchrl_sc_abi_version(void) { return 2; }
+int torchrl_sc_abi_version(void) { return 3; }
+
+/* Bias row of the next row: counters instead of (i / repeat) % period, whose two integer
+ * divisions per row cost as much as a 64-wide row's arithmetic. */
+#define NEXT_BIAS_ROW(rep, brow, repeat, period) \
+    do {                                         \
+        if (++(rep) == (repeat)) {               \
+            (rep) = 0;                           \
+            if (++(brow) == (period))            \
+                (brow) = 0;                      \
+        }                                        \
+    } while (0)
 
 void torchrl_sc_bias_elu_f32(float *restrict h, const float *restrict bias, int64_t rows, int64_t cols,
                              int64_t repeat, int64_t period) {
+    int64_t rep = 0, brow = 0;
     for (int64_t i = 0; i < rows; ++i) {
         float *restrict row = h + i * cols;
-        const float *restrict b = bias + ((i / repeat) % period) * cols;
+        const float *restrict b = bias + brow * cols;
         for (int64_t j = 0; j < cols; ++j)
             row[j] = elu1(row[j] + b[j]);
+        NEXT_BIAS_ROW(rep, brow, repeat, period);
     }
 }
 
 void torchrl_sc_bias_elu_bf16(uint16_t *restrict h, const uint16_t *restrict bias, int64_t rows, int64_t cols,
                               int64_t repeat, int64_t period) {
+    int64_t rep = 0, brow = 0;
     for (int64_t i = 0; i < rows; ++i) {
         uint16_t *restrict row = h + i * cols;
-        const uint16_t *restrict b = bias + ((i / repeat) % period) * cols;
+        const uint16_t *restrict b = bias + brow * cols;
         for (int64_t j = 0; j < cols; ++j)
-            row[j] = f32_to_bf16(elu1(bf16_to_f32(row[j]) + bf16_to_f32(b[j])));
+            row[j] = f32_to_bf16(elu1_bf16(bf16_to_f32(row[j]) + bf16_to_f32(b[j])));
+        NEXT_BIAS_ROW(rep, brow, repeat, period);
     }
 }
 
@@ -113,10 +139,11 @@ static inline float sum16(float *a) {
 void torchrl_sc_layer_norm_tanh_f32(float *restrict h, const float *restrict weight, const float *restrict bias,
                                     int64_t rows, int64_t cols, int64_t repeat, float eps, int apply_tanh) {
     enum { L = 16 };
+    int64_t rep = 0, net = 0, one = 1 << 30;
     for (int64_t i = 0; i < rows; ++i) {
         float *restrict row = h + i * cols;
-        const float *restrict w = weight + (i / repeat) * cols;
-        const float *restrict b = bias + (i / repeat) * cols;
+        const float *restrict w = weight + net * cols;
+        const float *restrict b = bias + net * cols;
         float acc[L] = {0};
         int64_t j = 0;
         for (; j + L <= cols; j += L)
@@ -138,6 +165,7 @@ void torchrl_sc_layer_norm_tanh_f32(float *restrict h, const float *restrict wei
         float inv = 1.0f / __builtin_sqrtf(sum16(sq) / (float)cols + eps);
         for (j = 0; j < cols; ++j)
             row[j] = (row[j] - mean) * inv * w[j] + b[j];
+        NEXT_BIAS_ROW(rep, net, repeat, one);
     }
     if (apply_tanh) {
         int64_t n = rows * cols;

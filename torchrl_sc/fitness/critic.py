@@ -193,9 +193,12 @@ class CriticFitness(nn.Module):
         if self.dtype is not None:
             kernels = [(k, [w.to(self.dtype) if w is not None else None for w in ws]) for k, ws in kernels]
         workspaces: list[dict] = [{} for _ in kernels]  # activation buffers reused across chunks
+        # the actors' parameters looked up once per call, not once per chunk: 24% of the
+        # actors' per-chunk cost at n = 10 (docs/performance.md)
+        policy = population.batched_policy()
         for start in range(0, states.shape[0], self.chunk_size):
             obs = states[start : start + self.chunk_size]
-            actions = population(obs, per_individual=False)  # [n, c, act]
+            actions = policy(obs.expand(n, *obs.shape))  # [n, c, act]
             if self.dtype is not None:
                 obs, actions = obs.to(self.dtype), actions.to(self.dtype)
             values = [k.forward_shared_prefix(ws, obs, actions, workspace=w) for (k, ws), w in zip(kernels, workspaces)]
