@@ -3,7 +3,7 @@
 For n actors and an evaluation memory of k states, Eq. 5 costs ``n * k`` actor and critic
 forward passes. Measured, in the same process, medians of repeats:
 
-* ours: ``CriticFitness(critic, k=k)`` with its defaults (128-state chunks, one batched
+* ours: ``CriticFitness(critic, k=k)`` with its defaults (128-state chunks in fp32, 512 in bf16, one batched
   actor call and one critic-kernel call per chunk, all actors at once, the first layer's
   state part once per chunk), in fp32 and in bf16 (``dtype=torch.bfloat16``);
 * baseline: the authors' SERL scripts' method, a Python loop over actors, each scoring

@@ -202,3 +202,16 @@ def test_control_attaches_once_and_needs_a_population():
 
     with pytest.raises(TypeError, match="population"):
         GenerationControl().register(make_ddpg_trainer(frames=100, **TINY))
+
+
+def test_critic_fitness_rejects_bad_arguments_and_picks_the_chunk_by_dtype():
+    critic = make_critic(4, 2)
+    with pytest.raises(ValueError, match="k must be an integer >= 1"):
+        CriticFitness(critic, k=0)
+    with pytest.raises(ValueError, match="chunk_size must be None or an integer >= 1"):
+        CriticFitness(critic, chunk_size=0)
+    with pytest.raises(ValueError, match="twin_reduce must be 'min' or 'mean'"):
+        CriticFitness(critic, twin_reduce="max")
+    assert CriticFitness(critic).chunk_size == 128
+    assert CriticFitness(critic, dtype=torch.bfloat16).chunk_size == 512
+    assert CriticFitness(critic, chunk_size=32, dtype=torch.bfloat16).chunk_size == 32

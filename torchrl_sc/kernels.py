@@ -14,9 +14,11 @@ calls with its own backward pass, which
   actor's: :meth:`MLPKernel.backward`'s ``weight_rows`` / ``input_rows``);
 * evaluates a stack of critics (TD3's twin critics, ``[2, ...]`` parameters) with batched
   matrix products;
-* computes ELU as ``max(z, exp(min(z, 0)) - 1)`` (:func:`elu`): the same function (max
-  abs. deviation ~6e-8 from :func:`torch.nn.functional.elu`), 2-3x faster on CPU, where
-  torch's ELU kernel goes through ``expm1``, ~8x slower than ``exp`` on the reference
+* adds the bias and applies ELU in one pass after the product
+  (:func:`torchrl_sc.native.bias_elu_`, a fused C kernel built on first use), or, without
+  it, as ``max(z, exp(min(z, 0)) - 1)`` (:func:`elu`): the same function (max abs.
+  deviation ~6e-8 from :func:`torch.nn.functional.elu`), 2-3x faster on CPU than torch's
+  ELU kernel, which goes through ``expm1``, ~8x slower than ``exp`` on the reference
   machine.
 
 The TorchRL losses (``DDPGLoss`` / ``TD3Loss``) stay the specification: the agents' fused

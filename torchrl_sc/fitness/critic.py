@@ -69,10 +69,13 @@ class CriticFitness(nn.Module):
 
     Keyword Args:
         k: evaluation-memory size (Section 5.2: 50,000); fewer when the buffer holds fewer.
-        chunk_size: states per chunk (each chunk runs ``n * chunk_size`` critic rows). The
-            default, 128, keeps the activations (``n * 128 x 400`` floats) in the 2 MB
-            per-core L2 of the reference machine: with 4,096 the element-wise layers ran
-            from DRAM and the call was 25-30% slower (``docs/performance.md``).
+        chunk_size: states per chunk (each chunk runs ``n * chunk_size`` critic rows).
+            Default (``None``): 128 in float32, which keeps the activations (``n * 128 x
+            400`` floats) in the 2 MB per-core L2 of the reference machine (with 4,096 the
+            element-wise layers ran from DRAM and the call was 25-30% slower); 512 in
+            bfloat16, where the matmuls are 4-8x faster and the per-chunk work around them
+            (the actors, small products) is amortised over more states: 1.3-1.5x faster
+            than 128 there (``docs/performance.md``).
         twin_reduce: how several critics are combined per state: ``"min"`` (TD3's
             pessimistic target, the default) or ``"mean"``.
         dtype: compute dtype (e.g. ``torch.bfloat16``: weights, states and actions cast
@@ -102,15 +105,15 @@ class CriticFitness(nn.Module):
         replay_buffer=None,
         *,
         k: int = TABLE2.eval_memory_k,
-        chunk_size: int = 128,
+        chunk_size: int | None = None,
         twin_reduce: Literal["min", "mean"] = "min",
         dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(k, int) or k < 1:
             raise ValueError(f"k must be an integer >= 1, got {k!r}")
-        if not isinstance(chunk_size, int) or chunk_size < 1:
-            raise ValueError(f"chunk_size must be an integer >= 1, got {chunk_size!r}")
+        if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
+            raise ValueError(f"chunk_size must be None or an integer >= 1, got {chunk_size!r}")
         if twin_reduce not in ("min", "mean"):
             raise ValueError(f"twin_reduce must be 'min' or 'mean', got {twin_reduce!r}")
         critics = list(critic) if isinstance(critic, (list, tuple)) else [critic]
@@ -119,7 +122,7 @@ class CriticFitness(nn.Module):
         self.critics = critics  # not registered as submodules: we never own their weights
         self.replay_buffer = replay_buffer
         self.k = k
-        self.chunk_size = chunk_size
+        self.chunk_size = chunk_size if chunk_size is not None else (512 if dtype == torch.bfloat16 else 128)
         self.twin_reduce = twin_reduce
         self.dtype = dtype
         self.tensor_keys = self._AcceptedKeys()
