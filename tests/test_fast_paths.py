@@ -5,6 +5,9 @@ path, and the prefetching replay-buffer hook's batches."""
 
 from __future__ import annotations
 
+import copy
+import warnings
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -13,7 +16,7 @@ from torch import nn
 from torchrl_sc import DDPGAgent, TD3Agent
 from torchrl_sc.agents.ddpg import make_critic
 from torchrl_sc.kernels import MLPKernel, elu
-from torchrl_sc.optim import ForeachSoftUpdate, LeanAdam
+from torchrl_sc.optim import ForeachSoftUpdate, LeanAdam, optimizer_step
 
 OBS, ACT = 11, 3
 
@@ -136,22 +139,62 @@ def test_fused_ddpg_writes_the_td_error_priority_like_ddpgloss():
     assert batch.get("td_error").shape == (16,) and bool((batch.get("td_error") >= 0).all())
 
 
-def test_lean_adam_is_adam():
+@pytest.mark.parametrize("via", ["step", "optimizer_step"])
+def test_lean_adam_is_adam(via):
     torch.manual_seed(3)
     a = [torch.randn(5, 4, requires_grad=True), torch.randn(4, requires_grad=True)]
     b = [p.detach().clone().requires_grad_(True) for p in a]
     lean, ref = LeanAdam(a, lr=1e-2, fused=True), torch.optim.Adam(b, lr=1e-2)
+    step_fn = lean.step if via == "step" else (lambda: optimizer_step(lean))
     for step in range(12):
         for p, q in zip(a, b):
             g = torch.randn_like(p)
             p.grad, q.grad = g.clone(), g.clone()
-        lean.step()
+        step_fn()
         ref.step()
         if step == 5:  # state replaced from a state_dict: still the same optimiser
             lean.load_state_dict(lean.state_dict())
     for p, q in zip(a, b):
         torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
-    assert int(lean.state[a[0]]["step"]) == 12
+    # every parameter's own step count, also after the counts became views of one tensor
+    assert [int(lean.state[p]["step"]) for p in a] == [12, 12]
+    # a fresh optimiser loaded from the state dict continues identically
+    c = [p.detach().clone().requires_grad_(True) for p in a]
+    other = LeanAdam(c, lr=1e-2, fused=True)
+    other.load_state_dict(copy.deepcopy(lean.state_dict()))  # as from torch.save / torch.load
+    for _ in range(3):
+        for p, q, r in zip(a, b, c):
+            g = torch.randn_like(p)
+            p.grad, q.grad, r.grad = g.clone(), g.clone(), g.clone()
+        step_fn()
+        ref.step()
+        optimizer_step(other)
+    for p, q, r in zip(a, b, c):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(r, p, rtol=0, atol=0)
+    assert [int(other.state[p]["step"]) for p in c] == [15, 15]
+
+
+def test_optimizer_step_keeps_step_hooks_and_lr_schedulers():
+    p = torch.zeros(3, requires_grad=True)
+    opt = LeanAdam([p], lr=0.1, fused=True)
+    p.grad = torch.ones(3)
+    opt.step()  # the first step builds the cache (the parent's step)
+    calls = []
+    handle = opt.register_step_pre_hook(lambda *args: calls.append("pre"))
+    for _ in range(3):
+        p.grad = torch.ones(3)
+        optimizer_step(opt)
+    assert calls == ["pre"] * 3  # with a hook it goes through torch.optim's wrapper
+    handle.remove()
+    scheduler = torch.optim.lr_scheduler.StepLR(opt, step_size=1, gamma=0.5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # "lr_scheduler.step() before optimizer.step()" would be an error
+        p.grad = torch.ones(3)
+        optimizer_step(opt)
+        scheduler.step()
+    assert opt.param_groups[0]["lr"] == pytest.approx(0.05)
+    assert int(opt.state[p]["step"]) == 5
 
 
 def test_foreach_soft_update_is_soft_update():

@@ -5,10 +5,11 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 import torch
+import torch.optim.optimizer as _optim_module
 from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import SoftUpdate
 
-__all__ = ["ForeachSoftUpdate", "LeanAdam", "make_adam", "stacked_params"]
+__all__ = ["ForeachSoftUpdate", "LeanAdam", "make_adam", "optimizer_step", "stacked_params"]
 
 
 class LeanAdam(torch.optim.Adam):
@@ -49,35 +50,52 @@ class LeanAdam(torch.optim.Adam):
             if any(not st or "exp_avg" not in st or p.dtype != torch.float32 or p.device.type != "cpu"
                    for p, st in zip(params, states)):
                 return None
+            if len({float(st["step"]) for st in states}) != 1:
+                return None
+            # one tensor of step counts per group, the states' "step" entries 0-dim views
+            # of it: one add per step instead of a foreach add, which on CPU is a Python
+            # loop of per-tensor adds (~4 us each)
+            flat = torch.stack([st["step"] for st in states])
+            for i, st in enumerate(states):
+                st["step"] = flat[i]
             cache.append((
                 group, params,
                 [st["exp_avg"] for st in states], [st["exp_avg_sq"] for st in states], [st["step"] for st in states],
+                flat,
             ))
         return cache
 
     @torch.no_grad()
     def step(self, closure=None):  # type: ignore[override]
-        # under torch.compile the parent's step is what dynamo knows how to trace
-        if closure is None and self._lean is not None and not torch.compiler.is_compiling():
-            grads = [[p.grad for p in entry[1]] for entry in self._lean]
-            if all(g is not None for gs in grads for g in gs) and self._states_unchanged():
-                for (group, params, exp_avgs, exp_avg_sqs, steps), gs in zip(self._lean, grads):
-                    beta1, beta2 = group["betas"]
-                    torch._foreach_add_(steps, 1)
-                    torch._fused_adam_(
-                        params, gs, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=group["lr"],
-                        beta1=beta1, beta2=beta2, weight_decay=0.0, eps=group["eps"], maximize=False,
-                        grad_scale=None, found_inf=None,
-                    )
-                return None
+        if closure is None and self._lean_step():
+            return None
         loss = super().step(closure)
         self._lean = self._build_cache()
         return loss
 
+    def _lean_step(self) -> bool:
+        """The cached fused step; ``False`` (nothing done) when the cache cannot be used."""
+        # under torch.compile the parent's step is what dynamo knows how to trace
+        if self._lean is None or torch.compiler.is_compiling():
+            return False
+        grads = [[p.grad for p in entry[1]] for entry in self._lean]
+        if any(g is None for gs in grads for g in gs) or not self._states_unchanged():
+            return False
+        with torch.no_grad():
+            for (group, params, exp_avgs, exp_avg_sqs, steps, flat), gs in zip(self._lean, grads):
+                beta1, beta2 = group["betas"]
+                flat.add_(1)
+                torch._fused_adam_(
+                    params, gs, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=group["lr"],
+                    beta1=beta1, beta2=beta2, weight_decay=0.0, eps=group["eps"], maximize=False,
+                    grad_scale=None, found_inf=None,
+                )
+        return True
+
     def _states_unchanged(self) -> bool:
         first_group = self._lean[0]
         st = self.state.get(first_group[1][0])
-        return st is not None and st.get("exp_avg") is first_group[2][0]
+        return st is not None and st.get("exp_avg") is first_group[2][0] and st.get("step") is first_group[4][0]
 
     def load_state_dict(self, state_dict: dict) -> None:
         super().load_state_dict(state_dict)
@@ -86,6 +104,34 @@ class LeanAdam(torch.optim.Adam):
     def add_param_group(self, param_group: dict) -> None:
         super().add_param_group(param_group)
         self._lean = None
+
+
+def optimizer_step(optimizer: torch.optim.Optimizer) -> None:
+    """``optimizer.step()``; for a :class:`LeanAdam` with no step hooks and no patched
+    ``step`` (an LR scheduler's counter), its cached fused step without
+    ``torch.optim``'s per-call wrapper (profiler label and hook dispatch: ~40 us, a tenth
+    of an actor's Adam step on the reference CPU). The update is the same.
+
+    Examples:
+        >>> p = torch.zeros(2, requires_grad=True)
+        >>> opt = make_adam([p], lr=0.1)
+        >>> for _ in range(3):
+        ...     p.grad = torch.ones(2); optimizer_step(opt)
+        >>> p.detach()
+        tensor([-0.3000, -0.3000])
+    """
+    if (
+        isinstance(optimizer, LeanAdam)
+        and not torch.compiler.is_compiling()
+        and "step" not in optimizer.__dict__
+        and not optimizer._optimizer_step_pre_hooks
+        and not optimizer._optimizer_step_post_hooks
+        and not _optim_module._global_optimizer_pre_hooks
+        and not _optim_module._global_optimizer_post_hooks
+        and optimizer._lean_step()
+    ):
+        return
+    optimizer.step()
 
 
 def make_adam(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:

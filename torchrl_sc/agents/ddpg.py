@@ -28,7 +28,7 @@ from torchrl.trainers import OptimizationStepper, Trainer
 
 from torchrl_sc.agents.fused import FusedStepperMixin
 from torchrl_sc.configs.presets import TABLE2
-from torchrl_sc.optim import ForeachSoftUpdate, make_adam
+from torchrl_sc.optim import ForeachSoftUpdate, make_adam, optimizer_step
 from torchrl_sc.population import make_actor
 
 __all__ = ["DDPGAgent", "DDPGOptimizationStepper", "make_critic"]
@@ -121,8 +121,8 @@ class DDPGOptimizationStepper(FusedStepperMixin, OptimizationStepper):
         """Clip the critic's gradient norm (ERL), step both optimisers, drop the grads."""
         if self.critic_grad_clip is not None:
             nn.utils.clip_grad_norm_(self._critic_params, self.critic_grad_clip)
-        self.critic_optim.step()
-        self.actor_optim.step()
+        optimizer_step(self.critic_optim)
+        optimizer_step(self.actor_optim)
         self.actor_optim.zero_grad(set_to_none=True)
         self.critic_optim.zero_grad(set_to_none=True)
 

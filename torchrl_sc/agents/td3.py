@@ -31,7 +31,7 @@ from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 from torchrl_sc.agents.ddpg import make_critic
 from torchrl_sc.agents.fused import FusedStepperMixin
 from torchrl_sc.configs.presets import TABLE2
-from torchrl_sc.optim import ForeachSoftUpdate, make_adam
+from torchrl_sc.optim import ForeachSoftUpdate, make_adam, optimizer_step
 from torchrl_sc.population import make_actor
 
 __all__ = ["TD3_DEFAULTS", "BoundCritic", "TD3Agent", "TD3Stepper"]
@@ -151,7 +151,7 @@ class TD3Stepper(FusedStepperMixin, TD3OptimizationStepper):
         grads, _ = f.critic.backward(weights, cache, diff * (2.0 / obs.shape[0]))
         f.set_grads(weights, grads)
         self._clip(trainer, self.optimizer_critic)
-        self.optimizer_critic.step()
+        optimizer_step(self.optimizer_critic)
         self.optimizer_critic.zero_grad(set_to_none=self.zero_grad_set_to_none)
         td_error = diff.squeeze(-1).pow(2)
         return td_error.mean(-1).sum(), td_error
@@ -165,7 +165,7 @@ class TD3Stepper(FusedStepperMixin, TD3OptimizationStepper):
         q, grad_x = f.action_gradient(weights, obs, actor_action, -1.0 / obs.shape[0])
         actor_action.backward(grad_x)
         self._clip(trainer, self.optimizer_actor)
-        self.optimizer_actor.step()
+        optimizer_step(self.optimizer_actor)
         self.optimizer_actor.zero_grad(set_to_none=self.zero_grad_set_to_none)
         return -q.mean()
 
@@ -283,7 +283,7 @@ class TD3Agent:
         loss, _ = self.loss.value_loss(batch)
         self.critic_optim.zero_grad(set_to_none=True)
         loss.backward()
-        self.critic_optim.step()
+        optimizer_step(self.critic_optim)
         self.critic_optim.zero_grad(set_to_none=True)
         self.target_updater.step()
         return loss.detach()

@@ -31,7 +31,7 @@ from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
 from torchrl_sc.agents.td3 import TD3Agent
 from torchrl_sc.configs.train import TrainConfig
 from torchrl_sc.fitness.critic import _storage_column
-from torchrl_sc.optim import make_adam, stacked_params
+from torchrl_sc.optim import make_adam, optimizer_step, stacked_params
 from torchrl_sc.population import Population
 
 __all__ = [
@@ -156,7 +156,7 @@ class CEMRLActorHook(TrainerHookBase):
                 td = TensorDict({"observation": obs, "action": action}, batch_size=[g, self.batch_size])
                 q = critic(td).get("state_action_value")
                 (-q.squeeze(-1).mean(1).sum()).backward()
-            optim.step()
+            optimizer_step(optim)
         last = float(-q.detach().mean())
         with torch.no_grad():
             self.population.params[idx] = params.detach()
