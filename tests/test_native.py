@@ -243,3 +243,16 @@ def test_population_forward_is_the_same_with_and_without_the_native_kernels(monk
         assert torch.allclose(a, b, atol=2e-6, rtol=0)
     module = pop.individual(2).module
     assert torch.allclose(fast[0][2], module(shared), atol=2e-6, rtol=0)
+
+
+def test_a_layer_norm_first_actor_leaves_the_callers_observations_alone():
+    from torch import nn
+
+    pop = Population.from_factory(lambda: nn.Sequential(nn.LayerNorm(5), nn.Tanh(), nn.Linear(5, 2)), 3)
+    obs = torch.randn(3, 4, 5)
+    before = obs.clone()
+    with torch.no_grad():
+        out = pop.batched_policy()(obs)
+    assert torch.equal(obs, before)
+    module = pop.individual(1)
+    assert torch.allclose(out[1], module(obs[1]), atol=2e-6)

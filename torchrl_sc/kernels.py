@@ -216,7 +216,7 @@ class MLPKernel:
                 bias_elu_(h.view(m, rows, -1), base, scratch=buffer("elu", tuple(h.shape), h.dtype).view(m, rows, -1))
             else:
                 h.view(m, rows, -1).add_(base)
-                _activate_(self.layers[0][2], h, buffer)
+                _activate_(self.layers[0][2], h)
             for i in range(1, len(self.layers)):
                 w, b = weights[2 * i], weights[2 * i + 1]
                 out = buffer(f"z{i}", (m * rows, w.shape[0]), h.dtype)
@@ -229,7 +229,7 @@ class MLPKernel:
                         torch.addmm(b, h, w.t(), out=out)
                     else:
                         torch.mm(h, w.t(), out=out)
-                    _activate_(act, out, buffer)
+                    _activate_(act, out)
                 h = out
         return h.view(m, rows, -1)
 
@@ -296,15 +296,12 @@ class MLPKernel:
         return grads, gx
 
 
-def _activate_(act: type | None, h: torch.Tensor, buffer: Callable) -> None:
-    """Apply an activation in place (ELU through a reusable scratch buffer)."""
-    if act is None:
-        return
-    if act is nn.ELU:
-        bias_elu_(h, None, scratch=buffer("elu", tuple(h.shape), h.dtype))
-    elif act is nn.Tanh:
+def _activate_(act: type | None, h: torch.Tensor) -> None:
+    """Apply a Tanh / ReLU activation in place (ELU layers go through
+    :func:`~torchrl_sc.native.bias_elu_` with their bias)."""
+    if act is nn.Tanh:
         h.tanh_()
-    else:
+    elif act is nn.ReLU:
         h.relu_()
 
 

@@ -487,12 +487,12 @@ def _mlp_inference(plan: list[tuple], params: TensorDictBase) -> Callable[[torch
 
     def policy(obs: torch.Tensor) -> torch.Tensor:
         lead = obs.shape[1:-1]
-        h = obs.reshape(m, -1, obs.shape[-1])
+        x = h = obs.reshape(m, -1, obs.shape[-1])
         for op in ops:
             if op[0] == "linear":
                 h = torch.matmul(h, op[1]) if op[2] is None else torch.baddbmm(op[2], h, op[1])
-            elif op[0] == "layer_norm":
-                h = layer_norm_tanh(h, op[3], op[4], op[2], tanh=op[5])
+            elif op[0] == "layer_norm":  # in place when native: never on the caller's obs
+                h = layer_norm_tanh(h.clone() if h is x else h, op[3], op[4], op[2], tanh=op[5])
             else:
                 h = op[1](h)
         return h.reshape(m, *lead, h.shape[-1])
