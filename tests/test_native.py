@@ -256,3 +256,22 @@ def test_a_layer_norm_first_actor_leaves_the_callers_observations_alone():
     assert torch.equal(obs, before)
     module = pop.individual(1)
     assert torch.allclose(out[1], module(obs[1]), atol=2e-6)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("use_native", [True, False])
+def test_bias_elu_linear_is_elu_then_the_one_output_layer(dtype, use_native, monkeypatch):
+    if use_native and not native.available():
+        pytest.skip("no C compiler on this machine")
+    if not use_native:
+        monkeypatch.setitem(native._state, "lib", None)
+    h = (torch.randn(37, 300) * 2).to(dtype)  # 300 = 18 * 16 + 12: the remainder loop too
+    bias, weight, out_bias = torch.randn(300).to(dtype), torch.randn(1, 300).to(dtype), torch.randn(1).to(dtype)
+    before = h.clone()
+    out = native.bias_elu_linear(h, bias, weight, out_bias)
+    expected = F.elu(h.double() + bias.double()) @ weight.double().t() + out_bias.double()
+    assert out.dtype == torch.float32 and out.shape == (37, 1)
+    assert torch.equal(h, before)  # the activations are not written
+    assert (out.double() - expected).abs().max() < (2e-4 if dtype == torch.float32 else 2e-2)
+    with pytest.raises(ValueError, match="weight of C elements"):
+        native.bias_elu_linear(h, bias, torch.randn(1, 299).to(dtype), out_bias)

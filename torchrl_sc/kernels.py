@@ -34,7 +34,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
-from torchrl_sc.native import bias_elu_
+from torchrl_sc.native import bias_elu_, bias_elu_linear
 
 __all__ = ["MLPKernel", "elu", "mlp_apply"]
 
@@ -191,8 +191,11 @@ class MLPKernel:
         ``workspace``: a dict kept by the caller across calls of the same shapes; the
         activations are then written into buffers allocated once and the activations run in
         place. Fresh multi-MB tensors per call cost page faults that made the element-wise
-        layers ~2x slower on the reference machine. The returned tensor is one of those
-        buffers: use it before the next call with the same workspace.
+        layers ~2x slower on the reference machine. The returned tensor may be one of those
+        buffers: use it before the next call with the same workspace. When the network ends
+        in ELU -> ``Linear(., 1)`` (the paper's critic) the last two layers are one native
+        pass (:func:`~torchrl_sc.native.bias_elu_linear`) and the output is float32 for any
+        compute dtype.
         """
         w0, b0 = weights[0], weights[1]
         if w0.ndim != 2:
@@ -217,10 +220,17 @@ class MLPKernel:
             else:
                 h.view(m, rows, -1).add_(base)
                 _activate_(self.layers[0][2], h)
+            last = len(self.layers) - 1
             for i in range(1, len(self.layers)):
                 w, b = weights[2 * i], weights[2 * i + 1]
                 out = buffer(f"z{i}", (m * rows, w.shape[0]), h.dtype)
                 act = self.layers[i][2]
+                if act is nn.ELU and i == last - 1 and self.layers[last][2] is None and weights[2 * last].shape[0] == 1:
+                    # the last hidden layer and the one-output layer (Q): bias + ELU + dot
+                    # in one read of the activations, the output in float32
+                    torch.mm(h, w.t(), out=out)
+                    q = bias_elu_linear(out, b, weights[2 * last], weights[2 * last + 1])
+                    return q.view(m, rows, 1)
                 if act is nn.ELU:  # the product, then bias + ELU in one pass
                     torch.mm(h, w.t(), out=out)
                     bias_elu_(out, b, scratch=buffer("elu", tuple(out.shape), out.dtype))

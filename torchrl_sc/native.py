@@ -37,10 +37,10 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["available", "bias_elu_", "layer_norm_tanh"]
+__all__ = ["available", "bias_elu_", "bias_elu_linear", "layer_norm_tanh"]
 
 _SOURCE = Path(__file__).resolve().parent / "_csrc" / "activations.c"
-_ABI_VERSION = 3
+_ABI_VERSION = 4
 # -march=native: the library is built on, and cached for, the machine that runs it (the
 # CPU's flags are part of the cache key); the second set is for compilers without it.
 _FLAG_SETS = (
@@ -103,6 +103,42 @@ def bias_elu_(h: torch.Tensor, bias: torch.Tensor | None, *, scratch: torch.Tens
         bias = _zeros(cols, h.dtype)
     fn(h.data_ptr(), bias.data_ptr(), rows, cols, repeat, period)
     return h
+
+
+def bias_elu_linear(h: torch.Tensor, bias: torch.Tensor | None, weight: torch.Tensor, out_bias: torch.Tensor | None) -> torch.Tensor:
+    """``elu(h + bias) @ weight.T + out_bias`` for a one-output last layer (the critic's
+    ``300 -> 1``), in float32 whatever ``h``'s dtype; ``h`` is left unchanged.
+
+    Native: one read of ``h``, the activations are never stored (the separate matrix-vector
+    product re-read them from memory). Otherwise PyTorch ops in float32.
+
+    Args:
+        h: ``[R, C]`` pre-activations (float32 or bfloat16).
+        bias: ``[C]`` (or ``None``).
+        weight: ``[1, C]``: the last layer's weight.
+        out_bias: ``[1]`` (or ``None``).
+
+    Returns:
+        ``[R, 1]`` float32.
+
+    Examples:
+        >>> bias_elu_linear(torch.tensor([[-1.0, 2.0]]), None, torch.tensor([[1.0, 1.0]]), torch.tensor([0.5]))
+        tensor([[1.8679]])
+    """
+    if weight.numel() != h.shape[-1] or h.ndim != 2:
+        raise ValueError(f"bias_elu_linear needs h [R, C] and a weight of C elements, got {tuple(h.shape)}, {tuple(weight.shape)}")
+    lib = _library() if _layout(h, bias) == (1, 1) and weight.dtype == h.dtype and weight.is_contiguous() else None
+    if lib is None:
+        z = h.float() if bias is None else h.float() + bias.float()
+        out = torch.nn.functional.elu(z) @ weight.float().reshape(-1, 1)
+        return out if out_bias is None else out + out_bias.float()
+    out = torch.empty(h.shape[0], 1, dtype=torch.float32)
+    fn = lib.torchrl_sc_bias_elu_dot_f32 if h.dtype == torch.float32 else lib.torchrl_sc_bias_elu_dot_bf16
+    if bias is None:
+        bias = _zeros(h.shape[-1], h.dtype)
+    fn(h.data_ptr(), bias.data_ptr(), h.shape[0], h.shape[1], weight.data_ptr(),
+       0.0 if out_bias is None else float(out_bias), out.data_ptr())
+    return out
 
 
 def layer_norm_tanh(
@@ -245,6 +281,11 @@ def _load() -> ctypes.CDLL:
         for name in ("torchrl_sc_bias_elu_f32", "torchrl_sc_bias_elu_bf16"):
             fn = getattr(lib, name)
             fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p] + [ctypes.c_int64] * 4
+            fn.restype = None
+        for name in ("torchrl_sc_bias_elu_dot_f32", "torchrl_sc_bias_elu_dot_bf16"):
+            fn = getattr(lib, name)
+            fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p,
+                           ctypes.c_float, ctypes.c_void_p]
             fn.restype = None
         fn = lib.torchrl_sc_layer_norm_tanh_f32
         fn.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int64] * 3 + [ctypes.c_float, ctypes.c_int]

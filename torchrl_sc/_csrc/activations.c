@@ -86,7 +86,7 @@ static inline uint16_t f32_to_bf16(float f) {
     return (uint16_t)(u >> 16);
 }
 
-int torchrl_sc_abi_version(void) { return 3; }
+int torchrl_sc_abi_version(void) { return 4; }
 
 /* Bias row of the next row: counters instead of (i / repeat) % period, whose two integer
  * divisions per row cost as much as a 64-wide row's arithmetic. */
@@ -121,6 +121,35 @@ void torchrl_sc_bias_elu_bf16(uint16_t *restrict h, const uint16_t *restrict bia
             row[j] = f32_to_bf16(elu1_bf16(bf16_to_f32(row[j]) + bf16_to_f32(b[j])));
         NEXT_BIAS_ROW(rep, brow, repeat, period);
     }
+}
+
+/* The last hidden layer and a one-output linear layer: out[i] = out_bias + sum_j
+ * elu(h[i, j] + bias[j]) * weight[j], without storing the activations (they are read
+ * once, never written). 16 partial sums per row, accumulated in float32. */
+#define BIAS_ELU_DOT_BODY(LOAD, ELU)                                  \
+    for (int64_t i = 0; i < rows; ++i) {                              \
+        float acc[16] = {0};                                          \
+        int64_t j = 0;                                                \
+        for (; j + 16 <= cols; j += 16)                               \
+            for (int l = 0; l < 16; ++l)                              \
+                acc[l] += ELU(LOAD(h[i * cols + j + l]) + LOAD(bias[j + l])) * LOAD(weight[j + l]); \
+        for (int64_t t = j; t < cols; ++t)                            \
+            acc[t - j] += ELU(LOAD(h[i * cols + t]) + LOAD(bias[t])) * LOAD(weight[t]); \
+        out[i] = out_bias + sum16(acc);                               \
+    }
+
+static inline float sum16(float *a);
+static inline float load_f32(float v) { return v; }
+
+void torchrl_sc_bias_elu_dot_f32(const float *restrict h, const float *restrict bias, int64_t rows, int64_t cols,
+                                 const float *restrict weight, float out_bias, float *restrict out) {
+    BIAS_ELU_DOT_BODY(load_f32, elu1)
+}
+
+void torchrl_sc_bias_elu_dot_bf16(const uint16_t *restrict h, const uint16_t *restrict bias, int64_t rows,
+                                  int64_t cols, const uint16_t *restrict weight, float out_bias,
+                                  float *restrict out) {
+    BIAS_ELU_DOT_BODY(bf16_to_f32, elu1_bf16)
 }
 
 /* Sum of 16 partial sums as a tree (a serial chain of 16 dependent adds would cost more
