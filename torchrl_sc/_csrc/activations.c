@@ -99,28 +99,37 @@ int torchrl_sc_abi_version(void) { return 4; }
         }                                        \
     } while (0)
 
+/* h[i, :] = elu(h[i, :] + bias[brow, :]) for float (T = float) or bfloat16 (T = uint16_t)
+ * storage; the arithmetic is float32 either way. */
+#define BIAS_ELU_BODY(T, LOAD, STORE, ELU)                       \
+    int64_t rep = 0, brow = 0;                                   \
+    for (int64_t i = 0; i < rows; ++i) {                         \
+        T *restrict row = h + i * cols;                          \
+        const T *restrict b = bias + brow * cols;                \
+        for (int64_t j = 0; j < cols; ++j)                       \
+            row[j] = STORE(ELU(LOAD(row[j]) + LOAD(b[j])));      \
+        NEXT_BIAS_ROW(rep, brow, repeat, period);                \
+    }
+
+static inline float as_f32(float v) { return v; }
+
 void torchrl_sc_bias_elu_f32(float *restrict h, const float *restrict bias, int64_t rows, int64_t cols,
                              int64_t repeat, int64_t period) {
-    int64_t rep = 0, brow = 0;
-    for (int64_t i = 0; i < rows; ++i) {
-        float *restrict row = h + i * cols;
-        const float *restrict b = bias + brow * cols;
-        for (int64_t j = 0; j < cols; ++j)
-            row[j] = elu1(row[j] + b[j]);
-        NEXT_BIAS_ROW(rep, brow, repeat, period);
-    }
+    BIAS_ELU_BODY(float, as_f32, as_f32, elu1)
 }
 
 void torchrl_sc_bias_elu_bf16(uint16_t *restrict h, const uint16_t *restrict bias, int64_t rows, int64_t cols,
                               int64_t repeat, int64_t period) {
-    int64_t rep = 0, brow = 0;
-    for (int64_t i = 0; i < rows; ++i) {
-        uint16_t *restrict row = h + i * cols;
-        const uint16_t *restrict b = bias + brow * cols;
-        for (int64_t j = 0; j < cols; ++j)
-            row[j] = f32_to_bf16(elu1_bf16(bf16_to_f32(row[j]) + bf16_to_f32(b[j])));
-        NEXT_BIAS_ROW(rep, brow, repeat, period);
-    }
+    BIAS_ELU_BODY(uint16_t, bf16_to_f32, f32_to_bf16, elu1_bf16)
+}
+
+/* Sum of 16 partial sums as a tree (a serial chain of 16 dependent adds would cost more
+ * than the rest of a 64-wide row). */
+static inline float sum16(float *a) {
+    for (int s = 8; s > 0; s >>= 1)
+        for (int l = 0; l < s; ++l)
+            a[l] += a[l + s];
+    return a[0];
 }
 
 /* The last hidden layer and a one-output linear layer: out[i] = out_bias + sum_j
@@ -138,27 +147,15 @@ void torchrl_sc_bias_elu_bf16(uint16_t *restrict h, const uint16_t *restrict bia
         out[i] = out_bias + sum16(acc);                               \
     }
 
-static inline float sum16(float *a);
-static inline float load_f32(float v) { return v; }
-
 void torchrl_sc_bias_elu_dot_f32(const float *restrict h, const float *restrict bias, int64_t rows, int64_t cols,
                                  const float *restrict weight, float out_bias, float *restrict out) {
-    BIAS_ELU_DOT_BODY(load_f32, elu1)
+    BIAS_ELU_DOT_BODY(as_f32, elu1)
 }
 
 void torchrl_sc_bias_elu_dot_bf16(const uint16_t *restrict h, const uint16_t *restrict bias, int64_t rows,
                                   int64_t cols, const uint16_t *restrict weight, float out_bias,
                                   float *restrict out) {
     BIAS_ELU_DOT_BODY(bf16_to_f32, elu1_bf16)
-}
-
-/* Sum of 16 partial sums as a tree (a serial chain of 16 dependent adds would cost more
- * than the rest of a 64-wide row). */
-static inline float sum16(float *a) {
-    for (int s = 8; s > 0; s >>= 1)
-        for (int l = 0; l < s; ++l)
-            a[l] += a[l + s];
-    return a[0];
 }
 
 /* Row i of the [rows, cols] activations belongs to network i / repeat: y = LayerNorm(x)
