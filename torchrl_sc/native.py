@@ -110,7 +110,8 @@ def bias_elu_linear(h: torch.Tensor, bias: torch.Tensor | None, weight: torch.Te
     ``300 -> 1``), in float32 whatever ``h``'s dtype; ``h`` is left unchanged.
 
     Native: one read of ``h``, the activations are never stored (the separate matrix-vector
-    product re-read them from memory). Otherwise PyTorch ops in float32.
+    product re-read them from memory). Otherwise :func:`bias_elu_` on a float32 copy, then
+    the product.
 
     Args:
         h: ``[R, C]`` pre-activations (float32 or bfloat16).
@@ -128,10 +129,10 @@ def bias_elu_linear(h: torch.Tensor, bias: torch.Tensor | None, weight: torch.Te
     if weight.numel() != h.shape[-1] or h.ndim != 2:
         raise ValueError(f"bias_elu_linear needs h [R, C] and a weight of C elements, got {tuple(h.shape)}, {tuple(weight.shape)}")
     lib = _library() if _layout(h, bias) == (1, 1) and weight.dtype == h.dtype and weight.is_contiguous() else None
-    if lib is None:
-        z = h.float() if bias is None else h.float() + bias.float()
-        out = torch.nn.functional.elu(z) @ weight.float().reshape(-1, 1)
-        return out if out_bias is None else out + out_bias.float()
+    if lib is None:  # float32 activations, as in the native kernel
+        z = bias_elu_(h.to(torch.float32, copy=True), None if bias is None else bias.float())
+        w = weight.float().reshape(1, -1)
+        return torch.addmm(out_bias.float(), z, w.t()) if out_bias is not None else z @ w.t()
     out = torch.empty(h.shape[0], 1, dtype=torch.float32)
     fn = lib.torchrl_sc_bias_elu_dot_f32 if h.dtype == torch.float32 else lib.torchrl_sc_bias_elu_dot_bf16
     if bias is None:
