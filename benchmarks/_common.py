@@ -49,19 +49,21 @@ def commit() -> str:
 START_COMMIT = commit()
 
 
-def gemm_gflops(dtype=None, repeats: int = 10) -> float:
+def gemm_gflops(dtype=None, repeats: int = 10, *, seconds: float | None = None, warmup: int = 3) -> float:
     """This machine's matmul throughput for a 4096 x 400 x 300 product (the critic's
-    largest layer on a 4,096-row batch), in GFLOP/s; ``dtype`` defaults to float32."""
+    largest layer on a 4,096-row batch), in GFLOP/s; ``dtype`` defaults to float32.
+    ``seconds``: time products for that long instead of counting ``repeats``."""
     import torch
 
     dtype = dtype or torch.float32
     a, b = torch.randn(4096, 400, dtype=dtype), torch.randn(400, 300, dtype=dtype)
-    for _ in range(3):
+    for _ in range(warmup):
         a @ b
-    t0 = time.perf_counter()
-    for _ in range(repeats):
+    count, t0 = 0, time.perf_counter()
+    while count < repeats if seconds is None else time.perf_counter() - t0 < seconds:
         a @ b
-    return 2 * 4096 * 400 * 300 * repeats / (time.perf_counter() - t0) / 1e9
+        count += 1
+    return 2 * 4096 * 400 * 300 * count / (time.perf_counter() - t0) / 1e9
 
 
 def write_result(name: str, payload: dict[str, Any]) -> Path:

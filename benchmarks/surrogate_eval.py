@@ -30,7 +30,6 @@ import torch
 from _common import gemm_gflops, write_result
 from tensordict import TensorDict
 
-from torchrl_sc import native
 from torchrl_sc import (
     CriticFitness,
     DDPGAgent,
@@ -38,6 +37,7 @@ from torchrl_sc import (
     PopulationCollector,
     make_actor,
     make_critic,
+    native,
     spearman,
 )
 
@@ -75,18 +75,6 @@ def timed(fn, repeats: int) -> tuple[float, object]:
     return statistics.median(times), value
 
 
-def gemm_rate(dtype: torch.dtype | None, seconds: float = 0.25) -> float:
-    """GFLOP/s of the 4096 x 400 x 300 product, timed for ``seconds``."""
-    dtype = dtype or torch.float32
-    a, b = torch.randn(4096, 400, dtype=dtype), torch.randn(400, 300, dtype=dtype)
-    a @ b
-    count, t0 = 0, time.perf_counter()
-    while (elapsed := time.perf_counter() - t0) < seconds:
-        a @ b
-        count += 1
-    return 2 * 4096 * 400 * 300 * count / elapsed / 1e9
-
-
 def timed_against_gemm(fn, gflop: float, dtype, repeats: int) -> tuple[float, object, list[float], list[float]]:
     """Median time of ``fn`` and, per repeat, the fraction of the GEMM rate it reaches,
     with the rate measured right before and right after that repeat: this VM's speed drifts
@@ -94,11 +82,11 @@ def timed_against_gemm(fn, gflop: float, dtype, repeats: int) -> tuple[float, ob
     fn()  # warm-up
     times, fractions, rates, value = [], [], [], None
     for _ in range(repeats):
-        before = gemm_rate(dtype)
+        before = gemm_gflops(dtype, seconds=0.25, warmup=1)
         t0 = time.perf_counter()
         value = fn()
         elapsed = time.perf_counter() - t0
-        rate = (before + gemm_rate(dtype)) / 2
+        rate = (before + gemm_gflops(dtype, seconds=0.25, warmup=1)) / 2
         times.append(elapsed)
         rates.append(rate)
         fractions.append(gflop / rate / elapsed)

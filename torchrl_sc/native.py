@@ -1,19 +1,21 @@
-"""Optional native kernels: fused bias + ELU for the critic's hidden layers.
+"""Optional native kernels for the no-gradient forward passes: fused bias + ELU for the
+critic's hidden layers (:func:`bias_elu_`), its last hidden layer with the one-output layer
+(:func:`bias_elu_linear`), and the actors' LayerNorm + affine + tanh (:func:`layer_norm_tanh`).
 
 The surrogate fitness (Eq. 5) runs the critic on ``n * k`` state-action pairs. Its
 ``400`` / ``300``-wide hidden layers are one matrix product each, then bias + ELU, which
 PyTorch's CPU ops spend four element-wise passes on (bias, ``clamp``, ``exp``, ``max``;
 torch's own ELU goes through a slow ``expm1``). On the reference machine those passes cost
 a quarter of the surrogate's time (``docs/performance.md``). ``torchrl_sc/_csrc/activations.c``
-does them in one vectorised pass; this module compiles it with the system C compiler on
-first use (~0.3 s), caches the shared library, and calls it through :mod:`ctypes`, the way
-``torch.compile``'s CPU backend builds its kernels. No Python or PyTorch headers are
-needed, only a C compiler.
+does each of these in one vectorised pass; this module compiles it with the system C
+compiler on first use (~0.3 s), caches the shared library, and calls it through
+:mod:`ctypes`, the way ``torch.compile``'s CPU backend builds its kernels. No Python or
+PyTorch headers are needed, only a C compiler.
 
-Everything here has a PyTorch fallback with the same results (to ~1e-7): when there is no
-compiler, when ``TORCHRL_SC_NATIVE=0``, or when the tensors are not contiguous CPU float32 /
-bfloat16 tensors, :func:`bias_elu_` runs PyTorch ops instead. A compiled library is checked
-against PyTorch's ELU once after loading, and not used if it disagrees.
+Everything here has a PyTorch fallback with the same results (to ~1e-7 in float32): when
+there is no compiler, when ``TORCHRL_SC_NATIVE=0``, under autograd, or when the tensors are
+not contiguous CPU float32 / bfloat16 tensors, PyTorch ops run instead. A compiled library
+is checked against PyTorch once after loading, and not used if it disagrees.
 
 Environment:
     ``TORCHRL_SC_NATIVE``: ``0`` disables the native kernels.
@@ -167,11 +169,7 @@ def layer_norm_tanh(
             f"layer_norm_tanh needs h [m, R, C] with weight and bias of m * C elements, got {tuple(h.shape)}, "
             f"{tuple(weight.shape)}, {tuple(bias.shape)}"
         )
-    native_ok = (
-        h.device.type == "cpu" and h.dtype == torch.float32 and h.is_contiguous() and h.numel() > 0
-        and all(t.dtype == torch.float32 and t.device.type == "cpu" and t.is_contiguous() for t in (weight, bias))
-        and not (torch.is_grad_enabled() and any(t.requires_grad for t in (h, weight, bias)))
-    )
+    native_ok = h.numel() > 0 and all(_plain(t, (torch.float32,)) for t in (h, weight, bias))
     lib = _library() if native_ok else None
     if lib is None:
         m, c = h.shape[0], h.shape[-1]
@@ -184,16 +182,23 @@ def layer_norm_tanh(
     return h
 
 
+def _plain(t: torch.Tensor, dtypes: tuple[torch.dtype, ...]) -> bool:
+    """Whether a kernel can read ``t`` directly: a contiguous CPU tensor of one of
+    ``dtypes`` that autograd does not need to track."""
+    return (
+        t.device.type == "cpu" and t.dtype in dtypes and t.is_contiguous()
+        and not (t.requires_grad and torch.is_grad_enabled())
+    )
+
+
 def _layout(h: torch.Tensor, bias: torch.Tensor | None) -> tuple[int, int] | None:
     """``(repeat, period)`` for the native kernel (bias row ``(i // repeat) % period`` for
     row ``i`` of ``h`` as ``[rows, C]``), or ``None`` when it must take the PyTorch path."""
-    if h.device.type != "cpu" or h.dtype not in (torch.float32, torch.bfloat16) or not h.is_contiguous():
-        return None
-    if h.numel() == 0 or (h.requires_grad and torch.is_grad_enabled()):
+    if h.numel() == 0 or not _plain(h, (torch.float32, torch.bfloat16)):
         return None
     if bias is None:
         return 1, 1
-    if bias.dtype != h.dtype or bias.device.type != "cpu" or not bias.is_contiguous():
+    if not _plain(bias, (h.dtype,)):
         return None
     if bias.ndim == 1 or bias.numel() == bias.shape[-1]:
         return 1, 1
