@@ -34,7 +34,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
-from torchrl_sc.native import bias_elu_, bias_elu_linear
+from torchrl_sc.native import bias_elu_, bias_elu_linear, first_layer
 
 __all__ = ["MLPKernel", "elu", "mlp_apply"]
 
@@ -78,6 +78,7 @@ _ACTS: dict[type, tuple[Callable, Callable]] = {
     nn.Tanh: (torch.tanh, _tanh_backward),
     nn.ReLU: (torch.relu, _relu_backward),
 }
+_ACT_NAMES: dict[type | None, str | None] = {nn.ELU: "elu", nn.Tanh: "tanh", nn.ReLU: "relu", None: None}
 
 
 def _sequential(module: nn.Module) -> tuple[nn.Sequential, tuple[str, ...]] | None:
@@ -188,6 +189,12 @@ class MLPKernel:
         evaluation states, the same for every actor), ``per`` ``[m, B, p]`` (each actor's
         actions). Returns ``[m, B, out]``; no autograd, no cache (surrogate fitness).
 
+        Mixed precision: the first layer runs in its weights' dtype (its product is tiny:
+        ``s + p`` inputs) and writes its activations in the second layer's weight dtype;
+        from there each layer runs in its weights' dtype. With float32 inputs and first
+        layer and bfloat16 later layers (:class:`~torchrl_sc.fitness.CriticFitness` with
+        ``dtype=torch.bfloat16``) only the wide products are bfloat16.
+
         ``workspace``: a dict kept by the caller across calls of the same shapes; the
         activations are then written into buffers allocated once and the activations run in
         place. Fresh multi-MB tensors per call cost page faults that made the element-wise
@@ -211,15 +218,14 @@ class MLPKernel:
 
         split = shared.shape[-1]
         m, rows = per.shape[0], per.shape[1]
+        # the activations take the dtype of the layer that reads them (the last layer's
+        # input dtype for a one-layer network)
+        hidden = weights[2].dtype if len(self.layers) > 1 else w0.dtype
         with torch.no_grad():
             base = torch.addmm(b0, shared, w0[:, :split].t()) if b0 is not None else shared @ w0[:, :split].t()
-            h = buffer("z0", (m * rows, w0.shape[0]), base.dtype)
-            torch.mm(per.reshape(m * rows, -1), w0[:, split:].t(), out=h)
-            if self.layers[0][2] is nn.ELU:
-                bias_elu_(h.view(m, rows, -1), base, scratch=buffer("elu", tuple(h.shape), h.dtype).view(m, rows, -1))
-            else:
-                h.view(m, rows, -1).add_(base)
-                _activate_(self.layers[0][2], h)
+            h = buffer("z0", (m * rows, w0.shape[0]), hidden)
+            # the actions' few columns are multiply-adds in the activation pass (native)
+            first_layer(base, per.reshape(m * rows, -1), w0[:, split:], _ACT_NAMES[self.layers[0][2]], h)
             last = len(self.layers) - 1
             for i in range(1, len(self.layers)):
                 w, b = weights[2 * i], weights[2 * i + 1]

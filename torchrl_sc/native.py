@@ -36,13 +36,14 @@ import tempfile
 import threading
 import warnings
 from pathlib import Path
+from typing import Callable
 
 import torch
 
-__all__ = ["available", "bias_elu_", "bias_elu_linear", "layer_norm_tanh"]
+__all__ = ["available", "bias_elu_", "bias_elu_linear", "first_layer", "layer_norm_tanh", "stacked_mlp"]
 
 _SOURCE = Path(__file__).resolve().parent / "_csrc" / "activations.c"
-_ABI_VERSION = 4
+_ABI_VERSION = 5
 # -march=native: the library is built on, and cached for, the machine that runs it (the
 # CPU's flags are part of the cache key); the second set is for compilers without it.
 _FLAG_SETS = (
@@ -130,15 +131,17 @@ def bias_elu_linear(h: torch.Tensor, bias: torch.Tensor | None, weight: torch.Te
     """
     if weight.numel() != h.shape[-1] or h.ndim != 2:
         raise ValueError(f"bias_elu_linear needs h [R, C] and a weight of C elements, got {tuple(h.shape)}, {tuple(weight.shape)}")
-    lib = _library() if _layout(h, bias) == (1, 1) and weight.dtype == h.dtype and weight.is_contiguous() else None
+    native_ok = _layout(h, None) is not None and (bias is None or bias.numel() == h.shape[-1])
+    lib = _library() if native_ok else None
     if lib is None:  # float32 activations, as in the native kernel
         z = bias_elu_(h.to(torch.float32, copy=True), None if bias is None else bias.float())
         w = weight.float().reshape(1, -1)
         return torch.addmm(out_bias.float(), z, w.t()) if out_bias is not None else z @ w.t()
     out = torch.empty(h.shape[0], 1, dtype=torch.float32)
     fn = lib.torchrl_sc_bias_elu_dot_f32 if h.dtype == torch.float32 else lib.torchrl_sc_bias_elu_dot_bf16
-    if bias is None:
-        bias = _zeros(h.shape[-1], h.dtype)
+    # bias and weight as float32 vectors (a copy of C elements, if any)
+    bias = _zeros(h.shape[-1], torch.float32) if bias is None else bias.detach().reshape(-1).float().contiguous()
+    weight = weight.detach().reshape(-1).float().contiguous()
     fn(h.data_ptr(), bias.data_ptr(), h.shape[0], h.shape[1], weight.data_ptr(),
        0.0 if out_bias is None else float(out_bias), out.data_ptr())
     return out
@@ -180,6 +183,142 @@ def layer_norm_tanh(
         float(eps), int(tanh),
     )
     return h
+
+_ACT_CODES = {None: 0, "elu": 1, "relu": 2, "tanh": 3}
+_ACT_TORCH = {
+    None: lambda z: z,
+    "elu": lambda z: bias_elu_(z, None),
+    "relu": lambda z: z.clamp_min_(0),
+    "tanh": lambda z: z.tanh_(),
+}
+
+
+def first_layer(
+    base: torch.Tensor, x: torch.Tensor, weight_x: torch.Tensor, activation: str | None, out: torch.Tensor
+) -> torch.Tensor:
+    """``out = act(base[i % P] + x[i] @ weight_x.T)`` row by row: a first layer on
+    ``cat([shared, x], -1)`` whose shared part's product (with the bias) is ``base``,
+    computed once for every group of ``P`` rows (the critic's state part, the same for
+    every actor), and ``x`` small (the actions). Native: the few multiply-adds of ``x``'s
+    part are done in the activation pass, in float32, and ``out`` is written once.
+
+    Args:
+        base: ``[P, C]`` float32: ``shared @ weight_shared.T + bias``.
+        x: ``[G * P, k]`` float32 (row ``i`` goes with ``base[i % P]``).
+        weight_x: ``[C, k]``: the layer's weight columns for ``x``.
+        activation: ``"elu"`` (alpha = 1), ``"relu"``, ``"tanh"`` or ``None``.
+        out: ``[G * P, C]`` float32 or bfloat16, overwritten (the result rounded to its
+            dtype) and returned.
+
+    Examples:
+        >>> base = torch.tensor([[0.0, 1.0]])
+        >>> out = torch.empty(2, 2)
+        >>> first_layer(base, torch.tensor([[1.0], [-1.0]]), torch.tensor([[1.0], [-2.0]]), "relu", out)
+        tensor([[1., 0.],
+                [0., 3.]])
+    """
+    if activation not in _ACT_CODES:
+        raise ValueError(f"activation must be one of {sorted(map(str, _ACT_CODES))}, got {activation!r}")
+    rows, cols = out.shape
+    if base.ndim != 2 or base.shape[1] != cols or base.shape[0] == 0 or rows % base.shape[0] or x.shape != (rows, weight_x.shape[1]) or weight_x.shape[0] != cols:
+        raise ValueError(
+            f"first_layer needs base [P, C], x [G * P, k], weight_x [C, k], out [G * P, C], got {tuple(base.shape)}, "
+            f"{tuple(x.shape)}, {tuple(weight_x.shape)}, {tuple(out.shape)}"
+        )
+    native_ok = (
+        rows > 0 and _plain(out, (torch.float32, torch.bfloat16))
+        and all(_plain(t, (torch.float32,)) for t in (base, x)) and weight_x.dtype == torch.float32
+    )
+    lib = _library() if native_ok else None
+    if lib is None:
+        z = torch.mm(x.float(), weight_x.float().t()).view(-1, *base.shape).add_(base.float())
+        out.copy_(_ACT_TORCH[activation](z).view(rows, cols))
+        return out
+    wt = weight_x.t().contiguous()
+    fn = lib.torchrl_sc_first_layer_f32 if out.dtype == torch.float32 else lib.torchrl_sc_first_layer_bf16
+    fn(out.data_ptr(), base.data_ptr(), base.shape[0], x.data_ptr(), x.shape[1], wt.data_ptr(), rows, cols,
+       _ACT_CODES[activation])
+    return out
+
+
+def stacked_mlp(layers: list[tuple]) -> Callable[[torch.Tensor], torch.Tensor] | None:
+    """A no-gradient function running a stack of ``m`` MLPs (the population's actors) in
+    one native call, or ``None`` when the native kernels are not available or a tensor is
+    not a contiguous CPU float32 one (callers then keep their PyTorch ops).
+
+    The function reads the given tensors when called (in-place changes are seen; build a
+    new function if they are replaced) and never builds an autograd graph: callers use it
+    only where no gradient is needed. Each network's weights
+    are transposed into a small scratch copy, then its rows go through every layer in
+    blocks of 4, the activations staying in cache: no intermediate tensors, one call
+    instead of ~3 PyTorch ops per layer.
+
+    Args:
+        layers: per layer ``(weight [m, out, in], bias [m, out] | None, layer_norm,
+            activation)``; ``layer_norm`` is ``None`` or ``(weight [m, out], bias [m, out],
+            eps)`` (applied after the linear part, before the activation); ``activation``
+            is ``"elu"``, ``"relu"``, ``"tanh"`` or ``None``.
+
+    Returns:
+        ``f(x)``: ``x`` ``[m, R, in]`` (one input per network) or ``[R, in]`` (shared),
+        float32; returns ``[m, R, out]``. ``f`` raises for other shapes.
+
+    Examples:
+        >>> w = torch.randn(3, 4, 2)
+        >>> f = stacked_mlp([(w, None, None, "relu")])
+        >>> x = torch.randn(3, 5, 2)
+        >>> f is None or torch.allclose(f(x), torch.relu(x @ w.transpose(1, 2)), atol=1e-5)
+        True
+    """
+    if not layers:
+        raise ValueError("stacked_mlp needs at least one layer")
+    m = layers[0][0].shape[0]
+    dims = [layers[0][0].shape[2]]
+    keep: list[torch.Tensor] = []
+    for weight, bias, norm, activation in layers:
+        if activation not in _ACT_CODES:
+            raise ValueError(f"activation must be one of {sorted(map(str, _ACT_CODES))}, got {activation!r}")
+        n = weight.shape[1]
+        if weight.ndim != 3 or weight.shape[0] != m or weight.shape[2] != dims[-1]:
+            raise ValueError(f"layer weights must chain as [m, out, in], got {tuple(weight.shape)} after width {dims[-1]}")
+        parts = [weight] + ([bias] if bias is not None else []) + (list(norm[:2]) if norm is not None else [])
+        for t in parts[1:]:
+            if t.numel() != m * n:
+                raise ValueError(f"bias and LayerNorm tensors must hold m * out = {m * n} elements, got {tuple(t.shape)}")
+        if not all(t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous() for t in parts):
+            return None
+        keep += parts
+        dims.append(n)
+    lib = _library()
+    if lib is None:
+        return None
+    count = len(layers)
+    ptrs = ctypes.c_void_p * count
+    c_dims = (ctypes.c_int64 * (count + 1))(*dims)
+    c_w = ptrs(*[w.data_ptr() for w, _, _, _ in layers])
+    c_b = ptrs(*[b.data_ptr() if b is not None else None for _, b, _, _ in layers])
+    c_gw = ptrs(*[ln[0].data_ptr() if ln is not None else None for _, _, ln, _ in layers])
+    c_gb = ptrs(*[ln[1].data_ptr() if ln is not None else None for _, _, ln, _ in layers])
+    c_eps = (ctypes.c_float * count)(*[float(ln[2]) if ln is not None else 0.0 for _, _, ln, _ in layers])
+    c_act = (ctypes.c_int32 * count)(*[_ACT_CODES[a] for _, _, _, a in layers])
+    fn = lib.torchrl_sc_mlp_f32
+
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        shared = x.ndim == 2
+        if x.shape[-1] != dims[0] or not (shared or (x.ndim == 3 and x.shape[0] == m)):
+            raise ValueError(f"x must be [{m}, R, {dims[0]}] or [R, {dims[0]}], got {tuple(x.shape)}")
+        x = x.detach().to(torch.float32).contiguous()
+        rows = x.shape[-2]
+        out = torch.empty(m, rows, dims[-1])
+        if rows and m:
+            status = fn(x.data_ptr(), 0 if shared else rows * dims[0], dims[0], out.data_ptr(), m, rows, count,
+                        c_dims, c_w, c_b, c_gw, c_gb, c_eps, c_act)
+            if status != 0:
+                raise MemoryError("torchrl_sc_mlp_f32: scratch allocation failed")
+        return out
+
+    forward._tensors = keep  # type: ignore[attr-defined]  # kept alive with the function
+    return forward
 
 
 def _plain(t: torch.Tensor, dtypes: tuple[torch.dtype, ...]) -> bool:
@@ -296,6 +435,15 @@ def _load() -> ctypes.CDLL:
         fn = lib.torchrl_sc_layer_norm_tanh_f32
         fn.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int64] * 3 + [ctypes.c_float, ctypes.c_int]
         fn.restype = None
+        for name in ("torchrl_sc_first_layer_f32", "torchrl_sc_first_layer_bf16"):
+            fn = getattr(lib, name)
+            fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64,
+                           ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_int]
+            fn.restype = None
+        fn = lib.torchrl_sc_mlp_f32
+        fn.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p] + [ctypes.c_int64] * 3 + [
+            ctypes.c_void_p] * 7
+        fn.restype = ctypes.c_int
         return lib
     raise RuntimeError("compilation failed: " + " | ".join(errors))
 

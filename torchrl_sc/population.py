@@ -23,7 +23,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from torchrl_sc.configs.presets import TABLE2
-from torchrl_sc.native import layer_norm_tanh
+from torchrl_sc.native import layer_norm_tanh, stacked_mlp
 
 __all__ = ["Population", "GeneticMemory", "make_actor_net", "make_actor"]
 
@@ -436,8 +436,9 @@ def _mlp_forward(plan: list[tuple], params: TensorDictBase, obs: torch.Tensor, *
     and batches of population evaluation (and keeps autograd simple for the batched
     operators). ``obs``: ``[m, ..., d]`` (per individual) or ``[..., d]`` (shared).
     """
-    if per_individual:
-        return _mlp_inference(plan, params)(obs)
+    if per_individual:  # the native stack only where no gradient can be needed
+        grad = torch.is_grad_enabled() and (obs.requires_grad or any(t.requires_grad for t in params.values(True, True)))
+        return _mlp_inference(plan, params, native=not grad)(obs)
     m = params.batch_size[0]
     lead = obs.shape[:-1]
     h = obs.reshape(-1, obs.shape[-1])  # [T, d], broadcast against [m, d, o] below
@@ -466,11 +467,15 @@ def _mlp_forward(plan: list[tuple], params: TensorDictBase, obs: torch.Tensor, *
     return h.reshape(m, *lead, h.shape[-1])
 
 
-def _mlp_inference(plan: list[tuple], params: TensorDictBase) -> Callable[[torch.Tensor], torch.Tensor]:
+def _mlp_inference(
+    plan: list[tuple], params: TensorDictBase, *, native: bool = True
+) -> Callable[[torch.Tensor], torch.Tensor]:
     """:func:`_mlp_forward` for per-individual observations ``[m, ..., d]`` as a function
     with the parameter lookups (TensorDict gets, broadcast views) done once: a batched env
     step calls the population's policy with ~10 rows, where each lookup costs as much as the
-    arithmetic. Differentiable (the batched operators train through it)."""
+    arithmetic. Differentiable (the batched operators train through it); where no gradient
+    is needed and ``native`` (the default), the whole stack is one call of
+    :func:`torchrl_sc.native.stacked_mlp` when the native kernels are available."""
     m = params.batch_size[0]
     ops: list[tuple] = []
     fused_tanh = _fused_tanh_steps(plan)
@@ -485,8 +490,17 @@ def _mlp_inference(plan: list[tuple], params: TensorDictBase) -> Callable[[torch
         elif i not in fused_tanh:
             ops.append(("act", step[1]))
 
+    layers = _native_layers(plan, params) if native else None
+    fast = stacked_mlp(layers) if layers is not None else None
+    tensors = [t for op in ops for t in op[1:] if isinstance(t, torch.Tensor)]
+
     def policy(obs: torch.Tensor) -> torch.Tensor:
         lead = obs.shape[1:-1]
+        if fast is not None and obs.dtype == torch.float32 and not (
+            torch.is_grad_enabled() and (obs.requires_grad or any(t.requires_grad for t in tensors))
+        ):  # the whole stack in one native call (torchrl_sc.native.stacked_mlp)
+            out = fast(obs.reshape(m, -1, obs.shape[-1]))
+            return out.reshape(m, *lead, out.shape[-1])
         x = h = obs.reshape(m, -1, obs.shape[-1])
         for op in ops:
             if op[0] == "linear":
@@ -498,6 +512,28 @@ def _mlp_inference(plan: list[tuple], params: TensorDictBase) -> Callable[[torch
         return h.reshape(m, *lead, h.shape[-1])
 
     return policy
+
+
+_NATIVE_ACTIVATIONS = {torch.tanh: "tanh", torch.relu: "relu", torch.nn.functional.elu: "elu"}
+
+
+def _native_layers(plan: list[tuple], params: TensorDictBase) -> list[tuple] | None:
+    """The plan as :func:`torchrl_sc.native.stacked_mlp` layers (``Linear``, then an
+    optional LayerNorm, then an optional activation), or ``None`` for other orders."""
+    layers: list[list] = []
+    for step in plan:
+        if step[0] == "linear":
+            bias = params.get((step[1], "bias")) if step[2] else None
+            layers.append([params.get((step[1], "weight")), bias, None, None])
+        elif step[0] == "layer_norm":
+            if not layers or layers[-1][2] is not None or layers[-1][3] is not None:
+                return None
+            layers[-1][2] = (params.get((step[1], "weight")), params.get((step[1], "bias")), step[3])
+        else:
+            if not layers or layers[-1][3] is not None or step[1] not in _NATIVE_ACTIVATIONS:
+                return None
+            layers[-1][3] = _NATIVE_ACTIVATIONS[step[1]]
+    return [tuple(layer) for layer in layers] if layers else None
 
 
 def _fused_tanh_steps(plan: list[tuple]) -> set[int]:

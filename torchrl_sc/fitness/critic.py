@@ -193,8 +193,8 @@ class CriticFitness(nn.Module):
     def _forward_kernels(self, population: Population, states: torch.Tensor, kernels) -> torch.Tensor:
         n = len(population)
         total = torch.zeros(n, dtype=torch.float64)
-        if self.dtype is not None:
-            kernels = [(k, [w.to(self.dtype) if w is not None else None for w in ws]) for k, ws in kernels]
+        if self.dtype is not None:  # the first layer stays float32 (forward_shared_prefix)
+            kernels = [(k, ws[:2] + [w.to(self.dtype) if w is not None else None for w in ws[2:]]) for k, ws in kernels]
         workspaces: list[dict] = [{} for _ in kernels]  # activation buffers reused across chunks
         # the actors' parameters looked up once per call, not once per chunk: 24% of the
         # actors' per-chunk cost at n = 10 (docs/performance.md)
@@ -202,8 +202,6 @@ class CriticFitness(nn.Module):
         for start in range(0, states.shape[0], self.chunk_size):
             obs = states[start : start + self.chunk_size]
             actions = policy(obs.expand(n, *obs.shape))  # [n, c, act]
-            if self.dtype is not None:
-                obs, actions = obs.to(self.dtype), actions.to(self.dtype)
             values = [k.forward_shared_prefix(ws, obs, actions, workspace=w) for (k, ws), w in zip(kernels, workspaces)]
             value = values[0] if len(values) == 1 else (
                 torch.stack(values).amin(0) if self.twin_reduce == "min" else torch.stack(values).mean(0)
