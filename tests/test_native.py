@@ -275,3 +275,119 @@ def test_bias_elu_linear_is_elu_then_the_one_output_layer(dtype, use_native, mon
     assert (out.double() - expected).abs().max() < (2e-4 if dtype == torch.float32 else 2e-2)
     with pytest.raises(ValueError, match="weight of C elements"):
         native.bias_elu_linear(h, bias, torch.randn(1, 299).to(dtype), out_bias)
+
+
+def _stack_reference(layers, x):
+    """float64 PyTorch forward of the stack given to native.stacked_mlp."""
+    acts = {"tanh": torch.tanh, "relu": torch.relu, "elu": F.elu, None: lambda z: z}
+    y = x.double() if x.ndim == 3 else x.double().expand(layers[0][0].shape[0], *x.shape)
+    for w, b, ln, act in layers:
+        y = y @ w.double().transpose(1, 2)
+        if b is not None:
+            y = y + b.double()[:, None]
+        if ln is not None:
+            y = F.layer_norm(y, (y.shape[-1],), eps=ln[2]) * ln[0].double()[:, None] + ln[1].double()[:, None]
+        y = acts[act](y)
+    return y
+
+
+def _random_stack(m, widths, norms, acts, bias=True):
+    layers = []
+    for k, n, norm, act in zip(widths[:-1], widths[1:], norms, acts):
+        w = torch.randn(m, n, k) / k**0.5
+        b = torch.randn(m, n) if bias else None
+        ln = (torch.randn(m, n), torch.randn(m, n), 1e-5) if norm else None
+        layers.append((w, b, ln, act))
+    return layers
+
+
+@needs_native
+@pytest.mark.parametrize(
+    "widths, norms, acts",
+    [
+        ((11, 64, 64, 3), (True, True, False), ("tanh", "tanh", "tanh")),  # the paper's actor
+        ((5, 17, 33, 2), (False, True, False), ("relu", "elu", None)),  # partial vectors everywhere
+        ((7, 400, 300, 8), (False, False, False), ("elu", "relu", "tanh")),  # wide, 4 x 4 and tail blocks
+    ],
+)
+@pytest.mark.parametrize("rows", [1, 16, 37])  # a single row, one full block, blocks + a remainder
+def test_stacked_mlp_matches_a_float64_forward(widths, norms, acts, rows):
+    m = 3
+    layers = _random_stack(m, widths, norms, acts, bias=widths[1] != 17)
+    f = native.stacked_mlp(layers)
+    per, shared = torch.randn(m, rows, widths[0]), torch.randn(rows, widths[0])
+    for x in (per, shared, shared.expand(m, rows, widths[0])):
+        out = f(x)
+        assert out.shape == (m, rows, widths[-1])
+        assert (out.double() - _stack_reference(layers, x)).abs().max() < 2e-5
+
+
+@needs_native
+def test_stacked_mlp_reads_the_tensors_at_each_call_and_checks_its_input():
+    layers = _random_stack(2, (4, 20, 3), (True, False), ("tanh", None))
+    f = native.stacked_mlp(layers)
+    x = torch.randn(2, 5, 4)
+    before = f(x)
+    layers[1][0].mul_(2)  # an in-place change of a weight is seen by the next call
+    after = f(x)
+    assert (after.double() - _stack_reference(layers, x)).abs().max() < 2e-5
+    assert not torch.allclose(before, after)
+    with pytest.raises(ValueError, match=r"x must be \[2, R, 4\] or \[R, 4\]"):
+        f(torch.randn(3, 5, 4))
+    with pytest.raises(ValueError, match="activation must be one of"):
+        native.stacked_mlp([(layers[0][0], None, None, "gelu")])
+    with pytest.raises(ValueError, match="must chain"):
+        native.stacked_mlp([layers[0], layers[0]])
+    with pytest.raises(ValueError, match="m \\* out = 40 elements"):
+        native.stacked_mlp([(layers[0][0], torch.randn(2, 19), None, None)])
+    # tensors a kernel cannot read directly: the caller keeps its PyTorch path
+    assert native.stacked_mlp([(layers[0][0].transpose(1, 2).contiguous().transpose(1, 2), None, None, None)]) is None
+    assert native.stacked_mlp([(layers[0][0].double(), None, None, None)]) is None
+
+
+def test_batched_policy_goes_native_only_without_autograd(monkeypatch):
+    pop = Population.from_factory(lambda: make_actor(11, 3), 4)
+    obs = torch.randn(4, 6, 11)
+    calls = []
+    real = native.stacked_mlp
+
+    def counting(layers):
+        f = real(layers)
+        if f is None:
+            return None
+        def wrapped(x):
+            calls.append(x.shape)
+            return f(x)
+        return wrapped
+
+    monkeypatch.setattr("torchrl_sc.population.stacked_mlp", counting)
+    with torch.no_grad():
+        fast = pop(obs)
+    assert len(calls) == (1 if native.available() else 0)
+    # the differentiable forward with parameters that need gradients: the PyTorch path
+    params = pop.params.clone().apply_(lambda t: t.requires_grad_(True))
+    out = pop.apply(params, obs)
+    assert len(calls) == (1 if native.available() else 0)
+    out.sum().backward()
+    assert params.get(("0", "weight")).grad.abs().sum() > 0
+    assert torch.allclose(out.detach(), fast, atol=2e-6, rtol=0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("activation", ["elu", "relu", "tanh", None])
+@pytest.mark.parametrize("use_native", [True, False])
+def test_first_layer_is_the_shared_part_plus_the_small_product(dtype, activation, use_native, monkeypatch):
+    if use_native and not native.available():
+        pytest.skip("no C compiler on this machine")
+    if not use_native:
+        monkeypatch.setitem(native._state, "lib", None)
+    base, x, wx = torch.randn(6, 37) * 2, torch.randn(18, 3), torch.randn(37, 3)  # 37: a partial vector
+    out = torch.empty(18, 37, dtype=dtype)
+    native.first_layer(base, x, wx, activation, out)
+    z = ((x.double() @ wx.double().t()).view(3, 6, 37) + base.double()).view(18, 37)
+    expected = {"elu": F.elu, "relu": torch.relu, "tanh": torch.tanh, None: lambda v: v}[activation](z)
+    assert _rel_err(out, expected) < (2e-6 if dtype == torch.float32 else 8e-3)
+    with pytest.raises(ValueError, match="first_layer needs base"):
+        native.first_layer(base, x[:17], wx, activation, out[:17])
+    with pytest.raises(ValueError, match="activation must be one of"):
+        native.first_layer(base, x, wx, "gelu", out)

@@ -246,12 +246,13 @@ def stacked_mlp(layers: list[tuple]) -> Callable[[torch.Tensor], torch.Tensor] |
     one native call, or ``None`` when the native kernels are not available or a tensor is
     not a contiguous CPU float32 one (callers then keep their PyTorch ops).
 
-    The function reads the given tensors when called (in-place changes are seen; build a
-    new function if they are replaced) and never builds an autograd graph: callers use it
-    only where no gradient is needed. Each network's weights
-    are transposed into a small scratch copy, then its rows go through every layer in
-    blocks of 4, the activations staying in cache: no intermediate tensors, one call
-    instead of ~3 PyTorch ops per layer.
+    The function reads the tensors when called: in-place changes are seen (the linear
+    layers are transposed into the kernel's layout on the first call and again after a
+    change, detected by the tensors' version counters); build a new function if tensors
+    are replaced. It never builds an autograd graph: callers use it only where no gradient
+    is needed. The rows of each network go through every layer in blocks of 16, the
+    activations staying in cache: no intermediate tensors, one call instead of ~3 PyTorch
+    ops per layer.
 
     Args:
         layers: per layer ``(weight [m, out, in], bias [m, out] | None, layer_norm,
@@ -274,7 +275,6 @@ def stacked_mlp(layers: list[tuple]) -> Callable[[torch.Tensor], torch.Tensor] |
         raise ValueError("stacked_mlp needs at least one layer")
     m = layers[0][0].shape[0]
     dims = [layers[0][0].shape[2]]
-    keep: list[torch.Tensor] = []
     for weight, bias, norm, activation in layers:
         if activation not in _ACT_CODES:
             raise ValueError(f"activation must be one of {sorted(map(str, _ACT_CODES))}, got {activation!r}")
@@ -287,12 +287,17 @@ def stacked_mlp(layers: list[tuple]) -> Callable[[torch.Tensor], torch.Tensor] |
                 raise ValueError(f"bias and LayerNorm tensors must hold m * out = {m * n} elements, got {tuple(t.shape)}")
         if not all(t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous() for t in parts):
             return None
-        keep += parts
         dims.append(n)
     lib = _library()
     if lib is None:
         return None
-    count = len(layers)
+    return _stacked_mlp(lib, layers)
+
+
+def _stacked_mlp(lib: ctypes.CDLL, layers: list[tuple]) -> Callable[[torch.Tensor], torch.Tensor]:
+    """:func:`stacked_mlp`'s function for checked ``layers`` (also the self-check's)."""
+    dims = [layers[0][0].shape[2]] + [w.shape[1] for w, _, _, _ in layers]
+    m, count = layers[0][0].shape[0], len(layers)
     ptrs = ctypes.c_void_p * count
     c_dims = (ctypes.c_int64 * (count + 1))(*dims)
     c_w = ptrs(*[w.data_ptr() for w, _, _, _ in layers])
@@ -301,23 +306,37 @@ def stacked_mlp(layers: list[tuple]) -> Callable[[torch.Tensor], torch.Tensor] |
     c_gb = ptrs(*[ln[1].data_ptr() if ln is not None else None for _, _, ln, _ in layers])
     c_eps = (ctypes.c_float * count)(*[float(ln[2]) if ln is not None else 0.0 for _, _, ln, _ in layers])
     c_act = (ctypes.c_int32 * count)(*[_ACT_CODES[a] for _, _, _, a in layers])
-    fn = lib.torchrl_sc_mlp_f32
+    per_net = sum((k + 1) * -(-n // 16) * 16 for k, n in zip(dims[:-1], dims[1:]))
+    # the linear layers transposed into the kernel's layout once, and again only after an
+    # in-place change of a weight or bias (their version counters): the population's
+    # policy is called at every env step with ~10 rows, where packing would cost more than
+    # the arithmetic
+    sources = [t for w, b, _, _ in layers for t in (w, b) if t is not None]
+    norms = [t for _, _, ln, _ in layers if ln is not None for t in ln[:2]]
+    packed = torch.zeros(m * per_net)
+    state: dict[str, tuple] = {"versions": ()}
 
     def forward(x: torch.Tensor) -> torch.Tensor:
         shared = x.ndim == 2
         if x.shape[-1] != dims[0] or not (shared or (x.ndim == 3 and x.shape[0] == m)):
             raise ValueError(f"x must be [{m}, R, {dims[0]}] or [R, {dims[0]}], got {tuple(x.shape)}")
+        if not shared and x.stride(0) == 0:  # one input expanded over the networks: read it once
+            x, shared = x[0], True
         x = x.detach().to(torch.float32).contiguous()
         rows = x.shape[-2]
         out = torch.empty(m, rows, dims[-1])
         if rows and m:
-            status = fn(x.data_ptr(), 0 if shared else rows * dims[0], dims[0], out.data_ptr(), m, rows, count,
-                        c_dims, c_w, c_b, c_gw, c_gb, c_eps, c_act)
+            versions = tuple(t._version for t in sources)
+            if versions != state["versions"]:
+                lib.torchrl_sc_mlp_pack_f32(packed.data_ptr(), m, count, c_dims, c_w, c_b)
+                state["versions"] = versions
+            status = lib.torchrl_sc_mlp_f32(x.data_ptr(), 0 if shared else rows * dims[0], dims[0], out.data_ptr(), m,
+                                            rows, count, c_dims, packed.data_ptr(), c_gw, c_gb, c_eps, c_act)
             if status != 0:
-                raise MemoryError("torchrl_sc_mlp_f32: scratch allocation failed")
+                raise MemoryError("torchrl_sc_mlp_f32: activation buffers could not be allocated")
         return out
 
-    forward._tensors = keep  # type: ignore[attr-defined]  # kept alive with the function
+    forward._tensors = sources + norms  # type: ignore[attr-defined]  # kept alive with the function
     return forward
 
 
@@ -440,9 +459,12 @@ def _load() -> ctypes.CDLL:
             fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64,
                            ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_int]
             fn.restype = None
+        fn = lib.torchrl_sc_mlp_pack_f32
+        fn.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 3
+        fn.restype = None
         fn = lib.torchrl_sc_mlp_f32
         fn.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p] + [ctypes.c_int64] * 3 + [
-            ctypes.c_void_p] * 7
+            ctypes.c_void_p] * 6
         fn.restype = ctypes.c_int
         return lib
     raise RuntimeError("compilation failed: " + " | ".join(errors))
@@ -471,3 +493,38 @@ def _self_check(lib: ctypes.CDLL) -> None:
         err = ((out.double() - expected).abs() / expected.abs().clamp_min(1.0)).max().item()
         if not err <= 1e-5:
             raise RuntimeError(f"self-check failed for layer_norm_tanh: relative error {err:.2e} > 1e-05")
+    # the critic's first and last layers, and a stack of MLPs, on widths with partial vectors
+    gen = torch.Generator().manual_seed(0)
+    base, x, wx = (torch.randn(*shape, generator=gen) for shape in ((5, 37), (15, 3), (3, 37)))
+    expected = torch.nn.functional.elu((x.double() @ wx.double()).view(3, 5, 37) + base.double()).view(15, 37)
+    h = torch.randn(6, 37, generator=gen) * 3
+    bias, weight = torch.randn(37, generator=gen), torch.randn(37, generator=gen)
+    for dtype, fl, fd, tol in ((torch.float32, lib.torchrl_sc_first_layer_f32, lib.torchrl_sc_bias_elu_dot_f32, 1e-5),
+                               (torch.bfloat16, lib.torchrl_sc_first_layer_bf16, lib.torchrl_sc_bias_elu_dot_bf16, 1e-2)):
+        out = torch.empty(15, 37, dtype=dtype)
+        wt = wx.contiguous()  # [k, C]: the kernel's layout
+        fl(out.data_ptr(), base.data_ptr(), 5, x.data_ptr(), 3, wt.data_ptr(), 15, 37, _ACT_CODES["elu"])
+        err = ((out.double() - expected).abs() / expected.abs().clamp_min(1.0)).max().item()
+        hq = h.to(dtype)
+        q = torch.empty(6)
+        fd(hq.data_ptr(), bias.data_ptr(), 6, 37, weight.data_ptr(), 0.0, q.data_ptr())
+        ref = torch.nn.functional.elu(hq.double() + bias.double()) @ weight.double()
+        err_q = ((q.double() - ref).abs() / ref.abs().clamp_min(1.0)).max().item()
+        if not (err <= tol and err_q <= 1e-5):
+            raise RuntimeError(f"self-check failed for the critic's first / last layer in {dtype}: {err:.2e}, {err_q:.2e}")
+    layers, ref_layers = [], []
+    for k, n, norm, act in ((7, 21, True, "tanh"), (21, 3, False, "relu")):
+        w, b = torch.randn(2, n, k, generator=gen) / k**0.5, torch.randn(2, n, generator=gen)
+        ln = (torch.randn(2, n, generator=gen), torch.randn(2, n, generator=gen), 1e-5) if norm else None
+        layers.append((w, b, ln, act))
+    x = torch.randn(2, 19, 7, generator=gen)
+    y = x.double()
+    for w, b, ln, act in layers:
+        y = y @ w.double().transpose(1, 2) + b.double()[:, None]
+        if ln is not None:
+            y = torch.nn.functional.layer_norm(y, (y.shape[-1],), eps=ln[2]) * ln[0].double()[:, None] + ln[1].double()[:, None]
+        y = torch.tanh(y) if act == "tanh" else torch.relu(y)
+    out = _stacked_mlp(lib, layers)(x)
+    err = (out.double() - y).abs().max().item()
+    if not err <= 1e-5:
+        raise RuntimeError(f"self-check failed for stacked_mlp: error {err:.2e} > 1e-05")

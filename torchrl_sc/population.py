@@ -23,6 +23,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.native import available as native_available
 from torchrl_sc.native import layer_norm_tanh, stacked_mlp
 
 __all__ = ["Population", "GeneticMemory", "make_actor_net", "make_actor"]
@@ -436,10 +437,15 @@ def _mlp_forward(plan: list[tuple], params: TensorDictBase, obs: torch.Tensor, *
     and batches of population evaluation (and keeps autograd simple for the batched
     operators). ``obs``: ``[m, ..., d]`` (per individual) or ``[..., d]`` (shared).
     """
-    if per_individual:  # the native stack only where no gradient can be needed
-        grad = torch.is_grad_enabled() and (obs.requires_grad or any(t.requires_grad for t in params.values(True, True)))
+    # the native stack only where no gradient can be needed
+    grad = torch.is_grad_enabled() and (obs.requires_grad or any(t.requires_grad for t in params.values(True, True)))
+    if per_individual:
         return _mlp_inference(plan, params, native=not grad)(obs)
     m = params.batch_size[0]
+    if not grad and native_available():  # shared inputs: read once by every network
+        x = obs.reshape(-1, obs.shape[-1])
+        out = _mlp_inference(plan, params)(x.expand(m, *x.shape))
+        return out.reshape(m, *obs.shape[:-1], out.shape[-1])
     lead = obs.shape[:-1]
     h = obs.reshape(-1, obs.shape[-1])  # [T, d], broadcast against [m, d, o] below
     fused_tanh = _fused_tanh_steps(plan)

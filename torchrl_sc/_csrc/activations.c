@@ -447,48 +447,54 @@ void torchrl_sc_layer_norm_tanh_f32(float *restrict h, const float *restrict wei
 
 static INLINE int64_t padded(int64_t n) { return (n + VL - 1) / VL * VL; }
 
-/* Every network of a stack of MLPs on its own inputs: out[g] = f_g(x[g]) for g < nets,
- * f_g = layers of Linear (weight[l] [nets, dims[l+1], dims[l]], bias[l] [nets, dims[l+1]]
- * or NULL), then LayerNorm with the affine ln_weight[l] / ln_bias[l] [nets, dims[l+1]]
- * (NULL: none) and epsilon eps[l], then activation act[l] (ACT_*). x's rows are
- * x + g * x_net_stride + r * x_row_stride (x_net_stride = 0: one input shared by every
- * network); out is [nets, rows, dims[layers]]. Per network, the weights are transposed into
- * a zero-padded scratch copy, then the rows go through all layers in blocks of ROWS, the
- * activations staying in a few KB of cache. Returns 0, or -1 if the scratch allocation
- * failed. */
-int torchrl_sc_mlp_f32(const float *restrict x, int64_t x_net_stride, int64_t x_row_stride, float *restrict out,
-                       int64_t nets, int64_t rows, int64_t layers, const int64_t *dims, const float *const *weight,
-                       const float *const *bias, const float *const *ln_weight, const float *const *ln_bias,
-                       const float *eps, const int32_t *act) {
-    int64_t packed = 0, widest = 0;
-    for (int64_t l = 0; l < layers; ++l) {
-        const int64_t np = padded(dims[l + 1]);
-        packed += (dims[l] + 1) * np;
-        widest = np > widest ? np : widest;
-    }
-    float *scratch = calloc((size_t)(packed + 2 * ROWS * widest), sizeof(float));
-    if (scratch == NULL)
-        return -1;
-    float *act_buf[2] = {scratch + packed, scratch + packed + ROWS * widest};
-    const int64_t out_dim = dims[layers];
-    for (int64_t g = 0; g < nets; ++g) {
-        float *wt = scratch; /* layer l: [dims[l], np] transposed weight, then [np] bias */
+/* Packed weights of a stack of MLPs: for each network g, for each layer l, the weight
+ * weight[l] [nets, dims[l+1], dims[l]] transposed to [dims[l], np] (np = dims[l+1] rounded
+ * up to 16, zero padding) and then the bias [np] (bias[l] [nets, dims[l+1]] or NULL: zero).
+ * `packed` holds nets * sum_l (dims[l] + 1) * np floats and must be zeroed by the caller. */
+void torchrl_sc_mlp_pack_f32(float *restrict packed, int64_t nets, int64_t layers, const int64_t *dims,
+                             const float *const *weight, const float *const *bias) {
+    for (int64_t g = 0; g < nets; ++g)
         for (int64_t l = 0; l < layers; ++l) {
             const int64_t k = dims[l], n = dims[l + 1], np = padded(n);
-            const float *w = weight[l] + g * n * k;
+            const float *restrict w = weight[l] + g * n * k;
             for (int64_t o = 0; o < n; ++o)
                 for (int64_t t = 0; t < k; ++t)
-                    wt[t * np + o] = w[o * k + t];
-            float *b = wt + k * np;
+                    packed[t * np + o] = w[o * k + t];
             if (bias[l] != NULL)
-                memcpy(b, bias[l] + g * n, (size_t)n * sizeof(float));
-            wt = b + np; /* the padding stays zero (calloc) */
+                memcpy(packed + k * np, bias[l] + g * n, (size_t)n * sizeof(float));
+            packed += (k + 1) * np;
         }
+}
+
+/* Every network of a stack of MLPs on its own inputs: out[g] = f_g(x[g]) for g < nets,
+ * f_g = layers of Linear (packed by torchrl_sc_mlp_pack_f32), then LayerNorm with the
+ * affine ln_weight[l] / ln_bias[l] [nets, dims[l+1]] (NULL: none) and epsilon eps[l], then
+ * activation act[l] (ACT_*). x's rows are x + g * x_net_stride + r * x_row_stride
+ * (x_net_stride = 0: one input shared by every network); out is [nets, rows, dims[layers]].
+ * The rows go through all layers in blocks of ROWS, the activations staying in a few KB of
+ * cache. Returns 0, or -1 if the activation buffers could not be allocated. */
+int torchrl_sc_mlp_f32(const float *restrict x, int64_t x_net_stride, int64_t x_row_stride, float *restrict out,
+                       int64_t nets, int64_t rows, int64_t layers, const int64_t *dims, const float *restrict packed,
+                       const float *const *ln_weight, const float *const *ln_bias, const float *eps,
+                       const int32_t *act) {
+    int64_t per_net = 0, widest = 0;
+    for (int64_t l = 0; l < layers; ++l) {
+        const int64_t np = padded(dims[l + 1]);
+        per_net += (dims[l] + 1) * np;
+        widest = np > widest ? np : widest;
+    }
+    float *scratch = calloc((size_t)(2 * ROWS * widest), sizeof(float));
+    if (scratch == NULL)
+        return -1;
+    float *act_buf[2] = {scratch, scratch + ROWS * widest};
+    const int64_t out_dim = dims[layers];
+    for (int64_t g = 0; g < nets; ++g) {
+        const float *net = packed + g * per_net;
         for (int64_t r0 = 0; r0 < rows; r0 += ROWS) {
             const int64_t rb = rows - r0 < ROWS ? rows - r0 : ROWS;
             const float *in = x + g * x_net_stride + r0 * x_row_stride;
             int64_t in_stride = x_row_stride;
-            const float *wl = scratch;
+            const float *wl = net;
             for (int64_t l = 0; l < layers; ++l) {
                 const int64_t k = dims[l], n = dims[l + 1], np = padded(n);
                 float *h = act_buf[l & 1];
