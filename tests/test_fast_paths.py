@@ -284,3 +284,56 @@ def test_fused_path_follows_a_replaced_value_estimator():
     # an estimator the fused path does not implement: the TorchRL loss runs instead
     fused.loss.make_value_estimator(ValueEstimators.TDLambda, gamma=0.9, lmbda=0.9)
     assert fused.stepper.fused_actor_critic.unpack(batch) is None
+
+
+def test_lean_adam_zero_grad_drops_or_zeroes_the_grads():
+    p = torch.zeros(3, requires_grad=True)
+    opt = LeanAdam([p], lr=0.1, fused=True)
+    p.grad = torch.ones(3)
+    opt.zero_grad(set_to_none=False)
+    assert torch.equal(p.grad, torch.zeros(3))
+    p.grad = torch.ones(3)
+    opt.zero_grad()
+    assert p.grad is None
+
+
+def test_native_elu_backward_is_atens_and_works_in_place():
+    from torchrl_sc import native
+
+    grad, out = torch.randn(5, 37), torch.nn.functional.elu(torch.randn(5, 37) * 3)
+    expected = torch.ops.aten.elu_backward(grad, 1.0, 1, 1, True, out)
+    result = native.elu_backward(grad.clone(), out)
+    torch.testing.assert_close(result, expected)
+    g = grad.clone()
+    assert (native.elu_backward(g, out).data_ptr() == g.data_ptr()) == native.available()
+
+
+def test_native_actor_function_is_the_autograd_one_and_reads_data_writes():
+    from torchrl_sc.kernels import mlp_function, native_mlp_function
+
+    agent = TD3Agent(OBS, ACT)
+    f = agent.stepper.fused_actor_critic
+    params = agent.loss.target_actor_network_params
+    fast = native_mlp_function(f.actor_net, params, f.actor_prefix)
+    slow = mlp_function(f.actor_net, params, f.actor_prefix)
+    obs = torch.randn(37, OBS)
+    if fast is None:
+        pytest.skip("no native kernels on this machine")
+    with torch.no_grad():
+        torch.testing.assert_close(fast(obs), slow(obs), atol=2e-6, rtol=0)
+        weight = params.get((*f.actor_prefix, "0", "weight"))
+        weight.data.mul_(1.5)  # the way target updaters write: not seen by a version counter
+        torch.testing.assert_close(fast(obs), slow(obs), atol=2e-6, rtol=0)
+        assert fast(obs[0]).shape == (ACT,)
+
+
+def test_fused_parameter_cache_is_cleared_by_load_state_dict():
+    agent = DDPGAgent(OBS, ACT)
+    agent.update(_batch(32, seed=0))
+    f = agent.stepper.fused_actor_critic
+    assert f._cache  # the lookups were cached
+    agent.load_state_dict(agent.state_dict())
+    assert not f._cache
+    agent.update(_batch(32, seed=1))
+    weights = f.critic_weights(agent.loss.value_network_params)
+    assert all(a is b for a, b in zip(weights, f.critic.weights(agent.loss.value_network_params)))

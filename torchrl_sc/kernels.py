@@ -34,7 +34,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
-from torchrl_sc.native import bias_elu_, bias_elu_linear, first_layer
+from torchrl_sc.native import bias_elu_, bias_elu_linear, elu_backward, first_layer, stacked_mlp
 
 __all__ = ["MLPKernel", "elu", "mlp_apply"]
 
@@ -61,7 +61,7 @@ def elu(z: torch.Tensor) -> torch.Tensor:
 
 
 def _elu_backward(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-    return torch.ops.aten.elu_backward(grad, 1.0, 1, 1, True, out)
+    return elu_backward(grad, out)  # in place on grad when native: MLPKernel.backward's grads are fresh
 
 
 def _tanh_backward(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
@@ -282,6 +282,8 @@ class MLPKernel:
         # without weight gradients only the input rows are carried through the layers
         sel = slice(None) if weight_grads or input_rows is None else input_rows
         g = grad_out if weight_grads else grad_out[..., sel, :]
+        if self.layers[-1][2] is not None:  # the activations' backward may write in place
+            g = g.clone()
         rows = slice(None) if weight_rows is None else slice(0, weight_rows)
         with torch.no_grad():
             for i in range(n - 1, -1, -1):
@@ -321,21 +323,61 @@ def _activate_(act: type | None, h: torch.Tensor) -> None:
         h.relu_()
 
 
+def mlp_function(net: nn.Sequential, params: TensorDictBase, prefix: tuple[str, ...] = ()) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The differentiable forward of an ``nn.Sequential`` MLP (``Linear``, 1-D
+    ``LayerNorm``, activations) with the parameters in ``params``, as direct
+    ``torch.nn.functional`` calls on tensors looked up here, once: no module / TensorDict
+    plumbing per call. The function keeps those tensors (updates in place are seen)."""
+    ops: list[Callable[[torch.Tensor], torch.Tensor]] = []
+    for name, layer in net.named_children():
+        if isinstance(layer, nn.Linear):
+            w = params.get((*prefix, name, "weight"))
+            b = params.get((*prefix, name, "bias")) if layer.bias is not None else None
+            ops.append(lambda h, w=w, b=b: torch.nn.functional.linear(h, w, b))
+        elif isinstance(layer, nn.LayerNorm):
+            w, b = params.get((*prefix, name, "weight")), params.get((*prefix, name, "bias"))
+            ops.append(lambda h, w=w, b=b, shape=layer.normalized_shape, eps=layer.eps: torch.nn.functional.layer_norm(h, shape, w, b, eps))
+        elif type(layer) in _ACTS:
+            ops.append(_ACTS[type(layer)][0])
+        else:
+            ops.append(layer)
+
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        for op in ops:
+            x = op(x)
+        return x
+
+    return forward
+
+
 def mlp_apply(net: nn.Sequential, params: TensorDictBase, x: torch.Tensor, prefix: tuple[str, ...] = ()) -> torch.Tensor:
-    """Differentiable forward of an ``nn.Sequential`` MLP with the parameters in ``params``
-    (``Linear``, 1-D ``LayerNorm``, activations), as direct ``torch.nn.functional`` calls:
-    no module / TensorDict plumbing per call. Used for the actor in the fused updates."""
-    h = x
+    """:func:`mlp_function` of ``net`` with ``params``, applied to ``x`` (differentiable)."""
+    return mlp_function(net, params, prefix)(x)
+
+
+def native_mlp_function(net: nn.Sequential, params: TensorDictBase, prefix: tuple[str, ...] = ()) -> Callable[[torch.Tensor], torch.Tensor] | None:
+    """A no-gradient forward of one ``nn.Sequential`` MLP as a one-network
+    :func:`~torchrl_sc.native.stacked_mlp` (one native call), or ``None`` when the layers
+    are not ``Linear`` [-> ``LayerNorm``] [-> Tanh / ReLU / ELU] groups or the native
+    kernels are unavailable. Its weights are re-read at every call (``pack_once=False``):
+    TorchRL writes target parameters through ``.data``."""
+    layers: list[list] = []
+    names = {nn.Tanh: "tanh", nn.ReLU: "relu", nn.ELU: "elu"}
     for name, layer in net.named_children():
         if isinstance(layer, nn.Linear):
             b = params.get((*prefix, name, "bias")) if layer.bias is not None else None
-            h = torch.nn.functional.linear(h, params.get((*prefix, name, "weight")), b)
-        elif isinstance(layer, nn.LayerNorm):
-            h = torch.nn.functional.layer_norm(
-                h, layer.normalized_shape, params.get((*prefix, name, "weight")), params.get((*prefix, name, "bias")), layer.eps
-            )
-        elif type(layer) in _ACTS:
-            h = _ACTS[type(layer)][0](h)
+            layers.append([params.get((*prefix, name, "weight")).detach().unsqueeze(0),
+                           None if b is None else b.detach().unsqueeze(0), None, None])
+        elif isinstance(layer, nn.LayerNorm) and len(layer.normalized_shape) == 1 and layer.elementwise_affine \
+                and layer.bias is not None and layers and layers[-1][2] is None and layers[-1][3] is None:
+            w, b = params.get((*prefix, name, "weight")), params.get((*prefix, name, "bias"))
+            layers[-1][2] = (w.detach().unsqueeze(0), b.detach().unsqueeze(0), layer.eps)
+        elif type(layer) in names and layers and layers[-1][3] is None and getattr(layer, "alpha", 1.0) == 1.0 \
+                and not getattr(layer, "inplace", False):
+            layers[-1][3] = names[type(layer)]
         else:
-            h = layer(h)
-    return h
+            return None
+    fn = stacked_mlp([tuple(layer) for layer in layers], pack_once=False) if layers else None
+    if fn is None:
+        return None
+    return lambda x: fn(x.reshape(-1, x.shape[-1]))[0].reshape(*x.shape[:-1], -1)

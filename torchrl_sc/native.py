@@ -40,7 +40,7 @@ from typing import Callable
 
 import torch
 
-__all__ = ["available", "bias_elu_", "bias_elu_linear", "first_layer", "layer_norm_tanh", "stacked_mlp"]
+__all__ = ["available", "bias_elu_", "bias_elu_linear", "elu_backward", "first_layer", "layer_norm_tanh", "stacked_mlp"]
 
 _SOURCE = Path(__file__).resolve().parent / "_csrc" / "activations.c"
 _ABI_VERSION = 5
@@ -147,6 +147,27 @@ def bias_elu_linear(h: torch.Tensor, bias: torch.Tensor | None, weight: torch.Te
     return out
 
 
+def elu_backward(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """The gradient through an ELU (``alpha = 1``) from its output: ``grad * (1 if out > 0
+    else out + 1)``. Native: in place, ``grad`` is overwritten and returned (for the hand-
+    written backward's fresh gradient buffers); otherwise ``aten.elu_backward``, a new tensor.
+
+    Args:
+        grad: the gradient w.r.t. the ELU's output.
+        out: the ELU's output, same shape.
+
+    Examples:
+        >>> elu_backward(torch.ones(3), torch.tensor([-0.5, 0.0, 2.0]))
+        tensor([0.5000, 1.0000, 1.0000])
+    """
+    native_ok = grad.shape == out.shape and grad.numel() > 0 and all(_plain(t, (torch.float32,)) for t in (grad, out))
+    lib = _library() if native_ok else None
+    if lib is None:
+        return torch.ops.aten.elu_backward(grad, 1.0, 1, 1, True, out)
+    lib.torchrl_sc_elu_backward_f32(grad.data_ptr(), out.data_ptr(), grad.numel())
+    return grad
+
+
 def layer_norm_tanh(
     h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float, *, tanh: bool = True
 ) -> torch.Tensor:
@@ -241,15 +262,16 @@ def first_layer(
     return out
 
 
-def stacked_mlp(layers: list[tuple]) -> Callable[[torch.Tensor], torch.Tensor] | None:
+def stacked_mlp(layers: list[tuple], *, pack_once: bool = True) -> Callable[[torch.Tensor], torch.Tensor] | None:
     """A no-gradient function running a stack of ``m`` MLPs (the population's actors) in
     one native call, or ``None`` when the native kernels are not available or a tensor is
     not a contiguous CPU float32 one (callers then keep their PyTorch ops).
 
-    The function reads the tensors when called: in-place changes are seen (the linear
-    layers are transposed into the kernel's layout on the first call and again after a
-    change, detected by the tensors' version counters); build a new function if tensors
-    are replaced. It never builds an autograd graph: callers use it only where no gradient
+    The function reads the tensors when called. The linear layers are transposed into the
+    kernel's layout on the first call and again after an in-place change, detected by the
+    tensors' version counters (``pack_once=False``: at every call, for tensors written
+    through ``.data``, whose version counter is not the tensor's, like TorchRL's target
+    parameters); build a new function if tensors are replaced. It never builds an autograd graph: callers use it only where no gradient
     is needed. The rows of each network go through every layer in blocks of 16, the
     activations staying in cache: no intermediate tensors, one call instead of ~3 PyTorch
     ops per layer.
@@ -259,6 +281,10 @@ def stacked_mlp(layers: list[tuple]) -> Callable[[torch.Tensor], torch.Tensor] |
             activation)``; ``layer_norm`` is ``None`` or ``(weight [m, out], bias [m, out],
             eps)`` (applied after the linear part, before the activation); ``activation``
             is ``"elu"``, ``"relu"``, ``"tanh"`` or ``None``.
+
+    Keyword Args:
+        pack_once: re-transpose the weights only after a version change (default) or at
+            every call (``False``).
 
     Returns:
         ``f(x)``: ``x`` ``[m, R, in]`` (one input per network) or ``[R, in]`` (shared),
@@ -291,10 +317,10 @@ def stacked_mlp(layers: list[tuple]) -> Callable[[torch.Tensor], torch.Tensor] |
     lib = _library()
     if lib is None:
         return None
-    return _stacked_mlp(lib, layers)
+    return _stacked_mlp(lib, layers, pack_once)
 
 
-def _stacked_mlp(lib: ctypes.CDLL, layers: list[tuple]) -> Callable[[torch.Tensor], torch.Tensor]:
+def _stacked_mlp(lib: ctypes.CDLL, layers: list[tuple], pack_once: bool = True) -> Callable[[torch.Tensor], torch.Tensor]:
     """:func:`stacked_mlp`'s function for checked ``layers`` (also the self-check's)."""
     dims = [layers[0][0].shape[2]] + [w.shape[1] for w, _, _, _ in layers]
     m, count = layers[0][0].shape[0], len(layers)
@@ -326,8 +352,8 @@ def _stacked_mlp(lib: ctypes.CDLL, layers: list[tuple]) -> Callable[[torch.Tenso
         rows = x.shape[-2]
         out = torch.empty(m, rows, dims[-1])
         if rows and m:
-            versions = tuple(t._version for t in sources)
-            if versions != state["versions"]:
+            versions = tuple(t._version for t in sources) if pack_once else None
+            if versions is None or versions != state["versions"]:
                 lib.torchrl_sc_mlp_pack_f32(packed.data_ptr(), m, count, c_dims, c_w, c_b)
                 state["versions"] = versions
             status = lib.torchrl_sc_mlp_f32(x.data_ptr(), 0 if shared else rows * dims[0], dims[0], out.data_ptr(), m,
@@ -459,6 +485,9 @@ def _load() -> ctypes.CDLL:
             fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64,
                            ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_int]
             fn.restype = None
+        fn = lib.torchrl_sc_elu_backward_f32
+        fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64]
+        fn.restype = None
         fn = lib.torchrl_sc_mlp_pack_f32
         fn.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 3
         fn.restype = None
@@ -493,6 +522,11 @@ def _self_check(lib: ctypes.CDLL) -> None:
         err = ((out.double() - expected).abs() / expected.abs().clamp_min(1.0)).max().item()
         if not err <= 1e-5:
             raise RuntimeError(f"self-check failed for layer_norm_tanh: relative error {err:.2e} > 1e-05")
+    g, y = torch.linspace(-2.0, 2.0, 37), torch.nn.functional.elu(torch.linspace(-5.0, 5.0, 37))
+    expected = torch.ops.aten.elu_backward(g, 1.0, 1, 1, True, y)
+    lib.torchrl_sc_elu_backward_f32(g.data_ptr(), y.data_ptr(), 37)
+    if not torch.allclose(g, expected, atol=1e-6):
+        raise RuntimeError("self-check failed for elu_backward")
     # the critic's first and last layers, and a stack of MLPs, on widths with partial vectors
     gen = torch.Generator().manual_seed(0)
     base, x, wx = (torch.randn(*shape, generator=gen) for shape in ((5, 37), (15, 3), (3, 37)))

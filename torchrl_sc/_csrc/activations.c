@@ -340,6 +340,20 @@ void torchrl_sc_bias_elu_dot_bf16(const uint16_t *restrict h, const float *restr
     BIAS_ELU_DOT_BODY(bf16, 4)
 }
 
+/* ------------------------------------------------------------------ ELU backward */
+/* g *= elu'(z) from the output y = elu(z): 1 where y > 0, y + 1 otherwise (e^z), in place */
+void torchrl_sc_elu_backward_f32(float *restrict g, const float *restrict y, int64_t n) {
+    int64_t j = 0;
+    for (; j + VL <= n; j += VL) {
+        const vf out = load(y + j);
+        store(g + j, load(g + j) * select(out > 0.0f, splat(1.0f), out + 1.0f));
+    }
+    if (j < n) {
+        const vf out = load_part(y + j, n - j);
+        store_part(g + j, load_part(g + j, n - j) * select(out > 0.0f, splat(1.0f), out + 1.0f), n - j);
+    }
+}
+
 /* ------------------------------------------------------------------ LayerNorm (+ tanh) */
 /* ------------------------------------------------------------------ stacked MLPs */
 /* A register block: rb rows times nb 16-float vectors of one layer's outputs (rb * nb <=

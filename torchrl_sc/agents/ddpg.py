@@ -133,10 +133,10 @@ class DDPGOptimizationStepper(FusedStepperMixin, OptimizationStepper):
         obs, action, next_obs, reward, terminated = parts
         batch = obs.shape[0]
         with torch.no_grad():
-            next_action = f.actor(loss.target_actor_network_params, next_obs)
+            next_action = f.actor_inference(loss.target_actor_network_params, next_obs)
             target = f.td_target(loss.target_value_network_params, next_obs, next_action, reward, terminated)
         actor_action = f.actor(loss.actor_network_params, obs)
-        weights = f.critic.weights(loss.value_network_params)
+        weights = f.critic_weights(loss.value_network_params)
         x = torch.cat([torch.cat([obs, action], -1), torch.cat([obs, actor_action.detach()], -1)])
         q_all, cache = f.critic.forward(weights, x)
         q, q_actor = q_all[:batch], q_all[batch:]
@@ -255,3 +255,5 @@ class DDPGAgent:
     def load_state_dict(self, state_dict: dict) -> None:
         self.loss.load_state_dict(state_dict["loss"])
         self.stepper.load_state_dict(state_dict["stepper"])
+        if self.stepper.fused_actor_critic is not None:  # in case a tensor was replaced
+            self.stepper.fused_actor_critic.clear_cache()

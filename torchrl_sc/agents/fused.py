@@ -23,7 +23,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.objectives.value import TD0Estimator
 
-from torchrl_sc.kernels import MLPKernel, _sequential, mlp_apply
+from torchrl_sc.kernels import MLPKernel, _sequential, mlp_function, native_mlp_function
 
 __all__ = ["FusedActorCritic", "FusedStepperMixin"]
 
@@ -53,6 +53,26 @@ class FusedActorCritic:
         self.reward_key = ("next", est_keys.reward)
         self.terminated_key = ("next", est_keys.terminated)
         self.next_obs_key = ("next", self.obs_key)
+        # per parameter TensorDict: its tensors looked up once (a TensorDictParams lookup
+        # costs ~5 us; an update did ~35 of them, ~5% of a TD3 update on the reference CPU)
+        self._cache: dict[tuple[str, int], tuple] = {}
+
+    def clear_cache(self) -> None:
+        """Forget the parameter tensors looked up so far. The optimisers, target updaters
+        and population sync update them in place; call this after *replacing* a tensor of
+        the loss's parameter TensorDicts (the agents' ``load_state_dict`` does)."""
+        self._cache.clear()
+
+    def _cached(self, kind: str, params: TensorDictBase, build):
+        key = (kind, id(params))
+        entry = self._cache.get(key)
+        if entry is None or entry[0] is not params:
+            entry = self._cache[key] = (params, build(params))
+        return entry[1]
+
+    def critic_weights(self, critic_params: TensorDictBase) -> list[torch.Tensor]:
+        """``self.critic.weights(critic_params)``, looked up once per TensorDict."""
+        return self._cached("critic", critic_params, self.critic.weights)
 
     @property
     def gamma(self) -> float:
@@ -97,7 +117,16 @@ class FusedActorCritic:
 
     def actor(self, params: TensorDictBase, obs: torch.Tensor) -> torch.Tensor:
         """The actor's actions with ``params`` (differentiable)."""
-        return mlp_apply(self.actor_net, params, obs, self.actor_prefix)
+        return self._cached("actor", params, lambda p: mlp_function(self.actor_net, p, self.actor_prefix))(obs)
+
+    def actor_inference(self, params: TensorDictBase, obs: torch.Tensor) -> torch.Tensor:
+        """The actor's actions with ``params`` without autograd (the target actor): one
+        native call when available (:func:`~torchrl_sc.kernels.native_mlp_function`)."""
+        def build(p: TensorDictBase):
+            return native_mlp_function(self.actor_net, p, self.actor_prefix) or mlp_function(self.actor_net, p, self.actor_prefix)
+
+        with torch.no_grad():
+            return self._cached("actor_inference", params, build)(obs)
 
     def td_target(
         self, critic_params: TensorDictBase, next_obs: torch.Tensor, next_action: torch.Tensor,
@@ -105,17 +134,20 @@ class FusedActorCritic:
     ) -> torch.Tensor:
         """TD(0) target ``r + gamma * (1 - terminated) * Q'(s', a')`` (min over stacked
         critics), as TorchRL's ``td0_return_estimate``. Shape ``[B, 1]``."""
-        q2, _ = self.critic.forward(self.critic.weights(critic_params), torch.cat([next_obs, next_action], -1), save=False)
+        q2, _ = self.critic.forward(self.critic_weights(critic_params), torch.cat([next_obs, next_action], -1), save=False)
         if q2.ndim == 3:
             q2 = q2.min(0).values
         return reward + self.gamma * (~terminated).to(q2.dtype) * q2
 
     def first_critic_weights(self, critic_params: TensorDictBase) -> list[torch.Tensor]:
         """The weights of the critic (of the first one, for stacked critics)."""
-        weights = self.critic.weights(critic_params)
-        if weights[0].ndim == 3:
-            weights = [w[0] if w is not None else None for w in weights]
-        return weights
+        def build(params: TensorDictBase) -> list[torch.Tensor]:
+            weights = self.critic.weights(params)
+            if weights[0].ndim == 3:
+                weights = [w[0] if w is not None else None for w in weights]
+            return weights
+
+        return self._cached("first_critic", critic_params, build)
 
     def action_gradient(
         self, weights: list[torch.Tensor], obs: torch.Tensor, action: torch.Tensor, grad_q: float

@@ -142,10 +142,10 @@ class TD3Stepper(FusedStepperMixin, TD3OptimizationStepper):
         obs, action, next_obs, reward, terminated = parts
         noise = (torch.randn_like(action) * loss.policy_noise).clamp(-loss.noise_clip, loss.noise_clip)
         with torch.no_grad():
-            next_action = f.actor(loss.target_actor_network_params, next_obs)
+            next_action = f.actor_inference(loss.target_actor_network_params, next_obs)
             next_action = (next_action + noise).clamp(loss.min_action, loss.max_action)
             target = f.td_target(loss.target_qvalue_network_params, next_obs, next_action, reward, terminated)
-        weights = f.critic.weights(loss.qvalue_network_params)
+        weights = f.critic_weights(loss.qvalue_network_params)
         q, cache = f.critic.forward(weights, torch.cat([obs, action], -1))
         diff = q - target  # [2, B, 1]
         grads, _ = f.critic.backward(weights, cache, diff * (2.0 / obs.shape[0]))
@@ -310,4 +310,6 @@ class TD3Agent:
     def load_state_dict(self, state_dict: dict) -> None:
         self.loss.load_state_dict(state_dict["loss"])
         self.stepper.load_state_dict(state_dict["stepper"])
+        if self.stepper.fused_actor_critic is not None:  # in case a tensor was replaced
+            self.stepper.fused_actor_critic.clear_cache()
 
