@@ -58,7 +58,10 @@ class CriticFitness(nn.Module):
     batched actor call, one critic call). Critics that are ``Linear`` / ELU / ReLU / Tanh
     MLPs on ``(observation, action)`` (the paper's) run through
     :class:`~torchrl_sc.kernels.MLPKernel`: the first layer's state part is computed once
-    per chunk for all individuals, ELU takes the fast path; other critics run as modules.
+    per chunk for all individuals and the actions' part is folded into its activation
+    pass, the last hidden layer and the one-output layer are one pass, and the actors run
+    as one native call (:mod:`torchrl_sc.native`, with PyTorch fallbacks); other critics
+    run as modules.
 
     Args:
         critic: a TensorDict module reading ``observation`` and ``action`` and writing
@@ -78,9 +81,12 @@ class CriticFitness(nn.Module):
             than 128 there (``docs/performance.md``).
         twin_reduce: how several critics are combined per state: ``"min"`` (TD3's
             pessimistic target, the default) or ``"mean"``.
-        dtype: compute dtype (e.g. ``torch.bfloat16``: weights, states and actions cast
-            once per call, matmuls and activations in that dtype; autocast for critics
-            that run as modules); ``None`` keeps the critic's.
+        dtype: compute dtype of the critic's wide layers (e.g. ``torch.bfloat16``: the
+            weights after the first layer cast once per call, those matmuls and the hidden
+            activations in that dtype; the actors and the critic's first layer, whose
+            input is only ``obs + act`` wide, stay float32 and write their activations in
+            ``dtype``; autocast for critics that run as modules); ``None`` keeps the
+            critic's.
 
     Examples:
         >>> from torchrl_sc.agents.ddpg import make_critic
