@@ -11,7 +11,10 @@ pre-filled tensors, so sampling cost is equal and small. The script also reports
 as a fraction of the GEMM-bound rate: the update's matmul FLOPs divided by this machine's
 fp32 GEMM throughput measured here (4096 x 400 x 300).
 
-Repeats alternate ours / baseline so that load changes hit both; medians are reported.
+Each repeat runs ours and the baseline back to back (alternating which goes first), then the
+TorchRL-loss path; the ratio is the median over repeats of each pair's ours / baseline
+(this VM's speed drifts up to 2x within minutes, so rates from different moments do not
+compare), the ratio of the median rates is reported beside it.
 
     python benchmarks/rl_update.py            # ~2 minutes
     python benchmarks/rl_update.py --quick
@@ -160,12 +163,20 @@ def bench(kind: str, batch: int, n: int, repeats: int, data) -> dict:
     for step in (ours_step, loss_path_step, hand_step):
         time_updates(step, 20)
     ours_rates, loss_rates, hand_rates = [], [], []
-    for _ in range(repeats):
-        ours_rates.append(time_updates(ours_step, n))
+    for i in range(repeats):
+        # ours and the baseline back to back, in alternating order: a pair sees the same
+        # machine state (this VM's speed drifts up to 2x within minutes)
+        if i % 2 == 0:
+            ours_rates.append(time_updates(ours_step, n))
+            hand_rates.append(time_updates(hand_step, n))
+        else:
+            hand_rates.append(time_updates(hand_step, n))
+            ours_rates.append(time_updates(ours_step, n))
         loss_rates.append(time_updates(loss_path_step, n))
-        hand_rates.append(time_updates(hand_step, n))
     o, lp, h = (statistics.median(r) for r in (ours_rates, loss_rates, hand_rates))
-    return {"ratio": o / h, "ours_updates_per_s": o, "hand_updates_per_s": h,
+    paired = [a / b for a, b in zip(ours_rates, hand_rates)]
+    return {"ratio": statistics.median(paired), "ratio_of_medians": o / h, "paired_ratios": paired,
+            "ours_updates_per_s": o, "hand_updates_per_s": h,
             "torchrl_loss_path_updates_per_s": lp, "torchrl_loss_path_ratio": lp / h,
             "ours_runs": ours_rates, "torchrl_loss_path_runs": loss_rates, "hand_runs": hand_rates}
 
@@ -177,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    n, repeats = (30, 2) if args.quick else (300, 5)
+    n, repeats = (30, 2) if args.quick else (100, 15)
     data = make_data()
     gemm = statistics.median(gemm_gflops() for _ in range(5))
     out: dict = {}
@@ -194,10 +205,12 @@ def main(argv: list[str] | None = None) -> int:
         })
         out[kind] = res
         print(f"{kind}: ours {res['ours_updates_per_s']:.0f}/s, TorchRL loss path {res['torchrl_loss_path_updates_per_s']:.0f}/s, "
-              f"hand-written {res['hand_updates_per_s']:.0f}/s, ratio {res['ratio']:.2f}, GEMM-bound {bound:.0f}/s", flush=True)
+              f"hand-written {res['hand_updates_per_s']:.0f}/s, ratio {res['ratio']:.2f} (paired; of medians "
+              f"{res['ratio_of_medians']:.2f}), GEMM-bound {bound:.0f}/s", flush=True)
     payload = {
         "ratio": out["ddpg"]["ratio"],
-        "ratio_definition": "our DDPG updates/s / hand-written eager PyTorch DDPG updates/s (same nets, batch 128, Adam); target >= 1.5",
+        "ratio_definition": "our DDPG updates/s / hand-written eager PyTorch DDPG updates/s (same nets, batch 128, Adam), "
+                            "median over repeats of the ratio within each back-to-back pair; target >= 1.5",
         "td3_ratio": out["td3"]["ratio"],
         "fp32_gemm_gflops": gemm,
         "updates_per_repeat": n,
