@@ -7,11 +7,12 @@
  *
  * torchrl_sc/native.py compiles this file with the system C compiler on first use and
  * calls it through ctypes; nothing here depends on Python or PyTorch headers. The
- * arithmetic is written on 16-float vectors with GCC / Clang vector extensions, which the
- * compiler lowers to whatever the CPU has (one AVX-512 register, two AVX2 registers, four
- * SSE / NEON registers): one pass over the activations instead of the four element-wise
+ * arithmetic is written with GCC / Clang vector extensions on vectors of the CPU's width
+ * (16 floats with AVX-512, 8 with AVX2, 4 with SSE / NEON; AVX-512 intrinsics where they
+ * save instructions): one pass over the activations instead of the four element-wise
  * passes (bias, clamp, exp, max) that the PyTorch ops need. Rows whose width is not a
- * multiple of 16 end in a partial vector, read and written through a 16-float buffer.
+ * multiple of the vector width end in a partial vector (masked loads and stores with
+ * AVX-512, a small buffer otherwise).
  *
  * Row i of the [rows, cols] activations gets bias row (i / repeat) % period:
  *   period = 1                 one bias vector for all rows (nn.Linear);
@@ -28,17 +29,30 @@
 
 int torchrl_sc_abi_version(void) { return 5; }
 
-/* ------------------------------------------------------------------ 16-float vectors */
-enum { VL = 16 };
+/* ------------------------------------------------------------------ vectors */
+/* The CPU's own vector width: 16 floats with AVX-512, 8 with AVX, 4 otherwise (SSE, NEON).
+ * (One 16-float type everywhere made AVX2 / SSE builds 20-30x slower: the compiler split
+ * every operation and the register blocks below spilled.) */
+#if defined(__AVX512F__)
+#define VBYTES 64
+#elif defined(__AVX__)
+#define VBYTES 32
+#else
+#define VBYTES 16
+#endif
+enum { VL = VBYTES / 4 };
 #define INLINE inline __attribute__((always_inline))
-typedef float vf __attribute__((vector_size(64)));
-typedef int32_t vi __attribute__((vector_size(64)));
-typedef uint32_t vu __attribute__((vector_size(64)));
-typedef uint16_t vh __attribute__((vector_size(32)));
-typedef float vf8 __attribute__((vector_size(32)));
-typedef float vf4 __attribute__((vector_size(16)));
+typedef float vf __attribute__((vector_size(VBYTES)));
+typedef int32_t vi __attribute__((vector_size(VBYTES)));
+typedef uint32_t vu __attribute__((vector_size(VBYTES)));
+typedef uint16_t vh __attribute__((vector_size(VBYTES / 2)));
 
-static INLINE vf splat(float x) { return (vf){x, x, x, x, x, x, x, x, x, x, x, x, x, x, x, x}; }
+static INLINE vf splat(float x) {
+    vf v;
+    for (int i = 0; i < VL; ++i)
+        v[i] = x;
+    return v;
+}
 static INLINE vf load(const float *p) { vf v; memcpy(&v, p, sizeof v); return v; }
 static INLINE void store(float *p, vf v) { memcpy(p, &v, sizeof v); }
 #if defined(__AVX512F__) && defined(__AVX512BW__) && defined(__AVX512VL__)
@@ -102,7 +116,9 @@ static INLINE void store_bf16(uint16_t *p, vf v) {
 static INLINE void store_part_bf16(uint16_t *p, vf v, int64_t n) { store_part_vh(p, to_bf16(v), n); }
 static INLINE vf select(vi mask, vf a, vf b) { return (vf)(((vi)a & mask) | ((vi)b & ~mask)); }
 static INLINE vi lanes_below(int64_t n) {
-    const vi iota = {0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15};
+    vi iota;
+    for (int i = 0; i < VL; ++i)
+        iota[i] = i;
     return iota < (int32_t)n;
 }
 #if defined(__AVX512F__)
@@ -112,16 +128,13 @@ static INLINE vf vmax(vf a, vf b) { return (vf)_mm512_max_ps((__m512)a, (__m512)
 static INLINE vf vmin(vf a, vf b) { return select(a < b, a, b); }
 static INLINE vf vmax(vf a, vf b) { return select(a > b, a, b); }
 #endif
-static INLINE float hsum(vf v) { /* a tree, not a chain of 15 dependent adds */
-    vf8 a, b;
-    memcpy(&a, &v, sizeof a);
-    memcpy(&b, (char *)&v + sizeof a, sizeof b);
-    a += b;
-    vf4 c, d;
-    memcpy(&c, &a, sizeof c);
-    memcpy(&d, (char *)&a + sizeof c, sizeof d);
-    c += d;
-    return (c[0] + c[2]) + (c[1] + c[3]);
+static INLINE float hsum(vf v) { /* a tree, not a chain of VL - 1 dependent adds */
+    float a[VL];
+    memcpy(a, &v, sizeof a);
+    for (int s = VL / 2; s > 0; s >>= 1)
+        for (int l = 0; l < s; ++l)
+            a[l] += a[l + s];
+    return a[0];
 }
 
 /* e^x for x <= 0, as 2^n * e^r with n = round(x / ln2) and r = x - n ln2 in
@@ -383,24 +396,32 @@ static INLINE void gemm_block(const int rb, const int nb, const float *restrict 
 }
 
 enum { ROWS = 16 }; /* rows per block of the stacked MLPs */
+/* register blocks: WIDE_NB vectors x 4 rows, and NARROW_RB rows x 1 vector, 16 of the 32
+ * registers with AVX-512, 8 of the 16 with AVX2 / SSE (more spill) */
+#if defined(__AVX512F__) || defined(__aarch64__)
+enum { WIDE_NB = 4, NARROW_RB = 16 };
+#else
+enum { WIDE_NB = 2, NARROW_RB = 8 };
+#endif
 
-/* out [rb, np] = in [rb, k] @ wt [k, np] + bias [np] for rb <= ROWS rows: 4 x 4 blocks,
- * then (for the last, narrower part: the actions) 16 x 1 blocks, which keep 16 independent
- * accumulation chains where a 4 x 1 block would wait on the multiply-add latency. */
+/* out [rb, np] = in [rb, k] @ wt [k, np] + bias [np] for rb <= ROWS rows: 4 x WIDE_NB
+ * blocks, then (for the last, narrower part: the actions) NARROW_RB x 1 blocks, which keep
+ * that many independent accumulation chains where a 4 x 1 block would wait on the
+ * multiply-add latency. */
 static void linear_rows(int64_t rb, const float *restrict in, int64_t in_stride, int64_t k, const float *restrict wt,
                         int64_t np, const float *restrict bias, float *restrict out) {
     int64_t n0 = 0;
-    for (; n0 + 4 * VL <= np; n0 += 4 * VL) {
+    for (; n0 + WIDE_NB * VL <= np; n0 += WIDE_NB * VL) {
         int64_t r = 0;
         for (; r + 4 <= rb; r += 4)
-            gemm_block(4, 4, in + r * in_stride, in_stride, k, wt + n0, np, bias + n0, out + r * np + n0, np);
+            gemm_block(4, WIDE_NB, in + r * in_stride, in_stride, k, wt + n0, np, bias + n0, out + r * np + n0, np);
         for (; r < rb; ++r)
-            gemm_block(1, 4, in + r * in_stride, in_stride, k, wt + n0, np, bias + n0, out + r * np + n0, np);
+            gemm_block(1, WIDE_NB, in + r * in_stride, in_stride, k, wt + n0, np, bias + n0, out + r * np + n0, np);
     }
     for (; n0 < np; n0 += VL) {
         int64_t r = 0;
-        for (; r + 16 <= rb; r += 16)
-            gemm_block(16, 1, in + r * in_stride, in_stride, k, wt + n0, np, bias + n0, out + r * np + n0, np);
+        for (; r + NARROW_RB <= rb; r += NARROW_RB)
+            gemm_block(NARROW_RB, 1, in + r * in_stride, in_stride, k, wt + n0, np, bias + n0, out + r * np + n0, np);
         for (; r + 4 <= rb; r += 4)
             gemm_block(4, 1, in + r * in_stride, in_stride, k, wt + n0, np, bias + n0, out + r * np + n0, np);
         for (; r < rb; ++r)
@@ -459,7 +480,8 @@ void torchrl_sc_layer_norm_tanh_f32(float *restrict h, const float *restrict wei
                  })
 }
 
-static INLINE int64_t padded(int64_t n) { return (n + VL - 1) / VL * VL; }
+/* packed layer widths are multiples of 16 floats (of every VL; native.py relies on it) */
+static INLINE int64_t padded(int64_t n) { return (n + 15) / 16 * 16; }
 
 /* Packed weights of a stack of MLPs: for each network g, for each layer l, the weight
  * weight[l] [nets, dims[l+1], dims[l]] transposed to [dims[l], np] (np = dims[l+1] rounded
