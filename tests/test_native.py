@@ -391,3 +391,19 @@ def test_first_layer_is_the_shared_part_plus_the_small_product(dtype, activation
         native.first_layer(base, x[:17], wx, activation, out[:17])
     with pytest.raises(ValueError, match="activation must be one of"):
         native.first_layer(base, x, wx, "gelu", out)
+
+
+@needs_native
+@pytest.mark.skipif(__import__("platform").machine() not in ("x86_64", "AMD64"), reason="x86 vector widths")
+@pytest.mark.parametrize("flags", [["-march=native", "-mno-avx512f"], ["-mno-avx"]])  # 8- and 4-float vectors
+def test_narrower_vector_builds_give_the_same_results(flags, tmp_path, monkeypatch):
+    monkeypatch.setenv("TORCHRL_SC_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(native, "_FLAG_SETS", (["-O3", "-ffp-contract=fast", "-fno-math-errno", *flags],))
+    monkeypatch.setattr(native, "_state", {})
+    assert native.available()  # compiled with these flags, and its self-check passed
+    layers = _random_stack(3, (11, 64, 37, 3), (True, True, False), ("tanh", "elu", "tanh"))
+    x = torch.randn(3, 21, 11)
+    assert (native.stacked_mlp(layers)(x).double() - _stack_reference(layers, x)).abs().max() < 2e-5
+    h, bias, w = torch.randn(9, 300), torch.randn(300), torch.randn(1, 300)
+    expected = F.elu(h.double() + bias.double()) @ w.double().t()
+    assert (native.bias_elu_linear(h, bias, w, None).double() - expected).abs().max() < 2e-4
