@@ -213,3 +213,24 @@ def test_worker_polling_sees_a_command_posted_before_it_started():
     ctl[batched._SEQ] += 1
     thread.join(timeout=10)
     assert not thread.is_alive()
+
+
+@pytest.mark.parametrize("array_path", [True, False])
+def test_the_policy_is_built_once_when_no_slot_changes_individual(array_path, monkeypatch):
+    """One episode per slot: finished slots keep their individual, so the slot ->
+    individual map never changes and the population's policy is gathered once (it was
+    rebuilt every time an episode ended); with slots reused it is rebuilt per change."""
+    pop = Population.from_factory(lambda: make_actor(11, 3), 5)
+    builds = []
+    real = Population.batched_policy
+    monkeypatch.setattr(Population, "batched_policy", lambda self, index=None: builds.append(index) or real(self, index))
+    collector = PopulationCollector("Hopper-v5", seed=1)
+    collector._array_path = array_path
+    res = collector.evaluate(pop, trials=1)
+    assert len(builds) == 1 and res.lengths.min() < res.lengths.max()  # episodes did end at different steps
+    builds.clear()
+    reused = PopulationCollector("Hopper-v5", seed=1, num_envs=2)
+    reused._array_path = array_path
+    again = reused.evaluate(pop, trials=1)
+    torch.testing.assert_close(again.returns, res.returns)
+    assert 1 < len(builds) <= 5  # a new individual in a slot: at most one build per episode

@@ -36,7 +36,7 @@ from torch import nn
 
 from torchrl_sc.native import bias_elu_, bias_elu_linear, elu_backward, first_layer, stacked_mlp
 
-__all__ = ["MLPKernel", "elu", "mlp_apply"]
+__all__ = ["MLPKernel", "elu", "mlp_apply", "mlp_function", "native_mlp_function"]
 
 
 def elu(z: torch.Tensor) -> torch.Tensor:
@@ -362,7 +362,6 @@ def native_mlp_function(net: nn.Sequential, params: TensorDictBase, prefix: tupl
     kernels are unavailable. Its weights are re-read at every call (``pack_once=False``):
     TorchRL writes target parameters through ``.data``."""
     layers: list[list] = []
-    names = {nn.Tanh: "tanh", nn.ReLU: "relu", nn.ELU: "elu"}
     for name, layer in net.named_children():
         if isinstance(layer, nn.Linear):
             b = params.get((*prefix, name, "bias")) if layer.bias is not None else None
@@ -372,9 +371,9 @@ def native_mlp_function(net: nn.Sequential, params: TensorDictBase, prefix: tupl
                 and layer.bias is not None and layers and layers[-1][2] is None and layers[-1][3] is None:
             w, b = params.get((*prefix, name, "weight")), params.get((*prefix, name, "bias"))
             layers[-1][2] = (w.detach().unsqueeze(0), b.detach().unsqueeze(0), layer.eps)
-        elif type(layer) in names and layers and layers[-1][3] is None and getattr(layer, "alpha", 1.0) == 1.0 \
+        elif type(layer) in _ACT_NAMES and layers and layers[-1][3] is None and getattr(layer, "alpha", 1.0) == 1.0 \
                 and not getattr(layer, "inplace", False):
-            layers[-1][3] = names[type(layer)]
+            layers[-1][3] = _ACT_NAMES[type(layer)]
         else:
             return None
     fn = stacked_mlp([tuple(layer) for layer in layers], pack_once=False) if layers else None

@@ -310,6 +310,7 @@ class PopulationCollector:
         owner_of_episode = torch.arange(total) // trials
 
         slot_episode = torch.full((B,), -1, dtype=torch.int64)
+        slot_owner = torch.zeros(B, dtype=torch.int64)  # finished slots keep theirs (_run_arrays)
         next_episode = 0
         low, high = env.action_spec.space.low, env.action_spec.space.high
 
@@ -321,6 +322,7 @@ class PopulationCollector:
                 if next_episode >= total:
                     break
                 slot_episode[s] = next_episode
+                slot_owner[s] = owner_of_episode[next_episode]
                 mask[s] = True
                 next_episode += 1
             return mask
@@ -343,7 +345,7 @@ class PopulationCollector:
             if not active.any():
                 break
             obs = td.get("observation")
-            owner = owner_of_episode[slot_episode.clamp_min(0)]
+            owner = slot_owner.clone()
             action = policy(obs, owner)
             if noise is not None:
                 action = action + noise.sample(active).to(action.dtype)
@@ -417,6 +419,10 @@ def _run_arrays(
     lengths = np.zeros(total, dtype=np.int64)
     owner_of_episode = np.arange(total, dtype=np.int64) // trials
     slot_episode = np.full(B, -1, dtype=np.int64)
+    # a finished slot keeps its last individual (its action is not used): the policy's
+    # slot -> individual map then changes only when a slot starts an episode of another
+    # individual, and the policy is not rebuilt every time an episode ends
+    slot_owner = np.zeros(B, dtype=np.int64)
     low = env.action_spec.space.low.numpy()
     high = env.action_spec.space.high.numpy()
     next_episode = 0
@@ -426,6 +432,7 @@ def _run_arrays(
         nonlocal next_episode
         take = free[: max(0, min(free.size, total - next_episode))]
         slot_episode[take] = np.arange(next_episode, next_episode + take.size)
+        slot_owner[take] = owner_of_episode[slot_episode[take]]
         next_episode += take.size
         return take
 
@@ -443,7 +450,7 @@ def _run_arrays(
         if act.size == 0:
             break
         obs = obs_buf.clone()  # the policy and the stored transitions get their own copy
-        owner = owner_of_episode[np.maximum(slot_episode, 0)]
+        owner = slot_owner.copy()
         action = policy(obs, torch.from_numpy(owner))
         if noise is not None:
             action = action + noise.sample(torch.from_numpy(stepped)).to(action.dtype)
