@@ -26,13 +26,17 @@ actor, three ways, all in this process, with the *same* actors (same parameters)
 
 Random actors on Hopper fall after ~20-100 steps while HalfCheetah episodes always last
 1,000 steps, so the rate is steps actually taken / seconds. A repeat is ``calls`` evaluation
-calls of each method (Hopper needs several to take a measurable number of steps); the
-methods alternate inside every repeat so load changes hit all of them; medians over repeats
-are reported. The plain loop replays ours' episode seeds, so its returns should equal ours'
+calls of each method (Hopper needs several to take a measurable number of steps); within a
+repeat the methods alternate call by call (each variant of ours, then the plain loop on the
+seeds ours just used), so that changes of this VM's speed, which happen within seconds,
+hit all of them; medians over repeats are reported, the per-repeat ratios beside them. The plain loop replays ours' episode seeds, so its returns should equal ours'
 fitness: ``same_returns`` records that (``np.allclose``, ``atol=1e-3``). It holds on short
 Hopper episodes; over 1,000 HalfCheetah steps the ~1-ulp difference between the vmapped
 population forward and ``net(obs)`` is amplified by the dynamics, so ``replay_check`` also
 replays ours' stored actions in plain gymnasium (which must reproduce ours' returns).
+
+``two_process_ceiling``: raw ``env.step`` throughput of two processes at once over one
+process alone, the machine's bound on what a second process can add.
 
 Ratio first: ours (in-process, the trainers' default ``env_workers=0``) steps/s / plain
 gymnasium loop steps/s on Hopper-v5 (target >= 1.5 on the 2-core reference machine); the
@@ -115,6 +119,44 @@ def replay_check(env, nets, res) -> dict:
     }
 
 
+def _raw_steps(env_id: str, steps: int, queue) -> None:
+    env = gymnasium.make(env_id)
+    env.reset(seed=0)
+    action = np.zeros(env.action_space.shape, dtype=np.float32)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step(action)
+        if term or trunc:
+            env.reset()
+    queue.put(steps / (time.perf_counter() - t0))
+    env.close()
+
+
+def two_process_ceiling(env_id: str, steps: int, repeats: int) -> dict:
+    """The machine's limit for stepping envs in two processes: raw ``env.step`` (zero
+    actions, no policy) in one process, then in two processes at once; medians. The worker
+    variants of ours split the sub-envs between two processes, so their speed-up over one
+    process cannot exceed ``two_over_one``."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    queue = ctx.Queue()
+    one, two = [], []
+    for _ in range(repeats):
+        p = ctx.Process(target=_raw_steps, args=(env_id, steps, queue))
+        p.start()
+        p.join()
+        one.append(queue.get())
+        ps = [ctx.Process(target=_raw_steps, args=(env_id, steps, queue)) for _ in range(2)]
+        for p in ps:
+            p.start()
+        for p in ps:
+            p.join()
+        two.append(queue.get() + queue.get())
+    return {"one_process_steps_per_s": statistics.median(one), "two_processes_steps_per_s": statistics.median(two),
+            "two_over_one": statistics.median(b / a for a, b in zip(one, two)), "steps": steps, "repeats": repeats}
+
+
 def bench_env(env_id: str, calls: int, repeats: int, seed: int, workers: int = 1) -> dict:
     obs_dim, act_dim = check_env_id(env_id)
     torch.manual_seed(seed)
@@ -151,31 +193,33 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int, workers: int = 1
     same, max_diff, same_lengths, first = True, 0.0, True, None
     same_variants = {k: True for k in variants if k != "ours"}
     for _ in range(repeats):
-        # ours, each variant on the same seed stream: the same episodes
-        for name, collector in variants.items():
+        # call by call: each variant of ours (the same seed stream: the same episodes), then
+        # the plain gymnasium loop on the seeds ours just used, so that every method of a
+        # repeat sees the same machine state (this VM's speed changes within seconds)
+        seconds = {k: 0.0 for k in variants} | {"plain_gymnasium": 0.0}
+        steps = {k: 0 for k in seconds}
+        results, rets, lens = [], [], []
+        for _ in range(calls):
+            for name, collector in variants.items():
+                t0 = time.perf_counter()
+                r = collector.evaluate(pop, trials=1, store=True)
+                seconds[name] += time.perf_counter() - t0
+                steps[name] += r.frames
+                if name == "ours":
+                    results.append(r)
+                else:
+                    a = results[-1]
+                    same_variants[name] &= bool(torch.equal(a.returns, r.returns) and (a.transitions == r.transitions).all())
             t0 = time.perf_counter()
-            res = [collector.evaluate(pop, trials=1, store=True) for _ in range(calls)]
-            dt = time.perf_counter() - t0
-            steps = sum(r.frames for r in res)
-            runs[name].append({"steps": steps, "episodes": N * calls, "seconds": dt, "steps_per_s": steps / dt})
-            if name == "ours":
-                results = res
-            else:
-                same_variants[name] &= all(
-                    torch.equal(a.returns, b.returns) and (a.transitions == b.transitions).all()
-                    for a, b in zip(results, res)
-                )
-        first = first if first is not None else results[0]
-        # plain gymnasium loop, on the same episode seeds
-        steps, rets, lens, dt = 0, [], [], 0.0
-        for r in results:
-            t0 = time.perf_counter()
-            s, ret, ln = plain_loop(gym_envs, nets, r.seeds[:, 0].tolist())
-            dt += time.perf_counter() - t0
-            steps += s
+            s, ret, ln = plain_loop(gym_envs, nets, results[-1].seeds[:, 0].tolist())
+            seconds["plain_gymnasium"] += time.perf_counter() - t0
+            steps["plain_gymnasium"] += s
             rets.append(ret)
             lens.append(ln)
-        runs["plain_gymnasium"].append({"steps": steps, "episodes": N * calls, "seconds": dt, "steps_per_s": steps / dt})
+        for name in seconds:
+            runs[name].append({"steps": steps[name], "episodes": N * calls, "seconds": seconds[name],
+                               "steps_per_s": steps[name] / seconds[name]})
+        first = first if first is not None else results[0]
         for r, ret, ln in zip(results, rets, lens):
             ours_ret = r.fitness.double().numpy()
             same &= bool(np.allclose(ours_ret, np.asarray(ret), atol=1e-3))
@@ -199,6 +243,7 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int, workers: int = 1
     trl_env.close()
     med = {k: statistics.median(r["steps_per_s"] for r in v) for k, v in runs.items()}
     per_repeat_ratio = [o["steps_per_s"] / p["steps_per_s"] for o, p in zip(runs["ours"], runs["plain_gymnasium"])]
+    per_repeat_workers = [o["steps_per_s"] / p["steps_per_s"] for o, p in zip(runs["ours_workers"], runs["plain_gymnasium"])]
     return {
         "ours_workers_over_plain_gymnasium": med["ours_workers"] / med["plain_gymnasium"],
         "workers": workers,
@@ -213,6 +258,7 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int, workers: int = 1
         "ours_over_plain_gymnasium": med["ours"] / med["plain_gymnasium"],
         "ours_over_naive_torchrl": med["ours"] / med["naive_torchrl"],
         "ours_over_plain_per_repeat": per_repeat_ratio,
+        "ours_workers_over_plain_per_repeat": per_repeat_workers,
         "mean_episode_length_ours": statistics.fmean(r["steps"] / r["episodes"] for r in runs["ours"]),
         "mean_episode_length_naive_torchrl": statistics.fmean(r["steps"] / r["episodes"] for r in runs["naive_torchrl"]),
         "same_returns": same,
@@ -240,6 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     out = {}
     for env_id, c in calls.items():
         res = bench_env(env_id, c, args.repeats, args.seed, args.workers)
+        res["two_process_ceiling"] = two_process_ceiling(env_id, 2_000 if args.quick else 20_000, 1 if args.quick else 3)
         out[env_id] = res
         m = res["steps_per_s"]
         print(f"{env_id}: ours {m['ours']:.0f} steps/s, with {args.workers} worker(s) {m['ours_workers']:.0f} "
@@ -247,7 +294,8 @@ def main(argv: list[str] | None = None) -> int:
               f"TensorDict path {m['ours_tensordict_path']:.0f}, same transitions {res['variants_same_transitions_as_ours']}, plain gymnasium {m['plain_gymnasium']:.0f}, "
               f"naive TorchRL {m['naive_torchrl']:.0f}; ours/plain {res['ours_over_plain_gymnasium']:.2f}, "
               f"ours/naive {res['ours_over_naive_torchrl']:.2f}; mean episode length "
-              f"{res['mean_episode_length_ours']:.0f}; same returns {res['same_returns']}", flush=True)
+              f"{res['mean_episode_length_ours']:.0f}; same returns {res['same_returns']}; raw env steps in two "
+              f"processes / one: {res['two_process_ceiling']['two_over_one']:.2f}", flush=True)
     payload = {
         "ratio": out["Hopper-v5"]["ours_over_plain_gymnasium"],
         "ratio_definition": "Hopper-v5, n=10 actors, 1 episode each: PopulationCollector.evaluate (in-process, the trainers' "
