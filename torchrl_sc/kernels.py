@@ -34,7 +34,14 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
-from torchrl_sc.native import bias_elu_, bias_elu_linear, elu_backward, first_layer, stacked_mlp
+from torchrl_sc.native import (
+    bias_elu_,
+    bias_elu_linear,
+    elu_backward,
+    first_layer,
+    mlp_layers,
+    stacked_mlp,
+)
 
 __all__ = ["MLPKernel", "elu", "mlp_apply", "mlp_function", "native_mlp_function"]
 
@@ -361,22 +368,22 @@ def native_mlp_function(net: nn.Sequential, params: TensorDictBase, prefix: tupl
     are not ``Linear`` [-> ``LayerNorm``] [-> Tanh / ReLU / ELU] groups or the native
     kernels are unavailable. Its weights are re-read at every call (``pack_once=False``):
     TorchRL writes target parameters through ``.data``."""
-    layers: list[list] = []
+    def get(name: str, leaf: str) -> torch.Tensor:
+        return params.get((*prefix, name, leaf)).detach().unsqueeze(0)  # a stack of one network
+
+    steps: list[tuple] = []
     for name, layer in net.named_children():
         if isinstance(layer, nn.Linear):
-            b = params.get((*prefix, name, "bias")) if layer.bias is not None else None
-            layers.append([params.get((*prefix, name, "weight")).detach().unsqueeze(0),
-                           None if b is None else b.detach().unsqueeze(0), None, None])
+            steps.append(("linear", get(name, "weight"), get(name, "bias") if layer.bias is not None else None))
         elif isinstance(layer, nn.LayerNorm) and len(layer.normalized_shape) == 1 and layer.elementwise_affine \
-                and layer.bias is not None and layers and layers[-1][2] is None and layers[-1][3] is None:
-            w, b = params.get((*prefix, name, "weight")), params.get((*prefix, name, "bias"))
-            layers[-1][2] = (w.detach().unsqueeze(0), b.detach().unsqueeze(0), layer.eps)
-        elif type(layer) in _ACT_NAMES and layers and layers[-1][3] is None and getattr(layer, "alpha", 1.0) == 1.0 \
-                and not getattr(layer, "inplace", False):
-            layers[-1][3] = _ACT_NAMES[type(layer)]
+                and layer.bias is not None:
+            steps.append(("layer_norm", get(name, "weight"), get(name, "bias"), layer.eps))
+        elif type(layer) in _ACT_NAMES and getattr(layer, "alpha", 1.0) == 1.0 and not getattr(layer, "inplace", False):
+            steps.append(("act", _ACT_NAMES[type(layer)]))
         else:
             return None
-    fn = stacked_mlp([tuple(layer) for layer in layers], pack_once=False) if layers else None
+    layers = mlp_layers(steps)
+    fn = stacked_mlp(layers, pack_once=False) if layers is not None else None
     if fn is None:
         return None
     return lambda x: fn(x.reshape(-1, x.shape[-1]))[0].reshape(*x.shape[:-1], -1)

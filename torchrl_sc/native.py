@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import itertools
 import os
 import platform
 import shutil
@@ -35,12 +36,15 @@ import subprocess
 import tempfile
 import threading
 import warnings
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import torch
 
-__all__ = ["available", "bias_elu_", "bias_elu_linear", "elu_backward", "first_layer", "layer_norm_tanh", "stacked_mlp"]
+__all__ = [
+    "available", "bias_elu_", "bias_elu_linear", "elu_backward", "first_layer", "layer_norm_tanh", "mlp_layers",
+    "stacked_mlp",
+]
 
 _SOURCE = Path(__file__).resolve().parent / "_csrc" / "activations.c"
 _ABI_VERSION = 5
@@ -262,6 +266,33 @@ def first_layer(
     return out
 
 
+def mlp_layers(steps) -> list[tuple] | None:
+    """Group a network's steps into :func:`stacked_mlp` layers: each ``("linear", weight,
+    bias)`` starts a layer, an optional ``("layer_norm", weight, bias, eps)`` and then an
+    optional ``("act", "elu" | "relu" | "tanh")`` complete it. ``None`` when the steps come
+    in another order (e.g. a LayerNorm first, two activations in a row) or an activation is
+    not one of those.
+
+    Examples:
+        >>> w, b = torch.zeros(1, 2, 3), torch.zeros(1, 2)
+        >>> len(mlp_layers([("linear", w, b), ("act", "tanh"), ("linear", w[:, :, :2], None)]))
+        2
+        >>> mlp_layers([("act", "tanh")]) is None
+        True
+    """
+    layers: list[list] = []
+    for step in steps:
+        if step[0] == "linear":
+            layers.append([step[1], step[2], None, None])
+        elif step[0] == "layer_norm" and layers and layers[-1][2] is None and layers[-1][3] is None:
+            layers[-1][2] = tuple(step[1:4])
+        elif step[0] == "act" and layers and layers[-1][3] is None and step[1] in _ACT_CODES and step[1] is not None:
+            layers[-1][3] = step[1]
+        else:
+            return None
+    return [tuple(layer) for layer in layers] or None
+
+
 def stacked_mlp(layers: list[tuple], *, pack_once: bool = True) -> Callable[[torch.Tensor], torch.Tensor] | None:
     """A no-gradient function running a stack of ``m`` MLPs (the population's actors) in
     one native call, or ``None`` when the native kernels are not available or a tensor is
@@ -332,7 +363,7 @@ def _stacked_mlp(lib: ctypes.CDLL, layers: list[tuple], pack_once: bool = True) 
     c_gb = ptrs(*[ln[1].data_ptr() if ln is not None else None for _, _, ln, _ in layers])
     c_eps = (ctypes.c_float * count)(*[float(ln[2]) if ln is not None else 0.0 for _, _, ln, _ in layers])
     c_act = (ctypes.c_int32 * count)(*[_ACT_CODES[a] for _, _, _, a in layers])
-    per_net = sum((k + 1) * -(-n // 16) * 16 for k, n in zip(dims[:-1], dims[1:]))
+    per_net = sum((k + 1) * -(-n // 16) * 16 for k, n in itertools.pairwise(dims))  # padded widths, as in the C code
     # the linear layers transposed into the kernel's layout once, and again only after an
     # in-place change of a weight or bias (their version counters): the population's
     # policy is called at every env step with ~10 rows, where packing would cost more than
@@ -546,7 +577,7 @@ def _self_check(lib: ctypes.CDLL) -> None:
         err_q = ((q.double() - ref).abs() / ref.abs().clamp_min(1.0)).max().item()
         if not (err <= tol and err_q <= 1e-5):
             raise RuntimeError(f"self-check failed for the critic's first / last layer in {dtype}: {err:.2e}, {err_q:.2e}")
-    layers, ref_layers = [], []
+    layers = []
     for k, n, norm, act in ((7, 21, True, "tanh"), (21, 3, False, "relu")):
         w, b = torch.randn(2, n, k, generator=gen) / k**0.5, torch.randn(2, n, generator=gen)
         ln = (torch.randn(2, n, generator=gen), torch.randn(2, n, generator=gen), 1e-5) if norm else None

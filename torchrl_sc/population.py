@@ -24,7 +24,7 @@ from torch import nn
 
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.native import available as native_available
-from torchrl_sc.native import layer_norm_tanh, stacked_mlp
+from torchrl_sc.native import layer_norm_tanh, mlp_layers, stacked_mlp
 
 __all__ = ["Population", "GeneticMemory", "make_actor_net", "make_actor"]
 
@@ -524,22 +524,17 @@ _NATIVE_ACTIVATIONS = {torch.tanh: "tanh", torch.relu: "relu", torch.nn.function
 
 
 def _native_layers(plan: list[tuple], params: TensorDictBase) -> list[tuple] | None:
-    """The plan as :func:`torchrl_sc.native.stacked_mlp` layers (``Linear``, then an
-    optional LayerNorm, then an optional activation), or ``None`` for other orders."""
-    layers: list[list] = []
+    """The plan as :func:`torchrl_sc.native.stacked_mlp` layers (see
+    :func:`~torchrl_sc.native.mlp_layers`), or ``None`` for other orders."""
+    steps = []
     for step in plan:
         if step[0] == "linear":
-            bias = params.get((step[1], "bias")) if step[2] else None
-            layers.append([params.get((step[1], "weight")), bias, None, None])
+            steps.append(("linear", params.get((step[1], "weight")), params.get((step[1], "bias")) if step[2] else None))
         elif step[0] == "layer_norm":
-            if not layers or layers[-1][2] is not None or layers[-1][3] is not None:
-                return None
-            layers[-1][2] = (params.get((step[1], "weight")), params.get((step[1], "bias")), step[3])
+            steps.append(("layer_norm", params.get((step[1], "weight")), params.get((step[1], "bias")), step[3]))
         else:
-            if not layers or layers[-1][3] is not None or step[1] not in _NATIVE_ACTIVATIONS:
-                return None
-            layers[-1][3] = _NATIVE_ACTIVATIONS[step[1]]
-    return [tuple(layer) for layer in layers] if layers else None
+            steps.append(("act", _NATIVE_ACTIVATIONS.get(step[1])))
+    return mlp_layers(steps)
 
 
 def _fused_tanh_steps(plan: list[tuple]) -> set[int]:
