@@ -220,10 +220,11 @@ class CriticFitness(nn.Module):
         keys = self.tensor_keys
         total = torch.zeros(n, dtype=torch.float64)
         ctx = torch.autocast("cpu", dtype=self.dtype) if self.dtype is not None else contextlib.nullcontext()
+        policy = population.batched_policy()  # built once per call, as in _forward_kernels
         with ctx:
             for start in range(0, states.shape[0], self.chunk_size):
                 obs = states[start : start + self.chunk_size]
-                actions = population(obs, per_individual=False)  # [n, c, act]
+                actions = policy(obs.expand(n, *obs.shape))  # [n, c, act]
                 td = TensorDict(
                     {keys.observation: obs.expand(n, *obs.shape), keys.action: actions},
                     batch_size=[n, obs.shape[0]],
