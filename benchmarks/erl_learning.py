@@ -41,7 +41,7 @@ def main() -> int:
         t0 = time.perf_counter()
         trainer.train()
         summary = summarize(trainer, time.perf_counter() - t0)
-        print(f"seed {seed}: final {summary['final_test_return']:.1f} best {summary['best_test_return']:.1f} "
+        print(f"seed {seed}: final {summary['final_test_return']:.1f} final score {summary['final_score']:.1f} "
               f"{summary['frames_per_s']:.0f} frames/s {summary['time_share']}", flush=True)
         runs.append(summary)
 
@@ -54,7 +54,7 @@ def main() -> int:
         "env": args.env,
         "frames": args.frames,
         "erl_final_test_return": {"mean": statistics.fmean(final), "std": statistics.pstdev(final), "per_seed": final},
-        "erl_best_test_return": [r["best_test_return"] for r in runs],
+        "erl_final_score": [r["final_score"] for r in runs],
         "random_policy_return": {"mean": rand_mean, "std": statistics.pstdev(rand), "episodes": len(rand)},
         "frames_per_s": [r["frames_per_s"] for r in runs],
         "time_share": [r["time_share"] for r in runs],

@@ -54,6 +54,7 @@ def run_one(algo: str, env: str, frames: int, seed: int) -> dict:
         summary["real_frames_saved_estimate"] = control.frames_saved
         summary["last_spearman"] = control.last_spearman
         summary["surrogate_eval_time_s"] = round(control.eval_time, 3)
+        summary["accuracy_time_s"] = round(control.accuracy_time, 3)
     else:
         summary["surrogate_share"] = 0.0
     return summary
@@ -79,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     order = [(a, s) for s in args.seeds for a in args.algos] if args.seed_major else [(a, s) for a in args.algos for s in args.seeds]
     for algo, seed in order:
         s = run_one(algo, args.env, args.frames, seed)
-        print(f"{algo} seed {seed}: final {s['final_test_return']:.1f} best {s['best_test_return']:.1f} "
+        print(f"{algo} seed {seed}: final {s['final_test_return']:.1f} final score {s['final_score']:.1f} "
               f"frames {s['frames']} pop frames {s['pop_frames']} surrogate share {s['surrogate_share']:.2f} "
               f"{s['frames_per_s']:.0f} frames/s {s['wall_time_s']:.0f} s", flush=True)
         runs[algo].append(s)
@@ -96,7 +97,7 @@ def _payload(args: argparse.Namespace, runs: dict[str, list[dict]], rand: list[f
         final = [r["final_test_return"] for r in algo_runs]
         per_algo[algo] = {
             "final_test_return": {"mean": statistics.fmean(final), "std": statistics.pstdev(final), "per_seed": final},
-            "best_test_return": [r["best_test_return"] for r in algo_runs],
+            "final_score": [r["final_score"] for r in algo_runs],
             "final_mu_return": [r.get("final_mu_return") for r in algo_runs],
             "frames": [r["frames"] for r in algo_runs],
             "pop_frames": [r["pop_frames"] for r in algo_runs],

@@ -86,4 +86,4 @@ if "--erl" not in sys.argv:
 
 trainer.train()
 print(f"generations {state.generation}, frames {trainer.collected_frames}, "
-      f"best champion test return {tests.best_champion_return:.1f}")
+      f"final score {tests.final_score:.1f} (mean of the last champion tests)")

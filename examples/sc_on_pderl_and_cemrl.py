@@ -37,7 +37,7 @@ def main(argv: list[str]) -> None:
         print(f"S{name}-{'G' if generation else 'I'}: {trainer.state.generation} generations, "
               f"{trainer.collected_frames} frames, surrogate generations {control.surrogate_generations}, "
               f"preselections {getattr(control, 'preselections', 0)}, last Spearman {control.last_spearman:.2f}, "
-              f"best test return {trainer.test_hook.best_champion_return:.1f}")
+              f"final score {trainer.test_hook.final_score:.1f}")
 
 
 if __name__ == "__main__":

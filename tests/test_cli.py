@@ -83,8 +83,8 @@ def test_train_writes_logs_and_summary(tmp_path, capsys):
     assert run_dir.name.startswith("Hopper-v5__erl__2__")
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["frames"] >= 600 and summary["generations"] >= 1
-    assert summary["best_test_return"] is not None
-    assert "best test return" in out and "frames/s" in out
+    assert summary["final_score"] is not None
+    assert "final score" in out and "frames/s" in out
     rows = list(csv.DictReader(open(run_dir / "progress.csv")))
     assert len(rows) == summary["generations"]
     assert int(rows[-1]["frames"]) == summary["frames"]

@@ -78,8 +78,8 @@ def test_rl_sync_skips_elites_and_surrogate_generations():
     pop = Population.from_factory(lambda: make_actor(3, 1), 5)
     actor = make_actor(3, 1)
     state = GenerationState(generation=1, fitness=torch.tensor([0.0, 5.0, 3.0, 1.0, 4.0]), real=True)
-    # slot 0 is the worst but now holds an elite copy: the next worst (3) is replaced
-    state.ga = GAResult(elite_sources=[1], elites=[0], selected=[1, 4], discarded=[0, 2, 3])
+    # slot 0 is the worst but now holds an elite copy: the last refilled slot (3) is replaced
+    state.ga = GAResult(elite_sources=[1], elites=[0], selected=[1, 4], discarded=[0, 2, 3], refilled=[2, 3])
     hook = RLSyncHook(state, pop, actor, period=1)
     before = pop.flat()
     hook()
@@ -117,4 +117,4 @@ def test_erl_learns_on_hopper_beyond_a_random_policy():
     # a random-action policy scores ~10-20 on Hopper-v5; 15k frames of ERL reach well past it
     trainer = make_erl_trainer(env="Hopper-v5", frames=15_000, seed=0, progress_bar=False)
     trainer.train()
-    assert trainer.test_hook.best_champion_return > 150
+    assert trainer.test_hook.final_score > 150

@@ -48,8 +48,9 @@ def _help() -> str:
         *TrainConfig.help_lines(),
         "",
         "metrics: train/frames, train/generation, train/pop_frames, train/rl_frames,",
-        "  train/updates, pop/best_fitness, pop/mean_fitness, eval/champion_return,",
-        "  eval/rl_return, eval/mu_return (CEM mean), rl/explore_return,",
+        "  train/updates, train/real, pop/best_fitness, pop/mean_fitness (real returns, real",
+        "  generations only), sc/best_q, sc/mean_q (surrogate), eval/champion_return,",
+        "  eval/final_score, eval/rl_return, eval/mu_return (CEM mean), rl/explore_return,",
         "  rl/{elite,selected,discarded}_rate, sc/* (S-variants), cem/actor_loss, time/*.",
         "",
         "example: torchrl-sc train algo=erl env=Hopper-v5 frames=100000 seed=1",
@@ -99,8 +100,13 @@ def summarize(trainer: Any, wall_time: float) -> dict[str, Any]:
         "test_frames": int(trainer.test_frames),
         "generations": st.generation,
         "updates": trainer.updates_done,
-        "best_test_return": trainer.test_hook.best_champion_return if hist else None,
-        "final_test_return": hist[-1].get("eval/champion_return") if hist else None,
+        # the headline: mean of the last champion tests (the authors' Tracker averages 10);
+        # the maximum over tests is biased upwards and kept only for reference
+        "final_score": trainer.test_hook.final_score,
+        "final_score_window": min(trainer.test_hook.final_window, len(trainer.test_hook.champion_tests)),
+        "champion_tests": len(trainer.test_hook.champion_tests),
+        "max_test_return": trainer.test_hook.max_champion_return,
+        "final_test_return": trainer.test_hook.champion_tests[-1] if trainer.test_hook.champion_tests else None,
         "final_rl_return": hist[-1].get("eval/rl_return") if hist else None,
         "final_mu_return": hist[-1].get("eval/mu_return") if hist else None,
         "wall_time_s": round(wall_time, 2),
@@ -142,7 +148,8 @@ def _print_summary(summary: dict[str, Any]) -> None:
                 f"== {summary['algo']} on {summary['env']}, seed {summary['seed']} ==",
                 f"frames           {summary['frames']} (population {summary['pop_frames']}, RL {summary['rl_frames']}; test episodes {summary['test_frames']}, not counted)",
                 f"generations      {summary['generations']}   gradient updates {summary['updates']}",
-                f"best test return {fmt(summary['best_test_return'])}   final {fmt(summary['final_test_return'])}   RL actor {fmt(summary['final_rl_return'])}",
+                f"final score      {fmt(summary['final_score'])} (mean of the last {summary['final_score_window']} champion tests)   "
+                f"last test {fmt(summary['final_test_return'])}   RL actor {fmt(summary['final_rl_return'])}",
                 f"time             {summary['wall_time_s']:.1f} s   {summary['frames_per_s']:.0f} frames/s   "
                 + "  ".join(f"{k} {100 * v:.0f}%" for k, v in share.items()),
                 f"logs             {summary['run_dir']}  (progress.csv, scalars/, summary.json)",

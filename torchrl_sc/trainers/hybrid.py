@@ -52,6 +52,7 @@ __all__ = [
     "TestEpisodesHook",
     "GenerationLogHook",
     "PrefetchReplayBufferTrainer",
+    "rl_sync_slot",
     "worst_unprotected_slot",
 ]
 
@@ -64,16 +65,22 @@ class GenerationState:
         generation: 1-based index of the current generation.
         fitness: ``[n]`` fitness used for selection this generation (real or surrogate).
         real: whether ``fitness`` came from real episodes.
+        surrogate_fitness: ``[n]`` surrogate fitness (mean Q-values, Eq. 5) of the
+            population this generation, where a control computed it (``None`` otherwise);
+            logged as ``sc/best_q`` / ``sc/mean_q``, never as real fitness.
         champion: copy of the best individual of the latest *real* evaluation.
         champion_fitness: its real fitness.
         champion_slot: its slot at that evaluation.
+        champion_generation: the generation of that evaluation (test episodes run once
+            per champion: :class:`TestEpisodesHook`).
         ga: the latest :class:`GAResult`.
         rl_slot: population slot holding the RL actor's last synchronised copy (or None).
         pop_frames / rl_frames: training frames of this generation by source.
         protected_slot: slot where elite protection put the recorded elite back (or None).
         metrics: extra metrics of this generation (e.g. ``sc/*``), logged and cleared.
-        timings: accumulated seconds per stage (``env``, ``surrogate``, ``updates``,
-            ``evolution``, ``test``, ``logging``).
+        timings: accumulated seconds per stage (``env``, ``surrogate``: the control's own
+            surrogate evaluations, ``accuracy``: surrogate evaluations done only to track
+            its accuracy, ``updates``, ``evolution``, ``test``, ``logging``).
         rl_roles: how often the synchronised RL actor was ranked elite / selected /
             discarded by the GA (ERL's selection rates, Fig. 8).
     """
@@ -81,9 +88,11 @@ class GenerationState:
     generation: int = 0
     fitness: torch.Tensor | None = None
     real: bool = True
+    surrogate_fitness: torch.Tensor | None = None
     champion: Population | None = None
     champion_fitness: float = float("-inf")
     champion_slot: int | None = None
+    champion_generation: int = 0
     ga: GAResult | None = None
     rl_slot: int | None = None
     pop_frames: int = 0
@@ -101,6 +110,7 @@ class GenerationState:
             "generation": self.generation,
             "champion": None if self.champion is None else self.champion.params.clone(),
             "champion_fitness": self.champion_fitness,
+            "champion_generation": self.champion_generation,
             "rl_slot": self.rl_slot,
             "rl_roles": dict(self.rl_roles),
             "timings": dict(self.timings),
@@ -109,6 +119,7 @@ class GenerationState:
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         self.generation = int(state_dict["generation"])
         self.champion_fitness = float(state_dict["champion_fitness"])
+        self.champion_generation = int(state_dict.get("champion_generation", 0))
         self.rl_slot = state_dict["rl_slot"]
         self.rl_roles.update(state_dict["rl_roles"])
         self.timings.update(state_dict["timings"])
@@ -185,6 +196,7 @@ class GenerationCollector:
         st.champion = self.population[best]
         st.champion_fitness = float(res.fitness[best])
         st.champion_slot = best
+        st.champion_generation = st.generation
         st.pop_frames = res.frames
         return res.transitions
 
@@ -194,10 +206,11 @@ class GenerationCollector:
         st.generation += 1
         st.pop_frames = st.rl_frames = 0
         st.protected_slot = None
+        st.surrogate_fitness = None
         st.metrics.clear()
         parts = []
         t0 = time.perf_counter()
-        surrogate_before = st.timings.get("surrogate", 0.0)
+        surrogate_before = st.timings.get("surrogate", 0.0) + st.timings.get("accuracy", 0.0)
         if self.population is not None:
             pop_td = self.evaluate_population()
             if pop_td is not None and pop_td.numel():
@@ -208,8 +221,9 @@ class GenerationCollector:
             st.rl_frames = res.frames
             st.rl_explore_return = float(res.fitness.mean())
             parts.append(res.transitions)
-        # surrogate evaluation done by a control inside this stage is timed on its own
-        surrogate = st.timings.get("surrogate", 0.0) - surrogate_before
+        # surrogate evaluation done by a control inside this stage (its own, and the
+        # accuracy tracking's) is timed on its own
+        surrogate = st.timings.get("surrogate", 0.0) + st.timings.get("accuracy", 0.0) - surrogate_before
         st.timings["env"] += time.perf_counter() - t0 - surrogate
         if not parts:
             # a surrogate generation of a trainer without RL exploration episodes (SCEM-RL-G)
@@ -441,22 +455,53 @@ def worst_unprotected_slot(state: GenerationState) -> int:
     raise RuntimeError("every slot is protected (elites); nothing can be replaced")
 
 
+def rl_sync_slot(state: GenerationState) -> int:
+    """The slot the RL actor's copy replaces after a real evaluation (the authors' SERL
+    scripts, ``SERL-G.py`` / ``SERL-I.py``): the worst individual of the evaluation before
+    the evolution step, unless that slot now holds a new elite; then the last slot the
+    evolution step refilled from unselected individuals (``unselects[-1]``), else the last
+    new elite. An evolution step that gives a ``replace_order`` (CEM) uses that order,
+    skipping protected slots (:func:`worst_unprotected_slot`)."""
+    assert state.fitness is not None
+    ga = state.ga
+    if ga is None or ga.replace_order is not None:
+        return worst_unprotected_slot(state)
+    worst = int(torch.argmin(state.fitness))  # first minimum, as list.index(min(...))
+    if worst not in ga.elites:
+        return worst
+    return ga.refilled[-1] if ga.refilled else ga.elites[-1]
+
+
 class RLSyncHook(TrainerHookBase):
     """``post_steps``: every ``period`` generations, copy the RL actor into the population.
 
-    The copy replaces the individual with the worst fitness (of this generation's ranking)
-    whose slot does not hold one of the GA's new elites, so the RL actor never overwrites an
-    elite. Following the paper (Alg. 4, line 10) it only happens after a *real* evaluation,
-    and (as in ERL) only once the agent has started learning.
+    The copy replaces the slot chosen by :func:`rl_sync_slot` (the worst individual of
+    this generation's ranking unless it now holds a new elite, as in the authors' SERL
+    scripts). Following the paper (Alg. 4, line 10) it only happens after a *real*
+    evaluation; with ``wait_for_learning`` (ERL / SERL) only once the agent has started
+    learning, without it (PDERL's ``agent.py``) from the first generation.
 
     Args:
         state: the shared :class:`GenerationState`.
         population: the population.
         actor: the RL actor.
         period: sync period in generations (Table 3).
+
+    Keyword Args:
+        trainer: the :class:`HybridTrainer` (set by :meth:`register`).
+        wait_for_learning: no sync before the trainer's first gradient update.
     """
 
-    def __init__(self, state: GenerationState, population: Population, actor: TensorDictModule, period: int, trainer: HybridTrainer | None = None) -> None:
+    def __init__(
+        self,
+        state: GenerationState,
+        population: Population,
+        actor: TensorDictModule,
+        period: int,
+        trainer: HybridTrainer | None = None,
+        *,
+        wait_for_learning: bool = True,
+    ) -> None:
         if period < 1:
             raise ValueError(f"sync period must be >= 1, got {period}")
         self.state = state
@@ -464,17 +509,18 @@ class RLSyncHook(TrainerHookBase):
         self.actor = actor
         self.period = period
         self.trainer = trainer
+        self.wait_for_learning = bool(wait_for_learning)
         self.num_syncs = 0
 
     def target_slot(self) -> int:
         """The slot the RL actor would replace now."""
-        return worst_unprotected_slot(self.state)
+        return rl_sync_slot(self.state)
 
     def __call__(self) -> None:
         st = self.state
         if not st.real or st.fitness is None or st.generation % self.period:
             return
-        if self.trainer is not None and self.trainer.updates_done == 0:
+        if self.wait_for_learning and self.trainer is not None and self.trainer.updates_done == 0:
             return
         slot = self.target_slot()
         self.population.replace(slot, self.actor)
@@ -497,10 +543,17 @@ class RLSyncHook(TrainerHookBase):
 class TestEpisodesHook(TrainerHookBase):
     """``post_steps_log``: test episodes of the champion and of the RL actor.
 
-    Every ``every`` generations, the champion of the latest real evaluation and the RL
-    actor (without noise) each run ``episodes`` episodes (ERL / the paper: 5) on a separate
-    :class:`PopulationCollector`. Test episodes are not stored and not counted as training
-    frames. Logs ``eval/champion_return`` and ``eval/rl_return`` and keeps the best.
+    Each champion (the best individual of a real evaluation) is tested once, at the first
+    due generation after the evaluation that made it, as in the authors' SERL scripts:
+    a surrogate-ranked generation makes no champion and re-tests none, so variants with
+    more generations per frame (GC) do not get more draws of the same champion. The RL
+    actor (without noise) and, for CEM, the search distribution's mean change every
+    generation and are tested at every due generation. Each test is the mean return of
+    ``episodes`` episodes (ERL / the paper: 5) on a separate :class:`PopulationCollector`;
+    test episodes are not stored and not counted as training frames. Logs
+    ``eval/champion_return``, ``eval/rl_return``, ``eval/mu_return`` and
+    ``eval/final_score``: the mean of the latest ``final_window`` champion tests (the
+    authors' ``Tracker`` averages the last 10), the run's headline score.
 
     Args:
         state: the shared :class:`GenerationState`.
@@ -509,9 +562,10 @@ class TestEpisodesHook(TrainerHookBase):
     Keyword Args:
         rl_actor: the RL actor (``None`` for EA alone).
         episodes: test episodes per policy.
-        every: test period in generations (the last generation is always tested).
+        every: test period in generations (the last generation is always due).
         mean_policy: returns the search distribution's mean as a one-individual
             population (CEM: logged as ``eval/mu_return``, CEM-RL's reported score).
+        final_window: champion tests averaged into ``eval/final_score``.
     """
 
     def __init__(
@@ -523,20 +577,25 @@ class TestEpisodesHook(TrainerHookBase):
         episodes: int = 5,
         every: int = 1,
         mean_policy: Callable[[], Population] | None = None,
+        final_window: int = 10,
     ) -> None:
         if episodes < 1:
             raise ValueError(f"test episodes must be >= 1, got {episodes}")
         if every < 1:
             raise ValueError(f"test period must be >= 1, got {every}")
+        if final_window < 1:
+            raise ValueError(f"final_window must be >= 1, got {final_window}")
         self.state = state
         self.collector = collector
         self.rl_actor = rl_actor
         self.episodes = episodes
         self.every = every
         self.mean_policy = mean_policy
+        self.final_window = final_window
         self.trainer: HybridTrainer | None = None
         self.history: list[dict[str, float]] = []
-        self.best_champion_return = float("-inf")
+        self.champion_tests: list[float] = []
+        self.tested_champion_generation = 0
         self.last: dict[str, float] = {}
 
     def due(self) -> bool:
@@ -544,15 +603,30 @@ class TestEpisodesHook(TrainerHookBase):
         last_gen = self.trainer is not None and self.trainer.collected_frames >= self.trainer.total_frames
         return st.generation % self.every == 0 or last_gen
 
+    @property
+    def final_score(self) -> float | None:
+        """Mean of the latest ``final_window`` champion tests (``None`` before the first)."""
+        if not self.champion_tests:
+            return None
+        window = self.champion_tests[-self.final_window :]
+        return float(sum(window) / len(window))
+
+    @property
+    def max_champion_return(self) -> float | None:
+        """The highest champion test (biased upwards as a score: a maximum of noisy tests)."""
+        return max(self.champion_tests) if self.champion_tests else None
+
     def run(self) -> dict[str, float]:
-        """Run the test episodes now and return ``{metric: value}``."""
+        """Run the due test episodes now and return ``{metric: value}``: the champion's
+        only if it has not been tested yet."""
         st = self.state
         out: dict[str, float] = {}
         t0 = time.perf_counter()
         frames = 0
-        if st.champion is not None:
+        if st.champion is not None and st.champion_generation > self.tested_champion_generation:
             res = self.collector.evaluate(st.champion, self.episodes, store=False)
             out["eval/champion_return"] = float(res.fitness[0])
+            self.tested_champion_generation = st.champion_generation
             frames += res.frames
         if self.rl_actor is not None:
             res = self.collector.rollout(self.rl_actor, self.episodes, store=False)
@@ -576,15 +650,15 @@ class TestEpisodesHook(TrainerHookBase):
         self.last = out
         champ = out.get("eval/champion_return")
         if champ is not None:
-            self.best_champion_return = max(self.best_champion_return, champ)
+            self.champion_tests.append(champ)
+            out["eval/final_score"] = self.final_score  # type: ignore[assignment]
         row = {"generation": self.state.generation, **out}
         if self.trainer is not None:
             row["frames"] = self.trainer.collected_frames
         self.history.append(row)
-        metrics: dict[str, Any] = dict(out)
         if champ is not None and self.trainer is not None and self.trainer.progress_bar:
             self.trainer._pbar_str["test"] = champ  # type: ignore[attr-defined]
-        return metrics
+        return dict(out)
 
     def register(self, trainer: Trainer, name: str = "test_episodes") -> None:
         if isinstance(trainer, HybridTrainer):
@@ -593,11 +667,17 @@ class TestEpisodesHook(TrainerHookBase):
         trainer.register_module(name, self)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"collector": self.collector.state_dict(), "best": self.best_champion_return, "history": list(self.history)}
+        return {
+            "collector": self.collector.state_dict(),
+            "champion_tests": list(self.champion_tests),
+            "tested_champion_generation": self.tested_champion_generation,
+            "history": list(self.history),
+        }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         self.collector.load_state_dict(state_dict["collector"])
-        self.best_champion_return = float(state_dict["best"])
+        self.champion_tests = [float(v) for v in state_dict["champion_tests"]]
+        self.tested_champion_generation = int(state_dict["tested_champion_generation"])
         self.history = list(state_dict["history"])
 
 
@@ -605,10 +685,18 @@ class GenerationLogHook(TrainerHookBase):
     """``post_steps_log``: the generation's metrics, the progress bar and a CSV curve.
 
     Metric names are fixed: ``train/frames``, ``train/generation``, ``train/pop_frames``,
-    ``train/rl_frames``, ``train/updates``, ``pop/best_fitness``, ``pop/mean_fitness``,
-    ``rl/explore_return``, ``rl/elite_rate``, ``rl/selected_rate``, ``rl/discarded_rate``,
-    ``time/{env,surrogate,updates,evolution,test,logging,total}`` (accumulated seconds) and
-    ``time/fps``.
+    ``train/rl_frames``, ``train/updates``, ``train/real`` (1 when the generation was
+    ranked by real episodes, 0 when by the surrogate), ``pop/best_fitness`` and
+    ``pop/mean_fitness`` (real episode returns: only in generations ranked for real),
+    ``sc/best_q`` and ``sc/mean_q`` (surrogate fitness, mean Q-values, where a control
+    computed it), ``rl/explore_return``, ``rl/elite_rate``, ``rl/selected_rate``,
+    ``rl/discarded_rate``, ``time/{env,surrogate,accuracy,updates,evolution,test,logging,total}``
+    (accumulated seconds) and ``time/fps``.
+
+    The CSV row has the same split: ``real`` (1 / 0), ``best_fitness`` (real, empty in a
+    surrogate generation) and ``best_q`` (surrogate, empty where none was computed). The
+    progress bar shows the latest real ``best`` and, with a control, the surrogate
+    generations' share ``sur``.
 
     Args:
         state: the shared :class:`GenerationState`.
@@ -624,10 +712,13 @@ class GenerationLogHook(TrainerHookBase):
         "pop_frames",
         "rl_frames",
         "updates",
+        "real",
         "best_fitness",
+        "best_q",
         "champion_return",
         "rl_return",
         "mu_return",
+        "final_score",
         "wall_time",
     )
 
@@ -639,6 +730,7 @@ class GenerationLogHook(TrainerHookBase):
         self.t_start = time.perf_counter()
         self.total_pop_frames = 0
         self.total_rl_frames = 0
+        self.last_real_best: float | None = None
         self._csv_file = None
         self._writer: csv.DictWriter | None = None
 
@@ -655,16 +747,23 @@ class GenerationLogHook(TrainerHookBase):
             "train/generation": st.generation,
             "train/pop_frames": self.total_pop_frames,
             "train/rl_frames": self.total_rl_frames,
+            "train/real": int(st.real),
             "time/total": elapsed,
             "time/fps": frames / max(elapsed, 1e-9),
         }
         if trainer is not None:
             metrics["train/updates"] = trainer.updates_done
-        for key in ("env", "surrogate", "updates", "evolution", "test", "logging"):
+        for key in ("env", "surrogate", "accuracy", "updates", "evolution", "test", "logging"):
             metrics[f"time/{key}"] = st.timings.get(key, 0.0)
-        if st.fitness is not None:
-            metrics["pop/best_fitness"] = float(st.fitness.max())
+        if st.fitness is not None and st.real:
+            self.last_real_best = float(st.fitness.max())
+            metrics["pop/best_fitness"] = self.last_real_best
             metrics["pop/mean_fitness"] = float(st.fitness.mean())
+        if st.surrogate_fitness is not None:
+            q = st.surrogate_fitness[torch.isfinite(st.surrogate_fitness)]  # IC: an unscored elite is NaN
+            if q.numel():
+                metrics["sc/best_q"] = float(q.max())
+                metrics["sc/mean_q"] = float(q.mean())
         if st.rl_explore_return is not None:
             metrics["rl/explore_return"] = st.rl_explore_return
         metrics.update(st.metrics)
@@ -673,9 +772,12 @@ class GenerationLogHook(TrainerHookBase):
             for role, count in st.rl_roles.items():
                 metrics[f"rl/{role}_rate"] = count / total_roles
         if trainer is not None and trainer.progress_bar:
-            trainer._pbar_str["gen"] = st.generation  # type: ignore[attr-defined]
-            if st.fitness is not None:
-                trainer._pbar_str["best"] = float(st.fitness.max())  # type: ignore[attr-defined]
+            bar = trainer._pbar_str  # type: ignore[attr-defined]
+            bar["gen"] = st.generation
+            if self.last_real_best is not None:
+                bar["best"] = self.last_real_best
+            if "sc/surrogate_share" in metrics:
+                bar["sur"] = float(metrics["sc/surrogate_share"])
         self._write_csv(metrics)
         st.timings["logging"] += time.perf_counter() - t0
         return metrics
@@ -690,6 +792,7 @@ class GenerationLogHook(TrainerHookBase):
             self._writer.writeheader()
         last = self.test_hook.last if self.test_hook is not None else {}
         tested = self.test_hook is not None and self.test_hook.history and self.test_hook.history[-1]["generation"] == self.state.generation
+        test = last if tested else {}
         self._writer.writerow(
             {
                 "generation": metrics["train/generation"],
@@ -697,10 +800,13 @@ class GenerationLogHook(TrainerHookBase):
                 "pop_frames": metrics["train/pop_frames"],
                 "rl_frames": metrics["train/rl_frames"],
                 "updates": metrics.get("train/updates", 0),
+                "real": metrics["train/real"],
                 "best_fitness": metrics.get("pop/best_fitness", ""),
-                "champion_return": last.get("eval/champion_return", "") if tested else "",
-                "rl_return": last.get("eval/rl_return", "") if tested else "",
-                "mu_return": last.get("eval/mu_return", "") if tested else "",
+                "best_q": metrics.get("sc/best_q", ""),
+                "champion_return": test.get("eval/champion_return", ""),
+                "rl_return": test.get("eval/rl_return", ""),
+                "mu_return": test.get("eval/mu_return", ""),
+                "final_score": test.get("eval/final_score", ""),
                 "wall_time": round(metrics["time/total"], 3),
             }
         )
@@ -721,8 +827,9 @@ class GenerationLogHook(TrainerHookBase):
         trainer.register_module(name, self)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"pop_frames": self.total_pop_frames, "rl_frames": self.total_rl_frames}
+        return {"pop_frames": self.total_pop_frames, "rl_frames": self.total_rl_frames, "last_real_best": self.last_real_best}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         self.total_pop_frames = int(state_dict["pop_frames"])
         self.total_rl_frames = int(state_dict["rl_frames"])
+        self.last_real_best = state_dict.get("last_real_best")
