@@ -125,9 +125,11 @@ def test_ic_keeps_the_surrogates_top_n_minus_1_plus_the_elite():
     td = population_td(pop, fitness=real_fitness, real=torch.ones(n, dtype=torch.bool))
 
     gen_state = ic.generator.get_state()
-    out, new = ic(td, pop)
+    pre = ic(td, pop)
+    out, new = pre.td, pre.population
     assert len(new) == n and out.batch_size == (n,)
     assert not out["real"].any()
+    assert len(pre.candidates) == n and pre.kept.shape == (2 * n,) and int(pre.kept.sum()) == n - 1
     # hand computation: rebuild the same candidates and rank the pool analytically
     ic.generator.set_state(gen_state)
     cands = ic.make_candidates(pop, rl_actor)
@@ -138,9 +140,12 @@ def test_ic_keeps_the_surrogates_top_n_minus_1_plus_the_elite():
     torch.testing.assert_close(new.flat()[: n - 1], pool.flat()[top])
     torch.testing.assert_close(new.flat()[n - 1], pop.flat()[n - 1])  # the elite
     torch.testing.assert_close(out["fitness"][: n - 1], f[top].float())
+    torch.testing.assert_close(pre.pool_fitness, f.float())
+    assert torch.equal(pre.kept.nonzero().flatten().sort().values, top.sort().values)
+    torch.testing.assert_close(pre.candidates.flat(), cands.flat())
     # without protection: the best n of the pool
     ic2 = IndividualControl(alpha=1.0, sigma=0.5, critic_fitness=cf, rl_actor=rl_actor, elite_protection=False, seed=3)
-    _, new2 = ic2(population_td(pop), pop)
+    new2 = ic2(population_td(pop), pop).population
     top_n = torch.argsort(f, descending=True)[:n]
     torch.testing.assert_close(new2.flat(), pool.flat()[top_n])
 

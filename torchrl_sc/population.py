@@ -284,6 +284,24 @@ class Population:
         """Number of parameters (and buffers) of one individual."""
         return sum(v[0].numel() for v in self._leaves())
 
+    def parameter_keys(self, *module_types: type[nn.Module]) -> list[tuple[str, ...]]:
+        """Keys (in :attr:`params`) of the parameters that belong to modules of the given
+        types (all parameters when no type is given), sorted like :meth:`flat`.
+
+        Examples:
+            >>> pop = Population.from_factory(lambda: make_actor(3, 1, layer_norm=True), n=2)
+            >>> len(pop.parameter_keys()), len(pop.parameter_keys(torch.nn.Linear))
+            (10, 6)
+        """
+        if not module_types:
+            return [k if isinstance(k, tuple) else (k,) for k in self._leaf_keys()]
+        keys = set()
+        for name, module in self.template.named_modules():
+            if isinstance(module, module_types):
+                prefix = tuple(name.split(".")) if name else ()
+                keys.update((*prefix, leaf) for leaf, _ in module.named_parameters(recurse=False))
+        return sorted(keys, key=str)
+
     def _leaf_keys(self) -> list:
         return sorted(self.params.keys(True, True), key=str)
 

@@ -62,12 +62,14 @@ class SCConfig:
     """Surrogate-assisted Controller settings (Section 5.2); used by the S-variants."""
 
     x: float = _f(TABLE2.gc_x, "GC: probability of a surrogate-ranked generation, in [0, 1) (paper: 0.6)")
-    alpha: float = _f(TABLE2.ic_alpha, "IC: candidates per generation = round(alpha * pop_size), > 0 (paper: 1.0)")
+    alpha: float = _f(TABLE2.ic_alpha, "IC: candidates per generation = int(alpha * pop_size), > 0 with int(alpha * pop_size) >= 1 (paper: 1.0)")
     sigma: float = _f(TABLE2.ic_sigma, "IC: std of the candidates' Gaussian perturbation, > 0 (paper: 0.01)")
     k: int = _f(TABLE2.eval_memory_k, "evaluation memory: the k newest replay states, >= 1 (paper: 50000)")
     elite_protection: bool = _f(True, "keep the best actor of the latest real evaluation (Section 4.2.3)")
     candidates: str | None = _f(None, "IC candidates: rl (perturb the RL actor), best (perturb the best actor) or distribution (sample the CEM distribution); default: distribution for CEM-RL, best on Swimmer (Appendix B), else rl")
     min_real_buffer: int = _f(1_000, "real evaluation while the buffer holds at most this many transitions, >= 0 (authors' code: 1000)")
+    perturb: str = _f("linear", "IC: parameters the candidates' noise perturbs: linear (Linear weights and biases, the authors' SERL-I) or all (LayerNorm too)")
+    track_accuracy: bool = _f(True, "score what is evaluated for real with the surrogate too, for sc/spearman (Eq. 6); timed apart as time/accuracy, not part of SC's cost")
 
 
 @dataclass
@@ -209,6 +211,8 @@ class TrainConfig:
 
         need_sc(is_num(sc.x) and 0 <= sc.x < 1, "x", "a number in [0, 1)")
         need_sc(is_num(sc.alpha) and sc.alpha > 0, "alpha", "a number > 0")
+        if self.algo.endswith("-i") and is_int(self.pop_size):
+            need_sc(int(sc.alpha * self.pop_size) >= 1, "alpha", f"a number with int(alpha * pop_size) >= 1 (pop_size={self.pop_size})")
         need_sc(is_num(sc.sigma) and sc.sigma > 0, "sigma", "a number > 0")
         need_sc(is_int(sc.k) and sc.k >= 1, "k", "an integer >= 1")
         need_sc(isinstance(sc.elite_protection, bool), "elite_protection", "true or false")
@@ -217,6 +221,8 @@ class TrainConfig:
         else:
             need_sc(sc.candidates in (None, "rl", "best"), "candidates", "rl or best")
         need_sc(is_int(sc.min_real_buffer) and sc.min_real_buffer >= 0, "min_real_buffer", "an integer >= 0")
+        need_sc(sc.perturb in ("linear", "all"), "perturb", "linear or all")
+        need_sc(isinstance(sc.track_accuracy, bool), "track_accuracy", "true or false")
 
         def need_in(group: str, ok: bool, name: str, accepted: str) -> None:
             if not ok:

@@ -4,7 +4,7 @@
   :class:`~torchrl_sc.fitness.critic.CriticFitness` instead of the environment; after such a
   surrogate-driven evolution step the best actor of the latest real evaluation is put back
   (elite protection, Section 4.2.3).
-* :class:`IndividualControl` (Alg. 3, Appendix B): every generation ``round(alpha * n)``
+* :class:`IndividualControl` (Alg. 3, Appendix B): every generation ``int(alpha * n)``
   candidates are sampled around the RL actor (or the best actor, or, for CEM-RL, from the
   CEM search distribution); the surrogate keeps the
   best ``n - 1`` of population + candidates, the recorded elite is added, and that
@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -36,7 +37,7 @@ from torchrl_sc.fitness.critic import CriticFitness
 from torchrl_sc.fitness.rank import spearman
 from torchrl_sc.population import Population
 
-__all__ = ["GenerationControl", "IndividualControl", "SurrogateControl", "population_td"]
+__all__ = ["GenerationControl", "IndividualControl", "Preselection", "SurrogateControl", "population_td"]
 
 # The authors' scripts force a real evaluation while the buffer holds <= 1,000 transitions.
 MIN_REAL_BUFFER = 1_000
@@ -67,6 +68,10 @@ class SurrogateControl(TrainerHookBase):
             many transitions (authors' code: 1,000).
         elite_protection: keep the best actor of the latest real evaluation (Section 4.2.3);
             switch off for the Fig. 7 ablation.
+        track_accuracy: also score what is evaluated for real with the surrogate, for
+            ``sc/spearman`` (Eq. 6, Fig. 3). Not part of SC (the authors' scripts do not
+            do it): its cost is timed apart (``time/accuracy``, ``sc/accuracy_time``) from
+            the control's own surrogate work (``time/surrogate``, ``sc/eval_time``).
         seed: seeds the control's own random stream.
     """
 
@@ -79,6 +84,7 @@ class SurrogateControl(TrainerHookBase):
         k: int = TABLE2.eval_memory_k,
         min_real_buffer: int = MIN_REAL_BUFFER,
         elite_protection: bool = True,
+        track_accuracy: bool = True,
         seed: int | None = None,
     ) -> None:
         if not isinstance(k, int) or k < 1:
@@ -89,6 +95,7 @@ class SurrogateControl(TrainerHookBase):
         self.k = k
         self.min_real_buffer = min_real_buffer
         self.elite_protection = bool(elite_protection)
+        self.track_accuracy = bool(track_accuracy)
         self.rng = np.random.default_rng(seed)
         self.generator = torch.Generator().manual_seed(int(self.rng.integers(2**62)))
         self.collector: Any = None
@@ -97,6 +104,7 @@ class SurrogateControl(TrainerHookBase):
         self.real_generations = 0
         self.frames_saved = 0.0
         self.eval_time = 0.0
+        self.accuracy_time = 0.0
         self.surrogate_calls = 0
         self.last_spearman = float("nan")
         self._real_eval_frames: list[int] = []
@@ -110,15 +118,20 @@ class SurrogateControl(TrainerHookBase):
         """Whether the surrogate may be used (enough states in the buffer)."""
         return self.critic_fitness is not None and self._buffer_len() > self.min_real_buffer
 
-    def surrogate(self, population: Population) -> torch.Tensor:
+    def surrogate(self, population: Population, *, accuracy: bool = False) -> torch.Tensor:
+        """Surrogate fitness of ``population``, timed as the control's own work or, with
+        ``accuracy=True``, as accuracy tracking."""
         assert self.critic_fitness is not None
         t0 = time.perf_counter()
         f = self.critic_fitness(population)
         elapsed = time.perf_counter() - t0
-        self.eval_time += elapsed
-        self.surrogate_calls += 1
+        if accuracy:
+            self.accuracy_time += elapsed
+        else:
+            self.eval_time += elapsed
+            self.surrogate_calls += 1
         if self.collector is not None:
-            self.collector.state.timings["surrogate"] += elapsed
+            self.collector.state.timings["accuracy" if accuracy else "surrogate"] += elapsed
         return f
 
     def _track_accuracy(self, surrogate_fitness: torch.Tensor, real_fitness: torch.Tensor) -> None:
@@ -131,6 +144,7 @@ class SurrogateControl(TrainerHookBase):
         m["sc/surrogate_share"] = self.surrogate_generations / max(1, self.surrogate_generations + self.real_generations)
         m["sc/real_frames_saved"] = self.frames_saved
         m["sc/eval_time"] = self.eval_time
+        m["sc/accuracy_time"] = self.accuracy_time
 
     def _real(self) -> TensorDictBase | None:
         """Real evaluation through the collector, keeping the cost statistics."""
@@ -170,6 +184,8 @@ class SurrogateControl(TrainerHookBase):
             "surrogate_generations": self.surrogate_generations,
             "real_generations": self.real_generations,
             "frames_saved": self.frames_saved,
+            "eval_time": self.eval_time,
+            "accuracy_time": self.accuracy_time,
             "real_eval_frames": list(self._real_eval_frames),
         }
 
@@ -179,6 +195,8 @@ class SurrogateControl(TrainerHookBase):
         self.surrogate_generations = int(state_dict["surrogate_generations"])
         self.real_generations = int(state_dict["real_generations"])
         self.frames_saved = float(state_dict["frames_saved"])
+        self.eval_time = float(state_dict.get("eval_time", 0.0))
+        self.accuracy_time = float(state_dict.get("accuracy_time", 0.0))
         self._real_eval_frames = list(state_dict["real_eval_frames"])
 
 
@@ -186,9 +204,10 @@ class GenerationControl(SurrogateControl):
     """Generation-based control (Alg. 2).
 
     Each generation, once the buffer is warm, the population is ranked by the surrogate
-    with probability ``x`` and by real episodes otherwise. In real generations the
-    population is also scored by the surrogate (cheap) so that its accuracy
-    (``sc/spearman``, Eq. 6) is tracked over training, as in Fig. 3. After an evolution
+    with probability ``x`` and by real episodes otherwise. With ``track_accuracy`` (the
+    default) the population of a real generation is also scored by the surrogate, so that
+    its accuracy (``sc/spearman``, Eq. 6) is tracked over training, as in Fig. 3; that is
+    ``1 / x`` times the control's own surrogate work at ``x = 0.6`` and is timed apart. After an evolution
     step driven by surrogate fitness, the recorded elite (best actor of the latest real
     evaluation) replaces the worst individual that is not a new elite (elite protection).
     The RL actor is synchronised only after real evaluations (the trainer's sync hook
@@ -226,7 +245,7 @@ class GenerationControl(SurrogateControl):
     def evaluate_population(self, collector) -> TensorDictBase | None:
         st = collector.state
         if self.use_surrogate():
-            st.fitness = self.surrogate(collector.population)
+            st.fitness = st.surrogate_fitness = self.surrogate(collector.population)
             st.real = False
             st.pop_frames = 0
             self.surrogate_generations += 1
@@ -235,8 +254,9 @@ class GenerationControl(SurrogateControl):
             self._metrics(True)
             return None
         td = self._real()
-        if self.warm():
-            self._track_accuracy(self.surrogate(collector.population), st.fitness)
+        if self.track_accuracy and self.warm():
+            st.surrogate_fitness = self.surrogate(collector.population, accuracy=True)
+            self._track_accuracy(st.surrogate_fitness, st.fitness)
         self._metrics(False)
         return td
 
@@ -288,28 +308,72 @@ class GenerationControl(SurrogateControl):
     __call__ = forward  # type: ignore[assignment]
 
 
+@dataclass
+class Preselection:
+    """What one individual-based preselection did (Alg. 3, lines 1-6).
+
+    Attributes:
+        population: the ``n`` individuals to evaluate for real: the surrogate's best
+            ``n - 1`` of population + candidates, then the recorded elite (or the best
+            ``n`` without elite protection).
+        fitness: ``[n]`` their surrogate fitness (NaN for an elite that was not scored).
+        candidates: the candidates made this generation (``int(alpha * n)``).
+        pool_fitness: ``[n + m]`` surrogate fitness of ``population.cat(candidates)``
+            (the population first, then the candidates).
+        kept: ``[n + m]`` boolean mask over that pool: which the surrogate kept.
+        index: pool indices of the kept ones, best first.
+        td: :func:`population_td` of ``population`` with ``"fitness"`` (surrogate) and
+            ``"real"`` (all false); set by :meth:`IndividualControl.forward`.
+    """
+
+    population: Population
+    fitness: torch.Tensor
+    candidates: Population
+    pool_fitness: torch.Tensor
+    kept: torch.Tensor
+    index: torch.Tensor
+    td: TensorDictBase | None = None
+
+
 class IndividualControl(SurrogateControl):
     """Individual-based control (Alg. 3; Appendix B for ``candidates="best"``).
 
-    Each generation after warm-up, ``round(alpha * n)`` candidates are made by adding
-    ``sigma * N(0, I)`` to the flat parameters of the RL actor (``candidates="rl"``) or of
-    the best actor found so far (``"best"``, the Swimmer preset). The surrogate ranks
-    population + candidates, the best ``n - 1`` are kept, the recorded elite is added (elite
-    protection; with it off, the best ``n`` are kept), and that population of exactly ``n``
-    is evaluated for real and evolved as usual.
+    Each generation after warm-up, ``int(alpha * n)`` candidates (the authors' count) are
+    made by adding ``sigma * N(0, I)`` to the RL actor (``candidates="rl"``) or to the
+    best actor of the latest real evaluation (``"best"``, the Swimmer preset). As in the
+    authors' ``SERL-I.py``, only the weights and biases of the ``Linear`` layers are
+    perturbed (``perturb="linear"``; LayerNorm gains and biases are copied unchanged);
+    ``perturb="all"`` perturbs every parameter. The surrogate ranks population +
+    candidates, the best ``n - 1`` are kept, the recorded elite is added (elite protection;
+    with it off, the best ``n`` are kept), and that population of exactly ``n`` is
+    evaluated for real and evolved as usual.
 
     Args:
-        alpha: candidate-population factor ``(n_c - n) / n`` (Section 5.2: 1.0), ``> 0``.
+        alpha: candidate-population factor ``(n_c - n) / n`` (Section 5.2: 1.0), ``> 0``,
+            with ``int(alpha * n) >= 1``.
         sigma: std of the candidates' Gaussian perturbation (Section 5.2: 0.01), ``> 0``.
         critic_fitness: see :class:`SurrogateControl`.
 
     Keyword Args:
         candidates: ``"rl"`` (default), ``"best"``, or ``"distribution"``: ``m`` samples of
             the search distribution (CEM-RL; its default, see ``docs/cemrl.md``).
+        perturb: ``"linear"`` (default, the authors') or ``"all"``: which parameters the
+            noise perturbs.
         rl_actor: the actor to perturb for ``"rl"`` (taken from the trainer when attached).
         sampler: ``m -> [m, num_params]`` flat samples for ``"distribution"`` (taken from
             the trainer's CEM when attached).
         see also :class:`SurrogateControl`.
+
+    Examples:
+        >>> from torchrl_sc import CriticFitness, make_actor, make_critic
+        >>> pop = Population.from_factory(lambda: make_actor(4, 2), 4)
+        >>> ic = IndividualControl(alpha=1.0, sigma=0.01, seed=0,
+        ...                        critic_fitness=CriticFitness(make_critic(4, 2), k=64))
+        >>> ic.critic_fitness.replay_buffer = None  # states are given below instead
+        >>> pre = ic.preselect(pop, ic.make_candidates(pop, make_actor(4, 2)), elite=pop[[0]],
+        ...                    states=torch.randn(64, 4))
+        >>> len(pre.population), int(pre.kept.sum()), len(pre.candidates)
+        (4, 3, 4)
     """
 
     name = "individual_control"
@@ -321,6 +385,7 @@ class IndividualControl(SurrogateControl):
         critic_fitness: CriticFitness | None = None,
         *,
         candidates: Literal["rl", "best", "distribution"] = "rl",
+        perturb: Literal["linear", "all"] = "linear",
         rl_actor: nn.Module | None = None,
         sampler: Callable[[int], torch.Tensor] | None = None,
         **kwargs: Any,
@@ -331,52 +396,84 @@ class IndividualControl(SurrogateControl):
             raise ValueError(f"sc.sigma must be a number > 0, got {sigma!r}")
         if candidates not in ("rl", "best", "distribution"):
             raise ValueError(f"sc.candidates must be 'rl', 'best' or 'distribution', got {candidates!r}")
+        if perturb not in ("linear", "all"):
+            raise ValueError(f"sc.perturb must be 'linear' or 'all', got {perturb!r}")
         super().__init__(critic_fitness, **kwargs)
         self.alpha = float(alpha)
         self.sigma = float(sigma)
         self.candidates = candidates
+        self.perturb = perturb
         self.rl_actor = rl_actor
         self.sampler = sampler
         self.last_kept_candidates = 0
         self.preselections = 0
 
+    def num_candidates(self, n: int) -> int:
+        """``int(alpha * n)`` (the authors' ``range(int(self.alpha * pop_size))``)."""
+        m = int(self.alpha * n)
+        if m < 1:
+            raise ValueError(f"sc.alpha: int(alpha * pop_size) must be >= 1, got int({self.alpha} * {n}) = {m}")
+        return m
+
     def make_candidates(self, population: Population, base: Population | nn.Module | None) -> Population:
-        """``round(alpha * n)`` candidates (Alg. 3, lines 1-4): perturbed copies of ``base``
-        (each carries ``base``'s genetic memory where the population keeps one), or, for
-        ``candidates="distribution"``, samples of the search distribution."""
-        m = max(1, round(self.alpha * len(population)))
+        """``int(alpha * n)`` candidates (Alg. 3, lines 1-4): copies of ``base`` (each
+        carries ``base``'s genetic memory where the population keeps one) with Gaussian
+        noise on the parameters ``perturb`` names, or, for ``candidates="distribution"``,
+        samples of the search distribution."""
+        m = self.num_candidates(len(population))
         if self.candidates == "distribution":
             if self.sampler is None:
                 raise RuntimeError("candidates='distribution' needs a sampler (attach to a CEM trainer or pass sampler=)")
             out = population[[0] * m]
             out.set_flat(self.sampler(m).to(torch.float32))
             return out
+        if base is None:
+            raise ValueError(f"IndividualControl: candidates={self.candidates!r} needs an actor to perturb (center=, rl_actor= or an elite)")
         if isinstance(base, Population):
             src = base[[0]]
         else:
             src = population[[0]]
             src.replace(0, base)
-        flat = src.flat()
-        noise = torch.randn((m, flat.shape[1]), generator=self.generator)
         out = src[[0] * m]
-        out.set_flat(flat + self.sigma * noise)
+        keys = out.parameter_keys(nn.Linear) if self.perturb == "linear" else out.parameter_keys()
+        if not keys:
+            raise ValueError("sc.perturb='linear' needs nn.Linear layers in the actor; use perturb='all'")
+        for key in keys:
+            leaf = out.params.get(key)
+            leaf.add_(self.sigma * torch.randn(leaf.shape, generator=self.generator))
         return out
 
-    def preselect(self, population: Population, candidates: Population, elite: Population | None) -> tuple[Population, torch.Tensor, torch.Tensor]:
+    def preselect(
+        self,
+        population: Population,
+        candidates: Population,
+        elite: Population | None,
+        *,
+        score_elite: bool = True,
+        states: torch.Tensor | None = None,
+    ) -> Preselection:
         """Keep the surrogate's best ``n - 1`` of population + candidates and add ``elite``
-        (or the best ``n`` without one). Returns the new population, the surrogate fitness
-        of its members and the indices kept (into ``population.cat(candidates)``)."""
+        (or keep the best ``n`` without one). ``score_elite``: also compute the elite's
+        surrogate fitness (only needed to track accuracy); ``states``: evaluation states
+        instead of the surrogate's replay buffer."""
         n = len(population)
         pool = population.cat(candidates)
-        f = self.surrogate(pool)
+        f = self.critic_fitness(pool, states=states) if states is not None else self.surrogate(pool)
         keep = n - 1 if elite is not None else n
         top = torch.argsort(f, descending=True, stable=True)[:keep]
-        new = pool[top]
-        fit = f[top]
+        kept = torch.zeros(len(pool), dtype=torch.bool)
+        kept[top] = True
+        new, fit = pool[top], f[top]
         if elite is not None:
             new = new.cat(elite)
-            fit = torch.cat([fit, self.surrogate(elite)])
-        return new, fit, top
+            if not score_elite:
+                elite_fit = torch.full((1,), float("nan"))
+            elif states is not None:
+                elite_fit = self.critic_fitness(elite, states=states)
+            else:
+                elite_fit = self.surrogate(elite, accuracy=True)
+            fit = torch.cat([fit, elite_fit])
+        return Preselection(new, fit, candidates, f, kept, top)
 
     # --------------------------------------------------------------- trainer path
     def _base(self, st) -> Population | nn.Module | None:
@@ -393,17 +490,19 @@ class IndividualControl(SurrogateControl):
             n = len(pop)
             cands = self.make_candidates(pop, base)
             elite = st.champion if self.elite_protection else None
-            new, fit, top = self.preselect(pop, cands, elite)
-            pop.assign(new)  # parameters and, for PDERL, genetic memories
+            pre = self.preselect(pop, cands, elite, score_elite=self.track_accuracy)
+            pop.assign(pre.population)  # parameters and, for PDERL, genetic memories
             self.preselections += 1
-            self.last_kept_candidates = int((top >= n).sum())
+            self.last_kept_candidates = int(pre.kept[n:].sum())
             st.metrics["sc/kept_candidates"] = self.last_kept_candidates
             # the RL actor's copy survives preselection only if its slot was kept
             if st.rl_slot is not None:
-                hits = (top == st.rl_slot).nonzero().flatten()
+                hits = (pre.index == st.rl_slot).nonzero().flatten()
                 st.rl_slot = int(hits[0]) if len(hits) else None
             td = self._real()
-            self._track_accuracy(fit, st.fitness)
+            st.surrogate_fitness = pre.fitness
+            if self.track_accuracy:
+                self._track_accuracy(pre.fitness, st.fitness)
         else:
             td = self._real()
         self._metrics(False)
@@ -415,13 +514,21 @@ class IndividualControl(SurrogateControl):
             if not hasattr(algorithm, "sample"):
                 raise TypeError("candidates='distribution' needs a trainer whose evolution samples a distribution (CEM)")
         super().register(trainer, name)
+        self.num_candidates(len(self.collector.population))  # fail now on a bad alpha * n
         if self.candidates == "distribution" and self.sampler is None:
             self.sampler = trainer.evolution.algorithm.sample
         if self.rl_actor is None and getattr(trainer, "agent", None) is not None:
             self.rl_actor = trainer.agent.actor
 
     # --------------------------------------------------------------- transform path
-    def forward(self, td: TensorDictBase, population: Population, elite: Population | None = None) -> tuple[TensorDictBase, Population]:
+    def forward(
+        self,
+        td: TensorDictBase,
+        population: Population,
+        elite: Population | None = None,
+        *,
+        center: Population | nn.Module | None = None,
+    ) -> Preselection:
         """Preselect a population for a user's own loop (no trainer needed).
 
         Args:
@@ -431,21 +538,32 @@ class IndividualControl(SurrogateControl):
             population: the population.
             elite: the recorded elite (a one-individual :class:`Population`).
 
+        Keyword Args:
+            center: the actor the candidates perturb (default: ``rl_actor`` for
+                ``candidates="rl"``, the elite for ``"best"``).
+
         Returns:
-            ``(td, new_population)``: the ``n`` individuals to evaluate for real, with their
-            surrogate ``"fitness"`` and ``"real"`` all false.
+            a :class:`Preselection`: the ``n`` individuals to evaluate for real, with
+            ``td`` holding their surrogate ``"fitness"`` and ``"real"`` all false, the
+            candidates and the mask of which individuals the surrogate kept.
+
+        Raises:
+            ValueError: no actor to perturb (``candidates="rl"`` without ``rl_actor`` or
+                ``center``; ``"best"`` without an elite or ``center``).
         """
         if elite is None and self.elite_protection and "fitness" in td.keys():
             real = td.get("real", torch.ones(len(population), dtype=torch.bool))
             fit = torch.where(real, td.get("fitness"), torch.tensor(float("-inf")))
             if torch.isfinite(fit).any():
                 elite = population[[int(torch.argmax(fit))]]
-        base = population[[0]] if self.rl_actor is None and self.candidates == "rl" else (self.rl_actor if self.candidates == "rl" else elite)
-        if base is None and self.candidates == "best":
-            raise ValueError("IndividualControl: candidates='best' needs an elite (real fitness or elite=)")
-        cands = self.make_candidates(population, base)
-        new, fit, _ = self.preselect(population, cands, elite if self.elite_protection else None)
-        out = population_td(new, fitness=fit, real=torch.zeros(len(new), dtype=torch.bool))
-        return out, new
+        if center is None and self.candidates != "distribution":
+            center = self.rl_actor if self.candidates == "rl" else elite
+            if center is None:
+                need = "rl_actor= (at construction) or center=" if self.candidates == "rl" else "an elite (real fitness or elite=) or center="
+                raise ValueError(f"IndividualControl: candidates={self.candidates!r} needs {need}")
+        cands = self.make_candidates(population, center)
+        pre = self.preselect(population, cands, elite if self.elite_protection else None)
+        pre.td = population_td(pre.population, fitness=pre.fitness, real=torch.zeros(len(pre.population), dtype=torch.bool))
+        return pre
 
     __call__ = forward  # type: ignore[assignment]

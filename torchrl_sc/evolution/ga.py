@@ -41,6 +41,10 @@ class GAResult:
         selected: pre-step indices that won a tournament (unique).
         discarded: pre-step indices neither elite nor selected; their slots were refilled.
         mutated: post-step slots that were mutated.
+        refilled: post-step slots refilled from the unselected ones (crossover or
+            distillation children), in the order of the reference's ``unselects`` list
+            after the step (ERL's odd-count duplicate last); the RL sync's fallback slot is
+            the last one (:func:`~torchrl_sc.trainers.hybrid.rl_sync_slot`).
         replace_order: post-step slots in the order they should be overwritten by an
             outside copy (RL sync, elite protection); ``None``: worst fitness first.
     """
@@ -50,6 +54,7 @@ class GAResult:
     selected: list[int]
     discarded: list[int]
     mutated: list[int] = field(default_factory=list)
+    refilled: list[int] = field(default_factory=list)
     replace_order: list[int] | None = None
 
     def role_of(self, index: int) -> str:
@@ -281,11 +286,13 @@ class ERLGeneticAlgorithm:
         # Refill the remaining unselected slots: pairs cloned from (new elite, offspring)
         # and crossed over. With an odd count the reference pairs the last slot with a
         # duplicate slot; here that duplicate's second result is dropped.
+        refilled = list(pool)
         if pool:
             dest_a = pool[0::2]
             dest_b = pool[1::2]
             if len(dest_b) < len(dest_a):
                 dest_b.append(self._choice(pool))
+                refilled.append(dest_b[-1])  # the reference appends it to ``unselects``
                 keep_last_b = False
             else:
                 keep_last_b = True
@@ -328,6 +335,7 @@ class ERLGeneticAlgorithm:
             selected=selected,
             discarded=discarded,
             mutated=mask.nonzero().flatten().tolist(),
+            refilled=refilled,
         )
 
     def state_dict(self) -> dict:

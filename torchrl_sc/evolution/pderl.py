@@ -106,7 +106,7 @@ def distillation_crossover(
     """Distillation crossover (PDERL, Section 4.1) for ``K`` parent pairs at once.
 
     Child ``k`` starts as a copy of ``weaker[k]`` and receives the newest
-    ``capacity // 2`` states of each parent's genetic memory. For ``epochs`` passes of
+    ``capacity // 2`` states of each parent's genetic memory, shuffled (PDERL). For ``epochs`` passes of
     ``len(memory) // batch_size`` steps (each pass one random order of those states) it
     takes one Adam step per batch of ``batch_size`` states (fresh Adam, ``lr``) on PDERL's loss
     ``sum((pi_child(s) - a(s))^2) + mean(pi_child(s)^2)`` with ``a`` from
@@ -134,11 +134,14 @@ def distillation_crossover(
     a = torch.as_tensor(fitter)
     b = torch.as_tensor(weaker)
     child_mem = mem.latest(a, half).cat(mem.latest(b, half))
-    # merge the two halves of each child into one right-aligned row of capacity 2 * half
+    # merge the two halves of each child into one right-aligned row of capacity 2 * half,
+    # shuffled as PDERL's ``new_agent.buffer.shuffle()``: the child's "newest" states
+    # (what its own children inherit) are then a random mix of both parents' states
     K = len(fitter)
     merged = GeneticMemory(K, mem.capacity, mem.states.shape[-1], dtype=mem.states.dtype)
     for k in range(K):  # K <= n rows of bookkeeping
         part = torch.cat([child_mem.valid(k), child_mem.valid(K + k)])
+        part = part[torch.randperm(len(part), generator=generator)]
         merged.states[k, merged.capacity - len(part) :] = part
         merged.count[k] = len(part)
     merged._sources = mem._sources
@@ -373,4 +376,5 @@ class PDERLGeneticAlgorithm(ERLGeneticAlgorithm):
             selected=selected,
             discarded=discarded,
             mutated=mutated.tolist(),
+            refilled=list(pool),
         )

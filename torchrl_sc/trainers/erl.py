@@ -208,7 +208,10 @@ def _build(
             )
             trainer.cem_actor_steps.register(trainer)
         elif agent is not None and rl_explores:
-            trainer.rl_sync = RLSyncHook(state, population, agent.actor, cfg.sync_period or 1)
+            # PDERL's agent.py syncs from the first generation; ERL / SERL once learning started
+            trainer.rl_sync = RLSyncHook(
+                state, population, agent.actor, cfg.sync_period or 1, wait_for_learning=evolution != "pderl"
+            )
             trainer.rl_sync.register(trainer)
     trainer.test_hook = TestEpisodesHook(
         state,
@@ -287,11 +290,19 @@ def _attach_control(trainer: HybridTrainer, cfg: TrainConfig, control: str) -> H
     """Attach GC (``"generation"``) or IC (``"individual"``) configured from ``cfg.sc``."""
     from torchrl_sc.control.controls import GenerationControl, IndividualControl
 
-    common = dict(k=cfg.sc.k, min_real_buffer=cfg.sc.min_real_buffer, elite_protection=cfg.sc.elite_protection, seed=cfg.seed + 11)
+    common = dict(
+        k=cfg.sc.k,
+        min_real_buffer=cfg.sc.min_real_buffer,
+        elite_protection=cfg.sc.elite_protection,
+        track_accuracy=cfg.sc.track_accuracy,
+        seed=cfg.seed + 11,
+    )
     if control == "generation":
         trainer.control = GenerationControl(cfg.sc.x, **common)
     else:
-        trainer.control = IndividualControl(cfg.sc.alpha, cfg.sc.sigma, candidates=cfg.sc.candidates or "rl", **common)
+        trainer.control = IndividualControl(
+            cfg.sc.alpha, cfg.sc.sigma, candidates=cfg.sc.candidates or "rl", perturb=cfg.sc.perturb, **common
+        )
     trainer.control.register(trainer)
     return trainer
 
