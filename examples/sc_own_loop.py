@@ -36,8 +36,10 @@ elite = None  # the best actor of the latest real evaluation
 for generation in range(6):
     if elite is not None and ic.warm():
         # Alg. 3: candidates around the RL actor, surrogate preselection, the elite kept
-        td, pop = ic(population_td(pop), pop, elite=elite)
-        print(f"  preselected: surrogate fitness {td['fitness'].numpy().round(2)}")
+        pre = ic(population_td(pop), pop, elite=elite)
+        pop = pre.population
+        kept = int(pre.kept[N:].sum())
+        print(f"  preselected: surrogate fitness {pre.td['fitness'].numpy().round(2)}, {kept} of {len(pre.candidates)} candidates kept")
     res = collector.evaluate(pop, trials=1)          # real fitness of the n individuals
     elite = pop[[int(res.fitness.argmax())]]
     buffer.extend(res.transitions)
