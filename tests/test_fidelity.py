@@ -11,7 +11,6 @@ from torchrl_sc import (
     CriticFitness,
     ERLGeneticAlgorithm,
     GAResult,
-    GenerationState,
     IndividualControl,
     Population,
     make_actor,
@@ -22,9 +21,9 @@ from torchrl_sc import (
     population_td,
 )
 from torchrl_sc.configs.train import ConfigError, PDERLConfig, SCConfig, TrainConfig
+from torchrl_sc.evolution.ga import rl_sync_slot
 from torchrl_sc.evolution.pderl import distillation_crossover
 from torchrl_sc.population import GeneticMemory
-from torchrl_sc.trainers.hybrid import rl_sync_slot
 
 TINY = dict(env="Hopper-v5", pop_size=4, trials=1, batch_size=32, learning_starts=0, test_episodes=1)
 
@@ -100,25 +99,21 @@ def test_accuracy_tracking_is_timed_apart_and_can_be_switched_off(serl_g_run):
     assert trainer_off.control.surrogate_generations == control.surrogate_generations
 
 
-def _state_with(fitness, ga):
-    st = GenerationState()
-    st.fitness = torch.as_tensor(fitness, dtype=torch.float32)
-    st.ga = ga
-    return st
+def _sync_slot(fitness, ga):
+    return rl_sync_slot(torch.as_tensor(fitness, dtype=torch.float32), ga)
 
 
 def test_rl_sync_falls_back_to_a_refilled_unselected_slot():
     # slot 0 was the worst before the GA, and now holds a new elite; slot 1 (second worst)
     # is a tournament survivor: the authors fall back to the last refilled slot, not to it
     ga = GAResult(elite_sources=[5, 4], elites=[0, 3], selected=[1, 4, 5], discarded=[0, 2, 3], refilled=[2])
-    st = _state_with([0.0, 1.0, 2.0, 3.0, 4.0, 5.0], ga)
-    assert rl_sync_slot(st) == 2
+    assert _sync_slot([0.0, 1.0, 2.0, 3.0, 4.0, 5.0], ga) == 2
     # the worst slot is free: it is taken
     ga = GAResult(elite_sources=[5], elites=[3], selected=[1, 4, 5], discarded=[0, 2, 3], refilled=[0, 2])
-    assert rl_sync_slot(_state_with([0.0, 1.0, 2.0, 3.0, 4.0, 5.0], ga)) == 0
+    assert _sync_slot([0.0, 1.0, 2.0, 3.0, 4.0, 5.0], ga) == 0
     # nothing was refilled: the last new elite (as the authors' scripts)
     ga = GAResult(elite_sources=[1], elites=[0], selected=[1], discarded=[0], refilled=[])
-    assert rl_sync_slot(_state_with([0.0, 1.0], ga)) == 0
+    assert _sync_slot([0.0, 1.0], ga) == 0
 
 
 def test_rl_sync_slot_after_real_ga_steps_is_never_a_selected_survivor():
@@ -128,7 +123,7 @@ def test_rl_sync_slot_after_real_ga_steps_is_never_a_selected_survivor():
         pop = Population.from_factory(lambda: make_actor(3, 1), 10)
         fitness = torch.randn(10, generator=gen)
         res = ERLGeneticAlgorithm(10, 0.3, generator=gen).step(pop, fitness)
-        slot = rl_sync_slot(_state_with(fitness, res))
+        slot = _sync_slot(fitness, res)
         worst = int(torch.argmin(fitness))
         assert set(res.refilled) <= set(res.discarded)
         if worst not in res.elites:

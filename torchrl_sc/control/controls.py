@@ -33,6 +33,7 @@ from torch import nn
 from torchrl.trainers import Trainer, TrainerHookBase
 
 from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.evolution.ga import replacement_slot
 from torchrl_sc.fitness.critic import CriticFitness
 from torchrl_sc.fitness.rank import spearman
 from torchrl_sc.population import Population
@@ -265,9 +266,7 @@ class GenerationControl(SurrogateControl):
         st = self.collector.state
         if st.real or not self.elite_protection or st.champion is None:
             return
-        from torchrl_sc.trainers.hybrid import worst_unprotected_slot
-
-        slot = worst_unprotected_slot(st)
+        slot = replacement_slot(st.fitness, st.ga, [st.protected_slot] if st.protected_slot is not None else [])
         self.collector.population.replace(slot, st.champion)
         st.protected_slot = slot
 

@@ -14,6 +14,7 @@ at once. Only the bookkeeping of *indices* (ten integers) is Python, as in the r
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -22,7 +23,15 @@ from tensordict import TensorDictBase
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.population import Population
 
-__all__ = ["ERLGeneticAlgorithm", "GAResult", "num_elites", "crossover_rows", "ssne_mutate"]
+__all__ = [
+    "ERLGeneticAlgorithm",
+    "GAResult",
+    "crossover_rows",
+    "num_elites",
+    "replacement_slot",
+    "rl_sync_slot",
+    "ssne_mutate",
+]
 
 
 def num_elites(population_size: int, elite_fraction: float) -> int:
@@ -44,7 +53,7 @@ class GAResult:
         refilled: post-step slots refilled from the unselected ones (crossover or
             distillation children), in the order of the reference's ``unselects`` list
             after the step (ERL's odd-count duplicate last); the RL sync's fallback slot is
-            the last one (:func:`~torchrl_sc.trainers.hybrid.rl_sync_slot`).
+            the last one (:func:`rl_sync_slot`).
         replace_order: post-step slots in the order they should be overwritten by an
             outside copy (RL sync, elite protection); ``None``: worst fitness first.
     """
@@ -65,6 +74,47 @@ class GAResult:
         if index in self.selected:
             return "selected"
         return "discarded"
+
+
+def replacement_slot(fitness: torch.Tensor, ga: GAResult | None, protected: Sequence[int] = ()) -> int:
+    """The slot an outside copy (elite protection, RL sync of CEM-RL-like steps) overwrites
+    after an evolution step: the worst by ``fitness`` (the step's input ranking) that holds
+    neither a new elite of ``ga`` nor a ``protected`` slot; a step that gives a
+    ``replace_order`` (CEM: fresh samples have no fitness) is followed in that order.
+
+    Examples:
+        >>> res = GAResult(elite_sources=[2], elites=[0], selected=[1, 2], discarded=[0])
+        >>> replacement_slot(torch.tensor([0.0, 1.0, 2.0]), res)
+        1
+    """
+    taken = set(protected) | (set(ga.elites) if ga is not None else set())
+    order = ga.replace_order if ga is not None else None
+    if order is None:
+        order = torch.argsort(torch.as_tensor(fitness), stable=True).tolist()
+    for slot in order:
+        if slot not in taken:
+            return slot
+    raise RuntimeError("every slot is protected (elites); nothing can be replaced")
+
+
+def rl_sync_slot(fitness: torch.Tensor, ga: GAResult | None) -> int:
+    """The slot the RL actor's copy replaces after a real evaluation, as the authors'
+    SERL scripts (``SERL-G.py`` / ``SERL-I.py``): the worst individual of the evaluation
+    before the evolution step, unless that slot now holds a new elite; then the last slot
+    the step refilled from unselected individuals (``unselects[-1]``), else the last new
+    elite. A step with a ``replace_order`` (CEM) uses :func:`replacement_slot`.
+
+    Examples:
+        >>> res = GAResult(elite_sources=[2], elites=[0], selected=[1, 2], discarded=[0, 3], refilled=[3])
+        >>> rl_sync_slot(torch.tensor([0.0, 1.0, 2.0, 0.5]), res)  # slot 0 now holds the elite
+        3
+    """
+    if ga is None or ga.replace_order is not None:
+        return replacement_slot(fitness, ga)
+    worst = int(torch.argmin(torch.as_tensor(fitness)))  # the first minimum, as list.index(min(...))
+    if worst not in ga.elites:
+        return worst
+    return ga.refilled[-1] if ga.refilled else ga.elites[-1]
 
 
 def _randint(high: int, size: tuple[int, ...], generator: torch.Generator | None) -> torch.Tensor:

@@ -40,7 +40,7 @@ from torchrl_sc.collectors.population import (
     OUNoise,
     PopulationCollector,
 )
-from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult
+from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult, rl_sync_slot
 from torchrl_sc.population import Population
 
 __all__ = [
@@ -52,8 +52,6 @@ __all__ = [
     "TestEpisodesHook",
     "GenerationLogHook",
     "PrefetchReplayBufferTrainer",
-    "rl_sync_slot",
-    "worst_unprotected_slot",
 ]
 
 
@@ -438,44 +436,10 @@ class EvolutionHook(TrainerHookBase):
         self.algorithm.load_state_dict(state_dict["algorithm"])
 
 
-def worst_unprotected_slot(state: GenerationState) -> int:
-    """The worst-ranked slot (this generation's fitness) that holds neither a new elite of
-    the last GA step nor the elite put back by elite protection. When the evolution step
-    gives a ``replace_order`` (CEM: fresh samples have no fitness), its order is used."""
-    assert state.fitness is not None
-    protected = set(state.ga.elites) if state.ga is not None else set()
-    if state.protected_slot is not None:
-        protected.add(state.protected_slot)
-    order = state.ga.replace_order if state.ga is not None else None
-    if order is None:
-        order = torch.argsort(state.fitness, stable=True).tolist()
-    for slot in order:
-        if slot not in protected:
-            return slot
-    raise RuntimeError("every slot is protected (elites); nothing can be replaced")
-
-
-def rl_sync_slot(state: GenerationState) -> int:
-    """The slot the RL actor's copy replaces after a real evaluation (the authors' SERL
-    scripts, ``SERL-G.py`` / ``SERL-I.py``): the worst individual of the evaluation before
-    the evolution step, unless that slot now holds a new elite; then the last slot the
-    evolution step refilled from unselected individuals (``unselects[-1]``), else the last
-    new elite. An evolution step that gives a ``replace_order`` (CEM) uses that order,
-    skipping protected slots (:func:`worst_unprotected_slot`)."""
-    assert state.fitness is not None
-    ga = state.ga
-    if ga is None or ga.replace_order is not None:
-        return worst_unprotected_slot(state)
-    worst = int(torch.argmin(state.fitness))  # first minimum, as list.index(min(...))
-    if worst not in ga.elites:
-        return worst
-    return ga.refilled[-1] if ga.refilled else ga.elites[-1]
-
-
 class RLSyncHook(TrainerHookBase):
     """``post_steps``: every ``period`` generations, copy the RL actor into the population.
 
-    The copy replaces the slot chosen by :func:`rl_sync_slot` (the worst individual of
+    The copy replaces the slot chosen by :func:`~torchrl_sc.evolution.ga.rl_sync_slot` (the worst individual of
     this generation's ranking unless it now holds a new elite, as in the authors' SERL
     scripts). Following the paper (Alg. 4, line 10) it only happens after a *real*
     evaluation; with ``wait_for_learning`` (ERL / SERL) only once the agent has started
@@ -514,7 +478,7 @@ class RLSyncHook(TrainerHookBase):
 
     def target_slot(self) -> int:
         """The slot the RL actor would replace now."""
-        return rl_sync_slot(self.state)
+        return rl_sync_slot(self.state.fitness, self.state.ga)
 
     def __call__(self) -> None:
         st = self.state
