@@ -1,7 +1,7 @@
 """Replay-buffer memory: peak RSS of a 1M-transition Ant-v5 buffer vs its raw tensor bytes,
 and the surrogate's evaluation memory read from the buffer without copying it.
 
-The buffer is built as the trainers build it (``trainers/erl.py``: ``TensorDictReplayBuffer(
+The buffer is built as the trainers build it (``trainers/build.py``: ``TensorDictReplayBuffer(
 storage=LazyTensorStorage(capacity), batch_size=128)``) and filled with synthetic
 transitions in the collector's layout (``collectors/population.py``, ``_to_transitions``):
 ``observation [obs] f32``, ``action [act] f32``, ``individual i64``, ``("next",

@@ -1,6 +1,6 @@
 """Build a hybrid (ERL) trainer from torchrl_sc's parts, hook by hook, then attach SC.
 
-This is what ``make_serl_trainer(control="individual")`` does, written out so that a
+This is what ``make_erl_trainer(control="individual")`` does, written out so that a
 TorchRL user can see where each piece plugs into TorchRL's ``Trainer`` and swap any of
 them. Run it with
 
@@ -65,6 +65,8 @@ trainer = HybridTrainer(
     loss_module=agent.loss,
     optimization_stepper=agent.stepper,
     replay_buffer=buffer,
+    population=population,
+    agent=agent,  # the control finds the critic and the RL actor here
     learning_starts=5 * 128,
 )
 
@@ -81,7 +83,6 @@ GenerationLogHook(state, test_hook=tests).register(trainer)
 
 # 6. SC: one call turns ERL into SERL-I (Alg. 3); GenerationControl(x=0.6) gives SERL-G
 if "--erl" not in sys.argv:
-    trainer.agent = agent  # the control finds the critic and the RL actor here
     IndividualControl(alpha=1.0, sigma=0.01, k=50_000).register(trainer)
 
 trainer.train()

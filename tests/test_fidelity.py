@@ -17,7 +17,6 @@ from torchrl_sc import (
     make_critic,
     make_erl_trainer,
     make_pderl_trainer,
-    make_serl_trainer,
     population_td,
 )
 from torchrl_sc.configs.train import ConfigError, PDERLConfig, SCConfig, TrainConfig
@@ -29,7 +28,7 @@ TINY = dict(env="Hopper-v5", pop_size=4, trials=1, batch_size=32, learning_start
 
 
 def _serl_g(tmp_path, **kw):
-    trainer = make_serl_trainer(control="generation", frames=2500, seed=1, run_dir=tmp_path, progress_bar=True, **TINY, **kw)
+    trainer = make_erl_trainer(control="generation", frames=2500, seed=1, run_dir=tmp_path, progress_bar=True, **TINY, **kw)
     trainer.control.x = 0.7
     trainer.control.min_real_buffer = 200
     trainer.train()
@@ -87,7 +86,7 @@ def test_accuracy_tracking_is_timed_apart_and_can_be_switched_off(serl_g_run):
     assert control.accuracy_time > 0 and trainer.state.timings["accuracy"] == pytest.approx(control.accuracy_time)
     assert trainer.state.timings["surrogate"] == pytest.approx(control.eval_time)
     assert not math.isnan(control.last_spearman)
-    trainer_off = make_serl_trainer(
+    trainer_off = make_erl_trainer(
         control="generation", frames=2500, seed=1, progress_bar=False, **TINY, sc=SCConfig(track_accuracy=False)
     )
     trainer_off.control.x, trainer_off.control.min_real_buffer = 0.7, 200

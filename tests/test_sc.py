@@ -14,7 +14,7 @@ from torchrl_sc import (
     Population,
     make_actor,
     make_critic,
-    make_serl_trainer,
+    make_erl_trainer,
     population_td,
     spearman,
 )
@@ -171,7 +171,7 @@ def _record(trainer):
 
 
 def test_serl_g_protects_the_elite_and_syncs_only_after_real_generations():
-    trainer = make_serl_trainer(control="generation", frames=2500, seed=1, **TINY)
+    trainer = make_erl_trainer(control="generation", frames=2500, seed=1, **TINY)
     trainer.control.x = 0.7
     trainer.control.min_real_buffer = 200
     rows = _record(trainer)
@@ -188,7 +188,7 @@ def test_serl_g_protects_the_elite_and_syncs_only_after_real_generations():
 
 
 def test_serl_i_keeps_n_and_evaluates_every_generation_for_real():
-    trainer = make_serl_trainer(control="individual", frames=2000, seed=2, **TINY)
+    trainer = make_erl_trainer(control="individual", frames=2000, seed=2, **TINY)
     trainer.control.min_real_buffer = 100
     rows = _record(trainer)
     trainer.train()
@@ -200,7 +200,7 @@ def test_serl_i_keeps_n_and_evaluates_every_generation_for_real():
 
 
 def test_control_attaches_once_and_needs_a_population():
-    trainer = make_serl_trainer(control="generation", frames=100, **TINY)
+    trainer = make_erl_trainer(control="generation", frames=100, **TINY)
     with pytest.raises(RuntimeError, match="already has a surrogate control"):
         IndividualControl().register(trainer)
     from torchrl_sc import make_ddpg_trainer

@@ -1,13 +1,18 @@
+import pytest
 import torch
 
 from torchrl_sc import (
+    GenerationControl,
     GenerationState,
+    IndividualControl,
     Population,
     RLSyncHook,
     make_actor,
+    make_cemrl_trainer,
     make_ddpg_trainer,
     make_erl_trainer,
     make_ga_trainer,
+    make_pderl_trainer,
 )
 from torchrl_sc.evolution.ga import GAResult
 
@@ -109,12 +114,37 @@ def test_ddpg_and_ga_baselines_run():
     assert "eval/rl_return" not in ga.test_hook.history[-1]
 
 
-import pytest  # noqa: E402
-
-
 @pytest.mark.slow
 def test_erl_learns_on_hopper_beyond_a_random_policy():
     # a random-action policy scores ~10-20 on Hopper-v5; 15k frames of ERL reach well past it
     trainer = make_erl_trainer(env="Hopper-v5", frames=15_000, seed=0, progress_bar=False)
     trainer.train()
     assert trainer.test_hook.final_score > 150
+
+
+def test_the_algorithm_table_covers_every_algo_and_family():
+    from torchrl_sc import ALGORITHMS, FAMILIES
+    from torchrl_sc.configs.train import ALGOS, FAMILY
+
+    assert sorted(ALGORITHMS) == sorted(ALGOS)
+    for algo, spec in ALGORITHMS.items():
+        assert spec.family in FAMILIES and FAMILY[algo] == spec.family, algo
+        assert (spec.control is not None) == algo.endswith(("-g", "-i")), algo
+    # an S-variant is its family's factory with control=: the same table entry
+    for factory, family in ((make_erl_trainer, "erl"), (make_pderl_trainer, "pderl"), (make_cemrl_trainer, "cem")):
+        for control, cls in (("generation", GenerationControl), ("individual", IndividualControl)):
+            trainer = factory(env="Hopper-v5", frames=100, pop_size=4, progress_bar=False, control=control)
+            assert ALGORITHMS[trainer.config.algo] == type(ALGORITHMS[trainer.config.algo])(family, control=control)
+            assert isinstance(trainer.control, cls) and trainer.collector.control is trainer.control
+    with pytest.raises(ValueError, match="control: must be None, 'generation' or 'individual'"):
+        make_erl_trainer(env="Hopper-v5", frames=100, control="both")
+
+
+def test_a_trainer_declares_what_its_hooks_and_controls_need():
+    trainer = make_pderl_trainer(env="Hopper-v5", frames=100, pop_size=4, progress_bar=False)
+    # every part is a declared attribute, filled by the hook's own register()
+    assert trainer.population is trainer.collector.population
+    assert trainer.agent is not None and trainer.replay_buffer is not None
+    assert trainer.evolution.population is trainer.population
+    assert trainer.rl_sync is not None and trainer.test_hook is not None and trainer.log_hook is not None
+    assert trainer.genetic_memory is not None and trainer.cem_actor_steps is None and trainer.control is None

@@ -17,13 +17,17 @@ from torchrl_sc.evolution.cem import SepCEM
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult
 from torchrl_sc.evolution.pderl import PDERLGeneticAlgorithm, distillation_crossover, proximal_mutation
 from torchrl_sc.population import GeneticMemory, Population, make_actor, make_actor_net
-from torchrl_sc.trainers.cemrl import make_cem_trainer, make_cemrl_trainer, make_scemrl_trainer, make_td3_trainer
-from torchrl_sc.trainers.pderl import make_pderl_trainer, make_spderl_trainer
-from torchrl_sc.trainers.erl import (
+from torchrl_sc.trainers.build import (
+    ALGORITHMS,
+    FAMILIES,
+    build_trainer,
+    make_cem_trainer,
+    make_cemrl_trainer,
     make_ddpg_trainer,
     make_erl_trainer,
     make_ga_trainer,
-    make_serl_trainer,
+    make_pderl_trainer,
+    make_td3_trainer,
     make_trainer,
 )
 from torchrl_sc.trainers.hybrid import (
@@ -39,6 +43,9 @@ from torchrl_sc.trainers.hybrid import (
 __version__ = "0.1.0"
 
 __all__ = [
+    "ALGORITHMS",
+    "FAMILIES",
+    "build_trainer",
     "BatchedGymEnv",
     "ConfigError",
     "CriticFitness",
@@ -49,7 +56,6 @@ __all__ = [
     "Preselection",
     "population_td",
     "spearman",
-    "make_serl_trainer",
     "DDPGAgent",
     "DDPGOptimizationStepper",
     "ENV_PRESETS",
@@ -85,9 +91,7 @@ __all__ = [
     "proximal_mutation",
     "GeneticMemory",
     "make_pderl_trainer",
-    "make_spderl_trainer",
     "make_cemrl_trainer",
-    "make_scemrl_trainer",
     "make_td3_trainer",
     "make_cem_trainer",
 ]

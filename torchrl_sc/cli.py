@@ -121,7 +121,7 @@ def summarize(trainer: Any, wall_time: float) -> dict[str, Any]:
 def train(cfg: TrainConfig) -> dict[str, Any]:
     """Validate ``cfg``, train, write ``config.json``/``summary.json``; return the summary."""
     cfg = cfg.validate().resolved()
-    from torchrl_sc.trainers.erl import make_trainer
+    from torchrl_sc.trainers.build import make_trainer
 
     run_name, run_dir = _run_dir(cfg)
     run_dir.mkdir(parents=True)

@@ -173,6 +173,8 @@ class SurrogateControl(TrainerHookBase):
         collector.control = self
         self.collector = collector
         self.trainer = trainer
+        if hasattr(trainer, "control"):  # HybridTrainer declares it
+            trainer.control = self
         trainer.register_module(name or self.name, self)
 
     def evaluate_population(self, collector) -> TensorDictBase | None:  # pragma: no cover

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 import time
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -29,7 +28,6 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
 
 from torchrl_sc.agents.td3 import TD3Agent
-from torchrl_sc.configs.train import TrainConfig
 from torchrl_sc.fitness.critic import _storage_column
 from torchrl_sc.optim import make_adam, optimizer_step, stacked_params
 from torchrl_sc.population import Population
@@ -37,10 +35,6 @@ from torchrl_sc.population import Population
 __all__ = [
     "CEMRLActorHook",
     "CEMRLCriticStepper",
-    "make_cem_trainer",
-    "make_cemrl_trainer",
-    "make_scemrl_trainer",
-    "make_td3_trainer",
 ]
 
 
@@ -177,6 +171,8 @@ class CEMRLActorHook(TrainerHookBase):
 
     def register(self, trainer: Trainer, name: str = "cem_actor_steps") -> None:
         self.trainer = trainer
+        if hasattr(trainer, "cem_actor_steps"):  # HybridTrainer declares it
+            trainer.cem_actor_steps = self
         trainer.register_op("post_steps", self)
         trainer.register_module(name, self)
 
@@ -186,85 +182,3 @@ class CEMRLActorHook(TrainerHookBase):
     def load_state_dict(self, state_dict: dict) -> None:
         self.actor_steps = int(state_dict["actor_steps"])
 
-
-def make_cemrl_trainer(
-    config: TrainConfig | None = None,
-    *,
-    logger: Any = None,
-    run_dir: str | Path | None = None,
-    **overrides: Any,
-):
-    """CEM-RL (Pourchot & Sigaud, 2019): sep-CEM over the actors' flat parameters, a TD3
-    critic trained on every transition, and TD3 actor steps for half the population each
-    generation (``cem.grad_actors``). Defaults: CEM-RL's ``es_grad.py``.
-
-    Args:
-        config: a :class:`TrainConfig`; ``algo`` is forced to ``"cemrl"``.
-
-    Keyword Args:
-        logger, run_dir, **overrides: as in :func:`~torchrl_sc.trainers.erl.make_erl_trainer`.
-
-    Examples:
-        >>> trainer = make_cemrl_trainer(env="Hopper-v5", frames=600, pop_size=4,
-        ...     learning_starts=0, batch_size=32, updates_per_frame=0.25, progress_bar=False)
-        >>> trainer.train()
-        >>> trainer.cem_actor_steps.actor_steps > 0
-        True
-    """
-    from torchrl_sc.trainers.erl import _build, _config
-
-    cfg = _config(config, "cemrl", overrides)
-    return _build(cfg, use_population=True, use_rl=True, logger=logger, run_dir=run_dir, agent_kind="td3", evolution="cem", rl_explores=False)
-
-
-def make_scemrl_trainer(
-    config: TrainConfig | None = None,
-    *,
-    control: str = "individual",
-    logger: Any = None,
-    run_dir: str | Path | None = None,
-    **overrides: Any,
-):
-    """SCEM-RL-G / SCEM-RL-I (Wang et al., 2022, Appendix D): CEM-RL with SC. In surrogate
-    generations (GC) the surrogate ranking drives the CEM update; IC's candidates are
-    samples of the current CEM distribution by default (``sc.candidates=distribution``;
-    ``rl`` perturbs the TD3 actor slot instead). Other arguments as in
-    :func:`make_cemrl_trainer`."""
-    from torchrl_sc.trainers.erl import _attach_control, _build, _config
-
-    if control not in ("generation", "individual"):
-        raise ValueError(f"control must be 'generation' or 'individual', got {control!r}")
-    cfg = _config(config, "scemrl-g" if control == "generation" else "scemrl-i", overrides)
-    trainer = _build(cfg, use_population=True, use_rl=True, logger=logger, run_dir=run_dir, agent_kind="td3", evolution="cem", rl_explores=False)
-    return _attach_control(trainer, cfg, control)
-
-
-def make_td3_trainer(
-    config: TrainConfig | None = None,
-    *,
-    logger: Any = None,
-    run_dir: str | Path | None = None,
-    **overrides: Any,
-):
-    """TD3 alone (CEM-RL's RL baseline): one episode per iteration with Gaussian
-    exploration noise (``td3.explore_sigma``), one update per frame, delayed policy and
-    target updates. Arguments as in :func:`make_cemrl_trainer`."""
-    from torchrl_sc.trainers.erl import _build, _config
-
-    cfg = _config(config, "td3", overrides)
-    return _build(cfg, use_population=False, use_rl=True, logger=logger, run_dir=run_dir, agent_kind="td3", evolution="cem")
-
-
-def make_cem_trainer(
-    config: TrainConfig | None = None,
-    *,
-    logger: Any = None,
-    run_dir: str | Path | None = None,
-    **overrides: Any,
-):
-    """sep-CEM alone (CEM-RL's EA baseline): no critic, no buffer. Arguments as in
-    :func:`make_cemrl_trainer`."""
-    from torchrl_sc.trainers.erl import _build, _config
-
-    cfg = _config(config, "cem", overrides)
-    return _build(cfg, use_population=True, use_rl=False, logger=logger, run_dir=run_dir, agent_kind="td3", evolution="cem", rl_explores=False)

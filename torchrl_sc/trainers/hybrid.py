@@ -273,10 +273,27 @@ class HybridTrainer(Trainer):
 
     Keyword Args:
         loss_module, optimization_stepper, replay_buffer: the RL part (``None`` for EA alone).
+        population: the evolved :class:`~torchrl_sc.population.Population` (``None`` for RL
+            alone).
+        agent: the RL agent (:class:`~torchrl_sc.agents.ddpg.DDPGAgent` /
+            :class:`~torchrl_sc.agents.td3.TD3Agent`; ``None`` for EA alone). Controls
+            registered on this trainer read its critic and actor here.
+        config: the :class:`~torchrl_sc.configs.train.TrainConfig` it was built from, if any.
+        run_dir: the run's folder, if any.
         updates_per_frame: gradient updates per collected frame (ERL: 1.0).
         learning_starts: no updates while the buffer holds at most this many transitions
             (ERL: ``5 * batch_size``).
         logger, progress_bar: as in TorchRL.
+
+    Attributes:
+        state, population, agent, replay_buffer, config, run_dir: as given.
+        evolution: the :class:`EvolutionHook` (set when one registers).
+        rl_sync: the :class:`RLSyncHook`, test_hook: the :class:`TestEpisodesHook`,
+            log_hook: the :class:`GenerationLogHook`, control: the SC control
+            (:class:`~torchrl_sc.control.controls.SurrogateControl`), genetic_memory,
+            cem_actor_steps: the family hooks; each ``None`` until registered.
+        updates_done: gradient updates so far; test_frames: frames of test episodes
+            (never counted in ``collected_frames``).
     """
 
     def __init__(
@@ -288,6 +305,10 @@ class HybridTrainer(Trainer):
         loss_module: Any = None,
         optimization_stepper: Any = None,
         replay_buffer: Any = None,
+        population: Population | None = None,
+        agent: Any = None,
+        config: Any = None,
+        run_dir: str | Path | None = None,
         updates_per_frame: float = 1.0,
         learning_starts: int = 0,
         logger: Any = None,
@@ -308,6 +329,17 @@ class HybridTrainer(Trainer):
         )
         self.state = state
         self.replay_buffer = replay_buffer
+        self.population = population
+        self.agent = agent
+        self.config = config
+        self.run_dir = Path(run_dir) if run_dir is not None else None
+        self.evolution: EvolutionHook | None = None
+        self.rl_sync: RLSyncHook | None = None
+        self.test_hook: TestEpisodesHook | None = None
+        self.log_hook: GenerationLogHook | None = None
+        self.control: Any = None
+        self.genetic_memory: Any = None
+        self.cem_actor_steps: Any = None
         self.updates_per_frame = updates_per_frame
         self.learning_starts = learning_starts
         self.updates_done = 0
@@ -426,6 +458,8 @@ class EvolutionHook(TrainerHookBase):
         st.timings["evolution"] += time.perf_counter() - t0
 
     def register(self, trainer: Trainer, name: str = "evolution") -> None:
+        if isinstance(trainer, HybridTrainer):
+            trainer.evolution = self
         trainer.register_op("batch_process", self)
         trainer.register_module(name, self)
 
@@ -494,6 +528,7 @@ class RLSyncHook(TrainerHookBase):
     def register(self, trainer: Trainer, name: str = "rl_sync") -> None:
         if isinstance(trainer, HybridTrainer):
             self.trainer = trainer
+            trainer.rl_sync = self
         trainer.register_op("post_steps", self)
         trainer.register_module(name, self)
 
@@ -627,6 +662,7 @@ class TestEpisodesHook(TrainerHookBase):
     def register(self, trainer: Trainer, name: str = "test_episodes") -> None:
         if isinstance(trainer, HybridTrainer):
             self.trainer = trainer
+            trainer.test_hook = self
         trainer.register_op("post_steps_log", self)
         trainer.register_module(name, self)
 
@@ -786,6 +822,7 @@ class GenerationLogHook(TrainerHookBase):
     def register(self, trainer: Trainer, name: str = "generation_log") -> None:
         if isinstance(trainer, HybridTrainer):
             self.trainer = trainer
+            trainer.log_hook = self
         trainer.register_op("post_steps_log", self)
         trainer.register_op("shutdown", self.close)
         trainer.register_module(name, self)

@@ -1,24 +1,23 @@
-"""PDERL (Bodnar et al., AAAI 2020) and SPDERL-G / SPDERL-I (Wang et al., 2022, Section 5).
+"""PDERL's trainer hook (Bodnar et al., AAAI 2020).
 
 PDERL is ERL's loop (population evaluation, DDPG learning from every transition, RL actor
 synchronised into the population) with PDERL's evolution step
 (:class:`~torchrl_sc.evolution.pderl.PDERLGeneticAlgorithm`) and a per-individual genetic
-memory kept by :class:`GeneticMemoryHook`. The SC controls attach unchanged.
+memory kept by :class:`GeneticMemoryHook`; :func:`~torchrl_sc.trainers.build.make_pderl_trainer`
+assembles it. The SC controls attach unchanged (SPDERL-G / SPDERL-I).
 """
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.trainers import Trainer, TrainerHookBase
 
-from torchrl_sc.configs.train import TrainConfig
 from torchrl_sc.population import GeneticMemory, Population
 
-__all__ = ["GeneticMemoryHook", "make_pderl_trainer", "make_spderl_trainer"]
+__all__ = ["GeneticMemoryHook"]
 
 
 class GeneticMemoryHook(TrainerHookBase):
@@ -61,6 +60,8 @@ class GeneticMemoryHook(TrainerHookBase):
             self.rl_memory.push(torch.zeros(obs.shape[0], dtype=torch.long), obs)
 
     def register(self, trainer: Trainer, name: str = "genetic_memory") -> None:
+        if hasattr(trainer, "genetic_memory"):  # HybridTrainer declares it
+            trainer.genetic_memory = self
         trainer.register_op("batch_process", self)
         trainer.register_module(name, self)
 
@@ -81,51 +82,3 @@ class GeneticMemoryHook(TrainerHookBase):
             self.rl_memory.states.copy_(state_dict["rl_states"])
             self.rl_memory.count.copy_(state_dict["rl_count"])
 
-
-def make_pderl_trainer(
-    config: TrainConfig | None = None,
-    *,
-    logger: Any = None,
-    run_dir: str | Path | None = None,
-    **overrides: Any,
-):
-    """PDERL (Bodnar et al., 2020): ERL's loop with distillation crossover, proximal
-    mutation and genetic memories (Table 2 PDERL rows, Table 3 PDERL column).
-
-    Args:
-        config: a :class:`TrainConfig`; ``algo`` is forced to ``"pderl"``.
-
-    Keyword Args:
-        logger, run_dir, **overrides: as in :func:`~torchrl_sc.trainers.erl.make_erl_trainer`.
-
-    Examples:
-        >>> trainer = make_pderl_trainer(env="Hopper-v5", frames=600, pop_size=4, trials=1,
-        ...     learning_starts=0, batch_size=32, updates_per_frame=0.25, progress_bar=False)
-        >>> trainer.train()
-        >>> int(trainer.population.memory.count.max()) > 0
-        True
-    """
-    from torchrl_sc.trainers.erl import _build, _config
-
-    cfg = _config(config, "pderl", overrides)
-    return _build(cfg, use_population=True, use_rl=True, logger=logger, run_dir=run_dir, evolution="pderl")
-
-
-def make_spderl_trainer(
-    config: TrainConfig | None = None,
-    *,
-    control: str = "individual",
-    logger: Any = None,
-    run_dir: str | Path | None = None,
-    **overrides: Any,
-):
-    """SPDERL-G / SPDERL-I (Wang et al., 2022): PDERL with the Surrogate-assisted Controller
-    (``control="generation"`` or ``"individual"``), configured from ``config.sc``. Other
-    arguments as in :func:`make_pderl_trainer`."""
-    from torchrl_sc.trainers.erl import _attach_control, _build, _config
-
-    if control not in ("generation", "individual"):
-        raise ValueError(f"control must be 'generation' or 'individual', got {control!r}")
-    cfg = _config(config, "spderl-g" if control == "generation" else "spderl-i", overrides)
-    trainer = _build(cfg, use_population=True, use_rl=True, logger=logger, run_dir=run_dir, evolution="pderl")
-    return _attach_control(trainer, cfg, control)

@@ -1,0 +1,456 @@
+"""The hybrid trainers, assembled from one table: which family (ERL, PDERL, CEM-RL), which
+parts (population, RL agent) and which SC control each algorithm uses.
+
+:data:`FAMILIES` says how a family is built (its RL agent and evolution step),
+:data:`ALGORITHMS` maps every ``algo`` of the CLI to a family, its parts and its control
+(``None``, ``"generation"``: GC, Alg. 2, or ``"individual"``: IC, Alg. 3), and
+:func:`build_trainer` assembles a :class:`~torchrl_sc.trainers.hybrid.HybridTrainer` from
+hooks. The named factories (:func:`make_erl_trainer`, ...) are one-liners over it: an
+S-variant is its family's factory with ``control=``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from torchrl_sc.agents.ddpg import DDPGAgent
+from torchrl_sc.agents.td3 import TD3Agent
+from torchrl_sc.collectors.population import GaussianNoise, OUNoise, PopulationCollector
+from torchrl_sc.configs.train import TrainConfig
+from torchrl_sc.control.controls import GenerationControl, IndividualControl
+from torchrl_sc.envs.batched import check_env_id
+from torchrl_sc.evolution.cem import SepCEM
+from torchrl_sc.evolution.ga import ERLGeneticAlgorithm
+from torchrl_sc.evolution.pderl import PDERLGeneticAlgorithm
+from torchrl_sc.population import GeneticMemory, Population, make_actor
+from torchrl_sc.trainers.cemrl import CEMRLActorHook, CEMRLCriticStepper
+from torchrl_sc.trainers.hybrid import (
+    EvolutionHook,
+    GenerationCollector,
+    GenerationLogHook,
+    GenerationState,
+    HybridTrainer,
+    PrefetchReplayBufferTrainer,
+    RLSyncHook,
+    TestEpisodesHook,
+)
+from torchrl_sc.trainers.pderl import GeneticMemoryHook
+
+__all__ = [
+    "ALGORITHMS",
+    "FAMILIES",
+    "Algorithm",
+    "Family",
+    "build_trainer",
+    "make_cem_trainer",
+    "make_cemrl_trainer",
+    "make_ddpg_trainer",
+    "make_erl_trainer",
+    "make_ga_trainer",
+    "make_pderl_trainer",
+    "make_td3_trainer",
+    "make_trainer",
+]
+
+Control = Literal["generation", "individual"]
+
+
+@dataclass(frozen=True)
+class Family:
+    """How a hybrid family is built.
+
+    Attributes:
+        agent: ``"ddpg"`` (ERL, PDERL) or ``"td3"`` (CEM-RL).
+        evolution: ``"ga"`` (ERL's SSNE), ``"pderl"`` (PDERL's operators and genetic
+            memories) or ``"cem"`` (sep-CEM, with CEM-RL's gradient steps on part of the
+            population when there is an agent).
+        rl_explores: in the hybrid, the RL actor runs its own noisy episodes each
+            generation and is synchronised into the population (ERL, PDERL; not CEM-RL).
+    """
+
+    agent: Literal["ddpg", "td3"]
+    evolution: Literal["ga", "pderl", "cem"]
+    rl_explores: bool
+
+
+FAMILIES: dict[str, Family] = {
+    "erl": Family("ddpg", "ga", rl_explores=True),
+    "pderl": Family("ddpg", "pderl", rl_explores=True),
+    "cem": Family("td3", "cem", rl_explores=False),
+}
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    """One ``algo``: a family, its parts and its SC control.
+
+    Attributes:
+        family: a key of :data:`FAMILIES`.
+        population: evolve a population (``False``: the RL baseline alone).
+        rl: train an RL agent (``False``: the EA baseline alone).
+        control: ``None``, ``"generation"`` (GC) or ``"individual"`` (IC).
+    """
+
+    family: str
+    population: bool = True
+    rl: bool = True
+    control: Control | None = None
+
+
+ALGORITHMS: dict[str, Algorithm] = {
+    "erl": Algorithm("erl"),
+    "serl-g": Algorithm("erl", control="generation"),
+    "serl-i": Algorithm("erl", control="individual"),
+    "ddpg": Algorithm("erl", population=False),
+    "ga": Algorithm("erl", rl=False),
+    "pderl": Algorithm("pderl"),
+    "spderl-g": Algorithm("pderl", control="generation"),
+    "spderl-i": Algorithm("pderl", control="individual"),
+    "cemrl": Algorithm("cem"),
+    "scemrl-g": Algorithm("cem", control="generation"),
+    "scemrl-i": Algorithm("cem", control="individual"),
+    "td3": Algorithm("cem", population=False),
+    "cem": Algorithm("cem", rl=False),
+}
+
+
+def _config(config: TrainConfig | None, algo: str, overrides: dict[str, Any]) -> TrainConfig:
+    cfg = config or TrainConfig()
+    cfg = dataclasses.replace(cfg, algo=algo, **overrides)
+    return cfg.validate().resolved()
+
+
+def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Path | None = None) -> HybridTrainer:
+    """Assemble the trainer of ``config.algo`` (:data:`ALGORITHMS`) from its parts.
+
+    Args:
+        config: a validated, resolved :class:`~torchrl_sc.configs.train.TrainConfig`.
+
+    Keyword Args:
+        logger: a ``torchrl.record.loggers`` logger (``None``: no metric logger).
+        run_dir: folder for ``progress.csv`` (``None``: no file).
+    """
+    cfg = config
+    spec = ALGORITHMS[cfg.algo]
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    obs_dim, action_dim = check_env_id(cfg.env)
+    state = GenerationState()
+    evaluator = PopulationCollector(cfg.env, seed=cfg.seed, workers=cfg.env_workers)
+    tester = PopulationCollector(cfg.env, seed=cfg.seed + 1_000_003, workers=cfg.env_workers)
+    assert cfg.batch_size is not None and cfg.learning_starts is not None
+
+    family = FAMILIES[spec.family]
+    agent_kind, evolution = family.agent, family.evolution
+    # the RL actor runs its own noisy episodes (and, in a hybrid, is synchronised into
+    # the population) except in CEM-RL, whose population members take the gradient steps
+    rl_explores = family.rl_explores or not spec.population
+    population = None
+    if spec.population:
+        population = Population.from_factory(
+            lambda: make_actor(obs_dim, action_dim, layer_norm=cfg.layer_norm), cfg.pop_size
+        )
+    agent: Any = None
+    replay_buffer = None
+    if spec.rl:
+        shared = dict(
+            actor_lr=cfg.actor_lr,
+            critic_lr=cfg.critic_lr,
+            gamma=cfg.gamma,
+            tau=cfg.tau,
+            layer_norm=cfg.layer_norm,
+        )
+        if agent_kind == "ddpg":
+            agent = DDPGAgent(obs_dim, action_dim, compile=cfg.compile, **shared)  # type: ignore[arg-type]
+        else:
+            agent = TD3Agent(
+                obs_dim,
+                action_dim,
+                policy_noise=cfg.td3.policy_noise,
+                noise_clip=cfg.td3.noise_clip,
+                policy_delay=cfg.td3.policy_delay,
+                **shared,  # type: ignore[arg-type]
+            )
+        # no buffer-level batch size: every sample names its own (update batches, CEM-RL's
+        # actor-step states), so TorchRL does not warn about conflicting sizes
+        replay_buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size))
+    rl_memory = None
+    if population is not None and evolution == "pderl":
+        population.memory = GeneticMemory(cfg.pop_size, cfg.pderl.memory, obs_dim)
+        if agent is not None:
+            rl_memory = GeneticMemory(1, cfg.pderl.memory, obs_dim)
+            population.memory.register_source(agent.actor, rl_memory)
+    noise_gen = torch.Generator().manual_seed(cfg.seed + 7)
+    explorer = agent is not None and rl_explores
+    noise: Any = None
+    if explorer:
+        if agent_kind == "ddpg":
+            noise = OUNoise(action_dim, generator=noise_gen)
+        else:
+            noise = GaussianNoise(action_dim, sigma=cfg.td3.explore_sigma, generator=noise_gen)
+    collector = GenerationCollector(
+        state,
+        evaluator,
+        population=population,
+        trials=cfg.trials or 1,
+        rl_actor=agent.actor if explorer else None,
+        noise=noise,
+    )
+    stepper = agent.stepper if agent is not None else None
+    if agent is not None and population is not None and evolution == "cem":
+        stepper = CEMRLCriticStepper(agent, population, int(cfg.cem.grad_actors or 0))
+    trainer = HybridTrainer(
+        config=cfg,
+        population=population,
+        agent=agent,
+        run_dir=run_dir,
+        collector=collector,
+        total_frames=cfg.frames,
+        state=state,
+        loss_module=agent.loss if agent is not None else None,
+        optimization_stepper=stepper,
+        replay_buffer=replay_buffer,
+        updates_per_frame=cfg.updates_per_frame,
+        learning_starts=cfg.learning_starts,
+        logger=logger,
+        progress_bar=cfg.progress_bar,
+    )
+
+    # --- hooks, in the order they run within a stage
+    if replay_buffer is not None:
+        rb_hook = PrefetchReplayBufferTrainer(replay_buffer, batch_size=cfg.batch_size)
+        trainer.register_op("batch_process", rb_hook.extend)
+        trainer.register_op("process_optim_batch", rb_hook.sample)
+        trainer.register_module("replay_buffer", rb_hook)
+        if agent_kind == "ddpg":
+            trainer.register_op("post_optim", agent.target_updater.step)
+        # TD3: the stepper moves the targets on its (delayed) actor steps
+    mean_policy = None
+    if population is not None:
+        gen = torch.Generator().manual_seed(cfg.seed + 3)
+        algorithm: Any
+        if evolution == "cem":
+            algorithm = SepCEM(
+                population.flat()[0],
+                population_size=cfg.pop_size,
+                sigma_init=cfg.cem.sigma_init,
+                damp=cfg.cem.damp,
+                damp_limit=cfg.cem.damp_limit,
+                parents=cfg.cem.parents,
+                antithetic=True,
+                elitism=cfg.cem.elitism,
+                gradient_slots=int(cfg.cem.grad_actors or 0) if agent is not None else 0,
+                generator=gen,
+            )
+            population.set_flat(algorithm.ask(cfg.pop_size).to(torch.float32))
+
+            def mean_policy() -> Population:
+                return algorithm.mean_population(population)
+        elif evolution == "pderl":
+            assert agent is not None, "PDERL needs the RL critic"
+            algorithm = PDERLGeneticAlgorithm(
+                cfg.pop_size,
+                cfg.elite_fraction,  # type: ignore[arg-type]
+                agent.critic,
+                mutation_prob=cfg.mutation_prob,
+                mutation_magnitude=cfg.pderl.mutation_mag,
+                mutation_batch_size=cfg.pderl.mutation_batch,
+                distillation_epochs=cfg.pderl.distill_epochs,
+                crossover_batch_size=cfg.pderl.distill_batch,
+                genetic_actor_lr=cfg.pderl.distill_lr,
+                generator=gen,
+            )
+            GeneticMemoryHook(state, collector, population, rl_memory).register(trainer)
+        else:
+            algorithm = ERLGeneticAlgorithm(
+                cfg.pop_size,
+                cfg.elite_fraction,  # type: ignore[arg-type]
+                mutation_prob=cfg.mutation_prob,
+                generator=gen,
+            )
+        EvolutionHook(state, population, algorithm).register(trainer)
+        if agent is not None and evolution == "cem":
+            CEMRLActorHook(
+                state, population, agent, replay_buffer, int(cfg.cem.grad_actors or 0), batch_size=cfg.batch_size
+            ).register(trainer)
+        elif agent is not None and rl_explores:
+            # PDERL's agent.py syncs from the first generation; ERL / SERL once learning started
+            RLSyncHook(
+                state, population, agent.actor, cfg.sync_period or 1, wait_for_learning=evolution != "pderl"
+            ).register(trainer)
+    test_hook = TestEpisodesHook(
+        state,
+        tester,
+        rl_actor=agent.actor if explorer else None,
+        episodes=cfg.test_episodes,
+        every=cfg.eval_every,
+        mean_policy=mean_policy,
+    )
+    test_hook.register(trainer)
+    trainer.register_op("shutdown", tester.shutdown)  # the evaluator is the collector's (closed by TorchRL)
+    csv_path = trainer.run_dir / "progress.csv" if trainer.run_dir is not None else None
+    GenerationLogHook(state, csv_path=csv_path, test_hook=test_hook).register(trainer)
+    if spec.control is not None:
+        _make_control(cfg, spec.control).register(trainer)
+    return trainer
+
+
+def _make_control(cfg: TrainConfig, control: Control) -> GenerationControl | IndividualControl:
+    """GC (``"generation"``) or IC (``"individual"``) configured from ``cfg.sc``."""
+    common = dict(
+        k=cfg.sc.k,
+        min_real_buffer=cfg.sc.min_real_buffer,
+        elite_protection=cfg.sc.elite_protection,
+        track_accuracy=cfg.sc.track_accuracy,
+        seed=cfg.seed + 11,
+    )
+    if control == "generation":
+        return GenerationControl(cfg.sc.x, **common)
+    return IndividualControl(cfg.sc.alpha, cfg.sc.sigma, candidates=cfg.sc.candidates or "rl", perturb=cfg.sc.perturb, **common)
+
+
+_S_VARIANT = {"erl": "serl", "pderl": "spderl", "cem": "scemrl"}
+
+
+def _hybrid(name: str, family: str, config, control, logger, run_dir, overrides) -> HybridTrainer:
+    if control not in (None, "generation", "individual"):
+        raise ValueError(f"control: must be None, 'generation' or 'individual', got {control!r}")
+    algo = name if control is None else f"{_S_VARIANT[family]}-{control[0]}"
+    return build_trainer(_config(config, algo, overrides), logger=logger, run_dir=run_dir)
+
+
+def make_erl_trainer(
+    config: TrainConfig | None = None,
+    *,
+    control: Control | None = None,
+    logger: Any = None,
+    run_dir: str | Path | None = None,
+    **overrides: Any,
+) -> HybridTrainer:
+    """ERL (Khadka & Tumer, 2018): the SSNE GA evolves ``n`` actors, DDPG learns from all
+    their experience, and the RL actor is copied into the population every ``sync_period``
+    generations (Alg. 4 without SC). With ``control``: SERL-G / SERL-I (Wang et al., 2022).
+
+    Args:
+        config: a :class:`~torchrl_sc.configs.train.TrainConfig` (default:
+            ``TrainConfig()``); its ``algo`` is set from ``control``.
+
+    Keyword Args:
+        control: ``None`` (the plain hybrid), ``"generation"`` (GC, Alg. 2) or
+            ``"individual"`` (IC, Alg. 3), configured from ``config.sc``.
+        logger: a ``torchrl.record.loggers`` logger (``None``: no metric logger).
+        run_dir: folder for ``progress.csv`` (``None``: no file).
+        **overrides: any :class:`~torchrl_sc.configs.train.TrainConfig` field, e.g.
+            ``env="Hopper-v5", frames=100_000``.
+
+    Examples:
+        >>> trainer = make_erl_trainer(env="Hopper-v5", frames=1_000, pop_size=3, trials=1,
+        ...                            updates_per_frame=0.25, progress_bar=False)
+        >>> trainer.train()
+        >>> trainer.collected_frames >= 1_000
+        True
+        >>> make_erl_trainer(env="Hopper-v5", pop_size=3, progress_bar=False, control="individual").config.algo
+        'serl-i'
+    """
+    return _hybrid("erl", "erl", config, control, logger, run_dir, overrides)
+
+
+def make_pderl_trainer(
+    config: TrainConfig | None = None,
+    *,
+    control: Control | None = None,
+    logger: Any = None,
+    run_dir: str | Path | None = None,
+    **overrides: Any,
+) -> HybridTrainer:
+    """PDERL (Bodnar et al., 2020): ERL's loop with distillation crossover, proximal
+    mutation and genetic memories (Table 2 PDERL rows, Table 3 PDERL column). With
+    ``control``: SPDERL-G / SPDERL-I (Wang et al., 2022, Section 5). Arguments as in
+    :func:`make_erl_trainer`.
+
+    Examples:
+        >>> trainer = make_pderl_trainer(env="Hopper-v5", frames=600, pop_size=4, trials=1,
+        ...     learning_starts=0, batch_size=32, updates_per_frame=0.25, progress_bar=False)
+        >>> trainer.train()
+        >>> int(trainer.population.memory.count.max()) > 0
+        True
+    """
+    return _hybrid("pderl", "pderl", config, control, logger, run_dir, overrides)
+
+
+def make_cemrl_trainer(
+    config: TrainConfig | None = None,
+    *,
+    control: Control | None = None,
+    logger: Any = None,
+    run_dir: str | Path | None = None,
+    **overrides: Any,
+) -> HybridTrainer:
+    """CEM-RL (Pourchot & Sigaud, 2019): sep-CEM over the actors' flat parameters, a TD3
+    critic trained on every transition, and TD3 actor steps for half the population each
+    generation (``cem.grad_actors``); defaults: CEM-RL's ``es_grad.py``. With ``control``:
+    SCEM-RL-G / SCEM-RL-I (Wang et al., 2022, Appendix D): GC's surrogate ranking drives
+    the CEM update, IC's candidates are samples of the CEM distribution by default.
+    Arguments as in :func:`make_erl_trainer`.
+
+    Examples:
+        >>> trainer = make_cemrl_trainer(env="Hopper-v5", frames=600, pop_size=4,
+        ...     learning_starts=0, batch_size=32, updates_per_frame=0.25, progress_bar=False)
+        >>> trainer.train()
+        >>> trainer.cem_actor_steps.actor_steps > 0
+        True
+    """
+    return _hybrid("cemrl", "cem", config, control, logger, run_dir, overrides)
+
+
+def make_ddpg_trainer(
+    config: TrainConfig | None = None, *, logger: Any = None, run_dir: str | Path | None = None, **overrides: Any
+) -> HybridTrainer:
+    """DDPG alone (the paper's RL baseline): one noisy episode per iteration, one update
+    per frame, ERL's agent and buffer. Arguments as in :func:`make_erl_trainer`."""
+    return build_trainer(_config(config, "ddpg", overrides), logger=logger, run_dir=run_dir)
+
+
+def make_ga_trainer(
+    config: TrainConfig | None = None, *, logger: Any = None, run_dir: str | Path | None = None, **overrides: Any
+) -> HybridTrainer:
+    """ERL's genetic algorithm alone (the paper's EA baseline): no critic, no buffer.
+    Arguments as in :func:`make_erl_trainer`."""
+    return build_trainer(_config(config, "ga", overrides), logger=logger, run_dir=run_dir)
+
+
+def make_td3_trainer(
+    config: TrainConfig | None = None, *, logger: Any = None, run_dir: str | Path | None = None, **overrides: Any
+) -> HybridTrainer:
+    """TD3 alone (CEM-RL's RL baseline): Gaussian exploration (``td3.explore_sigma``), one
+    update per frame, delayed policy and target updates. Arguments as in
+    :func:`make_erl_trainer`."""
+    return build_trainer(_config(config, "td3", overrides), logger=logger, run_dir=run_dir)
+
+
+def make_cem_trainer(
+    config: TrainConfig | None = None, *, logger: Any = None, run_dir: str | Path | None = None, **overrides: Any
+) -> HybridTrainer:
+    """sep-CEM alone (CEM-RL's EA baseline): no critic, no buffer. Arguments as in
+    :func:`make_erl_trainer`."""
+    return build_trainer(_config(config, "cem", overrides), logger=logger, run_dir=run_dir)
+
+def make_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Path | None = None) -> HybridTrainer:
+    """The trainer for ``config.algo`` (any key of :data:`ALGORITHMS`), validated and with
+    the env's presets resolved.
+
+    Examples:
+        >>> sorted(ALGORITHMS) == sorted(__import__("torchrl_sc").configs.train.ALGOS)
+        True
+    """
+    if config.algo not in ALGORITHMS:
+        raise ValueError(f"algo: must be one of {', '.join(ALGORITHMS)}, got {config.algo!r}")
+    return build_trainer(config.validate().resolved(), logger=logger, run_dir=run_dir)
