@@ -1,6 +1,7 @@
 """Optional native kernels for the no-gradient forward passes: fused bias + ELU for the
-critic's hidden layers (:func:`bias_elu_`), its last hidden layer with the one-output layer
-(:func:`bias_elu_linear`), and the actors' LayerNorm + affine + tanh (:func:`layer_norm_tanh`).
+critic's hidden layers (:func:`bias_elu_`), its last hidden layer (with its LayerNorm, if
+any) and the one-output layer (:func:`bias_elu_linear`), and the actors' LayerNorm + affine
++ tanh (:func:`layer_norm_tanh`).
 
 The surrogate fitness (Eq. 5) runs the critic on ``n * k`` state-action pairs. Its
 ``400`` / ``300``-wide hidden layers are one matrix product each, then bias + ELU, which
@@ -47,7 +48,7 @@ __all__ = [
 ]
 
 _SOURCE = Path(__file__).resolve().parent / "_csrc" / "activations.c"
-_ABI_VERSION = 5
+_ABI_VERSION = 6
 # -march=native: the library is built on, and cached for, the machine that runs it (the
 # CPU's flags are part of the cache key); the second set is for compilers without it.
 _FLAG_SETS = (
@@ -112,19 +113,31 @@ def bias_elu_(h: torch.Tensor, bias: torch.Tensor | None, *, scratch: torch.Tens
     return h
 
 
-def bias_elu_linear(h: torch.Tensor, bias: torch.Tensor | None, weight: torch.Tensor, out_bias: torch.Tensor | None) -> torch.Tensor:
-    """``elu(h + bias) @ weight.T + out_bias`` for a one-output last layer (the critic's
-    ``300 -> 1``), in float32 whatever ``h``'s dtype; ``h`` is left unchanged.
+def bias_elu_linear(
+    h: torch.Tensor,
+    bias: torch.Tensor | None,
+    weight: torch.Tensor,
+    out_bias: torch.Tensor | None,
+    *,
+    layer_norm: tuple[torch.Tensor, torch.Tensor, float] | None = None,
+) -> torch.Tensor:
+    """``elu(norm(h + bias)) @ weight.T + out_bias`` for a one-output last layer (the
+    critic's ``300 -> 1``), in float32 whatever ``h``'s dtype; ``h`` is left unchanged.
 
-    Native: one read of ``h``, the activations are never stored (the separate matrix-vector
-    product re-read them from memory). Otherwise :func:`bias_elu_` on a float32 copy, then
-    the product.
+    Native: one read of ``h`` from memory, the activations are never stored (the separate
+    matrix-vector product re-read them). Otherwise PyTorch ops on a float32 copy.
 
     Args:
         h: ``[R, C]`` pre-activations (float32 or bfloat16).
-        bias: ``[C]`` (or ``None``).
+        bias: ``[C]``, or ``[P, C]`` repeated over groups of ``P`` rows (row ``i`` gets
+            ``bias[i % P]``: the authors' critic's state-stream part, the same for every
+            actor), or ``None``.
         weight: ``[1, C]``: the last layer's weight.
         out_bias: ``[1]`` (or ``None``).
+
+    Keyword Args:
+        layer_norm: ``(weight [C], bias [C], eps)`` of a LayerNorm between the bias and
+            the ELU (``None``: none).
 
     Returns:
         ``[R, 1]`` float32.
@@ -132,23 +145,44 @@ def bias_elu_linear(h: torch.Tensor, bias: torch.Tensor | None, weight: torch.Te
     Examples:
         >>> bias_elu_linear(torch.tensor([[-1.0, 2.0]]), None, torch.tensor([[1.0, 1.0]]), torch.tensor([0.5]))
         tensor([[1.8679]])
+        >>> norm = (torch.ones(2), torch.zeros(2), 0.0)  # rows normalised to [-1, 1]
+        >>> bias_elu_linear(torch.tensor([[3.0, 5.0]]), None, torch.tensor([[1.0, 1.0]]), None, layer_norm=norm)
+        tensor([[0.3679]])
     """
     if weight.numel() != h.shape[-1] or h.ndim != 2:
         raise ValueError(f"bias_elu_linear needs h [R, C] and a weight of C elements, got {tuple(h.shape)}, {tuple(weight.shape)}")
-    native_ok = _layout(h, None) is not None and (bias is None or bias.numel() == h.shape[-1])
-    lib = _library() if native_ok else None
+    cols = h.shape[-1]
+    period = 1 if bias is None or bias.ndim == 1 else bias.shape[0]
+    if bias is not None and (bias.numel() != period * cols or h.shape[0] % period):
+        raise ValueError(f"bias must be [C] or [P, C] with P dividing h's rows, got {tuple(bias.shape)} for h {tuple(h.shape)}")
+    if layer_norm is not None and not (layer_norm[0].numel() == layer_norm[1].numel() == cols):
+        raise ValueError(f"layer_norm's weight and bias must have C = {cols} elements")
+    lib = _library() if _layout(h, None) is not None else None
     if lib is None:  # float32 activations, as in the native kernel
-        z = bias_elu_(h.to(torch.float32, copy=True), None if bias is None else bias.float())
+        z = h.to(torch.float32, copy=True)
+        if bias is not None:
+            z.view(-1, period, cols).add_(bias.float().reshape(period, cols))
+        if layer_norm is not None:
+            z = torch.nn.functional.layer_norm(z, (cols,), layer_norm[0].float().reshape(-1),
+                                               layer_norm[1].float().reshape(-1), layer_norm[2])
+        z = bias_elu_(z, None)
         w = weight.float().reshape(1, -1)
         return torch.addmm(out_bias.float(), z, w.t()) if out_bias is not None else z @ w.t()
     out = torch.empty(h.shape[0], 1, dtype=torch.float32)
     fn = lib.torchrl_sc_bias_elu_dot_f32 if h.dtype == torch.float32 else lib.torchrl_sc_bias_elu_dot_bf16
-    # bias and weight as float32 vectors (a copy of C elements, if any)
-    bias = _zeros(h.shape[-1], torch.float32) if bias is None else bias.detach().reshape(-1).float().contiguous()
-    weight = weight.detach().reshape(-1).float().contiguous()
-    fn(h.data_ptr(), bias.data_ptr(), h.shape[0], h.shape[1], weight.data_ptr(),
-       0.0 if out_bias is None else float(out_bias), out.data_ptr())
+    vectors = [_f32(bias, cols * period), _f32(weight, cols)]  # float32 copies of a few vectors, if needed
+    norm = [_f32(t, cols) for t in layer_norm[:2]] if layer_norm is not None else [None, None]
+    fn(h.data_ptr(), vectors[0].data_ptr(), period, h.shape[0], cols,
+       *(t.data_ptr() if t is not None else None for t in norm), 0.0 if layer_norm is None else float(layer_norm[2]),
+       vectors[1].data_ptr(), 0.0 if out_bias is None else float(out_bias), out.data_ptr())
     return out
+
+
+def _f32(t: torch.Tensor | None, numel: int) -> torch.Tensor:
+    """``t`` as a contiguous float32 vector for a kernel (zeros for ``None``)."""
+    if t is None:
+        return _zeros(numel, torch.float32)
+    return t.detach().reshape(-1).to(torch.float32).contiguous()
 
 
 def elu_backward(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
@@ -505,8 +539,8 @@ def _load() -> ctypes.CDLL:
             fn.restype = None
         for name in ("torchrl_sc_bias_elu_dot_f32", "torchrl_sc_bias_elu_dot_bf16"):
             fn = getattr(lib, name)
-            fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p,
-                           ctypes.c_float, ctypes.c_void_p]
+            fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p] + [ctypes.c_int64] * 3 + [
+                ctypes.c_void_p, ctypes.c_void_p, ctypes.c_float, ctypes.c_void_p, ctypes.c_float, ctypes.c_void_p]
             fn.restype = None
         fn = lib.torchrl_sc_layer_norm_tanh_f32
         fn.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int64] * 3 + [ctypes.c_float, ctypes.c_int]
@@ -564,18 +598,30 @@ def _self_check(lib: ctypes.CDLL) -> None:
     expected = torch.nn.functional.elu((x.double() @ wx.double()).view(3, 5, 37) + base.double()).view(15, 37)
     h = torch.randn(6, 37, generator=gen) * 3
     bias, weight = torch.randn(37, generator=gen), torch.randn(37, generator=gen)
-    for dtype, fl, fd, tol in ((torch.float32, lib.torchrl_sc_first_layer_f32, lib.torchrl_sc_bias_elu_dot_f32, 1e-5),
-                               (torch.bfloat16, lib.torchrl_sc_first_layer_bf16, lib.torchrl_sc_bias_elu_dot_bf16, 1e-2)):
+    ln_w, ln_b = torch.randn(37, generator=gen), torch.randn(37, generator=gen)
+    # (bfloat16's degree-4 exponential, ~4e-5 relative, shows in Q where the LayerNorm puts
+    # the activations around 0)
+    for dtype, fl, fd, tol, tol_q in (
+        (torch.float32, lib.torchrl_sc_first_layer_f32, lib.torchrl_sc_bias_elu_dot_f32, 1e-5, 1e-5),
+        (torch.bfloat16, lib.torchrl_sc_first_layer_bf16, lib.torchrl_sc_bias_elu_dot_bf16, 1e-2, 2e-4),
+    ):
         out = torch.empty(15, 37, dtype=dtype)
         wt = wx.contiguous()  # [k, C]: the kernel's layout
         fl(out.data_ptr(), base.data_ptr(), 5, x.data_ptr(), 3, wt.data_ptr(), 15, 37, _ACT_CODES["elu"])
         err = ((out.double() - expected).abs() / expected.abs().clamp_min(1.0)).max().item()
         hq = h.to(dtype)
         q = torch.empty(6)
-        fd(hq.data_ptr(), bias.data_ptr(), 6, 37, weight.data_ptr(), 0.0, q.data_ptr())
+        fd(hq.data_ptr(), bias.data_ptr(), 1, 6, 37, None, None, 0.0, weight.data_ptr(), 0.0, q.data_ptr())
         ref = torch.nn.functional.elu(hq.double() + bias.double()) @ weight.double()
         err_q = ((q.double() - ref).abs() / ref.abs().clamp_min(1.0)).max().item()
-        if not (err <= tol and err_q <= 1e-5):
+        # with a [2, C] bias repeated over the rows and a LayerNorm (the authors' critic)
+        fd(hq.data_ptr(), base[:2].data_ptr(), 2, 6, 37, ln_w.data_ptr(), ln_b.data_ptr(), 1e-5, weight.data_ptr(),
+           0.5, q.data_ptr())
+        z = (hq.double().view(3, 2, 37) + base[:2].double()).view(6, 37)
+        z = torch.nn.functional.layer_norm(z, (37,), ln_w.double(), ln_b.double(), 1e-5)
+        ref = torch.nn.functional.elu(z) @ weight.double() + 0.5
+        err_q = max(err_q, ((q.double() - ref).abs() / ref.abs().clamp_min(1.0)).max().item())
+        if not (err <= tol and err_q <= tol_q):
             raise RuntimeError(f"self-check failed for the critic's first / last layer in {dtype}: {err:.2e}, {err_q:.2e}")
     layers = []
     for k, n, norm, act in ((7, 21, True, "tanh"), (21, 3, False, "relu")):

@@ -1,7 +1,7 @@
 /* Native kernels for the population's no-gradient forward passes:
  *   bias + ELU (alpha = 1), in place, for the critic's hidden layers;
  *   the critic's first layer from a precomputed state part and the actions, with ELU;
- *   the critic's last hidden layer (bias + ELU) with its one-output layer (Q);
+ *   the critic's last hidden layer (bias [+ LayerNorm] + ELU) with its one-output layer (Q);
  *   LayerNorm + per-network affine + tanh, in place, for the actors' hidden layers;
  *   a whole stack of small MLPs (every actor of the population) in one call.
  *
@@ -27,7 +27,7 @@
 #include <immintrin.h>
 #endif
 
-int torchrl_sc_abi_version(void) { return 5; }
+int torchrl_sc_abi_version(void) { return 6; }
 
 /* ------------------------------------------------------------------ vectors */
 /* The CPU's own vector width: 16 floats with AVX-512, 8 with AVX, 4 otherwise (SSE, NEON).
@@ -325,32 +325,77 @@ void torchrl_sc_first_layer_bf16(uint16_t *restrict out, const float *restrict b
 
 /* ------------------------------------------------------------------ critic, last layers */
 /* The last hidden layer and a one-output linear layer: out[i] = out_bias + sum_j
- * elu(h[i, j] + bias[j]) * weight[j], without storing the activations (they are read
- * once, never written), accumulated in float32; bias and weight are float32 for either
- * storage of h (no conversions in the loop). */
-#define BIAS_ELU_DOT_BODY(SFX, DEG)                                                      \
+ * elu(n(h[i, j] + bias[i % period, j])) * weight[j], without storing the activations (they
+ * are read, never written), accumulated in float32. n is the identity, or with NORM a
+ * LayerNorm over the row, (v - mean) / sqrt(var + eps) * ln_w + ln_b with the biased
+ * variance of two passes like torch.nn.LayerNorm (the authors' critic: Linear -> LayerNorm
+ * -> ELU -> Linear(., 1)); the row is 300 floats, so its three reads come from L1. bias is
+ * one vector (period 1) or a [period, cols] matrix repeated over groups of rows (the part
+ * of the product that the authors' critic's state stream gives, the same for every actor).
+ * bias, ln_w, ln_b and weight are float32 for either storage of h. */
+#define BIAS_ELU_DOT_BODY(SFX, DEG, NORM)                                                \
+    const int64_t full = cols / VL * VL, tail = cols - full;                             \
+    int64_t brow = 0;                                                                    \
     for (int64_t i = 0; i < rows; ++i) {                                                 \
         const T *restrict row = h + i * cols;                                            \
+        const float *restrict b = bias + brow * cols;                                    \
+        float mean = 0.0f, inv = 1.0f;                                                   \
+        if (NORM) {                                                                      \
+            vf s = tail ? LOAD_PART_##SFX(row + full, tail) + load_part(b + full, tail) : splat(0.0f); \
+            for (int64_t j = 0; j < full; j += VL)                                       \
+                s += LOAD_##SFX(row + j) + load(b + j);                                  \
+            mean = hsum(s) / (float)cols;                                                \
+            vf sq = splat(0.0f);                                                         \
+            if (tail) { /* the padding's (0 - mean) must not count */                    \
+                const vf d = select(lanes_below(tail), LOAD_PART_##SFX(row + full, tail) + \
+                                    load_part(b + full, tail) - mean, splat(0.0f));      \
+                sq = d * d;                                                              \
+            }                                                                            \
+            for (int64_t j = 0; j < full; j += VL) {                                     \
+                const vf d = LOAD_##SFX(row + j) + load(b + j) - mean;                   \
+                sq += d * d;                                                             \
+            }                                                                            \
+            inv = 1.0f / __builtin_sqrtf(hsum(sq) / (float)cols + eps);                  \
+        }                                                                                \
         vf acc = splat(0.0f);                                                            \
-        int64_t j = 0;                                                                   \
-        for (; j + VL <= cols; j += VL)                                                  \
-            acc += elu(LOAD_##SFX(row + j) + load(bias + j), DEG) * load(weight + j);    \
-        if (j < cols) /* the padding's elu(0) = 0 adds nothing */                        \
-            acc += elu(LOAD_PART_##SFX(row + j, cols - j) + load_part(bias + j, cols - j), DEG) * \
-                   load_part(weight + j, cols - j);                                      \
+        for (int64_t j = 0; j < full; j += VL) {                                         \
+            vf v = LOAD_##SFX(row + j) + load(b + j);                                    \
+            if (NORM)                                                                    \
+                v = (v - mean) * inv * load(ln_w + j) + load(ln_b + j);                  \
+            acc += elu(v, DEG) * load(weight + j);                                       \
+        }                                                                                \
+        if (tail) { /* the padding gives elu(0) * 0 = 0 (zero ln_w, ln_b and weight) */  \
+            vf v = LOAD_PART_##SFX(row + full, tail) + load_part(b + full, tail);        \
+            if (NORM)                                                                    \
+                v = (v - mean) * inv * load_part(ln_w + full, tail) + load_part(ln_b + full, tail); \
+            acc += elu(v, DEG) * load_part(weight + full, tail);                         \
+        }                                                                                \
         out[i] = out_bias + hsum(acc);                                                   \
+        if (++brow == period)                                                            \
+            brow = 0;                                                                    \
     }
 
-void torchrl_sc_bias_elu_dot_f32(const float *restrict h, const float *restrict bias, int64_t rows, int64_t cols,
+void torchrl_sc_bias_elu_dot_f32(const float *restrict h, const float *restrict bias, int64_t period, int64_t rows,
+                                 int64_t cols, const float *restrict ln_w, const float *restrict ln_b, float eps,
                                  const float *restrict weight, float out_bias, float *restrict out) {
     typedef float T;
-    BIAS_ELU_DOT_BODY(f32, 6)
+    if (ln_w != NULL) {
+        BIAS_ELU_DOT_BODY(f32, 6, 1)
+    } else {
+        BIAS_ELU_DOT_BODY(f32, 6, 0)
+    }
 }
 
-void torchrl_sc_bias_elu_dot_bf16(const uint16_t *restrict h, const float *restrict bias, int64_t rows,
-                                  int64_t cols, const float *restrict weight, float out_bias, float *restrict out) {
+void torchrl_sc_bias_elu_dot_bf16(const uint16_t *restrict h, const float *restrict bias, int64_t period,
+                                  int64_t rows, int64_t cols, const float *restrict ln_w,
+                                  const float *restrict ln_b, float eps, const float *restrict weight,
+                                  float out_bias, float *restrict out) {
     typedef uint16_t T;
-    BIAS_ELU_DOT_BODY(bf16, 4)
+    if (ln_w != NULL) {
+        BIAS_ELU_DOT_BODY(bf16, 4, 1)
+    } else {
+        BIAS_ELU_DOT_BODY(bf16, 4, 0)
+    }
 }
 
 /* ------------------------------------------------------------------ ELU backward */
