@@ -49,7 +49,7 @@ def test_elu_matches_torch_elu_and_its_gradient():
 
 def test_kernel_forward_and_backward_match_autograd_on_selected_rows():
     torch.manual_seed(0)
-    critic = make_critic(OBS, ACT)
+    critic = make_critic(OBS, ACT, arch="text")  # the authors' critic: tests/test_critic_arch.py
     kernel = MLPKernel.from_module(critic)
     weights = kernel.weights(TensorDict.from_module(critic))
     b = 7
@@ -74,7 +74,7 @@ def test_kernel_forward_and_backward_match_autograd_on_selected_rows():
 
 def test_kernel_runs_a_stack_of_critics_like_each_critic_alone():
     torch.manual_seed(1)
-    critics = [make_critic(OBS, ACT) for _ in range(2)]
+    critics = [make_critic(OBS, ACT, arch="text") for _ in range(2)]
     kernel = MLPKernel.from_module(critics[0])
     stacked = torch.stack([TensorDict.from_module(c) for c in critics]).contiguous()
     weights = kernel.weights(stacked)
@@ -91,7 +91,8 @@ def test_kernel_runs_a_stack_of_critics_like_each_critic_alone():
 
 
 def test_kernel_refuses_unsupported_architectures():
-    assert MLPKernel.from_module(nn.Sequential(nn.Linear(3, 4), nn.LayerNorm(4), nn.Linear(4, 1))) is None
+    assert MLPKernel.from_module(nn.Sequential(nn.LayerNorm(3), nn.Linear(3, 4), nn.Linear(4, 1))) is None
+    assert MLPKernel.from_module(nn.Sequential(nn.Linear(3, 4), nn.LayerNorm(4, elementwise_affine=False))) is None
     assert MLPKernel.from_module(nn.Sequential(nn.Linear(3, 4), nn.ELU(alpha=0.5), nn.Linear(4, 1))) is None
     assert MLPKernel.from_module(nn.Linear(3, 4)) is None
     with pytest.raises(ValueError, match="fused"):

@@ -10,6 +10,7 @@ import warnings
 import pytest
 import torch
 import torch.nn.functional as F
+from tensordict import TensorDict
 
 from torchrl_sc import native
 from torchrl_sc.agents.ddpg import make_critic
@@ -169,10 +170,17 @@ def test_compiled_library_is_cached_and_reused(tmp_path):
     assert libs[0].stat().st_mtime_ns == mtime
 
 
+def _q(critic, obs, action):
+    """The critic module's Q (either architecture), as the TorchRL module computes it."""
+    td = TensorDict(observation=obs, action=action, batch_size=obs.shape[:-1])
+    return critic(td).get("state_action_value")
+
+
+@pytest.mark.parametrize("arch", ["authors", "text"])
 @pytest.mark.parametrize("dtype", [None, torch.bfloat16])
-def test_surrogate_is_the_same_with_and_without_the_native_kernel(dtype, monkeypatch):
+def test_surrogate_is_the_same_with_and_without_the_native_kernel(dtype, arch, monkeypatch):
     pop = Population.from_factory(lambda: make_actor(11, 3), 6)
-    critic = make_critic(11, 3)
+    critic = make_critic(11, 3, arch=arch)
     states = torch.randn(700, 11)
     fitness = CriticFitness(critic, k=700, chunk_size=128, dtype=dtype)
     with_native = fitness(pop, states=states)
@@ -181,15 +189,15 @@ def test_surrogate_is_the_same_with_and_without_the_native_kernel(dtype, monkeyp
     tol = 1e-6 if dtype is None else 2e-2
     assert torch.allclose(with_native, without, atol=tol, rtol=0)
     # and both agree with the critic module itself (autograd-free reference)
-    ref = torch.stack([critic.module(torch.cat([states, pop.individual(i).module(states)], -1)).mean() for i in range(6)])
+    with torch.no_grad():
+        ref = torch.stack([_q(critic, states, pop.individual(i).module(states)).mean() for i in range(6)])
     assert torch.allclose(without, ref, atol=1e-5 if dtype is None else 5e-2)
 
 
-def test_update_kernel_forward_is_the_same_with_and_without_the_native_kernel(monkeypatch):
-    critic = make_critic(11, 3)
+@pytest.mark.parametrize("arch", ["authors", "text"])
+def test_update_kernel_forward_is_the_same_with_and_without_the_native_kernel(arch, monkeypatch):
+    critic = make_critic(11, 3, arch=arch)
     kernel = MLPKernel.from_module(critic)
-    from tensordict import TensorDict
-
     weights = kernel.weights(TensorDict.from_module(critic))
     stacked = [torch.stack([w, w * 0.5]) for w in weights]
     x = torch.randn(256, 14)
@@ -199,8 +207,9 @@ def test_update_kernel_forward_is_the_same_with_and_without_the_native_kernel(mo
     ref, ref_cache = kernel.forward(weights, x)
     ref2, _ = kernel.forward(stacked, x)
     assert torch.allclose(out, ref, atol=1e-6) and torch.allclose(out2, ref2, atol=1e-6)
-    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(cache, ref_cache))
-    assert torch.allclose(out, critic.module(x), atol=1e-5)
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(cache.activations, ref_cache.activations))
+    with torch.no_grad():
+        assert torch.allclose(out, _q(critic, x[:, :11], x[:, 11:]), atol=1e-5)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         native.bias_elu_(torch.randn(2, 3), None)  # the fallback never warns

@@ -4,9 +4,10 @@ The DDPG / TD3 updates of ERL, PDERL and CEM-RL run one small-batch update per e
 (ERL) or several (CEM-RL), so on a CPU their cost is dominated by per-op overhead rather
 than by FLOPs: autograd bookkeeping, ``TensorDict`` plumbing and module calls cost as much
 as the matmuls themselves (``docs/performance.md``). :class:`MLPKernel` runs a critic made
-of ``Linear`` layers and ELU / ReLU / Tanh activations (the paper's ``400-300`` ELU critic,
-:func:`~torchrl_sc.agents.ddpg.make_critic`) as a fixed sequence of ``addmm`` / ``bmm``
-calls with its own backward pass, which
+of ``Linear`` layers, LayerNorms and ELU / ReLU / Tanh activations (both critics of
+:func:`~torchrl_sc.agents.ddpg.make_critic`: the authors' two-stream critic with its
+LayerNorm, and the text's ``400-300`` ELU MLP) as a fixed sequence of ``addmm`` / ``bmm`` /
+``native_layer_norm`` calls with its own backward pass, which
 
 * computes weight gradients only for the rows that need them (the DDPG update evaluates the
   critic on the replayed actions and on the actor's actions in *one* call, but only the
@@ -23,12 +24,13 @@ calls with its own backward pass, which
 
 The TorchRL losses (``DDPGLoss`` / ``TD3Loss``) stay the specification: the agents' fused
 steppers read and write the losses' own parameter TensorDicts, and tests check each fused
-update against the TorchRL loss path (``tests/test_kernels.py``).
+update against the TorchRL loss path (``tests/test_fast_paths.py``, ``tests/test_critic_arch.py``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import torch
 from tensordict import TensorDictBase
@@ -36,14 +38,12 @@ from torch import nn
 
 from torchrl_sc.native import (
     bias_elu_,
-    bias_elu_linear,
     elu_backward,
-    first_layer,
     mlp_layers,
     stacked_mlp,
 )
 
-__all__ = ["MLPKernel", "elu", "mlp_apply", "mlp_function", "native_mlp_function"]
+__all__ = ["ForwardCache", "KernelLayer", "MLPKernel", "elu", "mlp_apply", "mlp_function", "native_mlp_function"]
 
 
 def elu(z: torch.Tensor) -> torch.Tensor:
@@ -88,11 +88,56 @@ _ACTS: dict[type, tuple[Callable, Callable]] = {
 _ACT_NAMES: dict[type | None, str | None] = {nn.ELU: "elu", nn.Tanh: "tanh", nn.ReLU: "relu", None: None}
 
 
-def _sequential(module: nn.Module) -> tuple[nn.Sequential, tuple[str, ...]] | None:
-    """The ``nn.Sequential`` inside a TensorDictModule / ValueOperator (or the module
-    itself), with the key prefix of its parameters in the module's parameter TensorDict."""
+class KernelLayer(NamedTuple):
+    """One layer of an :class:`MLPKernel`: ``act(norm(x @ W.T + b))``.
+
+    Each field holds parameter keys (tuples of strings) in the network's parameter
+    TensorDict, or ``None`` where the layer has no such part.
+
+    Attributes:
+        weight, bias: the ``Linear``'s ``weight`` / ``bias`` keys (``bias=None``: no bias).
+        act: the activation's module type (``nn.ELU`` / ``nn.ReLU`` / ``nn.Tanh``) or ``None``.
+        norm: ``(weight key, bias key, eps)`` of a ``LayerNorm`` over the layer's outputs,
+            applied before the activation (the authors' critic's hidden layer).
+        stream: ``(weight key, bias key | None)`` of a second ``Linear`` on the input
+            columns after the first one's ``in_features``; the layer's output is then
+            ``cat([x[..., :k] @ W.T + b, x[..., k:] @ W2.T + b2], -1)`` (the authors'
+            critic's state and action streams). First layer only, and without ``norm``.
+    """
+
+    weight: tuple[str, ...]
+    bias: tuple[str, ...] | None = None
+    act: type | None = None
+    norm: tuple[tuple[str, ...], tuple[str, ...], float] | None = None
+    stream: tuple[tuple[str, ...], tuple[str, ...] | None] | None = None
+
+    def param_keys(self) -> list[tuple[str, ...] | None]:
+        """The keys in :meth:`MLPKernel.weights` order: weight, bias, then the stream's
+        weight and bias, then the LayerNorm's weight and bias (the last two pairs only
+        when present)."""
+        keys = [self.weight, self.bias]
+        if self.stream is not None:
+            keys += list(self.stream)
+        if self.norm is not None:
+            keys += list(self.norm[:2])
+        return keys
+
+    def prefixed(self, prefix: tuple[str, ...]) -> KernelLayer:
+        """The same layer with every key under ``prefix``."""
+        def pre(key):
+            return None if key is None else (*prefix, *key)
+
+        norm = None if self.norm is None else (pre(self.norm[0]), pre(self.norm[1]), self.norm[2])
+        stream = None if self.stream is None else (pre(self.stream[0]), pre(self.stream[1]))
+        return KernelLayer(pre(self.weight), pre(self.bias), self.act, norm, stream)
+
+
+def _unwrap(module: nn.Module, found: Callable[[nn.Module], bool]) -> tuple[nn.Module, tuple[str, ...]] | None:
+    """The first module for which ``found`` holds, going down the ``.module`` of
+    TensorDictModule / ValueOperator wrappers, with the key prefix of its parameters in
+    the outer module's parameter TensorDict."""
     prefix: tuple[str, ...] = ()
-    while not isinstance(module, nn.Sequential):
+    while not found(module):
         inner = getattr(module, "module", None)
         if not isinstance(inner, nn.Module):
             return None
@@ -100,166 +145,191 @@ def _sequential(module: nn.Module) -> tuple[nn.Sequential, tuple[str, ...]] | No
     return module, prefix
 
 
-class MLPKernel:
-    """Forward and backward of a ``Linear`` / activation MLP, computed by hand.
+def _sequential(module: nn.Module) -> tuple[nn.Sequential, tuple[str, ...]] | None:
+    """The ``nn.Sequential`` inside a TensorDictModule / ValueOperator (or the module itself)."""
+    return _unwrap(module, lambda m: isinstance(m, nn.Sequential))  # type: ignore[return-value]
 
-    Built from a module with :meth:`from_module` (``None`` when the architecture is not a
-    plain ``nn.Sequential`` of ``Linear`` and ELU(alpha=1) / ReLU / Tanh layers; callers then
-    keep the autograd path). Works on one network (``weight [out, in]``) or a stack of them
+
+def _sequential_layers(seq: nn.Sequential) -> list[KernelLayer] | None:
+    """``Linear [-> LayerNorm] [-> activation]`` groups of ``seq``, or ``None``."""
+    layers: list[dict] = []
+    for name, layer in seq.named_children():
+        last = layers[-1] if layers else None
+        if isinstance(layer, nn.Linear):
+            layers.append({"weight": (name, "weight"), "bias": (name, "bias") if layer.bias is not None else None})
+        elif isinstance(layer, nn.LayerNorm) and last is not None and "norm" not in last and "act" not in last \
+                and layer.normalized_shape == (seq[int(last["weight"][0])].out_features,) \
+                and layer.elementwise_affine and layer.bias is not None:
+            last["norm"] = ((name, "weight"), (name, "bias"), layer.eps)
+        elif type(layer) in _ACTS and last is not None and "act" not in last and not getattr(layer, "inplace", False) \
+                and getattr(layer, "alpha", 1.0) == 1.0:
+            last["act"] = type(layer)
+        else:
+            return None
+    return [KernelLayer(**layer) for layer in layers] or None
+
+
+def _mm(h: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``h @ w.T`` for one network (``w [out, in]``) or a stack (``w [m, out, in]``)."""
+    return torch.bmm(h, w.transpose(1, 2)) if w.ndim == 3 else h @ w.t()
+
+
+def _mm_t(g: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``g @ w`` (the backward of :func:`_mm`) for one network or a stack."""
+    return torch.bmm(g, w) if w.ndim == 3 else g @ w
+
+
+def _linear(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
+    if b is None:
+        return _mm(h, w)
+    return torch.baddbmm(b.unsqueeze(-2), h, w.transpose(1, 2)) if w.ndim == 3 else torch.addmm(b, h, w.t())
+
+
+def _weight_grad(gz: torch.Tensor, hin: torch.Tensor) -> torch.Tensor:
+    return torch.bmm(gz.transpose(1, 2), hin) if gz.ndim == 3 else gz.t() @ hin
+
+
+def _cat_bias(b: torch.Tensor | None, b2: torch.Tensor | None, w: torch.Tensor, w2: torch.Tensor) -> torch.Tensor | None:
+    """The two streams' biases as one (zeros for a stream without one)."""
+    if b is None and b2 is None:
+        return None
+    b = b if b is not None else w.new_zeros(w.shape[:-1])
+    b2 = b2 if b2 is not None else w2.new_zeros(w2.shape[:-1])
+    return torch.cat([b, b2], -1)
+
+
+class ForwardCache(NamedTuple):
+    """What :meth:`MLPKernel.backward` needs from a :meth:`MLPKernel.forward`."""
+
+    activations: list[torch.Tensor]  # each layer's input, then the output
+    norms: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]  # layer -> LayerNorm input, mean, rstd
+
+
+class MLPKernel:
+    """Forward and backward of a ``Linear`` / ``LayerNorm`` / activation MLP, computed by hand.
+
+    Built from a module with :meth:`from_module`: an ``nn.Sequential`` of ``Linear [->
+    LayerNorm] [-> ELU(alpha=1) / ReLU / Tanh]`` groups (the text critic), or a module that
+    describes itself with a ``kernel_layers()`` method returning :class:`KernelLayer` s (the
+    authors' two-stream critic, :class:`~torchrl_sc.agents.ddpg.TwoStreamCritic`), possibly
+    inside TensorDictModule / ValueOperator wrappers; ``None`` otherwise (callers then keep
+    the autograd path). Works on one network (``weight [out, in]``) or a stack of them
     (``weight [m, out, in]``, TD3's twin critics) and reads the parameters from the
     network's parameter TensorDict (``loss.value_network_params`` ...).
 
     Args:
-        layers: ``(weight_key, bias_key | None, activation_type | None)`` per linear layer.
+        layers: the layers, input to output.
 
     Examples:
         >>> from torchrl_sc.agents.ddpg import make_critic
         >>> from tensordict import TensorDict
-        >>> critic = make_critic(11, 3)
+        >>> critic = make_critic(11, 3)  # the authors' critic: state / action streams, LayerNorm
         >>> kernel = MLPKernel.from_module(critic)
         >>> params = TensorDict.from_module(critic)
-        >>> x = torch.randn(5, 14)
-        >>> q, cache = kernel.forward(kernel.weights(params), x)
-        >>> torch.allclose(q, critic.module(x), atol=1e-5)
+        >>> obs, action = torch.randn(5, 11), torch.randn(5, 3)
+        >>> q, cache = kernel.forward(kernel.weights(params), torch.cat([obs, action], -1))
+        >>> torch.allclose(q, critic.module(obs, action), atol=1e-5)
         True
     """
 
-    def __init__(self, layers: list[tuple[tuple, tuple | None, type | None]]) -> None:
-        self.layers = layers
+    def __init__(self, layers: Sequence[KernelLayer]) -> None:
+        if not layers:
+            raise ValueError("layers: at least one layer is needed")
+        if any(layer.stream is not None for layer in layers[1:]) or (layers[0].stream and (layers[0].norm or len(layers) == 1)):
+            raise ValueError("layers: only the first layer may have a second input stream, without norm, and followed by a layer")
+        self.layers = list(layers)
+        self._start = [0]  # each layer's first slot in weights()
+        for layer in self.layers:
+            self._start.append(self._start[-1] + len(layer.param_keys()))
 
     @classmethod
     def from_module(cls, module: nn.Module) -> MLPKernel | None:
-        """The kernel of ``module`` (an ``nn.Sequential`` or a TensorDict module around one),
-        or ``None`` if it has other layers (LayerNorm, dropout, custom modules ...)."""
-        found = _sequential(module)
+        """The kernel of ``module``, or ``None`` if its architecture is not supported."""
+        # the method looked up on the class: TensorDictModule forwards unknown attributes to
+        # the module it wraps, which would hide the wrapper's parameter prefix
+        found = _unwrap(module, lambda m: isinstance(m, nn.Sequential) or callable(getattr(type(m), "kernel_layers", None)))
         if found is None:
             return None
-        seq, prefix = found
-        layers: list[list] = []
-        for name, layer in seq.named_children():
-            if isinstance(layer, nn.Linear):
-                bias = (*prefix, name, "bias") if layer.bias is not None else None
-                layers.append([(*prefix, name, "weight"), bias, None])
-            elif type(layer) in _ACTS and layers and layers[-1][2] is None and not getattr(layer, "inplace", False):
-                if isinstance(layer, nn.ELU) and layer.alpha != 1.0:
-                    return None
-                layers[-1][2] = type(layer)
-            else:
-                return None
-        if not layers:
-            return None
-        return cls([tuple(entry) for entry in layers])
+        inner, prefix = found
+        layers = _sequential_layers(inner) if isinstance(inner, nn.Sequential) else inner.kernel_layers()
+        return cls([layer.prefixed(prefix) for layer in layers]) if layers else None
 
-    def weights(self, params: TensorDictBase) -> list[torch.Tensor]:
-        """``[w0, b0, w1, b1, ...]`` (``None`` for a missing bias), views into ``params``."""
-        out = []
-        for w, b, _ in self.layers:
-            out.append(params.get(w))
-            out.append(params.get(b) if b is not None else None)
+    def weights(self, params: TensorDictBase) -> list[torch.Tensor | None]:
+        """Every layer's :meth:`KernelLayer.param_keys` looked up in ``params`` (views;
+        ``None`` for a missing bias), in one flat list: the layout of the gradients of
+        :meth:`backward`."""
+        return [None if key is None else params.get(key) for layer in self.layers for key in layer.param_keys()]
+
+    def compute_weights(self, weights: list[torch.Tensor | None], dtype: torch.dtype | None) -> list[torch.Tensor | None]:
+        """``weights`` with the linear layers after the first in ``dtype`` (``None``: as
+        they are): the wide products of :meth:`forward_shared_prefix`. The first layer
+        (``obs + act`` inputs) and the LayerNorms stay as they are."""
+        if dtype is None:
+            return list(weights)
+        out = list(weights)
+        for i in range(1, len(self.layers)):
+            for j in (self._start[i], self._start[i] + 1):
+                out[j] = out[j].to(dtype) if out[j] is not None else None
         return out
 
+    def layer_weights(self, weights: list, i: int) -> tuple:
+        """Layer ``i``'s ``(w, b, w2, b2, norm_weight, norm_bias)`` (``None`` where absent)."""
+        s, layer = self._start[i], self.layers[i]
+        w, b = weights[s], weights[s + 1]
+        w2 = b2 = gamma = beta = None
+        if layer.stream is not None:
+            w2, b2 = weights[s + 2], weights[s + 3]
+        if layer.norm is not None:
+            gamma, beta = weights[self._start[i + 1] - 2], weights[self._start[i + 1] - 1]
+        return w, b, w2, b2, gamma, beta
+
     def forward(
-        self, weights: list[torch.Tensor], x: torch.Tensor, *, save: bool = True
-    ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        self, weights: list[torch.Tensor | None], x: torch.Tensor, *, save: bool = True
+    ) -> tuple[torch.Tensor, ForwardCache | None]:
         """Output for inputs ``x`` (``[B, in]``, or ``[m, B, in]`` for stacked weights; a
-        2-D ``x`` is shared by all ``m`` networks) and the activations the backward needs
-        (empty when ``save=False``). No autograd graph is built."""
-        cache: list[torch.Tensor] = []
+        2-D ``x`` is shared by all ``m`` networks) and what the backward needs (``None``
+        when ``save=False``). No autograd graph is built."""
+        cache = ForwardCache([], {}) if save else None
         h = x
         with torch.no_grad():
-            for i, (_, _, act) in enumerate(self.layers):
-                w, b = weights[2 * i], weights[2 * i + 1]
-                if save:
-                    cache.append(h)
+            for i, layer in enumerate(self.layers):
+                w, b, w2, b2, gamma, beta = self.layer_weights(weights, i)
+                if cache is not None:
+                    cache.activations.append(h)
                 stacked = w.ndim == 3
                 if stacked and h.ndim == 2:
                     h = h.expand(w.shape[0], *h.shape)
-                if act is nn.ELU:  # product, then bias + ELU in one pass (torchrl_sc.native)
-                    h = torch.bmm(h, w.transpose(1, 2)) if stacked else h @ w.t()
+                if w2 is not None:  # two streams on the input's column blocks, concatenated
+                    k = w.shape[-1]
+                    h, b = torch.cat([_mm(h[..., :k], w), _mm(h[..., k:], w2)], -1), _cat_bias(b, b2, w, w2)
+                elif layer.act is nn.ELU and layer.norm is None:
+                    h = _mm(h, w)  # the bias is added in the ELU pass
+                else:
+                    h, b = _linear(h, w, b), None
+                if layer.norm is not None:
+                    z, eps = h, layer.norm[2]
+                    if stacked:  # native_layer_norm's affine is one vector: the stack's by hand
+                        h, mean, rstd = torch.ops.aten.native_layer_norm(z, [z.shape[-1]], None, None, eps)
+                        h = torch.addcmul(beta.unsqueeze(-2), h, gamma.unsqueeze(-2))
+                    else:
+                        h, mean, rstd = torch.ops.aten.native_layer_norm(z, [z.shape[-1]], gamma, beta, eps)
+                    if cache is not None:
+                        cache.norms[i] = (z, mean, rstd)
+                if layer.act is nn.ELU:  # bias (if not added yet) + ELU in one pass (torchrl_sc.native)
                     bias_elu_(h, None if b is None else b.unsqueeze(-2) if stacked else b)
                     continue
-                if stacked:
-                    h = torch.baddbmm(b.unsqueeze(-2), h, w.transpose(1, 2)) if b is not None else torch.bmm(h, w.transpose(1, 2))
-                else:
-                    h = torch.addmm(b, h, w.t()) if b is not None else h @ w.t()
-                if act is not None:
-                    h = _ACTS[act][0](h)
-        if save:
-            cache.append(h)
+                if b is not None:
+                    h = h + (b.unsqueeze(-2) if stacked else b)
+                if layer.act is not None:
+                    h = _ACTS[layer.act][0](h)
+        if cache is not None:
+            cache.activations.append(h)
         return h, cache
-
-    def forward_shared_prefix(
-        self, weights: list[torch.Tensor], shared: torch.Tensor, per: torch.Tensor, *, workspace: dict | None = None
-    ) -> torch.Tensor:
-        """Output for the inputs ``cat([shared, per[i]], -1)`` of ``m`` groups at once, with
-        the first layer's part for ``shared`` computed once: ``shared`` ``[B, s]`` (e.g. the
-        evaluation states, the same for every actor), ``per`` ``[m, B, p]`` (each actor's
-        actions). Returns ``[m, B, out]``; no autograd, no cache (surrogate fitness).
-
-        Mixed precision: the first layer runs in its weights' dtype (its product is tiny:
-        ``s + p`` inputs) and writes its activations in the second layer's weight dtype;
-        from there each layer runs in its weights' dtype. With float32 inputs and first
-        layer and bfloat16 later layers (:class:`~torchrl_sc.fitness.CriticFitness` with
-        ``dtype=torch.bfloat16``) only the wide products are bfloat16.
-
-        ``workspace``: a dict kept by the caller across calls of the same shapes; the
-        activations are then written into buffers allocated once and the activations run in
-        place. Fresh multi-MB tensors per call cost page faults that made the element-wise
-        layers ~2x slower on the reference machine. The returned tensor may be one of those
-        buffers: use it before the next call with the same workspace. When the network ends
-        in ELU -> ``Linear(., 1)`` (the paper's critic) the last two layers are one native
-        pass (:func:`~torchrl_sc.native.bias_elu_linear`) and the output is float32 for any
-        compute dtype.
-        """
-        w0, b0 = weights[0], weights[1]
-        if w0.ndim != 2:
-            raise ValueError("forward_shared_prefix needs unstacked weights")
-        ws = workspace if workspace is not None else {}
-
-        def buffer(name: str, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
-            key = (name, shape, dtype)
-            buf = ws.get(key)
-            if buf is None:
-                buf = ws[key] = torch.empty(shape, dtype=dtype)
-            return buf
-
-        split = shared.shape[-1]
-        m, rows = per.shape[0], per.shape[1]
-        # the activations take the dtype of the layer that reads them (the last layer's
-        # input dtype for a one-layer network)
-        hidden = weights[2].dtype if len(self.layers) > 1 else w0.dtype
-        with torch.no_grad():
-            base = torch.addmm(b0, shared, w0[:, :split].t()) if b0 is not None else shared @ w0[:, :split].t()
-            h = buffer("z0", (m * rows, w0.shape[0]), hidden)
-            # the actions' few columns are multiply-adds in the activation pass (native)
-            first_layer(base, per.reshape(m * rows, -1), w0[:, split:], _ACT_NAMES[self.layers[0][2]], h)
-            last = len(self.layers) - 1
-            for i in range(1, len(self.layers)):
-                w, b = weights[2 * i], weights[2 * i + 1]
-                out = buffer(f"z{i}", (m * rows, w.shape[0]), h.dtype)
-                act = self.layers[i][2]
-                if act is nn.ELU and i == last - 1 and self.layers[last][2] is None and weights[2 * last].shape[0] == 1:
-                    # the last hidden layer and the one-output layer (Q): bias + ELU + dot
-                    # in one read of the activations, the output in float32
-                    torch.mm(h, w.t(), out=out)
-                    q = bias_elu_linear(out, b, weights[2 * last], weights[2 * last + 1])
-                    return q.view(m, rows, 1)
-                if act is nn.ELU:  # the product, then bias + ELU in one pass
-                    torch.mm(h, w.t(), out=out)
-                    bias_elu_(out, b, scratch=buffer("elu", tuple(out.shape), out.dtype))
-                else:
-                    if b is not None:
-                        torch.addmm(b, h, w.t(), out=out)
-                    else:
-                        torch.mm(h, w.t(), out=out)
-                    _activate_(act, out)
-                h = out
-        return h.view(m, rows, -1)
 
     def backward(
         self,
-        weights: list[torch.Tensor],
-        cache: list[torch.Tensor],
+        weights: list[torch.Tensor | None],
+        cache: ForwardCache,
         grad_out: torch.Tensor,
         *,
         weight_rows: int | None = None,
@@ -277,57 +347,73 @@ class MLPKernel:
             weight_rows: only the first ``weight_rows`` rows (along the batch dim) count
                 towards the weight gradients (``None``: all rows).
             input_rows, input_cols: rows / input columns whose input gradient is returned
-                (``None`` rows: no input gradient).
+                (``None`` rows: no input gradient; ``input_cols`` a slice with step 1).
             weight_grads: ``False`` computes only the input gradient.
 
         Returns:
             the weight gradients (same layout as ``weights``; ``None`` when not computed) and
             the input gradient (or ``None``).
         """
-        n = len(self.layers)
-        grads: list[torch.Tensor | None] = [None] * (2 * n)
+        grads: list[torch.Tensor | None] = [None] * self._start[-1]
         # without weight gradients only the input rows are carried through the layers
         sel = slice(None) if weight_grads or input_rows is None else input_rows
         g = grad_out if weight_grads else grad_out[..., sel, :]
-        if self.layers[-1][2] is not None:  # the activations' backward may write in place
+        if self.layers[-1].act is not None:  # the activations' backward may write in place
             g = g.clone()
         rows = slice(None) if weight_rows is None else slice(0, weight_rows)
+        acts = cache.activations
         with torch.no_grad():
-            for i in range(n - 1, -1, -1):
-                act = self.layers[i][2]
-                if act is not None:
-                    out = cache[i + 1] if weight_grads else cache[i + 1][..., sel, :]
-                    g = _ACTS[act][1](g, out)
-                w, b = weights[2 * i], weights[2 * i + 1]
+            for i in range(len(self.layers) - 1, -1, -1):
+                layer, s = self.layers[i], self._start[i]
+                w, b, w2, b2, gamma, beta = self.layer_weights(weights, i)
+                if layer.act is not None:
+                    g = _ACTS[layer.act][1](g, acts[i + 1][..., sel, :])
+                if layer.norm is not None:
+                    z, mean, rstd = (t[..., sel, :] for t in cache.norms[i])
+                    stacked = gamma.ndim == 2
+                    if weight_grads:
+                        xhat = (z[..., rows, :] - mean[..., rows, :]).mul_(rstd[..., rows, :])
+                        end = self._start[i + 1]
+                        grads[end - 2], grads[end - 1] = (g[..., rows, :] * xhat).sum(-2), g[..., rows, :].sum(-2)
+                    g = torch.ops.aten.native_layer_norm_backward(
+                        g * gamma.unsqueeze(-2) if stacked else g, z, [z.shape[-1]], mean, rstd,
+                        None if stacked else gamma, None, [True, False, False],
+                    )[0]
                 if weight_grads:
-                    gz, hin = g[..., rows, :], cache[i][..., rows, :]
-                    if w.ndim == 3:
-                        if hin.ndim == 2:
-                            hin = hin.expand(w.shape[0], *hin.shape)
-                        grads[2 * i] = torch.bmm(gz.transpose(1, 2), hin)
-                        if b is not None:
-                            grads[2 * i + 1] = gz.sum(-2)
-                    else:
-                        grads[2 * i] = gz.t() @ hin
-                        if b is not None:
-                            grads[2 * i + 1] = gz.sum(0)
+                    gz, hin = g[..., rows, :], acts[i][..., rows, :]
+                    if w.ndim == 3 and hin.ndim == 2:
+                        hin = hin.expand(w.shape[0], *hin.shape)
+                    parts = [(s, gz, hin)]
+                    if w2 is not None:  # each stream from its own input columns and outputs
+                        k, o = w.shape[-1], w.shape[-2]
+                        parts = [(s, gz[..., :o], hin[..., :k]), (s + 2, gz[..., o:], hin[..., k:])]
+                    for slot, gp, hp in parts:
+                        grads[slot] = _weight_grad(gp, hp)
+                        if weights[slot + 1] is not None:
+                            grads[slot + 1] = gp.sum(-2)
                 if i > 0:
-                    g = torch.bmm(g, w) if w.ndim == 3 else g @ w
+                    g = _mm_t(g, w)
             if input_rows is None:
                 return grads, None
-            gi = g[..., input_rows, :] if weight_grads else g
-            w0 = weights[0] if input_cols is None else weights[0][..., input_cols]
-            gx = torch.bmm(gi, w0) if w0.ndim == 3 else gi @ w0
+            gx = self._input_grad(weights, g[..., input_rows, :] if weight_grads else g, input_cols)
         return grads, gx
 
-
-def _activate_(act: type | None, h: torch.Tensor) -> None:
-    """Apply a Tanh / ReLU activation in place (ELU layers go through
-    :func:`~torchrl_sc.native.bias_elu_` with their bias)."""
-    if act is nn.Tanh:
-        h.tanh_()
-    elif act is nn.ReLU:
-        h.relu_()
+    def _input_grad(self, weights: list, g: torch.Tensor, cols: slice | None) -> torch.Tensor:
+        """The gradient w.r.t. the input columns ``cols`` from the first layer's output
+        gradient ``g`` (for two streams, only the streams those columns feed)."""
+        w, _, w2, _, _, _ = self.layer_weights(weights, 0)
+        if w2 is None:
+            return _mm_t(g, w if cols is None else w[..., cols])
+        k, o = w.shape[-1], w.shape[-2]
+        start, stop, step = (cols or slice(None)).indices(k + w2.shape[-1])
+        if step != 1:
+            raise ValueError(f"input_cols must be a slice with step 1, got {cols!r}")
+        parts = []
+        if start < k:
+            parts.append(_mm_t(g[..., :o], w[..., start:min(stop, k)]))
+        if stop > k:
+            parts.append(_mm_t(g[..., o:], w2[..., max(start - k, 0):stop - k]))
+        return parts[0] if len(parts) == 1 else torch.cat(parts, -1)
 
 
 def mlp_function(net: nn.Sequential, params: TensorDictBase, prefix: tuple[str, ...] = ()) -> Callable[[torch.Tensor], torch.Tensor]:

@@ -2,8 +2,10 @@
 
 * actor: :func:`~torchrl_sc.population.make_actor` (64-64 tanh, LayerNorm option), with the
   output layer scaled by 0.1 at init as in ERL's RL actor;
-* critic: ``Q(s, a)``, ``concat(s, a) -> 400 -> 300 -> 1`` with ELU (Section 5.2), output
-  layer scaled by 0.1 at init (ERL);
+* critic: ``Q(s, a)``, by default the authors' code's :class:`TwoStreamCritic` (state and
+  action streams of 200, concatenated, ``-> 300`` with LayerNorm -> 1, ELU); ``critic="text"``
+  gives Section 5.2's ``concat(s, a) -> 400 -> 300 -> 1`` ELU MLP; output layer scaled by
+  0.1 at init (ERL) in both;
 * loss: :class:`torchrl.objectives.DDPGLoss` with a target actor and a target critic, TD(0)
   targets with ``gamma = 0.99``, bootstrapping cut only on *termination* (not time-limit
   truncation);
@@ -17,8 +19,10 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Literal
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
@@ -28,37 +32,127 @@ from torchrl.trainers import OptimizationStepper, Trainer
 
 from torchrl_sc.agents.fused import FusedStepperMixin
 from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.kernels import KernelLayer
 from torchrl_sc.optim import ForeachSoftUpdate, make_adam, optimizer_step
 from torchrl_sc.population import make_actor
 
-__all__ = ["DDPGAgent", "DDPGOptimizationStepper", "make_critic"]
+__all__ = ["CriticArch", "DDPGAgent", "DDPGOptimizationStepper", "TwoStreamCritic", "make_critic"]
+
+
+class TwoStreamCritic(nn.Module):
+    """The critic ``Q(s, a)`` of the authors' code (SERL ``core/ddpg.py``, the same in ERL's
+    and PDERL's), which produced the paper's numbers (Table 2's ``400, 300`` critic; the
+    architecture behind Appendix C / Table 6's ``C_f``)::
+
+        h = cat([elu(state_embed(s)), elu(action_embed(a))])   # 200 + 200
+        q = out(elu(norm(hidden(h))))                          # 400 -> 300 -> 1
+
+    ``norm`` is ``nn.LayerNorm(300)`` (``use_ln=True`` there). The authors' LayerNorm is
+    their own ``gamma * (x - mean) / (std + 1e-6) + beta`` with the *unbiased* standard
+    deviation added to epsilon, where ``nn.LayerNorm`` divides by ``sqrt(biased variance +
+    1e-5)``: the same normalisation up to a factor ``sqrt((n - 1) / n)`` (0.998 for 300
+    features) and the epsilon's placement. The output layer's initial weight and bias are
+    scaled by ``out_scale`` (``0.1`` there).
+
+    Args:
+        obs_dim, action_dim: input sizes.
+
+    Keyword Args:
+        embed_width: width of each stream (200).
+        hidden_width: width of the hidden layer (300).
+        layer_norm: the LayerNorm after the hidden layer (``False``: none).
+        out_scale: scale of the output layer's initial parameters (``None``: PyTorch's init).
+
+    Examples:
+        >>> q = TwoStreamCritic(11, 3)
+        >>> q(torch.zeros(5, 11), torch.zeros(5, 3)).shape
+        torch.Size([5, 1])
+        >>> [name for name, _ in q.named_parameters()][::2]
+        ['state_embed.weight', 'action_embed.weight', 'hidden.weight', 'norm.weight', 'out.weight']
+    """
+
+    def __init__(
+        self, obs_dim: int, action_dim: int, *, embed_width: int = 200, hidden_width: int = 300,
+        layer_norm: bool = True, out_scale: float | None = 0.1,
+    ) -> None:
+        super().__init__()
+        self.state_embed = nn.Linear(obs_dim, embed_width)
+        self.action_embed = nn.Linear(action_dim, embed_width)
+        self.hidden = nn.Linear(2 * embed_width, hidden_width)
+        self.norm = nn.LayerNorm(hidden_width) if layer_norm else None
+        self.out = nn.Linear(hidden_width, 1)
+        if out_scale is not None:
+            with torch.no_grad():
+                self.out.weight.mul_(out_scale)
+                self.out.bias.mul_(out_scale)
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        h = torch.cat([F.elu(self.state_embed(observation)), F.elu(self.action_embed(action))], -1)
+        h = self.hidden(h)
+        if self.norm is not None:
+            h = self.norm(h)
+        return self.out(F.elu(h))
+
+    def kernel_layers(self) -> list[KernelLayer]:
+        """This architecture for :class:`~torchrl_sc.kernels.MLPKernel` (the fused updates
+        and the surrogate's kernel path)."""
+        norm = None if self.norm is None else (("norm", "weight"), ("norm", "bias"), self.norm.eps)
+        return [
+            KernelLayer(("state_embed", "weight"), ("state_embed", "bias"), nn.ELU,
+                        stream=(("action_embed", "weight"), ("action_embed", "bias"))),
+            KernelLayer(("hidden", "weight"), ("hidden", "bias"), nn.ELU, norm=norm),
+            KernelLayer(("out", "weight"), ("out", "bias")),
+        ]
+
+
+CriticArch = Literal["authors", "text"]
 
 
 def make_critic(
     obs_dim: int,
     action_dim: int,
     *,
+    arch: CriticArch = "authors",
     hidden: Sequence[int] = TABLE2.critic_hidden,
     out_scale: float | None = 0.1,
 ) -> ValueOperator:
-    """The paper's critic ``Q(s, a)``: ``concat(s, a) -> 400 -> 300 -> 1``, ELU.
+    """The critic ``Q(s, a)`` as a TorchRL :class:`~torchrl.modules.ValueOperator` reading
+    ``observation`` and ``action`` and writing ``state_action_value``.
 
-    Returns a TorchRL :class:`~torchrl.modules.ValueOperator` reading ``observation`` and
-    ``action`` and writing ``state_action_value``.
+    Args:
+        obs_dim, action_dim: env dimensions.
+
+    Keyword Args:
+        arch: ``"authors"`` (default): the authors' code's critic, :class:`TwoStreamCritic`
+            (state and action streams of ``hidden[0] / 2`` each, concatenated, then
+            ``hidden[1]`` with LayerNorm, ELU); ``"text"``: the paper's text (Section 5.2),
+            ``concat(s, a) -> hidden -> 1`` MLP with ELU.
+        hidden: widths (Table 2: ``400, 300``). For ``"authors"`` exactly two, the first
+            even: the concatenated streams' width and the hidden layer's.
+        out_scale: scale of the output layer's initial weight and bias (ERL: 0.1).
+
+    Raises:
+        ValueError: an unknown ``arch``, or ``hidden`` that does not fit it.
 
     Examples:
         >>> from tensordict import TensorDict
-        >>> q = make_critic(11, 3)
-        >>> q(TensorDict(observation=torch.zeros(5, 11), action=torch.zeros(5, 3), batch_size=[5]))[
-        ...     "state_action_value"].shape
+        >>> td = TensorDict(observation=torch.zeros(5, 11), action=torch.zeros(5, 3), batch_size=[5])
+        >>> make_critic(11, 3)(td)["state_action_value"].shape
         torch.Size([5, 1])
+        >>> type(make_critic(11, 3).module).__name__, type(make_critic(11, 3, arch="text").module).__name__
+        ('TwoStreamCritic', 'MLP')
     """
-    net = MLP(
-        in_features=obs_dim + action_dim,
-        out_features=1,
-        num_cells=list(hidden),
-        activation_class=nn.ELU,
-    )
+    hidden = tuple(hidden)
+    if arch == "authors":
+        if len(hidden) != 2 or hidden[0] % 2 or min(hidden) < 1:
+            raise ValueError(f"hidden must be two widths, the first even, for arch='authors', got {hidden}")
+        net: nn.Module = TwoStreamCritic(
+            obs_dim, action_dim, embed_width=hidden[0] // 2, hidden_width=hidden[1], out_scale=out_scale
+        )
+        return ValueOperator(net, in_keys=["observation", "action"])
+    if arch != "text":
+        raise ValueError(f"arch must be 'authors' or 'text', got {arch!r}")
+    net = MLP(in_features=obs_dim + action_dim, out_features=1, num_cells=list(hidden), activation_class=nn.ELU)
     if out_scale is not None:
         last = [m for m in net.modules() if isinstance(m, nn.Linear)][-1]
         with torch.no_grad():
@@ -190,7 +284,10 @@ class DDPGAgent:
     Keyword Args:
         actor_lr, critic_lr, gamma, tau: Table 2.
         layer_norm: actor LayerNorm (must match the population's actors for syncing).
-        critic_hidden: critic widths (Table 2: 400, 300).
+        critic: the critic's architecture, ``"authors"`` (default) or ``"text"``
+            (:func:`make_critic`'s ``arch``).
+        critic_hidden: critic widths (Table 2: 400, 300; for ``"authors"``: the two
+            streams' concatenated width, then the hidden layer's).
         critic_grad_clip: ERL clips the critic gradient norm at 10.
         fused, compile: how updates run (see :class:`DDPGOptimizationStepper`; default:
             the fused path for the paper's networks).
@@ -224,6 +321,7 @@ class DDPGAgent:
         gamma: float = TABLE2.gamma,
         tau: float = TABLE2.tau,
         layer_norm: bool = True,
+        critic: CriticArch = "authors",
         critic_hidden: Sequence[int] = TABLE2.critic_hidden,
         critic_grad_clip: float | None = TABLE2.critic_grad_clip,
         fused: bool | None = None,
@@ -233,7 +331,7 @@ class DDPGAgent:
         self.actor: TensorDictModule = make_actor(
             obs_dim, action_dim, layer_norm=layer_norm, out_scale=0.1
         )
-        self.critic = make_critic(obs_dim, action_dim, hidden=critic_hidden)
+        self.critic = make_critic(obs_dim, action_dim, arch=critic, hidden=critic_hidden)
         self.loss = DDPGLoss(self.actor, self.critic, delay_actor=True, delay_value=True)
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
         self.target_updater = ForeachSoftUpdate(self.loss, tau=tau)

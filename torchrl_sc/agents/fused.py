@@ -3,8 +3,9 @@ without the per-call module and TensorDict plumbing (``docs/performance.md``).
 
 :class:`FusedActorCritic` is built from a TorchRL loss (``DDPGLoss`` or ``TD3Loss``) whose
 actor is an ``nn.Sequential`` MLP (``Linear`` / ``LayerNorm`` / activations) and whose
-critic(s) are ``Linear`` / ELU / ReLU / Tanh MLPs reading ``(observation, action)``, the
-architectures of the paper. It reads and writes the loss's parameter TensorDicts (the same
+critic(s) read ``(observation, action)`` and are networks :class:`~torchrl_sc.kernels.MLPKernel`
+runs: the authors' two-stream critic with its LayerNorm (the default) and the text's MLP
+(:func:`~torchrl_sc.agents.ddpg.make_critic`). It reads and writes the loss's parameter TensorDicts (the same
 ``nn.Parameter`` objects the optimisers, target updaters, population sync and surrogate
 use), so the fused steppers in :mod:`~torchrl_sc.agents.ddpg` / :mod:`~torchrl_sc.agents.td3`
 are drop-in: ``fused=False`` runs the TorchRL loss instead, and the tests check that both
@@ -70,7 +71,7 @@ class FusedActorCritic:
             entry = self._cache[key] = (params, build(params))
         return entry[1]
 
-    def critic_weights(self, critic_params: TensorDictBase) -> list[torch.Tensor]:
+    def critic_weights(self, critic_params: TensorDictBase) -> list[torch.Tensor | None]:
         """``self.critic.weights(critic_params)``, looked up once per TensorDict."""
         return self._cached("critic", critic_params, self.critic.weights)
 
@@ -99,6 +100,9 @@ class FusedActorCritic:
         if getattr(loss, "loss_function", "l2") != "l2" or not isinstance(getattr(loss, "_value_estimator", None), TD0Estimator):
             return None
         obs_dim = layers[0].in_features
+        first = kernel.layers[0]
+        if first.stream is not None and critic_network.get_parameter(".".join(first.weight)).shape[-1] != obs_dim:
+            return None  # the critic's state stream must read exactly the observation columns
         return cls(loss, seq, prefix, kernel, obs_dim)
 
     def unpack(self, batch: TensorDictBase) -> tuple[torch.Tensor, ...] | None:
@@ -139,9 +143,9 @@ class FusedActorCritic:
             q2 = q2.min(0).values
         return reward + self.gamma * (~terminated).to(q2.dtype) * q2
 
-    def first_critic_weights(self, critic_params: TensorDictBase) -> list[torch.Tensor]:
+    def first_critic_weights(self, critic_params: TensorDictBase) -> list[torch.Tensor | None]:
         """The weights of the critic (of the first one, for stacked critics)."""
-        def build(params: TensorDictBase) -> list[torch.Tensor]:
+        def build(params: TensorDictBase) -> list[torch.Tensor | None]:
             weights = self.critic.weights(params)
             if weights[0].ndim == 3:
                 weights = [w[0] if w is not None else None for w in weights]
@@ -150,7 +154,7 @@ class FusedActorCritic:
         return self._cached("first_critic", critic_params, build)
 
     def action_gradient(
-        self, weights: list[torch.Tensor], obs: torch.Tensor, action: torch.Tensor, grad_q: float
+        self, weights: list[torch.Tensor | None], obs: torch.Tensor, action: torch.Tensor, grad_q: float
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``Q(obs, action)`` and ``d(grad_q * sum Q) / d action`` with the critic fixed
         (what backpropagating an actor loss through a detached critic gives). ``obs`` /
@@ -165,7 +169,7 @@ class FusedActorCritic:
         return q.reshape(*lead, 1), grad_action.reshape(*lead, -1)
 
     @staticmethod
-    def set_grads(weights: list[torch.Tensor], grads: list[torch.Tensor | None]) -> None:
+    def set_grads(weights: list[torch.Tensor | None], grads: list[torch.Tensor | None]) -> None:
         for p, g in zip(weights, grads):
             if p is not None:
                 p.grad = g
@@ -181,8 +185,8 @@ class FusedStepperMixin:
         self._fused = None if fused is False else FusedActorCritic.from_loss(loss, critic_network)
         if fused and self._fused is None:
             raise ValueError(
-                "fused=True needs an MLP actor (Linear/LayerNorm/activations) and Linear/ELU|ReLU|Tanh "
-                "critics on (observation, action)"
+                "fused=True needs an MLP actor (Linear/LayerNorm/activations) and MLPKernel critics "
+                "(make_critic's) on (observation, action)"
             )
 
     @property

@@ -5,7 +5,8 @@ Fujimoto et al., "Addressing Function Approximation Error in Actor-Critic Method
 
 * actor: :func:`~torchrl_sc.population.make_actor` (the population's architecture, so the
   actor and the population can exchange parameters);
-* twin critics: :func:`~torchrl_sc.agents.ddpg.make_critic`, stacked by
+* twin critics: :func:`~torchrl_sc.agents.ddpg.make_critic` with ``arch="text"``
+  (``concat(s, a) -> 400 -> 300 -> 1``, as in CEM-RL's TD3), stacked by
   :class:`torchrl.objectives.TD3Loss` (``num_qvalue_nets=2``), target policy smoothing
   (noise 0.2 clipped at 0.5), clipped double-Q targets, MSE loss, TD(0), ``gamma = 0.99``;
 * delayed policy updates: :class:`TD3Stepper` is TorchRL's
@@ -202,7 +203,7 @@ class TD3Agent:
         policy_noise, noise_clip: target policy smoothing (0.2, 0.5).
         policy_delay: delayed policy updates (2).
         layer_norm: actor LayerNorm (must match the population for parameter exchange).
-        critic_hidden: critic widths (400, 300).
+        critic_hidden: critic widths (400, 300) of the ``concat(s, a)`` MLP.
         fused: fused critic / actor steps (see :class:`TD3Stepper`; default: fused for the
             paper's networks).
 
@@ -240,7 +241,8 @@ class TD3Agent:
     ) -> None:
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.actor: TensorDictModule = make_actor(obs_dim, action_dim, layer_norm=layer_norm)
-        critic = make_critic(obs_dim, action_dim, hidden=critic_hidden)
+        # CEM-RL's critic is the 400-300 MLP on concat(s, a) (its TD3 code), not ERL's two streams
+        critic = make_critic(obs_dim, action_dim, arch="text", hidden=critic_hidden)
         spec = Bounded(-1.0, 1.0, shape=(action_dim,))
         self.loss = TD3Loss(
             self.actor,
