@@ -2,7 +2,10 @@
 the same networks, batch and optimiser, in the same process (updates/s).
 
 Ours: ``DDPGAgent.update`` and ``TD3Agent.update`` as the trainers run them (the fused path
-on the TorchRL losses' parameters, ``torchrl_sc.agents.fused``), and, as a third figure,
+on the TorchRL losses' parameters, ``torchrl_sc.agents.fused``; DDPG with the critic of
+``--critic``: ``authors``, the default, the two-stream critic with LayerNorm of the
+authors' code, or ``text``, the paper's ``concat(s, a)`` MLP; TD3 always has CEM-RL's
+``text`` critic), and, as a third figure,
 the same agents with ``fused=False`` (TorchRL ``DDPGLoss`` / ``TD3Loss`` +
 ``TD3OptimizationStepper`` + ``SoftUpdate`` executed as written).
 Baseline: the same architectures as plain ``nn.Module`` s with a CleanRL-style update loop
@@ -16,8 +19,12 @@ TorchRL-loss path; the ratio is the median over repeats of each pair's ours / ba
 (this VM's speed drifts up to 2x within minutes, so rates from different moments do not
 compare), the ratio of the median rates is reported beside it.
 
-    python benchmarks/rl_update.py            # ~2 minutes
+    python benchmarks/rl_update.py            # ~2 minutes (quiet machine)
     python benchmarks/rl_update.py --quick
+    python benchmarks/rl_update.py --critic text
+
+Writes ``benchmarks/results/rl_update_<critic>[_quick].json`` (``rl_update.json`` holds the
+last run before the option existed, on the text critic).
 """
 
 from __future__ import annotations
@@ -29,36 +36,34 @@ import sys
 import time
 
 import torch
+import torch.nn.functional as F
 from _common import gemm_gflops, write_result
 from tensordict import TensorDict
 from torch import nn
 
 from torchrl_sc import DDPGAgent, TD3Agent
+from torchrl_sc.agents.ddpg import make_critic
+from torchrl_sc.flops import forward_flops
 from torchrl_sc.population import make_actor_net
 
 OBS, ACT = 11, 3  # Hopper-v5
 
 
-def critic_macs() -> int:
-    return (OBS + ACT) * 400 + 400 * 300 + 300
-
-
-def actor_macs() -> int:
-    return OBS * 64 + 64 * 64 + 64 * ACT
-
-
-def update_flops(batch: int, twin: bool, actor_step: float) -> float:
-    """Matmul FLOPs of one update (2 per MAC). Critic step: target actor fwd, target
-    critic fwd, critic fwd, critic bwd (2x fwd: input and weight grads), per critic. Actor
-    step: actor fwd + critic fwd, critic bwd to the input (1x) + actor bwd (2x)."""
-    c, a = critic_macs(), actor_macs()
+def update_flops(batch: int, twin: bool, actor_step: float, critic: str) -> float:
+    """Matmul FLOPs of one update (Appendix C's convention, :mod:`torchrl_sc.flops`).
+    Critic step: target actor fwd, target critic fwd, critic fwd, critic bwd (2x fwd: input
+    and weight grads), per critic. Actor step: actor fwd + critic fwd, critic bwd to the
+    input (1x) + actor bwd (2x)."""
+    c, a = forward_flops(make_critic(OBS, ACT, arch=critic)), forward_flops(make_actor_net(OBS, ACT))
     k = 2 if twin else 1
     critic_step = a + k * c + k * c + k * 2 * c
     actor = a + c + c + 2 * a
-    return 2 * batch * (critic_step + actor_step * actor)
+    return batch * (critic_step + actor_step * actor)
 
 
 class HandCritic(nn.Module):
+    """The text's ``concat(s, a) -> 400 -> 300 -> 1`` ELU critic."""
+
     def __init__(self) -> None:
         super().__init__()
         self.net = nn.Sequential(nn.Linear(OBS + ACT, 400), nn.ELU(), nn.Linear(400, 300), nn.ELU(), nn.Linear(300, 1))
@@ -67,13 +72,27 @@ class HandCritic(nn.Module):
         return self.net(torch.cat([s, a], -1))
 
 
+class HandAuthorsCritic(nn.Module):
+    """The authors' critic as their code writes it (SERL core/ddpg.py), with nn.LayerNorm."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.w_state_l1, self.w_action_l1 = nn.Linear(OBS, 200), nn.Linear(ACT, 200)
+        self.w_l2, self.lnorm2, self.w_out = nn.Linear(400, 300), nn.LayerNorm(300), nn.Linear(300, 1)
+
+    def forward(self, s, a):
+        out = torch.cat([F.elu(self.w_state_l1(s)), F.elu(self.w_action_l1(a))], -1)
+        return self.w_out(F.elu(self.lnorm2(self.w_l2(out))))
+
+
 class HandDDPG:
     """CleanRL-style DDPG update (ddpg_continuous_action.py), ERL's critic clipping."""
 
-    def __init__(self, twin: bool = False, policy_delay: int = 1, tau: float = 0.001) -> None:
+    def __init__(self, twin: bool = False, policy_delay: int = 1, tau: float = 0.001, critic: str = "text") -> None:
         self.actor = make_actor_net(OBS, ACT)
         self.actor_t = copy.deepcopy(self.actor)
-        self.qs = nn.ModuleList([HandCritic() for _ in range(2 if twin else 1)])
+        make = HandAuthorsCritic if critic == "authors" else HandCritic
+        self.qs = nn.ModuleList([make() for _ in range(2 if twin else 1)])
         self.qs_t = copy.deepcopy(self.qs)
         self.a_opt = torch.optim.Adam(self.actor.parameters(), lr=5e-5)
         self.q_opt = torch.optim.Adam(self.qs.parameters(), lr=5e-4)
@@ -137,12 +156,12 @@ def time_updates(step, n: int) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def bench(kind: str, batch: int, n: int, repeats: int, data) -> dict:
+def bench(kind: str, batch: int, n: int, repeats: int, data, critic: str) -> dict:
     gen = torch.Generator().manual_seed(0)
     size = data["s"].shape[0]
     if kind == "ddpg":
-        ours, loss_path = DDPGAgent(OBS, ACT), DDPGAgent(OBS, ACT, fused=False)
-        hand = HandDDPG(twin=False, policy_delay=1, tau=0.001)
+        ours, loss_path = DDPGAgent(OBS, ACT, critic=critic), DDPGAgent(OBS, ACT, critic=critic, fused=False)
+        hand = HandDDPG(twin=False, policy_delay=1, tau=0.001, critic=critic)
     else:
         ours, loss_path = TD3Agent(OBS, ACT), TD3Agent(OBS, ACT, fused=False)
         hand = HandDDPG(twin=True, policy_delay=2, tau=0.005)
@@ -185,6 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--critic", choices=["authors", "text"], default="authors", help="DDPG's critic (TD3: always text)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -193,10 +213,12 @@ def main(argv: list[str] | None = None) -> int:
     gemm = statistics.median(gemm_gflops() for _ in range(5))
     out: dict = {}
     for kind, batch, twin, actor_step in (("ddpg", 128, False, 1.0), ("td3", 100, True, 0.5)):
-        res = bench(kind, batch, n, repeats, data)
-        flops = update_flops(batch, twin, actor_step)
+        critic = args.critic if kind == "ddpg" else "text"
+        res = bench(kind, batch, n, repeats, data, critic)
+        flops = update_flops(batch, twin, actor_step, critic)
         bound = gemm * 1e9 / flops
         res.update({
+            "critic": critic,
             "batch": batch,
             "mflop_per_update": flops / 1e6,
             "gemm_bound_updates_per_s": bound,
@@ -204,13 +226,15 @@ def main(argv: list[str] | None = None) -> int:
             "hand_fraction_of_gemm_bound": res["hand_updates_per_s"] / bound,
         })
         out[kind] = res
-        print(f"{kind}: ours {res['ours_updates_per_s']:.0f}/s, TorchRL loss path {res['torchrl_loss_path_updates_per_s']:.0f}/s, "
+        print(f"{kind} ({critic} critic): ours {res['ours_updates_per_s']:.0f}/s, TorchRL loss path {res['torchrl_loss_path_updates_per_s']:.0f}/s, "
               f"hand-written {res['hand_updates_per_s']:.0f}/s, ratio {res['ratio']:.2f} (paired; of medians "
               f"{res['ratio_of_medians']:.2f}), GEMM-bound {bound:.0f}/s", flush=True)
     payload = {
         "ratio": out["ddpg"]["ratio"],
-        "ratio_definition": "our DDPG updates/s / hand-written eager PyTorch DDPG updates/s (same nets, batch 128, Adam), "
-                            "median over repeats of the ratio within each back-to-back pair; target >= 1.5",
+        "ratio_definition": f"our DDPG updates/s / hand-written eager PyTorch DDPG updates/s (same nets: the {args.critic} "
+                            "critic; batch 128, Adam), median over repeats of the ratio within each back-to-back pair; "
+                            "target >= 1.5",
+        "critic": args.critic,
         "td3_ratio": out["td3"]["ratio"],
         "fp32_gemm_gflops": gemm,
         "updates_per_repeat": n,
@@ -218,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
         "threads": args.threads,
         **out,
     }
-    path = write_result("rl_update_quick" if args.quick else "rl_update", payload)
+    path = write_result(f"rl_update_{args.critic}" + ("_quick" if args.quick else ""), payload)
     print(f"wrote {path}")
     return 0
 

@@ -15,8 +15,21 @@ forward passes. Measured, in the same process, medians of repeats:
 The bf16 ranking is compared with fp32 (Spearman) on a critic trained for a few thousand
 DDPG updates on real Hopper-v5 transitions of a random population (``--train-updates``).
 
+The critic is ``--critic``'s: ``authors`` (default; the authors' two-stream critic with
+LayerNorm, as ``DDPGAgent`` builds it) or ``text`` (the paper's ``concat(s, a)`` MLP).
+FLOPs are Appendix C's (:mod:`torchrl_sc.flops`: actor + critic forward per state-actor
+pair), the work the evaluation stands for; ``executed_gflop`` counts what our path
+multiplies (the state-only parts once per state: for the authors' critic the state stream
+and its half of the hidden product, so ours executes ~half the critic's nominal FLOPs and
+its fraction of the GEMM rate on nominal FLOPs can exceed 1; ``*_executed`` fractions use
+the executed FLOPs).
+
     python benchmarks/surrogate_eval.py            # n = 10, 20; k = 5,000, 50,000; Hopper and Ant
     python benchmarks/surrogate_eval.py --quick
+    python benchmarks/surrogate_eval.py --critic text --dtypes fp32
+
+Writes ``benchmarks/results/surrogate_eval_<critic>[_quick].json`` (``surrogate_eval.json``
+holds the last run before the option existed, on the text critic).
 """
 
 from __future__ import annotations
@@ -40,14 +53,27 @@ from torchrl_sc import (
     native,
     spearman,
 )
+from torchrl_sc.flops import forward_flops
 
 DIMS = {"Hopper-v5": (11, 3), "Ant-v5": (105, 8)}
+DTYPES = {"fp32": None, "bf16": torch.bfloat16}
 
 
-def flops(n: int, k: int, obs: int, act: int) -> float:
-    actor = obs * 64 + 64 * 64 + 64 * act
-    critic = (obs + act) * 400 + 400 * 300 + 300
-    return 2.0 * n * k * (actor + critic)
+def flops(n: int, k: int, obs: int, act: int, critic: str) -> float:
+    """Appendix C's FLOPs of Eq. 5: ``n * k`` actor and critic forward passes."""
+    return float(n * k * (forward_flops(make_actor(obs, act)) + forward_flops(make_critic(obs, act, arch=critic))))
+
+
+def executed_flops(n: int, k: int, obs: int, act: int, critic: str) -> float:
+    """The products our kernel path runs: what depends on the states alone once per state
+    (the first layer's state columns; for the authors' critic the state stream and its 200
+    columns of the 400 -> 300 product), the rest per state-actor pair."""
+    actor = forward_flops(make_actor(obs, act))
+    if critic == "authors":
+        per_state, per_pair = 2 * (obs * 200 + 200 * 300), 2 * (act * 200 + 200 * 300 + 300)
+    else:
+        per_state, per_pair = 2 * obs * 400, 2 * (act * 400 + 400 * 300 + 300)
+    return float(n * k * (actor + per_pair) + k * per_state)
 
 
 @torch.no_grad()
@@ -93,14 +119,14 @@ def timed_against_gemm(fn, gflop: float, dtype, repeats: int) -> tuple[float, ob
     return statistics.median(times), value, fractions, rates
 
 
-def trained_critic(updates: int, seed: int = 0):
+def trained_critic(updates: int, critic: str, seed: int = 0):
     """A DDPG critic trained on real Hopper-v5 transitions of a random population."""
     torch.manual_seed(seed)
     obs, act = DIMS["Hopper-v5"]
     pop = Population.from_factory(lambda: make_actor(obs, act), 10)
     res = PopulationCollector("Hopper-v5", seed=seed).evaluate(pop, trials=10)
     data = res.transitions
-    agent = DDPGAgent(obs, act)
+    agent = DDPGAgent(obs, act, critic=critic)
     gen = torch.Generator().manual_seed(seed)
     for _ in range(updates):
         agent.update(data[torch.randint(data.shape[0], (128,), generator=gen)])
@@ -112,25 +138,33 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--train-updates", type=int, default=3000)
+    parser.add_argument("--critic", choices=["authors", "text"], default="authors")
+    parser.add_argument("--dtypes", default="fp32,bf16",
+                        help="comma-separated subset of fp32,bf16 (bf16 is slow without hardware support)")
     args = parser.parse_args(argv)
+    dtypes = [d.strip() for d in args.dtypes.split(",") if d.strip()]
+    if not dtypes or any(d not in DTYPES for d in dtypes):
+        parser.error(f"--dtypes must be a comma-separated subset of fp32,bf16, got {args.dtypes!r}")
     torch.set_num_threads(1)
     torch.manual_seed(0)
     envs = ["Hopper-v5"] if args.quick else list(DIMS)
     ns = [10] if args.quick else [10, 20]
     ks = [5_000] if args.quick else [5_000, 50_000]
     repeats = 1 if args.quick else args.repeats
-    gemm = {"fp32": statistics.median(gemm_gflops(torch.float32) for _ in range(3)),
-            "bf16": statistics.median(gemm_gflops(torch.bfloat16) for _ in range(3))}
+    gemm = {d: statistics.median(gemm_gflops(DTYPES[d] or torch.float32, repeats=10 if d == "fp32" else 1)
+                                 for _ in range(3)) for d in dtypes}
     cases = []
     for env in envs:
         obs, act = DIMS[env]
-        critic = make_critic(obs, act)
+        critic = make_critic(obs, act, arch=args.critic)
         for n in ns:
             pop = Population.from_factory(lambda: make_actor(obs, act), n)
             for k in ks:
                 states = torch.randn(k, obs)
-                row = {"env": env, "n": n, "k": k, "gflop": flops(n, k, obs, act) / 1e9}
-                for name, dtype in (("fp32", None), ("bf16", torch.bfloat16)):
+                row = {"env": env, "n": n, "k": k, "gflop": flops(n, k, obs, act, args.critic) / 1e9,
+                       "executed_gflop": executed_flops(n, k, obs, act, args.critic) / 1e9}
+                for name in dtypes:
+                    dtype = DTYPES[name]
                     ours = CriticFitness(critic, k=k, dtype=dtype)
                     t_ours, f_ours, fractions, rates = timed_against_gemm(
                         lambda: ours(pop, states=states), row["gflop"], dtype, repeats
@@ -143,36 +177,43 @@ def main(argv: list[str] | None = None) -> int:
                         "gemm_bound_s": row["gflop"] / statistics.median(rates),
                         "ours_fraction_of_gemm": statistics.median(fractions),
                         "ours_fraction_of_gemm_per_repeat": fractions,
+                        "ours_fraction_of_gemm_executed": statistics.median(fractions) * row["executed_gflop"] / row["gflop"],
                         "speedup_vs_loop": t_loop / t_ours,
                         "max_abs_diff_vs_loop": float((f_ours - f_loop).abs().max()),
                     }
-                print(f"{env} n={n} k={k}: fp32 ours {row['fp32']['ours_s']:.3f}s loop {row['fp32']['loop_1024_s']:.3f}s "
-                      f"({row['fp32']['ours_fraction_of_gemm']:.0%} of GEMM); bf16 ours {row['bf16']['ours_s']:.3f}s "
-                      f"({row['bf16']['ours_fraction_of_gemm']:.0%} of bf16 GEMM)", flush=True)
+                print(f"{env} n={n} k={k}: " + "; ".join(
+                    f"{d} ours {row[d]['ours_s']:.3f}s loop {row[d]['loop_1024_s']:.3f}s "
+                    f"({row[d]['ours_fraction_of_gemm']:.0%} of {d} GEMM)" for d in dtypes), flush=True)
                 cases.append(row)
 
-    critic, states, pop = trained_critic(200 if args.quick else args.train_updates)
-    f32 = CriticFitness(critic, k=states.shape[0])(pop, states=states)
-    bf = CriticFitness(critic, k=states.shape[0], dtype=torch.bfloat16)(pop, states=states)
-    rho = spearman(bf, f32)
-    print(f"bf16 vs fp32 ranking on a trained critic: Spearman {rho:.3f}")
+    rho = None
+    if "bf16" in dtypes:
+        critic, states, pop = trained_critic(200 if args.quick else args.train_updates, args.critic)
+        f32 = CriticFitness(critic, k=states.shape[0])(pop, states=states)
+        bf = CriticFitness(critic, k=states.shape[0], dtype=torch.bfloat16)(pop, states=states)
+        rho = spearman(bf, f32)
+        print(f"bf16 vs fp32 ranking on a trained critic: Spearman {rho:.3f}")
     headline = max(cases, key=lambda r: (r["n"], r["k"], r["env"] == "Hopper-v5"))
+    main_dtype = "fp32" if "fp32" in dtypes else dtypes[0]
     payload = {
-        "ratio": headline["fp32"]["ours_fraction_of_gemm"],
-        "ratio_definition": f"fp32 CriticFitness time at the GEMM rate / measured time ({headline['env']}, n={headline['n']}, k={headline['k']}); target >= 0.6",
-        "bf16_fraction_of_gemm": headline["bf16"]["ours_fraction_of_gemm"],
-        "speedup_vs_loop_fp32": headline["fp32"]["speedup_vs_loop"],
+        "ratio": headline[main_dtype]["ours_fraction_of_gemm"],
+        "ratio_definition": f"{main_dtype} CriticFitness time at the GEMM rate / measured time, Appendix C FLOPs of the "
+                            f"{args.critic} critic ({headline['env']}, n={headline['n']}, k={headline['k']}); target >= 0.6",
+        "critic": args.critic,
+        "dtypes": dtypes,
+        "fraction_of_gemm_executed": headline[main_dtype]["ours_fraction_of_gemm_executed"],
+        "speedup_vs_loop": {d: headline[d]["speedup_vs_loop"] for d in dtypes},
+        "fraction_of_gemm_min": {d: min(r[d]["ours_fraction_of_gemm"] for r in cases) for d in dtypes},
+        "speedup_vs_loop_min": {d: min(r[d]["speedup_vs_loop"] for r in cases) for d in dtypes},
         "bf16_vs_fp32_spearman": rho,
-        "fp32_fraction_of_gemm_min": min(r["fp32"]["ours_fraction_of_gemm"] for r in cases),
-        "bf16_fraction_of_gemm_min": min(r["bf16"]["ours_fraction_of_gemm"] for r in cases),
-        "speedup_vs_loop_min": {d: min(r[d]["speedup_vs_loop"] for r in cases) for d in ("fp32", "bf16")},
         "native_kernels": native.available(),
-        "spearman_setup": {"critic_updates": 200 if args.quick else args.train_updates, "actors": len(pop), "states": states.shape[0]},
+        "spearman_setup": None if rho is None else {
+            "critic_updates": 200 if args.quick else args.train_updates, "actors": len(pop), "states": states.shape[0]},
         "gemm_gflops_at_start": gemm,
         "repeats": repeats,
         "cases": cases,
     }
-    path = write_result("surrogate_eval_quick" if args.quick else "surrogate_eval", payload)
+    path = write_result(f"surrogate_eval_{args.critic}" + ("_quick" if args.quick else ""), payload)
     print(f"wrote {path}")
     return 0
 
