@@ -30,16 +30,16 @@ buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(100_000), batch_size=1
 collector = PopulationCollector("Hopper-v5", seed=0)
 ga = ERLGeneticAlgorithm(N, 0.3)
 ic = IndividualControl(alpha=1.0, sigma=0.01, critic_fitness=CriticFitness(agent.critic, buffer, k=5_000),
-                       rl_actor=agent.actor, min_real_buffer=500)
+                       actor=pop, rl_actor=agent.actor, min_real_buffer=500)
 
 elite = None  # the best actor of the latest real evaluation
 for generation in range(6):
     if elite is not None and ic.warm():
         # Alg. 3: candidates around the RL actor, surrogate preselection, the elite kept
-        pre = ic(population_td(pop), pop, elite=elite)
-        pop = pre.population
-        kept = int(pre.kept[N:].sum())
-        print(f"  preselected: surrogate fitness {pre.td['fitness'].numpy().round(2)}, {kept} of {len(pre.candidates)} candidates kept")
+        td = ic(population_td(pop), elite=elite)  # a TensorDict module: population in, preselected out
+        pop = pop.with_params(td["params"])
+        print(f"  preselected: surrogate fitness {td['fitness'].numpy().round(2)}, "
+              f"{int(td['candidate'].sum())} of {len(ic.last_preselection.candidates)} candidates kept")
     res = collector.evaluate(pop, trials=1)          # real fitness of the n individuals
     elite = pop[[int(res.fitness.argmax())]]
     buffer.extend(res.transitions)

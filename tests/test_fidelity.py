@@ -180,12 +180,12 @@ def test_ic_with_too_few_candidates_or_no_actor_to_perturb_fails_clearly():
         _ic(alpha=0.05).make_candidates(pop, make_actor(4, 2))
     with pytest.raises(ConfigError, match="sc.alpha"):
         TrainConfig(algo="serl-i", sc=SCConfig(alpha=0.05)).validate()
-    ic = _ic()  # candidates="rl" but no RL actor: it used to perturb member 0 silently
+    ic = _ic(actor=pop)  # candidates="rl" but no RL actor: it used to perturb member 0 silently
     with pytest.raises(ValueError, match="rl_actor= .* or center="):
-        ic(population_td(pop), pop)
+        ic(population_td(pop))
     ic.critic_fitness.evaluation_memory = lambda replay_buffer=None: torch.randn(32, 4)
-    pre = ic(population_td(pop), pop, center=make_actor(4, 2))
-    assert len(pre.population) == 10 and pre.kept.shape == (20,)
+    out = ic(population_td(pop), center=make_actor(4, 2))
+    assert out.batch_size == (10,) and ic.last_preselection.kept.shape == (20,)
 
 
 def test_pderl_child_memory_is_the_parents_halves_shuffled():

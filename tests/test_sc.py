@@ -120,16 +120,18 @@ def test_ic_keeps_the_surrogates_top_n_minus_1_plus_the_elite():
     rl_actor = make_actor(obs_dim, act_dim)
     cf = CriticFitness(_analytic_critic(a_star), k=64)
     cf.evaluation_memory = lambda replay_buffer=None: states  # fixed evaluation states
-    ic = IndividualControl(alpha=1.0, sigma=0.5, critic_fitness=cf, rl_actor=rl_actor, seed=3)
+    ic = IndividualControl(alpha=1.0, sigma=0.5, critic_fitness=cf, rl_actor=rl_actor, actor=pop, seed=3)
     real_fitness = torch.arange(n, dtype=torch.float32)  # individual n-1 is the elite
     td = population_td(pop, fitness=real_fitness, real=torch.ones(n, dtype=torch.bool))
 
     gen_state = ic.generator.get_state()
-    pre = ic(td, pop)
-    out, new = pre.td, pre.population
+    out = ic(td)  # a TensorDict module: population TensorDict in, preselected one out
+    pre = ic.last_preselection
+    new = pre.population
     assert len(new) == n and out.batch_size == (n,)
     assert not out["real"].any()
     assert len(pre.candidates) == n and pre.kept.shape == (2 * n,) and int(pre.kept.sum()) == n - 1
+    torch.testing.assert_close(out["params"], new.params)
     # hand computation: rebuild the same candidates and rank the pool analytically
     ic.generator.set_state(gen_state)
     cands = ic.make_candidates(pop, rl_actor)
@@ -143,9 +145,12 @@ def test_ic_keeps_the_surrogates_top_n_minus_1_plus_the_elite():
     torch.testing.assert_close(pre.pool_fitness, f.float())
     assert torch.equal(pre.kept.nonzero().flatten().sort().values, top.sort().values)
     torch.testing.assert_close(pre.candidates.flat(), cands.flat())
+    assert torch.equal(out["pool_index"][: n - 1], top) and out["pool_index"][n - 1] == -1  # the elite
+    assert torch.equal(out["candidate"], out["pool_index"] >= n)
     # without protection: the best n of the pool
-    ic2 = IndividualControl(alpha=1.0, sigma=0.5, critic_fitness=cf, rl_actor=rl_actor, elite_protection=False, seed=3)
-    new2 = ic2(population_td(pop), pop).population
+    ic2 = IndividualControl(alpha=1.0, sigma=0.5, critic_fitness=cf, rl_actor=rl_actor, actor=pop, elite_protection=False, seed=3)
+    ic2(population_td(pop))
+    new2 = ic2.last_preselection.population
     top_n = torch.argsort(f, descending=True)[:n]
     torch.testing.assert_close(new2.flat(), pool.flat()[top_n])
 

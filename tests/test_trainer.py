@@ -135,7 +135,7 @@ def test_the_algorithm_table_covers_every_algo_and_family():
         for control, cls in (("generation", GenerationControl), ("individual", IndividualControl)):
             trainer = factory(env="Hopper-v5", frames=100, pop_size=4, progress_bar=False, control=control)
             assert ALGORITHMS[trainer.config.algo] == type(ALGORITHMS[trainer.config.algo])(family, control=control)
-            assert isinstance(trainer.control, cls) and trainer.collector.control is trainer.control
+            assert isinstance(trainer.control, cls) and trainer.collector.control.control is trainer.control
     with pytest.raises(ValueError, match="control: must be None, 'generation' or 'individual'"):
         make_erl_trainer(env="Hopper-v5", frames=100, control="both")
 

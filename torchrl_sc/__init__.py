@@ -9,7 +9,7 @@ from torchrl_sc.agents.td3 import TD3Agent, TD3Stepper
 from torchrl_sc.collectors.population import EvaluationResult, GaussianNoise, OUNoise, PopulationCollector
 from torchrl_sc.configs.presets import ENV_PRESETS, TABLE2, env_preset
 from torchrl_sc.configs.train import ConfigError, SCConfig, TrainConfig
-from torchrl_sc.control.controls import GenerationControl, IndividualControl, Preselection, SurrogateControl, population_td
+from torchrl_sc.control import ControlHook, GenerationControl, IndividualControl, Preselection, SurrogateControl, population_td
 from torchrl_sc.fitness.critic import CriticFitness
 from torchrl_sc.fitness.rank import spearman
 from torchrl_sc.envs.batched import BatchedGymEnv
@@ -48,6 +48,7 @@ __all__ = [
     "build_trainer",
     "BatchedGymEnv",
     "ConfigError",
+    "ControlHook",
     "CriticFitness",
     "GenerationControl",
     "IndividualControl",

@@ -200,6 +200,19 @@ class Population:
         out._vmapped_each = torch.vmap(out._call, (0, 0))
         return out
 
+    def with_params(self, params: TensorDictBase) -> Population:
+        """A population of this architecture holding ``params`` (a TensorDict ``[m]`` with
+        the structure of :attr:`params`; not copied; no genetic memory).
+
+        Examples:
+            >>> pop = Population.from_factory(lambda: make_actor(3, 1), n=4)
+            >>> len(pop.with_params(pop.params[:2]))
+            2
+        """
+        if params.batch_dims != 1 or set(params.keys(True, True)) != set(self.params.keys(True, True)):
+            raise ValueError("params: must be a TensorDict [m] with the keys of this population's params")
+        return self._new(params)
+
     def __getitem__(self, index: int | slice | Sequence[int] | torch.Tensor) -> Population:
         """Index selection: a new population holding a copy of the selected rows."""
         if isinstance(index, int):

@@ -1,1 +1,29 @@
-"""Model-management strategies of SC: generation- and individual-based control."""
+"""The model-management strategies of SC (Section 4.2): when to trust the surrogate.
+
+* :class:`GenerationControl` (Alg. 2): with probability ``x`` a whole generation is ranked
+  by the surrogate instead of the environment; elite protection after such a generation.
+* :class:`IndividualControl` (Alg. 3, Appendix B): ``int(alpha * n)`` candidates around
+  the RL actor (or the best actor, or samples of CEM's distribution); the surrogate keeps
+  the best ``n - 1`` of population + candidates, the recorded elite is added, and that
+  population is evaluated for real.
+
+Both are TensorDict modules over a population TensorDict (:func:`population_td`), usable
+in a :class:`~tensordict.nn.TensorDictSequential`, and attach to a trainer through
+:class:`ControlHook` (``control.register(trainer)``). Not attaching one gives the plain
+hybrid.
+"""
+
+from torchrl_sc.control.base import MIN_REAL_BUFFER, SurrogateControl, population_td
+from torchrl_sc.control.generation import GenerationControl
+from torchrl_sc.control.hook import ControlHook
+from torchrl_sc.control.individual import IndividualControl, Preselection
+
+__all__ = [
+    "MIN_REAL_BUFFER",
+    "ControlHook",
+    "GenerationControl",
+    "IndividualControl",
+    "Preselection",
+    "SurrogateControl",
+    "population_td",
+]

@@ -24,7 +24,7 @@ from torchrl_sc.agents.ddpg import DDPGAgent
 from torchrl_sc.agents.td3 import TD3Agent
 from torchrl_sc.collectors.population import GaussianNoise, OUNoise, PopulationCollector
 from torchrl_sc.configs.train import TrainConfig
-from torchrl_sc.control.controls import GenerationControl, IndividualControl
+from torchrl_sc.control import GenerationControl, IndividualControl
 from torchrl_sc.envs.batched import check_env_id
 from torchrl_sc.evolution.cem import SepCEM
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm

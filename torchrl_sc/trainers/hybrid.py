@@ -174,7 +174,7 @@ class GenerationCollector:
         self.last_evaluation: EvaluationResult | None = None
         self.last_rollout: EvaluationResult | None = None
         self._empty: TensorDictBase | None = None  # a 0-row batch, for frame-less generations
-        self.control: Any = None  # a surrogate control (GenerationControl / IndividualControl)
+        self.control: Any = None  # a ControlHook: the SC control steering the evaluation
 
     def evaluate_population(self) -> TensorDictBase | None:
         """Rank this generation's population: by the attached control if any, else real."""
@@ -290,7 +290,7 @@ class HybridTrainer(Trainer):
         evolution: the :class:`EvolutionHook` (set when one registers).
         rl_sync: the :class:`RLSyncHook`, test_hook: the :class:`TestEpisodesHook`,
             log_hook: the :class:`GenerationLogHook`, control: the SC control
-            (:class:`~torchrl_sc.control.controls.SurrogateControl`), genetic_memory,
+            (:class:`~torchrl_sc.control.base.SurrogateControl`), genetic_memory,
             cem_actor_steps: the family hooks; each ``None`` until registered.
         updates_done: gradient updates so far; test_frames: frames of test episodes
             (never counted in ``collected_frames``).

@@ -1,0 +1,236 @@
+"""What the two SC controls share (Section 4.2): the surrogate, its warm-up, the elite
+record, the accuracy bookkeeping and the TensorDict-module protocol.
+
+A control is a :class:`~tensordict.nn.TensorDictModuleBase` over a *population
+TensorDict* ``[n]`` (:func:`population_td`): it reads the stacked ``"params"`` and writes
+``"fitness"`` and a boolean ``"real"`` (keys renamable with :meth:`SurrogateControl.set_keys`,
+as TorchRL's objectives do). It is attached to a trainer by the thin
+:class:`~torchrl_sc.control.hook.ControlHook` adapter (:meth:`SurrogateControl.register`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+
+from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.fitness.critic import CriticFitness
+from torchrl_sc.fitness.rank import spearman
+from torchrl_sc.population import Population
+
+__all__ = ["MIN_REAL_BUFFER", "SurrogateControl", "population_td"]
+
+# The authors' scripts force a real evaluation while the buffer holds <= 1,000 transitions.
+MIN_REAL_BUFFER = 1_000
+
+
+def population_td(population: Population, fitness: torch.Tensor | None = None, real: torch.Tensor | None = None) -> TensorDictBase:
+    """A population as a TensorDict ``[n]``: ``"params"``, and ``"fitness"`` / ``"real"``.
+
+    Examples:
+        >>> from torchrl_sc.population import make_actor
+        >>> pop = Population.from_factory(lambda: make_actor(3, 1), n=4)
+        >>> population_td(pop, fitness=torch.arange(4.0)).batch_size
+        torch.Size([4])
+    """
+    n = len(population)
+    td = TensorDict({"params": population.params}, batch_size=[n])
+    if fitness is not None:
+        td.set("fitness", torch.as_tensor(fitness, dtype=torch.float32).reshape(n))
+    if real is not None:
+        td.set("real", torch.as_tensor(real, dtype=torch.bool).reshape(n))
+    return td
+
+
+class SurrogateControl(TensorDictModuleBase):
+    """What GC and IC share: the surrogate, warm-up, elite record, statistics, keys.
+
+    Args:
+        critic_fitness: the :class:`~torchrl_sc.fitness.critic.CriticFitness` surrogate (it
+            may be ``None`` when the control is attached to a trainer: one is built from the
+            trainer's critic and replay buffer with ``k``).
+
+    Keyword Args:
+        actor: the actors' architecture (an actor module, or a :class:`Population` whose
+            architecture is used), needed to run the ``"params"`` of a population
+            TensorDict; taken from the trainer's population when attached.
+        k: evaluation-memory size when the surrogate is built here (Section 5.2: 50,000).
+        min_real_buffer: real evaluation is forced while the buffer holds at most this
+            many transitions (authors' code: 1,000).
+        elite_protection: keep the best actor of the latest real evaluation (Section 4.2.3);
+            switch off for the Fig. 7 ablation.
+        track_accuracy: also score what is evaluated for real with the surrogate, for
+            ``sc/spearman`` (Eq. 6, Fig. 3). Not part of SC (the authors' scripts do not
+            do it): its cost is timed apart (``time/accuracy``, ``sc/accuracy_time``) from
+            the control's own surrogate work (``time/surrogate``, ``sc/eval_time``).
+        seed: seeds the control's own random stream.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys of the population TensorDict (renamable with :meth:`set_keys`).
+
+        Attributes:
+            params: the stacked actor parameters (read).
+            fitness: the fitness (written: surrogate or, for a real generation, left for
+                the real evaluation).
+            real: whether ``fitness`` is (to be) a real evaluation (written).
+        """
+
+        params: NestedKey = "params"
+        fitness: NestedKey = "fitness"
+        real: NestedKey = "real"
+
+    def __init__(
+        self,
+        critic_fitness: CriticFitness | None = None,
+        *,
+        actor: nn.Module | Population | None = None,
+        k: int = TABLE2.eval_memory_k,
+        min_real_buffer: int = MIN_REAL_BUFFER,
+        elite_protection: bool = True,
+        track_accuracy: bool = True,
+        seed: int | None = None,
+    ) -> None:
+        if not isinstance(k, int) or isinstance(k, bool) or k < 1:
+            raise ValueError(f"sc.k must be an integer >= 1, got {k!r}")
+        if not isinstance(min_real_buffer, int) or isinstance(min_real_buffer, bool) or min_real_buffer < 0:
+            raise ValueError(f"min_real_buffer must be an integer >= 0, got {min_real_buffer!r}")
+        super().__init__()
+        self.critic_fitness = critic_fitness
+        self.k = k
+        self.min_real_buffer = min_real_buffer
+        self.elite_protection = bool(elite_protection)
+        self.track_accuracy = bool(track_accuracy)
+        self.rng = np.random.default_rng(seed)
+        self.generator = torch.Generator().manual_seed(int(self.rng.integers(2**62)))
+        self.tensor_keys = self._AcceptedKeys()
+        self._update_keys()
+        self.template: Population | None = None
+        if actor is not None:
+            self.set_actor(actor)
+        self.surrogate_generations = 0
+        self.real_generations = 0
+        self.frames_saved = 0.0
+        self.eval_time = 0.0
+        self.accuracy_time = 0.0
+        self.surrogate_calls = 0
+        self.last_spearman = float("nan")
+        self.real_eval_frames: list[int] = []
+
+    # ------------------------------------------------------------------ keys
+    def set_keys(self, **kwargs: NestedKey) -> SurrogateControl:
+        """Rename the population TensorDict's keys (``params``, ``fitness``, ``real``).
+
+        Examples:
+            >>> from torchrl_sc import GenerationControl
+            >>> GenerationControl(0.6).set_keys(fitness="score").out_keys
+            ['score', 'real']
+        """
+        accepted = [f.name for f in fields(self._AcceptedKeys)]
+        for key, value in kwargs.items():
+            if key not in accepted:
+                raise ValueError(f"{key} is not an accepted key; accepted: {', '.join(accepted)}")
+            setattr(self.tensor_keys, key, value)
+        self._update_keys()
+        return self
+
+    def _update_keys(self) -> None:
+        keys = self.tensor_keys
+        self.in_keys = [keys.params]
+        self.out_keys = [keys.fitness, keys.real]
+
+    # ------------------------------------------------------------------ population
+    def set_actor(self, actor: nn.Module | Population) -> None:
+        """The actors' architecture, used to run a population TensorDict's ``"params"``."""
+        self.template = actor[[0]] if isinstance(actor, Population) else Population.from_modules(actor)
+
+    def population(self, tensordict: TensorDictBase) -> Population:
+        """The population held by ``tensordict``'s ``"params"``."""
+        if self.template is None:
+            raise RuntimeError(f"{type(self).__name__}: no actor architecture; pass actor= or attach it to a trainer")
+        return self.template.with_params(tensordict.get(self.tensor_keys.params))
+
+    # ------------------------------------------------------------------ surrogate
+    def _buffer_len(self) -> int:
+        rb = self.critic_fitness.replay_buffer if self.critic_fitness is not None else None
+        return 0 if rb is None else len(rb)
+
+    def warm(self) -> bool:
+        """Whether the surrogate may be used (enough states in the buffer)."""
+        return self.critic_fitness is not None and self._buffer_len() > self.min_real_buffer
+
+    def surrogate(self, population: Population, *, accuracy: bool = False, states: torch.Tensor | None = None) -> torch.Tensor:
+        """Surrogate fitness of ``population`` (Eq. 5), timed as the control's own work or,
+        with ``accuracy=True``, as accuracy tracking; ``states``: evaluation states
+        instead of the surrogate's replay buffer."""
+        if self.critic_fitness is None:
+            raise RuntimeError(f"{type(self).__name__}: no surrogate (critic_fitness=, or attach it to a trainer)")
+        t0 = time.perf_counter()
+        f = self.critic_fitness(population, states=states)
+        elapsed = time.perf_counter() - t0
+        if accuracy:
+            self.accuracy_time += elapsed
+        else:
+            self.eval_time += elapsed
+            self.surrogate_calls += 1
+        return f
+
+    def track(self, surrogate_fitness: torch.Tensor, real_fitness: torch.Tensor) -> float:
+        """Record the surrogate's accuracy on one population (Spearman's rho, Eq. 6)."""
+        self.last_spearman = spearman(surrogate_fitness, real_fitness)
+        return self.last_spearman
+
+    def metrics(self, surrogate_generation: bool) -> dict[str, float]:
+        """This generation's ``sc/*`` metrics."""
+        total = max(1, self.surrogate_generations + self.real_generations)
+        return {
+            "sc/surrogate_generation": int(surrogate_generation),
+            "sc/surrogate_share": self.surrogate_generations / total,
+            "sc/real_frames_saved": self.frames_saved,
+            "sc/eval_time": self.eval_time,
+            "sc/accuracy_time": self.accuracy_time,
+        }
+
+    # ------------------------------------------------------------------ attachment
+    def register(self, trainer: Any, name: str | None = None) -> Any:
+        """Attach to ``trainer`` through a :class:`~torchrl_sc.control.hook.ControlHook`
+        (returned); see there for what the trainer needs."""
+        from torchrl_sc.control.hook import ControlHook
+
+        hook = ControlHook(self)
+        hook.register(trainer, name)
+        return hook
+
+    # ------------------------------------------------------------------ state
+    def get_extra_state(self) -> dict[str, Any]:
+        return {
+            "rng": self.rng.bit_generator.state,
+            "generator": self.generator.get_state(),
+            "surrogate_generations": self.surrogate_generations,
+            "real_generations": self.real_generations,
+            "frames_saved": self.frames_saved,
+            "eval_time": self.eval_time,
+            "accuracy_time": self.accuracy_time,
+            "surrogate_calls": self.surrogate_calls,
+            "real_eval_frames": list(self.real_eval_frames),
+        }
+
+    def set_extra_state(self, state: dict[str, Any]) -> None:
+        self.rng.bit_generator.state = state["rng"]
+        self.generator.set_state(state["generator"])
+        self.surrogate_generations = int(state["surrogate_generations"])
+        self.real_generations = int(state["real_generations"])
+        self.frames_saved = float(state["frames_saved"])
+        self.eval_time = float(state["eval_time"])
+        self.accuracy_time = float(state["accuracy_time"])
+        self.surrogate_calls = int(state["surrogate_calls"])
+        self.real_eval_frames = list(state["real_eval_frames"])

@@ -1,0 +1,102 @@
+"""Generation-based control (Wang et al., 2022, Alg. 2)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.control.base import SurrogateControl
+from torchrl_sc.evolution.ga import replacement_slot
+from torchrl_sc.fitness.critic import CriticFitness
+from torchrl_sc.population import Population
+
+__all__ = ["GenerationControl"]
+
+
+class GenerationControl(SurrogateControl):
+    """Generation-based control (Alg. 2): with probability ``x`` a warm generation is
+    ranked by the surrogate instead of the environment.
+
+    As a TensorDict module it decides one generation: on a surrogate generation it writes
+    the population's surrogate ``"fitness"`` (Eq. 5) and ``"real" = False``; on a real one
+    it writes ``"real" = True`` and leaves ``"fitness"`` (NaN where absent) to the real
+    evaluation that follows. Attached to a trainer (:meth:`register`), the real evaluation
+    runs when it says so; with ``track_accuracy`` (the default) the population of a warm
+    real generation is also scored by the surrogate, so that its accuracy
+    (``sc/spearman``, Eq. 6) is tracked over training, as in Fig. 3 — ``1 / x`` times the
+    control's own surrogate work at ``x = 0.6``, timed apart. After an evolution step
+    driven by surrogate fitness, the recorded elite (best actor of the latest real
+    evaluation) replaces the worst individual that is not a new elite (elite protection,
+    :meth:`protect_elite`). The RL actor is synchronised only after real evaluations.
+
+    Args:
+        x: probability of a surrogate generation, in ``[0, 1)`` (Section 5.2: 0.6).
+        critic_fitness: see :class:`~torchrl_sc.control.base.SurrogateControl`.
+
+    Keyword Args:
+        see :class:`~torchrl_sc.control.base.SurrogateControl`.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from torchrl_sc import CriticFitness, make_actor, make_critic, population_td
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100))
+        >>> _ = rb.extend(TensorDict(observation=torch.randn(64, 4), batch_size=[64]))
+        >>> pop = Population.from_factory(lambda: make_actor(4, 2), 5)
+        >>> gc = GenerationControl(0.99, CriticFitness(make_critic(4, 2), rb, k=64), actor=pop,
+        ...                        min_real_buffer=0, seed=0)
+        >>> td = gc(population_td(pop))
+        >>> td["real"].any().item(), td["fitness"].shape
+        (False, torch.Size([5]))
+
+        Attached to a trainer, it turns ERL into SERL-G:
+
+        >>> from torchrl_sc import make_erl_trainer
+        >>> trainer = make_erl_trainer(env="Hopper-v5", frames=1_500, pop_size=3, trials=1,
+        ...                            progress_bar=False)
+        >>> _ = GenerationControl(x=0.6).register(trainer)
+        >>> trainer.train()
+    """
+
+    def __init__(self, x: float = TABLE2.gc_x, critic_fitness: CriticFitness | None = None, **kwargs: Any) -> None:
+        if not isinstance(x, (int, float)) or isinstance(x, bool) or not 0.0 <= x < 1.0:
+            raise ValueError(f"sc.x must be a number in [0, 1), got {x!r}")
+        super().__init__(critic_fitness, **kwargs)
+        self.x = float(x)
+
+    def use_surrogate(self) -> bool:
+        """Draw this generation's decision (``G_rand > x`` means real, Alg. 2 line 1). The
+        draw is made every generation, warm or not, so the decision sequence does not
+        depend on when warm-up ends."""
+        draw = float(self.rng.random())
+        return self.warm() and draw < self.x
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Decide one generation for the population TensorDict ``[n]`` (see the class)."""
+        keys = self.tensor_keys
+        n = tensordict.batch_size[0]
+        if self.use_surrogate():
+            tensordict.set(keys.fitness, self.surrogate(self.population(tensordict)))
+            tensordict.set(keys.real, torch.zeros(n, dtype=torch.bool))
+            self.surrogate_generations += 1
+        else:
+            if keys.fitness not in tensordict.keys(True):
+                tensordict.set(keys.fitness, torch.full((n,), float("nan")))
+            tensordict.set(keys.real, torch.ones(n, dtype=torch.bool))
+            self.real_generations += 1
+        return tensordict
+
+    def protect_elite(self, population: Population, state: Any) -> int | None:
+        """Elite protection after a surrogate-driven evolution step: put ``state.champion``
+        back in place of the worst individual (by ``state.fitness``) that holds neither a
+        new elite of ``state.ga`` nor ``state.protected_slot``. Returns the slot (``None``
+        when nothing was done: a real generation, protection off, or no champion yet)."""
+        if state.real or not self.elite_protection or state.champion is None:
+            return None
+        protected = [state.protected_slot] if state.protected_slot is not None else []
+        slot = replacement_slot(state.fitness, state.ga, protected)
+        population.replace(slot, state.champion)
+        return slot

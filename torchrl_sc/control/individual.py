@@ -1,0 +1,249 @@
+"""Individual-based control (Wang et al., 2022, Alg. 3; Appendix B for ``candidates="best"``)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.control.base import SurrogateControl, population_td
+from torchrl_sc.fitness.critic import CriticFitness
+from torchrl_sc.population import Population
+
+__all__ = ["IndividualControl", "Preselection"]
+
+
+@dataclass
+class Preselection:
+    """What one individual-based preselection did (Alg. 3, lines 1-6).
+
+    Attributes:
+        population: the ``n`` individuals to evaluate for real: the surrogate's best
+            ``n - 1`` of population + candidates, then the recorded elite (or the best
+            ``n`` without elite protection).
+        fitness: ``[n]`` their surrogate fitness (NaN for an elite that was not scored).
+        candidates: the candidates made this generation (``int(alpha * n)``).
+        pool_fitness: ``[n + m]`` surrogate fitness of ``population.cat(candidates)``
+            (the population first, then the candidates).
+        kept: ``[n + m]`` boolean mask over that pool: which the surrogate kept.
+        index: pool indices of the kept ones, best first.
+    """
+
+    population: Population
+    fitness: torch.Tensor
+    candidates: Population
+    pool_fitness: torch.Tensor
+    kept: torch.Tensor
+    index: torch.Tensor
+
+
+class IndividualControl(SurrogateControl):
+    """Individual-based control (Alg. 3; Appendix B for ``candidates="best"``).
+
+    Each generation after warm-up, ``int(alpha * n)`` candidates (the authors' count) are
+    made by adding ``sigma * N(0, I)`` to the RL actor (``candidates="rl"``) or to the
+    best actor of the latest real evaluation (``"best"``, the Swimmer preset). As in the
+    authors' ``SERL-I.py``, only the weights and biases of the ``Linear`` layers are
+    perturbed (``perturb="linear"``; LayerNorm gains and biases are copied unchanged);
+    ``perturb="all"`` perturbs every parameter. The surrogate ranks population +
+    candidates, the best ``n - 1`` are kept, the recorded elite is added (elite protection;
+    with it off, the best ``n`` are kept), and that population of exactly ``n`` is
+    evaluated for real and evolved as usual.
+
+    As a TensorDict module, ``ic(td)`` takes a population TensorDict ``[n]`` (its best
+    ``"real"`` ``"fitness"`` is the recorded elite) and returns the preselected one: new
+    ``"params"``, their surrogate ``"fitness"``, ``"real" = False`` (to be evaluated),
+    ``"candidate"`` (which are new candidates) and ``"pool_index"`` (their index in
+    population + candidates); :attr:`last_preselection` holds the whole
+    :class:`Preselection` (all candidates, the pool's fitness, the ``kept`` mask).
+
+    Args:
+        alpha: candidate-population factor ``(n_c - n) / n`` (Section 5.2: 1.0), ``> 0``,
+            with ``int(alpha * n) >= 1``.
+        sigma: std of the candidates' Gaussian perturbation (Section 5.2: 0.01), ``> 0``.
+        critic_fitness: see :class:`~torchrl_sc.control.base.SurrogateControl`.
+
+    Keyword Args:
+        candidates: ``"rl"`` (default), ``"best"``, or ``"distribution"``: ``m`` samples of
+            the search distribution (CEM-RL; its default, see ``docs/cemrl.md``).
+        perturb: ``"linear"`` (default, the authors') or ``"all"``: which parameters the
+            noise perturbs.
+        rl_actor: the actor the candidates perturb for ``"rl"`` (taken from the trainer's
+            agent when attached). Not registered as a submodule: the control never owns it.
+        sampler: ``m -> [m, num_params]`` flat samples for ``"distribution"`` (taken from
+            the trainer's CEM when attached).
+        see also :class:`~torchrl_sc.control.base.SurrogateControl`.
+
+    Examples:
+        >>> from torchrl_sc import CriticFitness, make_actor, make_critic, population_td
+        >>> pop = Population.from_factory(lambda: make_actor(4, 2), 4)
+        >>> ic = IndividualControl(1.0, 0.01, CriticFitness(make_critic(4, 2), k=64), actor=pop,
+        ...                        rl_actor=make_actor(4, 2), seed=0)
+        >>> pre = ic.preselect(pop, ic.make_candidates(pop, ic.rl_actor), elite=pop[[0]],
+        ...                    states=torch.randn(64, 4))
+        >>> len(pre.population), int(pre.kept.sum()), len(pre.candidates)
+        (4, 3, 4)
+    """
+
+    def __init__(
+        self,
+        alpha: float = TABLE2.ic_alpha,
+        sigma: float = TABLE2.ic_sigma,
+        critic_fitness: CriticFitness | None = None,
+        *,
+        candidates: Literal["rl", "best", "distribution"] = "rl",
+        perturb: Literal["linear", "all"] = "linear",
+        rl_actor: nn.Module | None = None,
+        sampler: Callable[[int], torch.Tensor] | None = None,
+        **kwargs: Any,
+    ) -> None:
+        if not isinstance(alpha, (int, float)) or isinstance(alpha, bool) or not alpha > 0:
+            raise ValueError(f"sc.alpha must be a number > 0, got {alpha!r}")
+        if not isinstance(sigma, (int, float)) or isinstance(sigma, bool) or not sigma > 0:
+            raise ValueError(f"sc.sigma must be a number > 0, got {sigma!r}")
+        if candidates not in ("rl", "best", "distribution"):
+            raise ValueError(f"sc.candidates must be 'rl', 'best' or 'distribution', got {candidates!r}")
+        if perturb not in ("linear", "all"):
+            raise ValueError(f"sc.perturb must be 'linear' or 'all', got {perturb!r}")
+        super().__init__(critic_fitness, **kwargs)
+        self.alpha = float(alpha)
+        self.sigma = float(sigma)
+        self.candidates = candidates
+        self.perturb = perturb
+        self.rl_actor = rl_actor  # kept out of the submodules (__setattr__)
+        self.sampler = sampler
+        self.last_kept_candidates = 0
+        self.preselections = 0
+        self.last_preselection: Preselection | None = None
+
+    @property
+    def rl_actor(self) -> nn.Module | None:
+        """The actor the candidates perturb for ``candidates="rl"``."""
+        return self._rl_actor[0]
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        # nn.Module.__setattr__ would register a module value as a submodule, bypassing
+        # the property: the control must not own (or move, or save) the RL actor
+        if name == "rl_actor":
+            self.__dict__["_rl_actor"] = (value,)
+            return
+        super().__setattr__(name, value)
+
+    def _update_keys(self) -> None:
+        super()._update_keys()
+        self.in_keys = [self.tensor_keys.params, self.tensor_keys.fitness, self.tensor_keys.real]
+        self.out_keys = [self.tensor_keys.params, self.tensor_keys.fitness, self.tensor_keys.real, "candidate", "pool_index"]
+
+    def num_candidates(self, n: int) -> int:
+        """``int(alpha * n)`` (the authors' ``range(int(self.alpha * pop_size))``)."""
+        m = int(self.alpha * n)
+        if m < 1:
+            raise ValueError(f"sc.alpha: int(alpha * pop_size) must be >= 1, got int({self.alpha} * {n}) = {m}")
+        return m
+
+    def make_candidates(self, population: Population, base: Population | nn.Module | None) -> Population:
+        """``int(alpha * n)`` candidates (Alg. 3, lines 1-4): copies of ``base`` (each
+        carries ``base``'s genetic memory where the population keeps one) with Gaussian
+        noise on the parameters ``perturb`` names, or, for ``candidates="distribution"``,
+        samples of the search distribution."""
+        m = self.num_candidates(len(population))
+        if self.candidates == "distribution":
+            if self.sampler is None:
+                raise RuntimeError("candidates='distribution' needs a sampler (attach to a CEM trainer or pass sampler=)")
+            out = population[[0] * m]
+            out.set_flat(self.sampler(m).to(torch.float32))
+            return out
+        if base is None:
+            raise ValueError(f"IndividualControl: candidates={self.candidates!r} needs an actor to perturb (center=, rl_actor= or an elite)")
+        if isinstance(base, Population):
+            src = base[[0]]
+        else:
+            src = population[[0]]
+            src.replace(0, base)
+        out = src[[0] * m]
+        keys = out.parameter_keys(nn.Linear) if self.perturb == "linear" else out.parameter_keys()
+        if not keys:
+            raise ValueError("sc.perturb='linear' needs nn.Linear layers in the actor; use perturb='all'")
+        for key in keys:
+            leaf = out.params.get(key)
+            leaf.add_(self.sigma * torch.randn(leaf.shape, generator=self.generator))
+        return out
+
+    def preselect(
+        self,
+        population: Population,
+        candidates: Population,
+        elite: Population | None,
+        *,
+        score_elite: bool = True,
+        states: torch.Tensor | None = None,
+    ) -> Preselection:
+        """Keep the surrogate's best ``n - 1`` of population + candidates and add ``elite``
+        (or keep the best ``n`` without one). ``score_elite``: also compute the elite's
+        surrogate fitness (only needed to track accuracy: timed as such); ``states``:
+        evaluation states instead of the surrogate's replay buffer."""
+        n = len(population)
+        pool = population.cat(candidates)
+        f = self.surrogate(pool, states=states)
+        keep = n - 1 if elite is not None else n
+        top = torch.argsort(f, descending=True, stable=True)[:keep]
+        kept = torch.zeros(len(pool), dtype=torch.bool)
+        kept[top] = True
+        new, fit = pool[top], f[top]
+        if elite is not None:
+            new = new.cat(elite)
+            elite_fit = self.surrogate(elite, accuracy=True, states=states) if score_elite else torch.full((1,), float("nan"))
+            fit = torch.cat([fit, elite_fit])
+        self.preselections += 1
+        self.last_kept_candidates = int(kept[n:].sum())
+        self.last_preselection = Preselection(new, fit, candidates, f, kept, top)
+        return self.last_preselection
+
+    def forward(
+        self,
+        tensordict: TensorDictBase,
+        *,
+        elite: Population | None = None,
+        center: Population | nn.Module | None = None,
+    ) -> TensorDictBase:
+        """Preselect the population TensorDict ``[n]`` (see the class).
+
+        Keyword Args:
+            elite: the recorded elite (a one-individual :class:`Population`; default: the
+                best ``"real"`` ``"fitness"`` of the input, if any).
+            center: the actor the candidates perturb (default: :attr:`rl_actor` for
+                ``candidates="rl"``, the recorded elite for ``"best"``).
+
+        Raises:
+            ValueError: no actor to perturb (``candidates="rl"`` without ``rl_actor`` or
+                ``center``; ``"best"`` without an elite or ``center``).
+        """
+        keys = self.tensor_keys
+        population = self.population(tensordict)
+        n = len(population)
+        if elite is None and keys.fitness in tensordict.keys(True):
+            real = tensordict.get(keys.real) if keys.real in tensordict.keys(True) else torch.ones(n, dtype=torch.bool)
+            fit = torch.where(real, tensordict.get(keys.fitness), torch.tensor(float("-inf")))
+            if torch.isfinite(fit).any():
+                elite = population[[int(torch.argmax(fit))]]
+        if center is None and self.candidates != "distribution":
+            center = self.rl_actor if self.candidates == "rl" else elite
+            if center is None:
+                need = "rl_actor= (at construction) or center=" if self.candidates == "rl" else "real fitness in the input (an elite) or center="
+                raise ValueError(f"IndividualControl: candidates={self.candidates!r} needs {need}")
+        pre = self.preselect(population, self.make_candidates(population, center), elite if self.elite_protection else None)
+        out = population_td(pre.population, fitness=pre.fitness, real=torch.zeros(n, dtype=torch.bool))
+        if keys.params != "params":
+            out.rename_key_("params", keys.params)
+        for default, key in (("fitness", keys.fitness), ("real", keys.real)):
+            if key != default:
+                out.rename_key_(default, key)
+        index = torch.cat([pre.index, torch.full((n - len(pre.index),), -1, dtype=torch.long)])
+        out.set("pool_index", index)
+        out.set("candidate", index >= n)
+        return out
