@@ -50,11 +50,16 @@ def test_console_script_help():
         ("sc.candidates=worst", "sc.candidates: must be rl or best"),
         ("sc.elite_protection=2", "sc.elite_protection: must be true or false"),
         ("sc.bogus=1", "unknown option 'sc.bogus'"),
+        ("critic=wide", "critic: must be authors or text"),
+        ("algo=cemrl critic=authors", "critic: must be text for the CEM-RL family"),
+        ("sc.alpha=0.05", "sc.alpha: must be a number with int(alpha * pop_size) >= 1"),
+        ("sc.perturb=some", "sc.perturb: must be linear or all"),
+        ("sc.track_accuracy=sometimes", "sc.track_accuracy: must be true or false"),
     ],
 )
 def test_bad_values_fail_with_one_line_and_write_nothing(tmp_path, capsys, override, message):
     log_dir = tmp_path / "runs"
-    rc = main(["train", override, f"log_dir={log_dir}"])
+    rc = main(["train", *override.split(), f"log_dir={log_dir}"])
     err = capsys.readouterr().err
     assert rc == 2
     assert message in err
@@ -129,6 +134,10 @@ def test_every_issue4_algo_runs_from_the_cli(tmp_path, algo):
 
 
 def test_family_defaults_resolve_per_algorithm():
+    # the authors' critic for ERL / PDERL (what produced the paper's numbers), CEM-RL's text critic
+    assert [TrainConfig(algo=a).resolved().critic for a in ("erl", "serl-g", "spderl-i", "ddpg", "cemrl", "td3")] == [
+        "authors", "authors", "authors", "authors", "text", "text"]
+    assert TrainConfig(algo="serl-i", critic="text").resolved().critic == "text"
     assert TrainConfig(algo="pderl").resolved().trials == 3  # Table 3, PDERL column (Hopper)
     assert TrainConfig(algo="erl").resolved().trials == 5
     cem = TrainConfig(algo="scemrl-i").resolved()

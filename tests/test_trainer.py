@@ -148,3 +148,10 @@ def test_a_trainer_declares_what_its_hooks_and_controls_need():
     assert trainer.evolution.population is trainer.population
     assert trainer.rl_sync is not None and trainer.test_hook is not None and trainer.log_hook is not None
     assert trainer.genetic_memory is not None and trainer.cem_actor_steps is None and trainer.control is None
+
+
+@pytest.mark.parametrize("critic, module", [(None, "TwoStreamCritic"), ("text", "MLP")])
+def test_the_trainers_critic_follows_the_config(critic, module):
+    trainer = make_erl_trainer(env="Hopper-v5", frames=100, pop_size=4, progress_bar=False, critic=critic)
+    assert type(trainer.agent.critic.module).__name__ == module
+    assert trainer.agent.stepper.fused  # the fast update covers both critics

@@ -129,6 +129,7 @@ class TrainConfig:
     sync_period: int | None = _f(None, "copy the RL actor into the population every this many generations, >= 1 (default: Table 3)")
     mutation_prob: float = _f(TABLE2.mutation_prob, "probability that a non-elite is mutated, in [0, 1] (Table 2: 0.9)")
     layer_norm: bool = _f(True, "LayerNorm in the actor's hidden layers (authors' code: true)")
+    critic: str | None = _f(None, "critic: authors (state and action embedded apart, 200 + 200, ELU, then 300 + LayerNorm, ELU: the authors' code, Table 6's FLOPs) or text (concat(s, a) -> 400 -> 300, ELU: Section 5.2) (default: authors for the ERL and PDERL families, text for CEM-RL)")
     buffer_size: int = _f(TABLE2.buffer_size, "replay buffer capacity, >= batch_size (Table 2: 1e6)")
     batch_size: int | None = _f(None, "RL batch size, >= 1 (default: Table 2's 128; CEM-RL 100)")
     actor_lr: float | None = _f(None, "RL actor learning rate, > 0 (default: Table 2's 5e-5; CEM-RL 1e-3)")
@@ -182,6 +183,10 @@ class TrainConfig:
             need(is_int(self.sync_period) and self.sync_period >= 1, "sync_period", "an integer >= 1")
         need(is_num(self.mutation_prob) and 0 <= self.mutation_prob <= 1, "mutation_prob", "a number in [0, 1]")
         need(isinstance(self.layer_norm, bool), "layer_norm", "true or false")
+        if self.family == "cem":
+            need(self.critic in (None, "text"), "critic", "text for the CEM-RL family (TD3's twin critics)")
+        else:
+            need(self.critic in (None, "authors", "text"), "critic", "authors or text")
         if self.batch_size is not None:
             need(is_int(self.batch_size) and self.batch_size >= 1, "batch_size", "an integer >= 1")
         batch = self.batch_size or FAMILY_DEFAULTS[self.family]["batch_size"]
@@ -278,6 +283,7 @@ class TrainConfig:
             sc=sc,
             cem=cem,
             **shared,
+            critic=self.critic or ("text" if family == "cem" else "authors"),
             elite_fraction=preset.elite_fraction if self.elite_fraction is None else self.elite_fraction,
             trials=preset.trials if self.trials is None else self.trials,
             sync_period=preset.sync_period if self.sync_period is None else self.sync_period,

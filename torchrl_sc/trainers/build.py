@@ -169,7 +169,7 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
             layer_norm=cfg.layer_norm,
         )
         if agent_kind == "ddpg":
-            agent = DDPGAgent(obs_dim, action_dim, compile=cfg.compile, **shared)  # type: ignore[arg-type]
+            agent = DDPGAgent(obs_dim, action_dim, critic=cfg.critic, compile=cfg.compile, **shared)  # type: ignore[arg-type]
         else:
             agent = TD3Agent(
                 obs_dim,
