@@ -218,7 +218,7 @@ def test_fused_update_matches_the_torchrl_loss_update_for_the_authors_critic():
     for i in range(20):
         batch = _batch(64, seed=i)
         out_ref, out_fused = ref.update(batch.clone()), fused.update(batch.clone())
-        for key in out_ref.keys():
+        for key in out_ref.keys(True, True):
             torch.testing.assert_close(out_fused[key], out_ref[key], rtol=1e-5, atol=1e-6)
     sd_ref, sd_fused = ref.loss.state_dict(), fused.loss.state_dict()
     assert {k for k in sd_ref if "norm" in k}  # the LayerNorm's gamma / beta (and their targets) are in there

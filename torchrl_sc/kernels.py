@@ -15,6 +15,10 @@ LayerNorm, and the text's ``400-300`` ELU MLP) as a fixed sequence of ``addmm`` 
   actor's: :meth:`MLPKernel.backward`'s ``weight_rows`` / ``input_rows``);
 * evaluates a stack of critics (TD3's twin critics, ``[2, ...]`` parameters) with batched
   matrix products;
+* runs a LayerNorm between a ``Linear`` and its activation as ``aten.native_layer_norm``
+  (with its affine for one network; by hand for a stack, whose affine is per network) and
+  ``native_layer_norm_backward``, its weight / bias gradients from the same rows as the
+  ``Linear``'s, and a two-stream first layer as two products on the input's column blocks;
 * adds the bias and applies ELU in one pass after the product
   (:func:`torchrl_sc.native.bias_elu_`, a fused C kernel built on first use), or, without
   it, as ``max(z, exp(min(z, 0)) - 1)`` (:func:`elu`): the same function (max abs.
@@ -365,7 +369,7 @@ class MLPKernel:
         with torch.no_grad():
             for i in range(len(self.layers) - 1, -1, -1):
                 layer, s = self.layers[i], self._start[i]
-                w, b, w2, b2, gamma, beta = self.layer_weights(weights, i)
+                w, _, w2, _, gamma, _ = self.layer_weights(weights, i)
                 if layer.act is not None:
                     g = _ACTS[layer.act][1](g, acts[i + 1][..., sel, :])
                 if layer.norm is not None:
