@@ -19,7 +19,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Literal
+from typing import Literal, get_args
 
 import torch
 import torch.nn.functional as F
@@ -36,7 +36,7 @@ from torchrl_sc.kernels import KernelLayer
 from torchrl_sc.optim import ForeachSoftUpdate, make_adam, optimizer_step
 from torchrl_sc.population import make_actor
 
-__all__ = ["CriticArch", "DDPGAgent", "DDPGOptimizationStepper", "TwoStreamCritic", "make_critic"]
+__all__ = ["CRITIC_ARCHS", "CriticArch", "DDPGAgent", "DDPGOptimizationStepper", "TwoStreamCritic", "make_critic"]
 
 
 class TwoStreamCritic(nn.Module):
@@ -106,6 +106,7 @@ class TwoStreamCritic(nn.Module):
 
 
 CriticArch = Literal["authors", "text"]
+CRITIC_ARCHS: tuple[str, ...] = get_args(CriticArch)
 
 
 def make_critic(
@@ -151,7 +152,7 @@ def make_critic(
         )
         return ValueOperator(net, in_keys=["observation", "action"])
     if arch != "text":
-        raise ValueError(f"arch must be 'authors' or 'text', got {arch!r}")
+        raise ValueError(f"arch must be one of {CRITIC_ARCHS}, got {arch!r}")
     net = MLP(in_features=obs_dim + action_dim, out_features=1, num_cells=list(hidden), activation_class=nn.ELU)
     if out_scale is not None:
         last = [m for m in net.modules() if isinstance(m, nn.Linear)][-1]
@@ -327,6 +328,8 @@ class DDPGAgent:
         fused: bool | None = None,
         compile: bool = False,
     ) -> None:
+        if critic not in CRITIC_ARCHS:
+            raise ValueError(f"critic must be one of {CRITIC_ARCHS}, got {critic!r}")
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.actor: TensorDictModule = make_actor(
             obs_dim, action_dim, layer_norm=layer_norm, out_scale=0.1
