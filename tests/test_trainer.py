@@ -88,6 +88,9 @@ def test_rl_sync_skips_elites_and_surrogate_generations():
     hook = RLSyncHook(state, pop, actor, period=1)
     before = pop.flat()
     hook()
+    assert state.rl_slot is None  # ERL: no sync before the first gradient update
+    hook._count_update()  # what its post_optim op does after each update
+    hook()
     assert state.rl_slot == 3
     after = pop.flat()
     assert torch.equal(after[0], before[0])
@@ -99,7 +102,7 @@ def test_rl_sync_skips_elites_and_surrogate_generations():
     assert state.rl_slot is None
     # period: only every `period` generations
     state.real, state.generation = True, 3
-    RLSyncHook(state, pop, actor, period=2)()
+    RLSyncHook(state, pop, actor, period=2, wait_for_learning=False)()
     assert state.rl_slot is None
 
 
@@ -135,7 +138,7 @@ def test_the_algorithm_table_covers_every_algo_and_family():
         for control, cls in (("generation", GenerationControl), ("individual", IndividualControl)):
             trainer = factory(env="Hopper-v5", frames=100, pop_size=4, progress_bar=False, control=control)
             assert ALGORITHMS[trainer.config.algo] == type(ALGORITHMS[trainer.config.algo])(family, control=control)
-            assert isinstance(trainer.control, cls) and trainer.collector.control.control is trainer.control
+            assert isinstance(trainer.control, cls) and trainer.collector.evaluation.control.control is trainer.control
     with pytest.raises(ValueError, match="control: must be None, 'generation' or 'individual'"):
         make_erl_trainer(env="Hopper-v5", frames=100, control="both")
 

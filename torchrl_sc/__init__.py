@@ -30,15 +30,11 @@ from torchrl_sc.trainers.build import (
     make_td3_trainer,
     make_trainer,
 )
-from torchrl_sc.trainers.hybrid import (
-    EvolutionHook,
-    GenerationCollector,
-    GenerationLogHook,
-    GenerationState,
-    HybridTrainer,
-    RLSyncHook,
-    TestEpisodesHook,
-)
+from torchrl_sc.trainers.collector import GenerationCollector
+from torchrl_sc.trainers.hooks import EvolutionHook, RLSyncHook
+from torchrl_sc.trainers.hybrid import HybridTrainer, PrefetchReplayBufferTrainer
+from torchrl_sc.trainers.reporting import GenerationLogHook, TestEpisodesHook
+from torchrl_sc.trainers.state import GenerationState, PopulationEvaluation
 
 __version__ = "0.1.0"
 
@@ -70,6 +66,8 @@ __all__ = [
     "HybridTrainer",
     "OUNoise",
     "Population",
+    "PopulationEvaluation",
+    "PrefetchReplayBufferTrainer",
     "PopulationCollector",
     "RLSyncHook",
     "TABLE2",

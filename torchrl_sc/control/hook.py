@@ -20,6 +20,7 @@ from torchrl_sc.control.base import SurrogateControl, population_td
 from torchrl_sc.control.generation import GenerationControl
 from torchrl_sc.control.individual import IndividualControl
 from torchrl_sc.fitness.critic import CriticFitness
+from torchrl_sc.registry import attached, population_evaluation
 
 __all__ = ["ControlHook"]
 
@@ -29,8 +30,9 @@ class ControlHook(TrainerHookBase):
 
     The trainer needs what the control uses, and :meth:`register` raises when it is missing
     instead of training the plain hybrid: a population evaluation that a control can
-    steer (the :class:`~torchrl_sc.trainers.hybrid.GenerationCollector` of the library's
-    trainers: ``population``, ``state``, ``real_evaluation()``), a replay buffer
+    steer (a :class:`~torchrl_sc.trainers.state.PopulationEvaluation`: the library
+    trainers' collector has one; on a plain TorchRL trainer, an
+    :class:`~torchrl_sc.trainers.hooks.EvolutionHook` with ``evaluator=``), a replay buffer
     (``trainer.replay_buffer``), the agent's critic (``trainer.agent``) unless the control
     was given its ``critic_fitness``, and, for GC's elite protection, an evolution hook
     registered before it.
@@ -48,11 +50,11 @@ class ControlHook(TrainerHookBase):
     # ------------------------------------------------------------------ attachment
     def register(self, trainer: Any, name: str | None = None) -> None:
         control = self.control
-        evaluation = trainer.collector
-        if not callable(getattr(evaluation, "real_evaluation", None)) or getattr(evaluation, "population", None) is None:
+        evaluation = population_evaluation(trainer)
+        if evaluation is None:
             raise TypeError(
-                f"{type(control).__name__}.register: the trainer's collector must evaluate a population "
-                "(a torchrl_sc GenerationCollector with a population)"
+                f"{type(control).__name__}.register: nothing on this trainer ranks a population: use a library trainer, "
+                "or register an EvolutionHook(..., evaluator=PopulationCollector(...)) first"
             )
         if getattr(evaluation, "control", None) is not None:
             raise RuntimeError("this trainer already has a surrogate control attached")
@@ -75,14 +77,14 @@ class ControlHook(TrainerHookBase):
         if isinstance(control, IndividualControl):
             control.num_candidates(len(evaluation.population))  # fail now on a bad alpha * n
             if control.candidates == "distribution" and control.sampler is None:
-                algorithm = getattr(getattr(trainer, "evolution", None), "algorithm", None)
+                algorithm = getattr(attached(trainer, "evolution"), "algorithm", None)
                 if not callable(getattr(algorithm, "sample", None)):
                     raise TypeError("candidates='distribution' needs a trainer whose evolution samples a distribution (CEM)")
                 control.sampler = algorithm.sample
             if control.rl_actor is None and getattr(trainer, "agent", None) is not None:
                 control.rl_actor = trainer.agent.actor
         if isinstance(control, GenerationControl):
-            if getattr(trainer, "evolution", None) is None:
+            if attached(trainer, "evolution") is None:
                 raise RuntimeError("GenerationControl.register: register the evolution hook first (elite protection runs after it)")
             trainer.register_op("batch_process", self.after_evolution)
         evaluation.control = self

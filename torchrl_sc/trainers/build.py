@@ -31,16 +31,11 @@ from torchrl_sc.evolution.ga import ERLGeneticAlgorithm
 from torchrl_sc.evolution.pderl import PDERLGeneticAlgorithm
 from torchrl_sc.population import GeneticMemory, Population, make_actor
 from torchrl_sc.trainers.cemrl import CEMRLActorHook, CEMRLCriticStepper
-from torchrl_sc.trainers.hybrid import (
-    EvolutionHook,
-    GenerationCollector,
-    GenerationLogHook,
-    GenerationState,
-    HybridTrainer,
-    PrefetchReplayBufferTrainer,
-    RLSyncHook,
-    TestEpisodesHook,
-)
+from torchrl_sc.trainers.collector import GenerationCollector
+from torchrl_sc.trainers.hooks import EvolutionHook, RLSyncHook
+from torchrl_sc.trainers.hybrid import HybridTrainer, PrefetchReplayBufferTrainer
+from torchrl_sc.trainers.reporting import GenerationLogHook, TestEpisodesHook
+from torchrl_sc.trainers.state import GenerationState
 from torchrl_sc.trainers.pderl import GeneticMemoryHook
 
 __all__ = [

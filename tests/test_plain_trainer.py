@@ -1,0 +1,110 @@
+"""A user's plain TorchRL Trainer, built from TorchRL's own parts (Collector, DDPGLoss,
+TensorDictReplayBuffer, ReplayBufferTrainer, SoftUpdate), becomes ERL / SERL-G / SERL-I by
+registering torchrl_sc's hooks: no library collector, no attribute patching."""
+
+import pytest
+import torch
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import DoubleToFloat, GymEnv, TransformedEnv
+from torchrl.modules import AdditiveGaussianModule
+from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+from torchrl.trainers import DefaultOptimizationStepper, ReplayBufferTrainer, Trainer
+
+from torchrl_sc import (
+    CriticFitness,
+    ERLGeneticAlgorithm,
+    EvolutionHook,
+    GenerationControl,
+    GenerationState,
+    IndividualControl,
+    Population,
+    PopulationCollector,
+    RLSyncHook,
+    make_actor,
+    make_critic,
+)
+
+FRAMES, N = 2_500, 4
+
+
+def _plain_trainer():
+    env = TransformedEnv(GymEnv("Hopper-v5"), DoubleToFloat())
+    actor, critic = make_actor(11, 3), make_critic(11, 3)
+    loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=0.99)
+    explore = TensorDictSequential(actor, AdditiveGaussianModule(spec=env.action_spec, sigma_init=0.1, sigma_end=0.1))
+    collector = Collector(env, explore, frames_per_batch=100, total_frames=-1, auto_register_policy_transforms=True)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(100_000))
+    trainer = Trainer(
+        collector=collector, total_frames=FRAMES, frame_skip=1, optim_steps_per_batch=8, loss_module=loss,
+        optimizer=torch.optim.Adam(loss.parameters(), lr=1e-3), optimization_stepper=DefaultOptimizationStepper(),
+        replay_buffer=buffer, progress_bar=False,
+    )
+    trainer.register_op("post_optim", SoftUpdate(loss, tau=0.005).step)
+    return trainer, actor, critic, buffer
+
+
+def _hybrid(control_cls=None):
+    trainer, actor, critic, buffer = _plain_trainer()
+    state, pop = GenerationState(), Population.from_factory(lambda: make_actor(11, 3), N)
+    # 1. evolution: ranks the population (real, or through a control) and evolves it;
+    #    registered before the replay buffer's extend so the population's transitions are stored
+    EvolutionHook(state, pop, ERLGeneticAlgorithm(N, 0.3), evaluator=PopulationCollector("Hopper-v5", seed=0)).register(trainer)
+    rb = ReplayBufferTrainer(buffer, batch_size=32)
+    trainer.register_op("batch_process", rb.extend)
+    trainer.register_op("process_optim_batch", rb.sample)
+    # 2. the RL actor into the population after real evaluations
+    sync = RLSyncHook(state, pop, actor, period=1)
+    sync.register(trainer)
+    # 3. SC
+    control = None
+    if control_cls is not None:
+        kw = {"rl_actor": actor} if control_cls is IndividualControl else {"x": 0.7}
+        control = control_cls(critic_fitness=CriticFitness(critic, buffer, k=500), min_real_buffer=300, seed=0, **kw)
+        control.register(trainer)
+    return trainer, state, pop, buffer, control, sync
+
+
+def test_a_plain_trainer_becomes_erl():
+    trainer, state, pop, buffer, _, sync = _hybrid()
+    trainer.train()
+    assert state.generation >= 2 and state.ga is not None
+    # every frame counted once: the RL actor's (TorchRL's collector) and the population's
+    assert trainer.collected_frames == len(buffer) >= FRAMES
+    assert trainer.collected_frames > 100 * state.generation  # the population's frames are in
+    assert sync.num_syncs >= 1 and len(pop) == N
+
+
+@pytest.mark.parametrize("control_cls", [GenerationControl, IndividualControl])
+def test_a_plain_trainer_becomes_serl(control_cls):
+    trainer, state, pop, buffer, control, _ = _hybrid(control_cls)
+    trainer.train()
+    assert trainer.collected_frames == len(buffer)
+    if control_cls is GenerationControl:
+        assert control.surrogate_generations >= 1 and control.real_generations >= 1
+    else:
+        assert control.preselections >= 1 and control.surrogate_generations == 0
+    assert len(pop) == N
+
+
+def test_hooks_that_cannot_work_raise_at_register():
+    trainer, actor, critic, buffer = _plain_trainer()
+    state, pop = GenerationState(), Population.from_factory(lambda: make_actor(11, 3), N)
+    ga = ERLGeneticAlgorithm(N, 0.3)
+    with pytest.raises(TypeError, match="nothing on this trainer ranks the population"):
+        EvolutionHook(state, pop, ga).register(trainer)  # TorchRL's collector does not rank it
+    with pytest.raises(TypeError, match="register the EvolutionHook"):
+        RLSyncHook(state, pop, actor, period=1).register(trainer)
+    with pytest.raises(TypeError, match="nothing on this trainer ranks a population"):
+        GenerationControl(critic_fitness=CriticFitness(critic, buffer)).register(trainer)
+    rb = ReplayBufferTrainer(buffer, batch_size=32)
+    trainer.register_op("batch_process", rb.extend)
+    with pytest.raises(RuntimeError, match="before the replay buffer's extend"):
+        EvolutionHook(state, pop, ga, evaluator=PopulationCollector("Hopper-v5")).register(trainer)
+    trainer2, *_ = _plain_trainer()
+    trainer2.replay_buffer = None
+    EvolutionHook(state, pop, ga, evaluator=PopulationCollector("Hopper-v5")).register(trainer2)
+    with pytest.raises(TypeError, match="needs an RL agent .* and a replay buffer"):
+        IndividualControl(rl_actor=actor).register(trainer2)

@@ -1,0 +1,249 @@
+"""The hooks that make a TorchRL trainer a hybrid: the evolution step and the RL sync.
+
+Both work on the library's :class:`~torchrl_sc.trainers.hybrid.HybridTrainer` and on a
+user's plain :class:`torchrl.trainers.Trainer` with TorchRL's own collector running the RL
+actor. On the latter, :class:`EvolutionHook` also ranks the population (``evaluator=``)
+and adds its transitions to the generation's batch, so that the trainer counts them and
+the replay buffer (registered after it) stores them; an SC control
+(``GenerationControl(...).register(trainer)``) then steers that ranking. Each hook raises
+at ``register`` when it cannot work there.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from torchrl.trainers import ReplayBufferTrainer, Trainer, TrainerHookBase
+
+from torchrl_sc.collectors.population import PopulationCollector
+from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, rl_sync_slot
+from torchrl_sc.population import Population
+from torchrl_sc.registry import attach, attached, population_evaluation
+from torchrl_sc.trainers.hybrid import HybridTrainer
+from torchrl_sc.trainers.state import GenerationState, PopulationEvaluation
+
+__all__ = ["EvolutionHook", "RLSyncHook"]
+
+
+def _registered_replay_extend(trainer: Trainer) -> bool:
+    """Whether a TorchRL ``ReplayBufferTrainer.extend`` is already a ``batch_process`` op
+    (reads TorchRL's op list: there is no public accessor)."""
+    ops = getattr(trainer, "_batch_process_ops", [])
+    # TorchRL wraps each op in a timing closure that keeps the op as ``__wrapped__``
+    return any(isinstance(getattr(getattr(op, "__wrapped__", op), "__self__", None), ReplayBufferTrainer) for op, _ in ops)
+
+
+def append_transitions(batch: TensorDictBase, transitions: TensorDictBase | None, keys: list | None = None) -> TensorDictBase:
+    """One generation's batch: a TorchRL collector's ``batch`` (flattened) followed by the
+    population's ``transitions``, on ``keys`` (default: the entries both have), in
+    ``batch``'s dtypes and without dim names, so that every generation's batch has the
+    layout the replay buffer's storage took from the first one.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> rl = TensorDict(observation=torch.zeros(2, 3, 11), batch_size=[2, 3])
+        >>> pop = TensorDict(observation=torch.ones(5, 11), individual=torch.zeros(5), batch_size=[5])
+        >>> append_transitions(rl, pop).batch_size
+        torch.Size([11])
+    """
+    flat = batch.reshape(-1)
+    if keys is None:
+        if transitions is None:
+            raise ValueError("keys: needed when there are no transitions to take them from")
+        keys = [k for k in flat.keys(True, True) if k in transitions.keys(True, True)]
+    if not keys:
+        raise ValueError("the collector's batch and the population's transitions share no entries")
+    parts = [flat.select(*keys)]
+    if transitions is not None and transitions.numel():
+        ours = transitions.select(*keys)
+        for key in keys:
+            ours.set(key, ours.get(key).to(flat.get(key).dtype).reshape(-1, *flat.get(key).shape[1:]))
+        parts.append(ours)
+    out = torch.cat(parts, 0) if len(parts) > 1 else parts[0].clone()
+    out.names = None
+    return out
+
+
+class EvolutionHook(TrainerHookBase):
+    """``batch_process``: one step of the evolutionary algorithm on this generation's fitness.
+
+    On the library's trainers the collector ranks the population; on a user's TorchRL
+    trainer, give ``evaluator=`` and the hook ranks it first (real episodes, or through an
+    attached SC control) and returns the generation's batch with the population's
+    transitions appended. Register it *before* the replay buffer's ``extend`` so that they
+    are stored. Also keeps ERL's RL selection statistics: after a real evaluation, the role
+    the GA gave to the slot holding the RL actor's latest copy (elite / selected /
+    discarded, Fig. 8).
+
+    Args:
+        state: the shared :class:`~torchrl_sc.trainers.state.GenerationState`.
+        population: the population evolved in place.
+        algorithm: an object with ``step(population, fitness) -> GAResult``.
+
+    Keyword Args:
+        evaluator: a :class:`~torchrl_sc.collectors.population.PopulationCollector`: rank
+            the population here (a trainer whose collector does not).
+        trials: episodes per individual with ``evaluator`` (Table 3).
+
+    Raises:
+        RuntimeError / TypeError at :meth:`register`: nothing ranks the population (no
+            ``evaluator`` and a collector that does not), or both do, or the replay
+            buffer's ``extend`` runs before it.
+
+    Examples:
+        >>> from torchrl_sc import ERLGeneticAlgorithm, PopulationCollector, make_actor
+        >>> state, pop = GenerationState(), Population.from_factory(lambda: make_actor(11, 3), 4)
+        >>> hook = EvolutionHook(state, pop, ERLGeneticAlgorithm(4, 0.3), evaluator=PopulationCollector("Hopper-v5"))
+        >>> hook.evaluation.trials
+        1
+    """
+
+    def __init__(
+        self,
+        state: GenerationState,
+        population: Population,
+        algorithm: ERLGeneticAlgorithm,
+        *,
+        evaluator: PopulationCollector | None = None,
+        trials: int = 1,
+    ) -> None:
+        self.state = state
+        self.population = population
+        self.algorithm = algorithm
+        self.evaluation = PopulationEvaluation(state, evaluator, population, trials=trials) if evaluator is not None else None
+        self._keys: list | None = None  # the entries a generation's batch keeps (set by the first)
+
+    def __call__(self, batch: TensorDictBase) -> TensorDictBase | None:
+        st = self.state
+        out = None
+        if self.evaluation is not None:
+            st.begin()
+            st.rl_frames = batch.numel()
+            transitions = self.evaluation()
+            if self._keys is None:
+                self._keys = [k for k in batch.keys(True, True) if transitions is not None and k in transitions.keys(True, True)]
+            out = append_transitions(batch, transitions, self._keys)
+        if st.fitness is None:
+            return out
+        t0 = time.perf_counter()
+        st.ga = self.algorithm.step(self.population, st.fitness)
+        if st.real and st.rl_slot is not None:
+            st.rl_roles[st.ga.role_of(st.rl_slot)] += 1
+        st.rl_slot = None  # the slot's content changed (or is an unchanged elite copy elsewhere)
+        st.timings["evolution"] += time.perf_counter() - t0
+        return out
+
+    def register(self, trainer: Trainer, name: str = "evolution") -> None:
+        feeding = population_evaluation(trainer)
+        if self.evaluation is None and feeding is None:
+            raise TypeError(
+                "EvolutionHook.register: nothing on this trainer ranks the population; pass "
+                "evaluator=PopulationCollector(...) (and trials=) so the hook evaluates it"
+            )
+        if self.evaluation is not None and feeding is not None:
+            raise RuntimeError("EvolutionHook.register: the trainer's collector already ranks a population; drop evaluator=")
+        if feeding is not None and (feeding.population is not self.population or feeding.state is not self.state):
+            raise ValueError("EvolutionHook.register: the collector ranks another population or state than this hook's")
+        if self.evaluation is not None:
+            if _registered_replay_extend(trainer):
+                raise RuntimeError(
+                    "EvolutionHook.register: register it before the replay buffer's extend, "
+                    "so the population's transitions are stored"
+                )
+            attach(trainer, "population_evaluation", self.evaluation)
+        attach(trainer, "evolution", self)
+        if isinstance(trainer, HybridTrainer):
+            trainer.evolution = self
+        trainer.register_op("batch_process", self)
+        trainer.register_module(name, self)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"algorithm": self.algorithm.state_dict()}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.algorithm.load_state_dict(state_dict["algorithm"])
+
+
+class RLSyncHook(TrainerHookBase):
+    """``post_steps``: every ``period`` generations, copy the RL actor into the population.
+
+    The copy replaces the slot chosen by :func:`~torchrl_sc.evolution.ga.rl_sync_slot`
+    (the worst individual of this generation's ranking unless it now holds a new elite,
+    as in the authors' SERL scripts). Following the paper (Alg. 4, line 10) it only
+    happens after a *real* evaluation; with ``wait_for_learning`` (ERL / SERL) only once
+    the agent has started learning (a gradient update happened: counted at
+    ``post_optim``), without it (PDERL's ``agent.py``) from the first generation.
+
+    Args:
+        state: the shared :class:`~torchrl_sc.trainers.state.GenerationState`.
+        population: the population.
+        actor: the RL actor.
+        period: sync period in generations (Table 3).
+
+    Keyword Args:
+        wait_for_learning: no sync before the trainer's first gradient update.
+
+    Raises:
+        TypeError at :meth:`register`: nothing on the trainer ranks this population
+            (register the :class:`EvolutionHook` first).
+    """
+
+    def __init__(
+        self,
+        state: GenerationState,
+        population: Population,
+        actor: TensorDictModule,
+        period: int,
+        *,
+        wait_for_learning: bool = True,
+    ) -> None:
+        if not isinstance(period, int) or period < 1:
+            raise ValueError(f"sync period must be an integer >= 1, got {period!r}")
+        self.state = state
+        self.population = population
+        self.actor = actor
+        self.period = period
+        self.wait_for_learning = bool(wait_for_learning)
+        self.updates_seen = 0
+        self.num_syncs = 0
+
+    def target_slot(self) -> int:
+        """The slot the RL actor would replace now."""
+        return rl_sync_slot(self.state.fitness, self.state.ga)
+
+    def _count_update(self) -> None:
+        self.updates_seen += 1
+
+    def __call__(self) -> None:
+        st = self.state
+        if not st.real or st.fitness is None or st.generation % self.period:
+            return
+        if self.wait_for_learning and self.updates_seen == 0:
+            return
+        slot = self.target_slot()
+        self.population.replace(slot, self.actor)
+        st.rl_slot = slot
+        self.num_syncs += 1
+
+    def register(self, trainer: Trainer, name: str = "rl_sync") -> None:
+        feeding = population_evaluation(trainer)
+        if feeding is None or attached(trainer, "evolution") is None:
+            raise TypeError("RLSyncHook.register: register the EvolutionHook (which ranks the population) first")
+        if feeding.population is not self.population or feeding.state is not self.state:
+            raise ValueError("RLSyncHook.register: the trainer ranks another population or state than this hook's")
+        if isinstance(trainer, HybridTrainer):
+            trainer.rl_sync = self
+        trainer.register_op("post_optim", self._count_update)
+        trainer.register_op("post_steps", self)
+        trainer.register_module(name, self)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"num_syncs": self.num_syncs, "updates_seen": self.updates_seen}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.num_syncs = int(state_dict["num_syncs"])
+        self.updates_seen = int(state_dict.get("updates_seen", 0))

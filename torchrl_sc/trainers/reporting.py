@@ -1,0 +1,319 @@
+"""Reporting hooks: test episodes of the champion / RL actor / CEM mean, and the
+generation's metrics, progress bar and ``progress.csv``."""
+
+from __future__ import annotations
+
+import csv
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from torchrl.trainers import Trainer, TrainerHookBase
+
+from torchrl_sc.collectors.population import PopulationCollector
+from torchrl_sc.population import Population
+from torchrl_sc.trainers.hybrid import HybridTrainer
+from torchrl_sc.trainers.state import GenerationState
+
+__all__ = ["GenerationLogHook", "TestEpisodesHook"]
+
+
+class TestEpisodesHook(TrainerHookBase):
+    """``post_steps_log``: test episodes of the champion and of the RL actor.
+
+    Each champion (the best individual of a real evaluation) is tested once, at the first
+    due generation after the evaluation that made it, as in the authors' SERL scripts:
+    a surrogate-ranked generation makes no champion and re-tests none, so variants with
+    more generations per frame (GC) do not get more draws of the same champion. The RL
+    actor (without noise) and, for CEM, the search distribution's mean change every
+    generation and are tested at every due generation. Each test is the mean return of
+    ``episodes`` episodes (ERL / the paper: 5) on a separate :class:`PopulationCollector`;
+    test episodes are not stored and not counted as training frames. Logs
+    ``eval/champion_return``, ``eval/rl_return``, ``eval/mu_return`` and
+    ``eval/final_score``: the mean of the latest ``final_window`` champion tests (the
+    authors' ``Tracker`` averages the last 10), the run's headline score.
+
+    Args:
+        state: the shared :class:`GenerationState`.
+        collector: a :class:`PopulationCollector` reserved for tests.
+
+    Keyword Args:
+        rl_actor: the RL actor (``None`` for EA alone).
+        episodes: test episodes per policy.
+        every: test period in generations (the last generation is always due).
+        mean_policy: returns the search distribution's mean as a one-individual
+            population (CEM: logged as ``eval/mu_return``, CEM-RL's reported score).
+        final_window: champion tests averaged into ``eval/final_score``.
+    """
+
+    def __init__(
+        self,
+        state: GenerationState,
+        collector: PopulationCollector,
+        *,
+        rl_actor: TensorDictModule | None = None,
+        episodes: int = 5,
+        every: int = 1,
+        mean_policy: Callable[[], Population] | None = None,
+        final_window: int = 10,
+    ) -> None:
+        if episodes < 1:
+            raise ValueError(f"test episodes must be >= 1, got {episodes}")
+        if every < 1:
+            raise ValueError(f"test period must be >= 1, got {every}")
+        if final_window < 1:
+            raise ValueError(f"final_window must be >= 1, got {final_window}")
+        self.state = state
+        self.collector = collector
+        self.rl_actor = rl_actor
+        self.episodes = episodes
+        self.every = every
+        self.mean_policy = mean_policy
+        self.final_window = final_window
+        self.trainer: HybridTrainer | None = None
+        self.history: list[dict[str, float]] = []
+        self.champion_tests: list[float] = []
+        self.tested_champion_generation = 0
+        self.last: dict[str, float] = {}
+
+    def due(self) -> bool:
+        st = self.state
+        last_gen = self.trainer is not None and self.trainer.collected_frames >= self.trainer.total_frames
+        return st.generation % self.every == 0 or last_gen
+
+    @property
+    def final_score(self) -> float | None:
+        """Mean of the latest ``final_window`` champion tests (``None`` before the first)."""
+        if not self.champion_tests:
+            return None
+        window = self.champion_tests[-self.final_window :]
+        return float(sum(window) / len(window))
+
+    @property
+    def max_champion_return(self) -> float | None:
+        """The highest champion test (biased upwards as a score: a maximum of noisy tests)."""
+        return max(self.champion_tests) if self.champion_tests else None
+
+    def run(self) -> dict[str, float]:
+        """Run the due test episodes now and return ``{metric: value}``: the champion's
+        only if it has not been tested yet."""
+        st = self.state
+        out: dict[str, float] = {}
+        t0 = time.perf_counter()
+        frames = 0
+        if st.champion is not None and st.champion_generation > self.tested_champion_generation:
+            res = self.collector.evaluate(st.champion, self.episodes, store=False)
+            out["eval/champion_return"] = float(res.fitness[0])
+            self.tested_champion_generation = st.champion_generation
+            frames += res.frames
+        if self.rl_actor is not None:
+            res = self.collector.rollout(self.rl_actor, self.episodes, store=False)
+            out["eval/rl_return"] = float(res.fitness[0])
+            frames += res.frames
+            if st.champion is None:  # RL alone: the RL actor is the champion
+                out["eval/champion_return"] = out["eval/rl_return"]
+        if self.mean_policy is not None:
+            res = self.collector.evaluate(self.mean_policy(), self.episodes, store=False)
+            out["eval/mu_return"] = float(res.fitness[0])
+            frames += res.frames
+        st.timings["test"] += time.perf_counter() - t0
+        if self.trainer is not None:
+            self.trainer.test_frames += frames
+        return out
+
+    def __call__(self, batch: TensorDictBase) -> dict[str, Any] | None:
+        if not self.due():
+            return None
+        out = self.run()
+        self.last = out
+        champ = out.get("eval/champion_return")
+        if champ is not None:
+            self.champion_tests.append(champ)
+            out["eval/final_score"] = self.final_score  # type: ignore[assignment]
+        row = {"generation": self.state.generation, **out}
+        if self.trainer is not None:
+            row["frames"] = self.trainer.collected_frames
+        self.history.append(row)
+        if champ is not None and self.trainer is not None and self.trainer.progress_bar:
+            self.trainer._pbar_str["test"] = champ  # type: ignore[attr-defined]
+        return dict(out)
+
+    def register(self, trainer: Trainer, name: str = "test_episodes") -> None:
+        if isinstance(trainer, HybridTrainer):
+            self.trainer = trainer
+            trainer.test_hook = self
+        trainer.register_op("post_steps_log", self)
+        trainer.register_module(name, self)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "collector": self.collector.state_dict(),
+            "champion_tests": list(self.champion_tests),
+            "tested_champion_generation": self.tested_champion_generation,
+            "history": list(self.history),
+        }
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.collector.load_state_dict(state_dict["collector"])
+        self.champion_tests = [float(v) for v in state_dict["champion_tests"]]
+        self.tested_champion_generation = int(state_dict["tested_champion_generation"])
+        self.history = list(state_dict["history"])
+
+
+class GenerationLogHook(TrainerHookBase):
+    """``post_steps_log``: the generation's metrics, the progress bar and a CSV curve.
+
+    Metric names are fixed: ``train/frames``, ``train/generation``, ``train/pop_frames``,
+    ``train/rl_frames``, ``train/updates``, ``train/real`` (1 when the generation was
+    ranked by real episodes, 0 when by the surrogate), ``pop/best_fitness`` and
+    ``pop/mean_fitness`` (real episode returns: only in generations ranked for real),
+    ``sc/best_q`` and ``sc/mean_q`` (surrogate fitness, mean Q-values, where a control
+    computed it), ``rl/explore_return``, ``rl/elite_rate``, ``rl/selected_rate``,
+    ``rl/discarded_rate``, ``time/{env,surrogate,accuracy,updates,evolution,test,logging,total}``
+    (accumulated seconds) and ``time/fps``.
+
+    The CSV row has the same split: ``real`` (1 / 0), ``best_fitness`` (real, empty in a
+    surrogate generation) and ``best_q`` (surrogate, empty where none was computed). The
+    progress bar shows the latest real ``best`` and, with a control, the surrogate
+    generations' share ``sur``.
+
+    Args:
+        state: the shared :class:`GenerationState`.
+
+    Keyword Args:
+        csv_path: where to write one row per generation (``None``: no file).
+        test_hook: the :class:`TestEpisodesHook` whose latest results go in the CSV row.
+    """
+
+    CSV_FIELDS = (
+        "generation",
+        "frames",
+        "pop_frames",
+        "rl_frames",
+        "updates",
+        "real",
+        "best_fitness",
+        "best_q",
+        "champion_return",
+        "rl_return",
+        "mu_return",
+        "final_score",
+        "wall_time",
+    )
+
+    def __init__(self, state: GenerationState, *, csv_path: str | Path | None = None, test_hook: TestEpisodesHook | None = None) -> None:
+        self.state = state
+        self.csv_path = Path(csv_path) if csv_path is not None else None
+        self.test_hook = test_hook
+        self.trainer: HybridTrainer | None = None
+        self.t_start = time.perf_counter()
+        self.total_pop_frames = 0
+        self.total_rl_frames = 0
+        self.last_real_best: float | None = None
+        self._csv_file = None
+        self._writer: csv.DictWriter | None = None
+
+    def __call__(self, batch: TensorDictBase) -> dict[str, Any]:
+        st = self.state
+        t0 = time.perf_counter()
+        self.total_pop_frames += st.pop_frames
+        self.total_rl_frames += st.rl_frames
+        trainer = self.trainer
+        frames = trainer.collected_frames if trainer is not None else 0
+        elapsed = time.perf_counter() - self.t_start
+        metrics: dict[str, Any] = {
+            "train/frames": frames,
+            "train/generation": st.generation,
+            "train/pop_frames": self.total_pop_frames,
+            "train/rl_frames": self.total_rl_frames,
+            "train/real": int(st.real),
+            "time/total": elapsed,
+            "time/fps": frames / max(elapsed, 1e-9),
+        }
+        if trainer is not None:
+            metrics["train/updates"] = trainer.updates_done
+        for key in ("env", "surrogate", "accuracy", "updates", "evolution", "test", "logging"):
+            metrics[f"time/{key}"] = st.timings.get(key, 0.0)
+        if st.fitness is not None and st.real:
+            self.last_real_best = float(st.fitness.max())
+            metrics["pop/best_fitness"] = self.last_real_best
+            metrics["pop/mean_fitness"] = float(st.fitness.mean())
+        if st.surrogate_fitness is not None:
+            q = st.surrogate_fitness[torch.isfinite(st.surrogate_fitness)]  # IC: an unscored elite is NaN
+            if q.numel():
+                metrics["sc/best_q"] = float(q.max())
+                metrics["sc/mean_q"] = float(q.mean())
+        if st.rl_explore_return is not None:
+            metrics["rl/explore_return"] = st.rl_explore_return
+        metrics.update(st.metrics)
+        total_roles = sum(st.rl_roles.values())
+        if total_roles:
+            for role, count in st.rl_roles.items():
+                metrics[f"rl/{role}_rate"] = count / total_roles
+        if trainer is not None and trainer.progress_bar:
+            bar = trainer._pbar_str  # type: ignore[attr-defined]
+            bar["gen"] = st.generation
+            if self.last_real_best is not None:
+                bar["best"] = self.last_real_best
+            if "sc/surrogate_share" in metrics:
+                bar["sur"] = float(metrics["sc/surrogate_share"])
+        self._write_csv(metrics)
+        st.timings["logging"] += time.perf_counter() - t0
+        return metrics
+
+    def _write_csv(self, metrics: dict[str, Any]) -> None:
+        if self.csv_path is None:
+            return
+        if self._writer is None:
+            self.csv_path.parent.mkdir(parents=True, exist_ok=True)
+            self._csv_file = open(self.csv_path, "w", newline="")  # noqa: SIM115
+            self._writer = csv.DictWriter(self._csv_file, fieldnames=self.CSV_FIELDS)
+            self._writer.writeheader()
+        last = self.test_hook.last if self.test_hook is not None else {}
+        tested = self.test_hook is not None and self.test_hook.history and self.test_hook.history[-1]["generation"] == self.state.generation
+        test = last if tested else {}
+        self._writer.writerow(
+            {
+                "generation": metrics["train/generation"],
+                "frames": metrics["train/frames"],
+                "pop_frames": metrics["train/pop_frames"],
+                "rl_frames": metrics["train/rl_frames"],
+                "updates": metrics.get("train/updates", 0),
+                "real": metrics["train/real"],
+                "best_fitness": metrics.get("pop/best_fitness", ""),
+                "best_q": metrics.get("sc/best_q", ""),
+                "champion_return": test.get("eval/champion_return", ""),
+                "rl_return": test.get("eval/rl_return", ""),
+                "mu_return": test.get("eval/mu_return", ""),
+                "final_score": test.get("eval/final_score", ""),
+                "wall_time": round(metrics["time/total"], 3),
+            }
+        )
+        assert self._csv_file is not None
+        self._csv_file.flush()
+
+    def close(self) -> None:
+        if self._csv_file is not None:
+            self._csv_file.close()
+            self._csv_file = None
+            self._writer = None
+
+    def register(self, trainer: Trainer, name: str = "generation_log") -> None:
+        if isinstance(trainer, HybridTrainer):
+            self.trainer = trainer
+            trainer.log_hook = self
+        trainer.register_op("post_steps_log", self)
+        trainer.register_op("shutdown", self.close)
+        trainer.register_module(name, self)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"pop_frames": self.total_pop_frames, "rl_frames": self.total_rl_frames, "last_real_best": self.last_real_best}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.total_pop_frames = int(state_dict["pop_frames"])
+        self.total_rl_frames = int(state_dict["rl_frames"])
+        self.last_real_best = state_dict.get("last_real_best")
