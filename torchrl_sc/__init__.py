@@ -4,7 +4,7 @@ Wang et al., "A surrogate-assisted controller for expensive evolutionary reinfor
 learning", Information Sciences 616 (2022).
 """
 
-from torchrl_sc.agents.ddpg import DDPGAgent, DDPGOptimizationStepper, make_critic
+from torchrl_sc.agents.ddpg import CRITIC_ARCHS, CriticArch, DDPGAgent, DDPGOptimizationStepper, TwoStreamCritic, make_critic
 from torchrl_sc.agents.td3 import TD3Agent, TD3Stepper
 from torchrl_sc.collectors.population import EvaluationResult, GaussianNoise, OUNoise, PopulationCollector
 from torchrl_sc.configs.presets import ENV_PRESETS, TABLE2, env_preset
@@ -12,6 +12,7 @@ from torchrl_sc.configs.train import ConfigError, SCConfig, TrainConfig
 from torchrl_sc.control import ControlHook, GenerationControl, IndividualControl, Preselection, SurrogateControl, population_td
 from torchrl_sc.fitness.critic import CriticFitness
 from torchrl_sc.fitness.rank import spearman
+from torchrl_sc.flops import backward_flops, forward_flops
 from torchrl_sc.envs.batched import BatchedGymEnv
 from torchrl_sc.evolution.cem import SepCEM
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult
@@ -40,6 +41,11 @@ __version__ = "0.1.0"
 
 __all__ = [
     "ALGORITHMS",
+    "CRITIC_ARCHS",
+    "CriticArch",
+    "TwoStreamCritic",
+    "backward_flops",
+    "forward_flops",
     "FAMILIES",
     "build_trainer",
     "BatchedGymEnv",
