@@ -38,7 +38,7 @@ for generation in range(6):
         # Alg. 3: candidates around the RL actor, surrogate preselection, the elite kept
         td = ic(population_td(pop), elite=elite)  # a TensorDict module: population in, preselected out
         pop = pop.with_params(td["params"])
-        print(f"  preselected: surrogate fitness {td['fitness'].numpy().round(2)}, "
+        print(f"  preselected: surrogate fitness {td['surrogate_fitness'].numpy().round(2)}, "
               f"{int(td['candidate'].sum())} of {len(ic.last_preselection.candidates)} candidates kept")
     res = collector.evaluate(pop, trials=1)          # real fitness of the n individuals
     elite = pop[[int(res.fitness.argmax())]]

@@ -129,7 +129,7 @@ def test_ic_keeps_the_surrogates_top_n_minus_1_plus_the_elite():
     pre = ic.last_preselection
     new = pre.population
     assert len(new) == n and out.batch_size == (n,)
-    assert not out["real"].any()
+    assert out["real"].all() and out["fitness"].isnan().all()  # to be evaluated for real (Alg. 3)
     assert len(pre.candidates) == n and pre.kept.shape == (2 * n,) and int(pre.kept.sum()) == n - 1
     torch.testing.assert_close(out["params"], new.params)
     # hand computation: rebuild the same candidates and rank the pool analytically
@@ -141,7 +141,7 @@ def test_ic_keeps_the_surrogates_top_n_minus_1_plus_the_elite():
     top = torch.argsort(f, descending=True)[: n - 1]
     torch.testing.assert_close(new.flat()[: n - 1], pool.flat()[top])
     torch.testing.assert_close(new.flat()[n - 1], pop.flat()[n - 1])  # the elite
-    torch.testing.assert_close(out["fitness"][: n - 1], f[top].float())
+    torch.testing.assert_close(out["surrogate_fitness"][: n - 1], f[top].float())
     torch.testing.assert_close(pre.pool_fitness, f.float())
     assert torch.equal(pre.kept.nonzero().flatten().sort().values, top.sort().values)
     torch.testing.assert_close(pre.candidates.flat(), cands.flat())

@@ -11,6 +11,7 @@ from torchrl_sc.configs.presets import ENV_PRESETS, TABLE2, env_preset
 from torchrl_sc.configs.train import ConfigError, SCConfig, TrainConfig
 from torchrl_sc.control import ControlHook, GenerationControl, IndividualControl, Preselection, SurrogateControl, population_td
 from torchrl_sc.fitness.critic import CriticFitness
+from torchrl_sc.fitness.episodes import EpisodeFitness
 from torchrl_sc.fitness.rank import spearman
 from torchrl_sc.flops import backward_flops, forward_flops
 from torchrl_sc.envs.batched import BatchedGymEnv
@@ -52,6 +53,7 @@ __all__ = [
     "ConfigError",
     "ControlHook",
     "CriticFitness",
+    "EpisodeFitness",
     "GenerationControl",
     "IndividualControl",
     "SCConfig",

@@ -56,11 +56,13 @@ class IndividualControl(SurrogateControl):
     evaluated for real and evolved as usual.
 
     As a TensorDict module, ``ic(td)`` takes a population TensorDict ``[n]`` (its best
-    ``"real"`` ``"fitness"`` is the recorded elite) and returns the preselected one: new
-    ``"params"``, their surrogate ``"fitness"``, ``"real" = False`` (to be evaluated),
-    ``"candidate"`` (which are new candidates) and ``"pool_index"`` (their index in
-    population + candidates); :attr:`last_preselection` holds the whole
-    :class:`Preselection` (all candidates, the pool's fitness, the ``kept`` mask).
+    ``"real"`` ``"fitness"`` is the recorded elite) and returns the preselected one, to be
+    evaluated for real (Alg. 3): new ``"params"``, ``"real" = True`` with ``"fitness"``
+    NaN until then (:class:`~torchrl_sc.fitness.episodes.EpisodeFitness` fills it),
+    their ``"surrogate_fitness"``, ``"candidate"`` (which are new candidates) and
+    ``"pool_index"`` (their index in population + candidates; -1 for the elite);
+    :attr:`last_preselection` holds the whole :class:`Preselection` (all candidates, the
+    pool's fitness, the ``kept`` mask).
 
     Args:
         alpha: candidate-population factor ``(n_c - n) / n`` (Section 5.2: 1.0), ``> 0``,
@@ -137,7 +139,9 @@ class IndividualControl(SurrogateControl):
     def _update_keys(self) -> None:
         super()._update_keys()
         self.in_keys = [self.tensor_keys.params, self.tensor_keys.fitness, self.tensor_keys.real]
-        self.out_keys = [self.tensor_keys.params, self.tensor_keys.fitness, self.tensor_keys.real, "candidate", "pool_index"]
+        self.out_keys = [
+            self.tensor_keys.params, self.tensor_keys.fitness, self.tensor_keys.real, "surrogate_fitness", "candidate", "pool_index"
+        ]
 
     def num_candidates(self, n: int) -> int:
         """``int(alpha * n)`` (the authors' ``range(int(self.alpha * pop_size))``)."""
@@ -237,7 +241,8 @@ class IndividualControl(SurrogateControl):
                 need = "rl_actor= (at construction) or center=" if self.candidates == "rl" else "real fitness in the input (an elite) or center="
                 raise ValueError(f"IndividualControl: candidates={self.candidates!r} needs {need}")
         pre = self.preselect(population, self.make_candidates(population, center), elite if self.elite_protection else None)
-        out = population_td(pre.population, fitness=pre.fitness, real=torch.zeros(n, dtype=torch.bool))
+        out = population_td(pre.population, fitness=torch.full((n,), float("nan")), real=torch.ones(n, dtype=torch.bool))
+        out.set("surrogate_fitness", pre.fitness)
         if keys.params != "params":
             out.rename_key_("params", keys.params)
         for default, key in (("fitness", keys.fitness), ("real", keys.real)):
