@@ -1,12 +1,17 @@
-import time
-
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from torchrl.envs import StepCounter, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_sc import BatchedGymEnv, OUNoise, Population, PopulationCollector, make_actor
+from torchrl_sc import (
+    BatchedGymEnv,
+    OUNoise,
+    Population,
+    PopulationCollector,
+    make_actor,
+)
 
 
 def _gym_return(actor, env_id, seed, **make_kwargs):
@@ -79,35 +84,27 @@ def test_subset_and_rollout_with_noise_stay_in_bounds():
     assert out.frames == int(out.lengths.sum())
 
 
-def test_batched_env_specs_and_partial_steps():
+def test_batched_env_specs_partial_steps_and_seeded_resets():
     env = BatchedGymEnv("Hopper-v5", 3)
     check_env_specs(env)
-    td = env.reset()
+    td = env.reset(list_of_kwargs=[{"seed": 7}, {}, {"seed": 9}])
+    for i, seed in ((0, 7), (2, 9)):  # TorchRL's batched-env convention for per-sub-env kwargs
+        expected = gym.make("Hopper-v5").reset(seed=seed)[0].astype(np.float32)
+        assert np.array_equal(td["observation"][i].numpy(), expected)
     td["action"] = env.action_spec.rand()
     td["_step"] = torch.tensor([True, False, True])
     out = env.step(td)["next"]
     assert out["reward"][1] == 0 and bool(out["done"][1]) and not bool(out["done"][0])
+    td = out.clone()
+    td["_reset"] = torch.tensor([[False], [True], [False]])
+    again = env.reset(td, list_of_kwargs=[{}, {"seed": 7}, {}])["observation"]
+    assert np.array_equal(again[1].numpy(), gym.make("Hopper-v5").reset(seed=7)[0].astype(np.float32))
+    assert torch.equal(again[0], out["observation"][0]), "a sub-env that was not reset changed"
+    with pytest.raises(ValueError, match=r"indices must lie in \[0, 2\]"):
+        env.step_indices([0, 3])
+    with pytest.raises(ValueError, match="one seed per index"):
+        env.reset_indices(np.arange(3), np.arange(2))
     env.close()
-
-
-def test_worker_processes_give_the_same_episodes_and_exit_on_close():
-    import multiprocessing as mp
-
-    torch.manual_seed(0)
-    pop = Population.from_factory(lambda: make_actor(11, 3), 5)
-    results = []
-    for workers in (0, 2):
-        collector = PopulationCollector(lambda b, w=workers: BatchedGymEnv("Hopper-v5", b, workers=w), seed=3)
-        results.append(collector.evaluate(pop, trials=2))
-        assert collector.env.workers == workers
-        collector.shutdown()
-    a, b = results
-    assert torch.equal(a.returns, b.returns) and torch.equal(a.lengths, b.lengths)
-    assert torch.equal(a.transitions["next", "observation"], b.transitions["next", "observation"])
-    assert a.frames == b.frames > 10 * 10
-    assert not [p for p in mp.active_children() if p.name.startswith("Fork")]
-    with pytest.raises(ValueError, match="workers"):
-        BatchedGymEnv("Hopper-v5", 2, workers=-1)
 
 
 def _same_result(a, b):
@@ -121,24 +118,22 @@ def _same_result(a, b):
     )
 
 
-@pytest.mark.parametrize("workers,spin", [(0, False), (1, False), (2, True)])
-def test_array_path_gives_the_same_transitions_as_the_tensordict_path(workers, spin):
-    """The loop on BatchedGymEnv's numpy buffers (the default) against the TorchRL path
-    (EnvBase.step / reset with TensorDicts): same episodes, same transitions in the same
-    order, for population evaluation (with slots reused: num_envs < episodes) and for a
-    noisy single-actor rollout; also with workers, polled (spin) or woken by pipes."""
-    torch.manual_seed(0)
+def test_torchrl_path_gives_the_same_transitions_as_the_array_path():
+    """A bare BatchedGymEnv runs on its numpy buffers; wrapped in a TransformedEnv it goes
+    through TorchRL's env.step / env.reset ("_step", "_reset", list_of_kwargs seeds). Same
+    episodes, same transitions in the same order, for population evaluation with slots
+    reused (num_envs < episodes) and for a noisy single-actor rollout."""
     pop = Population.from_factory(lambda: make_actor(11, 3), 4)
     actor = make_actor(11, 3)
     out = []
-    for array_path in (False, True):
-        collector = PopulationCollector("Hopper-v5", seed=5, num_envs=3, workers=workers, spin=spin)
-        collector._array_path = array_path
+    for wrap in (False, True):
+        factory = (lambda b: TransformedEnv(BatchedGymEnv("Hopper-v5", b), StepCounter())) if wrap else "Hopper-v5"
+        collector = PopulationCollector(factory, seed=5, num_envs=3)
         res = collector.evaluate(pop, trials=2, index=[3, 0, 3])
         noisy = collector.rollout(actor, 2, noise=OUNoise(3, generator=torch.Generator().manual_seed(2)))
         test = collector.evaluate(pop, trials=1, store=False)
         out.append((res, noisy, test, collector.frames))
-        assert collector.env.workers == workers
+        assert isinstance(collector.env, TransformedEnv) == wrap
         collector.shutdown()
     (a, an, at, af), (b, bn, bt, bf) = out
     assert _same_result(a, b) and _same_result(an, bn)
@@ -148,75 +143,15 @@ def test_array_path_gives_the_same_transitions_as_the_tensordict_path(workers, s
     assert set(b.transitions["individual"].tolist()) == {0, 1, 2}
 
 
-def test_spinning_sessions_repeat_and_end_cleanly():
-    """Many spinning sessions in a row (a worker that entered its polling loop after the
-    parent posted a command used to wait forever), seeding and closing inside one."""
-    import multiprocessing as mp
-
-    env = BatchedGymEnv("Hopper-v5", 4, workers=1)
-    plain = BatchedGymEnv("Hopper-v5", 4)
-    idx = np.arange(4)
-    for session in range(30):
-        with env.spinning():
-            env.reset_indices(idx, idx + session)
-            env.buffers.action[:] = 0.3
-            env.step_indices(idx[1:])
-        plain.reset_indices(idx, idx + session)
-        plain.buffers.action[:] = 0.3
-        plain.step_indices(idx[1:])
-        assert np.array_equal(env.buffers.obs, plain.buffers.obs)
-        assert np.array_equal(env.buffers.reward[1:], plain.buffers.reward[1:])
-    with pytest.raises(ValueError, match=r"indices must lie in \[0, 3\]"):
-        env.step_indices([0, 4])
-    with pytest.raises(ValueError, match="one seed per index"):
-        env.reset_indices(idx, idx[:2])
-    with env.spinning():
-        env.set_seed(3)  # ends the polling: the workers read their pipe again
-        env.step_indices(idx)
-    with env.spinning():
-        env.step_indices(idx)
-        env.close()
-    plain.close()
-    assert not [p for p in mp.active_children() if p.name.startswith("Fork")]
-
-
 def test_evaluate_rejects_bad_index_before_running():
     pop = Population.from_factory(lambda: make_actor(11, 3), 3)
     collector = PopulationCollector("Hopper-v5", seed=0)
     with pytest.raises(ValueError, match=r"index must hold integer indices in \[0, 2\]"):
         collector.evaluate(pop, index=[0, 3])
-    assert collector.env is None and collector.frames == 0
+    assert collector.frames == 0 and collector.env.num_envs == 1  # nothing ran, nothing grew
 
 
-def test_worker_polling_sees_a_command_posted_before_it_started():
-    """The parent may post a command between the worker's "ok" and its first look at the
-    control block; the worker must still run it (it once waited for the next one)."""
-    import threading
-
-    from torchrl_sc.envs import batched
-
-    buf = batched._Shared(1, 11, 3, shared=False, workers=1)
-    env = gym.make("Hopper-v5")
-    buf.args[0, 0] = 0
-    buf.seeds[0, 0] = 7
-    ctl = buf.control[0]
-    ctl[batched._CMD], ctl[batched._COUNT] = batched._RESET, 1
-    ctl[batched._SEQ] += 1  # posted before the worker polls
-    thread = threading.Thread(target=batched._spin, args=({0: env}, buf, 0), daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 10
-    while ctl[batched._DONE] != ctl[batched._SEQ] and time.monotonic() < deadline:
-        time.sleep(0.001)
-    assert ctl[batched._DONE] == ctl[batched._SEQ] == 1, "the command posted first was never run"
-    assert np.array_equal(buf.obs[0], gym.make("Hopper-v5").reset(seed=7)[0].astype(np.float32))
-    ctl[batched._CMD], ctl[batched._COUNT] = batched._END_SPIN, 0
-    ctl[batched._SEQ] += 1
-    thread.join(timeout=10)
-    assert not thread.is_alive()
-
-
-@pytest.mark.parametrize("array_path", [True, False])
-def test_the_policy_is_built_once_when_no_slot_changes_individual(array_path, monkeypatch):
+def test_the_policy_is_built_once_when_no_slot_changes_individual(monkeypatch):
     """One episode per slot: finished slots keep their individual, so the slot ->
     individual map never changes and the population's policy is gathered once (it was
     rebuilt every time an episode ended); with slots reused it is rebuilt per change."""
@@ -225,12 +160,10 @@ def test_the_policy_is_built_once_when_no_slot_changes_individual(array_path, mo
     real = Population.batched_policy
     monkeypatch.setattr(Population, "batched_policy", lambda self, index=None: builds.append(index) or real(self, index))
     collector = PopulationCollector("Hopper-v5", seed=1)
-    collector._array_path = array_path
     res = collector.evaluate(pop, trials=1)
     assert len(builds) == 1 and res.lengths.min() < res.lengths.max()  # episodes did end at different steps
     builds.clear()
     reused = PopulationCollector("Hopper-v5", seed=1, num_envs=2)
-    reused._array_path = array_path
     again = reused.evaluate(pop, trials=1)
     torch.testing.assert_close(again.returns, res.returns)
     assert 1 < len(builds) <= 5  # a new individual in a slot: at most one build per episode

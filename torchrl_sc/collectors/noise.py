@@ -1,0 +1,92 @@
+"""Exploration noise for the RL actor's episodes, batched over the running episodes.
+
+Both noises act in the actor's action space ``[-1, 1]``: :class:`PopulationCollector` adds
+them to the actor's output, clips to ``[-1, 1]`` and then maps onto the env's bounds.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from torchrl_sc.configs.presets import TABLE2
+
+__all__ = ["GaussianNoise", "OUNoise"]
+
+
+class OUNoise:
+    """Ornstein-Uhlenbeck exploration noise as in ERL's ``ddpg.OUNoise``.
+
+    ``x <- x + theta * (mu - x) + sigma * N(0, 1)``, returned as ``scale * x``, one process
+    per running episode (batched). ERL never resets the process; here it is reset at the
+    start of every episode (the usual DDPG convention), see the implementation notes.
+
+    Args:
+        action_dim: action size.
+
+    Keyword Args:
+        theta, sigma, scale, mu: OU parameters (ERL: 0.15, 0.2, 0.3, 0).
+        generator: a :class:`torch.Generator`.
+
+    Examples:
+        >>> noise = OUNoise(3)
+        >>> noise.reset(2)
+        >>> noise.sample(torch.ones(2, dtype=torch.bool)).shape
+        torch.Size([2, 3])
+    """
+
+    def __init__(
+        self,
+        action_dim: int,
+        *,
+        theta: float = TABLE2.ou_theta,
+        sigma: float = TABLE2.ou_sigma,
+        scale: float = TABLE2.ou_scale,
+        mu: float = 0.0,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        self.action_dim = action_dim
+        self.theta, self.sigma, self.scale, self.mu = theta, sigma, scale, mu
+        self.generator = generator
+        self.state = torch.full((1, action_dim), mu)
+
+    def reset(self, batch: int, mask: torch.Tensor | None = None) -> None:
+        """Reset all ``batch`` processes, or only those where ``mask`` is true."""
+        if mask is None or self.state.shape[0] != batch:
+            self.state = torch.full((batch, self.action_dim), self.mu)
+        else:
+            self.state[mask] = self.mu
+
+    def sample(self, active: torch.Tensor) -> torch.Tensor:
+        """Advance the processes of the ``active`` episodes and return ``scale * x``."""
+        z = torch.randn(self.state.shape, generator=self.generator)
+        new = self.state + self.theta * (self.mu - self.state) + self.sigma * z
+        self.state = torch.where(active[:, None], new, self.state)
+        return self.scale * self.state
+
+
+class GaussianNoise:
+    """Gaussian exploration noise ``N(0, sigma^2)`` per action entry (TD3, CEM-RL's
+    ``GaussianNoise``; TD3 paper: ``sigma = 0.1``). Same interface as :class:`OUNoise`.
+
+    Examples:
+        >>> noise = GaussianNoise(3, sigma=0.1)
+        >>> noise.reset(2)
+        >>> noise.sample(torch.ones(2, dtype=torch.bool)).shape
+        torch.Size([2, 3])
+    """
+
+    def __init__(self, action_dim: int, *, sigma: float = 0.1, generator: torch.Generator | None = None) -> None:
+        if not sigma >= 0:
+            raise ValueError(f"sigma must be >= 0, got {sigma!r}")
+        self.action_dim = action_dim
+        self.sigma = sigma
+        self.generator = generator
+        self.batch = 1
+
+    def reset(self, batch: int, mask: torch.Tensor | None = None) -> None:
+        """Gaussian noise has no state: only the batch size is recorded."""
+        self.batch = batch
+
+    def sample(self, active: torch.Tensor) -> torch.Tensor:
+        """One ``N(0, sigma^2)`` draw per action entry of each of the ``[B]`` episodes."""
+        return self.sigma * torch.randn((active.shape[0], self.action_dim), generator=self.generator)
