@@ -144,7 +144,6 @@ class TrainConfig:
     log_dir: str = _f("runs", "parent folder of the run directory {env}__{algo}__{seed}__{time}")
     progress_bar: bool = _f(True, "show a tqdm progress bar")
     threads: int = _f(1, "torch intra-op threads, >= 1 (1 is fastest for these small networks on 2 cores)")
-    env_workers: int = _f(0, "worker processes stepping the population's sub-envs in parallel with this one, >= 0; they poll shared memory during evaluations, so use 1 on a machine with a free core (same episodes; docs/performance.md)")
     compile: bool = _f(False, "torch.compile the DDPG update (ERL / PDERL families; first update compiles 1-2 min, cached)")
     sc: SCConfig = field(default_factory=SCConfig, metadata={"help": "SC settings, set as sc.NAME=value"})
     pderl: PDERLConfig = field(default_factory=PDERLConfig, metadata={"help": "PDERL settings, set as pderl.NAME=value"})
@@ -206,7 +205,6 @@ class TrainConfig:
         need(isinstance(self.log_dir, str) and bool(self.log_dir), "log_dir", "a non-empty path")
         need(isinstance(self.progress_bar, bool), "progress_bar", "true or false")
         need(is_int(self.threads) and self.threads >= 1, "threads", "an integer >= 1")
-        need(is_int(self.env_workers) and self.env_workers >= 0, "env_workers", "an integer >= 0")
         need(isinstance(self.compile, bool), "compile", "true or false")
         sc = self.sc
 

@@ -139,8 +139,8 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
     torch.set_num_threads(cfg.threads)
     obs_dim, action_dim = check_env_id(cfg.env)
     state = GenerationState()
-    evaluator = PopulationCollector(cfg.env, seed=cfg.seed, workers=cfg.env_workers)
-    tester = PopulationCollector(cfg.env, seed=cfg.seed + 1_000_003, workers=cfg.env_workers)
+    evaluator = PopulationCollector(cfg.env, seed=cfg.seed)
+    tester = PopulationCollector(cfg.env, seed=cfg.seed + 1_000_003)
     assert cfg.batch_size is not None and cfg.learning_starts is not None
 
     family = FAMILIES[spec.family]
