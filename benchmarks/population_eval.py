@@ -2,19 +2,17 @@
 
 For each env (Hopper-v5, HalfCheetah-v5) one population of 10 randomly initialised actors
 (``make_actor``: obs -> 64 -> 64 -> act, LayerNorm, tanh) is evaluated, one episode per
-actor, three ways, all in this process, with the *same* actors (same parameters):
+actor, four ways, all in this process, with the *same* actors (same parameters):
 
 * ours: ``PopulationCollector(env_id, seed=...).evaluate(pop, trials=1, store=True)``: all
   10 episodes side by side in one ``BatchedGymEnv``, one batched policy call per step, the
   loop on the env's numpy step buffers, the transitions assembled in TorchRL layout (as the
   trainers store them).
-* ours with worker processes: the same with ``PopulationCollector(env_id, seed=...,
-  workers=W)`` (``--workers``, default 1: the sub-envs split between this process and W
-  forked workers that step at the same time; same episodes). ``ours_workers``: the workers
-  poll shared memory while a call runs (``spin=True``, the default);
-  ``ours_workers_pipe``: woken through a pipe at every step (``spin=False``).
-* ours, TensorDict path: in-process, through ``EnvBase.step`` / ``reset`` with TensorDicts
-  at every step (the path any other TorchRL env takes).
+* ours on TorchRL envs: the same call with ``PopulationCollector(lambda b: SerialEnv(b,
+  partial(GymEnv, env_id)), seed=...)`` (``ours_serial_env``: TorchRL's ``env.step`` /
+  ``env.reset`` with TensorDicts at every step, in this process) and with a
+  ``ParallelEnv`` of ``GymEnv`` (``ours_parallel_env``: one forked process per sub-env).
+  Same episode seeds, so the same episodes as ours (``variants_same_transitions_as_ours``).
 * plain gymnasium loop: for each individual ``i``, its own ``gymnasium.make(env_id)``
   (created once, outside the timing), ``reset(seed=...)`` with the seed that ours used for
   that individual's episode, then ``net(torch.as_tensor(obs)).numpy()`` under ``no_grad``
@@ -36,11 +34,11 @@ population forward and ``net(obs)`` is amplified by the dynamics, so ``replay_ch
 replays ours' stored actions in plain gymnasium (which must reproduce ours' returns).
 
 ``two_process_ceiling``: raw ``env.step`` throughput of two processes at once over one
-process alone, the machine's bound on what a second process can add.
+process alone, the machine's bound on what a second process (a ``ParallelEnv``) can add.
 
-Ratio first: ours (in-process, the trainers' default ``env_workers=0``) steps/s / plain
-gymnasium loop steps/s on Hopper-v5 (target >= 1.5 on the 2-core reference machine); the
-worker figures follow. Writes ``benchmarks/results/population_eval[_quick].json``.
+Ratio first: ours (in-process ``BatchedGymEnv``, the default) steps/s / plain gymnasium
+loop steps/s on Hopper-v5 (target >= 1.5 on the 2-core reference machine). Writes
+``benchmarks/results/population_eval[_quick].json``.
 
     python benchmarks/population_eval.py           # a few minutes
     python benchmarks/population_eval.py --quick   # smoke run, < 1 minute
@@ -52,12 +50,20 @@ import argparse
 import statistics
 import sys
 import time
+from functools import partial
 
 import gymnasium
 import numpy as np
 import torch
 from _common import write_result
-from torchrl.envs import DoubleToFloat, EnvBase, GymEnv, TransformedEnv
+from torchrl.envs import (
+    DoubleToFloat,
+    EnvBase,
+    GymEnv,
+    ParallelEnv,
+    SerialEnv,
+    TransformedEnv,
+)
 
 from torchrl_sc import Population, PopulationCollector, make_actor
 from torchrl_sc.envs.batched import check_env_id
@@ -134,9 +140,8 @@ def _raw_steps(env_id: str, steps: int, queue) -> None:
 
 def two_process_ceiling(env_id: str, steps: int, repeats: int) -> dict:
     """The machine's limit for stepping envs in two processes: raw ``env.step`` (zero
-    actions, no policy) in one process, then in two processes at once; medians. The worker
-    variants of ours split the sub-envs between two processes, so their speed-up over one
-    process cannot exceed ``two_over_one``."""
+    actions, no policy) in one process, then in two processes at once; medians. Stepping the
+    sub-envs in two processes cannot gain more than ``two_over_one`` over one process."""
     import multiprocessing as mp
 
     ctx = mp.get_context("fork")
@@ -157,28 +162,30 @@ def two_process_ceiling(env_id: str, steps: int, repeats: int) -> dict:
             "two_over_one": statistics.median(b / a for a, b in zip(one, two)), "steps": steps, "repeats": repeats}
 
 
-def bench_env(env_id: str, calls: int, repeats: int, seed: int, workers: int = 1) -> dict:
+def bench_env(env_id: str, calls: int, repeats: int, seed: int, device: torch.device) -> dict:
     obs_dim, act_dim = check_env_id(env_id)
     torch.manual_seed(seed)
     pop = Population.from_factory(lambda: make_actor(obs_dim, act_dim), N)
     actors = [pop.individual(i) for i in range(N)]
     nets = [a.module for a in actors]
-    # ours: the trainers' default (in-process, numpy step buffers); with workers polling
-    # shared memory (spin, the collector's default with workers) or woken by pipes; and
-    # the TorchRL path (EnvBase.step + TensorDicts per step) that other envs take.
+    # ours: the default (in-process BatchedGymEnv, numpy step buffers); the same collector
+    # on TorchRL's SerialEnv and ParallelEnv of GymEnv (TensorDicts per step)
+    make = partial(GymEnv, env_id)
+    # ours' policy runs on ``device`` (the envs stay on the CPU); the plain loop on the CPU
+    ours_pop = pop if device.type == "cpu" else Population(make_actor(obs_dim, act_dim), pop.params.to(device))
     variants = {
-        "ours": PopulationCollector(env_id, seed=seed),
-        "ours_workers": PopulationCollector(env_id, seed=seed, workers=workers),
-        "ours_workers_pipe": PopulationCollector(env_id, seed=seed, workers=workers, spin=False),
-        "ours_tensordict_path": PopulationCollector(env_id, seed=seed),
+        "ours": PopulationCollector(env_id, seed=seed, device=device),
+        "ours_serial_env": PopulationCollector(lambda b: SerialEnv(b, make), seed=seed, device=device),
+        "ours_parallel_env": PopulationCollector(
+            lambda b: ParallelEnv(b, make, mp_start_method="fork"), seed=seed, device=device
+        ),
     }
-    variants["ours_tensordict_path"]._array_path = False
     gym_envs = [gymnasium.make(env_id) for _ in range(N)]
     # MuJoCo observations are float64; DoubleToFloat is TorchRL's standard cast for float32 actors.
     trl_env = TransformedEnv(GymEnv(env_id), DoubleToFloat())
     trl_env.set_seed(seed)
 
-    # Warm-up, cheap: build the collector's batched env of N sub-envs, run the vmapped
+    # Warm-up, cheap: build the collectors' batched envs of N sub-envs, run the batched
     # forward once, one plain forward + reset, one short TorchRL rollout.
     for c in variants.values():
         c._get_env(N)
@@ -202,7 +209,7 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int, workers: int = 1
         for _ in range(calls):
             for name, collector in variants.items():
                 t0 = time.perf_counter()
-                r = collector.evaluate(pop, trials=1, store=True)
+                r = collector.evaluate(ours_pop, trials=1, store=True)
                 seconds[name] += time.perf_counter() - t0
                 steps[name] += r.frames
                 if name == "ours":
@@ -243,12 +250,9 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int, workers: int = 1
     trl_env.close()
     med = {k: statistics.median(r["steps_per_s"] for r in v) for k, v in runs.items()}
     per_repeat_ratio = [o["steps_per_s"] / p["steps_per_s"] for o, p in zip(runs["ours"], runs["plain_gymnasium"])]
-    per_repeat_workers = [o["steps_per_s"] / p["steps_per_s"] for o, p in zip(runs["ours_workers"], runs["plain_gymnasium"])]
     return {
-        "ours_workers_over_plain_gymnasium": med["ours_workers"] / med["plain_gymnasium"],
-        "workers": workers,
-        "ours_workers_pipe_over_plain_gymnasium": med["ours_workers_pipe"] / med["plain_gymnasium"],
-        "ours_tensordict_path_over_plain_gymnasium": med["ours_tensordict_path"] / med["plain_gymnasium"],
+        "ours_serial_env_over_plain_gymnasium": med["ours_serial_env"] / med["plain_gymnasium"],
+        "ours_parallel_env_over_plain_gymnasium": med["ours_parallel_env"] / med["plain_gymnasium"],
         "variants_same_transitions_as_ours": same_variants,
         "obs_dim": obs_dim,
         "action_dim": act_dim,
@@ -258,7 +262,6 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int, workers: int = 1
         "ours_over_plain_gymnasium": med["ours"] / med["plain_gymnasium"],
         "ours_over_naive_torchrl": med["ours"] / med["naive_torchrl"],
         "ours_over_plain_per_repeat": per_repeat_ratio,
-        "ours_workers_over_plain_per_repeat": per_repeat_workers,
         "mean_episode_length_ours": statistics.fmean(r["steps"] / r["episodes"] for r in runs["ours"]),
         "mean_episode_length_naive_torchrl": statistics.fmean(r["steps"] / r["episodes"] for r in runs["naive_torchrl"]),
         "same_returns": same,
@@ -277,32 +280,30 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="2 repeats, fewer calls per repeat")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--device", default="cpu", help="where ours' policy runs: cpu, cuda or auto (cuda if present)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
+    auto = "cuda" if torch.cuda.is_available() else "cpu"
+    device = torch.device(auto if args.device == "auto" else args.device)
     calls = {"Hopper-v5": 20, "HalfCheetah-v5": 2}
     if args.quick:
         args.repeats, calls = 2, {"Hopper-v5": 3, "HalfCheetah-v5": 1}
     out = {}
     for env_id, c in calls.items():
-        res = bench_env(env_id, c, args.repeats, args.seed, args.workers)
+        res = bench_env(env_id, c, args.repeats, args.seed, device)
         res["two_process_ceiling"] = two_process_ceiling(env_id, 2_000 if args.quick else 20_000, 1 if args.quick else 3)
         out[env_id] = res
         m = res["steps_per_s"]
-        print(f"{env_id}: ours {m['ours']:.0f} steps/s, with {args.workers} worker(s) {m['ours_workers']:.0f} "
-              f"(/plain {res['ours_workers_over_plain_gymnasium']:.2f}), pipe workers {m['ours_workers_pipe']:.0f}, "
-              f"TensorDict path {m['ours_tensordict_path']:.0f}, same transitions {res['variants_same_transitions_as_ours']}, plain gymnasium {m['plain_gymnasium']:.0f}, "
+        print(f"{env_id} (policy on {device}): ours {m['ours']:.0f} steps/s, on SerialEnv {m['ours_serial_env']:.0f}, on ParallelEnv "
+              f"{m['ours_parallel_env']:.0f}, same transitions {res['variants_same_transitions_as_ours']}, plain gymnasium {m['plain_gymnasium']:.0f}, "
               f"naive TorchRL {m['naive_torchrl']:.0f}; ours/plain {res['ours_over_plain_gymnasium']:.2f}, "
               f"ours/naive {res['ours_over_naive_torchrl']:.2f}; mean episode length "
               f"{res['mean_episode_length_ours']:.0f}; same returns {res['same_returns']}; raw env steps in two "
               f"processes / one: {res['two_process_ceiling']['two_over_one']:.2f}", flush=True)
     payload = {
         "ratio": out["Hopper-v5"]["ours_over_plain_gymnasium"],
-        "ratio_definition": "Hopper-v5, n=10 actors, 1 episode each: PopulationCollector.evaluate (in-process, the trainers' "
-                            "default) env-steps/s / plain per-individual gymnasium loop env-steps/s (medians); target >= 1.5 on 2 cores",
-        "workers": args.workers,
-        "hopper_ours_workers_over_plain_gymnasium": out["Hopper-v5"]["ours_workers_over_plain_gymnasium"],
-        "halfcheetah_ours_workers_over_plain_gymnasium": out["HalfCheetah-v5"]["ours_workers_over_plain_gymnasium"],
+        "ratio_definition": "Hopper-v5, n=10 actors, 1 episode each: PopulationCollector.evaluate (in-process BatchedGymEnv, "
+                            "the default) env-steps/s / plain per-individual gymnasium loop env-steps/s (medians); target >= 1.5 on 2 cores",
         "ours_over_naive_torchrl_hopper": out["Hopper-v5"]["ours_over_naive_torchrl"],
         "halfcheetah_ours_over_plain_gymnasium": out["HalfCheetah-v5"]["ours_over_plain_gymnasium"],
         "halfcheetah_ours_over_naive_torchrl": out["HalfCheetah-v5"]["ours_over_naive_torchrl"],
@@ -316,6 +317,7 @@ def main(argv: list[str] | None = None) -> int:
         "repeats": args.repeats,
         "seed": args.seed,
         "threads": torch.get_num_threads(),
+        "device": str(device),
         **out,
     }
     path = write_result("population_eval_quick" if args.quick else "population_eval", payload)
