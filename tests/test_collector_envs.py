@@ -211,8 +211,6 @@ def test_an_unusable_env_gets_one_clear_error_at_construction(make_env, problem)
 def test_bad_arguments_are_rejected():
     with pytest.raises(ValueError, match="only continuous"):
         PopulationCollector("CartPole-v1")
-    with pytest.raises(ValueError, match="workers must be 0"):
-        PopulationCollector("Hopper-v5", workers=1)
     with pytest.raises(TypeError, match="env must be a gymnasium id"):
         PopulationCollector(3.5)
     with pytest.raises(TypeError, match="env: got a int, not a TorchRL EnvBase; PopulationCollector needs"):

@@ -59,6 +59,9 @@ EnvFactory = Callable[[int], EnvBase]
 class PopulationCollector:
     """Evaluate populations (and single actors) by running real episodes, batched.
 
+    An individual's fitness is its mean undiscounted return over ``trials`` episodes (ERL,
+    PDERL; the paper's Table 3 gives the trials per env).
+
     Args:
         env: a gymnasium id (``"Hopper-v5"``: an in-process
             :class:`~torchrl_sc.envs.BatchedGymEnv`, the fast default), a batched TorchRL
@@ -74,12 +77,11 @@ class PopulationCollector:
             .reset(seed=s)`` and the stored actions replay it.
         device: where the policy (population, RL actor) lives; the envs stay on the CPU,
             and each step moves the observation batch there and the actions back.
-        workers: only ``0`` (the forked worker processes were removed, see
-            ``docs/performance.md``; ``ParallelEnv`` runs envs in processes).
 
     The actors output ``tanh`` actions in ``[-1, 1]``; they are mapped affinely onto the
     env's action bounds (``[-2, 2]`` on Pendulum, unchanged on MuJoCo's ``[-1, 1]``).
-    An env the collector cannot use raises one ``ValueError`` here, saying what it needs.
+    An env the collector cannot use raises one ``ValueError`` here (a ``TypeError`` for an
+    object that is no env), saying what it needs.
 
     Examples:
         >>> from torchrl_sc.population import make_actor
@@ -103,12 +105,9 @@ class PopulationCollector:
         num_envs: int | None = None,
         seed: int | None = None,
         device: torch.device | str = "cpu",
-        workers: int = 0,
     ) -> None:
         if num_envs is not None and (not isinstance(num_envs, int) or num_envs < 1):
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
-        if workers != 0:  # kept until trainers/build.py stops passing env_workers
-            raise ValueError(f"workers must be 0 (worker processes were removed; use a ParallelEnv), got {workers!r}")
         self.device = torch.device(device)
         self._owned = not isinstance(env, EnvBase)
         if isinstance(env, str):
