@@ -4,8 +4,8 @@ Table 2 holds for every environment; Table 3 varies per environment and per hybr
 Every default elsewhere in the library is read from here, so a reader who wants to know
 "what does SERL use on Hopper" finds one answer.
 
-Where the authors' published scripts differ from the paper's tables (see
-``docs/implementation-details.md``), the *paper* value is used; the script value is kept in
+Where the authors' published scripts differ from the paper's tables (see the
+implementation-details tables of ``docs/erl.md`` and ``docs/sc.md``), the *paper* value is used; the script value is kept in
 :data:`SERL_SCRIPT_OVERRIDES` for those who want to reproduce the scripts exactly.
 """
 
@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 __all__ = [
+    "CEMRL",
     "TABLE2",
     "EnvPreset",
     "ENV_PRESETS",
@@ -60,9 +61,37 @@ class Table2:
     critic_grad_clip: float = 10.0
     # ERL starts gradient updates once the buffer holds more than 5 batches.
     learning_starts: int = 5 * 128
+    # The authors' SERL scripts: real evaluation while the buffer holds <= 1,000
+    # transitions; each champion tested with 5 episodes; the logged score is the running
+    # mean of the last 10 tests (their Tracker's conv_size).
+    min_real_buffer: int = 1_000
+    test_episodes: int = 5
+    final_window: int = 10
 
 
 TABLE2 = Table2()
+
+
+@dataclass(frozen=True)
+class CEMRLDefaults:
+    """CEM-RL's settings (``apourchot/CEM-RL``, ``es_grad.py`` with ``--use_td3``) for the
+    CEM family: TD3 (Fujimoto et al., 2018) and sep-CEM."""
+
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    tau: float = 0.005
+    batch_size: int = 100
+    learning_starts: int = 10_000
+    policy_noise: float = 0.2
+    noise_clip: float = 0.5
+    policy_delay: int = 2
+    explore_sigma: float = 0.1
+    sigma_init: float = 1e-3
+    damp: float = 1e-3
+    damp_limit: float = 1e-5
+
+
+CEMRL = CEMRLDefaults()
 
 
 @dataclass(frozen=True)

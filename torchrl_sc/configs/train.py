@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any, Literal, get_args
 
-from torchrl_sc.configs.presets import SUPPORTED_ENVS, TABLE2, env_preset
+from torchrl_sc.configs.presets import CEMRL, SUPPORTED_ENVS, TABLE2, env_preset
 
 __all__ = ["TrainConfig", "SCConfig", "PDERLConfig", "CEMConfig", "TD3Config", "ConfigError", "ALGOS", "FAMILY", "parse_overrides"]
 
@@ -43,7 +43,8 @@ FAMILY: dict[str, str] = {
 FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {
     "erl": {"actor_lr": TABLE2.actor_lr, "critic_lr": TABLE2.critic_lr, "tau": TABLE2.tau,
             "batch_size": TABLE2.batch_size, "learning_starts": TABLE2.learning_starts},
-    "cem": {"actor_lr": 1e-3, "critic_lr": 1e-3, "tau": 0.005, "batch_size": 100, "learning_starts": 10_000},
+    "cem": {"actor_lr": CEMRL.actor_lr, "critic_lr": CEMRL.critic_lr, "tau": CEMRL.tau,
+            "batch_size": CEMRL.batch_size, "learning_starts": CEMRL.learning_starts},
 }
 FAMILY_DEFAULTS["pderl"] = FAMILY_DEFAULTS["erl"]
 LoggerName = Literal["csv", "tensorboard", "wandb", "none"]
@@ -67,7 +68,7 @@ class SCConfig:
     k: int = _f(TABLE2.eval_memory_k, "evaluation memory: the k newest replay states, >= 1 (paper: 50000)")
     elite_protection: bool = _f(True, "keep the best actor of the latest real evaluation (Section 4.2.3)")
     candidates: str | None = _f(None, "IC candidates: rl (perturb the RL actor), best (perturb the best actor) or distribution (sample the CEM distribution); default: distribution for CEM-RL, best on Swimmer (Appendix B), else rl")
-    min_real_buffer: int = _f(1_000, "real evaluation while the buffer holds at most this many transitions, >= 0 (authors' code: 1000)")
+    min_real_buffer: int = _f(TABLE2.min_real_buffer, "real evaluation while the buffer holds at most this many transitions, >= 0 (authors' code: 1000)")
     perturb: str = _f("linear", "IC: parameters the candidates' noise perturbs: linear (Linear weights and biases, the authors' SERL-I) or all (LayerNorm too)")
     track_accuracy: bool = _f(True, "score what is evaluated for real with the surrogate too, for sc/spearman (Eq. 6); timed apart as time/accuracy, not part of SC's cost")
 
@@ -88,9 +89,9 @@ class PDERLConfig:
 class CEMConfig:
     """sep-CEM settings (CEM-RL's es_grad.py); used by cemrl / scemrl-g / scemrl-i / cem."""
 
-    sigma_init: float = _f(1e-3, "initial variance of every parameter, > 0 (CEM-RL: 1e-3)")
-    damp: float = _f(1e-3, "initial variance noise, decays towards damp_limit, > 0 (CEM-RL: 1e-3)")
-    damp_limit: float = _f(1e-5, "floor of the variance noise, > 0 (CEM-RL: 1e-5)")
+    sigma_init: float = _f(CEMRL.sigma_init, "initial variance of every parameter, > 0 (CEM-RL: 1e-3)")
+    damp: float = _f(CEMRL.damp, "initial variance noise, decays towards damp_limit, > 0 (CEM-RL: 1e-3)")
+    damp_limit: float = _f(CEMRL.damp_limit, "floor of the variance noise, > 0 (CEM-RL: 1e-5)")
     parents: int | None = _f(None, "parents of the CEM update, in [1, pop_size] (default: pop_size // 2)")
     grad_actors: int | None = _f(None, "population members that take TD3 gradient steps each generation, in [0, pop_size) (default: pop_size // 2)")
     elitism: bool = _f(False, "the last sample is the previous best solution (CEM-RL option, off)")
@@ -100,10 +101,10 @@ class CEMConfig:
 class TD3Config:
     """TD3 settings (CEM-RL / TD3 defaults); used by the CEM family and td3."""
 
-    policy_noise: float = _f(0.2, "target policy smoothing noise std, >= 0 (TD3: 0.2)")
-    noise_clip: float = _f(0.5, "target policy smoothing noise clip, >= 0 (TD3: 0.5)")
-    policy_delay: int = _f(2, "actor and target update every this many critic updates, >= 1 (TD3: 2)")
-    explore_sigma: float = _f(0.1, "td3 exploration noise std, >= 0 (TD3: 0.1)")
+    policy_noise: float = _f(CEMRL.policy_noise, "target policy smoothing noise std, >= 0 (TD3: 0.2)")
+    noise_clip: float = _f(CEMRL.noise_clip, "target policy smoothing noise clip, >= 0 (TD3: 0.5)")
+    policy_delay: int = _f(CEMRL.policy_delay, "actor and target update every this many critic updates, >= 1 (TD3: 2)")
+    explore_sigma: float = _f(CEMRL.explore_sigma, "td3 exploration noise std, >= 0 (TD3: 0.1)")
 
 
 NESTED = {"sc": SCConfig, "pderl": PDERLConfig, "cem": CEMConfig, "td3": TD3Config}
@@ -138,7 +139,7 @@ class TrainConfig:
     tau: float | None = _f(None, "target-network soft-update weight in (0, 1] (default: Table 2's 0.001; CEM-RL 0.005)")
     updates_per_frame: float = _f(1.0, "gradient updates per collected frame, >= 0 (ERL: 1)")
     learning_starts: int | None = _f(None, "no updates until the buffer holds more transitions than this, >= 0 (default: ERL's 5 * 128; CEM-RL 10000)")
-    test_episodes: int = _f(5, "test episodes of the champion and RL actor, >= 1 (paper: 5)")
+    test_episodes: int = _f(TABLE2.test_episodes, "test episodes of the champion and RL actor, >= 1 (paper: 5)")
     eval_every: int = _f(1, "run test episodes every this many generations, >= 1")
     logger: str = _f("csv", "metric logger: csv, tensorboard, wandb or none")
     log_dir: str = _f("runs", "parent folder of the run directory {env}__{algo}__{seed}__{time}")

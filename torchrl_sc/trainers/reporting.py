@@ -15,6 +15,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.trainers import Trainer, TrainerHookBase
 
 from torchrl_sc.collectors.population import PopulationCollector
+from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.population import Population
 from torchrl_sc.trainers.hybrid import HybridTrainer
 from torchrl_sc.trainers.state import GenerationState
@@ -56,10 +57,10 @@ class TestEpisodesHook(TrainerHookBase):
         collector: PopulationCollector,
         *,
         rl_actor: TensorDictModule | None = None,
-        episodes: int = 5,
+        episodes: int = TABLE2.test_episodes,
         every: int = 1,
         mean_policy: Callable[[], Population] | None = None,
-        final_window: int = 10,
+        final_window: int = TABLE2.final_window,
     ) -> None:
         if episodes < 1:
             raise ValueError(f"test episodes must be >= 1, got {episodes}")
