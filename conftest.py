@@ -1,4 +1,18 @@
+"""Test-session set-up: caches out of the repo, seeds, and which backend the suite runs on.
+
+``TORCHRL_SC_FAST`` picks the backend for the whole session:
+
+* ``1`` (default): the fast backend on (:func:`torchrl_sc.fast.enable`), C kernels off;
+* ``kernels``: the fast backend with its C kernels;
+* ``0``: the core alone, with ``torchrl_sc.fast`` made unimportable, as if its folder were
+  deleted (its modules are not collected; tests that need it skip via ``importorskip``).
+
+Whatever a test registers or enables is undone after it (:mod:`torchrl_sc.backends`).
+"""
+
+import importlib.abc
 import os
+import sys
 import tempfile
 
 import pytest
@@ -6,8 +20,30 @@ import torch
 
 # Keep torch.compile / inductor caches out of the system temp folder and the repo.
 os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", os.path.join(tempfile.gettempdir(), "torchrl_sc_inductor"))
-# ... and torchrl_sc's compiled kernels (torchrl_sc.native) out of the user's cache folder.
+# ... and torchrl_sc's compiled kernels (torchrl_sc.fast.native) out of the user's cache folder.
 os.environ.setdefault("TORCHRL_SC_CACHE_DIR", os.path.join(tempfile.gettempdir(), "torchrl_sc_native"))
+
+FAST = os.environ.get("TORCHRL_SC_FAST", "1")
+if FAST not in ("0", "1", "kernels"):
+    raise ValueError(f"TORCHRL_SC_FAST must be 0, 1 or kernels, got {FAST!r}")
+
+
+class _NoFastBackend(importlib.abc.MetaPathFinder):
+    """Makes ``torchrl_sc.fast`` unimportable (``TORCHRL_SC_FAST=0``)."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name == "torchrl_sc.fast" or name.startswith("torchrl_sc.fast."):
+            raise ModuleNotFoundError(f"No module named {name!r} (TORCHRL_SC_FAST=0)", name=name)
+
+
+collect_ignore_glob: list[str] = []
+if FAST == "0":
+    sys.meta_path.insert(0, _NoFastBackend())
+    collect_ignore_glob.append("torchrl_sc/fast/*")
+else:
+    import torchrl_sc.fast
+
+    torchrl_sc.fast.enable(kernels=FAST == "kernels")
 
 
 @pytest.fixture(autouse=True)
@@ -17,3 +53,16 @@ def _seed_and_cwd(tmp_path, monkeypatch):
     torch.manual_seed(0)
     torch.set_num_threads(1)
     yield
+
+
+@pytest.fixture(autouse=True)
+def _restore_backend():
+    """Undo whatever a test registered or enabled (the session's backend stays as set)."""
+    from torchrl_sc import backends
+
+    before = backends.snapshot()
+    kernels = sys.modules["torchrl_sc.fast.native"].enabled() if "torchrl_sc.fast.native" in sys.modules else None
+    yield
+    backends.restore(before)
+    if kernels is not None:
+        sys.modules["torchrl_sc.fast.native"].set_enabled(kernels)

@@ -77,11 +77,11 @@ def run(algo: str, frames: int, seed: int) -> dict:
         t = time.perf_counter()
         if algo.endswith("-i"):
             # IC scores population + candidates (2n) and the elite (1) per preselection
-            cf(pop.cat(pop))
-            cf(pop[[0]])
+            cf.evaluate(pop.cat(pop))
+            cf.evaluate(pop[[0]])
             parts["surrogate"] = (time.perf_counter() - t) * calls / 2
         else:
-            cf(pop)
+            cf.evaluate(pop)
             parts["surrogate"] = (time.perf_counter() - t) * calls
     t = time.perf_counter()
     pop_copy = trainer.population.clone()

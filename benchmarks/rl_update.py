@@ -1,36 +1,35 @@
-"""RL update throughput: our DDPG and TD3 update steps vs hand-written PyTorch updates of
-the same networks, batch and optimiser, in the same process (updates/s).
+"""RL update throughput of the DDPG and TD3 updates, every implementation in the same
+process and the same repeats (updates/s):
 
-Ours: ``DDPGAgent.update`` and ``TD3Agent.update`` as the trainers run them (the fused path
-on the TorchRL losses' parameters, ``torchrl_sc.agents.fused``; DDPG with the critic of
-``--critic``: ``authors``, the default, the two-stream critic with LayerNorm of the
-authors' code, or ``text``, the paper's ``concat(s, a)`` MLP; TD3 always has CEM-RL's
-``text`` critic), and, as a third figure,
-the same agents with ``fused=False`` (TorchRL ``DDPGLoss`` / ``TD3Loss`` +
-``TD3OptimizationStepper`` + ``SoftUpdate`` executed as written).
-Baseline: the same architectures as plain ``nn.Module`` s with a CleanRL-style update loop
-(eager PyTorch, Adam, per-parameter soft update). Both sample their batch from the same
-pre-filled tensors, so sampling cost is equal and small. The script also reports each rate
-as a fraction of the GEMM-bound rate: the update's matmul FLOPs divided by this machine's
-fp32 GEMM throughput measured here (4096 x 400 x 300).
+* ``fast``: ``DDPGAgent`` / ``TD3Agent`` with the fast backend (``torchrl_sc.fast.enable()``:
+  the fused steppers, LeanAdam, ForeachSoftUpdate; ``--kernels`` adds the C kernels);
+* ``core``: the same agents with ``fast=False``: TorchRL ``DDPGLoss`` / ``TD3Loss`` +
+  OptimizationStepper + ``torch.optim.Adam(fused=True)`` + ``SoftUpdate``;
+* ``compiled``: the core DDPG update through ``torch.compile`` (``compile=True``; the
+  first update compiles, excluded from the timing); TD3 has no compiled path;
+* ``hand``: the same architectures as plain ``nn.Module`` s with a CleanRL-style eager loop.
 
-Each repeat runs ours and the baseline back to back (alternating which goes first), then the
-TorchRL-loss path; the ratio is the median over repeats of each pair's ours / baseline
-(this VM's speed drifts up to 2x within minutes, so rates from different moments do not
-compare), the ratio of the median rates is reported beside it.
+DDPG has the critic of ``--critic`` (``authors``, the default: the two-stream critic with
+LayerNorm of the authors' code; ``text``: the paper's ``concat(s, a)`` MLP); TD3 always has
+CEM-RL's ``text`` critic. All sample their batch from the same pre-filled tensors. Each
+repeat runs every path back to back, the order rotated per repeat, and the ratios are
+medians over repeats of the ratio within a repeat (this shared VM's speed drifts up to 2x
+within minutes, so rates from different moments do not compare). The headline ``ratio`` is
+DDPG fast / compiled. Each rate is also given as a fraction of the GEMM-bound rate (the
+update's matmul FLOPs over this machine's fp32 GEMM throughput, 4096 x 400 x 300).
 
-    python benchmarks/rl_update.py            # ~2 minutes (quiet machine)
+    python benchmarks/rl_update.py            # several minutes (compiles once)
     python benchmarks/rl_update.py --quick
-    python benchmarks/rl_update.py --critic text
+    python benchmarks/rl_update.py --critic text --kernels
 
-Writes ``benchmarks/results/rl_update_<critic>[_quick].json`` (``rl_update.json`` holds the
-last run before the option existed, on the text critic).
+Writes ``benchmarks/results/rl_update_<critic>[_kernels][_quick].json``.
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import itertools
 import statistics
 import sys
 import time
@@ -41,6 +40,7 @@ from _common import gemm_gflops, write_result
 from tensordict import TensorDict
 from torch import nn
 
+import torchrl_sc.fast
 from torchrl_sc import DDPGAgent, TD3Agent
 from torchrl_sc.agents.ddpg import make_critic
 from torchrl_sc.flops import forward_flops
@@ -160,44 +160,44 @@ def bench(kind: str, batch: int, n: int, repeats: int, data, critic: str) -> dic
     gen = torch.Generator().manual_seed(0)
     size = data["s"].shape[0]
     if kind == "ddpg":
-        ours, loss_path = DDPGAgent(OBS, ACT, critic=critic), DDPGAgent(OBS, ACT, critic=critic, fused=False)
+        agents = {"fast": DDPGAgent(OBS, ACT, critic=critic, fast=True), "core": DDPGAgent(OBS, ACT, critic=critic, fast=False),
+                  "compiled": DDPGAgent(OBS, ACT, critic=critic, fast=False, compile=True)}
         hand = HandDDPG(twin=False, policy_delay=1, tau=0.001, critic=critic)
     else:
-        ours, loss_path = TD3Agent(OBS, ACT), TD3Agent(OBS, ACT, fused=False)
+        agents = {"fast": TD3Agent(OBS, ACT, fast=True), "core": TD3Agent(OBS, ACT, fast=False)}
         hand = HandDDPG(twin=True, policy_delay=2, tau=0.005)
-    assert ours.stepper.fused and not loss_path.stepper.fused
+    assert agents["fast"].stepper.fused and not agents["core"].stepper.fused
 
-    def ours_step():
-        idx = torch.randint(size, (batch,), generator=gen)
-        ours.update(td_batch(data, idx))
-
-    def loss_path_step():
-        idx = torch.randint(size, (batch,), generator=gen)
-        loss_path.update(td_batch(data, idx))
+    def agent_step(agent):
+        def step():
+            idx = torch.randint(size, (batch,), generator=gen)
+            agent.update(td_batch(data, idx))
+        return step
 
     def hand_step():
         idx = torch.randint(size, (batch,), generator=gen)
         hand.update(data["s"][idx], data["a"][idx], data["r"][idx], data["s2"][idx], data["term"][idx])
 
-    for step in (ours_step, loss_path_step, hand_step):
+    steps = {name: agent_step(agent) for name, agent in agents.items()} | {"hand": hand_step}
+    t0 = time.perf_counter()
+    for step in steps.values():  # warm-up; compiles the compiled path
         time_updates(step, 20)
-    ours_rates, loss_rates, hand_rates = [], [], []
+    warmup_s = time.perf_counter() - t0
+    names = list(steps)
+    rates: dict[str, list[float]] = {name: [] for name in names}
     for i in range(repeats):
-        # ours and the baseline back to back, in alternating order: a pair sees the same
-        # machine state (this VM's speed drifts up to 2x within minutes)
-        if i % 2 == 0:
-            ours_rates.append(time_updates(ours_step, n))
-            hand_rates.append(time_updates(hand_step, n))
-        else:
-            hand_rates.append(time_updates(hand_step, n))
-            ours_rates.append(time_updates(ours_step, n))
-        loss_rates.append(time_updates(loss_path_step, n))
-    o, lp, h = (statistics.median(r) for r in (ours_rates, loss_rates, hand_rates))
-    paired = [a / b for a, b in zip(ours_rates, hand_rates)]
-    return {"ratio": statistics.median(paired), "ratio_of_medians": o / h, "paired_ratios": paired,
-            "ours_updates_per_s": o, "hand_updates_per_s": h,
-            "torchrl_loss_path_updates_per_s": lp, "torchrl_loss_path_ratio": lp / h,
-            "ours_runs": ours_rates, "torchrl_loss_path_runs": loss_rates, "hand_runs": hand_rates}
+        for name in names[i % len(names):] + names[: i % len(names)]:  # rotated order
+            rates[name].append(time_updates(steps[name], n))
+
+    def paired(a: str, b: str) -> float:
+        return statistics.median(x / y for x, y in zip(rates[a], rates[b]))
+
+    med = {name: statistics.median(r) for name, r in rates.items()}
+    out = {"paired_ratios": {f"{a}/{b}": paired(a, b) for a, b in itertools.permutations(names, 2)
+                             if a != "hand" and (b in ("core", "hand") or a == "fast")},
+           "updates_per_s": med, "runs": rates, "warmup_s": warmup_s}
+    out["ratio"] = out["paired_ratios"]["fast/compiled" if "compiled" in names else "fast/core"]
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -205,7 +205,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--critic", choices=["authors", "text"], default="authors", help="DDPG's critic (TD3: always text)")
+    parser.add_argument("--kernels", action="store_true", help="the fast path with the fast backend's C kernels")
     args = parser.parse_args(argv)
+    torchrl_sc.fast.enable(kernels=args.kernels)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     n, repeats = (30, 2) if args.quick else (100, 15)
@@ -222,27 +224,28 @@ def main(argv: list[str] | None = None) -> int:
             "batch": batch,
             "mflop_per_update": flops / 1e6,
             "gemm_bound_updates_per_s": bound,
-            "ours_fraction_of_gemm_bound": res["ours_updates_per_s"] / bound,
-            "hand_fraction_of_gemm_bound": res["hand_updates_per_s"] / bound,
+            "fraction_of_gemm_bound": {name: rate / bound for name, rate in res["updates_per_s"].items()},
         })
         out[kind] = res
-        print(f"{kind} ({critic} critic): ours {res['ours_updates_per_s']:.0f}/s, TorchRL loss path {res['torchrl_loss_path_updates_per_s']:.0f}/s, "
-              f"hand-written {res['hand_updates_per_s']:.0f}/s, ratio {res['ratio']:.2f} (paired; of medians "
-              f"{res['ratio_of_medians']:.2f}), GEMM-bound {bound:.0f}/s", flush=True)
+        rates = ", ".join(f"{name} {rate:.0f}/s" for name, rate in res["updates_per_s"].items())
+        ratios = ", ".join(f"{k} {v:.2f}" for k, v in res["paired_ratios"].items())
+        print(f"{kind} ({critic} critic): {rates}; paired {ratios}; GEMM-bound {bound:.0f}/s", flush=True)
     payload = {
         "ratio": out["ddpg"]["ratio"],
-        "ratio_definition": f"our DDPG updates/s / hand-written eager PyTorch DDPG updates/s (same nets: the {args.critic} "
-                            "critic; batch 128, Adam), median over repeats of the ratio within each back-to-back pair; "
-                            "target >= 1.5",
+        "ratio_definition": f"DDPG updates/s of the fast backend / of torch.compile of the core TorchRL update (same nets: "
+                            f"the {args.critic} critic; batch 128), median over repeats of the ratio within a repeat",
         "critic": args.critic,
+        "kernels": args.kernels,
         "td3_ratio": out["td3"]["ratio"],
+        "td3_ratio_definition": "TD3 updates/s fast / core (no compiled TD3 path)",
         "fp32_gemm_gflops": gemm,
         "updates_per_repeat": n,
         "repeats": repeats,
         "threads": args.threads,
         **out,
     }
-    path = write_result(f"rl_update_{args.critic}" + ("_quick" if args.quick else ""), payload)
+    name = f"rl_update_{args.critic}" + ("_kernels" if args.kernels else "") + ("_quick" if args.quick else "")
+    path = write_result(name, payload)
     print(f"wrote {path}")
     return 0
 

@@ -3,9 +3,14 @@
 For n actors and an evaluation memory of k states, Eq. 5 costs ``n * k`` actor and critic
 forward passes. Measured, in the same process, medians of repeats:
 
-* ours: ``CriticFitness(critic, k=k)`` with its defaults (128-state chunks in fp32, 512 in bf16, one batched
-  actor call and one critic-kernel call per chunk, all actors at once, the first layer's
-  state part once per chunk), in fp32 and in bf16 (``dtype=torch.bfloat16``);
+* ours (``fast``): ``CriticFitness(critic, k=k)`` with the fast backend on
+  (``torchrl_sc.fast.enable()``; ``--kernels`` adds its C kernels) and its defaults
+  (128-state chunks in fp32, 512 in bf16, one batched actor call and one critic-kernel
+  call per chunk, all actors at once, the first layer's state part once per chunk), in
+  fp32 and in bf16 (``dtype=torch.bfloat16``);
+* ``core``: the same with the backend off (the core's chunked module path: vmapped actors,
+  one TorchRL critic call per chunk), and ``compiled``: that chunk function through
+  ``torch.compile`` (fp32 only; compiled once per chunk shape before timing);
 * baseline: the authors' SERL scripts' method, a Python loop over actors, each scoring
   the states in batches of 1,024 (``actor(s)`` then ``critic(s, a)``), fp32 and bf16;
 * the machine's GEMM throughput (4096 x 400 x 300, fp32 and bf16), measured for 0.25 s
@@ -28,8 +33,8 @@ the executed FLOPs).
     python benchmarks/surrogate_eval.py --quick
     python benchmarks/surrogate_eval.py --critic text --dtypes fp32
 
-Writes ``benchmarks/results/surrogate_eval_<critic>[_quick].json`` (``surrogate_eval.json``
-holds the last run before the option existed, on the text critic).
+Every path of a case runs in the same repeat, back to back. Writes
+``benchmarks/results/surrogate_eval_<critic>[_kernels][_quick].json``.
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ import torch
 from _common import gemm_gflops, write_result
 from tensordict import TensorDict
 
+import torchrl_sc.fast
 from torchrl_sc import (
     CriticFitness,
     DDPGAgent,
@@ -50,9 +56,9 @@ from torchrl_sc import (
     PopulationCollector,
     make_actor,
     make_critic,
-    native,
     spearman,
 )
+from torchrl_sc.fast import native
 from torchrl_sc.flops import forward_flops
 
 DIMS = {"Hopper-v5": (11, 3), "Ant-v5": (105, 8)}
@@ -133,18 +139,59 @@ def trained_critic(updates: int, critic: str, seed: int = 0):
     return agent.critic, data.get("observation"), pop
 
 
+def core_paths(critic, pop: Population, states: torch.Tensor, k: int):
+    """The core's fitness (backend off) and ``torch.compile`` of its chunk function."""
+    core = CriticFitness(critic, k=k, fast=False)
+    torchrl_sc.fast.disable()
+    policy = pop.batched_policy()  # the core's vmapped actors
+    n, chunk = len(pop), core.chunk_size
+
+    def values(obs: torch.Tensor) -> torch.Tensor:
+        td = TensorDict({"observation": obs.expand(n, *obs.shape), "action": policy(obs.expand(n, *obs.shape))},
+                        batch_size=[n, obs.shape[0]])
+        return critic(td).get("state_action_value").reshape(n, -1).sum(1)
+
+    compiled_values = torch.compile(values, dynamic=False)
+
+    @torch.no_grad()
+    def compiled() -> torch.Tensor:
+        total = sum(compiled_values(states[i : i + chunk]).double() for i in range(0, states.shape[0], chunk))
+        return (total / states.shape[0]).float()
+
+    compiled()  # compiles (one graph per chunk shape)
+    return core, compiled
+
+
+class backend:
+    """``with backend(on):`` the fast backend enabled or disabled for the block."""
+
+    def __init__(self, on: bool, kernels: bool = False) -> None:
+        self.on, self.kernels = on, kernels
+
+    def __enter__(self):
+        if self.on:
+            torchrl_sc.fast.enable(kernels=self.kernels)
+        else:
+            torchrl_sc.fast.disable()
+
+    def __exit__(self, *exc):
+        torchrl_sc.fast.enable(kernels=self.kernels)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--train-updates", type=int, default=3000)
     parser.add_argument("--critic", choices=["authors", "text"], default="authors")
+    parser.add_argument("--kernels", action="store_true", help="the fast path with the fast backend's C kernels")
     parser.add_argument("--dtypes", default="fp32,bf16",
                         help="comma-separated subset of fp32,bf16 (bf16 is slow without hardware support)")
     args = parser.parse_args(argv)
     dtypes = [d.strip() for d in args.dtypes.split(",") if d.strip()]
     if not dtypes or any(d not in DTYPES for d in dtypes):
         parser.error(f"--dtypes must be a comma-separated subset of fp32,bf16, got {args.dtypes!r}")
+    torchrl_sc.fast.enable(kernels=args.kernels)
     torch.set_num_threads(1)
     torch.manual_seed(0)
     envs = ["Hopper-v5"] if args.quick else list(DIMS)
@@ -163,16 +210,27 @@ def main(argv: list[str] | None = None) -> int:
                 states = torch.randn(k, obs)
                 row = {"env": env, "n": n, "k": k, "gflop": flops(n, k, obs, act, args.critic) / 1e9,
                        "executed_gflop": executed_flops(n, k, obs, act, args.critic) / 1e9}
+                with backend(False):
+                    core, compiled = core_paths(critic, pop, states, k)
                 for name in dtypes:
                     dtype = DTYPES[name]
                     ours = CriticFitness(critic, k=k, dtype=dtype)
+                    core_d = CriticFitness(critic, k=k, dtype=dtype, fast=False)
                     t_ours, f_ours, fractions, rates = timed_against_gemm(
-                        lambda: ours(pop, states=states), row["gflop"], dtype, repeats
+                        lambda: ours.evaluate(pop, states=states), row["gflop"], dtype, repeats
                     )
                     t_loop, f_loop = timed(lambda: per_actor_loop(pop, critic, states, dtype), repeats)
+                    with backend(False):
+                        t_core, f_core = timed(lambda: core_d.evaluate(pop, states=states), repeats)
+                        t_comp, f_comp = timed(compiled, repeats) if dtype is None else (float("nan"), f_core)
                     row[name] = {
                         "ours_s": t_ours,
+                        "core_s": t_core,
+                        "compiled_s": t_comp,
                         "loop_1024_s": t_loop,
+                        "fast_vs_core": t_core / t_ours,
+                        "fast_vs_compiled": t_comp / t_ours,
+                        "compiled_vs_core": t_core / t_comp,
                         "gemm_gflops": statistics.median(rates),
                         "gemm_bound_s": row["gflop"] / statistics.median(rates),
                         "ours_fraction_of_gemm": statistics.median(fractions),
@@ -180,25 +238,32 @@ def main(argv: list[str] | None = None) -> int:
                         "ours_fraction_of_gemm_executed": statistics.median(fractions) * row["executed_gflop"] / row["gflop"],
                         "speedup_vs_loop": t_loop / t_ours,
                         "max_abs_diff_vs_loop": float((f_ours - f_loop).abs().max()),
+                        "max_abs_diff_vs_core": float((f_ours - f_core).abs().max()),
+                        "spearman_vs_core": spearman(f_ours, f_core),
                     }
                 print(f"{env} n={n} k={k}: " + "; ".join(
-                    f"{d} ours {row[d]['ours_s']:.3f}s loop {row[d]['loop_1024_s']:.3f}s "
+                    f"{d} fast {row[d]['ours_s']:.3f}s core {row[d]['core_s']:.3f}s compiled {row[d]['compiled_s']:.3f}s "
+                    f"loop {row[d]['loop_1024_s']:.3f}s "
                     f"({row[d]['ours_fraction_of_gemm']:.0%} of {d} GEMM)" for d in dtypes), flush=True)
                 cases.append(row)
 
     rho = None
     if "bf16" in dtypes:
         critic, states, pop = trained_critic(200 if args.quick else args.train_updates, args.critic)
-        f32 = CriticFitness(critic, k=states.shape[0])(pop, states=states)
-        bf = CriticFitness(critic, k=states.shape[0], dtype=torch.bfloat16)(pop, states=states)
+        f32 = CriticFitness(critic, k=states.shape[0]).evaluate(pop, states=states)
+        bf = CriticFitness(critic, k=states.shape[0], dtype=torch.bfloat16).evaluate(pop, states=states)
         rho = spearman(bf, f32)
         print(f"bf16 vs fp32 ranking on a trained critic: Spearman {rho:.3f}")
     headline = max(cases, key=lambda r: (r["n"], r["k"], r["env"] == "Hopper-v5"))
     main_dtype = "fp32" if "fp32" in dtypes else dtypes[0]
     payload = {
-        "ratio": headline[main_dtype]["ours_fraction_of_gemm"],
-        "ratio_definition": f"{main_dtype} CriticFitness time at the GEMM rate / measured time, Appendix C FLOPs of the "
-                            f"{args.critic} critic ({headline['env']}, n={headline['n']}, k={headline['k']}); target >= 0.6",
+        "ratio": headline[main_dtype]["fast_vs_compiled"],
+        "ratio_definition": f"{main_dtype} CriticFitness time of torch.compile of the core's chunk / of the fast backend, "
+                            f"{args.critic} critic ({headline['env']}, n={headline['n']}, k={headline['k']})",
+        "fast_vs_core": {d: headline[d]["fast_vs_core"] for d in dtypes},
+        "compiled_vs_core": headline[main_dtype]["compiled_vs_core"],
+        "fraction_of_gemm": headline[main_dtype]["ours_fraction_of_gemm"],
+        "kernels": args.kernels,
         "critic": args.critic,
         "dtypes": dtypes,
         "fraction_of_gemm_executed": headline[main_dtype]["ours_fraction_of_gemm_executed"],
@@ -213,7 +278,8 @@ def main(argv: list[str] | None = None) -> int:
         "repeats": repeats,
         "cases": cases,
     }
-    path = write_result(f"surrogate_eval_{args.critic}" + ("_quick" if args.quick else ""), payload)
+    name = f"surrogate_eval_{args.critic}" + ("_kernels" if args.kernels else "") + ("_quick" if args.quick else "")
+    path = write_result(name, payload)
     print(f"wrote {path}")
     return 0
 

@@ -1,7 +1,9 @@
-"""The hot-path implementations against what they replace: the hand-written MLP kernels
-against autograd, the fused DDPG / TD3 updates against the TorchRL losses, LeanAdam against
-Adam, ForeachSoftUpdate against SoftUpdate, CriticFitness' kernel path against its module
-path, and the prefetching replay-buffer hook's batches."""
+"""The fast backend (torchrl_sc.fast) against the core it replaces: the hand-written MLP
+kernels against autograd, the fused DDPG / TD3 steppers against the TorchRL losses (same
+parameters after N updates), LeanAdam against Adam, ForeachSoftUpdate against SoftUpdate,
+the surrogate's kernel path against the core's module path (fitness and ranking), the
+population's batched-matmul forward against vmap, and the one-time fallback warnings.
+Skipped when the backend is absent (``TORCHRL_SC_FAST=0``)."""
 
 from __future__ import annotations
 
@@ -13,10 +15,24 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
+fast = pytest.importorskip("torchrl_sc.fast")
+
 from torchrl_sc import DDPGAgent, TD3Agent
 from torchrl_sc.agents.ddpg import make_critic
-from torchrl_sc.kernels import MLPKernel, elu
-from torchrl_sc.optim import ForeachSoftUpdate, LeanAdam, optimizer_step
+from torchrl_sc.fast.functional import elu
+from torchrl_sc.fast.kernel import MLPKernel
+from torchrl_sc.fast.optim import ForeachSoftUpdate, LeanAdam, optimizer_step
+from torchrl_sc.fitness.critic import CriticFitness
+from torchrl_sc.fitness.rank import spearman
+from torchrl_sc.population import Population, make_actor
+
+
+@pytest.fixture(autouse=True)
+def _fast_on():
+    from torchrl_sc.fast import _warn
+
+    fast.enable(kernels=fast.kernels_enabled())  # conftest undoes it after each test
+    _warn._SEEN.clear()  # each test sees its own one-time warnings
 
 OBS, ACT = 11, 3
 
@@ -95,16 +111,15 @@ def test_kernel_refuses_unsupported_architectures():
     assert MLPKernel.from_module(nn.Sequential(nn.Linear(3, 4), nn.LayerNorm(4, elementwise_affine=False))) is None
     assert MLPKernel.from_module(nn.Sequential(nn.Linear(3, 4), nn.ELU(alpha=0.5), nn.Linear(4, 1))) is None
     assert MLPKernel.from_module(nn.Linear(3, 4)) is None
-    with pytest.raises(ValueError, match="fused"):
-        DDPGAgent(OBS, ACT, fused=True, compile=True)
 
 
 @pytest.mark.parametrize("kind", ["ddpg", "td3"])
 def test_fused_update_matches_the_torchrl_loss_update(kind):
     torch.manual_seed(2)
     make = DDPGAgent if kind == "ddpg" else TD3Agent
-    ref, fused = make(OBS, ACT, fused=False), make(OBS, ACT)
+    ref, fused = make(OBS, ACT, fast=False), make(OBS, ACT, fast=True)
     assert fused.stepper.fused and not ref.stepper.fused
+    assert isinstance(fused.stepper, type(ref.stepper))  # a subclass of the core's stepper
     fused.load_state_dict(ref.state_dict())
     initial = {k: v.clone() for k, v in ref.loss.state_dict().items()}
     for i in range(30):
@@ -202,9 +217,10 @@ def test_foreach_soft_update_is_soft_update():
     from torchrl.objectives import SoftUpdate
 
     torch.manual_seed(4)
-    ours_agent, ref_agent = DDPGAgent(OBS, ACT), DDPGAgent(OBS, ACT)
+    ours_agent, ref_agent = DDPGAgent(OBS, ACT), DDPGAgent(OBS, ACT, fast=False)
     ref_agent.load_state_dict(ours_agent.state_dict())
     assert isinstance(ours_agent.target_updater, ForeachSoftUpdate)
+    assert type(ref_agent.target_updater) is SoftUpdate
     ref_updater = SoftUpdate(ref_agent.loss, tau=0.3)
     ours_updater = ForeachSoftUpdate(ours_agent.loss, tau=0.3)
     for agent in (ours_agent, ref_agent):
@@ -224,59 +240,79 @@ def test_foreach_soft_update_is_soft_update():
 
 @pytest.mark.parametrize("twin", [False, True])
 def test_critic_fitness_kernel_path_matches_the_module_path(twin):
-    from torchrl_sc.fitness.critic import CriticFitness
-    from torchrl_sc.population import Population, make_actor
-
     torch.manual_seed(5)
     pop = Population.from_factory(lambda: make_actor(OBS, ACT), 6)
     critic = TD3Agent(OBS, ACT).critics if twin else DDPGAgent(OBS, ACT).critic
     states = torch.randn(300, OBS)
-    fast = CriticFitness(critic, k=300, chunk_size=64)
-    assert fast._kernels() is not None
-    slow = CriticFitness(critic, k=300, chunk_size=64)
-    slow._kernels = lambda: None  # force the module path (TensorDict critic calls)
-    torch.testing.assert_close(fast(pop, states), slow(pop, states), rtol=1e-5, atol=1e-6)
+    kernel = CriticFitness(critic, k=300, chunk_size=64, fast=True)
+    core = CriticFitness(critic, k=300, chunk_size=64, fast=False)
+    fitness = kernel.evaluate(pop, states)
+    expected = core.evaluate(pop, states)
+    torch.testing.assert_close(fitness, expected, rtol=1e-5, atol=1e-6)
+    assert torch.equal(fitness.argsort(), expected.argsort()) and spearman(fitness, expected) == 1.0
     # a hand computation for one actor: mean_s Q(s, pi(s)) (min over the twins)
     actions = pop(states, per_individual=False)[2]
     td = TensorDict(observation=states, action=actions, batch_size=[300])
     critics = critic if twin else [critic]
     q = torch.stack([c(td.clone()).get("state_action_value") for c in critics]).amin(0)
-    torch.testing.assert_close(fast(pop, states)[2], q.mean(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(fitness[2], q.mean(), rtol=1e-5, atol=1e-6)
 
 
-def test_prefetching_sampler_serves_fresh_uniform_batches():
-    from torchrl.data import (
-        LazyTensorStorage,
-        TensorDictPrioritizedReplayBuffer,
-        TensorDictReplayBuffer,
-    )
+def test_uncovered_networks_warn_once_and_run_the_core():
+    class Odd(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lin = nn.Linear(OBS, ACT)
 
-    from torchrl_sc.trainers.hybrid import PrefetchReplayBufferTrainer
+        def forward(self, x):
+            return self.lin(x).sin()
 
-    torch.manual_seed(6)
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000))
-    hook = PrefetchReplayBufferTrainer(rb, batch_size=8, prefetch=16)
-    assert hook.prefetches
-    hook.extend(TensorDict(x=torch.zeros(100), batch_size=[100]))
-    first = [hook.sample(None) for _ in range(3)]
-    assert all(b.batch_size == (8,) and bool((b["x"] == 0).all()) for b in first)
-    # rows already drawn are dropped on extend: the next batches can see the new data
-    hook.extend(TensorDict(x=torch.ones(900), batch_size=[900]))
-    seen = torch.cat([hook.sample(None)["x"] for _ in range(50)])
-    assert 0.8 < seen.mean() < 0.98  # 900 of 1000 rows are ones
-    # 50 batches from 4 buffer calls, not 50
-    assert len(hook._queue) == 14
-    with pytest.raises(ValueError, match="prefetch"):
-        PrefetchReplayBufferTrainer(rb, batch_size=8, prefetch=0)
-    prb = TensorDictPrioritizedReplayBuffer(alpha=0.7, beta=0.5, storage=LazyTensorStorage(100))
-    assert not PrefetchReplayBufferTrainer(prb, batch_size=8).prefetches
+    with pytest.warns(fast.FastPathWarning, match="compile=True"):
+        agent = DDPGAgent(OBS, ACT, compile=True)
+    assert not agent.stepper.fused
+    pop = Population.from_factory(Odd, 3)
+    with pytest.warns(fast.FastPathWarning, match="torch.vmap"):
+        out = pop(torch.randn(OBS))
+    assert out.shape == (3, ACT)
+    from tensordict.nn import TensorDictModule
+
+    odd_critic = TensorDictModule(lambda o, a: o.sum(-1, keepdim=True) + a.sum(-1, keepdim=True),
+                                  in_keys=["observation", "action"], out_keys=["state_action_value"])
+    actors = Population.from_factory(lambda: make_actor(OBS, ACT), 3)
+    states = torch.randn(20, OBS)
+    with pytest.warns(fast.FastPathWarning, match="module path"):
+        got = CriticFitness(odd_critic, k=20).evaluate(actors, states)
+    torch.testing.assert_close(got, CriticFitness(odd_critic, k=20, fast=False).evaluate(actors, states))
+
+
+@pytest.mark.parametrize("layer_norm", [True, False])
+def test_batched_matmul_population_equals_vmap_forward_and_gradients(layer_norm):
+    pop = Population.from_factory(lambda: make_actor(7, 2, layer_norm=layer_norm), 5)
+    from torchrl_sc import backends
+
+    for obs in (torch.randn(7), torch.randn(4, 7), torch.randn(5, 4, 7), torch.randn(5, 2, 3, 7)):
+        got = pop(obs)
+        backends.unregister("population")
+        torch.testing.assert_close(got, pop(obs))
+        fast.enable(kernels=fast.kernels_enabled())
+    # gradients through Population.apply (used by distillation and CEM-RL actor steps)
+    obs = torch.randn(5, 6, 7)
+    grads = []
+    for on in (True, False):
+        if not on:
+            backends.unregister("population")
+        params = pop.params.clone().apply(lambda t: t.requires_grad_(True))
+        pop.apply(params, obs).pow(2).sum().backward()
+        grads.append(params.apply(lambda t: t.grad))
+    for key in grads[0].keys(True, True):
+        torch.testing.assert_close(grads[0].get(key), grads[1].get(key))
 
 
 def test_fused_path_follows_a_replaced_value_estimator():
     from torchrl.objectives import ValueEstimators
 
     torch.manual_seed(7)
-    ref, fused = DDPGAgent(OBS, ACT, fused=False), DDPGAgent(OBS, ACT)
+    ref, fused = DDPGAgent(OBS, ACT, fast=False), DDPGAgent(OBS, ACT)
     fused.load_state_dict(ref.state_dict())
     for agent in (ref, fused):  # a new discount after construction
         agent.loss.make_value_estimator(ValueEstimators.TD0, gamma=0.5)
@@ -285,6 +321,10 @@ def test_fused_path_follows_a_replaced_value_estimator():
     # an estimator the fused path does not implement: the TorchRL loss runs instead
     fused.loss.make_value_estimator(ValueEstimators.TDLambda, gamma=0.9, lmbda=0.9)
     assert fused.stepper.fused_actor_critic.unpack(batch) is None
+    ref.loss.make_value_estimator(ValueEstimators.TDLambda, gamma=0.9, lmbda=0.9)
+    with pytest.warns(fast.FastPathWarning, match="this batch"):
+        got = fused.update(batch.clone())
+    torch.testing.assert_close(got["loss_value"], ref.update(batch.clone())["loss_value"])
 
 
 def test_lean_adam_zero_grad_drops_or_zeroes_the_grads():
@@ -299,7 +339,7 @@ def test_lean_adam_zero_grad_drops_or_zeroes_the_grads():
 
 
 def test_native_elu_backward_is_atens_and_works_in_place():
-    from torchrl_sc import native
+    from torchrl_sc.fast import native
 
     grad, out = torch.randn(5, 37), torch.nn.functional.elu(torch.randn(5, 37) * 3)
     expected = torch.ops.aten.elu_backward(grad, 1.0, 1, 1, True, out)
@@ -310,7 +350,7 @@ def test_native_elu_backward_is_atens_and_works_in_place():
 
 
 def test_native_actor_function_is_the_autograd_one_and_reads_data_writes():
-    from torchrl_sc.kernels import mlp_function, native_mlp_function
+    from torchrl_sc.fast.functional import mlp_function, native_mlp_function
 
     agent = TD3Agent(OBS, ACT)
     f = agent.stepper.fused_actor_critic

@@ -1,5 +1,6 @@
-"""The native fused bias + ELU kernel (torchrl_sc.native) against PyTorch, its fallbacks,
-and the surrogate / update paths that use it."""
+"""The fast backend's opt-in C kernels (torchrl_sc.fast.native) against PyTorch, their
+fallbacks, the switch, and the surrogate / update paths that use them. Skipped when the
+backend is absent (``TORCHRL_SC_FAST=0``)."""
 
 import os
 import subprocess
@@ -12,13 +13,30 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
 
-from torchrl_sc import native
+fast = pytest.importorskip("torchrl_sc.fast")
+
 from torchrl_sc.agents.ddpg import make_critic
+from torchrl_sc.fast import native
+from torchrl_sc.fast.kernel import MLPKernel
 from torchrl_sc.fitness.critic import CriticFitness
-from torchrl_sc.kernels import MLPKernel
 from torchrl_sc.population import Population, make_actor
 
-needs_native = pytest.mark.skipif(not native.available(), reason="no C compiler on this machine")
+
+def _compiles() -> bool:
+    before = native.enabled()
+    native.set_enabled(True)
+    try:
+        return native.available()
+    finally:
+        native.set_enabled(before)
+
+
+needs_native = pytest.mark.skipif(not _compiles(), reason="no C compiler on this machine")
+
+
+@pytest.fixture(autouse=True)
+def _kernels_on():
+    fast.enable(kernels=True)  # conftest undoes it after each test
 
 LAYOUTS = {
     "vector": ((7, 300), (300,)),
@@ -99,8 +117,8 @@ def test_a_library_that_fails_its_self_check_is_not_used(monkeypatch):
         def __getattr__(self, name):
             return lambda *args: None
 
-    monkeypatch.setattr(native, "_state", {})
-    monkeypatch.setattr(native, "_load", lambda: Wrong())
+    monkeypatch.setattr(native, "_state", {"enabled": True})
+    monkeypatch.setattr(native, "load", lambda: Wrong())
     with pytest.warns(RuntimeWarning, match="self-check failed"):
         assert native.available() is False
     h = torch.tensor([[-1.0, 2.0]])
@@ -117,7 +135,8 @@ def test_without_a_compiler_it_warns_once_and_falls_back(tmp_path):
     proc = _run(
         """
         import warnings, torch
-        from torchrl_sc import native
+        from torchrl_sc.fast import native
+        native.set_enabled(True)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             ok = native.available()
@@ -133,27 +152,31 @@ def test_without_a_compiler_it_warns_once_and_falls_back(tmp_path):
     assert "using PyTorch ops instead" in message
 
 
-def test_the_switch_turns_it_off_silently(tmp_path):
+@pytest.mark.parametrize("how", ["default", "env"])
+def test_kernels_are_off_by_default_and_the_env_switch_keeps_them_off(tmp_path, how):
     proc = _run(
-        """
+        f"""
         import warnings
-        from torchrl_sc import native
+        import torchrl_sc.fast
+        from torchrl_sc.fast import native
+        torchrl_sc.fast.enable(kernels={how == "env"})
         with warnings.catch_warnings():
             warnings.simplefilter("error")
             print(native.available())
         """,
-        {"TORCHRL_SC_NATIVE": "0", "TORCHRL_SC_CACHE_DIR": str(tmp_path / "cache")},
+        {"TORCHRL_SC_NATIVE": "0" if how == "env" else "1", "TORCHRL_SC_CACHE_DIR": str(tmp_path / "cache")},
     )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "False"
-    assert not (tmp_path / "cache").exists()
+    assert not (tmp_path / "cache").exists()  # nothing was compiled
 
 
 @needs_native
 def test_compiled_library_is_cached_and_reused(tmp_path):
     code = """
         import time
-        from torchrl_sc import native
+        from torchrl_sc.fast import native
+        native.set_enabled(True)
         t0 = time.perf_counter()
         assert native.available()
         print(time.perf_counter() - t0)
@@ -182,10 +205,10 @@ def test_surrogate_is_the_same_with_and_without_the_native_kernel(dtype, arch, m
     pop = Population.from_factory(lambda: make_actor(11, 3), 6)
     critic = make_critic(11, 3, arch=arch)
     states = torch.randn(700, 11)
-    fitness = CriticFitness(critic, k=700, chunk_size=128, dtype=dtype)
-    with_native = fitness(pop, states=states)
+    fitness = CriticFitness(critic, k=700, chunk_size=128, dtype=dtype, fast=True)
+    with_native = fitness.evaluate(pop, states=states)
     monkeypatch.setitem(native._state, "lib", None)
-    without = fitness(pop, states=states)
+    without = fitness.evaluate(pop, states=states)
     tol = 1e-6 if dtype is None else 2e-2
     assert torch.allclose(with_native, without, atol=tol, rtol=0)
     # and both agree with the critic module itself (autograd-free reference)
@@ -369,7 +392,7 @@ def test_batched_policy_goes_native_only_without_autograd(monkeypatch):
             return f(x)
         return wrapped
 
-    monkeypatch.setattr("torchrl_sc.population.stacked_mlp", counting)
+    monkeypatch.setattr(native, "stacked_mlp", counting)
     with torch.no_grad():
         fast = pop(obs)
     assert len(calls) == (1 if native.available() else 0)
@@ -407,8 +430,10 @@ def test_first_layer_is_the_shared_part_plus_the_small_product(dtype, activation
 @pytest.mark.parametrize("flags", [["-march=native", "-mno-avx512f"], ["-mno-avx"]])  # 8- and 4-float vectors
 def test_narrower_vector_builds_give_the_same_results(flags, tmp_path, monkeypatch):
     monkeypatch.setenv("TORCHRL_SC_CACHE_DIR", str(tmp_path))
-    monkeypatch.setattr(native, "_FLAG_SETS", (["-O3", "-ffp-contract=fast", "-fno-math-errno", *flags],))
-    monkeypatch.setattr(native, "_state", {})
+    from torchrl_sc.fast import _build
+
+    monkeypatch.setattr(_build, "_FLAG_SETS", (["-O3", "-ffp-contract=fast", "-fno-math-errno", *flags],))
+    monkeypatch.setattr(native, "_state", {"enabled": True})
     assert native.available()  # compiled with these flags, and its self-check passed
     layers = _random_stack(3, (11, 64, 37, 3), (True, True, False), ("tanh", "elu", "tanh"))
     x = torch.randn(3, 21, 11)

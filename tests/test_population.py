@@ -82,26 +82,7 @@ def test_state_dict_roundtrip_and_bad_params():
         Population.from_factory(lambda: make_actor(3, 1), 0)
 
 
-@pytest.mark.parametrize("layer_norm", [True, False])
-def test_batched_matmul_path_equals_vmap_forward_and_gradients(layer_norm):
-    pop = Population.from_factory(lambda: make_actor(7, 2, layer_norm=layer_norm), 5)
-    assert pop._plan is not None  # the MLP actor takes the batched-matmul path
-    slow = pop.clone()
-    slow._plan = None  # force the generic torch.vmap path
-    for obs in (torch.randn(7), torch.randn(4, 7), torch.randn(5, 4, 7), torch.randn(5, 2, 3, 7)):
-        torch.testing.assert_close(pop(obs), slow(obs))
-    # gradients through Population.apply (used by distillation and CEM-RL actor steps)
-    obs = torch.randn(5, 6, 7)
-    grads = []
-    for p in (pop, slow):
-        params = pop.params.clone().apply(lambda t: t.requires_grad_(True))
-        p.apply(params, obs).pow(2).sum().backward()
-        grads.append(params.apply(lambda t: t.grad))
-    for key in grads[0].keys(True, True):
-        torch.testing.assert_close(grads[0].get(key), grads[1].get(key))
-
-
-def test_other_architectures_fall_back_to_vmap():
+def test_any_architecture_runs_through_vmap():
     class Odd(torch.nn.Module):
         def __init__(self):
             super().__init__()
@@ -111,10 +92,11 @@ def test_other_architectures_fall_back_to_vmap():
             return self.lin(x).sin()
 
     pop = Population.from_factory(Odd, 4)
-    assert pop._plan is None
     assert pop(torch.randn(3)).shape == (4, 2)
     x = torch.randn(2, 3)
     assert torch.equal(pop.batched_policy([1, 1])(x), pop(x, [1, 1], per_individual=True))
+    ref = torch.stack([pop.individual(i)(x[0]) for i in range(4)])
+    torch.testing.assert_close(pop(x[0]), ref)
 
 
 def test_batched_policy_equals_forward_and_gathers_once():

@@ -56,7 +56,7 @@ def test_critic_fitness_equals_a_per_actor_loop(twins, reduce):
     critics = [make_critic(6, 2) for _ in range(twins)]
     states = torch.randn(300, 6)
     cf = CriticFitness(critics if twins > 1 else critics[0], k=300, chunk_size=64, twin_reduce=reduce)
-    fitness = cf(pop, states=states)
+    fitness = cf.evaluate(pop, states=states)
     for i in range(5):
         actor = pop.individual(i)
         with torch.no_grad():

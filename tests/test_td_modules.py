@@ -41,7 +41,7 @@ def test_gc_then_episodes_ranks_a_generation_either_way():
             torch.testing.assert_close(td["fitness"], episodes.last_result.fitness.float())
         else:  # surrogate: no episode ran, the fitness is Eq. 5
             assert episodes.last_result is None
-            torch.testing.assert_close(td["fitness"], gc.critic_fitness(pop))
+            torch.testing.assert_close(td["fitness"], gc.critic_fitness.evaluate(pop))
         seen.add(real)
     assert seen == {True, False}
     assert gc.surrogate_generations + gc.real_generations == 8

@@ -8,8 +8,11 @@ Instead of ``n`` modules, :class:`Population` keeps
 * ``template``: a stateless copy of the architecture on the ``meta`` device,
 
 and evaluates every individual in one :func:`torch.vmap` call over the stacked parameters
-(the tensordict "model ensembling" pattern, also used by TorchRL's ``_vmap_func``).
-Evolution operators work on ``params`` (or on its flat-vector view) as batched tensors.
+(the tensordict "model ensembling" pattern, also used by TorchRL's ``_vmap_func``), for any
+actor architecture. An optional backend may register a faster forward for the
+architectures it covers (:mod:`torchrl_sc.backends`, slot ``"population"``; the library's
+is :mod:`torchrl_sc.fast`). Evolution operators work on ``params`` (or on its flat-vector
+view) as batched tensors.
 """
 
 from __future__ import annotations
@@ -22,11 +25,11 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
 
+from torchrl_sc import backends
 from torchrl_sc.configs.presets import TABLE2
-from torchrl_sc.native import available as native_available
-from torchrl_sc.native import layer_norm_tanh, mlp_layers, stacked_mlp
+from torchrl_sc.memory import GeneticMemory
 
-__all__ = ["Population", "GeneticMemory", "make_actor_net", "make_actor"]
+__all__ = ["GeneticMemory", "Population", "make_actor", "make_actor_net"]
 
 
 def make_actor_net(
@@ -149,7 +152,6 @@ class Population:
         self.template = net
         self.params = params.detach()
         self.memory: GeneticMemory | None = None
-        self._plan = _mlp_plan(net)
         self._vmapped_shared = torch.vmap(self._call, (0, None))
         self._vmapped_each = torch.vmap(self._call, (0, 0))
 
@@ -195,7 +197,6 @@ class Population:
         out.template = self.template
         out.params = params
         out.memory = memory
-        out._plan = self._plan
         out._vmapped_shared = torch.vmap(out._call, (0, None))
         out._vmapped_each = torch.vmap(out._call, (0, 0))
         return out
@@ -244,9 +245,7 @@ class Population:
                 source_memory = self.memory.source_of(source)
         else:
             new = source
-        if new.batch_dims == 0:
-            new = new.expand(len(idx))
-        elif new.batch_size[0] == 1 and len(idx) > 1:
+        if new.batch_dims == 0 or new.batch_size[0] == 1 and len(idx) > 1:
             new = new.expand(len(idx))
         self.params[idx] = new.detach().to(self.params.device)
         if self.memory is not None:
@@ -330,9 +329,9 @@ class Population:
         """Differentiable forward of stacked ``params`` ``[m]`` (not necessarily this
         population's) on per-individual observations ``[m, ..., obs_dim]``: the batched
         operators (distillation, CEM-RL actor steps) train through it."""
-        if self._plan is not None:
-            return _mlp_forward(self._plan, params, obs, per_individual=True)
-        return self._vmapped_each(params, obs)
+        fast = backends.registered("population")
+        out = fast.forward(self.template, params, obs, per_individual=True) if fast is not None else None
+        return out if out is not None else self._vmapped_each(params, obs)
 
     @torch.no_grad()
     def forward(
@@ -342,7 +341,8 @@ class Population:
         *,
         per_individual: bool | None = None,
     ) -> torch.Tensor:
-        """Actions of every individual (or of ``index``) in one vmapped call.
+        """Actions of every individual (or of ``index``) in one vmapped call (or the
+        registered backend's forward).
 
         Args:
             obs: ``[m, ..., obs_dim]`` with one leading entry per (selected) individual
@@ -365,8 +365,10 @@ class Population:
             raise ValueError(
                 f"obs has leading dim {obs.shape[0]}, expected one entry per individual ({m})"
             )
-        if self._plan is not None:
-            return _mlp_forward(self._plan, params, obs, per_individual=per_individual)
+        fast = backends.registered("population")
+        out = fast.forward(self.template, params, obs, per_individual=per_individual) if fast is not None else None
+        if out is not None:
+            return out
         if per_individual:
             return self._vmapped_each(params, obs)
         return self._vmapped_shared(params, obs)
@@ -394,11 +396,14 @@ class Population:
             >>> torch.equal(policy(obs), pop(obs, per_individual=True))
             True
         """
-        if index is not None:
-            index = torch.as_tensor(index)
-        if self._plan is None:
-            return lambda obs: self(obs, index, per_individual=True)
-        forward = _mlp_inference(self._plan, self.params if index is None else self.params[index])
+        params = self.params if index is None else self.params[torch.as_tensor(index)]
+        fast = backends.registered("population")
+        forward = fast.policy(self.template, params) if fast is not None else None
+        if forward is None:
+            vmapped = self._vmapped_each
+
+            def forward(obs: torch.Tensor) -> torch.Tensor:
+                return vmapped(params, obs)
 
         def policy(obs: torch.Tensor) -> torch.Tensor:
             with torch.no_grad():
@@ -434,150 +439,6 @@ class Population:
         self.params.update_(params)
 
 
-_ACTIVATIONS = {nn.Tanh: torch.tanh, nn.ReLU: torch.relu, nn.ELU: torch.nn.functional.elu}
-
-
-def _mlp_plan(net: nn.Module) -> list[tuple] | None:
-    """The layers of an ``nn.Sequential`` of ``Linear`` / 1-D ``LayerNorm`` / Tanh / ReLU /
-    ELU (default arguments), or ``None`` for any other architecture (then the population
-    runs through ``torch.vmap``)."""
-    if not isinstance(net, nn.Sequential):
-        return None
-    plan: list[tuple] = []
-    for name, layer in net.named_children():
-        if isinstance(layer, nn.Linear):
-            plan.append(("linear", name, layer.bias is not None))
-        elif isinstance(layer, nn.LayerNorm):
-            if len(layer.normalized_shape) != 1 or not layer.elementwise_affine or getattr(layer, "bias", None) is None:
-                return None
-            plan.append(("layer_norm", name, layer.normalized_shape[0], layer.eps))
-        elif type(layer) in _ACTIVATIONS and not getattr(layer, "inplace", False):
-            if isinstance(layer, nn.ELU) and layer.alpha != 1.0:
-                return None
-            plan.append(("act", _ACTIVATIONS[type(layer)]))
-        else:
-            return None
-    return plan
-
-
-def _mlp_forward(plan: list[tuple], params: TensorDictBase, obs: torch.Tensor, *, per_individual: bool) -> torch.Tensor:
-    """Every individual's MLP as batched matrix products over the stacked weights.
-
-    Same result as the vmapped ``functional_call`` (up to float rounding) with a handful
-    of kernels per layer and no per-call vmap set-up, which dominates for the small actors
-    and batches of population evaluation (and keeps autograd simple for the batched
-    operators). ``obs``: ``[m, ..., d]`` (per individual) or ``[..., d]`` (shared).
-    """
-    # the native stack only where no gradient can be needed
-    grad = torch.is_grad_enabled() and (obs.requires_grad or any(t.requires_grad for t in params.values(True, True)))
-    if per_individual:
-        return _mlp_inference(plan, params, native=not grad)(obs)
-    m = params.batch_size[0]
-    if not grad and native_available():  # shared inputs: read once by every network
-        x = obs.reshape(-1, obs.shape[-1])
-        out = _mlp_inference(plan, params)(x.expand(m, *x.shape))
-        return out.reshape(m, *obs.shape[:-1], out.shape[-1])
-    lead = obs.shape[:-1]
-    h = obs.reshape(-1, obs.shape[-1])  # [T, d], broadcast against [m, d, o] below
-    fused_tanh = _fused_tanh_steps(plan)
-    for i, step in enumerate(plan):
-        kind = step[0]
-        if kind == "linear":
-            w = params.get((step[1], "weight"))
-            if step[2]:
-                bias = params.get((step[1], "bias"))[:, None, :]
-                h = torch.baddbmm(bias, h, w.transpose(1, 2)) if h.ndim == 3 else torch.matmul(h, w.transpose(1, 2)) + bias
-            else:
-                h = torch.matmul(h, w.transpose(1, 2))
-        elif kind == "layer_norm":
-            if h.ndim == 2:
-                h = h.expand(m, *h.shape)
-            g = params.get((step[1], "weight"))[:, None, :]
-            b = params.get((step[1], "bias"))[:, None, :]
-            h = layer_norm_tanh(h, g, b, step[3], tanh=i + 1 in fused_tanh)  # native without autograd
-        elif i not in fused_tanh:
-            if h.ndim == 2:
-                h = h.expand(m, *h.shape)
-            h = step[1](h)
-    if h.ndim == 2:
-        h = h.expand(m, *h.shape)
-    return h.reshape(m, *lead, h.shape[-1])
-
-
-def _mlp_inference(
-    plan: list[tuple], params: TensorDictBase, *, native: bool = True
-) -> Callable[[torch.Tensor], torch.Tensor]:
-    """:func:`_mlp_forward` for per-individual observations ``[m, ..., d]`` as a function
-    with the parameter lookups (TensorDict gets, broadcast views) done once: a batched env
-    step calls the population's policy with ~10 rows, where each lookup costs as much as the
-    arithmetic. Differentiable (the batched operators train through it); where no gradient
-    is needed and ``native`` (the default), the whole stack is one call of
-    :func:`torchrl_sc.native.stacked_mlp` when the native kernels are available."""
-    m = params.batch_size[0]
-    ops: list[tuple] = []
-    fused_tanh = _fused_tanh_steps(plan)
-    for i, step in enumerate(plan):
-        if step[0] == "linear":
-            wt = params.get((step[1], "weight")).transpose(1, 2)
-            bias = params.get((step[1], "bias"))[:, None, :] if step[2] else None
-            ops.append(("linear", wt, bias))
-        elif step[0] == "layer_norm":
-            w, b = params.get((step[1], "weight"))[:, None, :], params.get((step[1], "bias"))[:, None, :]
-            ops.append(("layer_norm", step[2], step[3], w, b, i + 1 in fused_tanh))
-        elif i not in fused_tanh:
-            ops.append(("act", step[1]))
-
-    layers = _native_layers(plan, params) if native else None
-    fast = stacked_mlp(layers) if layers is not None else None
-    tensors = [t for op in ops for t in op[1:] if isinstance(t, torch.Tensor)]
-
-    def policy(obs: torch.Tensor) -> torch.Tensor:
-        lead = obs.shape[1:-1]
-        if fast is not None and obs.dtype == torch.float32 and not (
-            torch.is_grad_enabled() and (obs.requires_grad or any(t.requires_grad for t in tensors))
-        ):  # the whole stack in one native call (torchrl_sc.native.stacked_mlp)
-            out = fast(obs.reshape(m, -1, obs.shape[-1]))
-            return out.reshape(m, *lead, out.shape[-1])
-        x = h = obs.reshape(m, -1, obs.shape[-1])
-        for op in ops:
-            if op[0] == "linear":
-                h = torch.matmul(h, op[1]) if op[2] is None else torch.baddbmm(op[2], h, op[1])
-            elif op[0] == "layer_norm":  # in place when native: never on the caller's obs
-                h = layer_norm_tanh(h.clone() if h is x else h, op[3], op[4], op[2], tanh=op[5])
-            else:
-                h = op[1](h)
-        return h.reshape(m, *lead, h.shape[-1])
-
-    return policy
-
-
-_NATIVE_ACTIVATIONS = {torch.tanh: "tanh", torch.relu: "relu", torch.nn.functional.elu: "elu"}
-
-
-def _native_layers(plan: list[tuple], params: TensorDictBase) -> list[tuple] | None:
-    """The plan as :func:`torchrl_sc.native.stacked_mlp` layers (see
-    :func:`~torchrl_sc.native.mlp_layers`), or ``None`` for other orders."""
-    steps = []
-    for step in plan:
-        if step[0] == "linear":
-            steps.append(("linear", params.get((step[1], "weight")), params.get((step[1], "bias")) if step[2] else None))
-        elif step[0] == "layer_norm":
-            steps.append(("layer_norm", params.get((step[1], "weight")), params.get((step[1], "bias")), step[3]))
-        else:
-            steps.append(("act", _NATIVE_ACTIVATIONS.get(step[1])))
-    return mlp_layers(steps)
-
-
-def _fused_tanh_steps(plan: list[tuple]) -> set[int]:
-    """Indices of the tanh steps that directly follow a LayerNorm (the paper's actor:
-    ``Linear -> LayerNorm -> Tanh``): :func:`torchrl_sc.native.layer_norm_tanh` applies them
-    with the LayerNorm, in one native pass when no gradient is needed."""
-    return {
-        i for i in range(1, len(plan))
-        if plan[i][0] == "act" and plan[i][1] is torch.tanh and plan[i - 1][0] == "layer_norm"
-    }
-
-
 def _rebuild_parameters(net: nn.Module, params: TensorDictBase) -> nn.Module:
     """Copy ``params`` into ``net`` as real :class:`~torch.nn.Parameter` objects."""
     for key, value in params.items(True, True):
@@ -591,135 +452,3 @@ def _rebuild_parameters(net: nn.Module, params: TensorDictBase) -> nn.Module:
         else:
             owner._parameters[name] = nn.Parameter(value.detach().clone())
     return net
-
-
-class GeneticMemory:
-    """PDERL's per-individual genetic memory: the newest ``capacity`` states each individual
-    visited, for all ``n`` individuals as one ``[n, capacity, obs_dim]`` tensor.
-
-    Rows are right-aligned (oldest valid state first, newest last): individual ``i`` holds
-    ``states[i, capacity - count[i]:]``. Only states are kept: PDERL's operators (Q-filtered
-    distillation, proximal mutation) read states alone, and the actions they need are
-    recomputed by the actors. A :class:`Population` with ``memory`` set carries it through
-    indexing, :meth:`Population.cat`, :meth:`Population.replace` and
-    :meth:`Population.assign`, so every way an individual is copied copies its memory.
-
-    Args:
-        n: number of individuals.
-        capacity: states per individual (Table 2: 8,000).
-        obs_dim: observation size.
-
-    Examples:
-        >>> mem = GeneticMemory(2, capacity=4, obs_dim=1)
-        >>> mem.push(torch.tensor([0, 1, 0]), torch.tensor([[1.0], [2.0], [3.0]]))
-        >>> mem.count.tolist(), mem.valid(0).flatten().tolist()
-        ([2, 1], [1.0, 3.0])
-    """
-
-    def __init__(self, n: int, capacity: int, obs_dim: int, *, dtype: torch.dtype = torch.float32) -> None:
-        if not isinstance(capacity, int) or capacity < 1:
-            raise ValueError(f"capacity must be an integer >= 1, got {capacity!r}")
-        self.states = torch.zeros(n, capacity, obs_dim, dtype=dtype)
-        self.count = torch.zeros(n, dtype=torch.long)
-        self._sources: dict[int, GeneticMemory] = {}
-
-    @classmethod
-    def _wrap(cls, states: torch.Tensor, count: torch.Tensor, sources: dict) -> GeneticMemory:
-        out = cls.__new__(cls)
-        out.states, out.count, out._sources = states, count, sources
-        return out
-
-    def __len__(self) -> int:
-        return self.states.shape[0]
-
-    @property
-    def capacity(self) -> int:
-        return self.states.shape[1]
-
-    def clone(self) -> GeneticMemory:
-        return self._wrap(self.states.clone(), self.count.clone(), self._sources)
-
-    def empty(self, n: int) -> GeneticMemory:
-        """``n`` empty rows of the same shape."""
-        return self._wrap(self.states.new_zeros(n, *self.states.shape[1:]), self.count.new_zeros(n), self._sources)
-
-    def __getitem__(self, index) -> GeneticMemory:
-        idx = torch.as_tensor(index, dtype=torch.long).reshape(-1)
-        return self._wrap(self.states[idx].clone(), self.count[idx].clone(), self._sources)
-
-    def cat(self, other: GeneticMemory) -> GeneticMemory:
-        return self._wrap(torch.cat([self.states, other.states]), torch.cat([self.count, other.count]), self._sources)
-
-    def assign(self, index: torch.Tensor, source: GeneticMemory | None) -> None:
-        """Rows ``index`` become copies of ``source`` (one row broadcast, or one per index);
-        ``None`` empties them."""
-        idx = torch.as_tensor(index, dtype=torch.long).reshape(-1)
-        if source is None:
-            self.count[idx] = 0
-            return
-        if len(source) not in (1, len(idx)):
-            raise ValueError(f"source memory has {len(source)} rows, expected 1 or {len(idx)}")
-        states, count = source.states, source.count
-        if len(source) == 1:
-            states, count = states.expand(len(idx), *states.shape[1:]), count.expand(len(idx))
-        self.states[idx] = states.clone()
-        self.count[idx] = count.clone()
-
-    def register_source(self, module: nn.Module, memory: GeneticMemory) -> None:
-        """Copying ``module`` into the population (:meth:`Population.replace`) copies
-        ``memory`` (one row) with it: PDERL's RL actor brings its own recent states."""
-        self._sources[id(module)] = memory
-
-    def source_of(self, module: nn.Module) -> GeneticMemory | None:
-        return self._sources.get(id(module))
-
-    @torch.no_grad()
-    def push(self, owner: torch.Tensor, states: torch.Tensor) -> None:
-        """Append ``states`` ``[T, obs_dim]`` (time order) to the rows named by ``owner``
-        ``[T]``; each row keeps its newest ``capacity`` states."""
-        owner = torch.as_tensor(owner, dtype=torch.long).reshape(-1)
-        if owner.numel() != states.shape[0]:
-            raise ValueError(f"owner has {owner.numel()} entries for {states.shape[0]} states")
-        # one slice per individual present (at most n, bookkeeping only)
-        for i in torch.unique(owner).tolist():
-            new = states[owner == i][-self.capacity :].to(self.states.dtype)
-            m = new.shape[0]
-            row = self.states[i]
-            row[: self.capacity - m] = row[m:].clone()
-            row[self.capacity - m :] = new
-            self.count[i] = min(self.capacity, int(self.count[i]) + m)
-
-    def valid(self, i: int) -> torch.Tensor:
-        """Row ``i``'s states, oldest first."""
-        return self.states[i, self.capacity - int(self.count[i]) :]
-
-    def latest(self, rows: torch.Tensor, k: int) -> GeneticMemory:
-        """The newest ``min(k, count)`` states of each of ``rows``, as a new memory whose
-        capacity is ``k``."""
-        rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
-        return self._wrap(self.states[rows, -k:].clone(), self.count[rows].clamp_max(k), self._sources)
-
-    def random_order(self, rows: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """``[len(rows), capacity]`` slot indices per row: its valid slots in a random
-        order first, then the empty slots."""
-        rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
-        cap = self.capacity
-        keys = torch.rand(len(rows), cap, generator=generator)
-        keys[torch.arange(cap) < (cap - self.count[rows])[:, None]] = 2.0  # empty slots sort last
-        return keys.argsort(1)
-
-    def sample(self, rows: torch.Tensor, batch: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        """``[len(rows), batch, obs_dim]`` states drawn without replacement from each row's
-        valid states (with replacement where a row holds fewer than ``batch``). Rows must
-        not be empty."""
-        rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
-        count = self.count[rows]
-        if (count == 0).any():
-            raise ValueError("cannot sample from an empty genetic memory row")
-        cap = self.capacity
-        pick = self.random_order(rows, generator)[:, :batch]
-        short = pick < (cap - count)[:, None]
-        if short.any():
-            fill = cap - 1 - (torch.randint(0, 2**31 - 1, pick.shape, generator=generator) % count[:, None])
-            pick = torch.where(short, fill, pick)
-        return self.states[rows[:, None], pick]

@@ -9,16 +9,18 @@
 * loss: :class:`torchrl.objectives.DDPGLoss` with a target actor and a target critic, TD(0)
   targets with ``gamma = 0.99``, bootstrapping cut only on *termination* (not time-limit
   truncation);
-* targets: :class:`torchrl.objectives.SoftUpdate` with ``tau = 0.001`` (as one foreach lerp,
-  :class:`~torchrl_sc.optim.ForeachSoftUpdate`);
-* optimisers: Adam, actor lr 5e-5, critic lr 5e-4, critic gradient norm clipped at 10 (ERL);
+* targets: :class:`torchrl.objectives.SoftUpdate` with ``tau = 0.001``;
+* optimisers: ``torch.optim.Adam`` (fused), actor lr 5e-5, critic lr 5e-4, critic gradient
+  norm clipped at 10 (ERL);
 * updates go through :class:`DDPGOptimizationStepper`, a TorchRL
-  :class:`~torchrl.trainers.OptimizationStepper`.
+  :class:`~torchrl.trainers.OptimizationStepper` (``compile=True``: through
+  ``torch.compile``). An optional backend registers a faster subclass
+  (:mod:`torchrl_sc.backends`, ``"ddpg_stepper"``; the library's is :mod:`torchrl_sc.fast`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Literal, get_args
 
 import torch
@@ -27,13 +29,12 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import MLP, ValueOperator
-from torchrl.objectives import DDPGLoss, ValueEstimators
+from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 from torchrl.trainers import OptimizationStepper, Trainer
 
-from torchrl_sc.agents.fused import FusedStepperMixin
+from torchrl_sc import backends
 from torchrl_sc.configs.presets import TABLE2
-from torchrl_sc.kernels import KernelLayer
-from torchrl_sc.optim import ForeachSoftUpdate, make_adam, optimizer_step
+from torchrl_sc.optim import make_adam
 from torchrl_sc.population import make_actor
 
 __all__ = ["CRITIC_ARCHS", "CriticArch", "DDPGAgent", "DDPGOptimizationStepper", "TwoStreamCritic", "make_critic"]
@@ -93,17 +94,6 @@ class TwoStreamCritic(nn.Module):
             h = self.norm(h)
         return self.out(F.elu(h))
 
-    def kernel_layers(self) -> list[KernelLayer]:
-        """This architecture for :class:`~torchrl_sc.kernels.MLPKernel` (the fused updates
-        and the surrogate's kernel path)."""
-        norm = None if self.norm is None else (("norm", "weight"), ("norm", "bias"), self.norm.eps)
-        return [
-            KernelLayer(("state_embed", "weight"), ("state_embed", "bias"), nn.ELU,
-                        stream=(("action_embed", "weight"), ("action_embed", "bias"))),
-            KernelLayer(("hidden", "weight"), ("hidden", "bias"), nn.ELU, norm=norm),
-            KernelLayer(("out", "weight"), ("out", "bias")),
-        ]
-
 
 CriticArch = Literal["authors", "text"]
 CRITIC_ARCHS: tuple[str, ...] = get_args(CriticArch)
@@ -162,13 +152,14 @@ def make_critic(
     return ValueOperator(net, in_keys=["observation", "action"])
 
 
-class DDPGOptimizationStepper(FusedStepperMixin, OptimizationStepper):
+class DDPGOptimizationStepper(OptimizationStepper):
     """One DDPG update: critic and actor Adam steps from one :class:`DDPGLoss` call.
 
     The actor loss is computed by TorchRL with the critic's parameters detached, so the
     summed backward gives each network exactly its own gradient. The critic's gradient
-    norm is clipped (ERL: 10). Target networks are updated by the trainer's ``post_optim``
-    hook (:class:`~torchrl.objectives.SoftUpdate`).
+    norm is clipped (ERL: 10). Target networks are updated by the agent (or the trainer's
+    ``post_optim`` hook) with :meth:`make_target_updater`'s
+    :class:`~torchrl.objectives.SoftUpdate`.
 
     Args:
         loss: the :class:`~torchrl.objectives.DDPGLoss`.
@@ -176,19 +167,18 @@ class DDPGOptimizationStepper(FusedStepperMixin, OptimizationStepper):
 
     Keyword Args:
         critic_grad_clip: max gradient norm of the critic (``None``: no clipping).
-        fused: run the update through :class:`~torchrl_sc.agents.fused.FusedActorCritic`
-            (the same losses on the same parameters, with a hand-written critic backward and
-            the critic evaluated on replayed and actor actions in one call; ~1.5-2x faster
-            on CPU, ``docs/performance.md``). ``None`` (default): fused when the loss's
-            networks are supported MLPs and ``compile`` is off; ``False``: the TorchRL loss.
-        compile: run the TorchRL-loss update (loss, backward, clipping, both Adam steps)
-            through ``torch.compile``, as TorchRL's sota scripts do. Opt-in: the first
-            update compiles for one to two minutes (cached in ``TORCHINDUCTOR_CACHE_DIR``).
+        compile: run the update (loss, backward, clipping, both Adam steps) through
+            ``torch.compile``, as TorchRL's sota scripts do. Opt-in: the first update
+            compiles for minutes on a small CPU (cached in ``TORCHINDUCTOR_CACHE_DIR``).
 
-    Raises:
-        ValueError: ``fused=True`` with networks the fused path does not support, or
-            together with ``compile=True``.
+    Examples:
+        >>> agent = DDPGAgent(3, 1, fast=False)
+        >>> type(agent.stepper).__name__, agent.stepper.fused
+        ('DDPGOptimizationStepper', False)
     """
+
+    #: whether updates run through a fused path (a backend's subclass sets it)
+    fused: bool = False
 
     def __init__(
         self,
@@ -197,7 +187,6 @@ class DDPGOptimizationStepper(FusedStepperMixin, OptimizationStepper):
         critic_optim: torch.optim.Optimizer,
         *,
         critic_grad_clip: float | None = TABLE2.critic_grad_clip,
-        fused: bool | None = None,
         compile: bool = False,
     ) -> None:
         self.loss = loss
@@ -207,44 +196,26 @@ class DDPGOptimizationStepper(FusedStepperMixin, OptimizationStepper):
         self._critic_params = list(loss.value_network_params.values(True, True))
         self.num_updates = 0
         self.compiled = bool(compile)
-        if fused and compile:
-            raise ValueError("fused must be False or None when compile=True (compile applies to the TorchRL-loss update)")
-        self._init_fused(loss, loss.value_network, False if compile else fused)
         self._update = torch.compile(self._eager_update) if compile else self._eager_update
+
+    @staticmethod
+    def make_optimizer(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Optimizer:
+        """The optimiser the agent builds for this stepper (:func:`~torchrl_sc.optim.make_adam`)."""
+        return make_adam(params, lr)
+
+    @staticmethod
+    def make_target_updater(loss: DDPGLoss, tau: float) -> SoftUpdate:
+        """The target-network updater the agent builds for this stepper."""
+        return SoftUpdate(loss, tau=tau)
 
     def _apply_gradients(self) -> None:
         """Clip the critic's gradient norm (ERL), step both optimisers, drop the grads."""
         if self.critic_grad_clip is not None:
             nn.utils.clip_grad_norm_(self._critic_params, self.critic_grad_clip)
-        optimizer_step(self.critic_optim)
-        optimizer_step(self.actor_optim)
+        self.critic_optim.step()
+        self.actor_optim.step()
         self.actor_optim.zero_grad(set_to_none=True)
         self.critic_optim.zero_grad(set_to_none=True)
-
-    def _fused_update(self, parts: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
-        """``DDPGLoss`` + backward + clipping + both Adam steps, fused (same math: the actor
-        loss sees the critic before this update's critic step, as in the summed backward)."""
-        f, loss = self._fused, self.loss
-        obs, action, next_obs, reward, terminated = parts
-        batch = obs.shape[0]
-        with torch.no_grad():
-            next_action = f.actor_inference(loss.target_actor_network_params, next_obs)
-            target = f.td_target(loss.target_value_network_params, next_obs, next_action, reward, terminated)
-        actor_action = f.actor(loss.actor_network_params, obs)
-        weights = f.critic_weights(loss.value_network_params)
-        x = torch.cat([torch.cat([obs, action], -1), torch.cat([obs, actor_action.detach()], -1)])
-        q_all, cache = f.critic.forward(weights, x)
-        q, q_actor = q_all[:batch], q_all[batch:]
-        diff = q - target
-        grad_q = torch.cat([diff * (2.0 / batch), torch.full_like(q_actor, -1.0 / batch)])
-        grads, grad_x = f.critic.backward(
-            weights, cache, grad_q, weight_rows=batch, input_rows=slice(batch, None), input_cols=slice(f.obs_dim, None)
-        )
-        f.set_grads(weights, grads)
-        actor_action.backward(grad_x)
-        self._apply_gradients()
-        td_error = diff.squeeze(-1).pow(2)
-        return -q_actor.mean(), td_error.mean(), q.squeeze(-1), td_error
 
     def _eager_update(self, sub_batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         losses = self.loss(sub_batch)
@@ -254,12 +225,7 @@ class DDPGOptimizationStepper(FusedStepperMixin, OptimizationStepper):
         return loss_actor.detach(), loss_value.detach(), losses.get("pred_value").detach()
 
     def step(self, trainer: Trainer | None, sub_batch: TensorDictBase) -> TensorDictBase:
-        parts = self._fused.unpack(sub_batch) if self._fused is not None else None
-        if parts is not None:
-            loss_actor, loss_value, pred_value, td_error = self._fused_update(parts)
-            sub_batch.set(self.loss.tensor_keys.priority, td_error, inplace=True)  # as DDPGLoss does
-        else:
-            loss_actor, loss_value, pred_value = self._update(sub_batch)
+        loss_actor, loss_value, pred_value = self._update(sub_batch)
         self.num_updates += 1
         return TensorDict(loss_actor=loss_actor, loss_value=loss_value, pred_value=pred_value)
 
@@ -290,15 +256,16 @@ class DDPGAgent:
         critic_hidden: critic widths (Table 2: 400, 300; for ``"authors"``: the two
             streams' concatenated width, then the hidden layer's).
         critic_grad_clip: ERL clips the critic gradient norm at 10.
-        fused, compile: how updates run (see :class:`DDPGOptimizationStepper`; default:
-            the fused path for the paper's networks).
+        compile: ``torch.compile`` the update (:class:`DDPGOptimizationStepper`).
+        fast: the stepper registered by a fast backend (:mod:`torchrl_sc.backends`):
+            ``None`` (default) if one is registered, ``False`` never, ``True`` required.
 
     Attributes:
         actor: the RL actor (TensorDictModule ``observation -> action``).
         critic: the critic (``ValueOperator`` ``(observation, action) -> state_action_value``).
         loss: :class:`~torchrl.objectives.DDPGLoss`.
-        target_updater: :class:`~torchrl_sc.optim.ForeachSoftUpdate` (a TorchRL ``SoftUpdate``).
-        stepper: :class:`DDPGOptimizationStepper`.
+        target_updater: a :class:`~torchrl.objectives.SoftUpdate`.
+        stepper: a :class:`DDPGOptimizationStepper`.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -325,11 +292,12 @@ class DDPGAgent:
         critic: CriticArch = "authors",
         critic_hidden: Sequence[int] = TABLE2.critic_hidden,
         critic_grad_clip: float | None = TABLE2.critic_grad_clip,
-        fused: bool | None = None,
         compile: bool = False,
+        fast: bool | None = None,
     ) -> None:
         if critic not in CRITIC_ARCHS:
             raise ValueError(f"critic must be one of {CRITIC_ARCHS}, got {critic!r}")
+        stepper_cls = backends.resolve("ddpg_stepper", fast, DDPGOptimizationStepper)
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.actor: TensorDictModule = make_actor(
             obs_dim, action_dim, layer_norm=layer_norm, out_scale=0.1
@@ -337,11 +305,11 @@ class DDPGAgent:
         self.critic = make_critic(obs_dim, action_dim, arch=critic, hidden=critic_hidden)
         self.loss = DDPGLoss(self.actor, self.critic, delay_actor=True, delay_value=True)
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
-        self.target_updater = ForeachSoftUpdate(self.loss, tau=tau)
-        self.actor_optim = make_adam(self.loss.actor_network_params.values(True, True), lr=actor_lr)
-        self.critic_optim = make_adam(self.loss.value_network_params.values(True, True), lr=critic_lr)
-        self.stepper = DDPGOptimizationStepper(
-            self.loss, self.actor_optim, self.critic_optim, critic_grad_clip=critic_grad_clip, fused=fused, compile=compile
+        self.target_updater = stepper_cls.make_target_updater(self.loss, tau)
+        self.actor_optim = stepper_cls.make_optimizer(self.loss.actor_network_params.values(True, True), actor_lr)
+        self.critic_optim = stepper_cls.make_optimizer(self.loss.value_network_params.values(True, True), critic_lr)
+        self.stepper = stepper_cls(
+            self.loss, self.actor_optim, self.critic_optim, critic_grad_clip=critic_grad_clip, compile=compile
         )
 
     def update(self, batch: TensorDictBase) -> TensorDictBase:
@@ -356,5 +324,3 @@ class DDPGAgent:
     def load_state_dict(self, state_dict: dict) -> None:
         self.loss.load_state_dict(state_dict["loss"])
         self.stepper.load_state_dict(state_dict["stepper"])
-        if self.stepper.fused_actor_critic is not None:  # in case a tensor was replaced
-            self.stepper.fused_actor_critic.clear_cache()

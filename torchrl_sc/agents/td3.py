@@ -13,12 +13,15 @@ Fujimoto et al., "Addressing Function Approximation Error in Actor-Critic Method
   :class:`~torchrl.trainers.algorithms.td3.TD3OptimizationStepper` (critic every step, actor
   every ``policy_delay`` steps) and also moves the target networks (``tau = 0.005``) only on
   actor steps, as in the TD3 paper;
-* optimisers: Adam, CEM-RL's learning rates (1e-3 / 1e-3).
+* optimisers: ``torch.optim.Adam`` (fused), CEM-RL's learning rates (1e-3 / 1e-3).
+
+An optional backend registers a faster :class:`TD3Stepper` subclass
+(:mod:`torchrl_sc.backends`, ``"td3_stepper"``; the library's is :mod:`torchrl_sc.fast`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 import torch
@@ -29,10 +32,10 @@ from torchrl.data import Bounded
 from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
+from torchrl_sc import backends
 from torchrl_sc.agents.ddpg import make_critic
-from torchrl_sc.agents.fused import FusedStepperMixin
 from torchrl_sc.configs.presets import TABLE2
-from torchrl_sc.optim import ForeachSoftUpdate, make_adam, optimizer_step
+from torchrl_sc.optim import make_adam
 from torchrl_sc.population import make_actor
 
 __all__ = ["TD3_DEFAULTS", "BoundCritic", "TD3Agent", "TD3Stepper"]
@@ -90,8 +93,9 @@ class _Shim:
         return self.loss_module(sub_batch) if method is None else getattr(self.loss_module, method)(sub_batch)
 
 
-class TD3Stepper(FusedStepperMixin, TD3OptimizationStepper):
-    """TorchRL's TD3 stepper, plus the target-network update on actor steps only.
+class TD3Stepper(TD3OptimizationStepper):
+    """TorchRL's TD3 stepper, plus the target-network update on actor steps only, CEM-RL's
+    critic-only step and its actors' policy-gradient backward.
 
     Args:
         optimizer_actor, optimizer_critic: the optimisers.
@@ -100,95 +104,69 @@ class TD3Stepper(FusedStepperMixin, TD3OptimizationStepper):
 
     Keyword Args:
         policy_delay: actor (and target) update every this many critic updates (TD3: 2).
-        fused: run the critic and actor steps through
-            :class:`~torchrl_sc.agents.fused.FusedActorCritic` (``TD3Loss``'s value and
-            actor losses on the same parameters, hand-written critic backward, the twin
-            critics as batched matmuls, the actor loss evaluating only the first critic,
-            which is all ``TD3Loss`` uses of it). ``None`` (default): fused when the
-            networks are supported; ``False``: TorchRL's ``TD3OptimizationStepper`` path.
+
+    Examples:
+        >>> agent = TD3Agent(3, 1, fast=False)
+        >>> type(agent.stepper).__name__, agent.stepper.policy_update_delay
+        ('TD3Stepper', 2)
     """
 
+    #: whether updates run through a fused path (a backend's subclass sets it)
+    fused: bool = False
+
     def __init__(
-        self, optimizer_actor, optimizer_critic, target_updater: SoftUpdate, *, policy_delay: int = 2,
-        fused: bool | None = None,
+        self, optimizer_actor: torch.optim.Optimizer, optimizer_critic: torch.optim.Optimizer,
+        target_updater: SoftUpdate, *, policy_delay: int = 2,
     ) -> None:
         if not isinstance(policy_delay, int) or policy_delay < 1:
             raise ValueError(f"policy_delay must be an integer >= 1, got {policy_delay!r}")
         super().__init__(optimizer_actor, optimizer_critic, policy_update_delay=policy_delay)
         self.target_updater = target_updater
         self.actor_updates = 0
-        loss = target_updater.loss_module
-        self.loss = loss
-        self._init_fused(loss, loss.qvalue_network, fused)
+        self.loss: TD3Loss = target_updater.loss_module
+
+    @staticmethod
+    def make_optimizer(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Optimizer:
+        """The optimiser the agent builds for this stepper (:func:`~torchrl_sc.optim.make_adam`)."""
+        return make_adam(params, lr)
+
+    @staticmethod
+    def make_target_updater(loss: TD3Loss, tau: float) -> SoftUpdate:
+        """The target-network updater the agent builds for this stepper."""
+        return SoftUpdate(loss, tau=tau)
 
     @property
     def num_updates(self) -> int:
         return self._update_counter
 
-    def _clip(self, trainer, optimizer: torch.optim.Optimizer) -> None:
-        clip_norm = getattr(trainer, "clip_norm", None)
-        if clip_norm is None:
-            return
-        params = list(self._params(optimizer))
-        if getattr(trainer, "clip_grad_norm", True):
-            torch.nn.utils.clip_grad_norm_(params, clip_norm)
-        else:
-            torch.nn.utils.clip_grad_value_(params, clip_norm)
-
-    def fused_critic_step(self, parts: tuple[torch.Tensor, ...], trainer=None) -> tuple[torch.Tensor, torch.Tensor]:
-        """``TD3Loss.value_loss`` (target smoothing, clipped double-Q, summed MSE of both
-        critics) + backward + critic Adam step. Returns the loss and the per-sample TD
-        error ``[2, B]``."""
-        f, loss = self._fused, self.loss
-        obs, action, next_obs, reward, terminated = parts
-        noise = (torch.randn_like(action) * loss.policy_noise).clamp(-loss.noise_clip, loss.noise_clip)
-        with torch.no_grad():
-            next_action = f.actor_inference(loss.target_actor_network_params, next_obs)
-            next_action = (next_action + noise).clamp(loss.min_action, loss.max_action)
-            target = f.td_target(loss.target_qvalue_network_params, next_obs, next_action, reward, terminated)
-        weights = f.critic_weights(loss.qvalue_network_params)
-        q, cache = f.critic.forward(weights, torch.cat([obs, action], -1))
-        diff = q - target  # [2, B, 1]
-        grads, _ = f.critic.backward(weights, cache, diff * (2.0 / obs.shape[0]))
-        f.set_grads(weights, grads)
-        self._clip(trainer, self.optimizer_critic)
-        optimizer_step(self.optimizer_critic)
-        self.optimizer_critic.zero_grad(set_to_none=self.zero_grad_set_to_none)
-        td_error = diff.squeeze(-1).pow(2)
-        return td_error.mean(-1).sum(), td_error
-
-    def fused_actor_step(self, obs: torch.Tensor, trainer=None) -> torch.Tensor:
-        """``TD3Loss.actor_loss`` (``-Q_1(s, pi(s))`` with the critic detached) + backward +
-        actor Adam step."""
-        f, loss = self._fused, self.loss
-        actor_action = f.actor(loss.actor_network_params, obs)
-        weights = f.first_critic_weights(loss.qvalue_network_params)
-        q, grad_x = f.action_gradient(weights, obs, actor_action, -1.0 / obs.shape[0])
-        actor_action.backward(grad_x)
-        self._clip(trainer, self.optimizer_actor)
-        optimizer_step(self.optimizer_actor)
-        self.optimizer_actor.zero_grad(set_to_none=self.zero_grad_set_to_none)
-        return -q.mean()
-
     def step(self, trainer, sub_batch: TensorDictBase) -> TensorDictBase:
-        parts = self._fused.unpack(sub_batch) if self._fused is not None else None
-        if parts is None:
-            out = super().step(trainer, sub_batch)
-        else:
-            self._update_counter += 1
-            q_loss, td_error = self.fused_critic_step(parts, trainer)
-            actor_loss = q_loss.new_zeros(())
-            if self._update_counter % self.policy_update_delay == 0:
-                actor_loss = self.fused_actor_step(parts[0], trainer)
-            replay_buffer = getattr(trainer, "replay_buffer", None)
-            if replay_buffer is not None and hasattr(replay_buffer, "update_tensordict_priority"):
-                sub_batch.set(self.loss.tensor_keys.priority, td_error.max(0)[0])
-                replay_buffer.update_tensordict_priority(sub_batch)
-            out = TensorDict({self.critic_loss_key: q_loss.detach(), self.actor_loss_key: actor_loss.detach()}, batch_size=[])
+        out = super().step(trainer, sub_batch)
         if self._update_counter % self.policy_update_delay == 0:
             self.actor_updates += 1
             self.target_updater.step()
         return out
+
+    def critic_step(self, batch: TensorDictBase) -> torch.Tensor:
+        """One critic-only Adam step on ``TD3Loss.value_loss`` (CEM-RL's
+        ``critic.update``); returns the loss. The target networks are not moved."""
+        loss, _ = self.loss.value_loss(batch)
+        self.optimizer_critic.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer_critic.step()
+        self.optimizer_critic.zero_grad(set_to_none=True)
+        return loss.detach()
+
+    def policy_backward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Backpropagate ``-sum_i mean_b Q_1(obs[i, b], action[i, b])`` into ``action``'s
+        graph with the first critic fixed (CEM-RL's actor steps, ``[m, B, .]`` inputs);
+        returns ``Q_1`` ``[m, B, 1]`` (detached)."""
+        network = self.loss.qvalue_network
+        params = self.loss.qvalue_network_params[0].detach()
+        td = TensorDict({"observation": obs, "action": action}, batch_size=obs.shape[:-1])
+        with params.to_module(network):
+            q = network(td).get("state_action_value")
+        (-q.squeeze(-1).mean(-1).sum()).backward()
+        return q.detach()
 
 
 class TD3Agent:
@@ -204,8 +182,8 @@ class TD3Agent:
         policy_delay: delayed policy updates (2).
         layer_norm: actor LayerNorm (must match the population for parameter exchange).
         critic_hidden: critic widths (400, 300) of the ``concat(s, a)`` MLP.
-        fused: fused critic / actor steps (see :class:`TD3Stepper`; default: fused for the
-            paper's networks).
+        fast: the stepper registered by a fast backend (:mod:`torchrl_sc.backends`):
+            ``None`` (default) if one is registered, ``False`` never, ``True`` required.
 
     Attributes:
         actor, loss (:class:`~torchrl.objectives.TD3Loss`), target_updater, stepper
@@ -237,8 +215,9 @@ class TD3Agent:
         policy_delay: int = TD3_DEFAULTS["policy_delay"],
         layer_norm: bool = True,
         critic_hidden: Sequence[int] = TABLE2.critic_hidden,
-        fused: bool | None = None,
+        fast: bool | None = None,
     ) -> None:
+        stepper_cls = backends.resolve("td3_stepper", fast, TD3Stepper)
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.actor: TensorDictModule = make_actor(obs_dim, action_dim, layer_norm=layer_norm)
         # CEM-RL's critic is the 400-300 MLP on concat(s, a) (its TD3 code), not ERL's two streams
@@ -256,13 +235,11 @@ class TD3Agent:
             delay_qvalue=True,
         )
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
-        self.target_updater = ForeachSoftUpdate(self.loss, tau=tau)
+        self.target_updater = stepper_cls.make_target_updater(self.loss, tau)
         self.actor_lr = actor_lr
-        self.actor_optim = make_adam(self.loss.actor_network_params.values(True, True), lr=actor_lr)
-        self.critic_optim = make_adam(self.loss.qvalue_network_params.values(True, True), lr=critic_lr)
-        self.stepper = TD3Stepper(
-            self.actor_optim, self.critic_optim, self.target_updater, policy_delay=policy_delay, fused=fused
-        )
+        self.actor_optim = stepper_cls.make_optimizer(self.loss.actor_network_params.values(True, True), actor_lr)
+        self.critic_optim = stepper_cls.make_optimizer(self.loss.qvalue_network_params.values(True, True), critic_lr)
+        self.stepper = stepper_cls(self.actor_optim, self.critic_optim, self.target_updater, policy_delay=policy_delay)
         self.critics = [BoundCritic(self.loss.qvalue_network, self.loss.qvalue_network_params[i]) for i in range(2)]
         self._shim = _Shim(self.loss)
 
@@ -277,18 +254,9 @@ class TD3Agent:
 
     def critic_update(self, batch: TensorDictBase) -> torch.Tensor:
         """One critic-only step (CEM-RL's ``critic.update``) and a soft target update."""
-        parts = self.stepper.fused_actor_critic.unpack(batch) if self.stepper.fused else None
-        if parts is not None:
-            loss, _ = self.stepper.fused_critic_step(parts)
-            self.target_updater.step()
-            return loss.detach()
-        loss, _ = self.loss.value_loss(batch)
-        self.critic_optim.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer_step(self.critic_optim)
-        self.critic_optim.zero_grad(set_to_none=True)
+        loss = self.stepper.critic_step(batch)
         self.target_updater.step()
-        return loss.detach()
+        return loss
 
     @staticmethod
     def _copy_policy(dest: TensorDictBase, params: TensorDictBase) -> None:
@@ -312,6 +280,4 @@ class TD3Agent:
     def load_state_dict(self, state_dict: dict) -> None:
         self.loss.load_state_dict(state_dict["loss"])
         self.stepper.load_state_dict(state_dict["stepper"])
-        if self.stepper.fused_actor_critic is not None:  # in case a tensor was replaced
-            self.stepper.fused_actor_critic.clear_cache()
 

@@ -29,7 +29,7 @@ from torchrl_sc.population import Population
 __all__ = ["MIN_REAL_BUFFER", "SurrogateControl", "population_td"]
 
 # The authors' scripts force a real evaluation while the buffer holds <= 1,000 transitions.
-MIN_REAL_BUFFER = 1_000
+MIN_REAL_BUFFER = TABLE2.min_real_buffer
 
 
 def population_td(population: Population, fitness: torch.Tensor | None = None, real: torch.Tensor | None = None) -> TensorDictBase:
@@ -175,7 +175,7 @@ class SurrogateControl(TensorDictModuleBase):
         if self.critic_fitness is None:
             raise RuntimeError(f"{type(self).__name__}: no surrogate (critic_fitness=, or attach it to a trainer)")
         t0 = time.perf_counter()
-        f = self.critic_fitness(population, states=states)
+        f = self.critic_fitness.evaluate(population, states=states)
         elapsed = time.perf_counter() - t0
         if accuracy:
             self.accuracy_time += elapsed

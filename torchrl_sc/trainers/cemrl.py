@@ -29,7 +29,7 @@ from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
 
 from torchrl_sc.agents.td3 import TD3Agent
 from torchrl_sc.fitness.critic import _storage_column
-from torchrl_sc.optim import make_adam, optimizer_step, stacked_params
+from torchrl_sc.optim import make_adam, stacked_params
 from torchrl_sc.population import Population
 
 __all__ = [
@@ -134,23 +134,14 @@ class CEMRLActorHook(TrainerHookBase):
         idx = torch.arange(g)
         params, leaves = stacked_params(self.population.params[idx])
         optim = make_adam(leaves, lr=self.agent.actor_lr)
-        critic = self.agent.critic
-        fused = self.agent.stepper.fused_actor_critic
-        weights = fused.first_critic_weights(self.agent.loss.qvalue_network_params) if fused is not None else None
         q = torch.full((), float("nan"))
         for _ in range(steps):
             obs = self._sample_states(g * self.batch_size).reshape(g, self.batch_size, -1)
             action = self.population.apply(params, obs)
             optim.zero_grad(set_to_none=True)
-            if fused is not None:
-                # loss = -sum_i mean_b Q(s, pi_i(s)): d loss / d Q = -1 / batch, critic fixed
-                q, grad_action = fused.action_gradient(weights, obs, action, -1.0 / self.batch_size)
-                action.backward(grad_action)
-            else:
-                td = TensorDict({"observation": obs, "action": action}, batch_size=[g, self.batch_size])
-                q = critic(td).get("state_action_value")
-                (-q.squeeze(-1).mean(1).sum()).backward()
-            optimizer_step(optim)
+            # -sum_i mean_b Q_1(s, pi_i(s)) through the first critic, held fixed
+            q = self.agent.stepper.policy_backward(obs, action)
+            optim.step()
         last = float(-q.detach().mean())
         with torch.no_grad():
             self.population.params[idx] = params.detach()

@@ -20,15 +20,15 @@ LayerNorm, and the text's ``400-300`` ELU MLP) as a fixed sequence of ``addmm`` 
   ``native_layer_norm_backward``, its weight / bias gradients from the same rows as the
   ``Linear``'s, and a two-stream first layer as two products on the input's column blocks;
 * adds the bias and applies ELU in one pass after the product
-  (:func:`torchrl_sc.native.bias_elu_`, a fused C kernel built on first use), or, without
-  it, as ``max(z, exp(min(z, 0)) - 1)`` (:func:`elu`): the same function (max abs.
-  deviation ~6e-8 from :func:`torch.nn.functional.elu`), 2-3x faster on CPU than torch's
-  ELU kernel, which goes through ``expm1``, ~8x slower than ``exp`` on the reference
-  machine.
+  (:func:`torchrl_sc.fast.native.bias_elu_`, a C kernel when the kernels are turned on), or
+  as ``max(z, exp(min(z, 0)) - 1)`` (:func:`~torchrl_sc.fast.functional.elu`): the same
+  function (max abs. deviation ~6e-8 from :func:`torch.nn.functional.elu`), without
+  torch's ELU kernel's slow ``expm1``.
 
-The TorchRL losses (``DDPGLoss`` / ``TD3Loss``) stay the specification: the agents' fused
-steppers read and write the losses' own parameter TensorDicts, and tests check each fused
-update against the TorchRL loss path (``tests/test_fast_paths.py``, ``tests/test_critic_arch.py``).
+The TorchRL losses (``DDPGLoss`` / ``TD3Loss``) stay the specification: the fused steppers
+(:mod:`torchrl_sc.fast.steppers`) read and write the losses' own parameter TensorDicts, and
+tests check each fused update against the core's TorchRL loss path
+(``tests/test_fast_paths.py``, ``tests/test_critic_arch.py``).
 """
 
 from __future__ import annotations
@@ -40,56 +40,11 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
-from torchrl_sc.native import (
-    bias_elu_,
-    elu_backward,
-    mlp_layers,
-    stacked_mlp,
-)
+from torchrl_sc.agents.ddpg import TwoStreamCritic
+from torchrl_sc.fast.functional import _ACTS
+from torchrl_sc.fast.native import bias_elu_
 
-__all__ = ["ForwardCache", "KernelLayer", "MLPKernel", "elu", "mlp_apply", "mlp_function", "native_mlp_function"]
-
-
-def elu(z: torch.Tensor) -> torch.Tensor:
-    """ELU (``alpha = 1``) as ``max(z, exp(min(z, 0)) - 1)``.
-
-    The same function (``e^z - 1 >= z``), equal to :func:`torch.nn.functional.elu` up to
-    ~6e-8 absolute (``exp(z) - 1`` instead of ``expm1(z)`` for ``z < 0``; exact for
-    ``z >= 0``), and 2-3x faster on CPU for the ``[128..2560, 300..400]`` activations of
-    the critic, where torch's ELU kernel goes through a slow ``expm1``. When ``z`` needs a
-    gradient, :func:`torch.nn.functional.elu` runs instead (the kernels' own backward uses
-    the output, ``elu'(z) = elu(z) + 1`` for ``z < 0``).
-
-    Examples:
-        >>> z = torch.linspace(-3, 3, 7)
-        >>> torch.allclose(elu(z), torch.nn.functional.elu(z), atol=1e-6)
-        True
-    """
-    if z.requires_grad and torch.is_grad_enabled():
-        return torch.nn.functional.elu(z)
-    m = z.clamp_max(0).exp_().sub_(1)
-    return torch.maximum(m, z, out=m)
-
-
-def _elu_backward(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-    return elu_backward(grad, out)  # in place on grad when native: MLPKernel.backward's grads are fresh
-
-
-def _tanh_backward(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-    return torch.ops.aten.tanh_backward(grad, out)
-
-
-def _relu_backward(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-    return torch.ops.aten.threshold_backward(grad, out, 0)
-
-
-# activation module -> (forward, backward from the forward's output)
-_ACTS: dict[type, tuple[Callable, Callable]] = {
-    nn.ELU: (elu, _elu_backward),
-    nn.Tanh: (torch.tanh, _tanh_backward),
-    nn.ReLU: (torch.relu, _relu_backward),
-}
-_ACT_NAMES: dict[type | None, str | None] = {nn.ELU: "elu", nn.Tanh: "tanh", nn.ReLU: "relu", None: None}
+__all__ = ["ForwardCache", "KernelLayer", "MLPKernel", "two_stream_layers"]
 
 
 class KernelLayer(NamedTuple):
@@ -134,6 +89,23 @@ class KernelLayer(NamedTuple):
         norm = None if self.norm is None else (pre(self.norm[0]), pre(self.norm[1]), self.norm[2])
         stream = None if self.stream is None else (pre(self.stream[0]), pre(self.stream[1]))
         return KernelLayer(pre(self.weight), pre(self.bias), self.act, norm, stream)
+
+
+def two_stream_layers(critic: TwoStreamCritic) -> list[KernelLayer]:
+    """:class:`~torchrl_sc.agents.ddpg.TwoStreamCritic` as :class:`KernelLayer` s: the two
+    streams as one two-input first layer, the hidden layer with its LayerNorm, the output.
+
+    Examples:
+        >>> [layer.weight for layer in two_stream_layers(TwoStreamCritic(3, 1))]
+        [('state_embed', 'weight'), ('hidden', 'weight'), ('out', 'weight')]
+    """
+    norm = None if critic.norm is None else (("norm", "weight"), ("norm", "bias"), critic.norm.eps)
+    return [
+        KernelLayer(("state_embed", "weight"), ("state_embed", "bias"), nn.ELU,
+                    stream=(("action_embed", "weight"), ("action_embed", "bias"))),
+        KernelLayer(("hidden", "weight"), ("hidden", "bias"), nn.ELU, norm=norm),
+        KernelLayer(("out", "weight"), ("out", "bias")),
+    ]
 
 
 def _unwrap(module: nn.Module, found: Callable[[nn.Module], bool]) -> tuple[nn.Module, tuple[str, ...]] | None:
@@ -213,9 +185,10 @@ class MLPKernel:
     """Forward and backward of a ``Linear`` / ``LayerNorm`` / activation MLP, computed by hand.
 
     Built from a module with :meth:`from_module`: an ``nn.Sequential`` of ``Linear [->
-    LayerNorm] [-> ELU(alpha=1) / ReLU / Tanh]`` groups (the text critic), or a module that
-    describes itself with a ``kernel_layers()`` method returning :class:`KernelLayer` s (the
-    authors' two-stream critic, :class:`~torchrl_sc.agents.ddpg.TwoStreamCritic`), possibly
+    LayerNorm] [-> ELU(alpha=1) / ReLU / Tanh]`` groups (the text critic), the authors'
+    two-stream critic (:class:`~torchrl_sc.agents.ddpg.TwoStreamCritic`,
+    :func:`two_stream_layers`), or a module that describes itself with a
+    ``kernel_layers()`` method returning :class:`KernelLayer` s, possibly
     inside TensorDictModule / ValueOperator wrappers; ``None`` otherwise (callers then keep
     the autograd path). Works on one network (``weight [out, in]``) or a stack of them
     (``weight [m, out, in]``, TD3's twin critics) and reads the parameters from the
@@ -251,11 +224,17 @@ class MLPKernel:
         """The kernel of ``module``, or ``None`` if its architecture is not supported."""
         # the method looked up on the class: TensorDictModule forwards unknown attributes to
         # the module it wraps, which would hide the wrapper's parameter prefix
-        found = _unwrap(module, lambda m: isinstance(m, nn.Sequential) or callable(getattr(type(m), "kernel_layers", None)))
+        found = _unwrap(module, lambda m: isinstance(m, (nn.Sequential, TwoStreamCritic))
+                        or callable(getattr(type(m), "kernel_layers", None)))
         if found is None:
             return None
         inner, prefix = found
-        layers = _sequential_layers(inner) if isinstance(inner, nn.Sequential) else inner.kernel_layers()
+        if isinstance(inner, nn.Sequential):
+            layers = _sequential_layers(inner)
+        elif isinstance(inner, TwoStreamCritic):
+            layers = two_stream_layers(inner)
+        else:
+            layers = inner.kernel_layers()
         return cls([layer.prefixed(prefix) for layer in layers]) if layers else None
 
     def weights(self, params: TensorDictBase) -> list[torch.Tensor | None]:
@@ -319,7 +298,7 @@ class MLPKernel:
                         h, mean, rstd = torch.ops.aten.native_layer_norm(z, [z.shape[-1]], gamma, beta, eps)
                     if cache is not None:
                         cache.norms[i] = (z, mean, rstd)
-                if layer.act is nn.ELU:  # bias (if not added yet) + ELU in one pass (torchrl_sc.native)
+                if layer.act is nn.ELU:  # bias (if not added yet) + ELU in one pass (torchrl_sc.fast.native)
                     bias_elu_(h, None if b is None else b.unsqueeze(-2) if stacked else b)
                     continue
                 if b is not None:
@@ -418,62 +397,3 @@ class MLPKernel:
         if stop > k:
             parts.append(_mm_t(g[..., o:], w2[..., max(start - k, 0):stop - k]))
         return parts[0] if len(parts) == 1 else torch.cat(parts, -1)
-
-
-def mlp_function(net: nn.Sequential, params: TensorDictBase, prefix: tuple[str, ...] = ()) -> Callable[[torch.Tensor], torch.Tensor]:
-    """The differentiable forward of an ``nn.Sequential`` MLP (``Linear``, 1-D
-    ``LayerNorm``, activations) with the parameters in ``params``, as direct
-    ``torch.nn.functional`` calls on tensors looked up here, once: no module / TensorDict
-    plumbing per call. The function keeps those tensors (updates in place are seen)."""
-    ops: list[Callable[[torch.Tensor], torch.Tensor]] = []
-    for name, layer in net.named_children():
-        if isinstance(layer, nn.Linear):
-            w = params.get((*prefix, name, "weight"))
-            b = params.get((*prefix, name, "bias")) if layer.bias is not None else None
-            ops.append(lambda h, w=w, b=b: torch.nn.functional.linear(h, w, b))
-        elif isinstance(layer, nn.LayerNorm):
-            w, b = params.get((*prefix, name, "weight")), params.get((*prefix, name, "bias"))
-            ops.append(lambda h, w=w, b=b, shape=layer.normalized_shape, eps=layer.eps: torch.nn.functional.layer_norm(h, shape, w, b, eps))
-        elif type(layer) in _ACTS:
-            ops.append(_ACTS[type(layer)][0])
-        else:
-            ops.append(layer)
-
-    def forward(x: torch.Tensor) -> torch.Tensor:
-        for op in ops:
-            x = op(x)
-        return x
-
-    return forward
-
-
-def mlp_apply(net: nn.Sequential, params: TensorDictBase, x: torch.Tensor, prefix: tuple[str, ...] = ()) -> torch.Tensor:
-    """:func:`mlp_function` of ``net`` with ``params``, applied to ``x`` (differentiable)."""
-    return mlp_function(net, params, prefix)(x)
-
-
-def native_mlp_function(net: nn.Sequential, params: TensorDictBase, prefix: tuple[str, ...] = ()) -> Callable[[torch.Tensor], torch.Tensor] | None:
-    """A no-gradient forward of one ``nn.Sequential`` MLP as a one-network
-    :func:`~torchrl_sc.native.stacked_mlp` (one native call), or ``None`` when the layers
-    are not ``Linear`` [-> ``LayerNorm``] [-> Tanh / ReLU / ELU] groups or the native
-    kernels are unavailable. Its weights are re-read at every call (``pack_once=False``):
-    TorchRL writes target parameters through ``.data``."""
-    def get(name: str, leaf: str) -> torch.Tensor:
-        return params.get((*prefix, name, leaf)).detach().unsqueeze(0)  # a stack of one network
-
-    steps: list[tuple] = []
-    for name, layer in net.named_children():
-        if isinstance(layer, nn.Linear):
-            steps.append(("linear", get(name, "weight"), get(name, "bias") if layer.bias is not None else None))
-        elif isinstance(layer, nn.LayerNorm) and len(layer.normalized_shape) == 1 and layer.elementwise_affine \
-                and layer.bias is not None:
-            steps.append(("layer_norm", get(name, "weight"), get(name, "bias"), layer.eps))
-        elif type(layer) in _ACT_NAMES and getattr(layer, "alpha", 1.0) == 1.0 and not getattr(layer, "inplace", False):
-            steps.append(("act", _ACT_NAMES[type(layer)]))
-        else:
-            return None
-    layers = mlp_layers(steps)
-    fn = stacked_mlp(layers, pack_once=False) if layers is not None else None
-    if fn is None:
-        return None
-    return lambda x: fn(x.reshape(-1, x.shape[-1]))[0].reshape(*x.shape[:-1], -1)

@@ -1,25 +1,22 @@
-"""Optional native kernels for the no-gradient forward passes: fused bias + ELU for the
+"""Opt-in native kernels for the no-gradient forward passes: fused bias + ELU for the
 critic's hidden layers (:func:`bias_elu_`), its last hidden layer (with its LayerNorm, if
-any) and the one-output layer (:func:`bias_elu_linear`), and the actors' LayerNorm + affine
-+ tanh (:func:`layer_norm_tanh`).
+any) and the one-output layer (:func:`bias_elu_linear`), the actors' LayerNorm + affine +
+tanh (:func:`layer_norm_tanh`) and whole stacks of small MLPs (:func:`stacked_mlp`).
 
-The surrogate fitness (Eq. 5) runs the critic on ``n * k`` state-action pairs. Its
-``400`` / ``300``-wide hidden layers are one matrix product each, then bias + ELU, which
-PyTorch's CPU ops spend four element-wise passes on (bias, ``clamp``, ``exp``, ``max``;
-torch's own ELU goes through a slow ``expm1``). On the reference machine those passes cost
-a quarter of the surrogate's time (``docs/performance.md``). ``torchrl_sc/_csrc/activations.c``
-does each of these in one vectorised pass; this module compiles it with the system C
-compiler on first use (~0.3 s), caches the shared library, and calls it through
-:mod:`ctypes`, the way ``torch.compile``'s CPU backend builds its kernels. No Python or
-PyTorch headers are needed, only a C compiler.
+PyTorch's CPU ops spend several element-wise passes on what these do in one vectorised
+pass (bias, ``clamp``, ``exp``, ``max`` for a bias + ELU; torch's own ELU goes through a
+slow ``expm1``); ``docs/performance.md`` has what that is worth. The C source
+(``_csrc/activations.c``) is compiled on first use (:mod:`torchrl_sc.fast._build`).
 
+Off unless turned on: ``torchrl_sc.fast.enable(kernels=True)`` (or :func:`set_enabled`).
 Everything here has a PyTorch fallback with the same results (to ~1e-7 in float32): when
-there is no compiler, when ``TORCHRL_SC_NATIVE=0``, under autograd, or when the tensors are
-not contiguous CPU float32 / bfloat16 tensors, PyTorch ops run instead. A compiled library
-is checked against PyTorch once after loading, and not used if it disagrees.
+the kernels are off, when there is no compiler, when ``TORCHRL_SC_NATIVE=0``, under
+autograd, or when the tensors are not contiguous CPU float32 / bfloat16 tensors, PyTorch
+ops run instead. A compiled library is checked against PyTorch once after loading, and not
+used if it disagrees.
 
 Environment:
-    ``TORCHRL_SC_NATIVE``: ``0`` disables the native kernels.
+    ``TORCHRL_SC_NATIVE``: ``0`` keeps the native kernels off even when turned on.
     ``TORCHRL_SC_CACHE_DIR``: where the compiled library is kept (default
     ``$XDG_CACHE_HOME/torchrl_sc`` or ``~/.cache/torchrl_sc``).
     ``CC``: the C compiler (default ``cc``).
@@ -28,39 +25,46 @@ Environment:
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import itertools
 import os
-import platform
-import shutil
-import subprocess
-import tempfile
 import threading
 import warnings
 from collections.abc import Callable
-from pathlib import Path
 
 import torch
 
+from torchrl_sc.fast._build import load
+from torchrl_sc.fast._native_check import self_check
+from torchrl_sc.fast._native_mlp import ACT_CODES as _ACT_CODES
+from torchrl_sc.fast._native_mlp import stacked_mlp_function
+
 __all__ = [
-    "available", "bias_elu_", "bias_elu_linear", "elu_backward", "first_layer", "layer_norm_tanh", "mlp_layers",
-    "stacked_mlp",
+    "available", "bias_elu_", "bias_elu_linear", "elu_backward", "enabled", "first_layer", "layer_norm_tanh",
+    "mlp_layers", "set_enabled", "stacked_mlp",
 ]
 
-_SOURCE = Path(__file__).resolve().parent / "_csrc" / "activations.c"
-_ABI_VERSION = 6
-# -march=native: the library is built on, and cached for, the machine that runs it (the
-# CPU's flags are part of the cache key); the second set is for compilers without it.
-_FLAG_SETS = (
-    ["-O3", "-ffp-contract=fast", "-fno-math-errno", "-march=native"],
-    ["-O3", "-ffp-contract=fast", "-fno-math-errno"],
-)
 _lock = threading.Lock()
 _state: dict[str, object] = {}
 
 
+def set_enabled(flag: bool) -> None:
+    """Turn the native kernels on (compiled and loaded on first use) or off (PyTorch ops).
+
+    Examples:
+        >>> before = enabled()
+        >>> set_enabled(False); available()
+        False
+        >>> set_enabled(before)
+    """
+    _state["enabled"] = bool(flag)
+
+
+def enabled() -> bool:
+    """Whether the native kernels are turned on (:func:`set_enabled`)."""
+    return bool(_state.get("enabled", False))
+
+
 def available() -> bool:
-    """Whether the native kernels are loaded (compiling them on the first call).
+    """Whether the native kernels are on and loaded (compiling them on the first call).
 
     Examples:
         >>> isinstance(available(), bool)
@@ -74,7 +78,7 @@ def bias_elu_(h: torch.Tensor, bias: torch.Tensor | None, *, scratch: torch.Tens
 
     One native pass when :func:`available` and ``h`` / ``bias`` are contiguous CPU float32
     or bfloat16 tensors of the same dtype, in one of the layouts below; PyTorch ops (with
-    ELU as ``max(z, exp(min(z, 0)) - 1)``, see :func:`torchrl_sc.kernels.elu`) otherwise.
+    ELU as ``max(z, exp(min(z, 0)) - 1)``, see :func:`torchrl_sc.fast.functional.elu`) otherwise.
 
     Args:
         h: activations ``[..., C]``, overwritten.
@@ -243,7 +247,6 @@ def layer_norm_tanh(
     )
     return h
 
-_ACT_CODES = {None: 0, "elu": 1, "relu": 2, "tanh": 3}
 _ACT_TORCH = {
     None: lambda z: z,
     "elu": lambda z: bias_elu_(z, None),
@@ -382,53 +385,7 @@ def stacked_mlp(layers: list[tuple], *, pack_once: bool = True) -> Callable[[tor
     lib = _library()
     if lib is None:
         return None
-    return _stacked_mlp(lib, layers, pack_once)
-
-
-def _stacked_mlp(lib: ctypes.CDLL, layers: list[tuple], pack_once: bool = True) -> Callable[[torch.Tensor], torch.Tensor]:
-    """:func:`stacked_mlp`'s function for checked ``layers`` (also the self-check's)."""
-    dims = [layers[0][0].shape[2]] + [w.shape[1] for w, _, _, _ in layers]
-    m, count = layers[0][0].shape[0], len(layers)
-    ptrs = ctypes.c_void_p * count
-    c_dims = (ctypes.c_int64 * (count + 1))(*dims)
-    c_w = ptrs(*[w.data_ptr() for w, _, _, _ in layers])
-    c_b = ptrs(*[b.data_ptr() if b is not None else None for _, b, _, _ in layers])
-    c_gw = ptrs(*[ln[0].data_ptr() if ln is not None else None for _, _, ln, _ in layers])
-    c_gb = ptrs(*[ln[1].data_ptr() if ln is not None else None for _, _, ln, _ in layers])
-    c_eps = (ctypes.c_float * count)(*[float(ln[2]) if ln is not None else 0.0 for _, _, ln, _ in layers])
-    c_act = (ctypes.c_int32 * count)(*[_ACT_CODES[a] for _, _, _, a in layers])
-    per_net = sum((k + 1) * -(-n // 16) * 16 for k, n in itertools.pairwise(dims))  # padded widths, as in the C code
-    # the linear layers transposed into the kernel's layout once, and again only after an
-    # in-place change of a weight or bias (their version counters): the population's
-    # policy is called at every env step with ~10 rows, where packing would cost more than
-    # the arithmetic
-    sources = [t for w, b, _, _ in layers for t in (w, b) if t is not None]
-    norms = [t for _, _, ln, _ in layers if ln is not None for t in ln[:2]]
-    packed = torch.zeros(m * per_net)
-    state: dict[str, tuple] = {"versions": ()}
-
-    def forward(x: torch.Tensor) -> torch.Tensor:
-        shared = x.ndim == 2
-        if x.shape[-1] != dims[0] or not (shared or (x.ndim == 3 and x.shape[0] == m)):
-            raise ValueError(f"x must be [{m}, R, {dims[0]}] or [R, {dims[0]}], got {tuple(x.shape)}")
-        if not shared and x.stride(0) == 0:  # one input expanded over the networks: read it once
-            x, shared = x[0], True
-        x = x.detach().to(torch.float32).contiguous()
-        rows = x.shape[-2]
-        out = torch.empty(m, rows, dims[-1])
-        if rows and m:
-            versions = tuple(t._version for t in sources) if pack_once else None
-            if versions is None or versions != state["versions"]:
-                lib.torchrl_sc_mlp_pack_f32(packed.data_ptr(), m, count, c_dims, c_w, c_b)
-                state["versions"] = versions
-            status = lib.torchrl_sc_mlp_f32(x.data_ptr(), 0 if shared else rows * dims[0], dims[0], out.data_ptr(), m,
-                                            rows, count, c_dims, packed.data_ptr(), c_gw, c_gb, c_eps, c_act)
-            if status != 0:
-                raise MemoryError("torchrl_sc_mlp_f32: activation buffers could not be allocated")
-        return out
-
-    forward._tensors = sources + norms  # type: ignore[attr-defined]  # kept alive with the function
-    return forward
+    return stacked_mlp_function(lib, layers, pack_once)
 
 
 def _plain(t: torch.Tensor, dtypes: tuple[torch.dtype, ...]) -> bool:
@@ -468,6 +425,8 @@ def _zeros(cols: int, dtype: torch.dtype) -> torch.Tensor:
 
 # ---------------------------------------------------------------------------- loading
 def _library() -> ctypes.CDLL | None:
+    if not _state.get("enabled", False):
+        return None
     if "lib" in _state:
         return _state["lib"]  # type: ignore[return-value]
     with _lock:
@@ -475,8 +434,8 @@ def _library() -> ctypes.CDLL | None:
             lib = None
             if os.environ.get("TORCHRL_SC_NATIVE", "1") != "0":
                 try:
-                    lib = _load()
-                    _self_check(lib)
+                    lib = load()
+                    self_check(lib, stacked_mlp_function, _ACT_CODES)
                 except Exception as err:  # no compiler, a read-only cache, a wrong result ...
                     warnings.warn(
                         f"torchrl_sc native kernels unavailable, using PyTorch ops instead: {err}",
@@ -488,154 +447,3 @@ def _library() -> ctypes.CDLL | None:
     return _state["lib"]  # type: ignore[return-value]
 
 
-def _cache_dir() -> Path:
-    root = os.environ.get("TORCHRL_SC_CACHE_DIR")
-    if root:
-        return Path(root)
-    xdg = os.environ.get("XDG_CACHE_HOME")
-    return (Path(xdg) if xdg else Path.home() / ".cache") / "torchrl_sc"
-
-
-def _cpu_flags() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("flags", "Features")):
-                return line
-    except OSError:
-        pass
-    return platform.processor()
-
-
-def _load() -> ctypes.CDLL:
-    source = _SOURCE.read_bytes()
-    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
-    if compiler is None:
-        raise RuntimeError("no C compiler found (set CC)")
-    cache = _cache_dir()
-    cache.mkdir(parents=True, exist_ok=True)
-    errors = []
-    for flags in _FLAG_SETS:
-        key = hashlib.sha256(b"\0".join([source, compiler.encode(), " ".join(flags).encode(),
-                                          _cpu_flags().encode(), platform.machine().encode()])).hexdigest()[:16]
-        path = cache / f"activations-{key}.so"
-        if not path.exists():
-            # compile next to the target, then rename: concurrent processes never load a
-            # half-written file
-            fd, tmp = tempfile.mkstemp(suffix=".so", dir=cache)
-            os.close(fd)
-            cmd = [compiler, *flags, "-std=c99", "-shared", "-fPIC", str(_SOURCE), "-o", tmp]
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-            if proc.returncode != 0:
-                os.unlink(tmp)
-                errors.append(f"{' '.join(cmd)}: {proc.stderr.strip()[-300:]}")
-                continue
-            os.replace(tmp, path)
-        lib = ctypes.CDLL(str(path))
-        if lib.torchrl_sc_abi_version() != _ABI_VERSION:
-            raise RuntimeError(f"{path} is not this version's library")
-        for name in ("torchrl_sc_bias_elu_f32", "torchrl_sc_bias_elu_bf16"):
-            fn = getattr(lib, name)
-            fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p] + [ctypes.c_int64] * 4
-            fn.restype = None
-        for name in ("torchrl_sc_bias_elu_dot_f32", "torchrl_sc_bias_elu_dot_bf16"):
-            fn = getattr(lib, name)
-            fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p] + [ctypes.c_int64] * 3 + [
-                ctypes.c_void_p, ctypes.c_void_p, ctypes.c_float, ctypes.c_void_p, ctypes.c_float, ctypes.c_void_p]
-            fn.restype = None
-        fn = lib.torchrl_sc_layer_norm_tanh_f32
-        fn.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int64] * 3 + [ctypes.c_float, ctypes.c_int]
-        fn.restype = None
-        for name in ("torchrl_sc_first_layer_f32", "torchrl_sc_first_layer_bf16"):
-            fn = getattr(lib, name)
-            fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64,
-                           ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_int]
-            fn.restype = None
-        fn = lib.torchrl_sc_elu_backward_f32
-        fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64]
-        fn.restype = None
-        fn = lib.torchrl_sc_mlp_pack_f32
-        fn.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 3
-        fn.restype = None
-        fn = lib.torchrl_sc_mlp_f32
-        fn.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p] + [ctypes.c_int64] * 3 + [
-            ctypes.c_void_p] * 6
-        fn.restype = ctypes.c_int
-        return lib
-    raise RuntimeError("compilation failed: " + " | ".join(errors))
-
-
-def _self_check(lib: ctypes.CDLL) -> None:
-    """Compare the kernel with PyTorch's ELU on a grid of values, in both dtypes."""
-    z = torch.linspace(-100.0, 100.0, 4002, dtype=torch.float64).reshape(3, 1, -1)
-    z = z + torch.tensor([0.0, 0.3, -0.7], dtype=torch.float64).view(3, 1, 1) * 1e-3
-    bias = torch.linspace(-2.0, 2.0, z.shape[-1], dtype=torch.float64)
-    for dtype, fn, tol in ((torch.float32, lib.torchrl_sc_bias_elu_f32, 1e-5),
-                           (torch.bfloat16, lib.torchrl_sc_bias_elu_bf16, 1e-2)):
-        h, b = z.to(dtype).contiguous(), bias.to(dtype).contiguous()
-        expected = torch.nn.functional.elu(h.double() + b.double()).to(dtype).double()
-        fn(h.data_ptr(), b.data_ptr(), h.numel() // h.shape[-1], h.shape[-1], 1, 1)
-        err = ((h.double() - expected).abs() / expected.abs().clamp_min(1.0)).max().item()
-        if not err <= tol:
-            raise RuntimeError(f"self-check failed for {dtype}: relative error {err:.2e} > {tol:.0e}")
-    h = torch.linspace(-30.0, 30.0, 2 * 3 * 70).reshape(2, 3, 70) ** 3 / 100  # wide range, tanh saturates
-    w, b = torch.linspace(-3.0, 3.0, 140).reshape(2, 70), torch.linspace(-1.0, 1.0, 140).reshape(2, 70)
-    for apply_tanh in (1, 0):
-        y = torch.nn.functional.layer_norm(h.double(), (70,), eps=1e-5) * w.double()[:, None] + b.double()[:, None]
-        expected = torch.tanh(y) if apply_tanh else y
-        out = h.clone()
-        lib.torchrl_sc_layer_norm_tanh_f32(out.data_ptr(), w.data_ptr(), b.data_ptr(), 6, 70, 3, 1e-5, apply_tanh)
-        err = ((out.double() - expected).abs() / expected.abs().clamp_min(1.0)).max().item()
-        if not err <= 1e-5:
-            raise RuntimeError(f"self-check failed for layer_norm_tanh: relative error {err:.2e} > 1e-05")
-    g, y = torch.linspace(-2.0, 2.0, 37), torch.nn.functional.elu(torch.linspace(-5.0, 5.0, 37))
-    expected = torch.ops.aten.elu_backward(g, 1.0, 1, 1, True, y)
-    lib.torchrl_sc_elu_backward_f32(g.data_ptr(), y.data_ptr(), 37)
-    if not torch.allclose(g, expected, atol=1e-6):
-        raise RuntimeError("self-check failed for elu_backward")
-    # the critic's first and last layers, and a stack of MLPs, on widths with partial vectors
-    gen = torch.Generator().manual_seed(0)
-    base, x, wx = (torch.randn(*shape, generator=gen) for shape in ((5, 37), (15, 3), (3, 37)))
-    expected = torch.nn.functional.elu((x.double() @ wx.double()).view(3, 5, 37) + base.double()).view(15, 37)
-    h = torch.randn(6, 37, generator=gen) * 3
-    bias, weight = torch.randn(37, generator=gen), torch.randn(37, generator=gen)
-    ln_w, ln_b = torch.randn(37, generator=gen), torch.randn(37, generator=gen)
-    # (bfloat16's degree-4 exponential, ~4e-5 relative, shows in Q where the LayerNorm puts
-    # the activations around 0)
-    for dtype, fl, fd, tol, tol_q in (
-        (torch.float32, lib.torchrl_sc_first_layer_f32, lib.torchrl_sc_bias_elu_dot_f32, 1e-5, 1e-5),
-        (torch.bfloat16, lib.torchrl_sc_first_layer_bf16, lib.torchrl_sc_bias_elu_dot_bf16, 1e-2, 2e-4),
-    ):
-        out = torch.empty(15, 37, dtype=dtype)
-        wt = wx.contiguous()  # [k, C]: the kernel's layout
-        fl(out.data_ptr(), base.data_ptr(), 5, x.data_ptr(), 3, wt.data_ptr(), 15, 37, _ACT_CODES["elu"])
-        err = ((out.double() - expected).abs() / expected.abs().clamp_min(1.0)).max().item()
-        hq = h.to(dtype)
-        q = torch.empty(6)
-        fd(hq.data_ptr(), bias.data_ptr(), 1, 6, 37, None, None, 0.0, weight.data_ptr(), 0.0, q.data_ptr())
-        ref = torch.nn.functional.elu(hq.double() + bias.double()) @ weight.double()
-        err_q = ((q.double() - ref).abs() / ref.abs().clamp_min(1.0)).max().item()
-        # with a [2, C] bias repeated over the rows and a LayerNorm (the authors' critic)
-        fd(hq.data_ptr(), base[:2].data_ptr(), 2, 6, 37, ln_w.data_ptr(), ln_b.data_ptr(), 1e-5, weight.data_ptr(),
-           0.5, q.data_ptr())
-        z = (hq.double().view(3, 2, 37) + base[:2].double()).view(6, 37)
-        z = torch.nn.functional.layer_norm(z, (37,), ln_w.double(), ln_b.double(), 1e-5)
-        ref = torch.nn.functional.elu(z) @ weight.double() + 0.5
-        err_q = max(err_q, ((q.double() - ref).abs() / ref.abs().clamp_min(1.0)).max().item())
-        if not (err <= tol and err_q <= tol_q):
-            raise RuntimeError(f"self-check failed for the critic's first / last layer in {dtype}: {err:.2e}, {err_q:.2e}")
-    layers = []
-    for k, n, norm, act in ((7, 21, True, "tanh"), (21, 3, False, "relu")):
-        w, b = torch.randn(2, n, k, generator=gen) / k**0.5, torch.randn(2, n, generator=gen)
-        ln = (torch.randn(2, n, generator=gen), torch.randn(2, n, generator=gen), 1e-5) if norm else None
-        layers.append((w, b, ln, act))
-    x = torch.randn(2, 19, 7, generator=gen)
-    y = x.double()
-    for w, b, ln, act in layers:
-        y = y @ w.double().transpose(1, 2) + b.double()[:, None]
-        if ln is not None:
-            y = torch.nn.functional.layer_norm(y, (y.shape[-1],), eps=ln[2]) * ln[0].double()[:, None] + ln[1].double()[:, None]
-        y = torch.tanh(y) if act == "tanh" else torch.relu(y)
-    out = _stacked_mlp(lib, layers)(x)
-    err = (out.double() - y).abs().max().item()
-    if not err <= 1e-5:
-        raise RuntimeError(f"self-check failed for stacked_mlp: error {err:.2e} > 1e-05")

@@ -3,17 +3,17 @@ without the per-call module and TensorDict plumbing (``docs/performance.md``).
 
 :class:`FusedActorCritic` is built from a TorchRL loss (``DDPGLoss`` or ``TD3Loss``) whose
 actor is an ``nn.Sequential`` MLP (``Linear`` / ``LayerNorm`` / activations) and whose
-critic(s) read ``(observation, action)`` and are networks :class:`~torchrl_sc.kernels.MLPKernel`
+critic(s) read ``(observation, action)`` and are networks :class:`~torchrl_sc.fast.kernel.MLPKernel`
 runs: the authors' two-stream critic with its LayerNorm (the default) and the text's MLP
-(:func:`~torchrl_sc.agents.ddpg.make_critic`). It reads and writes the loss's parameter TensorDicts (the same
-``nn.Parameter`` objects the optimisers, target updaters, population sync and surrogate
-use), so the fused steppers in :mod:`~torchrl_sc.agents.ddpg` / :mod:`~torchrl_sc.agents.td3`
-are drop-in: ``fused=False`` runs the TorchRL loss instead, and the tests check that both
-give the same parameters after the same updates.
+(:func:`~torchrl_sc.agents.ddpg.make_critic`). It reads and writes the loss's parameter
+TensorDicts (the same ``nn.Parameter`` objects the optimisers, target updaters, population
+sync and surrogate use), so the fused steppers (:mod:`torchrl_sc.fast.steppers`) are
+drop-in subclasses of the core's: ``fast=False`` runs the TorchRL loss instead, and the
+tests check that both give the same parameters after the same updates.
 
-The critic runs through :class:`~torchrl_sc.kernels.MLPKernel` (hand-written backward,
+The critic runs through :class:`~torchrl_sc.fast.kernel.MLPKernel` (hand-written backward,
 weight gradients only from the rows that need them); the actor goes through autograd
-(:func:`~torchrl_sc.kernels.mlp_apply`), with the critic's input gradient fed into its
+(:func:`~torchrl_sc.fast.functional.mlp_function`), with the critic's input gradient fed into its
 backward, which is what the TorchRL losses do with detached critic parameters.
 """
 
@@ -24,9 +24,10 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.objectives.value import TD0Estimator
 
-from torchrl_sc.kernels import MLPKernel, _sequential, mlp_function, native_mlp_function
+from torchrl_sc.fast.functional import mlp_function, native_mlp_function
+from torchrl_sc.fast.kernel import MLPKernel, _sequential
 
-__all__ = ["FusedActorCritic", "FusedStepperMixin"]
+__all__ = ["FusedActorCritic"]
 
 _ACTOR_LAYERS = (nn.Linear, nn.LayerNorm, nn.Tanh, nn.ReLU, nn.ELU)
 
@@ -34,11 +35,11 @@ _ACTOR_LAYERS = (nn.Linear, nn.LayerNorm, nn.Tanh, nn.ReLU, nn.ELU)
 class FusedActorCritic:
     """The pieces of a fused update for one TorchRL actor-critic loss.
 
-    Use :meth:`from_loss`; it returns ``None`` when the loss's networks are not supported
-    (the steppers then use the TorchRL loss).
+    Use :meth:`from_loss`; it says why when the loss's networks are not supported (the
+    steppers then warn and use the TorchRL loss).
 
     Attributes:
-        critic: the critic's :class:`~torchrl_sc.kernels.MLPKernel`.
+        critic: the critic's :class:`~torchrl_sc.fast.kernel.MLPKernel`.
         obs_dim: observation width (the action columns of the critic input follow it).
         gamma: the loss's TD(0) discount (read from the loss on every use).
     """
@@ -54,8 +55,8 @@ class FusedActorCritic:
         self.reward_key = ("next", est_keys.reward)
         self.terminated_key = ("next", est_keys.terminated)
         self.next_obs_key = ("next", self.obs_key)
-        # per parameter TensorDict: its tensors looked up once (a TensorDictParams lookup
-        # costs ~5 us; an update did ~35 of them, ~5% of a TD3 update on the reference CPU)
+        # per parameter TensorDict: its tensors looked up once (an update did ~35
+        # TensorDictParams lookups, each as costly as a small op)
         self._cache: dict[tuple[str, int], tuple] = {}
 
     def clear_cache(self) -> None:
@@ -81,29 +82,31 @@ class FusedActorCritic:
         return float(self.loss.value_estimator.gamma)
 
     @classmethod
-    def from_loss(cls, loss, critic_network: nn.Module) -> FusedActorCritic | None:
+    def from_loss(cls, loss, critic_network: nn.Module) -> tuple[FusedActorCritic | None, str]:
         """The fused pieces of ``loss`` (its ``critic_network``: ``value_network`` for
-        DDPG, ``qvalue_network`` for TD3), or ``None`` if an architecture is not supported."""
+        DDPG, ``qvalue_network`` for TD3) and ``""``, or ``None`` and why not."""
         actor = loss.actor_network
         found = _sequential(actor)
         kernel = MLPKernel.from_module(critic_network)
-        if found is None or kernel is None:
-            return None
+        if found is None:
+            return None, "the actor is not an nn.Sequential"
+        if kernel is None:
+            return None, "the critic is not a Linear / LayerNorm / ELU-ReLU-Tanh MLP or TwoStreamCritic"
         seq, prefix = found
         layers = list(seq.children())
         if not layers or not isinstance(layers[0], nn.Linear) or not all(isinstance(m, _ACTOR_LAYERS) for m in layers):
-            return None
+            return None, "the actor has layers other than Linear / LayerNorm / Tanh / ReLU / ELU"
         if list(actor.in_keys) != ["observation"] or list(actor.out_keys) != ["action"]:
-            return None
+            return None, "the actor's keys are not observation -> action"
         if list(critic_network.in_keys) != ["observation", "action"]:
-            return None
+            return None, "the critic's keys are not (observation, action)"
         if getattr(loss, "loss_function", "l2") != "l2" or not isinstance(getattr(loss, "_value_estimator", None), TD0Estimator):
-            return None
+            return None, "the loss is not an l2 loss with TD(0) targets"
         obs_dim = layers[0].in_features
         first = kernel.layers[0]
         if first.stream is not None and critic_network.get_parameter(".".join(first.weight)).shape[-1] != obs_dim:
-            return None  # the critic's state stream must read exactly the observation columns
-        return cls(loss, seq, prefix, kernel, obs_dim)
+            return None, "the critic's state stream does not read exactly the observation columns"
+        return cls(loss, seq, prefix, kernel, obs_dim), ""
 
     def unpack(self, batch: TensorDictBase) -> tuple[torch.Tensor, ...] | None:
         """``(obs, action, next_obs, reward, terminated)`` of a flat ``[B]`` batch, or
@@ -125,7 +128,7 @@ class FusedActorCritic:
 
     def actor_inference(self, params: TensorDictBase, obs: torch.Tensor) -> torch.Tensor:
         """The actor's actions with ``params`` without autograd (the target actor): one
-        native call when available (:func:`~torchrl_sc.kernels.native_mlp_function`)."""
+        native call when available (:func:`~torchrl_sc.fast.functional.native_mlp_function`)."""
         def build(p: TensorDictBase):
             return native_mlp_function(self.actor_net, p, self.actor_prefix) or mlp_function(self.actor_net, p, self.actor_prefix)
 
@@ -173,28 +176,3 @@ class FusedActorCritic:
         for p, g in zip(weights, grads):
             if p is not None:
                 p.grad = g
-
-
-class FusedStepperMixin:
-    """What the DDPG and TD3 steppers share about choosing the fused path."""
-
-    _fused: FusedActorCritic | None = None
-
-    def _init_fused(self, loss, critic_network: nn.Module, fused: bool | None) -> None:
-        """``fused=None``: the fused path when supported; ``False``: never; ``True``: required."""
-        self._fused = None if fused is False else FusedActorCritic.from_loss(loss, critic_network)
-        if fused and self._fused is None:
-            raise ValueError(
-                "fused=True needs an MLP actor (Linear/LayerNorm/activations) and MLPKernel critics "
-                "(make_critic's) on (observation, action)"
-            )
-
-    @property
-    def fused_actor_critic(self) -> FusedActorCritic | None:
-        """The fused path's pieces (``None`` when the TorchRL loss path runs)."""
-        return self._fused
-
-    @property
-    def fused(self) -> bool:
-        """Whether updates run through the fused path."""
-        return self._fused is not None

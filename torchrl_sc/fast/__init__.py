@@ -1,0 +1,77 @@
+"""The optional fast backend: hand-written update steppers, the surrogate's hand path, the
+population's batched-matmul forward and (opt-in) C kernels.
+
+The core (:mod:`torchrl_sc.agents`, :mod:`torchrl_sc.fitness`,
+:mod:`torchrl_sc.population`) never imports this package: :func:`enable` registers its
+implementations in the core's extension points (:mod:`torchrl_sc.backends`), and
+:func:`disable` takes them out. Everything here computes what the core computes (tested
+equal in ``tests/test_fast_paths.py`` / ``tests/test_critic_arch.py`` /
+``tests/test_native.py``); where a fast path does not cover a network, a loss or a batch it
+says so once with a :class:`FastPathWarning` and the core's implementation runs.
+
+* ``"ddpg_stepper"`` / ``"td3_stepper"``: :class:`~torchrl_sc.fast.steppers.FusedDDPGStepper`
+  / :class:`~torchrl_sc.fast.steppers.FusedTD3Stepper`, subclasses of the core's steppers
+  (with :class:`~torchrl_sc.fast.optim.LeanAdam` and
+  :class:`~torchrl_sc.fast.optim.ForeachSoftUpdate`);
+* ``"critic_fitness"``: :func:`~torchrl_sc.fast.surrogate.kernel_fitness`;
+* ``"population"``: :class:`~torchrl_sc.fast.population.BatchedMatmulPopulation`;
+* ``kernels=True`` also turns on :mod:`torchrl_sc.fast.native` (compiled with the system C
+  compiler on first use; off by default).
+
+Examples:
+    >>> import torchrl_sc.fast
+    >>> from torchrl_sc import DDPGAgent
+    >>> was = torchrl_sc.fast.enabled()
+    >>> torchrl_sc.fast.enable()
+    >>> DDPGAgent(3, 1).stepper.fused, DDPGAgent(3, 1, fast=False).stepper.fused
+    (True, False)
+    >>> torchrl_sc.fast.disable()
+    >>> DDPGAgent(3, 1).stepper.fused
+    False
+    >>> if was: torchrl_sc.fast.enable()
+"""
+
+from __future__ import annotations
+
+import torchrl_sc.fast.native as native  # noqa: PLR0402  (not "from torchrl_sc.fast import": no import edge to the package)
+from torchrl_sc import backends
+from torchrl_sc.fast._warn import FastPathWarning
+from torchrl_sc.fast.population import BatchedMatmulPopulation
+from torchrl_sc.fast.steppers import FusedDDPGStepper, FusedTD3Stepper
+from torchrl_sc.fast.surrogate import kernel_fitness
+
+__all__ = ["FastPathWarning", "disable", "enable", "enabled", "kernels_enabled"]
+
+_POPULATION = BatchedMatmulPopulation()
+
+
+def enable(*, kernels: bool = False) -> None:
+    """Register the fast implementations in the core's extension points (for everything
+    built or run from now on).
+
+    Keyword Args:
+        kernels: also use the C kernels (:mod:`torchrl_sc.fast.native`); off by default.
+    """
+    backends.register("ddpg_stepper", FusedDDPGStepper)
+    backends.register("td3_stepper", FusedTD3Stepper)
+    backends.register("critic_fitness", kernel_fitness)
+    backends.register("population", _POPULATION)
+    native.set_enabled(kernels)
+
+
+def disable() -> None:
+    """Take the fast implementations out again (the C kernels too); agents and surrogates
+    built earlier keep what they were built with."""
+    for slot in ("ddpg_stepper", "td3_stepper", "critic_fitness", "population"):
+        backends.unregister(slot)
+    native.set_enabled(False)
+
+
+def enabled() -> bool:
+    """Whether :func:`enable` is in effect."""
+    return backends.registered("ddpg_stepper") is FusedDDPGStepper
+
+
+def kernels_enabled() -> bool:
+    """Whether the C kernels are turned on (they may still be unavailable: no compiler)."""
+    return native.enabled()

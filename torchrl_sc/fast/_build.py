@@ -1,0 +1,105 @@
+"""Compiling and loading ``_csrc/activations.c`` (:mod:`torchrl_sc.fast.native`'s library).
+
+The source is compiled with the system C compiler on first use, cached per source, compiler,
+flags and CPU, and loaded through :mod:`ctypes`, the way ``torch.compile``'s CPU backend
+builds its kernels. No Python or PyTorch headers are needed, only a C compiler.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+__all__ = ["ABI_VERSION", "load"]
+
+_SOURCE = Path(__file__).resolve().parent / "_csrc" / "activations.c"
+ABI_VERSION = 6
+# -march=native: the library is built on, and cached for, the machine that runs it (the
+# CPU's flags are part of the cache key); the second set is for compilers without it.
+_FLAG_SETS = (
+    ["-O3", "-ffp-contract=fast", "-fno-math-errno", "-march=native"],
+    ["-O3", "-ffp-contract=fast", "-fno-math-errno"],
+)
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("TORCHRL_SC_CACHE_DIR")
+    if root:
+        return Path(root)
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "torchrl_sc"
+
+
+def _cpu_flags() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def load() -> ctypes.CDLL:
+    """Compile (or find in the cache) and load the library, its functions typed."""
+    source = _SOURCE.read_bytes()
+    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    if compiler is None:
+        raise RuntimeError("no C compiler found (set CC)")
+    cache = _cache_dir()
+    cache.mkdir(parents=True, exist_ok=True)
+    errors = []
+    for flags in _FLAG_SETS:
+        key = hashlib.sha256(b"\0".join([source, compiler.encode(), " ".join(flags).encode(),
+                                          _cpu_flags().encode(), platform.machine().encode()])).hexdigest()[:16]
+        path = cache / f"activations-{key}.so"
+        if not path.exists():
+            # compile next to the target, then rename: concurrent processes never load a
+            # half-written file
+            fd, tmp = tempfile.mkstemp(suffix=".so", dir=cache)
+            os.close(fd)
+            cmd = [compiler, *flags, "-std=c99", "-shared", "-fPIC", str(_SOURCE), "-o", tmp]
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+            if proc.returncode != 0:
+                os.unlink(tmp)
+                errors.append(f"{' '.join(cmd)}: {proc.stderr.strip()[-300:]}")
+                continue
+            os.replace(tmp, path)
+        lib = ctypes.CDLL(str(path))
+        if lib.torchrl_sc_abi_version() != ABI_VERSION:
+            raise RuntimeError(f"{path} is not this version's library")
+        for name in ("torchrl_sc_bias_elu_f32", "torchrl_sc_bias_elu_bf16"):
+            fn = getattr(lib, name)
+            fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p] + [ctypes.c_int64] * 4
+            fn.restype = None
+        for name in ("torchrl_sc_bias_elu_dot_f32", "torchrl_sc_bias_elu_dot_bf16"):
+            fn = getattr(lib, name)
+            fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p] + [ctypes.c_int64] * 3 + [
+                ctypes.c_void_p, ctypes.c_void_p, ctypes.c_float, ctypes.c_void_p, ctypes.c_float, ctypes.c_void_p]
+            fn.restype = None
+        fn = lib.torchrl_sc_layer_norm_tanh_f32
+        fn.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int64] * 3 + [ctypes.c_float, ctypes.c_int]
+        fn.restype = None
+        for name in ("torchrl_sc_first_layer_f32", "torchrl_sc_first_layer_bf16"):
+            fn = getattr(lib, name)
+            fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64,
+                           ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_int]
+            fn.restype = None
+        fn = lib.torchrl_sc_elu_backward_f32
+        fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64]
+        fn.restype = None
+        fn = lib.torchrl_sc_mlp_pack_f32
+        fn.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 3
+        fn.restype = None
+        fn = lib.torchrl_sc_mlp_f32
+        fn.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p] + [ctypes.c_int64] * 3 + [
+            ctypes.c_void_p] * 6
+        fn.restype = ctypes.c_int
+        return lib
+    raise RuntimeError("compilation failed: " + " | ".join(errors))
