@@ -14,6 +14,7 @@ from torchrl_sc import (
     make_ga_trainer,
     make_pderl_trainer,
 )
+from torchrl_sc import backends
 from torchrl_sc.evolution.ga import GAResult
 
 TINY = dict(env="Hopper-v5", pop_size=4, trials=1, batch_size=32, learning_starts=0, test_episodes=1, progress_bar=False)
@@ -157,4 +158,5 @@ def test_a_trainer_declares_what_its_hooks_and_controls_need():
 def test_the_trainers_critic_follows_the_config(critic, module):
     trainer = make_erl_trainer(env="Hopper-v5", frames=100, pop_size=4, progress_bar=False, critic=critic)
     assert type(trainer.agent.critic.module).__name__ == module
-    assert trainer.agent.stepper.fused  # the fast update covers both critics
+    # with the fast backend on, its fused update covers both critics; without it, the core's
+    assert trainer.agent.stepper.fused is (backends.registered("ddpg_stepper") is not None)

@@ -146,6 +146,8 @@ class TrainConfig:
     progress_bar: bool = _f(True, "show a tqdm progress bar")
     threads: int = _f(1, "torch intra-op threads, >= 1 (1 is fastest for these small networks on 2 cores)")
     compile: bool = _f(False, "torch.compile the DDPG update (ERL / PDERL families; first update compiles 1-2 min, cached)")
+    fast: bool | None = _f(None, "the optional fast backend (torchrl_sc.fast: fused DDPG/TD3 updates, the surrogate's hand path, the population's batched matmuls; the same math, tested): true, false, or None (default) to use it when it is installed")
+    native_kernels: bool = _f(False, "with the fast backend: its C kernels too (built with the system C compiler on first use; docs/performance.md)")
     sc: SCConfig = field(default_factory=SCConfig, metadata={"help": "SC settings, set as sc.NAME=value"})
     pderl: PDERLConfig = field(default_factory=PDERLConfig, metadata={"help": "PDERL settings, set as pderl.NAME=value"})
     cem: CEMConfig = field(default_factory=CEMConfig, metadata={"help": "sep-CEM settings, set as cem.NAME=value"})
@@ -207,6 +209,13 @@ class TrainConfig:
         need(isinstance(self.progress_bar, bool), "progress_bar", "true or false")
         need(is_int(self.threads) and self.threads >= 1, "threads", "an integer >= 1")
         need(isinstance(self.compile, bool), "compile", "true or false")
+        need(self.fast is None or isinstance(self.fast, bool), "fast", "true, false or None")
+        need(isinstance(self.native_kernels, bool), "native_kernels", "true or false")
+        if self.fast or self.native_kernels:
+            import importlib.util
+
+            if importlib.util.find_spec("torchrl_sc.fast") is None:
+                raise ConfigError("fast: the optional backend torchrl_sc.fast is not installed; use fast=false")
         sc = self.sc
 
         def need_sc(ok: bool, name: str, accepted: str) -> None:

@@ -13,9 +13,8 @@ in a :class:`~tensordict.nn.TensorDictSequential`, and attach to a trainer throu
 hybrid.
 """
 
-from torchrl_sc.control.base import MIN_REAL_BUFFER, SurrogateControl, population_td
+from torchrl_sc.control.base import MIN_REAL_BUFFER, ControlHook, SurrogateControl, population_td
 from torchrl_sc.control.generation import GenerationControl
-from torchrl_sc.control.hook import ControlHook
 from torchrl_sc.control.individual import IndividualControl, Preselection
 
 __all__ = [

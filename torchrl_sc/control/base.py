@@ -4,8 +4,8 @@ record, the accuracy bookkeeping and the TensorDict-module protocol.
 A control is a :class:`~tensordict.nn.TensorDictModuleBase` over a *population
 TensorDict* ``[n]`` (:func:`population_td`): it reads the stacked ``"params"`` and writes
 ``"fitness"`` and a boolean ``"real"`` (keys renamable with :meth:`SurrogateControl.set_keys`,
-as TorchRL's objectives do). It is attached to a trainer by the thin
-:class:`~torchrl_sc.control.hook.ControlHook` adapter (:meth:`SurrogateControl.register`).
+as TorchRL's objectives do). It is attached to a trainer by the thin :class:`ControlHook` adapter
+(:meth:`SurrogateControl.register`).
 """
 
 from __future__ import annotations
@@ -20,13 +20,15 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
+from torchrl.trainers import TrainerHookBase
 
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.fitness.critic import CriticFitness
 from torchrl_sc.fitness.rank import spearman
 from torchrl_sc.population import Population
+from torchrl_sc.registry import population_evaluation
 
-__all__ = ["MIN_REAL_BUFFER", "SurrogateControl", "population_td"]
+__all__ = ["MIN_REAL_BUFFER", "ControlHook", "SurrogateControl", "population_td"]
 
 # The authors' scripts force a real evaluation while the buffer holds <= 1,000 transitions.
 MIN_REAL_BUFFER = TABLE2.min_real_buffer
@@ -201,14 +203,28 @@ class SurrogateControl(TensorDictModuleBase):
         }
 
     # ------------------------------------------------------------------ attachment
-    def register(self, trainer: Any, name: str | None = None) -> Any:
-        """Attach to ``trainer`` through a :class:`~torchrl_sc.control.hook.ControlHook`
-        (returned); see there for what the trainer needs."""
-        from torchrl_sc.control.hook import ControlHook
-
+    def register(self, trainer: Any, name: str | None = None) -> ControlHook:
+        """Attach to ``trainer`` through a :class:`ControlHook` (returned); see there for
+        what the trainer needs."""
         hook = ControlHook(self)
         hook.register(trainer, name)
         return hook
+
+    def attach(self, trainer: Any, hook: ControlHook) -> None:
+        """What this control needs from ``trainer`` beyond the surrogate (called by
+        :meth:`ControlHook.register`; raises when it is missing)."""
+
+    def rank_generation(self, evaluation: Any) -> TensorDictBase | None:  # pragma: no cover - abstract
+        """Rank one generation of ``evaluation.population`` (a
+        :class:`~torchrl_sc.trainers.state.PopulationEvaluation`): decide, run the real
+        evaluation when needed, record the generation state; returns the real episodes'
+        transitions (``None`` for a surrogate generation)."""
+        raise NotImplementedError
+
+    def _real(self, evaluation: Any) -> TensorDictBase | None:
+        td = evaluation.real_evaluation()
+        self.real_eval_frames.append(evaluation.state.pop_frames)
+        return td
 
     # ------------------------------------------------------------------ state
     def get_extra_state(self) -> dict[str, Any]:
@@ -234,3 +250,78 @@ class SurrogateControl(TensorDictModuleBase):
         self.accuracy_time = float(state["accuracy_time"])
         self.surrogate_calls = int(state["surrogate_calls"])
         self.real_eval_frames = list(state["real_eval_frames"])
+
+
+class ControlHook(TrainerHookBase):
+    """The thin trainer adapter of a control (``control.register(trainer)`` builds one):
+    each generation's population ranking goes through the control.
+
+    The trainer needs what the control uses, and :meth:`register` raises when it is missing
+    instead of training the plain hybrid: a population ranking a control can steer (a
+    :class:`~torchrl_sc.trainers.state.PopulationEvaluation`: the library trainers'
+    collector has one; on a plain TorchRL trainer, an
+    :class:`~torchrl_sc.trainers.hooks.EvolutionHook` with ``evaluator=``), a replay buffer
+    (``trainer.replay_buffer``) and the agent's critic (``trainer.agent``) unless the control
+    was given its ``critic_fitness``, plus what the control itself needs
+    (:meth:`SurrogateControl.attach`). It duck-types the trainer: this layer imports
+    nothing from :mod:`torchrl_sc.trainers`.
+
+    Args:
+        control: the control.
+    """
+
+    def __init__(self, control: SurrogateControl) -> None:
+        if not isinstance(control, SurrogateControl):
+            raise TypeError(f"control: must be a SurrogateControl (GenerationControl, IndividualControl), got {type(control).__name__}")
+        self.control = control
+        self.evaluation: Any = None
+
+    def register(self, trainer: Any, name: str | None = None) -> None:
+        control, what = self.control, type(self.control).__name__
+        evaluation = population_evaluation(trainer)
+        if evaluation is None:
+            raise TypeError(
+                f"{what}.register: nothing on this trainer ranks a population: use a library trainer, "
+                "or register an EvolutionHook(..., evaluator=PopulationCollector(...)) first"
+            )
+        if getattr(evaluation, "control", None) is not None:
+            raise RuntimeError("this trainer already has a surrogate control attached")
+        replay_buffer = getattr(trainer, "replay_buffer", None)
+        if control.critic_fitness is None:
+            agent = getattr(trainer, "agent", None)
+            if agent is None or replay_buffer is None:
+                raise TypeError(
+                    f"{what}.register: the trainer needs an RL agent (trainer.agent) and a replay "
+                    "buffer (trainer.replay_buffer), or give the control its critic_fitness="
+                )
+            critics = getattr(agent, "critics", None) or agent.critic
+            control.critic_fitness = CriticFitness(critics, replay_buffer, k=control.k)
+        elif control.critic_fitness.replay_buffer is None:
+            if replay_buffer is None:
+                raise TypeError(f"{what}.register: critic_fitness has no replay buffer and neither has the trainer")
+            control.critic_fitness.replay_buffer = replay_buffer
+        if control.template is None:
+            control.set_actor(evaluation.population)
+        self.evaluation = evaluation
+        control.attach(trainer, self)
+        evaluation.control = self
+        if hasattr(trainer, "control"):  # HybridTrainer declares it
+            trainer.control = control
+        trainer.register_module(name or type(control).__name__.replace("Control", "_control").lower(), self)
+
+    def evaluate_population(self, evaluation: Any) -> TensorDictBase | None:
+        """Rank this generation through the control; its surrogate work is timed apart
+        from the env (``surrogate``) and from accuracy tracking (``accuracy``)."""
+        control, st = self.control, evaluation.state
+        spent = (control.eval_time, control.accuracy_time)
+        td = control.rank_generation(evaluation)
+        st.timings["surrogate"] += control.eval_time - spent[0]
+        st.timings["accuracy"] += control.accuracy_time - spent[1]
+        st.metrics.update(control.metrics(not st.real))
+        return td
+
+    def state_dict(self) -> dict[str, Any]:
+        return self.control.state_dict()
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.control.load_state_dict(state_dict)

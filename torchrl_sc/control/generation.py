@@ -4,14 +4,16 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 
 from torchrl_sc.configs.presets import TABLE2
-from torchrl_sc.control.base import SurrogateControl
+from torchrl_sc.control.base import SurrogateControl, population_td
 from torchrl_sc.evolution.ga import replacement_slot
 from torchrl_sc.fitness.critic import CriticFitness
 from torchrl_sc.population import Population
+from torchrl_sc.registry import attached
 
 __all__ = ["GenerationControl"]
 
@@ -88,6 +90,38 @@ class GenerationControl(SurrogateControl):
             tensordict.set(keys.real, torch.ones(n, dtype=torch.bool))
             self.real_generations += 1
         return tensordict
+
+    def attach(self, trainer: Any, hook: Any) -> None:
+        """Elite protection runs at ``batch_process`` after the evolution step, so the
+        evolution hook must be registered first."""
+        if attached(trainer, "evolution") is None:
+            raise RuntimeError("GenerationControl.register: register the evolution hook first (elite protection runs after it)")
+        evaluation = hook.evaluation
+
+        def after_evolution(batch: TensorDictBase | None = None) -> None:
+            slot = self.protect_elite(evaluation.population, evaluation.state)
+            if slot is not None:
+                evaluation.state.protected_slot = slot
+
+        trainer.register_op("batch_process", after_evolution)
+
+    def rank_generation(self, evaluation: Any) -> TensorDictBase | None:
+        """Alg. 2 for one generation: the surrogate's ranking (no episodes) or a real
+        evaluation, scored by the surrogate too with ``track_accuracy``."""
+        st = evaluation.state
+        out = self(population_td(evaluation.population))
+        if not bool(out.get(self.tensor_keys.real).all()):
+            st.fitness = st.surrogate_fitness = out.get(self.tensor_keys.fitness)
+            st.real = False
+            st.pop_frames = 0
+            if self.real_eval_frames:
+                self.frames_saved += float(np.mean(self.real_eval_frames))
+            return None
+        td = self._real(evaluation)
+        if self.track_accuracy and self.warm():
+            st.surrogate_fitness = self.surrogate(evaluation.population, accuracy=True)
+            st.metrics["sc/spearman"] = self.track(st.surrogate_fitness, st.fitness)
+        return td
 
     def protect_elite(self, population: Population, state: Any) -> int | None:
         """Elite protection after a surrogate-driven evolution step: put ``state.champion``

@@ -14,6 +14,7 @@ from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.control.base import SurrogateControl, population_td
 from torchrl_sc.fitness.critic import CriticFitness
 from torchrl_sc.population import Population
+from torchrl_sc.registry import attached
 
 __all__ = ["IndividualControl", "Preselection"]
 
@@ -207,6 +208,42 @@ class IndividualControl(SurrogateControl):
         self.last_kept_candidates = int(kept[n:].sum())
         self.last_preselection = Preselection(new, fit, candidates, f, kept, top)
         return self.last_preselection
+
+    def attach(self, trainer: Any, hook: Any) -> None:
+        """Check ``int(alpha * n)`` now; take the CEM's sampler (``"distribution"``) and
+        the RL actor (``"rl"``) from the trainer where not given."""
+        self.num_candidates(len(hook.evaluation.population))
+        if self.candidates == "distribution" and self.sampler is None:
+            algorithm = getattr(attached(trainer, "evolution"), "algorithm", None)
+            if not callable(getattr(algorithm, "sample", None)):
+                raise TypeError("candidates='distribution' needs a trainer whose evolution samples a distribution (CEM)")
+            self.sampler = algorithm.sample
+        if self.rl_actor is None and getattr(trainer, "agent", None) is not None:
+            self.rl_actor = trainer.agent.actor
+
+    def rank_generation(self, evaluation: Any) -> TensorDictBase | None:
+        """Alg. 3 for one generation: once warm, preselect the population around the RL
+        actor (or the champion, or CEM samples), then evaluate it for real."""
+        st = evaluation.state
+        self.real_generations += 1
+        # "best": the champion of the latest real evaluation, as in the authors' SERL-I.py
+        base = st.champion if self.candidates != "rl" else self.rl_actor
+        if not (self.warm() and st.champion is not None and base is not None):
+            return self._real(evaluation)
+        pop = evaluation.population
+        elite = st.champion if self.elite_protection else None
+        pre = self.preselect(pop, self.make_candidates(pop, base), elite, score_elite=self.track_accuracy)
+        pop.assign(pre.population)  # parameters and, for PDERL, genetic memories
+        st.metrics["sc/kept_candidates"] = self.last_kept_candidates
+        # the RL actor's copy survives preselection only if its slot was kept
+        if st.rl_slot is not None:
+            hits = (pre.index == st.rl_slot).nonzero().flatten()
+            st.rl_slot = int(hits[0]) if len(hits) else None
+        td = self._real(evaluation)
+        st.surrogate_fitness = pre.fitness
+        if self.track_accuracy:
+            st.metrics["sc/spearman"] = self.track(pre.fitness, st.fitness)
+        return td
 
     def forward(
         self,

@@ -44,6 +44,7 @@ __all__ = [
     "Algorithm",
     "Family",
     "build_trainer",
+    "select_backend",
     "make_cem_trainer",
     "make_cemrl_trainer",
     "make_ddpg_trainer",
@@ -122,6 +123,26 @@ def _config(config: TrainConfig | None, algo: str, overrides: dict[str, Any]) ->
     return cfg.validate().resolved()
 
 
+def select_backend(fast: bool | None, *, kernels: bool = False) -> bool:
+    """Turn the optional fast backend (:mod:`torchrl_sc.fast`) on or off for what is built
+    from now on; ``fast=None`` uses it when it is installed. Returns whether it is on.
+
+    Raises:
+        ModuleNotFoundError: ``fast=True`` and the backend is not installed.
+    """
+    try:
+        import torchrl_sc.fast as backend
+    except ModuleNotFoundError:
+        if fast:
+            raise
+        return False
+    if fast is False:
+        backend.disable()
+        return False
+    backend.enable(kernels=kernels)
+    return True
+
+
 def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Path | None = None) -> HybridTrainer:
     """Assemble the trainer of ``config.algo`` (:data:`ALGORITHMS`) from its parts.
 
@@ -134,6 +155,7 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
     """
     cfg = config
     spec = ALGORITHMS[cfg.algo]
+    select_backend(cfg.fast, kernels=cfg.native_kernels)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     torch.set_num_threads(cfg.threads)

@@ -23,7 +23,6 @@ from torchrl_sc.collectors.population import PopulationCollector
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, rl_sync_slot
 from torchrl_sc.population import Population
 from torchrl_sc.registry import attach, attached, population_evaluation
-from torchrl_sc.trainers.hybrid import HybridTrainer
 from torchrl_sc.trainers.state import GenerationState, PopulationEvaluation
 
 __all__ = ["EvolutionHook", "RLSyncHook"]
@@ -156,7 +155,7 @@ class EvolutionHook(TrainerHookBase):
                 )
             attach(trainer, "population_evaluation", self.evaluation)
         attach(trainer, "evolution", self)
-        if isinstance(trainer, HybridTrainer):
+        if hasattr(trainer, "updates_done"):  # a HybridTrainer: it declares the slots
             trainer.evolution = self
         trainer.register_op("batch_process", self)
         trainer.register_module(name, self)
@@ -235,7 +234,7 @@ class RLSyncHook(TrainerHookBase):
             raise TypeError("RLSyncHook.register: register the EvolutionHook (which ranks the population) first")
         if feeding.population is not self.population or feeding.state is not self.state:
             raise ValueError("RLSyncHook.register: the trainer ranks another population or state than this hook's")
-        if isinstance(trainer, HybridTrainer):
+        if hasattr(trainer, "updates_done"):  # a HybridTrainer: it declares the slots
             trainer.rl_sync = self
         trainer.register_op("post_optim", self._count_update)
         trainer.register_op("post_steps", self)

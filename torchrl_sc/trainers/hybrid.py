@@ -11,7 +11,7 @@ One trainer iteration is one *generation*. TorchRL's loop is::
 
 The generation's behaviour is assembled from :class:`~torchrl.trainers.TrainerHookBase`
 hooks (:mod:`~torchrl_sc.trainers.hooks`, :mod:`~torchrl_sc.trainers.reporting`, the
-family hooks, SC's :class:`~torchrl_sc.control.hook.ControlHook`); the only change to
+family hooks, SC's :class:`~torchrl_sc.control.base.ControlHook`); the only change to
 TorchRL's ``Trainer`` (:class:`HybridTrainer`) is that the number of gradient updates
 follows the frames collected in each generation (ERL's ``frac_frames_train = 1``) instead
 of a fixed ``optim_steps_per_batch``. The same hooks also turn a user's plain TorchRL

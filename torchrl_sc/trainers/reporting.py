@@ -17,7 +17,6 @@ from torchrl.trainers import Trainer, TrainerHookBase
 from torchrl_sc.collectors.population import PopulationCollector
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.population import Population
-from torchrl_sc.trainers.hybrid import HybridTrainer
 from torchrl_sc.trainers.state import GenerationState
 
 __all__ = ["GenerationLogHook", "TestEpisodesHook"]
@@ -75,7 +74,7 @@ class TestEpisodesHook(TrainerHookBase):
         self.every = every
         self.mean_policy = mean_policy
         self.final_window = final_window
-        self.trainer: HybridTrainer | None = None
+        self.trainer: Any = None  # a HybridTrainer (its frame and update counts)
         self.history: list[dict[str, float]] = []
         self.champion_tests: list[float] = []
         self.tested_champion_generation = 0
@@ -144,7 +143,7 @@ class TestEpisodesHook(TrainerHookBase):
         return dict(out)
 
     def register(self, trainer: Trainer, name: str = "test_episodes") -> None:
-        if isinstance(trainer, HybridTrainer):
+        if hasattr(trainer, "updates_done"):  # a HybridTrainer: it declares the slots
             self.trainer = trainer
             trainer.test_hook = self
         trainer.register_op("post_steps_log", self)
@@ -210,7 +209,7 @@ class GenerationLogHook(TrainerHookBase):
         self.state = state
         self.csv_path = Path(csv_path) if csv_path is not None else None
         self.test_hook = test_hook
-        self.trainer: HybridTrainer | None = None
+        self.trainer: Any = None  # a HybridTrainer (its frame and update counts)
         self.t_start = time.perf_counter()
         self.total_pop_frames = 0
         self.total_rl_frames = 0
@@ -304,7 +303,7 @@ class GenerationLogHook(TrainerHookBase):
             self._writer = None
 
     def register(self, trainer: Trainer, name: str = "generation_log") -> None:
-        if isinstance(trainer, HybridTrainer):
+        if hasattr(trainer, "updates_done"):  # a HybridTrainer: it declares the slots
             self.trainer = trainer
             trainer.log_hook = self
         trainer.register_op("post_steps_log", self)

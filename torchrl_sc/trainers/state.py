@@ -3,7 +3,7 @@
 :class:`GenerationState` is the generation's record (fitness, real or surrogate, champion,
 frames, timings); :class:`PopulationEvaluation` ranks the population once per generation,
 by real episodes or through an attached SC control
-(:class:`~torchrl_sc.control.hook.ControlHook`). The library's
+(:class:`~torchrl_sc.control.base.ControlHook`). The library's
 :class:`~torchrl_sc.trainers.collector.GenerationCollector` and, on a user's plain TorchRL
 trainer, :class:`~torchrl_sc.trainers.hooks.EvolutionHook` both rank through one.
 """
@@ -116,7 +116,7 @@ class PopulationEvaluation:
         trials: episodes per individual (Table 3).
 
     Attributes:
-        control: the :class:`~torchrl_sc.control.hook.ControlHook` steering the ranking
+        control: the :class:`~torchrl_sc.control.base.ControlHook` steering the ranking
             (``None``: always real).
         last_evaluation: the latest real evaluation's result.
     """
