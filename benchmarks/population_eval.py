@@ -40,8 +40,12 @@ Ratio first: ours (in-process ``BatchedGymEnv``, the default) steps/s / plain gy
 loop steps/s on Hopper-v5 (target >= 1.5 on the 2-core reference machine). Writes
 ``benchmarks/results/population_eval[_quick].json``.
 
-    python benchmarks/population_eval.py           # a few minutes
-    python benchmarks/population_eval.py --quick   # smoke run, < 1 minute
+    python benchmarks/population_eval.py           # ~10 minutes on a loaded 2-core machine
+    python benchmarks/population_eval.py --quick   # smoke run, ~1 minute
+
+``--backend`` picks the population's forward (``core``: ``torch.vmap``; ``fast``, the
+default: ``torchrl_sc.fast.enable()``; ``kernels``: with its C kernels), ``--device`` where
+ours' policy runs; both are recorded in the result.
 """
 
 from __future__ import annotations
@@ -281,8 +285,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="cpu", help="where ours' policy runs: cpu, cuda or auto (cuda if present)")
+    parser.add_argument(
+        "--backend", choices=("core", "fast", "kernels"), default="fast",
+        help="the population's forward: core (torch.vmap), fast (torchrl_sc.fast: batched matmuls, the default "
+             "when enabled), kernels (fast with its C kernels)",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
+    if args.backend != "core":
+        import torchrl_sc.fast
+
+        torchrl_sc.fast.enable(kernels=args.backend == "kernels")
     auto = "cuda" if torch.cuda.is_available() else "cpu"
     device = torch.device(auto if args.device == "auto" else args.device)
     calls = {"Hopper-v5": 20, "HalfCheetah-v5": 2}
@@ -294,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
         res["two_process_ceiling"] = two_process_ceiling(env_id, 2_000 if args.quick else 20_000, 1 if args.quick else 3)
         out[env_id] = res
         m = res["steps_per_s"]
-        print(f"{env_id} (policy on {device}): ours {m['ours']:.0f} steps/s, on SerialEnv {m['ours_serial_env']:.0f}, on ParallelEnv "
+        print(f"{env_id} (policy on {device}, {args.backend} backend): ours {m['ours']:.0f} steps/s, on SerialEnv {m['ours_serial_env']:.0f}, on ParallelEnv "
               f"{m['ours_parallel_env']:.0f}, same transitions {res['variants_same_transitions_as_ours']}, plain gymnasium {m['plain_gymnasium']:.0f}, "
               f"naive TorchRL {m['naive_torchrl']:.0f}; ours/plain {res['ours_over_plain_gymnasium']:.2f}, "
               f"ours/naive {res['ours_over_naive_torchrl']:.2f}; mean episode length "
@@ -318,6 +331,7 @@ def main(argv: list[str] | None = None) -> int:
         "seed": args.seed,
         "threads": torch.get_num_threads(),
         "device": str(device),
+        "backend": args.backend,
         **out,
     }
     path = write_result("population_eval_quick" if args.quick else "population_eval", payload)
