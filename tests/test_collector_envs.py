@@ -225,7 +225,8 @@ def test_the_policy_runs_on_the_collector_device():
     on_gpu = Population(make_actor(11, 3), pop.params.to("cuda"))
     res = PopulationCollector("Hopper-v5", seed=4, device="cuda").evaluate(on_gpu, trials=1)
     cpu = PopulationCollector("Hopper-v5", seed=4).evaluate(pop, trials=1)
-    assert res.transitions.device == torch.device("cpu") and torch.equal(res.seeds, cpu.seeds)
+    assert res.transitions["observation"].device.type == res.transitions["action"].device.type == "cpu"
+    assert torch.equal(res.seeds, cpu.seeds)
     # the first step of each episode: the same observation, the same action up to GPU rounding
     torch.testing.assert_close(res.transitions["action"][:3], cpu.transitions["action"][:3], atol=1e-5, rtol=1e-4)
     actor = pop.individual(0).to("cuda")
