@@ -1,10 +1,11 @@
+import contextlib
 import copy
 
 import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_sc import Population, make_actor, make_actor_net
+from torchrl_sc import Population, backends, make_actor, make_actor_net
 
 
 @pytest.mark.parametrize("layer_norm", [True, False])
@@ -30,7 +31,9 @@ def test_batched_forward_matches_each_module(layer_norm):
 def test_index_forward_and_selection():
     pop = Population.from_factory(lambda: make_actor(3, 1), 6)
     obs = torch.randn(2, 3)
-    torch.testing.assert_close(pop(obs, index=[4, 1], per_individual=True), torch.stack([pop(obs[0])[4], pop(obs[1])[1]]))
+    torch.testing.assert_close(
+        pop(obs, index=[4, 1], per_individual=True), torch.stack([pop(obs[0])[4], pop(obs[1])[1]])
+    )
     sub = pop[[4, 1]]
     assert len(sub) == 2
     torch.testing.assert_close(sub.flat(), pop.flat()[[4, 1]])
@@ -51,7 +54,12 @@ def test_flat_roundtrip_and_replace():
         pop.set_flat(flat[:, :-1])
     actor = make_actor(4, 2)
     pop.replace(1, actor)
-    ref = torch.cat([p.flatten() for _, p in sorted(TensorDict.from_module(actor.module).items(True, True), key=lambda kv: str(kv[0]))])
+    ref = torch.cat(
+        [
+            p.flatten()
+            for _, p in sorted(TensorDict.from_module(actor.module).items(True, True), key=lambda kv: str(kv[0]))
+        ]
+    )
     torch.testing.assert_close(pop.flat()[1], ref)
 
 
@@ -92,7 +100,14 @@ def test_any_architecture_runs_through_vmap():
             return self.lin(x).sin()
 
     pop = Population.from_factory(Odd, 4)
-    assert pop(torch.randn(3)).shape == (4, 2)
+    # the fast backend, when on, says once that it does not cover this actor
+    covered = (
+        contextlib.nullcontext()
+        if backends.registered("population") is None
+        else pytest.warns(RuntimeWarning, match="runs through torch.vmap")
+    )
+    with covered:
+        assert pop(torch.randn(3)).shape == (4, 2)
     x = torch.randn(2, 3)
     assert torch.equal(pop.batched_policy([1, 1])(x), pop(x, [1, 1], per_individual=True))
     ref = torch.stack([pop.individual(i)(x[0]) for i in range(4)])

@@ -5,8 +5,8 @@ parts (population, RL agent) and which SC control each algorithm uses.
 :data:`ALGORITHMS` maps every ``algo`` of the CLI to a family, its parts and its control
 (``None``, ``"generation"``: GC, Alg. 2, or ``"individual"``: IC, Alg. 3), and
 :func:`build_trainer` assembles a :class:`~torchrl_sc.trainers.hybrid.HybridTrainer` from
-hooks. The named factories (:func:`make_erl_trainer`, ...) are one-liners over it: an
-S-variant is its family's factory with ``control=``.
+hooks. The named factories (:mod:`~torchrl_sc.trainers.factories`) are one-liners over
+it: an S-variant is its family's factory with ``control=``.
 """
 
 from __future__ import annotations
@@ -34,9 +34,9 @@ from torchrl_sc.trainers.cemrl import CEMRLActorHook, CEMRLCriticStepper
 from torchrl_sc.trainers.collector import GenerationCollector
 from torchrl_sc.trainers.hooks import EvolutionHook, RLSyncHook
 from torchrl_sc.trainers.hybrid import HybridTrainer, PrefetchReplayBufferTrainer
+from torchrl_sc.trainers.pderl import GeneticMemoryHook
 from torchrl_sc.trainers.reporting import GenerationLogHook, TestEpisodesHook
 from torchrl_sc.trainers.state import GenerationState
-from torchrl_sc.trainers.pderl import GeneticMemoryHook
 
 __all__ = [
     "ALGORITHMS",
@@ -44,15 +44,9 @@ __all__ = [
     "Algorithm",
     "Family",
     "build_trainer",
-    "select_backend",
-    "make_cem_trainer",
-    "make_cemrl_trainer",
-    "make_ddpg_trainer",
-    "make_erl_trainer",
-    "make_ga_trainer",
-    "make_pderl_trainer",
-    "make_td3_trainer",
+    "config_for",
     "make_trainer",
+    "select_backend",
 ]
 
 Control = Literal["generation", "individual"]
@@ -117,7 +111,9 @@ ALGORITHMS: dict[str, Algorithm] = {
 }
 
 
-def _config(config: TrainConfig | None, algo: str, overrides: dict[str, Any]) -> TrainConfig:
+def config_for(config: TrainConfig | None, algo: str, overrides: dict[str, Any]) -> TrainConfig:
+    """``config`` (default ``TrainConfig()``) for ``algo`` with ``overrides``, validated and
+    with the env's presets resolved."""
     cfg = config or TrainConfig()
     cfg = dataclasses.replace(cfg, algo=algo, **overrides)
     return cfg.validate().resolved()
@@ -331,134 +327,10 @@ def _make_control(cfg: TrainConfig, control: Control) -> GenerationControl | Ind
     )
     if control == "generation":
         return GenerationControl(cfg.sc.x, **common)
-    return IndividualControl(cfg.sc.alpha, cfg.sc.sigma, candidates=cfg.sc.candidates or "rl", perturb=cfg.sc.perturb, **common)
+    return IndividualControl(
+        cfg.sc.alpha, cfg.sc.sigma, candidates=cfg.sc.candidates or "rl", perturb=cfg.sc.perturb, **common
+    )
 
-
-_S_VARIANT = {"erl": "serl", "pderl": "spderl", "cem": "scemrl"}
-
-
-def _hybrid(name: str, family: str, config, control, logger, run_dir, overrides) -> HybridTrainer:
-    if control not in (None, "generation", "individual"):
-        raise ValueError(f"control: must be None, 'generation' or 'individual', got {control!r}")
-    algo = name if control is None else f"{_S_VARIANT[family]}-{control[0]}"
-    return build_trainer(_config(config, algo, overrides), logger=logger, run_dir=run_dir)
-
-
-def make_erl_trainer(
-    config: TrainConfig | None = None,
-    *,
-    control: Control | None = None,
-    logger: Any = None,
-    run_dir: str | Path | None = None,
-    **overrides: Any,
-) -> HybridTrainer:
-    """ERL (Khadka & Tumer, 2018): the SSNE GA evolves ``n`` actors, DDPG learns from all
-    their experience, and the RL actor is copied into the population every ``sync_period``
-    generations (Alg. 4 without SC). With ``control``: SERL-G / SERL-I (Wang et al., 2022).
-
-    Args:
-        config: a :class:`~torchrl_sc.configs.train.TrainConfig` (default:
-            ``TrainConfig()``); its ``algo`` is set from ``control``.
-
-    Keyword Args:
-        control: ``None`` (the plain hybrid), ``"generation"`` (GC, Alg. 2) or
-            ``"individual"`` (IC, Alg. 3), configured from ``config.sc``.
-        logger: a ``torchrl.record.loggers`` logger (``None``: no metric logger).
-        run_dir: folder for ``progress.csv`` (``None``: no file).
-        **overrides: any :class:`~torchrl_sc.configs.train.TrainConfig` field, e.g.
-            ``env="Hopper-v5", frames=100_000``.
-
-    Examples:
-        >>> trainer = make_erl_trainer(env="Hopper-v5", frames=1_000, pop_size=3, trials=1,
-        ...                            updates_per_frame=0.25, progress_bar=False)
-        >>> trainer.train()
-        >>> trainer.collected_frames >= 1_000
-        True
-        >>> make_erl_trainer(env="Hopper-v5", pop_size=3, progress_bar=False, control="individual").config.algo
-        'serl-i'
-    """
-    return _hybrid("erl", "erl", config, control, logger, run_dir, overrides)
-
-
-def make_pderl_trainer(
-    config: TrainConfig | None = None,
-    *,
-    control: Control | None = None,
-    logger: Any = None,
-    run_dir: str | Path | None = None,
-    **overrides: Any,
-) -> HybridTrainer:
-    """PDERL (Bodnar et al., 2020): ERL's loop with distillation crossover, proximal
-    mutation and genetic memories (Table 2 PDERL rows, Table 3 PDERL column). With
-    ``control``: SPDERL-G / SPDERL-I (Wang et al., 2022, Section 5). Arguments as in
-    :func:`make_erl_trainer`.
-
-    Examples:
-        >>> trainer = make_pderl_trainer(env="Hopper-v5", frames=600, pop_size=4, trials=1,
-        ...     learning_starts=0, batch_size=32, updates_per_frame=0.25, progress_bar=False)
-        >>> trainer.train()
-        >>> int(trainer.population.memory.count.max()) > 0
-        True
-    """
-    return _hybrid("pderl", "pderl", config, control, logger, run_dir, overrides)
-
-
-def make_cemrl_trainer(
-    config: TrainConfig | None = None,
-    *,
-    control: Control | None = None,
-    logger: Any = None,
-    run_dir: str | Path | None = None,
-    **overrides: Any,
-) -> HybridTrainer:
-    """CEM-RL (Pourchot & Sigaud, 2019): sep-CEM over the actors' flat parameters, a TD3
-    critic trained on every transition, and TD3 actor steps for half the population each
-    generation (``cem.grad_actors``); defaults: CEM-RL's ``es_grad.py``. With ``control``:
-    SCEM-RL-G / SCEM-RL-I (Wang et al., 2022, Appendix D): GC's surrogate ranking drives
-    the CEM update, IC's candidates are samples of the CEM distribution by default.
-    Arguments as in :func:`make_erl_trainer`.
-
-    Examples:
-        >>> trainer = make_cemrl_trainer(env="Hopper-v5", frames=600, pop_size=4,
-        ...     learning_starts=0, batch_size=32, updates_per_frame=0.25, progress_bar=False)
-        >>> trainer.train()
-        >>> trainer.cem_actor_steps.actor_steps > 0
-        True
-    """
-    return _hybrid("cemrl", "cem", config, control, logger, run_dir, overrides)
-
-
-def make_ddpg_trainer(
-    config: TrainConfig | None = None, *, logger: Any = None, run_dir: str | Path | None = None, **overrides: Any
-) -> HybridTrainer:
-    """DDPG alone (the paper's RL baseline): one noisy episode per iteration, one update
-    per frame, ERL's agent and buffer. Arguments as in :func:`make_erl_trainer`."""
-    return build_trainer(_config(config, "ddpg", overrides), logger=logger, run_dir=run_dir)
-
-
-def make_ga_trainer(
-    config: TrainConfig | None = None, *, logger: Any = None, run_dir: str | Path | None = None, **overrides: Any
-) -> HybridTrainer:
-    """ERL's genetic algorithm alone (the paper's EA baseline): no critic, no buffer.
-    Arguments as in :func:`make_erl_trainer`."""
-    return build_trainer(_config(config, "ga", overrides), logger=logger, run_dir=run_dir)
-
-
-def make_td3_trainer(
-    config: TrainConfig | None = None, *, logger: Any = None, run_dir: str | Path | None = None, **overrides: Any
-) -> HybridTrainer:
-    """TD3 alone (CEM-RL's RL baseline): Gaussian exploration (``td3.explore_sigma``), one
-    update per frame, delayed policy and target updates. Arguments as in
-    :func:`make_erl_trainer`."""
-    return build_trainer(_config(config, "td3", overrides), logger=logger, run_dir=run_dir)
-
-
-def make_cem_trainer(
-    config: TrainConfig | None = None, *, logger: Any = None, run_dir: str | Path | None = None, **overrides: Any
-) -> HybridTrainer:
-    """sep-CEM alone (CEM-RL's EA baseline): no critic, no buffer. Arguments as in
-    :func:`make_erl_trainer`."""
-    return build_trainer(_config(config, "cem", overrides), logger=logger, run_dir=run_dir)
 
 def make_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Path | None = None) -> HybridTrainer:
     """The trainer for ``config.algo`` (any key of :data:`ALGORITHMS`), validated and with
