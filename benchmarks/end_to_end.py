@@ -121,8 +121,11 @@ def main(argv: list[str] | None = None) -> int:
     for algo in args.algos:
         r = run(algo, frames, args.seed)
         rows[algo] = r
-        print(f"{algo}: {r['frames_per_s']:.0f} frames/s, wall {r['wall_s']:.1f}s, parts {r['sum_of_parts_s']:.1f}s, "
-              f"wall/parts {r['wall_over_parts']:.2f}", flush=True)
+        print(
+            f"{algo}: {r['frames_per_s']:.0f} frames/s, wall {r['wall_s']:.1f}s, parts {r['sum_of_parts_s']:.1f}s, "
+            f"wall/parts {r['wall_over_parts']:.2f}",
+            flush=True,
+        )
     head = rows.get("serl-i") or next(iter(rows.values()))
     payload = {
         "ratio": head["wall_over_parts"],

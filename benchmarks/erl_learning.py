@@ -41,8 +41,11 @@ def main() -> int:
         t0 = time.perf_counter()
         trainer.train()
         summary = summarize(trainer, time.perf_counter() - t0)
-        print(f"seed {seed}: final {summary['final_test_return']:.1f} final score {summary['final_score']:.1f} "
-              f"{summary['frames_per_s']:.0f} frames/s {summary['time_share']}", flush=True)
+        print(
+            f"seed {seed}: final {summary['final_test_return']:.1f} final score {summary['final_score']:.1f} "
+            f"{summary['frames_per_s']:.0f} frames/s {summary['time_share']}",
+            flush=True,
+        )
         runs.append(summary)
 
     rand = random_policy_returns(args.env, 30, seed=12345)

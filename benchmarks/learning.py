@@ -21,7 +21,6 @@ import sys
 import time
 
 import torch
-
 from _common import write_result
 
 from torchrl_sc import PopulationCollector, TrainConfig, make_trainer
@@ -77,12 +76,19 @@ def main(argv: list[str] | None = None) -> int:
     runs: dict[str, list[dict]] = {algo: [] for algo in args.algos}
     path = None
     # The JSON is rewritten after every run, so a long sweep that is stopped keeps what ran.
-    order = [(a, s) for s in args.seeds for a in args.algos] if args.seed_major else [(a, s) for a in args.algos for s in args.seeds]
+    order = (
+        [(a, s) for s in args.seeds for a in args.algos]
+        if args.seed_major
+        else [(a, s) for a in args.algos for s in args.seeds]
+    )
     for algo, seed in order:
         s = run_one(algo, args.env, args.frames, seed)
-        print(f"{algo} seed {seed}: final {s['final_test_return']:.1f} final score {s['final_score']:.1f} "
-              f"frames {s['frames']} pop frames {s['pop_frames']} surrogate share {s['surrogate_share']:.2f} "
-              f"{s['frames_per_s']:.0f} frames/s {s['wall_time_s']:.0f} s", flush=True)
+        print(
+            f"{algo} seed {seed}: final {s['final_test_return']:.1f} final score {s['final_score']:.1f} "
+            f"frames {s['frames']} pop frames {s['pop_frames']} surrogate share {s['surrogate_share']:.2f} "
+            f"{s['frames_per_s']:.0f} frames/s {s['wall_time_s']:.0f} s",
+            flush=True,
+        )
         runs[algo].append(s)
         path = write_result(args.name, _payload(args, runs, rand))
     print(f"wrote {path}")

@@ -187,7 +187,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     proc = subprocess.run(
         [sys.executable, __file__, "--child", "--capacity", str(args.capacity)],
-        capture_output=True, text=True, check=False,
+        capture_output=True,
+        text=True,
+        check=False,
     )
     if proc.returncode != 0:
         sys.stderr.write(proc.stderr)
@@ -199,23 +201,27 @@ def main(argv: list[str] | None = None) -> int:
     payload = {
         "ratio": ratio,
         "ratio_definition": f"{ENV} replay buffer of {res['capacity']:,} transitions: (peak RSS - RSS after "
-                            "imports) / raw tensor bytes of the storage; target <= 1.2",
+        "imports) / raw tensor bytes of the storage; target <= 1.2",
         "rss_growth_bytes": growth,
         "evaluation_memory_is_view": all(c["shares_storage_with_buffer"] for c in views),
         "evaluation_memory_max_rss_growth_bytes_no_wrap": max(c["rss_growth_bytes"] for c in views),
         "note": "measured in a fresh child process; evaluation_memory() returns a view of the buffer's "
-                "observation column while the k newest rows are contiguous, and gathers just those k rows "
-                "(a k * obs * 4 byte copy, not the buffer) once the write cursor has wrapped",
+        "observation column while the k newest rows are contiguous, and gathers just those k rows "
+        "(a k * obs * 4 byte copy, not the buffer) once the write cursor has wrapped",
         "threads": 1,
         **res,
     }
     path = write_result("memory_quick" if args.quick else "memory", payload)
-    print(f"{ENV}, {res['capacity']:,} transitions: raw {res['raw_bytes'] / 2**20:.1f} MiB, RSS growth "
-          f"{growth / 2**20:.1f} MiB, ratio {ratio:.3f}")
+    print(
+        f"{ENV}, {res['capacity']:,} transitions: raw {res['raw_bytes'] / 2**20:.1f} MiB, RSS growth "
+        f"{growth / 2**20:.1f} MiB, ratio {ratio:.3f}"
+    )
     for c in res["evaluation_memory"]:
-        print(f"  evaluation memory, {c['case']}: {c['rows']} rows, shares buffer storage "
-              f"{c['shares_storage_with_buffer']}, RSS growth {c['rss_growth_bytes'] / 2**20:.2f} MiB "
-              f"(rows {c['rows_bytes'] / 2**20:.1f} MiB)")
+        print(
+            f"  evaluation memory, {c['case']}: {c['rows']} rows, shares buffer storage "
+            f"{c['shares_storage_with_buffer']}, RSS growth {c['rss_growth_bytes'] / 2**20:.2f} MiB "
+            f"(rows {c['rows_bytes'] / 2**20:.1f} MiB)"
+        )
     print(f"wrote {path}")
     return 0
 

@@ -43,7 +43,9 @@ def main(argv: list[str] | None = None) -> int:
                     raise ValueError(f"inputs: {algo} seed {run['seed']} appears twice ({path})")
                 runs[algo][run["seed"]] = {**run, "commit": data["commit"], "source": path.split("/")[-1]}
     per_algo = {}
-    print(f"| algo | seed | final champion test return | max test (biased upwards) | final CEM-mean | real frames on population eval | surrogate share | generations | wall time | commit |")
+    print(
+        "| algo | seed | final champion test return | max test (biased upwards) | final CEM-mean | real frames on population eval | surrogate share | generations | wall time | commit |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for algo in args.algos:
         done = [runs[algo][s] for s in sorted(runs[algo])]
@@ -52,9 +54,11 @@ def main(argv: list[str] | None = None) -> int:
         final = [r["final_test_return"] for r in done]
         for r in done:
             mu = r.get("final_mu_return")
-            print(f"| {algo} | {r['seed']} | {r['final_test_return']:.1f} | {r.get('max_test_return', r.get('best_test_return')):.1f} | "
-                  f"{'—' if mu is None else f'{mu:.1f}'} | {r['pop_frames']:,} | {r['surrogate_share']:.2f} | "
-                  f"{r['generations']} | {r['wall_time_s'] / 60:.1f} min | {r['commit'][:7]} |")
+            print(
+                f"| {algo} | {r['seed']} | {r['final_test_return']:.1f} | {r.get('max_test_return', r.get('best_test_return')):.1f} | "
+                f"{'—' if mu is None else f'{mu:.1f}'} | {r['pop_frames']:,} | {r['surrogate_share']:.2f} | "
+                f"{r['generations']} | {r['wall_time_s'] / 60:.1f} min | {r['commit'][:7]} |"
+            )
         per_algo[algo] = {
             "final_test_return": {"mean": statistics.fmean(final), "std": statistics.pstdev(final), "per_seed": final},
             "pop_frames_mean": statistics.fmean(r["pop_frames"] for r in done),
@@ -64,8 +68,10 @@ def main(argv: list[str] | None = None) -> int:
         }
     for algo, entry in per_algo.items():
         f = entry["final_test_return"]
-        print(f"{algo}: final champion test return {f['mean']:.1f} +- {f['std']:.1f} over seeds {entry['seeds_done']}, "
-              f"population frames {entry['pop_frames_mean']:,.0f}, wall {entry['wall_time_s_mean'] / 60:.1f} min")
+        print(
+            f"{algo}: final champion test return {f['mean']:.1f} +- {f['std']:.1f} over seeds {entry['seeds_done']}, "
+            f"population frames {entry['pop_frames_mean']:,.0f}, wall {entry['wall_time_s_mean'] / 60:.1f} min"
+        )
     first = next(iter(per_algo.values()))["final_test_return"]["mean"]
     payload = {
         "ratio": first / rand["mean"],

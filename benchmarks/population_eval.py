@@ -162,8 +162,13 @@ def two_process_ceiling(env_id: str, steps: int, repeats: int) -> dict:
         for p in ps:
             p.join()
         two.append(queue.get() + queue.get())
-    return {"one_process_steps_per_s": statistics.median(one), "two_processes_steps_per_s": statistics.median(two),
-            "two_over_one": statistics.median(b / a for a, b in zip(one, two)), "steps": steps, "repeats": repeats}
+    return {
+        "one_process_steps_per_s": statistics.median(one),
+        "two_processes_steps_per_s": statistics.median(two),
+        "two_over_one": statistics.median(b / a for a, b in zip(one, two)),
+        "steps": steps,
+        "repeats": repeats,
+    }
 
 
 def bench_env(env_id: str, calls: int, repeats: int, seed: int, device: torch.device) -> dict:
@@ -220,7 +225,9 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int, device: torch.de
                     results.append(r)
                 else:
                     a = results[-1]
-                    same_variants[name] &= bool(torch.equal(a.returns, r.returns) and (a.transitions == r.transitions).all())
+                    same_variants[name] &= bool(
+                        torch.equal(a.returns, r.returns) and (a.transitions == r.transitions).all()
+                    )
             t0 = time.perf_counter()
             s, ret, ln = plain_loop(gym_envs, nets, results[-1].seeds[:, 0].tolist())
             seconds["plain_gymnasium"] += time.perf_counter() - t0
@@ -228,8 +235,14 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int, device: torch.de
             rets.append(ret)
             lens.append(ln)
         for name in seconds:
-            runs[name].append({"steps": steps[name], "episodes": N * calls, "seconds": seconds[name],
-                               "steps_per_s": steps[name] / seconds[name]})
+            runs[name].append(
+                {
+                    "steps": steps[name],
+                    "episodes": N * calls,
+                    "seconds": seconds[name],
+                    "steps_per_s": steps[name] / seconds[name],
+                }
+            )
         first = first if first is not None else results[0]
         for r, ret, ln in zip(results, rets, lens):
             ours_ret = r.fitness.double().numpy()
@@ -267,11 +280,13 @@ def bench_env(env_id: str, calls: int, repeats: int, seed: int, device: torch.de
         "ours_over_naive_torchrl": med["ours"] / med["naive_torchrl"],
         "ours_over_plain_per_repeat": per_repeat_ratio,
         "mean_episode_length_ours": statistics.fmean(r["steps"] / r["episodes"] for r in runs["ours"]),
-        "mean_episode_length_naive_torchrl": statistics.fmean(r["steps"] / r["episodes"] for r in runs["naive_torchrl"]),
+        "mean_episode_length_naive_torchrl": statistics.fmean(
+            r["steps"] / r["episodes"] for r in runs["naive_torchrl"]
+        ),
         "same_returns": same,
         "same_returns_note": "plain loop on ours' episode seeds vs ours' fitness; long episodes can differ because "
-                             "the vmapped per-individual forward and net(obs) differ by ~1 ulp and the dynamics "
-                             "amplify it, see replay_check",
+        "the vmapped per-individual forward and net(obs) differ by ~1 ulp and the dynamics "
+        "amplify it, see replay_check",
         "replay_check": replay,
         "same_lengths": same_lengths,
         "max_abs_return_diff": max_diff,
@@ -286,9 +301,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="cpu", help="where ours' policy runs: cpu, cuda or auto (cuda if present)")
     parser.add_argument(
-        "--backend", choices=("core", "fast", "kernels"), default="fast",
+        "--backend",
+        choices=("core", "fast", "kernels"),
+        default="fast",
         help="the population's forward: core (torch.vmap), fast (torchrl_sc.fast: batched matmuls, the default "
-             "when enabled), kernels (fast with its C kernels)",
+        "when enabled), kernels (fast with its C kernels)",
     )
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -304,27 +321,32 @@ def main(argv: list[str] | None = None) -> int:
     out = {}
     for env_id, c in calls.items():
         res = bench_env(env_id, c, args.repeats, args.seed, device)
-        res["two_process_ceiling"] = two_process_ceiling(env_id, 2_000 if args.quick else 20_000, 1 if args.quick else 3)
+        res["two_process_ceiling"] = two_process_ceiling(
+            env_id, 2_000 if args.quick else 20_000, 1 if args.quick else 3
+        )
         out[env_id] = res
         m = res["steps_per_s"]
-        print(f"{env_id} (policy on {device}, {args.backend} backend): ours {m['ours']:.0f} steps/s, on SerialEnv {m['ours_serial_env']:.0f}, on ParallelEnv "
-              f"{m['ours_parallel_env']:.0f}, same transitions {res['variants_same_transitions_as_ours']}, plain gymnasium {m['plain_gymnasium']:.0f}, "
-              f"naive TorchRL {m['naive_torchrl']:.0f}; ours/plain {res['ours_over_plain_gymnasium']:.2f}, "
-              f"ours/naive {res['ours_over_naive_torchrl']:.2f}; mean episode length "
-              f"{res['mean_episode_length_ours']:.0f}; same returns {res['same_returns']}; raw env steps in two "
-              f"processes / one: {res['two_process_ceiling']['two_over_one']:.2f}", flush=True)
+        print(
+            f"{env_id} (policy on {device}, {args.backend} backend): ours {m['ours']:.0f} steps/s, on SerialEnv {m['ours_serial_env']:.0f}, on ParallelEnv "
+            f"{m['ours_parallel_env']:.0f}, same transitions {res['variants_same_transitions_as_ours']}, plain gymnasium {m['plain_gymnasium']:.0f}, "
+            f"naive TorchRL {m['naive_torchrl']:.0f}; ours/plain {res['ours_over_plain_gymnasium']:.2f}, "
+            f"ours/naive {res['ours_over_naive_torchrl']:.2f}; mean episode length "
+            f"{res['mean_episode_length_ours']:.0f}; same returns {res['same_returns']}; raw env steps in two "
+            f"processes / one: {res['two_process_ceiling']['two_over_one']:.2f}",
+            flush=True,
+        )
     payload = {
         "ratio": out["Hopper-v5"]["ours_over_plain_gymnasium"],
         "ratio_definition": "Hopper-v5, n=10 actors, 1 episode each: PopulationCollector.evaluate (in-process BatchedGymEnv, "
-                            "the default) env-steps/s / plain per-individual gymnasium loop env-steps/s (medians); target >= 1.5 on 2 cores",
+        "the default) env-steps/s / plain per-individual gymnasium loop env-steps/s (medians); target >= 1.5 on 2 cores",
         "ours_over_naive_torchrl_hopper": out["Hopper-v5"]["ours_over_naive_torchrl"],
         "halfcheetah_ours_over_plain_gymnasium": out["HalfCheetah-v5"]["ours_over_plain_gymnasium"],
         "halfcheetah_ours_over_naive_torchrl": out["HalfCheetah-v5"]["ours_over_naive_torchrl"],
         "note": "ours and the plain gymnasium loop run the same actors (same parameters: pop.individual(i).module) "
-                "and the plain loop resets each episode with the seed ours used (res.seeds), so the episodes "
-                "are the same; same_returns checks ours' fitness == the plain loop's return (atol 1e-3). The "
-                "naive TorchRL rollouts use the same actors but their own (seeded GymEnv) episodes. "
-                "Rates are steps actually taken / seconds; ours includes assembling the stored transitions.",
+        "and the plain loop resets each episode with the seed ours used (res.seeds), so the episodes "
+        "are the same; same_returns checks ours' fitness == the plain loop's return (atol 1e-3). The "
+        "naive TorchRL rollouts use the same actors but their own (seeded GymEnv) episodes. "
+        "Rates are steps actually taken / seconds; ours includes assembling the stored transitions.",
         "population_size": N,
         "trials": 1,
         "repeats": args.repeats,

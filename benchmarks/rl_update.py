@@ -160,8 +160,11 @@ def bench(kind: str, batch: int, n: int, repeats: int, data, critic: str) -> dic
     gen = torch.Generator().manual_seed(0)
     size = data["s"].shape[0]
     if kind == "ddpg":
-        agents = {"fast": DDPGAgent(OBS, ACT, critic=critic, fast=True), "core": DDPGAgent(OBS, ACT, critic=critic, fast=False),
-                  "compiled": DDPGAgent(OBS, ACT, critic=critic, fast=False, compile=True)}
+        agents = {
+            "fast": DDPGAgent(OBS, ACT, critic=critic, fast=True),
+            "core": DDPGAgent(OBS, ACT, critic=critic, fast=False),
+            "compiled": DDPGAgent(OBS, ACT, critic=critic, fast=False, compile=True),
+        }
         hand = HandDDPG(twin=False, policy_delay=1, tau=0.001, critic=critic)
     else:
         agents = {"fast": TD3Agent(OBS, ACT, fast=True), "core": TD3Agent(OBS, ACT, fast=False)}
@@ -172,6 +175,7 @@ def bench(kind: str, batch: int, n: int, repeats: int, data, critic: str) -> dic
         def step():
             idx = torch.randint(size, (batch,), generator=gen)
             agent.update(td_batch(data, idx))
+
         return step
 
     def hand_step():
@@ -186,16 +190,23 @@ def bench(kind: str, batch: int, n: int, repeats: int, data, critic: str) -> dic
     names = list(steps)
     rates: dict[str, list[float]] = {name: [] for name in names}
     for i in range(repeats):
-        for name in names[i % len(names):] + names[: i % len(names)]:  # rotated order
+        for name in names[i % len(names) :] + names[: i % len(names)]:  # rotated order
             rates[name].append(time_updates(steps[name], n))
 
     def paired(a: str, b: str) -> float:
         return statistics.median(x / y for x, y in zip(rates[a], rates[b]))
 
     med = {name: statistics.median(r) for name, r in rates.items()}
-    out = {"paired_ratios": {f"{a}/{b}": paired(a, b) for a, b in itertools.permutations(names, 2)
-                             if a != "hand" and (b in ("core", "hand") or a == "fast")},
-           "updates_per_s": med, "runs": rates, "warmup_s": warmup_s}
+    out = {
+        "paired_ratios": {
+            f"{a}/{b}": paired(a, b)
+            for a, b in itertools.permutations(names, 2)
+            if a != "hand" and (b in ("core", "hand") or a == "fast")
+        },
+        "updates_per_s": med,
+        "runs": rates,
+        "warmup_s": warmup_s,
+    }
     out["ratio"] = out["paired_ratios"]["fast/compiled" if "compiled" in names else "fast/core"]
     return out
 
@@ -204,7 +215,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--critic", choices=["authors", "text"], default="authors", help="DDPG's critic (TD3: always text)")
+    parser.add_argument(
+        "--critic", choices=["authors", "text"], default="authors", help="DDPG's critic (TD3: always text)"
+    )
     parser.add_argument("--kernels", action="store_true", help="the fast path with the fast backend's C kernels")
     args = parser.parse_args(argv)
     torchrl_sc.fast.enable(kernels=args.kernels)
@@ -219,13 +232,15 @@ def main(argv: list[str] | None = None) -> int:
         res = bench(kind, batch, n, repeats, data, critic)
         flops = update_flops(batch, twin, actor_step, critic)
         bound = gemm * 1e9 / flops
-        res.update({
-            "critic": critic,
-            "batch": batch,
-            "mflop_per_update": flops / 1e6,
-            "gemm_bound_updates_per_s": bound,
-            "fraction_of_gemm_bound": {name: rate / bound for name, rate in res["updates_per_s"].items()},
-        })
+        res.update(
+            {
+                "critic": critic,
+                "batch": batch,
+                "mflop_per_update": flops / 1e6,
+                "gemm_bound_updates_per_s": bound,
+                "fraction_of_gemm_bound": {name: rate / bound for name, rate in res["updates_per_s"].items()},
+            }
+        )
         out[kind] = res
         rates = ", ".join(f"{name} {rate:.0f}/s" for name, rate in res["updates_per_s"].items())
         ratios = ", ".join(f"{k} {v:.2f}" for k, v in res["paired_ratios"].items())
@@ -233,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
     payload = {
         "ratio": out["ddpg"]["ratio"],
         "ratio_definition": f"DDPG updates/s of the fast backend / of torch.compile of the core TorchRL update (same nets: "
-                            f"the {args.critic} critic; batch 128), median over repeats of the ratio within a repeat",
+        f"the {args.critic} critic; batch 128), median over repeats of the ratio within a repeat",
         "critic": args.critic,
         "kernels": args.kernels,
         "td3_ratio": out["td3"]["ratio"],

@@ -83,7 +83,9 @@ def executed_flops(n: int, k: int, obs: int, act: int, critic: str) -> float:
 
 
 @torch.no_grad()
-def per_actor_loop(pop: Population, critic, states: torch.Tensor, dtype: torch.dtype | None, batch: int = 1024) -> torch.Tensor:
+def per_actor_loop(
+    pop: Population, critic, states: torch.Tensor, dtype: torch.dtype | None, batch: int = 1024
+) -> torch.Tensor:
     """The SERL scripts' surrogate: for each actor, Q over the states in 1,024-batches."""
     actors = [pop.individual(i).module for i in range(len(pop))]
     ctx = torch.autocast("cpu", dtype=dtype) if dtype is not None else torch.autocast("cpu", enabled=False)
@@ -147,8 +149,10 @@ def core_paths(critic, pop: Population, states: torch.Tensor, k: int):
     n, chunk = len(pop), core.chunk_size
 
     def values(obs: torch.Tensor) -> torch.Tensor:
-        td = TensorDict({"observation": obs.expand(n, *obs.shape), "action": policy(obs.expand(n, *obs.shape))},
-                        batch_size=[n, obs.shape[0]])
+        td = TensorDict(
+            {"observation": obs.expand(n, *obs.shape), "action": policy(obs.expand(n, *obs.shape))},
+            batch_size=[n, obs.shape[0]],
+        )
         return critic(td).get("state_action_value").reshape(n, -1).sum(1)
 
     compiled_values = torch.compile(values, dynamic=False)
@@ -185,8 +189,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--train-updates", type=int, default=3000)
     parser.add_argument("--critic", choices=["authors", "text"], default="authors")
     parser.add_argument("--kernels", action="store_true", help="the fast path with the fast backend's C kernels")
-    parser.add_argument("--dtypes", default="fp32,bf16",
-                        help="comma-separated subset of fp32,bf16 (bf16 is slow without hardware support)")
+    parser.add_argument(
+        "--dtypes",
+        default="fp32,bf16",
+        help="comma-separated subset of fp32,bf16 (bf16 is slow without hardware support)",
+    )
     args = parser.parse_args(argv)
     dtypes = [d.strip() for d in args.dtypes.split(",") if d.strip()]
     if not dtypes or any(d not in DTYPES for d in dtypes):
@@ -198,8 +205,12 @@ def main(argv: list[str] | None = None) -> int:
     ns = [10] if args.quick else [10, 20]
     ks = [5_000] if args.quick else [5_000, 50_000]
     repeats = 1 if args.quick else args.repeats
-    gemm = {d: statistics.median(gemm_gflops(DTYPES[d] or torch.float32, repeats=10 if d == "fp32" else 1)
-                                 for _ in range(3)) for d in dtypes}
+    gemm = {
+        d: statistics.median(
+            gemm_gflops(DTYPES[d] or torch.float32, repeats=10 if d == "fp32" else 1) for _ in range(3)
+        )
+        for d in dtypes
+    }
     cases = []
     for env in envs:
         obs, act = DIMS[env]
@@ -208,10 +219,15 @@ def main(argv: list[str] | None = None) -> int:
             pop = Population.from_factory(lambda: make_actor(obs, act), n)
             for k in ks:
                 states = torch.randn(k, obs)
-                row = {"env": env, "n": n, "k": k, "gflop": flops(n, k, obs, act, args.critic) / 1e9,
-                       "executed_gflop": executed_flops(n, k, obs, act, args.critic) / 1e9}
+                row = {
+                    "env": env,
+                    "n": n,
+                    "k": k,
+                    "gflop": flops(n, k, obs, act, args.critic) / 1e9,
+                    "executed_gflop": executed_flops(n, k, obs, act, args.critic) / 1e9,
+                }
                 with backend(False):
-                    core, compiled = core_paths(critic, pop, states, k)
+                    _core, compiled = core_paths(critic, pop, states, k)
                 for name in dtypes:
                     dtype = DTYPES[name]
                     ours = CriticFitness(critic, k=k, dtype=dtype)
@@ -222,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
                     t_loop, f_loop = timed(lambda: per_actor_loop(pop, critic, states, dtype), repeats)
                     with backend(False):
                         t_core, f_core = timed(lambda: core_d.evaluate(pop, states=states), repeats)
-                        t_comp, f_comp = timed(compiled, repeats) if dtype is None else (float("nan"), f_core)
+                        t_comp, _f_comp = timed(compiled, repeats) if dtype is None else (float("nan"), f_core)
                     row[name] = {
                         "ours_s": t_ours,
                         "core_s": t_core,
@@ -235,16 +251,24 @@ def main(argv: list[str] | None = None) -> int:
                         "gemm_bound_s": row["gflop"] / statistics.median(rates),
                         "ours_fraction_of_gemm": statistics.median(fractions),
                         "ours_fraction_of_gemm_per_repeat": fractions,
-                        "ours_fraction_of_gemm_executed": statistics.median(fractions) * row["executed_gflop"] / row["gflop"],
+                        "ours_fraction_of_gemm_executed": statistics.median(fractions)
+                        * row["executed_gflop"]
+                        / row["gflop"],
                         "speedup_vs_loop": t_loop / t_ours,
                         "max_abs_diff_vs_loop": float((f_ours - f_loop).abs().max()),
                         "max_abs_diff_vs_core": float((f_ours - f_core).abs().max()),
                         "spearman_vs_core": spearman(f_ours, f_core),
                     }
-                print(f"{env} n={n} k={k}: " + "; ".join(
-                    f"{d} fast {row[d]['ours_s']:.3f}s core {row[d]['core_s']:.3f}s compiled {row[d]['compiled_s']:.3f}s "
-                    f"loop {row[d]['loop_1024_s']:.3f}s "
-                    f"({row[d]['ours_fraction_of_gemm']:.0%} of {d} GEMM)" for d in dtypes), flush=True)
+                print(
+                    f"{env} n={n} k={k}: "
+                    + "; ".join(
+                        f"{d} fast {row[d]['ours_s']:.3f}s core {row[d]['core_s']:.3f}s compiled {row[d]['compiled_s']:.3f}s "
+                        f"loop {row[d]['loop_1024_s']:.3f}s "
+                        f"({row[d]['ours_fraction_of_gemm']:.0%} of {d} GEMM)"
+                        for d in dtypes
+                    ),
+                    flush=True,
+                )
                 cases.append(row)
 
     rho = None
@@ -259,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
     payload = {
         "ratio": headline[main_dtype]["fast_vs_compiled"],
         "ratio_definition": f"{main_dtype} CriticFitness time of torch.compile of the core's chunk / of the fast backend, "
-                            f"{args.critic} critic ({headline['env']}, n={headline['n']}, k={headline['k']})",
+        f"{args.critic} critic ({headline['env']}, n={headline['n']}, k={headline['k']})",
         "fast_vs_core": {d: headline[d]["fast_vs_core"] for d in dtypes},
         "compiled_vs_core": headline[main_dtype]["compiled_vs_core"],
         "fraction_of_gemm": headline[main_dtype]["ours_fraction_of_gemm"],
@@ -272,8 +296,13 @@ def main(argv: list[str] | None = None) -> int:
         "speedup_vs_loop_min": {d: min(r[d]["speedup_vs_loop"] for r in cases) for d in dtypes},
         "bf16_vs_fp32_spearman": rho,
         "native_kernels": native.available(),
-        "spearman_setup": None if rho is None else {
-            "critic_updates": 200 if args.quick else args.train_updates, "actors": len(pop), "states": states.shape[0]},
+        "spearman_setup": None
+        if rho is None
+        else {
+            "critic_updates": 200 if args.quick else args.train_updates,
+            "actors": len(pop),
+            "states": states.shape[0],
+        },
         "gemm_gflops_at_start": gemm,
         "repeats": repeats,
         "cases": cases,

@@ -10,7 +10,6 @@ them. Run it with
 
 import sys
 
-
 import torch
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.trainers import ReplayBufferTrainer
@@ -86,5 +85,7 @@ if "--erl" not in sys.argv:
     IndividualControl(alpha=1.0, sigma=0.01, k=50_000).register(trainer)
 
 trainer.train()
-print(f"generations {state.generation}, frames {trainer.collected_frames}, "
-      f"final score {tests.final_score:.1f} (mean of the last champion tests)")
+print(
+    f"generations {state.generation}, frames {trainer.collected_frames}, "
+    f"final score {tests.final_score:.1f} (mean of the last champion tests)"
+)

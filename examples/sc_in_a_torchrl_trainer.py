@@ -50,9 +50,15 @@ explore = TensorDictSequential(actor, AdditiveGaussianModule(spec=env.action_spe
 collector = Collector(env, explore, frames_per_batch=200, total_frames=-1, auto_register_policy_transforms=True)
 buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(1_000_000))
 trainer = Trainer(
-    collector=collector, total_frames=FRAMES, frame_skip=1, optim_steps_per_batch=64, loss_module=loss,
-    optimizer=torch.optim.Adam(loss.parameters(), lr=1e-3), optimization_stepper=DefaultOptimizationStepper(),
-    replay_buffer=buffer, progress_bar=False,
+    collector=collector,
+    total_frames=FRAMES,
+    frame_skip=1,
+    optim_steps_per_batch=64,
+    loss_module=loss,
+    optimizer=torch.optim.Adam(loss.parameters(), lr=1e-3),
+    optimization_stepper=DefaultOptimizationStepper(),
+    replay_buffer=buffer,
+    progress_bar=False,
 )
 trainer.register_op("post_optim", SoftUpdate(loss, tau=0.005).step)
 
@@ -60,7 +66,9 @@ trainer.register_op("post_optim", SoftUpdate(loss, tau=0.005).step)
 state = GenerationState()
 population = Population.from_factory(lambda: make_actor(11, 3), N)
 # 1. rank the population (before the buffer's extend, so its episodes are stored) and evolve it
-EvolutionHook(state, population, ERLGeneticAlgorithm(N, 0.3), evaluator=PopulationCollector(ENV, seed=0)).register(trainer)
+EvolutionHook(state, population, ERLGeneticAlgorithm(N, 0.3), evaluator=PopulationCollector(ENV, seed=0)).register(
+    trainer
+)
 rb = ReplayBufferTrainer(buffer, batch_size=128)
 trainer.register_op("batch_process", rb.extend)
 trainer.register_op("process_optim_batch", rb.sample)
@@ -77,7 +85,9 @@ if "--erl" not in sys.argv:
     control.register(trainer)
 
 trainer.train()
-summary = f"generations {state.generation}, frames {trainer.collected_frames}, best real fitness {state.champion_fitness:.1f}"
+summary = (
+    f"generations {state.generation}, frames {trainer.collected_frames}, best real fitness {state.champion_fitness:.1f}"
+)
 if control is not None:
     summary += f", surrogate generations {control.surrogate_generations}, last Spearman {control.last_spearman:.2f}"
 print(summary)

@@ -17,8 +17,17 @@ from torchrl_sc import GenerationControl, IndividualControl, make_cemrl_trainer,
 
 def short(make):
     # a small, fast budget: 4 actors, one episode each, few updates per frame
-    return make(env="Hopper-v5", frames=2_000, pop_size=4, trials=1, batch_size=64,
-                learning_starts=500, updates_per_frame=0.5, test_episodes=2, progress_bar=False)
+    return make(
+        env="Hopper-v5",
+        frames=2_000,
+        pop_size=4,
+        trials=1,
+        batch_size=64,
+        learning_starts=500,
+        updates_per_frame=0.5,
+        test_episodes=2,
+        progress_bar=False,
+    )
 
 
 def main(argv: list[str]) -> None:
@@ -34,10 +43,12 @@ def main(argv: list[str]) -> None:
             control = IndividualControl(alpha=1.0, sigma=0.01, candidates=candidates, min_real_buffer=500, seed=0)
         control.register(trainer)
         trainer.train()
-        print(f"S{name}-{'G' if generation else 'I'}: {trainer.state.generation} generations, "
-              f"{trainer.collected_frames} frames, surrogate generations {control.surrogate_generations}, "
-              f"preselections {getattr(control, 'preselections', 0)}, last Spearman {control.last_spearman:.2f}, "
-              f"final score {trainer.test_hook.final_score:.1f}")
+        print(
+            f"S{name}-{'G' if generation else 'I'}: {trainer.state.generation} generations, "
+            f"{trainer.collected_frames} frames, surrogate generations {control.surrogate_generations}, "
+            f"preselections {getattr(control, 'preselections', 0)}, last Spearman {control.last_spearman:.2f}, "
+            f"final score {trainer.test_hook.final_score:.1f}"
+        )
 
 
 if __name__ == "__main__":

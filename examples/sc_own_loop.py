@@ -29,8 +29,14 @@ agent = DDPGAgent(OBS, ACT)
 buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(100_000), batch_size=128)
 collector = PopulationCollector("Hopper-v5", seed=0)
 ga = ERLGeneticAlgorithm(N, 0.3)
-ic = IndividualControl(alpha=1.0, sigma=0.01, critic_fitness=CriticFitness(agent.critic, buffer, k=5_000),
-                       actor=pop, rl_actor=agent.actor, min_real_buffer=500)
+ic = IndividualControl(
+    alpha=1.0,
+    sigma=0.01,
+    critic_fitness=CriticFitness(agent.critic, buffer, k=5_000),
+    actor=pop,
+    rl_actor=agent.actor,
+    min_real_buffer=500,
+)
 
 elite = None  # the best actor of the latest real evaluation
 for generation in range(6):
@@ -38,14 +44,16 @@ for generation in range(6):
         # Alg. 3: candidates around the RL actor, surrogate preselection, the elite kept
         td = ic(population_td(pop), elite=elite)  # a TensorDict module: population in, preselected out
         pop = pop.with_params(td["params"])
-        print(f"  preselected: surrogate fitness {td['surrogate_fitness'].numpy().round(2)}, "
-              f"{int(td['candidate'].sum())} of {len(ic.last_preselection.candidates)} candidates kept")
-    res = collector.evaluate(pop, trials=1)          # real fitness of the n individuals
+        print(
+            f"  preselected: surrogate fitness {td['surrogate_fitness'].numpy().round(2)}, "
+            f"{int(td['candidate'].sum())} of {len(ic.last_preselection.candidates)} candidates kept"
+        )
+    res = collector.evaluate(pop, trials=1)  # real fitness of the n individuals
     elite = pop[[int(res.fitness.argmax())]]
     buffer.extend(res.transitions)
     explore = collector.rollout(agent.actor, 1, noise=OUNoise(ACT))
     buffer.extend(explore.transitions)
-    ga.step(pop, res.fitness)                        # the GA, unchanged
-    for _ in range(res.frames + explore.frames):     # ERL: one update per frame
+    ga.step(pop, res.fitness)  # the GA, unchanged
+    for _ in range(res.frames + explore.frames):  # ERL: one update per frame
         agent.update(buffer.sample())
     print(f"generation {generation}: best real fitness {float(res.fitness.max()):.1f}, buffer {len(buffer)}")

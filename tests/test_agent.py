@@ -62,5 +62,7 @@ def test_compiled_ddpg_update_matches_eager():
         a = eager.update(batch.clone())
         b = fast.update(batch.clone())
         torch.testing.assert_close(a["loss_value"], b["loss_value"], rtol=1e-4, atol=1e-5)
-    for x, y in zip(eager.loss.actor_network_params.values(True, True), fast.loss.actor_network_params.values(True, True)):
+    for x, y in zip(
+        eager.loss.actor_network_params.values(True, True), fast.loss.actor_network_params.values(True, True)
+    ):
         torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-6)

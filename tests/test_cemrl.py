@@ -34,7 +34,9 @@ def test_sep_cem_update_matches_a_hand_computation():
 
 
 def test_sep_cem_variance_never_falls_below_its_floor():
-    cem = SepCEM(torch.zeros(3), population_size=6, damp=1e-3, damp_limit=1e-5, generator=torch.Generator().manual_seed(0))
+    cem = SepCEM(
+        torch.zeros(3), population_size=6, damp=1e-3, damp_limit=1e-5, generator=torch.Generator().manual_seed(0)
+    )
     for _ in range(300):
         x = cem.mu.expand(6, 3).clone()  # no spread at all: only the damping is left
         cem.tell(x, torch.arange(6.0))
@@ -54,11 +56,17 @@ def test_sep_cem_antithetic_samples_and_step_on_a_population():
 
 
 def _batch(n=8, obs=11, act=3):
-    return TensorDict({
-        "observation": torch.randn(n, obs), "action": torch.rand(n, act) * 2 - 1,
-        ("next", "observation"): torch.randn(n, obs), ("next", "reward"): torch.randn(n, 1),
-        ("next", "done"): torch.zeros(n, 1, dtype=torch.bool),
-        ("next", "terminated"): torch.zeros(n, 1, dtype=torch.bool)}, batch_size=[n])
+    return TensorDict(
+        {
+            "observation": torch.randn(n, obs),
+            "action": torch.rand(n, act) * 2 - 1,
+            ("next", "observation"): torch.randn(n, obs),
+            ("next", "reward"): torch.randn(n, 1),
+            ("next", "done"): torch.zeros(n, 1, dtype=torch.bool),
+            ("next", "terminated"): torch.zeros(n, 1, dtype=torch.bool),
+        },
+        batch_size=[n],
+    )
 
 
 def _snap(td):
@@ -132,15 +140,27 @@ def test_batched_actor_steps_equal_one_actor_at_a_time():
 
 
 # few updates per frame keep these end-to-end runs short: a good Hopper generation is long
-TINY = dict(env="Hopper-v5", frames=800, pop_size=4, batch_size=32, learning_starts=0, test_episodes=1,
-            progress_bar=False, updates_per_frame=0.25)
+TINY = dict(
+    env="Hopper-v5",
+    frames=800,
+    pop_size=4,
+    batch_size=32,
+    learning_starts=0,
+    test_episodes=1,
+    progress_bar=False,
+    updates_per_frame=0.25,
+)
 
 
 def test_cemrl_generation_schedule():
     trainer = make_cemrl_trainer(**TINY, seed=1)
     rows = []
-    trainer.register_op("post_steps_log", lambda batch: rows.append(
-        (batch.numel(), trainer.updates_this_generation, list(trainer.optimization_stepper.target_switches))))
+    trainer.register_op(
+        "post_steps_log",
+        lambda batch: rows.append(
+            (batch.numel(), trainer.updates_this_generation, list(trainer.optimization_stepper.target_switches))
+        ),
+    )
     trainer.train()
     assert trainer.cem_actor_steps.actor_steps == trainer.updates_done
     for frames, updates, switches in rows:

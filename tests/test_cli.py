@@ -25,7 +25,9 @@ def test_help_documents_every_option(capsys):
 
 
 def test_console_script_help():
-    proc = subprocess.run([sys.executable, "-m", "torchrl_sc.cli", "--help"], capture_output=True, text=True, check=False)
+    proc = subprocess.run(
+        [sys.executable, "-m", "torchrl_sc.cli", "--help"], capture_output=True, text=True, check=False
+    )
     assert proc.returncode == 0 and "algo=" in proc.stdout
 
 
@@ -68,7 +70,9 @@ def test_bad_values_fail_with_one_line_and_write_nothing(tmp_path, capsys, overr
 
 
 def test_overrides_parse_types():
-    cfg = parse_overrides(["frames=1e4", "layer_norm=false", "trials=none", "actor_lr=1e-4", "sc.x=0.3", "sc.candidates=best"])
+    cfg = parse_overrides(
+        ["frames=1e4", "layer_norm=false", "trials=none", "actor_lr=1e-4", "sc.x=0.3", "sc.candidates=best"]
+    )
     assert cfg.frames == 10_000 and cfg.layer_norm is False and cfg.trials is None and cfg.actor_lr == 1e-4
     assert cfg.sc.x == 0.3 and cfg.sc.candidates == "best"
     assert TrainConfig(env="Swimmer-v5").resolved().sc.candidates == "best"  # Appendix B
@@ -80,8 +84,21 @@ def test_overrides_parse_types():
 
 def test_train_writes_logs_and_summary(tmp_path, capsys):
     log_dir = tmp_path / "runs"
-    rc = main(["train", "algo=erl", "frames=600", "pop_size=3", "trials=1", "batch_size=32", "learning_starts=0",
-               "test_episodes=1", "progress_bar=false", f"log_dir={log_dir}", "seed=2"])
+    rc = main(
+        [
+            "train",
+            "algo=erl",
+            "frames=600",
+            "pop_size=3",
+            "trials=1",
+            "batch_size=32",
+            "learning_starts=0",
+            "test_episodes=1",
+            "progress_bar=false",
+            f"log_dir={log_dir}",
+            "seed=2",
+        ]
+    )
     out = capsys.readouterr().out
     assert rc == 0
     (run_dir,) = list(log_dir.iterdir())
@@ -90,7 +107,7 @@ def test_train_writes_logs_and_summary(tmp_path, capsys):
     assert summary["frames"] >= 600 and summary["generations"] >= 1
     assert summary["final_score"] is not None
     assert "final score" in out and "frames/s" in out
-    rows = list(csv.DictReader(open(run_dir / "progress.csv")))
+    rows = list(csv.DictReader((run_dir / "progress.csv").read_text().splitlines()))
     assert len(rows) == summary["generations"]
     assert int(rows[-1]["frames"]) == summary["frames"]
     scalars = run_dir / "scalars"
@@ -103,8 +120,22 @@ def test_train_writes_logs_and_summary(tmp_path, capsys):
 @pytest.mark.parametrize("algo", ["serl-g", "serl-i"])
 def test_sc_algos_run_from_the_cli(tmp_path, capsys, algo):
     log_dir = tmp_path / "runs"
-    rc = main(["train", f"algo={algo}", "frames=1500", "pop_size=3", "trials=1", "batch_size=32", "learning_starts=0",
-               "test_episodes=1", "progress_bar=false", f"log_dir={log_dir}", "sc.min_real_buffer=200", "sc.x=0.5"])
+    rc = main(
+        [
+            "train",
+            f"algo={algo}",
+            "frames=1500",
+            "pop_size=3",
+            "trials=1",
+            "batch_size=32",
+            "learning_starts=0",
+            "test_episodes=1",
+            "progress_bar=false",
+            f"log_dir={log_dir}",
+            "sc.min_real_buffer=200",
+            "sc.x=0.5",
+        ]
+    )
     assert rc == 0
     (run_dir,) = list(log_dir.iterdir())
     assert (run_dir / "scalars" / "sc" / "real_frames_saved.csv").exists()
@@ -114,9 +145,24 @@ def test_sc_algos_run_from_the_cli(tmp_path, capsys, algo):
 @pytest.mark.parametrize("algo", ["pderl", "spderl-g", "spderl-i", "cemrl", "scemrl-g", "scemrl-i", "td3", "cem"])
 def test_every_issue4_algo_runs_from_the_cli(tmp_path, algo):
     log_dir = tmp_path / "runs"
-    rc = main(["train", f"algo={algo}", "frames=500", "pop_size=4", "trials=1", "batch_size=32", "learning_starts=0",
-               "updates_per_frame=0.25", "test_episodes=1", "progress_bar=false", f"log_dir={log_dir}",
-               "sc.min_real_buffer=150", "sc.x=0.5", "seed=1"])
+    rc = main(
+        [
+            "train",
+            f"algo={algo}",
+            "frames=500",
+            "pop_size=4",
+            "trials=1",
+            "batch_size=32",
+            "learning_starts=0",
+            "updates_per_frame=0.25",
+            "test_episodes=1",
+            "progress_bar=false",
+            f"log_dir={log_dir}",
+            "sc.min_real_buffer=150",
+            "sc.x=0.5",
+            "seed=1",
+        ]
+    )
     assert rc == 0
     (run_dir,) = list(log_dir.iterdir())
     assert run_dir.name.startswith(f"Hopper-v5__{algo}__1__")
@@ -136,7 +182,13 @@ def test_every_issue4_algo_runs_from_the_cli(tmp_path, algo):
 def test_family_defaults_resolve_per_algorithm():
     # the authors' critic for ERL / PDERL (what produced the paper's numbers), CEM-RL's text critic
     assert [TrainConfig(algo=a).resolved().critic for a in ("erl", "serl-g", "spderl-i", "ddpg", "cemrl", "td3")] == [
-        "authors", "authors", "authors", "authors", "text", "text"]
+        "authors",
+        "authors",
+        "authors",
+        "authors",
+        "text",
+        "text",
+    ]
     assert TrainConfig(algo="serl-i", critic="text").resolved().critic == "text"
     assert TrainConfig(algo="pderl").resolved().trials == 3  # Table 3, PDERL column (Hopper)
     assert TrainConfig(algo="erl").resolved().trials == 5
@@ -147,7 +199,7 @@ def test_family_defaults_resolve_per_algorithm():
         parse_overrides(["algo=scemrl-i", "sc.candidates=best"]).validate()
     with pytest.raises(ConfigError, match=r"cem.grad_actors: must be an integer in \[0, pop_size=10\)"):
         parse_overrides(["algo=cemrl", "cem.grad_actors=10"]).validate()
-    with pytest.raises(ConfigError, match="pderl.memory: must be an integer >= 2"):
+    with pytest.raises(ConfigError, match=r"pderl\.memory: must be an integer >= 2"):
         parse_overrides(["algo=pderl", "pderl.memory=1"]).validate()
 
 

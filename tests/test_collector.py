@@ -35,9 +35,7 @@ def test_fitness_equals_plain_gymnasium_rollout(env_id):
     pop = Population.from_factory(lambda: make_actor(obs_dim, act_dim), 3)
     # Swimmer never terminates: cap its episodes (TimeLimit truncation) to keep this short
     kwargs = {"max_episode_steps": 60} if env_id == "Swimmer-v5" else {}
-    collector = PopulationCollector(
-        lambda b: BatchedGymEnv(env_id, b, env_fn=lambda i: gym.make(i, **kwargs)), seed=11
-    )
+    collector = PopulationCollector(lambda b: BatchedGymEnv(env_id, b, env_fn=lambda i: gym.make(i, **kwargs)), seed=11)
     res = collector.evaluate(pop, trials=2)
     for i in range(3):
         net = pop.individual(i).module
@@ -54,7 +52,15 @@ def test_frames_are_counted_and_test_episodes_are_not():
     res = collector.evaluate(pop, trials=2)
     assert res.frames == int(res.lengths.sum()) == res.transitions.numel() == collector.frames
     keys = set(res.transitions.keys(True, True))
-    assert {"observation", "action", ("next", "observation"), ("next", "reward"), ("next", "terminated"), ("next", "truncated"), ("next", "done")} <= keys
+    assert {
+        "observation",
+        "action",
+        ("next", "observation"),
+        ("next", "reward"),
+        ("next", "terminated"),
+        ("next", "truncated"),
+        ("next", "done"),
+    } <= keys
     # each episode ends with exactly one done transition
     assert int(res.transitions["next", "done"].sum()) == 6
     test = collector.evaluate(pop, trials=2, store=False)
@@ -158,7 +164,9 @@ def test_the_policy_is_built_once_when_no_slot_changes_individual(monkeypatch):
     pop = Population.from_factory(lambda: make_actor(11, 3), 5)
     builds = []
     real = Population.batched_policy
-    monkeypatch.setattr(Population, "batched_policy", lambda self, index=None: builds.append(index) or real(self, index))
+    monkeypatch.setattr(
+        Population, "batched_policy", lambda self, index=None: builds.append(index) or real(self, index)
+    )
     collector = PopulationCollector("Hopper-v5", seed=1)
     res = collector.evaluate(pop, trials=1)
     assert len(builds) == 1 and res.lengths.min() < res.lengths.max()  # episodes did end at different steps

@@ -137,10 +137,15 @@ def test_actions_are_mapped_onto_the_env_bounds(torchrl_path):
     action stays the actor's); Hopper's are [-1, 1]: the env gets the actor's action as is."""
     for env_id, obs_dim, half in (("Pendulum-v1", 3, 2.0), ("Hopper-v5", 11, 1.0)):
         log: list = []
+
         def make(env_id=env_id, log=log):
             return _Recorder(gym.make(env_id), log)
 
-        env = SerialEnv(1, lambda: GymWrapper(make())) if torchrl_path else BatchedGymEnv(env_id, 1, env_fn=lambda i: make())
+        env = (
+            SerialEnv(1, lambda: GymWrapper(make()))
+            if torchrl_path
+            else BatchedGymEnv(env_id, 1, env_fn=lambda i: make())
+        )
         w = torch.randn(obs_dim, 1 if half == 2.0 else 3, generator=torch.Generator().manual_seed(0))
         out = PopulationCollector(env, seed=0).rollout(lambda obs, w=w: torch.tanh(5 * obs @ w), 1)
         stored = out.transitions["action"].numpy()

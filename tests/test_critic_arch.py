@@ -38,11 +38,16 @@ def test_authors_critic_has_the_authors_layers_and_scaled_output():
     assert list(critic.in_keys) == ["observation", "action"] and list(critic.out_keys) == ["state_action_value"]
     shapes = {name: tuple(p.shape) for name, p in net.named_parameters()}
     assert shapes == {
-        "state_embed.weight": (200, OBS), "state_embed.bias": (200,),
-        "action_embed.weight": (200, ACT), "action_embed.bias": (200,),
-        "hidden.weight": (300, 400), "hidden.bias": (300,),
-        "norm.weight": (300,), "norm.bias": (300,),
-        "out.weight": (1, 300), "out.bias": (1,),
+        "state_embed.weight": (200, OBS),
+        "state_embed.bias": (200,),
+        "action_embed.weight": (200, ACT),
+        "action_embed.bias": (200,),
+        "hidden.weight": (300, 400),
+        "hidden.bias": (300,),
+        "norm.weight": (300,),
+        "norm.bias": (300,),
+        "out.weight": (1, 300),
+        "out.bias": (1,),
     }
     assert isinstance(net.norm, nn.LayerNorm) and net.norm.normalized_shape == (300,)
     # out layer x 0.1 at init: PyTorch's bound 1/sqrt(300), scaled
@@ -59,8 +64,13 @@ def test_two_stream_forward_is_the_hand_computation():
     net = make_critic(OBS, ACT).module
     _randomize_norm(net, 0)
     s, a = torch.randn(7, OBS), torch.randn(7, ACT)
-    h = torch.cat([F.elu(s @ net.state_embed.weight.T + net.state_embed.bias),
-                   F.elu(a @ net.action_embed.weight.T + net.action_embed.bias)], -1)
+    h = torch.cat(
+        [
+            F.elu(s @ net.state_embed.weight.T + net.state_embed.bias),
+            F.elu(a @ net.action_embed.weight.T + net.action_embed.bias),
+        ],
+        -1,
+    )
     z = h @ net.hidden.weight.T + net.hidden.bias
     z = (z - z.mean(-1, keepdim=True)) / torch.sqrt(z.var(-1, unbiased=False, keepdim=True) + 1e-5)
     z = F.elu(z * net.norm.weight + net.norm.bias)
@@ -90,5 +100,5 @@ def test_flops_are_table_6s():
     assert forward_flops(make_critic(11, 3)) == 246_200  # Hopper
     assert forward_flops(make_critic(17, 6, arch="text")) == 259_000
     assert (backward_flops(make_actor(17, 6)), backward_flops(make_critic(17, 6))) == (22_272, 499_600)
-    with pytest.raises(TypeError, match="network must be an nn.Module"):
+    with pytest.raises(TypeError, match=r"network must be an nn\.Module"):
         forward_flops("critic")

@@ -68,14 +68,23 @@ class _CatSequential(nn.Sequential):
 
 
 def _ln_sequential_critic() -> ValueOperator:
-    net = _CatSequential(nn.Linear(OBS + ACT, 40), nn.LayerNorm(40), nn.ELU(), nn.Linear(40, 24), nn.LayerNorm(24),
-                         nn.Tanh(), nn.Linear(24, 1))
+    net = _CatSequential(
+        nn.Linear(OBS + ACT, 40),
+        nn.LayerNorm(40),
+        nn.ELU(),
+        nn.Linear(40, 24),
+        nn.LayerNorm(24),
+        nn.Tanh(),
+        nn.Linear(24, 1),
+    )
     return ValueOperator(net, in_keys=["observation", "action"])
 
 
 CRITICS = {
     "authors": lambda: make_critic(OBS, ACT),
-    "authors_no_norm": lambda: ValueOperator(TwoStreamCritic(OBS, ACT, layer_norm=False), in_keys=["observation", "action"]),
+    "authors_no_norm": lambda: ValueOperator(
+        TwoStreamCritic(OBS, ACT, layer_norm=False), in_keys=["observation", "action"]
+    ),
     "sequential_norm": _ln_sequential_critic,
 }
 
@@ -98,19 +107,21 @@ def test_kernel_matches_autograd_on_selected_rows_and_columns(name):
     # weight gradients from the first b rows, for exactly the critic's own parameters
     keys = [key for layer in kernel.layers for key in layer.param_keys()]
     assert sorted(keys) == sorted(params.keys(True, True))  # every parameter, once (all have biases)
-    grads, grad_x = kernel.backward(weights, cache, grad_q, weight_rows=b, input_rows=slice(b, None),
-                                    input_cols=slice(OBS, None))
+    grads, grad_x = kernel.backward(
+        weights, cache, grad_q, weight_rows=b, input_rows=slice(b, None), input_cols=slice(OBS, None)
+    )
     ref_w = torch.autograd.grad((qr[:b] * grad_q[:b]).sum(), [params.get(k) for k in keys], retain_graph=True)
     for ours, ref in zip(grads, ref_w, strict=True):
         torch.testing.assert_close(ours, ref, rtol=1e-4, atol=1e-6)
     # the action gradient (the actor loss's) from the last b rows
     ref_x = torch.autograd.grad((qr * grad_q).sum(), xr)[0]
     torch.testing.assert_close(grad_x, ref_x[b:, OBS:], rtol=1e-4, atol=1e-7)
-    _, only_x = kernel.backward(weights, cache, grad_q, input_rows=slice(b, None), input_cols=slice(OBS, None),
-                                weight_grads=False)
+    _, only_x = kernel.backward(
+        weights, cache, grad_q, input_rows=slice(b, None), input_cols=slice(OBS, None), weight_grads=False
+    )
     torch.testing.assert_close(only_x, ref_x[b:, OBS:], rtol=1e-4, atol=1e-7)
     _, across = kernel.backward(weights, cache, grad_q, input_rows=slice(None), input_cols=slice(OBS - 2, None))
-    torch.testing.assert_close(across, ref_x[:, OBS - 2:], rtol=1e-4, atol=1e-7)  # both streams' columns
+    torch.testing.assert_close(across, ref_x[:, OBS - 2 :], rtol=1e-4, atol=1e-7)  # both streams' columns
 
 
 def test_kernel_runs_a_stack_of_authors_critics_like_each_alone():
@@ -131,8 +142,11 @@ def test_kernel_runs_a_stack_of_authors_critics_like_each_alone():
         ref = torch.autograd.grad((qi * grad_q[i]).sum(), [*critic.parameters(), xr])
         for ours, r in zip(grads, ref[:-1]):
             torch.testing.assert_close(ours[i], r, rtol=1e-4, atol=1e-6)
-    ref_x = sum(torch.autograd.grad((_q(c, xr[:, :OBS], xr[:, OBS:]) * grad_q[i]).sum(), xr)[0]
-                for i, c in enumerate(critics) for xr in [x.clone().requires_grad_(True)])
+    ref_x = sum(
+        torch.autograd.grad((_q(c, xr[:, :OBS], xr[:, OBS:]) * grad_q[i]).sum(), xr)[0]
+        for i, c in enumerate(critics)
+        for xr in [x.clone().requires_grad_(True)]
+    )
     torch.testing.assert_close(grad_x.sum(0), ref_x[:, OBS:], rtol=1e-4, atol=1e-6)
 
 

@@ -34,6 +34,7 @@ def _fast_on():
     fast.enable(kernels=fast.kernels_enabled())  # conftest undoes it after each test
     _warn._SEEN.clear()  # each test sees its own one-time warnings
 
+
 OBS, ACT = 11, 3
 
 
@@ -84,7 +85,9 @@ def test_kernel_forward_and_backward_match_autograd_on_selected_rows():
     for ours, ref in zip(grads, ref_w):
         torch.testing.assert_close(ours, ref, rtol=1e-4, atol=1e-6)
     torch.testing.assert_close(grad_x, ref_x, rtol=1e-4, atol=1e-7)
-    _, only_x = kernel.backward(weights, cache, grad_q, input_rows=slice(b, None), input_cols=slice(OBS, None), weight_grads=False)
+    _, only_x = kernel.backward(
+        weights, cache, grad_q, input_rows=slice(b, None), input_cols=slice(OBS, None), weight_grads=False
+    )
     torch.testing.assert_close(only_x, ref_x, rtol=1e-4, atol=1e-7)
 
 
@@ -276,8 +279,11 @@ def test_uncovered_networks_warn_once_and_run_the_core():
     assert out.shape == (3, ACT)
     from tensordict.nn import TensorDictModule
 
-    odd_critic = TensorDictModule(lambda o, a: o.sum(-1, keepdim=True) + a.sum(-1, keepdim=True),
-                                  in_keys=["observation", "action"], out_keys=["state_action_value"])
+    odd_critic = TensorDictModule(
+        lambda o, a: o.sum(-1, keepdim=True) + a.sum(-1, keepdim=True),
+        in_keys=["observation", "action"],
+        out_keys=["state_action_value"],
+    )
     actors = Population.from_factory(lambda: make_actor(OBS, ACT), 3)
     states = torch.randn(20, OBS)
     with pytest.warns(fast.FastPathWarning, match="module path"):

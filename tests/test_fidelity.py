@@ -28,7 +28,9 @@ TINY = dict(env="Hopper-v5", pop_size=4, trials=1, batch_size=32, learning_start
 
 
 def _serl_g(tmp_path, **kw):
-    trainer = make_erl_trainer(control="generation", frames=2500, seed=1, run_dir=tmp_path, progress_bar=True, **TINY, **kw)
+    trainer = make_erl_trainer(
+        control="generation", frames=2500, seed=1, run_dir=tmp_path, progress_bar=True, **TINY, **kw
+    )
     trainer.control.x = 0.7
     trainer.control.min_real_buffer = 200
     trainer.train()
@@ -136,7 +138,9 @@ def test_rl_sync_slot_after_real_ga_steps_is_never_a_selected_survivor():
 
 
 def test_pderl_syncs_from_the_first_generation_erl_after_learning_starts():
-    common = dict(env="Hopper-v5", pop_size=4, trials=1, frames=200, learning_starts=10**6, test_episodes=1, progress_bar=False)
+    common = dict(
+        env="Hopper-v5", pop_size=4, trials=1, frames=200, learning_starts=10**6, test_episodes=1, progress_bar=False
+    )
     pderl = make_pderl_trainer(**common, pderl=PDERLConfig(memory=64))
     erl = make_erl_trainer(**common)
     for trainer in (pderl, erl):
@@ -178,10 +182,10 @@ def test_ic_with_too_few_candidates_or_no_actor_to_perturb_fails_clearly():
     pop = Population.from_factory(lambda: make_actor(4, 2), 10)
     with pytest.raises(ValueError, match=r"sc.alpha: int\(alpha \* pop_size\) must be >= 1"):
         _ic(alpha=0.05).make_candidates(pop, make_actor(4, 2))
-    with pytest.raises(ConfigError, match="sc.alpha"):
+    with pytest.raises(ConfigError, match=r"sc\.alpha"):
         TrainConfig(algo="serl-i", sc=SCConfig(alpha=0.05)).validate()
     ic = _ic(actor=pop)  # candidates="rl" but no RL actor: it used to perturb member 0 silently
-    with pytest.raises(ValueError, match="rl_actor= .* or center="):
+    with pytest.raises(ValueError, match=r"rl_actor= .* or center="):
         ic(population_td(pop))
     ic.critic_fitness.evaluation_memory = lambda replay_buffer=None: torch.randn(32, 4)
     out = ic(population_td(pop), center=make_actor(4, 2))
@@ -198,7 +202,9 @@ def test_pderl_child_memory_is_the_parents_halves_shuffled():
         pop, [0], [1], make_critic(2, 1), epochs=1, batch_size=4, generator=torch.Generator().manual_seed(3)
     )
     child = children.memory.valid(0)
-    parent_halves = torch.cat([pop.memory.latest(torch.tensor([0]), 4).valid(0), pop.memory.latest(torch.tensor([1]), 4).valid(0)])
+    parent_halves = torch.cat(
+        [pop.memory.latest(torch.tensor([0]), 4).valid(0), pop.memory.latest(torch.tensor([1]), 4).valid(0)]
+    )
     # the same states as [fitter half, weaker half], not in that order
     assert sorted(map(tuple, child.tolist())) == sorted(map(tuple, parent_halves.tolist()))
     assert not torch.equal(child, parent_halves)

@@ -38,6 +38,7 @@ needs_native = pytest.mark.skipif(not _compiles(), reason="no C compiler on this
 def _kernels_on():
     fast.enable(kernels=True)  # conftest undoes it after each test
 
+
 LAYOUTS = {
     "vector": ((7, 300), (300,)),
     "periodic": ((3, 5, 40), (5, 40)),
@@ -127,8 +128,13 @@ def test_a_library_that_fails_its_self_check_is_not_used(monkeypatch):
 
 
 def _run(code: str, env: dict) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True,
-                          env={**os.environ, **env}, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)],
+        capture_output=True,
+        text=True,
+        env={**os.environ, **env},
+        timeout=120,
+    )
 
 
 def test_without_a_compiler_it_warns_once_and_falls_back(tmp_path):
@@ -225,7 +231,7 @@ def test_update_kernel_forward_is_the_same_with_and_without_the_native_kernel(ar
     stacked = [torch.stack([w, w * 0.5]) for w in weights]
     x = torch.randn(256, 14)
     out, cache = kernel.forward(weights, x)
-    out2, cache2 = kernel.forward(stacked, x)
+    out2, _ = kernel.forward(stacked, x)
     monkeypatch.setitem(native._state, "lib", None)
     ref, ref_cache = kernel.forward(weights, x)
     ref2, _ = kernel.forward(stacked, x)
@@ -387,9 +393,11 @@ def test_batched_policy_goes_native_only_without_autograd(monkeypatch):
         f = real(layers)
         if f is None:
             return None
+
         def wrapped(x):
             calls.append(x.shape)
             return f(x)
+
         return wrapped
 
     monkeypatch.setattr(native, "stacked_mlp", counting)

@@ -78,16 +78,20 @@ def test_q_filter_targets_pick_the_critic_preferred_parent():
     critic = PreferenceCritic(pop, 0, 1)
     states = torch.randn(1, 50, OBS)
     t = q_filter_targets(pop, pop.params[[0]], pop.params[[1]], states, critic)[0]
-    expect = torch.where(states[0, :, :1] > 0, pop(states[0], index=[0], per_individual=False)[0],
-                         pop(states[0], index=[1], per_individual=False)[0])
+    expect = torch.where(
+        states[0, :, :1] > 0,
+        pop(states[0], index=[0], per_individual=False)[0],
+        pop(states[0], index=[1], per_individual=False)[0],
+    )
     torch.testing.assert_close(t, expect)
 
 
 def test_distillation_moves_child_toward_q_preferred_parent():
     pop = _pop(n=4, capacity=512)
     critic = PreferenceCritic(pop, 0, 1)
-    child, stats = distillation_crossover(pop, [0], [1], critic, epochs=12, batch_size=64,
-                                          generator=torch.Generator().manual_seed(0))
+    child, stats = distillation_crossover(
+        pop, [0], [1], critic, epochs=12, batch_size=64, generator=torch.Generator().manual_seed(0)
+    )
     # the child's training states: newest half of each parent's memory
     states = child.memory.valid(0)
     assert len(states) == 512
@@ -105,11 +109,13 @@ def test_distillation_moves_child_toward_q_preferred_parent():
 def test_batched_distillation_equals_one_child_at_a_time():
     pop = _pop(n=4, capacity=256)
     critic = PreferenceCritic(pop, 0, 1)
-    together, _ = distillation_crossover(pop, [0, 2], [1, 3], critic, epochs=2, batch_size=32,
-                                         generator=torch.Generator().manual_seed(5))
+    together, _ = distillation_crossover(
+        pop, [0, 2], [1, 3], critic, epochs=2, batch_size=32, generator=torch.Generator().manual_seed(5)
+    )
     # with one child the random order of its states differs; compare the loss reached instead
-    alone, _ = distillation_crossover(pop, [2], [3], critic, epochs=2, batch_size=32,
-                                      generator=torch.Generator().manual_seed(5))
+    alone, _ = distillation_crossover(
+        pop, [2], [3], critic, epochs=2, batch_size=32, generator=torch.Generator().manual_seed(5)
+    )
     states = alone.memory.valid(0)
     tgt = q_filter_targets(pop, pop.params[[2]], pop.params[[3]], states[None], critic)[0]
     err_t = ((together[[1]](states, per_individual=False)[0] - tgt) ** 2).mean()
@@ -170,14 +176,27 @@ def test_fitness_pairs_rank_by_fitness_sum():
     assert pairs == [(1, 2), (1, 0), (2, 0)]
 
 
-TINY = dict(env="Hopper-v5", frames=800, pop_size=4, trials=1, batch_size=32, learning_starts=0,
-            test_episodes=1, progress_bar=False, updates_per_frame=0.25)
+TINY = dict(
+    env="Hopper-v5",
+    frames=800,
+    pop_size=4,
+    trials=1,
+    batch_size=32,
+    learning_starts=0,
+    test_episodes=1,
+    progress_bar=False,
+    updates_per_frame=0.25,
+)
 
 
 @pytest.mark.parametrize("control", ["generation", "individual"])
 def test_sc_controls_attach_to_pderl_unchanged(control):
     trainer = make_pderl_trainer(**TINY, seed=2)
-    ctrl = GenerationControl(x=0.9, min_real_buffer=200, seed=0) if control == "generation" else IndividualControl(min_real_buffer=200, seed=0)
+    ctrl = (
+        GenerationControl(x=0.9, min_real_buffer=200, seed=0)
+        if control == "generation"
+        else IndividualControl(min_real_buffer=200, seed=0)
+    )
     ctrl.register(trainer)
     trainer.train()
     assert ctrl.real_generations >= 1
@@ -197,7 +216,9 @@ def test_pderl_rl_sync_brings_the_rl_actor_memory():
     st = trainer.state
     assert trainer.rl_sync.num_syncs >= 1
     rl_mem = trainer.population.memory.source_of(trainer.agent.actor)
-    assert rl_mem is not None and int(rl_mem.count[0]) == min(trainer.config.pderl.memory, trainer.log_hook.total_rl_frames)
+    assert rl_mem is not None and int(rl_mem.count[0]) == min(
+        trainer.config.pderl.memory, trainer.log_hook.total_rl_frames
+    )
     if st.rl_slot is not None:  # the last sync's slot holds the RL actor's states
         assert torch.equal(trainer.population.memory.states[st.rl_slot], rl_mem.states[0])
 

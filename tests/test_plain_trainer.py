@@ -38,9 +38,15 @@ def _plain_trainer():
     collector = Collector(env, explore, frames_per_batch=100, total_frames=-1, auto_register_policy_transforms=True)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(100_000))
     trainer = Trainer(
-        collector=collector, total_frames=FRAMES, frame_skip=1, optim_steps_per_batch=8, loss_module=loss,
-        optimizer=torch.optim.Adam(loss.parameters(), lr=1e-3), optimization_stepper=DefaultOptimizationStepper(),
-        replay_buffer=buffer, progress_bar=False,
+        collector=collector,
+        total_frames=FRAMES,
+        frame_skip=1,
+        optim_steps_per_batch=8,
+        loss_module=loss,
+        optimizer=torch.optim.Adam(loss.parameters(), lr=1e-3),
+        optimization_stepper=DefaultOptimizationStepper(),
+        replay_buffer=buffer,
+        progress_bar=False,
     )
     trainer.register_op("post_optim", SoftUpdate(loss, tau=0.005).step)
     return trainer, actor, critic, buffer
@@ -51,7 +57,9 @@ def _hybrid(control_cls=None):
     state, pop = GenerationState(), Population.from_factory(lambda: make_actor(11, 3), N)
     # 1. evolution: ranks the population (real, or through a control) and evolves it;
     #    registered before the replay buffer's extend so the population's transitions are stored
-    EvolutionHook(state, pop, ERLGeneticAlgorithm(N, 0.3), evaluator=PopulationCollector("Hopper-v5", seed=0)).register(trainer)
+    EvolutionHook(state, pop, ERLGeneticAlgorithm(N, 0.3), evaluator=PopulationCollector("Hopper-v5", seed=0)).register(
+        trainer
+    )
     rb = ReplayBufferTrainer(buffer, batch_size=32)
     trainer.register_op("batch_process", rb.extend)
     trainer.register_op("process_optim_batch", rb.sample)
@@ -79,7 +87,7 @@ def test_a_plain_trainer_becomes_erl():
 
 @pytest.mark.parametrize("control_cls", [GenerationControl, IndividualControl])
 def test_a_plain_trainer_becomes_serl(control_cls):
-    trainer, state, pop, buffer, control, _ = _hybrid(control_cls)
+    trainer, _state, pop, buffer, control, _ = _hybrid(control_cls)
     trainer.train()
     assert trainer.collected_frames == len(buffer)
     if control_cls is GenerationControl:
@@ -106,5 +114,5 @@ def test_hooks_that_cannot_work_raise_at_register():
     trainer2, *_ = _plain_trainer()
     trainer2.replay_buffer = None
     EvolutionHook(state, pop, ga, evaluator=PopulationCollector("Hopper-v5")).register(trainer2)
-    with pytest.raises(TypeError, match="needs an RL agent .* and a replay buffer"):
+    with pytest.raises(TypeError, match=r"needs an RL agent .* and a replay buffer"):
         IndividualControl(rl_actor=actor).register(trainer2)

@@ -148,14 +148,18 @@ def test_ic_keeps_the_surrogates_top_n_minus_1_plus_the_elite():
     assert torch.equal(out["pool_index"][: n - 1], top) and out["pool_index"][n - 1] == -1  # the elite
     assert torch.equal(out["candidate"], out["pool_index"] >= n)
     # without protection: the best n of the pool
-    ic2 = IndividualControl(alpha=1.0, sigma=0.5, critic_fitness=cf, rl_actor=rl_actor, actor=pop, elite_protection=False, seed=3)
+    ic2 = IndividualControl(
+        alpha=1.0, sigma=0.5, critic_fitness=cf, rl_actor=rl_actor, actor=pop, elite_protection=False, seed=3
+    )
     ic2(population_td(pop))
     new2 = ic2.last_preselection.population
     top_n = torch.argsort(f, descending=True)[:n]
     torch.testing.assert_close(new2.flat(), pool.flat()[top_n])
 
 
-TINY = dict(env="Hopper-v5", pop_size=4, trials=1, batch_size=32, learning_starts=0, test_episodes=1, progress_bar=False)
+TINY = dict(
+    env="Hopper-v5", pop_size=4, trials=1, batch_size=32, learning_starts=0, test_episodes=1, progress_bar=False
+)
 
 
 def _record(trainer):

@@ -28,7 +28,9 @@ def _warm_buffer(states=2_000):
 
 def test_gc_then_episodes_ranks_a_generation_either_way():
     pop = Population.from_factory(lambda: make_actor(11, 3), 4)
-    gc = GenerationControl(0.5, CriticFitness(make_critic(11, 3), _warm_buffer(), k=500), actor=pop, min_real_buffer=100, seed=0)
+    gc = GenerationControl(
+        0.5, CriticFitness(make_critic(11, 3), _warm_buffer(), k=500), actor=pop, min_real_buffer=100, seed=0
+    )
     episodes = EpisodeFitness(PopulationCollector("Hopper-v5", seed=3), pop)
     rank = TensorDictSequential(gc, episodes)
     seen = set()
@@ -49,8 +51,15 @@ def test_gc_then_episodes_ranks_a_generation_either_way():
 
 def test_ic_then_episodes_is_one_preselected_real_generation():
     pop = Population.from_factory(lambda: make_actor(11, 3), 4)
-    ic = IndividualControl(1.0, 0.05, CriticFitness(make_critic(11, 3), _warm_buffer(), k=500), actor=pop,
-                           rl_actor=make_actor(11, 3), min_real_buffer=100, seed=0)
+    ic = IndividualControl(
+        1.0,
+        0.05,
+        CriticFitness(make_critic(11, 3), _warm_buffer(), k=500),
+        actor=pop,
+        rl_actor=make_actor(11, 3),
+        min_real_buffer=100,
+        seed=0,
+    )
     episodes = EpisodeFitness(PopulationCollector("Hopper-v5", seed=3), pop, trials=2)
     td = population_td(pop, fitness=torch.arange(4.0), real=torch.ones(4, dtype=torch.bool))
     out = TensorDictSequential(ic, episodes)(td)

@@ -7,6 +7,7 @@ from torchrl_sc import (
     IndividualControl,
     Population,
     RLSyncHook,
+    backends,
     make_actor,
     make_cemrl_trainer,
     make_ddpg_trainer,
@@ -14,10 +15,11 @@ from torchrl_sc import (
     make_ga_trainer,
     make_pderl_trainer,
 )
-from torchrl_sc import backends
 from torchrl_sc.evolution.ga import GAResult
 
-TINY = dict(env="Hopper-v5", pop_size=4, trials=1, batch_size=32, learning_starts=0, test_episodes=1, progress_bar=False)
+TINY = dict(
+    env="Hopper-v5", pop_size=4, trials=1, batch_size=32, learning_starts=0, test_episodes=1, progress_bar=False
+)
 
 
 class _Recorder:

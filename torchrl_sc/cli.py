@@ -18,7 +18,7 @@ from typing import Any
 
 from torchrl_sc.configs.train import ALGOS, ConfigError, TrainConfig, parse_overrides
 
-__all__ = ["main", "train", "summarize"]
+__all__ = ["main", "summarize", "train"]
 
 USAGE = "usage: torchrl-sc train [key=value ...]   (torchrl-sc --help for every option)"
 

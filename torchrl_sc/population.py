@@ -93,9 +93,7 @@ def make_actor(
         >>> actor(TensorDict(observation=torch.zeros(11)))["action"].shape
         torch.Size([3])
     """
-    net = make_actor_net(
-        obs_dim, action_dim, hidden=hidden, layer_norm=layer_norm, out_scale=out_scale
-    )
+    net = make_actor_net(obs_dim, action_dim, hidden=hidden, layer_norm=layer_norm, out_scale=out_scale)
     return TensorDictModule(net, in_keys=[observation_key], out_keys=[action_key])
 
 
@@ -127,9 +125,7 @@ class Population:
 
     def __init__(self, template: nn.Module, params: TensorDictBase) -> None:
         if params.batch_dims != 1:
-            raise ValueError(
-                f"params must have batch size [n], got {tuple(params.batch_size)}"
-            )
+            raise ValueError(f"params must have batch size [n], got {tuple(params.batch_size)}")
         if params.batch_size[0] < 1:
             raise ValueError("params must hold at least one individual (n >= 1)")
         self._wrapper = template if isinstance(template, TensorDictModule) else None
@@ -139,8 +135,7 @@ class Population:
         got = set(params.keys(True, True))
         if expected != got:
             raise ValueError(
-                f"params keys {sorted(map(str, got))} do not match the template's "
-                f"{sorted(map(str, expected))}"
+                f"params keys {sorted(map(str, got))} do not match the template's {sorted(map(str, expected))}"
             )
         for key in expected:
             if params.get(key).shape[1:] != reference.get(key).shape:
@@ -245,7 +240,7 @@ class Population:
                 source_memory = self.memory.source_of(source)
         else:
             new = source
-        if new.batch_dims == 0 or new.batch_size[0] == 1 and len(idx) > 1:
+        if new.batch_dims == 0 or (new.batch_size[0] == 1 and len(idx) > 1):
             new = new.expand(len(idx))
         self.params[idx] = new.detach().to(self.params.device)
         if self.memory is not None:
@@ -281,9 +276,7 @@ class Population:
         """Write flat vectors (``[n, num_params]`` or ``[len(index), num_params]``) back."""
         rows = torch.arange(len(self)) if index is None else torch.as_tensor(index).reshape(-1)
         if flat.shape != (len(rows), self.num_params):
-            raise ValueError(
-                f"flat must have shape ({len(rows)}, {self.num_params}), got {tuple(flat.shape)}"
-            )
+            raise ValueError(f"flat must have shape ({len(rows)}, {self.num_params}), got {tuple(flat.shape)}")
         offset = 0
         for key in self._leaf_keys():
             leaf = self.params.get(key)
@@ -362,9 +355,7 @@ class Population:
         if per_individual is None:
             per_individual = obs.ndim >= 2 and obs.shape[0] == m
         if per_individual and obs.shape[0] != m:
-            raise ValueError(
-                f"obs has leading dim {obs.shape[0]}, expected one entry per individual ({m})"
-            )
+            raise ValueError(f"obs has leading dim {obs.shape[0]}, expected one entry per individual ({m})")
         fast = backends.registered("population")
         out = fast.forward(self.template, params, obs, per_individual=per_individual) if fast is not None else None
         if out is not None:
@@ -375,7 +366,9 @@ class Population:
 
     __call__ = forward
 
-    def batched_policy(self, index: Sequence[int] | torch.Tensor | None = None) -> Callable[[torch.Tensor], torch.Tensor]:
+    def batched_policy(
+        self, index: Sequence[int] | torch.Tensor | None = None
+    ) -> Callable[[torch.Tensor], torch.Tensor]:
         """A no-grad function ``obs [m, ..., obs_dim] -> actions [m, ..., action_dim]``
         (one entry of ``obs`` per individual) with the parameters looked up once, for a
         loop that calls the same population at every env step (population evaluation).
@@ -422,9 +415,7 @@ class Population:
             raise IndexError(f"individual index must be in [0, {len(self)}), got {i}")
         net = _rebuild_parameters(copy.deepcopy(self.template), self.params[i])
         if self._wrapper is not None:
-            return TensorDictModule(
-                net, in_keys=self._wrapper.in_keys, out_keys=self._wrapper.out_keys
-            )
+            return TensorDictModule(net, in_keys=self._wrapper.in_keys, out_keys=self._wrapper.out_keys)
         return net
 
     def state_dict(self) -> dict:
@@ -433,9 +424,7 @@ class Population:
     def load_state_dict(self, state_dict: dict) -> None:
         params = state_dict["params"]
         if params.batch_size != self.params.batch_size:
-            raise ValueError(
-                f"state_dict population size {params.batch_size[0]} != {len(self)}"
-            )
+            raise ValueError(f"state_dict population size {params.batch_size[0]} != {len(self)}")
         self.params.update_(params)
 
 

@@ -73,8 +73,14 @@ class TwoStreamCritic(nn.Module):
     """
 
     def __init__(
-        self, obs_dim: int, action_dim: int, *, embed_width: int = 200, hidden_width: int = 300,
-        layer_norm: bool = True, out_scale: float | None = 0.1,
+        self,
+        obs_dim: int,
+        action_dim: int,
+        *,
+        embed_width: int = 200,
+        hidden_width: int = 300,
+        layer_norm: bool = True,
+        out_scale: float | None = 0.1,
     ) -> None:
         super().__init__()
         self.state_embed = nn.Linear(obs_dim, embed_width)
@@ -299,9 +305,7 @@ class DDPGAgent:
             raise ValueError(f"critic must be one of {CRITIC_ARCHS}, got {critic!r}")
         stepper_cls = backends.resolve("ddpg_stepper", fast, DDPGOptimizationStepper)
         self.obs_dim, self.action_dim = obs_dim, action_dim
-        self.actor: TensorDictModule = make_actor(
-            obs_dim, action_dim, layer_norm=layer_norm, out_scale=0.1
-        )
+        self.actor: TensorDictModule = make_actor(obs_dim, action_dim, layer_norm=layer_norm, out_scale=0.1)
         self.critic = make_critic(obs_dim, action_dim, arch=critic, hidden=critic_hidden)
         self.loss = DDPGLoss(self.actor, self.critic, delay_actor=True, delay_value=True)
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)

@@ -115,8 +115,12 @@ class TD3Stepper(TD3OptimizationStepper):
     fused: bool = False
 
     def __init__(
-        self, optimizer_actor: torch.optim.Optimizer, optimizer_critic: torch.optim.Optimizer,
-        target_updater: SoftUpdate, *, policy_delay: int = 2,
+        self,
+        optimizer_actor: torch.optim.Optimizer,
+        optimizer_critic: torch.optim.Optimizer,
+        target_updater: SoftUpdate,
+        *,
+        policy_delay: int = 2,
     ) -> None:
         if not isinstance(policy_delay, int) or policy_delay < 1:
             raise ValueError(f"policy_delay must be an integer >= 1, got {policy_delay!r}")
@@ -280,4 +284,3 @@ class TD3Agent:
     def load_state_dict(self, state_dict: dict) -> None:
         self.loss.load_state_dict(state_dict["loss"])
         self.stepper.load_state_dict(state_dict["stepper"])
-

@@ -172,7 +172,11 @@ class PopulationCollector:
                 test episodes, which are neither stored nor counted).
         """
         idx = torch.arange(len(population)) if index is None else torch.as_tensor(index).reshape(-1)
-        if index is not None and idx.numel() and (idx.dtype == torch.bool or idx.is_floating_point() or idx.min() < 0 or idx.max() >= len(population)):
+        if (
+            index is not None
+            and idx.numel()
+            and (idx.dtype == torch.bool or idx.is_floating_point() or idx.min() < 0 or idx.max() >= len(population))
+        ):
             raise ValueError(f"index must hold integer indices in [0, {len(population) - 1}], got {idx.tolist()}")
         self._check_device("population", next(iter(population.params.values(True, True))).device)
         cache: dict[str, object] = {}
@@ -338,8 +342,12 @@ class PopulationCollector:
         returns_t = torch.from_numpy(returns).view(shape)
         lengths_t = torch.from_numpy(lengths).view(shape)
         return EvaluationResult(
-            fitness=returns_t.mean(1), returns=returns_t, lengths=lengths_t,
-            seeds=torch.from_numpy(seeds).view(shape), transitions=transitions, frames=int(lengths.sum()),
+            fitness=returns_t.mean(1),
+            returns=returns_t,
+            lengths=lengths_t,
+            seeds=torch.from_numpy(seeds).view(shape),
+            transitions=transitions,
+            frames=int(lengths.sum()),
         )
 
     # ------------------------------------------------------------------ state

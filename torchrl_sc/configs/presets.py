@@ -16,11 +16,11 @@ from typing import Literal
 
 __all__ = [
     "CEMRL",
-    "TABLE2",
-    "EnvPreset",
     "ENV_PRESETS",
     "SERL_SCRIPT_OVERRIDES",
     "SUPPORTED_ENVS",
+    "TABLE2",
+    "EnvPreset",
     "Family",
     "env_preset",
 ]

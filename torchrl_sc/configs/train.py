@@ -15,7 +15,17 @@ from typing import Any, Literal, get_args
 
 from torchrl_sc.configs.presets import CEMRL, SUPPORTED_ENVS, TABLE2, env_preset
 
-__all__ = ["TrainConfig", "SCConfig", "PDERLConfig", "CEMConfig", "TD3Config", "ConfigError", "ALGOS", "FAMILY", "parse_overrides"]
+__all__ = [
+    "ALGOS",
+    "FAMILY",
+    "CEMConfig",
+    "ConfigError",
+    "PDERLConfig",
+    "SCConfig",
+    "TD3Config",
+    "TrainConfig",
+    "parse_overrides",
+]
 
 ALGOS: dict[str, str] = {
     "serl-i": "SERL-I: ERL + individual-based control, Alg. 3 (Wang et al., 2022)",
@@ -34,17 +44,37 @@ ALGOS: dict[str, str] = {
 }
 # Which hyperparameter family (Table 3 column / reference code) each algorithm uses.
 FAMILY: dict[str, str] = {
-    "serl-i": "erl", "serl-g": "erl", "erl": "erl", "ddpg": "erl", "ga": "erl",
-    "spderl-i": "pderl", "spderl-g": "pderl", "pderl": "pderl",
-    "scemrl-i": "cem", "scemrl-g": "cem", "cemrl": "cem", "td3": "cem", "cem": "cem",
+    "serl-i": "erl",
+    "serl-g": "erl",
+    "erl": "erl",
+    "ddpg": "erl",
+    "ga": "erl",
+    "spderl-i": "pderl",
+    "spderl-g": "pderl",
+    "pderl": "pderl",
+    "scemrl-i": "cem",
+    "scemrl-g": "cem",
+    "cemrl": "cem",
+    "td3": "cem",
+    "cem": "cem",
 }
 # Family-dependent defaults of the shared RL settings (Table 2 for ERL / PDERL, CEM-RL's
 # es_grad.py for the CEM family).
 FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {
-    "erl": {"actor_lr": TABLE2.actor_lr, "critic_lr": TABLE2.critic_lr, "tau": TABLE2.tau,
-            "batch_size": TABLE2.batch_size, "learning_starts": TABLE2.learning_starts},
-    "cem": {"actor_lr": CEMRL.actor_lr, "critic_lr": CEMRL.critic_lr, "tau": CEMRL.tau,
-            "batch_size": CEMRL.batch_size, "learning_starts": CEMRL.learning_starts},
+    "erl": {
+        "actor_lr": TABLE2.actor_lr,
+        "critic_lr": TABLE2.critic_lr,
+        "tau": TABLE2.tau,
+        "batch_size": TABLE2.batch_size,
+        "learning_starts": TABLE2.learning_starts,
+    },
+    "cem": {
+        "actor_lr": CEMRL.actor_lr,
+        "critic_lr": CEMRL.critic_lr,
+        "tau": CEMRL.tau,
+        "batch_size": CEMRL.batch_size,
+        "learning_starts": CEMRL.learning_starts,
+    },
 }
 FAMILY_DEFAULTS["pderl"] = FAMILY_DEFAULTS["erl"]
 LoggerName = Literal["csv", "tensorboard", "wandb", "none"]
@@ -63,21 +93,38 @@ class SCConfig:
     """Surrogate-assisted Controller settings (Section 5.2); used by the S-variants."""
 
     x: float = _f(TABLE2.gc_x, "GC: probability of a surrogate-ranked generation, in [0, 1) (paper: 0.6)")
-    alpha: float = _f(TABLE2.ic_alpha, "IC: candidates per generation = int(alpha * pop_size), > 0 with int(alpha * pop_size) >= 1 (paper: 1.0)")
+    alpha: float = _f(
+        TABLE2.ic_alpha,
+        "IC: candidates per generation = int(alpha * pop_size), > 0 with int(alpha * pop_size) >= 1 (paper: 1.0)",
+    )
     sigma: float = _f(TABLE2.ic_sigma, "IC: std of the candidates' Gaussian perturbation, > 0 (paper: 0.01)")
     k: int = _f(TABLE2.eval_memory_k, "evaluation memory: the k newest replay states, >= 1 (paper: 50000)")
     elite_protection: bool = _f(True, "keep the best actor of the latest real evaluation (Section 4.2.3)")
-    candidates: str | None = _f(None, "IC candidates: rl (perturb the RL actor), best (perturb the best actor) or distribution (sample the CEM distribution); default: distribution for CEM-RL, best on Swimmer (Appendix B), else rl")
-    min_real_buffer: int = _f(TABLE2.min_real_buffer, "real evaluation while the buffer holds at most this many transitions, >= 0 (authors' code: 1000)")
-    perturb: str = _f("linear", "IC: parameters the candidates' noise perturbs: linear (Linear weights and biases, the authors' SERL-I) or all (LayerNorm too)")
-    track_accuracy: bool = _f(True, "score what is evaluated for real with the surrogate too, for sc/spearman (Eq. 6); timed apart as time/accuracy, not part of SC's cost")
+    candidates: str | None = _f(
+        None,
+        "IC candidates: rl (perturb the RL actor), best (perturb the best actor) or distribution (sample the CEM distribution); default: distribution for CEM-RL, best on Swimmer (Appendix B), else rl",
+    )
+    min_real_buffer: int = _f(
+        TABLE2.min_real_buffer,
+        "real evaluation while the buffer holds at most this many transitions, >= 0 (authors' code: 1000)",
+    )
+    perturb: str = _f(
+        "linear",
+        "IC: parameters the candidates' noise perturbs: linear (Linear weights and biases, the authors' SERL-I) or all (LayerNorm too)",
+    )
+    track_accuracy: bool = _f(
+        True,
+        "score what is evaluated for real with the surrogate too, for sc/spearman (Eq. 6); timed apart as time/accuracy, not part of SC's cost",
+    )
 
 
 @dataclass
 class PDERLConfig:
     """PDERL operator settings (Table 2, PDERL rows); used by pderl / spderl-g / spderl-i."""
 
-    memory: int = _f(TABLE2.genetic_memory_size, "genetic memory: newest states kept per individual, >= 2 (Table 2: 8000)")
+    memory: int = _f(
+        TABLE2.genetic_memory_size, "genetic memory: newest states kept per individual, >= 2 (Table 2: 8000)"
+    )
     distill_epochs: int = _f(TABLE2.distillation_epochs, "distillation crossover epochs, >= 1 (Table 2: 12)")
     distill_batch: int = _f(TABLE2.crossover_batch_size, "distillation crossover batch size, >= 1 (Table 2: 128)")
     distill_lr: float = _f(TABLE2.genetic_actor_lr, "genetic actor (distillation) learning rate, > 0 (Table 2: 1e-3)")
@@ -93,7 +140,10 @@ class CEMConfig:
     damp: float = _f(CEMRL.damp, "initial variance noise, decays towards damp_limit, > 0 (CEM-RL: 1e-3)")
     damp_limit: float = _f(CEMRL.damp_limit, "floor of the variance noise, > 0 (CEM-RL: 1e-5)")
     parents: int | None = _f(None, "parents of the CEM update, in [1, pop_size] (default: pop_size // 2)")
-    grad_actors: int | None = _f(None, "population members that take TD3 gradient steps each generation, in [0, pop_size) (default: pop_size // 2)")
+    grad_actors: int | None = _f(
+        None,
+        "population members that take TD3 gradient steps each generation, in [0, pop_size) (default: pop_size // 2)",
+    )
     elitism: bool = _f(False, "the last sample is the previous best solution (CEM-RL option, off)")
 
 
@@ -121,16 +171,25 @@ class TrainConfig:
     """
 
     algo: str = _f("serl-i", "algorithm: " + ", ".join(ALGOS))
-    env: str = _f("Hopper-v5", "gymnasium id with a continuous action space (presets: " + ", ".join(SUPPORTED_ENVS) + ")")
-    frames: int = _f(20_000, "training-frame budget (population + RL exploration episodes; test episodes excluded), > 0")
+    env: str = _f(
+        "Hopper-v5", "gymnasium id with a continuous action space (presets: " + ", ".join(SUPPORTED_ENVS) + ")"
+    )
+    frames: int = _f(
+        20_000, "training-frame budget (population + RL exploration episodes; test episodes excluded), > 0"
+    )
     seed: int = _f(0, "random seed, >= 0")
     pop_size: int = _f(TABLE2.population_size, "population size n, >= 2 (Table 2: 10)")
     elite_fraction: float | None = _f(None, "elite fraction in (0, 1) (default: Table 3 for the env)")
     trials: int | None = _f(None, "episodes per individual per real evaluation, >= 1 (default: Table 3)")
-    sync_period: int | None = _f(None, "copy the RL actor into the population every this many generations, >= 1 (default: Table 3)")
+    sync_period: int | None = _f(
+        None, "copy the RL actor into the population every this many generations, >= 1 (default: Table 3)"
+    )
     mutation_prob: float = _f(TABLE2.mutation_prob, "probability that a non-elite is mutated, in [0, 1] (Table 2: 0.9)")
     layer_norm: bool = _f(True, "LayerNorm in the actor's hidden layers (authors' code: true)")
-    critic: str | None = _f(None, "critic: authors (state and action embedded apart, 200 + 200, ELU, then 300 + LayerNorm, ELU: the authors' code, Table 6's FLOPs) or text (concat(s, a) -> 400 -> 300, ELU: Section 5.2) (default: authors for the ERL and PDERL families, text for CEM-RL)")
+    critic: str | None = _f(
+        None,
+        "critic: authors (state and action embedded apart, 200 + 200, ELU, then 300 + LayerNorm, ELU: the authors' code, Table 6's FLOPs) or text (concat(s, a) -> 400 -> 300, ELU: Section 5.2) (default: authors for the ERL and PDERL families, text for CEM-RL)",
+    )
     buffer_size: int = _f(TABLE2.buffer_size, "replay buffer capacity, >= batch_size (Table 2: 1e6)")
     batch_size: int | None = _f(None, "RL batch size, >= 1 (default: Table 2's 128; CEM-RL 100)")
     actor_lr: float | None = _f(None, "RL actor learning rate, > 0 (default: Table 2's 5e-5; CEM-RL 1e-3)")
@@ -138,18 +197,31 @@ class TrainConfig:
     gamma: float = _f(TABLE2.gamma, "discount in (0, 1] (Table 2: 0.99)")
     tau: float | None = _f(None, "target-network soft-update weight in (0, 1] (default: Table 2's 0.001; CEM-RL 0.005)")
     updates_per_frame: float = _f(1.0, "gradient updates per collected frame, >= 0 (ERL: 1)")
-    learning_starts: int | None = _f(None, "no updates until the buffer holds more transitions than this, >= 0 (default: ERL's 5 * 128; CEM-RL 10000)")
+    learning_starts: int | None = _f(
+        None,
+        "no updates until the buffer holds more transitions than this, >= 0 (default: ERL's 5 * 128; CEM-RL 10000)",
+    )
     test_episodes: int = _f(TABLE2.test_episodes, "test episodes of the champion and RL actor, >= 1 (paper: 5)")
     eval_every: int = _f(1, "run test episodes every this many generations, >= 1")
     logger: str = _f("csv", "metric logger: csv, tensorboard, wandb or none")
     log_dir: str = _f("runs", "parent folder of the run directory {env}__{algo}__{seed}__{time}")
     progress_bar: bool = _f(True, "show a tqdm progress bar")
     threads: int = _f(1, "torch intra-op threads, >= 1 (1 is fastest for these small networks on 2 cores)")
-    compile: bool = _f(False, "torch.compile the DDPG update (ERL / PDERL families; first update compiles 1-2 min, cached)")
-    fast: bool | None = _f(None, "the optional fast backend (torchrl_sc.fast: fused DDPG/TD3 updates, the surrogate's hand path, the population's batched matmuls; the same math, tested): true, false, or None (default) to use it when it is installed")
-    native_kernels: bool = _f(False, "with the fast backend: its C kernels too (built with the system C compiler on first use; docs/performance.md)")
+    compile: bool = _f(
+        False, "torch.compile the DDPG update (ERL / PDERL families; first update compiles 1-2 min, cached)"
+    )
+    fast: bool | None = _f(
+        None,
+        "the optional fast backend (torchrl_sc.fast: fused DDPG/TD3 updates, the surrogate's hand path, the population's batched matmuls; the same math, tested): true, false, or None (default) to use it when it is installed",
+    )
+    native_kernels: bool = _f(
+        False,
+        "with the fast backend: its C kernels too (built with the system C compiler on first use; docs/performance.md)",
+    )
     sc: SCConfig = field(default_factory=SCConfig, metadata={"help": "SC settings, set as sc.NAME=value"})
-    pderl: PDERLConfig = field(default_factory=PDERLConfig, metadata={"help": "PDERL settings, set as pderl.NAME=value"})
+    pderl: PDERLConfig = field(
+        default_factory=PDERLConfig, metadata={"help": "PDERL settings, set as pderl.NAME=value"}
+    )
     cem: CEMConfig = field(default_factory=CEMConfig, metadata={"help": "sep-CEM settings, set as cem.NAME=value"})
     td3: TD3Config = field(default_factory=TD3Config, metadata={"help": "TD3 settings, set as td3.NAME=value"})
 
@@ -192,7 +264,9 @@ class TrainConfig:
         if self.batch_size is not None:
             need(is_int(self.batch_size) and self.batch_size >= 1, "batch_size", "an integer >= 1")
         batch = self.batch_size or FAMILY_DEFAULTS[self.family]["batch_size"]
-        need(is_int(self.buffer_size) and self.buffer_size >= batch, "buffer_size", f"an integer >= batch_size ({batch})")
+        need(
+            is_int(self.buffer_size) and self.buffer_size >= batch, "buffer_size", f"an integer >= batch_size ({batch})"
+        )
         for name in ("actor_lr", "critic_lr"):
             if getattr(self, name) is not None:
                 need(is_num(getattr(self, name)) and getattr(self, name) > 0, name, "a number > 0")
@@ -225,7 +299,11 @@ class TrainConfig:
         need_sc(is_num(sc.x) and 0 <= sc.x < 1, "x", "a number in [0, 1)")
         need_sc(is_num(sc.alpha) and sc.alpha > 0, "alpha", "a number > 0")
         if self.algo.endswith("-i") and is_int(self.pop_size):
-            need_sc(int(sc.alpha * self.pop_size) >= 1, "alpha", f"a number with int(alpha * pop_size) >= 1 (pop_size={self.pop_size})")
+            need_sc(
+                int(sc.alpha * self.pop_size) >= 1,
+                "alpha",
+                f"a number with int(alpha * pop_size) >= 1 (pop_size={self.pop_size})",
+            )
         need_sc(is_num(sc.sigma) and sc.sigma > 0, "sigma", "a number > 0")
         need_sc(is_int(sc.k) and sc.k >= 1, "k", "an integer >= 1")
         need_sc(isinstance(sc.elite_protection, bool), "elite_protection", "true or false")
@@ -251,9 +329,19 @@ class TrainConfig:
         for name in ("sigma_init", "damp", "damp_limit"):
             need_in("cem", is_num(getattr(cm, name)) and getattr(cm, name) > 0, name, "a number > 0")
         if cm.parents is not None:
-            need_in("cem", is_int(cm.parents) and 1 <= cm.parents <= self.pop_size, "parents", f"an integer in [1, pop_size={self.pop_size}]")
+            need_in(
+                "cem",
+                is_int(cm.parents) and 1 <= cm.parents <= self.pop_size,
+                "parents",
+                f"an integer in [1, pop_size={self.pop_size}]",
+            )
         if cm.grad_actors is not None:
-            need_in("cem", is_int(cm.grad_actors) and 0 <= cm.grad_actors < self.pop_size, "grad_actors", f"an integer in [0, pop_size={self.pop_size})")
+            need_in(
+                "cem",
+                is_int(cm.grad_actors) and 0 <= cm.grad_actors < self.pop_size,
+                "grad_actors",
+                f"an integer in [0, pop_size={self.pop_size})",
+            )
         need_in("cem", isinstance(cm.elitism, bool), "elitism", "true or false")
         t3 = self.td3
         for name in ("policy_noise", "noise_clip", "explore_sigma"):
@@ -269,7 +357,9 @@ class TrainConfig:
 
             package = self.logger  # the extra and the package share the logger's name
             if importlib.util.find_spec(package) is None:
-                raise ConfigError(f"logger: {self.logger} needs the '{package}' package (pip install 'torchrl_sc[{package}]'); use csv or none")
+                raise ConfigError(
+                    f"logger: {self.logger} needs the '{package}' package (pip install 'torchrl_sc[{package}]'); use csv or none"
+                )
         return self
 
     def resolved(self) -> TrainConfig:
@@ -336,7 +426,11 @@ def _parse_value(name: str, text: str, default: Any, annotation: str) -> Any:
         if "float" in annotation:
             return float(text)
     except ValueError:
-        kind = "true or false" if "bool" in annotation else ("an integer" if "int" in annotation and "float" not in annotation else "a number")
+        kind = (
+            "true or false"
+            if "bool" in annotation
+            else ("an integer" if "int" in annotation and "float" not in annotation else "a number")
+        )
         raise ConfigError(f"{name}: must be {kind}, got {text!r}") from None
     return text
 

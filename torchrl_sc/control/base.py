@@ -34,7 +34,9 @@ __all__ = ["MIN_REAL_BUFFER", "ControlHook", "SurrogateControl", "population_td"
 MIN_REAL_BUFFER = TABLE2.min_real_buffer
 
 
-def population_td(population: Population, fitness: torch.Tensor | None = None, real: torch.Tensor | None = None) -> TensorDictBase:
+def population_td(
+    population: Population, fitness: torch.Tensor | None = None, real: torch.Tensor | None = None
+) -> TensorDictBase:
     """A population as a TensorDict ``[n]``: ``"params"``, and ``"fitness"`` / ``"real"``.
 
     Examples:
@@ -170,7 +172,9 @@ class SurrogateControl(TensorDictModuleBase):
         """Whether the surrogate may be used (enough states in the buffer)."""
         return self.critic_fitness is not None and self._buffer_len() > self.min_real_buffer
 
-    def surrogate(self, population: Population, *, accuracy: bool = False, states: torch.Tensor | None = None) -> torch.Tensor:
+    def surrogate(
+        self, population: Population, *, accuracy: bool = False, states: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Surrogate fitness of ``population`` (Eq. 5), timed as the control's own work or,
         with ``accuracy=True``, as accuracy tracking; ``states``: evaluation states
         instead of the surrogate's replay buffer."""
@@ -272,7 +276,9 @@ class ControlHook(TrainerHookBase):
 
     def __init__(self, control: SurrogateControl) -> None:
         if not isinstance(control, SurrogateControl):
-            raise TypeError(f"control: must be a SurrogateControl (GenerationControl, IndividualControl), got {type(control).__name__}")
+            raise TypeError(
+                f"control: must be a SurrogateControl (GenerationControl, IndividualControl), got {type(control).__name__}"
+            )
         self.control = control
         self.evaluation: Any = None
 

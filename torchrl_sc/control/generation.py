@@ -95,7 +95,9 @@ class GenerationControl(SurrogateControl):
         """Elite protection runs at ``batch_process`` after the evolution step, so the
         evolution hook must be registered first."""
         if attached(trainer, "evolution") is None:
-            raise RuntimeError("GenerationControl.register: register the evolution hook first (elite protection runs after it)")
+            raise RuntimeError(
+                "GenerationControl.register: register the evolution hook first (elite protection runs after it)"
+            )
         evaluation = hook.evaluation
 
         def after_evolution(batch: TensorDictBase | None = None) -> None:

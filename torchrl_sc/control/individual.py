@@ -141,7 +141,12 @@ class IndividualControl(SurrogateControl):
         super()._update_keys()
         self.in_keys = [self.tensor_keys.params, self.tensor_keys.fitness, self.tensor_keys.real]
         self.out_keys = [
-            self.tensor_keys.params, self.tensor_keys.fitness, self.tensor_keys.real, "surrogate_fitness", "candidate", "pool_index"
+            self.tensor_keys.params,
+            self.tensor_keys.fitness,
+            self.tensor_keys.real,
+            "surrogate_fitness",
+            "candidate",
+            "pool_index",
         ]
 
     def num_candidates(self, n: int) -> int:
@@ -159,12 +164,16 @@ class IndividualControl(SurrogateControl):
         m = self.num_candidates(len(population))
         if self.candidates == "distribution":
             if self.sampler is None:
-                raise RuntimeError("candidates='distribution' needs a sampler (attach to a CEM trainer or pass sampler=)")
+                raise RuntimeError(
+                    "candidates='distribution' needs a sampler (attach to a CEM trainer or pass sampler=)"
+                )
             out = population[[0] * m]
             out.set_flat(self.sampler(m).to(torch.float32))
             return out
         if base is None:
-            raise ValueError(f"IndividualControl: candidates={self.candidates!r} needs an actor to perturb (center=, rl_actor= or an elite)")
+            raise ValueError(
+                f"IndividualControl: candidates={self.candidates!r} needs an actor to perturb (center=, rl_actor= or an elite)"
+            )
         if isinstance(base, Population):
             src = base[[0]]
         else:
@@ -202,7 +211,9 @@ class IndividualControl(SurrogateControl):
         new, fit = pool[top], f[top]
         if elite is not None:
             new = new.cat(elite)
-            elite_fit = self.surrogate(elite, accuracy=True, states=states) if score_elite else torch.full((1,), float("nan"))
+            elite_fit = (
+                self.surrogate(elite, accuracy=True, states=states) if score_elite else torch.full((1,), float("nan"))
+            )
             fit = torch.cat([fit, elite_fit])
         self.preselections += 1
         self.last_kept_candidates = int(kept[n:].sum())
@@ -216,7 +227,9 @@ class IndividualControl(SurrogateControl):
         if self.candidates == "distribution" and self.sampler is None:
             algorithm = getattr(attached(trainer, "evolution"), "algorithm", None)
             if not callable(getattr(algorithm, "sample", None)):
-                raise TypeError("candidates='distribution' needs a trainer whose evolution samples a distribution (CEM)")
+                raise TypeError(
+                    "candidates='distribution' needs a trainer whose evolution samples a distribution (CEM)"
+                )
             self.sampler = algorithm.sample
         if self.rl_actor is None and getattr(trainer, "agent", None) is not None:
             self.rl_actor = trainer.agent.actor
@@ -275,10 +288,18 @@ class IndividualControl(SurrogateControl):
         if center is None and self.candidates != "distribution":
             center = self.rl_actor if self.candidates == "rl" else elite
             if center is None:
-                need = "rl_actor= (at construction) or center=" if self.candidates == "rl" else "real fitness in the input (an elite) or center="
+                need = (
+                    "rl_actor= (at construction) or center="
+                    if self.candidates == "rl"
+                    else "real fitness in the input (an elite) or center="
+                )
                 raise ValueError(f"IndividualControl: candidates={self.candidates!r} needs {need}")
-        pre = self.preselect(population, self.make_candidates(population, center), elite if self.elite_protection else None)
-        out = population_td(pre.population, fitness=torch.full((n,), float("nan")), real=torch.ones(n, dtype=torch.bool))
+        pre = self.preselect(
+            population, self.make_candidates(population, center), elite if self.elite_protection else None
+        )
+        out = population_td(
+            pre.population, fitness=torch.full((n,), float("nan")), real=torch.ones(n, dtype=torch.bool)
+        )
         out.set("surrogate_fitness", pre.fitness)
         if keys.params != "params":
             out.rename_key_("params", keys.params)

@@ -136,7 +136,9 @@ class BatchedGymEnv(EnvBase):
         )
         low = torch.as_tensor(space.low, dtype=torch.float32).expand(B, -1)
         high = torch.as_tensor(space.high, dtype=torch.float32).expand(B, -1)
-        self.action_spec = Bounded(low=low, high=high, shape=(B, self.action_dim), dtype=torch.float32, device=self.device)
+        self.action_spec = Bounded(
+            low=low, high=high, shape=(B, self.action_dim), dtype=torch.float32, device=self.device
+        )
         self.reward_spec = Unbounded((B, 1), dtype=torch.float32, device=self.device)
         self.done_spec = Composite(
             done=Categorical(2, (B, 1), dtype=torch.bool, device=self.device),

@@ -124,9 +124,7 @@ def _randint(high: int, size: tuple[int, ...], generator: torch.Generator | None
     return torch.randint(high, size, generator=generator)
 
 
-def crossover_rows(
-    a: TensorDictBase, b: TensorDictBase, *, generator: torch.Generator | None = None
-) -> None:
+def crossover_rows(a: TensorDictBase, b: TensorDictBase, *, generator: torch.Generator | None = None) -> None:
     """ERL's ``crossover_inplace`` on a batch of pairs, in place.
 
     For each pair and each leaf, ``c ~ U{0, .., 2R-1}`` (weights, ``R`` rows) or
@@ -197,7 +195,7 @@ def ssne_mutate(
         if w.ndim != 3:
             continue
         numel = w[0].numel()
-        max_mut = int(math.ceil(mutation_frac * numel))
+        max_mut = math.ceil(mutation_frac * numel)
         tensor_prob = torch.rand(n, generator=generator) * 2
         active = mask & (torch.rand(n, generator=generator) < tensor_prob)
         counts = _randint(max_mut, (n,), generator)

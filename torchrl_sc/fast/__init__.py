@@ -33,7 +33,7 @@ Examples:
 
 from __future__ import annotations
 
-import torchrl_sc.fast.native as native  # noqa: PLR0402  (not "from torchrl_sc.fast import": no import edge to the package)
+import torchrl_sc.fast.native as native
 from torchrl_sc import backends
 from torchrl_sc.fast._warn import FastPathWarning
 from torchrl_sc.fast.population import BatchedMatmulPopulation

@@ -56,8 +56,17 @@ def load() -> ctypes.CDLL:
     cache.mkdir(parents=True, exist_ok=True)
     errors = []
     for flags in _FLAG_SETS:
-        key = hashlib.sha256(b"\0".join([source, compiler.encode(), " ".join(flags).encode(),
-                                          _cpu_flags().encode(), platform.machine().encode()])).hexdigest()[:16]
+        key = hashlib.sha256(
+            b"\0".join(
+                [
+                    source,
+                    compiler.encode(),
+                    " ".join(flags).encode(),
+                    _cpu_flags().encode(),
+                    platform.machine().encode(),
+                ]
+            )
+        ).hexdigest()[:16]
         path = cache / f"activations-{key}.so"
         if not path.exists():
             # compile next to the target, then rename: concurrent processes never load a
@@ -80,16 +89,28 @@ def load() -> ctypes.CDLL:
             fn.restype = None
         for name in ("torchrl_sc_bias_elu_dot_f32", "torchrl_sc_bias_elu_dot_bf16"):
             fn = getattr(lib, name)
-            fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p] + [ctypes.c_int64] * 3 + [
-                ctypes.c_void_p, ctypes.c_void_p, ctypes.c_float, ctypes.c_void_p, ctypes.c_float, ctypes.c_void_p]
+            fn.argtypes = (
+                [ctypes.c_void_p, ctypes.c_void_p]
+                + [ctypes.c_int64] * 3
+                + [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_float, ctypes.c_void_p, ctypes.c_float, ctypes.c_void_p]
+            )
             fn.restype = None
         fn = lib.torchrl_sc_layer_norm_tanh_f32
         fn.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int64] * 3 + [ctypes.c_float, ctypes.c_int]
         fn.restype = None
         for name in ("torchrl_sc_first_layer_f32", "torchrl_sc_first_layer_bf16"):
             fn = getattr(lib, name)
-            fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64,
-                           ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_int]
+            fn.argtypes = [
+                ctypes.c_void_p,
+                ctypes.c_void_p,
+                ctypes.c_int64,
+                ctypes.c_void_p,
+                ctypes.c_int64,
+                ctypes.c_void_p,
+                ctypes.c_int64,
+                ctypes.c_int64,
+                ctypes.c_int,
+            ]
             fn.restype = None
         fn = lib.torchrl_sc_elu_backward_f32
         fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64]
@@ -98,8 +119,11 @@ def load() -> ctypes.CDLL:
         fn.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 3
         fn.restype = None
         fn = lib.torchrl_sc_mlp_f32
-        fn.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p] + [ctypes.c_int64] * 3 + [
-            ctypes.c_void_p] * 6
+        fn.argtypes = (
+            [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p]
+            + [ctypes.c_int64] * 3
+            + [ctypes.c_void_p] * 6
+        )
         fn.restype = ctypes.c_int
         return lib
     raise RuntimeError("compilation failed: " + " | ".join(errors))

@@ -20,8 +20,10 @@ def self_check(lib: ctypes.CDLL, stacked: Callable, act_codes: dict) -> None:
     z = torch.linspace(-100.0, 100.0, 4002, dtype=torch.float64).reshape(3, 1, -1)
     z = z + torch.tensor([0.0, 0.3, -0.7], dtype=torch.float64).view(3, 1, 1) * 1e-3
     bias = torch.linspace(-2.0, 2.0, z.shape[-1], dtype=torch.float64)
-    for dtype, fn, tol in ((torch.float32, lib.torchrl_sc_bias_elu_f32, 1e-5),
-                           (torch.bfloat16, lib.torchrl_sc_bias_elu_bf16, 1e-2)):
+    for dtype, fn, tol in (
+        (torch.float32, lib.torchrl_sc_bias_elu_f32, 1e-5),
+        (torch.bfloat16, lib.torchrl_sc_bias_elu_bf16, 1e-2),
+    ):
         h, b = z.to(dtype).contiguous(), bias.to(dtype).contiguous()
         expected = torch.nn.functional.elu(h.double() + b.double()).to(dtype).double()
         fn(h.data_ptr(), b.data_ptr(), h.numel() // h.shape[-1], h.shape[-1], 1, 1)
@@ -66,14 +68,27 @@ def self_check(lib: ctypes.CDLL, stacked: Callable, act_codes: dict) -> None:
         ref = torch.nn.functional.elu(hq.double() + bias.double()) @ weight.double()
         err_q = ((q.double() - ref).abs() / ref.abs().clamp_min(1.0)).max().item()
         # with a [2, C] bias repeated over the rows and a LayerNorm (the authors' critic)
-        fd(hq.data_ptr(), base[:2].data_ptr(), 2, 6, 37, ln_w.data_ptr(), ln_b.data_ptr(), 1e-5, weight.data_ptr(),
-           0.5, q.data_ptr())
+        fd(
+            hq.data_ptr(),
+            base[:2].data_ptr(),
+            2,
+            6,
+            37,
+            ln_w.data_ptr(),
+            ln_b.data_ptr(),
+            1e-5,
+            weight.data_ptr(),
+            0.5,
+            q.data_ptr(),
+        )
         z = (hq.double().view(3, 2, 37) + base[:2].double()).view(6, 37)
         z = torch.nn.functional.layer_norm(z, (37,), ln_w.double(), ln_b.double(), 1e-5)
         ref = torch.nn.functional.elu(z) @ weight.double() + 0.5
         err_q = max(err_q, ((q.double() - ref).abs() / ref.abs().clamp_min(1.0)).max().item())
         if not (err <= tol and err_q <= tol_q):
-            raise RuntimeError(f"self-check failed for the critic's first / last layer in {dtype}: {err:.2e}, {err_q:.2e}")
+            raise RuntimeError(
+                f"self-check failed for the critic's first / last layer in {dtype}: {err:.2e}, {err_q:.2e}"
+            )
     layers = []
     for k, n, norm, act in ((7, 21, True, "tanh"), (21, 3, False, "relu")):
         w, b = torch.randn(2, n, k, generator=gen) / k**0.5, torch.randn(2, n, generator=gen)
@@ -84,7 +99,10 @@ def self_check(lib: ctypes.CDLL, stacked: Callable, act_codes: dict) -> None:
     for w, b, ln, act in layers:
         y = y @ w.double().transpose(1, 2) + b.double()[:, None]
         if ln is not None:
-            y = torch.nn.functional.layer_norm(y, (y.shape[-1],), eps=ln[2]) * ln[0].double()[:, None] + ln[1].double()[:, None]
+            y = (
+                torch.nn.functional.layer_norm(y, (y.shape[-1],), eps=ln[2]) * ln[0].double()[:, None]
+                + ln[1].double()[:, None]
+            )
         y = torch.tanh(y) if act == "tanh" else torch.relu(y)
     out = stacked(lib, layers)(x)
     err = (out.double() - y).abs().max().item()

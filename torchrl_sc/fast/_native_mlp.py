@@ -15,7 +15,9 @@ __all__ = ["ACT_CODES", "stacked_mlp_function"]
 ACT_CODES: dict[str | None, int] = {None: 0, "elu": 1, "relu": 2, "tanh": 3}
 
 
-def stacked_mlp_function(lib: ctypes.CDLL, layers: list[tuple], pack_once: bool = True) -> Callable[[torch.Tensor], torch.Tensor]:
+def stacked_mlp_function(
+    lib: ctypes.CDLL, layers: list[tuple], pack_once: bool = True
+) -> Callable[[torch.Tensor], torch.Tensor]:
     """:func:`stacked_mlp`'s function for checked ``layers`` (also the self-check's)."""
     dims = [layers[0][0].shape[2]] + [w.shape[1] for w, _, _, _ in layers]
     m, count = layers[0][0].shape[0], len(layers)
@@ -51,8 +53,21 @@ def stacked_mlp_function(lib: ctypes.CDLL, layers: list[tuple], pack_once: bool 
             if versions is None or versions != state["versions"]:
                 lib.torchrl_sc_mlp_pack_f32(packed.data_ptr(), m, count, c_dims, c_w, c_b)
                 state["versions"] = versions
-            status = lib.torchrl_sc_mlp_f32(x.data_ptr(), 0 if shared else rows * dims[0], dims[0], out.data_ptr(), m,
-                                            rows, count, c_dims, packed.data_ptr(), c_gw, c_gb, c_eps, c_act)
+            status = lib.torchrl_sc_mlp_f32(
+                x.data_ptr(),
+                0 if shared else rows * dims[0],
+                dims[0],
+                out.data_ptr(),
+                m,
+                rows,
+                count,
+                c_dims,
+                packed.data_ptr(),
+                c_gw,
+                c_gb,
+                c_eps,
+                c_act,
+            )
             if status != 0:
                 raise MemoryError("torchrl_sc_mlp_f32: activation buffers could not be allocated")
         return out

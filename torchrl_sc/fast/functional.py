@@ -55,7 +55,9 @@ _ACTS: dict[type, tuple[Callable, Callable]] = {
 _ACT_NAMES: dict[type | None, str | None] = {nn.ELU: "elu", nn.Tanh: "tanh", nn.ReLU: "relu", None: None}
 
 
-def mlp_function(net: nn.Sequential, params: TensorDictBase, prefix: tuple[str, ...] = ()) -> Callable[[torch.Tensor], torch.Tensor]:
+def mlp_function(
+    net: nn.Sequential, params: TensorDictBase, prefix: tuple[str, ...] = ()
+) -> Callable[[torch.Tensor], torch.Tensor]:
     """The differentiable forward of an ``nn.Sequential`` MLP (``Linear``, 1-D
     ``LayerNorm``, activations) with the parameters in ``params``, as direct
     ``torch.nn.functional`` calls on tensors looked up here, once: no module / TensorDict
@@ -68,7 +70,11 @@ def mlp_function(net: nn.Sequential, params: TensorDictBase, prefix: tuple[str, 
             ops.append(lambda h, w=w, b=b: torch.nn.functional.linear(h, w, b))
         elif isinstance(layer, nn.LayerNorm):
             w, b = params.get((*prefix, name, "weight")), params.get((*prefix, name, "bias"))
-            ops.append(lambda h, w=w, b=b, shape=layer.normalized_shape, eps=layer.eps: torch.nn.functional.layer_norm(h, shape, w, b, eps))
+            ops.append(
+                lambda h, w=w, b=b, shape=layer.normalized_shape, eps=layer.eps: torch.nn.functional.layer_norm(
+                    h, shape, w, b, eps
+                )
+            )
         elif type(layer) in _ACTS:
             ops.append(_ACTS[type(layer)][0])
         else:
@@ -82,17 +88,22 @@ def mlp_function(net: nn.Sequential, params: TensorDictBase, prefix: tuple[str, 
     return forward
 
 
-def mlp_apply(net: nn.Sequential, params: TensorDictBase, x: torch.Tensor, prefix: tuple[str, ...] = ()) -> torch.Tensor:
+def mlp_apply(
+    net: nn.Sequential, params: TensorDictBase, x: torch.Tensor, prefix: tuple[str, ...] = ()
+) -> torch.Tensor:
     """:func:`mlp_function` of ``net`` with ``params``, applied to ``x`` (differentiable)."""
     return mlp_function(net, params, prefix)(x)
 
 
-def native_mlp_function(net: nn.Sequential, params: TensorDictBase, prefix: tuple[str, ...] = ()) -> Callable[[torch.Tensor], torch.Tensor] | None:
+def native_mlp_function(
+    net: nn.Sequential, params: TensorDictBase, prefix: tuple[str, ...] = ()
+) -> Callable[[torch.Tensor], torch.Tensor] | None:
     """A no-gradient forward of one ``nn.Sequential`` MLP as a one-network
     :func:`~torchrl_sc.fast.native.stacked_mlp` (one native call), or ``None`` when the layers
     are not ``Linear`` [-> ``LayerNorm``] [-> Tanh / ReLU / ELU] groups or the native
     kernels are unavailable. Its weights are re-read at every call (``pack_once=False``):
     TorchRL writes target parameters through ``.data``."""
+
     def get(name: str, leaf: str) -> torch.Tensor:
         return params.get((*prefix, name, leaf)).detach().unsqueeze(0)  # a stack of one network
 
@@ -100,8 +111,12 @@ def native_mlp_function(net: nn.Sequential, params: TensorDictBase, prefix: tupl
     for name, layer in net.named_children():
         if isinstance(layer, nn.Linear):
             steps.append(("linear", get(name, "weight"), get(name, "bias") if layer.bias is not None else None))
-        elif isinstance(layer, nn.LayerNorm) and len(layer.normalized_shape) == 1 and layer.elementwise_affine \
-                and layer.bias is not None:
+        elif (
+            isinstance(layer, nn.LayerNorm)
+            and len(layer.normalized_shape) == 1
+            and layer.elementwise_affine
+            and layer.bias is not None
+        ):
             steps.append(("layer_norm", get(name, "weight"), get(name, "bias"), layer.eps))
         elif type(layer) in _ACT_NAMES and getattr(layer, "alpha", 1.0) == 1.0 and not getattr(layer, "inplace", False):
             steps.append(("act", _ACT_NAMES[type(layer)]))

@@ -100,7 +100,9 @@ class FusedActorCritic:
             return None, "the actor's keys are not observation -> action"
         if list(critic_network.in_keys) != ["observation", "action"]:
             return None, "the critic's keys are not (observation, action)"
-        if getattr(loss, "loss_function", "l2") != "l2" or not isinstance(getattr(loss, "_value_estimator", None), TD0Estimator):
+        if getattr(loss, "loss_function", "l2") != "l2" or not isinstance(
+            getattr(loss, "_value_estimator", None), TD0Estimator
+        ):
             return None, "the loss is not an l2 loss with TD(0) targets"
         obs_dim = layers[0].in_features
         first = kernel.layers[0]
@@ -129,25 +131,35 @@ class FusedActorCritic:
     def actor_inference(self, params: TensorDictBase, obs: torch.Tensor) -> torch.Tensor:
         """The actor's actions with ``params`` without autograd (the target actor): one
         native call when available (:func:`~torchrl_sc.fast.functional.native_mlp_function`)."""
+
         def build(p: TensorDictBase):
-            return native_mlp_function(self.actor_net, p, self.actor_prefix) or mlp_function(self.actor_net, p, self.actor_prefix)
+            return native_mlp_function(self.actor_net, p, self.actor_prefix) or mlp_function(
+                self.actor_net, p, self.actor_prefix
+            )
 
         with torch.no_grad():
             return self._cached("actor_inference", params, build)(obs)
 
     def td_target(
-        self, critic_params: TensorDictBase, next_obs: torch.Tensor, next_action: torch.Tensor,
-        reward: torch.Tensor, terminated: torch.Tensor,
+        self,
+        critic_params: TensorDictBase,
+        next_obs: torch.Tensor,
+        next_action: torch.Tensor,
+        reward: torch.Tensor,
+        terminated: torch.Tensor,
     ) -> torch.Tensor:
         """TD(0) target ``r + gamma * (1 - terminated) * Q'(s', a')`` (min over stacked
         critics), as TorchRL's ``td0_return_estimate``. Shape ``[B, 1]``."""
-        q2, _ = self.critic.forward(self.critic_weights(critic_params), torch.cat([next_obs, next_action], -1), save=False)
+        q2, _ = self.critic.forward(
+            self.critic_weights(critic_params), torch.cat([next_obs, next_action], -1), save=False
+        )
         if q2.ndim == 3:
             q2 = q2.min(0).values
         return reward + self.gamma * (~terminated).to(q2.dtype) * q2
 
     def first_critic_weights(self, critic_params: TensorDictBase) -> list[torch.Tensor | None]:
         """The weights of the critic (of the first one, for stacked critics)."""
+
         def build(params: TensorDictBase) -> list[torch.Tensor | None]:
             weights = self.critic.weights(params)
             if weights[0].ndim == 3:
@@ -166,8 +178,12 @@ class FusedActorCritic:
         x = torch.cat([obs, action.detach()], -1).reshape(-1, obs.shape[-1] + action.shape[-1])
         q, cache = self.critic.forward(weights, x)
         _, grad_action = self.critic.backward(
-            weights, cache, torch.full_like(q, grad_q), input_rows=slice(None),
-            input_cols=slice(self.obs_dim, None), weight_grads=False,
+            weights,
+            cache,
+            torch.full_like(q, grad_q),
+            input_rows=slice(None),
+            input_cols=slice(self.obs_dim, None),
+            weight_grads=False,
         )
         return q.reshape(*lead, 1), grad_action.reshape(*lead, -1)
 

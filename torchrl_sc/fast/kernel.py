@@ -83,6 +83,7 @@ class KernelLayer(NamedTuple):
 
     def prefixed(self, prefix: tuple[str, ...]) -> KernelLayer:
         """The same layer with every key under ``prefix``."""
+
         def pre(key):
             return None if key is None else (*prefix, *key)
 
@@ -101,8 +102,12 @@ def two_stream_layers(critic: TwoStreamCritic) -> list[KernelLayer]:
     """
     norm = None if critic.norm is None else (("norm", "weight"), ("norm", "bias"), critic.norm.eps)
     return [
-        KernelLayer(("state_embed", "weight"), ("state_embed", "bias"), nn.ELU,
-                    stream=(("action_embed", "weight"), ("action_embed", "bias"))),
+        KernelLayer(
+            ("state_embed", "weight"),
+            ("state_embed", "bias"),
+            nn.ELU,
+            stream=(("action_embed", "weight"), ("action_embed", "bias")),
+        ),
         KernelLayer(("hidden", "weight"), ("hidden", "bias"), nn.ELU, norm=norm),
         KernelLayer(("out", "weight"), ("out", "bias")),
     ]
@@ -133,12 +138,23 @@ def _sequential_layers(seq: nn.Sequential) -> list[KernelLayer] | None:
         last = layers[-1] if layers else None
         if isinstance(layer, nn.Linear):
             layers.append({"weight": (name, "weight"), "bias": (name, "bias") if layer.bias is not None else None})
-        elif isinstance(layer, nn.LayerNorm) and last is not None and "norm" not in last and "act" not in last \
-                and layer.normalized_shape == (seq[int(last["weight"][0])].out_features,) \
-                and layer.elementwise_affine and layer.bias is not None:
+        elif (
+            isinstance(layer, nn.LayerNorm)
+            and last is not None
+            and "norm" not in last
+            and "act" not in last
+            and layer.normalized_shape == (seq[int(last["weight"][0])].out_features,)
+            and layer.elementwise_affine
+            and layer.bias is not None
+        ):
             last["norm"] = ((name, "weight"), (name, "bias"), layer.eps)
-        elif type(layer) in _ACTS and last is not None and "act" not in last and not getattr(layer, "inplace", False) \
-                and getattr(layer, "alpha", 1.0) == 1.0:
+        elif (
+            type(layer) in _ACTS
+            and last is not None
+            and "act" not in last
+            and not getattr(layer, "inplace", False)
+            and getattr(layer, "alpha", 1.0) == 1.0
+        ):
             last["act"] = type(layer)
         else:
             return None
@@ -165,7 +181,9 @@ def _weight_grad(gz: torch.Tensor, hin: torch.Tensor) -> torch.Tensor:
     return torch.bmm(gz.transpose(1, 2), hin) if gz.ndim == 3 else gz.t() @ hin
 
 
-def _cat_bias(b: torch.Tensor | None, b2: torch.Tensor | None, w: torch.Tensor, w2: torch.Tensor) -> torch.Tensor | None:
+def _cat_bias(
+    b: torch.Tensor | None, b2: torch.Tensor | None, w: torch.Tensor, w2: torch.Tensor
+) -> torch.Tensor | None:
     """The two streams' biases as one (zeros for a stream without one)."""
     if b is None and b2 is None:
         return None
@@ -212,8 +230,12 @@ class MLPKernel:
     def __init__(self, layers: Sequence[KernelLayer]) -> None:
         if not layers:
             raise ValueError("layers: at least one layer is needed")
-        if any(layer.stream is not None for layer in layers[1:]) or (layers[0].stream and (layers[0].norm or len(layers) == 1)):
-            raise ValueError("layers: only the first layer may have a second input stream, without norm, and followed by a layer")
+        if any(layer.stream is not None for layer in layers[1:]) or (
+            layers[0].stream and (layers[0].norm or len(layers) == 1)
+        ):
+            raise ValueError(
+                "layers: only the first layer may have a second input stream, without norm, and followed by a layer"
+            )
         self.layers = list(layers)
         self._start = [0]  # each layer's first slot in weights()
         for layer in self.layers:
@@ -224,8 +246,12 @@ class MLPKernel:
         """The kernel of ``module``, or ``None`` if its architecture is not supported."""
         # the method looked up on the class: TensorDictModule forwards unknown attributes to
         # the module it wraps, which would hide the wrapper's parameter prefix
-        found = _unwrap(module, lambda m: isinstance(m, (nn.Sequential, TwoStreamCritic))
-                        or callable(getattr(type(m), "kernel_layers", None)))
+        found = _unwrap(
+            module,
+            lambda m: (
+                isinstance(m, (nn.Sequential, TwoStreamCritic)) or callable(getattr(type(m), "kernel_layers", None))
+            ),
+        )
         if found is None:
             return None
         inner, prefix = found
@@ -243,7 +269,9 @@ class MLPKernel:
         :meth:`backward`."""
         return [None if key is None else params.get(key) for layer in self.layers for key in layer.param_keys()]
 
-    def compute_weights(self, weights: list[torch.Tensor | None], dtype: torch.dtype | None) -> list[torch.Tensor | None]:
+    def compute_weights(
+        self, weights: list[torch.Tensor | None], dtype: torch.dtype | None
+    ) -> list[torch.Tensor | None]:
         """``weights`` with the linear layers after the first in ``dtype`` (``None``: as
         they are): the wide products of :meth:`forward_shared_prefix`. The first layer
         (``obs + act`` inputs) and the LayerNorms stay as they are."""
@@ -359,8 +387,14 @@ class MLPKernel:
                         end = self._start[i + 1]
                         grads[end - 2], grads[end - 1] = (g[..., rows, :] * xhat).sum(-2), g[..., rows, :].sum(-2)
                     g = torch.ops.aten.native_layer_norm_backward(
-                        g * gamma.unsqueeze(-2) if stacked else g, z, [z.shape[-1]], mean, rstd,
-                        None if stacked else gamma, None, [True, False, False],
+                        g * gamma.unsqueeze(-2) if stacked else g,
+                        z,
+                        [z.shape[-1]],
+                        mean,
+                        rstd,
+                        None if stacked else gamma,
+                        None,
+                        [True, False, False],
                     )[0]
                 if weight_grads:
                     gz, hin = g[..., rows, :], acts[i][..., rows, :]
@@ -393,7 +427,7 @@ class MLPKernel:
             raise ValueError(f"input_cols must be a slice with step 1, got {cols!r}")
         parts = []
         if start < k:
-            parts.append(_mm_t(g[..., :o], w[..., start:min(stop, k)]))
+            parts.append(_mm_t(g[..., :o], w[..., start : min(stop, k)]))
         if stop > k:
-            parts.append(_mm_t(g[..., o:], w2[..., max(start - k, 0):stop - k]))
+            parts.append(_mm_t(g[..., o:], w2[..., max(start - k, 0) : stop - k]))
         return parts[0] if len(parts) == 1 else torch.cat(parts, -1)

@@ -38,8 +38,16 @@ from torchrl_sc.fast._native_mlp import ACT_CODES as _ACT_CODES
 from torchrl_sc.fast._native_mlp import stacked_mlp_function
 
 __all__ = [
-    "available", "bias_elu_", "bias_elu_linear", "elu_backward", "enabled", "first_layer", "layer_norm_tanh",
-    "mlp_layers", "set_enabled", "stacked_mlp",
+    "available",
+    "bias_elu_",
+    "bias_elu_linear",
+    "elu_backward",
+    "enabled",
+    "first_layer",
+    "layer_norm_tanh",
+    "mlp_layers",
+    "set_enabled",
+    "stacked_mlp",
 ]
 
 _lock = threading.Lock()
@@ -154,11 +162,15 @@ def bias_elu_linear(
         tensor([[0.3679]])
     """
     if weight.numel() != h.shape[-1] or h.ndim != 2:
-        raise ValueError(f"bias_elu_linear needs h [R, C] and a weight of C elements, got {tuple(h.shape)}, {tuple(weight.shape)}")
+        raise ValueError(
+            f"bias_elu_linear needs h [R, C] and a weight of C elements, got {tuple(h.shape)}, {tuple(weight.shape)}"
+        )
     cols = h.shape[-1]
     period = 1 if bias is None or bias.ndim == 1 else bias.shape[0]
     if bias is not None and (bias.numel() != period * cols or h.shape[0] % period):
-        raise ValueError(f"bias must be [C] or [P, C] with P dividing h's rows, got {tuple(bias.shape)} for h {tuple(h.shape)}")
+        raise ValueError(
+            f"bias must be [C] or [P, C] with P dividing h's rows, got {tuple(bias.shape)} for h {tuple(h.shape)}"
+        )
     if layer_norm is not None and not (layer_norm[0].numel() == layer_norm[1].numel() == cols):
         raise ValueError(f"layer_norm's weight and bias must have C = {cols} elements")
     lib = _library() if _layout(h, None) is not None else None
@@ -167,8 +179,9 @@ def bias_elu_linear(
         if bias is not None:
             z.view(-1, period, cols).add_(bias.float().reshape(period, cols))
         if layer_norm is not None:
-            z = torch.nn.functional.layer_norm(z, (cols,), layer_norm[0].float().reshape(-1),
-                                               layer_norm[1].float().reshape(-1), layer_norm[2])
+            z = torch.nn.functional.layer_norm(
+                z, (cols,), layer_norm[0].float().reshape(-1), layer_norm[1].float().reshape(-1), layer_norm[2]
+            )
         z = bias_elu_(z, None)
         w = weight.float().reshape(1, -1)
         return torch.addmm(out_bias.float(), z, w.t()) if out_bias is not None else z @ w.t()
@@ -176,9 +189,18 @@ def bias_elu_linear(
     fn = lib.torchrl_sc_bias_elu_dot_f32 if h.dtype == torch.float32 else lib.torchrl_sc_bias_elu_dot_bf16
     vectors = [_f32(bias, cols * period), _f32(weight, cols)]  # float32 copies of a few vectors, if needed
     norm = [_f32(t, cols) for t in layer_norm[:2]] if layer_norm is not None else [None, None]
-    fn(h.data_ptr(), vectors[0].data_ptr(), period, h.shape[0], cols,
-       *(t.data_ptr() if t is not None else None for t in norm), 0.0 if layer_norm is None else float(layer_norm[2]),
-       vectors[1].data_ptr(), 0.0 if out_bias is None else float(out_bias), out.data_ptr())
+    fn(
+        h.data_ptr(),
+        vectors[0].data_ptr(),
+        period,
+        h.shape[0],
+        cols,
+        *(t.data_ptr() if t is not None else None for t in norm),
+        0.0 if layer_norm is None else float(layer_norm[2]),
+        vectors[1].data_ptr(),
+        0.0 if out_bias is None else float(out_bias),
+        out.data_ptr(),
+    )
     return out
 
 
@@ -242,10 +264,17 @@ def layer_norm_tanh(
         y = torch.nn.functional.layer_norm(h, (c,), eps=eps) * weight.reshape(m, 1, c) + bias.reshape(m, 1, c)
         return torch.tanh(y) if tanh else y
     lib.torchrl_sc_layer_norm_tanh_f32(
-        h.data_ptr(), weight.data_ptr(), bias.data_ptr(), h.shape[0] * h.shape[1], h.shape[2], h.shape[1],
-        float(eps), int(tanh),
+        h.data_ptr(),
+        weight.data_ptr(),
+        bias.data_ptr(),
+        h.shape[0] * h.shape[1],
+        h.shape[2],
+        h.shape[1],
+        float(eps),
+        int(tanh),
     )
     return h
+
 
 _ACT_TORCH = {
     None: lambda z: z,
@@ -282,14 +311,23 @@ def first_layer(
     if activation not in _ACT_CODES:
         raise ValueError(f"activation must be one of {sorted(map(str, _ACT_CODES))}, got {activation!r}")
     rows, cols = out.shape
-    if base.ndim != 2 or base.shape[1] != cols or base.shape[0] == 0 or rows % base.shape[0] or x.shape != (rows, weight_x.shape[1]) or weight_x.shape[0] != cols:
+    if (
+        base.ndim != 2
+        or base.shape[1] != cols
+        or base.shape[0] == 0
+        or rows % base.shape[0]
+        or x.shape != (rows, weight_x.shape[1])
+        or weight_x.shape[0] != cols
+    ):
         raise ValueError(
             f"first_layer needs base [P, C], x [G * P, k], weight_x [C, k], out [G * P, C], got {tuple(base.shape)}, "
             f"{tuple(x.shape)}, {tuple(weight_x.shape)}, {tuple(out.shape)}"
         )
     native_ok = (
-        rows > 0 and _plain(out, (torch.float32, torch.bfloat16))
-        and all(_plain(t, (torch.float32,)) for t in (base, x)) and weight_x.dtype == torch.float32
+        rows > 0
+        and _plain(out, (torch.float32, torch.bfloat16))
+        and all(_plain(t, (torch.float32,)) for t in (base, x))
+        and weight_x.dtype == torch.float32
     )
     lib = _library() if native_ok else None
     if lib is None:
@@ -298,8 +336,17 @@ def first_layer(
         return out
     wt = weight_x.t().contiguous()
     fn = lib.torchrl_sc_first_layer_f32 if out.dtype == torch.float32 else lib.torchrl_sc_first_layer_bf16
-    fn(out.data_ptr(), base.data_ptr(), base.shape[0], x.data_ptr(), x.shape[1], wt.data_ptr(), rows, cols,
-       _ACT_CODES[activation])
+    fn(
+        out.data_ptr(),
+        base.data_ptr(),
+        base.shape[0],
+        x.data_ptr(),
+        x.shape[1],
+        wt.data_ptr(),
+        rows,
+        cols,
+        _ACT_CODES[activation],
+    )
     return out
 
 
@@ -374,11 +421,15 @@ def stacked_mlp(layers: list[tuple], *, pack_once: bool = True) -> Callable[[tor
             raise ValueError(f"activation must be one of {sorted(map(str, _ACT_CODES))}, got {activation!r}")
         n = weight.shape[1]
         if weight.ndim != 3 or weight.shape[0] != m or weight.shape[2] != dims[-1]:
-            raise ValueError(f"layer weights must chain as [m, out, in], got {tuple(weight.shape)} after width {dims[-1]}")
+            raise ValueError(
+                f"layer weights must chain as [m, out, in], got {tuple(weight.shape)} after width {dims[-1]}"
+            )
         parts = [weight] + ([bias] if bias is not None else []) + (list(norm[:2]) if norm is not None else [])
         for t in parts[1:]:
             if t.numel() != m * n:
-                raise ValueError(f"bias and LayerNorm tensors must hold m * out = {m * n} elements, got {tuple(t.shape)}")
+                raise ValueError(
+                    f"bias and LayerNorm tensors must hold m * out = {m * n} elements, got {tuple(t.shape)}"
+                )
         if not all(t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous() for t in parts):
             return None
         dims.append(n)
@@ -392,7 +443,9 @@ def _plain(t: torch.Tensor, dtypes: tuple[torch.dtype, ...]) -> bool:
     """Whether a kernel can read ``t`` directly: a contiguous CPU tensor of one of
     ``dtypes`` that autograd does not need to track."""
     return (
-        t.device.type == "cpu" and t.dtype in dtypes and t.is_contiguous()
+        t.device.type == "cpu"
+        and t.dtype in dtypes
+        and t.is_contiguous()
         and not (t.requires_grad and torch.is_grad_enabled())
     )
 
@@ -445,5 +498,3 @@ def _library() -> ctypes.CDLL | None:
                     lib = None
             _state["lib"] = lib
     return _state["lib"]  # type: ignore[return-value]
-
-

@@ -48,13 +48,22 @@ class LeanAdam(torch.optim.Adam):
     def _build_cache(self) -> list[tuple] | None:
         cache = []
         for group in self.param_groups:
-            if (group["amsgrad"] or group["maximize"] or group["weight_decay"] or group["capturable"]
-                    or group["differentiable"] or not group["fused"] or group.get("decoupled_weight_decay", False)):
+            if (
+                group["amsgrad"]
+                or group["maximize"]
+                or group["weight_decay"]
+                or group["capturable"]
+                or group["differentiable"]
+                or not group["fused"]
+                or group.get("decoupled_weight_decay", False)
+            ):
                 return None
             params = [p for p in group["params"]]
             states = [self.state.get(p) for p in params]
-            if any(not st or "exp_avg" not in st or p.dtype != torch.float32 or p.device.type != "cpu"
-                   for p, st in zip(params, states)):
+            if any(
+                not st or "exp_avg" not in st or p.dtype != torch.float32 or p.device.type != "cpu"
+                for p, st in zip(params, states)
+            ):
                 return None
             if len({float(st["step"]) for st in states}) != 1:
                 return None
@@ -64,11 +73,16 @@ class LeanAdam(torch.optim.Adam):
             flat = torch.stack([st["step"] for st in states])
             for i, st in enumerate(states):
                 st["step"] = flat[i]
-            cache.append((
-                group, params,
-                [st["exp_avg"] for st in states], [st["exp_avg_sq"] for st in states], [st["step"] for st in states],
-                flat,
-            ))
+            cache.append(
+                (
+                    group,
+                    params,
+                    [st["exp_avg"] for st in states],
+                    [st["exp_avg_sq"] for st in states],
+                    [st["step"] for st in states],
+                    flat,
+                )
+            )
         return cache
 
     @torch.no_grad()
@@ -92,9 +106,21 @@ class LeanAdam(torch.optim.Adam):
                 beta1, beta2 = group["betas"]
                 flat.add_(1)
                 torch._fused_adam_(
-                    params, gs, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=group["lr"],
-                    beta1=beta1, beta2=beta2, weight_decay=0.0, eps=group["eps"], maximize=False,
-                    grad_scale=None, found_inf=None,
+                    params,
+                    gs,
+                    exp_avgs,
+                    exp_avg_sqs,
+                    [],
+                    steps,
+                    amsgrad=False,
+                    lr=group["lr"],
+                    beta1=beta1,
+                    beta2=beta2,
+                    weight_decay=0.0,
+                    eps=group["eps"],
+                    maximize=False,
+                    grad_scale=None,
+                    found_inf=None,
                 )
         return True
 

@@ -18,7 +18,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
-import torchrl_sc.fast.native as native  # noqa: PLR0402  (not "from torchrl_sc.fast import": no import edge to the package)
+import torchrl_sc.fast.native as native
 from torchrl_sc.fast._warn import warn_once
 
 __all__ = ["BatchedMatmulPopulation"]
@@ -45,11 +45,16 @@ class BatchedMatmulPopulation:
         if template not in self._plans:
             plan = self._plans[template] = _mlp_plan(template)
             if plan is None:
-                warn_once(f"torchrl_sc.fast: the population's actor ({type(template).__name__}) is not an nn.Sequential of "
-                          "Linear / LayerNorm / Tanh-ReLU-ELU layers; its forward runs through torch.vmap", stacklevel=4)
+                warn_once(
+                    f"torchrl_sc.fast: the population's actor ({type(template).__name__}) is not an nn.Sequential of "
+                    "Linear / LayerNorm / Tanh-ReLU-ELU layers; its forward runs through torch.vmap",
+                    stacklevel=4,
+                )
         return self._plans[template]
 
-    def forward(self, template: nn.Module, params: TensorDictBase, obs: torch.Tensor, *, per_individual: bool) -> torch.Tensor | None:
+    def forward(
+        self, template: nn.Module, params: TensorDictBase, obs: torch.Tensor, *, per_individual: bool
+    ) -> torch.Tensor | None:
         """:meth:`~torchrl_sc.population.Population.forward` / ``apply`` (differentiable)."""
         plan = self.plan(template)
         return None if plan is None else _mlp_forward(plan, params, obs, per_individual=per_individual)
@@ -112,7 +117,11 @@ def _mlp_forward(plan: list[tuple], params: TensorDictBase, obs: torch.Tensor, *
             w = params.get((step[1], "weight"))
             if step[2]:
                 bias = params.get((step[1], "bias"))[:, None, :]
-                h = torch.baddbmm(bias, h, w.transpose(1, 2)) if h.ndim == 3 else torch.matmul(h, w.transpose(1, 2)) + bias
+                h = (
+                    torch.baddbmm(bias, h, w.transpose(1, 2))
+                    if h.ndim == 3
+                    else torch.matmul(h, w.transpose(1, 2)) + bias
+                )
             else:
                 h = torch.matmul(h, w.transpose(1, 2))
         elif kind == "layer_norm":
@@ -159,8 +168,10 @@ def _mlp_inference(
 
     def policy(obs: torch.Tensor) -> torch.Tensor:
         lead = obs.shape[1:-1]
-        if fast is not None and obs.dtype == torch.float32 and not (
-            torch.is_grad_enabled() and (obs.requires_grad or any(t.requires_grad for t in tensors))
+        if (
+            fast is not None
+            and obs.dtype == torch.float32
+            and not (torch.is_grad_enabled() and (obs.requires_grad or any(t.requires_grad for t in tensors)))
         ):  # the whole stack in one native call (torchrl_sc.fast.native.stacked_mlp)
             out = fast(obs.reshape(m, -1, obs.shape[-1]))
             return out.reshape(m, *lead, out.shape[-1])
@@ -186,7 +197,9 @@ def _native_layers(plan: list[tuple], params: TensorDictBase) -> list[tuple] | N
     steps = []
     for step in plan:
         if step[0] == "linear":
-            steps.append(("linear", params.get((step[1], "weight")), params.get((step[1], "bias")) if step[2] else None))
+            steps.append(
+                ("linear", params.get((step[1], "weight")), params.get((step[1], "bias")) if step[2] else None)
+            )
         elif step[0] == "layer_norm":
             steps.append(("layer_norm", params.get((step[1], "weight")), params.get((step[1], "bias")), step[3]))
         else:
@@ -199,6 +212,7 @@ def _fused_tanh_steps(plan: list[tuple]) -> set[int]:
     ``Linear -> LayerNorm -> Tanh``): :func:`torchrl_sc.fast.native.layer_norm_tanh` applies them
     with the LayerNorm, in one native pass when no gradient is needed."""
     return {
-        i for i in range(1, len(plan))
+        i
+        for i in range(1, len(plan))
         if plan[i][0] == "act" and plan[i][1] is torch.tanh and plan[i - 1][0] == "layer_norm"
     }

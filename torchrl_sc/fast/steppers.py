@@ -38,14 +38,18 @@ class _FusedMixin:
     def _init_fused(self, loss, critic_network: nn.Module, *, why_not: str = "") -> None:
         self._fused, reason = (None, why_not) if why_not else FusedActorCritic.from_loss(loss, critic_network)
         if self._fused is None:
-            warn_once(f"torchrl_sc.fast: the fused {self._name} update does not apply ({reason}); "
-                      f"the TorchRL {self._name} loss runs instead")
+            warn_once(
+                f"torchrl_sc.fast: the fused {self._name} update does not apply ({reason}); "
+                f"the TorchRL {self._name} loss runs instead"
+            )
 
     def _parts(self, batch: TensorDictBase) -> tuple[torch.Tensor, ...] | None:
         parts = self._fused.unpack(batch) if self._fused is not None else None
         if parts is None and self._fused is not None:
-            warn_once(f"torchrl_sc.fast: the fused {self._name} update does not apply to this batch (not a flat [B] "
-                      "batch, or the value estimator is no longer TD(0)); the TorchRL loss runs for it")
+            warn_once(
+                f"torchrl_sc.fast: the fused {self._name} update does not apply to this batch (not a flat [B] "
+                "batch, or the value estimator is no longer TD(0)); the TorchRL loss runs for it"
+            )
         return parts
 
     @staticmethod
@@ -92,7 +96,9 @@ class FusedDDPGStepper(_FusedMixin, DDPGOptimizationStepper):
 
     def __init__(self, loss, actor_optim, critic_optim, **kwargs) -> None:
         super().__init__(loss, actor_optim, critic_optim, **kwargs)
-        self._init_fused(loss, loss.value_network, why_not="compile=True compiles the TorchRL loss" if self.compiled else "")
+        self._init_fused(
+            loss, loss.value_network, why_not="compile=True compiles the TorchRL loss" if self.compiled else ""
+        )
 
     def _apply_gradients(self) -> None:
         if self.critic_grad_clip is not None:
@@ -215,7 +221,9 @@ class FusedTD3Stepper(_FusedMixin, TD3Stepper):
         if self._update_counter % self.policy_update_delay == 0:
             self.actor_updates += 1
             self.target_updater.step()
-        return TensorDict({self.critic_loss_key: q_loss.detach(), self.actor_loss_key: actor_loss.detach()}, batch_size=[])
+        return TensorDict(
+            {self.critic_loss_key: q_loss.detach(), self.actor_loss_key: actor_loss.detach()}, batch_size=[]
+        )
 
     def critic_step(self, batch: TensorDictBase) -> torch.Tensor:
         parts = self._parts(batch)

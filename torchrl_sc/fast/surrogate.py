@@ -51,13 +51,18 @@ def kernel_fitness(fitness, population, states: torch.Tensor) -> torch.Tensor | 
     ``None`` (after a one-time warning) when a critic is not covered."""
     kernels = critic_kernels(fitness)
     if kernels is None:
-        warn_once("torchrl_sc.fast: the surrogate's kernel path does not cover this critic (not a Linear / LayerNorm / "
-                  "ELU-ReLU-Tanh MLP or TwoStreamCritic on (observation, action), or renamed keys); CriticFitness runs "
-                  "its module path", stacklevel=4)
+        warn_once(
+            "torchrl_sc.fast: the surrogate's kernel path does not cover this critic (not a Linear / LayerNorm / "
+            "ELU-ReLU-Tanh MLP or TwoStreamCritic on (observation, action), or renamed keys); CriticFitness runs "
+            "its module path",
+            stacklevel=4,
+        )
         return None
     if states.device.type != "cpu":
-        warn_once("torchrl_sc.fast: the surrogate's kernel path runs on CPU only; CriticFitness runs its module path",
-                  stacklevel=4)
+        warn_once(
+            "torchrl_sc.fast: the surrogate's kernel path runs on CPU only; CriticFitness runs its module path",
+            stacklevel=4,
+        )
         return None
     n = len(population)
     total = torch.zeros(n, dtype=torch.float64)
@@ -68,15 +73,21 @@ def kernel_fitness(fitness, population, states: torch.Tensor) -> torch.Tensor | 
         obs = states[start : start + fitness.chunk_size]
         actions = policy(obs.expand(n, *obs.shape))  # [n, c, act]
         values = [shared_prefix_forward(k, ws, obs, actions, workspace=w) for (k, ws), w in zip(kernels, workspaces)]
-        value = values[0] if len(values) == 1 else (
-            torch.stack(values).amin(0) if fitness.twin_reduce == "min" else torch.stack(values).mean(0)
+        value = (
+            values[0]
+            if len(values) == 1
+            else (torch.stack(values).amin(0) if fitness.twin_reduce == "min" else torch.stack(values).mean(0))
         )
         total += value.reshape(n, -1).sum(1, dtype=torch.float64)
     return (total / states.shape[0]).to(torch.float32)
 
 
 def shared_prefix_forward(
-    kernel: MLPKernel, weights: list[torch.Tensor | None], shared: torch.Tensor, per: torch.Tensor, *,
+    kernel: MLPKernel,
+    weights: list[torch.Tensor | None],
+    shared: torch.Tensor,
+    per: torch.Tensor,
+    *,
     workspace: dict | None = None,
 ) -> torch.Tensor:
     """An :class:`~torchrl_sc.fast.kernel.MLPKernel` network's output for the inputs
@@ -164,7 +175,9 @@ def shared_prefix_forward(
             norm = None if layer.norm is None else (gamma, beta, layer.norm[2])
             if i == 1 and w0b is not None:  # the state stream's part of this product, once per state
                 k = w0.shape[0]
-                b = (torch.addmm(b, hs.to(w.dtype), w[:, :k].t()) if b is not None else hs.to(w.dtype) @ w[:, :k].t()).float()
+                b = (
+                    torch.addmm(b, hs.to(w.dtype), w[:, :k].t()) if b is not None else hs.to(w.dtype) @ w[:, :k].t()
+                ).float()
                 w = w[:, k:]
             out = buffer(f"z{i}", (m * rows, w.shape[0]), h.dtype)
             torch.mm(h, w.t(), out=out)

@@ -235,7 +235,9 @@ class CriticFitness(TensorDictModuleBase):
         n = len(population)
         keys = self.tensor_keys
         total = torch.zeros(n, dtype=torch.float64, device=states.device)
-        ctx = torch.autocast(states.device.type, dtype=self.dtype) if self.dtype is not None else contextlib.nullcontext()
+        ctx = (
+            torch.autocast(states.device.type, dtype=self.dtype) if self.dtype is not None else contextlib.nullcontext()
+        )
         policy = population.batched_policy()  # the actors' parameters looked up once per call
         with ctx:
             for start in range(0, states.shape[0], self.chunk_size):
@@ -245,7 +247,9 @@ class CriticFitness(TensorDictModuleBase):
                     {keys.observation: obs.expand(n, *obs.shape), keys.action: actions},
                     batch_size=[n, obs.shape[0]],
                 )
-                values = torch.stack([critic(td.clone(False)).get(keys.state_action_value) for critic in self.critics], 0)
+                values = torch.stack(
+                    [critic(td.clone(False)).get(keys.state_action_value) for critic in self.critics], 0
+                )
                 values = values.amin(0) if self.twin_reduce == "min" else values.mean(0)
                 total += values.reshape(n, -1).sum(1, dtype=torch.float64)
         return (total / states.shape[0]).to(torch.float32)

@@ -92,7 +92,11 @@ class EpisodeFitness(TensorDictModuleBase):
             return tensordict
         population = self.template.with_params(tensordict.get(keys.params))
         self.last_result = self.collector.evaluate(population, self.trials, index=index)
-        fitness = tensordict.get(keys.fitness).clone() if keys.fitness in tensordict.keys(True) else torch.full((n,), float("nan"))
+        fitness = (
+            tensordict.get(keys.fitness).clone()
+            if keys.fitness in tensordict.keys(True)
+            else torch.full((n,), float("nan"))
+        )
         fitness[index] = self.last_result.fitness.to(fitness.dtype)
         tensordict.set(keys.fitness, fitness)
         tensordict.set(keys.real, real)

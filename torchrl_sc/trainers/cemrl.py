@@ -105,7 +105,9 @@ class CEMRLActorHook(TrainerHookBase):
         batch_size: states per actor per step (CEM-RL: 100).
     """
 
-    def __init__(self, state, population: Population, agent: TD3Agent, replay_buffer, grad_actors: int, *, batch_size: int = 100) -> None:
+    def __init__(
+        self, state, population: Population, agent: TD3Agent, replay_buffer, grad_actors: int, *, batch_size: int = 100
+    ) -> None:
         self.state = state
         self.population = population
         self.agent = agent
@@ -172,4 +174,3 @@ class CEMRLActorHook(TrainerHookBase):
 
     def load_state_dict(self, state_dict: dict) -> None:
         self.actor_steps = int(state_dict["actor_steps"])
-

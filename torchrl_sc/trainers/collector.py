@@ -64,7 +64,9 @@ class GenerationCollector:
             raise ValueError(f"rl_episodes must be an integer >= 1, got {rl_episodes!r}")
         self.state = state
         self.evaluator = evaluator
-        self.evaluation = PopulationEvaluation(state, evaluator, population, trials=trials) if population is not None else None
+        self.evaluation = (
+            PopulationEvaluation(state, evaluator, population, trials=trials) if population is not None else None
+        )
         self.rl_actor = rl_actor
         self.noise = noise
         self.rl_episodes = rl_episodes

@@ -33,10 +33,14 @@ def _registered_replay_extend(trainer: Trainer) -> bool:
     (reads TorchRL's op list: there is no public accessor)."""
     ops = getattr(trainer, "_batch_process_ops", [])
     # TorchRL wraps each op in a timing closure that keeps the op as ``__wrapped__``
-    return any(isinstance(getattr(getattr(op, "__wrapped__", op), "__self__", None), ReplayBufferTrainer) for op, _ in ops)
+    return any(
+        isinstance(getattr(getattr(op, "__wrapped__", op), "__self__", None), ReplayBufferTrainer) for op, _ in ops
+    )
 
 
-def append_transitions(batch: TensorDictBase, transitions: TensorDictBase | None, keys: list | None = None) -> TensorDictBase:
+def append_transitions(
+    batch: TensorDictBase, transitions: TensorDictBase | None, keys: list | None = None
+) -> TensorDictBase:
     """One generation's batch: a TorchRL collector's ``batch`` (flattened) followed by the
     population's ``transitions``, on ``keys`` (default: the entries both have), in
     ``batch``'s dtypes and without dim names, so that every generation's batch has the
@@ -113,7 +117,9 @@ class EvolutionHook(TrainerHookBase):
         self.state = state
         self.population = population
         self.algorithm = algorithm
-        self.evaluation = PopulationEvaluation(state, evaluator, population, trials=trials) if evaluator is not None else None
+        self.evaluation = (
+            PopulationEvaluation(state, evaluator, population, trials=trials) if evaluator is not None else None
+        )
         self._keys: list | None = None  # the entries a generation's batch keeps (set by the first)
 
     def __call__(self, batch: TensorDictBase) -> TensorDictBase | None:
@@ -124,7 +130,9 @@ class EvolutionHook(TrainerHookBase):
             st.rl_frames = batch.numel()
             transitions = self.evaluation()
             if self._keys is None:
-                self._keys = [k for k in batch.keys(True, True) if transitions is not None and k in transitions.keys(True, True)]
+                self._keys = [
+                    k for k in batch.keys(True, True) if transitions is not None and k in transitions.keys(True, True)
+                ]
             out = append_transitions(batch, transitions, self._keys)
         if st.fitness is None:
             return out
@@ -144,7 +152,9 @@ class EvolutionHook(TrainerHookBase):
                 "evaluator=PopulationCollector(...) (and trials=) so the hook evaluates it"
             )
         if self.evaluation is not None and feeding is not None:
-            raise RuntimeError("EvolutionHook.register: the trainer's collector already ranks a population; drop evaluator=")
+            raise RuntimeError(
+                "EvolutionHook.register: the trainer's collector already ranks a population; drop evaluator="
+            )
         if feeding is not None and (feeding.population is not self.population or feeding.state is not self.state):
             raise ValueError("EvolutionHook.register: the collector ranks another population or state than this hook's")
         if self.evaluation is not None:

@@ -139,7 +139,7 @@ class HybridTrainer(Trainer):
             return
         if len(self.replay_buffer) <= self.learning_starts:
             return
-        num = int(round(batch.numel() * self.updates_per_frame))
+        num = round(batch.numel() * self.updates_per_frame)
         if num <= 0:
             return
         t0 = time.perf_counter()

@@ -81,4 +81,3 @@ class GeneticMemoryHook(TrainerHookBase):
         if self.rl_memory is not None and "rl_states" in state_dict:
             self.rl_memory.states.copy_(state_dict["rl_states"])
             self.rl_memory.count.copy_(state_dict["rl_count"])
-

@@ -205,7 +205,9 @@ class GenerationLogHook(TrainerHookBase):
         "wall_time",
     )
 
-    def __init__(self, state: GenerationState, *, csv_path: str | Path | None = None, test_hook: TestEpisodesHook | None = None) -> None:
+    def __init__(
+        self, state: GenerationState, *, csv_path: str | Path | None = None, test_hook: TestEpisodesHook | None = None
+    ) -> None:
         self.state = state
         self.csv_path = Path(csv_path) if csv_path is not None else None
         self.test_hook = test_hook
@@ -274,7 +276,11 @@ class GenerationLogHook(TrainerHookBase):
             self._writer = csv.DictWriter(self._csv_file, fieldnames=self.CSV_FIELDS)
             self._writer.writeheader()
         last = self.test_hook.last if self.test_hook is not None else {}
-        tested = self.test_hook is not None and self.test_hook.history and self.test_hook.history[-1]["generation"] == self.state.generation
+        tested = (
+            self.test_hook is not None
+            and self.test_hook.history
+            and self.test_hook.history[-1]["generation"] == self.state.generation
+        )
         test = last if tested else {}
         self._writer.writerow(
             {
@@ -311,7 +317,11 @@ class GenerationLogHook(TrainerHookBase):
         trainer.register_module(name, self)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"pop_frames": self.total_pop_frames, "rl_frames": self.total_rl_frames, "last_real_best": self.last_real_best}
+        return {
+            "pop_frames": self.total_pop_frames,
+            "rl_frames": self.total_rl_frames,
+            "last_real_best": self.last_real_best,
+        }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         self.total_pop_frames = int(state_dict["pop_frames"])

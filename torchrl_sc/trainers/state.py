@@ -69,9 +69,7 @@ class GenerationState:
     protected_slot: int | None = None
     metrics: dict[str, float] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=lambda: defaultdict(float))
-    rl_roles: dict[str, int] = field(
-        default_factory=lambda: {"elite": 0, "selected": 0, "discarded": 0}
-    )
+    rl_roles: dict[str, int] = field(default_factory=lambda: {"elite": 0, "selected": 0, "discarded": 0})
 
     def begin(self) -> None:
         """Start the next generation: count it and clear what belongs to one generation."""
@@ -121,7 +119,9 @@ class PopulationEvaluation:
         last_evaluation: the latest real evaluation's result.
     """
 
-    def __init__(self, state: GenerationState, evaluator: PopulationCollector, population: Population, *, trials: int = 1) -> None:
+    def __init__(
+        self, state: GenerationState, evaluator: PopulationCollector, population: Population, *, trials: int = 1
+    ) -> None:
         if not isinstance(trials, int) or trials < 1:
             raise ValueError(f"trials must be an integer >= 1, got {trials!r}")
         self.state = state
