@@ -1,0 +1,113 @@
+"""End-to-end frames/s of ERL, SERL-G and SERL-I against an older commit (issue 14's
+"speed must hold": with the fast backend on, >= 0.95x of the pre-redesign commit).
+
+The older commit is checked out in a git worktree; every run is a separate process (this
+checkout, or the worktree through ``PYTHONPATH``, the same virtual environment), and the
+variants alternate within each repeat so that both see the same machine state. Variants of
+this checkout: the fast backend with its C kernels, the fast backend without them (the
+default), the core alone (``fast=false``). The ratio is the median over repeats of
+(this variant's frames/s / the old commit's frames/s in the same repeat).
+
+    python benchmarks/against_commit.py --commit 7b6655f            # 5k frames, 2 repeats
+    python benchmarks/against_commit.py --commit 7b6655f --quick    # 2k frames, 1 repeat
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from _common import write_result
+
+ROOT = Path(__file__).resolve().parents[1]
+VARIANTS = {
+    "fast+kernels": ["fast=true", "native_kernels=true"],
+    "fast": ["fast=true"],
+    "core": ["fast=false"],
+}
+RUN = """
+import json, sys, time
+from torchrl_sc.cli import train
+from torchrl_sc.configs.train import parse_overrides
+cfg = parse_overrides(sys.argv[1:]).validate()
+t0 = time.perf_counter()
+summary = train(cfg)
+print("RESULT " + json.dumps({"frames": summary["frames"], "wall": time.perf_counter() - t0,
+                              "time_s": summary["time_s"]}))
+"""
+
+
+def run(tree: Path, options: list[str], log_dir: str) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(tree), OMP_NUM_THREADS="1")
+    proc = subprocess.run(
+        [sys.executable, "-c", RUN, *options, f"log_dir={log_dir}", "progress_bar=false", "logger=none"],
+        cwd=log_dir,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    line = next((x for x in proc.stdout.splitlines() if x.startswith("RESULT ")), None)
+    if proc.returncode != 0 or line is None:
+        raise RuntimeError(f"run failed in {tree} with {options}: {proc.stderr[-2000:]}")
+    out = json.loads(line[len("RESULT ") :])
+    out["fps"] = out["frames"] / out["wall"]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--commit", required=True, help="the older commit to compare against")
+    parser.add_argument("--algos", nargs="+", default=["erl", "serl-g", "serl-i"])
+    parser.add_argument("--frames", type=int, default=5_000)
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--quick", action="store_true", help="2k frames, 1 repeat")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.frames, args.repeats = 2_000, 1
+    old = subprocess.run(
+        ["git", "rev-parse", args.commit], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout.strip()
+    tmp = Path(tempfile.mkdtemp(prefix="torchrl_sc_against_"))
+    worktree = tmp / "old"
+    subprocess.run(["git", "worktree", "add", "--detach", "-q", str(worktree), old], cwd=ROOT, check=True)
+    try:
+        results: dict[str, dict] = {}
+        for algo in args.algos:
+            base = [f"algo={algo}", "env=Hopper-v5", f"frames={args.frames}", "seed=0", "trials=1"]
+            rows: dict[str, list[dict]] = {"old": [], **{v: [] for v in VARIANTS}}
+            for r in range(args.repeats):
+                order = ["old", *VARIANTS] if r % 2 == 0 else [*reversed(VARIANTS), "old"]
+                for name in order:
+                    log_dir = tempfile.mkdtemp(dir=tmp)
+                    tree = worktree if name == "old" else ROOT
+                    rows[name].append(run(tree, base + ([] if name == "old" else VARIANTS[name]), log_dir))
+                    print(f"{algo} repeat {r} {name}: {rows[name][-1]['fps']:.1f} frames/s", flush=True)
+            ratios = {v: statistics.median(n["fps"] / o["fps"] for n, o in zip(rows[v], rows["old"])) for v in VARIANTS}
+            results[algo] = {"ratio_vs_old": ratios, "runs": rows}
+        payload = {
+            "ratio": {algo: res["ratio_vs_old"]["fast"] for algo, res in results.items()},
+            "ratio_definition": "median over repeats of frames/s (this checkout, fast backend on, kernels off: the "
+            "default) / frames/s (the old commit, its defaults), paired within each repeat",
+            "old_commit": old,
+            "frames": args.frames,
+            "repeats": args.repeats,
+            "results": results,
+        }
+        path = write_result("against_commit" + ("_quick" if args.quick else ""), payload)
+        print(f"wrote {path}")
+        for algo, res in results.items():
+            print(algo, {k: round(v, 3) for k, v in res["ratio_vs_old"].items()})
+    finally:
+        subprocess.run(["git", "worktree", "remove", "--force", str(worktree)], cwd=ROOT, check=False)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
