@@ -11,13 +11,12 @@ as TorchRL's objectives do). It is attached to a trainer by the thin :class:`Con
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.trainers import TrainerHookBase
@@ -25,6 +24,7 @@ from torchrl.trainers import TrainerHookBase
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.fitness.critic import CriticFitness
 from torchrl_sc.fitness.rank import spearman
+from torchrl_sc.modules import PopulationModule
 from torchrl_sc.population import Population
 from torchrl_sc.registry import population_evaluation
 
@@ -54,7 +54,7 @@ def population_td(
     return td
 
 
-class SurrogateControl(TensorDictModuleBase):
+class SurrogateControl(PopulationModule):
     """What GC and IC share: the surrogate, warm-up, elite record, statistics, keys.
 
     Args:
@@ -108,7 +108,7 @@ class SurrogateControl(TensorDictModuleBase):
             raise ValueError(f"sc.k must be an integer >= 1, got {k!r}")
         if not isinstance(min_real_buffer, int) or isinstance(min_real_buffer, bool) or min_real_buffer < 0:
             raise ValueError(f"min_real_buffer must be an integer >= 0, got {min_real_buffer!r}")
-        super().__init__()
+        super().__init__(actor=actor)
         self.critic_fitness = critic_fitness
         self.k = k
         self.min_real_buffer = min_real_buffer
@@ -116,11 +116,6 @@ class SurrogateControl(TensorDictModuleBase):
         self.track_accuracy = bool(track_accuracy)
         self.rng = np.random.default_rng(seed)
         self.generator = torch.Generator().manual_seed(int(self.rng.integers(2**62)))
-        self.tensor_keys = self._AcceptedKeys()
-        self._update_keys()
-        self.template: Population | None = None
-        if actor is not None:
-            self.set_actor(actor)
         self.surrogate_generations = 0
         self.real_generations = 0
         self.frames_saved = 0.0
@@ -131,37 +126,10 @@ class SurrogateControl(TensorDictModuleBase):
         self.real_eval_frames: list[int] = []
 
     # ------------------------------------------------------------------ keys
-    def set_keys(self, **kwargs: NestedKey) -> SurrogateControl:
-        """Rename the population TensorDict's keys (``params``, ``fitness``, ``real``).
-
-        Examples:
-            >>> from torchrl_sc import GenerationControl
-            >>> GenerationControl(0.6).set_keys(fitness="score").out_keys
-            ['score', 'real']
-        """
-        accepted = [f.name for f in fields(self._AcceptedKeys)]
-        for key, value in kwargs.items():
-            if key not in accepted:
-                raise ValueError(f"{key} is not an accepted key; accepted: {', '.join(accepted)}")
-            setattr(self.tensor_keys, key, value)
-        self._update_keys()
-        return self
-
     def _update_keys(self) -> None:
         keys = self.tensor_keys
         self.in_keys = [keys.params]
         self.out_keys = [keys.fitness, keys.real]
-
-    # ------------------------------------------------------------------ population
-    def set_actor(self, actor: nn.Module | Population) -> None:
-        """The actors' architecture, used to run a population TensorDict's ``"params"``."""
-        self.template = actor[[0]] if isinstance(actor, Population) else Population.from_modules(actor)
-
-    def population(self, tensordict: TensorDictBase) -> Population:
-        """The population held by ``tensordict``'s ``"params"``."""
-        if self.template is None:
-            raise RuntimeError(f"{type(self).__name__}: no actor architecture; pass actor= or attach it to a trainer")
-        return self.template.with_params(tensordict.get(self.tensor_keys.params))
 
     # ------------------------------------------------------------------ surrogate
     def _buffer_len(self) -> int:

@@ -14,17 +14,17 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
 from torchrl_sc import backends
 from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.modules import PopulationModule
 from torchrl_sc.population import Population
 
 __all__ = ["CriticFitness", "latest_indices"]
@@ -56,7 +56,7 @@ def latest_indices(write_count: int, size: int, capacity: int, k: int) -> tuple[
     return idx, m
 
 
-class CriticFitness(TensorDictModuleBase):
+class CriticFitness(PopulationModule):
     """Surrogate fitness of a population from the RL critic (Eq. 5, Alg. 1).
 
     Each individual acts on the same ``k`` latest replay states; its fitness is the mean of
@@ -139,7 +139,7 @@ class CriticFitness(TensorDictModuleBase):
         dtype: torch.dtype | None = None,
         fast: bool | None = None,
     ) -> None:
-        super().__init__()
+        super().__init__(actor=actor)
         if not isinstance(k, int) or k < 1:
             raise ValueError(f"k must be an integer >= 1, got {k!r}")
         if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
@@ -156,39 +156,11 @@ class CriticFitness(TensorDictModuleBase):
         self.twin_reduce = twin_reduce
         self.dtype = dtype
         self._fast = backends.resolve("critic_fitness", fast, None)
-        self.tensor_keys = self._AcceptedKeys()
-        self._update_keys()
-        self.template: Population | None = None
-        if actor is not None:
-            self.set_actor(actor)
 
     # ------------------------------------------------------------------ keys / actor
-    def set_keys(self, **kwargs: NestedKey) -> CriticFitness:
-        """Rename keys (TorchRL convention): the critic's and the buffer's ``observation``,
-        ``action``, ``state_action_value``, and the population TensorDict's ``params`` /
-        ``fitness``.
-
-        Examples:
-            >>> from torchrl_sc.agents.ddpg import make_critic
-            >>> CriticFitness(make_critic(3, 1)).set_keys(fitness="q").out_keys
-            ['q']
-        """
-        accepted = [f.name for f in fields(self._AcceptedKeys)]
-        for key, value in kwargs.items():
-            if key not in accepted:
-                raise ValueError(f"{key} is not an accepted key; accepted: {', '.join(accepted)}")
-            setattr(self.tensor_keys, key, value)
-        self._update_keys()
-        return self
-
     def _update_keys(self) -> None:
         self.in_keys = [self.tensor_keys.params]
         self.out_keys = [self.tensor_keys.fitness]
-
-    def set_actor(self, actor: nn.Module | Population) -> CriticFitness:
-        """The actors' architecture, used to run a population TensorDict's ``"params"``."""
-        self.template = actor[[0]] if isinstance(actor, Population) else Population.from_modules(actor)
-        return self
 
     # ------------------------------------------------------------------ evaluation memory
     def evaluation_memory(self, replay_buffer=None) -> torch.Tensor:
@@ -209,10 +181,7 @@ class CriticFitness(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write the surrogate fitness ``[n]`` of ``tensordict``'s ``"params"`` (Eq. 5) on
         the replay buffer's evaluation memory into its ``"fitness"``."""
-        if self.template is None:
-            raise RuntimeError("CriticFitness: no actor architecture; pass actor= or call set_actor()")
-        population = self.template.with_params(tensordict.get(self.tensor_keys.params))
-        tensordict.set(self.tensor_keys.fitness, self.evaluate(population))
+        tensordict.set(self.tensor_keys.fitness, self.evaluate(self.population(tensordict)))
         return tensordict
 
     @torch.no_grad()

@@ -7,21 +7,21 @@ and marks what must be evaluated for real (``"real"``); this module runs those e
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
 from torchrl_sc.collectors.population import EvaluationResult, PopulationCollector
+from torchrl_sc.modules import PopulationModule
 from torchrl_sc.population import Population
 
 __all__ = ["EpisodeFitness"]
 
 
-class EpisodeFitness(TensorDictModuleBase):
+class EpisodeFitness(PopulationModule):
     """Real fitness of a population TensorDict ``[n]``: the mean undiscounted return of
     ``trials`` episodes per individual, all run side by side by a
     :class:`~torchrl_sc.collectors.population.PopulationCollector`.
@@ -59,23 +59,10 @@ class EpisodeFitness(TensorDictModuleBase):
     def __init__(self, collector: PopulationCollector, actor: nn.Module | Population, *, trials: int = 1) -> None:
         if not isinstance(trials, int) or isinstance(trials, bool) or trials < 1:
             raise ValueError(f"trials must be an integer >= 1, got {trials!r}")
-        super().__init__()
+        super().__init__(actor=actor)
         self.collector = collector
-        self.template = actor[[0]] if isinstance(actor, Population) else Population.from_modules(actor)
         self.trials = trials
-        self.tensor_keys = self._AcceptedKeys()
-        self._update_keys()
         self.last_result: EvaluationResult | None = None
-
-    def set_keys(self, **kwargs: NestedKey) -> EpisodeFitness:
-        """Rename the population TensorDict's keys (``params``, ``fitness``, ``real``)."""
-        accepted = [f.name for f in fields(self._AcceptedKeys)]
-        for key, value in kwargs.items():
-            if key not in accepted:
-                raise ValueError(f"{key} is not an accepted key; accepted: {', '.join(accepted)}")
-            setattr(self.tensor_keys, key, value)
-        self._update_keys()
-        return self
 
     def _update_keys(self) -> None:
         keys = self.tensor_keys
@@ -90,7 +77,7 @@ class EpisodeFitness(TensorDictModuleBase):
         if not index.numel():
             self.last_result = None
             return tensordict
-        population = self.template.with_params(tensordict.get(keys.params))
+        population = self.population(tensordict)
         self.last_result = self.collector.evaluate(population, self.trials, index=index)
         fitness = (
             tensordict.get(keys.fitness).clone()
