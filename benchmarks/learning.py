@@ -29,12 +29,12 @@ from torchrl_sc.cli import summarize
 
 def random_policy_returns(env: str, episodes: int, seed: int) -> list[float]:
     collector = PopulationCollector(env, seed=seed)
-    spec = collector._get_env(1).action_spec.space
-    low, high = spec.low[0], spec.high[0]
+    action_dim = collector._get_env(1).action_spec.shape[-1]
     gen = torch.Generator().manual_seed(seed)
 
     def act(obs: torch.Tensor) -> torch.Tensor:
-        return low + torch.rand((obs.shape[0], low.numel()), generator=gen) * (high - low)
+        # uniform in the actors' [-1, 1]: the collector maps it onto the env's bounds
+        return torch.rand((obs.shape[0], action_dim), generator=gen) * 2 - 1
 
     return collector.rollout(act, episodes, store=False).returns.flatten().tolist()
 

@@ -55,7 +55,7 @@ BACKENDS = {
         {"max_episode_steps": 15},
     ),
     "GymEnv(num_envs) + StepCounter": (
-        lambda b: TransformedEnv(GymEnv("Hopper-v5", num_envs=b), StepCounter(max_steps=15)),
+        lambda b: GymEnv("Hopper-v5", num_envs=b).append_transform(StepCounter(max_steps=15)),
         {"max_episode_steps": 15},
     ),
 }
@@ -224,6 +224,7 @@ def test_bad_arguments_are_rejected():
         PopulationCollector("Hopper-v5").rollout(make_actor(11, 3).to("meta"))
 
 
+@pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_the_policy_runs_on_the_collector_device():
     pop = Population.from_factory(lambda: make_actor(11, 3), 3)
