@@ -81,7 +81,16 @@ LoggerName = Literal["csv", "tensorboard", "wandb", "none"]
 
 
 class ConfigError(ValueError):
-    """A configuration value is invalid (the message is one line)."""
+    """A configuration value is invalid (the message is one line naming the option and
+    the accepted range).
+
+    Examples:
+        >>> try:
+        ...     TrainConfig(frames=0).validate()
+        ... except ConfigError as err:
+        ...     print(err)
+        frames: must be an integer > 0, got 0
+    """
 
 
 def _f(default: Any, help: str, **kw: Any) -> Any:
@@ -90,7 +99,13 @@ def _f(default: Any, help: str, **kw: Any) -> Any:
 
 @dataclass
 class SCConfig:
-    """Surrogate-assisted Controller settings (Section 5.2); used by the S-variants."""
+    """Surrogate-assisted Controller settings (Section 5.2); used by the S-variants.
+
+    Examples:
+        >>> sc = SCConfig()
+        >>> sc.x, sc.alpha, sc.sigma, sc.k
+        (0.6, 1.0, 0.01, 50000)
+    """
 
     x: float = _f(TABLE2.gc_x, "GC: probability of a surrogate-ranked generation, in [0, 1) (paper: 0.6)")
     alpha: float = _f(

@@ -240,6 +240,13 @@ class ControlHook(TrainerHookBase):
 
     Args:
         control: the control.
+
+    Examples:
+        >>> from torchrl_sc import GenerationControl, make_erl_trainer
+        >>> trainer = make_erl_trainer(env="Hopper-v5", frames=100, pop_size=3, progress_bar=False)
+        >>> hook = GenerationControl(0.6).register(trainer)  # ERL -> SERL-G
+        >>> type(hook).__name__, trainer.control is hook.control
+        ('ControlHook', True)
     """
 
     def __init__(self, control: SurrogateControl) -> None:

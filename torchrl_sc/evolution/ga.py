@@ -56,6 +56,11 @@ class GAResult:
             the last one (:func:`rl_sync_slot`).
         replace_order: post-step slots in the order they should be overwritten by an
             outside copy (RL sync, elite protection); ``None``: worst fitness first.
+
+    Examples:
+        >>> res = GAResult(elite_sources=[2], elites=[0], selected=[1, 2], discarded=[0])
+        >>> res.role_of(2), res.role_of(1), res.role_of(0)
+        ('elite', 'selected', 'discarded')
     """
 
     elite_sources: list[int]

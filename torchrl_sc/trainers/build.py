@@ -148,6 +148,11 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
     Keyword Args:
         logger: a ``torchrl.record.loggers`` logger (``None``: no metric logger).
         run_dir: folder for ``progress.csv`` (``None``: no file).
+
+    Examples:
+        >>> cfg = TrainConfig(algo="serl-g", frames=100, pop_size=4, progress_bar=False).validate().resolved()
+        >>> type(build_trainer(cfg).control).__name__
+        'GenerationControl'
     """
     cfg = config
     spec = ALGORITHMS[cfg.algo]

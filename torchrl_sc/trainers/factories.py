@@ -122,7 +122,13 @@ def make_ddpg_trainer(
     config: TrainConfig | None = None, *, logger: Any = None, run_dir: str | Path | None = None, **overrides: Any
 ) -> HybridTrainer:
     """DDPG alone (the paper's RL baseline): one noisy episode per iteration, one update
-    per frame, ERL's agent and buffer. Arguments as in :func:`make_erl_trainer`."""
+    per frame, ERL's agent and buffer. Arguments as in :func:`make_erl_trainer`.
+
+    Examples:
+        >>> trainer = make_ddpg_trainer(env="Hopper-v5", frames=100, progress_bar=False)
+        >>> trainer.population is None, trainer.agent is not None
+        (True, True)
+    """
     return build_trainer(config_for(config, "ddpg", overrides), logger=logger, run_dir=run_dir)
 
 
@@ -130,7 +136,13 @@ def make_ga_trainer(
     config: TrainConfig | None = None, *, logger: Any = None, run_dir: str | Path | None = None, **overrides: Any
 ) -> HybridTrainer:
     """ERL's genetic algorithm alone (the paper's EA baseline): no critic, no buffer.
-    Arguments as in :func:`make_erl_trainer`."""
+    Arguments as in :func:`make_erl_trainer`.
+
+    Examples:
+        >>> trainer = make_ga_trainer(env="Hopper-v5", frames=100, pop_size=4, progress_bar=False)
+        >>> trainer.agent is None, trainer.replay_buffer is None, len(trainer.population)
+        (True, True, 4)
+    """
     return build_trainer(config_for(config, "ga", overrides), logger=logger, run_dir=run_dir)
 
 
@@ -139,7 +151,12 @@ def make_td3_trainer(
 ) -> HybridTrainer:
     """TD3 alone (CEM-RL's RL baseline): Gaussian exploration (``td3.explore_sigma``), one
     update per frame, delayed policy and target updates. Arguments as in
-    :func:`make_erl_trainer`."""
+    :func:`make_erl_trainer`.
+
+    Examples:
+        >>> make_td3_trainer(env="Hopper-v5", frames=100, progress_bar=False).config.batch_size  # CEM-RL's
+        100
+    """
     return build_trainer(config_for(config, "td3", overrides), logger=logger, run_dir=run_dir)
 
 
@@ -147,5 +164,10 @@ def make_cem_trainer(
     config: TrainConfig | None = None, *, logger: Any = None, run_dir: str | Path | None = None, **overrides: Any
 ) -> HybridTrainer:
     """sep-CEM alone (CEM-RL's EA baseline): no critic, no buffer. Arguments as in
-    :func:`make_erl_trainer`."""
+    :func:`make_erl_trainer`.
+
+    Examples:
+        >>> make_cem_trainer(env="Hopper-v5", frames=100, pop_size=4, progress_bar=False).agent is None
+        True
+    """
     return build_trainer(config_for(config, "cem", overrides), logger=logger, run_dir=run_dir)

@@ -51,6 +51,11 @@ class GenerationState:
             its accuracy, ``updates``, ``evolution``, ``test``, ``logging``).
         rl_roles: how often the synchronised RL actor was ranked elite / selected /
             discarded by the GA (ERL's selection rates, Fig. 8).
+
+    Examples:
+        >>> st = GenerationState()
+        >>> st.begin(); st.generation, st.real, st.fitness is None
+        (1, True, True)
     """
 
     generation: int = 0
