@@ -228,3 +228,26 @@ def test_critic_is_a_module_usable_by_the_operators():
     critic = PreferenceCritic(pop, 0, 1)
     td = TensorDict(observation=torch.randn(3, OBS), action=torch.randn(3, ACT), batch_size=[3])
     assert critic(td).get("state_action_value").shape == (3, 1)
+
+
+def test_children_with_smaller_memories_run_their_own_schedule():
+    # child 0's parents hold 6 states each (a 12-state child memory: one batch per epoch,
+    # all its states, so its result does not depend on the order); child 1's 64 each. In
+    # the batched crossover child 0 must end exactly where it ends trained alone: its 3
+    # steps on its own states, not on padding, and no drift once they are over
+    torch.manual_seed(0)
+    pop = Population.from_factory(lambda: make_actor(OBS, ACT), 4)
+    pop.memory = GeneticMemory(4, 128, OBS)
+    small = torch.randn(12, OBS)
+    pop.memory.push(torch.tensor([0, 1] * 6), small)
+    pop.memory.push(torch.tensor([2, 3] * 64), torch.randn(128, OBS))
+    critic = PreferenceCritic(pop, 0, 1)
+    together, stats = distillation_crossover(
+        pop, [0, 2], [1, 3], critic, epochs=3, batch_size=16, generator=torch.Generator().manual_seed(1)
+    )
+    alone, _ = distillation_crossover(
+        pop, [0], [1], critic, epochs=3, batch_size=16, generator=torch.Generator().manual_seed(2)
+    )
+    assert stats.steps == 3 * (128 // 16)  # the larger child's schedule
+    torch.testing.assert_close(together.flat()[0], alone.flat()[0], rtol=1e-5, atol=1e-6)
+    assert not torch.equal(together.flat()[0], pop.flat()[1])  # it did train

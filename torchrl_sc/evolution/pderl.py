@@ -163,28 +163,42 @@ def distillation_crossover(
     params, leaves = stacked_params(children.params)
     optim = make_adam(leaves, lr=lr)
     batch = int(bs.max())
-    cap = merged.capacity
     first = last = float("nan")
-    per_epoch = int(iters.max())
-    perm = torch.empty(0, dtype=torch.long)
+    # each child runs its own schedule (PDERL trains one child at a time): epochs of
+    # iters[k] batches of bs[k] states, a fresh random order at each of its epochs; a
+    # child's rows are padded to the widest batch, and the padding is masked out
+    perm = merged.random_order(rows, generator)
+    columns = torch.arange(batch)
+    weight = (columns[None, :] < bs[:, None]).to(torch.float32)  # [K, batch]
     for step in range(total):
-        if step % per_epoch == 0:
-            # one pass per epoch over a fresh random order of each child's valid states
-            perm = merged.random_order(rows, generator)
-        j = (step % per_epoch) * batch
-        pick = perm[:, j : j + batch]
-        active = (step < steps).to(torch.float32)
-        pick = torch.where(pick < (cap - counts)[:, None], cap - 1, pick)  # exhausted rows: masked
+        active = step < steps
+        if step:
+            new_epoch = active & (step % iters.clamp_min(1) == 0)
+            if new_epoch.any():
+                perm[new_epoch] = merged.random_order(rows[new_epoch], generator)
+        offset = (step % iters.clamp_min(1)) * bs  # [K]
+        pick = perm.gather(1, (offset[:, None] + columns[None, :]).clamp_max(merged.capacity - 1))
         obs = merged.states[rows[:, None], pick]
         target = targets[rows[:, None], pick]
         out = population.apply(params, obs)
-        per_child = ((out - target) ** 2).sum((1, 2)) + (out**2).mean((1, 2))
-        loss = (per_child * active).sum()
+        w = weight * active[:, None].to(torch.float32)
+        sq = ((out - target) ** 2).sum(2)  # [K, batch]
+        # PDERL's loss per batch: sum of squared errors + mean of the squared actions
+        per_child = (sq * w).sum(1) + ((out**2).mean(2) * w).sum(1) / bs.clamp_min(1)
+        loss = per_child.sum()
         optim.zero_grad(set_to_none=True)
         loss.backward()
+        # one Adam over the stacked children is K independent Adams (element-wise), but
+        # momentum would keep moving a child whose own steps are over: keep it where it is
+        done = ~active
+        kept = [leaf.detach()[done].clone() for leaf in leaves] if done.any() else None
         optim.step()
+        if kept is not None:
+            with torch.no_grad():
+                for leaf, value in zip(leaves, kept):
+                    leaf[done] = value
         if step == 0 or step == total - 1:
-            value = float((per_child.detach() * active).sum() / active.sum())
+            value = float(per_child.detach()[active].mean())
             first = value if step == 0 else first
             last = value
     with torch.no_grad():
