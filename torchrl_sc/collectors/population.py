@@ -42,6 +42,13 @@ class EvaluationResult:
         frames: number of env steps taken.
 
     All of it lives on the CPU, where the envs run.
+
+    Examples:
+        >>> from torchrl_sc import Population, make_actor
+        >>> pop = Population.from_factory(lambda: make_actor(11, 3), 3)
+        >>> res = PopulationCollector("Hopper-v5", seed=0).evaluate(pop, trials=2)
+        >>> res.fitness.shape, res.returns.shape, res.frames == int(res.lengths.sum())
+        (torch.Size([3]), torch.Size([3, 2]), True)
     """
 
     fitness: torch.Tensor

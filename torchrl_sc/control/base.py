@@ -76,6 +76,11 @@ class SurrogateControl(PopulationModule):
             do it): its cost is timed apart (``time/accuracy``, ``sc/accuracy_time``) from
             the control's own surrogate work (``time/surrogate``, ``sc/eval_time``).
         seed: seeds the control's own random stream.
+
+    Examples:
+        >>> from torchrl_sc import GenerationControl, IndividualControl
+        >>> [isinstance(c, SurrogateControl) for c in (GenerationControl(0.6), IndividualControl(1.0, 0.01))]
+        [True, True]
     """
 
     @dataclass

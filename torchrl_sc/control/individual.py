@@ -33,6 +33,9 @@ class Preselection:
             (the population first, then the candidates).
         kept: ``[n + m]`` boolean mask over that pool: which the surrogate kept.
         index: pool indices of the kept ones, best first.
+
+    Examples:
+        See :class:`IndividualControl` (``ic.preselect(...)`` returns one).
     """
 
     population: Population

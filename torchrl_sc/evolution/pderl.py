@@ -124,6 +124,16 @@ def distillation_crossover(
     Returns:
         ``(children, stats)``: a population of ``K`` children carrying their distillation
         memory, and loss statistics.
+
+    Examples:
+        >>> from torchrl_sc.agents.ddpg import make_critic
+        >>> from torchrl_sc.population import GeneticMemory, make_actor
+        >>> pop = Population.from_factory(lambda: make_actor(3, 1), 2)
+        >>> pop.memory = GeneticMemory(2, 32, 3)
+        >>> pop.memory.push(torch.arange(64) % 2, torch.randn(64, 3))
+        >>> children, stats = distillation_crossover(pop, [0], [1], make_critic(3, 1), epochs=2, batch_size=8)
+        >>> len(children), int(children.memory.count[0]), stats.steps
+        (1, 32, 8)
     """
     if population.memory is None:
         raise ValueError("distillation_crossover needs a population with a genetic memory")
@@ -253,7 +263,18 @@ def proximal_mutation(
 ) -> None:
     """Proximal (safe) mutation of ``slots``, in place: ``theta += N(0, magnitude^2) / s``
     with ``s`` from :func:`proximal_scale` over ``min(batch_size, count)`` of the
-    individual's own states. Individuals with an empty memory are left unchanged."""
+    individual's own states. Individuals with an empty memory are left unchanged.
+
+    Examples:
+        >>> from torchrl_sc.population import GeneticMemory, make_actor
+        >>> pop = Population.from_factory(lambda: make_actor(3, 1), 2)
+        >>> pop.memory = GeneticMemory(2, 32, 3)
+        >>> pop.memory.push(torch.arange(40) % 2, torch.randn(40, 3))
+        >>> before = pop.flat()
+        >>> proximal_mutation(pop, [1], generator=torch.Generator().manual_seed(0))
+        >>> torch.equal(pop.flat()[0], before[0]), torch.equal(pop.flat()[1], before[1])
+        (True, False)
+    """
     if population.memory is None:
         raise ValueError("proximal_mutation needs a population with a genetic memory")
     slots = torch.as_tensor(slots, dtype=torch.long).reshape(-1)
@@ -292,6 +313,16 @@ class PDERLGeneticAlgorithm(ERLGeneticAlgorithm):
         mutation_batch_size, distillation_epochs, crossover_batch_size, genetic_actor_lr:
             Table 2 (256, 12, 128, 1e-3).
         generator: a :class:`torch.Generator`.
+
+    Examples:
+        >>> from torchrl_sc.agents.ddpg import make_critic
+        >>> from torchrl_sc.population import GeneticMemory, make_actor
+        >>> pop = Population.from_factory(lambda: make_actor(3, 1), 4)
+        >>> pop.memory = GeneticMemory(4, 32, 3)
+        >>> pop.memory.push(torch.arange(64) % 4, torch.randn(64, 3))
+        >>> ga = PDERLGeneticAlgorithm(4, 0.25, make_critic(3, 1), distillation_epochs=1)
+        >>> ga.step(pop, torch.arange(4.0)).elite_sources
+        [3]
     """
 
     def __init__(

@@ -125,6 +125,13 @@ def select_backend(fast: bool | None, *, kernels: bool = False) -> bool:
 
     Raises:
         ModuleNotFoundError: ``fast=True`` and the backend is not installed.
+
+    Examples:
+        >>> from torchrl_sc import backends
+        >>> before = backends.snapshot()
+        >>> select_backend(False), backends.registered("ddpg_stepper")
+        (False, None)
+        >>> backends.restore(before)
     """
     try:
         import torchrl_sc.fast as backend

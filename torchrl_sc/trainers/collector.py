@@ -43,6 +43,14 @@ class GenerationCollector:
     Attributes:
         evaluation: the population's :class:`~torchrl_sc.trainers.state.PopulationEvaluation`
             (``None`` for RL alone); an SC control attaches to it.
+
+    Examples:
+        >>> from torchrl_sc import PopulationCollector, make_actor
+        >>> state, pop = GenerationState(), Population.from_factory(lambda: make_actor(11, 3), 3)
+        >>> collector = GenerationCollector(state, PopulationCollector("Hopper-v5", seed=0), population=pop)
+        >>> batch = collector.collect()  # one generation: the population's episodes
+        >>> state.generation, batch.numel() == state.pop_frames
+        (1, True)
     """
 
     init_random_frames = 0  # read by torchrl's Trainer

@@ -199,6 +199,12 @@ class RLSyncHook(TrainerHookBase):
     Raises:
         TypeError at :meth:`register`: nothing on the trainer ranks this population
             (register the :class:`EvolutionHook` first).
+
+    Examples:
+        >>> from torchrl_sc import make_erl_trainer
+        >>> trainer = make_erl_trainer(env="Hopper-v5", frames=100, pop_size=3, progress_bar=False)
+        >>> trainer.rl_sync.period, trainer.rl_sync.wait_for_learning  # Table 3 (Hopper); ERL
+        (1, True)
     """
 
     def __init__(

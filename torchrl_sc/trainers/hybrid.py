@@ -81,6 +81,12 @@ class HybridTrainer(Trainer):
             cem_actor_steps: the family hooks; each ``None`` until registered.
         updates_done: gradient updates so far; test_frames: frames of test episodes
             (never counted in ``collected_frames``).
+
+    Examples:
+        >>> from torchrl_sc import make_erl_trainer
+        >>> trainer = make_erl_trainer(env="Hopper-v5", frames=100, pop_size=3, progress_bar=False)
+        >>> type(trainer).__name__, trainer.evolution is not None, trainer.rl_sync is not None
+        ('HybridTrainer', True, True)
     """
 
     def __init__(

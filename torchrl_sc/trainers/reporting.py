@@ -48,6 +48,13 @@ class TestEpisodesHook(TrainerHookBase):
         mean_policy: returns the search distribution's mean as a one-individual
             population (CEM: logged as ``eval/mu_return``, CEM-RL's reported score).
         final_window: champion tests averaged into ``eval/final_score``.
+
+    Examples:
+        >>> from torchrl_sc import make_erl_trainer
+        >>> trainer = make_erl_trainer(env="Hopper-v5", frames=100, pop_size=3, progress_bar=False)
+        >>> trainer.train()
+        >>> len(trainer.test_hook.champion_tests) >= 1, trainer.test_hook.final_score is not None
+        (True, True)
     """
 
     def __init__(
@@ -187,6 +194,12 @@ class GenerationLogHook(TrainerHookBase):
     Keyword Args:
         csv_path: where to write one row per generation (``None``: no file).
         test_hook: the :class:`TestEpisodesHook` whose latest results go in the CSV row.
+
+    Examples:
+        >>> from torchrl_sc import make_erl_trainer
+        >>> trainer = make_erl_trainer(env="Hopper-v5", frames=100, pop_size=3, progress_bar=False)
+        >>> trainer.log_hook.CSV_FIELDS[:6]
+        ('generation', 'frames', 'pop_frames', 'rl_frames', 'updates', 'real')
     """
 
     CSV_FIELDS = (

@@ -122,6 +122,14 @@ class PopulationEvaluation:
         control: the :class:`~torchrl_sc.control.base.ControlHook` steering the ranking
             (``None``: always real).
         last_evaluation: the latest real evaluation's result.
+
+    Examples:
+        >>> from torchrl_sc import PopulationCollector, make_actor
+        >>> state, pop = GenerationState(), Population.from_factory(lambda: make_actor(11, 3), 3)
+        >>> rank = PopulationEvaluation(state, PopulationCollector("Hopper-v5", seed=0), pop)
+        >>> transitions = rank()  # no control: real episodes
+        >>> state.real, state.champion_fitness == float(state.fitness.max())
+        (True, True)
     """
 
     def __init__(
