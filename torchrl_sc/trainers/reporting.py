@@ -57,6 +57,8 @@ class TestEpisodesHook(TrainerHookBase):
         (True, True)
     """
 
+    __test__ = False  # not a pytest test class, whatever its name
+
     def __init__(
         self,
         state: GenerationState,
