@@ -1,22 +1,13 @@
 import pytest
 import torch
+from _helpers import replay_batch
 from tensordict import TensorDict
 
 from torchrl_sc import DDPGAgent, make_critic
 
 
 def _batch(n=64, obs=5, act=2):
-    return TensorDict(
-        {
-            "observation": torch.randn(n, obs),
-            "action": torch.rand(n, act) * 2 - 1,
-            ("next", "observation"): torch.randn(n, obs),
-            ("next", "reward"): torch.randn(n, 1),
-            ("next", "done"): torch.zeros(n, 1, dtype=torch.bool),
-            ("next", "terminated"): torch.zeros(n, 1, dtype=torch.bool),
-        },
-        batch_size=[n],
-    )
+    return replay_batch(n, obs, act)
 
 
 def test_update_moves_networks_and_targets_by_tau():

@@ -2,6 +2,7 @@ import math
 
 import pytest
 import torch
+from _helpers import replay_batch
 from tensordict import TensorDict
 
 from torchrl_sc import (
@@ -13,6 +14,10 @@ from torchrl_sc import (
 )
 from torchrl_sc.population import Population, make_actor
 from torchrl_sc.trainers.cemrl import CEMRLActorHook
+
+
+def _batch(n=8, obs=11, act=3):
+    return replay_batch(n, obs, act)
 
 
 def test_sep_cem_update_matches_a_hand_computation():
@@ -53,20 +58,6 @@ def test_sep_cem_antithetic_samples_and_step_on_a_population():
     res = cem.step(pop, torch.tensor([1.0, 2.0, 3.0, 4.0]))
     assert res.selected == [3, 2] and res.replace_order[:2] == [3, 2]  # non-gradient slots first
     assert not torch.allclose(pop.flat()[0], pop.flat()[1])
-
-
-def _batch(n=8, obs=11, act=3):
-    return TensorDict(
-        {
-            "observation": torch.randn(n, obs),
-            "action": torch.rand(n, act) * 2 - 1,
-            ("next", "observation"): torch.randn(n, obs),
-            ("next", "reward"): torch.randn(n, 1),
-            ("next", "done"): torch.zeros(n, 1, dtype=torch.bool),
-            ("next", "terminated"): torch.zeros(n, 1, dtype=torch.bool),
-        },
-        batch_size=[n],
-    )
 
 
 def _snap(td):

@@ -8,6 +8,7 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
+from _helpers import randomize_layer_norm
 from tensordict import TensorDict
 from torch import nn
 from torchrl.modules import MLP, ValueOperator
@@ -18,16 +19,6 @@ from torchrl_sc.flops import backward_flops, forward_flops
 from torchrl_sc.population import make_actor
 
 OBS, ACT = 11, 3
-
-
-def _randomize_norm(critic: nn.Module, seed: int) -> None:
-    """LayerNorm affine away from its (1, 0) init, so that its use is tested."""
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for m in critic.modules():
-            if isinstance(m, nn.LayerNorm):
-                m.weight.copy_(1 + 0.3 * torch.randn(m.weight.shape, generator=g))
-                m.bias.copy_(0.2 * torch.randn(m.bias.shape, generator=g))
 
 
 # ---------------------------------------------------------------------------- architecture
@@ -62,7 +53,7 @@ def test_authors_critic_has_the_authors_layers_and_scaled_output():
 def test_two_stream_forward_is_the_hand_computation():
     torch.manual_seed(0)
     net = make_critic(OBS, ACT).module
-    _randomize_norm(net, 0)
+    randomize_layer_norm(net, 0)
     s, a = torch.randn(7, OBS), torch.randn(7, ACT)
     h = torch.cat(
         [

@@ -13,6 +13,8 @@ from torchrl.modules import ValueOperator
 
 fast = pytest.importorskip("torchrl_sc.fast")
 
+from _helpers import randomize_layer_norm, replay_batch
+
 from torchrl_sc.agents.ddpg import DDPGAgent, TwoStreamCritic, make_critic
 from torchrl_sc.fast import native
 from torchrl_sc.fast.kernel import MLPKernel
@@ -29,34 +31,9 @@ def _fast_on():
     fast.enable(kernels=fast.kernels_enabled())  # conftest undoes it after each test
 
 
-def _batch(n: int, seed: int) -> TensorDict:
-    g = torch.Generator().manual_seed(seed)
-    return TensorDict(
-        {
-            "observation": torch.randn(n, OBS, generator=g),
-            "action": torch.rand(n, ACT, generator=g) * 2 - 1,
-            ("next", "observation"): torch.randn(n, OBS, generator=g),
-            ("next", "reward"): torch.randn(n, 1, generator=g),
-            ("next", "done"): torch.rand(n, 1, generator=g) < 0.1,
-            ("next", "terminated"): torch.rand(n, 1, generator=g) < 0.1,
-        },
-        batch_size=[n],
-    )
-
-
 def _q(critic: nn.Module, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
     td = TensorDict(observation=obs, action=action, batch_size=obs.shape[:-1])
     return critic(td).get("state_action_value")
-
-
-def _randomize_norm(critic: nn.Module, seed: int) -> None:
-    """LayerNorm affine away from its (1, 0) init, so that its gradients and use are tested."""
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for m in critic.modules():
-            if isinstance(m, nn.LayerNorm):
-                m.weight.copy_(1 + 0.3 * torch.randn(m.weight.shape, generator=g))
-                m.bias.copy_(0.2 * torch.randn(m.bias.shape, generator=g))
 
 
 # ---------------------------------------------------------------------------- update kernel
@@ -89,11 +66,15 @@ CRITICS = {
 }
 
 
+def _batch(n: int, seed: int) -> TensorDict:
+    return replay_batch(n, OBS, ACT, seed=seed, done_rate=0.1)
+
+
 @pytest.mark.parametrize("name", list(CRITICS))
 def test_kernel_matches_autograd_on_selected_rows_and_columns(name):
     torch.manual_seed(1)
     critic = CRITICS[name]()
-    _randomize_norm(critic, 1)
+    randomize_layer_norm(critic, 1)
     kernel = MLPKernel.from_module(critic)
     params = TensorDict.from_module(critic)
     weights = kernel.weights(params)
@@ -128,7 +109,7 @@ def test_kernel_runs_a_stack_of_authors_critics_like_each_alone():
     torch.manual_seed(2)
     critics = [make_critic(OBS, ACT) for _ in range(2)]
     for i, c in enumerate(critics):
-        _randomize_norm(c, 10 + i)
+        randomize_layer_norm(c, 10 + i)
     kernel = MLPKernel.from_module(critics[0])
     weights = kernel.weights(torch.stack([TensorDict.from_module(c) for c in critics]).contiguous())
     x = torch.randn(9, OBS + ACT)
@@ -190,7 +171,7 @@ def test_critic_fitness_kernel_path_matches_the_module_path(twin, monkeypatch):
     pop = Population.from_factory(lambda: make_actor(OBS, ACT), 7)
     critics = [make_critic(OBS, ACT) for _ in range(2 if twin else 1)]
     for i, c in enumerate(critics):
-        _randomize_norm(c, 20 + i)
+        randomize_layer_norm(c, 20 + i)
     critic = critics if twin else critics[0]
     states = torch.randn(300, OBS)
     slow = {dt: CriticFitness(critic, k=300, chunk_size=64, dtype=dt, fast=False) for dt in (None, torch.bfloat16)}
@@ -221,7 +202,7 @@ def test_critic_fitness_kernel_path_matches_the_module_path(twin, monkeypatch):
 def test_shared_prefix_forward_is_the_module_for_each_actor(name, dtype):
     torch.manual_seed(5)
     critic = CRITICS[name]()
-    _randomize_norm(critic, 5)
+    randomize_layer_norm(critic, 5)
     kernel = MLPKernel.from_module(critic)
     weights = kernel.compute_weights(kernel.weights(TensorDict.from_module(critic).detach()), dtype)
     obs, actions = torch.randn(37, OBS), torch.rand(4, 37, ACT) * 2 - 1

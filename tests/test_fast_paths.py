@@ -17,6 +17,8 @@ from torch import nn
 
 fast = pytest.importorskip("torchrl_sc.fast")
 
+from _helpers import replay_batch
+
 from torchrl_sc import DDPGAgent, TD3Agent
 from torchrl_sc.agents.ddpg import make_critic
 from torchrl_sc.fast.functional import elu
@@ -39,18 +41,7 @@ OBS, ACT = 11, 3
 
 
 def _batch(n: int, seed: int) -> TensorDict:
-    g = torch.Generator().manual_seed(seed)
-    return TensorDict(
-        {
-            "observation": torch.randn(n, OBS, generator=g),
-            "action": torch.rand(n, ACT, generator=g) * 2 - 1,
-            ("next", "observation"): torch.randn(n, OBS, generator=g),
-            ("next", "reward"): torch.randn(n, 1, generator=g),
-            ("next", "done"): torch.rand(n, 1, generator=g) < 0.1,
-            ("next", "terminated"): torch.rand(n, 1, generator=g) < 0.1,
-        },
-        batch_size=[n],
-    )
+    return replay_batch(n, OBS, ACT, seed=seed, done_rate=0.1)
 
 
 def test_elu_matches_torch_elu_and_its_gradient():

@@ -1,0 +1,39 @@
+"""What several test files build: replay batches and critics with a non-trivial LayerNorm."""
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+
+def replay_batch(n: int, obs: int, act: int, *, seed: int | None = None, done_rate: float = 0.0) -> TensorDict:
+    """A flat ``[n]`` batch in TorchRL's transition layout: random observations, actions in
+    ``[-1, 1]`` and rewards; ``done`` / ``terminated`` with probability ``done_rate`` (none
+    at 0, without a draw). ``seed``: a private generator instead of the global one."""
+    g = torch.Generator().manual_seed(seed) if seed is not None else None
+
+    def ended() -> torch.Tensor:
+        if done_rate == 0:
+            return torch.zeros(n, 1, dtype=torch.bool)
+        return torch.rand(n, 1, generator=g) < done_rate
+
+    return TensorDict(
+        {
+            "observation": torch.randn(n, obs, generator=g),
+            "action": torch.rand(n, act, generator=g) * 2 - 1,
+            ("next", "observation"): torch.randn(n, obs, generator=g),
+            ("next", "reward"): torch.randn(n, 1, generator=g),
+            ("next", "done"): ended(),
+            ("next", "terminated"): ended(),
+        },
+        batch_size=[n],
+    )
+
+
+def randomize_layer_norm(module: nn.Module, seed: int) -> None:
+    """LayerNorm affine away from its (1, 0) init, so that its use and gradients are tested."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in module.modules():
+            if isinstance(m, nn.LayerNorm):
+                m.weight.copy_(1 + 0.3 * torch.randn(m.weight.shape, generator=g))
+                m.bias.copy_(0.2 * torch.randn(m.bias.shape, generator=g))
