@@ -29,7 +29,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import MLP, ValueOperator
-from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+from torchrl.objectives import DDPGLoss, LossModule, SoftUpdate, ValueEstimators
 from torchrl.trainers import OptimizationStepper, Trainer
 
 from torchrl_sc import backends
@@ -37,7 +37,7 @@ from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.optim import make_adam
 from torchrl_sc.population import make_actor
 
-__all__ = ["CRITIC_ARCHS", "CriticArch", "DDPGAgent", "DDPGOptimizationStepper", "TwoStreamCritic", "make_critic"]
+__all__ = ["CRITIC_ARCHS", "CriticArch", "DDPGAgent", "DDPGOptimizationStepper", "StepperParts", "TwoStreamCritic", "make_critic"]
 
 
 class TwoStreamCritic(nn.Module):
@@ -158,7 +158,22 @@ def make_critic(
     return ValueOperator(net, in_keys=["observation", "action"])
 
 
-class DDPGOptimizationStepper(OptimizationStepper):
+class StepperParts:
+    """What an agent builds for its stepper: the optimisers and the target updater. A
+    backend's stepper subclass overrides these (e.g. a leaner Adam)."""
+
+    @staticmethod
+    def make_optimizer(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Optimizer:
+        """The optimiser the agent builds for this stepper (:func:`~torchrl_sc.optim.make_adam`)."""
+        return make_adam(params, lr)
+
+    @staticmethod
+    def make_target_updater(loss: LossModule, tau: float) -> SoftUpdate:
+        """The target-network updater the agent builds for this stepper."""
+        return SoftUpdate(loss, tau=tau)
+
+
+class DDPGOptimizationStepper(StepperParts, OptimizationStepper):
     """One DDPG update: critic and actor Adam steps from one :class:`DDPGLoss` call.
 
     The actor loss is computed by TorchRL with the critic's parameters detached, so the
@@ -203,16 +218,6 @@ class DDPGOptimizationStepper(OptimizationStepper):
         self.num_updates = 0
         self.compiled = bool(compile)
         self._update = torch.compile(self._eager_update) if compile else self._eager_update
-
-    @staticmethod
-    def make_optimizer(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Optimizer:
-        """The optimiser the agent builds for this stepper (:func:`~torchrl_sc.optim.make_adam`)."""
-        return make_adam(params, lr)
-
-    @staticmethod
-    def make_target_updater(loss: DDPGLoss, tau: float) -> SoftUpdate:
-        """The target-network updater the agent builds for this stepper."""
-        return SoftUpdate(loss, tau=tau)
 
     def _apply_gradients(self) -> None:
         """Clip the critic's gradient norm (ERL), step both optimisers, drop the grads."""

@@ -21,7 +21,7 @@ An optional backend registers a faster :class:`TD3Stepper` subclass
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -33,9 +33,8 @@ from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
 from torchrl_sc import backends
-from torchrl_sc.agents.ddpg import make_critic
+from torchrl_sc.agents.ddpg import StepperParts, make_critic
 from torchrl_sc.configs.presets import TABLE2
-from torchrl_sc.optim import make_adam
 from torchrl_sc.population import make_actor
 
 __all__ = ["TD3_DEFAULTS", "BoundCritic", "TD3Agent", "TD3Stepper"]
@@ -93,7 +92,7 @@ class _Shim:
         return self.loss_module(sub_batch) if method is None else getattr(self.loss_module, method)(sub_batch)
 
 
-class TD3Stepper(TD3OptimizationStepper):
+class TD3Stepper(StepperParts, TD3OptimizationStepper):
     """TorchRL's TD3 stepper, plus the target-network update on actor steps only, CEM-RL's
     critic-only step and its actors' policy-gradient backward.
 
@@ -128,16 +127,6 @@ class TD3Stepper(TD3OptimizationStepper):
         self.target_updater = target_updater
         self.actor_updates = 0
         self.loss: TD3Loss = target_updater.loss_module
-
-    @staticmethod
-    def make_optimizer(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Optimizer:
-        """The optimiser the agent builds for this stepper (:func:`~torchrl_sc.optim.make_adam`)."""
-        return make_adam(params, lr)
-
-    @staticmethod
-    def make_target_updater(loss: TD3Loss, tau: float) -> SoftUpdate:
-        """The target-network updater the agent builds for this stepper."""
-        return SoftUpdate(loss, tau=tau)
 
     @property
     def num_updates(self) -> int:
