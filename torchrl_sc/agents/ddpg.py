@@ -37,7 +37,15 @@ from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.optim import make_adam
 from torchrl_sc.population import make_actor
 
-__all__ = ["CRITIC_ARCHS", "CriticArch", "DDPGAgent", "DDPGOptimizationStepper", "StepperParts", "TwoStreamCritic", "make_critic"]
+__all__ = [
+    "CRITIC_ARCHS",
+    "CriticArch",
+    "DDPGAgent",
+    "DDPGOptimizationStepper",
+    "StepperParts",
+    "TwoStreamCritic",
+    "make_critic",
+]
 
 
 class TwoStreamCritic(nn.Module):
