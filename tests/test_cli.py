@@ -7,7 +7,8 @@ from dataclasses import fields
 import pytest
 
 from torchrl_sc.cli import DEMO_JOB, job_overrides, main
-from torchrl_sc.configs.train import ALGOS, NESTED, ConfigError, TrainConfig, parse_overrides
+from torchrl_sc.configs.overrides import parse_overrides
+from torchrl_sc.configs.train import ALGOS, NESTED, ConfigError, TrainConfig
 
 
 def test_help_documents_every_option(capsys):

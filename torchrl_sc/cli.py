@@ -16,7 +16,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from torchrl_sc.configs.train import ALGOS, ConfigError, TrainConfig, parse_overrides
+from torchrl_sc.configs.overrides import parse_overrides
+from torchrl_sc.configs.train import ALGOS, ConfigError, TrainConfig
 
 __all__ = ["main", "summarize", "train"]
 

@@ -1,0 +1,171 @@
+"""The named option groups of a training run (SC, PDERL, sep-CEM, TD3), the algorithm table
+and the one error type of configuration checks.
+
+:class:`~torchrl_sc.configs.train.TrainConfig` holds one of each group as ``sc``, ``pderl``,
+``cem`` and ``td3``; every default here comes from :mod:`torchrl_sc.configs.presets`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from torchrl_sc.configs.presets import CEMRL, TABLE2
+
+__all__ = [
+    "ALGOS",
+    "FAMILY",
+    "NESTED",
+    "CEMConfig",
+    "ConfigError",
+    "PDERLConfig",
+    "SCConfig",
+    "TD3Config",
+]
+
+ALGOS: dict[str, str] = {
+    "serl-i": "SERL-I: ERL + individual-based control, Alg. 3 (Wang et al., 2022)",
+    "serl-g": "SERL-G: ERL + generation-based control, Alg. 2 (Wang et al., 2022)",
+    "erl": "ERL: SSNE genetic algorithm + DDPG (Khadka & Tumer, NeurIPS 2018)",
+    "ddpg": "DDPG alone (Lillicrap et al., ICLR 2016), the paper's RL baseline",
+    "ga": "the ERL genetic algorithm alone, the paper's EA baseline",
+    "spderl-i": "SPDERL-I: PDERL + individual-based control (Wang et al., 2022, Section 5)",
+    "spderl-g": "SPDERL-G: PDERL + generation-based control (Wang et al., 2022, Section 5)",
+    "pderl": "PDERL: distillation crossover + proximal mutation + DDPG (Bodnar et al., AAAI 2020)",
+    "scemrl-i": "SCEM-RL-I: CEM-RL + individual-based control (Wang et al., 2022, Appendix D)",
+    "scemrl-g": "SCEM-RL-G: CEM-RL + generation-based control (Wang et al., 2022, Appendix D)",
+    "cemrl": "CEM-RL: sep-CEM + TD3, half the population takes gradient steps (Pourchot & Sigaud, ICLR 2019)",
+    "td3": "TD3 alone (Fujimoto et al., ICML 2018), CEM-RL's RL baseline",
+    "cem": "sep-CEM alone (CEM-RL's EA baseline)",
+}
+# Which hyperparameter family (Table 3 column / reference code) each algorithm uses.
+FAMILY: dict[str, str] = {
+    "serl-i": "erl",
+    "serl-g": "erl",
+    "erl": "erl",
+    "ddpg": "erl",
+    "ga": "erl",
+    "spderl-i": "pderl",
+    "spderl-g": "pderl",
+    "pderl": "pderl",
+    "scemrl-i": "cem",
+    "scemrl-g": "cem",
+    "cemrl": "cem",
+    "td3": "cem",
+    "cem": "cem",
+}
+# Family-dependent defaults of the shared RL settings (Table 2 for ERL / PDERL, CEM-RL's
+# es_grad.py for the CEM family).
+FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {
+    "erl": {
+        "actor_lr": TABLE2.actor_lr,
+        "critic_lr": TABLE2.critic_lr,
+        "tau": TABLE2.tau,
+        "batch_size": TABLE2.batch_size,
+        "learning_starts": TABLE2.learning_starts,
+    },
+    "cem": {
+        "actor_lr": CEMRL.actor_lr,
+        "critic_lr": CEMRL.critic_lr,
+        "tau": CEMRL.tau,
+        "batch_size": CEMRL.batch_size,
+        "learning_starts": CEMRL.learning_starts,
+    },
+}
+FAMILY_DEFAULTS["pderl"] = FAMILY_DEFAULTS["erl"]
+LoggerName = Literal["csv", "tensorboard", "wandb", "none"]
+
+
+class ConfigError(ValueError):
+    """A configuration value is invalid (the message is one line naming the option and
+    the accepted range).
+
+    Examples:
+        >>> try:
+        ...     __import__("torchrl_sc").TrainConfig(frames=0).validate()
+        ... except ConfigError as err:
+        ...     print(err)
+        frames: must be an integer > 0, got 0
+    """
+
+
+def _f(default: Any, help: str, **kw: Any) -> Any:
+    return field(default=default, metadata={"help": help, **kw})
+
+
+@dataclass
+class SCConfig:
+    """Surrogate-assisted Controller settings (Section 5.2); used by the S-variants.
+
+    Examples:
+        >>> sc = SCConfig()
+        >>> sc.x, sc.alpha, sc.sigma, sc.k
+        (0.6, 1.0, 0.01, 50000)
+    """
+
+    x: float = _f(TABLE2.gc_x, "GC: probability of a surrogate-ranked generation, in [0, 1) (paper: 0.6)")
+    alpha: float = _f(
+        TABLE2.ic_alpha,
+        "IC: candidates per generation = int(alpha * pop_size), > 0 with int(alpha * pop_size) >= 1 (paper: 1.0)",
+    )
+    sigma: float = _f(TABLE2.ic_sigma, "IC: std of the candidates' Gaussian perturbation, > 0 (paper: 0.01)")
+    k: int = _f(TABLE2.eval_memory_k, "evaluation memory: the k newest replay states, >= 1 (paper: 50000)")
+    elite_protection: bool = _f(True, "keep the best actor of the latest real evaluation (Section 4.2.3)")
+    candidates: str | None = _f(
+        None,
+        "IC candidates: rl (perturb the RL actor), best (perturb the best actor) or distribution (sample the CEM distribution); default: distribution for CEM-RL, best on Swimmer (Appendix B), else rl",
+    )
+    min_real_buffer: int = _f(
+        TABLE2.min_real_buffer,
+        "real evaluation while the buffer holds at most this many transitions, >= 0 (authors' code: 1000)",
+    )
+    perturb: str = _f(
+        "linear",
+        "IC: parameters the candidates' noise perturbs: linear (Linear weights and biases, the authors' SERL-I) or all (LayerNorm too)",
+    )
+    track_accuracy: bool = _f(
+        True,
+        "score what is evaluated for real with the surrogate too, for sc/spearman (Eq. 6); timed apart as time/accuracy, not part of SC's cost",
+    )
+
+
+@dataclass
+class PDERLConfig:
+    """PDERL operator settings (Table 2, PDERL rows); used by pderl / spderl-g / spderl-i."""
+
+    memory: int = _f(
+        TABLE2.genetic_memory_size, "genetic memory: newest states kept per individual, >= 2 (Table 2: 8000)"
+    )
+    distill_epochs: int = _f(TABLE2.distillation_epochs, "distillation crossover epochs, >= 1 (Table 2: 12)")
+    distill_batch: int = _f(TABLE2.crossover_batch_size, "distillation crossover batch size, >= 1 (Table 2: 128)")
+    distill_lr: float = _f(TABLE2.genetic_actor_lr, "genetic actor (distillation) learning rate, > 0 (Table 2: 1e-3)")
+    mutation_batch: int = _f(TABLE2.mutation_batch_size, "proximal mutation batch of own states, >= 1 (Table 2: 256)")
+    mutation_mag: float = _f(0.05, "proximal mutation magnitude, > 0 (PDERL: 0.05)")
+
+
+@dataclass
+class CEMConfig:
+    """sep-CEM settings (CEM-RL's es_grad.py); used by cemrl / scemrl-g / scemrl-i / cem."""
+
+    sigma_init: float = _f(CEMRL.sigma_init, "initial variance of every parameter, > 0 (CEM-RL: 1e-3)")
+    damp: float = _f(CEMRL.damp, "initial variance noise, decays towards damp_limit, > 0 (CEM-RL: 1e-3)")
+    damp_limit: float = _f(CEMRL.damp_limit, "floor of the variance noise, > 0 (CEM-RL: 1e-5)")
+    parents: int | None = _f(None, "parents of the CEM update, in [1, pop_size] (default: pop_size // 2)")
+    grad_actors: int | None = _f(
+        None,
+        "population members that take TD3 gradient steps each generation, in [0, pop_size) (default: pop_size // 2)",
+    )
+    elitism: bool = _f(False, "the last sample is the previous best solution (CEM-RL option, off)")
+
+
+@dataclass
+class TD3Config:
+    """TD3 settings (CEM-RL / TD3 defaults); used by the CEM family and td3."""
+
+    policy_noise: float = _f(CEMRL.policy_noise, "target policy smoothing noise std, >= 0 (TD3: 0.2)")
+    noise_clip: float = _f(CEMRL.noise_clip, "target policy smoothing noise clip, >= 0 (TD3: 0.5)")
+    policy_delay: int = _f(CEMRL.policy_delay, "actor and target update every this many critic updates, >= 1 (TD3: 2)")
+    explore_sigma: float = _f(CEMRL.explore_sigma, "td3 exploration noise std, >= 0 (TD3: 0.1)")
+
+
+NESTED = {"sc": SCConfig, "pderl": PDERLConfig, "cem": CEMConfig, "td3": TD3Config}
