@@ -40,6 +40,7 @@ def _help() -> str:
         "  train      train one run; prints progress and a summary, writes logs to the run dir.",
         "             With no options it runs the demo job: " + " ".join(DEMO_JOB) + ";",
         "             with any option, unset options take the defaults below (Table 3 presets).",
+        "             train resume=RUN_DIR continues a run from its newest checkpoint.",
         "",
         "algorithms (algo=...):",
         *[f"  {name:<9} {text}" for name, text in ALGOS.items()],
@@ -85,8 +86,16 @@ def _run_dir(cfg: TrainConfig) -> tuple[str, Path]:
     return name, Path(cfg.log_dir) / name
 
 
+# summary.json holds what the run produced: with the same seed and options it is the same,
+# file for file, whether or not the run was interrupted and resumed. How long it took (which
+# never repeats) goes to timing.json.
+TIMING_KEYS = ("wall_time_s", "frames_per_s", "time_s", "time_share", "untimed_s")
+EXIT_CODES = {"completed": 0, "failed": 1, "SIGINT": 130, "SIGTERM": 143}
+
+
 def summarize(trainer: Any, wall_time: float) -> dict[str, Any]:
-    """The end-of-run summary of a :class:`~torchrl_sc.trainers.hybrid.HybridTrainer`."""
+    """The end-of-run summary of a :class:`~torchrl_sc.trainers.hybrid.HybridTrainer`
+    (``wall_time``: seconds the run took, all sessions together)."""
     st = trainer.state
     hist = trainer.test_hook.history
     timings = {k: round(v, 3) for k, v in st.timings.items()}
@@ -110,31 +119,84 @@ def summarize(trainer: Any, wall_time: float) -> dict[str, Any]:
         "final_test_return": trainer.test_hook.champion_tests[-1] if trainer.test_hook.champion_tests else None,
         "final_rl_return": hist[-1].get("eval/rl_return") if hist else None,
         "final_mu_return": hist[-1].get("eval/mu_return") if hist else None,
+        "rl_selection": dict(st.rl_roles),
         "wall_time_s": round(wall_time, 2),
         "frames_per_s": round(trainer.collected_frames / max(wall_time, 1e-9), 1),
         "time_s": timings,
-        "time_share": {k: round(v / wall_time, 3) for k, v in st.timings.items()},
+        "time_share": {k: round(v / max(wall_time, 1e-9), 3) for k, v in st.timings.items()},
         "untimed_s": round(wall_time - parts, 3),
-        "rl_selection": dict(st.rl_roles),
     }
 
 
-def train(cfg: TrainConfig) -> dict[str, Any]:
-    """Validate ``cfg``, train, write ``config.json``/``summary.json``; return the summary."""
-    cfg = cfg.validate().resolved()
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_summary(run_dir: Path, summary: dict[str, Any]) -> None:
+    """``summary.json`` (results and ``status``) and ``timing.json`` (wall-clock figures)."""
+    result = {k: v for k, v in summary.items() if k not in TIMING_KEYS and k != "run_dir"}
+    timing = {k: summary[k] for k in TIMING_KEYS if k in summary}
+    _atomic_write(run_dir / "summary.json", json.dumps(result, indent=2))
+    _atomic_write(run_dir / "timing.json", json.dumps(timing, indent=2))
+
+
+def _resume_config(run_dir: Path) -> TrainConfig:
+    from torchrl_sc.checkpoint import CheckpointError, latest_checkpoint
+
+    latest_checkpoint(run_dir)  # a folder with a checkpoint, or a one-line error
+    try:
+        data = json.loads((run_dir / "config.json").read_text())
+    except (OSError, ValueError) as err:
+        raise CheckpointError(f"resume: {run_dir}/config.json cannot be read ({err})") from None
+    return TrainConfig.from_dict(data)
+
+
+def train(cfg: TrainConfig | None = None, *, resume: str | Path | None = None) -> dict[str, Any]:
+    """Validate ``cfg``, train, write ``config.json`` / ``summary.json`` / ``timing.json``;
+    return the summary. With ``resume=RUN_DIR`` (and no ``cfg``), continue that run from its
+    newest checkpoint in its own folder. SIGINT / SIGTERM stop the run at the end of the
+    current generation with a checkpoint (a second one stops at once, keeping the previous
+    checkpoint); the summary's ``status`` says which (``completed``, ``interrupted``)."""
+    from torchrl_sc.checkpoint import ResumableCSVLogger, latest_checkpoint
     from torchrl_sc.trainers.build import make_trainer
 
-    run_name, run_dir = _run_dir(cfg)
-    run_dir.mkdir(parents=True)
-    (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
-    logger = _make_logger(cfg, run_name)
+    if resume is not None:
+        run_dir = Path(resume)
+        cfg = _resume_config(run_dir)
+    if cfg is None:
+        raise ValueError("train: give a config or resume=RUN_DIR")
+    cfg = cfg.validate().resolved()
+    if resume is None:
+        run_name, run_dir = _run_dir(cfg)
+        run_dir.mkdir(parents=True)
+        (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    run_name = run_dir.name
+    if cfg.logger == "csv":
+        logger: Any = ResumableCSVLogger(exp_name=run_name, log_dir=str(run_dir.parent))
+    else:
+        logger = _make_logger(cfg, run_name)
     trainer = make_trainer(cfg, logger=logger, run_dir=run_dir)
-    t0 = time.perf_counter()
-    trainer.train()
-    summary = summarize(trainer, time.perf_counter() - t0)
+    if resume is not None:
+        trainer.load_from_file(latest_checkpoint(run_dir))
+    status, signal_name = "completed", None
+    with trainer.stop_on_signal() as stop:
+        try:
+            trainer.train()
+        except KeyboardInterrupt:  # a second signal: stopped at once, the last checkpoint stays
+            status = "interrupted"
+        if stop.requested:
+            status, signal_name = "interrupted", stop.signal_name
+    summary = summarize(trainer, trainer.log_hook.elapsed())
+    summary["status"] = status
+    if signal_name is not None:
+        summary["signal"] = signal_name
+    if trainer.checkpointer is not None and trainer.checkpointer.last_path is not None:
+        summary["checkpoint"] = str(trainer.checkpointer.last_path.relative_to(run_dir))
+    write_summary(run_dir, summary)
     summary["run_dir"] = str(run_dir)
     summary["python"] = platform.python_version()
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
 
@@ -153,7 +215,7 @@ def _print_summary(summary: dict[str, Any]) -> None:
                 f"last test {fmt(summary['final_test_return'])}   RL actor {fmt(summary['final_rl_return'])}",
                 f"time             {summary['wall_time_s']:.1f} s   {summary['frames_per_s']:.0f} frames/s   "
                 + "  ".join(f"{k} {100 * v:.0f}%" for k, v in share.items()),
-                f"logs             {summary['run_dir']}  (progress.csv, scalars/, summary.json)",
+                f"logs             {summary['run_dir']}  (progress.csv, scalars/, summary.json, timing.json, checkpoints/)",
             ]
         )
     )
@@ -179,13 +241,34 @@ def main(argv: list[str] | None = None) -> int:
     if not rest:
         print("demo job: " + " ".join(DEMO_JOB) + "  (give any option for the paper presets)")
     rest = job_overrides(rest)
+    from torchrl_sc.checkpoint import CheckpointError
+
+    resume = [a.split("=", 1)[1] for a in rest if a.split("=", 1)[0].strip() == "resume"]
     try:
-        cfg = parse_overrides(rest).validate()
-    except ConfigError as err:
+        if resume:
+            others = [a for a in rest if a.split("=", 1)[0].strip() != "resume"]
+            if others or len(resume) > 1:
+                raise ConfigError("resume: give resume=RUN_DIR alone (the run continues with its own config.json)")
+            _resume_config(Path(resume[0]))
+            cfg = None
+        else:
+            cfg = parse_overrides(rest).validate()
+    except (ConfigError, CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    summary = train(cfg)
+    try:
+        summary = train(cfg, resume=resume[0] if resume else None)
+    except CheckpointError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     _print_summary(summary)
+    if summary["status"] == "interrupted":
+        print(
+            f"interrupted ({summary.get('signal', 'a second signal')}) at generation {summary['generations']}; "
+            f"resume with: torchrl-sc train resume={summary['run_dir']}",
+            file=sys.stderr,
+        )
+        return EXIT_CODES.get(summary.get("signal", "SIGINT"), 130)
     return 0
 
 

@@ -423,6 +423,8 @@ class Population:
 
     def load_state_dict(self, state_dict: dict) -> None:
         params = state_dict["params"]
+        if not isinstance(params, TensorDictBase):  # a checkpoint's plain nested dict
+            params = TensorDict(params, batch_size=self.params.batch_size[:1])
         if params.batch_size != self.params.batch_size:
             raise ValueError(f"state_dict population size {params.batch_size[0]} != {len(self)}")
         self.params.update_(params)

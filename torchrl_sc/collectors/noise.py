@@ -63,6 +63,14 @@ class OUNoise:
         self.state = torch.where(active[:, None], new, self.state)
         return self.scale * self.state
 
+    def state_dict(self) -> dict:
+        """The processes' values and the generator's state (checkpoints)."""
+        return {"state": self.state.clone(), "generator": _generator_state(self.generator)}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.state = state_dict["state"].clone()
+        _set_generator_state(self.generator, state_dict["generator"])
+
 
 class GaussianNoise:
     """Gaussian exploration noise ``N(0, sigma^2)`` per action entry (TD3, CEM-RL's
@@ -90,3 +98,20 @@ class GaussianNoise:
     def sample(self, active: torch.Tensor) -> torch.Tensor:
         """One ``N(0, sigma^2)`` draw per action entry of each of the ``[B]`` episodes."""
         return self.sigma * torch.randn((active.shape[0], self.action_dim), generator=self.generator)
+
+    def state_dict(self) -> dict:
+        """The generator's state (checkpoints)."""
+        return {"batch": self.batch, "generator": _generator_state(self.generator)}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.batch = int(state_dict["batch"])
+        _set_generator_state(self.generator, state_dict["generator"])
+
+
+def _generator_state(generator: torch.Generator | None) -> torch.Tensor | None:
+    return None if generator is None else generator.get_state()
+
+
+def _set_generator_state(generator: torch.Generator | None, state: torch.Tensor | None) -> None:
+    if generator is not None and state is not None:
+        generator.set_state(state)

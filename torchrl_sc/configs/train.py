@@ -89,6 +89,10 @@ class TrainConfig:
     logger: str = _f("csv", "metric logger: csv, tensorboard, wandb or none")
     log_dir: str = _f("runs", "parent folder of the run directory {env}__{algo}__{seed}__{time}")
     progress_bar: bool = _f(True, "show a tqdm progress bar")
+    checkpoint_every: str = _f(
+        "10min",
+        "checkpoint period into RUN_DIR/checkpoints: N min (wall clock), N gen (generations) or off; a checkpoint is also written at the end and on SIGINT / SIGTERM (resume with resume=RUN_DIR)",
+    )
     threads: int = _f(1, "torch intra-op threads, >= 1 (1 is fastest for these small networks on 2 cores)")
     compile: bool = _f(
         False, "torch.compile the DDPG update (ERL / PDERL families; first update compiles 1-2 min, cached)"
@@ -164,6 +168,12 @@ class TrainConfig:
         need(self.logger in get_args(LoggerName), "logger", "one of csv, tensorboard, wandb, none")
         need(isinstance(self.log_dir, str) and bool(self.log_dir), "log_dir", "a non-empty path")
         need(isinstance(self.progress_bar, bool), "progress_bar", "true or false")
+        from torchrl_sc.checkpoint import CheckpointSchedule
+
+        try:
+            CheckpointSchedule(self.checkpoint_every)
+        except ValueError as err:
+            raise ConfigError(str(err)) from None
         need(is_int(self.threads) and self.threads >= 1, "threads", "an integer >= 1")
         need(isinstance(self.compile, bool), "compile", "true or false")
         need(self.fast is None or isinstance(self.fast, bool), "fast", "true, false or None")
@@ -271,7 +281,36 @@ class TrainConfig:
         )
 
     def to_dict(self) -> dict[str, Any]:
+        """Every field, the option groups as nested dicts (``config.json``)."""
         return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """The config :meth:`to_dict` wrote (``config.json`` of a run folder).
+
+        Raises:
+            ConfigError: an option this version does not know.
+
+        Examples:
+            >>> cfg = TrainConfig(frames=5000, sc=SCConfig(x=0.2))
+            >>> TrainConfig.from_dict(cfg.to_dict()) == cfg
+            True
+        """
+        if not isinstance(data, dict):
+            raise ConfigError(f"config: must be a mapping of options, got {type(data).__name__}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"config: unknown option {unknown[0]!r} (written by another version?)")
+        values = dict(data)
+        for group, kind in NESTED.items():
+            if group in values:
+                sub = values[group]
+                names = {f.name for f in fields(kind)}
+                if not isinstance(sub, dict) or set(sub) - names:
+                    raise ConfigError(f"config: {group} has unknown options {sorted(set(sub) - names)}")
+                values[group] = kind(**sub)
+        return cls(**values)
 
     @classmethod
     def help_lines(cls) -> list[str]:

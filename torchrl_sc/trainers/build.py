@@ -22,6 +22,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_sc.agents.ddpg import DDPGAgent
 from torchrl_sc.agents.td3 import TD3Agent
+from torchrl_sc.checkpoint import CHECKPOINT_DIR, CheckpointHook
 from torchrl_sc.collectors.population import GaussianNoise, OUNoise, PopulationCollector
 from torchrl_sc.configs.train import TrainConfig
 from torchrl_sc.control import GenerationControl, IndividualControl
@@ -154,7 +155,7 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
 
     Keyword Args:
         logger: a ``torchrl.record.loggers`` logger (``None``: no metric logger).
-        run_dir: folder for ``progress.csv`` (``None``: no file).
+        run_dir: folder for ``progress.csv`` and ``checkpoints/`` (``None``: neither).
 
     Examples:
         >>> cfg = TrainConfig(algo="serl-g", frames=100, pop_size=4, progress_bar=False).validate().resolved()
@@ -325,6 +326,8 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
     GenerationLogHook(state, csv_path=csv_path, test_hook=test_hook).register(trainer)
     if spec.control is not None:
         _make_control(cfg, spec.control).register(trainer)
+    if trainer.run_dir is not None:  # last post_steps_log op: the generation is complete
+        CheckpointHook(trainer.run_dir / CHECKPOINT_DIR, every=cfg.checkpoint_every).register(trainer)
     return trainer
 
 

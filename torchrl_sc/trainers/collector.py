@@ -7,7 +7,7 @@ from collections.abc import Iterator
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 
 from torchrl_sc.collectors.population import EvaluationResult, OUNoise, PopulationCollector
@@ -133,9 +133,17 @@ class GenerationCollector:
         out: dict[str, Any] = {"evaluator": self.evaluator.state_dict()}
         if self.population is not None:
             out["population"] = self.population.state_dict()
+        if self.noise is not None:
+            out["noise"] = self.noise.state_dict()
+        if self._empty is not None:  # the batch layout, for frame-less generations
+            out["empty"] = self._empty.to_dict()
         return out
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         self.evaluator.load_state_dict(state_dict["evaluator"])
         if self.population is not None:
             self.population.load_state_dict(state_dict["population"])
+        if self.noise is not None:
+            self.noise.load_state_dict(state_dict["noise"])
+        if state_dict.get("empty") is not None:
+            self._empty = TensorDict(state_dict["empty"], batch_size=[0])

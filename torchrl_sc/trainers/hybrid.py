@@ -72,13 +72,22 @@ class HybridTrainer(Trainer):
             (ERL: ``5 * batch_size``).
         logger, progress_bar: as in TorchRL.
 
+    Checkpoints: with a :class:`~torchrl_sc.checkpoint.CheckpointHook` registered (the
+    builder registers one when given a ``run_dir``), :meth:`train` writes a final
+    checkpoint when the loop ends (budget reached or a stop requested, e.g. through
+    TorchRL's :meth:`~torchrl.trainers.Trainer.stop_on_signal`), :meth:`save_trainer`
+    writes one now and :meth:`load_from_file` restores one (a checkpoint folder or a run
+    folder: its newest), after which :meth:`train` continues exactly where the saved run
+    was.
+
     Attributes:
         state, population, agent, replay_buffer, config, run_dir: as given.
         evolution: the :class:`EvolutionHook` (set when one registers).
         rl_sync: the :class:`RLSyncHook`, test_hook: the :class:`TestEpisodesHook`,
             log_hook: the :class:`GenerationLogHook`, control: the SC control
             (:class:`~torchrl_sc.control.base.SurrogateControl`), genetic_memory,
-            cem_actor_steps: the family hooks; each ``None`` until registered.
+            cem_actor_steps: the family hooks; checkpointer: the
+            :class:`~torchrl_sc.checkpoint.CheckpointHook`; each ``None`` until registered.
         updates_done: gradient updates so far; test_frames: frames of test episodes
             (never counted in ``collected_frames``).
 
@@ -133,11 +142,44 @@ class HybridTrainer(Trainer):
         self.control: Any = None
         self.genetic_memory: Any = None
         self.cem_actor_steps: Any = None
+        self.checkpointer: Any = None
         self.updates_per_frame = updates_per_frame
         self.learning_starts = learning_starts
         self.updates_done = 0
         self.updates_this_generation = 0
         self.test_frames = 0  # test episodes: never added to collected_frames
+
+    def train(self) -> None:
+        """TorchRL's loop, then the final checkpoint (when a checkpointer is registered)."""
+        super().train()
+        if self.checkpointer is not None:
+            self.checkpointer.save()
+
+    def save_trainer(self, force_save: bool = False) -> None:
+        """Write a checkpoint now (at a generation boundary) through the registered
+        :class:`~torchrl_sc.checkpoint.CheckpointHook`.
+
+        Raises:
+            RuntimeError: no checkpointer is registered (build the trainer with a
+                ``run_dir``), instead of silently saving nothing.
+        """
+        if self.checkpointer is None:
+            raise RuntimeError("save_trainer: this trainer has no checkpoint folder; build it with run_dir=...")
+        self.checkpointer.save()
+
+    def load_from_file(self, file: str | Path, **kwargs: Any) -> HybridTrainer:  # type: ignore[override]
+        """Restore a checkpoint: a ``checkpoint_*`` folder, or a run folder (its newest)."""
+        from torchrl_sc.checkpoint import CHECKPOINT_DIR, CheckpointHook, latest_checkpoint
+
+        path = Path(file)
+        if (path / CHECKPOINT_DIR).is_dir() or not (path / "manifest.json").exists():
+            path = latest_checkpoint(path)
+        hook = self.checkpointer
+        if hook is None:  # loading without saving: a throw-away hook does the work
+            hook = CheckpointHook(path.parent, every="off")
+            hook.trainer = self
+        hook.load(path)
+        return self
 
     def optim_steps(self, batch: TensorDictBase, **kwargs: Any) -> None:  # type: ignore[override]
         self.updates_this_generation = 0

@@ -78,6 +78,9 @@ class GeneticMemoryHook(TrainerHookBase):
         assert memory is not None
         memory.states.copy_(state_dict["states"])
         memory.count.copy_(state_dict["count"])
+        if self.rl_memory is not None:
+            self.rl_memory.states.copy_(state_dict["rl_states"])
+            self.rl_memory.count.copy_(state_dict["rl_count"])
         if self.rl_memory is not None and "rl_states" in state_dict:
             self.rl_memory.states.copy_(state_dict["rl_states"])
             self.rl_memory.count.copy_(state_dict["rl_count"])

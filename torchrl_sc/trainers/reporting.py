@@ -217,7 +217,6 @@ class GenerationLogHook(TrainerHookBase):
         "rl_return",
         "mu_return",
         "final_score",
-        "wall_time",
     )
 
     def __init__(
@@ -233,6 +232,7 @@ class GenerationLogHook(TrainerHookBase):
         self.last_real_best: float | None = None
         self._csv_file = None
         self._writer: csv.DictWriter | None = None
+        self._resume_offset: int | None = None  # progress.csv's size at the loaded checkpoint
 
     def __call__(self, batch: TensorDictBase) -> dict[str, Any]:
         st = self.state
@@ -241,7 +241,7 @@ class GenerationLogHook(TrainerHookBase):
         self.total_rl_frames += st.rl_frames
         trainer = self.trainer
         frames = trainer.collected_frames if trainer is not None else 0
-        elapsed = time.perf_counter() - self.t_start
+        elapsed = self.elapsed()
         metrics: dict[str, Any] = {
             "train/frames": frames,
             "train/generation": st.generation,
@@ -282,14 +282,23 @@ class GenerationLogHook(TrainerHookBase):
         st.timings["logging"] += time.perf_counter() - t0
         return metrics
 
+    def elapsed(self) -> float:
+        """Wall-clock seconds of the run so far, over all its sessions (resumes included)."""
+        return time.perf_counter() - self.t_start
+
     def _write_csv(self, metrics: dict[str, Any]) -> None:
         if self.csv_path is None:
             return
         if self._writer is None:
             self.csv_path.parent.mkdir(parents=True, exist_ok=True)
-            self._csv_file = open(self.csv_path, "w", newline="")  # noqa: SIM115
+            resuming = self._resume_offset is not None
+            if resuming:  # drop what a killed run wrote after its checkpoint, then append
+                with open(self.csv_path, "r+") as f:
+                    f.truncate(self._resume_offset)
+            self._csv_file = open(self.csv_path, "a" if resuming else "w", newline="")  # noqa: SIM115
             self._writer = csv.DictWriter(self._csv_file, fieldnames=self.CSV_FIELDS)
-            self._writer.writeheader()
+            if not resuming:
+                self._writer.writeheader()
         last = self.test_hook.last if self.test_hook is not None else {}
         tested = (
             self.test_hook is not None
@@ -311,7 +320,6 @@ class GenerationLogHook(TrainerHookBase):
                 "rl_return": test.get("eval/rl_return", ""),
                 "mu_return": test.get("eval/mu_return", ""),
                 "final_score": test.get("eval/final_score", ""),
-                "wall_time": round(metrics["time/total"], 3),
             }
         )
         assert self._csv_file is not None
@@ -332,13 +340,26 @@ class GenerationLogHook(TrainerHookBase):
         trainer.register_module(name, self)
 
     def state_dict(self) -> dict[str, Any]:
+        if self._csv_file is not None:
+            self._csv_file.flush()
+        csv_size = None
+        if self.csv_path is not None and self.csv_path.exists():
+            csv_size = self.csv_path.stat().st_size
         return {
             "pop_frames": self.total_pop_frames,
             "rl_frames": self.total_rl_frames,
             "last_real_best": self.last_real_best,
+            "elapsed": time.perf_counter() - self.t_start,
+            "csv_size": csv_size,
         }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Restore the totals and the wall clock; ``progress.csv`` continues from the
+        checkpoint's row (later rows, written by a killed run, are dropped)."""
         self.total_pop_frames = int(state_dict["pop_frames"])
         self.total_rl_frames = int(state_dict["rl_frames"])
         self.last_real_best = state_dict.get("last_real_best")
+        self.t_start = time.perf_counter() - float(state_dict.get("elapsed", 0.0))
+        self.close()
+        size = state_dict.get("csv_size")
+        self._resume_offset = None if size is None else int(size)

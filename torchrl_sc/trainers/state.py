@@ -10,6 +10,7 @@ trainer, :class:`~torchrl_sc.trainers.hooks.EvolutionHook` both rank through one
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -85,25 +86,55 @@ class GenerationState:
         self.metrics.clear()
 
     def state_dict(self) -> dict[str, Any]:
+        """Everything that outlives a generation (for checkpoints; see :meth:`load_state_dict`)."""
+        champ = self.champion
+        memory = None if champ is None else getattr(champ, "memory", None)
         return {
             "generation": self.generation,
-            "champion": None if self.champion is None else self.champion.params.clone(),
+            "fitness": None if self.fitness is None else self.fitness.clone(),
+            "real": self.real,
+            "champion": None if champ is None else champ.params.clone(),
+            "champion_memory": None if memory is None else {"states": memory.states, "count": memory.count},
             "champion_fitness": self.champion_fitness,
+            "champion_slot": self.champion_slot,
             "champion_generation": self.champion_generation,
+            "ga": None if self.ga is None else dataclasses.asdict(self.ga),
             "rl_slot": self.rl_slot,
+            "rl_explore_return": self.rl_explore_return,
             "rl_roles": dict(self.rl_roles),
             "timings": dict(self.timings),
         }
 
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+    def load_state_dict(self, state_dict: dict[str, Any], *, population: Population | None = None) -> None:
+        """Restore :meth:`state_dict`. A state without a champion yet (a fresh trainer)
+        rebuilds it from ``population``'s architecture (one individual)."""
         self.generation = int(state_dict["generation"])
+        fitness = state_dict.get("fitness")
+        self.fitness = None if fitness is None else fitness.clone()
+        self.real = bool(state_dict.get("real", True))
         self.champion_fitness = float(state_dict["champion_fitness"])
+        self.champion_slot = state_dict.get("champion_slot")
         self.champion_generation = int(state_dict.get("champion_generation", 0))
+        ga = state_dict.get("ga")
+        self.ga = None if ga is None else GAResult(**ga)
         self.rl_slot = state_dict["rl_slot"]
+        self.rl_explore_return = state_dict.get("rl_explore_return")
         self.rl_roles.update(state_dict["rl_roles"])
+        self.timings.clear()
         self.timings.update(state_dict["timings"])
-        if state_dict["champion"] is not None and self.champion is not None:
-            self.champion.params.update_(state_dict["champion"])
+        params = state_dict["champion"]
+        if params is None:
+            self.champion = None
+            return
+        if self.champion is None:
+            if population is None:
+                raise ValueError("GenerationState.load_state_dict: a champion to restore needs population=")
+            self.champion = population[0]
+        self.champion.params.update_(params)
+        memory = state_dict.get("champion_memory")
+        if memory is not None and self.champion.memory is not None:
+            self.champion.memory.states.copy_(memory["states"])
+            self.champion.memory.count.copy_(memory["count"])
 
 
 class PopulationEvaluation:

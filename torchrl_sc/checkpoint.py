@@ -1,0 +1,438 @@
+"""Checkpoints of a training run and exact resume, on :mod:`torchrl.checkpoint`.
+
+A checkpoint is a :class:`torchrl.checkpoint.Checkpoint` directory (a JSON manifest and one
+TensorDict payload per component, no pickled code) holding everything the run needs to
+continue exactly where it stopped: every registered trainer module (population and genetic
+memories, evolution and SC state with their generators, the shared
+:class:`~torchrl_sc.trainers.state.GenerationState`, collectors' episode-seed streams and
+exploration noise, test history, log positions), the RL agent (networks, targets,
+optimisers), the replay buffer's filled rows and write cursor, the trainer's counters and
+the process-global RNGs (python, numpy, torch).
+
+Checkpoints are taken at generation boundaries, where no episode is in flight, by
+:class:`CheckpointHook` (every ``checkpoint_every`` minutes or generations, at the end of
+the run and when a stop is requested), into ``RUN_DIR/checkpoints/`` through a
+:class:`torchrl.checkpoint.CheckpointRotation` that keeps the newest two. Each write is
+atomic (:class:`DurableCheckpoint`): the checkpoint is written to a hidden folder beside its
+final name, every file is fsynced, then the folder is renamed into place and the parent
+folder fsynced; the previous checkpoint is deleted only after that. A kill at any instant,
+mid-write included, leaves the previous complete checkpoint.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import time
+import uuid
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+from torchrl.checkpoint import Checkpoint, CheckpointRotation, GlobalRNGState, StateDictCheckpointAdapter
+from torchrl.record.loggers.csv import CSVLogger
+from torchrl.trainers import Trainer, TrainerHookBase
+
+__all__ = [
+    "CheckpointError",
+    "CheckpointHook",
+    "CheckpointSchedule",
+    "CompactReplayBuffer",
+    "DurableCheckpoint",
+    "ResumableCSVLogger",
+    "latest_checkpoint",
+]
+
+CHECKPOINT_DIR = "checkpoints"
+_SCHEDULE = re.compile(r"^\s*(?:(\d+(?:\.\d*)?|\.\d+)\s*(min|gen)|off)\s*$")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint or a resume folder cannot be used (one-line message naming it).
+
+    Examples:
+        >>> try:
+        ...     latest_checkpoint("/no/such/run")
+        ... except CheckpointError as err:
+        ...     print(err)
+        resume: /no/such/run is not a folder
+    """
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class DurableCheckpoint(Checkpoint):
+    """:class:`torchrl.checkpoint.Checkpoint` whose saves survive a crash or power loss.
+
+    TorchRL stages a save in a hidden folder and renames it into place; this subclass
+    has it stage into a hidden folder of its own, fsyncs every file and folder of it, renames
+    it into place and fsyncs the parent, so the rename is durable and a reader never sees a
+    partial checkpoint under the final name. Loading is TorchRL's.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     path = DurableCheckpoint(net=torch.nn.Linear(2, 1)).save(f"{tmp}/ckpt")
+        ...     sorted(p.name for p in Path(tmp).iterdir())
+        ['ckpt']
+    """
+
+    def save(self, path: str | Path, **kwargs: Any) -> Path:  # type: ignore[override]
+        destination = Path(path).expanduser().absolute()
+        destination.parent.mkdir(parents=True, exist_ok=True)
+        staged = destination.parent / f".{destination.name}.durable-{uuid.uuid4().hex}"
+        try:
+            super().save(staged, **kwargs)
+            for root, _dirs, files in os.walk(staged):
+                for name in files:
+                    _fsync(Path(root) / name)
+                _fsync(Path(root))
+            if destination.exists():  # the same step saved again: replace it whole
+                old = destination.parent / f".{destination.name}.old-{uuid.uuid4().hex}"
+                os.replace(destination, old)
+                os.replace(staged, destination)
+                Checkpoint._remove_path(old)
+            else:
+                os.replace(staged, destination)
+            _fsync(destination.parent)
+        finally:
+            if staged.exists():
+                Checkpoint._remove_path(staged)
+        return destination
+
+
+class CompactReplayBuffer:
+    """A checkpoint view of a TorchRL replay buffer that stores only its filled rows.
+
+    ``TensorDictReplayBuffer.state_dict()`` holds the storage at full capacity (a
+    :class:`~torchrl.data.LazyTensorStorage` allocates all of it at the first write: ~120 MB
+    for Hopper at a 1e6 capacity, after any number of transitions). This view saves the
+    first ``len(buffer)`` rows, which are all of the data whether or not the buffer has
+    wrapped, plus the buffer's own state (writer cursor and write count, sampler, counters);
+    loading writes the rows back at the same positions, so sampling continues exactly.
+
+    Args:
+        replay_buffer: a TorchRL replay buffer with a tensor storage.
+
+    Examples:
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000))
+        >>> _ = rb.extend(TensorDict(x=torch.arange(5.0), batch_size=[5]))
+        >>> state = CompactReplayBuffer(rb).state_dict()
+        >>> state["rows"]["x"].shape
+        torch.Size([5])
+        >>> fresh = TensorDictReplayBuffer(storage=LazyTensorStorage(1000))
+        >>> CompactReplayBuffer(fresh).load_state_dict(state)
+        >>> len(fresh), fresh.write_count
+        (5, 5)
+    """
+
+    def __init__(self, replay_buffer: Any) -> None:
+        self.replay_buffer = replay_buffer
+
+    def state_dict(self) -> dict[str, Any]:
+        rb = self.replay_buffer
+        state = rb.state_dict()
+        n = len(rb)
+        storage = rb.storage
+        rows = storage._storage[:n] if n else None  # TorchRL's storage attribute (no public view of it)
+        state["_storage"] = {"_len": n, "initialized": bool(n), "max_size": storage.max_size}
+        state["rows"] = rows.to_dict() if rows is not None else {}
+        return state
+
+    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
+        rb = self.replay_buffer
+        state = dict(state_dict)
+        info, rows = state.pop("_storage"), state.pop("rows")
+        n = int(info["_len"])
+        if int(info["max_size"]) != rb.storage.max_size:
+            raise CheckpointError(
+                f"replay buffer: the checkpoint's capacity {info['max_size']} differs from this run's {rb.storage.max_size}"
+            )
+        if n:
+            rb.storage.set(torch.arange(n), TensorDict(rows, batch_size=[n]))
+        state["_storage"] = rb.storage.state_dict()  # as just written, at full capacity
+        rb.load_state_dict(state)
+
+
+class ResumableCSVLogger(CSVLogger):
+    """TorchRL's :class:`~torchrl.record.loggers.csv.CSVLogger` whose files resume exactly.
+
+    Its checkpoint state is the size of every scalar file; loading truncates each file back
+    to it, so the rows a killed run wrote after its last checkpoint are not duplicated when
+    the resumed run writes them again.
+
+    Examples:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     log = ResumableCSVLogger("run", log_dir=tmp)
+        ...     log.log_scalar("r", 1.0, step=1)
+        ...     state = log.state_dict()
+        ...     log.log_scalar("r", 2.0, step=2)
+        ...     log.load_state_dict(state)
+        ...     open(f"{tmp}/run/scalars/r.csv").read()
+        '1,1.0\\n'
+    """
+
+    def _checkpoint_state(self) -> dict[str, Any]:
+        sizes = {}
+        for path, handle in self.experiment.files.items():
+            handle.flush()
+            sizes[os.path.relpath(path, self.experiment.log_dir)] = os.path.getsize(path)
+        return {"sizes": sizes}
+
+    def _load_checkpoint_state(self, state_dict: Mapping[str, Any]) -> None:
+        sizes = dict(state_dict.get("sizes", {}))
+        for folder in ("scalars", "texts"):
+            root = Path(self.experiment.log_dir) / folder
+            for path in root.glob("**/*") if root.is_dir() else ():
+                if not path.is_file():
+                    continue
+                rel = os.path.relpath(path, self.experiment.log_dir)
+                handle = self.experiment.files.pop(str(path), None)
+                if handle is not None:
+                    handle.close()
+                if rel in sizes:
+                    with open(path, "r+") as f:
+                        f.truncate(int(sizes[rel]))
+                else:  # written after the checkpoint only
+                    path.unlink()
+
+
+class CheckpointSchedule:
+    """When to checkpoint: ``"10min"`` (wall-clock minutes), ``"25gen"`` (generations) or
+    ``"off"`` (only at the end of the run and on a stop request).
+
+    Args:
+        every: the schedule string.
+
+    Examples:
+        >>> CheckpointSchedule("10min").minutes, CheckpointSchedule("5gen").generations
+        (10.0, 5)
+        >>> CheckpointSchedule("off").due(generation=100, now=1e9)
+        False
+    """
+
+    def __init__(self, every: str) -> None:
+        match = _SCHEDULE.match(every) if isinstance(every, str) else None
+        value = float(match.group(1)) if match and match.group(1) else None
+        if match is None or (value is not None and (value <= 0 or not math.isfinite(value))):
+            raise ValueError(f"checkpoint_every: must be N min, N gen (N > 0) or off, e.g. 10min, got {every!r}")
+        unit = match.group(2)
+        if unit == "gen" and value is not None and not value.is_integer():
+            raise ValueError(f"checkpoint_every: generations must be a whole number, got {every!r}")
+        self.every = every
+        self.minutes = value if unit == "min" else None
+        self.generations = int(value) if unit == "gen" and value is not None else None
+        self.last_time = time.monotonic()
+        self.last_generation = 0
+
+    def due(self, *, generation: int, now: float | None = None) -> bool:
+        """Whether a checkpoint is due at the end of ``generation``."""
+        if self.generations is not None:
+            return generation - self.last_generation >= self.generations
+        if self.minutes is not None:
+            now = time.monotonic() if now is None else now
+            return now - self.last_time >= 60.0 * self.minutes
+        return False
+
+    def saved(self, generation: int) -> None:
+        self.last_time = time.monotonic()
+        self.last_generation = generation
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path:
+    """The newest complete checkpoint of a run folder.
+
+    Raises:
+        CheckpointError: ``run_dir`` is not a folder, or holds no complete checkpoint.
+
+    Examples:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     try:
+        ...         latest_checkpoint(tmp)
+        ...     except CheckpointError as err:
+        ...         "no checkpoint" in str(err)
+        True
+    """
+    run = Path(run_dir)
+    if not run.is_dir():
+        raise CheckpointError(f"resume: {run_dir} is not a folder")
+    folder = run / CHECKPOINT_DIR
+    latest = CheckpointRotation(folder, keep_last=1).latest() if folder.is_dir() else None
+    if latest is None:
+        raise CheckpointError(f"resume: {run_dir} has no checkpoint (no {CHECKPOINT_DIR}/checkpoint_* folder)")
+    return latest
+
+
+class _TrainerCounters:
+    """The trainer's own counters (frames, updates, test frames, optimiser steps)."""
+
+    def __init__(self, trainer: Trainer) -> None:
+        self.trainer = trainer
+
+    def state_dict(self) -> dict[str, Any]:
+        t = self.trainer
+        return {
+            "collected_frames": int(t.collected_frames),
+            "updates_done": int(getattr(t, "updates_done", 0)),
+            "test_frames": int(getattr(t, "test_frames", 0)),
+            "optim_count": int(getattr(t, "_optim_count", 0)),
+        }
+
+    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
+        t = self.trainer
+        t.collected_frames = int(state_dict["collected_frames"])
+        if hasattr(t, "updates_done"):
+            t.updates_done = int(state_dict["updates_done"])
+            t.test_frames = int(state_dict["test_frames"])
+        t._optim_count = int(state_dict["optim_count"])
+
+
+class _GenerationStateView:
+    """The shared :class:`GenerationState`, whose champion a fresh trainer rebuilds from
+    its population's architecture."""
+
+    def __init__(self, state: Any, population: Any) -> None:
+        self.state, self.population = state, population
+
+    def state_dict(self) -> dict[str, Any]:
+        return self.state.state_dict()
+
+    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
+        self.state.load_state_dict(dict(state_dict), population=self.population)
+
+
+def trainer_checkpoint(trainer: Trainer) -> DurableCheckpoint:
+    """A :class:`DurableCheckpoint` of everything a library trainer needs to resume.
+
+    Each component is one consolidated TensorDict file plus its JSON schema (TorchRL's
+    default writes a file per tensor: ~250 files for a small ERL run, and as many fsyncs)."""
+    ckpt = DurableCheckpoint()
+    ckpt.register_adapter(object, StateDictCheckpointAdapter("consolidated"))
+    ckpt.register("trainer", _TrainerCounters(trainer))
+    agent = getattr(trainer, "agent", None)
+    if agent is not None:
+        ckpt.register("agent", agent)
+    rb = getattr(trainer, "replay_buffer", None)
+    if rb is not None:
+        ckpt.register("replay_buffer", CompactReplayBuffer(rb))
+    ckpt.register("collector", trainer.collector)
+    state = getattr(trainer, "state", None)
+    if state is not None:
+        ckpt.register("generation_state", _GenerationStateView(state, getattr(trainer, "population", None)))
+    logger = getattr(trainer, "logger", None)
+    if logger is not None and callable(getattr(logger, "state_dict", None)):
+        ckpt.register("logger", logger)
+    for name, module in trainer._modules.items():  # what the hooks registered (TorchRL's table)
+        if name == "replay_buffer" or not callable(getattr(module, "state_dict", None)):
+            continue
+        ckpt.register(f"module.{name}", module)
+    ckpt.register("rng", GlobalRNGState())
+    return ckpt
+
+
+class CheckpointHook(TrainerHookBase):
+    """``post_steps_log`` (registered last): checkpoint the run at generation boundaries.
+
+    Writes ``RUN_DIR/checkpoints/checkpoint_<frames>`` when ``schedule`` says so; the
+    trainer writes the final one itself (:meth:`HybridTrainer.train`). Keeps the newest
+    ``keep_last``.
+
+    Args:
+        directory: the checkpoint folder (``RUN_DIR/checkpoints``).
+
+    Keyword Args:
+        every: a :class:`CheckpointSchedule` string (default ``"10min"``).
+        keep_last: checkpoints kept (>= 1; the previous one stays until the new one is
+            complete, whatever this is).
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_sc import make_erl_trainer
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     trainer = make_erl_trainer(env="Hopper-v5", frames=100, pop_size=3, progress_bar=False,
+        ...                                run_dir=tmp, checkpoint_every="1gen")
+        ...     trainer.train()
+        ...     latest_checkpoint(tmp).name.startswith("checkpoint_")
+        True
+    """
+
+    def __init__(self, directory: str | Path, *, every: str = "10min", keep_last: int = 2) -> None:
+        if not isinstance(keep_last, int) or isinstance(keep_last, bool) or keep_last < 1:
+            raise ValueError(f"keep_last: must be an integer >= 1, got {keep_last!r}")
+        self.directory = Path(directory)
+        self.schedule = CheckpointSchedule(every)
+        self.rotation = CheckpointRotation(self.directory, keep_last=keep_last)
+        self.trainer: Any = None
+        self.checkpoint: DurableCheckpoint | None = None
+        self.last_path: Path | None = None
+        self.last_step: int | None = None
+        self.write_time = 0.0
+        self.writes = 0
+
+    def save(self) -> Path:
+        """Write a checkpoint of the trainer now (at a generation boundary)."""
+        trainer = self.trainer
+        if trainer is None:
+            raise RuntimeError("CheckpointHook.save: register the hook on a trainer first")
+        step = int(trainer.collected_frames)
+        if self.last_step == step and self.last_path is not None and self.last_path.exists():
+            return self.last_path  # nothing changed since
+        t0 = time.perf_counter()
+        if self.checkpoint is None:
+            self.checkpoint = trainer_checkpoint(trainer)
+        generation = int(getattr(getattr(trainer, "state", None), "generation", 0))
+        path = self.rotation.save(self.checkpoint, step=step, metadata={"frames": step, "generation": generation})
+        self.write_time += time.perf_counter() - t0
+        self.writes += 1
+        self.last_path, self.last_step = path, step
+        self.schedule.saved(generation)
+        return path
+
+    def load(self, path: str | Path) -> None:
+        """Restore the trainer from the checkpoint at ``path`` (RNGs last)."""
+        trainer = self.trainer
+        if self.checkpoint is None:
+            self.checkpoint = trainer_checkpoint(trainer)
+        names = set(self.checkpoint.components) - {"rng"}
+        try:
+            manifest = Checkpoint.manifest(path)
+            missing = names - set(manifest["components"])
+            if missing:
+                raise CheckpointError(
+                    f"resume: {path} lacks {', '.join(sorted(missing))} (another algorithm or options?)"
+                )
+            self.checkpoint.load(path, components=names, map_location="cpu")
+            self.checkpoint.load(path, components={"rng"})
+        except CheckpointError:
+            raise
+        except Exception as err:  # a truncated or corrupted checkpoint
+            first = str(err).splitlines()[0] if str(err) else type(err).__name__
+            raise CheckpointError(f"resume: {path} cannot be loaded ({first})") from err
+        self.last_path, self.last_step = Path(path), int(trainer.collected_frames)
+        self.schedule.saved(int(getattr(getattr(trainer, "state", None), "generation", 0)))
+
+    def __call__(self, batch: Any) -> None:
+        trainer = self.trainer
+        if trainer.collected_frames >= trainer.total_frames:
+            return  # the run ends here: the trainer writes the final checkpoint
+        generation = int(getattr(getattr(trainer, "state", None), "generation", 0))
+        if self.schedule.due(generation=generation):
+            self.save()
+
+    def register(self, trainer: Trainer, name: str = "checkpoint") -> None:
+        self.trainer = trainer
+        if hasattr(trainer, "checkpointer"):  # HybridTrainer declares it
+            trainer.checkpointer = self
+        trainer.register_op("post_steps_log", self)
