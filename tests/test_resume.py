@@ -81,19 +81,23 @@ def _run_dir(log_dir: Path) -> Path:
 
 
 @pytest.mark.parametrize(
-    ("algo", "frames", "kill_gen", "extra"),
+    ("algo", "extra"),
     [
-        ("erl", 1500, 8, []),
-        ("serl-g", 1500, 8, ["sc.min_real_buffer=200", "sc.k=500"]),
-        pytest.param("cemrl", 1500, 6, [], marks=pytest.mark.slow),
-        pytest.param("serl-i", 1500, 8, ["sc.min_real_buffer=200", "sc.k=500"], marks=pytest.mark.slow),
-        pytest.param("pderl", 1500, 6, ["pderl.memory=200"], marks=pytest.mark.slow),
+        ("erl", []),
+        ("serl-g", ["sc.min_real_buffer=200", "sc.k=500"]),
+        pytest.param("cemrl", [], marks=pytest.mark.slow),
+        pytest.param("serl-i", ["sc.min_real_buffer=200", "sc.k=500"], marks=pytest.mark.slow),
+        pytest.param("pderl", ["pderl.memory=200"], marks=pytest.mark.slow),
     ],
 )
-def test_killed_and_resumed_run_ends_bit_identical(tmp_path, monkeypatch, algo, frames, kill_gen, extra):
+def test_killed_and_resumed_run_ends_bit_identical(tmp_path, monkeypatch, algo, extra):
+    frames = 1500
     alone = _config(algo, tmp_path / "alone", frames, [*extra, "checkpoint_every=off"])
     summary_alone = cli.train(alone)
     assert summary_alone["status"] == "completed"
+    # killed two thirds of the way in: learning has started and the buffer (600) has wrapped
+    kill_gen = max(2, 2 * summary_alone["generations"] // 3)
+    assert summary_alone["frames"] * kill_gen / summary_alone["generations"] > 600
 
     killed = _config(algo, tmp_path / "killed", frames, [*extra, "checkpoint_every=1gen"])
     with monkeypatch.context() as m:

@@ -43,6 +43,7 @@ __all__ = [
     "CompactReplayBuffer",
     "DurableCheckpoint",
     "ResumableCSVLogger",
+    "checkpoint_tensors",
     "latest_checkpoint",
 ]
 
@@ -271,8 +272,38 @@ def latest_checkpoint(run_dir: str | Path) -> Path:
     folder = run / CHECKPOINT_DIR
     latest = CheckpointRotation(folder, keep_last=1).latest() if folder.is_dir() else None
     if latest is None:
-        raise CheckpointError(f"resume: {run_dir} has no checkpoint (no {CHECKPOINT_DIR}/checkpoint_* folder)")
+        raise CheckpointError(f"resume: {run_dir} has no checkpoint (no {CHECKPOINT_DIR}/checkpoint-* folder)")
     return latest
+
+
+def checkpoint_tensors(path: str | Path) -> dict[str, torch.Tensor]:
+    """Every tensor of a checkpoint (parameters, optimiser moments, replay rows, generator
+    and RNG states), by a dotted path; read without building a trainer. Two runs that
+    should be the same are, to the bit, when these are equal (wall-clock figures are Python
+    floats and not among them).
+
+    Examples:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     path = DurableCheckpoint(net=torch.nn.Linear(2, 1)).save(f"{tmp}/ckpt")
+        ...     sorted(checkpoint_tensors(path))
+        ['net.bias', 'net.weight']
+    """
+    out: dict[str, torch.Tensor] = {}
+
+    def walk(prefix: str, value: Any) -> None:
+        if isinstance(value, torch.Tensor):
+            out[prefix] = value
+        elif isinstance(value, Mapping):
+            for key, item in value.items():
+                walk(f"{prefix}.{key}", item)
+        elif isinstance(value, (list, tuple)):
+            for i, item in enumerate(value):
+                walk(f"{prefix}.{i}", item)
+
+    for name in Checkpoint.manifest(path)["components"]:
+        walk(name, Checkpoint.read_component(path, name))
+    return out
 
 
 class _TrainerCounters:
@@ -345,7 +376,7 @@ def trainer_checkpoint(trainer: Trainer) -> DurableCheckpoint:
 class CheckpointHook(TrainerHookBase):
     """``post_steps_log`` (registered last): checkpoint the run at generation boundaries.
 
-    Writes ``RUN_DIR/checkpoints/checkpoint_<frames>`` when ``schedule`` says so; the
+    Writes ``RUN_DIR/checkpoints/checkpoint-<frames>`` when ``schedule`` says so; the
     trainer writes the final one itself (:meth:`HybridTrainer.train`). Keeps the newest
     ``keep_last``.
 
@@ -364,7 +395,7 @@ class CheckpointHook(TrainerHookBase):
         ...     trainer = make_erl_trainer(env="Hopper-v5", frames=100, pop_size=3, progress_bar=False,
         ...                                run_dir=tmp, checkpoint_every="1gen")
         ...     trainer.train()
-        ...     latest_checkpoint(tmp).name.startswith("checkpoint_")
+        ...     latest_checkpoint(tmp).name.startswith("checkpoint-")
         True
     """
 
@@ -392,6 +423,7 @@ class CheckpointHook(TrainerHookBase):
         t0 = time.perf_counter()
         if self.checkpoint is None:
             self.checkpoint = trainer_checkpoint(trainer)
+        self._remove_stale_writes()
         generation = int(getattr(getattr(trainer, "state", None), "generation", 0))
         path = self.rotation.save(self.checkpoint, step=step, metadata={"frames": step, "generation": generation})
         self.write_time += time.perf_counter() - t0
@@ -399,6 +431,13 @@ class CheckpointHook(TrainerHookBase):
         self.last_path, self.last_step = path, step
         self.schedule.saved(generation)
         return path
+
+    def _remove_stale_writes(self) -> None:
+        """Staging folders a killed writer left behind (never a complete checkpoint)."""
+        if self.directory.is_dir():
+            for entry in self.directory.iterdir():
+                if entry.name.startswith(".") and (".durable-" in entry.name or ".stage-" in entry.name):
+                    Checkpoint._remove_path(entry)
 
     def load(self, path: str | Path) -> None:
         """Restore the trainer from the checkpoint at ``path`` (RNGs last)."""

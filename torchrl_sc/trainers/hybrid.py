@@ -168,7 +168,7 @@ class HybridTrainer(Trainer):
         self.checkpointer.save()
 
     def load_from_file(self, file: str | Path, **kwargs: Any) -> HybridTrainer:  # type: ignore[override]
-        """Restore a checkpoint: a ``checkpoint_*`` folder, or a run folder (its newest)."""
+        """Restore a checkpoint: a ``checkpoint-*`` folder, or a run folder (its newest)."""
         from torchrl_sc.checkpoint import CHECKPOINT_DIR, CheckpointHook, latest_checkpoint
 
         path = Path(file)
