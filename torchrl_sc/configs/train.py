@@ -43,6 +43,15 @@ __all__ = [
 ]
 
 
+def _fast_backend_installed() -> bool:
+    import importlib.util
+
+    try:
+        return importlib.util.find_spec("torchrl_sc.fast") is not None
+    except ModuleNotFoundError:  # a finder that hides it (the test suite's TORCHRL_SC_FAST=0)
+        return False
+
+
 @dataclass
 class TrainConfig:
     """One training run. Field docs are the CLI's ``--help``.
@@ -178,11 +187,10 @@ class TrainConfig:
         need(isinstance(self.compile, bool), "compile", "true or false")
         need(self.fast is None or isinstance(self.fast, bool), "fast", "true, false or None")
         need(isinstance(self.native_kernels, bool), "native_kernels", "true or false")
-        if self.fast or self.native_kernels:
-            import importlib.util
-
-            if importlib.util.find_spec("torchrl_sc.fast") is None:
-                raise ConfigError("fast: the optional backend torchrl_sc.fast is not installed; use fast=false")
+        if (self.fast or self.native_kernels) and not _fast_backend_installed():
+            raise ConfigError(
+                "fast: the optional backend torchrl_sc.fast is not installed; use fast=false (a resumed run keeps its backend)"
+            )
         sc = self.sc
 
         def need_sc(ok: bool, name: str, accepted: str) -> None:
@@ -278,6 +286,8 @@ class TrainConfig:
             elite_fraction=preset.elite_fraction if self.elite_fraction is None else self.elite_fraction,
             trials=preset.trials if self.trials is None else self.trials,
             sync_period=preset.sync_period if self.sync_period is None else self.sync_period,
+            # recorded as decided, so a resumed run uses the same backend (or says it cannot)
+            fast=self.fast if self.fast is not None else _fast_backend_installed(),
         )
 
     def to_dict(self) -> dict[str, Any]:
