@@ -4,6 +4,9 @@
 ``{log_dir}/{env}__{algo}__{seed}__{time}``, trains with a progress bar and ends with a
 summary (also written to ``summary.json``). With no overrides it runs the embedded default:
 a short ERL run on Hopper-v5.
+
+``torchrl-sc eval RUN_DIR [episodes=10] [seed=0] [actor=champion|rl|mean] [video=false]
+[device=cpu]`` tests a saved actor of a run folder (:mod:`torchrl_sc.evaluate`).
 """
 
 from __future__ import annotations
@@ -19,9 +22,12 @@ from typing import Any
 from torchrl_sc.configs.overrides import parse_overrides
 from torchrl_sc.configs.train import ALGOS, ConfigError, TrainConfig
 
-__all__ = ["main", "summarize", "train"]
+__all__ = ["eval_command", "main", "summarize", "train"]
 
-USAGE = "usage: torchrl-sc train [key=value ...]   (torchrl-sc --help for every option)"
+USAGE = (
+    "usage: torchrl-sc train [key=value ...] | torchrl-sc eval RUN_DIR [key=value ...]"
+    "   (torchrl-sc --help for every option)"
+)
 
 # ``torchrl-sc train`` with no options: a short demo that finishes in a few minutes on a
 # 2-core CPU. Table 3 uses 5 trials per individual on Hopper; once the population stands up
@@ -40,6 +46,9 @@ def _help() -> str:
         "  train      train one run; prints progress and a summary, writes logs to the run dir.",
         "             With no options it runs the demo job: " + " ".join(DEMO_JOB) + ";",
         "             with any option, unset options take the defaults below (Table 3 presets).",
+        "  eval       eval RUN_DIR [key=value ...]: test a saved actor of a run folder (its",
+        "             champion.pt + champion.json ...), print mean +- std, write RUN_DIR/eval.json:",
+        *[f"               {key}=  {text}" for key, text in _eval_options().items()],
         "",
         "algorithms (algo=...):",
         *[f"  {name:<9} {text}" for name, text in ALGOS.items()],
@@ -57,6 +66,36 @@ def _help() -> str:
         "example: torchrl-sc train algo=erl env=Hopper-v5 frames=100000 seed=1",
     ]
     return "\n".join(lines)
+
+
+def _eval_options() -> dict[str, str]:
+    from torchrl_sc.evaluate import EVAL_OPTIONS
+
+    return EVAL_OPTIONS
+
+
+def eval_command(args: list[str]) -> int:
+    """``torchrl-sc eval RUN_DIR [key=value ...]``: prints ``champion on ENV: MEAN +- STD
+    over N episodes`` and returns 0, or prints a one-line error and returns 2.
+
+    Examples:
+        >>> eval_command(["no/such/run"])  # stderr: error: run_dir: 'no/such/run' is not a folder
+        2
+    """
+    from torchrl_sc.evaluate import EvalError, evaluate_run, format_result, parse_eval_args
+
+    try:
+        run_dir, options = parse_eval_args(args)
+        result = evaluate_run(run_dir, **options)
+    except EvalError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(format_result(result))
+    if result["video"] is not None:
+        print(
+            f"video: {result['video']['path']} ({result['video']['steps']} steps, return {result['video']['return']:.1f})"
+        )
+    return 0
 
 
 def _make_logger(cfg: TrainConfig, run_name: str) -> Any:
@@ -170,6 +209,11 @@ def main(argv: list[str] | None = None) -> int:
         print(_help())
         return 0 if argv else 2
     command, rest = argv[0], argv[1:]
+    if command == "eval":
+        if any(a in ("-h", "--help") for a in rest):
+            print(_help())
+            return 0
+        return eval_command(rest)
     if command != "train":
         print(f"error: unknown command {command!r}; {USAGE}", file=sys.stderr)
         return 2

@@ -29,6 +29,7 @@ from torchrl_sc.envs.batched import check_env_id
 from torchrl_sc.evolution.cem import SepCEM
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm
 from torchrl_sc.evolution.pderl import PDERLGeneticAlgorithm
+from torchrl_sc.export import ExportHook
 from torchrl_sc.population import GeneticMemory, Population, make_actor
 from torchrl_sc.trainers.cemrl import CEMRLActorHook, CEMRLCriticStepper
 from torchrl_sc.trainers.collector import GenerationCollector
@@ -154,7 +155,8 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
 
     Keyword Args:
         logger: a ``torchrl.record.loggers`` logger (``None``: no metric logger).
-        run_dir: folder for ``progress.csv`` (``None``: no file).
+        run_dir: folder for ``progress.csv`` and, when the run ends, the exported models
+            (``champion.pt`` ...: :func:`~torchrl_sc.export.export_models`); ``None``: no files.
 
     Examples:
         >>> cfg = TrainConfig(algo="serl-g", frames=100, pop_size=4, progress_bar=False).validate().resolved()
@@ -325,6 +327,8 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
     GenerationLogHook(state, csv_path=csv_path, test_hook=test_hook).register(trainer)
     if spec.control is not None:
         _make_control(cfg, spec.control).register(trainer)
+    if trainer.run_dir is not None:  # champion.pt, rl_actor.pt ... when the run ends
+        ExportHook().register(trainer)
     return trainer
 
 

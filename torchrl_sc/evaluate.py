@@ -1,0 +1,378 @@
+"""Evaluate a saved actor of a run folder: ``torchrl-sc eval RUN_DIR [key=value ...]``.
+
+Everything comes from the run folder's exported model (``champion.pt`` + ``champion.json``,
+:mod:`torchrl_sc.export`): the architecture, the weights and the env id. The episodes run on
+a :class:`~torchrl_sc.collectors.population.PopulationCollector` (all side by side, seeded
+per episode, the ``tanh`` actions mapped onto the env's bounds as in training); the result
+goes to ``RUN_DIR/eval.json``. ``video=true`` also records one episode with TorchRL's
+:class:`~torchrl.record.VideoRecorder` on a pixel-rendering :class:`~torchrl.envs.GymEnv`,
+through MuJoCo's offscreen renderer (``MUJOCO_GL=egl``, else ``osmesa``), into
+``RUN_DIR/videos/NAME__seedS.mp4`` (mp4 writer: ``imageio`` + ``imageio-ffmpeg``, the
+``video`` extra).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from torchrl_sc.export import MODEL_FILES, ModelFileError, _atomic_write, load_actor, load_spec
+
+__all__ = ["EvalError", "VideoUnavailable", "evaluate_run", "format_result", "parse_eval_args", "video_backend"]
+
+EVAL_OPTIONS = {
+    "episodes": "test episodes, an integer >= 1 (default 10)",
+    "seed": "seed of the episode seeds, an integer >= 0 (default 0)",
+    "actor": "champion, rl (the RL actor) or mean (the CEM mean) (default champion)",
+    "video": "true: also record one episode to RUN_DIR/videos/ (default false)",
+    "video_steps": "at most this many steps in the video, an integer >= 1 (default: the env's episode limit)",
+    "device": "where the actor runs, e.g. cpu or cuda (default cpu; the envs run on the CPU)",
+}
+
+
+class EvalError(ValueError):
+    """Bad input to :func:`evaluate_run`: a one-line message naming the option or file.
+
+    Examples:
+        >>> try:
+        ...     evaluate_run("no/such/run")
+        ... except EvalError as err:
+        ...     print(err)
+        run_dir: 'no/such/run' is not a folder
+    """
+
+
+class VideoUnavailable(EvalError):
+    """``video=true`` where no video can be made: no mp4 writer, or MuJoCo cannot render
+    offscreen. The message says what is missing.
+
+    Examples:
+        >>> issubclass(VideoUnavailable, EvalError)
+        True
+    """
+
+
+def _parse_bool(key: str, text: str) -> bool:
+    if text.lower() in ("true", "1", "yes"):
+        return True
+    if text.lower() in ("false", "0", "no"):
+        return False
+    raise EvalError(f"{key}: must be true or false, got {text!r}")
+
+
+def _parse_int(key: str, text: str, low: int) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise EvalError(f"{key}: must be an integer >= {low}, got {text!r}") from None
+    if value < low:
+        raise EvalError(f"{key}: must be an integer >= {low}, got {value}")
+    return value
+
+
+def parse_eval_args(args: list[str]) -> tuple[str, dict[str, Any]]:
+    """``["RUN_DIR", "key=value", ...]`` -> ``(run_dir, keyword arguments of evaluate_run)``.
+
+    Examples:
+        >>> parse_eval_args(["runs/x", "episodes=3", "video=true"])
+        ('runs/x', {'episodes': 3, 'video': True})
+    """
+    if not args or "=" in args[0]:
+        raise EvalError("run_dir: give the run folder first: torchrl-sc eval RUN_DIR [key=value ...]")
+    run_dir, options = args[0], {}
+    for arg in args[1:]:
+        key, sep, text = arg.partition("=")
+        if not sep:
+            raise EvalError(f"expected key=value, got {arg!r} (options: {', '.join(EVAL_OPTIONS)})")
+        if key not in EVAL_OPTIONS:
+            raise EvalError(f"unknown option {key!r} (options: {', '.join(EVAL_OPTIONS)})")
+        if key in ("episodes", "video_steps"):
+            options[key] = _parse_int(key, text, 1)
+        elif key == "seed":
+            options[key] = _parse_int(key, text, 0)
+        elif key == "video":
+            options[key] = _parse_bool(key, text)
+        else:
+            options[key] = text
+    return run_dir, options
+
+
+# ----------------------------------------------------------------------------- video
+_PROBE = (
+    "import gymnasium as gym\n"
+    "env = gym.make({env!r}, render_mode='rgb_array', width=16, height=16)\n"
+    "env.reset(seed=0)\n"
+    "frame = env.render()\n"
+    "assert frame.shape == (16, 16, 3) and frame.any(), 'blank frame'\n"
+)
+
+
+def _writer_missing() -> str | None:
+    for module, package in (("imageio", "imageio"), ("imageio_ffmpeg", "imageio-ffmpeg")):
+        if importlib.util.find_spec(module) is None:
+            return package
+    return None
+
+
+def video_backend(env_id: str) -> str:
+    """The ``MUJOCO_GL`` backend that renders ``env_id`` offscreen here (``$MUJOCO_GL`` if
+    set, else the first of ``egl``, ``osmesa`` that works), checked in a fresh process.
+
+    Raises:
+        VideoUnavailable: no mp4 writer, or no backend renders; the message names what is
+            missing.
+
+    Examples:
+        >>> try:  # "egl" where MuJoCo renders offscreen, a one-line reason elsewhere
+        ...     video_backend("Hopper-v5") in ("egl", "osmesa", "glfw")
+        ... except VideoUnavailable as err:
+        ...     str(err).startswith("video=true")
+        True
+    """
+    package = _writer_missing()
+    if package is not None:
+        raise VideoUnavailable(
+            f"video=true needs an mp4 writer: {package} is not installed (pip install 'torchrl_sc[video]')"
+        )
+    chosen = os.environ.get("MUJOCO_GL")
+    backends = [chosen] if chosen else ["egl", "osmesa"]
+    failures = []
+    for backend in backends:
+        env = {**os.environ, "MUJOCO_GL": backend}
+        if backend in ("egl", "osmesa"):
+            env["PYOPENGL_PLATFORM"] = backend
+        try:
+            proc = subprocess.run(
+                [sys.executable, "-c", _PROBE.format(env=env_id)],
+                env=env,
+                capture_output=True,
+                text=True,
+                timeout=300,
+                check=False,
+            )
+        except subprocess.TimeoutExpired:
+            failures.append(f"MUJOCO_GL={backend}: timed out")
+            continue
+        if proc.returncode == 0:
+            return backend
+        lines = [line.strip() for line in proc.stderr.strip().splitlines() if line.strip()]
+        failures.append(f"MUJOCO_GL={backend}: {lines[-1] if lines else f'exit {proc.returncode}'}")
+    raise VideoUnavailable(
+        "video=true: MuJoCo cannot render offscreen here ("
+        + "; ".join(failures)
+        + "); install EGL (Debian: libegl1 + libgl1-mesa-dri) or OSMesa (libosmesa6), or use video=false"
+    )
+
+
+class _Mp4Sink:
+    """What :class:`~torchrl.record.VideoRecorder` logs to: writes its ``[1, T, C, H, W]``
+    uint8 video as one mp4 (imageio's ffmpeg writer), atomically."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.frames = 0
+
+    def log_video(self, name: str, video: torch.Tensor, step: int | None = None, **kwargs: Any) -> None:
+        import imageio.v2 as iio
+
+        frames = video.reshape(-1, *video.shape[-3:]).permute(0, 2, 3, 1).contiguous().numpy()
+        tmp = self.path.with_name(f".{self.path.stem}.tmp.mp4")
+        try:
+            writer = iio.get_writer(
+                tmp, fps=kwargs.get("fps", 30), codec="libx264", macro_block_size=2, ffmpeg_log_level="error"
+            )
+            with writer:
+                for frame in frames:
+                    writer.append_data(frame)
+            os.replace(tmp, self.path)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+        self.frames = len(frames)
+
+
+def _record(weights: Path, env_id: str, path: Path, *, seed: int, max_steps: int, backend: str) -> dict[str, Any]:
+    """One episode of the actor on a pixel GymEnv through a VideoRecorder -> ``path``."""
+    os.environ["MUJOCO_GL"] = backend
+    if backend in ("egl", "osmesa"):
+        os.environ.setdefault("PYOPENGL_PLATFORM", backend)
+    from torchrl.envs import Compose, DoubleToFloat, GymEnv, TransformedEnv
+    from torchrl.record import VideoRecorder
+
+    policy = load_actor(weights, env_bounds=True)
+    sink = _Mp4Sink(path)
+    base = GymEnv(env_id, from_pixels=True, pixels_only=False)
+    fps = int(base._env.metadata.get("render_fps", 30))  # the gymnasium env it wraps: real time
+    recorder = VideoRecorder(sink, tag=path.stem, in_keys=["pixels"], skip=1, fps=fps)
+    env = TransformedEnv(base, Compose(DoubleToFloat(in_keys=["observation"]), recorder))
+    try:
+        env.set_seed(seed)
+        with torch.no_grad():
+            td = env.rollout(max_steps, policy, break_when_any_done=True)
+        recorder.dump()
+    finally:
+        env.close()
+    return {
+        "path": str(path),
+        "frames": sink.frames,
+        "steps": int(td.numel()),
+        "return": float(td["next", "reward"].sum()),
+    }
+
+
+# ----------------------------------------------------------------------------- evaluation
+def _check_options(episodes: Any, seed: Any, actor: Any, video: Any, video_steps: Any, device: Any) -> torch.device:
+    def is_int(v: Any) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool)
+
+    if not is_int(episodes) or episodes < 1:
+        raise EvalError(f"episodes: must be an integer >= 1, got {episodes!r}")
+    if not is_int(seed) or seed < 0:
+        raise EvalError(f"seed: must be an integer >= 0, got {seed!r}")
+    if actor not in MODEL_FILES:
+        raise EvalError(f"actor: must be one of {', '.join(MODEL_FILES)}, got {actor!r}")
+    if not isinstance(video, bool):
+        raise EvalError(f"video: must be true or false, got {video!r}")
+    if video_steps is not None and (not is_int(video_steps) or video_steps < 1):
+        raise EvalError(f"video_steps: must be an integer >= 1, got {video_steps!r}")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise EvalError(f"device: must be a torch device such as cpu or cuda, got {device!r}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise EvalError("device: cuda is not available on this machine (use device=cpu)")
+    return dev
+
+
+def evaluate_run(
+    run_dir: str | os.PathLike,
+    *,
+    episodes: int = 10,
+    seed: int = 0,
+    actor: str = "champion",
+    video: bool = False,
+    video_steps: int | None = None,
+    device: str | torch.device = "cpu",
+) -> dict[str, Any]:
+    """Test a saved actor of ``run_dir`` on its env and write ``run_dir/eval.json``.
+
+    Every input is checked, and with ``video=True`` the renderer too
+    (:func:`video_backend`), before any episode runs.
+
+    Args:
+        run_dir: a run folder with exported models (``torchrl-sc train`` writes them).
+
+    Keyword Args:
+        episodes: test episodes (no exploration noise), run side by side.
+        seed: seeds the episodes' reset seeds (reported in the result).
+        actor: ``"champion"`` (``champion.pt``), ``"rl"`` (``rl_actor.pt``) or ``"mean"``
+            (``cem_mean.pt``).
+        video: also record one episode (reset with ``seed``) to ``run_dir/videos/``.
+        video_steps: cap on the video's length (default: the env's episode limit).
+        device: where the actor runs.
+
+    Returns:
+        The result also stored in ``eval.json`` under the actor's name: ``env``,
+        ``episodes``, ``mean``, ``std`` (population std over episodes), ``returns``,
+        ``lengths``, ``episode_seeds``, the model's ``sha256`` and ``video`` (or ``None``).
+
+    Raises:
+        EvalError: one line naming the bad option or file (nothing is written).
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_sc import make_actor
+        >>> from torchrl_sc.export import save_actor
+        >>> run = tempfile.mkdtemp()
+        >>> _ = save_actor(f"{run}/champion.pt", make_actor(11, 3), env="Hopper-v5")
+        >>> result = evaluate_run(run, episodes=2)
+        >>> result["env"], len(result["returns"]), (Path(run) / "eval.json").exists()
+        ('Hopper-v5', 2, True)
+    """
+    dev = _check_options(episodes, seed, actor, video, video_steps, device)
+    folder = Path(run_dir)
+    if not folder.is_dir():
+        raise EvalError(f"run_dir: {str(run_dir)!r} is not a folder")
+    weights = folder / MODEL_FILES[actor]
+    if not weights.is_file():
+        present = [name for name, file in MODEL_FILES.items() if (folder / file).is_file()]
+        have = f"it has actor={', '.join(present)}" if present else "it has no exported model (champion.pt ...)"
+        raise EvalError(f"{weights}: no such file; {have}")
+    try:
+        spec = load_spec(weights)
+        policy = load_actor(weights, device=dev)
+    except ModelFileError as err:
+        raise EvalError(str(err)) from None
+    env_id = (spec.get("env") or {}).get("id")
+    if env_id is None:
+        raise EvalError(f"{weights.with_suffix('.json')}: its spec names no env to evaluate on")
+    backend = video_backend(env_id) if video else None
+
+    from torchrl_sc.collectors.population import PopulationCollector
+
+    collector = PopulationCollector(env_id, seed=seed, device=dev)
+    try:
+        res = collector.rollout(policy, episodes, store=False)
+    finally:
+        collector.shutdown()
+    returns = res.returns[0].tolist()
+    mean = sum(returns) / len(returns)
+    std = math.sqrt(sum((r - mean) ** 2 for r in returns) / len(returns))
+    result: dict[str, Any] = {
+        "actor": actor,
+        "model": weights.name,
+        "sha256": spec.get("sha256"),
+        "env": env_id,
+        "episodes": episodes,
+        "seed": seed,
+        "mean": mean,
+        "std": std,
+        "returns": returns,
+        "lengths": res.lengths[0].tolist(),
+        "episode_seeds": res.seeds[0].tolist(),
+        "device": str(dev),
+        "video": None,
+    }
+    if backend is not None:
+        (folder / "videos").mkdir(exist_ok=True)
+        steps = video_steps or (spec["env"].get("max_episode_steps") or 1000)
+        path = folder / "videos" / f"{weights.stem}__seed{seed}.mp4"
+        try:
+            result["video"] = _record(weights, env_id, path, seed=seed, max_steps=steps, backend=backend)
+        except Exception as err:  # the probe passed, but this process cannot render
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise VideoUnavailable(f"video=true: rendering failed in this process ({first})") from None
+    _store(folder / "eval.json", actor, result)
+    return result
+
+
+def _store(path: Path, actor: str, result: dict[str, Any]) -> None:
+    """Merge ``result`` under ``actor`` into ``eval.json`` (other actors' results kept)."""
+    data: dict[str, Any] = {}
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text())
+            data = old if isinstance(old, dict) else {}
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            data = {}
+    data[actor] = result
+    _atomic_write(path, lambda f: f.write(json.dumps(data, indent=2).encode()))
+
+
+def format_result(result: dict[str, Any]) -> str:
+    """The one-line report of :func:`evaluate_run`'s result.
+
+    Examples:
+        >>> format_result({"model": "champion.pt", "env": "Hopper-v5", "mean": 1234.54, "std": 67.8, "episodes": 10})
+        'champion on Hopper-v5: 1234.5 +- 67.8 over 10 episodes'
+    """
+    name = Path(result["model"]).stem
+    return f"{name} on {result['env']}: {result['mean']:.1f} +- {result['std']:.1f} over {result['episodes']} episodes"

@@ -1,0 +1,578 @@
+"""Save and load actors as weights plus the architecture they need.
+
+An exported actor is two files side by side:
+
+* ``NAME.pt``: the actor network's plain ``state_dict`` (a ``dict`` of CPU tensors, keys such
+  as ``"0.weight"``), written with :func:`torch.save` and read back with
+  ``torch.load(..., weights_only=True)``: no pickled code;
+* ``NAME.json``: the architecture spec, i.e. the arguments of
+  :func:`torchrl_sc.population.make_actor` (``obs_dim``, ``action_dim``, ``hidden``,
+  ``layer_norm``, the TensorDict keys), the env id and its action bounds (the actor's
+  ``tanh`` outputs in ``[-1, 1]`` are mapped affinely onto them, as the collectors do), the
+  SHA-256 of the weights file, the library versions and free ``metadata`` (algorithm, seed,
+  generation, fitness ...).
+
+:func:`load_actor` rebuilds a TorchRL policy (a :class:`~tensordict.nn.TensorDictModule`
+reading ``"observation"`` and writing ``"action"``) from these two files alone. The library's
+trainers write ``champion``, ``rl_actor`` and (CEM family) ``cem_mean`` into the run folder
+through :func:`export_models`; :class:`ExportHook` calls it when a run ends. Writes are atomic
+(a temporary file in the same folder, then :func:`os.replace`), the weights before the spec,
+so a reader never sees a spec without its weights; the checksum catches a spec that was
+paired with other weights.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from torch import nn
+from torchrl.trainers import Trainer, TrainerHookBase
+
+from torchrl_sc.population import Population, make_actor, make_actor_net
+
+__all__ = [
+    "ExportHook",
+    "ModelFileError",
+    "export_models",
+    "load_actor",
+    "load_spec",
+    "save_actor",
+    "save_population_member",
+]
+
+FORMAT = "torchrl_sc.actor"
+FORMAT_VERSION = 1
+
+#: what :func:`export_models` writes into a run folder: actor name -> weights file
+MODEL_FILES: dict[str, str] = {"champion": "champion.pt", "rl": "rl_actor.pt", "mean": "cem_mean.pt"}
+
+
+class ModelFileError(ValueError):
+    """A model file that cannot be used: missing, unreadable, corrupt, or not an actor
+    spec this version understands. The message is one line naming the file.
+
+    Examples:
+        >>> try:
+        ...     load_actor("no/such/champion.pt")
+        ... except ModelFileError as err:
+        ...     print(err)
+        no/such/champion.json: no such file (an exported actor is NAME.pt + NAME.json)
+    """
+
+
+# ----------------------------------------------------------------------------- helpers
+def _as_net(module: nn.Module) -> nn.Module:
+    return module.module if isinstance(module, TensorDictModule) else module
+
+
+def _infer_architecture(net: nn.Module) -> dict[str, Any]:
+    """The :func:`make_actor_net` arguments that rebuild ``net``; raises if none do."""
+    linears = [m for m in net.modules() if isinstance(m, nn.Linear)]
+    if not linears:
+        raise ValueError("actor: must be a make_actor / make_actor_net network (no Linear layer found)")
+    arch = {
+        "obs_dim": int(linears[0].in_features),
+        "action_dim": int(linears[-1].out_features),
+        "hidden": [int(m.out_features) for m in linears[:-1]],
+        "layer_norm": any(isinstance(m, nn.LayerNorm) for m in net.modules()),
+    }
+    with torch.device("meta"):
+        rebuilt = make_actor_net(
+            arch["obs_dim"], arch["action_dim"], hidden=arch["hidden"], layer_norm=arch["layer_norm"]
+        )
+    if repr(rebuilt) != repr(net):
+        raise ValueError(
+            "actor: must have the architecture of torchrl_sc.population.make_actor_net "
+            "(Linear [+ LayerNorm] + Tanh layers); this one cannot be rebuilt from a spec"
+        )
+    return arch
+
+
+def _check_given(arch: dict[str, Any], **given: Any) -> None:
+    for name, value in given.items():
+        if value is None:
+            continue
+        want = list(value) if name == "hidden" else value
+        if want != arch[name]:
+            raise ValueError(f"{name}: the actor has {name}={arch[name]!r}, got {want!r}")
+
+
+@functools.lru_cache(maxsize=32)
+def _env_info(env_id: str) -> tuple[int, int, tuple[float, ...], tuple[float, ...], int | None]:
+    """``(obs_dim, action_dim, low, high, max_episode_steps)`` of a gymnasium id."""
+    import gymnasium as gym
+
+    from torchrl_sc.envs.batched import check_env_id
+
+    obs_dim, action_dim = check_env_id(env_id)
+    env = gym.make(env_id)
+    try:
+        low = tuple(float(v) for v in env.action_space.low.reshape(-1))
+        high = tuple(float(v) for v in env.action_space.high.reshape(-1))
+    finally:
+        env.close()
+    return obs_dim, action_dim, low, high, gym.spec(env_id).max_episode_steps
+
+
+def _versions() -> dict[str, str]:
+    import tensordict
+    import torchrl
+
+    import torchrl_sc
+
+    return {
+        "torchrl_sc": torchrl_sc.__version__,
+        "torch": torch.__version__,
+        "torchrl": torchrl.__version__,
+        "tensordict": tensordict.__version__,
+    }
+
+
+def _atomic_write(path: Path, write: Any) -> None:
+    """``write(file_object)`` into a temporary file next to ``path``, then rename it."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _spec_path(path: Path) -> Path:
+    return path.with_suffix(".json")
+
+
+def _check_path(path: str | os.PathLike) -> Path:
+    path = Path(path)
+    if path.suffix != ".pt":
+        raise ValueError(f"path: must name the weights file NAME.pt (the spec goes to NAME.json), got {str(path)!r}")
+    if not path.parent.is_dir():
+        raise ValueError(f"path: folder {str(path.parent)!r} does not exist")
+    return path
+
+
+def _write(
+    path: Path,
+    weights: dict[str, torch.Tensor],
+    arch: dict[str, Any],
+    *,
+    keys: tuple[str, str],
+    env: str | None,
+    metadata: Mapping[str, Any] | None,
+) -> Path:
+    """Validate everything, then write ``path`` (weights) and its spec, atomically."""
+    env_spec = None
+    if env is not None:
+        if not isinstance(env, str):
+            raise ValueError(f"env: must be a gymnasium id (a string) or None, got {type(env).__name__}")
+        obs_dim, action_dim, low, high, max_steps = _env_info(env)
+        if (obs_dim, action_dim) != (arch["obs_dim"], arch["action_dim"]):
+            raise ValueError(
+                f"env: {env} has obs_dim={obs_dim}, action_dim={action_dim}; the actor has "
+                f"obs_dim={arch['obs_dim']}, action_dim={arch['action_dim']}"
+            )
+        env_spec = {"id": env, "action_low": list(low), "action_high": list(high), "max_episode_steps": max_steps}
+    try:
+        meta_text = json.dumps(dict(metadata or {}))
+    except TypeError as err:
+        raise ValueError(f"metadata: must be JSON-serialisable ({err})") from None
+    blob = _serialise(weights)
+    spec = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "weights": path.name,
+        "sha256": hashlib.sha256(blob).hexdigest(),
+        "builder": "torchrl_sc.population.make_actor",
+        "architecture": {**arch, "observation_key": keys[0], "action_key": keys[1]},
+        "output": "tanh, in [-1, 1]; mapped affinely onto env.action_low .. env.action_high",
+        "env": env_spec,
+        "versions": _versions(),
+        "metadata": json.loads(meta_text),
+    }
+    _atomic_write(path, lambda f: f.write(blob))
+    _atomic_write(_spec_path(path), lambda f: f.write(json.dumps(spec, indent=2).encode()))
+    return path
+
+
+def _serialise(weights: dict[str, torch.Tensor]) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    torch.save(weights, buf)
+    return buf.getvalue()
+
+
+def _keys_of(module: nn.Module | None) -> tuple[str, str]:
+    if isinstance(module, TensorDictModule):
+        in_key, out_key = module.in_keys[0], module.out_keys[0]
+        if not (isinstance(in_key, str) and isinstance(out_key, str)):
+            raise ValueError(f"actor: keys must be strings to export, got {in_key!r} -> {out_key!r}")
+        return in_key, out_key
+    return "observation", "action"
+
+
+# ----------------------------------------------------------------------------- saving
+def save_actor(
+    path: str | os.PathLike,
+    actor: nn.Module,
+    *,
+    env: str | None = None,
+    obs_dim: int | None = None,
+    action_dim: int | None = None,
+    hidden: Sequence[int] | None = None,
+    layer_norm: bool | None = None,
+    metadata: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write ``actor``'s weights to ``path`` (``NAME.pt``) and its spec to ``NAME.json``.
+
+    The architecture is read off the actor and checked to be one that
+    :func:`~torchrl_sc.population.make_actor` rebuilds; the optional ``obs_dim``,
+    ``action_dim``, ``hidden`` and ``layer_norm`` are checked against it. Everything is
+    validated before anything is written.
+
+    Args:
+        path: the weights file, ending in ``.pt``, in an existing folder.
+        actor: a :func:`~torchrl_sc.population.make_actor` actor (or its bare
+            :func:`~torchrl_sc.population.make_actor_net` network), on any device.
+
+    Keyword Args:
+        env: the gymnasium id it acts in (its action bounds are stored; its sizes must match
+            the actor's), or ``None``.
+        obs_dim, action_dim, hidden, layer_norm: expected architecture (``None``: not checked).
+        metadata: JSON-serialisable facts stored with it (algorithm, seed, fitness ...).
+
+    Returns:
+        ``path``.
+
+    Raises:
+        ValueError: one line naming the bad argument.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_sc.population import make_actor
+        >>> folder = tempfile.mkdtemp()
+        >>> path = save_actor(f"{folder}/actor.pt", make_actor(11, 3), env="Hopper-v5", metadata={"seed": 0})
+        >>> load_spec(path)["architecture"]["hidden"], load_spec(path)["env"]["id"]
+        ([64, 64], 'Hopper-v5')
+    """
+    if not isinstance(actor, nn.Module):
+        raise ValueError(f"actor: must be a torch.nn.Module, got {type(actor).__name__}")
+    path = _check_path(path)
+    net = _as_net(actor)
+    arch = _infer_architecture(net)
+    _check_given(arch, obs_dim=obs_dim, action_dim=action_dim, hidden=hidden, layer_norm=layer_norm)
+    weights = {k: v.detach().to("cpu", copy=True).contiguous() for k, v in net.state_dict().items()}
+    if any(v.is_meta for v in weights.values()):
+        raise ValueError("actor: has no weights (meta tensors); export a population member instead")
+    return _write(path, weights, arch, keys=_keys_of(actor), env=env, metadata=metadata)
+
+
+def save_population_member(
+    path: str | os.PathLike,
+    population: Population,
+    index: int,
+    *,
+    env: str | None = None,
+    metadata: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write individual ``index`` of ``population`` like :func:`save_actor`.
+
+    The individual's weights are one row of the stacked parameters (``population.params
+    [index]``, a single indexing of every leaf, no loop over individuals); the architecture
+    is the population's template.
+
+    Args:
+        path: the weights file, ending in ``.pt``.
+        population: a :class:`~torchrl_sc.population.Population` of
+            :func:`~torchrl_sc.population.make_actor` actors.
+        index: the individual, in ``[0, len(population))``.
+
+    Keyword Args:
+        env, metadata: as in :func:`save_actor`.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_sc.population import make_actor
+        >>> pop = Population.from_factory(lambda: make_actor(11, 3), n=4)
+        >>> path = save_population_member(f"{tempfile.mkdtemp()}/best.pt", pop, 2, env="Hopper-v5")
+        >>> obs = torch.randn(5, 11)
+        >>> torch.equal(load_actor(path).module(obs), pop(obs, [2])[0])
+        True
+    """
+    if not isinstance(population, Population):
+        raise ValueError(f"population: must be a torchrl_sc Population, got {type(population).__name__}")
+    if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < len(population):
+        raise ValueError(f"index: must be an integer in [0, {len(population) - 1}], got {index!r}")
+    path = _check_path(path)
+    arch = _infer_architecture(population.template)
+    row: TensorDictBase = population.params[index].flatten_keys(".")
+    weights = {str(k): v.detach().to("cpu", copy=True).contiguous() for k, v in row.items()}
+    return _write(path, weights, arch, keys=_keys_of(population._wrapper), env=env, metadata=metadata)
+
+
+# ----------------------------------------------------------------------------- loading
+def _resolve(path: str | os.PathLike) -> Path:
+    path = Path(path)
+    if path.is_dir():
+        path = path / MODEL_FILES["champion"]
+    return path.with_suffix(".pt") if path.suffix == ".json" else path
+
+
+def load_spec(path: str | os.PathLike) -> dict[str, Any]:
+    """The spec (``NAME.json``) of an exported actor.
+
+    Args:
+        path: ``NAME.pt``, ``NAME.json`` or a run folder (its ``champion``).
+
+    Raises:
+        ModelFileError: the spec is missing, not JSON, or not an actor spec.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_sc.population import make_actor
+        >>> path = save_actor(f"{tempfile.mkdtemp()}/a.pt", make_actor(3, 1, hidden=(8,)))
+        >>> spec = load_spec(path)
+        >>> spec["format"], spec["architecture"]["obs_dim"], spec["env"]
+        ('torchrl_sc.actor', 3, None)
+    """
+    spec_path = _spec_path(_resolve(path))
+    if not spec_path.is_file():
+        raise ModelFileError(f"{spec_path}: no such file (an exported actor is NAME.pt + NAME.json)")
+    try:
+        spec = json.loads(spec_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ModelFileError(f"{spec_path}: not a readable JSON spec ({type(err).__name__})") from None
+    if not isinstance(spec, dict) or spec.get("format") != FORMAT:
+        raise ModelFileError(f"{spec_path}: not a torchrl_sc actor spec (no format {FORMAT!r})")
+    if spec.get("format_version") != FORMAT_VERSION:
+        raise ModelFileError(
+            f"{spec_path}: format_version {spec.get('format_version')!r}; this torchrl_sc reads {FORMAT_VERSION}"
+        )
+    arch = spec.get("architecture")
+    needed = ("obs_dim", "action_dim", "hidden", "layer_norm", "observation_key", "action_key")
+    if not isinstance(arch, dict) or any(k not in arch for k in needed):
+        raise ModelFileError(f"{spec_path}: architecture must give {', '.join(needed)}")
+    return spec
+
+
+class _ToBounds(nn.Module):
+    """``a in [-1, 1] -> center + half * a`` (the collectors' map onto the env's bounds)."""
+
+    def __init__(self, low: Sequence[float], high: Sequence[float]) -> None:
+        super().__init__()
+        low_t, high_t = torch.tensor(low, dtype=torch.float32), torch.tensor(high, dtype=torch.float32)
+        self.register_buffer("offset", (high_t + low_t) / 2)
+        self.register_buffer("scale", (high_t - low_t) / 2)
+
+    def forward(self, action: torch.Tensor) -> torch.Tensor:
+        return self.offset + self.scale * action.clamp(-1.0, 1.0)
+
+
+def load_actor(
+    path: str | os.PathLike, *, device: torch.device | str = "cpu", env_bounds: bool = False
+) -> TensorDictModuleBase:
+    """Rebuild an exported actor from its two files alone.
+
+    Args:
+        path: ``NAME.pt``, ``NAME.json`` or a run folder (its ``champion.pt``).
+
+    Keyword Args:
+        device: where the returned module lives.
+        env_bounds: append the affine map of the ``tanh`` output onto the env's action
+            bounds stored in the spec (a :class:`~tensordict.nn.TensorDictSequential`), for a
+            plain TorchRL rollout on an env whose bounds are not ``[-1, 1]``. Default
+            ``False``: the :func:`~torchrl_sc.population.make_actor` module itself, outputs
+            in ``[-1, 1]`` (MuJoCo's bounds, and what the library's collectors expect).
+
+    Returns:
+        A TorchRL policy reading ``"observation"`` and writing ``"action"`` (the keys of the
+        spec), in eval mode, with the saved weights bit for bit.
+
+    Raises:
+        ModelFileError: a file is missing, unreadable, corrupt or does not match its spec.
+
+    Examples:
+        >>> import tempfile
+        >>> from tensordict import TensorDict
+        >>> from torchrl_sc.population import make_actor
+        >>> actor = make_actor(11, 3)
+        >>> path = save_actor(f"{tempfile.mkdtemp()}/actor.pt", actor)
+        >>> td = TensorDict(observation=torch.randn(4, 11), batch_size=[4])
+        >>> torch.equal(load_actor(path)(td.clone())["action"], actor(td.clone())["action"])
+        True
+    """
+    spec = load_spec(path)
+    weights_path = _resolve(path).with_name(spec.get("weights", _resolve(path).name))
+    if not weights_path.is_file():
+        raise ModelFileError(f"{weights_path}: no such file (the weights named by its spec)")
+    blob = weights_path.read_bytes()
+    if spec.get("sha256") is not None and hashlib.sha256(blob).hexdigest() != spec["sha256"]:
+        raise ModelFileError(f"{weights_path}: checksum differs from its spec's sha256 (corrupt or replaced file)")
+    import io
+
+    try:
+        weights = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises several types for a bad file
+        raise ModelFileError(f"{weights_path}: not a readable weights file ({type(err).__name__})") from None
+    if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
+        raise ModelFileError(f"{weights_path}: must hold a state_dict (a dict of tensors)")
+    arch = spec["architecture"]
+    try:
+        actor = make_actor(
+            int(arch["obs_dim"]),
+            int(arch["action_dim"]),
+            hidden=[int(w) for w in arch["hidden"]],
+            layer_norm=bool(arch["layer_norm"]),
+            observation_key=arch["observation_key"],
+            action_key=arch["action_key"],
+        )
+        actor.module.load_state_dict(weights, strict=True)
+    except (RuntimeError, ValueError, TypeError) as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ModelFileError(f"{weights_path}: weights do not fit the spec's architecture ({first})") from None
+    policy: TensorDictModuleBase = actor
+    if env_bounds:
+        if spec.get("env") is None:
+            raise ModelFileError(f"{_spec_path(weights_path)}: env_bounds=True needs the spec's env, which is null")
+        key = arch["action_key"]
+        bounds = _ToBounds(spec["env"]["action_low"], spec["env"]["action_high"])
+        policy = TensorDictSequential(actor, TensorDictModule(bounds, in_keys=[key], out_keys=[key]))
+    return policy.to(device).eval()
+
+
+# ----------------------------------------------------------------------------- trainers
+def export_models(trainer: Any, run_dir: str | os.PathLike | None = None) -> dict[str, Path]:
+    """Export the models of a :class:`~torchrl_sc.trainers.hybrid.HybridTrainer` into
+    ``run_dir`` (default ``trainer.run_dir``); return ``{actor name: weights path}``.
+
+    * ``champion.pt``: the best individual of the latest real evaluation
+      (:attr:`~torchrl_sc.trainers.state.GenerationState.champion`); for RL alone (DDPG,
+      TD3) the RL actor, which is that run's champion;
+    * ``rl_actor.pt``: the RL agent's actor, when there is one;
+    * ``cem_mean.pt``: the search distribution's mean (CEM family).
+
+    Nothing is written for a model that does not exist yet (no real evaluation so far).
+    Each file's metadata has the algorithm, seed, generation and frames; the champion's
+    also its real fitness and generation.
+
+    Args:
+        trainer: a :class:`~torchrl_sc.trainers.hybrid.HybridTrainer`.
+        run_dir: an existing folder (default ``trainer.run_dir``).
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_sc import make_erl_trainer
+        >>> trainer = make_erl_trainer(env="Hopper-v5", frames=100, pop_size=3, progress_bar=False)
+        >>> trainer.train()
+        >>> sorted(export_models(trainer, tempfile.mkdtemp()))
+        ['champion', 'rl']
+    """
+    folder = Path(run_dir) if run_dir is not None else getattr(trainer, "run_dir", None)
+    if folder is None:
+        raise ValueError("run_dir: the trainer has no run_dir; pass one")
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ValueError(f"run_dir: folder {str(folder)!r} does not exist")
+    cfg = getattr(trainer, "config", None)
+    env = getattr(cfg, "env", None)
+    state = trainer.state
+    common = {
+        "algo": getattr(cfg, "algo", None),
+        "seed": getattr(cfg, "seed", None),
+        "generation": int(state.generation),
+        "frames": int(trainer.collected_frames),
+    }
+    written: dict[str, Path] = {}
+    agent = getattr(trainer, "agent", None)
+    population = getattr(trainer, "population", None)
+    if state.champion is not None:
+        meta = {
+            **common,
+            "source": "champion",
+            "fitness": state.champion_fitness,
+            "champion_generation": state.champion_generation,
+        }
+        written["champion"] = save_population_member(
+            folder / MODEL_FILES["champion"], state.champion, 0, env=env, metadata=meta
+        )
+    elif agent is not None and population is None:
+        written["champion"] = save_actor(
+            folder / MODEL_FILES["champion"], agent.actor, env=env, metadata={**common, "source": "rl_actor"}
+        )
+    if agent is not None:
+        written["rl"] = save_actor(
+            folder / MODEL_FILES["rl"], agent.actor, env=env, metadata={**common, "source": "rl_actor"}
+        )
+    algorithm = getattr(getattr(trainer, "evolution", None), "algorithm", None)
+    if population is not None and hasattr(algorithm, "mean_population"):
+        mean = algorithm.mean_population(population)
+        written["mean"] = save_population_member(
+            folder / MODEL_FILES["mean"], mean, 0, env=env, metadata={**common, "source": "cem_mean"}
+        )
+    return written
+
+
+class ExportHook(TrainerHookBase):
+    """``post_steps_log``: :func:`export_models` when the run ends (the generation that
+    reaches the frame budget, or a stop), and every ``every`` generations if given.
+
+    Args:
+        run_dir: the folder (default: the trainer's ``run_dir``).
+
+    Keyword Args:
+        every: also export every ``every`` generations (``None``: only at the end).
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_sc import make_ga_trainer
+        >>> folder = tempfile.mkdtemp()
+        >>> trainer = make_ga_trainer(env="Hopper-v5", frames=100, pop_size=3, progress_bar=False)
+        >>> ExportHook(folder).register(trainer)
+        >>> trainer.train()
+        >>> sorted(p.name for p in Path(folder).iterdir())
+        ['champion.json', 'champion.pt']
+    """
+
+    def __init__(self, run_dir: str | os.PathLike | None = None, *, every: int | None = None) -> None:
+        if every is not None and (isinstance(every, bool) or not isinstance(every, int) or every < 1):
+            raise ValueError(f"every: must be an integer >= 1 or None, got {every!r}")
+        self.run_dir = run_dir
+        self.every = every
+        self.trainer: Any = None
+        self.written: dict[str, Path] = {}
+
+    def __call__(self, batch: TensorDictBase | None = None) -> None:
+        trainer = self.trainer
+        ended = trainer.collected_frames >= trainer.total_frames or bool(getattr(trainer, "_stop_training", False))
+        periodic = self.every is not None and trainer.state.generation % self.every == 0
+        if ended or periodic:
+            self.written = export_models(trainer, self.run_dir)
+
+    def register(self, trainer: Trainer, name: str = "export_models") -> None:
+        if not hasattr(trainer, "state"):
+            raise ValueError("ExportHook needs a HybridTrainer (it reads trainer.state, .agent, .population)")
+        if self.run_dir is None and getattr(trainer, "run_dir", None) is None:
+            raise ValueError("run_dir: the trainer has no run_dir; pass one to ExportHook")
+        self.trainer = trainer
+        trainer.register_op("post_steps_log", self)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        return None
