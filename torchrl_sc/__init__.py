@@ -30,9 +30,11 @@ from torchrl_sc.control import (
     population_td,
 )
 from torchrl_sc.envs.batched import BatchedGymEnv
+from torchrl_sc.evaluate import EvalError, evaluate_run
 from torchrl_sc.evolution.cem import SepCEM
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult
 from torchrl_sc.evolution.pderl import PDERLGeneticAlgorithm, distillation_crossover, proximal_mutation
+from torchrl_sc.export import ModelFileError, load_actor, load_spec, save_actor, save_population_member
 from torchrl_sc.fitness.critic import CriticFitness
 from torchrl_sc.fitness.episodes import EpisodeFitness
 from torchrl_sc.fitness.rank import spearman
@@ -41,6 +43,7 @@ from torchrl_sc.memory import GeneticMemory
 from torchrl_sc.population import Population, make_actor, make_actor_net
 from torchrl_sc.trainers.build import ALGORITHMS, FAMILIES, build_trainer, make_trainer, select_backend
 from torchrl_sc.trainers.collector import GenerationCollector
+from torchrl_sc.trainers.export import ExportHook, export_models
 from torchrl_sc.trainers.factories import (
     make_cem_trainer,
     make_cemrl_trainer,
@@ -73,8 +76,10 @@ __all__ = [
     "DDPGOptimizationStepper",
     "ERLGeneticAlgorithm",
     "EpisodeFitness",
+    "EvalError",
     "EvaluationResult",
     "EvolutionHook",
+    "ExportHook",
     "GAResult",
     "GaussianNoise",
     "GenerationCollector",
@@ -84,6 +89,7 @@ __all__ = [
     "GeneticMemory",
     "HybridTrainer",
     "IndividualControl",
+    "ModelFileError",
     "OUNoise",
     "PDERLGeneticAlgorithm",
     "Population",
@@ -104,7 +110,11 @@ __all__ = [
     "build_trainer",
     "distillation_crossover",
     "env_preset",
+    "evaluate_run",
+    "export_models",
     "forward_flops",
+    "load_actor",
+    "load_spec",
     "make_actor",
     "make_actor_net",
     "make_cem_trainer",
@@ -118,6 +128,8 @@ __all__ = [
     "make_trainer",
     "population_td",
     "proximal_mutation",
+    "save_actor",
+    "save_population_member",
     "select_backend",
     "spearman",
 ]
