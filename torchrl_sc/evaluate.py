@@ -106,13 +106,21 @@ def parse_eval_args(args: list[str]) -> tuple[str, dict[str, Any]]:
 
 
 # ----------------------------------------------------------------------------- video
-_PROBE = (
-    "import gymnasium as gym\n"
-    "env = gym.make({env!r}, render_mode='rgb_array', width=16, height=16)\n"
-    "env.reset(seed=0)\n"
-    "frame = env.render()\n"
-    "assert frame.shape == (16, 16, 3) and frame.any(), 'blank frame'\n"
-)
+# run in a fresh process (PyOpenGL binds its platform once per process); one line out, and
+# os._exit skips the GL objects' __del__ noise of a failed start
+_PROBE = """
+import os, sys
+try:
+    import gymnasium as gym
+    env = gym.make({env!r}, render_mode="rgb_array", width=16, height=16)
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (16, 16, 3) and frame.any(), "the rendered frame is blank"
+except BaseException as err:
+    print((type(err).__name__ + ": " + str(err)).splitlines()[0][:200], flush=True)
+    os._exit(1)
+os._exit(0)
+"""
 
 
 def _writer_missing() -> str | None:
@@ -163,8 +171,8 @@ def video_backend(env_id: str) -> str:
             continue
         if proc.returncode == 0:
             return backend
-        lines = [line.strip() for line in proc.stderr.strip().splitlines() if line.strip()]
-        failures.append(f"MUJOCO_GL={backend}: {lines[-1] if lines else f'exit {proc.returncode}'}")
+        lines = [line.strip() for line in (proc.stdout + proc.stderr).splitlines() if line.strip()]
+        failures.append(f"MUJOCO_GL={backend}: {lines[0] if lines else f'exit code {proc.returncode}'}")
     raise VideoUnavailable(
         "video=true: MuJoCo cannot render offscreen here ("
         + "; ".join(failures)

@@ -310,7 +310,7 @@ def save_population_member(
         >>> pop = Population.from_factory(lambda: make_actor(11, 3), n=4)
         >>> path = save_population_member(f"{tempfile.mkdtemp()}/best.pt", pop, 2, env="Hopper-v5")
         >>> obs = torch.randn(5, 11)
-        >>> torch.equal(load_actor(path).module(obs), pop(obs, [2])[0])
+        >>> torch.equal(load_actor(path).module(obs), pop.individual(2).module(obs))
         True
     """
     if not isinstance(population, Population):
