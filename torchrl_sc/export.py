@@ -145,6 +145,7 @@ def _atomic_write(path: Path, write: Any) -> None:
             write(f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp's 0600 would make the run's files private
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
