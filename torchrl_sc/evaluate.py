@@ -283,7 +283,8 @@ def evaluate_run(
         seed: seeds the episodes' reset seeds (reported in the result).
         actor: ``"champion"`` (``champion.pt``), ``"rl"`` (``rl_actor.pt``) or ``"mean"``
             (``cem_mean.pt``).
-        video: also record one episode (reset with ``seed``) to ``run_dir/videos/``.
+        video: also record one more episode (its env seeded with ``seed``; not one of the
+            ``episodes``: the return is reported apart) to ``run_dir/videos/``.
         video_steps: cap on the video's length (default: the env's episode limit).
         device: where the actor runs.
 
