@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import START_COMMIT, machine_info, write_result  # noqa: E402
+from _common import START_COMMIT, machine_info, write_result
 
 
 def _dir_mb(path: Path) -> float:

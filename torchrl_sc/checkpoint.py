@@ -26,7 +26,7 @@ import os
 import re
 import time
 import uuid
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -387,6 +387,9 @@ class CheckpointHook(TrainerHookBase):
         every: a :class:`CheckpointSchedule` string (default ``"10min"``).
         keep_last: checkpoints kept (>= 1; the previous one stays until the new one is
             complete, whatever this is).
+        after_save: called with the trainer after each checkpoint (the builder passes
+            :func:`~torchrl_sc.trainers.export.export_models`, so the model files always
+            match the newest checkpoint).
 
     Examples:
         >>> import tempfile
@@ -399,7 +402,14 @@ class CheckpointHook(TrainerHookBase):
         True
     """
 
-    def __init__(self, directory: str | Path, *, every: str = "10min", keep_last: int = 2) -> None:
+    def __init__(
+        self,
+        directory: str | Path,
+        *,
+        every: str = "10min",
+        keep_last: int = 2,
+        after_save: Callable[[Trainer], Any] | None = None,
+    ) -> None:
         if not isinstance(keep_last, int) or isinstance(keep_last, bool) or keep_last < 1:
             raise ValueError(f"keep_last: must be an integer >= 1, got {keep_last!r}")
         self.directory = Path(directory)
@@ -409,6 +419,7 @@ class CheckpointHook(TrainerHookBase):
         self.checkpoint: DurableCheckpoint | None = None
         self.last_path: Path | None = None
         self.last_step: int | None = None
+        self.after_save = after_save
         self.write_time = 0.0
         self.writes = 0
 
@@ -426,6 +437,8 @@ class CheckpointHook(TrainerHookBase):
         self._remove_stale_writes()
         generation = int(getattr(getattr(trainer, "state", None), "generation", 0))
         path = self.rotation.save(self.checkpoint, step=step, metadata={"frames": step, "generation": generation})
+        if self.after_save is not None:
+            self.after_save(trainer)
         self.write_time += time.perf_counter() - t0
         self.writes += 1
         self.last_path, self.last_step = path, step

@@ -33,6 +33,7 @@ from torchrl_sc.evolution.pderl import PDERLGeneticAlgorithm
 from torchrl_sc.population import GeneticMemory, Population, make_actor
 from torchrl_sc.trainers.cemrl import CEMRLActorHook, CEMRLCriticStepper
 from torchrl_sc.trainers.collector import GenerationCollector
+from torchrl_sc.trainers.export import export_models
 from torchrl_sc.trainers.hooks import EvolutionHook, RLSyncHook
 from torchrl_sc.trainers.hybrid import HybridTrainer, PrefetchReplayBufferTrainer
 from torchrl_sc.trainers.pderl import GeneticMemoryHook
@@ -155,7 +156,9 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
 
     Keyword Args:
         logger: a ``torchrl.record.loggers`` logger (``None``: no metric logger).
-        run_dir: folder for ``progress.csv`` and ``checkpoints/`` (``None``: neither).
+        run_dir: folder for ``progress.csv``, ``checkpoints/`` and the exported models
+            (``champion.pt`` ...: :func:`~torchrl_sc.export.export_models`, written with every
+            checkpoint); ``None``: no files.
 
     Examples:
         >>> cfg = TrainConfig(algo="serl-g", frames=100, pop_size=4, progress_bar=False).validate().resolved()
@@ -327,7 +330,10 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
     if spec.control is not None:
         _make_control(cfg, spec.control).register(trainer)
     if trainer.run_dir is not None:  # last post_steps_log op: the generation is complete
-        CheckpointHook(trainer.run_dir / CHECKPOINT_DIR, every=cfg.checkpoint_every).register(trainer)
+        # each checkpoint also exports champion.pt, rl_actor.pt ... (the models of that state)
+        CheckpointHook(trainer.run_dir / CHECKPOINT_DIR, every=cfg.checkpoint_every, after_save=export_models).register(
+            trainer
+        )
     return trainer
 
 
