@@ -10,6 +10,7 @@ as TorchRL's objectives do). It is attached to a trainer by the thin :class:`Con
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -29,6 +30,8 @@ from torchrl_sc.population import Population
 from torchrl_sc.registry import population_evaluation
 
 __all__ = ["MIN_REAL_BUFFER", "ControlHook", "SurrogateControl", "population_td"]
+
+_log = logging.getLogger(__name__)
 
 # The authors' scripts force a real evaluation while the buffer holds <= 1,000 transitions.
 MIN_REAL_BUFFER = TABLE2.min_real_buffer
@@ -129,6 +132,7 @@ class SurrogateControl(PopulationModule):
         self.surrogate_calls = 0
         self.last_spearman = float("nan")
         self.real_eval_frames: list[int] = []
+        self.fallbacks = 0
 
     # ------------------------------------------------------------------ keys
     def _update_keys(self) -> None:
@@ -168,6 +172,26 @@ class SurrogateControl(PopulationModule):
         self.last_spearman = spearman(surrogate_fitness, real_fitness)
         return self.last_spearman
 
+    def track_into(
+        self, metrics: dict[str, float], surrogate_fitness: torch.Tensor, real_fitness: torch.Tensor
+    ) -> None:
+        """:meth:`track` into ``metrics["sc/spearman"]``, only when both are finite: a
+        rank correlation of NaN or ``inf`` fitness means nothing and is not logged."""
+        if bool(torch.isfinite(surrogate_fitness).all()) and bool(torch.isfinite(real_fitness).all()):
+            metrics["sc/spearman"] = self.track(surrogate_fitness, real_fitness)
+
+    def fell_back(self, fitness: torch.Tensor) -> bool:
+        """Whether this surrogate ``fitness`` is unusable (a NaN or ``inf``: a diverged
+        critic); counts the fallback to a real evaluation (``sc/fallback``)."""
+        if bool(torch.isfinite(fitness).all()):
+            return False
+        self.fallbacks += 1
+        _log.warning(
+            "%s: the surrogate fitness is not finite (the critic gives NaN / inf); falling back to a real evaluation",
+            type(self).__name__,
+        )
+        return True
+
     def metrics(self, surrogate_generation: bool) -> dict[str, float]:
         """This generation's ``sc/*`` metrics."""
         total = max(1, self.surrogate_generations + self.real_generations)
@@ -177,6 +201,7 @@ class SurrogateControl(PopulationModule):
             "sc/real_frames_saved": self.frames_saved,
             "sc/eval_time": self.eval_time,
             "sc/accuracy_time": self.accuracy_time,
+            "sc/fallback": self.fallbacks,
         }
 
     # ------------------------------------------------------------------ attachment
@@ -215,6 +240,7 @@ class SurrogateControl(PopulationModule):
             "accuracy_time": self.accuracy_time,
             "surrogate_calls": self.surrogate_calls,
             "real_eval_frames": list(self.real_eval_frames),
+            "fallbacks": self.fallbacks,
         }
 
     def set_extra_state(self, state: dict[str, Any]) -> None:
@@ -227,6 +253,7 @@ class SurrogateControl(PopulationModule):
         self.accuracy_time = float(state["accuracy_time"])
         self.surrogate_calls = int(state["surrogate_calls"])
         self.real_eval_frames = list(state["real_eval_frames"])
+        self.fallbacks = int(state.get("fallbacks", 0))
 
 
 class ControlHook(TrainerHookBase):

@@ -34,6 +34,10 @@ class GenerationControl(SurrogateControl):
     evaluation) replaces the worst individual that is not a new elite (elite protection,
     :meth:`protect_elite`). The RL actor is synchronised only after real evaluations.
 
+    A surrogate generation whose surrogate fitness holds a NaN or ``inf`` (a diverged
+    critic) is ranked for real instead, counted in ``sc/fallback``; Spearman accuracy is
+    logged only from finite values.
+
     Args:
         x: probability of a surrogate generation, in ``[0, 1)`` (Section 5.2: 0.6).
         critic_fitness: see :class:`~torchrl_sc.control.base.SurrogateControl`.
@@ -81,14 +85,17 @@ class GenerationControl(SurrogateControl):
         keys = self.tensor_keys
         n = tensordict.batch_size[0]
         if self.use_surrogate():
-            tensordict.set(keys.fitness, self.surrogate(self.population(tensordict)))
-            tensordict.set(keys.real, torch.zeros(n, dtype=torch.bool))
-            self.surrogate_generations += 1
-        else:
-            if keys.fitness not in tensordict.keys(True):
-                tensordict.set(keys.fitness, torch.full((n,), float("nan")))
-            tensordict.set(keys.real, torch.ones(n, dtype=torch.bool))
-            self.real_generations += 1
+            fitness = self.surrogate(self.population(tensordict))
+            if not self.fell_back(fitness):  # a NaN / inf surrogate: rank this one for real
+                tensordict.set(keys.fitness, fitness)
+                tensordict.set(keys.real, torch.zeros(n, dtype=torch.bool))
+                self.surrogate_generations += 1
+                return tensordict
+            tensordict.set(keys.fitness, torch.full((n,), float("nan")))
+        if keys.fitness not in tensordict.keys(True):
+            tensordict.set(keys.fitness, torch.full((n,), float("nan")))
+        tensordict.set(keys.real, torch.ones(n, dtype=torch.bool))
+        self.real_generations += 1
         return tensordict
 
     def attach(self, trainer: Any, hook: Any) -> None:
@@ -111,6 +118,7 @@ class GenerationControl(SurrogateControl):
         """Alg. 2 for one generation: the surrogate's ranking (no episodes) or a real
         evaluation, scored by the surrogate too with ``track_accuracy``."""
         st = evaluation.state
+        fallbacks = self.fallbacks
         out = self(population_td(evaluation.population))
         if not bool(out.get(self.tensor_keys.real).all()):
             st.fitness = st.surrogate_fitness = out.get(self.tensor_keys.fitness)
@@ -120,9 +128,11 @@ class GenerationControl(SurrogateControl):
                 self.frames_saved += float(np.mean(self.real_eval_frames))
             return None
         td = self._real(evaluation)
-        if self.track_accuracy and self.warm():
-            st.surrogate_fitness = self.surrogate(evaluation.population, accuracy=True)
-            st.metrics["sc/spearman"] = self.track(st.surrogate_fitness, st.fitness)
+        if self.track_accuracy and self.warm() and self.fallbacks == fallbacks:  # not after a fallback
+            surrogate = self.surrogate(evaluation.population, accuracy=True)
+            if bool(torch.isfinite(surrogate).all()):
+                st.surrogate_fitness = surrogate
+            self.track_into(st.metrics, surrogate, st.fitness)
         return td
 
     def protect_elite(self, population: Population, state: Any) -> int | None:

@@ -33,6 +33,9 @@ class Preselection:
             (the population first, then the candidates).
         kept: ``[n + m]`` boolean mask over that pool: which the surrogate kept.
         index: pool indices of the kept ones, best first.
+        fallback: the surrogate fitness of the pool held a NaN or ``inf``: the candidates
+            were dropped and ``population`` is the input population, unchanged, for a
+            real evaluation (``sc/fallback``).
 
     Examples:
         See :class:`IndividualControl` (``ic.preselect(...)`` returns one).
@@ -44,6 +47,7 @@ class Preselection:
     pool_fitness: torch.Tensor
     kept: torch.Tensor
     index: torch.Tensor
+    fallback: bool = False
 
 
 class IndividualControl(SurrogateControl):
@@ -57,7 +61,10 @@ class IndividualControl(SurrogateControl):
     ``perturb="all"`` perturbs every parameter. The surrogate ranks population +
     candidates, the best ``n - 1`` are kept, the recorded elite is added (elite protection;
     with it off, the best ``n`` are kept), and that population of exactly ``n`` is
-    evaluated for real and evolved as usual.
+    evaluated for real and evolved as usual. When the surrogate fitness of population +
+    candidates holds a NaN or ``inf`` (a diverged critic), the candidates are dropped and
+    the population is evaluated for real as it is (counted in ``sc/fallback``); Spearman
+    accuracy is logged only from finite values.
 
     As a TensorDict module, ``ic(td)`` takes a population TensorDict ``[n]`` (its best
     ``"real"`` ``"fitness"`` is the recorded elite) and returns the preselected one, to be
@@ -207,6 +214,14 @@ class IndividualControl(SurrogateControl):
         n = len(population)
         pool = population.cat(candidates)
         f = self.surrogate(pool, states=states)
+        if self.fell_back(f):  # a diverged critic: drop the candidates, evaluate the population for real
+            self.last_kept_candidates = 0
+            kept = torch.zeros(len(pool), dtype=torch.bool)
+            kept[:n] = True
+            self.last_preselection = Preselection(
+                population, torch.full((n,), float("nan")), candidates, f, kept, torch.arange(n), fallback=True
+            )
+            return self.last_preselection
         keep = n - 1 if elite is not None else n
         top = torch.argsort(f, descending=True, stable=True)[:keep]
         kept = torch.zeros(len(pool), dtype=torch.bool)
@@ -249,16 +264,18 @@ class IndividualControl(SurrogateControl):
         pop = evaluation.population
         elite = st.champion if self.elite_protection else None
         pre = self.preselect(pop, self.make_candidates(pop, base), elite, score_elite=self.track_accuracy)
-        pop.assign(pre.population)  # parameters and, for PDERL, genetic memories
+        if not pre.fallback:
+            pop.assign(pre.population)  # parameters and, for PDERL, genetic memories
         st.metrics["sc/kept_candidates"] = self.last_kept_candidates
         # the RL actor's copy survives preselection only if its slot was kept
         if st.rl_slot is not None:
             hits = (pre.index == st.rl_slot).nonzero().flatten()
             st.rl_slot = int(hits[0]) if len(hits) else None
         td = self._real(evaluation)
-        st.surrogate_fitness = pre.fitness
-        if self.track_accuracy:
-            st.metrics["sc/spearman"] = self.track(pre.fitness, st.fitness)
+        if not pre.fallback:
+            st.surrogate_fitness = pre.fitness
+            if self.track_accuracy:
+                self.track_into(st.metrics, pre.fitness, st.fitness)
         return td
 
     def forward(

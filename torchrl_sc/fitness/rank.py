@@ -28,17 +28,24 @@ def spearman(x: torch.Tensor, y: torch.Tensor) -> float:
     """Spearman's rho between ``x`` and ``y`` (Eq. 6): the Pearson correlation of their
     ranks, which equals ``1 - 6 sum d^2 / (n (n^2 - 1))`` when there are no ties.
 
-    Returns ``nan`` when either input is constant or ``n < 2`` (as scipy does).
+    Returns ``nan`` when either input is constant, holds a NaN, or ``n < 2``: the
+    behaviour of ``scipy.stats.spearmanr`` with its default ``nan_policy="propagate"``
+    (one NaN anywhere gives NaN; an all-NaN input too). ``inf`` is ranked as a value, as
+    scipy does.
 
     Examples:
         >>> spearman(torch.tensor([1.0, 2.0, 3.0]), torch.tensor([10.0, 30.0, 20.0]))
         0.5
+        >>> spearman(torch.tensor([1.0, 2.0, float("nan")]), torch.tensor([1.0, 2.0, 3.0]))
+        nan
     """
-    rx, ry = rankdata(x), rankdata(y)
-    if rx.numel() != ry.numel():
-        raise ValueError(f"x and y must have the same length, got {rx.numel()} and {ry.numel()}")
-    if rx.numel() < 2:
+    x = torch.as_tensor(x, dtype=torch.float64).reshape(-1)
+    y = torch.as_tensor(y, dtype=torch.float64).reshape(-1)
+    if x.numel() != y.numel():
+        raise ValueError(f"x and y must have the same length, got {x.numel()} and {y.numel()}")
+    if x.numel() < 2 or bool(torch.isnan(x).any() or torch.isnan(y).any()):
         return float("nan")
+    rx, ry = rankdata(x), rankdata(y)
     rx, ry = rx - rx.mean(), ry - ry.mean()
     denom = torch.sqrt((rx * rx).sum() * (ry * ry).sum())
     if denom == 0:

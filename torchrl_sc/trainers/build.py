@@ -29,6 +29,7 @@ from torchrl_sc.envs.batched import check_env_id
 from torchrl_sc.evolution.cem import SepCEM
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm
 from torchrl_sc.evolution.pderl import PDERLGeneticAlgorithm
+from torchrl_sc.faults import LossCheckHook
 from torchrl_sc.population import GeneticMemory, Population, make_actor
 from torchrl_sc.trainers.cemrl import CEMRLActorHook, CEMRLCriticStepper
 from torchrl_sc.trainers.collector import GenerationCollector
@@ -257,6 +258,8 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
         trainer.register_module("replay_buffer", rb_hook)
         if agent_kind == "ddpg":
             trainer.register_op("post_optim", agent.target_updater.step)
+    if agent is not None:  # a NaN / inf RL loss stops the run before the RL sync
+        LossCheckHook().register(trainer)
         # TD3: the stepper moves the targets on its (delayed) actor steps
     mean_policy = None
     if population is not None:
