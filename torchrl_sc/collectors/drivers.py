@@ -33,7 +33,7 @@ from torchrl.envs.libs.gym import GymWrapper
 
 from torchrl_sc.envs.batched import BatchedGymEnv
 
-__all__ = ["EnvDriver", "env_driver"]
+__all__ = ["EnvDriver", "env_driver", "env_name"]
 
 NEEDS = (
     "PopulationCollector needs a batched TorchRL env (batch size [num_envs]) with a flat float "
@@ -229,6 +229,22 @@ class _TorchRLDriver(EnvDriver):
         self.truncated[slots] = truncated[slots]
         self._finished[slots] = done[slots]
         self._td = nxt.exclude("reward")
+
+
+def env_name(env: EnvBase) -> str:
+    """The gymnasium id behind a (transformed, batched) TorchRL env, for error messages;
+    its type name where none is known.
+
+    Examples:
+        >>> env_name(BatchedGymEnv("Hopper-v5", 1))
+        'Hopper-v5'
+    """
+    base = _base_env(env)
+    for attr in ("env_id", "env_name"):
+        value = getattr(base, attr, None)
+        if isinstance(value, str) and value:
+            return value
+    return type(base).__name__
 
 
 def env_driver(env: EnvBase) -> EnvDriver:

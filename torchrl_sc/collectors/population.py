@@ -18,9 +18,10 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.envs import EnvBase
 
-from torchrl_sc.collectors.drivers import EnvDriver, env_driver
+from torchrl_sc.collectors.drivers import EnvDriver, env_driver, env_name
 from torchrl_sc.collectors.noise import GaussianNoise, OUNoise
 from torchrl_sc.envs.batched import BatchedGymEnv
+from torchrl_sc.faults import EnvStepError, NonFiniteRewardError, TrainingDivergedError, one_line
 from torchrl_sc.population import Population
 
 __all__ = ["EvaluationResult", "GaussianNoise", "OUNoise", "PopulationCollector"]
@@ -196,7 +197,7 @@ class PopulationCollector:
                 cache["policy"] = population.batched_policy(idx[owner])
             return cache["policy"](obs)  # type: ignore[operator]
 
-        return self._run(policy, len(idx), trials, store=store, noise=None)
+        return self._run(policy, len(idx), trials, store=store, noise=None, who=lambda i: int(idx[i]))
 
     def rollout(
         self,
@@ -250,6 +251,7 @@ class PopulationCollector:
         *,
         store: bool,
         noise: OUNoise | GaussianNoise | None,
+        who: Callable[[int], int] | None = None,
     ) -> EvaluationResult:
         """All ``num_policies * trials`` episodes on the driver's numpy step buffers.
 
@@ -257,6 +259,10 @@ class PopulationCollector:
         to ``[-1, 1]`` and mapped onto the bounds straight into the env's action buffer,
         the running slots stepped, returns and lengths added in numpy; whole ``[B]`` rows
         are recorded with the mask of the slots that stepped and compacted once at the end.
+
+        ``who`` maps a policy index of this call to its population index (``None``: the
+        RL actor) for the one-line :class:`~torchrl_sc.faults.EnvStepError` raised when a
+        sub-env fails in a step or returns a non-finite reward.
         """
         if trials < 1:
             raise ValueError(f"trials must be >= 1, got {trials}")
@@ -314,9 +320,25 @@ class PopulationCollector:
                 taken = np.clip(action.numpy(), -1.0, 1.0).astype(np.float32, copy=False)
                 np.multiply(taken, half, out=action_buf)
                 action_buf += center
-            driver.step(act)
+            finite = np.isfinite(action_buf[act]).all(-1)
+            if not finite.all():  # a diverged actor: not the env's fault, and MuJoCo would go on with NaN
+                slot = int(act[~finite][0])
+                problem = "got a non-finite action (the actor's parameters or its observation hold NaN / inf)"
+                raise self._step_error(problem, driver.env, slot, slot_episode, lengths, seeds, trials, who)
+            try:
+                driver.step(act)
+            except Exception as err:
+                slot = err.sub_env if isinstance(err, EnvStepError) and err.sub_env is not None else None
+                if slot is None and act.size == 1:
+                    slot = int(act[0])
+                raise self._step_error(err, driver.env, slot, slot_episode, lengths, seeds, trials, who) from err
             ep = slot_episode[act]
-            returns[ep] += driver.reward[act]
+            reward = driver.reward[act]
+            if not np.isfinite(reward).all():
+                slot = int(act[~np.isfinite(reward)][0])
+                problem = f"returned a non-finite reward ({float(driver.reward[slot])})"
+                raise self._step_error(problem, driver.env, slot, slot_episode, lengths, seeds, trials, who)
+            returns[ep] += reward
             lengths[ep] += 1
             done = driver.terminated[act] | driver.truncated[act]
             if store:
@@ -355,6 +377,41 @@ class PopulationCollector:
             seeds=torch.from_numpy(seeds).view(shape),
             transitions=transitions,
             frames=int(lengths.sum()),
+        )
+
+    @staticmethod
+    def _step_error(
+        problem: BaseException | str,
+        env: EnvBase,
+        slot: int | None,
+        slot_episode: np.ndarray,
+        lengths: np.ndarray,
+        seeds: np.ndarray,
+        trials: int,
+        who: Callable[[int], int] | None,
+    ) -> EnvStepError:
+        """The one-line error of a failed step: the env, who stepped it, which step."""
+        name = env_name(env)
+        if isinstance(problem, BaseException):
+            inner = problem.__cause__ if isinstance(problem, EnvStepError) and problem.__cause__ else problem
+            what = f"raised {type(inner).__name__}: {one_line(inner, 200)}"
+        else:
+            what = problem
+        if slot is None:
+            return EnvStepError(f"env {name!r} {what} (in a step of the batched env; sub-env unknown)", env_id=name)
+        episode = int(slot_episode[slot])
+        individual = who(episode // trials) if who is not None else None
+        step = int(lengths[episode]) + 1
+        actor = "the actor" if who is None else f"individual {individual}"
+        if isinstance(problem, str) and "action" in problem:
+            return TrainingDivergedError(f"{actor} {problem} at step {step} of its episode on env {name!r}")
+        cls = NonFiniteRewardError if isinstance(problem, str) else EnvStepError
+        return cls(
+            f"env {name!r} {what} for {actor} at step {step} of its episode (reset seed {int(seeds[episode])})",
+            env_id=name,
+            individual=individual,
+            step=step,
+            sub_env=slot,
         )
 
     # ------------------------------------------------------------------ state

@@ -14,6 +14,8 @@ seed, so an episode can be reproduced exactly with plain gymnasium. Its array-le
 
 from __future__ import annotations
 
+import difflib
+import importlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -23,6 +25,9 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
+
+from torchrl_sc.configs.presets import SUPPORTED_ENVS
+from torchrl_sc.faults import EnvStepError, one_line
 
 __all__ = ["BatchedGymEnv", "check_env_id", "make_gym_env"]
 
@@ -41,23 +46,56 @@ def check_env_id(env_id: str) -> tuple[int, int]:
     """Validate that ``env_id`` is a registered gymnasium env with a continuous (Box)
     action space and a flat Box observation; return ``(obs_dim, action_dim)``.
 
+    ``module:EnvId`` (gymnasium's way to name a user's own env) imports ``module`` first,
+    which registers ``EnvId``, as ``gymnasium.make`` does.
+
     Raises:
-        ValueError: one line naming ``env`` and what is accepted.
+        ValueError: one line naming ``env`` and what is accepted (with the closest preset
+            or registered id for a typo).
 
     Examples:
         >>> check_env_id("Hopper-v5")
         (11, 3)
+        >>> check_env_id("Hoper-v5")
+        Traceback (most recent call last):
+        ...
+        ValueError: env: unknown gymnasium id 'Hoper-v5'; did you mean 'Hopper-v5'? (a registered id, or module:EnvId for your own env)
     """
-    if env_id not in gym.registry:
+    if not isinstance(env_id, str) or not env_id.strip():
+        raise ValueError(f"env: must be a gymnasium id such as Hopper-v5, got {env_id!r}")
+    module, _, name = env_id.rpartition(":")
+    if module:
+        try:
+            importlib.import_module(module)
+        except Exception as err:
+            raise ValueError(
+                f"env: cannot import module {module!r} of {env_id!r} ({type(err).__name__}: {one_line(err, 160)}); "
+                f"module:EnvId needs an importable module (on PYTHONPATH) that registers {name!r}"
+            ) from None
+    if name not in gym.registry:
+        where = f" (module {module!r} registered no such id)" if module else ""
         raise ValueError(
-            f"env: unknown gymnasium id {env_id!r}; expected a registered id such as "
-            "Hopper-v5, HalfCheetah-v5, Ant-v5, Walker2d-v5, Swimmer-v5, Reacher-v5"
+            f"env: unknown gymnasium id {name!r}{where}; {_suggest(name)}(a registered id, or module:EnvId for your own env)"
         )
-    env = gym.make(env_id)
+    try:
+        env = gym.make(env_id)
+    except Exception as err:
+        raise ValueError(
+            f"env: gymnasium.make({env_id!r}) failed: {type(err).__name__}: {one_line(err, 200)}"
+        ) from None
     try:
         return _check_spaces(env_id, env)
     finally:
         env.close()
+
+
+def _suggest(name: str) -> str:
+    """``did you mean 'X'? `` for the closest preset (else registered) id, or ``""``."""
+    for pool in (list(SUPPORTED_ENVS), list(gym.registry)):
+        match = difflib.get_close_matches(name, pool, n=1, cutoff=0.6)
+        if match:
+            return f"did you mean {match[0]!r}? "
+    return "expected e.g. " + ", ".join(list(SUPPORTED_ENVS)[:6]) + " "
 
 
 def _check_spaces(env_id: str, env: gym.Env) -> tuple[int, int]:
@@ -172,6 +210,9 @@ class BatchedGymEnv(EnvBase):
         """Step the sub-envs ``indices`` (int array) with the actions in
         ``buffers.action``; their results land in :attr:`buffers`. The array-level twin of
         a partial :meth:`step`, without TensorDicts (:class:`PopulationCollector` uses it).
+        An exception inside a sub-env's step is re-raised as one-line
+        :class:`~torchrl_sc.faults.EnvStepError` naming the env and the sub-env, chained
+        to the original.
 
         Examples:
             >>> env = BatchedGymEnv("Hopper-v5", 2)
@@ -182,7 +223,14 @@ class BatchedGymEnv(EnvBase):
         """
         buf = self._buf
         for i in self._check_indices(indices).tolist():
-            obs, reward, terminated, truncated, _ = self.envs[i].step(buf.action[i])
+            try:
+                obs, reward, terminated, truncated, _ = self.envs[i].step(buf.action[i])
+            except Exception as err:  # one line naming the env and sub-env; the collector adds who and when
+                raise EnvStepError(
+                    f"env {self.env_id!r}: sub-env {i} raised {type(err).__name__}: {one_line(err)}",
+                    env_id=self.env_id,
+                    sub_env=i,
+                ) from err
             buf.obs[i] = obs
             buf.reward[i] = reward
             buf.terminated[i] = terminated
