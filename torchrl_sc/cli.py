@@ -8,6 +8,7 @@ a short ERL run on Hopper-v5.
 
 from __future__ import annotations
 
+import difflib
 import json
 import os
 import platform
@@ -18,8 +19,9 @@ from typing import Any
 
 from torchrl_sc.configs.overrides import parse_overrides
 from torchrl_sc.configs.train import ALGOS, ConfigError, TrainConfig
+from torchrl_sc.faults import TrainingFault, one_line
 
-__all__ = ["main", "summarize", "train"]
+__all__ = ["error_exit", "main", "summarize", "train"]
 
 USAGE = "usage: torchrl-sc train [key=value ...]   (torchrl-sc --help for every option)"
 
@@ -76,8 +78,10 @@ def _make_logger(cfg: TrainConfig, run_name: str) -> Any:
 
 
 def _run_dir(cfg: TrainConfig) -> tuple[str, Path]:
+    """A new run folder name: an existing folder is never reused (a ``-2``, ``-3`` ... suffix)."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    base = f"{cfg.env}__{cfg.algo}__{cfg.seed}__{stamp}"
+    env = cfg.env.replace(":", "-").replace("/", "-")  # module:EnvId, namespace/EnvId
+    base = f"{env}__{cfg.algo}__{cfg.seed}__{stamp}"
     name, k = base, 1
     while (Path(cfg.log_dir) / name).exists():
         k += 1
@@ -85,8 +89,29 @@ def _run_dir(cfg: TrainConfig) -> tuple[str, Path]:
     return name, Path(cfg.log_dir) / name
 
 
+def error_exit(err: BaseException) -> tuple[int, str] | None:
+    """The exit code and the one-line message of an error that ends ``torchrl-sc``:
+    bad input (:class:`~torchrl_sc.configs.options.ConfigError`, raised before anything
+    is written) exits 2, a fault during training
+    (:class:`~torchrl_sc.faults.TrainingFault`: an env failed, the RL agent diverged)
+    exits 1; ``None`` for anything else (a bug: its traceback is kept).
+
+    Examples:
+        >>> error_exit(ConfigError("frames: must be an integer > 0, got -5"))
+        (2, 'error: frames: must be an integer > 0, got -5')
+        >>> error_exit(KeyError("x")) is None
+        True
+    """
+    if isinstance(err, ConfigError):
+        return 2, f"error: {one_line(err, 2000)}"
+    if isinstance(err, TrainingFault):
+        return 1, f"error: {one_line(err, 2000)}"
+    return None
+
+
 def summarize(trainer: Any, wall_time: float) -> dict[str, Any]:
-    """The end-of-run summary of a :class:`~torchrl_sc.trainers.hybrid.HybridTrainer`."""
+    """The summary of a :class:`~torchrl_sc.trainers.hybrid.HybridTrainer`, at the end of
+    its run or in the middle of it (what it has done so far)."""
     st = trainer.state
     hist = trainer.test_hook.history
     timings = {k: round(v, 3) for k, v in st.timings.items()}
@@ -125,17 +150,29 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     from torchrl_sc.trainers.build import make_trainer
 
     run_name, run_dir = _run_dir(cfg)
-    run_dir.mkdir(parents=True)
+    try:
+        run_dir.mkdir(parents=True)  # never exist_ok: a run folder is never overwritten
+    except OSError as err:
+        raise ConfigError(f"log_dir: cannot create the run folder {str(run_dir)!r}: {err.strerror or err}") from None
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     logger = _make_logger(cfg, run_name)
     trainer = make_trainer(cfg, logger=logger, run_dir=run_dir)
     t0 = time.perf_counter()
-    trainer.train()
-    summary = summarize(trainer, time.perf_counter() - t0)
-    summary["run_dir"] = str(run_dir)
-    summary["python"] = platform.python_version()
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
+
+    def write_summary(status: str, error: str | None = None) -> dict[str, Any]:
+        summary = {"status": status, **({"error": error} if error else {})}
+        summary |= summarize(trainer, time.perf_counter() - t0)
+        summary["run_dir"] = str(run_dir)
+        summary["python"] = platform.python_version()
+        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        return summary
+
+    try:
+        trainer.train()
+    except TrainingFault as err:  # an env failed / the RL agent diverged: keep what was done
+        write_summary(err.status, one_line(err, 2000))
+        raise
+    return write_summary("completed")
 
 
 def _print_summary(summary: dict[str, Any]) -> None:
@@ -171,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if argv else 2
     command, rest = argv[0], argv[1:]
     if command != "train":
-        print(f"error: unknown command {command!r}; {USAGE}", file=sys.stderr)
+        hint = " (did you mean 'train'?)" if difflib.get_close_matches(command, ["train"], n=1) else ""
+        print(f"error: unknown command {command!r}{hint}; {USAGE}", file=sys.stderr)
         return 2
     if any(a in ("-h", "--help") for a in rest):
         print(_help())
@@ -181,10 +219,13 @@ def main(argv: list[str] | None = None) -> int:
     rest = job_overrides(rest)
     try:
         cfg = parse_overrides(rest).validate()
-    except ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    summary = train(cfg)
+        summary = train(cfg)
+    except Exception as err:
+        code_line = error_exit(err)
+        if code_line is None:
+            raise
+        print(code_line[1], file=sys.stderr)
+        return code_line[0]
     _print_summary(summary)
     return 0
 

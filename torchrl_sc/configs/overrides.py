@@ -4,6 +4,7 @@ sota-implementations / Hydra style)."""
 from __future__ import annotations
 
 import dataclasses
+import difflib
 from dataclasses import fields
 from typing import Any
 
@@ -68,6 +69,11 @@ def parse_overrides(args: list[str], base: TrainConfig | None = None) -> TrainCo
             continue
         if key not in by_name:
             valid = list(by_name) + [f"{grp}.{n}" for grp, names in nested_by_name.items() for n in names]
+            close = difflib.get_close_matches(key, valid, n=1, cutoff=0.6)
+            if close:
+                raise ConfigError(
+                    f"unknown option {key!r}; did you mean {close[0]!r}? (torchrl-sc --help lists every option)"
+                )
             raise ConfigError(f"unknown option {key!r}; valid options: {', '.join(valid)}")
         f = by_name[key]
         updates[key] = _parse_value(key, text.strip(), f.default, str(f.type))

@@ -11,8 +11,11 @@ in :mod:`~torchrl_sc.configs.options`, ``key=value`` parsing in
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
+import os
 from dataclasses import dataclass, field, fields
+from pathlib import Path
 from typing import Any, get_args
 
 from torchrl_sc.configs.options import (
@@ -41,6 +44,22 @@ __all__ = [
     "TD3Config",
     "TrainConfig",
 ]
+
+
+def _check_log_dir(log_dir: str) -> None:
+    """``log_dir`` must be a writable folder, or creatable in one; reads only."""
+    path = Path(log_dir).expanduser()
+    probe = path
+    while not probe.exists():  # the nearest existing ancestor must be a writable folder
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if not probe.is_dir():
+        what = "is" if probe == path else f"is under {str(probe)!r}, which is"
+        raise ConfigError(f"log_dir: must be a folder (or a path creatable in one), got {log_dir!r}: it {what} a file")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        where = "" if probe == path else f" (its nearest existing parent {str(probe)!r})"
+        raise ConfigError(f"log_dir: must be a writable folder, got {log_dir!r}{where}: permission denied")
 
 
 @dataclass
@@ -128,7 +147,10 @@ class TrainConfig:
         def is_num(v: Any) -> bool:
             return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
-        need(self.algo in ALGOS, "algo", "one of " + ", ".join(ALGOS))
+        if self.algo not in ALGOS:
+            close = difflib.get_close_matches(str(self.algo).lower(), list(ALGOS), n=1, cutoff=0.5)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ConfigError(f"algo: must be one of {', '.join(ALGOS)}, got {self.algo!r}{hint}")
         need(is_int(self.frames) and self.frames > 0, "frames", "an integer > 0")
         need(is_int(self.seed) and self.seed >= 0, "seed", "an integer >= 0")
         need(is_int(self.pop_size) and self.pop_size >= 2, "pop_size", "an integer >= 2")
@@ -163,6 +185,7 @@ class TrainConfig:
         need(is_int(self.eval_every) and self.eval_every >= 1, "eval_every", "an integer >= 1")
         need(self.logger in get_args(LoggerName), "logger", "one of csv, tensorboard, wandb, none")
         need(isinstance(self.log_dir, str) and bool(self.log_dir), "log_dir", "a non-empty path")
+        _check_log_dir(self.log_dir)
         need(isinstance(self.progress_bar, bool), "progress_bar", "true or false")
         need(is_int(self.threads) and self.threads >= 1, "threads", "an integer >= 1")
         need(isinstance(self.compile, bool), "compile", "true or false")
@@ -189,6 +212,9 @@ class TrainConfig:
             )
         need_sc(is_num(sc.sigma) and sc.sigma > 0, "sigma", "a number > 0")
         need_sc(is_int(sc.k) and sc.k >= 1, "k", "an integer >= 1")
+        if self.algo.endswith(("-i", "-g")) and is_int(self.buffer_size):
+            # the evaluation memory holds the newest k states of the buffer: it never grows past it
+            need_sc(sc.k <= self.buffer_size, "k", f"an integer <= buffer_size ({self.buffer_size})")
         need_sc(isinstance(sc.elite_protection, bool), "elite_protection", "true or false")
         if self.family == "cem":
             need_sc(sc.candidates in (None, "rl", "distribution"), "candidates", "rl or distribution (CEM-RL)")

@@ -1,0 +1,213 @@
+"""Faults during a run (issue 15, item 4): a NaN / inf critic, a NaN RL loss, an env that
+raises or returns NaN, gymnasium's ``module:EnvId`` ids, ``summary.json`` on failure."""
+
+import json
+import math
+
+import pytest
+import scipy.stats
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from torchrl_sc import (
+    CriticFitness,
+    GenerationControl,
+    IndividualControl,
+    Population,
+    PopulationCollector,
+    make_actor,
+    make_critic,
+    make_erl_trainer,
+    make_td3_trainer,
+    population_td,
+    spearman,
+)
+from torchrl_sc.cli import main
+from torchrl_sc.envs.batched import check_env_id
+from torchrl_sc.faults import EnvStepError, NonFiniteRewardError, TrainingDivergedError
+
+NAN, INF = float("nan"), float("inf")
+TINY = dict(
+    env="Hopper-v5", pop_size=4, trials=1, batch_size=32, learning_starts=0, test_episodes=1, progress_bar=False
+)
+CUSTOM = "tests._custom_env:"
+
+
+@pytest.mark.filterwarnings("ignore::scipy.stats.ConstantInputWarning")
+@pytest.mark.parametrize(
+    "x, y",
+    [
+        ([NAN, NAN, NAN], [1.0, 2.0, 3.0]),
+        ([1.0, 2.0, NAN], [1.0, 2.0, 3.0]),
+        ([1.0, 2.0, 3.0, 4.0], [1.0, 3.0, 2.0, NAN]),
+        ([1.0, 1.0, 1.0], [1.0, 2.0, 3.0]),
+        ([1.0, 2.0, INF], [3.0, 2.0, 1.0]),
+        ([1.0, 2.0, 3.0], [1.0, 3.0, 2.0]),
+    ],
+)
+def test_spearman_matches_scipy_on_nan_constant_and_inf_input(x, y):
+    ours = spearman(torch.tensor(x), torch.tensor(y))
+    ref = float(scipy.stats.spearmanr(x, y).statistic)
+    assert (math.isnan(ours) and math.isnan(ref)) or abs(ours - ref) < 1e-12, (ours, ref)
+
+
+def _nan_surrogate(control, value=NAN):
+    def evaluate(population, states=None):
+        return torch.full((len(population),), value)
+
+    control.critic_fitness.evaluate = evaluate
+
+
+def test_gc_ranks_a_generation_for_real_when_the_critic_gives_nan():
+    trainer = make_erl_trainer(control="generation", frames=500, seed=1, **TINY)
+    gc = trainer.control
+    gc.x, gc.min_real_buffer = 0.9, 50
+    _nan_surrogate(gc)
+    trainer.train()  # no "fitness must be finite" from the GA
+    assert gc.fallbacks >= 1
+    assert gc.surrogate_generations == 0 and gc.real_generations == trainer.state.generation
+    assert trainer._log_dict["sc/fallback"][-1] == gc.fallbacks
+    assert "sc/spearman" not in trainer._log_dict  # never from NaN surrogate values
+
+
+def test_gc_module_falls_back_on_inf_surrogate():
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100))
+    rb.extend(TensorDict(observation=torch.randn(64, 4), batch_size=[64]))
+    pop = Population.from_factory(lambda: make_actor(4, 2), 5)
+    gc = GenerationControl(0.99, CriticFitness(make_critic(4, 2), rb, k=64), actor=pop, min_real_buffer=0, seed=0)
+    td = gc(population_td(pop))
+    assert not td["real"].any() and gc.fallbacks == 0
+    _nan_surrogate(gc, INF)
+    td = gc(population_td(pop))
+    assert td["real"].all() and torch.isnan(td["fitness"]).all()
+    assert gc.fallbacks == 1 and gc.metrics(False)["sc/fallback"] == 1
+    state = gc.state_dict()
+    fresh = GenerationControl(0.99, CriticFitness(make_critic(4, 2), rb, k=64), actor=pop)
+    fresh.load_state_dict(state)
+    assert fresh.fallbacks == 1
+
+
+def test_ic_drops_the_candidates_and_evaluates_the_population_when_the_critic_gives_nan():
+    trainer = make_erl_trainer(control="individual", frames=500, seed=2, **TINY)
+    ic = trainer.control
+    ic.min_real_buffer = 50
+    _nan_surrogate(ic)
+    seen = []
+    trainer.register_op("batch_process", lambda batch=None: seen.append(trainer.population.flat().clone()))
+    trainer.train()
+    assert ic.fallbacks >= 1 and ic.last_preselection.fallback
+    assert ic.last_kept_candidates == 0
+    assert trainer._log_dict["sc/fallback"][-1] == ic.fallbacks
+    assert "sc/spearman" not in trainer._log_dict
+    assert all(torch.isfinite(flat).all() for flat in seen)
+
+
+def test_ic_preselect_falls_back_without_touching_the_population():
+    pop = Population.from_factory(lambda: make_actor(4, 2), 4)
+    ic = IndividualControl(1.0, 0.01, CriticFitness(make_critic(4, 2), k=64), actor=pop, rl_actor=make_actor(4, 2))
+    _nan_surrogate(ic)
+    pre = ic.preselect(pop, ic.make_candidates(pop, ic.rl_actor), elite=pop[[0]])
+    assert pre.fallback and torch.equal(pre.population.flat(), pop.flat())
+    assert pre.kept[:4].all() and not pre.kept[4:].any() and ic.fallbacks == 1
+
+
+def _poison_critic_after(trainer, generation):
+    def poison():
+        if trainer.state.generation == generation:
+            with torch.no_grad():
+                for name, p in trainer.agent.loss.named_parameters():
+                    if name.startswith(("value_network_params", "qvalue_network_params")):
+                        p.fill_(NAN)
+
+    trainer.register_op("post_steps", poison)
+
+
+@pytest.mark.parametrize("factory", ["serl-i", "td3"])
+def test_a_nan_rl_loss_stops_the_run_with_one_line_before_the_rl_sync(factory):
+    if factory == "td3":
+        trainer = make_td3_trainer(
+            env="Hopper-v5", frames=1500, batch_size=32, learning_starts=0, test_episodes=1, progress_bar=False
+        )
+    else:
+        trainer = make_erl_trainer(control="individual", frames=1500, seed=0, **TINY)
+    _poison_critic_after(trainer, 1)
+    with pytest.raises(TrainingDivergedError, match=r"^RL loss is NaN at update \d+: ") as info:
+        trainer.train()
+    assert "\n" not in str(info.value) and info.value.update == trainer._optim_count
+    assert trainer.state.generation == 2  # the first generation after the poisoning
+    if trainer.population is not None:
+        assert torch.isfinite(trainer.population.flat()).all()  # the NaN RL actor was never synced
+
+
+def test_check_env_id_accepts_module_env_ids_and_suggests_presets():
+    assert check_env_id(CUSTOM + "CustomPoint-v0") == (2, 2)
+    with pytest.raises(ValueError, match=r"did you mean 'Hopper-v5'\?"):
+        check_env_id("Hoper-v5")
+    with pytest.raises(ValueError, match="cannot import module 'no_such_module_x'"):
+        check_env_id("no_such_module_x:Env-v0")
+
+
+@pytest.mark.parametrize(
+    "env, error, what",
+    [
+        ("CustomFaulty-v0", EnvStepError, "raised RuntimeError: simulated"),
+        ("CustomNaN-v0", NonFiniteRewardError, "non-finite reward (nan)"),
+    ],
+)
+def test_an_env_fault_names_env_individual_and_step(env, error, what):
+    pop = Population.from_factory(lambda: make_actor(2, 2), 3)
+    collector = PopulationCollector(CUSTOM + env, seed=0)
+    with pytest.raises(error) as info:
+        collector.evaluate(pop, trials=2, index=[2, 1])
+    msg = str(info.value)
+    assert "\n" not in msg and what in msg and f"env {CUSTOM + env!r}" in msg
+    assert info.value.step == 5 and "at step 5 of its episode" in msg
+    assert info.value.individual == 2 and "for individual 2 " in msg  # the first slot's, in index order
+    if error is EnvStepError:
+        assert isinstance(info.value.__cause__, RuntimeError)
+    with pytest.raises(error, match="for the actor at step 5"):
+        collector.rollout(make_actor(2, 2))
+
+
+def test_cli_trains_a_custom_module_env(tmp_path, capsys):
+    rc = main(
+        [
+            "train",
+            "algo=erl",
+            f"env={CUSTOM}CustomPoint-v0",
+            "frames=300",
+            "pop_size=2",
+            "batch_size=16",
+            "learning_starts=0",
+            "test_episodes=1",
+            "progress_bar=false",
+            f"log_dir={tmp_path}",
+        ]
+    )
+    assert rc == 0, capsys.readouterr().err
+    (run,) = tmp_path.iterdir()
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["env"] == CUSTOM + "CustomPoint-v0"
+    assert summary["frames"] >= 300
+
+
+def test_cli_env_fault_exits_1_with_one_line_and_a_failed_summary(tmp_path, capsys):
+    rc = main(
+        [
+            "train",
+            "algo=erl",
+            f"env={CUSTOM}CustomFaulty-v0",
+            "frames=300",
+            "pop_size=2",
+            "progress_bar=false",
+            f"log_dir={tmp_path}",
+        ]
+    )
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and len(err.splitlines()) == 1
+    assert err.startswith(f"error: env '{CUSTOM}CustomFaulty-v0' raised RuntimeError") and "step 5" in err
+    (run,) = tmp_path.iterdir()
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["status"] == "failed" and summary["error"] == err.removeprefix("error: ")
+    assert (run / "config.json").exists()
