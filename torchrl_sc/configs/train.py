@@ -148,8 +148,9 @@ class TrainConfig:
             return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
         if self.algo not in ALGOS:
-            close = difflib.get_close_matches(str(self.algo).lower(), list(ALGOS), n=1, cutoff=0.5)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            low = str(self.algo).strip().lower()
+            close = [a for a in ALGOS if low and a.startswith(low)] or difflib.get_close_matches(low, list(ALGOS), n=1)
+            hint = f" (did you mean {' or '.join(repr(a) for a in close)}?)" if close else ""
             raise ConfigError(f"algo: must be one of {', '.join(ALGOS)}, got {self.algo!r}{hint}")
         need(is_int(self.frames) and self.frames > 0, "frames", "an integer > 0")
         need(is_int(self.seed) and self.seed >= 0, "seed", "an integer >= 0")

@@ -92,7 +92,7 @@ def check_env_id(env_id: str) -> tuple[int, int]:
 def _suggest(name: str) -> str:
     """``did you mean 'X'? `` for the closest preset (else registered) id, or ``""``."""
     for pool in (list(SUPPORTED_ENVS), list(gym.registry)):
-        match = difflib.get_close_matches(name, pool, n=1, cutoff=0.6)
+        match = difflib.get_close_matches(name, pool, n=1, cutoff=0.75)
         if match:
             return f"did you mean {match[0]!r}? "
     return "expected e.g. " + ", ".join(list(SUPPORTED_ENVS)[:6]) + " "
