@@ -33,6 +33,7 @@ from torchrl_sc.envs.batched import BatchedGymEnv
 from torchrl_sc.evolution.cem import SepCEM
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult
 from torchrl_sc.evolution.pderl import PDERLGeneticAlgorithm, distillation_crossover, proximal_mutation
+from torchrl_sc.faults import EnvStepError, LossCheckHook, NonFiniteRewardError, TrainingDivergedError, TrainingFault
 from torchrl_sc.fitness.critic import CriticFitness
 from torchrl_sc.fitness.episodes import EpisodeFitness
 from torchrl_sc.fitness.rank import spearman
@@ -72,6 +73,7 @@ __all__ = [
     "DDPGAgent",
     "DDPGOptimizationStepper",
     "ERLGeneticAlgorithm",
+    "EnvStepError",
     "EpisodeFitness",
     "EvaluationResult",
     "EvolutionHook",
@@ -84,6 +86,8 @@ __all__ = [
     "GeneticMemory",
     "HybridTrainer",
     "IndividualControl",
+    "LossCheckHook",
+    "NonFiniteRewardError",
     "OUNoise",
     "PDERLGeneticAlgorithm",
     "Population",
@@ -99,6 +103,8 @@ __all__ = [
     "TD3Stepper",
     "TestEpisodesHook",
     "TrainConfig",
+    "TrainingDivergedError",
+    "TrainingFault",
     "TwoStreamCritic",
     "backward_flops",
     "build_trainer",
