@@ -211,3 +211,13 @@ def test_cli_env_fault_exits_1_with_one_line_and_a_failed_summary(tmp_path, caps
     summary = json.loads((run / "summary.json").read_text())
     assert summary["status"] == "failed" and summary["error"] == err.removeprefix("error: ")
     assert (run / "config.json").exists()
+
+
+def test_a_nan_actor_is_named_before_the_env_steps():
+    pop = Population.from_factory(lambda: make_actor(11, 3), 3)
+    with torch.no_grad():
+        next(iter(pop.params.values(True, True)))[1].fill_(NAN)
+    with pytest.raises(
+        TrainingDivergedError, match=r"^individual 1 got a non-finite action .* at step 1 .*'Hopper-v5'"
+    ):
+        PopulationCollector("Hopper-v5", seed=0).evaluate(pop)

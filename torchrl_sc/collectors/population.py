@@ -260,9 +260,8 @@ class PopulationCollector:
         the running slots stepped, returns and lengths added in numpy; whole ``[B]`` rows
         are recorded with the mask of the slots that stepped and compacted once at the end.
 
-        ``who`` maps a policy index of this call to its population index (``None``: the
-        RL actor) for the one-line :class:`~torchrl_sc.faults.EnvStepError` raised when a
-        sub-env fails in a step or returns a non-finite reward.
+        ``who``: policy index -> population index (``None``: one actor), for the one-line
+        errors of a failed step (:mod:`torchrl_sc.faults`).
         """
         if trials < 1:
             raise ValueError(f"trials must be >= 1, got {trials}")
@@ -320,9 +319,10 @@ class PopulationCollector:
                 taken = np.clip(action.numpy(), -1.0, 1.0).astype(np.float32, copy=False)
                 np.multiply(taken, half, out=action_buf)
                 action_buf += center
-            finite = np.isfinite(action_buf[act]).all(-1)
-            if not finite.all():  # a diverged actor: not the env's fault, and MuJoCo would go on with NaN
-                slot = int(act[~finite][0])
+            # a diverged actor, not the env's fault (MuJoCo would go on with NaN); cheap check first
+            finite = np.isfinite(action_buf).all(-1) if not np.isfinite(action_buf.sum()) else None
+            if finite is not None and not finite[act].all():
+                slot = int(act[~finite[act]][0])
                 problem = "got a non-finite action (the actor's parameters or its observation hold NaN / inf)"
                 raise self._step_error(problem, driver.env, slot, slot_episode, lengths, seeds, trials, who)
             try:
@@ -334,7 +334,7 @@ class PopulationCollector:
                 raise self._step_error(err, driver.env, slot, slot_episode, lengths, seeds, trials, who) from err
             ep = slot_episode[act]
             reward = driver.reward[act]
-            if not np.isfinite(reward).all():
+            if not np.isfinite(reward.sum()) and not np.isfinite(reward).all():
                 slot = int(act[~np.isfinite(reward)][0])
                 problem = f"returned a non-finite reward ({float(driver.reward[slot])})"
                 raise self._step_error(problem, driver.env, slot, slot_episode, lengths, seeds, trials, who)
