@@ -221,3 +221,28 @@ def test_a_nan_actor_is_named_before_the_env_steps():
         TrainingDivergedError, match=r"^individual 1 got a non-finite action .* at step 1 .*'Hopper-v5'"
     ):
         PopulationCollector("Hopper-v5", seed=0).evaluate(pop)
+
+
+def test_cli_divergence_exits_1_with_a_diverged_summary(tmp_path, capsys):
+    options = ["algo=ddpg", f"env={CUSTOM}CustomPoint-v0", "frames=300", "batch_size=16", "learning_starts=0"]
+    options += ["critic_lr=1e30", "actor_lr=1e30", "test_episodes=1", "progress_bar=false", f"log_dir={tmp_path}"]
+    rc = main(["train", *options])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and len(err.splitlines()) == 1 and err.startswith("error: RL loss is NaN at update ")
+    (run,) = tmp_path.iterdir()
+    assert json.loads((run / "summary.json").read_text())["status"] == "diverged"
+
+
+def test_an_existing_run_folder_is_never_reused(tmp_path, monkeypatch):
+    from torchrl_sc.cli import _run_dir
+    from torchrl_sc.configs.train import TrainConfig
+
+    monkeypatch.setattr("time.strftime", lambda fmt: "20260101-000000")
+    cfg = TrainConfig(env=CUSTOM + "CustomPoint-v0", log_dir=str(tmp_path))
+    name, first = _run_dir(cfg)
+    assert name == "tests._custom_env-CustomPoint-v0__serl-i__0__20260101-000000"  # no ':' in a folder name
+    first.mkdir()
+    (first / "summary.json").write_text("{}")
+    _, second = _run_dir(cfg)
+    assert second.name == name + "-2" and not second.exists()
+    assert (first / "summary.json").read_text() == "{}"
