@@ -107,7 +107,7 @@ def test_a_truncated_checkpoint_is_a_one_line_error(tmp_path, capsys):
     victim = max(payloads, key=lambda p: p.stat().st_size)
     victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
     before = sorted(p.name for p in run_dir.iterdir())
-    with pytest.raises(CheckpointError, match="cannot be loaded"):
+    with pytest.raises(CheckpointError, match="is damaged"):
         cli.train(resume=run_dir)
     assert cli.main(["train", f"resume={run_dir}"]) == 2
     err = capsys.readouterr().err.strip().splitlines()

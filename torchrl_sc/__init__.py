@@ -35,6 +35,7 @@ from torchrl_sc.evolution.cem import SepCEM
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult
 from torchrl_sc.evolution.pderl import PDERLGeneticAlgorithm, distillation_crossover, proximal_mutation
 from torchrl_sc.export import ModelFileError, load_actor, load_spec, save_actor, save_population_member
+from torchrl_sc.faults import EnvStepError, LossCheckHook, NonFiniteRewardError, TrainingDivergedError, TrainingFault
 from torchrl_sc.fitness.critic import CriticFitness
 from torchrl_sc.fitness.episodes import EpisodeFitness
 from torchrl_sc.fitness.rank import spearman
@@ -75,6 +76,7 @@ __all__ = [
     "DDPGAgent",
     "DDPGOptimizationStepper",
     "ERLGeneticAlgorithm",
+    "EnvStepError",
     "EpisodeFitness",
     "EvalError",
     "EvaluationResult",
@@ -89,7 +91,9 @@ __all__ = [
     "GeneticMemory",
     "HybridTrainer",
     "IndividualControl",
+    "LossCheckHook",
     "ModelFileError",
+    "NonFiniteRewardError",
     "OUNoise",
     "PDERLGeneticAlgorithm",
     "Population",
@@ -105,6 +109,8 @@ __all__ = [
     "TD3Stepper",
     "TestEpisodesHook",
     "TrainConfig",
+    "TrainingDivergedError",
+    "TrainingFault",
     "TwoStreamCritic",
     "backward_flops",
     "build_trainer",

@@ -21,6 +21,8 @@ mid-write included, leaves the previous complete checkpoint.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import os
 import re
@@ -45,9 +47,11 @@ __all__ = [
     "ResumableCSVLogger",
     "checkpoint_tensors",
     "latest_checkpoint",
+    "verify_checkpoint",
 ]
 
 CHECKPOINT_DIR = "checkpoints"
+CHECKSUMS = "checksums.json"
 _SCHEDULE = re.compile(r"^\s*(?:(\d+(?:\.\d*)?|\.\d+)\s*(min|gen)|off)\s*$")
 
 
@@ -71,20 +75,65 @@ def _fsync(path: Path) -> None:
         os.close(fd)
 
 
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def verify_checkpoint(path: str | Path) -> Path:
+    """Check a checkpoint against the sizes and SHA-256 sums written with it, before any
+    work; returns the path.
+
+    Raises:
+        CheckpointError: a file is missing, truncated or altered (one line naming it).
+
+    Examples:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     path = DurableCheckpoint(net=torch.nn.Linear(2, 1)).save(f"{tmp}/ckpt")
+        ...     _ = verify_checkpoint(path)
+        ...     _ = (path / "manifest.json").write_text("{}")
+        ...     try:
+        ...         verify_checkpoint(path)
+        ...     except CheckpointError as err:
+        ...         "manifest.json" in str(err)
+        True
+    """
+    root = Path(path)
+    try:
+        sums = json.loads((root / CHECKSUMS).read_text())
+    except (OSError, ValueError):
+        raise CheckpointError(f"resume: {root} is not a complete checkpoint (no readable {CHECKSUMS})") from None
+    for name, (size, digest) in sums.items():
+        file = root / name
+        if not file.is_file():
+            raise CheckpointError(f"resume: {root} is damaged ({name} is missing)")
+        if file.stat().st_size != size:
+            raise CheckpointError(f"resume: {root} is damaged ({name}: {file.stat().st_size} bytes, {size} written)")
+        if _sha256(file) != digest:
+            raise CheckpointError(f"resume: {root} is damaged ({name} differs from what was written)")
+    return root
+
+
 class DurableCheckpoint(Checkpoint):
-    """:class:`torchrl.checkpoint.Checkpoint` whose saves survive a crash or power loss.
+    """:class:`torchrl.checkpoint.Checkpoint` whose saves survive a crash or power loss,
+    and whose damage is detected before use.
 
     TorchRL stages a save in a hidden folder and renames it into place; this subclass
-    has it stage into a hidden folder of its own, fsyncs every file and folder of it, renames
-    it into place and fsyncs the parent, so the rename is durable and a reader never sees a
-    partial checkpoint under the final name. Loading is TorchRL's.
+    has it stage into a hidden folder of its own, records every file's size and SHA-256
+    (``checksums.json``, checked by :func:`verify_checkpoint`), fsyncs every file and folder
+    of it, renames it into place and fsyncs the parent, so the rename is durable and a
+    reader never sees a partial checkpoint under the final name. Loading is TorchRL's.
 
     Examples:
         >>> import tempfile, torch
         >>> with tempfile.TemporaryDirectory() as tmp:
         ...     path = DurableCheckpoint(net=torch.nn.Linear(2, 1)).save(f"{tmp}/ckpt")
-        ...     sorted(p.name for p in Path(tmp).iterdir())
-        ['ckpt']
+        ...     sorted(p.name for p in Path(tmp).iterdir()), (path / "checksums.json").is_file()
+        (['ckpt'], True)
     """
 
     def save(self, path: str | Path, **kwargs: Any) -> Path:  # type: ignore[override]
@@ -93,6 +142,12 @@ class DurableCheckpoint(Checkpoint):
         staged = destination.parent / f".{destination.name}.durable-{uuid.uuid4().hex}"
         try:
             super().save(staged, **kwargs)
+            sums = {
+                str(f.relative_to(staged)): [f.stat().st_size, _sha256(f)]
+                for f in sorted(staged.rglob("*"))
+                if f.is_file()
+            }
+            (staged / CHECKSUMS).write_text(json.dumps(sums, indent=1))
             for root, _dirs, files in os.walk(staged):
                 for name in files:
                     _fsync(Path(root) / name)
@@ -252,10 +307,11 @@ class CheckpointSchedule:
 
 
 def latest_checkpoint(run_dir: str | Path) -> Path:
-    """The newest complete checkpoint of a run folder.
+    """The newest checkpoint of a run folder, verified (:func:`verify_checkpoint`).
 
     Raises:
-        CheckpointError: ``run_dir`` is not a folder, or holds no complete checkpoint.
+        CheckpointError: ``run_dir`` is not a folder, holds no checkpoint, or its newest is
+            damaged (the message names an older complete one, if there is one).
 
     Examples:
         >>> import tempfile
@@ -270,10 +326,25 @@ def latest_checkpoint(run_dir: str | Path) -> Path:
     if not run.is_dir():
         raise CheckpointError(f"resume: {run_dir} is not a folder")
     folder = run / CHECKPOINT_DIR
-    latest = CheckpointRotation(folder, keep_last=1).latest() if folder.is_dir() else None
-    if latest is None:
+    found = sorted(
+        (int(m.group(1)), p)
+        for p in (folder.iterdir() if folder.is_dir() else ())
+        if p.is_dir() and (m := re.fullmatch(r"checkpoint-(\d+)", p.name))
+    )
+    if not found:
         raise CheckpointError(f"resume: {run_dir} has no checkpoint (no {CHECKPOINT_DIR}/checkpoint-* folder)")
-    return latest
+    try:
+        return verify_checkpoint(found[-1][1])
+    except CheckpointError as err:
+        for _step, older in reversed(found[:-1]):
+            try:
+                verify_checkpoint(older)
+            except CheckpointError:
+                continue
+            raise CheckpointError(
+                f"{err}; the previous one, {older.name}, is complete: move the damaged folder away to resume from it"
+            ) from None
+        raise
 
 
 def checkpoint_tensors(path: str | Path) -> dict[str, torch.Tensor]:

@@ -11,6 +11,7 @@ a short ERL run on Hopper-v5.
 
 from __future__ import annotations
 
+import difflib
 import json
 import os
 import platform
@@ -21,8 +22,9 @@ from typing import Any
 
 from torchrl_sc.configs.overrides import parse_overrides
 from torchrl_sc.configs.train import ALGOS, ConfigError, TrainConfig
+from torchrl_sc.faults import TrainingFault, one_line
 
-__all__ = ["eval_command", "main", "summarize", "train"]
+__all__ = ["error_exit", "eval_command", "main", "summarize", "train"]
 
 USAGE = (
     "usage: torchrl-sc train [key=value ...] | torchrl-sc eval RUN_DIR [key=value ...]"
@@ -116,8 +118,10 @@ def _make_logger(cfg: TrainConfig, run_name: str) -> Any:
 
 
 def _run_dir(cfg: TrainConfig) -> tuple[str, Path]:
+    """A new run folder name: an existing folder is never reused (a ``-2``, ``-3`` ... suffix)."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    base = f"{cfg.env}__{cfg.algo}__{cfg.seed}__{stamp}"
+    env = cfg.env.replace(":", "-").replace("/", "-")  # module:EnvId, namespace/EnvId
+    base = f"{env}__{cfg.algo}__{cfg.seed}__{stamp}"
     name, k = base, 1
     while (Path(cfg.log_dir) / name).exists():
         k += 1
@@ -132,9 +136,32 @@ TIMING_KEYS = ("wall_time_s", "frames_per_s", "time_s", "time_share", "untimed_s
 EXIT_CODES = {"completed": 0, "failed": 1, "SIGINT": 130, "SIGTERM": 143}
 
 
+def error_exit(err: BaseException) -> tuple[int, str] | None:
+    """The exit code and the one-line message of an error that ends ``torchrl-sc``:
+    bad input (:class:`~torchrl_sc.configs.options.ConfigError`, raised before anything
+    is written; :class:`~torchrl_sc.checkpoint.CheckpointError`: a bad resume folder) exits 2, a fault during training
+    (:class:`~torchrl_sc.faults.TrainingFault`: an env failed, the RL agent diverged)
+    exits 1; ``None`` for anything else (a bug: its traceback is kept).
+
+    Examples:
+        >>> error_exit(ConfigError("frames: must be an integer > 0, got -5"))
+        (2, 'error: frames: must be an integer > 0, got -5')
+        >>> error_exit(KeyError("x")) is None
+        True
+    """
+    from torchrl_sc.checkpoint import CheckpointError
+
+    if isinstance(err, (ConfigError, CheckpointError)):
+        return 2, f"error: {one_line(err, 2000)}"
+    if isinstance(err, TrainingFault):
+        return 1, f"error: {one_line(err, 2000)}"
+    return None
+
+
 def summarize(trainer: Any, wall_time: float) -> dict[str, Any]:
-    """The end-of-run summary of a :class:`~torchrl_sc.trainers.hybrid.HybridTrainer`
-    (``wall_time``: seconds the run took, all sessions together)."""
+    """The summary of a :class:`~torchrl_sc.trainers.hybrid.HybridTrainer`, at the end of
+    its run or in the middle of it (what it has done so far; ``wall_time``: seconds the run
+    took, all sessions together)."""
     st = trainer.state
     hist = trainer.test_hook.history
     timings = {k: round(v, 3) for k, v in st.timings.items()}
@@ -209,7 +236,12 @@ def train(cfg: TrainConfig | None = None, *, resume: str | Path | None = None) -
     cfg = cfg.validate().resolved()
     if resume is None:
         run_name, run_dir = _run_dir(cfg)
-        run_dir.mkdir(parents=True)
+        try:
+            run_dir.mkdir(parents=True)  # never exist_ok: a run folder is never overwritten
+        except OSError as err:
+            raise ConfigError(
+                f"log_dir: cannot create the run folder {str(run_dir)!r}: {err.strerror or err}"
+            ) from None
         (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     run_name = run_dir.name
     if cfg.logger == "csv":
@@ -219,21 +251,26 @@ def train(cfg: TrainConfig | None = None, *, resume: str | Path | None = None) -
     trainer = make_trainer(cfg, logger=logger, run_dir=run_dir)
     if resume is not None:
         trainer.load_from_file(latest_checkpoint(run_dir))
-    status, signal_name = "completed", None
+    status, signal_name, error = "completed", None, None
     with trainer.stop_on_signal() as stop:
         try:
             trainer.train()
         except KeyboardInterrupt:  # a second signal: stopped at once, the last checkpoint stays
             status = "interrupted"
+        except TrainingFault as err:  # an env failed / the RL agent diverged: keep what was done
+            status, error = err.status, one_line(err, 2000)
+            fault = err
         if stop.requested:
             status, signal_name = "interrupted", stop.signal_name
-    summary = summarize(trainer, trainer.log_hook.elapsed())
-    summary["status"] = status
+    summary = {"status": status, **({"error": error} if error else {})}
+    summary |= summarize(trainer, trainer.log_hook.elapsed())
     if signal_name is not None:
         summary["signal"] = signal_name
     if trainer.checkpointer is not None and trainer.checkpointer.last_path is not None:
         summary["checkpoint"] = str(trainer.checkpointer.last_path.relative_to(run_dir))
-    write_summary(run_dir, summary)
+    write_summary(run_dir, summary)  # the checkpoint is the last good one: no new one after a fault
+    if error is not None:
+        raise fault
     summary["run_dir"] = str(run_dir)
     summary["python"] = platform.python_version()
     return summary
@@ -277,7 +314,8 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         return eval_command(rest)
     if command != "train":
-        print(f"error: unknown command {command!r}; {USAGE}", file=sys.stderr)
+        hint = " (did you mean 'train'?)" if difflib.get_close_matches(command, ["train"], n=1) else ""
+        print(f"error: unknown command {command!r}{hint}; {USAGE}", file=sys.stderr)
         return 2
     if any(a in ("-h", "--help") for a in rest):
         print(_help())
@@ -285,8 +323,6 @@ def main(argv: list[str] | None = None) -> int:
     if not rest:
         print("demo job: " + " ".join(DEMO_JOB) + "  (give any option for the paper presets)")
     rest = job_overrides(rest)
-    from torchrl_sc.checkpoint import CheckpointError
-
     resume = [a.split("=", 1)[1] for a in rest if a.split("=", 1)[0].strip() == "resume"]
     try:
         if resume:
@@ -297,14 +333,13 @@ def main(argv: list[str] | None = None) -> int:
             cfg = None
         else:
             cfg = parse_overrides(rest).validate()
-    except (ConfigError, CheckpointError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    try:
         summary = train(cfg, resume=resume[0] if resume else None)
-    except CheckpointError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    except Exception as err:
+        code_line = error_exit(err)
+        if code_line is None:
+            raise
+        print(code_line[1], file=sys.stderr)
+        return code_line[0]
     _print_summary(summary)
     if summary["status"] == "interrupted":
         print(

@@ -114,13 +114,14 @@ def _env_info(env_id: str) -> tuple[int, int, tuple[float, ...], tuple[float, ..
     from torchrl_sc.envs.batched import check_env_id
 
     obs_dim, action_dim = check_env_id(env_id)
-    env = gym.make(env_id)
+    env = gym.make(env_id)  # gym.make imports a module:EnvId's module, gym.spec does not
     try:
         low = tuple(float(v) for v in env.action_space.low.reshape(-1))
         high = tuple(float(v) for v in env.action_space.high.reshape(-1))
+        steps = env.spec.max_episode_steps if env.spec is not None else None
     finally:
         env.close()
-    return obs_dim, action_dim, low, high, gym.spec(env_id).max_episode_steps
+    return obs_dim, action_dim, low, high, steps
 
 
 def _versions() -> dict[str, str]:
