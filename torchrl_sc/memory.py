@@ -8,6 +8,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from torchrl_sc import devices
+
 __all__ = ["GeneticMemory"]
 
 
@@ -27,6 +29,11 @@ class GeneticMemory:
         capacity: states per individual (Table 2: 8,000).
         obs_dim: observation size.
 
+    Keyword Args:
+        dtype: the states' dtype.
+        device: where the states live (default CPU); states pushed from elsewhere are
+            moved here, and draws (:meth:`sample`) land here whatever the generator's device.
+
     Examples:
         >>> mem = GeneticMemory(2, capacity=4, obs_dim=1)
         >>> mem.push(torch.tensor([0, 1, 0]), torch.tensor([[1.0], [2.0], [3.0]]))
@@ -34,12 +41,30 @@ class GeneticMemory:
         ([2, 1], [1.0, 3.0])
     """
 
-    def __init__(self, n: int, capacity: int, obs_dim: int, *, dtype: torch.dtype = torch.float32) -> None:
+    def __init__(
+        self,
+        n: int,
+        capacity: int,
+        obs_dim: int,
+        *,
+        dtype: torch.dtype = torch.float32,
+        device: torch.device | str | None = None,
+    ) -> None:
         if not isinstance(capacity, int) or capacity < 1:
             raise ValueError(f"capacity must be an integer >= 1, got {capacity!r}")
-        self.states = torch.zeros(n, capacity, obs_dim, dtype=dtype)
-        self.count = torch.zeros(n, dtype=torch.long)
+        self.states = torch.zeros(n, capacity, obs_dim, dtype=dtype, device=device)
+        self.count = torch.zeros(n, dtype=torch.long, device=device)
         self._sources: dict[int, GeneticMemory] = {}
+
+    @property
+    def device(self) -> torch.device:
+        """Where the states live."""
+        return self.states.device
+
+    def to(self, device: torch.device | str) -> GeneticMemory:
+        """Move the states (in place) to ``device``; returns ``self``."""
+        self.states, self.count = self.states.to(device), self.count.to(device)
+        return self
 
     @classmethod
     def _wrap(cls, states: torch.Tensor, count: torch.Tensor, sources: dict) -> GeneticMemory:
@@ -80,8 +105,8 @@ class GeneticMemory:
         states, count = source.states, source.count
         if len(source) == 1:
             states, count = states.expand(len(idx), *states.shape[1:]), count.expand(len(idx))
-        self.states[idx] = states.clone()
-        self.count[idx] = count.clone()
+        self.states[idx] = states.to(self.device, copy=True)
+        self.count[idx] = count.to(self.device, copy=True)
 
     def register_source(self, module: nn.Module, memory: GeneticMemory) -> None:
         """Copying ``module`` into the population (:meth:`~torchrl_sc.population.Population.replace`) copies
@@ -98,9 +123,10 @@ class GeneticMemory:
         owner = torch.as_tensor(owner, dtype=torch.long).reshape(-1)
         if owner.numel() != states.shape[0]:
             raise ValueError(f"owner has {owner.numel()} entries for {states.shape[0]} states")
+        owner = owner.to(states.device)
         # one slice per individual present (at most n, bookkeeping only)
         for i in torch.unique(owner).tolist():
-            new = states[owner == i][-self.capacity :].to(self.states.dtype)
+            new = states[owner == i][-self.capacity :].to(self.device, self.states.dtype)
             m = new.shape[0]
             row = self.states[i]
             row[: self.capacity - m] = row[m:].clone()
@@ -122,8 +148,8 @@ class GeneticMemory:
         order first, then the empty slots."""
         rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
         cap = self.capacity
-        keys = torch.rand(len(rows), cap, generator=generator)
-        keys[torch.arange(cap) < (cap - self.count[rows])[:, None]] = 2.0  # empty slots sort last
+        keys = devices.rand((len(rows), cap), generator=generator, device=self.device)
+        keys[torch.arange(cap, device=self.device) < (cap - self.count[rows])[:, None]] = 2.0  # empty slots sort last
         return keys.argsort(1)
 
     def sample(self, rows: torch.Tensor, batch: int, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -138,6 +164,7 @@ class GeneticMemory:
         pick = self.random_order(rows, generator)[:, :batch]
         short = pick < (cap - count)[:, None]
         if short.any():
-            fill = cap - 1 - (torch.randint(0, 2**31 - 1, pick.shape, generator=generator) % count[:, None])
+            draws = devices.randint(2**31 - 1, pick.shape, generator=generator, device=self.device)
+            fill = cap - 1 - (draws % count[:, None])
             pick = torch.where(short, fill, pick)
         return self.states[rows[:, None], pick]

@@ -152,17 +152,30 @@ class Population:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_factory(cls, factory: Callable[[], nn.Module], n: int) -> Population:
+    def from_factory(
+        cls, factory: Callable[[], nn.Module], n: int, *, device: torch.device | str | None = None
+    ) -> Population:
         """Build ``n`` independently initialised individuals from ``factory()``.
 
         Args:
             factory: returns a freshly initialised actor module each call.
             n: population size, ``n >= 1``.
+
+        Keyword Args:
+            device: where the stacked parameters live (default: where ``factory`` puts
+                them). The individuals are initialised where ``factory`` builds them and
+                then moved, so a seed gives the same initial weights on every device.
+
+        Examples:
+            >>> Population.from_factory(lambda: make_actor(3, 1), 2, device="cpu").device
+            device(type='cpu')
         """
         if not isinstance(n, int) or n < 1:
             raise ValueError(f"n must be an integer >= 1, got {n!r}")
         modules = [factory() for _ in range(n)]
         params = TensorDict.from_modules(*[_as_net(m) for m in modules]).data.clone()
+        if device is not None:
+            params = params.to(device)
         return cls(modules[0], params)
 
     @classmethod
@@ -181,6 +194,29 @@ class Population:
     def n(self) -> int:
         """Population size."""
         return len(self)
+
+    @property
+    def device(self) -> torch.device:
+        """Where the stacked parameters live (that of the first leaf).
+
+        Examples:
+            >>> Population.from_factory(lambda: make_actor(3, 1), 2).device
+            device(type='cpu')
+        """
+        return next(iter(self.params.values(True, True))).device
+
+    def to(self, device: torch.device | str) -> Population:
+        """This population (parameters and genetic memory) moved to ``device``, in place;
+        returns ``self``.
+
+        Examples:
+            >>> Population.from_factory(lambda: make_actor(3, 1), 2).to("cpu").device
+            device(type='cpu')
+        """
+        self.params = self.params.to(device)
+        if self.memory is not None:
+            self.memory.to(device)
+        return self
 
     def clone(self) -> Population:
         """A deep copy (parameters and genetic memory copied, template shared)."""
@@ -242,7 +278,7 @@ class Population:
             new = source
         if new.batch_dims == 0 or (new.batch_size[0] == 1 and len(idx) > 1):
             new = new.expand(len(idx))
-        self.params[idx] = new.detach().to(self.params.device)
+        self.params[idx] = new.detach().to(self.device)
         if self.memory is not None:
             self.memory.assign(idx, source_memory)
 
@@ -281,7 +317,7 @@ class Population:
         for key in self._leaf_keys():
             leaf = self.params.get(key)
             size = leaf[0].numel()
-            leaf[rows] = flat[:, offset : offset + size].reshape(len(rows), *leaf.shape[1:]).to(leaf.dtype)
+            leaf[rows] = flat[:, offset : offset + size].reshape(len(rows), *leaf.shape[1:]).to(leaf.device, leaf.dtype)
             offset += size
 
     @property

@@ -278,6 +278,9 @@ class DDPGAgent:
         compile: ``torch.compile`` the update (:class:`DDPGOptimizationStepper`).
         fast: the stepper registered by a fast backend (:mod:`torchrl_sc.backends`):
             ``None`` (default) if one is registered, ``False`` never, ``True`` required.
+        device: where the networks, their targets and the optimiser states live (default
+            CPU). The networks are initialised on the CPU and then moved, so a seed gives
+            the same initial weights on every device; update batches must be there too.
 
     Attributes:
         actor: the RL actor (TensorDictModule ``observation -> action``).
@@ -313,13 +316,17 @@ class DDPGAgent:
         critic_grad_clip: float | None = TABLE2.critic_grad_clip,
         compile: bool = False,
         fast: bool | None = None,
+        device: torch.device | str | None = None,
     ) -> None:
         if critic not in CRITIC_ARCHS:
             raise ValueError(f"critic must be one of {CRITIC_ARCHS}, got {critic!r}")
         stepper_cls = backends.resolve("ddpg_stepper", fast, DDPGOptimizationStepper)
         self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.device = torch.device(device if device is not None else "cpu")
         self.actor: TensorDictModule = make_actor(obs_dim, action_dim, layer_norm=layer_norm, out_scale=0.1)
         self.critic = make_critic(obs_dim, action_dim, arch=critic, hidden=critic_hidden)
+        self.actor.to(self.device)
+        self.critic.to(self.device)
         self.loss = DDPGLoss(self.actor, self.critic, delay_actor=True, delay_value=True)
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
         self.target_updater = stepper_cls.make_target_updater(self.loss, tau)

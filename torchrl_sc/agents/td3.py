@@ -177,6 +177,8 @@ class TD3Agent:
         critic_hidden: critic widths (400, 300) of the ``concat(s, a)`` MLP.
         fast: the stepper registered by a fast backend (:mod:`torchrl_sc.backends`):
             ``None`` (default) if one is registered, ``False`` never, ``True`` required.
+        device: where the networks, their targets, the action spec and the optimiser
+            states live (default CPU); initialised on the CPU, then moved.
 
     Attributes:
         actor, loss (:class:`~torchrl.objectives.TD3Loss`), target_updater, stepper
@@ -209,13 +211,15 @@ class TD3Agent:
         layer_norm: bool = True,
         critic_hidden: Sequence[int] = TABLE2.critic_hidden,
         fast: bool | None = None,
+        device: torch.device | str | None = None,
     ) -> None:
         stepper_cls = backends.resolve("td3_stepper", fast, TD3Stepper)
         self.obs_dim, self.action_dim = obs_dim, action_dim
-        self.actor: TensorDictModule = make_actor(obs_dim, action_dim, layer_norm=layer_norm)
+        self.device = torch.device(device if device is not None else "cpu")
+        self.actor: TensorDictModule = make_actor(obs_dim, action_dim, layer_norm=layer_norm).to(self.device)
         # CEM-RL's critic is the 400-300 MLP on concat(s, a) (its TD3 code), not ERL's two streams
-        critic = make_critic(obs_dim, action_dim, arch="text", hidden=critic_hidden)
-        spec = Bounded(-1.0, 1.0, shape=(action_dim,))
+        critic = make_critic(obs_dim, action_dim, arch="text", hidden=critic_hidden).to(self.device)
+        spec = Bounded(-1.0, 1.0, shape=(action_dim,), device=self.device)
         self.loss = TD3Loss(
             self.actor,
             critic,

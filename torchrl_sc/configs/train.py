@@ -15,6 +15,8 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any, get_args
 
+import torch
+
 from torchrl_sc.configs.options import (
     ALGOS,
     FAMILY,
@@ -29,6 +31,7 @@ from torchrl_sc.configs.options import (
     _f,
 )
 from torchrl_sc.configs.presets import SUPPORTED_ENVS, TABLE2, env_preset
+from torchrl_sc.devices import DEVICE_CHOICES, resolve_device
 
 __all__ = [
     "ALGOS",
@@ -90,6 +93,10 @@ class TrainConfig:
     log_dir: str = _f("runs", "parent folder of the run directory {env}__{algo}__{seed}__{time}")
     progress_bar: bool = _f(True, "show a tqdm progress bar")
     threads: int = _f(1, "torch intra-op threads, >= 1 (1 is fastest for these small networks on 2 cores)")
+    device: str = _f(
+        "cpu",
+        "where the population, RL agent, replay buffer, surrogate and evolution run: cpu, cuda, cuda:N or auto (cuda when available, else cpu); the envs always run on the CPU, one observation/action transfer per step",
+    )
     compile: bool = _f(
         False, "torch.compile the DDPG update (ERL / PDERL families; first update compiles 1-2 min, cached)"
     )
@@ -165,6 +172,11 @@ class TrainConfig:
         need(isinstance(self.log_dir, str) and bool(self.log_dir), "log_dir", "a non-empty path")
         need(isinstance(self.progress_bar, bool), "progress_bar", "true or false")
         need(is_int(self.threads) and self.threads >= 1, "threads", "an integer >= 1")
+        need(isinstance(self.device, str), "device", DEVICE_CHOICES)
+        try:
+            resolve_device(self.device)
+        except ValueError as err:
+            raise ConfigError(str(err)) from None
         need(isinstance(self.compile, bool), "compile", "true or false")
         need(self.fast is None or isinstance(self.fast, bool), "fast", "true, false or None")
         need(isinstance(self.native_kernels, bool), "native_kernels", "true or false")
@@ -245,8 +257,15 @@ class TrainConfig:
                 )
         return self
 
+    @property
+    def torch_device(self) -> torch.device:
+        """:attr:`device` as a :class:`torch.device` (``auto`` resolved:
+        :func:`~torchrl_sc.devices.resolve_device`)."""
+        return resolve_device(self.device)
+
     def resolved(self) -> TrainConfig:
-        """A copy with the env-dependent defaults (Table 3) filled in."""
+        """A copy with the env-dependent defaults (Table 3) filled in and ``device="auto"``
+        resolved to the device it picks (so ``config.json`` records where the run ran)."""
         family = self.family
         preset = env_preset(self.env, "erl" if family == "cem" else family)  # type: ignore[arg-type]
         if family == "cem":
@@ -261,6 +280,7 @@ class TrainConfig:
         )
         return dataclasses.replace(
             self,
+            device=str(resolve_device(self.device)),
             sc=sc,
             cem=cem,
             **shared,

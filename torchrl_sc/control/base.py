@@ -76,6 +76,9 @@ class SurrogateControl(PopulationModule):
             do it): its cost is timed apart (``time/accuracy``, ``sc/accuracy_time``) from
             the control's own surrogate work (``time/surrogate``, ``sc/eval_time``).
         seed: seeds the control's own random stream.
+        device: where the control's random generator draws (the candidates' noise of
+            IC); draws are moved to the population's device either way, so this only
+            saves a transfer (the library trainers pass theirs). Default CPU.
 
     Examples:
         >>> from torchrl_sc import GenerationControl, IndividualControl
@@ -108,6 +111,7 @@ class SurrogateControl(PopulationModule):
         elite_protection: bool = True,
         track_accuracy: bool = True,
         seed: int | None = None,
+        device: torch.device | str | None = None,
     ) -> None:
         if not isinstance(k, int) or isinstance(k, bool) or k < 1:
             raise ValueError(f"sc.k must be an integer >= 1, got {k!r}")
@@ -120,7 +124,7 @@ class SurrogateControl(PopulationModule):
         self.elite_protection = bool(elite_protection)
         self.track_accuracy = bool(track_accuracy)
         self.rng = np.random.default_rng(seed)
-        self.generator = torch.Generator().manual_seed(int(self.rng.integers(2**62)))
+        self.generator = torch.Generator(device=device or "cpu").manual_seed(int(self.rng.integers(2**62)))
         self.surrogate_generations = 0
         self.real_generations = 0
         self.frames_saved = 0.0

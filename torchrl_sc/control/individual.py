@@ -12,6 +12,7 @@ from torch import nn
 
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.control.base import SurrogateControl, population_td
+from torchrl_sc.devices import randn
 from torchrl_sc.fitness.critic import CriticFitness
 from torchrl_sc.population import Population
 from torchrl_sc.registry import attached
@@ -188,7 +189,7 @@ class IndividualControl(SurrogateControl):
             raise ValueError("sc.perturb='linear' needs nn.Linear layers in the actor; use perturb='all'")
         for key in keys:
             leaf = out.params.get(key)
-            leaf.add_(self.sigma * torch.randn(leaf.shape, generator=self.generator))
+            leaf.add_(self.sigma * randn(leaf.shape, generator=self.generator, device=leaf.device))
         return out
 
     def preselect(

@@ -24,6 +24,7 @@ import math
 
 import torch
 
+from torchrl_sc.devices import randn
 from torchrl_sc.evolution.ga import GAResult
 from torchrl_sc.population import Population
 
@@ -52,7 +53,9 @@ class SepCEM:
         gradient_slots: how many of the first samples receive gradient steps in CEM-RL; the
             others come first in :attr:`GAResult.replace_order` (elite protection puts the
             recorded elite there, out of reach of the gradient steps).
-        generator: a :class:`torch.Generator`.
+        generator: a :class:`torch.Generator` (on any device: samples are drawn there and
+            moved to ``device``).
+        device: where the mean, the variances and the samples live (default: ``mu_init``'s).
 
     Examples:
         >>> cem = SepCEM(torch.zeros(3), population_size=4, generator=torch.Generator().manual_seed(0))
@@ -79,8 +82,11 @@ class SepCEM:
         elitism: bool = False,
         gradient_slots: int = 0,
         generator: torch.Generator | None = None,
+        device: torch.device | str | None = None,
     ) -> None:
         mu_init = torch.as_tensor(mu_init, dtype=torch.float64).reshape(-1)
+        if device is not None:
+            mu_init = mu_init.to(device)
         if not isinstance(population_size, int) or population_size < 2:
             raise ValueError(f"population_size must be an integer >= 2, got {population_size!r}")
         parents = population_size // 2 if parents is None else parents
@@ -96,7 +102,8 @@ class SepCEM:
         self.num_params = mu_init.numel()
         self.population_size = population_size
         self.mu = mu_init.clone()
-        self.cov = torch.full((self.num_params,), float(sigma_init), dtype=torch.float64)
+        self.device = mu_init.device
+        self.cov = torch.full((self.num_params,), float(sigma_init), dtype=torch.float64, device=self.device)
         self.damp = float(damp)
         self.damp_limit = float(damp_limit)
         self.tau = float(tau)
@@ -105,7 +112,7 @@ class SepCEM:
         self.elitism = elitism
         self.gradient_slots = gradient_slots
         self.generator = generator
-        w = torch.log((parents + 1) / torch.arange(1, parents + 1, dtype=torch.float64))
+        w = torch.log((parents + 1) / torch.arange(1, parents + 1, dtype=torch.float64, device=self.device))
         self.weights = w / w.sum()
         self.elite: torch.Tensor | None = None
         self.elite_fitness = float("-inf")
@@ -115,10 +122,10 @@ class SepCEM:
         """``[m, num_params]`` samples of the current distribution (antithetic when ``m`` is
         even); does not change the state."""
         if m % 2 == 0 and self.antithetic:
-            half = torch.randn(m // 2, self.num_params, generator=self.generator, dtype=torch.float64)
+            half = randn((m // 2, self.num_params), generator=self.generator, device=self.device, dtype=torch.float64)
             eps = torch.cat([half, -half])
         else:
-            eps = torch.randn(m, self.num_params, generator=self.generator, dtype=torch.float64)
+            eps = randn((m, self.num_params), generator=self.generator, device=self.device, dtype=torch.float64)
         return self.mu + eps * self.cov.sqrt()
 
     def ask(self, m: int | None = None) -> torch.Tensor:
@@ -127,13 +134,14 @@ class SepCEM:
         m = self.population_size if m is None else m
         x = self.sample(m)
         if self.elitism and self.elite is not None:
-            x[-1] = self.elite
+            x[-1] = self.elite.to(self.device)
         return x
 
     def tell(self, solutions: torch.Tensor, fitness: torch.Tensor) -> torch.Tensor:
         """Update ``mu``, ``cov`` and ``damp`` from evaluated ``solutions`` ``[m, P]``;
         returns the indices of the parents, best first."""
-        x = torch.as_tensor(solutions, dtype=torch.float64)
+        x = torch.as_tensor(solutions, dtype=torch.float64).to(self.device)
+        # the ranking is host bookkeeping: the fitness stays where it is given (the CPU)
         f = torch.as_tensor(fitness, dtype=torch.float64).reshape(-1)
         if x.ndim != 2 or x.shape[1] != self.num_params or x.shape[0] != f.numel():
             raise ValueError(f"solutions must be [m, {self.num_params}] with m = len(fitness), got {tuple(x.shape)}")
@@ -190,10 +198,10 @@ class SepCEM:
         }
 
     def load_state_dict(self, state_dict: dict) -> None:
-        self.mu = state_dict["mu"].clone()
-        self.cov = state_dict["cov"].clone()
+        self.mu = state_dict["mu"].to(self.device, copy=True)
+        self.cov = state_dict["cov"].to(self.device, copy=True)
         self.damp = float(state_dict["damp"])
-        self.elite = state_dict["elite"]
+        self.elite = None if state_dict["elite"] is None else state_dict["elite"].to(self.device)
         self.elite_fitness = float(state_dict["elite_fitness"])
         self.generations = int(state_dict["generations"])
         if self.generator is not None and state_dict.get("generator") is not None:

@@ -21,6 +21,7 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.devices import rand, randint, randn, randperm
 from torchrl_sc.population import Population
 
 __all__ = [
@@ -122,11 +123,18 @@ def rl_sync_slot(fitness: torch.Tensor, ga: GAResult | None) -> int:
     return ga.refilled[-1] if ga.refilled else ga.elites[-1]
 
 
-def _randint(high: int, size: tuple[int, ...], generator: torch.Generator | None) -> torch.Tensor:
+def _randint(
+    high: int, size: tuple[int, ...], generator: torch.Generator | None, device: torch.device | None = None
+) -> torch.Tensor:
     # ``fastrand.pcg32bounded(high)`` draws from [0, high); high == 0 means "no draws".
+    # Drawn on the generator's device, returned on ``device`` (default: the generator's).
     if high <= 0:
-        return torch.zeros(size, dtype=torch.long)
-    return torch.randint(high, size, generator=generator)
+        return torch.zeros(size, dtype=torch.long, device=device if device is not None else _gen_device(generator))
+    return randint(high, size, generator=generator, device=device)
+
+
+def _gen_device(generator: torch.Generator | None) -> torch.device:
+    return generator.device if generator is not None else torch.device("cpu")
 
 
 def crossover_rows(a: TensorDictBase, b: TensorDictBase, *, generator: torch.Generator | None = None) -> None:
@@ -141,18 +149,22 @@ def crossover_rows(a: TensorDictBase, b: TensorDictBase, *, generator: torch.Gen
 
     Args:
         a, b: parameter TensorDicts of batch size ``[P]`` (pair ``p`` is ``a[p], b[p]``).
+
+    Keyword Args:
+        generator: the random stream, on any device (the draws are moved to the parameters').
     """
     num_pairs = a.batch_size[0]
     for key in a.keys(True, True):
         wa, wb = a.get(key), b.get(key)
+        dev = wa.device  # the draws are moved to the parameters' device
         rows = wa.shape[1]
         max_events = 2 * rows if wa.ndim >= 3 else rows
-        counts = _randint(max_events, (num_pairs,), generator)
-        event_rows = _randint(rows, (num_pairs, max_events), generator)
-        a_receives = torch.rand((num_pairs, max_events), generator=generator) < 0.5
-        valid = torch.arange(max_events) < counts[:, None]
+        counts = _randint(max_events, (num_pairs,), generator, dev)
+        event_rows = _randint(rows, (num_pairs, max_events), generator, dev)
+        a_receives = rand((num_pairs, max_events), generator=generator, device=dev) < 0.5
+        valid = torch.arange(max_events, device=dev) < counts[:, None]
         # hit[p, e, r]: event e of pair p is valid and touches row r
-        hit = valid[..., None] & (event_rows[..., None] == torch.arange(rows))
+        hit = valid[..., None] & (event_rows[..., None] == torch.arange(rows, device=dev))
         touched = hit.any(1)  # [P, R]
         first = hit.to(torch.uint8).argmax(1)  # first event touching each row
         a_first = torch.gather(a_receives, 1, first) & touched
@@ -200,24 +212,25 @@ def ssne_mutate(
         if w.ndim != 3:
             continue
         numel = w[0].numel()
+        dev = w.device  # the draws are moved to the parameters' device
         max_mut = math.ceil(mutation_frac * numel)
-        tensor_prob = torch.rand(n, generator=generator) * 2
-        active = mask & (torch.rand(n, generator=generator) < tensor_prob)
-        counts = _randint(max_mut, (n,), generator)
-        entries = _randint(numel, (n, max_mut), generator)
-        kind = torch.rand((n, max_mut), generator=generator)
-        noise = torch.randn((n, max_mut), generator=generator)
-        valid = active[:, None] & (torch.arange(max_mut) < counts[:, None])
+        tensor_prob = rand(n, generator=generator, device=dev) * 2
+        active = mask.to(dev) & (rand(n, generator=generator, device=dev) < tensor_prob)
+        counts = _randint(max_mut, (n,), generator, dev)
+        entries = _randint(numel, (n, max_mut), generator, dev)
+        kind = rand((n, max_mut), generator=generator, device=dev)
+        noise = randn((n, max_mut), generator=generator, device=dev)
+        valid = active[:, None] & (torch.arange(max_mut, device=dev) < counts[:, None])
         if not valid.any():
             continue
-        flat_index = (torch.arange(n)[:, None] * numel + entries)[valid]
+        flat_index = (torch.arange(n, device=dev)[:, None] * numel + entries)[valid]
         kind, noise = kind[valid], noise[valid]
         # occurrence rank of each draw among draws of the same entry (draw order kept)
         order = torch.sort(flat_index, stable=True).indices
         sorted_idx = flat_index[order]
         new_group = torch.ones_like(sorted_idx, dtype=torch.bool)
         new_group[1:] = sorted_idx[1:] != sorted_idx[:-1]
-        pos = torch.arange(len(sorted_idx))
+        pos = torch.arange(len(sorted_idx), device=dev)
         group_start = torch.cummax(torch.where(new_group, pos, 0), 0).values
         rank = torch.empty_like(pos)
         rank[order] = pos - group_start
@@ -252,7 +265,9 @@ class ERLGeneticAlgorithm:
         crossover_prob: probability that a pair of selected individuals is crossed over
             (ERL's ``crossover_prob``; 0.0 in ERL and SERL).
         mutation_strength: std factor of the normal mutation (Table 2: 0.1).
-        generator: a :class:`torch.Generator` for reproducible steps.
+        generator: a :class:`torch.Generator` for reproducible steps, on any device
+            (best: the population's; selection draws stay on it, mutation and crossover
+            draws are moved to the parameters' device).
 
     Examples:
         >>> from torchrl_sc.population import Population, make_actor
@@ -305,7 +320,7 @@ class ERLGeneticAlgorithm:
         if len(selected) % 2:
             selected.append(self._choice(selected))
         unselected = [i for i in range(n) if i not in selected and i not in elites]
-        perm = torch.randperm(len(unselected), generator=self.generator).tolist()
+        perm = randperm(len(unselected), generator=self.generator).tolist()
         return elites, selected, [unselected[p] for p in perm]
 
     def check(self, population: Population, fitness: torch.Tensor) -> torch.Tensor:
@@ -364,7 +379,7 @@ class ERLGeneticAlgorithm:
         if self.crossover_prob > 0 and len(offspring) >= 2:
             pa, pb = offspring[0::2], offspring[1::2]
             m = min(len(pa), len(pb))
-            do = (torch.rand(m, generator=self.generator) < self.crossover_prob).tolist()
+            do = (rand(m, generator=self.generator) < self.crossover_prob).tolist()
             pa = [p for p, d in zip(pa[:m], do) if d]
             pb = [p for p, d in zip(pb[:m], do) if d]
             if pa:
@@ -374,8 +389,8 @@ class ERLGeneticAlgorithm:
                 params[torch.tensor(pb)] = cb
 
         # Mutate everyone but the new elites.
-        mask = torch.rand(n, generator=self.generator) < self.mutation_prob
-        mask[torch.tensor(elite_slots)] = False
+        mask = rand(n, generator=self.generator) < self.mutation_prob  # on the generator's device
+        mask[torch.tensor(elite_slots, dtype=torch.long, device=mask.device)] = False
         ssne_mutate(
             params,
             mask,

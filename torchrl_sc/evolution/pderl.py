@@ -31,6 +31,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
 from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.devices import rand, randn, randperm
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult
 from torchrl_sc.optim import make_adam, stacked_params
 from torchrl_sc.population import GeneticMemory, Population
@@ -148,10 +149,10 @@ def distillation_crossover(
     # shuffled as PDERL's ``new_agent.buffer.shuffle()``: the child's "newest" states
     # (what its own children inherit) are then a random mix of both parents' states
     K = len(fitter)
-    merged = GeneticMemory(K, mem.capacity, mem.states.shape[-1], dtype=mem.states.dtype)
+    merged = GeneticMemory(K, mem.capacity, mem.states.shape[-1], dtype=mem.states.dtype, device=mem.device)
     for k in range(K):  # K <= n rows of bookkeeping
         part = torch.cat([child_mem.valid(k), child_mem.valid(K + k)])
-        part = part[torch.randperm(len(part), generator=generator)]
+        part = part[randperm(len(part), generator=generator, device=part.device)]
         merged.states[k, merged.capacity - len(part) :] = part
         merged.count[k] = len(part)
     merged._sources = mem._sources
@@ -166,7 +167,7 @@ def distillation_crossover(
     if total == 0:
         return children, DistillationStats(0, float("nan"), float("nan"))
 
-    rows = torch.arange(K)
+    rows = torch.arange(K, device=mem.device)
     # Q-filtered targets of every stored state, computed once (rows and slots without
     # states get targets too; they are never trained on)
     targets = q_filter_targets(population, population.params[a], population.params[b], merged.states, critic)
@@ -178,7 +179,7 @@ def distillation_crossover(
     # iters[k] batches of bs[k] states, a fresh random order at each of its epochs; a
     # child's rows are padded to the widest batch, and the padding is masked out
     perm = merged.random_order(rows, generator)
-    columns = torch.arange(batch)
+    columns = torch.arange(batch, device=mem.device)
     weight = (columns[None, :] < bs[:, None]).to(torch.float32)  # [K, batch]
     for step in range(total):
         active = step < steps
@@ -277,7 +278,7 @@ def proximal_mutation(
     """
     if population.memory is None:
         raise ValueError("proximal_mutation needs a population with a genetic memory")
-    slots = torch.as_tensor(slots, dtype=torch.long).reshape(-1)
+    slots = torch.as_tensor(slots, dtype=torch.long).reshape(-1).to(population.memory.device)
     slots = slots[population.memory.count[slots] > 0]
     if not len(slots):
         return
@@ -288,7 +289,7 @@ def proximal_mutation(
     with torch.no_grad():
         for key in scale.keys(True, True):
             s = scale.get(key)
-            noise = torch.randn(s.shape, generator=generator) * magnitude
+            noise = randn(s.shape, generator=generator, device=s.device) * magnitude
             w = population.params.get(key)
             w[slots] = w[slots] + noise / s
 
@@ -405,8 +406,8 @@ class PDERLGeneticAlgorithm(ERLGeneticAlgorithm):
                 )
                 population.replace(pool, children)
                 self.last_distillation = stats
-        mask = torch.rand(n, generator=self.generator) < self.mutation_prob
-        mask[torch.tensor(elite_slots)] = False
+        mask = rand(n, generator=self.generator) < self.mutation_prob  # on the generator's device
+        mask[torch.tensor(elite_slots, dtype=torch.long, device=mask.device)] = False
         mutated = mask.nonzero().flatten()
         proximal_mutation(
             population,

@@ -36,6 +36,7 @@ from torchrl_sc.fast._build import load
 from torchrl_sc.fast._native_check import self_check
 from torchrl_sc.fast._native_mlp import ACT_CODES as _ACT_CODES
 from torchrl_sc.fast._native_mlp import stacked_mlp_function
+from torchrl_sc.fast._warn import warn_once
 
 __all__ = [
     "available",
@@ -430,7 +431,7 @@ def stacked_mlp(layers: list[tuple], *, pack_once: bool = True) -> Callable[[tor
                 raise ValueError(
                     f"bias and LayerNorm tensors must hold m * out = {m * n} elements, got {tuple(t.shape)}"
                 )
-        if not all(t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous() for t in parts):
+        if not all(_on_cpu(t) and t.dtype == torch.float32 and t.is_contiguous() for t in parts):
             return None
         dims.append(n)
     lib = _library()
@@ -442,12 +443,14 @@ def stacked_mlp(layers: list[tuple], *, pack_once: bool = True) -> Callable[[tor
 def _plain(t: torch.Tensor, dtypes: tuple[torch.dtype, ...]) -> bool:
     """Whether a kernel can read ``t`` directly: a contiguous CPU tensor of one of
     ``dtypes`` that autograd does not need to track."""
-    return (
-        t.device.type == "cpu"
-        and t.dtype in dtypes
-        and t.is_contiguous()
-        and not (t.requires_grad and torch.is_grad_enabled())
-    )
+    return _on_cpu(t) and t.dtype in dtypes and t.is_contiguous() and not (t.requires_grad and torch.is_grad_enabled())
+
+
+def _on_cpu(t: torch.Tensor) -> bool:
+    # the kernels are CPU only: with them on, a tensor elsewhere (CUDA) says so once
+    if t.device.type != "cpu" and enabled():
+        warn_once(f"torchrl_sc.fast: the C kernels run on CPU only; {t.device.type} tensors take the PyTorch ops")
+    return t.device.type == "cpu"
 
 
 def _layout(h: torch.Tensor, bias: torch.Tensor | None) -> tuple[int, int] | None:

@@ -70,6 +70,11 @@ class CriticFitness(PopulationModule):
     ``"fitness"``; :meth:`evaluate` is the same computation on a
     :class:`~torchrl_sc.population.Population`.
 
+    Devices: the computation runs where the population and the critics live (the
+    evaluation memory is read on the replay buffer's device and moved there if it is
+    elsewhere); the fitness ``[n]`` is returned on the CPU, like the real evaluation's:
+    it is ranked by the host-side evolution step and logged.
+
     Args:
         critic: a TensorDict module reading ``observation`` and ``action`` and writing
             ``state_action_value`` (e.g. the DDPG critic), or a sequence of such critics
@@ -190,17 +195,22 @@ class CriticFitness(PopulationModule):
 
         Args:
             population: the actors.
-            states: evaluation states ``[k, obs]`` (default: :meth:`evaluation_memory`).
+            states: evaluation states ``[k, obs]`` (default: :meth:`evaluation_memory`),
+                on any device (moved to the population's).
             replay_buffer: overrides the buffer given at construction.
+
+        Returns:
+            float32 ``[n]`` on the CPU.
         """
         if states is None:
             states = self.evaluation_memory(replay_buffer)
         if states.ndim != 2 or states.shape[0] == 0:
             raise ValueError(f"states must be a non-empty [k, obs] tensor, got {tuple(states.shape)}")
+        states = states.to(population.device)
         if self._fast is not None:
             fitness = self._fast(self, population, states)
             if fitness is not None:
-                return fitness
+                return fitness.cpu()
         n = len(population)
         keys = self.tensor_keys
         total = torch.zeros(n, dtype=torch.float64, device=states.device)
@@ -221,7 +231,7 @@ class CriticFitness(PopulationModule):
                 )
                 values = values.amin(0) if self.twin_reduce == "min" else values.mean(0)
                 total += values.reshape(n, -1).sum(1, dtype=torch.float64)
-        return (total / states.shape[0]).to(torch.float32)
+        return (total / states.shape[0]).to("cpu", torch.float32)
 
 
 def _storage_column(storage, key: str) -> torch.Tensor:

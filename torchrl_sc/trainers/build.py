@@ -25,6 +25,7 @@ from torchrl_sc.agents.td3 import TD3Agent
 from torchrl_sc.collectors.population import GaussianNoise, OUNoise, PopulationCollector
 from torchrl_sc.configs.train import TrainConfig
 from torchrl_sc.control import GenerationControl, IndividualControl
+from torchrl_sc.devices import resolve_device
 from torchrl_sc.envs.batched import check_env_id
 from torchrl_sc.evolution.cem import SepCEM
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm
@@ -167,10 +168,13 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
+    # one device for every tensor built here; the envs stay on the CPU and the collectors
+    # move each step's observations to it and the actions back
+    device = resolve_device(cfg.device)
     obs_dim, action_dim = check_env_id(cfg.env)
     state = GenerationState()
-    evaluator = PopulationCollector(cfg.env, seed=cfg.seed)
-    tester = PopulationCollector(cfg.env, seed=cfg.seed + 1_000_003)
+    evaluator = PopulationCollector(cfg.env, seed=cfg.seed, device=device)
+    tester = PopulationCollector(cfg.env, seed=cfg.seed + 1_000_003, device=device)
     assert cfg.batch_size is not None and cfg.learning_starts is not None
 
     family = FAMILIES[spec.family]
@@ -181,7 +185,7 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
     population = None
     if spec.population:
         population = Population.from_factory(
-            lambda: make_actor(obs_dim, action_dim, layer_norm=cfg.layer_norm), cfg.pop_size
+            lambda: make_actor(obs_dim, action_dim, layer_norm=cfg.layer_norm), cfg.pop_size, device=device
         )
     agent: Any = None
     replay_buffer = None
@@ -192,6 +196,7 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
             gamma=cfg.gamma,
             tau=cfg.tau,
             layer_norm=cfg.layer_norm,
+            device=device,
         )
         if agent_kind == "ddpg":
             agent = DDPGAgent(obs_dim, action_dim, critic=cfg.critic, compile=cfg.compile, **shared)  # type: ignore[arg-type]
@@ -206,13 +211,14 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
             )
         # no buffer-level batch size: every sample names its own (update batches, CEM-RL's
         # actor-step states), so TorchRL does not warn about conflicting sizes
-        replay_buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size))
+        replay_buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size, device=device))
     rl_memory = None
     if population is not None and evolution == "pderl":
-        population.memory = GeneticMemory(cfg.pop_size, cfg.pderl.memory, obs_dim)
+        population.memory = GeneticMemory(cfg.pop_size, cfg.pderl.memory, obs_dim, device=device)
         if agent is not None:
-            rl_memory = GeneticMemory(1, cfg.pderl.memory, obs_dim)
+            rl_memory = GeneticMemory(1, cfg.pderl.memory, obs_dim, device=device)
             population.memory.register_source(agent.actor, rl_memory)
+    # the exploration noise is added on the CPU, to the actions the collector brought back
     noise_gen = torch.Generator().manual_seed(cfg.seed + 7)
     explorer = agent is not None and rl_explores
     noise: Any = None
@@ -260,7 +266,7 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
         # TD3: the stepper moves the targets on its (delayed) actor steps
     mean_policy = None
     if population is not None:
-        gen = torch.Generator().manual_seed(cfg.seed + 3)
+        gen = torch.Generator(device=device).manual_seed(cfg.seed + 3)
         algorithm: Any
         if evolution == "cem":
             algorithm = SepCEM(
@@ -274,6 +280,7 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
                 elitism=cfg.cem.elitism,
                 gradient_slots=int(cfg.cem.grad_actors or 0) if agent is not None else 0,
                 generator=gen,
+                device=device,
             )
             population.set_flat(algorithm.ask(cfg.pop_size).to(torch.float32))
 
@@ -324,11 +331,11 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
     csv_path = trainer.run_dir / "progress.csv" if trainer.run_dir is not None else None
     GenerationLogHook(state, csv_path=csv_path, test_hook=test_hook).register(trainer)
     if spec.control is not None:
-        _make_control(cfg, spec.control).register(trainer)
+        _make_control(cfg, spec.control, device).register(trainer)
     return trainer
 
 
-def _make_control(cfg: TrainConfig, control: Control) -> GenerationControl | IndividualControl:
+def _make_control(cfg: TrainConfig, control: Control, device: torch.device) -> GenerationControl | IndividualControl:
     """GC (``"generation"``) or IC (``"individual"``) configured from ``cfg.sc``."""
     common = dict(
         k=cfg.sc.k,
@@ -336,6 +343,7 @@ def _make_control(cfg: TrainConfig, control: Control) -> GenerationControl | Ind
         elite_protection=cfg.sc.elite_protection,
         track_accuracy=cfg.sc.track_accuracy,
         seed=cfg.seed + 11,
+        device=device,
     )
     if control == "generation":
         return GenerationControl(cfg.sc.x, **common)
