@@ -1,4 +1,4 @@
-"""Shared helpers of the benchmark scripts: machine facts, commit, JSON output."""
+"""Shared helpers of the benchmark scripts: machine facts, commit, device, JSON output."""
 
 from __future__ import annotations
 
@@ -12,6 +12,40 @@ from typing import Any
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
+# the device the script's trainers run on (``use_device``), recorded in the machine info
+_DEVICE: str | None = None
+
+
+def add_device_argument(parser: Any) -> None:
+    """``--device`` (default ``auto``: cuda when present) on an ``argparse`` parser."""
+    parser.add_argument(
+        "--device",
+        default="auto",
+        help="where the trainers' tensors live: cpu, cuda, cuda:N or auto (default: cuda when present, else cpu); "
+        "the envs run on the CPU. Recorded in the JSON's machine info",
+    )
+
+
+def use_device(spec: str) -> str:
+    """Resolve ``--device`` (a one-line error for a bad value), record it for
+    :func:`machine_info` and return it as a string for ``TrainConfig(device=...)``."""
+    from torchrl_sc.devices import resolve_device
+
+    global _DEVICE
+    try:
+        _DEVICE = str(resolve_device(spec))
+    except ValueError as err:
+        raise SystemExit(f"--{err}") from None
+    return _DEVICE
+
+
+def synchronize() -> None:
+    """Wait for the GPU (if the script runs on one) before reading a clock."""
+    import torch
+
+    if _DEVICE is not None and _DEVICE.startswith("cuda"):
+        torch.cuda.synchronize()
+
 
 def machine_info() -> dict[str, Any]:
     import gymnasium
@@ -20,7 +54,9 @@ def machine_info() -> dict[str, Any]:
     import torch
     import torchrl
 
-    return {
+    device = _DEVICE or "cpu"
+    info = {
+        "device": device,
         "platform": platform.platform(),
         "python": platform.python_version(),
         "cpu_count": os.cpu_count(),
@@ -31,6 +67,10 @@ def machine_info() -> dict[str, Any]:
         "gymnasium": gymnasium.__version__,
         "mujoco": mujoco.__version__,
     }
+    if device.startswith("cuda"):
+        info["cuda_device_name"] = torch.cuda.get_device_name(torch.device(device))
+        info["cuda"] = torch.version.cuda
+    return info
 
 
 def commit() -> str:

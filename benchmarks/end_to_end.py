@@ -27,7 +27,7 @@ import sys
 import time
 
 import torch
-from _common import write_result
+from _common import add_device_argument, synchronize, use_device, write_result
 
 from torchrl_sc import TrainConfig, make_trainer
 
@@ -37,8 +37,10 @@ def per_frame_env_seconds(trainer, trials: int, repeats: int = 3) -> float:
     pop = trainer.population
     rates = []
     for _ in range(repeats):
+        synchronize()
         t0 = time.perf_counter()
         res = collector.evaluate(pop, trials, store=True)
+        synchronize()
         rates.append((time.perf_counter() - t0) / max(1, res.frames))
     return statistics.median(rates)
 
@@ -46,18 +48,23 @@ def per_frame_env_seconds(trainer, trials: int, repeats: int = 3) -> float:
 def per_update_seconds(trainer, n: int = 200) -> float:
     rb, agent = trainer.replay_buffer, trainer.agent
     batches = [rb.sample(batch_size=trainer.config.batch_size) for _ in range(n)]
+    synchronize()
     t0 = time.perf_counter()
     for b in batches:
         agent.update(b)
+    synchronize()
     return (time.perf_counter() - t0) / n
 
 
-def run(algo: str, frames: int, seed: int) -> dict:
-    cfg = TrainConfig(algo=algo, env="Hopper-v5", frames=frames, seed=seed, trials=1, progress_bar=False, logger="none")
+def run(algo: str, frames: int, seed: int, device: str = "cpu") -> dict:
+    cfg = TrainConfig(
+        algo=algo, env="Hopper-v5", frames=frames, seed=seed, trials=1, progress_bar=False, logger="none", device=device
+    )
     cfg = cfg.validate().resolved()
     trainer = make_trainer(cfg)
     t0 = time.perf_counter()
     trainer.train()
+    synchronize()
     wall = time.perf_counter() - t0
     st = trainer.state
     timings = dict(st.timings)
@@ -74,6 +81,7 @@ def run(algo: str, frames: int, seed: int) -> dict:
         calls = control.surrogate_calls
         cf = control.critic_fitness
         pop = trainer.population
+        synchronize()
         t = time.perf_counter()
         if algo.endswith("-i"):
             # IC scores population + candidates (2n) and the elite (1) per preselection
@@ -83,9 +91,11 @@ def run(algo: str, frames: int, seed: int) -> dict:
         else:
             cf.evaluate(pop)
             parts["surrogate"] = (time.perf_counter() - t) * calls
+    synchronize()
     t = time.perf_counter()
     pop_copy = trainer.population.clone()
     trainer.evolution.algorithm.step(pop_copy, torch.randn(len(pop_copy)))
+    synchronize()
     parts["evolution"] = (time.perf_counter() - t) * st.generation
     total_parts = sum(parts.values())
     return {
@@ -114,12 +124,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=30_000)
     parser.add_argument("--algos", nargs="+", default=["erl", "serl-g", "serl-i"])
     parser.add_argument("--seed", type=int, default=0)
+    add_device_argument(parser)
     args = parser.parse_args(argv)
+    device = use_device(args.device)
     torch.set_num_threads(1)
     frames = 3_000 if args.quick else args.frames
     rows = {}
     for algo in args.algos:
-        r = run(algo, frames, args.seed)
+        r = run(algo, frames, args.seed, device)
         rows[algo] = r
         print(
             f"{algo}: {r['frames_per_s']:.0f} frames/s, wall {r['wall_s']:.1f}s, parts {r['sum_of_parts_s']:.1f}s, "
@@ -130,6 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     payload = {
         "ratio": head["wall_over_parts"],
         "ratio_definition": f"{head['algo']} wall time / sum of its parts measured alone (target <= 1.1)",
+        "device": device,
         "frames_budget": frames,
         "trials": 1,
         "runs": rows,

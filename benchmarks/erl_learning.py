@@ -18,7 +18,7 @@ import statistics
 import sys
 import time
 
-from _common import write_result
+from _common import add_device_argument, use_device, write_result
 from learning import random_policy_returns
 
 from torchrl_sc import make_erl_trainer
@@ -31,13 +31,15 @@ def main() -> int:
     parser.add_argument("--frames", type=int, default=100_000)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--quick", action="store_true", help="3k frames, one seed")
+    add_device_argument(parser)
     args = parser.parse_args()
+    device = use_device(args.device)
     if args.quick:
         args.frames, args.seeds = 3_000, [0]
 
     runs = []
     for seed in args.seeds:
-        trainer = make_erl_trainer(env=args.env, frames=args.frames, seed=seed, progress_bar=False)
+        trainer = make_erl_trainer(env=args.env, frames=args.frames, seed=seed, progress_bar=False, device=device)
         t0 = time.perf_counter()
         trainer.train()
         summary = summarize(trainer, time.perf_counter() - t0)
@@ -55,6 +57,7 @@ def main() -> int:
         "ratio": statistics.fmean(final) / rand_mean if rand_mean else None,
         "ratio_definition": "mean final ERL champion test return / mean random-policy return",
         "env": args.env,
+        "device": device,
         "frames": args.frames,
         "erl_final_test_return": {"mean": statistics.fmean(final), "std": statistics.pstdev(final), "per_seed": final},
         "erl_final_score": [r["final_score"] for r in runs],

@@ -21,7 +21,7 @@ import sys
 import time
 
 import torch
-from _common import write_result
+from _common import add_device_argument, use_device, write_result
 
 from torchrl_sc import PopulationCollector, TrainConfig, make_trainer
 from torchrl_sc.cli import summarize
@@ -39,8 +39,9 @@ def random_policy_returns(env: str, episodes: int, seed: int) -> list[float]:
     return collector.rollout(act, episodes, store=False).returns.flatten().tolist()
 
 
-def run_one(algo: str, env: str, frames: int, seed: int) -> dict:
-    cfg = TrainConfig(algo=algo, env=env, frames=frames, seed=seed, progress_bar=False).validate().resolved()
+def run_one(algo: str, env: str, frames: int, seed: int, device: str = "cpu") -> dict:
+    cfg = TrainConfig(algo=algo, env=env, frames=frames, seed=seed, progress_bar=False, device=device)
+    cfg = cfg.validate().resolved()
     trainer = make_trainer(cfg)
     t0 = time.perf_counter()
     trainer.train()
@@ -68,7 +69,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--name", default="learning")
     parser.add_argument("--quick", action="store_true", help="3k frames, one seed")
     parser.add_argument("--seed-major", action="store_true", help="run every algo on a seed before the next seed")
+    add_device_argument(parser)
     args = parser.parse_args(argv)
+    args.device = use_device(args.device)
     if args.quick:
         args.frames, args.seeds, args.name = 3_000, [0], args.name + "_quick"
 
@@ -82,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         else [(a, s) for a in args.algos for s in args.seeds]
     )
     for algo, seed in order:
-        s = run_one(algo, args.env, args.frames, seed)
+        s = run_one(algo, args.env, args.frames, seed, args.device)
         print(
             f"{algo} seed {seed}: final {s['final_test_return']:.1f} final score {s['final_score']:.1f} "
             f"frames {s['frames']} pop frames {s['pop_frames']} surrogate share {s['surrogate_share']:.2f} "
@@ -118,6 +121,7 @@ def _payload(args: argparse.Namespace, runs: dict[str, list[dict]], rand: list[f
         "ratio": first / rand_mean if rand_mean else None,
         "ratio_definition": f"mean final {next(iter(per_algo))} champion test return / mean random-policy return",
         "env": args.env,
+        "device": args.device,
         "frames": args.frames,
         "seeds": args.seeds,
         "complete": all(len(r) == len(args.seeds) for r in runs.values()),

@@ -59,7 +59,7 @@ from functools import partial
 import gymnasium
 import numpy as np
 import torch
-from _common import write_result
+from _common import add_device_argument, use_device, write_result
 from torchrl.envs import (
     DoubleToFloat,
     EnvBase,
@@ -299,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="2 repeats, fewer calls per repeat")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--device", default="cpu", help="where ours' policy runs: cpu, cuda or auto (cuda if present)")
+    add_device_argument(parser)  # where ours' policy runs (default auto: cuda when present)
     parser.add_argument(
         "--backend",
         choices=("core", "fast", "kernels"),
@@ -313,8 +313,7 @@ def main(argv: list[str] | None = None) -> int:
         import torchrl_sc.fast
 
         torchrl_sc.fast.enable(kernels=args.backend == "kernels")
-    auto = "cuda" if torch.cuda.is_available() else "cpu"
-    device = torch.device(auto if args.device == "auto" else args.device)
+    device = torch.device(use_device(args.device))
     calls = {"Hopper-v5": 20, "HalfCheetah-v5": 2}
     if args.quick:
         args.repeats, calls = 2, {"Hopper-v5": 3, "HalfCheetah-v5": 1}
