@@ -328,7 +328,7 @@ class DDPGAgent:
         self.actor.to(self.device)
         self.critic.to(self.device)
         self.loss = DDPGLoss(self.actor, self.critic, delay_actor=True, delay_value=True)
-        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma, device=self.device)
         self.target_updater = stepper_cls.make_target_updater(self.loss, tau)
         self.actor_optim = stepper_cls.make_optimizer(self.loss.actor_network_params.values(True, True), actor_lr)
         self.critic_optim = stepper_cls.make_optimizer(self.loss.value_network_params.values(True, True), critic_lr)

@@ -231,7 +231,7 @@ class TD3Agent:
             delay_actor=True,
             delay_qvalue=True,
         )
-        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma, device=self.device)
         self.target_updater = stepper_cls.make_target_updater(self.loss, tau)
         self.actor_lr = actor_lr
         self.actor_optim = stepper_cls.make_optimizer(self.loss.actor_network_params.values(True, True), actor_lr)
