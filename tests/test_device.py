@@ -26,7 +26,12 @@ DEVICES = [
     "cpu",
     pytest.param(
         "cuda",
-        marks=[pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")],
+        marks=[
+            pytest.mark.gpu,
+            pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device"),
+            # the fast backend's CPU-only paths say once that they fall back (by design)
+            pytest.mark.filterwarnings(r"ignore:torchrl_sc\.fast. .*CPU only:RuntimeWarning"),
+        ],
     ),
 ]
 
