@@ -331,19 +331,20 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
     csv_path = trainer.run_dir / "progress.csv" if trainer.run_dir is not None else None
     GenerationLogHook(state, csv_path=csv_path, test_hook=test_hook).register(trainer)
     if spec.control is not None:
-        _make_control(cfg, spec.control, device).register(trainer)
+        _make_control(cfg, spec.control).register(trainer)
     return trainer
 
 
-def _make_control(cfg: TrainConfig, control: Control, device: torch.device) -> GenerationControl | IndividualControl:
-    """GC (``"generation"``) or IC (``"individual"``) configured from ``cfg.sc``."""
+def _make_control(cfg: TrainConfig, control: Control) -> GenerationControl | IndividualControl:
+    """GC (``"generation"``) or IC (``"individual"``) configured from ``cfg.sc``, drawing on
+    ``cfg.device``."""
     common = dict(
         k=cfg.sc.k,
         min_real_buffer=cfg.sc.min_real_buffer,
         elite_protection=cfg.sc.elite_protection,
         track_accuracy=cfg.sc.track_accuracy,
         seed=cfg.seed + 11,
-        device=device,
+        device=resolve_device(cfg.device),
     )
     if control == "generation":
         return GenerationControl(cfg.sc.x, **common)
