@@ -18,9 +18,8 @@ import re
 from collections.abc import Sequence
 
 import torch
-from torch import nn
 
-__all__ = ["DEVICE_CHOICES", "module_device", "rand", "randint", "randn", "randperm", "resolve_device"]
+__all__ = ["DEVICE_CHOICES", "rand", "randint", "randn", "randperm", "resolve_device"]
 
 #: what the ``device`` option accepts (``cuda:N``: the N-th GPU)
 DEVICE_CHOICES = "cpu, cuda, cuda:N or auto"
@@ -72,20 +71,6 @@ def resolve_device(device: str | torch.device | None = "auto") -> torch.device:
             f"device: must name a visible GPU, cuda:0 to cuda:{torch.cuda.device_count() - 1}, got {device!r}"
         )
     return out
-
-
-def module_device(module: nn.Module, default: str | torch.device = "cpu") -> torch.device:
-    """The device of ``module``'s first parameter (or buffer), ``default`` without any.
-
-    Examples:
-        >>> module_device(nn.Linear(2, 3))
-        device(type='cpu')
-    """
-    for tensor in module.parameters():
-        return tensor.device
-    for tensor in module.buffers():
-        return tensor.device
-    return torch.device(default)
 
 
 def _draw_device(generator: torch.Generator | None, device: torch.device | str | None) -> torch.device | None:

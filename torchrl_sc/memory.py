@@ -146,7 +146,7 @@ class GeneticMemory:
     def random_order(self, rows: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """``[len(rows), capacity]`` slot indices per row: its valid slots in a random
         order first, then the empty slots."""
-        rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
+        rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1).to(self.device)
         cap = self.capacity
         keys = devices.rand((len(rows), cap), generator=generator, device=self.device)
         keys[torch.arange(cap, device=self.device) < (cap - self.count[rows])[:, None]] = 2.0  # empty slots sort last
@@ -156,7 +156,7 @@ class GeneticMemory:
         """``[len(rows), batch, obs_dim]`` states drawn without replacement from each row's
         valid states (with replacement where a row holds fewer than ``batch``). Rows must
         not be empty."""
-        rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
+        rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1).to(self.device)
         count = self.count[rows]
         if (count == 0).any():
             raise ValueError("cannot sample from an empty genetic memory row")
