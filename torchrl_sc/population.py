@@ -119,8 +119,8 @@ class Population:
         torch.Size([4, 3])
         >>> pop(torch.zeros(4, 7, 11)).shape        # one batch of observations per individual
         torch.Size([4, 7, 3])
-        >>> pop.flat().shape[0]
-        4
+        >>> pop.flat().shape[0], pop.to("cpu").device
+        (4, device(type='cpu'))
     """
 
     def __init__(self, template: nn.Module, params: TensorDictBase) -> None:
@@ -163,12 +163,7 @@ class Population:
 
         Keyword Args:
             device: where the stacked parameters live (default: where ``factory`` puts
-                them). The individuals are initialised where ``factory`` builds them and
-                then moved, so a seed gives the same initial weights on every device.
-
-        Examples:
-            >>> Population.from_factory(lambda: make_actor(3, 1), 2, device="cpu").device
-            device(type='cpu')
+                them); initialised there, then moved: a seed gives the same weights anywhere.
         """
         if not isinstance(n, int) or n < 1:
             raise ValueError(f"n must be an integer >= 1, got {n!r}")
@@ -197,22 +192,11 @@ class Population:
 
     @property
     def device(self) -> torch.device:
-        """Where the stacked parameters live (that of the first leaf).
-
-        Examples:
-            >>> Population.from_factory(lambda: make_actor(3, 1), 2).device
-            device(type='cpu')
-        """
+        """Where the stacked parameters live (that of the first leaf)."""
         return next(iter(self.params.values(True, True))).device
 
     def to(self, device: torch.device | str) -> Population:
-        """This population (parameters and genetic memory) moved to ``device``, in place;
-        returns ``self``.
-
-        Examples:
-            >>> Population.from_factory(lambda: make_actor(3, 1), 2).to("cpu").device
-            device(type='cpu')
-        """
+        """Move the parameters and genetic memory to ``device`` (in place); returns ``self``."""
         self.params = self.params.to(device)
         if self.memory is not None:
             self.memory.to(device)
