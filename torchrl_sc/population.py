@@ -119,8 +119,8 @@ class Population:
         torch.Size([4, 3])
         >>> pop(torch.zeros(4, 7, 11)).shape        # one batch of observations per individual
         torch.Size([4, 7, 3])
-        >>> pop.flat().shape[0]
-        4
+        >>> pop.flat().shape[0], pop.to("cpu").device
+        (4, device(type='cpu'))
     """
 
     def __init__(self, template: nn.Module, params: TensorDictBase) -> None:
@@ -152,17 +152,25 @@ class Population:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_factory(cls, factory: Callable[[], nn.Module], n: int) -> Population:
+    def from_factory(
+        cls, factory: Callable[[], nn.Module], n: int, *, device: torch.device | str | None = None
+    ) -> Population:
         """Build ``n`` independently initialised individuals from ``factory()``.
 
         Args:
             factory: returns a freshly initialised actor module each call.
             n: population size, ``n >= 1``.
+
+        Keyword Args:
+            device: where the stacked parameters live (default: where ``factory`` puts
+                them); initialised there, then moved: a seed gives the same weights anywhere.
         """
         if not isinstance(n, int) or n < 1:
             raise ValueError(f"n must be an integer >= 1, got {n!r}")
         modules = [factory() for _ in range(n)]
         params = TensorDict.from_modules(*[_as_net(m) for m in modules]).data.clone()
+        if device is not None:
+            params = params.to(device)
         return cls(modules[0], params)
 
     @classmethod
@@ -181,6 +189,18 @@ class Population:
     def n(self) -> int:
         """Population size."""
         return len(self)
+
+    @property
+    def device(self) -> torch.device:
+        """Where the stacked parameters live (that of the first leaf)."""
+        return next(iter(self.params.values(True, True))).device
+
+    def to(self, device: torch.device | str) -> Population:
+        """Move the parameters and genetic memory to ``device`` (in place); returns ``self``."""
+        self.params = self.params.to(device)
+        if self.memory is not None:
+            self.memory.to(device)
+        return self
 
     def clone(self) -> Population:
         """A deep copy (parameters and genetic memory copied, template shared)."""
@@ -242,7 +262,7 @@ class Population:
             new = source
         if new.batch_dims == 0 or (new.batch_size[0] == 1 and len(idx) > 1):
             new = new.expand(len(idx))
-        self.params[idx] = new.detach().to(self.params.device)
+        self.params[idx] = new.detach().to(self.device)
         if self.memory is not None:
             self.memory.assign(idx, source_memory)
 
@@ -281,7 +301,7 @@ class Population:
         for key in self._leaf_keys():
             leaf = self.params.get(key)
             size = leaf[0].numel()
-            leaf[rows] = flat[:, offset : offset + size].reshape(len(rows), *leaf.shape[1:]).to(leaf.dtype)
+            leaf[rows] = flat[:, offset : offset + size].reshape(len(rows), *leaf.shape[1:]).to(leaf.device, leaf.dtype)
             offset += size
 
     @property
