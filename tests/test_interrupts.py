@@ -66,7 +66,9 @@ def test_a_signal_stops_at_the_generation_end_with_a_checkpoint(tmp_path, sig, c
 
 
 def _cfg(log_dir: Path, *extra: str):
-    return parse_overrides(["algo=serl-g", "frames=700", f"log_dir={log_dir}", "sc.min_real_buffer=100", *TINY, *extra])
+    return parse_overrides(
+        ["algo=serl-g", "frames=700", f"log_dir={log_dir}", "sc.min_real_buffer=100", "sc.k=1000", *TINY, *extra]
+    )
 
 
 def test_same_seed_same_run(tmp_path):

@@ -15,9 +15,8 @@ An exported actor is two files side by side:
 :func:`load_actor` rebuilds a TorchRL policy (a :class:`~tensordict.nn.TensorDictModule`
 reading ``"observation"`` and writing ``"action"``) from these two files alone. The library's
 trainers write ``champion``, ``rl_actor`` and (CEM family) ``cem_mean`` into the run folder
-through :func:`~torchrl_sc.trainers.export.export_models` (also reachable as
-``torchrl_sc.export.export_models``); :class:`~torchrl_sc.trainers.export.ExportHook` calls
-it when a run ends. Writes are atomic
+through :func:`~torchrl_sc.trainers.export.export_models`, with every checkpoint
+(:class:`~torchrl_sc.trainers.export.ExportHook` does it on a user's own trainer). Writes are atomic
 (a temporary file in the same folder, then :func:`os.replace`), the weights before the spec,
 so a reader never sees a spec without its weights; the checksum catches a spec that was
 paired with other weights.
@@ -454,12 +453,3 @@ def load_actor(
         bounds = _ToBounds(spec["env"]["action_low"], spec["env"]["action_high"])
         policy = TensorDictSequential(actor, TensorDictModule(bounds, in_keys=[key], out_keys=[key]))
     return policy.to(device).eval()
-
-
-def __getattr__(name: str) -> Any:
-    # the trainer side lives in torchrl_sc.trainers.export (it imports this module)
-    if name in ("ExportHook", "export_models"):
-        from torchrl_sc.trainers import export as trainer_export
-
-        return getattr(trainer_export, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -22,7 +22,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_sc.agents.ddpg import DDPGAgent
 from torchrl_sc.agents.td3 import TD3Agent
-from torchrl_sc.checkpoint import CHECKPOINT_DIR, CheckpointHook
+from torchrl_sc.checkpoint import CHECKPOINT_DIR
 from torchrl_sc.collectors.population import GaussianNoise, OUNoise, PopulationCollector
 from torchrl_sc.configs.train import TrainConfig
 from torchrl_sc.control import GenerationControl, IndividualControl
@@ -34,6 +34,7 @@ from torchrl_sc.evolution.pderl import PDERLGeneticAlgorithm
 from torchrl_sc.faults import LossCheckHook
 from torchrl_sc.population import GeneticMemory, Population, make_actor
 from torchrl_sc.trainers.cemrl import CEMRLActorHook, CEMRLCriticStepper
+from torchrl_sc.trainers.checkpointing import CheckpointHook
 from torchrl_sc.trainers.collector import GenerationCollector
 from torchrl_sc.trainers.export import export_models
 from torchrl_sc.trainers.hooks import EvolutionHook, RLSyncHook
@@ -159,7 +160,7 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
     Keyword Args:
         logger: a ``torchrl.record.loggers`` logger (``None``: no metric logger).
         run_dir: folder for ``progress.csv``, ``checkpoints/`` and the exported models
-            (``champion.pt`` ...: :func:`~torchrl_sc.export.export_models`, written with every
+            (``champion.pt`` ...: :func:`~torchrl_sc.trainers.export.export_models`, written with every
             checkpoint); ``None``: no files.
 
     Examples:

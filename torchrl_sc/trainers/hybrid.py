@@ -72,7 +72,7 @@ class HybridTrainer(Trainer):
             (ERL: ``5 * batch_size``).
         logger, progress_bar: as in TorchRL.
 
-    Checkpoints: with a :class:`~torchrl_sc.checkpoint.CheckpointHook` registered (the
+    Checkpoints: with a :class:`~torchrl_sc.trainers.checkpointing.CheckpointHook` registered (the
     builder registers one when given a ``run_dir``), :meth:`train` writes a final
     checkpoint when the loop ends (budget reached or a stop requested, e.g. through
     TorchRL's :meth:`~torchrl.trainers.Trainer.stop_on_signal`), :meth:`save_trainer`
@@ -87,7 +87,7 @@ class HybridTrainer(Trainer):
             log_hook: the :class:`GenerationLogHook`, control: the SC control
             (:class:`~torchrl_sc.control.base.SurrogateControl`), genetic_memory,
             cem_actor_steps: the family hooks; checkpointer: the
-            :class:`~torchrl_sc.checkpoint.CheckpointHook`; each ``None`` until registered.
+            :class:`~torchrl_sc.trainers.checkpointing.CheckpointHook`; each ``None`` until registered.
         updates_done: gradient updates so far; test_frames: frames of test episodes
             (never counted in ``collected_frames``).
 
@@ -157,7 +157,7 @@ class HybridTrainer(Trainer):
 
     def save_trainer(self, force_save: bool = False) -> None:
         """Write a checkpoint now (at a generation boundary) through the registered
-        :class:`~torchrl_sc.checkpoint.CheckpointHook`.
+        :class:`~torchrl_sc.trainers.checkpointing.CheckpointHook`.
 
         Raises:
             RuntimeError: no checkpointer is registered (build the trainer with a
@@ -169,7 +169,8 @@ class HybridTrainer(Trainer):
 
     def load_from_file(self, file: str | Path, **kwargs: Any) -> HybridTrainer:  # type: ignore[override]
         """Restore a checkpoint: a ``checkpoint-*`` folder, or a run folder (its newest)."""
-        from torchrl_sc.checkpoint import CHECKPOINT_DIR, CheckpointHook, latest_checkpoint
+        from torchrl_sc.checkpoint import CHECKPOINT_DIR, latest_checkpoint
+        from torchrl_sc.trainers.checkpointing import CheckpointHook
 
         path = Path(file)
         if (path / CHECKPOINT_DIR).is_dir() or not (path / "manifest.json").exists():
@@ -204,10 +205,10 @@ class PrefetchReplayBufferTrainer(ReplayBufferTrainer):
     """TorchRL's :class:`~torchrl.trainers.ReplayBufferTrainer`, drawing ``prefetch``
     update batches per call to the buffer's ``sample``.
 
-    One ``sample`` of a ``TensorDictReplayBuffer`` costs ~0.5 ms of bookkeeping on the
-    reference CPU whatever its size, about as much as a tenth of a DDPG update; drawing
-    ``prefetch * batch_size`` rows at once and handing them out as ``[batch_size]`` views
-    costs ~0.1 ms per batch. With the buffer's uniform ``RandomSampler`` (sampling with
+    Each ``sample`` of a ``TensorDictReplayBuffer`` pays a fixed bookkeeping cost whatever
+    its size (measured in ``docs/performance.md``); drawing ``prefetch * batch_size`` rows at
+    once and handing them out as ``[batch_size]`` views pays it once per ``prefetch``
+    batches. With the buffer's uniform ``RandomSampler`` (sampling with
     replacement) and the buffer unchanged between the updates of a generation, that is
     the same distribution as one call per update; the prefetched rows are dropped whenever
     the buffer is extended. Any other sampler (prioritized, slice ...) or a buffer
