@@ -16,6 +16,7 @@ fast = pytest.importorskip("torchrl_sc.fast")
 from _helpers import randomize_layer_norm, replay_batch
 
 from torchrl_sc.agents.ddpg import DDPGAgent, TwoStreamCritic, make_critic
+from torchrl_sc.fast import _native_lib as native_lib
 from torchrl_sc.fast import native
 from torchrl_sc.fast.kernel import MLPKernel
 from torchrl_sc.fast.surrogate import shared_prefix_forward
@@ -222,7 +223,7 @@ def test_bias_elu_linear_with_a_layer_norm_and_a_repeated_bias(dtype, use_native
     if use_native and not native.available():
         pytest.skip("no C compiler on this machine")
     if not use_native:
-        monkeypatch.setitem(native._state, "lib", None)
+        monkeypatch.setitem(native_lib._state, "lib", None)
     h = (torch.randn(3 * 13, 300) * 2 + 0.5).to(dtype)  # 300 = 18 * 16 + 12: the remainder loop too
     base = torch.randn(13, 300)  # one row per state, repeated over 3 actors
     norm = (torch.randn(300), torch.randn(300), 1e-5)

@@ -16,6 +16,7 @@ from tensordict import TensorDict
 fast = pytest.importorskip("torchrl_sc.fast")
 
 from torchrl_sc.agents.ddpg import make_critic
+from torchrl_sc.fast import _native_lib as native_lib
 from torchrl_sc.fast import native
 from torchrl_sc.fast.kernel import MLPKernel
 from torchrl_sc.fitness.critic import CriticFitness
@@ -99,7 +100,7 @@ def test_fallback_gives_the_native_result(layout, monkeypatch):
     h_t = h.transpose(-1, -2).contiguous().transpose(-1, -2)
     native.bias_elu_(h_t, bias)
     assert _rel_err(h_t, expected) < 2e-7
-    monkeypatch.setitem(native._state, "lib", None)  # as if no compiler were found
+    monkeypatch.setitem(native_lib._state, "lib", None)  # as if no compiler were found
     h2 = h.clone()
     native.bias_elu_(h2, bias)
     assert _rel_err(h2, expected) < 2e-7
@@ -118,8 +119,8 @@ def test_a_library_that_fails_its_self_check_is_not_used(monkeypatch):
         def __getattr__(self, name):
             return lambda *args: None
 
-    monkeypatch.setattr(native, "_state", {"enabled": True})
-    monkeypatch.setattr(native, "load", lambda: Wrong())
+    monkeypatch.setattr(native_lib, "_state", {"enabled": True})
+    monkeypatch.setattr(native_lib, "load", lambda: Wrong())
     with pytest.warns(RuntimeWarning, match="self-check failed"):
         assert native.available() is False
     h = torch.tensor([[-1.0, 2.0]])
@@ -127,12 +128,18 @@ def test_a_library_that_fails_its_self_check_is_not_used(monkeypatch):
     assert torch.allclose(h, F.elu(torch.tensor([[-1.0, 2.0]])))
 
 
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
 def _run(code: str, env: dict) -> subprocess.CompletedProcess:
+    """``code`` in a fresh interpreter on this checkout's ``torchrl_sc`` (the tests run in a
+    temporary folder, where ``import torchrl_sc`` would find the installed copy)."""
+    path = os.pathsep.join(p for p in (_ROOT, os.environ.get("PYTHONPATH", "")) if p)
     return subprocess.run(
         [sys.executable, "-c", textwrap.dedent(code)],
         capture_output=True,
         text=True,
-        env={**os.environ, **env},
+        env={**os.environ, "PYTHONPATH": path, **env},
         timeout=120,
     )
 
@@ -213,7 +220,7 @@ def test_surrogate_is_the_same_with_and_without_the_native_kernel(dtype, arch, m
     states = torch.randn(700, 11)
     fitness = CriticFitness(critic, k=700, chunk_size=128, dtype=dtype, fast=True)
     with_native = fitness.evaluate(pop, states=states)
-    monkeypatch.setitem(native._state, "lib", None)
+    monkeypatch.setitem(native_lib._state, "lib", None)
     without = fitness.evaluate(pop, states=states)
     tol = 1e-6 if dtype is None else 2e-2
     assert torch.allclose(with_native, without, atol=tol, rtol=0)
@@ -232,7 +239,7 @@ def test_update_kernel_forward_is_the_same_with_and_without_the_native_kernel(ar
     x = torch.randn(256, 14)
     out, cache = kernel.forward(weights, x)
     out2, _ = kernel.forward(stacked, x)
-    monkeypatch.setitem(native._state, "lib", None)
+    monkeypatch.setitem(native_lib._state, "lib", None)
     ref, ref_cache = kernel.forward(weights, x)
     ref2, _ = kernel.forward(stacked, x)
     assert torch.allclose(out, ref, atol=1e-6) and torch.allclose(out2, ref2, atol=1e-6)
@@ -274,7 +281,7 @@ def test_population_forward_is_the_same_with_and_without_the_native_kernels(monk
     shared, each = torch.randn(33, 11), torch.randn(5, 7, 11)
     with torch.no_grad():
         fast = pop(shared, per_individual=False), pop(each), pop.batched_policy()(each)
-    monkeypatch.setitem(native._state, "lib", None)
+    monkeypatch.setitem(native_lib._state, "lib", None)
     with torch.no_grad():
         slow = pop(shared, per_individual=False), pop(each), pop.batched_policy()(each)
     for a, b in zip(fast, slow):
@@ -302,7 +309,7 @@ def test_bias_elu_linear_is_elu_then_the_one_output_layer(dtype, use_native, mon
     if use_native and not native.available():
         pytest.skip("no C compiler on this machine")
     if not use_native:
-        monkeypatch.setitem(native._state, "lib", None)
+        monkeypatch.setitem(native_lib._state, "lib", None)
     h = (torch.randn(37, 300) * 2).to(dtype)  # 300 = 18 * 16 + 12: the remainder loop too
     bias, weight, out_bias = torch.randn(300).to(dtype), torch.randn(1, 300).to(dtype), torch.randn(1).to(dtype)
     before = h.clone()
@@ -420,7 +427,7 @@ def test_first_layer_is_the_shared_part_plus_the_small_product(dtype, activation
     if use_native and not native.available():
         pytest.skip("no C compiler on this machine")
     if not use_native:
-        monkeypatch.setitem(native._state, "lib", None)
+        monkeypatch.setitem(native_lib._state, "lib", None)
     base, x, wx = torch.randn(6, 37) * 2, torch.randn(18, 3), torch.randn(37, 3)  # 37: a partial vector
     out = torch.empty(18, 37, dtype=dtype)
     native.first_layer(base, x, wx, activation, out)
@@ -441,7 +448,7 @@ def test_narrower_vector_builds_give_the_same_results(flags, tmp_path, monkeypat
     from torchrl_sc.fast import _build
 
     monkeypatch.setattr(_build, "_FLAG_SETS", (["-O3", "-ffp-contract=fast", "-fno-math-errno", *flags],))
-    monkeypatch.setattr(native, "_state", {"enabled": True})
+    monkeypatch.setattr(native_lib, "_state", {"enabled": True})
     assert native.available()  # compiled with these flags, and its self-check passed
     layers = _random_stack(3, (11, 64, 37, 3), (True, True, False), ("tanh", "elu", "tanh"))
     x = torch.randn(3, 21, 11)
@@ -449,3 +456,81 @@ def test_narrower_vector_builds_give_the_same_results(flags, tmp_path, monkeypat
     h, bias, w = torch.randn(9, 300), torch.randn(300), torch.randn(1, 300)
     expected = F.elu(h.double() + bias.double()) @ w.double().t()
     assert (native.bias_elu_linear(h, bias, w, None).double() - expected).abs().max() < 2e-4
+
+
+@pytest.mark.parametrize("cc", ["/bin/false", "no-such-cc", "empty-output"])
+def test_a_failed_compiler_probe_leaves_no_files_warns_once_and_falls_back(cc, tmp_path):
+    if cc == "empty-output":  # "succeeds" without writing a library
+        script = tmp_path / "fake-cc"
+        script.write_text("#!/bin/sh\nexit 0\n")
+        script.chmod(0o755)
+        cc = str(script)
+    elif cc == "no-such-cc":
+        cc = str(tmp_path / "no-such-cc")
+    cache = tmp_path / "cache"
+    proc = _run(
+        """
+        import warnings, torch
+        import torch.nn.functional as F
+        from torchrl_sc.fast import FastPathWarning, native
+        native.set_enabled(True)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            ok = native.available()
+            h = torch.tensor([[-1.0, 2.0]])
+            native.bias_elu_(h, None)
+            native.available()
+        assert torch.allclose(h, F.elu(torch.tensor([[-1.0, 2.0]])))
+        print(ok, len(caught), all(issubclass(w.category, FastPathWarning) for w in caught))
+        """,
+        {"CC": cc, "TORCHRL_SC_CACHE_DIR": str(cache)},
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["False", "1", "True"]
+    assert [p.name for p in cache.iterdir()] == []  # no empty or partial library left behind
+
+
+def _nan_at(t: torch.Tensor, *index) -> torch.Tensor:
+    t = t.clone()
+    t[index] = float("nan")
+    return t
+
+
+@needs_native
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_every_kernel_propagates_nan_as_pytorch_does(dtype):
+    h = _nan_at(torch.randn(4, 40), 1, 3).to(dtype)
+    out = native.bias_elu_(h.clone(), torch.randn(40).to(dtype))
+    assert torch.equal(out.isnan(), h.isnan())
+    q = native.bias_elu_linear(h, None, torch.randn(1, 40), None)
+    assert q.isnan().squeeze(-1).tolist() == [False, True, False, False]
+    q = native.bias_elu_linear(h, None, torch.randn(1, 40), None, layer_norm=(torch.ones(40), torch.zeros(40), 1e-5))
+    assert q.isnan().squeeze(-1).tolist() == [False, True, False, False]
+    base = _nan_at(torch.randn(2, 40), 0, 5)
+    out = native.first_layer(base, torch.randn(6, 3), torch.randn(40, 3), "elu", torch.empty(6, 40, dtype=dtype))
+    assert out.isnan().nonzero().tolist() == [[0, 5], [2, 5], [4, 5]]
+    if dtype == torch.float32:
+        g = _nan_at(torch.randn(2, 3, 40), 1, 2, 7)
+        out = native.layer_norm_tanh(g.clone(), torch.ones(2, 40), torch.zeros(2, 40), 1e-5)
+        assert out.isnan().any(-1).tolist() == [[False] * 3, [False, False, True]]
+        for act in ("elu", "relu", "tanh"):
+            w = _nan_at(torch.randn(2, 5, 4), 0, 1, 2)  # network 0, unit 1
+            f = native.stacked_mlp([(w, torch.randn(2, 5), None, act)])
+            assert torch.equal(
+                f(torch.randn(2, 3, 4)).isnan(),
+                torch.relu(w.sum(-1, keepdim=True)).isnan()[:, None, :, 0].expand(2, 3, 5),
+            ), act
+
+
+@pytest.mark.parametrize("arch", ["authors", "text"])
+def test_a_nan_in_the_critics_first_layer_gives_nan_fitness_with_the_kernels_as_without(arch):
+    pop = Population.from_factory(lambda: make_actor(11, 3), 5)
+    critic = make_critic(11, 3, arch=arch)
+    first = next(m for m in critic.modules() if isinstance(m, torch.nn.Linear))
+    with torch.no_grad():
+        first.weight[0, 0] = float("nan")
+    states = torch.randn(300, 11)
+    core = CriticFitness(critic, k=300, fast=False).evaluate(pop, states=states)
+    kernels = CriticFitness(critic, k=300, chunk_size=128, fast=True).evaluate(pop, states=states)
+    assert core.isnan().all()
+    assert kernels.isnan().all()

@@ -46,6 +46,29 @@ def _cpu_flags() -> str:
     return platform.processor()
 
 
+def _compile(compiler: str, flags: list[str], cache: Path, path: Path) -> str:
+    """Build the library at ``path``; ``""`` or why not. Compiled next to the target and
+    renamed, so concurrent processes never load a half-written file; the temporary file
+    is removed whatever happens (a compiler that fails, is missing or is not executable
+    leaves nothing in the cache)."""
+    fd, tmp = tempfile.mkstemp(prefix=".build-", suffix=".so", dir=cache)
+    os.close(fd)
+    cmd = [compiler, *flags, "-std=c99", "-shared", "-fPIC", str(_SOURCE), "-o", tmp]
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            return f"{' '.join(cmd)}: {proc.stderr.strip()[-300:] or f'exit status {proc.returncode}'}"
+        if os.path.getsize(tmp) == 0:
+            return f"{' '.join(cmd)}: wrote an empty file"
+        os.replace(tmp, path)
+        return ""
+    except OSError as err:  # not found, not executable
+        return f"{' '.join(cmd)}: {err}"
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
 def load() -> ctypes.CDLL:
     """Compile (or find in the cache) and load the library, its functions typed."""
     source = _SOURCE.read_bytes()
@@ -69,17 +92,10 @@ def load() -> ctypes.CDLL:
         ).hexdigest()[:16]
         path = cache / f"activations-{key}.so"
         if not path.exists():
-            # compile next to the target, then rename: concurrent processes never load a
-            # half-written file
-            fd, tmp = tempfile.mkstemp(suffix=".so", dir=cache)
-            os.close(fd)
-            cmd = [compiler, *flags, "-std=c99", "-shared", "-fPIC", str(_SOURCE), "-o", tmp]
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-            if proc.returncode != 0:
-                os.unlink(tmp)
-                errors.append(f"{' '.join(cmd)}: {proc.stderr.strip()[-300:]}")
+            error = _compile(compiler, flags, cache, path)
+            if error:
+                errors.append(error)
                 continue
-            os.replace(tmp, path)
         lib = ctypes.CDLL(str(path))
         if lib.torchrl_sc_abi_version() != ABI_VERSION:
             raise RuntimeError(f"{path} is not this version's library")

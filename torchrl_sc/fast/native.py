@@ -6,7 +6,8 @@ tanh (:func:`layer_norm_tanh`) and whole stacks of small MLPs (:func:`stacked_ml
 PyTorch's CPU ops spend several element-wise passes on what these do in one vectorised
 pass (bias, ``clamp``, ``exp``, ``max`` for a bias + ELU; torch's own ELU goes through a
 slow ``expm1``); ``docs/performance.md`` has what that is worth. The C source
-(``_csrc/activations.c``) is compiled on first use (:mod:`torchrl_sc.fast._build`).
+(``_csrc/activations.c``) is compiled on first use (:mod:`torchrl_sc.fast._build`); a
+NaN propagates through every kernel as through the PyTorch ops.
 
 Off unless turned on: ``torchrl_sc.fast.enable(kernels=True)`` (or :func:`set_enabled`).
 Everything here has a PyTorch fallback with the same results (to ~1e-7 in float32): when
@@ -24,18 +25,14 @@ Environment:
 
 from __future__ import annotations
 
-import ctypes
-import os
-import threading
-import warnings
-from collections.abc import Callable
-
 import torch
 
-from torchrl_sc.fast._build import load
-from torchrl_sc.fast._native_check import self_check
+from torchrl_sc.fast._native_actor import layer_norm_tanh, mlp_layers, stacked_mlp
+from torchrl_sc.fast._native_lib import available, enabled, set_enabled
+from torchrl_sc.fast._native_lib import library as _library
+from torchrl_sc.fast._native_lib import plain as _plain
+from torchrl_sc.fast._native_lib import zeros as _zeros
 from torchrl_sc.fast._native_mlp import ACT_CODES as _ACT_CODES
-from torchrl_sc.fast._native_mlp import stacked_mlp_function
 
 __all__ = [
     "available",
@@ -50,35 +47,9 @@ __all__ = [
     "stacked_mlp",
 ]
 
-_lock = threading.Lock()
-_state: dict[str, object] = {}
-
-
-def set_enabled(flag: bool) -> None:
-    """Turn the native kernels on (compiled and loaded on first use) or off (PyTorch ops).
-
-    Examples:
-        >>> before = enabled()
-        >>> set_enabled(False); available()
-        False
-        >>> set_enabled(before)
-    """
-    _state["enabled"] = bool(flag)
-
-
-def enabled() -> bool:
-    """Whether the native kernels are turned on (:func:`set_enabled`)."""
-    return bool(_state.get("enabled", False))
-
-
-def available() -> bool:
-    """Whether the native kernels are on and loaded (compiling them on the first call).
-
-    Examples:
-        >>> isinstance(available(), bool)
-        True
-    """
-    return _library() is not None
+# Where things live: the switch (set_enabled / enabled / available), loading and the
+# tensor checks in _native_lib (its _state holds the switch and the library), the actors' kernels
+# (layer_norm_tanh, mlp_layers, stacked_mlp) in _native_actor, the critic's here.
 
 
 def bias_elu_(h: torch.Tensor, bias: torch.Tensor | None, *, scratch: torch.Tensor | None = None) -> torch.Tensor:
@@ -232,50 +203,6 @@ def elu_backward(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
     return grad
 
 
-def layer_norm_tanh(
-    h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float, *, tanh: bool = True
-) -> torch.Tensor:
-    """``tanh(layer_norm(h) * weight[i] + bias[i])`` for a stack of networks (the actors'
-    hidden layers: ``Linear -> LayerNorm -> Tanh``); ``tanh=False`` leaves out the tanh.
-
-    Native (one pass, in place: ``h`` is overwritten and returned) when :func:`available`,
-    without autograd, and for contiguous CPU float32 tensors; otherwise PyTorch ops, out of
-    place, differentiable.
-
-    Args:
-        h: ``[m, R, C]`` pre-normalisation activations of ``m`` networks.
-        weight, bias: ``[m, C]`` or ``[m, 1, C]``: each network's LayerNorm affine.
-        eps: LayerNorm's epsilon.
-
-    Examples:
-        >>> h = torch.tensor([[[1.0, 3.0]]])
-        >>> layer_norm_tanh(h, torch.ones(1, 2), torch.zeros(1, 2), 1e-6)
-        tensor([[[-0.7616,  0.7616]]])
-    """
-    if h.ndim != 3 or weight.numel() != h.shape[0] * h.shape[-1] or bias.numel() != weight.numel():
-        raise ValueError(
-            f"layer_norm_tanh needs h [m, R, C] with weight and bias of m * C elements, got {tuple(h.shape)}, "
-            f"{tuple(weight.shape)}, {tuple(bias.shape)}"
-        )
-    native_ok = h.numel() > 0 and all(_plain(t, (torch.float32,)) for t in (h, weight, bias))
-    lib = _library() if native_ok else None
-    if lib is None:
-        m, c = h.shape[0], h.shape[-1]
-        y = torch.nn.functional.layer_norm(h, (c,), eps=eps) * weight.reshape(m, 1, c) + bias.reshape(m, 1, c)
-        return torch.tanh(y) if tanh else y
-    lib.torchrl_sc_layer_norm_tanh_f32(
-        h.data_ptr(),
-        weight.data_ptr(),
-        bias.data_ptr(),
-        h.shape[0] * h.shape[1],
-        h.shape[2],
-        h.shape[1],
-        float(eps),
-        int(tanh),
-    )
-    return h
-
-
 _ACT_TORCH = {
     None: lambda z: z,
     "elu": lambda z: bias_elu_(z, None),
@@ -350,106 +277,6 @@ def first_layer(
     return out
 
 
-def mlp_layers(steps) -> list[tuple] | None:
-    """Group a network's steps into :func:`stacked_mlp` layers: each ``("linear", weight,
-    bias)`` starts a layer, an optional ``("layer_norm", weight, bias, eps)`` and then an
-    optional ``("act", "elu" | "relu" | "tanh")`` complete it. ``None`` when the steps come
-    in another order (e.g. a LayerNorm first, two activations in a row) or an activation is
-    not one of those.
-
-    Examples:
-        >>> w, b = torch.zeros(1, 2, 3), torch.zeros(1, 2)
-        >>> len(mlp_layers([("linear", w, b), ("act", "tanh"), ("linear", w[:, :, :2], None)]))
-        2
-        >>> mlp_layers([("act", "tanh")]) is None
-        True
-    """
-    layers: list[list] = []
-    for step in steps:
-        if step[0] == "linear":
-            layers.append([step[1], step[2], None, None])
-        elif step[0] == "layer_norm" and layers and layers[-1][2] is None and layers[-1][3] is None:
-            layers[-1][2] = tuple(step[1:4])
-        elif step[0] == "act" and layers and layers[-1][3] is None and step[1] in _ACT_CODES and step[1] is not None:
-            layers[-1][3] = step[1]
-        else:
-            return None
-    return [tuple(layer) for layer in layers] or None
-
-
-def stacked_mlp(layers: list[tuple], *, pack_once: bool = True) -> Callable[[torch.Tensor], torch.Tensor] | None:
-    """A no-gradient function running a stack of ``m`` MLPs (the population's actors) in
-    one native call, or ``None`` when the native kernels are not available or a tensor is
-    not a contiguous CPU float32 one (callers then keep their PyTorch ops).
-
-    The function reads the tensors when called. The linear layers are transposed into the
-    kernel's layout on the first call and again after an in-place change, detected by the
-    tensors' version counters (``pack_once=False``: at every call, for tensors written
-    through ``.data``, whose version counter is not the tensor's, like TorchRL's target
-    parameters); build a new function if tensors are replaced. It never builds an autograd graph: callers use it only where no gradient
-    is needed. The rows of each network go through every layer in blocks of 16, the
-    activations staying in cache: no intermediate tensors, one call instead of ~3 PyTorch
-    ops per layer.
-
-    Args:
-        layers: per layer ``(weight [m, out, in], bias [m, out] | None, layer_norm,
-            activation)``; ``layer_norm`` is ``None`` or ``(weight [m, out], bias [m, out],
-            eps)`` (applied after the linear part, before the activation); ``activation``
-            is ``"elu"``, ``"relu"``, ``"tanh"`` or ``None``.
-
-    Keyword Args:
-        pack_once: re-transpose the weights only after a version change (default) or at
-            every call (``False``).
-
-    Returns:
-        ``f(x)``: ``x`` ``[m, R, in]`` (one input per network) or ``[R, in]`` (shared),
-        float32; returns ``[m, R, out]``. ``f`` raises for other shapes.
-
-    Examples:
-        >>> w = torch.randn(3, 4, 2)
-        >>> f = stacked_mlp([(w, None, None, "relu")])
-        >>> x = torch.randn(3, 5, 2)
-        >>> f is None or torch.allclose(f(x), torch.relu(x @ w.transpose(1, 2)), atol=1e-5)
-        True
-    """
-    if not layers:
-        raise ValueError("stacked_mlp needs at least one layer")
-    m = layers[0][0].shape[0]
-    dims = [layers[0][0].shape[2]]
-    for weight, bias, norm, activation in layers:
-        if activation not in _ACT_CODES:
-            raise ValueError(f"activation must be one of {sorted(map(str, _ACT_CODES))}, got {activation!r}")
-        n = weight.shape[1]
-        if weight.ndim != 3 or weight.shape[0] != m or weight.shape[2] != dims[-1]:
-            raise ValueError(
-                f"layer weights must chain as [m, out, in], got {tuple(weight.shape)} after width {dims[-1]}"
-            )
-        parts = [weight] + ([bias] if bias is not None else []) + (list(norm[:2]) if norm is not None else [])
-        for t in parts[1:]:
-            if t.numel() != m * n:
-                raise ValueError(
-                    f"bias and LayerNorm tensors must hold m * out = {m * n} elements, got {tuple(t.shape)}"
-                )
-        if not all(t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous() for t in parts):
-            return None
-        dims.append(n)
-    lib = _library()
-    if lib is None:
-        return None
-    return stacked_mlp_function(lib, layers, pack_once)
-
-
-def _plain(t: torch.Tensor, dtypes: tuple[torch.dtype, ...]) -> bool:
-    """Whether a kernel can read ``t`` directly: a contiguous CPU tensor of one of
-    ``dtypes`` that autograd does not need to track."""
-    return (
-        t.device.type == "cpu"
-        and t.dtype in dtypes
-        and t.is_contiguous()
-        and not (t.requires_grad and torch.is_grad_enabled())
-    )
-
-
 def _layout(h: torch.Tensor, bias: torch.Tensor | None) -> tuple[int, int] | None:
     """``(repeat, period)`` for the native kernel (bias row ``(i // repeat) % period`` for
     row ``i`` of ``h`` as ``[rows, C]``), or ``None`` when it must take the PyTorch path."""
@@ -466,35 +293,3 @@ def _layout(h: torch.Tensor, bias: torch.Tensor | None) -> tuple[int, int] | Non
     if bias.ndim == 3 and h.ndim == 3 and bias.shape[1] == 1 and bias.shape[0] == h.shape[0]:
         return h.shape[1], bias.shape[0]
     return None
-
-
-def _zeros(cols: int, dtype: torch.dtype) -> torch.Tensor:
-    key = f"zeros-{cols}-{dtype}"
-    z = _state.get(key)
-    if z is None:
-        z = _state[key] = torch.zeros(cols, dtype=dtype)
-    return z  # type: ignore[return-value]
-
-
-# ---------------------------------------------------------------------------- loading
-def _library() -> ctypes.CDLL | None:
-    if not _state.get("enabled", False):
-        return None
-    if "lib" in _state:
-        return _state["lib"]  # type: ignore[return-value]
-    with _lock:
-        if "lib" not in _state:
-            lib = None
-            if os.environ.get("TORCHRL_SC_NATIVE", "1") != "0":
-                try:
-                    lib = load()
-                    self_check(lib, stacked_mlp_function, _ACT_CODES)
-                except Exception as err:  # no compiler, a read-only cache, a wrong result ...
-                    warnings.warn(
-                        f"torchrl_sc native kernels unavailable, using PyTorch ops instead: {err}",
-                        RuntimeWarning,
-                        stacklevel=3,
-                    )
-                    lib = None
-            _state["lib"] = lib
-    return _state["lib"]  # type: ignore[return-value]

@@ -98,14 +98,17 @@ static INLINE vf load_bf16(const uint16_t *p) {
     memcpy(&h, p, sizeof h);
     return (vf)(__builtin_convertvector(h, vu) << 16);
 }
-/* round to nearest even (the activations are finite: no NaN handling needed); one
- * instruction where the CPU has AVX512_BF16, five integer operations otherwise */
+/* round to nearest even, NaN kept a (quiet) NaN as in PyTorch's conversion (rounding
+ * could carry a NaN's mantissa into the sign bit); one instruction where the CPU has
+ * AVX512_BF16, a few integer operations otherwise */
 static INLINE vh to_bf16(vf v) {
 #if defined(__AVX512BF16__)
     return (vh)_mm512_cvtneps_pbh((__m512)v);
 #else
     vu u = (vu)v;
+    const vu nan = (vu)(v != v);
     u += 0x7FFFu + ((u >> 16) & 1u);
+    u = (u & ~nan) | (0x7FC00000u & nan);
     return __builtin_convertvector(u >> 16, vh);
 #endif
 }
@@ -121,12 +124,17 @@ static INLINE vi lanes_below(int64_t n) {
         iota[i] = i;
     return iota < (int32_t)n;
 }
+/* min / max that keep a NaN of their first argument (as PyTorch's clamp, relu, elu and
+ * tanh do): every use below passes the activation first and a constant or a function of
+ * it second. (select(a > b, a, b) turned a NaN activation into b: a NaN weight came out of
+ * the ELU / ReLU / tanh as a finite value.) The AVX-512 instructions return their second
+ * operand when either is NaN. */
 #if defined(__AVX512F__)
-static INLINE vf vmin(vf a, vf b) { return (vf)_mm512_min_ps((__m512)a, (__m512)b); }
-static INLINE vf vmax(vf a, vf b) { return (vf)_mm512_max_ps((__m512)a, (__m512)b); }
+static INLINE vf vmin(vf a, vf b) { return (vf)_mm512_min_ps((__m512)b, (__m512)a); }
+static INLINE vf vmax(vf a, vf b) { return (vf)_mm512_max_ps((__m512)b, (__m512)a); }
 #else
-static INLINE vf vmin(vf a, vf b) { return select(a < b, a, b); }
-static INLINE vf vmax(vf a, vf b) { return select(a > b, a, b); }
+static INLINE vf vmin(vf a, vf b) { return select(b < a, b, a); }
+static INLINE vf vmax(vf a, vf b) { return select(b > a, b, a); }
 #endif
 static INLINE float hsum(vf v) { /* a tree, not a chain of VL - 1 dependent adds */
     float a[VL];
