@@ -19,6 +19,7 @@ from torchrl_sc.agents.ddpg import DDPGAgent, TwoStreamCritic, make_critic
 from torchrl_sc.fast import _native_lib as native_lib
 from torchrl_sc.fast import native
 from torchrl_sc.fast.kernel import MLPKernel
+from torchrl_sc.fast.paired import PairedCriticPass
 from torchrl_sc.fast.surrogate import shared_prefix_forward
 from torchrl_sc.fitness.critic import CriticFitness
 from torchrl_sc.fitness.rank import spearman
@@ -130,6 +131,61 @@ def test_kernel_runs_a_stack_of_authors_critics_like_each_alone():
         for xr in [x.clone().requires_grad_(True)]
     )
     torch.testing.assert_close(grad_x.sum(0), ref_x[:, OBS:], rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["authors", "authors_no_norm"])
+@pytest.mark.parametrize("use_native", [False, True])
+def test_paired_pass_is_the_critic_on_both_halves_with_its_gradients(name, use_native, monkeypatch):
+    native.set_enabled(True)  # conftest restores the session's setting
+    if use_native and not native.available():
+        pytest.skip("no C compiler on this machine")
+    if not use_native:
+        monkeypatch.setitem(native_lib._state, "lib", None)
+    torch.manual_seed(4)
+    critic = CRITICS[name]()
+    randomize_layer_norm(critic, 4)
+    kernel = MLPKernel.from_module(critic)
+    paired = PairedCriticPass.from_kernel(kernel)
+    params = TensorDict.from_module(critic)
+    weights = kernel.weights(params)
+    b = 7
+    obs, action = torch.randn(b, OBS), torch.randn(b, ACT)
+    actor_action = torch.randn(b, ACT, requires_grad=True)
+    grad_q = torch.randn(2 * b, 1)
+    q, cache = paired.forward(weights, obs, action, actor_action)
+    x = torch.cat([torch.cat([obs, action], -1), torch.cat([obs, actor_action.detach()], -1)])
+    q_ref = _q(critic, x[:, :OBS], x[:, OBS:].clone().requires_grad_(True))
+    torch.testing.assert_close(q, q_ref, rtol=1e-5, atol=1e-6)
+    grads, grad_a = paired.backward(weights, cache, grad_q)
+    keys = [key for layer in kernel.layers for key in layer.param_keys()]
+    ref_w = torch.autograd.grad((q_ref[:b] * grad_q[:b]).sum(), [params.get(k) for k in keys])
+    for ours, ref in zip(grads, ref_w, strict=True):
+        torch.testing.assert_close(ours, ref, rtol=1e-4, atol=1e-6)
+    a_req = actor_action.detach().clone().requires_grad_(True)
+    ref_a = torch.autograd.grad((_q(critic, obs, a_req) * grad_q[b:]).sum(), a_req)[0]
+    torch.testing.assert_close(grad_a, ref_a, rtol=1e-4, atol=1e-7)
+    # and the kernel's one [2B] call gives the same (what the fused update ran before)
+    _, kernel_cache = kernel.forward(weights, x)
+    kernel_grads, kernel_a = kernel.backward(
+        weights, kernel_cache, grad_q, weight_rows=b, input_rows=slice(b, None), input_cols=slice(OBS, None)
+    )
+    for ours, ref in zip(grads, kernel_grads, strict=True):
+        torch.testing.assert_close(ours, ref, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(grad_a, kernel_a, rtol=1e-4, atol=1e-7)
+
+
+def test_paired_pass_only_for_two_stream_critics_and_the_ddpg_update_uses_it(monkeypatch):
+    assert PairedCriticPass.from_kernel(MLPKernel.from_module(_ln_sequential_critic())) is None
+    assert DDPGAgent(OBS, ACT, critic="text").stepper.fused_actor_critic.paired is None
+    agent = DDPGAgent(OBS, ACT)
+    fused = agent.stepper.fused_actor_critic
+    assert fused.paired is not None
+    calls = []
+    monkeypatch.setattr(
+        fused.paired, "backward", lambda *a: calls.append(1) or PairedCriticPass.backward(fused.paired, *a)
+    )
+    agent.update(_batch(16, seed=1))
+    assert calls == [1]
 
 
 # ---------------------------------------------------------------------------- fused update

@@ -26,6 +26,7 @@ from torchrl.objectives.value import TD0Estimator
 
 from torchrl_sc.fast.functional import mlp_function, native_mlp_function
 from torchrl_sc.fast.kernel import MLPKernel, _sequential
+from torchrl_sc.fast.paired import PairedCriticPass
 
 __all__ = ["FusedActorCritic"]
 
@@ -40,6 +41,8 @@ class FusedActorCritic:
 
     Attributes:
         critic: the critic's :class:`~torchrl_sc.fast.kernel.MLPKernel`.
+        paired: its :class:`~torchrl_sc.fast.paired.PairedCriticPass` (two-stream critics),
+            or ``None``.
         obs_dim: observation width (the action columns of the critic input follow it).
         gamma: the loss's TD(0) discount (read from the loss on every use).
     """
@@ -48,6 +51,8 @@ class FusedActorCritic:
         self.loss = loss
         self.actor_net, self.actor_prefix = actor, actor_prefix
         self.critic = critic
+        # the DDPG update's pass with the two-stream critic's state part computed once
+        self.paired = PairedCriticPass.from_kernel(critic)
         self.obs_dim = obs_dim
         est_keys = loss.value_estimator.tensor_keys
         self.obs_key = loss.actor_network.in_keys[0]

@@ -117,14 +117,26 @@ class FusedDDPGStepper(_FusedMixin, DDPGOptimizationStepper):
             target = f.td_target(loss.target_value_network_params, next_obs, next_action, reward, terminated)
         actor_action = f.actor(loss.actor_network_params, obs)
         weights = f.critic_weights(loss.value_network_params)
-        x = torch.cat([torch.cat([obs, action], -1), torch.cat([obs, actor_action.detach()], -1)])
-        q_all, cache = f.critic.forward(weights, x)
+        paired = f.paired if f.paired is not None and f.paired.applies(weights) else None
+        if paired is not None:  # two-stream critic: its state stream once for both halves
+            q_all, cache = paired.forward(weights, obs, action, actor_action)
+        else:
+            x = torch.cat([torch.cat([obs, action], -1), torch.cat([obs, actor_action.detach()], -1)])
+            q_all, cache = f.critic.forward(weights, x)
         q, q_actor = q_all[:batch], q_all[batch:]
         diff = q - target
         grad_q = torch.cat([diff * (2.0 / batch), torch.full_like(q_actor, -1.0 / batch)])
-        grads, grad_x = f.critic.backward(
-            weights, cache, grad_q, weight_rows=batch, input_rows=slice(batch, None), input_cols=slice(f.obs_dim, None)
-        )
+        if paired is not None:
+            grads, grad_x = paired.backward(weights, cache, grad_q)
+        else:
+            grads, grad_x = f.critic.backward(
+                weights,
+                cache,
+                grad_q,
+                weight_rows=batch,
+                input_rows=slice(batch, None),
+                input_cols=slice(f.obs_dim, None),
+            )
         f.set_grads(weights, grads)
         actor_action.backward(grad_x)
         self._apply_gradients()
