@@ -58,6 +58,7 @@ def run(tree: Path, options: list[str], log_dir: str) -> dict:
         raise RuntimeError(f"run failed in {tree} with {options}: {proc.stderr[-2000:]}")
     out = json.loads(line[len("RESULT ") :])
     out["fps"] = out["frames"] / out["wall"]
+    out["load_avg_1min_after"] = round(os.getloadavg()[0], 2)  # how shared the machine was
     return out
 
 
@@ -96,6 +97,9 @@ def main(argv: list[str] | None = None) -> int:
             "ratio_definition": "median over repeats of frames/s (this checkout, fast backend on, kernels off: the "
             "default) / frames/s (the old commit, its defaults), paired within each repeat",
             "old_commit": old,
+            "commit": subprocess.run(
+                ["git", "describe", "--always", "--dirty"], cwd=ROOT, capture_output=True, text=True, check=False
+            ).stdout.strip(),
             "frames": args.frames,
             "repeats": args.repeats,
             "results": results,

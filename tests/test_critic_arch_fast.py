@@ -215,8 +215,13 @@ def test_fused_update_matches_the_torchrl_loss_update_for_the_authors_critic():
             torch.testing.assert_close(out_fused[key], out_ref[key], rtol=1e-5, atol=1e-6)
     sd_ref, sd_fused = ref.loss.state_dict(), fused.loss.state_dict()
     assert {k for k in sd_ref if "norm" in k}  # the LayerNorm's gamma / beta (and their targets) are in there
+    # Adam turns float rounding of near-zero gradients into steps of up to lr: after 20
+    # updates the [2B] kernel call and the paired pass both end 0.4-9e-6 (abs.) away from
+    # the TorchRL loss depending on the seed (seeds 0-3, with and without the C kernels),
+    # so 1e-6 passed by the seed's luck; one update's gradients are compared at 1e-4 rel.
+    # in test_paired_pass_is_the_critic_on_both_halves_with_its_gradients
     for key, value in sd_ref.items():
-        torch.testing.assert_close(sd_fused[key], value, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(sd_fused[key], value, rtol=1e-5, atol=2e-5)
     # every actor, critic, LayerNorm and target parameter moved (the comparison is not vacuous)
     assert all(not torch.equal(sd_fused[key], value) for key, value in initial.items() if "params" in key)
 
