@@ -34,7 +34,10 @@ VARIANTS = {
 RUN = """
 import json, sys, time
 from torchrl_sc.cli import train
-from torchrl_sc.configs.overrides import parse_overrides
+try:
+    from torchrl_sc.configs.overrides import parse_overrides
+except ImportError:  # before 6d2ce84 (the old commit)
+    from torchrl_sc.configs.train import parse_overrides
 cfg = parse_overrides(sys.argv[1:]).validate()
 t0 = time.perf_counter()
 summary = train(cfg)
