@@ -100,9 +100,6 @@ def main(argv: list[str] | None = None) -> int:
             "ratio_definition": "median over repeats of frames/s (this checkout, fast backend on, kernels off: the "
             "default) / frames/s (the old commit, its defaults), paired within each repeat",
             "old_commit": old,
-            "commit": subprocess.run(
-                ["git", "describe", "--always", "--dirty"], cwd=ROOT, capture_output=True, text=True, check=False
-            ).stdout.strip(),
             "frames": args.frames,
             "repeats": args.repeats,
             "results": results,

@@ -1,0 +1,75 @@
+"""The fused DDPG update (authors' critic, batch 128, Hopper sizes) with and without the
+paired critic pass (:mod:`torchrl_sc.fast.paired`: the state stream and its share of the
+hidden product once for the replayed and the actor's rows), in one process, blocks of
+updates alternating (order swapped every repeat); the ratio is the median over repeats of
+the two blocks' times in the same repeat.
+
+    python benchmarks/paired_update.py                # 10 repeats of 100 updates
+    python benchmarks/paired_update.py --kernels      # with the C kernels
+
+Writes ``benchmarks/results/paired_update[_kernels].json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+from _common import write_result
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from _helpers import randomize_layer_norm, replay_batch
+
+import torchrl_sc.fast
+from torchrl_sc import DDPGAgent
+
+OBS, ACT, BATCH = 11, 3, 128
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--updates", type=int, default=100)
+    parser.add_argument("--kernels", action="store_true")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    torchrl_sc.fast.enable(kernels=args.kernels)
+    agents = {}
+    for name in ("kernel_2B", "paired"):
+        torch.manual_seed(0)
+        agents[name] = DDPGAgent(OBS, ACT)
+        randomize_layer_norm(agents[name].critic, 1)
+    agents["kernel_2B"].stepper.fused_actor_critic.paired = None  # the [2B] MLPKernel call
+    assert agents["paired"].stepper.fused_actor_critic.paired is not None
+    batches = [replay_batch(BATCH, OBS, ACT, seed=i) for i in range(50)]
+
+    def block(agent: DDPGAgent) -> float:
+        t0 = time.perf_counter()
+        for i in range(args.updates):
+            agent.stepper.step(None, batches[i % len(batches)])
+        return (time.perf_counter() - t0) / args.updates * 1e3
+
+    for agent in agents.values():  # warm-up
+        block(agent)
+    rows = []
+    for r in range(args.repeats):
+        order = list(agents) if r % 2 == 0 else list(reversed(agents))
+        rows.append({name: block(agents[name]) for name in order})
+        print({k: round(v, 2) for k, v in rows[-1].items()}, flush=True)
+    payload = {
+        "ms_per_update_median": {k: statistics.median(row[k] for row in rows) for k in agents},
+        "speedup_paired": statistics.median(row["kernel_2B"] / row["paired"] for row in rows),
+        "kernels": args.kernels,
+        "repeats": rows,
+    }
+    path = write_result("paired_update" + ("_kernels" if args.kernels else ""), payload)
+    print(f"wrote {path}: paired / [2B] speed-up {payload['speedup_paired']:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
