@@ -22,6 +22,7 @@ import torch
 from _common import write_result
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's torchrl_sc, not an installed one
 from _helpers import randomize_layer_norm, replay_batch
 
 import torchrl_sc.fast
@@ -60,14 +61,14 @@ def main(argv: list[str] | None = None) -> int:
         order = list(agents) if r % 2 == 0 else list(reversed(agents))
         rows.append({name: block(agents[name]) for name in order})
         print({k: round(v, 2) for k, v in rows[-1].items()}, flush=True)
-    payload = {
+    payload = {  # "ratio": [2B] time / paired time, median over repeats
         "ms_per_update_median": {k: statistics.median(row[k] for row in rows) for k in agents},
-        "speedup_paired": statistics.median(row["kernel_2B"] / row["paired"] for row in rows),
+        "ratio": (ratio := statistics.median(row["kernel_2B"] / row["paired"] for row in rows)),
         "kernels": args.kernels,
         "repeats": rows,
     }
     path = write_result("paired_update" + ("_kernels" if args.kernels else ""), payload)
-    print(f"wrote {path}: paired / [2B] speed-up {payload['speedup_paired']:.3f}")
+    print(f"wrote {path}: paired / [2B] speed-up {ratio:.3f}")
     return 0
 
 
