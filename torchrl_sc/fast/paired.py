@@ -9,8 +9,9 @@ which the state stream ``elu(s W_s^T + b_s)`` and its share ``h_s W_{1,s}^T`` of
 layer's product are the same for both halves. :class:`PairedCriticPass` computes them for
 ``B`` rows instead of ``2B`` (forward), and in the backward carries only the action
 stream's gradient for the actor's rows (the observations need no gradient, and only the
-replayed rows count towards the weight gradients): about a quarter of the critic's matmul
-work per update (``docs/performance.md``). Same function as the ``[2B]`` kernel call up to
+replayed rows count towards the weight gradients): the hidden layer's forward and input
+gradient take 3/4 of the ``[2B]`` call's multiply-adds, about a sixth less matmul work
+for the critic per update (``docs/performance.md``). Same function as the ``[2B]`` kernel call up to
 float rounding (the hidden product is summed in two parts); tested equal in
 ``tests/test_fast_paths.py``.
 """

@@ -1,7 +1,8 @@
 """Fused DDPG / TD3 steppers: subclasses of the core's TorchRL steppers that run the same
 losses on the same parameters through :class:`~torchrl_sc.fast.fused.FusedActorCritic`
 (hand-written critic backward, the critic evaluated on replayed and actor actions in one
-call, the twin critics as batched matmuls), with :class:`~torchrl_sc.fast.optim.LeanAdam`
+call, for the authors' two-stream critic with its state part once,
+:class:`~torchrl_sc.fast.paired.PairedCriticPass`; the twin critics as batched matmuls), with :class:`~torchrl_sc.fast.optim.LeanAdam`
 and :class:`~torchrl_sc.fast.optim.ForeachSoftUpdate`.
 
 Registered by :func:`torchrl_sc.fast.enable` for the agents' ``"ddpg_stepper"`` /
