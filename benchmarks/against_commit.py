@@ -34,7 +34,10 @@ VARIANTS = {
 RUN = """
 import json, sys, time
 from torchrl_sc.cli import train
-from torchrl_sc.configs.overrides import parse_overrides
+try:
+    from torchrl_sc.configs.overrides import parse_overrides
+except ImportError:  # before 6d2ce84 (the old commit)
+    from torchrl_sc.configs.train import parse_overrides
 cfg = parse_overrides(sys.argv[1:]).validate()
 t0 = time.perf_counter()
 summary = train(cfg)
@@ -58,6 +61,7 @@ def run(tree: Path, options: list[str], log_dir: str) -> dict:
         raise RuntimeError(f"run failed in {tree} with {options}: {proc.stderr[-2000:]}")
     out = json.loads(line[len("RESULT ") :])
     out["fps"] = out["frames"] / out["wall"]
+    out["load_avg_1min_after"] = round(os.getloadavg()[0], 2)  # how shared the machine was
     return out
 
 
