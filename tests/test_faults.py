@@ -246,3 +246,22 @@ def test_an_existing_run_folder_is_never_reused(tmp_path, monkeypatch):
     _, second = _run_dir(cfg)
     assert second.name == name + "-2" and not second.exists()
     assert (first / "summary.json").read_text() == "{}"
+
+
+def test_divergence_keeps_the_last_good_checkpoint(tmp_path, capsys):
+    import torch
+
+    from torchrl_sc.checkpoint import checkpoint_tensors, latest_checkpoint
+
+    options = ["algo=ddpg", f"env={CUSTOM}CustomPoint-v0", "frames=2000", "batch_size=16", "learning_starts=150"]
+    options += ["critic_lr=1e30", "actor_lr=1e30", "test_episodes=1", "progress_bar=false", f"log_dir={tmp_path}"]
+    assert main(["train", *options, "checkpoint_every=1gen"]) == 1
+    (run,) = tmp_path.iterdir()
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["status"] == "diverged" and summary["checkpoint"].startswith("checkpoints/checkpoint-")
+    ckpt = latest_checkpoint(run)  # written before the divergence, verified
+    assert str(ckpt.relative_to(run)) == summary["checkpoint"]
+    meta = json.loads((ckpt / "manifest.json").read_text())["metadata"]
+    assert 1 <= meta["generation"] < summary["generations"]
+    agent = {k: v for k, v in checkpoint_tensors(ckpt).items() if k.startswith("agent.") and v.is_floating_point()}
+    assert agent and all(torch.isfinite(v).all() for v in agent.values())

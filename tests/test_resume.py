@@ -130,3 +130,17 @@ def test_save_trainer_without_a_folder_is_an_error():
     trainer = make_trainer(_config("erl", Path("unused"), 100, []), run_dir=None)
     with pytest.raises(RuntimeError, match="no checkpoint folder"):
         trainer.save_trainer(force_save=True)
+
+
+def test_the_trainer_state_dict_holds_only_the_filled_replay_rows():
+    cfg = parse_overrides(["algo=erl", "env=Hopper-v5", "pop_size=3", "trials=1", "progress_bar=false"]).validate()
+    trainer = make_trainer(cfg, run_dir=None)  # a 1e6-row buffer
+    trainer._modules["replay_buffer"].extend(trainer.collector.collect())
+    n = len(trainer.replay_buffer)
+    state = trainer.state_dict()  # TorchRL's Trainer.state_dict, through the registered hook
+    rows = state["replay_buffer"]["replay_buffer"]["rows"]
+    assert 0 < n < 5000 and all(v.shape[0] == n for v in rows.values() if isinstance(v, torch.Tensor))
+    fresh = make_trainer(cfg, run_dir=None)
+    fresh._modules["replay_buffer"].load_state_dict(state["replay_buffer"])
+    assert len(fresh.replay_buffer) == n and fresh.replay_buffer.write_count == n
+    assert torch.equal(fresh.replay_buffer[:n]["observation"], trainer.replay_buffer[:n]["observation"])

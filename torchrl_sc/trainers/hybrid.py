@@ -32,6 +32,7 @@ from tensordict import TensorDictBase
 from torchrl.data.replay_buffers.samplers import RandomSampler
 from torchrl.trainers import ReplayBufferTrainer, Trainer
 
+from torchrl_sc.checkpoint import CompactReplayBuffer
 from torchrl_sc.population import Population
 from torchrl_sc.trainers.collector import GenerationCollector
 from torchrl_sc.trainers.state import GenerationState
@@ -250,6 +251,15 @@ class PrefetchReplayBufferTrainer(ReplayBufferTrainer):
     def extend(self, batch: TensorDictBase) -> TensorDictBase:
         self._queue.clear()
         return super().extend(batch)
+
+    def state_dict(self) -> dict[str, Any]:
+        """The buffer's filled rows and cursors only
+        (:class:`~torchrl_sc.checkpoint.CompactReplayBuffer`), not its full-capacity storage."""
+        return {"replay_buffer": CompactReplayBuffer(self.replay_buffer).state_dict()}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self._queue.clear()
+        CompactReplayBuffer(self.replay_buffer).load_state_dict(state_dict["replay_buffer"])
 
     def sample(self, batch: TensorDictBase) -> TensorDictBase:
         if not self.prefetches:
