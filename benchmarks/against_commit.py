@@ -71,8 +71,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--algos", nargs="+", default=["erl", "serl-g", "serl-i"])
     parser.add_argument("--frames", type=int, default=5_000)
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--quick", action="store_true", help="2k frames, 1 repeat")
     args = parser.parse_args(argv)
+    variants = {v: VARIANTS[v] for v in args.variants}
+    if "fast" not in variants:
+        parser.error("--variants must include fast (the ratio the issue asks for)")
     if args.quick:
         args.frames, args.repeats = 2_000, 1
     old = subprocess.run(
@@ -85,15 +89,15 @@ def main(argv: list[str] | None = None) -> int:
         results: dict[str, dict] = {}
         for algo in args.algos:
             base = [f"algo={algo}", "env=Hopper-v5", f"frames={args.frames}", "seed=0", "trials=1"]
-            rows: dict[str, list[dict]] = {"old": [], **{v: [] for v in VARIANTS}}
+            rows: dict[str, list[dict]] = {"old": [], **{v: [] for v in variants}}
             for r in range(args.repeats):
-                order = ["old", *VARIANTS] if r % 2 == 0 else [*reversed(VARIANTS), "old"]
+                order = ["old", *variants] if r % 2 == 0 else [*reversed(variants), "old"]
                 for name in order:
                     log_dir = tempfile.mkdtemp(dir=tmp)
                     tree = worktree if name == "old" else ROOT
-                    rows[name].append(run(tree, base + ([] if name == "old" else VARIANTS[name]), log_dir))
+                    rows[name].append(run(tree, base + ([] if name == "old" else variants[name]), log_dir))
                     print(f"{algo} repeat {r} {name}: {rows[name][-1]['fps']:.1f} frames/s", flush=True)
-            ratios = {v: statistics.median(n["fps"] / o["fps"] for n, o in zip(rows[v], rows["old"])) for v in VARIANTS}
+            ratios = {v: statistics.median(n["fps"] / o["fps"] for n, o in zip(rows[v], rows["old"])) for v in variants}
             results[algo] = {"ratio_vs_old": ratios, "runs": rows}
         payload = {
             "ratio": {algo: res["ratio_vs_old"]["fast"] for algo, res in results.items()},
