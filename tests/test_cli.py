@@ -118,6 +118,19 @@ def test_train_writes_logs_and_summary(tmp_path, capsys):
     assert cfg["trials"] == 1 and cfg["elite_fraction"] == 0.3  # Table 3 default for Hopper
 
 
+def test_relative_log_dir_run_ends_with_its_checkpoint(tmp_path, monkeypatch):
+    # a relative log_dir (``log_dir=.``, ``log_dir=runs``): the final checkpoint's path is
+    # absolute, the summary names it relative to the run folder
+    monkeypatch.chdir(tmp_path)
+    opts = ["algo=erl", "frames=300", "pop_size=3", "trials=1", "batch_size=32", "test_episodes=1"]
+    rc = main(["train", *opts, "progress_bar=false", "log_dir=.", "seed=1"])
+    assert rc == 0
+    (run_dir,) = [p for p in tmp_path.iterdir() if p.is_dir()]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "completed"
+    assert (run_dir / summary["checkpoint"] / "checksums.json").exists()
+
+
 @pytest.mark.parametrize("algo", ["serl-g", "serl-i"])
 def test_sc_algos_run_from_the_cli(tmp_path, capsys, algo):
     log_dir = tmp_path / "runs"

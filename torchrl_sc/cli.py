@@ -229,13 +229,14 @@ def train(cfg: TrainConfig | None = None, *, resume: str | Path | None = None) -
     from torchrl_sc.trainers.build import make_trainer
 
     if resume is not None:
-        run_dir = Path(resume)
+        run_dir = Path(resume).absolute()
         cfg = _resume_config(run_dir)
     if cfg is None:
         raise ValueError("train: give a config or resume=RUN_DIR")
     cfg = cfg.validate().resolved()
     if resume is None:
         run_name, run_dir = _run_dir(cfg)
+        run_dir = run_dir.absolute()  # the checkpointer's paths are absolute: a relative log_dir must match them
         try:
             run_dir.mkdir(parents=True)  # never exist_ok: a run folder is never overwritten
         except OSError as err:
