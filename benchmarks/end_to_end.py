@@ -17,6 +17,12 @@ Ratio first: SERL-I wall time / sum of its parts (target <= 1.1: the library add
 
     python benchmarks/end_to_end.py            # 30k frames each
     python benchmarks/end_to_end.py --quick    # 3k frames
+    python benchmarks/end_to_end.py --against 7b6655f --frames 4000 --repeats 3
+
+``--against COMMIT`` compares frames/s with an older commit instead (issue 14's "speed must
+hold"): the older commit in a git worktree, every run its own process, alternating; the
+options after it are :mod:`against_commit`'s (``--algos``, ``--frames``, ``--repeats``,
+``--variants``, ``--quick``). CPU only: the pre-redesign commits have no device option.
 """
 
 from __future__ import annotations
@@ -125,7 +131,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--algos", nargs="+", default=["erl", "serl-g", "serl-i"])
     parser.add_argument("--seed", type=int, default=0)
     add_device_argument(parser)
-    args = parser.parse_args(argv)
+    parser.add_argument("--against", metavar="COMMIT", help="compare frames/s with COMMIT (against_commit.py)")
+    args, rest = parser.parse_known_args(argv)
+    if args.against:
+        import against_commit
+
+        quick = ["--quick"] if args.quick else []
+        frames = ["--frames", str(args.frames)] if args.frames != parser.get_default("frames") else []
+        return against_commit.main(["--commit", args.against, "--algos", *args.algos, *frames, *quick, *rest])
+    if rest:
+        parser.error(f"unrecognized arguments: {' '.join(rest)}")
     device = use_device(args.device)
     torch.set_num_threads(1)
     frames = 3_000 if args.quick else args.frames
