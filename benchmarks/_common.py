@@ -92,21 +92,49 @@ def commit() -> str:
 START_COMMIT = commit()
 
 
-def gemm_gflops(dtype=None, repeats: int = 10, *, seconds: float | None = None, warmup: int = 3) -> float:
+def gemm_gflops(
+    dtype=None, repeats: int = 10, *, seconds: float | None = None, warmup: int = 3, device: str | None = None
+) -> float:
     """This machine's matmul throughput for a 4096 x 400 x 300 product (the critic's
     largest layer on a 4,096-row batch), in GFLOP/s; ``dtype`` defaults to float32.
-    ``seconds``: time products for that long instead of counting ``repeats``."""
+    ``seconds``: time products for that long instead of counting ``repeats``. ``device``:
+    where the product runs, by default the script's (``use_device``; the CPU without one),
+    so that a GEMM-bound reference is measured where the benchmark runs; on a GPU the clocks
+    are read after a sync."""
     import torch
 
     dtype = dtype or torch.float32
-    a, b = torch.randn(4096, 400, dtype=dtype), torch.randn(400, 300, dtype=dtype)
+    device = device or _DEVICE or "cpu"
+    a = torch.randn(4096, 400, dtype=dtype, device=device)
+    b = torch.randn(400, 300, dtype=dtype, device=device)
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     for _ in range(warmup):
         a @ b
+    sync()
     count, t0 = 0, time.perf_counter()
     while count < repeats if seconds is None else time.perf_counter() - t0 < seconds:
         a @ b
         count += 1
+    sync()
     return 2 * 4096 * 400 * 300 * count / (time.perf_counter() - t0) / 1e9
+
+
+def skip_on_device(what: str, reason: str) -> dict[str, str]:
+    """Print one line saying that ``what`` is skipped on the script's device and why, and
+    return the record for the result JSON's ``skipped`` list (a path that cannot run there
+    is skipped, not timed somewhere else)."""
+    device = _DEVICE or "cpu"
+    print(f"skipped on {device}: {what} ({reason})", flush=True)
+    return {"path": what, "device": device, "reason": reason}
+
+
+#: why the fast backend's C kernels are skipped on a GPU (``torchrl_sc/fast/_native_lib.py``: ``on_cpu``)
+CPU_ONLY_KERNELS = "the fast backend's C kernels run on CPU only"
+
+
+def on_cuda() -> bool:
+    """Whether the script runs on a GPU (``use_device``)."""
+    return _DEVICE is not None and _DEVICE.startswith("cuda")
 
 
 def write_result(name: str, payload: dict[str, Any]) -> Path:
