@@ -16,13 +16,23 @@ repeat runs every path back to back, the order rotated per repeat, and the ratio
 medians over repeats of the ratio within a repeat (this shared VM's speed drifts up to 2x
 within minutes, so rates from different moments do not compare). The headline ``ratio`` is
 DDPG fast / compiled. Each rate is also given as a fraction of the GEMM-bound rate (the
-update's matmul FLOPs over this machine's fp32 GEMM throughput, 4096 x 400 x 300).
+update's matmul FLOPs over this machine's fp32 GEMM throughput, 4096 x 400 x 300, measured
+on the same device).
+
+``--device`` (default ``auto``: cuda when present) is where every network, optimizer state,
+replay tensor and sampled batch lives; clocks are read after a GPU sync and the device (and
+the GPU's name) is in the JSON's machine info. On CUDA, ``--kernels`` is skipped (the fast
+backend's C kernels run on CPU only; one printed line, listed under ``skipped``) and the
+fast path runs without them; the fast path's LeanAdam step is CPU only too, so there it
+takes torch's fused Adam step (the library warns once).
 
     python benchmarks/rl_update.py            # several minutes (compiles once)
     python benchmarks/rl_update.py --quick
-    python benchmarks/rl_update.py --critic text --kernels
+    python benchmarks/rl_update.py --quick --device cpu
+    python benchmarks/rl_update.py --critic text --kernels --device cpu
 
-Writes ``benchmarks/results/rl_update_<critic>[_kernels][_quick].json``.
+Writes ``benchmarks/results/rl_update_<critic>[_kernels][_quick].json`` (``_kernels`` only
+when the C kernels ran).
 """
 
 from __future__ import annotations
@@ -36,7 +46,16 @@ import time
 
 import torch
 import torch.nn.functional as F
-from _common import gemm_gflops, write_result
+from _common import (
+    CPU_ONLY_KERNELS,
+    add_device_argument,
+    gemm_gflops,
+    on_cuda,
+    skip_on_device,
+    synchronize,
+    use_device,
+    write_result,
+)
 from tensordict import TensorDict
 from torch import nn
 
@@ -88,11 +107,13 @@ class HandAuthorsCritic(nn.Module):
 class HandDDPG:
     """CleanRL-style DDPG update (ddpg_continuous_action.py), ERL's critic clipping."""
 
-    def __init__(self, twin: bool = False, policy_delay: int = 1, tau: float = 0.001, critic: str = "text") -> None:
-        self.actor = make_actor_net(OBS, ACT)
+    def __init__(
+        self, twin: bool = False, policy_delay: int = 1, tau: float = 0.001, critic: str = "text", device: str = "cpu"
+    ) -> None:
+        self.actor = make_actor_net(OBS, ACT).to(device)
         self.actor_t = copy.deepcopy(self.actor)
         make = HandAuthorsCritic if critic == "authors" else HandCritic
-        self.qs = nn.ModuleList([make() for _ in range(2 if twin else 1)])
+        self.qs = nn.ModuleList([make() for _ in range(2 if twin else 1)]).to(device)
         self.qs_t = copy.deepcopy(self.qs)
         self.a_opt = torch.optim.Adam(self.actor.parameters(), lr=5e-5)
         self.q_opt = torch.optim.Adam(self.qs.parameters(), lr=5e-4)
@@ -124,14 +145,16 @@ class HandDDPG:
                     tp.data.copy_(self.tau * p.data + (1 - self.tau) * tp.data)
 
 
-def make_data(n: int = 20_000) -> dict[str, torch.Tensor]:
-    return {
+def make_data(n: int = 20_000, device: str = "cpu") -> dict[str, torch.Tensor]:
+    """Pre-filled replay tensors on ``device`` (drawn on the CPU: the same data on any device)."""
+    data = {
         "s": torch.randn(n, OBS),
         "a": torch.rand(n, ACT) * 2 - 1,
         "r": torch.randn(n, 1),
         "s2": torch.randn(n, OBS),
         "term": (torch.rand(n, 1) < 0.01).float(),
     }
+    return {k: v.to(device) for k, v in data.items()}
 
 
 def td_batch(data, idx) -> TensorDict:
@@ -150,42 +173,49 @@ def td_batch(data, idx) -> TensorDict:
 
 
 def time_updates(step, n: int) -> float:
+    synchronize()
     t0 = time.perf_counter()
     for _ in range(n):
         step()
+    synchronize()
     return n / (time.perf_counter() - t0)
 
 
-def bench(kind: str, batch: int, n: int, repeats: int, data, critic: str) -> dict:
-    gen = torch.Generator().manual_seed(0)
+def bench(kind: str, batch: int, n: int, repeats: int, data, critic: str, device: str = "cpu") -> dict:
+    gen = torch.Generator(device=device).manual_seed(0)  # batch indices drawn where the data lives
     size = data["s"].shape[0]
     if kind == "ddpg":
         agents = {
-            "fast": DDPGAgent(OBS, ACT, critic=critic, fast=True),
-            "core": DDPGAgent(OBS, ACT, critic=critic, fast=False),
-            "compiled": DDPGAgent(OBS, ACT, critic=critic, fast=False, compile=True),
+            "fast": DDPGAgent(OBS, ACT, critic=critic, fast=True, device=device),
+            "core": DDPGAgent(OBS, ACT, critic=critic, fast=False, device=device),
+            "compiled": DDPGAgent(OBS, ACT, critic=critic, fast=False, compile=True, device=device),
         }
-        hand = HandDDPG(twin=False, policy_delay=1, tau=0.001, critic=critic)
+        hand = HandDDPG(twin=False, policy_delay=1, tau=0.001, critic=critic, device=device)
     else:
-        agents = {"fast": TD3Agent(OBS, ACT, fast=True), "core": TD3Agent(OBS, ACT, fast=False)}
-        hand = HandDDPG(twin=True, policy_delay=2, tau=0.005)
+        agents = {
+            "fast": TD3Agent(OBS, ACT, fast=True, device=device),
+            "core": TD3Agent(OBS, ACT, fast=False, device=device),
+        }
+        hand = HandDDPG(twin=True, policy_delay=2, tau=0.005, device=device)
     assert agents["fast"].stepper.fused and not agents["core"].stepper.fused
 
     def agent_step(agent):
         def step():
-            idx = torch.randint(size, (batch,), generator=gen)
+            idx = torch.randint(size, (batch,), generator=gen, device=device)
             agent.update(td_batch(data, idx))
 
         return step
 
     def hand_step():
-        idx = torch.randint(size, (batch,), generator=gen)
+        idx = torch.randint(size, (batch,), generator=gen, device=device)
         hand.update(data["s"][idx], data["a"][idx], data["r"][idx], data["s2"][idx], data["term"][idx])
 
     steps = {name: agent_step(agent) for name, agent in agents.items()} | {"hand": hand_step}
+    synchronize()
     t0 = time.perf_counter()
     for step in steps.values():  # warm-up; compiles the compiled path
         time_updates(step, 20)
+    synchronize()
     warmup_s = time.perf_counter() - t0
     names = list(steps)
     rates: dict[str, list[float]] = {name: [] for name in names}
@@ -218,18 +248,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--critic", choices=["authors", "text"], default="authors", help="DDPG's critic (TD3: always text)"
     )
-    parser.add_argument("--kernels", action="store_true", help="the fast path with the fast backend's C kernels")
+    parser.add_argument(
+        "--kernels", action="store_true", help="the fast path with the fast backend's C kernels (CPU only)"
+    )
+    add_device_argument(parser)
     args = parser.parse_args(argv)
+    device = use_device(args.device)  # a bad or unavailable device fails here, in one line, before any work
+    skipped = []
+    if args.kernels and on_cuda():
+        skipped.append(skip_on_device("--kernels: the fast path with the C kernels", CPU_ONLY_KERNELS))
+        args.kernels = False  # the fast path runs without them, on the GPU
     torchrl_sc.fast.enable(kernels=args.kernels)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     n, repeats = (30, 2) if args.quick else (100, 15)
-    data = make_data()
-    gemm = statistics.median(gemm_gflops() for _ in range(5))
+    data = make_data(device=device)
+    gemm = statistics.median(gemm_gflops() for _ in range(5))  # on ``device``
     out: dict = {}
     for kind, batch, twin, actor_step in (("ddpg", 128, False, 1.0), ("td3", 100, True, 0.5)):
         critic = args.critic if kind == "ddpg" else "text"
-        res = bench(kind, batch, n, repeats, data, critic)
+        res = bench(kind, batch, n, repeats, data, critic, device)
         flops = update_flops(batch, twin, actor_step, critic)
         bound = gemm * 1e9 / flops
         res.update(
@@ -244,13 +282,15 @@ def main(argv: list[str] | None = None) -> int:
         out[kind] = res
         rates = ", ".join(f"{name} {rate:.0f}/s" for name, rate in res["updates_per_s"].items())
         ratios = ", ".join(f"{k} {v:.2f}" for k, v in res["paired_ratios"].items())
-        print(f"{kind} ({critic} critic): {rates}; paired {ratios}; GEMM-bound {bound:.0f}/s", flush=True)
+        print(f"{kind} ({critic} critic, {device}): {rates}; paired {ratios}; GEMM-bound {bound:.0f}/s", flush=True)
     payload = {
         "ratio": out["ddpg"]["ratio"],
         "ratio_definition": f"DDPG updates/s of the fast backend / of torch.compile of the core TorchRL update (same nets: "
         f"the {args.critic} critic; batch 128), median over repeats of the ratio within a repeat",
         "critic": args.critic,
+        "device": device,
         "kernels": args.kernels,
+        "skipped": skipped,
         "td3_ratio": out["td3"]["ratio"],
         "td3_ratio_definition": "TD3 updates/s fast / core (no compiled TD3 path)",
         "fp32_gemm_gflops": gemm,
