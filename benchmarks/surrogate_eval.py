@@ -29,12 +29,22 @@ and its half of the hidden product, so ours executes ~half the critic's nominal 
 its fraction of the GEMM rate on nominal FLOPs can exceed 1; ``*_executed`` fractions use
 the executed FLOPs).
 
+``--device`` (default ``auto``: cuda when present) is where the critic, the population, the
+evaluation states, the compiled chunk and the GEMM reference run; clocks are read after a GPU
+sync and the device (and the GPU's name) is in the JSON's machine info. The fast backend's
+surrogate path (and its C kernels, ``--kernels``) runs on CPU only
+(``torchrl_sc/fast/surrogate.py``): on CUDA it is skipped (one printed line, listed under
+``skipped``; its fields are ``null``), and the core path, what ``CriticFitness`` runs there,
+takes its place against the GEMM rate and the loop (``reference_path``).
+
     python benchmarks/surrogate_eval.py            # n = 10, 20; k = 5,000, 50,000; Hopper and Ant
     python benchmarks/surrogate_eval.py --quick
+    python benchmarks/surrogate_eval.py --quick --device cpu --dtypes fp32
     python benchmarks/surrogate_eval.py --critic text --dtypes fp32
 
 Every path of a case runs in the same repeat, back to back. Writes
-``benchmarks/results/surrogate_eval_<critic>[_kernels][_quick].json``.
+``benchmarks/results/surrogate_eval_<critic>[_kernels][_quick].json`` (``_kernels`` only when
+the C kernels ran).
 """
 
 from __future__ import annotations
@@ -45,7 +55,15 @@ import sys
 import time
 
 import torch
-from _common import gemm_gflops, write_result
+from _common import (
+    add_device_argument,
+    gemm_gflops,
+    on_cuda,
+    skip_on_device,
+    synchronize,
+    use_device,
+    write_result,
+)
 from tensordict import TensorDict
 
 import torchrl_sc.fast
@@ -88,23 +106,26 @@ def per_actor_loop(
 ) -> torch.Tensor:
     """The SERL scripts' surrogate: for each actor, Q over the states in 1,024-batches."""
     actors = [pop.individual(i).module for i in range(len(pop))]
-    ctx = torch.autocast("cpu", dtype=dtype) if dtype is not None else torch.autocast("cpu", enabled=False)
-    out = torch.zeros(len(actors), dtype=torch.float64)
+    kind = states.device.type
+    ctx = torch.autocast(kind, dtype=dtype) if dtype is not None else torch.autocast(kind, enabled=False)
+    out = torch.zeros(len(actors), dtype=torch.float64, device=states.device)
     with ctx:
         for i, actor in enumerate(actors):
             for start in range(0, states.shape[0], batch):
                 s = states[start : start + batch]
                 td = TensorDict(observation=s, action=actor(s), batch_size=[s.shape[0]])
                 out[i] += critic(td).get("state_action_value").sum(dtype=torch.float64)
-    return (out / states.shape[0]).float()
+    return (out / states.shape[0]).float().cpu()
 
 
 def timed(fn, repeats: int) -> tuple[float, object]:
     fn()  # warm-up
     times, value = [], None
     for _ in range(repeats):
+        synchronize()
         t0 = time.perf_counter()
         value = fn()
+        synchronize()
         times.append(time.perf_counter() - t0)
     return statistics.median(times), value
 
@@ -116,9 +137,11 @@ def timed_against_gemm(fn, gflop: float, dtype, repeats: int) -> tuple[float, ob
     fn()  # warm-up
     times, fractions, rates, value = [], [], [], None
     for _ in range(repeats):
-        before = gemm_gflops(dtype, seconds=0.25, warmup=1)
+        before = gemm_gflops(dtype, seconds=0.25, warmup=1)  # on the script's device, synced
+        synchronize()
         t0 = time.perf_counter()
         value = fn()
+        synchronize()
         elapsed = time.perf_counter() - t0
         rate = (before + gemm_gflops(dtype, seconds=0.25, warmup=1)) / 2
         times.append(elapsed)
@@ -127,17 +150,18 @@ def timed_against_gemm(fn, gflop: float, dtype, repeats: int) -> tuple[float, ob
     return statistics.median(times), value, fractions, rates
 
 
-def trained_critic(updates: int, critic: str, seed: int = 0):
-    """A DDPG critic trained on real Hopper-v5 transitions of a random population."""
+def trained_critic(updates: int, critic: str, seed: int = 0, device: str = "cpu"):
+    """A DDPG critic trained on real Hopper-v5 transitions of a random population, all on
+    ``device`` (the env on the CPU)."""
     torch.manual_seed(seed)
     obs, act = DIMS["Hopper-v5"]
-    pop = Population.from_factory(lambda: make_actor(obs, act), 10)
-    res = PopulationCollector("Hopper-v5", seed=seed).evaluate(pop, trials=10)
-    data = res.transitions
-    agent = DDPGAgent(obs, act, critic=critic)
+    pop = Population.from_factory(lambda: make_actor(obs, act), 10, device=device)
+    res = PopulationCollector("Hopper-v5", seed=seed, device=device).evaluate(pop, trials=10)
+    data = res.transitions.to(device)
+    agent = DDPGAgent(obs, act, critic=critic, device=device)
     gen = torch.Generator().manual_seed(seed)
     for _ in range(updates):
-        agent.update(data[torch.randint(data.shape[0], (128,), generator=gen)])
+        agent.update(data[torch.randint(data.shape[0], (128,), generator=gen).to(device)])
     return agent.critic, data.get("observation"), pop
 
 
@@ -194,10 +218,22 @@ def main(argv: list[str] | None = None) -> int:
         default="fp32,bf16",
         help="comma-separated subset of fp32,bf16 (bf16 is slow without hardware support)",
     )
+    add_device_argument(parser)
     args = parser.parse_args(argv)
     dtypes = [d.strip() for d in args.dtypes.split(",") if d.strip()]
     if not dtypes or any(d not in DTYPES for d in dtypes):
         parser.error(f"--dtypes must be a comma-separated subset of fp32,bf16, got {args.dtypes!r}")
+    device = use_device(args.device)  # a bad or unavailable device fails here, in one line, before any work
+    # the fast backend's surrogate path (kernel_fitness) is CPU only: on a GPU CriticFitness
+    # would warn and take the core's module path, so "fast" would time the core under its name
+    fast_ok = not on_cuda()
+    skipped = []
+    if not fast_ok:
+        what = "fast (CriticFitness with the fast backend" + (", --kernels)" if args.kernels else ")")
+        reason = "the fast backend's surrogate path and its C kernels run on CPU only; the core path is the reference"
+        skipped.append(skip_on_device(what, reason))
+        args.kernels = False
+    ref = "fast" if fast_ok else "core"  # the path timed against the GEMM rate and the loop
     torchrl_sc.fast.enable(kernels=args.kernels)
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -214,11 +250,11 @@ def main(argv: list[str] | None = None) -> int:
     cases = []
     for env in envs:
         obs, act = DIMS[env]
-        critic = make_critic(obs, act, arch=args.critic)
+        critic = make_critic(obs, act, arch=args.critic).to(device)
         for n in ns:
-            pop = Population.from_factory(lambda: make_actor(obs, act), n)
+            pop = Population.from_factory(lambda: make_actor(obs, act), n, device=device)
             for k in ks:
-                states = torch.randn(k, obs)
+                states = torch.randn(k, obs).to(device)  # drawn on the CPU: the same states on any device
                 row = {
                     "env": env,
                     "n": n,
@@ -230,41 +266,54 @@ def main(argv: list[str] | None = None) -> int:
                     _core, compiled = core_paths(critic, pop, states, k)
                 for name in dtypes:
                     dtype = DTYPES[name]
-                    ours = CriticFitness(critic, k=k, dtype=dtype)
                     core_d = CriticFitness(critic, k=k, dtype=dtype, fast=False)
-                    t_ours, f_ours, fractions, rates = timed_against_gemm(
-                        lambda: ours.evaluate(pop, states=states), row["gflop"], dtype, repeats
-                    )
+                    t_ours = f_ours = None
+                    if fast_ok:
+                        ours = CriticFitness(critic, k=k, dtype=dtype)
+                        t_ours, f_ours, fractions, rates = timed_against_gemm(
+                            lambda: ours.evaluate(pop, states=states), row["gflop"], dtype, repeats
+                        )
                     t_loop, f_loop = timed(lambda: per_actor_loop(pop, critic, states, dtype), repeats)
                     with backend(False):
-                        t_core, f_core = timed(lambda: core_d.evaluate(pop, states=states), repeats)
+                        if fast_ok:
+                            t_core, f_core = timed(lambda: core_d.evaluate(pop, states=states), repeats)
+                        else:
+                            t_core, f_core, fractions, rates = timed_against_gemm(
+                                lambda: core_d.evaluate(pop, states=states), row["gflop"], dtype, repeats
+                            )
                         t_comp, _f_comp = timed(compiled, repeats) if dtype is None else (float("nan"), f_core)
+                    t_ref, f_ref = (t_ours, f_ours) if fast_ok else (t_core, f_core)
                     row[name] = {
+                        "reference_path": ref,
                         "ours_s": t_ours,
                         "core_s": t_core,
                         "compiled_s": t_comp,
                         "loop_1024_s": t_loop,
-                        "fast_vs_core": t_core / t_ours,
-                        "fast_vs_compiled": t_comp / t_ours,
+                        "fast_vs_core": t_core / t_ours if fast_ok else None,
+                        "fast_vs_compiled": t_comp / t_ours if fast_ok else None,
                         "compiled_vs_core": t_core / t_comp,
+                        "reference_vs_compiled": t_comp / t_ref,
                         "gemm_gflops": statistics.median(rates),
                         "gemm_bound_s": row["gflop"] / statistics.median(rates),
                         "ours_fraction_of_gemm": statistics.median(fractions),
                         "ours_fraction_of_gemm_per_repeat": fractions,
                         "ours_fraction_of_gemm_executed": statistics.median(fractions)
                         * row["executed_gflop"]
-                        / row["gflop"],
-                        "speedup_vs_loop": t_loop / t_ours,
-                        "max_abs_diff_vs_loop": float((f_ours - f_loop).abs().max()),
-                        "max_abs_diff_vs_core": float((f_ours - f_core).abs().max()),
-                        "spearman_vs_core": spearman(f_ours, f_core),
+                        / row["gflop"]
+                        if fast_ok
+                        else None,
+                        "speedup_vs_loop": t_loop / t_ref,
+                        "max_abs_diff_vs_loop": float((f_ref - f_loop).abs().max()),
+                        "max_abs_diff_vs_core": float((f_ours - f_core).abs().max()) if fast_ok else None,
+                        "spearman_vs_core": spearman(f_ours, f_core) if fast_ok else None,
                     }
                 print(
                     f"{env} n={n} k={k}: "
                     + "; ".join(
-                        f"{d} fast {row[d]['ours_s']:.3f}s core {row[d]['core_s']:.3f}s compiled {row[d]['compiled_s']:.3f}s "
+                        (f"{d} fast {row[d]['ours_s']:.3f}s " if fast_ok else f"{d} ")
+                        + f"core {row[d]['core_s']:.3f}s compiled {row[d]['compiled_s']:.3f}s "
                         f"loop {row[d]['loop_1024_s']:.3f}s "
-                        f"({row[d]['ours_fraction_of_gemm']:.0%} of {d} GEMM)"
+                        f"({ref} {row[d]['ours_fraction_of_gemm']:.0%} of {d} GEMM on {device})"
                         for d in dtypes
                     ),
                     flush=True,
@@ -273,17 +322,22 @@ def main(argv: list[str] | None = None) -> int:
 
     rho = None
     if "bf16" in dtypes:
-        critic, states, pop = trained_critic(200 if args.quick else args.train_updates, args.critic)
-        f32 = CriticFitness(critic, k=states.shape[0]).evaluate(pop, states=states)
-        bf = CriticFitness(critic, k=states.shape[0], dtype=torch.bfloat16).evaluate(pop, states=states)
+        critic, states, pop = trained_critic(200 if args.quick else args.train_updates, args.critic, device=device)
+        fast = None if fast_ok else False  # the reference path
+        f32 = CriticFitness(critic, k=states.shape[0], fast=fast).evaluate(pop, states=states)
+        bf = CriticFitness(critic, k=states.shape[0], dtype=torch.bfloat16, fast=fast).evaluate(pop, states=states)
         rho = spearman(bf, f32)
         print(f"bf16 vs fp32 ranking on a trained critic: Spearman {rho:.3f}")
     headline = max(cases, key=lambda r: (r["n"], r["k"], r["env"] == "Hopper-v5"))
     main_dtype = "fp32" if "fp32" in dtypes else dtypes[0]
     payload = {
-        "ratio": headline[main_dtype]["fast_vs_compiled"],
-        "ratio_definition": f"{main_dtype} CriticFitness time of torch.compile of the core's chunk / of the fast backend, "
-        f"{args.critic} critic ({headline['env']}, n={headline['n']}, k={headline['k']})",
+        "ratio": headline[main_dtype]["reference_vs_compiled"],
+        "ratio_definition": f"{main_dtype} CriticFitness time of torch.compile of the core's chunk / of the "
+        + ("fast backend" if fast_ok else "core path (the fast backend's surrogate path is CPU only, skipped)")
+        + f", {args.critic} critic ({headline['env']}, n={headline['n']}, k={headline['k']}), on {device}",
+        "device": device,
+        "reference_path": ref,
+        "skipped": skipped,
         "fast_vs_core": {d: headline[d]["fast_vs_core"] for d in dtypes},
         "compiled_vs_core": headline[main_dtype]["compiled_vs_core"],
         "fraction_of_gemm": headline[main_dtype]["ours_fraction_of_gemm"],
@@ -295,7 +349,7 @@ def main(argv: list[str] | None = None) -> int:
         "fraction_of_gemm_min": {d: min(r[d]["ours_fraction_of_gemm"] for r in cases) for d in dtypes},
         "speedup_vs_loop_min": {d: min(r[d]["speedup_vs_loop"] for r in cases) for d in dtypes},
         "bf16_vs_fp32_spearman": rho,
-        "native_kernels": native.available(),
+        "native_kernels": native.available() and fast_ok,
         "spearman_setup": None
         if rho is None
         else {
