@@ -1,0 +1,187 @@
+"""``torchrl-sc report SWEEP_DIR``: ``report.md`` and its PNG figures for a sweep folder.
+
+:func:`write_report` is the Python API, :func:`report_command` the command line's (parse,
+validate everything, then write; bad input is one line and exit code 2, nothing written).
+The sections are built by :mod:`~torchrl_sc.report.sections`.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from torchrl_sc.report.runs import find_runs, group_runs
+from torchrl_sc.report.stats import RLIABLE_HINT, ReportDependencyError
+
+__all__ = ["REPORT_OPTIONS", "ReportError", "parse_report_args", "report_command", "write_report"]
+
+REPORT_OPTIONS = {
+    "out": "folder for report.md and figures/ (default: SWEEP_DIR)",
+    "reps": "bootstrap resamples, an integer >= 100 (default 2000)",
+    "points": "frame-grid points of the curves, an integer >= 10 (default 200)",
+    "seed": "the bootstraps' random seed, an integer >= 0 (default 0)",
+    "commit": "the code's commit to name in the header where the runs did not record one",
+    "title": "the report's title (default: the sweep folder's name)",
+}
+
+
+class ReportError(ValueError):
+    """Bad input to the report: one line naming the parameter."""
+
+
+def _int(key: str, text: str, low: int) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise ReportError(f"{key}: must be an integer >= {low}, got {text!r}") from None
+    if value < low:
+        raise ReportError(f"{key}: must be an integer >= {low}, got {value}")
+    return value
+
+
+def parse_report_args(args: list[str]) -> tuple[str, dict[str, Any]]:
+    """``["SWEEP_DIR", "key=value", ...]`` -> ``(sweep_dir, keyword arguments of write_report)``.
+
+    Args:
+        args: the command line after ``report``.
+
+    Examples:
+        >>> parse_report_args(["runs/sweep", "out=/tmp/r", "reps=500"])
+        ('runs/sweep', {'out_dir': '/tmp/r', 'reps': 500})
+    """
+    if not args or "=" in args[0]:
+        raise ReportError("sweep_dir: give the sweep folder first: torchrl-sc report SWEEP_DIR [key=value ...]")
+    sweep_dir, options = args[0], {}
+    for arg in args[1:]:
+        key, sep, text = arg.partition("=")
+        if not sep:
+            raise ReportError(f"expected key=value, got {arg!r} (options: {', '.join(REPORT_OPTIONS)})")
+        if key not in REPORT_OPTIONS:
+            raise ReportError(f"unknown option {key!r} (options: {', '.join(REPORT_OPTIONS)})")
+        if key == "out":
+            if not text:
+                raise ReportError("out: give a folder")
+            options["out_dir"] = text
+        elif key in ("reps", "points", "seed"):
+            options[key] = _int(key, text, {"reps": 100, "points": 10, "seed": 0}[key])
+        else:
+            options[key] = text
+    return sweep_dir, options
+
+
+def _check_dependencies() -> None:
+    import importlib.util
+
+    for module in ("rliable", "matplotlib", "scipy"):
+        if importlib.util.find_spec(module) is None:
+            raise ReportDependencyError(f"{RLIABLE_HINT} ({module} is not installed)")
+
+
+def _sweep_commits(sweep_dir: Path) -> list[str]:
+    found = []
+    for path in sorted(sweep_dir.glob("*.json")):
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(data, dict):
+            found += [str(data[k]) for k in ("commit", "git_commit", "code_commit") if data.get(k)]
+    return found
+
+
+def write_report(
+    sweep_dir: str | Path,
+    out_dir: str | Path | None = None,
+    *,
+    reps: int = 2000,
+    points: int = 200,
+    seed: int = 0,
+    commit: str | None = None,
+    title: str | None = None,
+) -> Path:
+    """Write ``report.md`` and ``figures/*.png`` for the runs under ``sweep_dir``.
+
+    Args:
+        sweep_dir: a folder with run folders (``config.json`` + ``progress.csv``) below it;
+            unfinished runs are included, marked.
+        out_dir: where to write (default: ``sweep_dir``); created if missing.
+
+    Keyword Args:
+        reps: bootstrap resamples (bands, IQM and probability-of-improvement CIs).
+        points: frame-grid points of the plotted curves.
+        seed: the bootstraps' random seed.
+        commit: named in the header when the runs recorded none.
+        title: the report's title.
+
+    Returns:
+        The path of ``report.md``.
+
+    Raises:
+        ReportError: ``sweep_dir`` is not a folder or holds no run folder, ``out_dir`` is a file.
+        ReportDependencyError: the ``report`` extra is not installed.
+
+    Examples:
+        >>> import tempfile
+        >>> write_report(tempfile.mkdtemp())
+        Traceback (most recent call last):
+        ...
+        torchrl_sc.report.document.ReportError: sweep_dir: no run folder (config.json + progress.csv) under ...
+    """
+    root = Path(sweep_dir)
+    if not root.is_dir():
+        raise ReportError(f"sweep_dir: {str(root)!r} is not a folder")
+    runs = find_runs(root)
+    if not runs:
+        raise ReportError(f"sweep_dir: no run folder (config.json + progress.csv) under {str(root)!r}")
+    out = Path(out_dir) if out_dir is not None else root
+    if out.exists() and not out.is_dir():
+        raise ReportError(f"out: {str(out)!r} exists and is not a folder")
+    for key, value, low in (("reps", reps, 100), ("points", points, 10), ("seed", seed, 0)):
+        if not isinstance(value, int) or isinstance(value, bool) or value < low:
+            raise ReportError(f"{key}: must be an integer >= {low}, got {value!r}")
+    _check_dependencies()
+    from torchrl_sc.report.sections import build_report  # matplotlib: only once the input is good
+
+    figures = out / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    commits = sorted({c for c in [*(r.commit for r in runs), *_sweep_commits(root)] if c})
+    text = build_report(
+        root,
+        group_runs(runs),
+        figures,
+        reps=reps,
+        points=points,
+        seed=seed,
+        commits=commits or ([commit] if commit else []),
+        commit_given=not commits and bool(commit),
+        title=title or f"Sweep report: {root.resolve().name}",
+    )
+    path = out / "report.md"
+    tmp = path.with_name(".report.md.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+    return path
+
+
+def report_command(args: list[str]) -> int:
+    """``torchrl-sc report SWEEP_DIR [out=DIR] [key=value ...]``: write the report, print
+    where, return 0; or print a one-line error and return 2 (nothing written).
+
+    Args:
+        args: the command line after ``report``.
+
+    Examples:
+        >>> report_command(["no/such/sweep"])  # stderr: error: sweep_dir: 'no/such/sweep' is not a folder
+        2
+    """
+    try:
+        sweep_dir, options = parse_report_args(args)
+        path = write_report(sweep_dir, **options)
+    except (ReportError, ReportDependencyError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    figures = sorted((path.parent / "figures").glob("*.png"))
+    print(f"report: {path} ({len(figures)} figures in {path.parent / 'figures'})")
+    return 0

@@ -1,0 +1,188 @@
+"""The report's figures: matplotlib ``Figure`` objects rendered to PNG by the Agg canvas
+(no pyplot, no global backend state), from the plain data of
+:mod:`~torchrl_sc.report.analysis`. Colours follow the group's position in the sweep, so a
+group has the same colour in every figure."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from torchrl_sc.report.analysis import Band
+
+__all__ = ["colours", "final_scores_figure", "flops_figure", "learning_curves", "rl_rates_figure", "sc_figure"]
+
+_DPI = 110
+
+
+def colours(labels: Sequence[str]) -> dict[str, Any]:
+    """One colour per label (matplotlib's ``tab10`` cycle, in order).
+
+    Examples:
+        >>> list(colours(["erl", "serl-i"]))
+        ['erl', 'serl-i']
+    """
+    from matplotlib import colormaps
+
+    cmap = colormaps["tab10"]
+    return {label: cmap(i % 10) for i, label in enumerate(labels)}
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    fig.savefig(path, dpi=_DPI)
+    return path
+
+
+def _band_axes(
+    ax: Any, bands: Mapping[str, Band], colour: Mapping[str, Any], *, seeds: bool = True, unfinished: Sequence[str] = ()
+) -> None:
+    for label, b in bands.items():
+        c = colour[label]
+        if seeds:
+            for f, v in b.seeds:
+                if v.size:
+                    ax.plot(f / 1e6, v, color=c, alpha=0.25, lw=0.8)
+        n = len(b.seeds)
+        tag = f"{label} (n={n}{', unfinished' if label in unfinished else ''})"
+        if b.grid.size:
+            ax.plot(b.grid / 1e6, b.mean, color=c, lw=2, label=tag)
+            if n > 1:
+                ax.fill_between(b.grid / 1e6, b.low, b.high, color=c, alpha=0.2, lw=0)
+        elif any(v.size for _, v in b.seeds):
+            ax.plot([], [], color=c, lw=2, label=f"{tag} (no common frames)")
+    ax.grid(alpha=0.3)
+    ax.set_xlabel("frames (millions)")
+    ax.set_xlim(left=0)
+
+
+def learning_curves(
+    path: Path,
+    env: str,
+    champion: Mapping[str, Band],
+    final: Mapping[str, Band],
+    colour: Mapping[str, Any],
+    *,
+    target: float | None = None,
+    unfinished: Sequence[str] = (),
+) -> Path:
+    """Fig. 5 analogue for ``env``: champion test return (left) and running final score
+    (right) vs frames, seed mean with its 95% bootstrap band and each seed faintly."""
+    fig = Figure(figsize=(12, 4.6), layout="constrained")
+    axes = fig.subplots(1, 2, sharey=True)
+    for ax, bands, title in (
+        (axes[0], champion, "champion test return (5 episodes per new champion)"),
+        (axes[1], final, "final score (mean of the last 10 champion tests)"),
+    ):
+        _band_axes(ax, bands, colour, unfinished=unfinished)
+        if target is not None:
+            ax.axhline(target, color="k", ls="--", lw=1, label=f"paper's Table 5 target ({target:g})")
+        ax.set_title(title, fontsize=10)
+    axes[0].set_ylabel("return")
+    axes[0].legend(fontsize=8, loc="upper left")
+    fig.suptitle(f"{env}: learning curves (mean over seeds, 95% bootstrap band; thin: single seeds)", fontsize=11)
+    return _save(fig, path)
+
+
+def final_scores_figure(path: Path, env: str, rows: Sequence[Mapping[str, Any]], colour: Mapping[str, Any]) -> Path:
+    """IQM of the final scores with stratified bootstrap 95% CIs and the runs (left), and
+    the probability of improvement over ERL with its CI (right)."""
+    fig = Figure(figsize=(11, 0.9 + 0.55 * max(2, len(rows))), layout="constrained")
+    left, right = fig.subplots(1, 2, gridspec_kw={"width_ratios": [3, 2]})
+    labels = [r["group"].label for r in rows]
+    y = np.arange(len(rows))[::-1]
+    for yi, r in zip(y, rows):
+        c = colour[r["group"].label]
+        if r["iqm"] is not None:
+            m, lo, hi = r["iqm"]
+            left.errorbar(m, yi, xerr=[[m - lo], [hi - m]], fmt="o", color=c, ms=8, capsize=4, lw=2)
+            left.scatter(r["scores"], [yi - 0.2] * len(r["scores"]), color=c, marker="x", s=25, alpha=0.7)
+        if r["poi"] is not None:
+            p, lo, hi = r["poi"]
+            right.errorbar(p, yi, xerr=[[p - lo], [hi - p]], fmt="s", color=c, ms=7, capsize=4, lw=2)
+    for ax in (left, right):
+        ax.set_yticks(y, labels)
+        ax.set_ylim(-0.7, len(rows) - 0.3)
+        ax.grid(axis="x", alpha=0.3)
+    left.set_xlabel("final score: IQM, 95% stratified bootstrap CI (x: single runs)")
+    right.axvline(0.5, color="k", ls="--", lw=1)
+    right.set_xlim(-0.02, 1.02)
+    right.set_xlabel("P(score > ERL's score), 95% CI")
+    if not any(r["poi"] is not None for r in rows):
+        right.text(0.5, 0.5, "no plain ERL group to compare with", ha="center", va="center", transform=right.transAxes)
+    fig.suptitle(f"{env}: final scores (rliable)", fontsize=11)
+    return _save(fig, path)
+
+
+def sc_figure(
+    path: Path, env: str, spearman: Mapping[str, Band], share: Mapping[str, Band], colour: Mapping[str, Any]
+) -> Path:
+    """Fig. 3 analogue (Spearman's rho between surrogate and real fitness, Eq. 6) and the
+    share of surrogate-ranked generations, vs frames, for the S-variants."""
+    fig = Figure(figsize=(12, 4.4), layout="constrained")
+    a, b = fig.subplots(1, 2)
+    _band_axes(a, spearman, colour)
+    a.axhline(0, color="k", lw=0.8)
+    a.set_ylim(-1.05, 1.05)
+    a.set_ylabel("Spearman's rho (Eq. 6)")
+    a.set_title("surrogate accuracy on what was evaluated for real (Fig. 3)", fontsize=10)
+    _band_axes(b, share, colour, seeds=False)
+    b.set_ylim(-0.03, 1.03)
+    b.set_ylabel("share of generations ranked by the surrogate")
+    b.set_title("surrogate share (running, IC: always 0)", fontsize=10)
+    a.legend(fontsize=8, loc="lower right")
+    fig.suptitle(f"{env}: SC diagnostics (mean over seeds, 95% bootstrap band)", fontsize=11)
+    return _save(fig, path)
+
+
+def rl_rates_figure(path: Path, env: str, rates: Mapping[str, Mapping[str, Band]], colour: Mapping[str, Any]) -> Path:
+    """Fig. 8 analogue: accumulated rates of the synchronised RL actor being an elite,
+    selected or discarded by the GA, vs frames."""
+    fig = Figure(figsize=(13, 4.2), layout="constrained")
+    axes = fig.subplots(1, 3, sharey=True)
+    for ax, role in zip(axes, ("elite", "selected", "discarded")):
+        _band_axes(ax, {label: r[role] for label, r in rates.items()}, colour, seeds=False)
+        ax.set_title(f"RL actor {role}", fontsize=10)
+        ax.set_ylim(-0.03, 1.03)
+    axes[0].set_ylabel("accumulated rate")
+    axes[0].legend(fontsize=8, loc="upper right")
+    fig.suptitle(f"{env}: how the GA ranked the synchronised RL actor (Fig. 8; mean over seeds)", fontsize=11)
+    return _save(fig, path)
+
+
+def flops_figure(
+    path: Path, paper: Sequence[tuple[str, Mapping[str, float]]], ours: Sequence[tuple[str, Mapping[str, float]]]
+) -> Path:
+    """Stacked FLOPs per million training frames (acting, RL updates, surrogate):
+    Appendix C's Eqs. 7-9 with Table 6 (left) and what the runs spent so far (right, mean
+    over seeds); each bar's ``frames`` entry is what it is divided by."""
+    parts = (("acting", "actor forwards (frames)"), ("learning", "RL updates"), ("surrogate", "surrogate (SC)"))
+    shades = ("#9ecae1", "#3182bd", "#e6550d")
+    fig = Figure(figsize=(12, 5), layout="constrained")
+    axes = fig.subplots(1, 2, sharey=True)
+    for ax, bars, title in (
+        (axes[0], paper, "Appendix C, Eqs. 7-9, Table 6 (Walker2d networks, 3 M frames)"),
+        (axes[1], ours, "these runs so far, counted from their logs"),
+    ):
+        x = np.arange(len(bars))
+        bottom = np.zeros(len(bars))
+        per = np.array([max(b["frames"], 1.0) for _, b in bars], dtype=float) / 1e6
+        for (key, name), shade in zip(parts, shades):
+            h = np.array([b[key] for _, b in bars], dtype=float) / 1e12 / per
+            ax.bar(x, h, bottom=bottom, color=shade, label=name, width=0.6)
+            bottom += h
+        for xi, top in zip(x, bottom):
+            ax.text(xi, top, f"{top:.4g}", ha="center", va="bottom", fontsize=8)
+        ax.set_xticks(x, [f"{label}\n{b['frames'] / 1e6:.3g} M frames" for label, b in bars], fontsize=8)
+        ax.set_title(title, fontsize=10)
+        ax.grid(axis="y", alpha=0.3)
+    top = max([1e-9, *(p.get_y() + p.get_height() for ax in axes for p in ax.patches)])
+    axes[0].set_ylim(0, top * 1.12)
+    axes[0].set_ylabel("TFLOPs (10^12) per million training frames")
+    handles, names = axes[0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="outside lower center", ncols=3, fontsize=9)
+    fig.suptitle("FLOPs accounting (Appendix C convention), per million training frames", fontsize=11)
+    return _save(fig, path)
