@@ -38,7 +38,7 @@ _GC = {"serl-g", "spderl-g", "scemrl-g"}
 _IC = {"serl-i", "spderl-i", "scemrl-i"}
 
 
-def erl_flops(frames: float, updates: float, *, b: int, A_f: float, C_f: float, A_b: float, C_b: float) -> float:  # noqa: N803
+def erl_flops(frames: float, updates: float, *, b: int, A_f: float, C_f: float, A_b: float, C_b: float) -> float:
     """Eq. 7 with the updates counted apart: ``frames A_f + updates b (2 A_f + 3 C_f +
     C_b + A_b)`` (the paper has ``updates = frames = T``).
 
@@ -56,7 +56,7 @@ def erl_flops(frames: float, updates: float, *, b: int, A_f: float, C_f: float, 
     return float(frames * A_f + updates * b * (2 * A_f + 3 * C_f + C_b + A_b))
 
 
-def surrogate_flops(individual_states: float, *, A_f: float, C_f: float) -> float:  # noqa: N803
+def surrogate_flops(individual_states: float, *, A_f: float, C_f: float) -> float:
     """Surrogate evaluations (Eq. 5): one actor and one critic forward per individual and
     state: ``individual_states (A_f + C_f)``.
 

@@ -32,6 +32,11 @@ def colours(labels: Sequence[str]) -> dict[str, Any]:
     return {label: cmap(i % 10) for i, label in enumerate(labels)}
 
 
+def _legend(ax: Any, **kwargs: Any) -> None:
+    if ax.get_legend_handles_labels()[0]:  # matplotlib warns on a legend of nothing
+        ax.legend(**kwargs)
+
+
 def _save(fig: Figure, path: Path) -> Path:
     fig.savefig(path, dpi=_DPI)
     return path
@@ -82,7 +87,7 @@ def learning_curves(
             ax.axhline(target, color="k", ls="--", lw=1, label=f"paper's Table 5 target ({target:g})")
         ax.set_title(title, fontsize=10)
     axes[0].set_ylabel("return")
-    axes[0].legend(fontsize=8, loc="upper left")
+    _legend(axes[0], fontsize=8, loc="upper left")
     fig.suptitle(f"{env}: learning curves (mean over seeds, 95% bootstrap band; thin: single seeds)", fontsize=11)
     return _save(fig, path)
 
@@ -90,7 +95,7 @@ def learning_curves(
 def final_scores_figure(path: Path, env: str, rows: Sequence[Mapping[str, Any]], colour: Mapping[str, Any]) -> Path:
     """IQM of the final scores with stratified bootstrap 95% CIs and the runs (left), and
     the probability of improvement over ERL with its CI (right)."""
-    fig = Figure(figsize=(11, 0.9 + 0.55 * max(2, len(rows))), layout="constrained")
+    fig = Figure(figsize=(11, 1.4 + 0.55 * max(2, len(rows))), layout="constrained")
     left, right = fig.subplots(1, 2, gridspec_kw={"width_ratios": [3, 2]})
     labels = [r["group"].label for r in rows]
     y = np.arange(len(rows))[::-1]
@@ -100,6 +105,8 @@ def final_scores_figure(path: Path, env: str, rows: Sequence[Mapping[str, Any]],
             m, lo, hi = r["iqm"]
             left.errorbar(m, yi, xerr=[[m - lo], [hi - m]], fmt="o", color=c, ms=8, capsize=4, lw=2)
             left.scatter(r["scores"], [yi - 0.2] * len(r["scores"]), color=c, marker="x", s=25, alpha=0.7)
+        if r["group"].baseline:
+            right.text(0.5, yi, "the baseline", ha="center", va="center", fontsize=8, color="0.4")
         if r["poi"] is not None:
             p, lo, hi = r["poi"]
             right.errorbar(p, yi, xerr=[[p - lo], [hi - p]], fmt="s", color=c, ms=7, capsize=4, lw=2)
@@ -133,7 +140,7 @@ def sc_figure(
     b.set_ylim(-0.03, 1.03)
     b.set_ylabel("share of generations ranked by the surrogate")
     b.set_title("surrogate share (running, IC: always 0)", fontsize=10)
-    a.legend(fontsize=8, loc="lower right")
+    _legend(a, fontsize=8, loc="lower right")
     fig.suptitle(f"{env}: SC diagnostics (mean over seeds, 95% bootstrap band)", fontsize=11)
     return _save(fig, path)
 
@@ -148,7 +155,7 @@ def rl_rates_figure(path: Path, env: str, rates: Mapping[str, Mapping[str, Band]
         ax.set_title(f"RL actor {role}", fontsize=10)
         ax.set_ylim(-0.03, 1.03)
     axes[0].set_ylabel("accumulated rate")
-    axes[0].legend(fontsize=8, loc="upper right")
+    _legend(axes[0], fontsize=8, loc="upper right")
     fig.suptitle(f"{env}: how the GA ranked the synchronised RL actor (Fig. 8; mean over seeds)", fontsize=11)
     return _save(fig, path)
 

@@ -26,10 +26,38 @@ TABLE5_TARGETS = MappingProxyType(
 TABLE5_FRAMES = MappingProxyType(
     {
         "Ant": {"erl": 4.266, "serl-g": 1.564, "serl-i": 1.685, "pderl": 1.464, "spderl-g": 1.784, "spderl-i": 1.085},
-        "Hopper": {"erl": 2.519, "serl-g": 1.073, "serl-i": 0.786, "pderl": 0.857, "spderl-g": 0.554, "spderl-i": 0.561},
-        "Walker2d": {"erl": 3.572, "serl-g": 0.767, "serl-i": 0.505, "pderl": 1.312, "spderl-g": 0.796, "spderl-i": 0.508},
-        "Swimmer": {"erl": 0.968, "serl-g": 0.516, "serl-i": 1.034, "pderl": 0.742, "spderl-g": 1.489, "spderl-i": 3.568},
-        "Reacher": {"erl": 1.051, "serl-g": 0.322, "serl-i": 0.224, "pderl": 0.717, "spderl-g": 0.513, "spderl-i": 0.672},
+        "Hopper": {
+            "erl": 2.519,
+            "serl-g": 1.073,
+            "serl-i": 0.786,
+            "pderl": 0.857,
+            "spderl-g": 0.554,
+            "spderl-i": 0.561,
+        },
+        "Walker2d": {
+            "erl": 3.572,
+            "serl-g": 0.767,
+            "serl-i": 0.505,
+            "pderl": 1.312,
+            "spderl-g": 0.796,
+            "spderl-i": 0.508,
+        },
+        "Swimmer": {
+            "erl": 0.968,
+            "serl-g": 0.516,
+            "serl-i": 1.034,
+            "pderl": 0.742,
+            "spderl-g": 1.489,
+            "spderl-i": 3.568,
+        },
+        "Reacher": {
+            "erl": 1.051,
+            "serl-g": 0.322,
+            "serl-i": 0.224,
+            "pderl": 0.717,
+            "spderl-g": 0.513,
+            "spderl-i": 0.672,
+        },
         "HalfCheetah": {
             "erl": 4.092,
             "serl-g": 2.565,

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import math
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -20,11 +21,24 @@ from typing import Any
 
 import numpy as np
 
+_log = logging.getLogger(__name__)
+
 __all__ = ["Group", "Run", "find_runs", "group_runs"]
 
 # options that say where and how a run was logged or executed, not what it computed
 BOOKKEEPING = frozenset(
-    {"seed", "log_dir", "logger", "progress_bar", "checkpoint_every", "threads", "device", "fast", "native_kernels", "compile"}
+    {
+        "seed",
+        "log_dir",
+        "logger",
+        "progress_bar",
+        "checkpoint_every",
+        "threads",
+        "device",
+        "fast",
+        "native_kernels",
+        "compile",
+    }
 )
 
 
@@ -238,8 +252,8 @@ def find_runs(sweep_dir: str | Path) -> list[Run]:
         if (d / "config.json").is_file() and (d / "progress.csv").is_file():
             try:
                 runs.append(Run.load(d))
-            except ValueError:
-                pass
+            except ValueError as err:  # a config.json being written, or damaged: say so, go on
+                _log.warning("skipping run folder %s: %s", d, err)
             continue
         try:
             stack.extend(sorted((p for p in d.iterdir() if p.is_dir() and not p.is_symlink()), reverse=True))
@@ -282,7 +296,21 @@ def group_runs(runs: list[Run]) -> list[Group]:
 
 
 # the paper's order: baselines, then ERL and its S-variants, PDERL's, CEM-RL's
-_ORDER = ["ddpg", "td3", "ga", "cem", "erl", "serl-g", "serl-i", "pderl", "spderl-g", "spderl-i", "cemrl", "scemrl-g", "scemrl-i"]
+_ORDER = [
+    "ddpg",
+    "td3",
+    "ga",
+    "cem",
+    "erl",
+    "serl-g",
+    "serl-i",
+    "pderl",
+    "spderl-g",
+    "spderl-i",
+    "cemrl",
+    "scemrl-g",
+    "scemrl-i",
+]
 
 
 def _algo_order(algo: str) -> int:

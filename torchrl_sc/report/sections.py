@@ -43,20 +43,35 @@ def _num(x: float | None, fmt: str = ".1f") -> str:
     return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, fmt)
 
 
+def _m(x: float) -> str:
+    """Millions of frames: 3 decimals (Table 5's), 3 significant digits below 0.01 M."""
+    return f"{x:.3f}" if x >= 0.01 else f"{x:.3g}"
+
+
+def _duration(seconds: float | None) -> str:
+    if seconds is None:
+        return "n/a"
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    return f"{seconds / 60:.1f} min" if seconds < 7200 else f"{seconds / 3600:.2f} h"
+
+
 def _reach(cell: dict[str, Any] | None, unfinished: bool) -> str:
     if cell is None:
         return "n/a"
     if cell["frames"] is not None:
-        return f"**{cell['frames']:.3f}**"
+        return f"**{_m(cell['frames'])}**"
     if cell["horizon"] is None:
         return "no common frames"
-    return f"not reached by {cell['horizon']:.3f}" + (" (unfinished)" if unfinished else "")
+    return f"not reached by {_m(cell['horizon'])}" + (" (unfinished)" if unfinished else "")
 
 
 def _seed_reach(cell: dict[str, Any] | None) -> str:
     if cell is None:
         return "n/a"
-    return ", ".join(f"{f:.3f}" if f is not None else f"n.r. ({h:.3f})" for f, h in zip(cell["seeds"], cell["seed_horizons"]))
+    return ", ".join(
+        _m(f) if f is not None else f"n.r. ({_m(h)})" for f, h in zip(cell["seeds"], cell["seed_horizons"])
+    )
 
 
 def _status(group: Group) -> str:
@@ -70,12 +85,20 @@ def _header(root: Path, groups: list[Group], commits: list[str], commit_given: b
     runs = [r for g in groups for r in g.runs]
     unfinished = [r for r in runs if not r.finished]
     rows = [
-        [g.env, g.label, ", ".join(map(str, g.seeds)), f"{max(r.budget for r in g.runs):,}",
-         ", ".join(f"{r.frames:,}" for r in g.runs), _status(g)]
+        [
+            g.env,
+            g.label,
+            ", ".join(map(str, g.seeds)),
+            f"{max(r.budget for r in g.runs):,}",
+            ", ".join(f"{r.frames:,}" for r in g.runs),
+            _status(g),
+        ]
         for g in groups
     ]
     if commits:
-        commit = ", ".join(f"`{c}`" for c in commits) + (" (given with `commit=`, not recorded by the runs)" if commit_given else "")
+        commit = ", ".join(f"`{c}`" for c in commits) + (
+            " (given with `commit=`, not recorded by the runs)" if commit_given else ""
+        )
     else:
         commit = "not recorded in the run folders (give `commit=` to name it)"
     lines = [
@@ -109,17 +132,34 @@ def _curves(env: str, groups: list[Group], figs: Path, colour: dict, *, points: 
 def _reach_section(env: str, groups: list[Group]) -> str:
     t = analysis.reach_table(groups, env)
     target = "no target in the paper" if t["target"] is None else f"{t['target']:g}"
-    erl = "no plain ERL group" if t["erl_score"] is None else f"{t['erl_score']:.1f}" + ("" if t["erl_finished"] else " (ERL unfinished: its score so far)")
+    erl = (
+        "no plain ERL group"
+        if t["erl_score"] is None
+        else f"{t['erl_score']:.1f}" + ("" if t["erl_finished"] else " (ERL unfinished: its score so far)")
+    )
     rows = []
     for row in t["rows"]:
         g = row["group"]
-        rows.append([
-            g.label, len(g.runs),
-            _reach(row["target"], not g.finished), _seed_reach(row["target"]),
-            "n/a" if row["paper"] is None else f"{row['paper']:.3f}",
-            _reach(row["erl"], not g.finished), _seed_reach(row["erl"]),
-        ])
-    header = ["group", "n", f"to target {target} (M)", "per seed (M)", "paper, Table 5 (M)", f"to ERL's final {erl} (M)", "per seed (M)"]
+        rows.append(
+            [
+                g.label,
+                len(g.runs),
+                _reach(row["target"], not g.finished),
+                _seed_reach(row["target"]),
+                "n/a" if row["paper"] is None else f"{row['paper']:.3f}",
+                _reach(row["erl"], not g.finished),
+                _seed_reach(row["erl"]),
+            ]
+        )
+    header = [
+        "group",
+        "n",
+        f"to target {target} (M)",
+        "per seed (M)",
+        "paper, Table 5 (M)",
+        f"to ERL's final {erl} (M)",
+        "per seed (M)",
+    ]
     return f"### {env}\n\n" + table(header, rows)
 
 
@@ -132,7 +172,17 @@ def _final_section(env: str, groups: list[Group], figs: Path, colour: dict, *, r
         iqm = "n/a" if r["iqm"] is None else f"{r['iqm'][0]:.1f} [{r['iqm'][1]:.1f}, {r['iqm'][2]:.1f}]"
         poi = "—" if r["poi"] is None else f"{r['poi'][0]:.2f} [{r['poi'][1]:.2f}, {r['poi'][2]:.2f}]"
         mean = "n/a" if not r["scores"] else f"{r['mean']:.1f}" + (f" ± {r['std']:.1f}" if len(r["scores"]) > 1 else "")
-        body.append([r["group"].label, len(r["scores"]), mean, iqm, poi, ", ".join(f"{s:.1f}" for s in r["scores"]), _status(r["group"])])
+        body.append(
+            [
+                r["group"].label,
+                len(r["scores"]),
+                mean,
+                iqm,
+                poi,
+                ", ".join(f"{s:.1f}" for s in r["scores"]),
+                _status(r["group"]),
+            ]
+        )
     header = ["group", "n", "mean ± std", "IQM [95% CI]", "P(improvement over ERL) [95% CI]", "runs", "status"]
     return f"### {env}\n\n" + table(header, body) + f"\n\n![{env} final scores](figures/{name})"
 
@@ -152,20 +202,41 @@ def _sc_section(env: str, groups: list[Group], figs: Path, colour: dict, *, poin
             rho = [r.scalar("sc/spearman")[1] for r in g.runs]
             late = [float(np.nanmean(v[len(v) * 3 // 4 :])) for v in rho if v.size]
             last = lambda name: [float(r.scalar(name)[1][-1]) for r in g.runs if r.scalar(name)[1].size]  # noqa: B023
-            rows.append([
-                g.label, len(g.runs), _num(float(np.mean(late)) if late else None, ".2f"),
-                _num(float(np.mean(last("sc/surrogate_share"))) if last("sc/surrogate_share") else None, ".2f"),
-                _num(float(np.mean(last("sc/real_frames_saved"))) if last("sc/real_frames_saved") else None, ",.0f"),
-                _num(float(np.mean(last("sc/fallback"))) if last("sc/fallback") else None, ".0f"),
-            ])
+            rows.append(
+                [
+                    g.label,
+                    len(g.runs),
+                    _num(float(np.mean(late)) if late else None, ".2f"),
+                    _num(float(np.mean(last("sc/surrogate_share"))) if last("sc/surrogate_share") else None, ".2f"),
+                    _num(
+                        float(np.mean(last("sc/real_frames_saved"))) if last("sc/real_frames_saved") else None, ",.0f"
+                    ),
+                    _num(float(np.mean(last("sc/fallback"))) if last("sc/fallback") else None, ".0f"),
+                ]
+            )
         out += [
-            table(["group", "n", "Spearman rho, last quarter of its logs", "surrogate share (end)", "real frames saved (GC estimate)", "fallbacks"], rows),
+            table(
+                [
+                    "group",
+                    "n",
+                    "Spearman rho, last quarter of its logs",
+                    "surrogate share (end)",
+                    "real frames saved (GC estimate)",
+                    "fallbacks",
+                ],
+                rows,
+            ),
             f"![{env} SC diagnostics](figures/{name})",
         ]
     else:
         out.append("No S-variant in this env: no surrogate diagnostics.")
     if rl:
-        rates = {g.label: {role: analysis.scalar_band(g, f"rl/{role}_rate", **kw) for role in ("elite", "selected", "discarded")} for g in rl}
+        rates = {
+            g.label: {
+                role: analysis.scalar_band(g, f"rl/{role}_rate", **kw) for role in ("elite", "selected", "discarded")
+            }
+            for g in rl
+        }
         name = f"rl_rates_{_slug(env)}.png"
         figures.rl_rates_figure(figs / name, env, rates, {g.label: colour[g.label] for g in rl})
         out.append(f"![{env} RL actor rates](figures/{name})")
@@ -177,10 +248,34 @@ def _time_section(groups: list[Group]) -> str:
     for g in groups:
         for r in g.runs:
             t = analysis.run_time(r)
-            share = " / ".join(f"{100 * t['share'].get(k, 0.0):.0f}" for k in ("env", "updates", "surrogate", "evolution", "test"))
-            wall = "n/a" if t["wall_s"] is None else f"{t['wall_s'] / 3600:.2f}"
-            rows.append([g.env, g.label, r.seed, r.status, f"{r.frames:,}", wall, _num(t["fps"], ".0f"), share])
-    return table(["env", "group", "seed", "status", "frames", "wall time (h)", "frames/s", "time % env / updates / surrogate / evolution / test"], rows)
+            share = " / ".join(
+                f"{100 * t['share'].get(k, 0.0):.0f}" for k in ("env", "updates", "surrogate", "evolution", "test")
+            )
+            rows.append(
+                [
+                    g.env,
+                    g.label,
+                    r.seed,
+                    r.status,
+                    f"{r.frames:,}",
+                    _duration(t["wall_s"]),
+                    _num(t["fps"], ".0f"),
+                    share,
+                ]
+            )
+    return table(
+        [
+            "env",
+            "group",
+            "seed",
+            "status",
+            "frames",
+            "wall time",
+            "frames/s",
+            "time % env / updates / surrogate / evolution / test",
+        ],
+        rows,
+    )
 
 
 def _flops_section(groups: list[Group], figs: Path) -> str:
@@ -188,8 +283,18 @@ def _flops_section(groups: list[Group], figs: Path) -> str:
     t = TABLE6
     analytic = [
         ["Eq. 7, ERL: T (A_f + b (2 A_f + 3 C_f + C_b + A_b))", f"{p['F_ERL']:.4e}", "—", "ERL"],
-        ["Eq. 8: F_ERL + G_s n k (A_f + C_f)", f"{p['F_eq8']:.4e}", f"{p['eq8_surrogate']:.4e}", "printed SERL(I); by Alg. 2 SERL-G"],
-        ["Eq. 9: F_ERL + G n_c k (A_f + C_f)", f"{p['F_eq9']:.4e}", f"{p['eq9_surrogate']:.4e}", "printed SERL(G); by Alg. 3 SERL-I"],
+        [
+            "Eq. 8: F_ERL + G_s n k (A_f + C_f)",
+            f"{p['F_eq8']:.4e}",
+            f"{p['eq8_surrogate']:.4e}",
+            "printed SERL(I); by Alg. 2 SERL-G",
+        ],
+        [
+            "Eq. 9: F_ERL + G n_c k (A_f + C_f)",
+            f"{p['F_eq9']:.4e}",
+            f"{p['eq9_surrogate']:.4e}",
+            "printed SERL(G); by Alg. 3 SERL-I",
+        ],
     ]
     symbols = ", ".join(f"{k} = {v:,}" for k, v in t.items())
     per_group, bars = [], []
@@ -200,12 +305,23 @@ def _flops_section(groups: list[Group], figs: Path) -> str:
         m = {k: float(np.mean([c[k] for c in counted])) for k in counted[0]}
         bars.append((f"{g.label} ({g.env})", m))
         share = m["surrogate"] / m["total"] if m["total"] else 0.0
-        per_group.append([
-            g.env, g.label, len(counted), f"{m['frames']:,.0f}", f"{m['updates']:,.0f}",
-            f"{m['sc_generations']:.0f} / {m['generations']:.0f}", f"{m['A_f']:,.0f} / {m['C_f']:,.0f}",
-            f"{m['acting']:.3e}", f"{m['learning']:.3e}", f"{m['surrogate']:.3e}", f"{100 * share:.1f}%",
-            f"{m['total']:.3e}", f"{m['accuracy']:.2e}",
-        ])
+        per_group.append(
+            [
+                g.env,
+                g.label,
+                len(counted),
+                f"{m['frames']:,.0f}",
+                f"{m['updates']:,.0f}",
+                f"{m['sc_generations']:.0f} / {m['generations']:.0f}",
+                f"{m['A_f']:,.0f} / {m['C_f']:,.0f}",
+                f"{m['acting']:.3e}",
+                f"{m['learning']:.3e}",
+                f"{m['surrogate']:.3e}",
+                f"{100 * share:.1f}%",
+                f"{m['total']:.3e}",
+                f"{m['accuracy']:.2e}",
+            ]
+        )
     name = "flops.png"
     base = {"frames": t["T"], "acting": t["T"] * t["A_f"], "learning": p["F_ERL"] - t["T"] * t["A_f"]}
     paper_bars = [
@@ -235,8 +351,26 @@ def _flops_section(groups: list[Group], figs: Path) -> str:
         "Eq. 6 is not part of SC and is listed apart, not in the total; PDERL's genetic operators and "
         "CEM-RL's TD3 are not in Appendix C and not counted):",
         "",
-        table(["env", "group", "n", "frames", "updates", "SC gens / gens", "A_f / C_f", "acting FLOPs", "update FLOPs", "surrogate FLOPs", "surrogate share", "total FLOPs", "accuracy tracking FLOPs"], per_group)
-        if per_group else "No run of a DDPG-based family: nothing counted.",
+        table(
+            [
+                "env",
+                "group",
+                "n",
+                "frames",
+                "updates",
+                "SC gens / gens",
+                "A_f / C_f",
+                "acting FLOPs",
+                "update FLOPs",
+                "surrogate FLOPs",
+                "surrogate share",
+                "total FLOPs",
+                "accuracy tracking FLOPs",
+            ],
+            per_group,
+        )
+        if per_group
+        else "No run of a DDPG-based family: nothing counted.",
         "",
         f"![FLOPs](figures/{name})",
     ]
@@ -270,7 +404,7 @@ def build_report(
         "## Frames to reach a score (Table 5 analogue)\n\nMillions of frames until the **seed-mean "
         "champion curve** (interpolated onto the seeds' logged frames in their common range) first "
         "reaches the paper's Table 5 target, and ERL's final mean score; per seed: the first logged "
-        "champion test at or above it. \"not reached by F\": not within the F million frames all seeds "
+        'champion test at or above it. "not reached by F": not within the F million frames all seeds '
         "have; for an unfinished group that is provisional. The paper's values are means over 6 runs "
         "to 3-6 M frames.",
         *(_reach_section(env, gs) for env, gs in by_env.items()),

@@ -156,7 +156,9 @@ def first_reach(frames: Sequence[float], values: Sequence[float], target: float)
     return float(x[hit[0]]) if hit.size else None
 
 
-def mean_curve_reach(runs: Sequence[tuple[Sequence[float], Sequence[float]]], target: float) -> tuple[float | None, float]:
+def mean_curve_reach(
+    runs: Sequence[tuple[Sequence[float], Sequence[float]]], target: float
+) -> tuple[float | None, float]:
     """Frames for the seed-mean curve to reach ``target``: each run's curve is linearly
     interpolated onto the union of the runs' logged frames within their common range
     (:func:`common_grid`), the seeds are averaged and :func:`first_reach` is taken.

@@ -1,0 +1,304 @@
+"""``torchrl-sc report``: the pure statistics against hand computations, a synthetic sweep
+whose answers are known, bad input, and an end-to-end report on a small sweep of real
+``torchrl_sc.cli.train`` runs."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rliable")
+pytest.importorskip("matplotlib")
+
+from torchrl_sc.report import report_command, stats, write_report
+from torchrl_sc.report.accounting import erl_flops, paper_flops, surrogate_counts
+from torchrl_sc.report.paper import TABLE6
+from torchrl_sc.report.runs import Run, find_runs, group_runs
+
+# ----------------------------------------------------------------------------- statistics
+
+
+def test_bootstrap_band_of_constant_curves_is_the_constant():
+    curves = np.tile(np.array([3.0, -1.0, 2500.0]), (4, 1))
+    mean, lo, hi = stats.bootstrap_band(curves, reps=500, seed=1)
+    for a in (mean, lo, hi):
+        np.testing.assert_array_equal(a, [3.0, -1.0, 2500.0])
+
+
+def test_bootstrap_band_brackets_the_mean_and_keeps_nan_columns():
+    rng = np.random.default_rng(0)
+    curves = rng.normal(size=(5, 4))
+    curves[2, 3] = np.nan
+    mean, lo, hi = stats.bootstrap_band(curves, reps=500)
+    assert np.all(lo[:3] <= mean[:3]) and np.all(mean[:3] <= hi[:3]) and np.all(lo[:3] < hi[:3])
+    np.testing.assert_allclose(mean[:3], curves[:, :3].mean(0))
+    assert np.isnan(mean[3]) and np.isnan(lo[3]) and np.isnan(hi[3])
+
+
+def test_interpolate_never_extrapolates_past_the_last_frame():
+    out = stats.interpolate([100, 200, 300], [1.0, np.nan, 5.0], [50, 100, 250, 300, 301])
+    np.testing.assert_allclose(out, [np.nan, 1.0, 4.0, 5.0, np.nan])
+
+
+def test_frames_to_target_on_a_hand_made_curve():
+    # two seeds, both 10 per frame, logged at different frames; seed b stops at 250
+    a = ([0, 100, 200, 300], [0.0, 1000.0, 2000.0, 3000.0])
+    b = ([0, 150, 250], [0.0, 1500.0, 2500.0])
+    assert stats.common_grid([a, b]).tolist() == [0, 100, 150, 200, 250]
+    assert stats.mean_curve_reach([a, b], 1800.0) == (200.0, 250.0)  # first logged frame >= 1800
+    assert stats.mean_curve_reach([a, b], 2600.0) == (None, 250.0)  # seed b never got there
+    assert stats.first_reach(*a, 2500.0) == 300.0
+    assert stats.first_reach([0, 10], [-20.0, -4.0], -5.0) == 10.0  # Reacher: negative target
+
+
+def test_iqm_and_probability_of_improvement_match_their_definitions():
+    from scipy.stats import trim_mean
+
+    scores = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 100.0]
+    iqm, lo, hi = stats.iqm_interval(scores, reps=300)
+    assert iqm == pytest.approx(trim_mean(scores, 0.25)) and lo <= iqm <= hi
+    assert stats.improvement_probability([3.0, 4.0], [1.0, 2.0], reps=300)[0] == 1.0
+    assert stats.improvement_probability([1.0, 2.0], [1.0, 2.0], reps=300)[0] == 0.5  # ties count 1/2
+
+
+def test_appendix_c_equations_with_table6_against_a_hand_computation():
+    # Eq. 7: 3e6 * (11,136 + 128 * (2 * 11,136 + 3 * 249,800 + 499,600 + 22,272))
+    per_update = 2 * 11_136 + 3 * 249_800 + 499_600 + 22_272
+    assert per_update == 1_293_544
+    f_erl = 3_000_000 * (11_136 + 128 * per_update)
+    assert f_erl == 496_754_304_000_000
+    f = paper_flops(TABLE6)
+    assert f["F_ERL"] == f_erl
+    assert f["eq8_surrogate"] == 390 * 10 * 50_000 * (11_136 + 249_800) == 50_882_520_000_000
+    assert f["eq9_surrogate"] == 240 * 20 * 50_000 * (11_136 + 249_800) == 62_624_640_000_000
+    assert f["F_eq8"] == f_erl + f["eq8_surrogate"] and f["F_eq9"] == f_erl + f["eq9_surrogate"]
+    assert erl_flops(2, 1, b=1, A_f=1, C_f=0, A_b=0, C_b=0) == 4.0
+
+
+def _progress(path: Path, rows: list[dict]) -> None:
+    fields = ("generation", "frames", "pop_frames", "rl_frames", "updates", "real", "best_fitness", "best_q")
+    fields += ("champion_return", "rl_return", "mu_return", "final_score")
+    with open(path / "progress.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        for i, r in enumerate(rows, 1):
+            w.writerow({"generation": i, **r})
+
+
+def test_surrogate_counts_follow_the_controls_definitions(tmp_path):
+    """GC scores n individuals in its surrogate generations (Eq. 8's G_s n k), IC n_c in
+    each preselected real generation (Eq. 9's G n_c k): the corrected labels."""
+    cfg = {"env": "Hopper-v5", "pop_size": 10, "buffer_size": 10**6, "sc": {"k": 100, "alpha": 1.0}}
+    rows = [
+        {"frames": 50, "real": 1, "best_q": ""},  # cold: no surrogate
+        {"frames": 500, "real": 0, "best_q": 1.0},  # GC surrogate generation, buffer 50 states
+        {"frames": 500, "real": 1, "best_q": 1.0},  # real, scored for accuracy, buffer 500 -> k = 100
+    ]
+    _progress(tmp_path, rows)
+    gc = surrogate_counts(Run(tmp_path, {**cfg, "algo": "serl-g"}))
+    assert gc["sc_generations"] == 1 and gc["sc_individual_states"] == 10 * 50
+    assert gc["accuracy_individual_states"] == 10 * 100
+    rows[1]["real"] = 1
+    _progress(tmp_path, rows)
+    ic = surrogate_counts(Run(tmp_path, {**cfg, "algo": "serl-i"}))
+    assert ic["sc_generations"] == 2 and ic["sc_individual_states"] == 20 * 50 + 20 * 100
+    assert ic["accuracy_individual_states"] == 50 + 100  # the elite, scored apart
+
+
+# ----------------------------------------------------------------------------- synthetic sweep
+
+
+def _config(algo: str, seed: int, **extra) -> dict:
+    cfg = {"algo": algo, "env": "Hopper-v5", "frames": 400_000, "seed": seed, "pop_size": 10, "batch_size": 128}
+    cfg.update({"buffer_size": 10**6, "layer_norm": True, "critic": "authors", "log_dir": f"runs/{seed}"})
+    cfg["sc"] = {"x": extra.pop("x", 0.6), "k": 50_000, "alpha": 1.0}
+    return cfg | extra
+
+
+def _fake_run(root: Path, name: str, cfg: dict, slope: float, last: int, *, finished: bool) -> None:
+    """Champion test return = slope * frames, one generation per 10k frames up to ``last``."""
+    d = root / name
+    d.mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps(cfg))
+    frames = list(range(10_000, last + 1, 10_000))
+    scores = [slope * f for f in frames]
+    rows = [
+        {"frames": f, "updates": f, "real": 1, "best_q": "", "champion_return": s, "final_score": s}
+        for f, s in zip(frames, scores)
+    ]
+    _progress(d, rows)
+    (d / "scalars" / "time").mkdir(parents=True)
+    (d / "scalars" / "time" / "total.csv").write_text(f"{last},{last / 100}\n")
+    if finished:
+        (d / "summary.json").write_text(json.dumps({"status": "completed", "final_score": scores[-1]}))
+        (d / "timing.json").write_text(json.dumps({"wall_time_s": last / 100, "frames_per_s": 100.0}))
+    with open(d / "progress.csv", "a") as f:
+        f.write("999,12")  # a half-written last line, as from a run being written
+
+
+@pytest.fixture
+def synthetic_sweep(tmp_path) -> Path:
+    root = tmp_path / "sweep"
+    # ERL: 0.005 per frame to 400k (final 2000); SERL-I: 0.01 per frame (target 2500 at 250k)
+    for seed in (0, 1):
+        _fake_run(root / "erl", f"erl{seed}", _config("erl", seed), 0.005, 400_000, finished=True)
+        _fake_run(root / "serl-i", f"serli{seed}", _config("serl-i", seed), 0.01, 400_000, finished=True)
+    # SERL-G at two x: the x=0.2 group has an unfinished seed that stopped at 200k
+    _fake_run(root, "g2a", _config("serl-g", 0, x=0.2), 0.02, 400_000, finished=True)
+    _fake_run(root, "g2b", _config("serl-g", 1, x=0.2), 0.02, 200_000, finished=False)
+    _fake_run(root, "g6", _config("serl-g", 0, x=0.6), 0.001, 400_000, finished=True)
+    return root
+
+
+def _table_row(text: str, section: str, group: str) -> list[str]:
+    body = text.split(section, 1)[1]
+    for line in body.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if cells and cells[0] == group:
+            return cells
+    raise AssertionError(f"no row {group!r} after {section!r}")
+
+
+def test_synthetic_sweep_gives_the_known_frames_to_target(synthetic_sweep, tmp_path):
+    groups = group_runs(find_runs(synthetic_sweep))
+    assert [(g.label, g.seeds) for g in groups] == [
+        ("erl", [0, 1]),
+        ("serl-g sc.x=0.2", [0, 1]),
+        ("serl-g sc.x=0.6", [0]),
+        ("serl-i", [0, 1]),
+    ]
+    assert groups[1].runs[1].status == "running" and groups[1].runs[1].frames == 200_000
+    path = write_report(synthetic_sweep, tmp_path / "out", reps=200, points=20)
+    text = path.read_text()
+    section = "## Frames to reach a score"
+    serl_i = _table_row(text, section, "serl-i")
+    assert serl_i[2] == "**0.250**" and serl_i[3] == "0.250, 0.250" and serl_i[4] == "0.786"
+    assert serl_i[5] == "**0.200**"  # ERL's final mean score, 2000, at 200k frames
+    erl = _table_row(text, section, "erl")
+    assert erl[2] == "not reached by 0.400" and erl[5] == "**0.400**" and erl[4] == "2.519"
+    # the unfinished seed shortens its group's mean curve to 200k; 0.02 * 130k = 2600
+    g2 = _table_row(text, section, "serl-g sc.x=0.2")
+    assert g2[2] == "**0.130**" and g2[3] == "0.130, 0.130"
+    g6 = _table_row(text, section, "serl-g sc.x=0.6")
+    assert g6[2] == "not reached by 0.400" and g6[3] == "n.r. (0.400)"
+    final = _table_row(text, "## Final scores", "serl-i")
+    assert final[2] == "4000.0 ± 0.0" and final[3].startswith("4000.0 [4000.0, 4000.0]") and final[4].startswith("1.00")
+    assert "1 of 2 unfinished" in _table_row(text, "## Final scores", "serl-g sc.x=0.2")[-1]
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ([], "sweep_dir: give the sweep folder first"),
+        (["reps=5"], "sweep_dir: give the sweep folder first"),
+        (["{missing}"], "sweep_dir: '{missing}' is not a folder"),
+        (["{empty}"], "sweep_dir: no run folder"),
+        (["{sweep}", "colour=red"], "unknown option 'colour'"),
+        (["{sweep}", "reps"], "expected key=value, got 'reps'"),
+        (["{sweep}", "reps=ten"], "reps: must be an integer >= 100, got 'ten'"),
+        (["{sweep}", "points=3"], "points: must be an integer >= 10, got 3"),
+        (["{sweep}", "out={file}"], "out: '{file}' exists and is not a folder"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(synthetic_sweep, tmp_path, capsys, args, message):
+    names = {"missing": str(tmp_path / "nope"), "empty": str(tmp_path / "empty"), "sweep": str(synthetic_sweep)}
+    names["file"] = str(tmp_path / "a_file")
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "a_file").write_text("x")
+    before = sorted(p for p in tmp_path.rglob("*"))
+    assert report_command([a.format(**names) for a in args]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: ") and message.format(**names) in err
+    assert sorted(p for p in tmp_path.rglob("*")) == before
+
+
+def test_without_rliable_the_report_names_the_extra(synthetic_sweep, tmp_path, monkeypatch, capsys):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "rliable" else real(name, *a))
+    assert report_command([str(synthetic_sweep), f"out={tmp_path / 'out'}"]) == 2
+    assert 'pip install -e ".[report]"' in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+# ----------------------------------------------------------------------------- end to end
+
+# tiny real runs: 3 individuals, 1 episode each, few updates (seconds each on a loaded CPU)
+TINY = [
+    "env=Hopper-v5",
+    "frames=900",
+    "pop_size=3",
+    "trials=1",
+    "test_episodes=1",
+    "buffer_size=2000",
+    "batch_size=16",
+    "learning_starts=100",
+    "updates_per_frame=0.1",
+    "progress_bar=false",
+    "checkpoint_every=off",
+    "sc.min_real_buffer=100",
+    "sc.k=300",
+]
+
+
+@pytest.fixture(scope="module")
+def real_sweep(tmp_path_factory) -> Path:
+    from torchrl_sc import cli
+    from torchrl_sc.configs.overrides import parse_overrides
+
+    root = tmp_path_factory.mktemp("real_sweep")
+    for algo in ("erl", "serl-g", "serl-i"):
+        for seed in (0, 1):
+            cli.train(parse_overrides([f"algo={algo}", f"seed={seed}", f"log_dir={root / algo}", *TINY]).validate())
+    # a killed run: its copy without summary / timing and with the last rows cut off
+    src = next((root / "serl-i").iterdir())
+    dst = root / "serl-i" / (src.name + "-killed")
+    shutil.copytree(src, dst)
+    (dst / "config.json").write_text(json.dumps(json.loads((dst / "config.json").read_text()) | {"seed": 2}))
+    (dst / "summary.json").unlink()
+    (dst / "timing.json").unlink()
+    lines = (dst / "progress.csv").read_text().splitlines(keepends=True)
+    (dst / "progress.csv").write_text("".join(lines[: max(2, len(lines) // 2)]))
+    return root
+
+
+def test_end_to_end_report_on_real_runs(real_sweep, tmp_path, capsys):
+    out = tmp_path / "report"
+    assert report_command([str(real_sweep), f"out={out}", "reps=200", "points=40", "commit=abc1234"]) == 0
+    assert capsys.readouterr().out.startswith(f"report: {out / 'report.md'}")
+    text = (out / "report.md").read_text()
+    for section in (
+        "## Learning curves",
+        "## Frames to reach a score (Table 5 analogue)",
+        "## Final scores",
+        "## SC diagnostics",
+        "## Wall time and frames/s",
+        "## FLOPs (Appendix C)",
+        "the labels are swapped",
+    ):
+        assert section in text, section
+    assert "- runs: 7 in 3 groups; 6 finished, 1 unfinished" in text
+    assert "`abc1234` (given with `commit=`" in text
+    assert "1 of 3 unfinished" in text and "not reached by" in text
+    images = re.findall(r"!\[[^\]]*\]\((figures/[^)]+\.png)\)", text)
+    assert len(images) == 5 and len(set(images)) == 5
+    from matplotlib.image import imread
+
+    for rel in images:
+        img = imread(out / rel)
+        assert img.shape[0] > 300 and img.shape[1] > 800, rel
+        assert float(np.std(img[..., :3])) > 0.05, f"{rel} looks blank"  # drawn on, not a flat colour
+    # the counted FLOPs of a real run: frames x A_f + updates x b (2 A_f + 3 C_f + C_b + A_b) + surrogate
+    row = _table_row(text, "FLOPs these runs spent", "Hopper-v5")  # first row: erl
+    assert row[1] == "erl" and row[9] == "0.000e+00" and not math.isnan(float(row[11]))
