@@ -106,7 +106,7 @@ def final_scores_figure(path: Path, env: str, rows: Sequence[Mapping[str, Any]],
             left.errorbar(m, yi, xerr=[[m - lo], [hi - m]], fmt="o", color=c, ms=8, capsize=4, lw=2)
             left.scatter(r["scores"], [yi - 0.2] * len(r["scores"]), color=c, marker="x", s=25, alpha=0.7)
         if r["group"].baseline:
-            right.text(0.5, yi, "the baseline", ha="center", va="center", fontsize=8, color="0.4")
+            right.text(0.25, yi, "ERL: the baseline", ha="center", va="center", fontsize=8, color="0.35")
         if r["poi"] is not None:
             p, lo, hi = r["poi"]
             right.errorbar(p, yi, xerr=[[p - lo], [hi - p]], fmt="s", color=c, ms=7, capsize=4, lw=2)
@@ -125,13 +125,19 @@ def final_scores_figure(path: Path, env: str, rows: Sequence[Mapping[str, Any]],
 
 
 def sc_figure(
-    path: Path, env: str, spearman: Mapping[str, Band], share: Mapping[str, Band], colour: Mapping[str, Any]
+    path: Path,
+    env: str,
+    spearman: Mapping[str, Band],
+    share: Mapping[str, Band],
+    colour: Mapping[str, Any],
+    *,
+    unfinished: Sequence[str] = (),
 ) -> Path:
     """Fig. 3 analogue (Spearman's rho between surrogate and real fitness, Eq. 6) and the
     share of surrogate-ranked generations, vs frames, for the S-variants."""
     fig = Figure(figsize=(12, 4.4), layout="constrained")
     a, b = fig.subplots(1, 2)
-    _band_axes(a, spearman, colour)
+    _band_axes(a, spearman, colour, unfinished=unfinished)
     a.axhline(0, color="k", lw=0.8)
     a.set_ylim(-1.05, 1.05)
     a.set_ylabel("Spearman's rho (Eq. 6)")
@@ -145,13 +151,20 @@ def sc_figure(
     return _save(fig, path)
 
 
-def rl_rates_figure(path: Path, env: str, rates: Mapping[str, Mapping[str, Band]], colour: Mapping[str, Any]) -> Path:
+def rl_rates_figure(
+    path: Path,
+    env: str,
+    rates: Mapping[str, Mapping[str, Band]],
+    colour: Mapping[str, Any],
+    *,
+    unfinished: Sequence[str] = (),
+) -> Path:
     """Fig. 8 analogue: accumulated rates of the synchronised RL actor being an elite,
     selected or discarded by the GA, vs frames."""
     fig = Figure(figsize=(13, 4.2), layout="constrained")
     axes = fig.subplots(1, 3, sharey=True)
     for ax, role in zip(axes, ("elite", "selected", "discarded")):
-        _band_axes(ax, {label: r[role] for label, r in rates.items()}, colour, seeds=False)
+        _band_axes(ax, {label: r[role] for label, r in rates.items()}, colour, seeds=False, unfinished=unfinished)
         ax.set_title(f"RL actor {role}", fontsize=10)
         ax.set_ylim(-0.03, 1.03)
     axes[0].set_ylabel("accumulated rate")

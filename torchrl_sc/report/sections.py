@@ -192,11 +192,12 @@ def _sc_section(env: str, groups: list[Group], figs: Path, colour: dict, *, poin
     sc = [g for g in groups if g.algo in _SC]
     rl = [g for g in groups if any(r.scalar("rl/elite_rate")[0].size for r in g.runs)]
     out = [f"### {env}"]
+    unfinished = [g.label for g in groups if not g.finished]
     if sc:
         spearman = {g.label: analysis.scalar_band(g, "sc/spearman", **kw) for g in sc}
         share = {g.label: analysis.scalar_band(g, "sc/surrogate_share", **kw) for g in sc}
         name = f"sc_{_slug(env)}.png"
-        figures.sc_figure(figs / name, env, spearman, share, {g.label: colour[g.label] for g in sc})
+        figures.sc_figure(figs / name, env, spearman, share, colour, unfinished=unfinished)
         rows = []
         for g in sc:
             rho = [r.scalar("sc/spearman")[1] for r in g.runs]
@@ -238,7 +239,7 @@ def _sc_section(env: str, groups: list[Group], figs: Path, colour: dict, *, poin
             for g in rl
         }
         name = f"rl_rates_{_slug(env)}.png"
-        figures.rl_rates_figure(figs / name, env, rates, {g.label: colour[g.label] for g in rl})
+        figures.rl_rates_figure(figs / name, env, rates, colour, unfinished=unfinished)
         out.append(f"![{env} RL actor rates](figures/{name})")
     return "\n\n".join(out)
 
