@@ -154,6 +154,10 @@ def synthetic_sweep(tmp_path) -> Path:
     _fake_run(root, "g2a", _config("serl-g", 0, x=0.2), 0.02, 400_000, finished=True)
     _fake_run(root, "g2b", _config("serl-g", 1, x=0.2), 0.02, 200_000, finished=False)
     _fake_run(root, "g6", _config("serl-g", 0, x=0.6), 0.001, 400_000, finished=True)
+    # a SERL-I seed that has just started: a config and progress.csv's header, nothing else
+    (root / "serl-i" / "serli2").mkdir()
+    (root / "serl-i" / "serli2" / "config.json").write_text(json.dumps(_config("serl-i", 2)))
+    _progress(root / "serl-i" / "serli2", [])
     return root
 
 
@@ -172,14 +176,14 @@ def test_synthetic_sweep_gives_the_known_frames_to_target(synthetic_sweep, tmp_p
         ("erl", [0, 1]),
         ("serl-g sc.x=0.2", [0, 1]),
         ("serl-g sc.x=0.6", [0]),
-        ("serl-i", [0, 1]),
+        ("serl-i", [0, 1, 2]),
     ]
     assert groups[1].runs[1].status == "running" and groups[1].runs[1].frames == 200_000
     path = write_report(synthetic_sweep, tmp_path / "out", reps=200, points=20)
     text = path.read_text()
     section = "## Frames to reach a score"
     serl_i = _table_row(text, section, "serl-i")
-    assert serl_i[2] == "**0.250**" and serl_i[3] == "0.250, 0.250" and serl_i[4] == "0.786"
+    assert serl_i[2] == "**0.250**" and serl_i[3] == "0.250, 0.250, n.r. (0)" and serl_i[4] == "0.786"
     assert serl_i[5] == "**0.200**"  # ERL's final mean score, 2000, at 200k frames
     erl = _table_row(text, section, "erl")
     assert erl[2] == "not reached by 0.400" and erl[5] == "**0.400**" and erl[4] == "2.519"
@@ -191,6 +195,7 @@ def test_synthetic_sweep_gives_the_known_frames_to_target(synthetic_sweep, tmp_p
     final = _table_row(text, "## Final scores", "serl-i")
     assert final[2] == "4000.0 ± 0.0" and final[3].startswith("4000.0 [4000.0, 4000.0]") and final[4].startswith("1.00")
     assert "1 of 2 unfinished" in _table_row(text, "## Final scores", "serl-g sc.x=0.2")[-1]
+    assert _table_row(text, "## Final scores", "serl-i")[1] == "2"  # the new seed has no score yet
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -237,7 +242,7 @@ def test_without_rliable_the_report_names_the_extra(synthetic_sweep, tmp_path, m
 # tiny real runs: 3 individuals, 1 episode each, few updates (seconds each on a loaded CPU)
 TINY = [
     "env=Hopper-v5",
-    "frames=900",
+    "frames=700",
     "pop_size=3",
     "trials=1",
     "test_episodes=1",
@@ -258,14 +263,14 @@ def real_sweep(tmp_path_factory) -> Path:
     from torchrl_sc.configs.overrides import parse_overrides
 
     root = tmp_path_factory.mktemp("real_sweep")
-    for algo in ("erl", "serl-g", "serl-i"):
-        for seed in (0, 1):
+    for algo, seeds in (("erl", (0, 1)), ("serl-g", (0, 1)), ("serl-i", (0,))):
+        for seed in seeds:
             cli.train(parse_overrides([f"algo={algo}", f"seed={seed}", f"log_dir={root / algo}", *TINY]).validate())
-    # a killed run: its copy without summary / timing and with the last rows cut off
+    # a killed SERL-I seed: a finished run's copy without summary / timing, its last rows cut off
     src = next((root / "serl-i").iterdir())
     dst = root / "serl-i" / (src.name + "-killed")
     shutil.copytree(src, dst)
-    (dst / "config.json").write_text(json.dumps(json.loads((dst / "config.json").read_text()) | {"seed": 2}))
+    (dst / "config.json").write_text(json.dumps(json.loads((dst / "config.json").read_text()) | {"seed": 1}))
     (dst / "summary.json").unlink()
     (dst / "timing.json").unlink()
     lines = (dst / "progress.csv").read_text().splitlines(keepends=True)
@@ -288,9 +293,9 @@ def test_end_to_end_report_on_real_runs(real_sweep, tmp_path, capsys):
         "the labels are swapped",
     ):
         assert section in text, section
-    assert "- runs: 7 in 3 groups; 6 finished, 1 unfinished" in text
+    assert "- runs: 6 in 3 groups; 5 finished, 1 unfinished" in text
     assert "`abc1234` (given with `commit=`" in text
-    assert "1 of 3 unfinished" in text and "not reached by" in text
+    assert "1 of 2 unfinished" in text and "not reached by" in text
     images = re.findall(r"!\[[^\]]*\]\((figures/[^)]+\.png)\)", text)
     assert len(images) == 5 and len(set(images)) == 5
     from matplotlib.image import imread

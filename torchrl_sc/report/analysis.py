@@ -120,7 +120,8 @@ def reach_table(groups: list[Group], env: str) -> dict[str, Any]:
             if score is None:
                 row[key] = None
                 continue
-            hit, horizon = stats.mean_curve_reach(curves, score)
+            # a seed without a champion test yet (just started) has no curve to average
+            hit, horizon = stats.mean_curve_reach([c for c in curves if c[1].size], score)
             per_seed = [stats.first_reach(f, v, score) for f, v in curves]
             row[key] = {
                 "frames": _millions(hit),

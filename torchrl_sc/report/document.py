@@ -145,7 +145,10 @@ def write_report(
     from torchrl_sc.report.sections import build_report  # matplotlib: only once the input is good
 
     figures = out / "figures"
-    figures.mkdir(parents=True, exist_ok=True)
+    try:
+        figures.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ReportError(f"out: cannot create {str(figures)!r}: {err.strerror or err}") from None
     commits = sorted({c for c in [*(r.commit for r in runs), *_sweep_commits(root)] if c})
     text = build_report(
         root,
