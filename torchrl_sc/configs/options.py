@@ -8,8 +8,9 @@ and the one error type of configuration checks.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
+from torchrl_sc.configs.checks import ConfigError
 from torchrl_sc.configs.presets import CEMRL, TABLE2
 
 __all__ = [
@@ -73,20 +74,6 @@ FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {
     },
 }
 FAMILY_DEFAULTS["pderl"] = FAMILY_DEFAULTS["erl"]
-LoggerName = Literal["csv", "tensorboard", "wandb", "none"]
-
-
-class ConfigError(ValueError):
-    """A configuration value is invalid (the message is one line naming the option and
-    the accepted range).
-
-    Examples:
-        >>> try:
-        ...     __import__("torchrl_sc").TrainConfig(frames=0).validate()
-        ... except ConfigError as err:
-        ...     print(err)
-        frames: must be an integer > 0, got 0
-    """
 
 
 def _f(default: Any, help: str, **kw: Any) -> Any:

@@ -12,14 +12,14 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import math
 import os
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, get_args
+from typing import Any
 
 import torch
 
+from torchrl_sc.configs import checks
 from torchrl_sc.configs.options import (
     ALGOS,
     FAMILY,
@@ -27,7 +27,6 @@ from torchrl_sc.configs.options import (
     NESTED,
     CEMConfig,
     ConfigError,
-    LoggerName,
     PDERLConfig,
     SCConfig,
     TD3Config,
@@ -154,140 +153,79 @@ class TrainConfig:
 
     # ------------------------------------------------------------------ validation
     def validate(self) -> TrainConfig:
-        """Check every value; raise :class:`ConfigError` (one line) on the first bad one."""
+        """Check every value; raise :class:`ConfigError` (one line) on the first bad one.
+
+        Each value is checked by its rule of :mod:`torchrl_sc.configs.checks`, the one the
+        constructors that take it use too."""
         from torchrl_sc.envs.batched import check_env_id
 
-        def need(ok: bool, name: str, accepted: str) -> None:
-            if not ok:
-                raise ConfigError(f"{name}: must be {accepted}, got {getattr(self, name)!r}")
+        def need(*names: str) -> None:
+            for name in names:
+                group, _, leaf = name.rpartition(".")
+                owner = getattr(self, group) if group else self
+                checks.check(name, getattr(owner, leaf))
 
-        def is_int(v: Any) -> bool:
-            return isinstance(v, int) and not isinstance(v, bool)
-
-        def is_num(v: Any) -> bool:
-            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        def need_if_set(*names: str) -> None:  # None: resolved from the presets
+            need(*(n for n in names if getattr(self, n) is not None))
 
         if self.algo not in ALGOS:
             low = str(self.algo).strip().lower()
             close = [a for a in ALGOS if low and a.startswith(low)] or difflib.get_close_matches(low, list(ALGOS), n=1)
             hint = f" (did you mean {' or '.join(repr(a) for a in close)}?)" if close else ""
             raise ConfigError(f"algo: must be one of {', '.join(ALGOS)}, got {self.algo!r}{hint}")
-        need(is_int(self.frames) and self.frames > 0, "frames", "an integer > 0")
-        need(is_int(self.seed) and self.seed >= 0, "seed", "an integer >= 0")
-        need(is_int(self.pop_size) and self.pop_size >= 2, "pop_size", "an integer >= 2")
-        if self.elite_fraction is not None:
-            need(is_num(self.elite_fraction) and 0 < self.elite_fraction < 1, "elite_fraction", "a number in (0, 1)")
-        if self.trials is not None:
-            need(is_int(self.trials) and self.trials >= 1, "trials", "an integer >= 1")
-        if self.sync_period is not None:
-            need(is_int(self.sync_period) and self.sync_period >= 1, "sync_period", "an integer >= 1")
-        need(is_num(self.mutation_prob) and 0 <= self.mutation_prob <= 1, "mutation_prob", "a number in [0, 1]")
-        need(isinstance(self.layer_norm, bool), "layer_norm", "true or false")
-        if self.family == "cem":
-            need(self.critic in (None, "text"), "critic", "text for the CEM-RL family (TD3's twin critics)")
-        else:
-            need(self.critic in (None, "authors", "text"), "critic", "authors or text")
-        if self.batch_size is not None:
-            need(is_int(self.batch_size) and self.batch_size >= 1, "batch_size", "an integer >= 1")
-        batch = self.batch_size or FAMILY_DEFAULTS[self.family]["batch_size"]
-        need(
-            is_int(self.buffer_size) and self.buffer_size >= batch, "buffer_size", f"an integer >= batch_size ({batch})"
-        )
-        for name in ("actor_lr", "critic_lr"):
-            if getattr(self, name) is not None:
-                need(is_num(getattr(self, name)) and getattr(self, name) > 0, name, "a number > 0")
-        need(is_num(self.gamma) and 0 < self.gamma <= 1, "gamma", "a number in (0, 1]")
-        if self.tau is not None:
-            need(is_num(self.tau) and 0 < self.tau <= 1, "tau", "a number in (0, 1]")
-        need(is_num(self.updates_per_frame) and self.updates_per_frame >= 0, "updates_per_frame", "a number >= 0")
-        if self.learning_starts is not None:
-            need(is_int(self.learning_starts) and self.learning_starts >= 0, "learning_starts", "an integer >= 0")
-        need(is_int(self.test_episodes) and self.test_episodes >= 1, "test_episodes", "an integer >= 1")
-        need(is_int(self.eval_every) and self.eval_every >= 1, "eval_every", "an integer >= 1")
-        need(self.logger in get_args(LoggerName), "logger", "one of csv, tensorboard, wandb, none")
-        need(isinstance(self.log_dir, str) and bool(self.log_dir), "log_dir", "a non-empty path")
+        need("frames", "seed", "pop_size")
+        need_if_set("elite_fraction", "trials", "sync_period")
+        need("mutation_prob", "layer_norm")
+        if self.critic is not None:
+            checks.check_critic(self.critic, self.family)
+        need_if_set("batch_size")
+        checks.check_buffer_size(self.buffer_size, self.batch_size or FAMILY_DEFAULTS[self.family]["batch_size"])
+        need_if_set("actor_lr", "critic_lr")
+        need("gamma")
+        need_if_set("tau")
+        need("updates_per_frame")
+        need_if_set("learning_starts")
+        need("test_episodes", "eval_every", "logger", "log_dir")
         _check_log_dir(self.log_dir)
-        need(isinstance(self.progress_bar, bool), "progress_bar", "true or false")
+        need("progress_bar")
         from torchrl_sc.checkpoint import CheckpointSchedule
 
         try:
             CheckpointSchedule(self.checkpoint_every)
         except ValueError as err:
             raise ConfigError(str(err)) from None
-        need(is_int(self.threads) and self.threads >= 1, "threads", "an integer >= 1")
-        need(isinstance(self.device, str), "device", DEVICE_CHOICES)
+        need("threads")
+        if not isinstance(self.device, str):
+            raise ConfigError(f"device: must be {DEVICE_CHOICES}, got {self.device!r}")
         try:
             resolve_device(self.device)
         except ValueError as err:
             raise ConfigError(str(err)) from None
-        need(isinstance(self.compile, bool), "compile", "true or false")
-        need(self.fast is None or isinstance(self.fast, bool), "fast", "true, false or None")
-        need(isinstance(self.native_kernels, bool), "native_kernels", "true or false")
+        need("compile", "fast", "native_kernels")
         if (self.fast or self.native_kernels) and not _fast_backend_installed():
             raise ConfigError(
                 "fast: the optional backend torchrl_sc.fast is not installed; use fast=false (a resumed run keeps its backend)"
             )
         sc = self.sc
-
-        def need_sc(ok: bool, name: str, accepted: str) -> None:
-            if not ok:
-                raise ConfigError(f"sc.{name}: must be {accepted}, got {getattr(sc, name)!r}")
-
-        need_sc(is_num(sc.x) and 0 <= sc.x < 1, "x", "a number in [0, 1)")
-        need_sc(is_num(sc.alpha) and sc.alpha > 0, "alpha", "a number > 0")
-        if self.algo.endswith("-i") and is_int(self.pop_size):
-            need_sc(
-                int(sc.alpha * self.pop_size) >= 1,
-                "alpha",
-                f"a number with int(alpha * pop_size) >= 1 (pop_size={self.pop_size})",
-            )
-        need_sc(is_num(sc.sigma) and sc.sigma > 0, "sigma", "a number > 0")
-        need_sc(is_int(sc.k) and sc.k >= 1, "k", "an integer >= 1")
-        if self.algo.endswith(("-i", "-g")) and is_int(self.buffer_size):
-            # the evaluation memory holds the newest k states of the buffer: it never grows past it
-            need_sc(sc.k <= self.buffer_size, "k", f"an integer <= buffer_size ({self.buffer_size})")
-        need_sc(isinstance(sc.elite_protection, bool), "elite_protection", "true or false")
-        if self.family == "cem":
-            need_sc(sc.candidates in (None, "rl", "distribution"), "candidates", "rl or distribution (CEM-RL)")
-        else:
-            need_sc(sc.candidates in (None, "rl", "best"), "candidates", "rl or best")
-        need_sc(is_int(sc.min_real_buffer) and sc.min_real_buffer >= 0, "min_real_buffer", "an integer >= 0")
-        need_sc(sc.perturb in ("linear", "all"), "perturb", "linear or all")
-        need_sc(isinstance(sc.track_accuracy, bool), "track_accuracy", "true or false")
-
-        def need_in(group: str, ok: bool, name: str, accepted: str) -> None:
-            if not ok:
-                raise ConfigError(f"{group}.{name}: must be {accepted}, got {getattr(getattr(self, group), name)!r}")
-
-        pd = self.pderl
-        need_in("pderl", is_int(pd.memory) and pd.memory >= 2, "memory", "an integer >= 2")
-        for name in ("distill_epochs", "distill_batch", "mutation_batch"):
-            need_in("pderl", is_int(getattr(pd, name)) and getattr(pd, name) >= 1, name, "an integer >= 1")
-        for name in ("distill_lr", "mutation_mag"):
-            need_in("pderl", is_num(getattr(pd, name)) and getattr(pd, name) > 0, name, "a number > 0")
-        cm = self.cem
-        for name in ("sigma_init", "damp", "damp_limit"):
-            need_in("cem", is_num(getattr(cm, name)) and getattr(cm, name) > 0, name, "a number > 0")
-        if cm.parents is not None:
-            need_in(
-                "cem",
-                is_int(cm.parents) and 1 <= cm.parents <= self.pop_size,
-                "parents",
-                f"an integer in [1, pop_size={self.pop_size}]",
-            )
-        if cm.grad_actors is not None:
-            need_in(
-                "cem",
-                is_int(cm.grad_actors) and 0 <= cm.grad_actors < self.pop_size,
-                "grad_actors",
-                f"an integer in [0, pop_size={self.pop_size})",
-            )
-        need_in("cem", isinstance(cm.elitism, bool), "elitism", "true or false")
-        t3 = self.td3
-        for name in ("policy_noise", "noise_clip", "explore_sigma"):
-            need_in("td3", is_num(getattr(t3, name)) and getattr(t3, name) >= 0, name, "a number >= 0")
-        need_in("td3", is_int(t3.policy_delay) and t3.policy_delay >= 1, "policy_delay", "an integer >= 1")
-        need(isinstance(self.env, str) and bool(self.env), "env", "a gymnasium id")
+        need("sc.x", "sc.alpha")
+        if self.algo.endswith("-i"):
+            checks.check_candidate_count(sc.alpha, self.pop_size)
+        need("sc.sigma", "sc.k")
+        if self.algo.endswith(("-i", "-g")):
+            checks.check_k_within_buffer(sc.k, self.buffer_size)
+        need("sc.elite_protection")
+        if sc.candidates is not None:
+            checks.check_candidates(sc.candidates, self.family)
+        need("sc.min_real_buffer", "sc.perturb", "sc.track_accuracy")
+        need(*(f"pderl.{f.name}" for f in fields(PDERLConfig)))
+        need("cem.sigma_init", "cem.damp", "cem.damp_limit")
+        if self.cem.parents is not None:
+            checks.check_parents(self.cem.parents, self.pop_size)
+        if self.cem.grad_actors is not None:
+            checks.check_grad_actors(self.cem.grad_actors, self.pop_size)
+        need("cem.elitism")
+        need("td3.policy_noise", "td3.noise_clip", "td3.explore_sigma", "td3.policy_delay")
+        need("env")
         try:
             check_env_id(self.env)
         except ValueError as err:
