@@ -66,9 +66,7 @@ trainer.register_op("post_optim", SoftUpdate(loss, tau=0.005).step)
 state = GenerationState()
 population = Population.from_factory(lambda: make_actor(11, 3), N)
 # 1. rank the population (before the buffer's extend, so its episodes are stored) and evolve it
-EvolutionHook(state, population, ERLGeneticAlgorithm(N, 0.3), evaluator=PopulationCollector(ENV, seed=0)).register(
-    trainer
-)
+EvolutionHook(state, population, ERLGeneticAlgorithm(0.3), evaluator=PopulationCollector(ENV, seed=0)).register(trainer)
 rb = ReplayBufferTrainer(buffer, batch_size=128)
 trainer.register_op("batch_process", rb.extend)
 trainer.register_op("process_optim_batch", rb.sample)

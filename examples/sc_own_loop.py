@@ -28,7 +28,7 @@ pop = Population.from_factory(lambda: make_actor(OBS, ACT), N)
 agent = DDPGAgent(OBS, ACT)
 buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(100_000), batch_size=128)
 collector = PopulationCollector("Hopper-v5", seed=0)
-ga = ERLGeneticAlgorithm(N, 0.3)
+ga = ERLGeneticAlgorithm(0.3)
 ic = IndividualControl(
     alpha=1.0,
     sigma=0.01,

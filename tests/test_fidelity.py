@@ -123,7 +123,7 @@ def test_rl_sync_slot_after_real_ga_steps_is_never_a_selected_survivor():
         gen = torch.Generator().manual_seed(seed)
         pop = Population.from_factory(lambda: make_actor(3, 1), 10)
         fitness = torch.randn(10, generator=gen)
-        res = ERLGeneticAlgorithm(10, 0.3, generator=gen).step(pop, fitness)
+        res = ERLGeneticAlgorithm(0.3, generator=gen).step(pop, fitness)
         slot = _sync_slot(fitness, res)
         worst = int(torch.argmin(fitness))
         assert set(res.refilled) <= set(res.discarded)
@@ -180,7 +180,9 @@ def test_ic_makes_int_alpha_n_candidates(alpha, expected):
 
 def test_ic_with_too_few_candidates_or_no_actor_to_perturb_fails_clearly():
     pop = Population.from_factory(lambda: make_actor(4, 2), 10)
-    with pytest.raises(ValueError, match=r"sc.alpha: int\(alpha \* pop_size\) must be >= 1"):
+    with pytest.raises(
+        ValueError, match=r"sc.alpha: must be a number with int\(alpha \* pop_size\) >= 1 \(pop_size=10\)"
+    ):
         _ic(alpha=0.05).make_candidates(pop, make_actor(4, 2))
     with pytest.raises(ConfigError, match=r"sc\.alpha"):
         TrainConfig(algo="serl-i", sc=SCConfig(alpha=0.05)).validate()

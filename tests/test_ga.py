@@ -1,4 +1,5 @@
 import math
+import re
 
 import pytest
 import torch
@@ -15,7 +16,7 @@ def _pop(n=10, obs=6, act=2):
 def test_elites_survive_unchanged_and_size_is_kept(elite_fraction):
     gen = torch.Generator().manual_seed(1)
     pop = _pop()
-    ga = ERLGeneticAlgorithm(10, elite_fraction, mutation_prob=1.0, generator=gen)
+    ga = ERLGeneticAlgorithm(elite_fraction, mutation_prob=1.0, generator=gen)
     for _ in range(20):
         fitness = torch.randn(10, generator=gen)
         before = pop.flat()
@@ -36,7 +37,7 @@ def test_elites_survive_unchanged_and_size_is_kept(elite_fraction):
 def test_something_changes_outside_the_elites():
     gen = torch.Generator().manual_seed(2)
     pop = _pop()
-    ga = ERLGeneticAlgorithm(10, 0.1, mutation_prob=1.0, generator=gen)
+    ga = ERLGeneticAlgorithm(0.1, mutation_prob=1.0, generator=gen)
     before = pop.flat()
     res = ga.step(pop, torch.arange(10.0))
     changed = [i for i in range(10) if not torch.equal(pop.flat()[i], before[i])]
@@ -120,7 +121,7 @@ def test_batched_crossover_equals_the_sequential_loop():
 
 def test_selection_prefers_fitter_individuals():
     gen = torch.Generator().manual_seed(0)
-    ga = ERLGeneticAlgorithm(10, 0.1, generator=gen)
+    ga = ERLGeneticAlgorithm(0.1, generator=gen)
     counts = torch.zeros(10)
     for _ in range(300):
         _, selected, _ = ga.select(torch.arange(10.0))
@@ -129,12 +130,13 @@ def test_selection_prefers_fitter_individuals():
 
 
 def test_bad_arguments():
-    with pytest.raises(ValueError, match="elite_fraction"):
-        ERLGeneticAlgorithm(10, 1.0)
-    with pytest.raises(ValueError, match="population_size"):
-        ERLGeneticAlgorithm(1, 0.5)
-    ga = ERLGeneticAlgorithm(4, 0.25)
+    with pytest.raises(ValueError, match=re.escape("elite_fraction: must be a number in (0, 1), got 1.0")):
+        ERLGeneticAlgorithm(1.0)
+    ga = ERLGeneticAlgorithm(0.25)
+    # the population size is the stepped population's, checked by the pop_size rule
+    with pytest.raises(ValueError, match="pop_size: must be an integer >= 2, got 1"):
+        ga.step(_pop(n=1), torch.zeros(1))
     with pytest.raises(ValueError, match="fitness"):
         ga.step(_pop(n=4), torch.tensor([1.0, float("nan"), 0.0, 2.0]))
-    with pytest.raises(ValueError, match="expected 4"):
-        ga.step(_pop(n=5), torch.zeros(5))
+    with pytest.raises(ValueError, match="one per individual"):
+        ga.step(_pop(n=5), torch.zeros(4))

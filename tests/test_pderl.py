@@ -154,7 +154,7 @@ def test_proximal_mutation_steps_are_smaller_for_more_sensitive_parameters():
 def test_pderl_step_invariants():
     pop = _pop(n=10, capacity=300)
     critic = PreferenceCritic(pop.clone(), 0, 1)
-    ga = PDERLGeneticAlgorithm(10, 0.2, critic, distillation_epochs=1, generator=torch.Generator().manual_seed(1))
+    ga = PDERLGeneticAlgorithm(0.2, critic, distillation_epochs=1, generator=torch.Generator().manual_seed(1))
     before = pop.clone()
     fitness = torch.arange(10.0)
     res = ga.step(pop, fitness)

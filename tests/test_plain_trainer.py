@@ -57,7 +57,7 @@ def _hybrid(control_cls=None):
     state, pop = GenerationState(), Population.from_factory(lambda: make_actor(11, 3), N)
     # 1. evolution: ranks the population (real, or through a control) and evolves it;
     #    registered before the replay buffer's extend so the population's transitions are stored
-    EvolutionHook(state, pop, ERLGeneticAlgorithm(N, 0.3), evaluator=PopulationCollector("Hopper-v5", seed=0)).register(
+    EvolutionHook(state, pop, ERLGeneticAlgorithm(0.3), evaluator=PopulationCollector("Hopper-v5", seed=0)).register(
         trainer
     )
     rb = ReplayBufferTrainer(buffer, batch_size=32)
@@ -100,7 +100,7 @@ def test_a_plain_trainer_becomes_serl(control_cls):
 def test_hooks_that_cannot_work_raise_at_register():
     trainer, actor, critic, buffer = _plain_trainer()
     state, pop = GenerationState(), Population.from_factory(lambda: make_actor(11, 3), N)
-    ga = ERLGeneticAlgorithm(N, 0.3)
+    ga = ERLGeneticAlgorithm(0.3)
     with pytest.raises(TypeError, match="nothing on this trainer ranks the population"):
         EvolutionHook(state, pop, ga).register(trainer)  # TorchRL's collector does not rank it
     with pytest.raises(TypeError, match="register the EvolutionHook"):

@@ -127,7 +127,7 @@ class PDERLConfig:
     distill_batch: int = _f(TABLE2.crossover_batch_size, "distillation crossover batch size, >= 1 (Table 2: 128)")
     distill_lr: float = _f(TABLE2.genetic_actor_lr, "genetic actor (distillation) learning rate, > 0 (Table 2: 1e-3)")
     mutation_batch: int = _f(TABLE2.mutation_batch_size, "proximal mutation batch of own states, >= 1 (Table 2: 256)")
-    mutation_mag: float = _f(0.05, "proximal mutation magnitude, > 0 (PDERL: 0.05)")
+    mutation_mag: float = _f(TABLE2.mutation_mag, "proximal mutation magnitude, > 0 (PDERL: 0.05)")
 
 
 @dataclass

@@ -49,6 +49,8 @@ class Table2:
     mutation_batch_size: int = 256
     genetic_actor_lr: float = 1e-3
     distillation_epochs: int = 12
+    # PDERL's proximal mutation magnitude (``run_pderl.py -mut_mag``, default and paper value)
+    mutation_mag: float = 0.05
     # SC settings, Section 5.2
     eval_memory_k: int = 50_000
     gc_x: float = 0.6
@@ -89,6 +91,7 @@ class CEMRLDefaults:
     sigma_init: float = 1e-3
     damp: float = 1e-3
     damp_limit: float = 1e-5
+    damp_tau: float = 0.95  # decay of damp towards damp_limit (ES.py's tau)
 
 
 CEMRL = CEMRLDefaults()

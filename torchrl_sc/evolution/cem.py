@@ -20,18 +20,17 @@ CEM plugs into the same evolution hook as the GAs.
 
 from __future__ import annotations
 
-import math
+from typing import Any
 
 import torch
 
+from torchrl_sc.configs import checks
+from torchrl_sc.configs.presets import CEMRL, TABLE2
 from torchrl_sc.devices import randn
 from torchrl_sc.evolution.ga import GAResult
 from torchrl_sc.population import Population
 
-__all__ = ["CEM_DEFAULTS", "SepCEM"]
-
-# es_grad.py defaults (the reference's CEM-RL runs)
-CEM_DEFAULTS = {"sigma_init": 1e-3, "damp": 1e-3, "damp_limit": 1e-5, "tau": 0.95}
+__all__ = ["SepCEM"]
 
 
 class SepCEM:
@@ -41,11 +40,12 @@ class SepCEM:
         mu_init: ``[num_params]`` initial mean (the reference: a freshly initialised actor).
 
     Keyword Args:
-        population_size: samples per generation (CEM-RL: 10).
+        population_size: samples per generation (CEM-RL: 10), at least 2 (the ``pop_size``
+            rule); :meth:`from_population` takes it from the population it will step.
         sigma_init: initial *variance* of every coordinate (reference ``sigma_init``, 1e-3).
         damp: initial additive noise on the variance (1e-3).
         damp_limit: the floor ``damp`` decays towards (1e-5).
-        tau: decay factor of ``damp`` (0.95).
+        tau: decay factor of ``damp`` (0.95), in ``[0, 1)``.
         parents: number of samples the update uses (default ``population_size // 2``).
         antithetic: mirrored sampling when the sample count is even (reference: true).
         elitism: the last sample of each ``ask`` is the best solution of the previous
@@ -72,11 +72,11 @@ class SepCEM:
         self,
         mu_init: torch.Tensor,
         *,
-        population_size: int = 10,
-        sigma_init: float = CEM_DEFAULTS["sigma_init"],
-        damp: float = CEM_DEFAULTS["damp"],
-        damp_limit: float = CEM_DEFAULTS["damp_limit"],
-        tau: float = CEM_DEFAULTS["tau"],
+        population_size: int = TABLE2.population_size,
+        sigma_init: float = CEMRL.sigma_init,
+        damp: float = CEMRL.damp,
+        damp_limit: float = CEMRL.damp_limit,
+        tau: float = CEMRL.damp_tau,
         parents: int | None = None,
         antithetic: bool = True,
         elitism: bool = False,
@@ -87,18 +87,16 @@ class SepCEM:
         mu_init = torch.as_tensor(mu_init, dtype=torch.float64).reshape(-1)
         if device is not None:
             mu_init = mu_init.to(device)
-        if not isinstance(population_size, int) or population_size < 2:
-            raise ValueError(f"population_size must be an integer >= 2, got {population_size!r}")
+        # the config's rules of these values (pop_size, cem.*): the same messages
+        checks.check("pop_size", population_size)
         parents = population_size // 2 if parents is None else parents
-        if not isinstance(parents, int) or not 1 <= parents <= population_size:
-            raise ValueError(f"parents must be an integer in [1, {population_size}], got {parents!r}")
-        for name, value in (("sigma_init", sigma_init), ("damp", damp), ("damp_limit", damp_limit)):
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a number > 0, got {value!r}")
-        if not 0 <= tau < 1:
-            raise ValueError(f"tau must be in [0, 1), got {tau!r}")
-        if not 0 <= gradient_slots < population_size:
-            raise ValueError(f"gradient_slots must be in [0, {population_size}), got {gradient_slots!r}")
+        checks.check_parents(parents, population_size)
+        checks.check("cem.sigma_init", sigma_init)
+        checks.check("cem.damp", damp)
+        checks.check("cem.damp_limit", damp_limit)
+        if not (isinstance(tau, (int, float)) and 0 <= tau < 1):
+            raise ValueError(f"tau (the decay of damp): must be a number in [0, 1), got {tau!r}")
+        checks.check_grad_actors(gradient_slots, population_size)
         self.num_params = mu_init.numel()
         self.population_size = population_size
         self.mu = mu_init.clone()
@@ -117,6 +115,36 @@ class SepCEM:
         self.elite: torch.Tensor | None = None
         self.elite_fitness = float("-inf")
         self.generations = 0
+
+    @classmethod
+    def from_population(cls, population: Population, **kwargs: Any) -> SepCEM:
+        """A sep-CEM around ``population``'s first individual, sampling ``len(population)``
+        solutions per generation on its device (CEM-RL's start: ``mu`` = a freshly
+        initialised actor).
+
+        Keyword Args:
+            kwargs: those of :class:`SepCEM` but ``population_size``.
+
+        Examples:
+            >>> from torchrl_sc.population import make_actor
+            >>> pop = Population.from_factory(lambda: make_actor(3, 1), n=6)
+            >>> cem = SepCEM.from_population(pop)
+            >>> cem.population_size, cem.parents, cem.num_params == pop.num_params
+            (6, 3, True)
+        """
+        kwargs.setdefault("device", population.device)
+        return cls(population.flat()[0], population_size=len(population), **kwargs)
+
+    def check_population(self, population: Population) -> int:
+        """The size of a population this CEM can step: its ``population_size``.
+
+        Raises:
+            ValueError: another size.
+        """
+        n = len(population)
+        if n != self.population_size:
+            raise ValueError(f"population has {n} individuals, this SepCEM samples {self.population_size}")
+        return n
 
     def sample(self, m: int) -> torch.Tensor:
         """``[m, num_params]`` samples of the current distribution (antithetic when ``m`` is
@@ -164,9 +192,7 @@ class SepCEM:
     @torch.no_grad()
     def step(self, population: Population, fitness: torch.Tensor) -> GAResult:
         """``tell`` with the population's flat parameters, then overwrite it with ``ask``."""
-        n = len(population)
-        if n != self.population_size:
-            raise ValueError(f"population has {n} individuals, expected {self.population_size}")
+        n = self.check_population(population)
         top = self.tell(population.flat(), fitness).tolist()
         population.set_flat(self.ask(n).to(torch.float32))
         rest = [i for i in range(n) if i not in top]

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.devices import rand, randint, randn, randperm
 from torchrl_sc.population import Population
@@ -255,8 +256,10 @@ class ERLGeneticAlgorithm:
     Fitness is maximised. Every call mutates ``population.params`` in place and returns a
     :class:`GAResult` naming which indices were elites, selected and discarded.
 
+    The population size ``n`` is the stepped population's (at least 2, the ``pop_size``
+    rule); nothing here stores it.
+
     Args:
-        population_size: ``n``, at least 2.
         elite_fraction: fraction of elites in ``(0, 1)`` (Table 3); ``int(f * n)``, min 1.
 
     Keyword Args:
@@ -272,7 +275,7 @@ class ERLGeneticAlgorithm:
     Examples:
         >>> from torchrl_sc.population import Population, make_actor
         >>> pop = Population.from_factory(lambda: make_actor(3, 1), n=10)
-        >>> ga = ERLGeneticAlgorithm(10, 0.3)
+        >>> ga = ERLGeneticAlgorithm(0.3)
         >>> res = ga.step(pop, torch.arange(10.0))
         >>> res.elite_sources
         [9, 8, 7]
@@ -280,7 +283,6 @@ class ERLGeneticAlgorithm:
 
     def __init__(
         self,
-        population_size: int,
         elite_fraction: float,
         *,
         tournament_size: int = 3,
@@ -289,32 +291,32 @@ class ERLGeneticAlgorithm:
         mutation_strength: float = TABLE2.mutation_strength,
         generator: torch.Generator | None = None,
     ) -> None:
-        if population_size < 2:
-            raise ValueError(f"population_size must be >= 2, got {population_size}")
-        if not 0.0 < elite_fraction < 1.0:
-            raise ValueError(f"elite_fraction must be in (0, 1), got {elite_fraction}")
-        if tournament_size < 1:
-            raise ValueError(f"tournament_size must be >= 1, got {tournament_size}")
-        for name, value in (("mutation_prob", mutation_prob), ("crossover_prob", crossover_prob)):
-            if not 0.0 <= value <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {value}")
-        self.population_size = population_size
-        self.num_elites = num_elites(population_size, elite_fraction)
-        self.tournament_size = tournament_size
-        self.mutation_prob = mutation_prob
-        self.crossover_prob = crossover_prob
+        self.elite_fraction = checks.check("elite_fraction", elite_fraction)
+        self.tournament_size = checks.check("tournament_size", tournament_size)
+        self.mutation_prob = checks.check("mutation_prob", mutation_prob)
+        self.crossover_prob = checks.check("crossover_prob", crossover_prob)
         self.mutation_strength = mutation_strength
         self.generator = generator
+
+    def check_population(self, population: Population) -> int:
+        """The size ``n`` of a population this algorithm can step (the ``pop_size`` rule).
+
+        Raises:
+            ConfigError: fewer than 2 individuals.
+        """
+        return checks.check("pop_size", len(population))
 
     def _choice(self, options: list[int]) -> int:
         return options[int(_randint(len(options), (1,), self.generator))]
 
     def select(self, fitness: torch.Tensor) -> tuple[list[int], list[int], list[int]]:
-        """Rank, elites and tournament selection: ``(elites, selected, unselected)``."""
-        n = self.population_size
+        """Rank, elites and tournament selection of ``n = len(fitness)`` individuals:
+        ``(elites, selected, unselected)``."""
+        n = fitness.numel()
+        elite_count = num_elites(n, self.elite_fraction)
         rank = torch.argsort(fitness, descending=True, stable=True).tolist()
-        elites = rank[: self.num_elites]
-        draws = _randint(n, (n - self.num_elites, self.tournament_size), self.generator)
+        elites = rank[:elite_count]
+        draws = _randint(n, (n - elite_count, self.tournament_size), self.generator)
         winners = draws.min(1).values.tolist()
         selected = sorted({rank[w] for w in winners})
         if len(selected) % 2:
@@ -325,12 +327,10 @@ class ERLGeneticAlgorithm:
 
     def check(self, population: Population, fitness: torch.Tensor) -> torch.Tensor:
         """Validate a step's inputs; return the fitness as a float64 ``[n]`` tensor."""
-        n = self.population_size
-        if len(population) != n:
-            raise ValueError(f"population has {len(population)} individuals, expected {n}")
+        n = self.check_population(population)
         fitness = torch.as_tensor(fitness, dtype=torch.float64).reshape(-1)
         if fitness.numel() != n:
-            raise ValueError(f"fitness must have {n} entries, got {fitness.numel()}")
+            raise ValueError(f"fitness must have {n} entries (one per individual), got {fitness.numel()}")
         if not torch.isfinite(fitness).all():
             raise ValueError("fitness must be finite")
         return fitness
@@ -338,8 +338,8 @@ class ERLGeneticAlgorithm:
     @torch.no_grad()
     def step(self, population: Population, fitness: torch.Tensor) -> GAResult:
         """One generation of SSNE on ``population`` (in place), ranked by ``fitness``."""
-        n = self.population_size
         fitness = self.check(population, fitness)
+        n = len(population)
         params = population.params
         elites, selected, unselected = self.select(fitness)
         discarded = list(unselected)

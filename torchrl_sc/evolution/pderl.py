@@ -30,6 +30,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
+from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.devices import rand, randn, randperm
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult
@@ -44,9 +45,6 @@ __all__ = [
     "proximal_scale",
     "q_filter_targets",
 ]
-
-# PDERL's mutation magnitude (``run_pderl.py -mut_mag``, default and paper value).
-MUTATION_MAG = 0.05
 
 
 def _q(critic: nn.Module, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -258,7 +256,7 @@ def proximal_mutation(
     population: Population,
     slots: list[int] | torch.Tensor,
     *,
-    magnitude: float = MUTATION_MAG,
+    magnitude: float = TABLE2.mutation_mag,
     batch_size: int = TABLE2.mutation_batch_size,
     generator: torch.Generator | None = None,
 ) -> None:
@@ -305,7 +303,8 @@ class PDERLGeneticAlgorithm(ERLGeneticAlgorithm):
     ``crossover_prob`` is 0, so selected individuals are not crossed.
 
     Args:
-        population_size, elite_fraction: as in :class:`ERLGeneticAlgorithm` (Table 3).
+        elite_fraction: as in :class:`ERLGeneticAlgorithm` (Table 3); the population size
+            is the stepped population's.
         critic: the RL critic that filters the distillation targets.
 
     Keyword Args:
@@ -321,37 +320,31 @@ class PDERLGeneticAlgorithm(ERLGeneticAlgorithm):
         >>> pop = Population.from_factory(lambda: make_actor(3, 1), 4)
         >>> pop.memory = GeneticMemory(4, 32, 3)
         >>> pop.memory.push(torch.arange(64) % 4, torch.randn(64, 3))
-        >>> ga = PDERLGeneticAlgorithm(4, 0.25, make_critic(3, 1), distillation_epochs=1)
+        >>> ga = PDERLGeneticAlgorithm(0.25, make_critic(3, 1), distillation_epochs=1)
         >>> ga.step(pop, torch.arange(4.0)).elite_sources
         [3]
     """
 
     def __init__(
         self,
-        population_size: int,
         elite_fraction: float,
         critic: nn.Module,
         *,
         mutation_prob: float = TABLE2.mutation_prob,
-        mutation_magnitude: float = MUTATION_MAG,
+        mutation_magnitude: float = TABLE2.mutation_mag,
         mutation_batch_size: int = TABLE2.mutation_batch_size,
         distillation_epochs: int = TABLE2.distillation_epochs,
         crossover_batch_size: int = TABLE2.crossover_batch_size,
         genetic_actor_lr: float = TABLE2.genetic_actor_lr,
         generator: torch.Generator | None = None,
     ) -> None:
-        super().__init__(population_size, elite_fraction, mutation_prob=mutation_prob, generator=generator)
-        for name, value in (
-            ("mutation_batch_size", mutation_batch_size),
-            ("distillation_epochs", distillation_epochs),
-            ("crossover_batch_size", crossover_batch_size),
-        ):
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        if not mutation_magnitude > 0:
-            raise ValueError(f"mutation_magnitude must be > 0, got {mutation_magnitude!r}")
-        if not genetic_actor_lr > 0:
-            raise ValueError(f"genetic_actor_lr must be > 0, got {genetic_actor_lr!r}")
+        super().__init__(elite_fraction, mutation_prob=mutation_prob, generator=generator)
+        # the config's names of these values (pderl.*): one rule each
+        checks.check("pderl.mutation_batch", mutation_batch_size)
+        checks.check("pderl.distill_epochs", distillation_epochs)
+        checks.check("pderl.distill_batch", crossover_batch_size)
+        checks.check("pderl.mutation_mag", mutation_magnitude)
+        checks.check("pderl.distill_lr", genetic_actor_lr)
         self.critic = critic
         self.mutation_magnitude = mutation_magnitude
         self.mutation_batch_size = mutation_batch_size
@@ -375,10 +368,10 @@ class PDERLGeneticAlgorithm(ERLGeneticAlgorithm):
 
     def step(self, population: Population, fitness: torch.Tensor) -> GAResult:  # type: ignore[override]
         """One PDERL generation on ``population`` (in place), ranked by ``fitness``."""
-        n = self.population_size
         if population.memory is None:
             raise ValueError("PDERL needs a population with a genetic memory (population.memory)")
         fitness = self.check(population, fitness)
+        n = len(population)
         elites, selected, unselected = self.select(fitness)
         discarded = list(unselected)
         offspring = list(selected)

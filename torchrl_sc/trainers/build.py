@@ -277,9 +277,8 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
         gen = torch.Generator(device=device).manual_seed(cfg.seed + 3)
         algorithm: Any
         if evolution == "cem":
-            algorithm = SepCEM(
-                population.flat()[0],
-                population_size=cfg.pop_size,
+            algorithm = SepCEM.from_population(
+                population,
                 sigma_init=cfg.cem.sigma_init,
                 damp=cfg.cem.damp,
                 damp_limit=cfg.cem.damp_limit,
@@ -288,16 +287,14 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
                 elitism=cfg.cem.elitism,
                 gradient_slots=int(cfg.cem.grad_actors or 0) if agent is not None else 0,
                 generator=gen,
-                device=device,
             )
-            population.set_flat(algorithm.ask(cfg.pop_size).to(torch.float32))
+            population.set_flat(algorithm.ask().to(torch.float32))
 
             def mean_policy() -> Population:
                 return algorithm.mean_population(population)
         elif evolution == "pderl":
             assert agent is not None, "PDERL needs the RL critic"
             algorithm = PDERLGeneticAlgorithm(
-                cfg.pop_size,
                 cfg.elite_fraction,  # type: ignore[arg-type]
                 agent.critic,
                 mutation_prob=cfg.mutation_prob,
@@ -311,7 +308,6 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
             GeneticMemoryHook(state, collector, population, rl_memory).register(trainer)
         else:
             algorithm = ERLGeneticAlgorithm(
-                cfg.pop_size,
                 cfg.elite_fraction,  # type: ignore[arg-type]
                 mutation_prob=cfg.mutation_prob,
                 generator=gen,

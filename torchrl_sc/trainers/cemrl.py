@@ -28,6 +28,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
 
 from torchrl_sc.agents.td3 import TD3Agent
+from torchrl_sc.configs import checks
+from torchrl_sc.configs.presets import CEMRL
 from torchrl_sc.fitness.critic import _storage_column
 from torchrl_sc.optim import make_adam, stacked_params
 from torchrl_sc.population import Population
@@ -50,8 +52,7 @@ class CEMRLCriticStepper(OptimizationStepper):
     """
 
     def __init__(self, agent: TD3Agent, population: Population, grad_actors: int) -> None:
-        if grad_actors < 0 or grad_actors >= len(population):
-            raise ValueError(f"grad_actors must be in [0, {len(population)}), got {grad_actors}")
+        checks.check_grad_actors(grad_actors, len(population))
         self.agent = agent
         self.population = population
         self.grad_actors = grad_actors
@@ -106,8 +107,17 @@ class CEMRLActorHook(TrainerHookBase):
     """
 
     def __init__(
-        self, state, population: Population, agent: TD3Agent, replay_buffer, grad_actors: int, *, batch_size: int = 100
+        self,
+        state,
+        population: Population,
+        agent: TD3Agent,
+        replay_buffer,
+        grad_actors: int,
+        *,
+        batch_size: int = CEMRL.batch_size,
     ) -> None:
+        checks.check_grad_actors(grad_actors, len(population))
+        checks.check("batch_size", batch_size)
         self.state = state
         self.population = population
         self.agent = agent

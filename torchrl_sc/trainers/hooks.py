@@ -20,6 +20,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.trainers import ReplayBufferTrainer, Trainer, TrainerHookBase
 
 from torchrl_sc.collectors.population import PopulationCollector
+from torchrl_sc.configs import checks
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, rl_sync_slot
 from torchrl_sc.population import Population
 from torchrl_sc.registry import attach, attached, population_evaluation
@@ -85,7 +86,9 @@ class EvolutionHook(TrainerHookBase):
     Args:
         state: the shared :class:`~torchrl_sc.trainers.state.GenerationState`.
         population: the population evolved in place.
-        algorithm: an object with ``step(population, fitness) -> GAResult``.
+        algorithm: an object with ``step(population, fitness) -> GAResult`` (and, optionally,
+            ``check_population(population)``, called here: a population it cannot step
+            raises before any work).
 
     Keyword Args:
         evaluator: a :class:`~torchrl_sc.collectors.population.PopulationCollector`: rank
@@ -93,6 +96,8 @@ class EvolutionHook(TrainerHookBase):
         trials: episodes per individual with ``evaluator`` (Table 3).
 
     Raises:
+        ConfigError: ``algorithm.check_population`` rejects ``population`` (e.g. the
+            GAs' ``pop_size: must be an integer >= 2``).
         RuntimeError / TypeError at :meth:`register`: nothing ranks the population (no
             ``evaluator`` and a collector that does not), or both do, or the replay
             buffer's ``extend`` runs before it.
@@ -100,7 +105,7 @@ class EvolutionHook(TrainerHookBase):
     Examples:
         >>> from torchrl_sc import ERLGeneticAlgorithm, PopulationCollector, make_actor
         >>> state, pop = GenerationState(), Population.from_factory(lambda: make_actor(11, 3), 4)
-        >>> hook = EvolutionHook(state, pop, ERLGeneticAlgorithm(4, 0.3), evaluator=PopulationCollector("Hopper-v5"))
+        >>> hook = EvolutionHook(state, pop, ERLGeneticAlgorithm(0.3), evaluator=PopulationCollector("Hopper-v5"))
         >>> hook.evaluation.trials
         1
     """
@@ -114,6 +119,9 @@ class EvolutionHook(TrainerHookBase):
         evaluator: PopulationCollector | None = None,
         trials: int = 1,
     ) -> None:
+        check_population = getattr(algorithm, "check_population", None)
+        if check_population is not None:  # a population it cannot step: say so before any work
+            check_population(population)
         self.state = state
         self.population = population
         self.algorithm = algorithm
@@ -216,8 +224,7 @@ class RLSyncHook(TrainerHookBase):
         *,
         wait_for_learning: bool = True,
     ) -> None:
-        if not isinstance(period, int) or period < 1:
-            raise ValueError(f"sync period must be an integer >= 1, got {period!r}")
+        checks.check("sync_period", period)
         self.state = state
         self.population = population
         self.actor = actor
