@@ -72,7 +72,7 @@ def test_two_stream_forward_is_the_hand_computation():
 def test_critic_arguments_are_checked_and_td3_keeps_the_text_critic():
     with pytest.raises(ValueError, match=r"arch must be one of \('authors', 'text'\), got 'paper'"):
         make_critic(OBS, ACT, arch="paper")
-    with pytest.raises(ValueError, match=r"critic must be one of \('authors', 'text'\), got 'paper'"):
+    with pytest.raises(ValueError, match=r"^critic: must be authors or text, got 'paper'$"):
         DDPGAgent(OBS, ACT, critic="paper")
     with pytest.raises(ValueError, match="hidden must be two widths, the first even"):
         make_critic(OBS, ACT, hidden=(400, 300, 100))

@@ -99,7 +99,7 @@ def test_gc_surrogate_rate_is_x():
     rate = sum(gc.use_surrogate() for _ in range(draws)) / draws
     band = 4 * math.sqrt(0.6 * 0.4 / draws)
     assert abs(rate - 0.6) < band, rate
-    with pytest.raises(ValueError, match=r"sc.x must be a number in \[0, 1\)"):
+    with pytest.raises(ValueError, match=r"^sc\.x: must be a number in \[0, 1\), got 1\.0$"):
         GenerationControl(x=1.0)
 
 
@@ -220,7 +220,7 @@ def test_control_attaches_once_and_needs_a_population():
 
 def test_critic_fitness_rejects_bad_arguments_and_picks_the_chunk_by_dtype():
     critic = make_critic(4, 2)
-    with pytest.raises(ValueError, match="k must be an integer >= 1"):
+    with pytest.raises(ValueError, match=r"^sc\.k: must be an integer >= 1, got 0$"):
         CriticFitness(critic, k=0)
     with pytest.raises(ValueError, match="chunk_size must be None or an integer >= 1"):
         CriticFitness(critic, chunk_size=0)

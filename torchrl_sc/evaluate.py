@@ -24,6 +24,7 @@ from typing import Any
 
 import torch
 
+from torchrl_sc.configs import checks
 from torchrl_sc.export import MODEL_FILES, ModelFileError, _atomic_write, load_actor, load_spec
 
 __all__ = ["EvalError", "VideoUnavailable", "evaluate_run", "format_result", "parse_eval_args", "video_backend"]
@@ -243,8 +244,8 @@ def _check_options(episodes: Any, seed: Any, actor: Any, video: Any, video_steps
 
     if not is_int(episodes) or episodes < 1:
         raise EvalError(f"episodes: must be an integer >= 1, got {episodes!r}")
-    if not is_int(seed) or seed < 0:
-        raise EvalError(f"seed: must be an integer >= 0, got {seed!r}")
+    if not checks.RULES["seed"].test(seed):  # train's rule of a seed, as an EvalError
+        raise EvalError(checks.RULES["seed"].message(seed))
     if actor not in MODEL_FILES:
         raise EvalError(f"actor: must be one of {', '.join(MODEL_FILES)}, got {actor!r}")
     if not isinstance(video, bool):

@@ -21,7 +21,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from typing import Literal, get_args
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -33,6 +33,7 @@ from torchrl.objectives import DDPGLoss, LossModule, SoftUpdate, ValueEstimators
 from torchrl.trainers import OptimizationStepper, Trainer
 
 from torchrl_sc import backends
+from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.optim import make_adam
 from torchrl_sc.population import make_actor
@@ -109,8 +110,8 @@ class TwoStreamCritic(nn.Module):
         return self.out(F.elu(h))
 
 
-CriticArch = Literal["authors", "text"]
-CRITIC_ARCHS: tuple[str, ...] = get_args(CriticArch)
+CriticArch = Literal["authors", "text"]  # for type checkers; the accepted values are checks'
+CRITIC_ARCHS: tuple[str, ...] = checks.CRITIC_ARCHS
 
 
 def make_critic(
@@ -164,6 +165,13 @@ def make_critic(
             last.weight.mul_(out_scale)
             last.bias.mul_(out_scale)
     return ValueOperator(net, in_keys=["observation", "action"])
+
+
+def _check_rl(**values: float) -> None:
+    """The config's rules of the shared RL settings (``actor_lr``, ``critic_lr``, ``gamma``,
+    ``tau``): a bad one raises before any network is built."""
+    for name, value in values.items():
+        checks.check(name, value)
 
 
 class StepperParts:
@@ -318,8 +326,8 @@ class DDPGAgent:
         fast: bool | None = None,
         device: torch.device | str | None = None,
     ) -> None:
-        if critic not in CRITIC_ARCHS:
-            raise ValueError(f"critic must be one of {CRITIC_ARCHS}, got {critic!r}")
+        checks.check("critic", critic)
+        _check_rl(actor_lr=actor_lr, critic_lr=critic_lr, gamma=gamma, tau=tau)
         stepper_cls = backends.resolve("ddpg_stepper", fast, DDPGOptimizationStepper)
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.device = torch.device(device if device is not None else "cpu")

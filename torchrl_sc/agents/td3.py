@@ -33,23 +33,27 @@ from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
 from torchrl_sc import backends
-from torchrl_sc.agents.ddpg import StepperParts, make_critic
-from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.agents.ddpg import StepperParts, _check_rl, make_critic
+from torchrl_sc.configs import checks
+from torchrl_sc.configs.presets import CEMRL, TABLE2
 from torchrl_sc.population import make_actor
 
 __all__ = ["TD3_DEFAULTS", "BoundCritic", "TD3Agent", "TD3Stepper"]
 
-# CEM-RL's es_grad.py / TD3 defaults
+# CEM-RL's es_grad.py / TD3 defaults: a view of the presets (kept for code that imports it)
 TD3_DEFAULTS = {
-    "actor_lr": 1e-3,
-    "critic_lr": 1e-3,
-    "tau": 0.005,
-    "batch_size": 100,
-    "policy_noise": 0.2,
-    "noise_clip": 0.5,
-    "policy_delay": 2,
-    "explore_sigma": 0.1,
-    "learning_starts": 10_000,
+    name: getattr(CEMRL, name)
+    for name in (
+        "actor_lr",
+        "critic_lr",
+        "tau",
+        "batch_size",
+        "policy_noise",
+        "noise_clip",
+        "policy_delay",
+        "explore_sigma",
+        "learning_starts",
+    )
 }
 
 
@@ -119,10 +123,9 @@ class TD3Stepper(StepperParts, TD3OptimizationStepper):
         optimizer_critic: torch.optim.Optimizer,
         target_updater: SoftUpdate,
         *,
-        policy_delay: int = 2,
+        policy_delay: int = CEMRL.policy_delay,
     ) -> None:
-        if not isinstance(policy_delay, int) or policy_delay < 1:
-            raise ValueError(f"policy_delay must be an integer >= 1, got {policy_delay!r}")
+        checks.check("td3.policy_delay", policy_delay)
         super().__init__(optimizer_actor, optimizer_critic, policy_update_delay=policy_delay)
         self.target_updater = target_updater
         self.actor_updates = 0
@@ -201,18 +204,22 @@ class TD3Agent:
         obs_dim: int,
         action_dim: int,
         *,
-        actor_lr: float = TD3_DEFAULTS["actor_lr"],
-        critic_lr: float = TD3_DEFAULTS["critic_lr"],
+        actor_lr: float = CEMRL.actor_lr,
+        critic_lr: float = CEMRL.critic_lr,
         gamma: float = TABLE2.gamma,
-        tau: float = TD3_DEFAULTS["tau"],
-        policy_noise: float = TD3_DEFAULTS["policy_noise"],
-        noise_clip: float = TD3_DEFAULTS["noise_clip"],
-        policy_delay: int = TD3_DEFAULTS["policy_delay"],
+        tau: float = CEMRL.tau,
+        policy_noise: float = CEMRL.policy_noise,
+        noise_clip: float = CEMRL.noise_clip,
+        policy_delay: int = CEMRL.policy_delay,
         layer_norm: bool = True,
         critic_hidden: Sequence[int] = TABLE2.critic_hidden,
         fast: bool | None = None,
         device: torch.device | str | None = None,
     ) -> None:
+        _check_rl(actor_lr=actor_lr, critic_lr=critic_lr, gamma=gamma, tau=tau)
+        checks.check("td3.policy_noise", policy_noise)
+        checks.check("td3.noise_clip", noise_clip)
+        checks.check("td3.policy_delay", policy_delay)
         stepper_cls = backends.resolve("td3_stepper", fast, TD3Stepper)
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.device = torch.device(device if device is not None else "cpu")

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import torch
 
-from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.configs import checks
+from torchrl_sc.configs.presets import CEMRL, TABLE2
 
 __all__ = ["GaussianNoise", "OUNoise"]
 
@@ -83,9 +84,10 @@ class GaussianNoise:
         torch.Size([2, 3])
     """
 
-    def __init__(self, action_dim: int, *, sigma: float = 0.1, generator: torch.Generator | None = None) -> None:
-        if not sigma >= 0:
-            raise ValueError(f"sigma must be >= 0, got {sigma!r}")
+    def __init__(
+        self, action_dim: int, *, sigma: float = CEMRL.explore_sigma, generator: torch.Generator | None = None
+    ) -> None:
+        checks.check("td3.explore_sigma", sigma)  # the config's rule of this value
         self.action_dim = action_dim
         self.sigma = sigma
         self.generator = generator

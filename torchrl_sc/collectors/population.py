@@ -20,6 +20,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_sc.collectors.drivers import EnvDriver, env_driver, env_name
 from torchrl_sc.collectors.noise import GaussianNoise, OUNoise
+from torchrl_sc.configs import checks
 from torchrl_sc.envs.batched import BatchedGymEnv
 from torchrl_sc.faults import EnvStepError, NonFiniteRewardError, TrainingDivergedError, one_line
 from torchrl_sc.population import Population
@@ -263,8 +264,7 @@ class PopulationCollector:
         ``who``: policy index -> population index (``None``: one actor), for the one-line
         errors of a failed step (:mod:`torchrl_sc.faults`).
         """
-        if trials < 1:
-            raise ValueError(f"trials must be >= 1, got {trials}")
+        checks.check("trials", trials)
         if num_policies < 1:
             raise ValueError("nothing to evaluate: no policies given")
         if self._driver is None:  # after shutdown()

@@ -22,6 +22,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.trainers import TrainerHookBase
 
+from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.fitness.critic import CriticFitness
 from torchrl_sc.fitness.rank import spearman
@@ -33,7 +34,8 @@ __all__ = ["MIN_REAL_BUFFER", "ControlHook", "SurrogateControl", "population_td"
 
 _log = logging.getLogger(__name__)
 
-# The authors' scripts force a real evaluation while the buffer holds <= 1,000 transitions.
+# The authors' scripts force a real evaluation while the buffer holds <= 1,000 transitions
+# (an alias of the preset, kept for code that imports it).
 MIN_REAL_BUFFER = TABLE2.min_real_buffer
 
 
@@ -69,7 +71,9 @@ class SurrogateControl(PopulationModule):
         actor: the actors' architecture (an actor module, or a :class:`Population` whose
             architecture is used), needed to run the ``"params"`` of a population
             TensorDict; taken from the trainer's population when attached.
-        k: evaluation-memory size when the surrogate is built here (Section 5.2: 50,000).
+        k: evaluation-memory size of the surrogate built here when the control is
+            attached (default: :class:`~torchrl_sc.fitness.critic.CriticFitness`'s,
+            Section 5.2: 50,000); a given ``critic_fitness`` keeps its own.
         min_real_buffer: real evaluation is forced while the buffer holds at most this
             many transitions (authors' code: 1,000).
         elite_protection: keep the best actor of the latest real evaluation (Section 4.2.3);
@@ -109,17 +113,18 @@ class SurrogateControl(PopulationModule):
         critic_fitness: CriticFitness | None = None,
         *,
         actor: nn.Module | Population | None = None,
-        k: int = TABLE2.eval_memory_k,
-        min_real_buffer: int = MIN_REAL_BUFFER,
+        k: int | None = None,
+        min_real_buffer: int = TABLE2.min_real_buffer,
         elite_protection: bool = True,
         track_accuracy: bool = True,
         seed: int | None = None,
         device: torch.device | str | None = None,
     ) -> None:
-        if not isinstance(k, int) or isinstance(k, bool) or k < 1:
-            raise ValueError(f"sc.k must be an integer >= 1, got {k!r}")
-        if not isinstance(min_real_buffer, int) or isinstance(min_real_buffer, bool) or min_real_buffer < 0:
-            raise ValueError(f"min_real_buffer must be an integer >= 0, got {min_real_buffer!r}")
+        if k is not None:
+            checks.check("sc.k", k)
+            if critic_fitness is not None and k != critic_fitness.k:
+                raise ValueError(f"sc.k: the critic_fitness given has k={critic_fitness.k}; give k to it, not here")
+        checks.check("sc.min_real_buffer", min_real_buffer)
         super().__init__(actor=actor)
         self.critic_fitness = critic_fitness
         self.k = k
@@ -312,7 +317,8 @@ class ControlHook(TrainerHookBase):
                     "buffer (trainer.replay_buffer), or give the control its critic_fitness="
                 )
             critics = getattr(agent, "critics", None) or agent.critic
-            control.critic_fitness = CriticFitness(critics, replay_buffer, k=control.k)
+            size = {} if control.k is None else {"k": control.k}  # else CriticFitness's default
+            control.critic_fitness = CriticFitness(critics, replay_buffer, **size)
         elif control.critic_fitness.replay_buffer is None:
             if replay_buffer is None:
                 raise TypeError(f"{what}.register: critic_fitness has no replay buffer and neither has the trainer")

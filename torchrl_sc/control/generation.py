@@ -8,6 +8,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.control.base import SurrogateControl, population_td
 from torchrl_sc.evolution.ga import replacement_slot
@@ -68,8 +69,7 @@ class GenerationControl(SurrogateControl):
     """
 
     def __init__(self, x: float = TABLE2.gc_x, critic_fitness: CriticFitness | None = None, **kwargs: Any) -> None:
-        if not isinstance(x, (int, float)) or isinstance(x, bool) or not 0.0 <= x < 1.0:
-            raise ValueError(f"sc.x must be a number in [0, 1), got {x!r}")
+        checks.check("sc.x", x)
         super().__init__(critic_fitness, **kwargs)
         self.x = float(x)
 

@@ -10,6 +10,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.control.base import SurrogateControl, population_td
 from torchrl_sc.devices import randn
@@ -116,14 +117,10 @@ class IndividualControl(SurrogateControl):
         sampler: Callable[[int], torch.Tensor] | None = None,
         **kwargs: Any,
     ) -> None:
-        if not isinstance(alpha, (int, float)) or isinstance(alpha, bool) or not alpha > 0:
-            raise ValueError(f"sc.alpha must be a number > 0, got {alpha!r}")
-        if not isinstance(sigma, (int, float)) or isinstance(sigma, bool) or not sigma > 0:
-            raise ValueError(f"sc.sigma must be a number > 0, got {sigma!r}")
-        if candidates not in ("rl", "best", "distribution"):
-            raise ValueError(f"sc.candidates must be 'rl', 'best' or 'distribution', got {candidates!r}")
-        if perturb not in ("linear", "all"):
-            raise ValueError(f"sc.perturb must be 'linear' or 'all', got {perturb!r}")
+        checks.check("sc.alpha", alpha)
+        checks.check("sc.sigma", sigma)
+        checks.check_candidates(candidates)
+        checks.check("sc.perturb", perturb)
         super().__init__(critic_fitness, **kwargs)
         self.alpha = float(alpha)
         self.sigma = float(sigma)
@@ -162,10 +159,8 @@ class IndividualControl(SurrogateControl):
 
     def num_candidates(self, n: int) -> int:
         """``int(alpha * n)`` (the authors' ``range(int(self.alpha * pop_size))``)."""
-        m = int(self.alpha * n)
-        if m < 1:
-            raise ValueError(f"sc.alpha: int(alpha * pop_size) must be >= 1, got int({self.alpha} * {n}) = {m}")
-        return m
+        checks.check_candidate_count(self.alpha, n)
+        return int(self.alpha * n)
 
     def make_candidates(self, population: Population, base: Population | nn.Module | None) -> Population:
         """``int(alpha * n)`` candidates (Alg. 3, lines 1-4): copies of ``base`` (each

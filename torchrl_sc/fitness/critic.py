@@ -23,6 +23,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from torchrl_sc import backends
+from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.modules import PopulationModule
 from torchrl_sc.population import Population
@@ -145,8 +146,7 @@ class CriticFitness(PopulationModule):
         fast: bool | None = None,
     ) -> None:
         super().__init__(actor=actor)
-        if not isinstance(k, int) or k < 1:
-            raise ValueError(f"k must be an integer >= 1, got {k!r}")
+        checks.check("sc.k", k)  # the config's rule of k
         if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
             raise ValueError(f"chunk_size must be None or an integer >= 1, got {chunk_size!r}")
         if twin_reduce not in ("min", "mean"):

@@ -15,6 +15,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from torchrl_sc.collectors.population import EvaluationResult, PopulationCollector
+from torchrl_sc.configs import checks
 from torchrl_sc.modules import PopulationModule
 from torchrl_sc.population import Population
 
@@ -57,8 +58,7 @@ class EpisodeFitness(PopulationModule):
         real: NestedKey = "real"
 
     def __init__(self, collector: PopulationCollector, actor: nn.Module | Population, *, trials: int = 1) -> None:
-        if not isinstance(trials, int) or isinstance(trials, bool) or trials < 1:
-            raise ValueError(f"trials must be an integer >= 1, got {trials!r}")
+        checks.check("trials", trials)
         super().__init__(actor=actor)
         self.collector = collector
         self.trials = trials

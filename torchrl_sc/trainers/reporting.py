@@ -15,6 +15,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.trainers import Trainer, TrainerHookBase
 
 from torchrl_sc.collectors.population import PopulationCollector
+from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.population import Population
 from torchrl_sc.trainers.state import GenerationState
@@ -70,10 +71,8 @@ class TestEpisodesHook(TrainerHookBase):
         mean_policy: Callable[[], Population] | None = None,
         final_window: int = TABLE2.final_window,
     ) -> None:
-        if episodes < 1:
-            raise ValueError(f"test episodes must be >= 1, got {episodes}")
-        if every < 1:
-            raise ValueError(f"test period must be >= 1, got {every}")
+        checks.check("test_episodes", episodes)
+        checks.check("eval_every", every)
         if final_window < 1:
             raise ValueError(f"final_window must be >= 1, got {final_window}")
         self.state = state

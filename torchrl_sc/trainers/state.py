@@ -20,6 +20,7 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_sc.collectors.population import EvaluationResult, PopulationCollector
+from torchrl_sc.configs import checks
 from torchrl_sc.evolution.ga import GAResult
 from torchrl_sc.population import Population
 
@@ -166,8 +167,7 @@ class PopulationEvaluation:
     def __init__(
         self, state: GenerationState, evaluator: PopulationCollector, population: Population, *, trials: int = 1
     ) -> None:
-        if not isinstance(trials, int) or trials < 1:
-            raise ValueError(f"trials must be an integer >= 1, got {trials!r}")
+        checks.check("trials", trials)
         self.state = state
         self.evaluator = evaluator
         self.population = population
