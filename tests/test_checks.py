@@ -32,6 +32,7 @@ from torchrl_sc.evolution.pderl import PDERLGeneticAlgorithm
 from torchrl_sc.fitness.episodes import EpisodeFitness
 from torchrl_sc.trainers.cemrl import CEMRLActorHook, CEMRLCriticStepper
 from torchrl_sc.trainers.hooks import EvolutionHook, RLSyncHook
+from torchrl_sc.trainers.hybrid import HybridTrainer, PrefetchReplayBufferTrainer
 from torchrl_sc.trainers.reporting import TestEpisodesHook
 from torchrl_sc.trainers.state import GenerationState, PopulationEvaluation
 
@@ -79,7 +80,22 @@ CONSTRUCTORS = {
     "test_episodes": (0, [lambda v: TestEpisodesHook(GenerationState(), None, episodes=v)]),
     "eval_every": (0, [lambda v: TestEpisodesHook(GenerationState(), None, every=v)]),
     "critic": ("wide", [lambda v: DDPGAgent(OBS, ACT, critic=v)]),
-    "batch_size": (0, [lambda v: CEMRLActorHook(GenerationState(), _pop(4), None, None, 2, batch_size=v)]),
+    "frames": (0, [lambda v: HybridTrainer(collector=None, total_frames=v, state=GenerationState())]),
+    "updates_per_frame": (
+        -1.0,
+        [lambda v: HybridTrainer(collector=None, total_frames=10, state=GenerationState(), updates_per_frame=v)],
+    ),
+    "learning_starts": (
+        -1,
+        [lambda v: HybridTrainer(collector=None, total_frames=10, state=GenerationState(), learning_starts=v)],
+    ),
+    "batch_size": (
+        0,
+        [
+            lambda v: CEMRLActorHook(GenerationState(), _pop(4), None, None, 2, batch_size=v),
+            lambda v: PrefetchReplayBufferTrainer(None, v),
+        ],
+    ),
     "sc.x": (1.0, [lambda v: GenerationControl(v)]),
     "sc.alpha": (0.0, [lambda v: IndividualControl(v)]),
     "sc.sigma": (-1.0, [lambda v: IndividualControl(1.0, v)]),

@@ -218,8 +218,7 @@ class TD3Agent:
     ) -> None:
         _check_rl(actor_lr=actor_lr, critic_lr=critic_lr, gamma=gamma, tau=tau)
         checks.check("td3.policy_noise", policy_noise)
-        checks.check("td3.noise_clip", noise_clip)
-        checks.check("td3.policy_delay", policy_delay)
+        checks.check("td3.noise_clip", noise_clip)  # policy_delay: TD3Stepper's check
         stepper_cls = backends.resolve("td3_stepper", fast, TD3Stepper)
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.device = torch.device(device if device is not None else "cpu")

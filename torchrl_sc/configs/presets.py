@@ -63,6 +63,8 @@ class Table2:
     critic_grad_clip: float = 10.0
     # ERL starts gradient updates once the buffer holds more than 5 batches.
     learning_starts: int = 5 * 128
+    # ERL's ratio of gradient updates to collected frames
+    updates_per_frame: float = 1.0
     # The authors' SERL scripts: real evaluation while the buffer holds <= 1,000
     # transitions; each champion tested with 5 episodes; the logged score is the running
     # mean of the last 10 tests (their Tracker's conv_size).

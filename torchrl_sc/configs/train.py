@@ -109,7 +109,7 @@ class TrainConfig:
     critic_lr: float | None = _f(None, "critic learning rate, > 0 (default: Table 2's 5e-4; CEM-RL 1e-3)")
     gamma: float = _f(TABLE2.gamma, "discount in (0, 1] (Table 2: 0.99)")
     tau: float | None = _f(None, "target-network soft-update weight in (0, 1] (default: Table 2's 0.001; CEM-RL 0.005)")
-    updates_per_frame: float = _f(1.0, "gradient updates per collected frame, >= 0 (ERL: 1)")
+    updates_per_frame: float = _f(TABLE2.updates_per_frame, "gradient updates per collected frame, >= 0 (ERL: 1)")
     learning_starts: int | None = _f(
         None,
         "no updates until the buffer holds more transitions than this, >= 0 (default: ERL's 5 * 128; CEM-RL 10000)",

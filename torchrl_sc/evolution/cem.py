@@ -138,8 +138,17 @@ class SepCEM:
     def check_population(self, population: Population) -> int:
         """The size of a population this CEM can step: its ``population_size``.
 
+        Args:
+            population: the population to step.
+
         Raises:
             ValueError: another size.
+
+        Examples:
+            >>> from torchrl_sc.population import make_actor
+            >>> pop = Population.from_factory(lambda: make_actor(3, 1), n=4)
+            >>> SepCEM.from_population(pop).check_population(pop)
+            4
         """
         n = len(population)
         if n != self.population_size:

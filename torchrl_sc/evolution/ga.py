@@ -301,8 +301,18 @@ class ERLGeneticAlgorithm:
     def check_population(self, population: Population) -> int:
         """The size ``n`` of a population this algorithm can step (the ``pop_size`` rule).
 
+        Args:
+            population: the population to step.
+
         Raises:
             ConfigError: fewer than 2 individuals.
+
+        Examples:
+            >>> from torchrl_sc.population import make_actor
+            >>> ERLGeneticAlgorithm(0.3).check_population(Population.from_factory(lambda: make_actor(3, 1), 1))
+            Traceback (most recent call last):
+            ...
+            torchrl_sc.configs.checks.ConfigError: pop_size: must be an integer >= 2, got 1
         """
         return checks.check("pop_size", len(population))
 

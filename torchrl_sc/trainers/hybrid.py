@@ -33,6 +33,8 @@ from torchrl.data.replay_buffers.samplers import RandomSampler
 from torchrl.trainers import ReplayBufferTrainer, Trainer
 
 from torchrl_sc.checkpoint import CompactReplayBuffer
+from torchrl_sc.configs import checks
+from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.population import Population
 from torchrl_sc.trainers.collector import GenerationCollector
 from torchrl_sc.trainers.state import GenerationState
@@ -112,11 +114,14 @@ class HybridTrainer(Trainer):
         agent: Any = None,
         config: Any = None,
         run_dir: str | Path | None = None,
-        updates_per_frame: float = 1.0,
+        updates_per_frame: float = TABLE2.updates_per_frame,
         learning_starts: int = 0,
         logger: Any = None,
         progress_bar: bool = True,
     ) -> None:
+        checks.check("frames", total_frames)
+        checks.check("updates_per_frame", updates_per_frame)
+        checks.check("learning_starts", learning_starts)
         super().__init__(
             collector=collector,  # type: ignore[arg-type]
             total_frames=total_frames,
@@ -237,6 +242,7 @@ class PrefetchReplayBufferTrainer(ReplayBufferTrainer):
     def __init__(self, replay_buffer, batch_size: int, *, prefetch: int = 64, **kwargs: Any) -> None:
         if not isinstance(prefetch, int) or prefetch < 1:
             raise ValueError(f"prefetch must be an integer >= 1, got {prefetch!r}")
+        checks.check("batch_size", batch_size)
         super().__init__(replay_buffer, batch_size=batch_size, **kwargs)
         self.prefetch = prefetch
         self._queue: list[TensorDictBase] = []
