@@ -8,8 +8,9 @@ and the one error type of configuration checks.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
+from torchrl_sc.configs.checks import ConfigError
 from torchrl_sc.configs.presets import CEMRL, TABLE2
 
 __all__ = [
@@ -73,20 +74,6 @@ FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {
     },
 }
 FAMILY_DEFAULTS["pderl"] = FAMILY_DEFAULTS["erl"]
-LoggerName = Literal["csv", "tensorboard", "wandb", "none"]
-
-
-class ConfigError(ValueError):
-    """A configuration value is invalid (the message is one line naming the option and
-    the accepted range).
-
-    Examples:
-        >>> try:
-        ...     __import__("torchrl_sc").TrainConfig(frames=0).validate()
-        ... except ConfigError as err:
-        ...     print(err)
-        frames: must be an integer > 0, got 0
-    """
 
 
 def _f(default: Any, help: str, **kw: Any) -> Any:
@@ -140,7 +127,7 @@ class PDERLConfig:
     distill_batch: int = _f(TABLE2.crossover_batch_size, "distillation crossover batch size, >= 1 (Table 2: 128)")
     distill_lr: float = _f(TABLE2.genetic_actor_lr, "genetic actor (distillation) learning rate, > 0 (Table 2: 1e-3)")
     mutation_batch: int = _f(TABLE2.mutation_batch_size, "proximal mutation batch of own states, >= 1 (Table 2: 256)")
-    mutation_mag: float = _f(0.05, "proximal mutation magnitude, > 0 (PDERL: 0.05)")
+    mutation_mag: float = _f(TABLE2.mutation_mag, "proximal mutation magnitude, > 0 (PDERL: 0.05)")
 
 
 @dataclass
