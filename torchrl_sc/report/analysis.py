@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from torchrl_sc.report import stats
+import torchrl_sc.report.stats as stats
 from torchrl_sc.report.paper import TABLE5_FRAMES, TABLE5_TARGETS, env_name
 from torchrl_sc.report.runs import Group, Run
 

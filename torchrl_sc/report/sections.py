@@ -11,7 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from torchrl_sc.report import analysis, figures
+import torchrl_sc.report.analysis as analysis
+import torchrl_sc.report.figures as figures
 from torchrl_sc.report.accounting import paper_flops, run_flops
 from torchrl_sc.report.paper import TABLE6, env_name
 from torchrl_sc.report.runs import Group
