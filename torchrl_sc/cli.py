@@ -7,10 +7,14 @@ a short ERL run on Hopper-v5.
 
 ``torchrl-sc eval RUN_DIR [episodes=10] [seed=0] [actor=champion|rl|mean] [video=false]
 [device=cpu]`` tests a saved actor of a run folder (:mod:`torchrl_sc.evaluate`).
+
+``torchrl-sc sweep ...`` runs a grid of runs (:mod:`torchrl_sc.sweep`); ``torchrl-sc report
+SWEEP_DIR`` reports on one (:mod:`torchrl_sc.report`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import json
 import os
@@ -21,15 +25,17 @@ from pathlib import Path
 from typing import Any
 
 from torchrl_sc.configs.overrides import parse_overrides
-from torchrl_sc.configs.train import ALGOS, ConfigError, TrainConfig
+from torchrl_sc.configs.train import ALGOS, ConfigError, TrainConfig, _check_log_dir
 from torchrl_sc.faults import TrainingFault, one_line
 
-__all__ = ["error_exit", "eval_command", "main", "summarize", "train"]
+__all__ = ["error_exit", "eval_command", "main", "report_entry", "summarize", "train"]
 
 USAGE = (
     "usage: torchrl-sc train [key=value ...] | torchrl-sc eval RUN_DIR [key=value ...]"
+    " | torchrl-sc sweep [key=a,b ...] | torchrl-sc report SWEEP_DIR [...]"
     "   (torchrl-sc --help for every option)"
 )
+COMMANDS = ("train", "eval", "sweep", "report")
 
 # ``torchrl-sc train`` with no options: a short demo that finishes in a few minutes on a
 # 2-core CPU. Table 3 uses 5 trials per individual on Hopper; once the population stands up
@@ -48,10 +54,16 @@ def _help() -> str:
         "  train      train one run; prints progress and a summary, writes logs to the run dir.",
         "             With no options it runs the demo job: " + " ".join(DEMO_JOB) + ";",
         "             with any option, unset options take the defaults below (Table 3 presets).",
-        "             train resume=RUN_DIR continues a run from its newest checkpoint.",
+        "             train resume=RUN_DIR continues a run from its newest checkpoint;",
+        "             train run_dir=DIR ... writes the new run into DIR (absent, or holding no run yet)",
+        "             instead of {log_dir}/{env}__{algo}__{seed}__{time}.",
         "  eval       eval RUN_DIR [key=value ...]: test a saved actor of a run folder (its",
         "             champion.pt + champion.json ...), print mean +- std, write RUN_DIR/eval.json:",
         *[f"               {key}=  {text}" for key, text in _eval_options().items()],
+        "  sweep      sweep [experiment=NAME] [workers=N] [backend=local|ray] key=a,b ...: a grid of",
+        "             runs (every comma list is an axis), one folder each, resumable by running it",
+        "             again; sweep status SWEEP_DIR prints its progress (torchrl-sc sweep --help).",
+        "  report     report SWEEP_DIR [...]: report.md and figures of a sweep (torchrl-sc report --help).",
         "",
         "algorithms (algo=...):",
         *[f"  {name:<9} {text}" for name, text in ALGOS.items()],
@@ -219,10 +231,26 @@ def _resume_config(run_dir: Path) -> TrainConfig:
     return TrainConfig.from_dict(data)
 
 
-def train(cfg: TrainConfig | None = None, *, resume: str | Path | None = None) -> dict[str, Any]:
+def _check_run_dir(run_dir: Path) -> None:
+    """``run_dir=`` names the folder of a new run: absent, or a folder that holds no run
+    yet (no ``config.json``, no checkpoint; a sweep keeps the run's ``train.log`` there)."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ConfigError(f"run_dir: must be a folder (or a path creatable in one), got {str(run_dir)!r}: it is a file")
+    if (run_dir / "config.json").exists() or (run_dir / "checkpoints").exists():
+        raise ConfigError(
+            f"run_dir: {str(run_dir)!r} already holds a run; continue it with resume={run_dir} (a run folder is never reused)"
+        )
+    _check_log_dir(str(run_dir))
+
+
+def train(
+    cfg: TrainConfig | None = None, *, resume: str | Path | None = None, run_dir: str | Path | None = None
+) -> dict[str, Any]:
     """Validate ``cfg``, train, write ``config.json`` / ``summary.json`` / ``timing.json``;
     return the summary. With ``resume=RUN_DIR`` (and no ``cfg``), continue that run from its
-    newest checkpoint in its own folder. SIGINT / SIGTERM stop the run at the end of the
+    newest checkpoint in its own folder. ``run_dir``: the new run's folder instead of
+    ``{log_dir}/{env}__{algo}__{seed}__{time}`` (``log_dir`` becomes its parent); it must not
+    hold a run yet (what ``torchrl-sc sweep`` uses). SIGINT / SIGTERM stop the run at the end of the
     current generation with a checkpoint (a second one stops at once, keeping the previous
     checkpoint); the summary's ``status`` says which (``completed``, ``interrupted``)."""
     from torchrl_sc.checkpoint import ResumableCSVLogger, latest_checkpoint
@@ -233,12 +261,19 @@ def train(cfg: TrainConfig | None = None, *, resume: str | Path | None = None) -
         cfg = _resume_config(run_dir)
     if cfg is None:
         raise ValueError("train: give a config or resume=RUN_DIR")
+    if resume is not None and run_dir is not None:
+        raise ConfigError("run_dir: give resume=RUN_DIR alone (the run continues in its own folder)")
+    if resume is None and run_dir is not None:
+        run_dir = Path(run_dir).absolute()
+        _check_run_dir(run_dir)
+        cfg = dataclasses.replace(cfg, log_dir=str(run_dir.parent))
     cfg = cfg.validate().resolved()
     if resume is None:
-        run_name, run_dir = _run_dir(cfg)
-        run_dir = run_dir.absolute()  # the checkpointer's paths are absolute: a relative log_dir must match them
-        try:
-            run_dir.mkdir(parents=True)  # never exist_ok: a run folder is never overwritten
+        if run_dir is None:
+            run_name, run_dir = _run_dir(cfg)
+        run_dir = Path(run_dir).absolute()  # the checkpointer's paths are absolute: a relative log_dir must match them
+        try:  # never over a run: _run_dir picks a new name, _check_run_dir refused a used folder
+            run_dir.mkdir(parents=True, exist_ok=run_dir.is_dir())
         except OSError as err:
             raise ConfigError(
                 f"log_dir: cannot create the run folder {str(run_dir)!r}: {err.strerror or err}"
@@ -303,19 +338,38 @@ def job_overrides(options: list[str]) -> list[str]:
     return list(options) if options else list(DEMO_JOB)
 
 
+def report_entry(args: list[str]) -> int:
+    """``torchrl-sc report SWEEP_DIR [...]``: :func:`torchrl_sc.report.report_command`,
+    imported only when asked for (it needs matplotlib and rliable); one line and exit code 2
+    when it cannot be imported."""
+    try:
+        from torchrl_sc.report import report_command
+    except ImportError as err:
+        print(f"error: report: cannot import torchrl_sc.report ({one_line(err, 300)})", file=sys.stderr)
+        return 2
+    return int(report_command(args))
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_help())
         return 0 if argv else 2
     command, rest = argv[0], argv[1:]
+    if command == "sweep":
+        from torchrl_sc.sweep import sweep_command
+
+        return sweep_command(rest)
+    if command == "report":
+        return report_entry(rest)
     if command == "eval":
         if any(a in ("-h", "--help") for a in rest):
             print(_help())
             return 0
         return eval_command(rest)
     if command != "train":
-        hint = " (did you mean 'train'?)" if difflib.get_close_matches(command, ["train"], n=1) else ""
+        close = difflib.get_close_matches(command, COMMANDS, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
         print(f"error: unknown command {command!r}{hint}; {USAGE}", file=sys.stderr)
         return 2
     if any(a in ("-h", "--help") for a in rest):
@@ -325,6 +379,7 @@ def main(argv: list[str] | None = None) -> int:
         print("demo job: " + " ".join(DEMO_JOB) + "  (give any option for the paper presets)")
     rest = job_overrides(rest)
     resume = [a.split("=", 1)[1] for a in rest if a.split("=", 1)[0].strip() == "resume"]
+    run_dirs = [a.split("=", 1)[1] for a in rest if a.split("=", 1)[0].strip() == "run_dir"]
     try:
         if resume:
             others = [a for a in rest if a.split("=", 1)[0].strip() != "resume"]
@@ -333,8 +388,12 @@ def main(argv: list[str] | None = None) -> int:
             _resume_config(Path(resume[0]))
             cfg = None
         else:
-            cfg = parse_overrides(rest).validate()
-        summary = train(cfg, resume=resume[0] if resume else None)
+            if len(run_dirs) > 1 or (run_dirs and not run_dirs[0].strip()):
+                raise ConfigError("run_dir: give one non-empty run_dir=PATH")
+            if run_dirs:
+                _check_run_dir(Path(run_dirs[0]).absolute())
+            cfg = parse_overrides([a for a in rest if a.split("=", 1)[0].strip() != "run_dir"]).validate()
+        summary = train(cfg, resume=resume[0] if resume else None, run_dir=run_dirs[0] if run_dirs else None)
     except Exception as err:
         code_line = error_exit(err)
         if code_line is None:

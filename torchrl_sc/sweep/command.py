@@ -1,0 +1,98 @@
+"""``torchrl-sc sweep``: a grid of training runs, one folder each, resumable.
+
+``torchrl-sc sweep [experiment=NAME] [sweep_dir=...] [workers=N] [backend=local|ray]
+[address=...] [seeds=N] key=a,b ...`` (every comma list is a grid axis);
+``torchrl-sc sweep status SWEEP_DIR`` prints the progress table and runs nothing;
+``torchrl-sc sweep experiment=list`` lists the named experiments.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from torchrl_sc.configs.options import ConfigError
+from torchrl_sc.sweep.experiments import experiment_lines
+from torchrl_sc.sweep.grid import SWEEP_OPTIONS, check_same_sweep, parse_sweep_args
+from torchrl_sc.sweep.progress import format_table, read_run
+
+__all__ = ["sweep_command", "sweep_help", "sweep_status"]
+
+
+def sweep_help() -> str:
+    """The ``torchrl-sc sweep --help`` text."""
+    return "\n".join(
+        [
+            "usage: torchrl-sc sweep [experiment=NAME] [sweep_dir=DIR] [workers=N] [backend=local|ray] key=a,b ...",
+            "       torchrl-sc sweep status SWEEP_DIR      (the progress table, from the files; runs nothing)",
+            "",
+            "Every train option is accepted (torchrl-sc --help); a comma list is a grid axis. One run",
+            "folder per combination, SWEEP_DIR/{env}__{algo}__{seed}[__key=value ...]. Running the same",
+            "command again skips completed runs, resumes interrupted ones from their checkpoint and",
+            "starts the rest; failed / diverged runs are reported (retry_failed=true runs them again).",
+            "",
+            "sweep options:",
+            *[f"  {k + '=':<14} {v}" for k, v in SWEEP_OPTIONS.items()],
+            "",
+            "experiments (experiment=NAME; frames=, seeds=, env= and other options scale them):",
+            *[f"  {line}" for line in experiment_lines()],
+            "",
+            "example: torchrl-sc sweep experiment=paper-main env=Hopper-v5 frames=1000000 seeds=3 workers=2",
+        ]
+    )
+
+
+def sweep_status(sweep_dir: str | Path) -> list[str]:
+    """The progress table of a sweep folder, read from its ``sweep.json`` and run folders.
+
+    Raises:
+        ConfigError: ``sweep_dir`` holds no readable ``sweep.json``.
+
+    Examples:
+        >>> sweep_status("no/such/sweep")
+        Traceback (most recent call last):
+        ...
+        torchrl_sc.configs.options.ConfigError: sweep_dir: no/such/sweep has no sweep.json (not a sweep folder)
+    """
+    path = Path(sweep_dir) / "sweep.json"
+    if not path.is_file():
+        raise ConfigError(f"sweep_dir: {sweep_dir} has no sweep.json (not a sweep folder)")
+    try:
+        runs = json.loads(path.read_text())["runs"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ConfigError(f"sweep_dir: {path} cannot be read ({err})") from None
+    rows = []
+    for name, entry in runs.items():
+        budget = int(dict(o.split("=", 1) for o in entry.get("options", [])).get("frames", 0) or 0)
+        rows.append(read_run(Path(sweep_dir) / name, budget))
+    return format_table(rows)
+
+
+def sweep_command(args: list[str]) -> int:
+    """``torchrl-sc sweep ...``: returns the exit code (2 on bad input, nothing written).
+
+    Examples:
+        >>> sweep_command(["workers=two"])  # stderr: error: workers: must be an integer >= 1, got 'two'
+        2
+    """
+    if any(a in ("-h", "--help", "help") for a in args):
+        print(sweep_help())
+        return 0
+    if "experiment=list" in [a.replace(" ", "") for a in args]:
+        print("\n".join(experiment_lines()))
+        return 0
+    try:
+        if args and args[0] == "status":
+            if len(args) != 2:
+                raise ConfigError("status: give torchrl-sc sweep status SWEEP_DIR")
+            print("\n".join(sweep_status(args[1])))
+            return 0
+        plan = parse_sweep_args(args)
+        check_same_sweep(plan)
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    from torchrl_sc.sweep.runner import run_sweep
+
+    return run_sweep(plan)

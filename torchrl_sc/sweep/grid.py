@@ -1,0 +1,356 @@
+"""A sweep's grid: ``key=a,b`` command-line options expanded into named, validated runs.
+
+Every combination is checked by :meth:`~torchrl_sc.configs.train.TrainConfig.validate`
+before anything is written; a bad value is a :class:`~torchrl_sc.configs.options.ConfigError`
+whose one line names the option, the accepted range and the run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import itertools
+import json
+import subprocess
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from torchrl_sc.configs.options import NESTED, ConfigError
+from torchrl_sc.configs.overrides import parse_overrides
+from torchrl_sc.configs.presets import env_preset
+from torchrl_sc.configs.train import TrainConfig
+from torchrl_sc.sweep.experiments import EXPERIMENTS, PAPER_FRAMES, Experiment
+
+__all__ = ["SWEEP_OPTIONS", "RunSpec", "SweepPlan", "expand_grid", "parse_sweep_args", "run_name"]
+
+SWEEP_OPTIONS: dict[str, str] = {
+    "experiment": "a named experiment (experiment=list shows them); the options below replace its values",
+    "sweep_dir": "the sweep folder (default: sweeps/EXPERIMENT, or sweeps/grid without one)",
+    "workers": "runs at a time with backend=local, >= 1 (default 1)",
+    "backend": "local (subprocesses on this machine, default) or ray (one Ray task per run)",
+    "address": "backend=ray: the Ray cluster to join (default: start a local instance)",
+    "seeds": "seeds 0 .. N-1, N >= 1 (or seed=0,3,7); default: the experiment's, else 1",
+    "refresh": "seconds between two progress tables, > 0 (default 30)",
+    "retry_failed": "true: run failed / diverged runs again (from their checkpoint if any); default false",
+}
+# options a sweep sets itself for every run
+_RESERVED = {
+    "log_dir": "the sweep sets each run's folder (use sweep_dir=)",
+    "run_dir": "the sweep sets each run's folder (use sweep_dir=)",
+    "resume": "a sweep resumes its unfinished runs by itself (run the same sweep command again)",
+}
+NAME_KEYS = ("env", "algo", "seed")  # always in a run's name, in this order
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a sweep.
+
+    Args:
+        name: its folder name under the sweep folder (``{env}__{algo}__{seed}`` plus
+            ``__key=value`` for every other option that varies across the sweep).
+        overrides: its ``key=value`` train options, canonical (``0.60`` is ``0.6``).
+    """
+
+    name: str
+    overrides: tuple[str, ...]
+
+    @property
+    def options(self) -> dict[str, str]:
+        """The overrides as a ``{key: value}`` mapping."""
+        return dict(o.split("=", 1) for o in self.overrides)
+
+
+@dataclass
+class SweepPlan:
+    """A parsed, validated sweep: where it goes, its runs and how to run them."""
+
+    sweep_dir: Path
+    runs: list[RunSpec]
+    blocks: list[dict[str, list[str]]]
+    experiment: str | None = None
+    workers: int = 1
+    backend: str = "local"
+    address: str | None = None
+    refresh: float = 30.0
+    retry_failed: bool = False
+    args: list[str] = field(default_factory=list)
+    budgets: dict[str, int] = field(default_factory=dict)
+    configs: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def resume_command(self) -> str:
+        """The command that continues this sweep (its options, ``sweep_dir`` explicit)."""
+        args = [a for a in self.args if not a.startswith("sweep_dir=")]
+        return " ".join(["torchrl-sc sweep", f"sweep_dir={self.sweep_dir}", *args])
+
+    def to_json(self) -> dict[str, Any]:
+        """What ``sweep.json`` holds: the grid, every run's options and resolved config, the commit."""
+        return {
+            "experiment": self.experiment,
+            "grid": self.blocks,
+            "sweep_options": {
+                "workers": self.workers,
+                "backend": self.backend,
+                "address": self.address,
+                "retry_failed": self.retry_failed,
+            },
+            "command": self.resume_command(),
+            "commit": source_commit(),
+            "runs": {r.name: {"options": list(r.overrides), "config": self.configs.get(r.name)} for r in self.runs},
+        }
+
+
+def source_commit() -> str | None:
+    """The git commit of the ``torchrl_sc`` source the sweep runs (``+dirty`` with local
+    changes), or ``None`` outside a git checkout."""
+    root = Path(__file__).resolve().parents[2]
+    try:
+        head = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head + ("+dirty" if dirty else "")
+
+
+def _field_type(key: str) -> str:
+    group, _, sub = key.partition(".")
+    if sub and group in NESTED:
+        kinds = {f.name: str(f.type) for f in dataclasses.fields(NESTED[group])}
+        return kinds.get(sub, "str")
+    return {f.name: str(f.type) for f in dataclasses.fields(TrainConfig)}.get(key, "str")
+
+
+def _canonical(key: str, text: str) -> str:
+    """``text`` as the option's parsed value would print (``0.60`` -> ``0.6``, ``yes`` -> ``true``)."""
+    if text == PAPER_FRAMES and key == "frames":
+        return text
+    value = getattr(parse_overrides([f"{key}={text}"]), key.split(".")[0])
+    if "." in key:
+        value = getattr(value, key.split(".", 1)[1])
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return "none" if value is None else str(value)
+
+
+def run_name(options: dict[str, str], varying: list[str]) -> str:
+    """The folder name of a run: ``{env}__{algo}__{seed}`` then ``__key=value`` for each
+    option in ``varying``.
+
+    Examples:
+        >>> run_name({"env": "Hopper-v5", "algo": "erl", "seed": "1", "sc.x": "0.2"}, ["sc.x"])
+        'Hopper-v5__erl__1__sc.x=0.2'
+    """
+    parts = [options[k] for k in NAME_KEYS] + [f"{k}={options.get(k, 'default')}" for k in varying]
+    return "__".join(p.replace("/", "-").replace(":", "-") for p in parts)
+
+
+def expand_grid(blocks: list[dict[str, list[str]]]) -> list[RunSpec]:
+    """The runs of grid ``blocks`` (the union of each block's cartesian product, duplicates
+    dropped), named by :func:`run_name`; ``frames=paper`` becomes the env's paper budget.
+
+    Examples:
+        >>> runs = expand_grid([{"env": ["Hopper-v5"], "algo": ["erl", "serl-g"], "seed": ["0"], "sc.x": ["0.2", "0.6"]}])
+        >>> [r.name for r in runs][:2]
+        ['Hopper-v5__erl__0__sc.x=0.2', 'Hopper-v5__erl__0__sc.x=0.6']
+        >>> runs[0].overrides
+        ('env=Hopper-v5', 'algo=erl', 'seed=0', 'sc.x=0.2')
+    """
+    combos: list[dict[str, str]] = []
+    for block in blocks:
+        keys = [*NAME_KEYS, *(k for k in block if k not in NAME_KEYS)]
+        for values in itertools.product(*(block[k] for k in keys)):
+            combo = dict(zip(keys, values))
+            if combo.get("frames") == PAPER_FRAMES:
+                combo["frames"] = str(env_preset(combo["env"]).frames)
+            if combo not in combos:
+                combos.append(combo)
+    # a key is in the names when it takes more than one value (or is absent somewhere) over
+    # the explicit grid; the paper budget follows the env and needs no name of its own
+    keys_seen = list(dict.fromkeys(k for b in blocks for k in b if k not in NAME_KEYS))
+    varying = [
+        k
+        for k in keys_seen
+        if len({v for b in blocks for v in b.get(k, ["<absent>"])}) > 1 and not (k == "frames" and _paper_only(blocks))
+    ]
+    runs = [RunSpec(run_name(c, varying), tuple(f"{k}={v}" for k, v in c.items())) for c in combos]
+    return runs
+
+
+def _paper_only(blocks: list[dict[str, list[str]]]) -> bool:
+    return all(b.get("frames") == [PAPER_FRAMES] for b in blocks)
+
+
+def _split(key: str, text: str) -> list[str]:
+    values = [v.strip() for v in text.split(",")]
+    if not text.strip() or any(not v for v in values):
+        raise ConfigError(f"{key}: empty value in {text!r}; give key=value or key=a,b,c (comma-separated grid values)")
+    if len(set(values)) != len(values):
+        raise ConfigError(f"{key}: a value is listed twice in {text!r}")
+    return values
+
+
+def _sweep_option(key: str, text: str) -> Any:
+    def bad(accepted: str) -> ConfigError:
+        return ConfigError(f"{key}: must be {accepted}, got {text!r}")
+
+    if key in ("workers", "seeds"):
+        try:
+            value = float(text)
+        except ValueError:
+            raise bad("an integer >= 1") from None
+        if not value.is_integer() or value < 1:
+            raise bad("an integer >= 1")
+        return int(value)
+    if key == "refresh":
+        try:
+            value = float(text)
+        except ValueError:
+            raise bad("a number of seconds > 0") from None
+        if not value > 0 or value == float("inf"):
+            raise bad("a number of seconds > 0")
+        return value
+    if key == "backend":
+        if text not in ("local", "ray"):
+            raise bad("local or ray")
+        return text
+    if key == "retry_failed":
+        if text.lower() not in ("true", "false", "1", "0", "yes", "no", "on", "off"):
+            raise bad("true or false")
+        return text.lower() in ("true", "1", "yes", "on")
+    if key == "experiment":
+        if text not in EXPERIMENTS:
+            raise bad(f"one of {', '.join(EXPERIMENTS)} (experiment=list describes them)")
+        return text
+    if not text.strip():
+        raise bad("a non-empty value")
+    return text
+
+
+def parse_sweep_args(args: list[str]) -> SweepPlan:
+    """Parse and validate ``torchrl-sc sweep`` options; nothing is written.
+
+    Raises:
+        ConfigError: one line naming the bad option (for a train option: and the run).
+
+    Examples:
+        >>> plan = parse_sweep_args(["algo=erl,serl-g", "env=Hopper-v5", "seeds=2", "frames=3000"])
+        >>> [r.name for r in plan.runs]
+        ['Hopper-v5__erl__0', 'Hopper-v5__erl__1', 'Hopper-v5__serl-g__0', 'Hopper-v5__serl-g__1']
+        >>> parse_sweep_args(["workers=0"])
+        Traceback (most recent call last):
+        ...
+        torchrl_sc.configs.options.ConfigError: workers: must be an integer >= 1, got '0'
+    """
+    sweep: dict[str, Any] = {}
+    train: dict[str, list[str]] = {}
+    for arg in args:
+        if "=" not in arg:
+            raise ConfigError(f"sweep option {arg!r}: expected key=value or key=a,b (torchrl-sc sweep --help)")
+        key, text = (s.strip() for s in arg.split("=", 1))
+        key = key.lstrip("+")
+        if key in sweep or key in train:
+            raise ConfigError(f"{key}: given twice; list grid values once, comma-separated ({key}=a,b)")
+        if key in _RESERVED:
+            raise ConfigError(f"{key}: not a sweep option: {_RESERVED[key]}")
+        if key in SWEEP_OPTIONS:
+            sweep[key] = _sweep_option(key, text)
+        else:
+            train[key] = _split(key, text)
+    if "seeds" in sweep and "seed" in train:
+        raise ConfigError("seeds: give seeds=N or seed=a,b,c, not both")
+    if "address" in sweep and sweep.get("backend", "local") != "ray":
+        raise ConfigError(f"address: only with backend=ray, got address={sweep['address']!r}")
+    if sweep.get("backend") == "ray" and importlib.util.find_spec("ray") is None:
+        raise ConfigError("backend: ray needs the 'ray' package (pip install 'torchrl_sc[ray]'); use backend=local")
+    experiment: Experiment | None = EXPERIMENTS.get(sweep.get("experiment", ""))
+    seeds = sweep.get("seeds", experiment.seeds if experiment else 1)
+    base = [{k: list(v) for k, v in b.items()} for b in experiment.blocks] if experiment else [{}]
+    blocks = []
+    for block in base:
+        block |= train  # the command line replaces the preset's values
+        block.setdefault("seed", [str(s) for s in range(seeds)])
+        for key in ("env", "algo"):
+            block.setdefault(key, [str(getattr(TrainConfig, key))])
+        blocks.append(block)
+    for block in blocks:  # canonical values, once per option
+        for key, values in block.items():
+            try:
+                canon = [_canonical(key, v) for v in values]
+            except ConfigError as err:
+                raise ConfigError(f"{err}") from None
+            if len(set(canon)) != len(canon):
+                raise ConfigError(f"{key}: a value is listed twice in {','.join(values)!r}")
+            block[key] = canon
+    sweep_dir = Path(sweep.get("sweep_dir") or Path("sweeps") / (sweep.get("experiment") or "grid"))
+    runs = expand_grid(blocks)
+    plan = SweepPlan(
+        sweep_dir=sweep_dir.absolute(),
+        runs=runs,
+        blocks=blocks,
+        experiment=sweep.get("experiment"),
+        workers=sweep.get("workers", 1),
+        backend=sweep.get("backend", "local"),
+        address=sweep.get("address"),
+        refresh=sweep.get("refresh", 30.0),
+        retry_failed=sweep.get("retry_failed", False),
+        args=list(args),
+    )
+    _validate_runs(plan)
+    return plan
+
+
+def _validate_runs(plan: SweepPlan) -> None:
+    """Every run's options through TrainConfig's checks (and its resolved config and budget)."""
+    checked: dict[tuple[str, ...], tuple[dict[str, Any], int]] = {}
+    for run in plan.runs:
+        key = tuple(o for o in run.overrides if not o.startswith("seed="))
+        if key not in checked:  # the seed changes nothing that validate() checks beyond its range
+            try:
+                cfg = parse_overrides([*run.overrides, f"log_dir={plan.sweep_dir}", "progress_bar=false"]).validate()
+            except ConfigError as err:
+                raise ConfigError(f"{err} (run {run.name})") from None
+            checked[key] = (cfg.resolved().to_dict(), cfg.frames)
+        config, frames = checked[key]
+        seed = int(run.options["seed"])
+        if seed < 0:
+            raise ConfigError(f"seed: must be an integer >= 0, got {seed} (run {run.name})")
+        plan.configs[run.name] = config | {"seed": seed}
+        plan.budgets[run.name] = frames
+
+
+def check_same_sweep(plan: SweepPlan) -> None:
+    """A sweep folder holds one grid: re-running may add runs, never change or drop one.
+
+    Raises:
+        ConfigError: ``sweep.json`` there lists a run this plan lacks, or gives it other options.
+    """
+    path = plan.sweep_dir / "sweep.json"
+    if not path.exists():
+        if plan.sweep_dir.exists() and not plan.sweep_dir.is_dir():
+            raise ConfigError(f"sweep_dir: must be a folder, got {str(plan.sweep_dir)!r}: it is a file")
+        return
+    try:
+        old = json.loads(path.read_text())["runs"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ConfigError(f"sweep_dir: {path} cannot be read ({err})") from None
+    mine = {r.name: list(r.overrides) for r in plan.runs}
+    for name, entry in old.items():
+        if name not in mine:
+            raise ConfigError(
+                f"sweep_dir: {plan.sweep_dir} holds another sweep (its run {name} is not in this grid); "
+                "give another sweep_dir, or the same grid (a re-run may only add runs)"
+            )
+        if list(entry.get("options", [])) != mine[name]:
+            raise ConfigError(
+                f"sweep_dir: {plan.sweep_dir} holds run {name} with options {' '.join(entry.get('options', []))}, "
+                f"this grid gives it {' '.join(mine[name])}; give another sweep_dir"
+            )

@@ -1,0 +1,175 @@
+"""The progress table of a sweep, read from its run folders.
+
+Each run folder is read as written by ``torchrl-sc train``: ``summary.json`` (``status``),
+``progress.csv`` (one row per generation: ``frames``, ``champion_return``, ...;
+:class:`~torchrl_sc.trainers.reporting.GenerationLogHook`), ``timing.json``
+(``frames_per_s`` of a run that ended) and ``scalars/time/fps.csv`` (the running rate).
+Nothing is written.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = ["RunProgress", "format_table", "read_run"]
+
+_TAIL = 16_384  # bytes read from the end of progress.csv (its newest rows)
+STALE_S = 600.0  # a progress.csv untouched this long belongs to no live run
+
+
+@dataclass
+class RunProgress:
+    """What the table shows of one run.
+
+    Args:
+        name: the run's folder name.
+        status: ``pending`` (no folder yet), ``running``, ``stopped`` (started, not
+            running, no summary), or the ``status`` of its ``summary.json``: ``completed``,
+            ``interrupted``, ``failed``, ``diverged``.
+        frames: training frames done (the newest ``progress.csv`` row).
+        budget: the run's frame budget.
+        champion: the newest champion test return.
+        fps: training frames per second (over the run's sessions).
+    """
+
+    name: str
+    status: str
+    frames: int
+    budget: int
+    champion: float | None = None
+    fps: float | None = None
+
+    @property
+    def eta_s(self) -> float | None:
+        """Seconds left at the current rate (``None`` when it ended or the rate is unknown)."""
+        if self.status in ("completed", "failed", "diverged") or not self.fps:
+            return None
+        return max(self.budget - self.frames, 0) / self.fps
+
+
+def _last_line_value(path: Path) -> float | None:
+    """The value column of the last row of a TorchRL ``CSVLogger`` file (``step,value``)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, 2)
+            f.seek(max(f.tell() - 256, 0))
+            lines = f.read().decode(errors="replace").strip().splitlines()
+        return float(lines[-1].split(",")[1]) if lines else None
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _progress_rows(path: Path) -> list[dict[str, str]]:
+    """The newest rows of ``progress.csv`` (its header and last few kB)."""
+    try:
+        with open(path, "rb") as f:
+            header = f.readline().decode(errors="replace")
+            f.seek(0, 2)
+            size = f.tell()
+            start = max(size - _TAIL, len(header))
+            f.seek(start)
+            body = f.read().decode(errors="replace")
+    except OSError:
+        return []
+    if start > len(header):  # the first line of the tail may be cut
+        body = body.split("\n", 1)[1] if "\n" in body else ""
+    rows = list(csv.DictReader(io.StringIO(header + body)))
+    return [r for r in rows if r.get("frames")]
+
+
+def _number(text: str | None) -> float | None:
+    try:
+        value = float(text) if text not in (None, "") else None
+    except ValueError:
+        return None
+    return value if value is not None and math.isfinite(value) else None
+
+
+def read_run(run_dir: Path, budget: int, *, live: bool | None = None) -> RunProgress:
+    """Read one run folder.
+
+    Args:
+        run_dir: the run folder (it need not exist yet).
+        budget: its frame budget (``config.json``'s ``frames`` wins when there is one).
+
+    Keyword Args:
+        live: whether a process is running it; ``None`` (``sweep status``): guess from
+            the age of ``progress.csv`` (untouched for 10 minutes: ``stopped``).
+
+    Examples:
+        >>> read_run(Path("no/such/run"), 1000).status
+        'pending'
+    """
+    name = run_dir.name
+    if not run_dir.is_dir():
+        return RunProgress(name, "running" if live else "pending", 0, budget)
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+        budget = int(json.loads((run_dir / "config.json").read_text())["frames"])
+    rows = _progress_rows(run_dir / "progress.csv")
+    frames = int(_number(rows[-1]["frames"]) or 0) if rows else 0
+    champion = next((v for r in reversed(rows) if (v := _number(r.get("champion_return"))) is not None), None)
+    status = None
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text())
+        status = str(summary.get("status"))
+        frames = max(frames, int(summary.get("frames") or 0))
+    except (OSError, ValueError, TypeError, AttributeError):
+        summary = None
+    if live:
+        status = "running"
+    elif status is None:
+        csv_path = run_dir / "progress.csv"
+        fresh = csv_path.exists() and time.time() - csv_path.stat().st_mtime < STALE_S
+        status = (
+            "running" if live is None and fresh else ("stopped" if (run_dir / "config.json").exists() else "pending")
+        )
+    fps = None
+    if not live and summary is not None:
+        try:
+            fps = float(json.loads((run_dir / "timing.json").read_text())["frames_per_s"])
+        except (OSError, ValueError, KeyError, TypeError):
+            fps = None
+    if fps is None:
+        fps = _last_line_value(run_dir / "scalars" / "time" / "fps.csv")
+    return RunProgress(name, status, frames, budget, champion, fps)
+
+
+def _duration(seconds: float | None) -> str:
+    if seconds is None:
+        return "-"
+    seconds = int(seconds)
+    if seconds >= 3600:
+        return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
+    return f"{seconds // 60}m{seconds % 60:02d}s"
+
+
+def format_table(rows: list[RunProgress]) -> list[str]:
+    """The table's lines: a header, one line per run, a count per status.
+
+    Examples:
+        >>> lines = format_table([RunProgress("Hopper-v5__erl__0", "running", 2500, 10000, 312.5, 25.0)])
+        >>> lines[1].split()
+        ['Hopper-v5__erl__0', 'running', '2,500', '/', '10,000', '25%', '312.5', '25', '5m00s']
+        >>> lines[-1]
+        '1 runs: 1 running'
+    """
+    width = max([len("run"), *(len(r.name) for r in rows)])
+    lines = [f"{'run':<{width}}  {'status':<11} {'frames / budget':>25}  {'champion':>9} {'fps':>7} {'ETA':>8}"]
+    for r in rows:
+        share = f"{100 * r.frames / r.budget:.0f}%" if r.budget else "-"
+        frames = f"{r.frames:,} / {r.budget:,} {share:>4}"
+        champion = "-" if r.champion is None else f"{r.champion:.1f}"
+        fps = "-" if r.fps is None else f"{r.fps:.0f}"
+        lines.append(f"{r.name:<{width}}  {r.status:<11} {frames:>25}  {champion:>9} {fps:>7} {_duration(r.eta_s):>8}")
+    counts: dict[str, int] = {}
+    for r in rows:
+        counts[r.status] = counts.get(r.status, 0) + 1
+    lines.append(f"{len(rows)} runs: " + ", ".join(f"{n} {s}" for s, n in counts.items()))
+    return lines

@@ -1,0 +1,336 @@
+"""Running a sweep: which runs to start, skip or resume, and the two backends.
+
+Every run is the same child process, ``python -m torchrl_sc.cli train run_dir=RUN ...``
+for a fresh start or ``... train resume=RUN`` for a run with a checkpoint, its stdout and
+stderr appended to ``RUN/train.log``. The local backend starts ``workers`` of them at a
+time; the Ray backend runs each inside a Ray task (``num_cpus=threads``, ``num_gpus=1`` on
+CUDA), so the run folders must be on a filesystem every Ray worker sees.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TextIO
+
+import torchrl_sc
+from torchrl_sc.faults import one_line
+from torchrl_sc.sweep.grid import RunSpec, SweepPlan
+from torchrl_sc.sweep.progress import format_table, read_run
+
+__all__ = ["Job", "LocalBackend", "RayBackend", "decide", "run_sweep"]
+
+STOP_FILE = ".stop"  # in the sweep folder: asks the Ray tasks' children to stop (SIGTERM)
+SIGNAL_EXIT = {signal.SIGINT: 130, signal.SIGTERM: 143}
+
+
+@dataclass
+class Job:
+    """A run to start: its spec, folder, the action (``fresh`` or ``resume``) and command."""
+
+    run: RunSpec
+    run_dir: Path
+    action: str
+    command: list[str]
+
+
+def _has_checkpoint(run_dir: Path) -> bool:
+    folder = run_dir / "checkpoints"
+    return folder.is_dir() and any(p.is_dir() and p.name.startswith("checkpoint-") for p in folder.iterdir())
+
+
+def _status(run_dir: Path) -> str | None:
+    try:
+        return str(json.loads((run_dir / "summary.json").read_text()).get("status"))
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def decide(run_dir: Path, *, retry_failed: bool = False) -> str:
+    """What a (re-)run of the sweep does with one run folder.
+
+    ``skip`` (``summary.json`` says ``completed``), ``failed`` (``failed`` / ``diverged``:
+    reported, not run again unless ``retry_failed``), ``resume`` (a checkpoint) or
+    ``fresh`` (no folder, or one without a checkpoint).
+
+    Examples:
+        >>> decide(Path("no/such/run"))
+        'fresh'
+    """
+    status = _status(run_dir)
+    if status == "completed":
+        return "skip"
+    if status in ("failed", "diverged") and not retry_failed:
+        return "failed"
+    return "resume" if _has_checkpoint(run_dir) else "fresh"
+
+
+def _child_env() -> dict[str, str]:
+    """The children import the same ``torchrl_sc`` as the sweep (a source checkout first
+    on ``PYTHONPATH``)."""
+    env = dict(os.environ)
+    root = str(Path(torchrl_sc.__file__).resolve().parents[1])
+    if "site-packages" not in root:
+        env["PYTHONPATH"] = os.pathsep.join([root, *([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])])
+    return env
+
+
+def make_job(plan: SweepPlan, run: RunSpec, action: str) -> Job:
+    """The child command of one run; a ``fresh`` start first clears what a start that never
+    reached a checkpoint left (``train.log`` is kept and appended to)."""
+    run_dir = plan.sweep_dir / run.name
+    train = [sys.executable, "-m", "torchrl_sc.cli", "train"]
+    if action == "resume":
+        command = [*train, f"resume={run_dir}"]
+    else:
+        if run_dir.is_dir() and not _has_checkpoint(run_dir):
+            for p in run_dir.iterdir():
+                if p.name != "train.log":
+                    shutil.rmtree(p) if p.is_dir() else p.unlink()
+        given = {o.split("=", 1)[0] for o in run.overrides}
+        extra = [] if "progress_bar" in given else ["progress_bar=false"]
+        command = [*train, f"run_dir={run_dir}", *run.overrides, *extra]
+    return Job(run, run_dir, action, command)
+
+
+def _open_log(job: Job) -> TextIO:
+    job.run_dir.mkdir(parents=True, exist_ok=True)
+    log = open(job.run_dir / "train.log", "a")  # noqa: SIM115 (closed when the child ends)
+    log.write(f"== {time.strftime('%Y-%m-%d %H:%M:%S')} sweep: {job.action}: {' '.join(job.command)}\n")
+    log.flush()
+    return log
+
+
+class LocalBackend:
+    """Child processes on this machine, ``workers`` at a time, each in its own session so a
+    terminal's Ctrl-C reaches the sweep only (which then sends SIGTERM to each child)."""
+
+    def __init__(self, workers: int) -> None:
+        self.slots = workers
+        self.procs: dict[str, tuple[Job, subprocess.Popen, TextIO]] = {}
+
+    def start(self, job: Job) -> None:
+        log = _open_log(job)
+        proc = subprocess.Popen(
+            job.command, stdout=log, stderr=subprocess.STDOUT, env=_child_env(), start_new_session=True
+        )
+        self.procs[job.run.name] = (job, proc, log)
+
+    def poll(self) -> list[tuple[Job, int]]:
+        done = []
+        for name, (job, proc, log) in list(self.procs.items()):
+            rc = proc.poll()
+            if rc is not None:
+                log.close()
+                del self.procs[name]
+                done.append((job, rc))
+        return done
+
+    def stop(self) -> None:
+        for _job, proc, _log in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+
+    def close(self) -> None:
+        pass
+
+
+def _ray_child(command: list[str], log_path: str, stop_path: str, env_extra: dict[str, str]) -> int:
+    """A Ray task: run one child, forward a stop request (the sweep's stop file) as SIGTERM."""
+    env = dict(os.environ) | env_extra
+    with open(log_path, "a") as log:
+        proc = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        signalled = False
+        while proc.poll() is None:
+            if not signalled and os.path.exists(stop_path):
+                proc.send_signal(signal.SIGTERM)
+                signalled = True
+            time.sleep(0.5)
+    return proc.returncode
+
+
+class RayBackend:
+    """One Ray task per run (``num_cpus=threads``, ``num_gpus=1`` when the run's device is
+    CUDA); Ray's scheduler decides how many run at once. ``address``: an existing cluster,
+    else a local instance. A stop asks every task's child to checkpoint and exit through
+    ``SWEEP_DIR/.stop`` (the folder is shared with the workers, like the run folders)."""
+
+    def __init__(self, plan: SweepPlan) -> None:
+        import ray
+
+        self.ray = ray
+        self.started_ray = not ray.is_initialized()
+        if self.started_ray:
+            kwargs: dict[str, Any] = {"include_dashboard": False}
+            if plan.address:
+                kwargs["address"] = plan.address
+            ray.init(**kwargs)
+        self.plan = plan
+        self.slots = 1 << 30
+        self.refs: dict[Any, Job] = {}
+        self.stop_path = plan.sweep_dir / STOP_FILE
+        if self.stop_path.exists():  # left by a sweep that was killed
+            self.stop_path.unlink()
+        env = _child_env()
+        self.env_extra = {"PYTHONPATH": env["PYTHONPATH"]} if env.get("PYTHONPATH") else {}
+
+    def start(self, job: Job) -> None:
+        _open_log(job).close()
+        config = self.plan.configs.get(job.run.name, {})
+        cuda = str(config.get("device", "cpu")).startswith("cuda")
+        task = self.ray.remote(num_cpus=int(config.get("threads", 1)), num_gpus=1 if cuda else 0)(_ray_child)
+        ref = task.remote(job.command, str(job.run_dir / "train.log"), str(self.stop_path), self.env_extra)
+        self.refs[ref] = job
+
+    def poll(self) -> list[tuple[Job, int]]:
+        if not self.refs:
+            return []
+        ready, _ = self.ray.wait(list(self.refs), num_returns=len(self.refs), timeout=0)
+        done = []
+        for ref in ready:
+            job = self.refs.pop(ref)
+            try:
+                rc = int(self.ray.get(ref))
+            except Exception:  # the task itself died (worker lost): report it like a dead child
+                rc = -1
+            done.append((job, rc))
+        return done
+
+    @property
+    def procs(self) -> dict[str, Any]:
+        return {job.run.name: ref for ref, job in self.refs.items()}
+
+    def stop(self) -> None:
+        self.stop_path.touch()
+
+    def close(self) -> None:
+        self.stop_path.unlink(missing_ok=True)
+        if self.started_ray:
+            self.ray.shutdown()
+
+
+def _outcome(job: Job, rc: int) -> tuple[str, str | None]:
+    """``(status, problem line or None)`` of a child that ended with ``rc``."""
+    log = job.run_dir / "train.log"
+    status = _status(job.run_dir)
+    if rc == 0 and status == "completed":
+        return "completed", None
+    if rc in (130, 143) or status == "interrupted":
+        return "interrupted", None
+    if rc == 1 and status in ("failed", "diverged"):
+        try:
+            error = json.loads((job.run_dir / "summary.json").read_text()).get("error", "")
+        except (OSError, ValueError):
+            error = ""
+        return status, f"{job.run.name}: {status}: {error} (log: {log})"
+    how = f"exit code {rc}" if rc >= 0 else f"killed by signal {-rc}" if rc > -64 else "its Ray task died"
+    return "died", f"{job.run.name}: died ({how}); see {log}"
+
+
+def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
+    """Run ``plan``: skip completed runs, resume the ones with a checkpoint, start the others;
+    print a progress table every ``plan.refresh`` seconds and one line per run that fails.
+
+    Returns:
+        0 when every run completed, 1 when one failed, diverged or died, 130 / 143 when
+        SIGINT / SIGTERM stopped the sweep (its runs checkpointed; the same command resumes).
+    """
+    out = out or sys.stdout
+    tty = out.isatty()
+    try:
+        backend: LocalBackend | RayBackend = RayBackend(plan) if plan.backend == "ray" else LocalBackend(plan.workers)
+    except Exception as err:  # Ray cannot start or reach the cluster: nothing was written
+        print(f"error: backend: ray cannot start ({type(err).__name__}: {one_line(err, 300)})", file=sys.stderr)
+        return 2
+    plan.sweep_dir.mkdir(parents=True, exist_ok=True)
+    (plan.sweep_dir / "sweep.json").write_text(json.dumps(plan.to_json(), indent=2))
+    queue, problems, states = [], [], {}
+    for run in plan.runs:
+        action = decide(plan.sweep_dir / run.name, retry_failed=plan.retry_failed)
+        if action == "skip":
+            states[run.name] = "completed"
+        elif action == "failed":
+            status = _status(plan.sweep_dir / run.name)
+            states[run.name] = str(status)
+            problems.append(
+                f"{run.name}: {status} earlier, not run again (retry_failed=true runs it); see {plan.sweep_dir / run.name / 'train.log'}"
+            )
+        else:
+            queue.append((run, action))
+    counts = {a: sum(1 for _, b in queue if b == a) for a in ("fresh", "resume")}
+    print(
+        f"sweep {plan.sweep_dir}: {len(plan.runs)} runs; {sum(1 for s in states.values() if s == 'completed')} completed (skipped), "
+        f"{counts['resume']} to resume, {counts['fresh']} to start, {len(problems)} failed earlier; backend {plan.backend}"
+        + (f", {plan.workers} at a time" if plan.backend == "local" else ""),
+        file=out,
+        flush=True,
+    )
+    for line in problems:
+        print(line, file=out, flush=True)
+    stop: list[int] = []
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        if not stop:
+            print(
+                f"{signal.Signals(signum).name}: stopping the runs (each checkpoints and exits) ...",
+                file=out,
+                flush=True,
+            )
+        stop.append(signum)
+        backend.stop()  # a second signal goes on too: the children stop at once
+
+    previous = {s: signal.signal(s, on_signal) for s in SIGNAL_EXIT}
+    table_lines, last_table = 0, 0.0
+
+    def show(final: bool = False) -> None:
+        nonlocal table_lines, last_table
+        rows = []
+        for run in plan.runs:
+            live = run.name in backend.procs
+            row = read_run(plan.sweep_dir / run.name, plan.budgets.get(run.name, 0), live=live)
+            if not live and run.name in states and states[run.name] not in ("completed",):
+                row.status = states[run.name]
+            rows.append(row)
+        lines = format_table(rows)
+        if tty and table_lines and not final:
+            out.write(f"\x1b[{table_lines}F\x1b[J")  # redraw in place
+        out.write("\n".join(lines) + "\n")
+        out.flush()
+        table_lines, last_table = (0 if final else len(lines)), time.monotonic()
+
+    try:
+        while queue or backend.procs:
+            while queue and not stop and len(backend.procs) < backend.slots:
+                run, action = queue.pop(0)
+                job = make_job(plan, run, action)
+                backend.start(job)
+                table_lines = 0
+                print(f"{action:>6} {run.name}  (log: {job.run_dir / 'train.log'})", file=out, flush=True)
+            if stop and not backend.procs:
+                break
+            for job, rc in backend.poll():
+                status, problem = _outcome(job, rc)
+                states[job.run.name] = status
+                table_lines = 0
+                print(f"{status:>6} {job.run.name}" if problem is None else problem, file=out, flush=True)
+                if problem is not None:
+                    problems.append(problem)
+            if time.monotonic() - last_table >= plan.refresh:
+                show()
+            time.sleep(0.2)
+        show(final=True)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        backend.close()
+    if stop:
+        print(f"resume with: {plan.resume_command()}", file=out, flush=True)
+        return SIGNAL_EXIT[signal.Signals(stop[0])]
+    return 1 if problems else 0
