@@ -256,13 +256,13 @@ def train(
     from torchrl_sc.checkpoint import ResumableCSVLogger, latest_checkpoint
     from torchrl_sc.trainers.build import make_trainer
 
+    if resume is not None and run_dir is not None:
+        raise ConfigError("run_dir: give resume=RUN_DIR alone (the run continues in its own folder)")
     if resume is not None:
         run_dir = Path(resume).absolute()
         cfg = _resume_config(run_dir)
     if cfg is None:
         raise ValueError("train: give a config or resume=RUN_DIR")
-    if resume is not None and run_dir is not None:
-        raise ConfigError("run_dir: give resume=RUN_DIR alone (the run continues in its own folder)")
     if resume is None and run_dir is not None:
         run_dir = Path(run_dir).absolute()
         _check_run_dir(run_dir)

@@ -222,7 +222,7 @@ def _outcome(job: Job, rc: int) -> tuple[str, str | None]:
     status = _status(job.run_dir)
     if rc == 0 and status == "completed":
         return "completed", None
-    if rc in (130, 143) or status == "interrupted":
+    if rc in (130, 143) and status == "interrupted":
         return "interrupted", None
     if rc == 1 and status in ("failed", "diverged"):
         try:
@@ -231,7 +231,20 @@ def _outcome(job: Job, rc: int) -> tuple[str, str | None]:
             error = ""
         return status, f"{job.run.name}: {status}: {error} (log: {log})"
     how = f"exit code {rc}" if rc >= 0 else f"killed by signal {-rc}" if rc > -64 else "its Ray task died"
-    return "died", f"{job.run.name}: died ({how}); see {log}"
+    return "died", f"{job.run.name}: died ({how}{_last_error(log)}); see {log}"
+
+
+def _last_error(log: Path) -> str:
+    """``: error: ...`` when the log's last lines hold the child's one-line error."""
+    try:
+        with open(log, "rb") as f:
+            f.seek(0, 2)
+            f.seek(max(f.tell() - 4096, 0))
+            lines = f.read().decode(errors="replace").splitlines()
+    except OSError:
+        return ""
+    errors = [line for line in lines if line.startswith("error: ")]
+    return f": {errors[-1]}" if errors else ""
 
 
 def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
@@ -312,14 +325,16 @@ def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
                 job = make_job(plan, run, action)
                 backend.start(job)
                 table_lines = 0
-                print(f"{action:>6} {run.name}  (log: {job.run_dir / 'train.log'})", file=out, flush=True)
+                print(f"{action:>9} {run.name}  (log: {job.run_dir / 'train.log'})", file=out, flush=True)
             if stop and not backend.procs:
                 break
             for job, rc in backend.poll():
                 status, problem = _outcome(job, rc)
+                if status == "interrupted" and not stop:  # stopped by someone else: not done
+                    problem = f"{job.run.name}: interrupted (a signal from outside the sweep); running the sweep again resumes it"
                 states[job.run.name] = status
                 table_lines = 0
-                print(f"{status:>6} {job.run.name}" if problem is None else problem, file=out, flush=True)
+                print(f"{status:>9} {job.run.name}" if problem is None else problem, file=out, flush=True)
                 if problem is not None:
                     problems.append(problem)
             if time.monotonic() - last_table >= plan.refresh:

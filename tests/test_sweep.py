@@ -1,0 +1,329 @@
+"""``torchrl-sc sweep``: grid expansion and names, bad input refused before anything is
+written, real sweeps of tiny Hopper-v5 runs (local processes and a local Ray instance),
+re-runs that skip completed runs and resume interrupted ones, SIGTERM, the status table."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+import torchrl_sc
+from torchrl_sc.cli import main
+from torchrl_sc.configs.options import ConfigError
+from torchrl_sc.sweep import parse_sweep_args, read_run, sweep_status
+from torchrl_sc.sweep.grid import check_same_sweep
+
+# tiny runs: a few generations of 3 actors, a checkpoint after every generation
+TINY = [
+    "env=Hopper-v5",
+    "pop_size=3",
+    "trials=1",
+    "test_episodes=1",
+    "buffer_size=600",
+    "batch_size=64",
+    "learning_starts=200",
+    "sc.k=500",
+    "updates_per_frame=0.25",
+    "checkpoint_every=1gen",
+]
+ROOT = str(Path(torchrl_sc.__file__).resolve().parents[1])
+
+
+def _files(folder: Path) -> dict[str, float]:
+    return {str(p.relative_to(folder)): p.stat().st_mtime_ns for p in folder.rglob("*") if p.is_file()}
+
+
+def _generations(run_dir: Path) -> list[int]:
+    with open(run_dir / "progress.csv") as f:
+        return [int(row["generation"]) for row in csv.DictReader(f)]
+
+
+def _summary(run_dir: Path) -> dict:
+    return json.loads((run_dir / "summary.json").read_text())
+
+
+# ----------------------------------------------------------------------------- the grid
+def test_grid_expansion_and_names(tmp_path):
+    plan = parse_sweep_args(
+        ["algo=erl,serl-g", "env=Hopper-v5,Walker2d-v5", "sc.x=0.2,0.60", "seeds=2", f"sweep_dir={tmp_path / 's'}"]
+    )
+    names = [r.name for r in plan.runs]
+    assert len(names) == len(set(names)) == 16
+    assert names[:3] == ["Hopper-v5__erl__0__sc.x=0.2", "Hopper-v5__erl__0__sc.x=0.6", "Hopper-v5__erl__1__sc.x=0.2"]
+    assert "Walker2d-v5__serl-g__1__sc.x=0.6" in names
+    run = plan.runs[1]
+    assert run.options == {"env": "Hopper-v5", "algo": "erl", "seed": "0", "sc.x": "0.6"}
+    assert plan.configs[run.name]["sc"]["x"] == 0.6 and plan.configs[run.name]["seed"] == 0
+    assert plan.budgets[run.name] == 20_000  # TrainConfig's default frames
+    assert not (tmp_path / "s").exists()  # parsing writes nothing
+    # explicit seeds, a single value is no axis (not in the name)
+    plan = parse_sweep_args(["algo=erl", "seed=3,7", "sc.x=0.2", f"sweep_dir={tmp_path / 's'}"])
+    assert [r.name for r in plan.runs] == ["Hopper-v5__erl__3", "Hopper-v5__erl__7"]
+
+
+def test_experiments_are_the_papers_grids(tmp_path, capsys):
+    where = f"sweep_dir={tmp_path / 's'}"
+    main_ = parse_sweep_args(["experiment=paper-main", where])
+    assert len(main_.runs) == 6 * 3 * 6  # envs x algos x seeds (Section 5.3: 6 runs)
+    assert main_.budgets["Ant-v5__erl__0"] == 6_000_000 and main_.budgets["Hopper-v5__serl-i__5"] == 3_000_000
+    small = parse_sweep_args(["experiment=paper-main", "env=Hopper-v5", "frames=1000000", "seeds=3", where])
+    assert [r.name for r in small.runs] == [
+        f"Hopper-v5__{a}__{s}" for a in ("erl", "serl-g", "serl-i") for s in range(3)
+    ]
+    assert set(small.budgets.values()) == {1_000_000}
+    sweep = parse_sweep_args(["experiment=alpha-sigma", "seeds=1", where])  # two blocks, alpha=1 sigma=0.01 once
+    names = [r.name for r in sweep.runs]
+    assert len(names) == 2 * (4 + 2)
+    assert "Hopper-v5__serl-i__0__sc.alpha=1.0__sc.sigma=0.01" in names
+    assert "Walker2d-v5__serl-i__0__sc.alpha=1.0__sc.sigma=0.02" in names
+    ep = parse_sweep_args(["experiment=elite-protection", "seeds=1", where])
+    assert {r.options["sc.elite_protection"] for r in ep.runs} == {"true", "false"}
+    assert {r.options["algo"] for r in parse_sweep_args(["experiment=cemrl", "seeds=1", where]).runs} == {
+        "cemrl",
+        "scemrl-g",
+        "scemrl-i",
+    }
+    x = parse_sweep_args(["experiment=x-sweep", "sc.x=0.2,0.8", "seeds=1", where])  # the command line wins
+    assert sorted({r.options["sc.x"] for r in x.runs}) == ["0.2", "0.8"]
+    assert main(["sweep", "experiment=list"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert [line.split()[0] for line in out] == [
+        "paper-main",
+        "x-sweep",
+        "alpha-sigma",
+        "elite-protection",
+        "pderl",
+        "cemrl",
+    ]
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["workers=0"], "workers: must be an integer >= 1, got '0'"),
+        (["workers=1.5"], "workers: must be an integer >= 1"),
+        (["backend=slurm"], "backend: must be local or ray, got 'slurm'"),
+        (["seeds=0"], "seeds: must be an integer >= 1"),
+        (["refresh=0"], "refresh: must be a number of seconds > 0"),
+        (["retry_failed=maybe"], "retry_failed: must be true or false"),
+        (["experiment=paper"], "experiment: must be one of paper-main"),
+        (["address=ray://x:10001"], "address: only with backend=ray"),
+        (["seeds=2", "seed=0,1"], "seeds: give seeds=N or seed=a,b,c, not both"),
+        (["log_dir=elsewhere"], "log_dir: not a sweep option"),
+        (["resume=somewhere"], "resume: not a sweep option"),
+        (["algo=erl,"], "algo: empty value"),
+        (["sc.x=0.2,0.20"], "sc.x: a value is listed twice"),
+        (["algo=erl", "algo=ddpg"], "algo: given twice"),
+        (["algo=erl,ppo"], "algo: must be one of"),
+        (
+            ["sc.x=0.2,1.5", "algo=serl-g"],
+            "sc.x: must be a number in [0, 1), got 1.5 (run Hopper-v5__serl-g__0__sc.x=1.5)",
+        ),
+        (["frames=1000,-5"], "frames: must be an integer > 0, got -5"),
+        (["seed=0,-1"], "seed: must be an integer >= 0, got -1"),
+        (["env=Hopper-v5,Hoper-v5"], "env: unknown gymnasium id 'Hoper-v5'"),
+        (["bogus=1,2"], "unknown option 'bogus'"),
+        (["experiment=x-sweep", "sc.x=1"], "sc.x: must be a number in [0, 1), got 1.0"),
+        (["status"], "status: give torchrl-sc sweep status SWEEP_DIR"),
+    ],
+)
+def test_bad_input_is_refused_before_anything_is_written(tmp_path, capsys, args, message):
+    target = tmp_path / "s"
+    argv = args if args == ["status"] else [*args, f"sweep_dir={target}"]
+    assert main(["sweep", *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and message in err and err.count("\n") == 1, err
+    assert not target.exists()
+
+
+def test_ray_missing_is_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if ray were not installed
+    assert main(["sweep", "backend=ray", f"sweep_dir={tmp_path / 's'}"]) == 2
+    err = capsys.readouterr().err
+    assert "backend: ray needs the 'ray' package" in err and err.count("\n") == 1
+    assert not (tmp_path / "s").exists()
+
+
+# ----------------------------------------------------------------------------- local runs
+SMALL = ["algo=erl,serl-g", "seeds=2", "frames=1000", "workers=2", "refresh=2", *TINY]
+
+
+@pytest.fixture(scope="module")
+def finished_sweep(tmp_path_factory):
+    """A 2 x 2 local sweep (erl, serl-g x seeds 0, 1), two runs at a time, run to the end."""
+    root = tmp_path_factory.mktemp("sweep")
+    cwd = os.getcwd()
+    os.chdir(root)  # MuJoCo's log, if any, lands here
+    try:
+        t0 = time.monotonic()
+        rc = main(["sweep", f"sweep_dir={root / 's'}", *SMALL])
+        took = time.monotonic() - t0
+    finally:
+        os.chdir(cwd)
+    return root / "s", rc, took
+
+
+def test_local_sweep_runs_every_combination(finished_sweep):
+    sweep_dir, rc, _ = finished_sweep
+    assert rc == 0
+    names = sorted(p.name for p in sweep_dir.iterdir() if p.is_dir())
+    assert names == ["Hopper-v5__erl__0", "Hopper-v5__erl__1", "Hopper-v5__serl-g__0", "Hopper-v5__serl-g__1"]
+    for name in names:
+        run = sweep_dir / name
+        summary = _summary(run)
+        assert summary["status"] == "completed" and summary["frames"] >= 1000, summary
+        assert (summary["algo"], summary["seed"]) == (name.split("__")[1], int(name.split("__")[2]))
+        gens = _generations(run)
+        assert gens == list(range(1, len(gens) + 1)) and len(gens) == summary["generations"]
+        assert "sweep: fresh" in (run / "train.log").read_text()
+        config = json.loads((run / "config.json").read_text())
+        assert config["log_dir"] == str(sweep_dir) and config["progress_bar"] is False
+    meta = json.loads((sweep_dir / "sweep.json").read_text())
+    assert sorted(meta["runs"]) == names
+    assert meta["runs"]["Hopper-v5__serl-g__1"]["config"]["sc"]["k"] == 500
+    assert meta["commit"] is None or len(meta["commit"].split("+")[0]) == 40
+    assert meta["grid"][0]["algo"] == ["erl", "serl-g"]
+
+
+def test_rerun_skips_completed_runs_and_refuses_another_grid(finished_sweep, capsys):
+    sweep_dir, rc, _ = finished_sweep
+    assert rc == 0
+    runs = sorted(p for p in sweep_dir.iterdir() if p.is_dir())
+    before = {p.name: _files(p) for p in runs}
+    capsys.readouterr()
+    assert main(["sweep", f"sweep_dir={sweep_dir}", *SMALL]) == 0
+    out = capsys.readouterr().out
+    assert "4 runs; 4 completed (skipped), 0 to resume, 0 to start" in out
+    assert {p.name: _files(p) for p in runs} == before  # not one file touched
+    # another grid into the same folder: refused, nothing changes
+    assert main(["sweep", f"sweep_dir={sweep_dir}", "algo=erl", "seeds=2", "frames=2000", *TINY]) == 2
+    assert "holds run Hopper-v5__erl__0 with options" in capsys.readouterr().err
+    assert main(["sweep", f"sweep_dir={sweep_dir}", "algo=erl", "seeds=1", "frames=1000", *TINY]) == 2
+    assert "is not in this grid" in capsys.readouterr().err
+    # a grid that only adds runs is accepted
+    check_same_sweep(parse_sweep_args([f"sweep_dir={sweep_dir}", *SMALL[:1], "seeds=3", *SMALL[2:]]))
+    assert {p.name: _files(p) for p in runs} == before
+
+
+def test_status_view_reads_the_folders(finished_sweep, capsys):
+    sweep_dir, rc, _ = finished_sweep
+    assert rc == 0
+    assert main(["sweep", "status", str(sweep_dir)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split()[:2] == ["run", "status"] and lines[-1] == "4 runs: 4 completed"
+    row = next(line for line in lines if line.startswith("Hopper-v5__serl-g__1 "))
+    summary = _summary(sweep_dir / "Hopper-v5__serl-g__1")
+    fields = row.split()
+    assert fields[1] == "completed" and fields[2] == f"{summary['frames']:,}" and fields[4] == "1,000"
+    assert float(fields[6]) == pytest.approx(summary["final_test_return"], abs=0.05)
+    assert fields[-1] == "-"  # no ETA for a completed run
+
+
+def test_status_of_unfinished_runs(tmp_path):
+    run = tmp_path / "Hopper-v5__erl__0"
+    (run / "scalars" / "time").mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"frames": 10_000}))
+    rows = ["generation,frames,champion_return", "1,1000,12.5", "2,2500,", "3,4000,40.0", "4,5000,"]
+    (run / "progress.csv").write_text("\n".join(rows) + "\n")
+    (run / "scalars" / "time" / "fps.csv").write_text("1000,20.0\n5000,50.0\n")
+    p = read_run(run, 0, live=True)
+    assert (p.status, p.frames, p.budget, p.champion, p.fps, p.eta_s) == ("running", 5000, 10_000, 40.0, 50.0, 100.0)
+    old = time.time() - 3600
+    os.utime(run / "progress.csv", (old, old))
+    assert read_run(run, 0).status == "stopped"  # no process, no summary: started, not running
+    assert read_run(tmp_path / "Hopper-v5__erl__1", 3000).status == "pending"
+    (tmp_path / "sweep.json").write_text(
+        json.dumps(
+            {
+                "runs": {
+                    "Hopper-v5__erl__0": {"options": ["frames=10000"]},
+                    "Hopper-v5__erl__1": {"options": ["frames=3000"]},
+                }
+            }
+        )
+    )
+    lines = sweep_status(tmp_path)
+    assert lines[1].split() == ["Hopper-v5__erl__0", "stopped", "5,000", "/", "10,000", "50%", "40.0", "50", "1m40s"]
+    assert lines[2].split()[:6] == ["Hopper-v5__erl__1", "pending", "0", "/", "3,000", "0%"]
+    with pytest.raises(ConfigError, match=r"has no sweep\.json"):
+        sweep_status(tmp_path / "nothing")
+
+
+def test_sigterm_stops_the_runs_and_the_next_sweep_resumes_them(tmp_path, monkeypatch, capsys):
+    """SIGTERM to a sweep: its child checkpoints and exits, the sweep exits 143 with the
+    command to resume; the same command then resumes that run from its checkpoint (its
+    ``config.json`` untouched, ``progress.csv`` continued without a repeated row) and starts
+    the run that never began."""
+    monkeypatch.chdir(tmp_path)
+    sweep_dir = tmp_path / "s"
+    args = [f"sweep_dir={sweep_dir}", "algo=erl", "seed=0,1", "frames=3000", "workers=1", "refresh=1", *TINY]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([ROOT, os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "torchrl_sc.cli", "sweep", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+    )
+    first = sweep_dir / "Hopper-v5__erl__0"
+    deadline = time.monotonic() + 120
+    while (
+        not list((first / "checkpoints").glob("checkpoint-*")) and time.monotonic() < deadline and proc.poll() is None
+    ):
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.communicate()[0]
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 143, out
+    assert f"resume with: torchrl-sc sweep sweep_dir={sweep_dir} " in out
+    summary = _summary(first)
+    assert summary["status"] == "interrupted" and summary["signal"] == "SIGTERM" and summary["frames"] < 3000
+    assert not (sweep_dir / "Hopper-v5__erl__1").exists()  # never started
+    config_mtime = (first / "config.json").stat().st_mtime_ns
+    done_before = _generations(first)
+    assert done_before
+
+    assert main(["sweep", *[a.replace("workers=1", "workers=2") for a in args]]) == 0
+    out = capsys.readouterr().out
+    assert "1 to resume, 1 to start" in out
+    assert "   resume Hopper-v5__erl__0" in out and "    fresh Hopper-v5__erl__1" in out
+    for name in ("Hopper-v5__erl__0", "Hopper-v5__erl__1"):
+        summary = _summary(sweep_dir / name)
+        assert summary["status"] == "completed" and summary["frames"] >= 3000
+        gens = _generations(sweep_dir / name)
+        assert gens == list(range(1, len(gens) + 1)) and len(gens) == summary["generations"]
+    assert (first / "config.json").stat().st_mtime_ns == config_mtime  # resumed, not started again
+    assert _generations(first)[: len(done_before)] == done_before
+    assert "sweep: resume" in (first / "train.log").read_text()
+
+
+# ----------------------------------------------------------------------------- Ray
+def test_ray_backend_on_a_local_instance(tmp_path, monkeypatch, capsys):
+    ray = pytest.importorskip("ray")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([ROOT, os.environ.get("PYTHONPATH", "")]))
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        sweep_dir = tmp_path / "s"
+        rc = main(
+            ["sweep", "backend=ray", f"sweep_dir={sweep_dir}", "algo=erl,serl-i", "frames=1000", "refresh=2", *TINY]
+        )
+        assert ray.is_initialized()  # the sweep leaves the instance it was given running
+    finally:
+        ray.shutdown()
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "backend ray" in out
+    for name in ("Hopper-v5__erl__0", "Hopper-v5__serl-i__0"):
+        summary = _summary(sweep_dir / name)
+        assert summary["status"] == "completed" and summary["algo"] == name.split("__")[1]
+        assert "sweep: fresh" in (sweep_dir / name / "train.log").read_text()
+    assert not (sweep_dir / ".stop").exists()
