@@ -33,6 +33,7 @@ TINY = [
     "sc.k=500",
     "updates_per_frame=0.25",
     "checkpoint_every=1gen",
+    "eval_every=2",
 ]
 ROOT = str(Path(torchrl_sc.__file__).resolve().parents[1])
 
@@ -153,7 +154,7 @@ def test_ray_missing_is_one_line(tmp_path, capsys, monkeypatch):
 
 
 # ----------------------------------------------------------------------------- local runs
-SMALL = ["algo=erl,serl-g", "seeds=2", "frames=1000", "workers=2", "refresh=2", *TINY]
+SMALL = ["algo=erl,serl-g", "seeds=2", "frames=400", "workers=2", "refresh=2", *TINY]
 
 
 @pytest.fixture(scope="module")
@@ -179,7 +180,7 @@ def test_local_sweep_runs_every_combination(finished_sweep):
     for name in names:
         run = sweep_dir / name
         summary = _summary(run)
-        assert summary["status"] == "completed" and summary["frames"] >= 1000, summary
+        assert summary["status"] == "completed" and summary["frames"] >= 400, summary
         assert (summary["algo"], summary["seed"]) == (name.split("__")[1], int(name.split("__")[2]))
         gens = _generations(run)
         assert gens == list(range(1, len(gens) + 1)) and len(gens) == summary["generations"]
@@ -206,7 +207,7 @@ def test_rerun_skips_completed_runs_and_refuses_another_grid(finished_sweep, cap
     # another grid into the same folder: refused, nothing changes
     assert main(["sweep", f"sweep_dir={sweep_dir}", "algo=erl", "seeds=2", "frames=2000", *TINY]) == 2
     assert "holds run Hopper-v5__erl__0 with options" in capsys.readouterr().err
-    assert main(["sweep", f"sweep_dir={sweep_dir}", "algo=erl", "seeds=1", "frames=1000", *TINY]) == 2
+    assert main(["sweep", f"sweep_dir={sweep_dir}", "algo=erl", "seeds=1", "frames=400", *TINY]) == 2
     assert "is not in this grid" in capsys.readouterr().err
     # a grid that only adds runs is accepted
     check_same_sweep(parse_sweep_args([f"sweep_dir={sweep_dir}", *SMALL[:1], "seeds=3", *SMALL[2:]]))
@@ -222,7 +223,7 @@ def test_status_view_reads_the_folders(finished_sweep, capsys):
     row = next(line for line in lines if line.startswith("Hopper-v5__serl-g__1 "))
     summary = _summary(sweep_dir / "Hopper-v5__serl-g__1")
     fields = row.split()
-    assert fields[1] == "completed" and fields[2] == f"{summary['frames']:,}" and fields[4] == "1,000"
+    assert fields[1] == "completed" and fields[2] == f"{summary['frames']:,}" and fields[4] == "400"
     assert float(fields[6]) == pytest.approx(summary["final_test_return"], abs=0.05)
     assert fields[-1] == "-"  # no ETA for a completed run
 
@@ -264,7 +265,7 @@ def test_sigterm_stops_the_runs_and_the_next_sweep_resumes_them(tmp_path, monkey
     the run that never began."""
     monkeypatch.chdir(tmp_path)
     sweep_dir = tmp_path / "s"
-    args = [f"sweep_dir={sweep_dir}", "algo=erl", "seed=0,1", "frames=3000", "workers=1", "refresh=1", *TINY]
+    args = [f"sweep_dir={sweep_dir}", "algo=erl", "seed=0,1", "frames=1000", "workers=1", "refresh=1", *TINY]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([ROOT, os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.Popen(
         [sys.executable, "-m", "torchrl_sc.cli", "sweep", *args],
@@ -285,7 +286,7 @@ def test_sigterm_stops_the_runs_and_the_next_sweep_resumes_them(tmp_path, monkey
     assert proc.returncode == 143, out
     assert f"resume with: torchrl-sc sweep sweep_dir={sweep_dir} " in out
     summary = _summary(first)
-    assert summary["status"] == "interrupted" and summary["signal"] == "SIGTERM" and summary["frames"] < 3000
+    assert summary["status"] == "interrupted" and summary["signal"] == "SIGTERM" and summary["frames"] < 1000
     assert not (sweep_dir / "Hopper-v5__erl__1").exists()  # never started
     config_mtime = (first / "config.json").stat().st_mtime_ns
     done_before = _generations(first)
@@ -297,7 +298,7 @@ def test_sigterm_stops_the_runs_and_the_next_sweep_resumes_them(tmp_path, monkey
     assert "   resume Hopper-v5__erl__0" in out and "    fresh Hopper-v5__erl__1" in out
     for name in ("Hopper-v5__erl__0", "Hopper-v5__erl__1"):
         summary = _summary(sweep_dir / name)
-        assert summary["status"] == "completed" and summary["frames"] >= 3000
+        assert summary["status"] == "completed" and summary["frames"] >= 1000
         gens = _generations(sweep_dir / name)
         assert gens == list(range(1, len(gens) + 1)) and len(gens) == summary["generations"]
     assert (first / "config.json").stat().st_mtime_ns == config_mtime  # resumed, not started again
@@ -314,7 +315,7 @@ def test_ray_backend_on_a_local_instance(tmp_path, monkeypatch, capsys):
     try:
         sweep_dir = tmp_path / "s"
         rc = main(
-            ["sweep", "backend=ray", f"sweep_dir={sweep_dir}", "algo=erl,serl-i", "frames=1000", "refresh=2", *TINY]
+            ["sweep", "backend=ray", f"sweep_dir={sweep_dir}", "algo=erl,serl-i", "frames=400", "refresh=2", *TINY]
         )
         assert ray.is_initialized()  # the sweep leaves the instance it was given running
     finally:
@@ -327,3 +328,16 @@ def test_ray_backend_on_a_local_instance(tmp_path, monkeypatch, capsys):
         assert summary["status"] == "completed" and summary["algo"] == name.split("__")[1]
         assert "sweep: fresh" in (sweep_dir / name / "train.log").read_text()
     assert not (sweep_dir / ".stop").exists()
+
+
+# ----------------------------------------------------------------------------- torchrl-sc report
+def test_report_is_imported_only_when_asked_for(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "torchrl_sc.report", None)  # as if the package could not be imported
+    assert main(["report", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: report: cannot import torchrl_sc.report") and err.count("\n") == 1
+    calls = []
+    fake = type(sys)("torchrl_sc.report")
+    fake.report_command = lambda args: calls.append(args) or 0
+    monkeypatch.setitem(sys.modules, "torchrl_sc.report", fake)
+    assert main(["report", str(tmp_path), "out=x"]) == 0 and calls == [[str(tmp_path), "out=x"]]

@@ -175,6 +175,7 @@ class RayBackend:
         self.plan = plan
         self.slots = 1 << 30
         self.refs: dict[Any, Job] = {}
+        self.tasks: dict[tuple[int, int], Any] = {}  # one remote function per (CPUs, GPUs)
         self.stop_path = plan.sweep_dir / STOP_FILE
         if self.stop_path.exists():  # left by a sweep that was killed
             self.stop_path.unlink()
@@ -185,7 +186,10 @@ class RayBackend:
         _open_log(job).close()
         config = self.plan.configs.get(job.run.name, {})
         cuda = str(config.get("device", "cpu")).startswith("cuda")
-        task = self.ray.remote(num_cpus=int(config.get("threads", 1)), num_gpus=1 if cuda else 0)(_ray_child)
+        need = (int(config.get("threads", 1)), 1 if cuda else 0)
+        if need not in self.tasks:
+            self.tasks[need] = self.ray.remote(num_cpus=need[0], num_gpus=need[1])(_ray_child)
+        task = self.tasks[need]
         ref = task.remote(job.command, str(job.run_dir / "train.log"), str(self.stop_path), self.env_extra)
         self.refs[ref] = job
 
