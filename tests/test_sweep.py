@@ -201,6 +201,7 @@ def test_rerun_skips_completed_runs_and_refuses_another_grid(finished_sweep, cap
     before = {p.name: _files(p) for p in runs}
     capsys.readouterr()
     assert main(["sweep", f"sweep_dir={sweep_dir}", *SMALL]) == 0
+    assert len(json.loads((sweep_dir / "sweep.json").read_text())["history"]) == 2
     out = capsys.readouterr().out
     assert "4 runs; 4 completed (skipped), 0 to resume, 0 to start" in out
     assert {p.name: _files(p) for p in runs} == before  # not one file touched
@@ -259,13 +260,13 @@ def test_status_of_unfinished_runs(tmp_path):
 
 
 def test_sigterm_stops_the_runs_and_the_next_sweep_resumes_them(tmp_path, monkeypatch, capsys):
-    """SIGTERM to a sweep: its child checkpoints and exits, the sweep exits 143 with the
-    command to resume; the same command then resumes that run from its checkpoint (its
-    ``config.json`` untouched, ``progress.csv`` continued without a repeated row) and starts
-    the run that never began."""
+    """SIGTERM to a sweep: both running children checkpoint and exit, the sweep exits 143
+    with the command to resume; the same command then resumes those runs from their
+    checkpoints (``config.json`` untouched, ``progress.csv`` continued without a repeated
+    row) and starts the run that never began."""
     monkeypatch.chdir(tmp_path)
     sweep_dir = tmp_path / "s"
-    args = [f"sweep_dir={sweep_dir}", "algo=erl", "seed=0,1", "frames=1000", "workers=1", "refresh=1", *TINY]
+    args = [f"sweep_dir={sweep_dir}", "algo=erl", "seed=0,1,2", "frames=1000", "workers=2", "refresh=1", *TINY]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([ROOT, os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.Popen(
         [sys.executable, "-m", "torchrl_sc.cli", "sweep", *args],
@@ -274,36 +275,39 @@ def test_sigterm_stops_the_runs_and_the_next_sweep_resumes_them(tmp_path, monkey
         text=True,
         env=env,
     )
-    first = sweep_dir / "Hopper-v5__erl__0"
-    deadline = time.monotonic() + 120
-    while (
-        not list((first / "checkpoints").glob("checkpoint-*")) and time.monotonic() < deadline and proc.poll() is None
-    ):
+    started = [sweep_dir / "Hopper-v5__erl__0", sweep_dir / "Hopper-v5__erl__1"]
+    deadline = time.monotonic() + 150
+    while time.monotonic() < deadline and proc.poll() is None:
+        if all(list((run / "checkpoints").glob("checkpoint-*")) for run in started):
+            break
         time.sleep(0.2)
     assert proc.poll() is None, proc.communicate()[0]
     proc.send_signal(signal.SIGTERM)
-    out, _ = proc.communicate(timeout=120)
+    out, _ = proc.communicate(timeout=150)
     assert proc.returncode == 143, out
     assert f"resume with: torchrl-sc sweep sweep_dir={sweep_dir} " in out
-    summary = _summary(first)
-    assert summary["status"] == "interrupted" and summary["signal"] == "SIGTERM" and summary["frames"] < 1000
-    assert not (sweep_dir / "Hopper-v5__erl__1").exists()  # never started
-    config_mtime = (first / "config.json").stat().st_mtime_ns
-    done_before = _generations(first)
-    assert done_before
+    before = {}
+    for run in started:
+        summary = _summary(run)
+        assert summary["status"] == "interrupted" and summary["signal"] == "SIGTERM" and summary["frames"] < 1000
+        before[run] = ((run / "config.json").stat().st_mtime_ns, _generations(run))
+        assert before[run][1]
+    assert not (sweep_dir / "Hopper-v5__erl__2").exists()  # never started
 
-    assert main(["sweep", *[a.replace("workers=1", "workers=2") for a in args]]) == 0
+    assert main(["sweep", *[a.replace("workers=2", "workers=3") for a in args]]) == 0
     out = capsys.readouterr().out
-    assert "1 to resume, 1 to start" in out
-    assert "   resume Hopper-v5__erl__0" in out and "    fresh Hopper-v5__erl__1" in out
-    for name in ("Hopper-v5__erl__0", "Hopper-v5__erl__1"):
+    assert "2 to resume, 1 to start" in out
+    assert "   resume Hopper-v5__erl__0" in out and "   resume Hopper-v5__erl__1" in out
+    assert "    fresh Hopper-v5__erl__2" in out
+    for name in ("Hopper-v5__erl__0", "Hopper-v5__erl__1", "Hopper-v5__erl__2"):
         summary = _summary(sweep_dir / name)
         assert summary["status"] == "completed" and summary["frames"] >= 1000
         gens = _generations(sweep_dir / name)
         assert gens == list(range(1, len(gens) + 1)) and len(gens) == summary["generations"]
-    assert (first / "config.json").stat().st_mtime_ns == config_mtime  # resumed, not started again
-    assert _generations(first)[: len(done_before)] == done_before
-    assert "sweep: resume" in (first / "train.log").read_text()
+    for run, (mtime, gens) in before.items():
+        assert (run / "config.json").stat().st_mtime_ns == mtime  # resumed, not started again
+        assert _generations(run)[: len(gens)] == gens
+        assert "sweep: resume" in (run / "train.log").read_text()
 
 
 # ----------------------------------------------------------------------------- Ray
@@ -341,3 +345,22 @@ def test_report_is_imported_only_when_asked_for(tmp_path, capsys, monkeypatch):
     fake.report_command = lambda args: calls.append(args) or 0
     monkeypatch.setitem(sys.modules, "torchrl_sc.report", fake)
     assert main(["report", str(tmp_path), "out=x"]) == 0 and calls == [[str(tmp_path), "out=x"]]
+
+
+# ----------------------------------------------------------------------------- train run_dir=
+def test_train_run_dir_never_reuses_a_run_folder(tmp_path, capsys):
+    used = tmp_path / "used"
+    used.mkdir()
+    (used / "config.json").write_text("{}")
+    assert main(["train", f"run_dir={used}", "frames=100"]) == 2
+    err = capsys.readouterr().err
+    assert "run_dir:" in err and "already holds a run; continue it with resume=" in err and err.count("\n") == 1
+    assert sorted(p.name for p in used.iterdir()) == ["config.json"]
+    (tmp_path / "file").write_text("x")
+    assert main(["train", f"run_dir={tmp_path / 'file'}", "frames=100"]) == 2
+    assert "run_dir: must be a folder" in capsys.readouterr().err
+    assert main(["train", f"run_dir={tmp_path / 'a'}", f"run_dir={tmp_path / 'b'}"]) == 2
+    assert "run_dir: give one" in capsys.readouterr().err
+    assert main(["train", f"resume={used}", f"run_dir={tmp_path / 'b'}"]) == 2
+    assert "resume: give resume=RUN_DIR alone" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()

@@ -251,6 +251,21 @@ def _last_error(log: Path) -> str:
     return f": {errors[-1]}" if errors else ""
 
 
+def _write_sweep_json(plan: SweepPlan) -> None:
+    """``sweep.json``: this invocation's grid, plus every invocation's commit and command
+    (``history``: a sweep run over days may span commits)."""
+    path = plan.sweep_dir / "sweep.json"
+    meta = plan.to_json()
+    try:
+        history = list(json.loads(path.read_text()).get("history", []))
+    except (OSError, ValueError, AttributeError, TypeError):
+        history = []
+    history.append({"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "commit": meta["commit"], "command": meta["command"]})
+    tmp = path.with_name(".sweep.json.tmp")
+    tmp.write_text(json.dumps(meta | {"history": history}, indent=2))
+    os.replace(tmp, path)
+
+
 def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
     """Run ``plan``: skip completed runs, resume the ones with a checkpoint, start the others;
     print a progress table every ``plan.refresh`` seconds and one line per run that fails.
@@ -267,7 +282,7 @@ def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
         print(f"error: backend: ray cannot start ({type(err).__name__}: {one_line(err, 300)})", file=sys.stderr)
         return 2
     plan.sweep_dir.mkdir(parents=True, exist_ok=True)
-    (plan.sweep_dir / "sweep.json").write_text(json.dumps(plan.to_json(), indent=2))
+    _write_sweep_json(plan)
     queue, problems, states = [], [], {}
     for run in plan.runs:
         action = decide(plan.sweep_dir / run.name, retry_failed=plan.retry_failed)
