@@ -19,7 +19,7 @@ import torchrl_sc
 from torchrl_sc.cli import main
 from torchrl_sc.configs.options import ConfigError
 from torchrl_sc.sweep import parse_sweep_args, read_run, sweep_status
-from torchrl_sc.sweep.grid import check_same_sweep
+from torchrl_sc.sweep.grid import check_run_folders, check_same_sweep
 
 # tiny runs: a few generations of 3 actors, a checkpoint after every generation
 TINY = [
@@ -213,6 +213,19 @@ def test_rerun_skips_completed_runs_and_refuses_another_grid(finished_sweep, cap
     # a grid that only adds runs is accepted
     check_same_sweep(parse_sweep_args([f"sweep_dir={sweep_dir}", *SMALL[:1], "seeds=3", *SMALL[2:]]))
     assert {p.name: _files(p) for p in runs} == before
+    # a run folder whose config.json is another run's: refused before anything runs
+    config_path = sweep_dir / "Hopper-v5__erl__0" / "config.json"
+    text = config_path.read_text()
+    plan = parse_sweep_args([f"sweep_dir={sweep_dir}", *SMALL])
+    check_run_folders(plan)
+    try:
+        config_path.write_text(json.dumps(json.loads(text) | {"seed": 1}))  # seed 1's run moved into seed 0's folder
+        with pytest.raises(ConfigError, match=r"holds a run with seed=1, this grid gives it seed=0"):
+            check_run_folders(plan)
+        assert main(["sweep", f"sweep_dir={sweep_dir}", *SMALL]) == 2
+        assert "holds a run with seed=1" in capsys.readouterr().err
+    finally:
+        config_path.write_text(text)
 
 
 def test_status_view_reads_the_folders(finished_sweep, capsys):

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from torchrl_sc.configs.options import ConfigError
 from torchrl_sc.sweep.experiments import experiment_lines
-from torchrl_sc.sweep.grid import SWEEP_OPTIONS, check_same_sweep, parse_sweep_args
+from torchrl_sc.sweep.grid import SWEEP_OPTIONS, check_run_folders, check_same_sweep, parse_sweep_args
 from torchrl_sc.sweep.progress import format_table, read_run
 
 __all__ = ["sweep_command", "sweep_help", "sweep_status"]
@@ -90,6 +90,7 @@ def sweep_command(args: list[str]) -> int:
             return 0
         plan = parse_sweep_args(args)
         check_same_sweep(plan)
+        check_run_folders(plan)
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

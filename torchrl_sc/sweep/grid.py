@@ -22,7 +22,16 @@ from torchrl_sc.configs.presets import env_preset
 from torchrl_sc.configs.train import TrainConfig
 from torchrl_sc.sweep.experiments import EXPERIMENTS, PAPER_FRAMES, Experiment
 
-__all__ = ["SWEEP_OPTIONS", "RunSpec", "SweepPlan", "expand_grid", "parse_sweep_args", "run_name"]
+__all__ = [
+    "SWEEP_OPTIONS",
+    "RunSpec",
+    "SweepPlan",
+    "check_run_folders",
+    "check_same_sweep",
+    "expand_grid",
+    "parse_sweep_args",
+    "run_name",
+]
 
 SWEEP_OPTIONS: dict[str, str] = {
     "experiment": "a named experiment (experiment=list shows them); the options below replace its values",
@@ -354,3 +363,35 @@ def check_same_sweep(plan: SweepPlan) -> None:
                 f"sweep_dir: {plan.sweep_dir} holds run {name} with options {' '.join(entry.get('options', []))}, "
                 f"this grid gives it {' '.join(mine[name])}; give another sweep_dir"
             )
+
+
+def _shown(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return "none" if value is None else str(value)
+
+
+def check_run_folders(plan: SweepPlan) -> None:
+    """A run folder already in the sweep folder must hold the run its name stands for: every
+    option of the grid equal in its ``config.json`` (so that a folder moved in from
+    elsewhere, or left by an older grid, is never resumed as another run).
+
+    Raises:
+        ConfigError: the first run folder whose ``config.json`` gives an option another value.
+    """
+    for run in plan.runs:
+        path = plan.sweep_dir / run.name / "config.json"
+        if not path.is_file():
+            continue
+        try:
+            config = json.loads(path.read_text())
+        except (OSError, ValueError) as err:
+            raise ConfigError(f"sweep_dir: {path} cannot be read ({err}); move the folder away") from None
+        for key, value in run.options.items():
+            group, _, sub = key.partition(".")
+            have = config.get(group, {}).get(sub) if sub else config.get(key)
+            if _shown(have) != value:
+                raise ConfigError(
+                    f"sweep_dir: {path.parent} holds a run with {key}={_shown(have)}, this grid gives it {key}={value}; "
+                    "move the folder away or give another sweep_dir"
+                )
