@@ -242,6 +242,22 @@ def test_status_view_reads_the_folders(finished_sweep, capsys):
     assert fields[-1] == "-"  # no ETA for a completed run
 
 
+def test_report_on_the_sweep(finished_sweep, tmp_path, capsys):
+    """``torchrl-sc sweep`` then ``torchrl-sc report``, end to end (the report is
+    :mod:`torchrl_sc.report`'s; here: that it reads a sweep folder as the sweep writes it)."""
+    pytest.importorskip("matplotlib")
+    pytest.importorskip("rliable")
+    sweep_dir, rc, _ = finished_sweep
+    assert rc == 0
+    before = {p.name: _files(p) for p in sweep_dir.iterdir() if p.is_dir()}
+    assert main(["report", str(sweep_dir), f"out={tmp_path / 'r'}"]) == 0
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert "runs: 4 in 2 groups; 4 finished" in text
+    assert "| Hopper-v5 | erl | 0, 1 | 400 |" in text and "| Hopper-v5 | serl-g | 0, 1 | 400 |" in text
+    assert (tmp_path / "r" / "figures" / "curves_Hopper-v5.png").stat().st_size > 0
+    assert {p.name: _files(p) for p in sweep_dir.iterdir() if p.is_dir()} == before  # read only
+
+
 def test_status_of_unfinished_runs(tmp_path):
     run = tmp_path / "Hopper-v5__erl__0"
     (run / "scalars" / "time").mkdir(parents=True)
