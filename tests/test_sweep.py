@@ -393,3 +393,44 @@ def test_train_run_dir_never_reuses_a_run_folder(tmp_path, capsys):
     assert main(["train", f"resume={used}", f"run_dir={tmp_path / 'b'}"]) == 2
     assert "resume: give resume=RUN_DIR alone" in capsys.readouterr().err
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+# ----------------------------------------------------------------------------- failures
+def test_failed_runs_are_reported_not_retried(tmp_path):
+    """A run whose ``summary.json`` says failed is reported with its log and not run again
+    (the sweep exits 1 without starting anything); ``retry_failed=true`` would run it."""
+    import io
+
+    from torchrl_sc.sweep.runner import Job, _outcome, decide, run_sweep
+
+    plan = parse_sweep_args([f"sweep_dir={tmp_path / 's'}", "algo=erl", "frames=400", *TINY])
+    run = tmp_path / "s" / "Hopper-v5__erl__0"
+    run.mkdir(parents=True)
+    (run / "summary.json").write_text(json.dumps({"status": "failed", "error": "env: Hopper-v5 raised in step 3"}))
+    out = io.StringIO()
+    assert run_sweep(plan, out=out) == 1
+    text = out.getvalue()
+    assert (
+        f"Hopper-v5__erl__0: failed earlier, not run again (retry_failed=true runs it); see {run / 'train.log'}" in text
+    )
+    assert "0 to resume, 0 to start, 1 failed earlier" in text
+    assert sorted(p.name for p in run.iterdir()) == ["summary.json"]  # nothing started
+    assert decide(run) == "failed" and decide(run, retry_failed=True) == "fresh"
+    (run / "checkpoints" / "checkpoint-000000000100").mkdir(parents=True)
+    assert decide(run, retry_failed=True) == "resume"
+    # how an ended child is reported
+    job = Job(plan.runs[0], run, "resume", [])
+    (run / "train.log").write_text("...\nerror: resume: checkpoint-000000000100 is damaged\n")
+    status, line = _outcome(job, 2)
+    assert status == "died" and line == (
+        f"Hopper-v5__erl__0: died (exit code 2: error: resume: checkpoint-000000000100 is damaged); see {run / 'train.log'}"
+    )
+    with open(run / "train.log", "a") as log:  # the next session's lines: the earlier error is not its
+        log.write("== 2026-12-17 12:00:00 sweep: resume: ...\n")
+    assert _outcome(job, -9)[1] == f"Hopper-v5__erl__0: died (killed by signal 9); see {run / 'train.log'}"
+    assert _outcome(job, 1) == (
+        "failed",
+        f"Hopper-v5__erl__0: failed: env: Hopper-v5 raised in step 3 (log: {run / 'train.log'})",
+    )
+    (run / "summary.json").write_text(json.dumps({"status": "completed"}))
+    assert _outcome(job, 0) == ("completed", None)

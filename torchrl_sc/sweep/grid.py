@@ -299,7 +299,7 @@ def parse_sweep_args(args: list[str]) -> SweepPlan:
             if len(set(canon)) != len(canon):
                 raise ConfigError(f"{key}: a value is listed twice in {','.join(values)!r}")
             block[key] = canon
-    sweep_dir = Path(sweep.get("sweep_dir") or Path("sweeps") / (sweep.get("experiment") or "grid"))
+    sweep_dir = Path(sweep.get("sweep_dir") or Path("sweeps") / (sweep.get("experiment") or "grid")).expanduser()
     runs = expand_grid(blocks)
     plan = SweepPlan(
         sweep_dir=sweep_dir.absolute(),

@@ -247,6 +247,8 @@ def _last_error(log: Path) -> str:
             lines = f.read().decode(errors="replace").splitlines()
     except OSError:
         return ""
+    starts = [i for i, line in enumerate(lines) if line.startswith("== ") and " sweep: " in line]
+    lines = lines[starts[-1] :] if starts else lines  # this session's lines only
     errors = [line for line in lines if line.startswith("error: ")]
     return f": {errors[-1]}" if errors else ""
 
