@@ -361,7 +361,8 @@ def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
             if time.monotonic() - last_table >= plan.refresh:
                 show()
             time.sleep(0.2)
-        show(final=True)
+        if table_lines == 0:  # something happened since the last table (or none was shown)
+            show(final=True)
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
