@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from torchrl_sc.configs.checks import check
 from torchrl_sc.configs.options import NESTED, ConfigError
 from torchrl_sc.configs.overrides import parse_overrides
 from torchrl_sc.configs.presets import env_preset
@@ -330,8 +331,10 @@ def _validate_runs(plan: SweepPlan) -> None:
             checked[key] = (cfg.resolved().to_dict(), cfg.frames)
         config, frames = checked[key]
         seed = int(run.options["seed"])
-        if seed < 0:
-            raise ConfigError(f"seed: must be an integer >= 0, got {seed} (run {run.name})")
+        try:
+            check("seed", seed)  # the one rule of TrainConfig's seed
+        except ConfigError as err:
+            raise ConfigError(f"{err} (run {run.name})") from None
         plan.configs[run.name] = config | {"seed": seed}
         plan.budgets[run.name] = frames
 
