@@ -150,7 +150,7 @@ EXIT_CODES = {"completed": 0, "failed": 1, "SIGINT": 130, "SIGTERM": 143}
 
 def error_exit(err: BaseException) -> tuple[int, str] | None:
     """The exit code and the one-line message of an error that ends ``torchrl-sc``:
-    bad input (:class:`~torchrl_sc.configs.options.ConfigError`, raised before anything
+    bad input (:class:`~torchrl_sc.configs.checks.ConfigError`, raised before anything
     is written; :class:`~torchrl_sc.checkpoint.CheckpointError`: a bad resume folder) exits 2, a fault during training
     (:class:`~torchrl_sc.faults.TrainingFault`: an env failed, the RL agent diverged)
     exits 1; ``None`` for anything else (a bug: its traceback is kept).

@@ -53,7 +53,7 @@ def sweep_status(sweep_dir: str | Path) -> list[str]:
         >>> sweep_status("no/such/sweep")
         Traceback (most recent call last):
         ...
-        torchrl_sc.configs.options.ConfigError: sweep_dir: no/such/sweep has no sweep.json (not a sweep folder)
+        torchrl_sc.configs.checks.ConfigError: sweep_dir: no/such/sweep has no sweep.json (not a sweep folder)
     """
     path = Path(sweep_dir) / "sweep.json"
     if not path.is_file():

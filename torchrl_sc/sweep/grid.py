@@ -1,7 +1,7 @@
 """A sweep's grid: ``key=a,b`` command-line options expanded into named, validated runs.
 
 Every combination is checked by :meth:`~torchrl_sc.configs.train.TrainConfig.validate`
-before anything is written; a bad value is a :class:`~torchrl_sc.configs.options.ConfigError`
+before anything is written; a bad value is a :class:`~torchrl_sc.configs.checks.ConfigError`
 whose one line names the option, the accepted range and the run.
 """
 
@@ -258,7 +258,7 @@ def parse_sweep_args(args: list[str]) -> SweepPlan:
         >>> parse_sweep_args(["workers=0"])
         Traceback (most recent call last):
         ...
-        torchrl_sc.configs.options.ConfigError: workers: must be an integer >= 1, got '0'
+        torchrl_sc.configs.checks.ConfigError: workers: must be an integer >= 1, got '0'
     """
     sweep: dict[str, Any] = {}
     train: dict[str, list[str]] = {}
