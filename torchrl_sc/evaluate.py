@@ -69,16 +69,6 @@ def _parse_bool(key: str, text: str) -> bool:
     raise EvalError(f"{key}: must be true or false, got {text!r}")
 
 
-def _parse_int(key: str, text: str, low: int) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise EvalError(f"{key}: must be an integer >= {low}, got {text!r}") from None
-    if value < low:
-        raise EvalError(f"{key}: must be an integer >= {low}, got {value}")
-    return value
-
-
 def parse_eval_args(args: list[str]) -> tuple[str, dict[str, Any]]:
     """``["RUN_DIR", "key=value", ...]`` -> ``(run_dir, keyword arguments of evaluate_run)``.
 
@@ -96,9 +86,9 @@ def parse_eval_args(args: list[str]) -> tuple[str, dict[str, Any]]:
         if key not in EVAL_OPTIONS:
             raise EvalError(f"unknown option {key!r} (options: {', '.join(EVAL_OPTIONS)})")
         if key in ("episodes", "video_steps"):
-            options[key] = _parse_int(key, text, 1)
+            options[key] = checks.parse_int(key, text, 1, EvalError)
         elif key == "seed":
-            options[key] = _parse_int(key, text, 0)
+            options[key] = checks.parse_int(key, text, 0, EvalError)
         elif key == "video":
             options[key] = _parse_bool(key, text)
         else:

@@ -31,6 +31,7 @@ __all__ = [
     "check_grad_actors",
     "check_k_within_buffer",
     "check_parents",
+    "parse_int",
 ]
 
 
@@ -289,3 +290,24 @@ def check_grad_actors(grad_actors: Any, pop_size: int) -> Any:
     if not (_is_int(grad_actors) and 0 <= grad_actors < pop_size):
         raise _fail("cem.grad_actors", f"an integer in [0, pop_size={pop_size})", grad_actors)
     return grad_actors
+
+
+def parse_int(key: str, text: str, low: int, error: type[ValueError] = ConfigError) -> int:
+    """A command line's ``key=text`` as an integer ``>= low``, or one line naming ``key``
+    (raised as ``error``: each command's own error type).
+
+    Examples:
+        >>> parse_int("episodes", "10", 1)
+        10
+        >>> parse_int("episodes", "0", 1)
+        Traceback (most recent call last):
+        ...
+        torchrl_sc.configs.checks.ConfigError: episodes: must be an integer >= 1, got 0
+    """
+    try:
+        value = int(text)
+    except ValueError:
+        raise error(f"{key}: must be an integer >= {low}, got {text!r}") from None
+    if value < low:
+        raise error(f"{key}: must be an integer >= {low}, got {value}")
+    return value

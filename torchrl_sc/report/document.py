@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from torchrl_sc.configs.checks import parse_int
 from torchrl_sc.report.runs import find_runs, group_runs
 from torchrl_sc.report.stats import RLIABLE_HINT, ReportDependencyError
 
@@ -29,16 +30,6 @@ REPORT_OPTIONS = {
 
 class ReportError(ValueError):
     """Bad input to the report: one line naming the parameter."""
-
-
-def _int(key: str, text: str, low: int) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise ReportError(f"{key}: must be an integer >= {low}, got {text!r}") from None
-    if value < low:
-        raise ReportError(f"{key}: must be an integer >= {low}, got {value}")
-    return value
 
 
 def parse_report_args(args: list[str]) -> tuple[str, dict[str, Any]]:
@@ -65,7 +56,7 @@ def parse_report_args(args: list[str]) -> tuple[str, dict[str, Any]]:
                 raise ReportError("out: give a folder")
             options["out_dir"] = text
         elif key in ("reps", "points", "seed"):
-            options[key] = _int(key, text, {"reps": 100, "points": 10, "seed": 0}[key])
+            options[key] = parse_int(key, text, {"reps": 100, "points": 10, "seed": 0}[key], ReportError)
         else:
             options[key] = text
     return sweep_dir, options
