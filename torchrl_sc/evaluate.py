@@ -76,15 +76,9 @@ def parse_eval_args(args: list[str]) -> tuple[str, dict[str, Any]]:
         >>> parse_eval_args(["runs/x", "episodes=3", "video=true"])
         ('runs/x', {'episodes': 3, 'video': True})
     """
-    if not args or "=" in args[0]:
-        raise EvalError("run_dir: give the run folder first: torchrl-sc eval RUN_DIR [key=value ...]")
-    run_dir, options = args[0], {}
-    for arg in args[1:]:
-        key, sep, text = arg.partition("=")
-        if not sep:
-            raise EvalError(f"expected key=value, got {arg!r} (options: {', '.join(EVAL_OPTIONS)})")
-        if key not in EVAL_OPTIONS:
-            raise EvalError(f"unknown option {key!r} (options: {', '.join(EVAL_OPTIONS)})")
+    run_dir, pairs = checks.split_command(args, "run_dir", "eval RUN_DIR", EVAL_OPTIONS, EvalError)
+    options: dict[str, Any] = {}
+    for key, text in pairs:
         if key in ("episodes", "video_steps"):
             options[key] = checks.parse_int(key, text, 1, EvalError)
         elif key == "seed":

@@ -32,6 +32,7 @@ __all__ = [
     "check_k_within_buffer",
     "check_parents",
     "parse_int",
+    "split_command",
 ]
 
 
@@ -311,3 +312,27 @@ def parse_int(key: str, text: str, low: int, error: type[ValueError] = ConfigErr
     if value < low:
         raise error(f"{key}: must be an integer >= {low}, got {value}")
     return value
+
+
+def split_command(
+    args: list[str], first: str, usage: str, options: Any, error: type[ValueError] = ConfigError
+) -> tuple[str, list[tuple[str, str]]]:
+    """A command line ``FOLDER key=value ...`` as ``(FOLDER, [(key, text), ...])``; a
+    missing folder, a word without ``=`` or a key not in ``options`` is one line (raised
+    as ``error``). ``first``: the folder's name in messages; ``usage``: the command's usage.
+
+    Examples:
+        >>> split_command(["runs/x", "episodes=3"], "run_dir", "eval RUN_DIR", ["episodes"])
+        ('runs/x', [('episodes', '3')])
+    """
+    if not args or "=" in args[0]:
+        raise error(f"{first}: give the {first.replace('_dir', '')} folder first: torchrl-sc {usage} [key=value ...]")
+    pairs = []
+    for arg in args[1:]:
+        key, sep, text = arg.partition("=")
+        if not sep:
+            raise error(f"expected key=value, got {arg!r} (options: {', '.join(options)})")
+        if key not in options:
+            raise error(f"unknown option {key!r} (options: {', '.join(options)})")
+        pairs.append((key, text))
+    return args[0], pairs

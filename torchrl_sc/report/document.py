@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from torchrl_sc.configs.checks import parse_int
+from torchrl_sc.configs.checks import parse_int, split_command
 from torchrl_sc.report.runs import find_runs, group_runs
 from torchrl_sc.report.stats import RLIABLE_HINT, ReportDependencyError
 
@@ -42,15 +42,9 @@ def parse_report_args(args: list[str]) -> tuple[str, dict[str, Any]]:
         >>> parse_report_args(["runs/sweep", "out=/tmp/r", "reps=500"])
         ('runs/sweep', {'out_dir': '/tmp/r', 'reps': 500})
     """
-    if not args or "=" in args[0]:
-        raise ReportError("sweep_dir: give the sweep folder first: torchrl-sc report SWEEP_DIR [key=value ...]")
-    sweep_dir, options = args[0], {}
-    for arg in args[1:]:
-        key, sep, text = arg.partition("=")
-        if not sep:
-            raise ReportError(f"expected key=value, got {arg!r} (options: {', '.join(REPORT_OPTIONS)})")
-        if key not in REPORT_OPTIONS:
-            raise ReportError(f"unknown option {key!r} (options: {', '.join(REPORT_OPTIONS)})")
+    sweep_dir, pairs = split_command(args, "sweep_dir", "report SWEEP_DIR", REPORT_OPTIONS, ReportError)
+    options: dict[str, Any] = {}
+    for key, text in pairs:
         if key == "out":
             if not text:
                 raise ReportError("out: give a folder")
