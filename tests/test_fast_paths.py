@@ -21,9 +21,9 @@ from _helpers import replay_batch
 
 from torchrl_sc import DDPGAgent, TD3Agent
 from torchrl_sc.agents.ddpg import make_critic
-from torchrl_sc.fast.functional import elu
+from torchrl_sc.fast.functional import TANH_VIA_SIGMOID_MIN, elu, tanh
 from torchrl_sc.fast.kernel import MLPKernel
-from torchrl_sc.fast.optim import ForeachSoftUpdate, LeanAdam, optimizer_step
+from torchrl_sc.fast.optim import ForeachSoftUpdate, LeanAdam, clip_grad_norm_, optimizer_step
 from torchrl_sc.fitness.critic import CriticFitness
 from torchrl_sc.fitness.rank import spearman
 from torchrl_sc.population import Population, make_actor
@@ -80,6 +80,56 @@ def test_kernel_forward_and_backward_match_autograd_on_selected_rows():
         weights, cache, grad_q, input_rows=slice(b, None), input_cols=slice(OBS, None), weight_grads=False
     )
     torch.testing.assert_close(only_x, ref_x, rtol=1e-4, atol=1e-7)
+
+
+def test_kernel_backward_of_the_actor_is_autograds_on_all_rows():
+    # the fused DDPG / TD3 updates run the actor (Linear -> LayerNorm -> Tanh groups) through
+    # the kernel: its weight gradients from every row (aten's one LayerNorm backward pass)
+    torch.manual_seed(3)
+    actor = make_actor(OBS, ACT)
+    kernel = MLPKernel.from_module(actor)
+    assert kernel is not None and any(layer.norm for layer in kernel.layers)
+    weights = kernel.weights(TensorDict.from_module(actor))
+    obs = torch.randn(64, OBS) * 3
+    grad_a = torch.randn(64, ACT)
+    a, cache = kernel.forward(weights, obs)
+    grads, grad_obs = kernel.backward(weights, cache, grad_a)
+    ref = actor.module(obs)
+    torch.testing.assert_close(a, ref, rtol=1e-5, atol=1e-6)
+    ref_grads = torch.autograd.grad((ref * grad_a).sum(), list(actor.parameters()))
+    assert grad_obs is None and len(grads) == len(ref_grads)
+    for ours, theirs in zip(grads, ref_grads):
+        torch.testing.assert_close(ours, theirs, rtol=1e-4, atol=1e-6)
+
+
+def test_tanh_is_torch_tanh_on_both_sides_of_its_size_threshold():
+    torch.manual_seed(4)
+    big = torch.randn(TANH_VIA_SIGMOID_MIN // 64 + 1, 64) * 4
+    small = big[:2]
+    assert big.numel() >= TANH_VIA_SIGMOID_MIN > small.numel()
+    torch.testing.assert_close(tanh(big), torch.tanh(big), rtol=0, atol=3e-7)
+    assert torch.equal(tanh(small), torch.tanh(small))
+    assert torch.equal(
+        tanh(torch.tensor([-50.0, 50.0]).repeat(TANH_VIA_SIGMOID_MIN)).abs(), torch.ones(2 * TANH_VIA_SIGMOID_MIN)
+    )
+    z = big.clone().requires_grad_(True)  # with autograd: torch.tanh and its gradient
+    tanh(z).sum().backward()
+    torch.testing.assert_close(z.grad, 1 - torch.tanh(big) ** 2)
+
+
+@pytest.mark.parametrize("scale", [0.01, 100.0])  # below and above max_norm
+def test_clip_grad_norm_gives_torchs_gradients(scale):
+    torch.manual_seed(5)
+    critic = make_critic(OBS, ACT)
+    ours, theirs = list(critic.parameters()), [p.detach().clone().requires_grad_(True) for p in critic.parameters()]
+    for p, q in zip(ours, theirs):
+        p.grad = torch.randn_like(p) * scale
+        q.grad = p.grad.clone()
+    clip_grad_norm_(ours, 10.0)
+    torch.nn.utils.clip_grad_norm_(theirs, 10.0)
+    for p, q in zip(ours, theirs):
+        assert torch.equal(p.grad, q.grad)
+    assert (sum(p.grad.pow(2).sum() for p in ours).sqrt() <= 10.0 + 1e-3) or scale < 1
 
 
 def test_kernel_runs_a_stack_of_critics_like_each_critic_alone():

@@ -9,6 +9,7 @@ from collections.abc import Callable
 
 import torch
 
+from torchrl_sc.fast._math import tanh as _tanh
 from torchrl_sc.fast._native_lib import library as _library
 from torchrl_sc.fast._native_lib import on_cpu as _on_cpu
 from torchrl_sc.fast._native_lib import plain as _plain
@@ -48,7 +49,7 @@ def layer_norm_tanh(
     if lib is None:
         m, c = h.shape[0], h.shape[-1]
         y = torch.nn.functional.layer_norm(h, (c,), eps=eps) * weight.reshape(m, 1, c) + bias.reshape(m, 1, c)
-        return torch.tanh(y) if tanh else y
+        return _tanh(y) if tanh else y
     lib.torchrl_sc_layer_norm_tanh_f32(
         h.data_ptr(),
         weight.data_ptr(),

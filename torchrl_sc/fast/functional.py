@@ -9,9 +9,10 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from torchrl_sc.fast._math import TANH_VIA_SIGMOID_MIN, tanh
 from torchrl_sc.fast.native import elu_backward, mlp_layers, stacked_mlp
 
-__all__ = ["elu", "mlp_apply", "mlp_function", "native_mlp_function"]
+__all__ = ["TANH_VIA_SIGMOID_MIN", "elu", "mlp_apply", "mlp_function", "native_mlp_function", "tanh"]
 
 
 def elu(z: torch.Tensor) -> torch.Tensor:
@@ -49,7 +50,7 @@ def _relu_backward(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
 # activation module -> (forward, backward from the forward's output)
 _ACTS: dict[type, tuple[Callable, Callable]] = {
     nn.ELU: (elu, _elu_backward),
-    nn.Tanh: (torch.tanh, _tanh_backward),
+    nn.Tanh: (tanh, _tanh_backward),
     nn.ReLU: (torch.relu, _relu_backward),
 }
 _ACT_NAMES: dict[type | None, str | None] = {nn.ELU: "elu", nn.Tanh: "tanh", nn.ReLU: "relu", None: None}

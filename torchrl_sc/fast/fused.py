@@ -12,9 +12,11 @@ drop-in subclasses of the core's: ``fast=False`` runs the TorchRL loss instead, 
 tests check that both give the same parameters after the same updates.
 
 The critic runs through :class:`~torchrl_sc.fast.kernel.MLPKernel` (hand-written backward,
-weight gradients only from the rows that need them); the actor goes through autograd
-(:func:`~torchrl_sc.fast.functional.mlp_function`), with the critic's input gradient fed into its
-backward, which is what the TorchRL losses do with detached critic parameters.
+weight gradients only from the rows that need them); so does the actor where its layers are
+``Linear [-> LayerNorm] [-> activation]`` groups (:attr:`FusedActorCritic.actor_kernel`),
+with the critic's input gradient as its output gradient, which is what the TorchRL losses
+do with detached critic parameters; other ``nn.Sequential`` actors go through autograd
+(:func:`~torchrl_sc.fast.functional.mlp_function`).
 """
 
 from __future__ import annotations
@@ -41,6 +43,8 @@ class FusedActorCritic:
 
     Attributes:
         critic: the critic's :class:`~torchrl_sc.fast.kernel.MLPKernel`.
+        actor_kernel: the actor's :class:`~torchrl_sc.fast.kernel.MLPKernel`, or ``None``
+            (its layers are not ``Linear [-> LayerNorm] [-> activation]`` groups: autograd).
         paired: its :class:`~torchrl_sc.fast.paired.PairedCriticPass` (two-stream critics),
             or ``None``.
         obs_dim: observation width (the action columns of the critic input follow it).
@@ -51,6 +55,7 @@ class FusedActorCritic:
         self.loss = loss
         self.actor_net, self.actor_prefix = actor, actor_prefix
         self.critic = critic
+        self.actor_kernel = MLPKernel.from_module(loss.actor_network)
         # the DDPG update's pass with the two-stream critic's state part computed once
         self.paired = PairedCriticPass.from_kernel(critic)
         self.obs_dim = obs_dim
@@ -132,6 +137,28 @@ class FusedActorCritic:
     def actor(self, params: TensorDictBase, obs: torch.Tensor) -> torch.Tensor:
         """The actor's actions with ``params`` (differentiable)."""
         return self._cached("actor", params, lambda p: mlp_function(self.actor_net, p, self.actor_prefix))(obs)
+
+    def actor_weights(self, params: TensorDictBase) -> list[torch.Tensor | None]:
+        """``self.actor_kernel.weights(params)``, looked up once per TensorDict."""
+        return self._cached("actor_kernel", params, self.actor_kernel.weights)
+
+    def actor_forward(self, params: TensorDictBase, obs: torch.Tensor) -> tuple[torch.Tensor, object]:
+        """The actor's actions with ``params`` and what :meth:`actor_backward` needs: the
+        hand-written pass of :attr:`actor_kernel`, or autograd (the actions then carry the
+        graph) when the actor has no kernel."""
+        if self.actor_kernel is None:
+            return self.actor(params, obs), None
+        return self.actor_kernel.forward(self.actor_weights(params), obs)
+
+    def actor_backward(self, params: TensorDictBase, actions: torch.Tensor, cache, grad_actions: torch.Tensor) -> None:
+        """Set the actor parameters' ``.grad`` to the gradient of ``sum(actions * grad_actions)``
+        (after :meth:`actor_forward` with the same ``params``)."""
+        if self.actor_kernel is None:
+            actions.backward(grad_actions)
+            return
+        weights = self.actor_weights(params)
+        grads, _ = self.actor_kernel.backward(weights, cache, grad_actions)
+        self.set_grads(weights, grads)
 
     def actor_inference(self, params: TensorDictBase, obs: torch.Tensor) -> torch.Tensor:
         """The actor's actions with ``params`` without autograd (the target actor): one

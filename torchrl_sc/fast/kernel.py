@@ -381,21 +381,14 @@ class MLPKernel:
                     g = _ACTS[layer.act][1](g, acts[i + 1][..., sel, :])
                 if layer.norm is not None:
                     z, mean, rstd = (t[..., sel, :] for t in cache.norms[i])
-                    stacked = gamma.ndim == 2
-                    if weight_grads:
-                        xhat = (z[..., rows, :] - mean[..., rows, :]).mul_(rstd[..., rows, :])
-                        end = self._start[i + 1]
-                        grads[end - 2], grads[end - 1] = (g[..., rows, :] * xhat).sum(-2), g[..., rows, :].sum(-2)
-                    g = torch.ops.aten.native_layer_norm_backward(
-                        g * gamma.unsqueeze(-2) if stacked else g,
-                        z,
-                        [z.shape[-1]],
-                        mean,
-                        rstd,
-                        None if stacked else gamma,
-                        None,
-                        [True, False, False],
-                    )[0]
+                    end = self._start[i + 1]
+                    if gamma.ndim == 1 and weight_grads and weight_rows is None:
+                        # every row counts: aten's one pass gives the input and affine gradients
+                        g, grads[end - 2], grads[end - 1] = torch.ops.aten.native_layer_norm_backward(
+                            g, z, [z.shape[-1]], mean, rstd, gamma, weights[end - 1], [True, True, True]
+                        )
+                    else:
+                        g = self._layer_norm_backward(g, z, mean, rstd, gamma, rows, grads, end, weight_grads)
                 if weight_grads:
                     gz, hin = g[..., rows, :], acts[i][..., rows, :]
                     if w.ndim == 3 and hin.ndim == 2:
@@ -414,6 +407,25 @@ class MLPKernel:
                 return grads, None
             gx = self._input_grad(weights, g[..., input_rows, :] if weight_grads else g, input_cols)
         return grads, gx
+
+    @staticmethod
+    def _layer_norm_backward(g, z, mean, rstd, gamma, rows: slice, grads: list, end: int, weight_grads: bool):
+        """A LayerNorm's input gradient, and its affine gradients (into ``grads[end - 2:end]``)
+        from the ``rows`` only; ``gamma [m, C]`` for a stack of networks."""
+        stacked = gamma.ndim == 2
+        if weight_grads:
+            xhat = (z[..., rows, :] - mean[..., rows, :]).mul_(rstd[..., rows, :])
+            grads[end - 2], grads[end - 1] = (g[..., rows, :] * xhat).sum(-2), g[..., rows, :].sum(-2)
+        return torch.ops.aten.native_layer_norm_backward(
+            g * gamma.unsqueeze(-2) if stacked else g,
+            z,
+            [z.shape[-1]],
+            mean,
+            rstd,
+            None if stacked else gamma,
+            None,
+            [True, False, False],
+        )[0]
 
     def _input_grad(self, weights: list, g: torch.Tensor, cols: slice | None) -> torch.Tensor:
         """The gradient w.r.t. the input columns ``cols`` from the first layer's output

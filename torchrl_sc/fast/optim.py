@@ -17,7 +17,7 @@ from torchrl.objectives import SoftUpdate
 from torchrl_sc.fast._warn import warn_once
 from torchrl_sc.optim import make_adam
 
-__all__ = ["ForeachSoftUpdate", "LeanAdam", "lean_adam", "optimizer_step"]
+__all__ = ["ForeachSoftUpdate", "LeanAdam", "clip_grad_norm_", "lean_adam", "optimizer_step"]
 
 
 class LeanAdam(torch.optim.Adam):
@@ -149,6 +149,39 @@ class LeanAdam(torch.optim.Adam):
     def add_param_group(self, param_group: dict) -> None:
         super().add_param_group(param_group)
         self._lean = None
+
+
+def clip_grad_norm_(params: list[torch.Tensor], max_norm: float) -> None:
+    """:func:`torch.nn.utils.clip_grad_norm_` (2-norm) with the same arithmetic and result,
+    without its per-call regrouping of the gradients by device and dtype, which costs more
+    than the norm of a small critic's gradients (``docs/performance.md``).
+
+    The total norm is ``vector_norm(stack(_foreach_norm(grads)))`` and the factor
+    ``max_norm / (norm + 1e-6)``, both as torch computes them. On the CPU the factor is
+    compared with 1 on the host and the gradients are left untouched when it is not below 1
+    (torch multiplies them by the clamped factor, 1.0: the same values); on other devices
+    the clamped factor is applied without a host sync, as torch does.
+
+    Args:
+        params: tensors whose ``.grad`` is clipped in place (those without one are skipped).
+        max_norm: the largest total gradient norm.
+
+    Examples:
+        >>> p = torch.zeros(4, requires_grad=True)
+        >>> p.grad = torch.full((4,), 10.0)  # norm 20
+        >>> clip_grad_norm_([p], 1.0)
+        >>> round(float(p.grad.norm()), 4)
+        1.0
+    """
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return
+    total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+    coef = max_norm / (total + 1e-6)
+    if total.device.type != "cpu":
+        torch._foreach_mul_(grads, torch.clamp(coef, max=1.0))
+    elif coef.item() < 1.0:
+        torch._foreach_mul_(grads, coef)
 
 
 def optimizer_step(optimizer: torch.optim.Optimizer) -> None:

@@ -24,7 +24,7 @@ from torchrl_sc.agents.ddpg import DDPGOptimizationStepper
 from torchrl_sc.agents.td3 import TD3Stepper
 from torchrl_sc.fast._warn import warn_once
 from torchrl_sc.fast.fused import FusedActorCritic
-from torchrl_sc.fast.optim import ForeachSoftUpdate, lean_adam, optimizer_step
+from torchrl_sc.fast.optim import ForeachSoftUpdate, clip_grad_norm_, lean_adam, optimizer_step
 
 __all__ = ["FusedDDPGStepper", "FusedTD3Stepper"]
 
@@ -103,7 +103,7 @@ class FusedDDPGStepper(_FusedMixin, DDPGOptimizationStepper):
 
     def _apply_gradients(self) -> None:
         if self.critic_grad_clip is not None:
-            nn.utils.clip_grad_norm_(self._critic_params, self.critic_grad_clip)
+            clip_grad_norm_(self._critic_params, self.critic_grad_clip)
         optimizer_step(self.critic_optim)
         optimizer_step(self.actor_optim)
         self.actor_optim.zero_grad(set_to_none=True)
@@ -116,7 +116,7 @@ class FusedDDPGStepper(_FusedMixin, DDPGOptimizationStepper):
         with torch.no_grad():
             next_action = f.actor_inference(loss.target_actor_network_params, next_obs)
             target = f.td_target(loss.target_value_network_params, next_obs, next_action, reward, terminated)
-        actor_action = f.actor(loss.actor_network_params, obs)
+        actor_action, actor_cache = f.actor_forward(loss.actor_network_params, obs)
         weights = f.critic_weights(loss.value_network_params)
         paired = f.paired if f.paired is not None and f.paired.applies(weights) else None
         if paired is not None:  # two-stream critic: its state stream once for both halves
@@ -139,7 +139,7 @@ class FusedDDPGStepper(_FusedMixin, DDPGOptimizationStepper):
                 input_cols=slice(f.obs_dim, None),
             )
         f.set_grads(weights, grads)
-        actor_action.backward(grad_x)
+        f.actor_backward(loss.actor_network_params, actor_action, actor_cache, grad_x)
         self._apply_gradients()
         td_error = diff.squeeze(-1).pow(2)
         return -q_actor.mean(), td_error.mean(), q.squeeze(-1), td_error
@@ -179,7 +179,7 @@ class FusedTD3Stepper(_FusedMixin, TD3Stepper):
             return
         params = list(self._params(optimizer))
         if getattr(trainer, "clip_grad_norm", True):
-            torch.nn.utils.clip_grad_norm_(params, clip_norm)
+            clip_grad_norm_(params, clip_norm)
         else:
             torch.nn.utils.clip_grad_value_(params, clip_norm)
 
@@ -209,10 +209,10 @@ class FusedTD3Stepper(_FusedMixin, TD3Stepper):
         """``TD3Loss.actor_loss`` (``-Q_1(s, pi(s))`` with the critic detached) + backward +
         actor Adam step."""
         f, loss = self._fused, self.loss
-        actor_action = f.actor(loss.actor_network_params, obs)
+        actor_action, actor_cache = f.actor_forward(loss.actor_network_params, obs)
         weights = f.first_critic_weights(loss.qvalue_network_params)
         q, grad_x = f.action_gradient(weights, obs, actor_action, -1.0 / obs.shape[0])
-        actor_action.backward(grad_x)
+        f.actor_backward(loss.actor_network_params, actor_action, actor_cache, grad_x)
         self._clip(trainer, self.optimizer_actor)
         optimizer_step(self.optimizer_actor)
         self.optimizer_actor.zero_grad(set_to_none=self.zero_grad_set_to_none)
