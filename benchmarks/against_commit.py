@@ -6,7 +6,9 @@ checkout, or the worktree through ``PYTHONPATH``, the same virtual environment),
 variants alternate within each repeat so that both see the same machine state. Variants of
 this checkout: the fast backend with its C kernels, the fast backend without them (the
 default), the core alone (``fast=false``). The ratio is the median over repeats of
-(this variant's frames/s / the old commit's frames/s in the same repeat).
+(this variant's frames/s / the old commit's frames/s in the same repeat); the quartiles of
+those paired ratios are recorded next to it (the machine's speed drifts by 10-30% over
+minutes, so many short repeats say more than a few long ones).
 
     python benchmarks/against_commit.py --commit 7b6655f            # 5k frames, 2 repeats
     python benchmarks/against_commit.py --commit 7b6655f --quick    # 2k frames, 1 repeat
@@ -17,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import random
 import statistics
 import subprocess
 import sys
@@ -91,14 +94,22 @@ def main(argv: list[str] | None = None) -> int:
             base = [f"algo={algo}", "env=Hopper-v5", f"frames={args.frames}", "seed=0", "trials=1"]
             rows: dict[str, list[dict]] = {"old": [], **{v: [] for v in variants}}
             for r in range(args.repeats):
-                order = ["old", *variants] if r % 2 == 0 else [*reversed(variants), "old"]
+                order = ["old", *variants]
+                random.Random(r).shuffle(order)
                 for name in order:
                     log_dir = tempfile.mkdtemp(dir=tmp)
                     tree = worktree if name == "old" else ROOT
                     rows[name].append(run(tree, base + ([] if name == "old" else variants[name]), log_dir))
                     print(f"{algo} repeat {r} {name}: {rows[name][-1]['fps']:.1f} frames/s", flush=True)
-            ratios = {v: statistics.median(n["fps"] / o["fps"] for n, o in zip(rows[v], rows["old"])) for v in variants}
-            results[algo] = {"ratio_vs_old": ratios, "runs": rows}
+            paired = {v: [n["fps"] / o["fps"] for n, o in zip(rows[v], rows["old"])] for v in variants}
+            ratios = {v: statistics.median(x) for v, x in paired.items()}
+            quartiles = {v: statistics.quantiles(x, n=4) if len(x) > 1 else x * 3 for v, x in paired.items()}
+            results[algo] = {
+                "ratio_vs_old": ratios,
+                "ratio_quartiles": quartiles,
+                "paired_ratios": paired,
+                "runs": rows,
+            }
         payload = {
             "ratio": {algo: res["ratio_vs_old"]["fast"] for algo, res in results.items()},
             "ratio_definition": "median over repeats of frames/s (this checkout, fast backend on, kernels off: the "
@@ -111,7 +122,12 @@ def main(argv: list[str] | None = None) -> int:
         path = write_result("against_commit" + ("_quick" if args.quick else ""), payload)
         print(f"wrote {path}")
         for algo, res in results.items():
-            print(algo, {k: round(v, 3) for k, v in res["ratio_vs_old"].items()})
+            print(
+                algo,
+                {k: round(v, 3) for k, v in res["ratio_vs_old"].items()},
+                "quartiles",
+                {k: [round(q, 3) for q in v] for k, v in res["ratio_quartiles"].items()},
+            )
     finally:
         subprocess.run(["git", "worktree", "remove", "--force", str(worktree)], cwd=ROOT, check=False)
     return 0
