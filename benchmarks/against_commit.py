@@ -49,23 +49,32 @@ print("RESULT " + json.dumps({"frames": summary["frames"], "wall": time.perf_cou
 """
 
 
-def run(tree: Path, options: list[str], log_dir: str) -> dict:
+def start(tree: Path, options: list[str], log_dir: str, cpu: int | None = None) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=str(tree), OMP_NUM_THREADS="1")
-    proc = subprocess.run(
+    return subprocess.Popen(
         [sys.executable, "-c", RUN, *options, f"log_dir={log_dir}", "progress_bar=false", "logger=none"],
         cwd=log_dir,
         env=env,
-        capture_output=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
         text=True,
-        check=False,
+        preexec_fn=None if cpu is None else (lambda: os.sched_setaffinity(0, {cpu})),
     )
-    line = next((x for x in proc.stdout.splitlines() if x.startswith("RESULT ")), None)
+
+
+def finish(proc: subprocess.Popen, what: str) -> dict:
+    stdout, stderr = proc.communicate()
+    line = next((x for x in stdout.splitlines() if x.startswith("RESULT ")), None)
     if proc.returncode != 0 or line is None:
-        raise RuntimeError(f"run failed in {tree} with {options}: {proc.stderr[-2000:]}")
+        raise RuntimeError(f"run failed: {what}: {stderr[-2000:]}")
     out = json.loads(line[len("RESULT ") :])
     out["fps"] = out["frames"] / out["wall"]
     out["load_avg_1min_after"] = round(os.getloadavg()[0], 2)  # how shared the machine was
     return out
+
+
+def run(tree: Path, options: list[str], log_dir: str) -> dict:
+    return finish(start(tree, options, log_dir), f"{tree} {options}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -76,6 +85,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--quick", action="store_true", help="2k frames, 1 repeat")
+    parser.add_argument(
+        "--concurrent",
+        action="store_true",
+        help="run each variant at the same time as the old commit, one CPU each (swapped every repeat), "
+        "instead of one run after the other: both see the same machine state",
+    )
     args = parser.parse_args(argv)
     variants = {v: VARIANTS[v] for v in args.variants}
     if "fast" not in variants:
@@ -92,8 +107,22 @@ def main(argv: list[str] | None = None) -> int:
         results: dict[str, dict] = {}
         for algo in args.algos:
             base = [f"algo={algo}", "env=Hopper-v5", f"frames={args.frames}", "seed=0", "trials=1"]
-            rows: dict[str, list[dict]] = {"old": [], **{v: [] for v in variants}}
+            olds = [f"old beside {v}" for v in variants] if args.concurrent else ["old"]
+            rows: dict[str, list[dict]] = {**{o: [] for o in olds}, **{v: [] for v in variants}}
             for r in range(args.repeats):
+                if args.concurrent:  # old and each variant side by side, old's CPU alternating
+                    for name, options in variants.items():
+                        cpus = (0, 1) if r % 2 == 0 else (1, 0)
+                        old_p = start(worktree, base, tempfile.mkdtemp(dir=tmp), cpus[0])
+                        new_p = start(ROOT, base + options, tempfile.mkdtemp(dir=tmp), cpus[1])
+                        rows[name].append(finish(new_p, f"{name} {base}"))
+                        rows[f"old beside {name}"].append(finish(old_p, f"old {base}"))
+                        print(
+                            f"{algo} repeat {r}: {name} {rows[name][-1]['fps']:.1f} frames/s beside "
+                            f"old {rows[f'old beside {name}'][-1]['fps']:.1f}",
+                            flush=True,
+                        )
+                    continue
                 order = ["old", *variants]
                 random.Random(r).shuffle(order)
                 for name in order:
@@ -101,7 +130,10 @@ def main(argv: list[str] | None = None) -> int:
                     tree = worktree if name == "old" else ROOT
                     rows[name].append(run(tree, base + ([] if name == "old" else variants[name]), log_dir))
                     print(f"{algo} repeat {r} {name}: {rows[name][-1]['fps']:.1f} frames/s", flush=True)
-            paired = {v: [n["fps"] / o["fps"] for n, o in zip(rows[v], rows["old"])] for v in variants}
+            paired = {
+                v: [n["fps"] / o["fps"] for n, o in zip(rows[v], rows[f"old beside {v}" if args.concurrent else "old"])]
+                for v in variants
+            }
             ratios = {v: statistics.median(x) for v, x in paired.items()}
             quartiles = {v: statistics.quantiles(x, n=4) if len(x) > 1 else x * 3 for v, x in paired.items()}
             results[algo] = {
@@ -116,10 +148,14 @@ def main(argv: list[str] | None = None) -> int:
             "default) / frames/s (the old commit, its defaults), paired within each repeat",
             "old_commit": old,
             "frames": args.frames,
+            "design": "concurrent: each variant beside the old commit, one CPU each, CPUs swapped every repeat"
+            if args.concurrent
+            else "sequential: one run at a time, order shuffled per repeat",
             "repeats": args.repeats,
             "results": results,
         }
-        path = write_result("against_commit" + ("_quick" if args.quick else ""), payload)
+        name = "against_commit" + ("_concurrent" if args.concurrent else "") + ("_quick" if args.quick else "")
+        path = write_result(name, payload)
         print(f"wrote {path}")
         for algo, res in results.items():
             print(
