@@ -288,6 +288,27 @@ def test_status_of_unfinished_runs(tmp_path):
         sweep_status(tmp_path / "nothing")
 
 
+def test_status_of_a_resumed_run_is_running_not_its_old_summary(tmp_path):
+    # an interrupted run that a sweep resumed keeps its old summary.json until it ends again
+    run = tmp_path / "Hopper-v5__erl__0"
+    (run / "scalars" / "time").mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"frames": 10_000}))
+    (run / "progress.csv").write_text("generation,frames,champion_return\n1,1000,12.5\n")
+    (run / "summary.json").write_text(json.dumps({"status": "interrupted", "frames": 1000}))
+    (run / "timing.json").write_text(json.dumps({"frames_per_s": 7.0}))
+    (run / "scalars" / "time" / "fps.csv").write_text("1000,20.0\n")
+    hour_ago = time.time() - 3600
+    for f in ("progress.csv", "summary.json"):
+        os.utime(run / f, (hour_ago, hour_ago))
+    assert read_run(run, 0).status == "interrupted"  # nothing since the summary
+    (run / "train.log").write_text("== sweep: resume\n")  # the resumed process writes its log
+    os.utime(run / "summary.json", (hour_ago - 10, hour_ago - 10))
+    p = read_run(run, 0)
+    assert (p.status, p.frames, p.fps) == ("running", 1000, 20.0)
+    (run / "summary.json").write_text(json.dumps({"status": "completed", "frames": 10_000}))
+    assert read_run(run, 0).status == "completed"  # a newer summary wins again
+
+
 def test_sigterm_stops_the_runs_and_the_next_sweep_resumes_them(tmp_path, monkeypatch, capsys):
     """SIGTERM to a sweep: both running children checkpoint and exit, the sweep exits 143
     with the command to resume; the same command then resumes those runs from their

@@ -92,6 +92,12 @@ def _number(text: str | None) -> float | None:
     return value if value is not None and math.isfinite(value) else None
 
 
+def _last_activity(run_dir: Path) -> float | None:
+    """The newest modification time of the files a running run keeps writing."""
+    times = [p.stat().st_mtime for p in (run_dir / "progress.csv", run_dir / "train.log") if p.exists()]
+    return max(times) if times else None
+
+
 def read_run(run_dir: Path, budget: int, *, live: bool | None = None) -> RunProgress:
     """Read one run folder.
 
@@ -101,7 +107,9 @@ def read_run(run_dir: Path, budget: int, *, live: bool | None = None) -> RunProg
 
     Keyword Args:
         live: whether a process is running it; ``None`` (``sweep status``): guess from
-            the age of ``progress.csv`` (untouched for 10 minutes: ``stopped``).
+            the age of ``progress.csv`` and ``train.log`` (untouched for 10 minutes:
+            ``stopped``); a run whose ``summary.json`` is older than fresh activity in them
+            was resumed and is ``running``.
 
     Examples:
         >>> read_run(Path("no/such/run"), 1000).status
@@ -122,11 +130,20 @@ def read_run(run_dir: Path, budget: int, *, live: bool | None = None) -> RunProg
         frames = max(frames, int(summary.get("frames") or 0))
     except (OSError, ValueError, TypeError, AttributeError):
         summary = None
+    activity = _last_activity(run_dir)
+    fresh = activity is not None and time.time() - activity < STALE_S
+    resumed = (  # its summary.json is the previous session's until it ends again
+        live is None
+        and summary is not None
+        and status != "completed"
+        and fresh
+        and activity > (run_dir / "summary.json").stat().st_mtime
+    )
+    if resumed:
+        live, summary = True, None
     if live:
         status = "running"
     elif status is None:
-        csv_path = run_dir / "progress.csv"
-        fresh = csv_path.exists() and time.time() - csv_path.stat().st_mtime < STALE_S
         status = (
             "running" if live is None and fresh else ("stopped" if (run_dir / "config.json").exists() else "pending")
         )
