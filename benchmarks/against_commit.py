@@ -107,8 +107,11 @@ def main(argv: list[str] | None = None) -> int:
         results: dict[str, dict] = {}
         for algo in args.algos:
             base = [f"algo={algo}", "env=Hopper-v5", f"frames={args.frames}", "seed=0", "trials=1"]
-            olds = [f"old beside {v}" for v in variants] if args.concurrent else ["old"]
-            rows: dict[str, list[dict]] = {**{o: [] for o in olds}, **{v: [] for v in variants}}
+
+            def old_of(v: str) -> str:  # the old commit's runs that variant v is paired with
+                return f"old beside {v}" if args.concurrent else "old"
+
+            rows: dict[str, list[dict]] = {**{old_of(v): [] for v in variants}, **{v: [] for v in variants}}
             for r in range(args.repeats):
                 if args.concurrent:  # old and each variant side by side, old's CPU alternating
                     for name, options in variants.items():
@@ -116,10 +119,10 @@ def main(argv: list[str] | None = None) -> int:
                         old_p = start(worktree, base, tempfile.mkdtemp(dir=tmp), cpus[0])
                         new_p = start(ROOT, base + options, tempfile.mkdtemp(dir=tmp), cpus[1])
                         rows[name].append(finish(new_p, f"{name} {base}"))
-                        rows[f"old beside {name}"].append(finish(old_p, f"old {base}"))
+                        rows[old_of(name)].append(finish(old_p, f"old {base}"))
                         print(
                             f"{algo} repeat {r}: {name} {rows[name][-1]['fps']:.1f} frames/s beside "
-                            f"old {rows[f'old beside {name}'][-1]['fps']:.1f}",
+                            f"old {rows[old_of(name)][-1]['fps']:.1f}",
                             flush=True,
                         )
                     continue
@@ -130,10 +133,7 @@ def main(argv: list[str] | None = None) -> int:
                     tree = worktree if name == "old" else ROOT
                     rows[name].append(run(tree, base + ([] if name == "old" else variants[name]), log_dir))
                     print(f"{algo} repeat {r} {name}: {rows[name][-1]['fps']:.1f} frames/s", flush=True)
-            paired = {
-                v: [n["fps"] / o["fps"] for n, o in zip(rows[v], rows[f"old beside {v}" if args.concurrent else "old"])]
-                for v in variants
-            }
+            paired = {v: [n["fps"] / o["fps"] for n, o in zip(rows[v], rows[old_of(v)])] for v in variants}
             ratios = {v: statistics.median(x) for v, x in paired.items()}
             quartiles = {v: statistics.quantiles(x, n=4) if len(x) > 1 else x * 3 for v, x in paired.items()}
             results[algo] = {

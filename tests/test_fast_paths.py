@@ -21,7 +21,8 @@ from _helpers import replay_batch
 
 from torchrl_sc import DDPGAgent, TD3Agent
 from torchrl_sc.agents.ddpg import make_critic
-from torchrl_sc.fast.functional import TANH_VIA_SIGMOID_MIN, elu, tanh
+from torchrl_sc.fast._math import TANH_VIA_SIGMOID_MIN, tanh
+from torchrl_sc.fast.functional import elu
 from torchrl_sc.fast.kernel import MLPKernel
 from torchrl_sc.fast.optim import ForeachSoftUpdate, LeanAdam, clip_grad_norm_, optimizer_step
 from torchrl_sc.fitness.critic import CriticFitness

@@ -9,10 +9,10 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
-from torchrl_sc.fast._math import TANH_VIA_SIGMOID_MIN, tanh
+from torchrl_sc.fast._math import tanh
 from torchrl_sc.fast.native import elu_backward, mlp_layers, stacked_mlp
 
-__all__ = ["TANH_VIA_SIGMOID_MIN", "elu", "mlp_apply", "mlp_function", "native_mlp_function", "tanh"]
+__all__ = ["elu", "mlp_apply", "mlp_function", "native_mlp_function"]
 
 
 def elu(z: torch.Tensor) -> torch.Tensor:

@@ -382,13 +382,11 @@ class MLPKernel:
                 if layer.norm is not None:
                     z, mean, rstd = (t[..., sel, :] for t in cache.norms[i])
                     end = self._start[i + 1]
-                    if gamma.ndim == 1 and weight_grads and weight_rows is None:
-                        # every row counts: aten's one pass gives the input and affine gradients
-                        g, grads[end - 2], grads[end - 1] = torch.ops.aten.native_layer_norm_backward(
-                            g, z, [z.shape[-1]], mean, rstd, gamma, weights[end - 1], [True, True, True]
-                        )
-                    else:
-                        g = self._layer_norm_backward(g, z, mean, rstd, gamma, rows, grads, end, weight_grads)
+                    g, d_gamma, d_beta = self._layer_norm_backward(
+                        g, z, mean, rstd, gamma, weights[end - 1], rows, weight_grads
+                    )
+                    if weight_grads:
+                        grads[end - 2], grads[end - 1] = d_gamma, d_beta
                 if weight_grads:
                     gz, hin = g[..., rows, :], acts[i][..., rows, :]
                     if w.ndim == 3 and hin.ndim == 2:
@@ -409,14 +407,20 @@ class MLPKernel:
         return grads, gx
 
     @staticmethod
-    def _layer_norm_backward(g, z, mean, rstd, gamma, rows: slice, grads: list, end: int, weight_grads: bool):
-        """A LayerNorm's input gradient, and its affine gradients (into ``grads[end - 2:end]``)
-        from the ``rows`` only; ``gamma [m, C]`` for a stack of networks."""
+    def _layer_norm_backward(g, z, mean, rstd, gamma, beta, rows: slice, weight_grads: bool) -> tuple:
+        """A LayerNorm's input gradient and, with ``weight_grads``, its affine gradients from
+        the ``rows`` only (else ``None``); ``gamma [m, C]`` for a stack of networks. When
+        every row of one network counts, aten's one pass gives all three."""
         stacked = gamma.ndim == 2
+        if weight_grads and not stacked and rows == slice(None):
+            return torch.ops.aten.native_layer_norm_backward(
+                g, z, [z.shape[-1]], mean, rstd, gamma, beta, [True, True, True]
+            )
+        d_gamma = d_beta = None
         if weight_grads:
             xhat = (z[..., rows, :] - mean[..., rows, :]).mul_(rstd[..., rows, :])
-            grads[end - 2], grads[end - 1] = (g[..., rows, :] * xhat).sum(-2), g[..., rows, :].sum(-2)
-        return torch.ops.aten.native_layer_norm_backward(
+            d_gamma, d_beta = (g[..., rows, :] * xhat).sum(-2), g[..., rows, :].sum(-2)
+        g_in = torch.ops.aten.native_layer_norm_backward(
             g * gamma.unsqueeze(-2) if stacked else g,
             z,
             [z.shape[-1]],
@@ -426,6 +430,7 @@ class MLPKernel:
             None,
             [True, False, False],
         )[0]
+        return g_in, d_gamma, d_beta
 
     def _input_grad(self, weights: list, g: torch.Tensor, cols: slice | None) -> torch.Tensor:
         """The gradient w.r.t. the input columns ``cols`` from the first layer's output

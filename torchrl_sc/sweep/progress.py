@@ -21,7 +21,7 @@ from pathlib import Path
 __all__ = ["RunProgress", "format_table", "read_run"]
 
 _TAIL = 16_384  # bytes read from the end of progress.csv (its newest rows)
-STALE_S = 600.0  # a progress.csv untouched this long belongs to no live run
+STALE_S = 600.0  # a progress.csv / train.log untouched this long belongs to no live run
 
 
 @dataclass
@@ -139,16 +139,14 @@ def read_run(run_dir: Path, budget: int, *, live: bool | None = None) -> RunProg
         and fresh
         and activity > (run_dir / "summary.json").stat().st_mtime
     )
-    if resumed:
-        live, summary = True, None
-    if live:
+    if live or resumed:
         status = "running"
     elif status is None:
         status = (
             "running" if live is None and fresh else ("stopped" if (run_dir / "config.json").exists() else "pending")
         )
     fps = None
-    if not live and summary is not None:
+    if not (live or resumed) and summary is not None:
         try:
             fps = float(json.loads((run_dir / "timing.json").read_text())["frames_per_s"])
         except (OSError, ValueError, KeyError, TypeError):
