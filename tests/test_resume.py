@@ -15,6 +15,7 @@ import torch
 from torchrl_sc import cli
 from torchrl_sc.checkpoint import CheckpointError, latest_checkpoint
 from torchrl_sc.configs.overrides import parse_overrides
+from torchrl_sc.provenance import source_commit
 from torchrl_sc.trainers.build import make_trainer
 from torchrl_sc.trainers.hybrid import HybridTrainer
 
@@ -113,6 +114,11 @@ def test_killed_and_resumed_run_ends_bit_identical(tmp_path, monkeypatch, algo, 
 
     run_alone = _run_dir(tmp_path / "alone")
     assert _files(run_dir) == _files(run_alone)
+    # one sessions.json entry per session: the second starts from the checkpoint's frames
+    sessions = json.loads((run_dir / "sessions.json").read_text())
+    assert [s["frames"] for s in sessions] == [0, saved["frames"]] and saved["frames"] > 0
+    assert {s["commit"] for s in sessions} == {source_commit()} == {summary_resumed["commit"]}
+    assert len(json.loads((run_alone / "sessions.json").read_text())) == 1
     a, b = _final_state(run_alone, alone.resolved()), _final_state(run_dir, killed.resolved())
     assert a.keys() == b.keys() and len(a) > 0
     for key in a:

@@ -254,6 +254,7 @@ def train(
     current generation with a checkpoint (a second one stops at once, keeping the previous
     checkpoint); the summary's ``status`` says which (``completed``, ``interrupted``)."""
     from torchrl_sc.checkpoint import ResumableCSVLogger, latest_checkpoint
+    from torchrl_sc.provenance import record_session
     from torchrl_sc.trainers.build import make_trainer
 
     if resume is not None and run_dir is not None:
@@ -287,6 +288,7 @@ def train(
     trainer = make_trainer(cfg, logger=logger, run_dir=run_dir)
     if resume is not None:
         trainer.load_from_file(latest_checkpoint(run_dir))
+    session = record_session(run_dir, frames=int(trainer.collected_frames))  # the code behind this stretch
     status, signal_name, error = "completed", None, None
     with trainer.stop_on_signal() as stop:
         try:
@@ -300,6 +302,7 @@ def train(
             status, signal_name = "interrupted", stop.signal_name
     summary = {"status": status, **({"error": error} if error else {})}
     summary |= summarize(trainer, trainer.log_hook.elapsed())
+    summary["commit"] = session["commit"]  # this session's; sessions.json has every session's
     if signal_name is not None:
         summary["signal"] = signal_name
     if trainer.checkpointer is not None and trainer.checkpointer.last_path is not None:

@@ -39,6 +39,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequ
 from torch import nn
 
 from torchrl_sc.population import Population, make_actor, make_actor_net
+from torchrl_sc.provenance import versions
 
 __all__ = [
     "ModelFileError",
@@ -123,20 +124,6 @@ def _env_info(env_id: str) -> tuple[int, int, tuple[float, ...], tuple[float, ..
     return obs_dim, action_dim, low, high, steps
 
 
-def _versions() -> dict[str, str]:
-    import tensordict
-    import torchrl
-
-    import torchrl_sc
-
-    return {
-        "torchrl_sc": torchrl_sc.__version__,
-        "torch": torch.__version__,
-        "torchrl": torchrl.__version__,
-        "tensordict": tensordict.__version__,
-    }
-
-
 def _atomic_write(path: Path, write: Any) -> None:
     """``write(file_object)`` into a temporary file next to ``path``, then rename it."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -201,7 +188,7 @@ def _write(
         "architecture": {**arch, "observation_key": keys[0], "action_key": keys[1]},
         "output": "tanh, in [-1, 1]; mapped affinely onto env.action_low .. env.action_high",
         "env": env_spec,
-        "versions": _versions(),
+        "versions": versions(),
         "metadata": json.loads(meta_text),
     }
     _atomic_write(path, lambda f: f.write(blob))

@@ -71,9 +71,10 @@ def _sweep_commits(sweep_dir: Path) -> list[str]:
             data = json.loads(path.read_text())
         except (OSError, ValueError):
             continue
-        if isinstance(data, dict):
-            found += [str(data[k]) for k in ("commit", "git_commit", "code_commit") if data.get(k)]
-    return found
+        if isinstance(data, dict):  # sweep.json's history: every invocation's commit (a sweep spans days)
+            entries = [data, *(h for h in data.get("history") or [] if isinstance(h, dict))]
+            found += [str(e[k]) for e in entries for k in ("commit", "git_commit", "code_commit") if e.get(k)]
+    return list(dict.fromkeys(found))
 
 
 def write_report(
@@ -134,7 +135,7 @@ def write_report(
         figures.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise ReportError(f"out: cannot create {str(figures)!r}: {err.strerror or err}") from None
-    commits = sorted({c for c in [*(r.commit for r in runs), *_sweep_commits(root)] if c})
+    commits = [c for c in dict.fromkeys([*(c for r in runs for c in r.commits), *_sweep_commits(root)]) if c]
     text = build_report(
         root,
         group_runs(runs),

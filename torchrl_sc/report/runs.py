@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from torchrl_sc.provenance import run_commits
+
 _log = logging.getLogger(__name__)
 
 __all__ = ["Group", "Run", "find_runs", "group_runs"]
@@ -129,14 +131,18 @@ class Run:
         return self.status == "completed"
 
     @property
-    def commit(self) -> str | None:
-        """The code's commit where the run recorded one (``commit`` / ``git_commit`` in
-        ``config.json``, ``summary.json`` or ``timing.json``)."""
+    def commits(self) -> list[str]:
+        """The code's commits where the run recorded them: every session's from
+        ``sessions.json`` (:func:`torchrl_sc.provenance.record_session`), else a ``commit`` /
+        ``git_commit`` in ``config.json``, ``summary.json`` or ``timing.json``."""
+        found = run_commits(self.path)
+        if found:
+            return found
         for data in (self.config, self.summary or {}, self.timing or {}):
             for key in ("commit", "git_commit", "code_commit"):
                 if data.get(key):
-                    return str(data[key])
-        return None
+                    return [str(data[key])]
+        return []
 
     def options(self) -> dict[str, Any]:
         """The flattened config (``sc.x``, ...) without :data:`BOOKKEEPING` options."""

@@ -11,7 +11,6 @@ import dataclasses
 import importlib.util
 import itertools
 import json
-import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,6 +20,7 @@ from torchrl_sc.configs.options import NESTED, ConfigError
 from torchrl_sc.configs.overrides import parse_overrides
 from torchrl_sc.configs.presets import env_preset
 from torchrl_sc.configs.train import TrainConfig
+from torchrl_sc.provenance import source_commit
 from torchrl_sc.sweep.experiments import EXPERIMENTS, PAPER_FRAMES, Experiment
 
 __all__ = [
@@ -109,26 +109,6 @@ class SweepPlan:
             "commit": source_commit(),
             "runs": {r.name: {"options": list(r.overrides), "config": self.configs.get(r.name)} for r in self.runs},
         }
-
-
-def source_commit() -> str | None:
-    """The git commit of the ``torchrl_sc`` source the sweep runs (``+dirty`` with local
-    changes), or ``None`` outside a git checkout."""
-    root = Path(__file__).resolve().parents[2]
-    try:
-        head = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10, check=True
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-            check=True,
-        ).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return head + ("+dirty" if dirty else "")
 
 
 def _field_type(key: str) -> str:
