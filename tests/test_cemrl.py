@@ -13,6 +13,7 @@ from torchrl_sc import (
     make_cemrl_trainer,
 )
 from torchrl_sc.population import Population, make_actor
+from torchrl_sc.faults import TrainingDivergedError
 from torchrl_sc.trainers.cemrl import CEMRLActorHook
 
 
@@ -129,6 +130,26 @@ def test_batched_actor_steps_equal_one_actor_at_a_time():
     assert torch.equal(hook.population.params[3]["0", "weight"], pop.params[3]["0", "weight"])  # untouched
     assert all(v.grad is None for v in agent.loss.qvalue_network_params.values(True, True))  # critic not trained
 
+
+
+def test_a_diverged_actor_phase_raises_and_leaves_the_population_alone():
+    """A NaN in the critic's output makes the gradient actors' steps NaN: the hook raises
+    TrainingDivergedError (the trainer's 'diverged' status) before writing them back."""
+    torch.manual_seed(0)
+    agent = TD3Agent(4, 2)
+    pop = Population.from_factory(lambda: make_actor(4, 2), 4)
+    before = pop.params.clone()
+    hook = CEMRLActorHook(None, pop, agent, _FixedBuffer(torch.randn(2 * 8, 4)), grad_actors=2, batch_size=8)
+    hook.train_actors(3)  # finite: no error, the actors moved
+    assert not torch.equal(pop.params[0]["0", "weight"], before[0]["0", "weight"])
+    moved = pop.params.clone()
+    with torch.no_grad():
+        last = [v for v in agent.loss.qvalue_network_params[0].values(True, True)][-1]
+        last.fill_(float("nan"))
+    with pytest.raises(TrainingDivergedError, match=r"CEM-RL actor loss is NaN at actor step 6: gradient actor\(s\) \[0, 1\]"):
+        hook.train_actors(3)
+    assert (pop.params == moved).all()  # not written back
+    assert hook.actor_steps == 3
 
 # few updates per frame keep these end-to-end runs short: a good Hopper generation is long
 TINY = dict(

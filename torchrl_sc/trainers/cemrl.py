@@ -30,6 +30,7 @@ from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
 from torchrl_sc.agents.td3 import TD3Agent
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import CEMRL
+from torchrl_sc.faults import TrainingDivergedError
 from torchrl_sc.fitness.critic import _storage_column
 from torchrl_sc.optim import make_adam, stacked_params
 from torchrl_sc.population import Population
@@ -147,6 +148,7 @@ class CEMRLActorHook(TrainerHookBase):
         params, leaves = stacked_params(self.population.params[idx])
         optim = make_adam(leaves, lr=self.agent.actor_lr)
         q = torch.full((), float("nan"))
+        q_sums = torch.zeros(g)  # per actor, over every step: a NaN / inf in any step stays in it
         for _ in range(steps):
             obs = self._sample_states(g * self.batch_size).reshape(g, self.batch_size, -1)
             action = self.population.apply(params, obs)
@@ -154,6 +156,8 @@ class CEMRLActorHook(TrainerHookBase):
             # -sum_i mean_b Q_1(s, pi_i(s)) through the first critic, held fixed
             q = self.agent.stepper.policy_backward(obs, action)
             optim.step()
+            q_sums += q.detach().reshape(g, -1).sum(1).to(q_sums.device)
+        self._check_finite(q_sums, leaves, steps)  # before the write-back: a diverged actor never enters the population
         last = float(-q.detach().mean())
         with torch.no_grad():
             self.population.params[idx] = params.detach()
@@ -162,6 +166,22 @@ class CEMRLActorHook(TrainerHookBase):
         self.agent.set_policy(self.population.params[0])
         self.actor_steps += steps
         return last
+
+    def _check_finite(self, q_sums: torch.Tensor, leaves: list[torch.Tensor], steps: int) -> None:
+        """Raise :class:`~torchrl_sc.faults.TrainingDivergedError` when an actor's Q values
+        or its new parameters are not finite (one host read for the whole actor phase)."""
+        weights = torch.stack([leaf.detach().reshape(self.grad_actors, -1).sum(1).to(q_sums.device) for leaf in leaves])
+        finite = torch.isfinite(q_sums) & torch.isfinite(weights.sum(0))
+        if bool(finite.all()):
+            return
+        bad = [int(i) for i in torch.nonzero(~finite).flatten()]
+        raise TrainingDivergedError(
+            f"CEM-RL actor loss is NaN at actor step {self.actor_steps + steps}: gradient actor(s) {bad} "
+            f"of {self.grad_actors} have non-finite Q values or weights after this generation's {steps} steps; "
+            "they were not written back (try a lower actor_lr, or check the env's rewards and observations)",
+            update=self.actor_steps + steps,
+            losses=["cem/actor_loss"],
+        )
 
     def __call__(self) -> None:
         steps = self.trainer.updates_this_generation if self.trainer is not None else 0
