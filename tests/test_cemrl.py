@@ -12,8 +12,8 @@ from torchrl_sc import (
     TD3Agent,
     make_cemrl_trainer,
 )
-from torchrl_sc.population import Population, make_actor
 from torchrl_sc.faults import TrainingDivergedError
+from torchrl_sc.population import Population, make_actor
 from torchrl_sc.trainers.cemrl import CEMRLActorHook
 
 
@@ -131,7 +131,6 @@ def test_batched_actor_steps_equal_one_actor_at_a_time():
     assert all(v.grad is None for v in agent.loss.qvalue_network_params.values(True, True))  # critic not trained
 
 
-
 def test_a_diverged_actor_phase_raises_and_leaves_the_population_alone():
     """A NaN in the critic's output makes the gradient actors' steps NaN: the hook raises
     TrainingDivergedError (the trainer's 'diverged' status) before writing them back."""
@@ -146,10 +145,13 @@ def test_a_diverged_actor_phase_raises_and_leaves_the_population_alone():
     with torch.no_grad():
         last = [v for v in agent.loss.qvalue_network_params[0].values(True, True)][-1]
         last.fill_(float("nan"))
-    with pytest.raises(TrainingDivergedError, match=r"CEM-RL actor loss is NaN at actor step 6: gradient actor\(s\) \[0, 1\]"):
+    with pytest.raises(
+        TrainingDivergedError, match=r"CEM-RL actor loss is NaN at actor step 6: gradient actor\(s\) \[0, 1\]"
+    ):
         hook.train_actors(3)
     assert (pop.params == moved).all()  # not written back
     assert hook.actor_steps == 3
+
 
 # few updates per frame keep these end-to-end runs short: a good Hopper generation is long
 TINY = dict(
