@@ -232,7 +232,10 @@ def test_status_view_reads_the_folders(finished_sweep, capsys):
     sweep_dir, rc, _ = finished_sweep
     assert rc == 0
     assert main(["sweep", "status", str(sweep_dir)]) == 0
-    lines = capsys.readouterr().out.splitlines()
+    first = capsys.readouterr().out
+    assert main(["sweep", "status", f"sweep_dir={sweep_dir}"]) == 0  # the sweep command's own spelling
+    assert capsys.readouterr().out == first
+    lines = first.splitlines()
     assert lines[0].split()[:2] == ["run", "status"] and lines[-1] == "4 runs: 4 completed"
     row = next(line for line in lines if line.startswith("Hopper-v5__serl-g__1 "))
     summary = _summary(sweep_dir / "Hopper-v5__serl-g__1")

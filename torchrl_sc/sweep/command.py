@@ -25,7 +25,7 @@ def sweep_help() -> str:
     return "\n".join(
         [
             "usage: torchrl-sc sweep [experiment=NAME] [sweep_dir=DIR] [workers=N] [backend=local|ray] key=a,b ...",
-            "       torchrl-sc sweep status SWEEP_DIR      (the progress table, from the files; runs nothing)",
+            "       torchrl-sc sweep status SWEEP_DIR      (or sweep_dir=SWEEP_DIR: the progress table, from the files; runs nothing)",
             "",
             "Every train option is accepted (torchrl-sc --help); a comma list is a grid axis. One run",
             "folder per combination, SWEEP_DIR/{env}__{algo}__{seed}[__key=value ...]. Running the same",
@@ -86,7 +86,8 @@ def sweep_command(args: list[str]) -> int:
         if args and args[0] == "status":
             if len(args) != 2:
                 raise ConfigError("status: give torchrl-sc sweep status SWEEP_DIR")
-            print("\n".join(sweep_status(args[1])))
+            target = args[1]  # sweep_dir=SWEEP_DIR as well: how the sweep itself was started
+            print("\n".join(sweep_status(target.split("=", 1)[1] if target.startswith("sweep_dir=") else target)))
             return 0
         plan = parse_sweep_args(args)
         check_same_sweep(plan)
