@@ -17,6 +17,7 @@ import pytest
 pytest.importorskip("rliable")
 pytest.importorskip("matplotlib")
 
+from torchrl_sc.provenance import source_commit
 from torchrl_sc.report import report_command, stats, write_report
 from torchrl_sc.report.accounting import erl_flops, paper_flops, surrogate_counts
 from torchrl_sc.report.paper import TABLE6
@@ -179,8 +180,9 @@ def test_synthetic_sweep_gives_the_known_frames_to_target(synthetic_sweep, tmp_p
         ("serl-i", [0, 1, 2]),
     ]
     assert groups[1].runs[1].status == "running" and groups[1].runs[1].frames == 200_000
-    path = write_report(synthetic_sweep, tmp_path / "out", reps=200, points=20)
+    path = write_report(synthetic_sweep, tmp_path / "out", reps=200, points=20, commit="abc1234")
     text = path.read_text()
+    assert "- code commit(s): `abc1234` (given with `commit=`, not recorded by the runs)" in text
     section = "## Frames to reach a score"
     serl_i = _table_row(text, section, "serl-i")
     assert serl_i[2] == "**0.250**" and serl_i[3] == "0.250, 0.250, n.r. (0)" and serl_i[4] == "0.786"
@@ -294,7 +296,11 @@ def test_end_to_end_report_on_real_runs(real_sweep, tmp_path, capsys):
     ):
         assert section in text, section
     assert "- runs: 6 in 3 groups; 5 finished, 1 unfinished" in text
-    assert "`abc1234` (given with `commit=`" in text
+    # the runs recorded their commit (sessions.json): commit= is not needed, not used
+    recorded = source_commit()
+    if recorded is not None:
+        assert f"- code commit(s): `{recorded}`\n" in text
+    assert "abc1234" not in text
     assert "1 of 2 unfinished" in text and "not reached by" in text
     images = re.findall(r"!\[[^\]]*\]\((figures/[^)]+\.png)\)", text)
     assert len(images) == 5 and len(set(images)) == 5
@@ -304,6 +310,8 @@ def test_end_to_end_report_on_real_runs(real_sweep, tmp_path, capsys):
         img = imread(out / rel)
         assert img.shape[0] > 300 and img.shape[1] > 800, rel
         assert float(np.std(img[..., :3])) > 0.05, f"{rel} looks blank"  # drawn on, not a flat colour
+    # Fig. 8's three rate panels and the RL actor's test return beside them: 17 in at 110 dpi
+    assert imread(out / "figures/rl_rates_Hopper-v5.png").shape[1] > 1800
     # the counted FLOPs of a real run: frames x A_f + updates x b (2 A_f + 3 C_f + C_b + A_b) + surrogate
     row = _table_row(text, "FLOPs these runs spent", "Hopper-v5")  # first row: erl
     assert row[1] == "erl" and row[9] == "0.000e+00" and not math.isnan(float(row[11]))

@@ -157,18 +157,26 @@ def rl_rates_figure(
     rates: Mapping[str, Mapping[str, Band]],
     colour: Mapping[str, Any],
     *,
+    returns: Mapping[str, Band] | None = None,
     unfinished: Sequence[str] = (),
 ) -> Path:
     """Fig. 8 analogue: accumulated rates of the synchronised RL actor being an elite,
-    selected or discarded by the GA, vs frames."""
-    fig = Figure(figsize=(13, 4.2), layout="constrained")
-    axes = fig.subplots(1, 3, sharey=True)
+    selected or discarded by the GA, vs frames; with ``returns``, a fourth panel of the RL
+    actor's own test return (what the GA was offered)."""
+    fig = Figure(figsize=(17 if returns else 13, 4.2), layout="constrained")
+    axes = fig.subplots(1, 4 if returns else 3)
     for ax, role in zip(axes, ("elite", "selected", "discarded")):
         _band_axes(ax, {label: r[role] for label, r in rates.items()}, colour, seeds=False, unfinished=unfinished)
         ax.set_title(f"RL actor {role}", fontsize=10)
         ax.set_ylim(-0.03, 1.03)
+        if ax is not axes[0]:
+            ax.tick_params(labelleft=False)
     axes[0].set_ylabel("accumulated rate")
     _legend(axes[0], fontsize=8, loc="upper right")
+    if returns:
+        _band_axes(axes[3], returns, colour, unfinished=unfinished)
+        axes[3].set_title("RL actor test return (its test episodes each generation)", fontsize=10)
+        axes[3].set_ylabel("return")
     fig.suptitle(f"{env}: how the GA ranked the synchronised RL actor (Fig. 8; mean over seeds)", fontsize=11)
     return _save(fig, path)
 

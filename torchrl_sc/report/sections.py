@@ -239,8 +239,9 @@ def _sc_section(env: str, groups: list[Group], figs: Path, colour: dict, *, poin
             }
             for g in rl
         }
+        returns = {g.label: analysis.score_band(g, "rl_return", **kw) for g in rl}
         name = f"rl_rates_{_slug(env)}.png"
-        figures.rl_rates_figure(figs / name, env, rates, colour, unfinished=unfinished)
+        figures.rl_rates_figure(figs / name, env, rates, colour, returns=returns, unfinished=unfinished)
         out.append(f"![{env} RL actor rates](figures/{name})")
     return "\n\n".join(out)
 
