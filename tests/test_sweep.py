@@ -92,6 +92,10 @@ def test_experiments_are_the_papers_grids(tmp_path, capsys):
         "scemrl-g",
         "scemrl-i",
     }
+    k = parse_sweep_args(["experiment=k-sweep", "seeds=1", where])
+    assert len(k.runs) == 2 * 2 * 4  # envs x algos x k
+    assert sorted({int(r.options["sc.k"]) for r in k.runs}) == [5000, 10000, 25000, 50000]
+    assert k.configs["Walker2d-v5__serl-i__0__sc.k=5000"]["sc"]["k"] == 5000
     x = parse_sweep_args(["experiment=x-sweep", "sc.x=0.2,0.8", "seeds=1", where])  # the command line wins
     assert sorted({r.options["sc.x"] for r in x.runs}) == ["0.2", "0.8"]
     assert main(["sweep", "experiment=list"]) == 0
@@ -100,6 +104,7 @@ def test_experiments_are_the_papers_grids(tmp_path, capsys):
         "paper-main",
         "x-sweep",
         "alpha-sigma",
+        "k-sweep",
         "elite-protection",
         "pderl",
         "cemrl",

@@ -74,6 +74,12 @@ EXPERIMENTS: dict[str, Experiment] = {
             ),
         ),
         Experiment(
+            "k-sweep",
+            "SERL-G (x = 0.6) and SERL-I (alpha = 1.0) with k = 5,000 .. 50,000 on Hopper and Walker2d",
+            "Fig. 6, second row; the k values are ours (the text gives only k <= 50,000)",
+            (_block(env=_NOISY, algo=("serl-g", "serl-i"), sc__k=("5000", "10000", "25000", "50000")),),
+        ),
+        Experiment(
             "elite-protection",
             "SERL-G and SERL-I with and without elite protection on Hopper and Walker2d",
             "Fig. 7 (x = 0.6, alpha = 1.0, k = 50,000)",
