@@ -1,4 +1,4 @@
-"""Cost of the NaN-loss check (:class:`torchrl_sc.faults.LossCheckHook`) on one
+"""Cost of the NaN-loss check (:class:`torchrl_sc.trainers.hooks.LossCheckHook`) on one
 generation of DDPG updates: ``trainer.optim_steps`` of ``--updates`` updates with the hook
 registered and with it removed, alternated ``--repeats`` times; and the hook call alone.
 
@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from _helpers import replay_batch
 
 from torchrl_sc import make_ddpg_trainer
-from torchrl_sc.faults import LossCheckHook
+from torchrl_sc.trainers.hooks import LossCheckHook
 
 
 def main() -> None:

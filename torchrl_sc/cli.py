@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from torchrl_sc.configs.options import EVAL_OPTIONS
 from torchrl_sc.configs.overrides import parse_overrides
 from torchrl_sc.configs.train import ALGOS, ConfigError, TrainConfig, _check_log_dir
 from torchrl_sc.faults import TrainingFault, one_line
@@ -59,7 +60,7 @@ def _help() -> str:
         "             instead of {log_dir}/{env}__{algo}__{seed}__{time}.",
         "  eval       eval RUN_DIR [key=value ...]: test a saved actor of a run folder (its",
         "             champion.pt + champion.json ...), print mean +- std, write RUN_DIR/eval.json:",
-        *[f"               {key}=  {text}" for key, text in _eval_options().items()],
+        *[f"               {key}=  {text}" for key, text in EVAL_OPTIONS.items()],
         "  sweep      sweep [experiment=NAME] [workers=N] [backend=local|ray] key=a,b ...: a grid of",
         "             runs (every comma list is an axis), one folder each, resumable by running it",
         "             again; sweep status SWEEP_DIR prints its progress (torchrl-sc sweep --help).",
@@ -81,12 +82,6 @@ def _help() -> str:
         "example: torchrl-sc train algo=erl env=Hopper-v5 frames=100000 seed=1",
     ]
     return "\n".join(lines)
-
-
-def _eval_options() -> dict[str, str]:
-    from torchrl_sc.evaluate import EVAL_OPTIONS
-
-    return EVAL_OPTIONS
 
 
 def eval_command(args: list[str]) -> int:
@@ -161,9 +156,11 @@ def error_exit(err: BaseException) -> tuple[int, str] | None:
         >>> error_exit(KeyError("x")) is None
         True
     """
+    if isinstance(err, ConfigError):  # before any import: bad input answers at once
+        return 2, f"error: {one_line(err, 2000)}"
     from torchrl_sc.checkpoint import CheckpointError
 
-    if isinstance(err, (ConfigError, CheckpointError)):
+    if isinstance(err, CheckpointError):
         return 2, f"error: {one_line(err, 2000)}"
     if isinstance(err, TrainingFault):
         return 1, f"error: {one_line(err, 2000)}"

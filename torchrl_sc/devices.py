@@ -19,10 +19,9 @@ from collections.abc import Sequence
 
 import torch
 
-__all__ = ["DEVICE_CHOICES", "rand", "randint", "randn", "randperm", "resolve_device"]
+from torchrl_sc.configs.options import DEVICE_CHOICES
 
-#: what the ``device`` option accepts (``cuda:N``: the N-th GPU)
-DEVICE_CHOICES = "cpu, cuda, cuda:N or auto"
+__all__ = ["DEVICE_CHOICES", "rand", "randint", "randn", "randperm", "resolve_device"]
 
 _PATTERN = re.compile(r"^(cpu|cuda|auto|cuda:\d+)$")
 

@@ -25,18 +25,10 @@ from typing import Any
 import torch
 
 from torchrl_sc.configs import checks
+from torchrl_sc.configs.options import EVAL_OPTIONS
 from torchrl_sc.export import MODEL_FILES, ModelFileError, _atomic_write, load_actor, load_spec
 
 __all__ = ["EvalError", "VideoUnavailable", "evaluate_run", "format_result", "parse_eval_args", "video_backend"]
-
-EVAL_OPTIONS = {
-    "episodes": "test episodes, an integer >= 1 (default 10)",
-    "seed": "seed of the episode seeds, an integer >= 0 (default 0)",
-    "actor": "champion, rl (the RL actor) or mean (the CEM mean) (default champion)",
-    "video": "true: also record one episode to RUN_DIR/videos/ (default false)",
-    "video_steps": "at most this many steps in the video, an integer >= 1 (default: the env's episode limit)",
-    "device": "where the actor runs, e.g. cpu or cuda (default cpu; the envs run on the CPU)",
-}
 
 
 class EvalError(ValueError):

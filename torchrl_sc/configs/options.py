@@ -15,6 +15,8 @@ from torchrl_sc.configs.presets import CEMRL, TABLE2
 
 __all__ = [
     "ALGOS",
+    "DEVICE_CHOICES",
+    "EVAL_OPTIONS",
     "FAMILY",
     "NESTED",
     "CEMConfig",
@@ -23,6 +25,19 @@ __all__ = [
     "SCConfig",
     "TD3Config",
 ]
+
+#: the options of ``torchrl-sc eval RUN_DIR`` (:func:`torchrl_sc.evaluate.evaluate_run`)
+EVAL_OPTIONS = {
+    "episodes": "test episodes, an integer >= 1 (default 10)",
+    "seed": "seed of the episode seeds, an integer >= 0 (default 0)",
+    "actor": "champion, rl (the RL actor) or mean (the CEM mean) (default champion)",
+    "video": "true: also record one episode to RUN_DIR/videos/ (default false)",
+    "video_steps": "at most this many steps in the video, an integer >= 1 (default: the env's episode limit)",
+    "device": "where the actor runs, e.g. cpu or cuda (default cpu; the envs run on the CPU)",
+}
+
+#: what the ``device`` option accepts (``cuda:N``: the N-th GPU)
+DEVICE_CHOICES = "cpu, cuda, cuda:N or auto"
 
 ALGOS: dict[str, str] = {
     "serl-i": "SERL-I: ERL + individual-based control, Alg. 3 (Wang et al., 2022)",

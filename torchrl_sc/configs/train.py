@@ -15,13 +15,12 @@ import difflib
 import os
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
-
-import torch
+from typing import TYPE_CHECKING, Any
 
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.options import (
     ALGOS,
+    DEVICE_CHOICES,
     FAMILY,
     FAMILY_DEFAULTS,
     NESTED,
@@ -33,7 +32,9 @@ from torchrl_sc.configs.options import (
     _f,
 )
 from torchrl_sc.configs.presets import SUPPORTED_ENVS, TABLE2, env_preset
-from torchrl_sc.devices import DEVICE_CHOICES, resolve_device
+
+if TYPE_CHECKING:
+    import torch
 
 __all__ = [
     "ALGOS",
@@ -197,6 +198,8 @@ class TrainConfig:
         need("threads")
         if not isinstance(self.device, str):
             raise ConfigError(f"device: must be {DEVICE_CHOICES}, got {self.device!r}")
+        from torchrl_sc.devices import resolve_device  # torch: only once a config is checked for a run
+
         try:
             resolve_device(self.device)
         except ValueError as err:
@@ -244,6 +247,8 @@ class TrainConfig:
     def torch_device(self) -> torch.device:
         """:attr:`device` as a :class:`torch.device` (``auto`` resolved:
         :func:`~torchrl_sc.devices.resolve_device`)."""
+        from torchrl_sc.devices import resolve_device
+
         return resolve_device(self.device)
 
     def resolved(self) -> TrainConfig:
@@ -261,6 +266,8 @@ class TrainConfig:
             parents=self.cem.parents if self.cem.parents is not None else self.pop_size // 2,
             grad_actors=self.cem.grad_actors if self.cem.grad_actors is not None else self.pop_size // 2,
         )
+        from torchrl_sc.devices import resolve_device
+
         return dataclasses.replace(
             self,
             device=str(resolve_device(self.device)),

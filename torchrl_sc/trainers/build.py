@@ -31,13 +31,12 @@ from torchrl_sc.envs.batched import check_env_id
 from torchrl_sc.evolution.cem import SepCEM
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm
 from torchrl_sc.evolution.pderl import PDERLGeneticAlgorithm
-from torchrl_sc.faults import LossCheckHook
 from torchrl_sc.population import GeneticMemory, Population, make_actor
 from torchrl_sc.trainers.cemrl import CEMRLActorHook, CEMRLCriticStepper
 from torchrl_sc.trainers.checkpointing import CheckpointHook
 from torchrl_sc.trainers.collector import GenerationCollector
 from torchrl_sc.trainers.export import export_models
-from torchrl_sc.trainers.hooks import EvolutionHook, RLSyncHook
+from torchrl_sc.trainers.hooks import EvolutionHook, LossCheckHook, RLSyncHook
 from torchrl_sc.trainers.hybrid import HybridTrainer, PrefetchReplayBufferTrainer
 from torchrl_sc.trainers.pderl import GeneticMemoryHook
 from torchrl_sc.trainers.reporting import GenerationLogHook, TestEpisodesHook

@@ -1,4 +1,5 @@
-"""The hooks that make a TorchRL trainer a hybrid: the evolution step and the RL sync.
+"""The hooks that make a TorchRL trainer a hybrid: the evolution step and the RL sync, and
+the once-per-generation check that stops a diverged RL agent (:class:`LossCheckHook`).
 
 Both work on the library's :class:`~torchrl_sc.trainers.hybrid.HybridTrainer` and on a
 user's plain :class:`torchrl.trainers.Trainer` with TorchRL's own collector running the RL
@@ -22,11 +23,12 @@ from torchrl.trainers import ReplayBufferTrainer, Trainer, TrainerHookBase
 from torchrl_sc.collectors.population import PopulationCollector
 from torchrl_sc.configs import checks
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, rl_sync_slot
+from torchrl_sc.faults import TrainingDivergedError
 from torchrl_sc.population import Population
 from torchrl_sc.registry import attach, attached, population_evaluation
 from torchrl_sc.trainers.state import GenerationState, PopulationEvaluation
 
-__all__ = ["EvolutionHook", "RLSyncHook"]
+__all__ = ["EvolutionHook", "LossCheckHook", "RLSyncHook"]
 
 
 def _registered_replay_extend(trainer: Trainer) -> bool:
@@ -269,3 +271,67 @@ class RLSyncHook(TrainerHookBase):
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         self.num_syncs = int(state_dict["num_syncs"])
         self.updates_seen = int(state_dict.get("updates_seen", 0))
+
+
+class LossCheckHook(TrainerHookBase):
+    """``post_optim_complete_log``: raise :class:`TrainingDivergedError` when this
+    generation's RL losses are not finite.
+
+    TorchRL's ``Trainer.optim_steps`` already keeps the running mean of every loss the
+    stepper returns over the generation's updates (``average_losses``); a NaN or ``inf``
+    in any update stays in that mean. The hook reads it once per generation, after the
+    last update and before the ``post_steps`` hooks (the RL sync), with one
+    ``torch.isfinite`` over all losses: a single device-to-host read per generation, none
+    per update.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> hook = LossCheckHook()
+        >>> hook(10, TensorDict(loss_value=torch.tensor(0.5), batch_size=[])) is None
+        True
+        >>> hook(20, TensorDict(loss_value=torch.tensor(float("nan")), batch_size=[]))
+        Traceback (most recent call last):
+        ...
+        torchrl_sc.faults.TrainingDivergedError: RL loss is NaN at update 20: loss_value is not finite in updates 11-20 (the mean over the generation's updates); the RL agent diverged (try a lower actor_lr / critic_lr, or check the env's rewards and observations)
+    """
+
+    def __init__(self) -> None:
+        self.last_update = 0  # optim count at the previous check
+        self.checks = 0
+
+    def __call__(self, optim_steps: int, average_losses: TensorDictBase | None) -> None:
+        first, self.last_update = self.last_update + 1, int(optim_steps)
+        if average_losses is None:
+            return None
+        values = [v for v in average_losses.values(True, True) if v.is_floating_point()]
+        self.checks += 1
+        if not values:
+            return None
+        if bool(torch.isfinite(torch.stack([v.detach().float().sum() for v in values])).all()):
+            return None
+        bad = [
+            k
+            for k, v in average_losses.items(True, True)
+            if v.is_floating_point() and not bool(torch.isfinite(v).all())
+        ]
+        kind = "NaN" if any(bool(torch.isnan(average_losses.get(k)).any()) for k in bad) else "infinite"
+        bad = [".".join(k) if isinstance(k, tuple) else k for k in bad]
+        names = ", ".join(bad)
+        raise TrainingDivergedError(
+            f"RL loss is {kind} at update {optim_steps}: {names} {'is' if len(bad) == 1 else 'are'} not finite in "
+            f"updates {first}-{optim_steps} (the mean over the generation's updates); the RL agent diverged "
+            "(try a lower actor_lr / critic_lr, or check the env's rewards and observations)",
+            update=int(optim_steps),
+            losses=bad,
+        )
+
+    def register(self, trainer: Any, name: str = "loss_check") -> None:
+        trainer.register_op("post_optim_complete_log", self)
+        trainer.register_module(name, self)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"last_update": self.last_update, "checks": self.checks}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.last_update = int(state_dict["last_update"])
+        self.checks = int(state_dict["checks"])

@@ -1,0 +1,60 @@
+"""The package's public names load on first use (PEP 562), and the command line's light
+paths (``--help``, ``sweep --help``, ``sweep experiment=list``, ``sweep status``, bad input)
+answer without importing torch."""
+
+from __future__ import annotations
+
+import ast
+import importlib
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import torchrl_sc
+
+
+def _type_checking_imports() -> dict[str, tuple[str, ...]]:
+    tree = ast.parse(Path(torchrl_sc.__file__).read_text())
+    (block,) = [n for n in tree.body if isinstance(n, ast.If) and ast.unparse(n.test) == "TYPE_CHECKING"]
+    return {n.module: tuple(a.name for a in n.names) for n in block.body if isinstance(n, ast.ImportFrom)}
+
+
+def test_the_lazy_table_matches_the_static_imports_and_all():
+    assert _type_checking_imports() == torchrl_sc._EXPORTS
+    names = [n for names in torchrl_sc._EXPORTS.values() for n in names]
+    assert len(names) == len(set(names)) and sorted(names) == sorted(torchrl_sc.__all__)
+
+
+@pytest.mark.parametrize("name", sorted(torchrl_sc.__all__))
+def test_every_public_name_is_its_modules_object(name):
+    module = importlib.import_module(torchrl_sc._ORIGIN[name])
+    assert getattr(torchrl_sc, name) is getattr(module, name)
+    assert name in dir(torchrl_sc)
+
+
+def test_unknown_names_and_subpackages():
+    with pytest.raises(AttributeError, match="module 'torchrl_sc' has no attribute 'no_such_name'"):
+        torchrl_sc.no_such_name  # noqa: B018
+    assert torchrl_sc.sweep is importlib.import_module("torchrl_sc.sweep")  # a subpackage, on first use
+
+
+def test_the_light_command_paths_do_not_import_torch(tmp_path):
+    sweep = tmp_path / "sweep"
+    (sweep / "Hopper-v5__erl__0").mkdir(parents=True)
+    (sweep / "sweep.json").write_text(json.dumps({"runs": {"Hopper-v5__erl__0": {"options": ["frames=1000"]}}}))
+    script = f"""
+import contextlib, io, sys
+from torchrl_sc.cli import main
+codes = []
+with contextlib.redirect_stdout(io.StringIO()) as out, contextlib.redirect_stderr(io.StringIO()) as err:
+    for argv in (["--help"], ["sweep", "--help"], ["sweep", "experiment=list"], ["sweep", "status", {str(sweep)!r}],
+                 ["sweep", "status", "sweep_dir=/no/such/sweep"], ["sweep", "workers=two"]):
+        codes.append(main(argv))
+heavy = [m for m in ("torch", "tensordict", "torchrl", "gymnasium", "mujoco") if m in sys.modules]
+print(codes, heavy, "Hopper-v5__erl__0  pending" in out.getvalue(), err.getvalue().count("error:"))
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=True)
+    assert done.stdout.split("\n")[0] == "[0, 0, 0, 0, 2, 2] [] True 2", done.stdout + done.stderr
