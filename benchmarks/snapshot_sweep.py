@@ -1,0 +1,77 @@
+"""Copy a sweep folder's small outputs into a results folder and write its report there.
+
+What is copied: ``sweep.json`` and, per run folder, ``config.json``, ``progress.csv``,
+``summary.json``, ``timing.json``, ``sessions.json``, the exported actors' specs
+(``champion.json``, ``rl_actor.json``, ``cem_mean.json``) and the ``scalars/`` CSVs; never
+checkpoints, weights (``*.pt``), replay buffers, logs or videos. Files the run no longer has
+are removed from the copy, so a snapshot is always one moment of the sweep. Then
+``torchrl-sc report DST`` writes ``DST/report.md`` and ``DST/figures/``.
+
+Usage::
+
+    python benchmarks/snapshot_sweep.py runs/hopper-1m benchmarks/results/paper/hopper-1m
+
+Run it with the working directory outside the repository if mujoco is imported (it writes
+``MUJOCO_LOG.TXT`` into the working directory); the report itself does not step envs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+from pathlib import Path
+
+RUN_FILES = (
+    "config.json",
+    "progress.csv",
+    "summary.json",
+    "timing.json",
+    "sessions.json",
+    "champion.json",
+    "rl_actor.json",
+    "cem_mean.json",
+)
+
+
+def snapshot(src: Path, dst: Path) -> list[Path]:
+    """Copy the small outputs of the sweep folder ``src`` into ``dst``; returns the run folders copied."""
+    if not (src / "sweep.json").is_file():
+        raise SystemExit(f"error: src: {src} has no sweep.json (not a sweep folder)")
+    dst.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(src / "sweep.json", dst / "sweep.json")
+    runs = sorted(p for p in src.iterdir() if p.is_dir() and (p / "config.json").is_file())
+    for run in runs:
+        out = dst / run.name
+        out.mkdir(exist_ok=True)
+        for name in RUN_FILES:
+            if (run / name).is_file():
+                shutil.copy2(run / name, out / name)
+            elif (out / name).exists():
+                (out / name).unlink()
+        if (out / "scalars").exists():
+            shutil.rmtree(out / "scalars")
+        for csv in sorted((run / "scalars").glob("**/*.csv")):
+            target = out / csv.relative_to(run)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(csv, target)
+    return runs
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("src", type=Path, help="the sweep folder (with sweep.json)")
+    parser.add_argument("dst", type=Path, help="the results folder to copy into")
+    parser.add_argument("--no-report", action="store_true", help="copy only")
+    args = parser.parse_args(argv)
+    runs = snapshot(args.src.absolute(), args.dst.absolute())
+    print(f"copied {len(runs)} run folders into {args.dst}")
+    if args.no_report:
+        return 0
+    from torchrl_sc.report import report_command
+
+    return report_command([str(args.dst.absolute())])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
