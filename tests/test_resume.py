@@ -119,6 +119,7 @@ def test_killed_and_resumed_run_ends_bit_identical(tmp_path, monkeypatch, algo, 
     assert [s["frames"] for s in sessions] == [0, saved["frames"]] and saved["frames"] > 0
     assert {s["commit"] for s in sessions} == {source_commit()} == {summary_resumed["commit"]}
     assert len(json.loads((run_alone / "sessions.json").read_text())) == 1
+    assert not (run_dir / "videos").exists() and not (run_dir / "texts").exists()  # the logger's empty folders
     a, b = _final_state(run_alone, alone.resolved()), _final_state(run_dir, killed.resolved())
     assert a.keys() == b.keys() and len(a) > 0
     for key in a:
