@@ -312,6 +312,14 @@ def test_end_to_end_report_on_real_runs(real_sweep, tmp_path, capsys):
         assert float(np.std(img[..., :3])) > 0.05, f"{rel} looks blank"  # drawn on, not a flat colour
     # Fig. 8's three rate panels and the RL actor's test return beside them: 17 in at 110 dpi
     assert imread(out / "figures/rl_rates_Hopper-v5.png").shape[1] > 1800
+    # IC's kept candidates: the mean over its runs of each run's last-quarter mean, by hand
+    per_run = []
+    for run in sorted((real_sweep / "serl-i").iterdir()):
+        with open(run / "scalars" / "sc" / "kept_candidates.csv") as f:
+            values = [float(row[1]) for row in csv.reader(f)]
+        per_run.append(sum(values[len(values) * 3 // 4 :]) / len(values[len(values) * 3 // 4 :]))
+    sc_rows = {g: _table_row(text, "## SC diagnostics", g) for g in ("serl-g", "serl-i")}
+    assert sc_rows["serl-i"][-1] == f"{sum(per_run) / len(per_run):.1f}" and sc_rows["serl-g"][-1] == "n/a"
     # the counted FLOPs of a real run: frames x A_f + updates x b (2 A_f + 3 C_f + C_b + A_b) + surrogate
     row = _table_row(text, "FLOPs these runs spent", "Hopper-v5")  # first row: erl
     assert row[1] == "erl" and row[9] == "0.000e+00" and not math.isnan(float(row[11]))

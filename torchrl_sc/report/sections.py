@@ -203,6 +203,8 @@ def _sc_section(env: str, groups: list[Group], figs: Path, colour: dict, *, poin
         for g in sc:
             rho = [r.scalar("sc/spearman")[1] for r in g.runs]
             late = [float(np.nanmean(v[len(v) * 3 // 4 :])) for v in rho if v.size]
+            kept = [r.scalar("sc/kept_candidates")[1] for r in g.runs]
+            kept_late = [float(np.mean(v[len(v) * 3 // 4 :])) for v in kept if v.size]
             last = lambda name: [float(r.scalar(name)[1][-1]) for r in g.runs if r.scalar(name)[1].size]  # noqa: B023
             rows.append(
                 [
@@ -214,6 +216,7 @@ def _sc_section(env: str, groups: list[Group], figs: Path, colour: dict, *, poin
                         float(np.mean(last("sc/real_frames_saved"))) if last("sc/real_frames_saved") else None, ",.0f"
                     ),
                     _num(float(np.mean(last("sc/fallback"))) if last("sc/fallback") else None, ".0f"),
+                    _num(float(np.mean(kept_late)) if kept_late else None, ".1f"),
                 ]
             )
         out += [
@@ -225,6 +228,7 @@ def _sc_section(env: str, groups: list[Group], figs: Path, colour: dict, *, poin
                     "surrogate share (end)",
                     "real frames saved (GC estimate)",
                     "fallbacks",
+                    "IC: candidates kept per generation, last quarter",
                 ],
                 rows,
             ),
