@@ -21,6 +21,7 @@ mid-write included, leaves the previous complete checkpoint.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -236,6 +237,13 @@ class ResumableCSVLogger(CSVLogger):
         ...     open(f"{tmp}/run/scalars/r.csv").read()
         '1,1.0\\n'
     """
+
+    def _create_experiment(self) -> Any:
+        experiment = super()._create_experiment()
+        for name in ("videos", "texts"):  # made empty up front; add_video / add_text make them when used
+            with contextlib.suppress(OSError):  # rmdir: only when empty
+                (Path(experiment.log_dir) / name).rmdir()
+        return experiment
 
     def _checkpoint_state(self) -> dict[str, Any]:
         sizes = {}

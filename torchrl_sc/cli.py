@@ -14,7 +14,6 @@ SWEEP_DIR`` reports on one (:mod:`torchrl_sc.report`).
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import difflib
 import json
@@ -306,9 +305,6 @@ def train(
     if trainer.checkpointer is not None and trainer.checkpointer.last_path is not None:
         summary["checkpoint"] = str(trainer.checkpointer.last_path.relative_to(run_dir))
     write_summary(run_dir, summary)  # the checkpoint is the last good one: no new one after a fault
-    for name in ("videos", "texts"):  # TorchRL's CSVLogger makes both; a run writes neither
-        with contextlib.suppress(OSError):  # rmdir: only when empty (eval video=true fills videos/)
-            (run_dir / name).rmdir()
     if error is not None:
         raise fault
     summary["run_dir"] = str(run_dir)

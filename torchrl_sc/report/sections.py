@@ -188,6 +188,12 @@ def _final_section(env: str, groups: list[Group], figs: Path, colour: dict, *, r
     return f"### {env}\n\n" + table(header, body) + f"\n\n![{env} final scores](figures/{name})"
 
 
+def _last_quarter_means(group: Group, scalar: str) -> list[float]:
+    """Per run of ``group`` that logged ``scalar``: the mean over the last quarter of its logs."""
+    series = [r.scalar(scalar)[1] for r in group.runs]
+    return [float(np.nanmean(v[len(v) * 3 // 4 :])) for v in series if v.size]
+
+
 def _sc_section(env: str, groups: list[Group], figs: Path, colour: dict, *, points: int, reps: int, seed: int) -> str:
     kw = {"points": points, "reps": reps, "seed": seed}
     sc = [g for g in groups if g.algo in _SC]
@@ -201,10 +207,7 @@ def _sc_section(env: str, groups: list[Group], figs: Path, colour: dict, *, poin
         figures.sc_figure(figs / name, env, spearman, share, colour, unfinished=unfinished)
         rows = []
         for g in sc:
-            rho = [r.scalar("sc/spearman")[1] for r in g.runs]
-            late = [float(np.nanmean(v[len(v) * 3 // 4 :])) for v in rho if v.size]
-            kept = [r.scalar("sc/kept_candidates")[1] for r in g.runs]
-            kept_late = [float(np.mean(v[len(v) * 3 // 4 :])) for v in kept if v.size]
+            late, kept_late = (_last_quarter_means(g, name) for name in ("sc/spearman", "sc/kept_candidates"))
             last = lambda name: [float(r.scalar(name)[1][-1]) for r in g.runs if r.scalar(name)[1].size]  # noqa: B023
             rows.append(
                 [

@@ -86,8 +86,8 @@ def sweep_command(args: list[str]) -> int:
         if args and args[0] == "status":
             if len(args) != 2:
                 raise ConfigError("status: give torchrl-sc sweep status SWEEP_DIR")
-            target = args[1]  # sweep_dir=SWEEP_DIR as well: how the sweep itself was started
-            print("\n".join(sweep_status(target.split("=", 1)[1] if target.startswith("sweep_dir=") else target)))
+            # sweep_dir=SWEEP_DIR as well: how the sweep itself was started
+            print("\n".join(sweep_status(args[1].removeprefix("sweep_dir="))))
             return 0
         plan = parse_sweep_args(args)
         check_same_sweep(plan)

@@ -148,7 +148,6 @@ class CEMRLActorHook(TrainerHookBase):
         params, leaves = stacked_params(self.population.params[idx])
         optim = make_adam(leaves, lr=self.agent.actor_lr)
         q = torch.full((), float("nan"))
-        q_sums = torch.zeros(g)  # per actor, over every step: a NaN / inf in any step stays in it
         for _ in range(steps):
             obs = self._sample_states(g * self.batch_size).reshape(g, self.batch_size, -1)
             action = self.population.apply(params, obs)
@@ -156,8 +155,9 @@ class CEMRLActorHook(TrainerHookBase):
             # -sum_i mean_b Q_1(s, pi_i(s)) through the first critic, held fixed
             q = self.agent.stepper.policy_backward(obs, action)
             optim.step()
-            q_sums += q.detach().reshape(g, -1).sum(1).to(q_sums.device)
-        self._check_finite(q_sums, leaves, steps)  # before the write-back: a diverged actor never enters the population
+        # once, after the last step: a NaN / inf in any step's gradient stays in Adam's state
+        # and the weights, so the last Q values and the weights show it (no per-step work)
+        self._check_finite(q.detach().reshape(g, -1).sum(1), leaves, steps)  # before the write-back
         last = float(-q.detach().mean())
         with torch.no_grad():
             self.population.params[idx] = params.detach()
@@ -167,11 +167,11 @@ class CEMRLActorHook(TrainerHookBase):
         self.actor_steps += steps
         return last
 
-    def _check_finite(self, q_sums: torch.Tensor, leaves: list[torch.Tensor], steps: int) -> None:
+    def _check_finite(self, q: torch.Tensor, leaves: list[torch.Tensor], steps: int) -> None:
         """Raise :class:`~torchrl_sc.faults.TrainingDivergedError` when an actor's Q values
         or its new parameters are not finite (one host read for the whole actor phase)."""
-        weights = torch.stack([leaf.detach().reshape(self.grad_actors, -1).sum(1).to(q_sums.device) for leaf in leaves])
-        finite = torch.isfinite(q_sums) & torch.isfinite(weights.sum(0))
+        weights = torch.stack([leaf.detach().reshape(self.grad_actors, -1).sum(1) for leaf in leaves])
+        finite = torch.isfinite(q.to(weights.device)) & torch.isfinite(weights.sum(0))
         if bool(finite.all()):
             return
         bad = [int(i) for i in torch.nonzero(~finite).flatten()]
