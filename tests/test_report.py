@@ -200,6 +200,31 @@ def test_synthetic_sweep_gives_the_known_frames_to_target(synthetic_sweep, tmp_p
     assert _table_row(text, "## Final scores", "serl-i")[1] == "2"  # the new seed has no score yet
 
 
+def test_every_panel_draws_each_seed_over_its_own_frames(tmp_path, monkeypatch):
+    """A seed that ran further than the others stays visible: the mean stops at the common
+    frames, the seed's faint line does not (SC and Fig. 8 panels as well as the curves)."""
+    from matplotlib.figure import Figure
+
+    from torchrl_sc.report import figures
+    from torchrl_sc.report.analysis import band
+
+    long, short = np.linspace(0, 900_000, 10), np.linspace(0, 300_000, 4)
+    b = band([(long, np.full(10, 0.5)), (short, np.full(4, 0.25))], points=10, reps=100)
+    drawn: list[Figure] = []
+    monkeypatch.setattr(figures, "_save", lambda fig, path: drawn.append(fig) or path)
+    colour = figures.colours(["serl-g"])
+    figures.sc_figure(tmp_path / "sc.png", "Hopper-v5", {"serl-g": b}, {"serl-g": b}, colour)
+    rates = {"serl-g": {role: b for role in ("elite", "selected", "discarded")}}
+    figures.rl_rates_figure(tmp_path / "rl.png", "Hopper-v5", rates, colour, returns={"serl-g": b})
+    axes = [ax for fig in drawn for ax in fig.axes]
+    assert len(axes) == 6
+    for ax in axes:
+        seeds = sorted(float(line.get_xdata()[-1]) for line in ax.get_lines() if line.get_alpha() == 0.25)
+        (mean,) = [line for line in ax.get_lines() if line.get_label().startswith("serl-g (n=2")]
+        assert seeds == [0.3, 0.9], ax.get_title()  # both seeds, each to its own last frame
+        assert float(mean.get_xdata()[-1]) == pytest.approx(0.3)  # the mean: the common frames only
+
+
 # ----------------------------------------------------------------------------- bad input
 
 

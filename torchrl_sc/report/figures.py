@@ -43,14 +43,15 @@ def _save(fig: Figure, path: Path) -> Path:
 
 
 def _band_axes(
-    ax: Any, bands: Mapping[str, Band], colour: Mapping[str, Any], *, seeds: bool = True, unfinished: Sequence[str] = ()
+    ax: Any, bands: Mapping[str, Band], colour: Mapping[str, Any], *, unfinished: Sequence[str] = ()
 ) -> None:
+    """Seed mean over the seeds' common frames with its band, and every seed faintly over
+    its own frames (so a seed that ran further than the others stays visible)."""
     for label, b in bands.items():
         c = colour[label]
-        if seeds:
-            for f, v in b.seeds:
-                if v.size:
-                    ax.plot(f / 1e6, v, color=c, alpha=0.25, lw=0.8)
+        for f, v in b.seeds:
+            if v.size:
+                ax.plot(f / 1e6, v, color=c, alpha=0.25, lw=0.8)
         n = len(b.seeds)
         tag = f"{label} (n={n}{', unfinished' if label in unfinished else ''})"
         if b.grid.size:
@@ -142,12 +143,12 @@ def sc_figure(
     a.set_ylim(-1.05, 1.05)
     a.set_ylabel("Spearman's rho (Eq. 6)")
     a.set_title("surrogate accuracy on what was evaluated for real (Fig. 3)", fontsize=10)
-    _band_axes(b, share, colour, seeds=False)
+    _band_axes(b, share, colour, unfinished=unfinished)
     b.set_ylim(-0.03, 1.03)
     b.set_ylabel("share of generations ranked by the surrogate")
     b.set_title("surrogate share (running, IC: always 0)", fontsize=10)
     _legend(a, fontsize=8, loc="lower right")
-    fig.suptitle(f"{env}: SC diagnostics (mean over seeds, 95% bootstrap band)", fontsize=11)
+    fig.suptitle(f"{env}: SC diagnostics (mean over seeds, 95% bootstrap band; thin: single seeds)", fontsize=11)
     return _save(fig, path)
 
 
@@ -166,7 +167,7 @@ def rl_rates_figure(
     fig = Figure(figsize=(17 if returns else 13, 4.2), layout="constrained")
     axes = fig.subplots(1, 4 if returns else 3)
     for ax, role in zip(axes, ("elite", "selected", "discarded")):
-        _band_axes(ax, {label: r[role] for label, r in rates.items()}, colour, seeds=False, unfinished=unfinished)
+        _band_axes(ax, {label: r[role] for label, r in rates.items()}, colour, unfinished=unfinished)
         ax.set_title(f"RL actor {role}", fontsize=10)
         ax.set_ylim(-0.03, 1.03)
         if ax is not axes[0]:
@@ -177,7 +178,9 @@ def rl_rates_figure(
         _band_axes(axes[3], returns, colour, unfinished=unfinished)
         axes[3].set_title("RL actor test return (its test episodes each generation)", fontsize=10)
         axes[3].set_ylabel("return")
-    fig.suptitle(f"{env}: how the GA ranked the synchronised RL actor (Fig. 8; mean over seeds)", fontsize=11)
+    fig.suptitle(
+        f"{env}: how the GA ranked the synchronised RL actor (Fig. 8; mean over seeds; thin: single seeds)", fontsize=11
+    )
     return _save(fig, path)
 
 
