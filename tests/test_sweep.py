@@ -231,6 +231,12 @@ def test_rerun_skips_completed_runs_and_refuses_another_grid(finished_sweep, cap
         assert "holds a run with seed=1" in capsys.readouterr().err
     finally:
         config_path.write_text(text)
+    # the same options in another order are the same grid; device=auto matches the device
+    # config.json records (the one it resolved to)
+    check_same_sweep(parse_sweep_args([f"sweep_dir={sweep_dir}", *SMALL[:5], *reversed(TINY)]))
+    check_run_folders(parse_sweep_args([f"sweep_dir={sweep_dir}", *SMALL, "device=auto"]))
+    with pytest.raises(ConfigError, match=r"holds a run with threads=1, this grid gives it threads=2"):
+        check_run_folders(parse_sweep_args([f"sweep_dir={sweep_dir}", *SMALL, "threads=2"]))
 
 
 def test_status_view_reads_the_folders(finished_sweep, capsys):
@@ -422,6 +428,63 @@ def test_train_run_dir_never_reuses_a_run_folder(tmp_path, capsys):
     assert main(["train", f"resume={used}", f"run_dir={tmp_path / 'b'}"]) == 2
     assert "resume: give resume=RUN_DIR alone" in capsys.readouterr().err
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+# ----------------------------------------------------------------------------- one process per run folder
+def _hold_lock(run_dir: Path) -> subprocess.Popen:
+    """Another process holding the run folder's lock, as a live ``train`` there does (an
+    earlier sweep's child that outlived its driver)."""
+    code = (
+        "import sys\nfrom torchrl_sc.runfolder import hold_run_lock\n"
+        "with hold_run_lock(sys.argv[1], 'run_dir'):\n    print('held', flush=True)\n    sys.stdin.read()\n"
+    )
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, str(run_dir)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env
+    )
+    assert proc.stdout.readline().strip() == "held"
+    return proc
+
+
+def test_a_run_folder_is_trained_by_one_process_at_a_time(finished_sweep, tmp_path, capsys):
+    from torchrl_sc.runfolder import run_lock_holder
+
+    sweep_dir = tmp_path / "s"
+    fresh = sweep_dir / "Hopper-v5__erl__0"
+    fresh.mkdir(parents=True)
+    (fresh / "train.log").write_text("an earlier sweep's child, still running, writes here\n")
+    done = tmp_path / "done"  # a run with checkpoints, to resume
+    import shutil
+
+    shutil.copytree(finished_sweep[0] / "Hopper-v5__erl__0", done)
+    holders = {fresh: _hold_lock(fresh), done: _hold_lock(done)}
+    try:
+        assert run_lock_holder(fresh) == holders[fresh].pid
+        # train by hand into either folder: refused in one line, nothing written
+        before = _files(done)
+        assert main(["train", f"resume={done}"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1
+        assert f"resume: {str(done)!r} is being trained by another process (pid {holders[done].pid})" in err
+        assert _files(done) == before
+        assert main(["train", f"run_dir={fresh}", "frames=400", *TINY]) == 2
+        assert f"run_dir: {str(fresh)!r} is being trained by another process" in capsys.readouterr().err
+        # a sweep re-run leaves the folder alone (a fresh start would clear it) and says why
+        assert main(["sweep", f"sweep_dir={sweep_dir}", "algo=erl", "frames=400", *TINY]) == 1
+        out = capsys.readouterr().out
+        assert "0 to start, 0 failed earlier, 1 in use by another process" in out
+        assert f"Hopper-v5__erl__0: being trained by process {holders[fresh].pid}; not started here" in out
+        assert sorted(p.name for p in fresh.iterdir()) == [".train.lock", "train.log"]
+        # sweep status: running, from the lock alone, though its files are an hour old
+        hour_ago = time.time() - 3600
+        os.utime(fresh / "train.log", (hour_ago, hour_ago))
+        assert read_run(fresh, 400).status == "running"
+    finally:
+        for proc in holders.values():
+            proc.kill()  # as kill -9: the operating system drops the lock
+            proc.wait()
+    assert run_lock_holder(fresh) is None and run_lock_holder(done) is None
+    assert read_run(fresh, 400).status == "pending"
 
 
 # ----------------------------------------------------------------------------- failures

@@ -250,9 +250,7 @@ def train(
     hold a run yet (what ``torchrl-sc sweep`` uses). SIGINT / SIGTERM stop the run at the end of the
     current generation with a checkpoint (a second one stops at once, keeping the previous
     checkpoint); the summary's ``status`` says which (``completed``, ``interrupted``)."""
-    from torchrl_sc.checkpoint import ResumableCSVLogger, latest_checkpoint
-    from torchrl_sc.provenance import record_session
-    from torchrl_sc.trainers.build import make_trainer
+    from torchrl_sc.runfolder import hold_run_lock
 
     if resume is not None and run_dir is not None:
         raise ConfigError("run_dir: give resume=RUN_DIR alone (the run continues in its own folder)")
@@ -268,7 +266,7 @@ def train(
     cfg = cfg.validate().resolved()
     if resume is None:
         if run_dir is None:
-            run_name, run_dir = _run_dir(cfg)
+            _, run_dir = _run_dir(cfg)
         run_dir = Path(run_dir).absolute()  # the checkpointer's paths are absolute: a relative log_dir must match them
         try:  # never over a run: _run_dir picks a new name, _check_run_dir refused a used folder
             run_dir.mkdir(parents=True, exist_ok=run_dir.is_dir())
@@ -276,14 +274,29 @@ def train(
             raise ConfigError(
                 f"log_dir: cannot create the run folder {str(run_dir)!r}: {err.strerror or err}"
             ) from None
-        (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    with hold_run_lock(run_dir, "resume" if resume is not None else "run_dir"):
+        if resume is None:
+            _check_run_dir(run_dir)  # again, now locked: a process may have started a run here meanwhile
+            (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+        summary = _train_in(run_dir, cfg, resumed=resume is not None)
+    summary["run_dir"] = str(run_dir)
+    summary["python"] = platform.python_version()
+    return summary
+
+
+def _train_in(run_dir: Path, cfg: TrainConfig, *, resumed: bool) -> dict[str, Any]:
+    """:func:`train`'s work in its locked run folder: build (and restore), train, summarise."""
+    from torchrl_sc.checkpoint import ResumableCSVLogger, latest_checkpoint
+    from torchrl_sc.provenance import record_session
+    from torchrl_sc.trainers.build import make_trainer
+
     run_name = run_dir.name
     if cfg.logger == "csv":
         logger: Any = ResumableCSVLogger(exp_name=run_name, log_dir=str(run_dir.parent))
     else:
         logger = _make_logger(cfg, run_name)
     trainer = make_trainer(cfg, logger=logger, run_dir=run_dir)
-    if resume is not None:
+    if resumed:
         trainer.load_from_file(latest_checkpoint(run_dir))
     session = record_session(run_dir, frames=int(trainer.collected_frames))  # the code behind this stretch
     status, signal_name, error = "completed", None, None
@@ -307,8 +320,6 @@ def train(
     write_summary(run_dir, summary)  # the checkpoint is the last good one: no new one after a fault
     if error is not None:
         raise fault
-    summary["run_dir"] = str(run_dir)
-    summary["python"] = platform.python_version()
     return summary
 
 

@@ -341,11 +341,15 @@ def check_same_sweep(plan: SweepPlan) -> None:
                 f"sweep_dir: {plan.sweep_dir} holds another sweep (its run {name} is not in this grid); "
                 "give another sweep_dir, or the same grid (a re-run may only add runs)"
             )
-        if list(entry.get("options", [])) != mine[name]:
+        if _as_dict(entry.get("options", [])) != _as_dict(mine[name]):  # the same options in any order
             raise ConfigError(
                 f"sweep_dir: {plan.sweep_dir} holds run {name} with options {' '.join(entry.get('options', []))}, "
                 f"this grid gives it {' '.join(mine[name])}; give another sweep_dir"
             )
+
+
+def _as_dict(overrides: list[str]) -> dict[str, str]:
+    return dict(o.split("=", 1) if "=" in o else (o, "") for o in overrides)
 
 
 def _shown(value: Any) -> str:
@@ -370,11 +374,14 @@ def check_run_folders(plan: SweepPlan) -> None:
             config = json.loads(path.read_text())
         except (OSError, ValueError) as err:
             raise ConfigError(f"sweep_dir: {path} cannot be read ({err}); move the folder away") from None
+        resolved = plan.configs.get(run.name, {})
         for key, value in run.options.items():
             group, _, sub = key.partition(".")
             have = config.get(group, {}).get(sub) if sub else config.get(key)
-            if _shown(have) != value:
+            # config.json holds the resolved values (device=auto: the device it picked)
+            want = resolved.get(group, {}).get(sub, value) if sub else resolved.get(key, value)
+            if _shown(have) != _shown(want):
                 raise ConfigError(
-                    f"sweep_dir: {path.parent} holds a run with {key}={_shown(have)}, this grid gives it {key}={value}; "
+                    f"sweep_dir: {path.parent} holds a run with {key}={_shown(have)}, this grid gives it {key}={_shown(want)}; "
                     "move the folder away or give another sweep_dir"
                 )

@@ -18,6 +18,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from torchrl_sc.runfolder import complete_lines, run_lock_holder
+
 __all__ = ["RunProgress", "format_table", "read_run"]
 
 _TAIL = 16_384  # bytes read from the end of progress.csv (its newest rows)
@@ -80,7 +82,7 @@ def _progress_rows(path: Path) -> list[dict[str, str]]:
         return []
     if start > len(header):  # the first line of the tail may be cut
         body = body.split("\n", 1)[1] if "\n" in body else ""
-    rows = list(csv.DictReader(io.StringIO(header + body)))
+    rows = list(csv.DictReader(io.StringIO(header + complete_lines(body))))
     return [r for r in rows if r.get("frames")]
 
 
@@ -106,10 +108,12 @@ def read_run(run_dir: Path, budget: int, *, live: bool | None = None) -> RunProg
         budget: its frame budget (``config.json``'s ``frames`` wins when there is one).
 
     Keyword Args:
-        live: whether a process is running it; ``None`` (``sweep status``): guess from
-            the age of ``progress.csv`` and ``train.log`` (untouched for 10 minutes:
-            ``stopped``); a run whose ``summary.json`` is older than fresh activity in them
-            was resumed and is ``running``.
+        live: whether a process is running it; ``None`` (``sweep status``): ``running``
+            when a process holds the folder's lock (:mod:`torchrl_sc.runfolder`), else a
+            guess from the age of ``progress.csv`` and ``train.log`` (for runs of code
+            older than the lock: untouched for 10 minutes: ``stopped``; a run whose
+            ``summary.json`` is older than fresh activity in them was resumed and is
+            ``running``).
 
     Examples:
         >>> read_run(Path("no/such/run"), 1000).status
@@ -118,6 +122,8 @@ def read_run(run_dir: Path, budget: int, *, live: bool | None = None) -> RunProg
     name = run_dir.name
     if not run_dir.is_dir():
         return RunProgress(name, "running" if live else "pending", 0, budget)
+    if live is None and run_lock_holder(run_dir) is not None:
+        live = True
     with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
         budget = int(json.loads((run_dir / "config.json").read_text())["frames"])
     rows = _progress_rows(run_dir / "progress.csv")

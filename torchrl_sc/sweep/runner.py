@@ -22,6 +22,7 @@ from typing import Any, TextIO
 
 import torchrl_sc
 from torchrl_sc.faults import one_line
+from torchrl_sc.runfolder import run_lock_holder
 from torchrl_sc.sweep.grid import RunSpec, SweepPlan
 from torchrl_sc.sweep.progress import format_table, read_run
 
@@ -70,6 +71,16 @@ def decide(run_dir: Path, *, retry_failed: bool = False) -> str:
     if status in ("failed", "diverged") and not retry_failed:
         return "failed"
     return "resume" if _has_checkpoint(run_dir) else "fresh"
+
+
+def _in_use(run_dir: Path) -> str | None:
+    """The line to report when another process trains in ``run_dir`` (an earlier sweep's
+    child outliving its driver, or a ``torchrl-sc train`` by hand): the sweep leaves it alone."""
+    pid = run_lock_holder(run_dir)
+    if pid is None:
+        return None
+    who = f"process {pid}" if pid > 0 else "another process"
+    return f"{run_dir.name}: being trained by {who}; not started here (run the sweep again once it ends)"
 
 
 def _child_env() -> dict[str, str]:
@@ -296,12 +307,20 @@ def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
             problems.append(
                 f"{run.name}: {status} earlier, not run again (retry_failed=true runs it); see {plan.sweep_dir / run.name / 'train.log'}"
             )
+        elif (holder := _in_use(plan.sweep_dir / run.name)) is not None:
+            states[run.name] = "in use"
+            problems.append(holder)
         else:
             queue.append((run, action))
     counts = {a: sum(1 for _, b in queue if b == a) for a in ("fresh", "resume")}
+    done = sum(s == "completed" for s in states.values())
+    failed = sum(s in ("failed", "diverged") for s in states.values())
+    busy = sum(s == "in use" for s in states.values())
     print(
-        f"sweep {plan.sweep_dir}: {len(plan.runs)} runs; {sum(1 for s in states.values() if s == 'completed')} completed (skipped), "
-        f"{counts['resume']} to resume, {counts['fresh']} to start, {len(problems)} failed earlier; backend {plan.backend}"
+        f"sweep {plan.sweep_dir}: {len(plan.runs)} runs; {done} completed (skipped), "
+        f"{counts['resume']} to resume, {counts['fresh']} to start, {failed} failed earlier"
+        + (f", {busy} in use by another process" if busy else "")
+        + f"; backend {plan.backend}"
         + (f", {plan.workers} at a time" if plan.backend == "local" else ""),
         file=out,
         flush=True,
@@ -343,6 +362,11 @@ def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
         while queue or backend.procs:
             while queue and not stop and len(backend.procs) < backend.slots:
                 run, action = queue.pop(0)
+                if (holder := _in_use(plan.sweep_dir / run.name)) is not None:  # started elsewhere meanwhile
+                    states[run.name] = "in use"
+                    problems.append(holder)
+                    print(holder, file=out, flush=True)
+                    continue
                 job = make_job(plan, run, action)
                 backend.start(job)
                 table_lines = 0

@@ -1,0 +1,123 @@
+r"""A run folder is written by one process and read by others while it grows.
+
+**One writer.** ``torchrl-sc train`` holds an exclusive lock on ``RUN_DIR/.train.lock``
+(``flock``) while it trains there, fresh or resumed; the operating system drops it when the
+process ends, however it ends (``kill -9`` included), so a stale lock never blocks a resume.
+A second ``train`` on the same folder, or a sweep re-run while an earlier sweep's runs still
+go on (its driver killed, its children alive), sees the lock and leaves the folder alone
+instead of writing into it or clearing it. The file holds the holder's pid, for the message.
+It needs ``fcntl`` (Linux, macOS); where that is missing (Windows) nothing is locked, and a
+``RuntimeWarning`` says so once.
+
+**Readers** (``sweep status``, ``torchrl-sc report``) read its CSV logs while lines are
+being appended: :func:`complete_lines` drops a last line the writer has not finished.
+
+Examples:
+    >>> import tempfile
+    >>> d = Path(tempfile.mkdtemp())
+    >>> with hold_run_lock(d, "run_dir"):
+    ...     run_lock_holder(d) == os.getpid()
+    True
+    >>> run_lock_holder(d) is None
+    True
+    >>> complete_lines("frames,score\n100,26.5\n200,26")
+    'frames,score\n100,26.5\n'
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+
+from torchrl_sc.configs.checks import ConfigError
+
+try:
+    import fcntl
+except ImportError:  # Windows
+    fcntl = None  # type: ignore[assignment]
+
+__all__ = ["LOCK_NAME", "complete_lines", "hold_run_lock", "run_lock_holder"]
+
+LOCK_NAME = ".train.lock"
+_warned: list[bool] = []
+
+
+def _no_fcntl() -> bool:
+    if fcntl is None:
+        if not _warned:
+            warnings.warn(
+                "torchrl_sc: no fcntl on this platform; run folders are not locked", RuntimeWarning, stacklevel=3
+            )
+            _warned.append(True)
+        return True
+    return False
+
+
+def _pid(fd: int) -> int | None:
+    try:
+        return int(os.pread(fd, 32, 0).decode().strip() or "x")
+    except (OSError, ValueError):
+        return None
+
+
+@contextlib.contextmanager
+def hold_run_lock(run_dir: str | Path, option: str) -> Iterator[None]:
+    """Hold ``run_dir``'s lock for the ``with`` block.
+
+    Args:
+        run_dir: an existing run folder.
+        option: the option that named it (``run_dir`` or ``resume``), for the error.
+
+    Raises:
+        ConfigError: another process holds it (one line, naming its pid where known).
+    """
+    if _no_fcntl():
+        yield
+        return
+    path = Path(run_dir) / LOCK_NAME
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            pid = _pid(fd)
+            raise ConfigError(
+                f"{option}: {str(Path(run_dir))!r} is being trained by another process"
+                + (f" (pid {pid})" if pid is not None else "")
+                + "; one process at a time per run folder"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def run_lock_holder(run_dir: str | Path) -> int | None:
+    """The pid of the process that holds ``run_dir``'s lock (``-1`` when its pid cannot be
+    read), or ``None`` when no process holds it (or the folder has no lock file)."""
+    if _no_fcntl():
+        return None
+    try:
+        fd = os.open(Path(run_dir) / LOCK_NAME, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            pid = _pid(fd)
+            return -1 if pid is None else pid
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
+
+
+def complete_lines(text: str) -> str:
+    """``text`` up to its last newline: what a writer has finished of a log it appends to
+    (a line cut inside its last field would otherwise parse, with a truncated number)."""
+    return text[: text.rfind("\n") + 1]
