@@ -140,8 +140,14 @@ def _fake_run(root: Path, name: str, cfg: dict, slope: float, last: int, *, fini
     if finished:
         (d / "summary.json").write_text(json.dumps({"status": "completed", "final_score": scores[-1]}))
         (d / "timing.json").write_text(json.dumps({"wall_time_s": last / 100, "frames_per_s": 100.0}))
-    with open(d / "progress.csv", "a") as f:
-        f.write("999,12")  # a half-written last line, as from a run being written
+        with open(d / "progress.csv", "a") as f:
+            f.write("999,12")  # a half-written last line, as from a run being written
+    else:
+        # a resumed run: the previous session's summary and timing stay until it ends again
+        (d / "summary.json").write_text(json.dumps({"status": "interrupted", "final_score": 1.0}))
+        (d / "timing.json").write_text(json.dumps({"wall_time_s": 1.0, "frames_per_s": 5.0}))
+        with open(d / "progress.csv", "a") as f:  # cut inside its last field: every column there
+            f.write(f"{last + 10_000},{last + 10_000},1,,{slope * (last + 10_000)},{str(slope * (last + 10_000))[:2]}")
 
 
 @pytest.fixture
@@ -179,7 +185,7 @@ def test_synthetic_sweep_gives_the_known_frames_to_target(synthetic_sweep, tmp_p
         ("serl-g sc.x=0.6", [0]),
         ("serl-i", [0, 1, 2]),
     ]
-    assert groups[1].runs[1].status == "running" and groups[1].runs[1].frames == 200_000
+    assert groups[1].runs[1].status == "interrupted" and groups[1].runs[1].frames == 200_000
     path = write_report(synthetic_sweep, tmp_path / "out", reps=200, points=20, commit="abc1234")
     text = path.read_text()
     assert "- code commit(s): `abc1234` (given with `commit=`, not recorded by the runs)" in text
@@ -196,8 +202,16 @@ def test_synthetic_sweep_gives_the_known_frames_to_target(synthetic_sweep, tmp_p
     assert g6[2] == "not reached by 0.400" and g6[3] == "n.r. (0.400)"
     final = _table_row(text, "## Final scores", "serl-i")
     assert final[2] == "4000.0 ± 0.0" and final[3].startswith("4000.0 [4000.0, 4000.0]") and final[4].startswith("1.00")
-    assert "1 of 2 unfinished" in _table_row(text, "## Final scores", "serl-g sc.x=0.2")[-1]
-    assert _table_row(text, "## Final scores", "serl-i")[1] == "2"  # the new seed has no score yet
+    g2 = _table_row(text, "## Final scores", "serl-g sc.x=0.2")
+    # the unfinished seed's score is its last complete row's, at the frames it reached
+    assert g2[5] == "8000.0 (0.400 M), 4000.0 (0.200 M)" and "1 of 2 unfinished" in g2[-1]
+    assert final[1] == "2 of 3"  # the new seed has no score yet
+    assert _table_row(text, section, "serl-i")[1] == "2 of 3"  # nor a champion test in the mean curve
+    assert _table_row(text, section, "erl")[1] == "2"
+    # wall time: the scalars of the resumed run, not its previous session's timing.json
+    wall = text.split("## Wall time", 1)[1].split("## FLOPs", 1)[0]
+    times = [line for line in wall.splitlines() if "serl-g sc.x=0.2" in line]
+    assert len(times) == 2 and all("| 100 |" in line for line in times), times
 
 
 def test_every_panel_draws_each_seed_over_its_own_frames(tmp_path, monkeypatch):
@@ -223,6 +237,40 @@ def test_every_panel_draws_each_seed_over_its_own_frames(tmp_path, monkeypatch):
         (mean,) = [line for line in ax.get_lines() if line.get_label().startswith("serl-g (n=2")]
         assert seeds == [0.3, 0.9], ax.get_title()  # both seeds, each to its own last frame
         assert float(mean.get_xdata()[-1]) == pytest.approx(0.3)  # the mean: the common frames only
+
+
+def test_an_option_older_runs_lack_does_not_split_their_group():
+    """A sweep spanning commits: runs from before an option existed lack it in config.json;
+    they stay with the runs that have it (one group, ERL still the baseline), unless those
+    disagree on it."""
+    old = [Run(Path(f"o{s}"), _config("erl", s)) for s in (0, 1)]
+    new = [Run(Path("n2"), _config("erl", 2, new_option=3))]
+    (group,) = group_runs(old + new)
+    assert group.seeds == [0, 1, 2] and group.baseline
+    split = group_runs([*old, *new, Run(Path("n3"), _config("erl", 3, new_option=4))])
+    assert [(g.label, g.seeds) for g in split] == [
+        ("erl new_option=3", [2]),
+        ("erl new_option=4", [3]),
+        ("erl new_option=None", [0, 1]),
+    ]
+
+
+def test_a_run_without_env_sizes_is_left_out_of_the_flops_not_a_crash(synthetic_sweep, tmp_path, monkeypatch):
+    """A running run that exported no model yet, whose env does not load where the report
+    runs (a user's module:Env): its FLOPs are left out, with the reason, and the rest stands."""
+    import torchrl_sc.envs.batched as batched
+
+    def no_env(env_id):
+        raise ValueError(f"env: cannot import {env_id!r}")
+
+    monkeypatch.setattr(batched, "check_env_id", no_env)
+    text = write_report(synthetic_sweep, tmp_path / "out", reps=200, points=20).read_text()
+    flops = text.split("## FLOPs (Appendix C)", 1)[1]
+    assert (
+        "Left out (no exported model yet, and the env does not load here): erl0: env: cannot import 'Hopper-v5'"
+        in flops
+    )
+    assert "No run of a DDPG-based family" in flops  # every synthetic run lacks an exported model
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -325,7 +373,9 @@ def test_end_to_end_report_on_real_runs(real_sweep, tmp_path, capsys):
     recorded = source_commit()
     if recorded is not None:
         assert f"- code commit(s): `{recorded}`\n" in text
-    assert "abc1234" not in text
+        assert "abc1234" not in text
+    else:  # an installed wheel: the runs recorded no commit, so commit= names it
+        assert "- code commit(s): `abc1234` (given with `commit=`, not recorded by the runs)" in text
     assert "1 of 2 unfinished" in text and "not reached by" in text
     images = re.findall(r"!\[[^\]]*\]\((figures/[^)]+\.png)\)", text)
     assert len(images) == 5 and len(set(images)) == 5

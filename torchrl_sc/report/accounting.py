@@ -29,7 +29,15 @@ import numpy as np
 from torchrl_sc.report.paper import TABLE6
 from torchrl_sc.report.runs import Run
 
-__all__ = ["erl_flops", "network_flops", "paper_flops", "run_flops", "surrogate_counts", "surrogate_flops"]
+__all__ = [
+    "UnknownEnvSizes",
+    "erl_flops",
+    "network_flops",
+    "paper_flops",
+    "run_flops",
+    "surrogate_counts",
+    "surrogate_flops",
+]
 
 # the algorithms whose RL agent is DDPG (Eq. 7's update cost); CEM-RL's TD3 is not in Appendix C
 _DDPG = {"erl", "serl-g", "serl-i", "ddpg", "pderl", "spderl-g", "spderl-i"}
@@ -91,6 +99,10 @@ def paper_flops(table: Mapping[str, float] = TABLE6) -> dict[str, float]:
     return {"F_ERL": base, "eq8_surrogate": eq8, "eq9_surrogate": eq9, "F_eq8": base + eq8, "F_eq9": base + eq9}
 
 
+class UnknownEnvSizes(LookupError):
+    """A run's env sizes are unknown: no exported model yet, and its env does not load here."""
+
+
 def _env_dims(run: Run) -> tuple[int, int]:
     for name in ("champion.json", "rl_actor.json"):
         try:
@@ -100,7 +112,10 @@ def _env_dims(run: Run) -> tuple[int, int]:
             continue
     from torchrl_sc.envs.batched import check_env_id  # no exported model yet: the env's spaces
 
-    return check_env_id(run.env)
+    try:
+        return check_env_id(run.env)
+    except ValueError as err:  # a user's module:Env, or MuJoCo, missing where the report runs
+        raise UnknownEnvSizes(f"{run.path.name}: {err}") from None
 
 
 def network_flops(config: Mapping[str, Any], obs_dim: int, action_dim: int) -> dict[str, int]:
@@ -176,6 +191,9 @@ def run_flops(run: Run) -> dict[str, Any] | None:
 
     Args:
         run: a run.
+
+    Raises:
+        UnknownEnvSizes: a running run that exported no model yet, whose env does not load here.
     """
     if run.algo not in _DDPG and run.algo not in _NO_RL:
         return None

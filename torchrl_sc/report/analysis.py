@@ -41,6 +41,8 @@ class Band:
         grid: frames where every seed has data.
         mean, low, high: seed mean and its 95% bootstrap band on ``grid``.
         seeds: ``(frames, values)`` of each seed, as logged.
+        used: how many of ``seeds`` the mean averages: those with a logged value (a seed
+            that has just started has none yet and is left out).
     """
 
     grid: np.ndarray
@@ -48,6 +50,7 @@ class Band:
     low: np.ndarray
     high: np.ndarray
     seeds: list[tuple[np.ndarray, np.ndarray]]
+    used: int = 0
 
 
 def band(curves: list[tuple[np.ndarray, np.ndarray]], *, points: int = 200, reps: int = 2000, seed: int = 0) -> Band:
@@ -55,8 +58,8 @@ def band(curves: list[tuple[np.ndarray, np.ndarray]], *, points: int = 200, reps
 
     Examples:
         >>> b = band([(np.array([0.0, 10.0]), np.array([1.0, 1.0]))] * 2, points=3)
-        >>> b.grid.tolist(), b.mean.tolist(), b.high.tolist()
-        ([0.0, 5.0, 10.0], [1.0, 1.0, 1.0], [1.0, 1.0, 1.0])
+        >>> b.grid.tolist(), b.mean.tolist(), b.high.tolist(), b.used
+        ([0.0, 5.0, 10.0], [1.0, 1.0, 1.0], [1.0, 1.0, 1.0], 2)
     """
     usable = [(f, v) for f, v in curves if np.isfinite(v).any()]
     grid = stats.common_grid(usable, points=points) if usable else np.empty(0)
@@ -65,7 +68,7 @@ def band(curves: list[tuple[np.ndarray, np.ndarray]], *, points: int = 200, reps
         return Band(empty, empty, empty, empty, curves)
     mat = np.stack([stats.interpolate(f, v, grid) for f, v in usable])
     mean, lo, hi = stats.bootstrap_band(mat, reps=reps, seed=seed)
-    return Band(grid, mean, lo, hi, curves)
+    return Band(grid, mean, lo, hi, curves, len(usable))
 
 
 def score_band(group: Group, column: str = "champion_return", **kwargs: Any) -> Band:
@@ -102,7 +105,9 @@ def reach_table(groups: list[Group], env: str) -> dict[str, Any]:
 
     Returns:
         ``{"target", "erl_score", "erl_finished", "rows": [...]}``; ``target`` and
-        ``erl_score`` are ``None`` where the paper gives no target / there is no plain ERL.
+        ``erl_score`` are ``None`` where the paper gives no target / there is no plain ERL
+        (or none of its runs has a score yet); each row's ``used`` counts the seeds in its
+        mean curve (those with a champion test).
     """
     name = env_name(env)
     target = TABLE5_TARGETS.get(name)
@@ -115,13 +120,14 @@ def reach_table(groups: list[Group], env: str) -> dict[str, Any]:
     rows = []
     for g in (g for g in groups if g.env == env):
         curves = [r.curve("champion_return") for r in g.runs]
-        row: dict[str, Any] = {"group": g, "paper": TABLE5_FRAMES.get(name, {}).get(g.label)}
+        tested = [c for c in curves if c[1].size]
+        row: dict[str, Any] = {"group": g, "paper": TABLE5_FRAMES.get(name, {}).get(g.label), "used": len(tested)}
         for key, score in (("target", target), ("erl", erl_score)):
             if score is None:
                 row[key] = None
                 continue
             # a seed without a champion test yet (just started) has no curve to average
-            hit, horizon = stats.mean_curve_reach([c for c in curves if c[1].size], score)
+            hit, horizon = stats.mean_curve_reach(tested, score)
             per_seed = [stats.first_reach(f, v, score) for f, v in curves]
             row[key] = {
                 "frames": _millions(hit),
@@ -134,15 +140,17 @@ def reach_table(groups: list[Group], env: str) -> dict[str, Any]:
 
 
 def final_scores(groups: list[Group], env: str, *, reps: int = 2000, seed: int = 0) -> list[dict[str, Any]]:
-    """Final scores of ``env``'s groups: per run, mean, std, IQM with its stratified
+    """Final scores of ``env``'s groups: per run (with the frames it reached: an unfinished
+    run's score is its running one, at fewer frames), mean, std, IQM with its stratified
     bootstrap 95% CI, and the probability of improvement over plain ERL with its CI
     (rliable)."""
     erl = _baseline(groups, env)
     erl_scores = [s for s in (final_score(r) for r in erl.runs) if math.isfinite(s)] if erl else []
     out = []
     for g in (g for g in groups if g.env == env):
-        scores = [s for s in (final_score(r) for r in g.runs) if math.isfinite(s)]
-        row: dict[str, Any] = {"group": g, "scores": scores, "iqm": None, "poi": None}
+        scored = [(s, r.frames) for r in g.runs if math.isfinite(s := final_score(r))]
+        scores = [s for s, _ in scored]
+        row: dict[str, Any] = {"group": g, "scores": scores, "frames": [f for _, f in scored], "iqm": None, "poi": None}
         if scores:
             row["mean"], row["std"] = float(np.mean(scores)), float(np.std(scores, ddof=1)) if len(scores) > 1 else 0.0
             row["iqm"] = stats.iqm_interval(scores, reps=reps, seed=seed)
@@ -154,8 +162,9 @@ def final_scores(groups: list[Group], env: str, *, reps: int = 2000, seed: int =
 
 def run_time(run: Run) -> dict[str, Any]:
     """Wall time (s), frames/s and the share of each timed stage: ``timing.json`` for a
-    finished run, else the latest ``time/*`` scalars."""
-    if run.timing and run.timing.get("wall_time_s"):
+    finished run, else the latest ``time/*`` scalars (an interrupted run that was resumed
+    keeps the previous session's ``timing.json`` until it ends again)."""
+    if run.finished and run.timing and run.timing.get("wall_time_s"):
         wall = float(run.timing["wall_time_s"])
         share = dict(run.timing.get("time_share") or {})
         fps = float(run.timing.get("frames_per_s") or run.frames / max(wall, 1e-9))

@@ -53,10 +53,11 @@ def _band_axes(
             if v.size:
                 ax.plot(f / 1e6, v, color=c, alpha=0.25, lw=0.8)
         n = len(b.seeds)
-        tag = f"{label} (n={n}{', unfinished' if label in unfinished else ''})"
+        count = f"n={b.used}" + (f" of {n}" if b.used < n else "")  # a just-started seed is not in the mean yet
+        tag = f"{label} ({count}{', unfinished' if label in unfinished else ''})"
         if b.grid.size:
             ax.plot(b.grid / 1e6, b.mean, color=c, lw=2, label=tag)
-            if n > 1:
+            if b.used > 1:
                 ax.fill_between(b.grid / 1e6, b.low, b.high, color=c, alpha=0.2, lw=0)
         elif any(v.size for _, v in b.seeds):
             ax.plot([], [], color=c, lw=2, label=f"{tag} (no common frames)")
@@ -120,7 +121,9 @@ def final_scores_figure(path: Path, env: str, rows: Sequence[Mapping[str, Any]],
     right.set_xlim(-0.02, 1.02)
     right.set_xlabel("P(score > ERL's score), 95% CI")
     if not any(r["poi"] is not None for r in rows):
-        right.text(0.5, 0.5, "no plain ERL group to compare with", ha="center", va="center", transform=right.transAxes)
+        erl = next((r for r in rows if r["group"].baseline), None)
+        why = "no plain ERL group to compare with" if erl is None else "ERL has no final score yet"
+        right.text(0.5, 0.5, why, ha="center", va="center", transform=right.transAxes)
     fig.suptitle(f"{env}: final scores (rliable)", fontsize=11)
     return _save(fig, path)
 

@@ -5,12 +5,13 @@ a *sweep folder* is any folder with run folders somewhere below it. Runs are gro
 env, algorithm and every option that differs between runs of that env and algorithm
 (seeds and bookkeeping options such as ``log_dir`` aside): the seeds of a group are its
 replicates. Unfinished runs (no ``summary.json`` with ``"status": "completed"``, e.g. one
-still being written) are read as far as they go; a half-written last CSV line is skipped.
+still being written) are read as far as they go; a half-written last CSV line (no newline yet) is skipped.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import json
 import logging
 import math
@@ -22,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from torchrl_sc.provenance import run_commits
+from torchrl_sc.runfolder import complete_lines
 
 _log = logging.getLogger(__name__)
 
@@ -49,6 +51,15 @@ def _float(text: str) -> float:
         return float(text) if text != "" else math.nan
     except ValueError:
         return math.nan
+
+
+def _finished_text(path: Path) -> str:
+    """A log's finished lines ("" when it cannot be read): a line still being written is
+    left out, even one cut inside its last field."""
+    try:
+        return complete_lines(path.read_text(errors="replace"))
+    except OSError:
+        return ""
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:
@@ -150,21 +161,17 @@ class Run:
 
     @cached_property
     def progress(self) -> dict[str, np.ndarray]:
-        """``progress.csv`` as float columns (empty cells NaN); rows that do not parse or
-        are cut short (a run writing its last line) are skipped."""
+        """``progress.csv`` as float columns (empty cells NaN); rows that do not parse, and
+        a last line without its newline (a run writing it), are skipped."""
         rows: list[dict[str, str]] = []
-        try:
-            with open(self.path / "progress.csv", newline="") as f:
-                reader = csv.DictReader(f)
-                fields = reader.fieldnames or []
-                for row in reader:
-                    if None in row or any(row.get(k) is None for k in fields):
-                        continue
-                    if not row.get("frames") or math.isnan(_float(row["frames"])):
-                        continue
-                    rows.append(row)
-        except OSError:
-            fields = []
+        reader = csv.DictReader(io.StringIO(_finished_text(self.path / "progress.csv")))
+        fields = reader.fieldnames or []
+        for row in reader:
+            if None in row or any(row.get(k) is None for k in fields):
+                continue
+            if not row.get("frames") or math.isnan(_float(row["frames"])):
+                continue
+            rows.append(row)
         return {k: np.array([_float(r[k]) for r in rows], dtype=float) for k in fields}
 
     @property
@@ -186,16 +193,12 @@ class Run:
         the frame count); empty when the run did not log it."""
         if name not in self._scalars:
             steps, values = [], []
-            try:
-                with open(self.path / "scalars" / f"{name}.csv", newline="") as f:
-                    for row in csv.reader(f):
-                        if len(row) == 2:
-                            s, v = _float(row[0]), _float(row[1])
-                            if math.isfinite(s):
-                                steps.append(s)
-                                values.append(v)
-            except OSError:
-                pass
+            for row in csv.reader(io.StringIO(_finished_text(self.path / "scalars" / f"{name}.csv"))):
+                if len(row) == 2:
+                    s, v = _float(row[0]), _float(row[1])
+                    if math.isfinite(s):
+                        steps.append(s)
+                        values.append(v)
             self._scalars[name] = (np.array(steps, dtype=float), np.array(values, dtype=float))
         return self._scalars[name]
 
@@ -274,7 +277,8 @@ def _hashable(v: Any) -> Any:
 
 def group_runs(runs: list[Run]) -> list[Group]:
     """Group ``runs`` into replicates: same env, same algo, and the same value of every
-    option that varies between runs of that env and algo.
+    option that varies between runs of that env and algo (an option missing from some runs'
+    ``config.json``, written before it existed, varies only if the others disagree on it).
 
     Args:
         runs: from :func:`find_runs`.
@@ -292,7 +296,9 @@ def group_runs(runs: list[Run]) -> list[Group]:
     for (env, algo), members in by_pair.items():
         opts = [r.options() for r in members]
         keys = sorted({k for o in opts for k in o})
-        varying = [k for k in keys if len({repr(o.get(k)) for o in opts}) > 1]
+        # a key only some runs have (an option added by a later commit of a sweep that spans
+        # commits) splits the group only where the runs that have it disagree
+        varying = [k for k in keys if len({repr(o[k]) for o in opts if k in o}) > 1]
         split: dict[tuple, list[Run]] = {}
         for r, o in zip(members, opts):
             split.setdefault(tuple((k, _hashable(o.get(k))) for k in varying), []).append(r)

@@ -13,7 +13,7 @@ import numpy as np
 
 import torchrl_sc.report.analysis as analysis
 import torchrl_sc.report.figures as figures
-from torchrl_sc.report.accounting import paper_flops, run_flops
+from torchrl_sc.report.accounting import UnknownEnvSizes, paper_flops, run_flops
 from torchrl_sc.report.paper import TABLE6, env_name
 from torchrl_sc.report.runs import Group
 
@@ -73,6 +73,11 @@ def _seed_reach(cell: dict[str, Any] | None) -> str:
     return ", ".join(
         _m(f) if f is not None else f"n.r. ({_m(h)})" for f, h in zip(cell["seeds"], cell["seed_horizons"])
     )
+
+
+def _n(used: int, runs: int) -> str:
+    """The seeds a mean averages, of the group's runs (a just-started one has no data yet)."""
+    return str(runs) if used == runs else f"{used} of {runs}"
 
 
 def _status(group: Group) -> str:
@@ -144,7 +149,7 @@ def _reach_section(env: str, groups: list[Group]) -> str:
         rows.append(
             [
                 g.label,
-                len(g.runs),
+                _n(row["used"], len(g.runs)),
                 _reach(row["target"], not g.finished),
                 _seed_reach(row["target"]),
                 "n/a" if row["paper"] is None else f"{row['paper']:.3f}",
@@ -176,15 +181,23 @@ def _final_section(env: str, groups: list[Group], figs: Path, colour: dict, *, r
         body.append(
             [
                 r["group"].label,
-                len(r["scores"]),
+                _n(len(r["scores"]), len(r["group"].runs)),
                 mean,
                 iqm,
                 poi,
-                ", ".join(f"{s:.1f}" for s in r["scores"]),
+                ", ".join(f"{s:.1f} ({_m(f / 1e6)} M)" for s, f in zip(r["scores"], r["frames"])),
                 _status(r["group"]),
             ]
         )
-    header = ["group", "n", "mean ± std", "IQM [95% CI]", "P(improvement over ERL) [95% CI]", "runs", "status"]
+    header = [
+        "group",
+        "n",
+        "mean ± std",
+        "IQM [95% CI]",
+        "P(improvement over ERL) [95% CI]",
+        "runs (at frames)",
+        "status",
+    ]
     return f"### {env}\n\n" + table(header, body) + f"\n\n![{env} final scores](figures/{name})"
 
 
@@ -307,9 +320,17 @@ def _flops_section(groups: list[Group], figs: Path) -> str:
         ],
     ]
     symbols = ", ".join(f"{k} = {v:,}" for k, v in t.items())
-    per_group, bars = [], []
+    per_group, bars, unknown = [], [], []
     for g in groups:
-        counted = [c for c in (run_flops(r) for r in g.runs) if c is not None]
+        counted = []
+        for r in g.runs:
+            try:
+                c = run_flops(r)
+            except UnknownEnvSizes as err:
+                unknown.append(str(err))
+                continue
+            if c is not None:
+                counted.append(c)
         if not counted:
             continue
         m = {k: float(np.mean([c[k] for c in counted])) for k in counted[0]}
@@ -382,6 +403,11 @@ def _flops_section(groups: list[Group], figs: Path) -> str:
         if per_group
         else "No run of a DDPG-based family: nothing counted.",
         "",
+        *(
+            [f"Left out (no exported model yet, and the env does not load here): {'; '.join(unknown)}", ""]
+            if unknown
+            else []
+        ),
         f"![FLOPs](figures/{name})",
     ]
     return "\n".join(lines)
