@@ -6,6 +6,8 @@ process ends, however it ends (``kill -9`` included), so a stale lock never bloc
 A second ``train`` on the same folder, or a sweep re-run while an earlier sweep's runs still
 go on (its driver killed, its children alive), sees the lock and leaves the folder alone
 instead of writing into it or clearing it. The file holds the holder's pid, for the message.
+(A process forked from the trainer, such as a user's ``ParallelEnv`` worker, shares the lock
+while it lives; the default in-process batched env forks none.)
 It needs ``fcntl`` (Linux, macOS); where that is missing (Windows) nothing is locked, and a
 ``RuntimeWarning`` says so once.
 
