@@ -172,14 +172,17 @@ def _duration(seconds: float | None) -> str:
 
 
 def format_table(rows: list[RunProgress]) -> list[str]:
-    """The table's lines: a header, one line per run, a count per status.
+    """The table's lines: a header, one line per run, a count per status, and, while runs
+    are running, the frames the sweep has left and how long they take at the running runs'
+    combined frames/s (as many at a time as now run; each run's rate is over its sessions).
 
     Examples:
-        >>> lines = format_table([RunProgress("Hopper-v5__erl__0", "running", 2500, 10000, 312.5, 25.0)])
+        >>> lines = format_table([RunProgress("Hopper-v5__erl__0", "running", 2500, 10000, 312.5, 25.0),
+        ...                       RunProgress("Hopper-v5__erl__1", "pending", 0, 10000)])
         >>> lines[1].split()
         ['Hopper-v5__erl__0', 'running', '2,500', '/', '10,000', '25%', '312.5', '25', '5m00s']
-        >>> lines[-1]
-        '1 runs: 1 running'
+        >>> lines[-2:]
+        ['2 runs: 1 running, 1 pending', 'sweep: 17,500 frames left, ~11m40s at 25 frames/s (the 1 running run)']
     """
     width = max([len("run"), *(len(r.name) for r in rows)])
     lines = [f"{'run':<{width}}  {'status':<11} {'frames / budget':>25}  {'champion':>9} {'fps':>7} {'ETA':>8}"]
@@ -193,4 +196,13 @@ def format_table(rows: list[RunProgress]) -> list[str]:
     for r in rows:
         counts[r.status] = counts.get(r.status, 0) + 1
     lines.append(f"{len(rows)} runs: " + ", ".join(f"{n} {s}" for s, n in counts.items()))
+    left = sum(max(r.budget - r.frames, 0) for r in rows if r.status not in _ENDED)
+    rates = [r.fps for r in rows if r.status == "running" and r.fps]
+    if left and rates:
+        rate = sum(rates)
+        runs = f"the {len(rates)} running run{'s' if len(rates) > 1 else ''}"
+        lines.append(f"sweep: {left:,} frames left, ~{_duration(left / rate)} at {rate:.0f} frames/s ({runs})")
     return lines
+
+
+_ENDED = ("completed", "failed", "diverged")  # no frames left to run (a failed run waits for retry_failed)
