@@ -1,0 +1,142 @@
+"""How well IC's surrogate preselects, at one checkpoint of a SERL-I run (Alg. 3).
+
+At the checkpoint, the script builds the pool the next generation's preselection would rank:
+the GA population plus ``int(alpha * n)`` perturbations of the RL actor (the control's own
+generator, so these are the candidates that generation would have drawn). It scores the pool
+with the surrogate (Eq. 5 over the k latest replay states, as IC does) and evaluates every
+member for real (``trials`` episodes each, test episodes: nothing is stored). Then:
+
+- ``ratio``: the mean real return of the ``n - 1`` members the surrogate keeps over that of
+  the ``n - 1`` an oracle (real fitness) would keep. 1.0: preselection lost nothing.
+- the same mean for ``n - 1`` members drawn at random (its expectation: the pool's mean), the
+  baseline a useless surrogate would match;
+- Spearman's rho (Eq. 6) over the whole, unfiltered pool (Fig. 3's quantity), over the kept
+  members (what the run's ``sc/spearman`` logs for IC: a range the surrogate already
+  filtered) and within the GA population and the candidates;
+- per member: surrogate fitness, real return, whether it is a candidate, whether kept.
+
+The run is not continued and its folder is not written to (the trainer is built without a
+run folder). Result: ``benchmarks/results/paper/<sweep>/ic_pool_probe/<run>__<frames>.json``
+(``--out`` to name another path below ``benchmarks/results``).
+
+Usage (from a folder outside the repository: mujoco writes ``MUJOCO_LOG.TXT`` there)::
+
+    python benchmarks/ic_pool_probe.py runs/hopper-1m/Hopper-v5__serl-i__0
+
+A checkpoint written by an older commit is loaded with this checkout's code: the JSON
+records both (``checkpoint_commit`` from the run's ``sessions.json``, ``commit``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import RESULTS, write_result
+
+
+def _round(values, digits: int) -> list[float]:
+    return [round(float(v), digits) for v in values]
+
+
+def probe(run_dir: Path, trials: int | None, seed: int) -> dict:
+    import torch
+
+    from torchrl_sc.checkpoint import latest_checkpoint
+    from torchrl_sc.configs.train import TrainConfig
+    from torchrl_sc.control.individual import IndividualControl
+    from torchrl_sc.fitness.rank import spearman
+    from torchrl_sc.registry import population_evaluation
+    from torchrl_sc.trainers.build import make_trainer
+
+    cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text())).validate().resolved()
+    if not cfg.algo.endswith("-i"):
+        raise SystemExit(f"error: run_dir: {run_dir} is a {cfg.algo} run; the probe needs an IC run (serl-i, spderl-i)")
+    torch.set_num_threads(cfg.threads)
+    checkpoint = latest_checkpoint(run_dir)
+    trainer = make_trainer(cfg, run_dir=None)
+    trainer.load_from_file(checkpoint)
+    control = trainer.control
+    assert isinstance(control, IndividualControl), type(control)
+    evaluation = population_evaluation(trainer)
+    population = evaluation.population
+    n = len(population)
+    candidates = control.make_candidates(population, control.rl_actor)
+    pool = population.cat(candidates)
+    trials = trials or cfg.trials
+    t0 = time.perf_counter()
+    q = control.surrogate(pool)
+    real = evaluation.evaluator.evaluate(pool, trials, store=False).fitness.to(q.device)
+    rl_real = float(evaluation.evaluator.rollout(trainer.agent.actor, trials, store=False).fitness[0])
+    seconds = time.perf_counter() - t0
+    keep = n - 1  # and the recorded elite: Alg. 3, lines 5-7
+    kept = torch.zeros(len(pool), dtype=torch.bool)
+    kept[torch.argsort(q, descending=True, stable=True)[:keep]] = True
+    oracle = torch.argsort(real, descending=True, stable=True)[:keep]
+    g = torch.Generator().manual_seed(seed)
+    random_means = [float(real[torch.randperm(len(pool), generator=g)[:keep]].mean()) for _ in range(2000)]
+    is_candidate = torch.arange(len(pool)) >= n
+    sessions = json.loads((run_dir / "sessions.json").read_text()) if (run_dir / "sessions.json").exists() else []
+    return {
+        "ratio": float(real[kept].mean() / real[oracle].mean()),
+        "ratio_definition": "mean real return of the n - 1 pool members the surrogate keeps / of the n - 1 an oracle keeps",
+        "kept_mean_real": float(real[kept].mean()),
+        "oracle_mean_real": float(real[oracle].mean()),
+        "random_mean_real": float(sum(random_means) / len(random_means)),
+        "spearman_pool": spearman(q, real),
+        "spearman_kept": spearman(q[kept], real[kept]),
+        "spearman_population": spearman(q[:n], real[:n]),
+        "spearman_candidates": spearman(q[n:], real[n:]),
+        "kept_candidates": int(kept[n:].sum()),
+        "rl_actor_real": rl_real,
+        "run": run_dir.name,
+        "checkpoint": checkpoint.name,
+        "frames": int(trainer.collected_frames),
+        "checkpoint_commit": sessions[-1].get("commit") if sessions else None,
+        "n": n,
+        "candidates": len(candidates),
+        "trials": trials,
+        "k": cfg.sc.k,
+        "sigma": cfg.sc.sigma,
+        "members": {
+            "surrogate": _round(q, 4),
+            "real": _round(real, 2),
+            "candidate": is_candidate.tolist(),
+            "kept": kept.tolist(),
+        },
+        "seconds": round(seconds, 1),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("run_dir", type=Path, help="a SERL-I / SPDERL-I run folder with a checkpoint")
+    parser.add_argument("--trials", type=int, default=None, help="episodes per member (default: the run's trials)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random-preselection baseline")
+    parser.add_argument("--out", default=None, help="result name below benchmarks/results (no .json)")
+    args = parser.parse_args(argv)
+    run_dir = args.run_dir.resolve()
+    if not (run_dir / "config.json").is_file():
+        parser.error(f"run_dir: {run_dir} holds no config.json")
+    if args.trials is not None and args.trials < 1:
+        parser.error(f"--trials: must be an integer >= 1, got {args.trials}")
+    result = probe(run_dir, args.trials, args.seed)
+    name = args.out or f"paper/{run_dir.parent.name}/ic_pool_probe/{run_dir.name}__{result['frames']}"
+    (RESULTS / name).parent.mkdir(parents=True, exist_ok=True)
+    path = write_result(name, dict(result))
+    print(
+        f"{path}: kept/oracle {result['ratio']:.3f} (kept {result['kept_mean_real']:.1f}, oracle "
+        f"{result['oracle_mean_real']:.1f}, random {result['random_mean_real']:.1f}); rho pool "
+        f"{result['spearman_pool']:+.2f}, kept {result['spearman_kept']:+.2f}; {result['kept_candidates']} of "
+        f"{result['n'] - 1} kept are candidates; RL actor {result['rl_actor_real']:.1f}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,85 @@
+"""``benchmarks/ic_pool_probe.py`` on a tiny SERL-I run: the pool is the population plus
+the candidates, the surrogate's kept set is its best n - 1, the ratio and the Spearman
+figures follow from the per-member numbers it writes, and the run folder is left as it was."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+from scipy.stats import spearmanr
+
+from torchrl_sc.cli import train
+from torchrl_sc.configs.overrides import parse_overrides
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+TINY = [
+    "env=Hopper-v5",
+    "pop_size=4",
+    "trials=1",
+    "test_episodes=1",
+    "buffer_size=2000",
+    "batch_size=16",
+    "learning_starts=100",
+    "updates_per_frame=0.1",
+    "progress_bar=false",
+    "checkpoint_every=1gen",
+    "sc.min_real_buffer=100",
+    "sc.k=300",
+]
+
+
+@pytest.fixture(scope="module")
+def probe():
+    sys.path.insert(0, str(BENCHMARKS))
+    try:
+        import ic_pool_probe
+    finally:
+        sys.path.remove(str(BENCHMARKS))
+    return ic_pool_probe
+
+
+def test_probe_on_a_tiny_serl_i_run(probe, tmp_path, monkeypatch):
+    summary = train(parse_overrides(["algo=serl-i", "frames=900", f"log_dir={tmp_path}", *TINY]).validate())
+    run = Path(summary["run_dir"])
+    before = {str(p.relative_to(run)): p.stat().st_mtime_ns for p in run.rglob("*") if p.is_file()}
+    monkeypatch.setattr(probe, "RESULTS", tmp_path / "results")
+    monkeypatch.setattr(
+        probe, "write_result", lambda name, payload: _write(tmp_path / "results" / f"{name}.json", payload)
+    )
+    assert probe.main([str(run), "--trials", "2"]) == 0
+    (path,) = (tmp_path / "results").rglob("*.json")
+    assert path.name == f"{run.name}__{summary['frames']}.json" and path.parent.name == "ic_pool_probe"
+    r = json.loads(path.read_text())
+    m = r["members"]
+    n, c = r["n"], r["candidates"]
+    assert (n, c, r["trials"]) == (4, 4, 2) and len(m["real"]) == n + c
+    assert m["candidate"] == [False] * n + [True] * c
+    # kept: the surrogate's best n - 1 of the pool
+    order = sorted(range(n + c), key=lambda i: -m["surrogate"][i])
+    assert sum(m["kept"]) == n - 1 and {i for i, k in enumerate(m["kept"]) if k} == set(order[: n - 1])
+    assert r["kept_candidates"] == sum(m["kept"][n:])
+    kept_mean = sum(v for v, k in zip(m["real"], m["kept"]) if k) / (n - 1)
+    oracle_mean = sum(sorted(m["real"], reverse=True)[: n - 1]) / (n - 1)
+    assert r["kept_mean_real"] == pytest.approx(kept_mean, abs=0.1)
+    assert r["oracle_mean_real"] == pytest.approx(oracle_mean, abs=0.1)
+    assert r["ratio"] == pytest.approx(kept_mean / oracle_mean, abs=1e-3) and r["ratio"] <= 1 + 1e-9
+    assert r["random_mean_real"] == pytest.approx(sum(m["real"]) / (n + c), rel=0.05)  # a random n - 1: the pool mean
+    assert r["spearman_pool"] == pytest.approx(spearmanr(m["surrogate"], m["real"]).statistic, abs=0.02)
+    after = {str(p.relative_to(run)): p.stat().st_mtime_ns for p in run.rglob("*") if p.is_file()}
+    assert after == before  # the run is read, not continued
+
+
+def test_probe_refuses_a_run_without_ic(probe, tmp_path):
+    summary = train(parse_overrides(["algo=erl", "frames=300", f"log_dir={tmp_path}", *TINY]).validate())
+    with pytest.raises(SystemExit, match="the probe needs an IC run"):
+        probe.main([summary["run_dir"]])
+
+
+def _write(path: Path, payload: dict) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(payload))
+    return path
