@@ -1,8 +1,11 @@
-"""How well IC's surrogate preselects, at one checkpoint of a SERL-I run (Alg. 3).
+"""How well IC's surrogate preselects, at one checkpoint of a run (Alg. 3).
 
 At the checkpoint, the script builds the pool the next generation's preselection would rank:
-the GA population plus ``int(alpha * n)`` perturbations of the RL actor (the control's own
-generator, so these are the candidates that generation would have drawn). It scores the pool
+the GA population plus ``int(alpha * n)`` perturbations of the RL actor. For an IC run
+(SERL-I, SPDERL-I, SCEM-RL-I) that is the run's own control, with its own generator, so these
+are the candidates that generation would have drawn. For another run of the ERL or PDERL
+family (ERL, SERL-G, PDERL, SPDERL-G) it is the IC that run would have had: the run's ``sc``
+options, its RL critic and replay buffer (SERL-G: its control's surrogate). It scores the pool
 with the surrogate (Eq. 5 over the k latest replay states, as IC does) and evaluates every
 member for real (``trials`` episodes each, test episodes: nothing is stored). Then:
 
@@ -50,20 +53,42 @@ def probe(run_dir: Path, trials: int | None, seed: int) -> dict:
     from torchrl_sc.checkpoint import latest_checkpoint
     from torchrl_sc.configs.train import TrainConfig
     from torchrl_sc.control.individual import IndividualControl
+    from torchrl_sc.fitness.critic import CriticFitness
     from torchrl_sc.fitness.rank import spearman
     from torchrl_sc.registry import population_evaluation
     from torchrl_sc.trainers.build import make_trainer
 
     cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text())).validate().resolved()
-    if not cfg.algo.endswith("-i"):
-        raise SystemExit(f"error: run_dir: {run_dir} is a {cfg.algo} run; the probe needs an IC run (serl-i, spderl-i)")
+    own = cfg.algo.endswith("-i")
+    if (not own and cfg.family not in ("erl", "pderl")) or cfg.algo in ("ga", "ddpg"):
+        raise SystemExit(
+            f"error: run_dir: {run_dir} is a {cfg.algo} run; the probe needs an IC run or a run of the ERL or "
+            "PDERL family with a population and an RL actor"
+        )
     torch.set_num_threads(cfg.threads)
     checkpoint = latest_checkpoint(run_dir)
     trainer = make_trainer(cfg, run_dir=None)
     trainer.load_from_file(checkpoint)
-    control = trainer.control
-    assert isinstance(control, IndividualControl), type(control)
     evaluation = population_evaluation(trainer)
+    if own:
+        control = trainer.control
+    else:  # the IC this run would have had, on its critic and replay buffer
+        surrogate = getattr(trainer.control, "critic_fitness", None)
+        if surrogate is None:
+            agent = trainer.agent
+            surrogate = CriticFitness(
+                getattr(agent, "critics", None) or agent.critic, trainer.replay_buffer, k=cfg.sc.k
+            )
+        control = IndividualControl(
+            cfg.sc.alpha,
+            cfg.sc.sigma,
+            surrogate,
+            actor=evaluation.population,
+            rl_actor=trainer.agent.actor,
+            perturb=cfg.sc.perturb,
+            seed=cfg.seed + 11,
+        )
+    assert isinstance(control, IndividualControl), type(control)
     population = evaluation.population
     n = len(population)
     candidates = control.make_candidates(population, control.rl_actor)
@@ -95,6 +120,7 @@ def probe(run_dir: Path, trials: int | None, seed: int) -> dict:
         "kept_candidates": int(kept[n:].sum()),
         "rl_actor_real": rl_real,
         "run": run_dir.name,
+        "control": "the run's own" if own else "built for the probe (the run has no IC)",
         "checkpoint": checkpoint.name,
         "frames": int(trainer.collected_frames),
         "checkpoint_commit": sessions[-1].get("commit") if sessions else None,
@@ -115,7 +141,7 @@ def probe(run_dir: Path, trials: int | None, seed: int) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("run_dir", type=Path, help="a SERL-I / SPDERL-I run folder with a checkpoint")
+    parser.add_argument("run_dir", type=Path, help="a run folder with a checkpoint (IC, or the ERL / PDERL family)")
     parser.add_argument("--trials", type=int, default=None, help="episodes per member (default: the run's trials)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random-preselection baseline")
     parser.add_argument("--out", default=None, help="result name below benchmarks/results (no .json)")

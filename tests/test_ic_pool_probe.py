@@ -56,7 +56,7 @@ def test_probe_on_a_tiny_serl_i_run(probe, tmp_path, monkeypatch):
     r = json.loads(path.read_text())
     m = r["members"]
     n, c = r["n"], r["candidates"]
-    assert (n, c, r["trials"]) == (4, 4, 2) and len(m["real"]) == n + c
+    assert (n, c, r["trials"]) == (4, 4, 2) and len(m["real"]) == n + c and r["control"] == "the run's own"
     assert m["candidate"] == [False] * n + [True] * c
     # kept: the surrogate's best n - 1 of the pool
     order = sorted(range(n + c), key=lambda i: -m["surrogate"][i])
@@ -73,9 +73,22 @@ def test_probe_on_a_tiny_serl_i_run(probe, tmp_path, monkeypatch):
     assert after == before  # the run is read, not continued
 
 
-def test_probe_refuses_a_run_without_ic(probe, tmp_path):
-    summary = train(parse_overrides(["algo=erl", "frames=300", f"log_dir={tmp_path}", *TINY]).validate())
-    with pytest.raises(SystemExit, match="the probe needs an IC run"):
+def test_probe_builds_the_ic_an_erl_run_would_have_had(probe, tmp_path, monkeypatch):
+    summary = train(parse_overrides(["algo=erl", "frames=600", f"log_dir={tmp_path}", *TINY]).validate())
+    monkeypatch.setattr(probe, "RESULTS", tmp_path / "results")
+    monkeypatch.setattr(
+        probe, "write_result", lambda name, payload: _write(tmp_path / "results" / f"{name}.json", payload)
+    )
+    assert probe.main([summary["run_dir"]]) == 0
+    (path,) = (tmp_path / "results").rglob("*.json")
+    r = json.loads(path.read_text())
+    assert r["control"].startswith("built for the probe") and (r["n"], r["candidates"]) == (4, 4)
+    assert sum(r["members"]["kept"]) == 3 and 0 < r["ratio"] <= 1 + 1e-9
+
+
+def test_probe_refuses_a_run_without_an_rl_actor(probe, tmp_path):
+    summary = train(parse_overrides(["algo=ga", "frames=300", f"log_dir={tmp_path}", *TINY]).validate())
+    with pytest.raises(SystemExit, match="the probe needs an IC run or a run of the ERL or PDERL family"):
         probe.main([summary["run_dir"]])
 
 
