@@ -25,6 +25,7 @@ run folder). Result: ``benchmarks/results/paper/<sweep>/ic_pool_probe/<run>__<fr
 Usage (from a folder outside the repository: mujoco writes ``MUJOCO_LOG.TXT`` there)::
 
     python benchmarks/ic_pool_probe.py runs/hopper-1m/Hopper-v5__serl-i__0
+    python benchmarks/ic_pool_probe.py --figure benchmarks/results/paper/hopper-1m/ic_pool_probe
 
 A checkpoint written by an older commit is loaded with this checkout's code: the JSON
 records both (``checkpoint_commit`` from the run's ``sessions.json``, ``commit``).
@@ -139,13 +140,65 @@ def probe(run_dir: Path, trials: int | None, seed: int) -> dict:
     }
 
 
+def figure(folder: Path) -> Path:
+    """``folder/ic_pool_probe.png``: one panel per probe JSON in ``folder``, surrogate fitness
+    (x) against real return (y) of the pool, the population and the candidates apart, the
+    kept members ringed."""
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
+
+    results = [json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))]
+    if not results:
+        raise SystemExit(f"error: --figure: no probe JSON in {folder}")
+    cols = min(len(results), 3)
+    rows = -(-len(results) // cols)
+    fig = Figure(figsize=(5.2 * cols, 4.2 * rows), layout="constrained")
+    axes = fig.subplots(rows, cols, squeeze=False).ravel()
+    for ax, r in zip(axes, results):
+        m = r["members"]
+        for candidate, colour, label in ((False, "tab:blue", "population"), (True, "tab:orange", "RL actor + noise")):
+            pts = [(q, v) for q, v, c in zip(m["surrogate"], m["real"], m["candidate"]) if c == candidate]
+            ax.scatter(*zip(*pts), color=colour, s=28, label=label, zorder=2)
+        kept = [(q, v) for q, v, k in zip(m["surrogate"], m["real"], m["kept"]) if k]
+        ax.scatter(
+            *zip(*kept), facecolors="none", edgecolors="k", s=90, lw=1.2, label="kept by the surrogate", zorder=3
+        )
+        ax.set_title(
+            f"{r['run']} at {r['frames'] / 1e6:.2f} M\nkept/oracle {r['ratio']:.2f}, rho(pool) {r['spearman_pool']:+.2f}",
+            fontsize=9,
+        )
+        ax.xaxis.set_major_locator(MaxNLocator(5))
+        ax.set_xlabel("surrogate fitness (Eq. 5)")
+        ax.set_ylabel("real return (test episodes)")
+        ax.grid(alpha=0.3)
+    for ax in axes[len(results) :]:
+        ax.set_visible(False)
+    axes[0].legend(fontsize=8, loc="upper left")
+    fig.suptitle(
+        "IC's preselection pool at a checkpoint: the n - 1 the surrogate keeps (ringed; the recorded elite joins them) "
+        "vs their real return",
+        fontsize=11,
+    )
+    path = folder / "ic_pool_probe.png"
+    fig.savefig(path, dpi=110)
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("run_dir", type=Path, help="a run folder with a checkpoint (IC, or the ERL / PDERL family)")
+    parser.add_argument(
+        "run_dir", type=Path, nargs="?", help="a run folder with a checkpoint (IC, or the ERL / PDERL family)"
+    )
+    parser.add_argument("--figure", type=Path, default=None, help="instead: draw the probe JSONs of this folder")
     parser.add_argument("--trials", type=int, default=None, help="episodes per member (default: the run's trials)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random-preselection baseline")
     parser.add_argument("--out", default=None, help="result name below benchmarks/results (no .json)")
     args = parser.parse_args(argv)
+    if args.figure is not None:
+        print(figure(args.figure))
+        return 0
+    if args.run_dir is None:
+        parser.error("run_dir: give a run folder (or --figure FOLDER)")
     run_dir = args.run_dir.resolve()
     if not (run_dir / "config.json").is_file():
         parser.error(f"run_dir: {run_dir} holds no config.json")

@@ -71,6 +71,12 @@ def test_probe_on_a_tiny_serl_i_run(probe, tmp_path, monkeypatch):
     assert r["spearman_pool"] == pytest.approx(spearmanr(m["surrogate"], m["real"]).statistic, abs=0.02)
     after = {str(p.relative_to(run)): p.stat().st_mtime_ns for p in run.rglob("*") if p.is_file()}
     assert after == before  # the run is read, not continued
+    # the figure of a folder of probes: one panel each, drawn on
+    from matplotlib.image import imread
+
+    assert probe.main(["--figure", str(path.parent)]) == 0
+    img = imread(path.parent / "ic_pool_probe.png")
+    assert img.shape[1] > 500 and float(img[..., :3].std()) > 0.05
 
 
 def test_probe_builds_the_ic_an_erl_run_would_have_had(probe, tmp_path, monkeypatch):
