@@ -9,7 +9,8 @@ instead of writing into it or clearing it. The file holds the holder's pid, for 
 (A process forked from the trainer, such as a user's ``ParallelEnv`` worker, shares the lock
 while it lives; the default in-process batched env forks none.)
 It needs ``fcntl`` (Linux, macOS); where that is missing (Windows) nothing is locked, and a
-``RuntimeWarning`` says so once.
+``RuntimeWarning`` says so once; on a filesystem that refuses locks (some network mounts) a
+``RuntimeWarning`` says so for each folder.
 
 **Readers** (``sweep status``, ``torchrl-sc report``) read its CSV logs while lines are
 being appended: :func:`complete_lines` drops a last line the writer has not finished.
@@ -91,8 +92,15 @@ def hold_run_lock(run_dir: str | Path, option: str) -> Iterator[None]:
                 + (f" (pid {pid})" if pid is not None else "")
                 + "; one process at a time per run folder"
             ) from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        except OSError as err:  # a filesystem without locks (some network mounts: ENOLCK)
+            warnings.warn(
+                f"torchrl_sc: cannot lock {path} ({err.strerror or err}); it is not locked",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+        else:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, str(os.getpid()).encode(), 0)
         yield
     finally:
         os.close(fd)  # releases the lock
@@ -113,6 +121,8 @@ def run_lock_holder(run_dir: str | Path) -> int | None:
         except BlockingIOError:
             pid = _pid(fd)
             return -1 if pid is None else pid
+        except OSError:  # no locks on this filesystem: nothing can hold one
+            return None
         fcntl.flock(fd, fcntl.LOCK_UN)
         return None
     finally:
