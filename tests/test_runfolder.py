@@ -17,11 +17,13 @@ def test_a_second_holder_is_refused_until_the_first_lets_go(tmp_path):
     with hold_run_lock(tmp_path, "resume"):
         assert run_lock_holder(tmp_path) == os.getpid()
         assert (tmp_path / runfolder.LOCK_NAME).read_text() == str(os.getpid())
-        with pytest.raises(
-            ConfigError, match=rf"^resume: '{tmp_path}' is being trained by another process \(pid {os.getpid()}\)"
+        with (
+            pytest.raises(
+                ConfigError, match=rf"^resume: '{tmp_path}' is being trained by another process \(pid {os.getpid()}\)"
+            ),
+            hold_run_lock(tmp_path, "resume"),
         ):
-            with hold_run_lock(tmp_path, "resume"):
-                pass  # pragma: no cover
+            pass  # pragma: no cover
     assert run_lock_holder(tmp_path) is None
     with hold_run_lock(tmp_path, "run_dir"):  # free again
         pass
