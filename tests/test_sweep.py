@@ -92,6 +92,15 @@ def test_experiments_are_the_papers_grids(tmp_path, capsys):
         "scemrl-g",
         "scemrl-i",
     }
+    ic = parse_sweep_args(["experiment=ic-candidates", "seeds=1", where])
+    assert sorted((r.options["algo"], r.options["sc.candidates"]) for r in ic.runs) == [
+        ("serl-i", "best"),
+        ("serl-i", "rl"),
+        ("spderl-i", "best"),
+        ("spderl-i", "rl"),
+    ]
+    assert {ic.configs[r.name]["sc"]["candidates"] for r in ic.runs} == {"rl", "best"}
+    assert set(ic.budgets.values()) == {3_000_000}
     k = parse_sweep_args(["experiment=k-sweep", "seeds=1", where])
     assert len(k.runs) == 2 * 2 * 4  # envs x algos x k
     assert sorted({int(r.options["sc.k"]) for r in k.runs}) == [5000, 10000, 25000, 50000]
@@ -106,6 +115,7 @@ def test_experiments_are_the_papers_grids(tmp_path, capsys):
         "alpha-sigma",
         "k-sweep",
         "elite-protection",
+        "ic-candidates",
         "pderl",
         "cemrl",
     ]

@@ -86,6 +86,12 @@ EXPERIMENTS: dict[str, Experiment] = {
             (_block(env=_NOISY, algo=("serl-g", "serl-i"), sc__elite_protection=("true", "false")),),
         ),
         Experiment(
+            "ic-candidates",
+            "SERL-I and SPDERL-I with IC's candidates from the RL actor or the best actor, on Swimmer",
+            "Fig. 12, Appendix B",
+            (_block(env=("Swimmer-v5",), algo=("serl-i", "spderl-i"), sc__candidates=("rl", "best")),),
+        ),
+        Experiment(
             "pderl",
             "PDERL vs SPDERL-G vs SPDERL-I on the six MuJoCo envs, paper budgets",
             "Fig. 5, Tables 4 and 5 (PDERL columns)",
