@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import errno
 import os
+import re
+import socket
 
 import pytest
 
@@ -16,10 +18,11 @@ from torchrl_sc.runfolder import complete_lines, hold_run_lock, run_lock_holder
 def test_a_second_holder_is_refused_until_the_first_lets_go(tmp_path):
     with hold_run_lock(tmp_path, "resume"):
         assert run_lock_holder(tmp_path) == os.getpid()
-        assert (tmp_path / runfolder.LOCK_NAME).read_text() == str(os.getpid())
+        assert (tmp_path / runfolder.LOCK_NAME).read_text() == f"{os.getpid()} {socket.gethostname()}"
         with (
             pytest.raises(
-                ConfigError, match=rf"^resume: '{tmp_path}' is being trained by another process \(pid {os.getpid()}\)"
+                ConfigError,
+                match=rf"^resume: '{re.escape(str(tmp_path))}' is being trained by another process \(pid {os.getpid()}\)",
             ),
             hold_run_lock(tmp_path, "resume"),
         ):

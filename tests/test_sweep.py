@@ -495,6 +495,16 @@ def test_a_run_folder_is_trained_by_one_process_at_a_time(finished_sweep, tmp_pa
             proc.wait()
     assert run_lock_holder(fresh) is None and run_lock_holder(done) is None
     assert read_run(fresh, 400).status == "pending"
+    # a run folder of code older than the lock (no lock file) with logs written just now:
+    # in use, not resumed a second time
+    old_code = tmp_path / "s2" / "Hopper-v5__erl__0"
+    old_code.mkdir(parents=True)
+    (old_code / "config.json").write_text((done / "config.json").read_text())  # erl, seed 0, 400 frames
+    (old_code / "progress.csv").write_text("generation,frames\n1,100\n")
+    assert main(["sweep", f"sweep_dir={tmp_path / 's2'}", "algo=erl", "frames=400", *TINY]) == 1
+    out = capsys.readouterr().out
+    assert "Hopper-v5__erl__0: its logs were written in the last 10 min by code without a run-folder lock" in out
+    assert sorted(p.name for p in old_code.iterdir()) == ["config.json", "progress.csv"]
 
 
 # ----------------------------------------------------------------------------- failures

@@ -5,7 +5,11 @@ r"""A run folder is written by one process and read by others while it grows.
 process ends, however it ends (``kill -9`` included), so a stale lock never blocks a resume.
 A second ``train`` on the same folder, or a sweep re-run while an earlier sweep's runs still
 go on (its driver killed, its children alive), sees the lock and leaves the folder alone
-instead of writing into it or clearing it. The file holds the holder's pid, for the message.
+instead of writing into it or clearing it. The file holds the holder's pid and host, for
+the message. Across machines (Ray tasks on a shared filesystem) the lock is only as good as
+the filesystem's: NFS passes ``flock`` on as a server-side lock (held until a crashed
+client's lease expires), a mount with node-local locks (``local_lock=flock``, Lustre's
+``localflock``) locks nothing across nodes, and no warning can tell.
 (A process forked from the trainer, such as a user's ``ParallelEnv`` worker, shares the lock
 while it lives; the default in-process batched env forks none.)
 It needs ``fcntl`` (Linux, macOS); where that is missing (Windows) nothing is locked, and a
@@ -31,6 +35,8 @@ from __future__ import annotations
 
 import contextlib
 import os
+import socket
+import time
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
@@ -59,11 +65,33 @@ def _no_fcntl() -> bool:
     return False
 
 
-def _pid(fd: int) -> int | None:
+def _read(fd: int) -> tuple[int | None, str | None]:
+    """``(pid, host)`` the holder wrote (``None`` where unreadable)."""
     try:
-        return int(os.pread(fd, 32, 0).decode().strip() or "x")
+        pid, _, host = os.pread(fd, 300, 0).decode(errors="replace").strip().partition(" ")
+        return int(pid), host or None
     except (OSError, ValueError):
-        return None
+        return None, None
+
+
+def _holder(fd: int) -> str:
+    pid, host = _read(fd)
+    if pid is None:
+        return ""
+    return f"pid {pid}" + ("" if host in (None, socket.gethostname()) else f" on {host}")
+
+
+def _exclusive(fd: int, tries: int = 20) -> None:
+    """``LOCK_EX``, retried for ~1 s: a reader (:func:`run_lock_holder`) holds a shared lock
+    for an instant, which must not turn a start away."""
+    for attempt in range(tries):
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return
+        except BlockingIOError:
+            if attempt == tries - 1:
+                raise
+            time.sleep(0.05)
 
 
 @contextlib.contextmanager
@@ -75,21 +103,25 @@ def hold_run_lock(run_dir: str | Path, option: str) -> Iterator[None]:
         option: the option that named it (``run_dir`` or ``resume``), for the error.
 
     Raises:
-        ConfigError: another process holds it (one line, naming its pid where known).
+        ConfigError: another process holds it (one line, naming its pid, and its host when
+            another, where known), or the lock file cannot be written.
     """
     if _no_fcntl():
         yield
         return
     path = Path(run_dir) / LOCK_NAME
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as err:
+        raise ConfigError(f"{option}: cannot write {str(path)!r}: {err.strerror or err}") from None
     try:
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            _exclusive(fd)
         except BlockingIOError:
-            pid = _pid(fd)
+            holder = _holder(fd)
             raise ConfigError(
                 f"{option}: {str(Path(run_dir))!r} is being trained by another process"
-                + (f" (pid {pid})" if pid is not None else "")
+                + (f" ({holder})" if holder else "")
                 + "; one process at a time per run folder"
             ) from None
         except OSError as err:  # a filesystem without locks (some network mounts: ENOLCK)
@@ -100,7 +132,7 @@ def hold_run_lock(run_dir: str | Path, option: str) -> Iterator[None]:
             )
         else:
             os.ftruncate(fd, 0)
-            os.pwrite(fd, str(os.getpid()).encode(), 0)
+            os.pwrite(fd, f"{os.getpid()} {socket.gethostname()}".encode(), 0)
         yield
     finally:
         os.close(fd)  # releases the lock
@@ -119,7 +151,7 @@ def run_lock_holder(run_dir: str | Path) -> int | None:
         try:
             fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
         except BlockingIOError:
-            pid = _pid(fd)
+            pid, _ = _read(fd)
             return -1 if pid is None else pid
         except OSError:  # no locks on this filesystem: nothing can hold one
             return None

@@ -62,7 +62,7 @@ def _last_line_value(path: Path) -> float | None:
         with open(path, "rb") as f:
             f.seek(0, 2)
             f.seek(max(f.tell() - 256, 0))
-            lines = f.read().decode(errors="replace").strip().splitlines()
+            lines = complete_lines(f.read().decode(errors="replace")).strip().splitlines()
         return float(lines[-1].split(",")[1]) if lines else None
     except (OSError, ValueError, IndexError):
         return None

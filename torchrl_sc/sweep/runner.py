@@ -21,10 +21,11 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import torchrl_sc
+from torchrl_sc.configs.checks import ConfigError
 from torchrl_sc.faults import one_line
-from torchrl_sc.runfolder import run_lock_holder
+from torchrl_sc.runfolder import LOCK_NAME, hold_run_lock, run_lock_holder
 from torchrl_sc.sweep.grid import RunSpec, SweepPlan
-from torchrl_sc.sweep.progress import format_table, read_run
+from torchrl_sc.sweep.progress import STALE_S, format_table, read_run
 
 __all__ = ["Job", "LocalBackend", "RayBackend", "decide", "run_sweep"]
 
@@ -75,12 +76,21 @@ def decide(run_dir: Path, *, retry_failed: bool = False) -> str:
 
 def _in_use(run_dir: Path) -> str | None:
     """The line to report when another process trains in ``run_dir`` (an earlier sweep's
-    child outliving its driver, or a ``torchrl-sc train`` by hand): the sweep leaves it alone."""
+    child outliving its driver, or a ``torchrl-sc train`` by hand): the sweep leaves it alone.
+
+    A folder without a lock file was written by code older than the lock: it counts as in
+    use while its logs are fresh (written in the last :data:`STALE_S` seconds, no newer
+    ``summary.json``), the ``sweep status`` guess."""
     pid = run_lock_holder(run_dir)
-    if pid is None:
-        return None
-    who = f"process {pid}" if pid > 0 else "another process"
-    return f"{run_dir.name}: being trained by {who}; not started here (run the sweep again once it ends)"
+    if pid is not None:
+        who = f"process {pid}" if pid > 0 else "another process"
+        return f"{run_dir.name}: being trained by {who}; not started here (run the sweep again once it ends)"
+    if run_dir.is_dir() and not (run_dir / LOCK_NAME).exists() and read_run(run_dir, 0).status == "running":
+        return (
+            f"{run_dir.name}: its logs were written in the last {STALE_S / 60:.0f} min by code without a run-folder "
+            "lock; not started here (stop that process, or run the sweep again once its logs are older)"
+        )
+    return None
 
 
 def _child_env() -> dict[str, str]:
@@ -95,20 +105,45 @@ def _child_env() -> dict[str, str]:
 
 def make_job(plan: SweepPlan, run: RunSpec, action: str) -> Job:
     """The child command of one run; a ``fresh`` start first clears what a start that never
-    reached a checkpoint left (``train.log`` is kept and appended to)."""
+    reached a checkpoint left (``train.log`` is kept and appended to), holding the folder's
+    lock meanwhile.
+
+    Raises:
+        ConfigError: another process holds the folder's lock (the run is in use).
+    """
     run_dir = plan.sweep_dir / run.name
     train = [sys.executable, "-m", "torchrl_sc.cli", "train"]
     if action == "resume":
         command = [*train, f"resume={run_dir}"]
     else:
         if run_dir.is_dir() and not _has_checkpoint(run_dir):
-            for p in run_dir.iterdir():
-                if p.name != "train.log":
-                    shutil.rmtree(p) if p.is_dir() else p.unlink()
+            with hold_run_lock(run_dir, "run_dir"):  # never clears a folder a process trains in
+                for p in run_dir.iterdir():
+                    if p.name not in ("train.log", LOCK_NAME):
+                        shutil.rmtree(p) if p.is_dir() else p.unlink()
         given = {o.split("=", 1)[0] for o in run.overrides}
         extra = [] if "progress_bar" in given else ["progress_bar=false"]
         command = [*train, f"run_dir={run_dir}", *run.overrides, *extra]
     return Job(run, run_dir, action, command)
+
+
+def _next_job(plan: SweepPlan, run: RunSpec) -> tuple[Job | None, str, str]:
+    """Decide again when a queued run's turn comes (another process may have completed,
+    failed or started it meanwhile): ``(job, "", "")`` to start, or ``(None, state, line)``."""
+    run_dir = plan.sweep_dir / run.name
+    action = decide(run_dir, retry_failed=plan.retry_failed)
+    if action == "skip":
+        return None, "completed", f"completed {run.name} (elsewhere, meanwhile)"
+    if action == "failed":
+        status = str(_status(run_dir))
+        return None, status, f"{run.name}: {status} elsewhere meanwhile, not run again (retry_failed=true runs it)"
+    holder = _in_use(run_dir)
+    if holder is None:
+        try:
+            return make_job(plan, run, action), "", ""
+        except ConfigError:  # locked between the check and the cleanup
+            holder = _in_use(run_dir) or f"{run.name}: being trained by another process; not started here"
+    return None, "in use", holder
 
 
 def _open_log(job: Job) -> TextIO:
@@ -361,16 +396,17 @@ def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
     try:
         while queue or backend.procs:
             while queue and not stop and len(backend.procs) < backend.slots:
-                run, action = queue.pop(0)
-                if (holder := _in_use(plan.sweep_dir / run.name)) is not None:  # started elsewhere meanwhile
-                    states[run.name] = "in use"
-                    problems.append(holder)
-                    print(holder, file=out, flush=True)
+                run, _ = queue.pop(0)
+                job, state, line = _next_job(plan, run)
+                if job is None:
+                    states[run.name] = state
+                    if state != "completed":
+                        problems.append(line)
+                    print(line, file=out, flush=True)
                     continue
-                job = make_job(plan, run, action)
                 backend.start(job)
                 table_lines = 0
-                print(f"{action:>9} {run.name}  (log: {job.run_dir / 'train.log'})", file=out, flush=True)
+                print(f"{job.action:>9} {run.name}  (log: {job.run_dir / 'train.log'})", file=out, flush=True)
             if stop and not backend.procs:
                 break
             for job, rc in backend.poll():
