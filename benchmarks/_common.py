@@ -78,12 +78,14 @@ def commit() -> str:
         out = subprocess.run(
             ["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent, check=True
         ).stdout.strip()
-        dirty = subprocess.run(
+        status = subprocess.run(
             ["git", "status", "--porcelain", "--untracked-files=no"],
             capture_output=True,
             text=True,
             cwd=Path(__file__).parent,
-        ).stdout.strip()
+        ).stdout.splitlines()
+        # a result a benchmark rewrote is output, not code: it does not make the code dirty
+        dirty = [line for line in status if not line[3:].startswith("benchmarks/results/")]
         return out + ("-dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"

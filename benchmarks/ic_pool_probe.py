@@ -9,9 +9,10 @@ options, its RL critic and replay buffer (SERL-G: its control's surrogate). It s
 with the surrogate (Eq. 5 over the k latest replay states, as IC does) and evaluates every
 member for real (``trials`` episodes each, test episodes: nothing is stored). Then:
 
-- ``ratio``: the mean real return of the ``n - 1`` members the surrogate keeps over that of
-  the ``n - 1`` an oracle (real fitness) would keep. 1.0: preselection lost nothing.
-- the same mean for ``n - 1`` members drawn at random (its expectation: the pool's mean), the
+- ``ratio``: the mean real return of the ``n - 1`` members the surrogate keeps (``n`` without
+  elite protection) over that of as many an oracle (real fitness) would keep. 1.0:
+  preselection lost nothing.
+- the same mean for as many members drawn at random (its expectation: the pool's mean), the
   baseline a useless surrogate would match;
 - Spearman's rho (Eq. 6) over the whole, unfiltered pool (Fig. 3's quantity), over the kept
   members (what the run's ``sc/spearman`` logs for IC: a range the surrogate already
@@ -86,13 +87,19 @@ def probe(run_dir: Path, trials: int | None, seed: int) -> dict:
             surrogate,
             actor=evaluation.population,
             rl_actor=trainer.agent.actor,
+            candidates=cfg.sc.candidates or "rl",
             perturb=cfg.sc.perturb,
+            elite_protection=cfg.sc.elite_protection,
             seed=cfg.seed + 11,
         )
     assert isinstance(control, IndividualControl), type(control)
+    champion = evaluation.state.champion
+    if champion is None:
+        raise SystemExit(f"error: run_dir: {run_dir}'s checkpoint has no real evaluation yet (no champion to protect)")
     population = evaluation.population
     n = len(population)
-    candidates = control.make_candidates(population, control.rl_actor)
+    # as IndividualControl.rank_generation: perturb the RL actor, or the champion ("best")
+    candidates = control.make_candidates(population, control.rl_actor if control.candidates == "rl" else champion)
     pool = population.cat(candidates)
     trials = trials or cfg.trials
     t0 = time.perf_counter()
@@ -100,7 +107,7 @@ def probe(run_dir: Path, trials: int | None, seed: int) -> dict:
     real = evaluation.evaluator.evaluate(pool, trials, store=False).fitness.to(q.device)
     rl_real = float(evaluation.evaluator.rollout(trainer.agent.actor, trials, store=False).fitness[0])
     seconds = time.perf_counter() - t0
-    keep = n - 1  # and the recorded elite: Alg. 3, lines 5-7
+    keep = n - 1 if control.elite_protection else n  # and the recorded elite joins them: Alg. 3, lines 5-7
     kept = torch.zeros(len(pool), dtype=torch.bool)
     kept[torch.argsort(q, descending=True, stable=True)[:keep]] = True
     oracle = torch.argsort(real, descending=True, stable=True)[:keep]
@@ -110,7 +117,7 @@ def probe(run_dir: Path, trials: int | None, seed: int) -> dict:
     sessions = json.loads((run_dir / "sessions.json").read_text()) if (run_dir / "sessions.json").exists() else []
     return {
         "ratio": float(real[kept].mean() / real[oracle].mean()),
-        "ratio_definition": "mean real return of the n - 1 pool members the surrogate keeps / of the n - 1 an oracle keeps",
+        "ratio_definition": "mean real return of the n - 1 pool members the surrogate keeps (n without elite protection) / of as many an oracle keeps",
         "kept_mean_real": float(real[kept].mean()),
         "oracle_mean_real": float(real[oracle].mean()),
         "random_mean_real": float(sum(random_means) / len(random_means)),
@@ -130,6 +137,8 @@ def probe(run_dir: Path, trials: int | None, seed: int) -> dict:
         "trials": trials,
         "k": cfg.sc.k,
         "sigma": cfg.sc.sigma,
+        "candidates_from": control.candidates,
+        "elite_protection": bool(control.elite_protection),
         "members": {
             "surrogate": _round(q, 4),
             "real": _round(real, 2),

@@ -240,9 +240,9 @@ def test_every_panel_draws_each_seed_over_its_own_frames(tmp_path, monkeypatch):
 
 
 def test_an_option_older_runs_lack_does_not_split_their_group():
-    """A sweep spanning commits: runs from before an option existed lack it in config.json;
-    they stay with the runs that have it (one group, ERL still the baseline), unless those
-    disagree on it."""
+    """A sweep spanning commits: runs from before an option existed lack it in config.json.
+    Without a default (resolved per env) they stay with the runs that have it (one group, ERL
+    still the baseline) unless those disagree; with one, they count as having the default."""
     old = [Run(Path(f"o{s}"), _config("erl", s)) for s in (0, 1)]
     new = [Run(Path("n2"), _config("erl", 2, new_option=3))]
     (group,) = group_runs(old + new)
@@ -252,6 +252,15 @@ def test_an_option_older_runs_lack_does_not_split_their_group():
         ("erl new_option=3", [2]),
         ("erl new_option=4", [3]),
         ("erl new_option=None", [0, 1]),
+    ]
+    # an option with a default: the runs without it ran with that, so only a run that
+    # changed it stands apart
+    assert "mutation_prob" not in old[0].config
+    changed = Run(Path("m4"), _config("erl", 4, mutation_prob=0.5))
+    same = Run(Path("m5"), _config("erl", 5, mutation_prob=0.9))  # Table 2's value, the default
+    assert [(g.label, g.seeds) for g in group_runs([*old, changed, same])] == [
+        ("erl mutation_prob=0.5", [4]),
+        ("erl mutation_prob=0.9", [0, 1, 5]),
     ]
 
 

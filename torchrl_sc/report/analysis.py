@@ -65,7 +65,7 @@ def band(curves: list[tuple[np.ndarray, np.ndarray]], *, points: int = 200, reps
     grid = stats.common_grid(usable, points=points) if usable else np.empty(0)
     if grid.size == 0:
         empty = np.empty(0)
-        return Band(empty, empty, empty, empty, curves)
+        return Band(empty, empty, empty, empty, curves, len(usable))
     mat = np.stack([stats.interpolate(f, v, grid) for f, v in usable])
     mean, lo, hi = stats.bootstrap_band(mat, reps=reps, seed=seed)
     return Band(grid, mean, lo, hi, curves, len(usable))
@@ -84,10 +84,17 @@ def scalar_band(group: Group, name: str, **kwargs: Any) -> Band:
 def final_score(run: Run) -> float:
     """A run's final score: ``summary.json``'s for a completed run, else the running
     ``final_score`` of its last logged row (NaN when there is none yet)."""
+    return final_score_at(run)[0]
+
+
+def final_score_at(run: Run) -> tuple[float, int]:
+    """:func:`final_score` and the frames it was taken at: the run's end for a completed
+    run, else the row it came from (a surrogate generation logs no score: the last row with
+    one, not the last row)."""
     if run.finished and run.summary and run.summary.get("final_score") is not None:
-        return float(run.summary["final_score"])
-    _, v = run.curve("final_score")
-    return float(v[-1]) if v.size else math.nan
+        return float(run.summary["final_score"]), run.frames
+    f, v = run.curve("final_score")
+    return (float(v[-1]), int(f[-1])) if v.size else (math.nan, run.frames)
 
 
 def _baseline(groups: list[Group], env: str) -> Group | None:
@@ -148,7 +155,7 @@ def final_scores(groups: list[Group], env: str, *, reps: int = 2000, seed: int =
     erl_scores = [s for s in (final_score(r) for r in erl.runs) if math.isfinite(s)] if erl else []
     out = []
     for g in (g for g in groups if g.env == env):
-        scored = [(s, r.frames) for r in g.runs if math.isfinite(s := final_score(r))]
+        scored = [(s, f) for s, f in map(final_score_at, g.runs) if math.isfinite(s)]
         scores = [s for s, _ in scored]
         row: dict[str, Any] = {"group": g, "scores": scores, "frames": [f for _, f in scored], "iqm": None, "poi": None}
         if scores:
@@ -161,10 +168,11 @@ def final_scores(groups: list[Group], env: str, *, reps: int = 2000, seed: int =
 
 
 def run_time(run: Run) -> dict[str, Any]:
-    """Wall time (s), frames/s and the share of each timed stage: ``timing.json`` for a
-    finished run, else the latest ``time/*`` scalars (an interrupted run that was resumed
-    keeps the previous session's ``timing.json`` until it ends again)."""
-    if run.finished and run.timing and run.timing.get("wall_time_s"):
+    """Wall time (s), frames/s and the share of each timed stage: ``timing.json`` for a run
+    that ended (completed, interrupted, failed), else the latest ``time/*`` scalars (a run
+    resumed since keeps the previous session's ``timing.json`` until it ends again: its
+    ``progress.csv`` is newer than its ``summary.json``)."""
+    if run.timing and run.timing.get("wall_time_s") and (run.finished or not run.resumed_since_summary):
         wall = float(run.timing["wall_time_s"])
         share = dict(run.timing.get("time_share") or {})
         fps = float(run.timing.get("frames_per_s") or run.frames / max(wall, 1e-9))

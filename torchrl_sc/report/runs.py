@@ -138,6 +138,15 @@ class Run:
         return str(self.summary.get("status", "running")) if self.summary else "running"
 
     @property
+    def resumed_since_summary(self) -> bool:
+        """``progress.csv`` was written after ``summary.json``: a session resumed the run
+        since its last summary (which, with ``timing.json``, is the previous session's)."""
+        try:
+            return (self.path / "progress.csv").stat().st_mtime > (self.path / "summary.json").stat().st_mtime
+        except OSError:
+            return False
+
+    @property
     def finished(self) -> bool:
         return self.status == "completed"
 
@@ -232,6 +241,15 @@ class Group:
         return [r.seed for r in self.runs]
 
     @property
+    def resumed_since_summary(self) -> bool:
+        """``progress.csv`` was written after ``summary.json``: a session resumed the run
+        since its last summary (which, with ``timing.json``, is the previous session's)."""
+        try:
+            return (self.path / "progress.csv").stat().st_mtime > (self.path / "summary.json").stat().st_mtime
+        except OSError:
+            return False
+
+    @property
     def finished(self) -> bool:
         return all(r.finished for r in self.runs)
 
@@ -271,6 +289,14 @@ def find_runs(sweep_dir: str | Path) -> list[Run]:
     return sorted(runs, key=lambda r: str(r.path))
 
 
+def _defaults() -> dict[str, Any]:
+    """``TrainConfig``'s defaults, flattened like :meth:`Run.options` (``None``: resolved per
+    env from the presets)."""
+    from torchrl_sc.configs.train import TrainConfig  # torch-free
+
+    return _flatten(TrainConfig().to_dict())
+
+
 def _hashable(v: Any) -> Any:
     return tuple(v) if isinstance(v, list) else v
 
@@ -278,7 +304,8 @@ def _hashable(v: Any) -> Any:
 def group_runs(runs: list[Run]) -> list[Group]:
     """Group ``runs`` into replicates: same env, same algo, and the same value of every
     option that varies between runs of that env and algo (an option missing from some runs'
-    ``config.json``, written before it existed, varies only if the others disagree on it).
+    ``config.json``, written before it existed, counts as its default there; one without a
+    default, resolved from the presets, varies only if the runs that have it disagree).
 
     Args:
         runs: from :func:`find_runs`.
@@ -297,7 +324,10 @@ def group_runs(runs: list[Run]) -> list[Group]:
         opts = [r.options() for r in members]
         keys = sorted({k for o in opts for k in o})
         # a key only some runs have (an option added by a later commit of a sweep that spans
-        # commits) splits the group only where the runs that have it disagree
+        # commits): those without it ran with its default, where it has one; where it has
+        # none (resolved from the presets), they match any value
+        defaults = _defaults()
+        opts = [{k: o.get(k, defaults.get(k)) for k in keys if k in o or defaults.get(k) is not None} for o in opts]
         varying = [k for k in keys if len({repr(o[k]) for o in opts if k in o}) > 1]
         split: dict[tuple, list[Run]] = {}
         for r, o in zip(members, opts):
