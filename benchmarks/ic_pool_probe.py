@@ -54,11 +54,11 @@ def probe(run_dir: Path, trials: int | None, seed: int) -> dict:
 
     from torchrl_sc.checkpoint import latest_checkpoint
     from torchrl_sc.configs.train import TrainConfig
+    from torchrl_sc.control.base import agent_critic_fitness
     from torchrl_sc.control.individual import IndividualControl
-    from torchrl_sc.fitness.critic import CriticFitness
     from torchrl_sc.fitness.rank import spearman
     from torchrl_sc.registry import population_evaluation
-    from torchrl_sc.trainers.build import make_trainer
+    from torchrl_sc.trainers.build import make_control, make_trainer
 
     cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text())).validate().resolved()
     own = cfg.algo.endswith("-i")
@@ -74,24 +74,13 @@ def probe(run_dir: Path, trials: int | None, seed: int) -> dict:
     evaluation = population_evaluation(trainer)
     if own:
         control = trainer.control
-    else:  # the IC this run would have had, on its critic and replay buffer
-        surrogate = getattr(trainer.control, "critic_fitness", None)
-        if surrogate is None:
-            agent = trainer.agent
-            surrogate = CriticFitness(
-                getattr(agent, "critics", None) or agent.critic, trainer.replay_buffer, k=cfg.sc.k
-            )
-        control = IndividualControl(
-            cfg.sc.alpha,
-            cfg.sc.sigma,
-            surrogate,
-            actor=evaluation.population,
-            rl_actor=trainer.agent.actor,
-            candidates=cfg.sc.candidates or "rl",
-            perturb=cfg.sc.perturb,
-            elite_protection=cfg.sc.elite_protection,
-            seed=cfg.seed + 11,
+    else:  # the IC this run's config would have built, on its critic and replay buffer (SERL-G: its surrogate)
+        control = make_control(cfg, "individual")
+        control.critic_fitness = getattr(trainer.control, "critic_fitness", None) or agent_critic_fitness(
+            trainer.agent, trainer.replay_buffer, control.k
         )
+        control.set_actor(evaluation.population)
+        control.rl_actor = trainer.agent.actor
     assert isinstance(control, IndividualControl), type(control)
     champion = evaluation.state.champion
     if champion is None:

@@ -30,7 +30,7 @@ from torchrl_sc.modules import PopulationModule
 from torchrl_sc.population import Population
 from torchrl_sc.registry import population_evaluation
 
-__all__ = ["MIN_REAL_BUFFER", "ControlHook", "SurrogateControl", "population_td"]
+__all__ = ["MIN_REAL_BUFFER", "ControlHook", "SurrogateControl", "agent_critic_fitness", "population_td"]
 
 _log = logging.getLogger(__name__)
 
@@ -265,6 +265,14 @@ class SurrogateControl(PopulationModule):
         self.fallbacks = int(state.get("fallbacks", 0))
 
 
+def agent_critic_fitness(agent: Any, replay_buffer: Any, k: int | None = None) -> CriticFitness:
+    """Eq. 5 on an RL agent's critic (TD3: both critics, ``agent.critics``) over the ``k``
+    latest states of ``replay_buffer`` (``None``: :class:`CriticFitness`'s default): the
+    surrogate :class:`ControlHook` gives a control that has none."""
+    critics = getattr(agent, "critics", None) or agent.critic
+    return CriticFitness(critics, replay_buffer, **({} if k is None else {"k": k}))
+
+
 class ControlHook(TrainerHookBase):
     """The thin trainer adapter of a control (``control.register(trainer)`` builds one):
     each generation's population ranking goes through the control.
@@ -316,9 +324,7 @@ class ControlHook(TrainerHookBase):
                     f"{what}.register: the trainer needs an RL agent (trainer.agent) and a replay "
                     "buffer (trainer.replay_buffer), or give the control its critic_fitness="
                 )
-            critics = getattr(agent, "critics", None) or agent.critic
-            size = {} if control.k is None else {"k": control.k}  # else CriticFitness's default
-            control.critic_fitness = CriticFitness(critics, replay_buffer, **size)
+            control.critic_fitness = agent_critic_fitness(agent, replay_buffer, control.k)
         elif control.critic_fitness.replay_buffer is None:
             if replay_buffer is None:
                 raise TypeError(f"{what}.register: critic_fitness has no replay buffer and neither has the trainer")

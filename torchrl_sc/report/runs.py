@@ -241,15 +241,6 @@ class Group:
         return [r.seed for r in self.runs]
 
     @property
-    def resumed_since_summary(self) -> bool:
-        """``progress.csv`` was written after ``summary.json``: a session resumed the run
-        since its last summary (which, with ``timing.json``, is the previous session's)."""
-        try:
-            return (self.path / "progress.csv").stat().st_mtime > (self.path / "summary.json").stat().st_mtime
-        except OSError:
-            return False
-
-    @property
     def finished(self) -> bool:
         return all(r.finished for r in self.runs)
 
@@ -320,13 +311,13 @@ def group_runs(runs: list[Run]) -> list[Group]:
     for r in runs:
         by_pair.setdefault((r.env, r.algo), []).append(r)
     groups: list[Group] = []
+    defaults = _defaults()
     for (env, algo), members in by_pair.items():
         opts = [r.options() for r in members]
         keys = sorted({k for o in opts for k in o})
         # a key only some runs have (an option added by a later commit of a sweep that spans
         # commits): those without it ran with its default, where it has one; where it has
         # none (resolved from the presets), they match any value
-        defaults = _defaults()
         opts = [{k: o.get(k, defaults.get(k)) for k in keys if k in o or defaults.get(k) is not None} for o in opts]
         varying = [k for k in keys if len({repr(o[k]) for o in opts if k in o}) > 1]
         split: dict[tuple, list[Run]] = {}

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from torchrl_sc.configs.options import ConfigError
 from torchrl_sc.sweep.experiments import experiment_lines
-from torchrl_sc.sweep.grid import SWEEP_OPTIONS, check_run_folders, check_same_sweep, parse_sweep_args
+from torchrl_sc.sweep.grid import SWEEP_OPTIONS, check_run_folders, check_same_sweep, option_dict, parse_sweep_args
 from torchrl_sc.sweep.progress import format_table, read_run
 
 __all__ = ["sweep_command", "sweep_help", "sweep_status"]
@@ -64,7 +64,7 @@ def sweep_status(sweep_dir: str | Path) -> list[str]:
         raise ConfigError(f"sweep_dir: {path} cannot be read ({err})") from None
     rows = []
     for name, entry in runs.items():
-        budget = int(dict(o.split("=", 1) for o in entry.get("options", [])).get("frames", 0) or 0)
+        budget = int(option_dict(entry.get("options", [])).get("frames", 0) or 0)
         rows.append(read_run(Path(sweep_dir) / name, budget))
     return format_table(rows)
 

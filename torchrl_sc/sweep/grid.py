@@ -11,6 +11,7 @@ import dataclasses
 import importlib.util
 import itertools
 import json
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -69,7 +70,17 @@ class RunSpec:
     @property
     def options(self) -> dict[str, str]:
         """The overrides as a ``{key: value}`` mapping."""
-        return dict(o.split("=", 1) for o in self.overrides)
+        return option_dict(self.overrides)
+
+
+def option_dict(overrides: Iterable[str]) -> dict[str, str]:
+    """``key=value`` options as ``{key: value}`` (a later key wins; ``key`` alone maps to ``""``).
+
+    Examples:
+        >>> option_dict(["frames=1000", "sc.x=0.6"])
+        {'frames': '1000', 'sc.x': '0.6'}
+    """
+    return dict(o.split("=", 1) if "=" in o else (o, "") for o in overrides)
 
 
 @dataclass
@@ -341,15 +352,11 @@ def check_same_sweep(plan: SweepPlan) -> None:
                 f"sweep_dir: {plan.sweep_dir} holds another sweep (its run {name} is not in this grid); "
                 "give another sweep_dir, or the same grid (a re-run may only add runs)"
             )
-        if _as_dict(entry.get("options", [])) != _as_dict(mine[name]):  # the same options in any order
+        if option_dict(entry.get("options", [])) != option_dict(mine[name]):  # the same options in any order
             raise ConfigError(
                 f"sweep_dir: {plan.sweep_dir} holds run {name} with options {' '.join(entry.get('options', []))}, "
                 f"this grid gives it {' '.join(mine[name])}; give another sweep_dir"
             )
-
-
-def _as_dict(overrides: list[str]) -> dict[str, str]:
-    return dict(o.split("=", 1) if "=" in o else (o, "") for o in overrides)
 
 
 def _shown(value: Any) -> str:

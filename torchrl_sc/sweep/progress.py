@@ -22,6 +22,7 @@ from torchrl_sc.runfolder import complete_lines, run_lock_holder
 
 __all__ = ["RunProgress", "format_table", "read_run"]
 
+_ENDED = ("completed", "failed", "diverged")  # no frames left to run (a failed run waits for retry_failed)
 _TAIL = 16_384  # bytes read from the end of progress.csv (its newest rows)
 STALE_S = 600.0  # a progress.csv / train.log untouched this long belongs to no live run
 
@@ -203,6 +204,3 @@ def format_table(rows: list[RunProgress]) -> list[str]:
         runs = f"the {len(rates)} running run{'s' if len(rates) > 1 else ''}"
         lines.append(f"sweep: {left:,} frames left, ~{_duration(left / rate)} at {rate:.0f} frames/s ({runs})")
     return lines
-
-
-_ENDED = ("completed", "failed", "diverged")  # no frames left to run (a failed run waits for retry_failed)

@@ -49,6 +49,7 @@ __all__ = [
     "Family",
     "build_trainer",
     "config_for",
+    "make_control",
     "make_trainer",
     "select_backend",
 ]
@@ -334,7 +335,7 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
     csv_path = trainer.run_dir / "progress.csv" if trainer.run_dir is not None else None
     GenerationLogHook(state, csv_path=csv_path, test_hook=test_hook).register(trainer)
     if spec.control is not None:
-        _make_control(cfg, spec.control).register(trainer)
+        make_control(cfg, spec.control).register(trainer)
     if trainer.run_dir is not None:  # last post_steps_log op: the generation is complete
         # each checkpoint also exports champion.pt, rl_actor.pt ... (the models of that state)
         CheckpointHook(trainer.run_dir / CHECKPOINT_DIR, every=cfg.checkpoint_every, after_save=export_models).register(
@@ -343,7 +344,7 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
     return trainer
 
 
-def _make_control(cfg: TrainConfig, control: Control) -> GenerationControl | IndividualControl:
+def make_control(cfg: TrainConfig, control: Control) -> GenerationControl | IndividualControl:
     """GC (``"generation"``) or IC (``"individual"``) configured from ``cfg.sc``, drawing on
     ``cfg.device``."""
     common = dict(
