@@ -10,8 +10,8 @@
 Whatever a test registers or enables is undone after it (:mod:`torchrl_sc.backends`).
 """
 
-import importlib.abc
 import os
+import runpy
 import sys
 import tempfile
 
@@ -28,17 +28,13 @@ if FAST not in ("0", "1", "kernels"):
     raise ValueError(f"TORCHRL_SC_FAST must be 0, 1 or kernels, got {FAST!r}")
 
 
-class _NoFastBackend(importlib.abc.MetaPathFinder):
-    """Makes ``torchrl_sc.fast`` unimportable (``TORCHRL_SC_FAST=0``)."""
-
-    def find_spec(self, name, path=None, target=None):
-        if name == "torchrl_sc.fast" or name.startswith("torchrl_sc.fast."):
-            raise ModuleNotFoundError(f"No module named {name!r} (TORCHRL_SC_FAST=0)", name=name)
-
-
 collect_ignore_glob: list[str] = []
 if FAST == "0":
-    sys.meta_path.insert(0, _NoFastBackend())
+    # This process and every Python process a test starts (the sweep's and the resume tests'
+    # child runs): tests/no_fast_site/sitecustomize.py hides torchrl_sc.fast in each.
+    _site = os.path.join(os.path.dirname(os.path.abspath(__file__)), "tests", "no_fast_site")
+    os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (_site, os.environ.get("PYTHONPATH")) if p)
+    runpy.run_path(os.path.join(_site, "sitecustomize.py"))  # ... and installs the finder here
     collect_ignore_glob.append("torchrl_sc/fast/*")
 else:
     import torchrl_sc.fast

@@ -1,0 +1,30 @@
+"""The test session's backend choice (``TORCHRL_SC_FAST``, see ``conftest.py``) holds in the
+Python processes a test starts too: the core suite's child runs (sweeps, kill-and-resume)
+must not train on the fast backend installed beside the core."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import subprocess
+import sys
+
+
+def _importable_here() -> bool:
+    try:
+        return importlib.util.find_spec("torchrl_sc.fast") is not None
+    except ModuleNotFoundError:
+        return False
+
+
+def test_a_child_process_sees_the_same_backend_as_the_suite():
+    core = os.environ.get("TORCHRL_SC_FAST", "1") == "0"
+    assert _importable_here() is not core
+    child = subprocess.run(
+        [sys.executable, "-c", "import torchrl_sc.fast"], capture_output=True, text=True, timeout=120, check=False
+    )
+    if core:
+        assert child.returncode == 1
+        assert "No module named 'torchrl_sc.fast' (TORCHRL_SC_FAST=0)" in child.stderr
+    else:
+        assert child.returncode == 0, child.stderr
