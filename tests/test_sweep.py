@@ -507,6 +507,34 @@ def test_a_run_folder_is_trained_by_one_process_at_a_time(finished_sweep, tmp_pa
     assert sorted(p.name for p in old_code.iterdir()) == ["config.json", "progress.csv"]
 
 
+def test_a_ray_sweep_checks_a_runs_device_where_it_runs(tmp_path):
+    """The driver of a Ray sweep may have no GPU while its workers do: ``device=cuda`` is
+    checked for its spelling there (the run checks it again on its worker) and reserves one
+    GPU per task; ``auto`` reserves none, so Ray hides the GPUs and the run takes the CPU."""
+    pytest.importorskip("ray")
+    import torch
+
+    from torchrl_sc.sweep.runner import task_resources
+
+    def plan(*options):
+        return parse_sweep_args([f"sweep_dir={tmp_path / 's'}", "algo=erl", "frames=400", *TINY, *options])
+
+    ray = plan("backend=ray", "device=cuda,auto", "threads=2")
+    devices = {name: config["device"] for name, config in ray.configs.items()}
+    assert devices == {"Hopper-v5__erl__0__device=cuda": "cuda", "Hopper-v5__erl__0__device=auto": "cpu"}
+    resources = {name: task_resources(config) for name, config in ray.configs.items()}
+    assert resources == {"Hopper-v5__erl__0__device=cuda": (2, 1), "Hopper-v5__erl__0__device=auto": (2, 0)}
+    with pytest.raises(ConfigError, match=r"device: with backend=ray each run's task sees its one GPU only; use cuda"):
+        plan("backend=ray", "device=cuda:1")
+    with pytest.raises(ConfigError, match=r"device: must be cpu, cuda, cuda:N or auto, got 'gpu'"):
+        plan("backend=ray", "device=gpu")
+    if not torch.cuda.is_available():  # the local backend runs here, so here is where it is checked
+        with pytest.raises(ConfigError, match=r"device: 'cuda' asked for, but CUDA is not available here"):
+            plan("device=cuda")
+    (local,) = plan("device=auto").configs.values()  # resolved on this machine
+    assert local["device"] == ("cuda" if torch.cuda.is_available() else "cpu")
+
+
 # ----------------------------------------------------------------------------- failures
 def test_failed_runs_are_reported_not_retried(tmp_path):
     """A run whose ``summary.json`` says failed is reported with its log and not run again

@@ -21,7 +21,7 @@ import torch
 
 from torchrl_sc.configs.options import DEVICE_CHOICES
 
-__all__ = ["DEVICE_CHOICES", "rand", "randint", "randn", "randperm", "resolve_device"]
+__all__ = ["DEVICE_CHOICES", "check_device_name", "rand", "randint", "randn", "randperm", "resolve_device"]
 
 _PATTERN = re.compile(r"^(cpu|cuda|auto|cuda:\d+)$")
 
@@ -56,8 +56,7 @@ def resolve_device(device: str | torch.device | None = "auto") -> torch.device:
         if device.type not in ("cpu", "cuda"):
             raise ValueError(f"device: must be {DEVICE_CHOICES}, got {str(device)!r}")
         device = str(device)
-    if not isinstance(device, str) or not _PATTERN.match(device):
-        raise ValueError(f"device: must be {DEVICE_CHOICES}, got {device!r}")
+    device = check_device_name(device)
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if device == "cpu":
@@ -70,6 +69,27 @@ def resolve_device(device: str | torch.device | None = "auto") -> torch.device:
             f"device: must name a visible GPU, cuda:0 to cuda:{torch.cuda.device_count() - 1}, got {device!r}"
         )
     return out
+
+
+def check_device_name(device: object) -> str:
+    """``device`` if it is spelled as a ``device`` option (``cpu``, ``cuda``, ``cuda:N``,
+    ``auto``), without asking whether it exists here: for a run placed elsewhere (a sweep's
+    Ray task), checked again by :func:`resolve_device` where it runs.
+
+    Raises:
+        ValueError: another value; one line naming ``device``.
+
+    Examples:
+        >>> check_device_name("cuda:1")
+        'cuda:1'
+        >>> check_device_name("gpu")
+        Traceback (most recent call last):
+        ...
+        ValueError: device: must be cpu, cuda, cuda:N or auto, got 'gpu'
+    """
+    if not isinstance(device, str) or not _PATTERN.match(device):
+        raise ValueError(f"device: must be {DEVICE_CHOICES}, got {device!r}")
+    return device
 
 
 def _draw_device(generator: torch.Generator | None, device: torch.device | str | None) -> torch.device | None:

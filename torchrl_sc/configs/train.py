@@ -153,11 +153,17 @@ class TrainConfig:
         return FAMILY.get(self.algo, "erl")
 
     # ------------------------------------------------------------------ validation
-    def validate(self) -> TrainConfig:
+    def validate(self, *, device_here: bool = True) -> TrainConfig:
         """Check every value; raise :class:`ConfigError` (one line) on the first bad one.
 
         Each value is checked by its rule of :mod:`torchrl_sc.configs.checks`, the one the
-        constructors that take it use too."""
+        constructors that take it use too.
+
+        Args:
+            device_here: check that the ``device`` asked for exists in this process (CUDA
+                available, ``cuda:N`` visible). ``False`` checks its spelling only, for a run
+                that is placed elsewhere (a sweep's Ray task, checked again where it runs).
+        """
         from torchrl_sc.envs.batched import check_env_id
 
         def need(*names: str) -> None:
@@ -198,10 +204,10 @@ class TrainConfig:
         need("threads")
         if not isinstance(self.device, str):
             raise ConfigError(f"device: must be {DEVICE_CHOICES}, got {self.device!r}")
-        from torchrl_sc.devices import resolve_device  # torch: only once a config is checked for a run
+        from torchrl_sc.devices import check_device_name, resolve_device  # torch: once a config is checked for a run
 
         try:
-            resolve_device(self.device)
+            resolve_device(self.device) if device_here else check_device_name(self.device)
         except ValueError as err:
             raise ConfigError(str(err)) from None
         need("compile", "fast", "native_kernels")
@@ -251,9 +257,14 @@ class TrainConfig:
 
         return resolve_device(self.device)
 
-    def resolved(self) -> TrainConfig:
+    def resolved(self, *, device_here: bool = True) -> TrainConfig:
         """A copy with the env-dependent defaults (Table 3) filled in and ``device="auto"``
-        resolved to the device it picks (so ``config.json`` records where the run ran)."""
+        resolved to the device it picks (so ``config.json`` records where the run ran).
+
+        Args:
+            device_here: resolve ``device`` in this process; ``False`` keeps it as given (a
+                run placed elsewhere resolves it where it runs, as :meth:`validate`).
+        """
         family = self.family
         preset = env_preset(self.env, "erl" if family == "cem" else family)  # type: ignore[arg-type]
         if family == "cem":
@@ -270,7 +281,7 @@ class TrainConfig:
 
         return dataclasses.replace(
             self,
-            device=str(resolve_device(self.device)),
+            device=str(resolve_device(self.device)) if device_here else self.device,
             sc=sc,
             cem=cem,
             **shared,

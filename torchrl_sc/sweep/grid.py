@@ -309,17 +309,41 @@ def parse_sweep_args(args: list[str]) -> SweepPlan:
     return plan
 
 
+def ray_device(device: str) -> str:
+    """The device a run of a Ray sweep gets: its task reserves one GPU for ``cuda`` and none
+    otherwise, and Ray hides the GPUs from a task that reserved none, so ``auto`` runs on the
+    CPU there; the task sees only its own GPU, so ``cuda:N`` for N > 0 cannot exist.
+
+    Raises:
+        ConfigError: ``cuda:N`` with N > 0.
+
+    Examples:
+        >>> ray_device("auto"), ray_device("cuda:0")
+        ('cpu', 'cuda:0')
+    """
+    if device.startswith("cuda:") and device != "cuda:0":
+        raise ConfigError(f"device: with backend=ray each run's task sees its one GPU only; use cuda, got {device!r}")
+    return "cpu" if device == "auto" else device
+
+
 def _validate_runs(plan: SweepPlan) -> None:
-    """Every run's options through TrainConfig's checks (and its resolved config and budget)."""
+    """Every run's options through TrainConfig's checks (and its resolved config and budget).
+
+    With ``backend=ray`` a run's device is checked where its task runs (the driver may have
+    no GPU, its workers do): here only its spelling, and :func:`ray_device`."""
+    on_ray = plan.backend == "ray"
     checked: dict[tuple[str, ...], tuple[dict[str, Any], int]] = {}
     for run in plan.runs:
         key = tuple(o for o in run.overrides if not o.startswith("seed="))
         if key not in checked:  # the seed changes nothing that validate() checks beyond its range
             try:
-                cfg = parse_overrides([*run.overrides, f"log_dir={plan.sweep_dir}", "progress_bar=false"]).validate()
+                cfg = parse_overrides([*run.overrides, f"log_dir={plan.sweep_dir}", "progress_bar=false"])
+                cfg = cfg.validate(device_here=not on_ray).resolved(device_here=not on_ray)
+                if on_ray:
+                    cfg = dataclasses.replace(cfg, device=ray_device(cfg.device))
             except ConfigError as err:
                 raise ConfigError(f"{err} (run {run.name})") from None
-            checked[key] = (cfg.resolved().to_dict(), cfg.frames)
+            checked[key] = (cfg.to_dict(), cfg.frames)
         config, frames = checked[key]
         seed = int(run.options["seed"])
         try:

@@ -188,8 +188,21 @@ class LocalBackend:
         pass
 
 
+def task_resources(config: dict[str, Any]) -> tuple[int, int]:
+    """``(num_cpus, num_gpus)`` of a run's Ray task, from its resolved config: its
+    ``threads``, and one GPU when its device is CUDA (:func:`~torchrl_sc.sweep.grid.ray_device`).
+
+    Examples:
+        >>> task_resources({"threads": 2, "device": "cuda"}), task_resources({"device": "cpu"})
+        ((2, 1), (1, 0))
+    """
+    return int(config.get("threads", 1)), 1 if str(config.get("device", "cpu")).startswith("cuda") else 0
+
+
 def _ray_child(command: list[str], log_path: str, stop_path: str, env_extra: dict[str, str]) -> int:
-    """A Ray task: run one child, forward a stop request (the sweep's stop file) as SIGTERM."""
+    """A Ray task: run one child with the worker's own Python, forward a stop request (the
+    sweep's stop file) as SIGTERM."""
+    command = [sys.executable, *command[1:]]  # the driver's interpreter path need not exist on the worker
     env = dict(os.environ) | env_extra
     with open(log_path, "a") as log:
         proc = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
@@ -230,9 +243,7 @@ class RayBackend:
 
     def start(self, job: Job) -> None:
         _open_log(job).close()
-        config = self.plan.configs.get(job.run.name, {})
-        cuda = str(config.get("device", "cpu")).startswith("cuda")
-        need = (int(config.get("threads", 1)), 1 if cuda else 0)
+        need = task_resources(self.plan.configs.get(job.run.name, {}))
         if need not in self.tasks:
             self.tasks[need] = self.ray.remote(num_cpus=need[0], num_gpus=need[1])(_ray_child)
         task = self.tasks[need]
