@@ -28,7 +28,7 @@ if FAST not in ("0", "1", "kernels"):
     raise ValueError(f"TORCHRL_SC_FAST must be 0, 1 or kernels, got {FAST!r}")
 
 
-collect_ignore_glob: list[str] = []
+collect_ignore_glob: list[str] = ["tests/no_fast_site/*"]  # never imported by the suite itself
 if FAST == "0":
     # This process and every Python process a test starts (the sweep's and the resume tests'
     # child runs): tests/no_fast_site/sitecustomize.py hides torchrl_sc.fast in each.

@@ -7,6 +7,7 @@ shadows any other ``sitecustomize`` of the interpreter for those processes.)
 """
 
 import importlib.abc
+import os
 import sys
 
 
@@ -18,5 +19,6 @@ class NoFastBackend(importlib.abc.MetaPathFinder):
             raise ModuleNotFoundError(f"No module named {name!r} (TORCHRL_SC_FAST=0)", name=name)
 
 
-if not any(type(f).__name__ == "NoFastBackend" for f in sys.meta_path):
+# only in the core suite (its children inherit TORCHRL_SC_FAST=0), and once per process
+if os.environ.get("TORCHRL_SC_FAST") == "0" and not any(type(f).__name__ == "NoFastBackend" for f in sys.meta_path):
     sys.meta_path.insert(0, NoFastBackend())
