@@ -4,22 +4,16 @@ must not train on the fast backend installed beside the core."""
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import subprocess
 import sys
 
-
-def _importable_here() -> bool:
-    try:
-        return importlib.util.find_spec("torchrl_sc.fast") is not None
-    except ModuleNotFoundError:
-        return False
+from torchrl_sc.configs.train import _fast_backend_installed
 
 
 def test_a_child_process_sees_the_same_backend_as_the_suite():
     core = os.environ.get("TORCHRL_SC_FAST", "1") == "0"
-    assert _importable_here() is not core
+    assert _fast_backend_installed() is not core
     child = subprocess.run(
         [sys.executable, "-c", "import torchrl_sc.fast"], capture_output=True, text=True, timeout=120, check=False
     )
