@@ -18,6 +18,7 @@ import pytest
 import torchrl_sc
 from torchrl_sc.cli import main
 from torchrl_sc.configs.options import ConfigError
+from torchrl_sc.runfolder import run_lock_holder
 from torchrl_sc.sweep import parse_sweep_args, read_run, sweep_status
 from torchrl_sc.sweep.grid import check_run_folders, check_same_sweep
 
@@ -333,6 +334,14 @@ def test_status_of_a_resumed_run_is_running_not_its_old_summary(tmp_path):
     assert read_run(run, 0).status == "completed"  # a newer summary wins again
 
 
+def _sigterm_pending(pid: int) -> bool:
+    """Whether SIGTERM waits, undelivered, for the (stopped) process ``pid`` (Linux /proc)."""
+    status = Path(f"/proc/{pid}/status").read_text().splitlines()
+    masks = [int(line.split()[1], 16) for line in status if line.startswith(("SigPnd:", "ShdPnd:"))]
+    return any(mask & (1 << (signal.SIGTERM - 1)) for mask in masks)
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads a signal's pending bit in /proc")
 def test_sigterm_stops_the_runs_and_the_next_sweep_resumes_them(tmp_path, monkeypatch, capsys):
     """SIGTERM to a sweep: both running children checkpoint and exit, the sweep exits 143
     with the command to resume; the same command then resumes those runs from their
@@ -350,13 +359,26 @@ def test_sigterm_stops_the_runs_and_the_next_sweep_resumes_them(tmp_path, monkey
         env=env,
     )
     started = [sweep_dir / "Hopper-v5__erl__0", sweep_dir / "Hopper-v5__erl__1"]
+    # Each child is frozen (SIGSTOP) as soon as it has its first checkpoint, and thawed only
+    # once the sweep's SIGTERM is pending in it: on a fast machine a 1,000-frame run would
+    # otherwise finish between "both have a checkpoint" and the signal reaching it.
+    frozen: dict[Path, int] = {}
     deadline = time.monotonic() + 150
-    while time.monotonic() < deadline and proc.poll() is None:
-        if all(list((run / "checkpoints").glob("checkpoint-*")) for run in started):
-            break
-        time.sleep(0.2)
-    assert proc.poll() is None, proc.communicate()[0]
+    while len(frozen) < len(started) and time.monotonic() < deadline and proc.poll() is None:
+        for run in started:
+            if run not in frozen and list((run / "checkpoints").glob("checkpoint-*")):
+                pid = run_lock_holder(run)
+                if pid and pid > 0:
+                    os.kill(pid, signal.SIGSTOP)
+                    frozen[run] = pid
+        time.sleep(0.01)
+    assert len(frozen) == len(started) and proc.poll() is None, proc.communicate()[0]
     proc.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + 60
+    while not all(_sigterm_pending(pid) for pid in frozen.values()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    for pid in frozen.values():
+        os.kill(pid, signal.SIGCONT)
     out, _ = proc.communicate(timeout=150)
     assert proc.returncode == 143, out
     assert f"resume with: torchrl-sc sweep sweep_dir={sweep_dir} " in out
