@@ -4,7 +4,9 @@ re-runs that skip completed runs and resume interrupted ones, SIGTERM, the statu
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import json
 import os
 import signal
@@ -175,22 +177,32 @@ SMALL = ["algo=erl,serl-g", "seeds=2", "frames=400", "workers=2", "refresh=2", *
 
 @pytest.fixture(scope="module")
 def finished_sweep(tmp_path_factory):
-    """A 2 x 2 local sweep (erl, serl-g x seeds 0, 1), two runs at a time, run to the end."""
+    """A 2 x 2 local sweep (erl, serl-g x seeds 0, 1), two runs at a time, run to the end:
+    its folder, exit code and what it printed."""
     root = tmp_path_factory.mktemp("sweep")
     cwd = os.getcwd()
     os.chdir(root)  # MuJoCo's log, if any, lands here
+    printed = io.StringIO()
     try:
-        t0 = time.monotonic()
-        rc = main(["sweep", f"sweep_dir={root / 's'}", *SMALL])
-        took = time.monotonic() - t0
+        with contextlib.redirect_stdout(printed):
+            rc = main(["sweep", f"sweep_dir={root / 's'}", *SMALL])
     finally:
         os.chdir(cwd)
-    return root / "s", rc, took
+    return root / "s", rc, printed.getvalue()
 
 
 def test_local_sweep_runs_every_combination(finished_sweep):
-    sweep_dir, rc, _ = finished_sweep
-    assert rc == 0
+    sweep_dir, rc, printed = finished_sweep
+    assert rc == 0, printed
+    # started seed by seed (both algorithms at seed 0 first), named and listed in grid order
+    started = [line.split()[1] for line in printed.splitlines() if line.lstrip().startswith("fresh ")]
+    assert started == ["Hopper-v5__erl__0", "Hopper-v5__serl-g__0", "Hopper-v5__erl__1", "Hopper-v5__serl-g__1"]
+    assert list(json.loads((sweep_dir / "sweep.json").read_text())["runs"]) == [
+        "Hopper-v5__erl__0",
+        "Hopper-v5__erl__1",
+        "Hopper-v5__serl-g__0",
+        "Hopper-v5__serl-g__1",
+    ]
     names = sorted(p.name for p in sweep_dir.iterdir() if p.is_dir())
     assert names == ["Hopper-v5__erl__0", "Hopper-v5__erl__1", "Hopper-v5__serl-g__0", "Hopper-v5__serl-g__1"]
     for name in names:

@@ -325,6 +325,22 @@ def _write_sweep_json(plan: SweepPlan) -> None:
     os.replace(tmp, path)
 
 
+def start_order(runs: list[RunSpec]) -> list[RunSpec]:
+    """The order a sweep starts its runs in: seed by seed (every run of the first seed, in
+    grid order, then every run of the next), so a sweep stopped part way, as one over several
+    sessions is, holds every algorithm and option at the same seeds instead of all the seeds
+    of the first algorithm. Seeds come in the order the grid first gives them.
+
+    Examples:
+        >>> runs = [RunSpec(f"Hopper-v5__{a}__{s}", ("env=Hopper-v5", f"algo={a}", f"seed={s}"))
+        ...         for a in ("erl", "serl-g") for s in (0, 1)]
+        >>> [r.name for r in start_order(runs)]
+        ['Hopper-v5__erl__0', 'Hopper-v5__serl-g__0', 'Hopper-v5__erl__1', 'Hopper-v5__serl-g__1']
+    """
+    first = {seed: i for i, seed in enumerate(dict.fromkeys(run.options["seed"] for run in runs))}
+    return sorted(runs, key=lambda run: first[run.options["seed"]])  # stable: grid order within a seed
+
+
 def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
     """Run ``plan``: skip completed runs, resume the ones with a checkpoint, start the others;
     print a progress table every ``plan.refresh`` seconds and one line per run that fails.
@@ -343,7 +359,7 @@ def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
     plan.sweep_dir.mkdir(parents=True, exist_ok=True)
     _write_sweep_json(plan)
     queue, problems, states = [], [], {}
-    for run in plan.runs:
+    for run in start_order(list(plan.runs)):
         action = decide(plan.sweep_dir / run.name, retry_failed=plan.retry_failed)
         if action == "skip":
             states[run.name] = "completed"
