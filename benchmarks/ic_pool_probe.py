@@ -145,7 +145,7 @@ def figure(folder: Path) -> Path:
     from matplotlib.figure import Figure
     from matplotlib.ticker import MaxNLocator
 
-    results = [json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))]
+    results = sorted((json.loads(p.read_text()) for p in folder.glob("*.json")), key=lambda r: (r["run"], r["frames"]))
     if not results:
         raise SystemExit(f"error: --figure: no probe JSON in {folder}")
     cols = min(len(results), 3)

@@ -191,7 +191,7 @@ def flops_figure(
     path: Path, paper: Sequence[tuple[str, Mapping[str, float]]], ours: Sequence[tuple[str, Mapping[str, float]]]
 ) -> Path:
     """Stacked FLOPs per million training frames (acting, RL updates, surrogate):
-    Appendix C's Eqs. 7-9 with Table 6 (left) and what the runs spent so far (right, mean
+    Appendix C's Eqs. 7-9 with Table 6 (left) and what the runs spent as far as each went (right, mean
     over seeds); each bar's ``frames`` entry is what it is divided by."""
     parts = (("acting", "actor forwards (frames)"), ("learning", "RL updates"), ("surrogate", "surrogate (SC)"))
     shades = ("#9ecae1", "#3182bd", "#e6550d")
@@ -199,7 +199,7 @@ def flops_figure(
     axes = fig.subplots(1, 2, sharey=True)
     for ax, bars, title in (
         (axes[0], paper, "Appendix C, Eqs. 7-9, Table 6 (Walker2d networks, 3 M frames)"),
-        (axes[1], ours, "these runs so far, counted from their logs"),
+        (axes[1], ours, "these runs, counted from their logs (as far as each went)"),
     ):
         x = np.arange(len(bars))
         bottom = np.zeros(len(bars))

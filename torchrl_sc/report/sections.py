@@ -375,7 +375,7 @@ def _flops_section(groups: list[Group], figs: Path) -> str:
         "The counts of these runs below (surrogate generations / all generations) show the same pattern: "
         "a GC run scores `n` in its surrogate generations, an IC run `n_c` in nearly all of its generations.",
         "",
-        "FLOPs these runs spent so far, counted from their logs in the same convention (mean over seeds; "
+        "FLOPs these runs spent, as far as each went, counted from their logs in the same convention (mean over seeds; "
         "`A_f`, `C_f` from `torchrl_sc.flops` on the networks each config builds; acting = training frames x "
         "A_f, test episodes not counted; RL updates = `updates` x b (2 A_f + 3 C_f + C_b + A_b); surrogate = "
         "individuals x min(k, buffer) states x (A_f + C_f) in SC's own evaluations; accuracy tracking for "
