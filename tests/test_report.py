@@ -214,6 +214,21 @@ def test_synthetic_sweep_gives_the_known_frames_to_target(synthetic_sweep, tmp_p
     assert len(times) == 2 and all("| 100 |" in line for line in times), times
 
 
+def test_the_header_names_the_runs_a_stopped_sweep_has_not_started(tmp_path):
+    root = tmp_path / "sweep"
+    _fake_run(root, "Hopper-v5__erl__0", _config("erl", 0), 0.005, 100_000, finished=True)
+    _fake_run(root, "Hopper-v5__serl-i__0", _config("serl-i", 0), 0.01, 50_000, finished=False)
+    (root / "Hopper-v5__erl__1").mkdir()  # started, killed before it wrote its config: not readable
+    names = ["Hopper-v5__erl__0", "Hopper-v5__serl-i__0", "Hopper-v5__erl__1", "Hopper-v5__serl-i__1"]
+    (root / "sweep.json").write_text(json.dumps({"runs": {n: {"options": []} for n in names}}))
+    text = write_report(root, tmp_path / "out", reps=100, points=10).read_text()
+    header = text.split("## Learning curves", 1)[0]
+    assert "- runs: 2 in 2 groups; 1 finished, 1 unfinished" in header
+    assert "- not started yet: 2 of the 4 runs `sweep.json` lists (Hopper-v5__erl__1, Hopper-v5__serl-i__1)" in header
+    (root / "sweep.json").write_text(json.dumps({"runs": {n: {} for n in names[:2]}}))
+    assert "not started" not in write_report(root, tmp_path / "out2", reps=100, points=10).read_text()
+
+
 def test_every_panel_draws_each_seed_over_its_own_frames(tmp_path, monkeypatch):
     """A seed that ran further than the others stays visible: the mean stops at the common
     frames, the seed's faint line does not (SC and Fig. 8 panels as well as the curves)."""

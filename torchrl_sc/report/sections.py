@@ -4,6 +4,7 @@ time, FLOPs)."""
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -87,8 +88,30 @@ def _status(group: Group) -> str:
     return f"{len(group.runs) - done} of {len(group.runs)} unfinished"
 
 
+def _not_started(root: Path) -> tuple[list[str], int]:
+    """The runs ``root/sweep.json`` lists that have no readable run folder yet (a sweep
+    stopped before their turn), and how many it lists; ``([], 0)`` without a ``sweep.json``.
+
+    Examples:
+        >>> import tempfile
+        >>> d = Path(tempfile.mkdtemp())
+        >>> _ = (d / "sweep.json").write_text('{"runs": {"a": {}, "b": {}}}')
+        >>> (d / "a").mkdir(); _ = (d / "a" / "config.json").write_text("{}")
+        >>> _not_started(d)
+        (['b'], 2)
+    """
+    try:
+        listed = json.loads((root / "sweep.json").read_text())["runs"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return [], 0
+    if not isinstance(listed, dict):
+        return [], 0
+    return [name for name in listed if not (root / name / "config.json").is_file()], len(listed)
+
+
 def _header(root: Path, groups: list[Group], commits: list[str], commit_given: bool, title: str) -> str:
     runs = [r for g in groups for r in g.runs]
+    missing, listed = _not_started(root)
     unfinished = [r for r in runs if not r.finished]
     rows = [
         [
@@ -114,6 +137,11 @@ def _header(root: Path, groups: list[Group], commits: list[str], commit_given: b
         f"- code commit(s): {commit}",
         f"- runs: {len(runs)} in {len(groups)} groups; {len(runs) - len(unfinished)} finished, "
         f"{len(unfinished)} unfinished (read as far as they go, marked below)",
+        *(
+            [f"- not started yet: {len(missing)} of the {listed} runs `sweep.json` lists ({', '.join(missing)})"]
+            if missing
+            else []
+        ),
         f"- envs: {', '.join(sorted({g.env for g in groups}))}; seeds: {', '.join(map(str, sorted({r.seed for r in runs})))}",
         "",
         table(["env", "group", "seeds", "frame budget", "frames reached", "status"], rows),
