@@ -442,6 +442,28 @@ def test_ray_backend_on_a_local_instance(tmp_path, monkeypatch, capsys):
     assert not (sweep_dir / ".stop").exists()
 
 
+def test_a_ray_task_gives_its_child_only_its_own_gpu(tmp_path, monkeypatch):
+    """Two one-GPU tasks on a node of two (declared) GPUs: each child sees its own, also with
+    RAY_EXPERIMENTAL_NOSET_CUDA_VISIBLE_DEVICES, which stops Ray from setting it (every child
+    would then take cuda:0)."""
+    ray = pytest.importorskip("ray")
+    from torchrl_sc.sweep.runner import _ray_child
+
+    monkeypatch.setenv("RAY_EXPERIMENTAL_NOSET_CUDA_VISIBLE_DEVICES", "1")
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0,1")  # what every worker would see unset
+    ray.init(num_cpus=2, num_gpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=1, num_gpus=1)(_ray_child)
+        code = "import os, time; time.sleep(2); print('visible', os.environ.get('CUDA_VISIBLE_DEVICES'))"
+        logs = [tmp_path / f"{i}.log" for i in range(2)]
+        refs = [task.remote(["python", "-c", code], str(log), str(tmp_path / ".stop"), {}) for log in logs]
+        assert ray.get(refs, timeout=120) == [0, 0]
+    finally:
+        ray.shutdown()
+    seen = sorted(log.read_text().split()[-1] for log in logs)
+    assert seen == ["0", "1"], seen
+
+
 # ----------------------------------------------------------------------------- torchrl-sc report
 def test_report_is_imported_only_when_asked_for(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "torchrl_sc.report", None)  # as if the package could not be imported

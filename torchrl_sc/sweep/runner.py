@@ -200,10 +200,16 @@ def task_resources(config: dict[str, Any]) -> tuple[int, int]:
 
 
 def _ray_child(command: list[str], log_path: str, stop_path: str, env_extra: dict[str, str]) -> int:
-    """A Ray task: run one child with the worker's own Python, forward a stop request (the
-    sweep's stop file) as SIGTERM."""
+    """A Ray task: run one child with the worker's own Python, with ``CUDA_VISIBLE_DEVICES``
+    naming the GPUs the task reserved (so ``device=cuda`` is that GPU), and forward a stop
+    request (the sweep's stop file) as SIGTERM."""
+    import ray
+
     command = [sys.executable, *command[1:]]  # the driver's interpreter path need not exist on the worker
     env = dict(os.environ) | env_extra
+    gpus = ray.get_gpu_ids()
+    if gpus:  # the task's own GPUs, also where RAY_EXPERIMENTAL_NOSET_CUDA_VISIBLE_DEVICES keeps Ray from saying so
+        env["CUDA_VISIBLE_DEVICES"] = ",".join(str(i) for i in gpus)
     with open(log_path, "a") as log:
         proc = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
         signalled = False
