@@ -88,16 +88,16 @@ def _status(group: Group) -> str:
     return f"{len(group.runs) - done} of {len(group.runs)} unfinished"
 
 
-def _not_started(root: Path) -> tuple[list[str], int]:
-    """The runs ``root/sweep.json`` lists that have no readable run folder yet (a sweep
-    stopped before their turn), and how many it lists; ``([], 0)`` without a ``sweep.json``.
+def _not_started(root: Path, read: set[str]) -> tuple[list[str], int]:
+    """The runs ``root/sweep.json`` lists that are not among the run folders the report
+    ``read`` (a sweep stopped before their turn), and how many it lists; ``([], 0)``
+    without a ``sweep.json``.
 
     Examples:
         >>> import tempfile
         >>> d = Path(tempfile.mkdtemp())
         >>> _ = (d / "sweep.json").write_text('{"runs": {"a": {}, "b": {}}}')
-        >>> (d / "a").mkdir(); _ = (d / "a" / "config.json").write_text("{}")
-        >>> _not_started(d)
+        >>> _not_started(d, {"a"})
         (['b'], 2)
     """
     try:
@@ -106,12 +106,12 @@ def _not_started(root: Path) -> tuple[list[str], int]:
         return [], 0
     if not isinstance(listed, dict):
         return [], 0
-    return [name for name in listed if not (root / name / "config.json").is_file()], len(listed)
+    return [name for name in listed if name not in read], len(listed)
 
 
 def _header(root: Path, groups: list[Group], commits: list[str], commit_given: bool, title: str) -> str:
     runs = [r for g in groups for r in g.runs]
-    missing, listed = _not_started(root)
+    missing, listed = _not_started(root, {r.path.relative_to(root).as_posix() for r in runs})
     unfinished = [r for r in runs if not r.finished]
     rows = [
         [

@@ -365,7 +365,7 @@ def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
     plan.sweep_dir.mkdir(parents=True, exist_ok=True)
     _write_sweep_json(plan)
     queue, problems, states = [], [], {}
-    for run in start_order(list(plan.runs)):
+    for run in start_order(plan.runs):
         action = decide(plan.sweep_dir / run.name, retry_failed=plan.retry_failed)
         if action == "skip":
             states[run.name] = "completed"
