@@ -416,13 +416,29 @@ class PopulationCollector:
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:
-        """The episode-seed stream and the frame count."""
-        return {"rng": self._rng.bit_generator.state, "frames": self.frames}
+        """The episode-seed stream, the frame count and the number of sub-envs.
+
+        The sub-env count is state, not a detail: the exploration noise runs one process per
+        slot of the batched env (:meth:`rollout`), so the RL actor's noise depends on how many
+        slots the env has grown to. A collector that evaluated a population of ``n x trials``
+        episodes draws ``n x trials`` noise rows per step in the rollout that follows, also in
+        a generation whose population the surrogate ranked; a resumed collector must do the same.
+        """
+        num_envs = None if self._driver is None else self._driver.num_envs
+        return {"rng": self._rng.bit_generator.state, "frames": self.frames, "num_envs": num_envs}
 
     def load_state_dict(self, state_dict: dict) -> None:
-        """Restore :meth:`state_dict`: the next episodes get the seeds they would have got."""
+        """Restore :meth:`state_dict`: the next episodes get the seeds and the noise draws
+        they would have got (the env is rebuilt with the saved number of sub-envs)."""
         self._rng.bit_generator.state = state_dict["rng"]
         self.frames = int(state_dict["frames"])
+        num_envs = state_dict.get("num_envs")
+        if num_envs is not None and self._fixed_num_envs is None and self._make_env is not None:
+            if self._driver is None or self._driver.num_envs != int(num_envs):
+                old = None if self._driver is None else self._driver.env
+                self._driver = env_driver(self._make_env(int(num_envs)))
+                if old is not None and not old.is_closed:
+                    old.close()
 
 
 _COLUMNS = ("observation", "action", "next_observation", "reward", "done", "terminated", "truncated", "individual")
