@@ -116,3 +116,33 @@ def test_hooks_that_cannot_work_raise_at_register():
     EvolutionHook(state, pop, ga, evaluator=PopulationCollector("Hopper-v5")).register(trainer2)
     with pytest.raises(TypeError, match=r"needs an RL agent .* and a replay buffer"):
         IndividualControl(rl_actor=actor).register(trainer2)
+
+
+def _with_evolution():
+    trainer, actor, critic, buffer = _plain_trainer()
+    state, pop = GenerationState(), Population.from_factory(lambda: make_actor(11, 3), N)
+    EvolutionHook(state, pop, ERLGeneticAlgorithm(0.3), evaluator=PopulationCollector("Hopper-v5", seed=0)).register(
+        trainer
+    )
+    return trainer, actor, critic, buffer
+
+
+def test_individual_control_without_an_rl_actor_raises_at_register():
+    # a plain TorchRL trainer has no trainer.agent: IC would never preselect (0 preselections, no warning)
+    trainer, _actor, critic, buffer = _with_evolution()
+    with pytest.raises(TypeError, match=r"^IndividualControl.register: candidates='rl' .* give rl_actor=") as err:
+        IndividualControl(critic_fitness=CriticFitness(critic, buffer)).register(trainer)
+    assert "\n" not in str(err.value)
+    IndividualControl(critic_fitness=CriticFitness(critic, buffer), candidates="best").register(
+        trainer
+    )  # no RL actor needed
+
+
+def test_an_rl_actor_of_another_architecture_raises_at_register():
+    trainer, _actor, critic, buffer = _with_evolution()
+    other = make_actor(11, 3, hidden=(32, 32))
+    with pytest.raises(ValueError, match=r"^IndividualControl.register: rl_actor: .*architecture") as err:
+        IndividualControl(critic_fitness=CriticFitness(critic, buffer), rl_actor=other).register(trainer)
+    assert "\n" not in str(err.value)
+    with pytest.raises(ValueError, match=r"rl_actor: .*architecture"):
+        IndividualControl(critic_fitness=CriticFitness(critic, buffer), rl_actor=make_actor(11, 2)).register(trainer)

@@ -7,7 +7,8 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
 from torch import nn
 
 from torchrl_sc.configs import checks
@@ -18,7 +19,7 @@ from torchrl_sc.fitness.critic import CriticFitness
 from torchrl_sc.population import Population
 from torchrl_sc.registry import attached
 
-__all__ = ["IndividualControl", "Preselection"]
+__all__ = ["IndividualControl", "Preselection", "architecture_mismatch"]
 
 
 @dataclass
@@ -50,6 +51,49 @@ class Preselection:
     kept: torch.Tensor
     index: torch.Tensor
     fallback: bool = False
+
+
+def architecture_mismatch(population: Population, actor: nn.Module) -> str | None:
+    """Why ``actor``'s parameters cannot be a member of ``population`` (another
+    architecture), or ``None`` when they can.
+
+    Args:
+        population: the population.
+        actor: an actor module (or a ``TensorDictModule`` wrapping one).
+
+    Examples:
+        >>> from torchrl_sc import make_actor
+        >>> pop = Population.from_factory(lambda: make_actor(4, 2), 3)
+        >>> architecture_mismatch(pop, make_actor(4, 2)) is None
+        True
+        >>> architecture_mismatch(pop, make_actor(4, 1))
+        "not the population's architecture: 6.bias has shape (1,), the population's (2,)"
+    """
+    net = actor.module if isinstance(actor, TensorDictModule) else actor
+    if not isinstance(net, nn.Module):
+        return f"must be an nn.Module of the population's architecture, got {type(actor).__name__}"
+
+    def name(key: Any) -> str:
+        return ".".join(key) if isinstance(key, tuple) else str(key)
+
+    def listed(keys: set[Any]) -> str:
+        names = sorted(map(name, keys))
+        return ", ".join(names[:4]) + (f" and {len(names) - 4} more" if len(names) > 4 else "")
+
+    have, want = TensorDict.from_module(net), population.params
+    have_keys, want_keys = set(have.keys(True, True)), set(want.keys(True, True))
+    if have_keys != want_keys:
+        parts = []
+        if have_keys - want_keys:
+            parts.append(f"it has {listed(have_keys - want_keys)}, which the population has not")
+        if want_keys - have_keys:
+            parts.append(f"it lacks {listed(want_keys - have_keys)}")
+        return "not the population's architecture: " + "; ".join(parts)
+    for key in sorted(want_keys, key=name):
+        shape, expected = tuple(have.get(key).shape), tuple(want.get(key).shape[1:])
+        if shape != expected:
+            return f"not the population's architecture: {name(key)} has shape {shape}, the population's {expected}"
+    return None
 
 
 class IndividualControl(SurrogateControl):
@@ -89,7 +133,9 @@ class IndividualControl(SurrogateControl):
         perturb: ``"linear"`` (default, the authors') or ``"all"``: which parameters the
             noise perturbs.
         rl_actor: the actor the candidates perturb for ``"rl"`` (taken from the trainer's
-            agent when attached). Not registered as a submodule: the control never owns it.
+            agent when attached; on a plain TorchRL ``Trainer``, which has no agent, give
+            it: :meth:`register` raises without one, or when its architecture is not the
+            population's). Not registered as a submodule: the control never owns it.
         sampler: ``m -> [m, num_params]`` flat samples for ``"distribution"`` (taken from
             the trainer's CEM when attached).
         see also :class:`~torchrl_sc.control.base.SurrogateControl`.
@@ -236,8 +282,15 @@ class IndividualControl(SurrogateControl):
 
     def attach(self, trainer: Any, hook: Any) -> None:
         """Check ``int(alpha * n)`` now; take the CEM's sampler (``"distribution"``) and
-        the RL actor (``"rl"``) from the trainer where not given."""
-        self.num_candidates(len(hook.evaluation.population))
+        the RL actor (``"rl"``) from the trainer where not given.
+
+        Raises:
+            TypeError: ``candidates="rl"`` with no ``rl_actor=`` on a trainer without an
+                agent (a plain TorchRL ``Trainer``): the control could never preselect.
+            ValueError: the RL actor's parameters are not the population's architecture.
+        """
+        population = hook.evaluation.population
+        self.num_candidates(len(population))
         if self.candidates == "distribution" and self.sampler is None:
             algorithm = getattr(attached(trainer, "evolution"), "algorithm", None)
             if not callable(getattr(algorithm, "sample", None)):
@@ -247,6 +300,15 @@ class IndividualControl(SurrogateControl):
             self.sampler = algorithm.sample
         if self.rl_actor is None and getattr(trainer, "agent", None) is not None:
             self.rl_actor = trainer.agent.actor
+        if self.candidates == "rl":
+            if self.rl_actor is None:
+                raise TypeError(
+                    "IndividualControl.register: candidates='rl' perturbs the RL actor and this trainer has no "
+                    "trainer.agent to take it from: give rl_actor= (the actor your loss trains)"
+                )
+            mismatch = architecture_mismatch(population, self.rl_actor)
+            if mismatch is not None:
+                raise ValueError(f"IndividualControl.register: rl_actor: {mismatch}")
 
     def rank_generation(self, evaluation: Any) -> TensorDictBase | None:
         """Alg. 3 for one generation: once warm, preselect the population around the RL
