@@ -147,11 +147,17 @@ def _corrupt(folder, how):
         spec["sha256"] = hashlib.sha256(pt.read_bytes()).hexdigest()
     elif how == "not an actor spec":
         spec["format"] = "something else"
+    elif how == "other env":  # a Hopper actor's spec edited to Walker2d (17 observations, 6 actions)
+        spec["env"]["id"] = "Walker2d-v5"
+    elif how == "unknown env":
+        spec["env"]["id"] = "Hoper-v5"
     spec_path.write_text(json.dumps(spec))
     return {
         "wrong architecture": "weights do not fit the spec's architecture",
         "pickled code": "not a readable weights file",
         "not an actor spec": "not a torchrl_sc actor spec",
+        "other env": "env Walker2d-v5 has observation size 17",
+        "unknown env": "unknown gymnasium id 'Hoper-v5'",
     }[how]
 
 
@@ -245,6 +251,8 @@ def test_train_writes_models_and_eval_reads_them(trained_run, tmp_path, capsys):
         ("empty", [], "it has no exported model"),
         ("truncated", [], "checksum differs"),
         ("pickled code", [], "not a readable weights file"),
+        ("other env", [], "env Walker2d-v5 has observation size 17 and action size 6, the weights in"),
+        ("unknown env", [], "champion.json: env: unknown gymnasium id 'Hoper-v5'; did you mean 'Hopper-v5'?"),
         ("copy", ["episodes=0"], "episodes: must be an integer >= 1, got 0"),
         ("copy", ["actor=best"], "actor: must be one of champion, rl, mean"),
         ("copy", ["actor=mean"], "cem_mean.pt: no such file; it has actor=champion, rl"),

@@ -27,6 +27,7 @@ import torch
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.options import EVAL_OPTIONS
 from torchrl_sc.export import MODEL_FILES, ModelFileError, _atomic_write, load_actor, load_spec
+from torchrl_sc.faults import one_line
 
 __all__ = ["EvalError", "VideoUnavailable", "evaluate_run", "format_result", "parse_eval_args", "video_backend"]
 
@@ -300,6 +301,7 @@ def evaluate_run(
     env_id = (spec.get("env") or {}).get("id")
     if env_id is None:
         raise EvalError(f"{weights.with_suffix('.json')}: its spec names no env to evaluate on")
+    _check_env_matches(weights, spec, env_id)
     backend = video_backend(env_id) if video else None
 
     from torchrl_sc.collectors.population import PopulationCollector
@@ -338,6 +340,42 @@ def evaluate_run(
             raise VideoUnavailable(f"video=true: rendering failed in this process ({first})") from None
     _store(folder / "eval.json", actor, result)
     return result
+
+
+def _check_env_matches(weights: Path, spec: dict[str, Any], env_id: str) -> None:
+    """The spec's env exists and its observation / action sizes are the weights' (a spec
+    edited to another env, or weights copied from another run, fail here in one line
+    instead of with a shape error mid-episode).
+
+    Args:
+        weights: the actor's ``NAME.pt`` (named in the message).
+        spec: its loaded spec (:func:`~torchrl_sc.export.load_spec`).
+        env_id: the spec's env id.
+
+    Raises:
+        EvalError: the env id is unknown, or its sizes differ from the architecture's.
+
+    Examples:
+        >>> spec = {"architecture": {"obs_dim": 17, "action_dim": 6}}
+        >>> try:
+        ...     _check_env_matches(Path("champion.pt"), spec, "Hopper-v5")
+        ... except EvalError as err:
+        ...     print(err)
+        champion.json: env Hopper-v5 has observation size 11 and action size 3, the weights in champion.pt take 17 and 6 (a spec edited to another env, or weights of another run?)
+    """
+    from torchrl_sc.envs.batched import check_env_id
+
+    try:
+        obs_dim, action_dim = check_env_id(env_id)
+    except ValueError as err:
+        raise EvalError(f"{weights.with_suffix('.json')}: {one_line(err, 300)}") from None
+    arch = spec["architecture"]
+    if (int(arch["obs_dim"]), int(arch["action_dim"])) != (obs_dim, action_dim):
+        raise EvalError(
+            f"{weights.with_suffix('.json')}: env {env_id} has observation size {obs_dim} and action size "
+            f"{action_dim}, the weights in {weights} take {arch['obs_dim']} and {arch['action_dim']} "
+            "(a spec edited to another env, or weights of another run?)"
+        )
 
 
 def _store(path: Path, actor: str, result: dict[str, Any]) -> None:
