@@ -146,3 +146,16 @@ def test_an_rl_actor_of_another_architecture_raises_at_register():
     assert "\n" not in str(err.value)
     with pytest.raises(ValueError, match=r"rl_actor: .*architecture"):
         IndividualControl(critic_fitness=CriticFitness(critic, buffer), rl_actor=make_actor(11, 2)).register(trainer)
+
+
+def test_a_control_without_a_seed_follows_torchs_seed_on_a_plain_trainer():
+    # a plain TorchRL Trainer has no seed: the control takes torch.initial_seed() (+ 11) at register
+    draws = []
+    for seed in (5, 5, 6):
+        trainer, _actor, critic, buffer = _with_evolution()
+        torch.manual_seed(seed)
+        control = GenerationControl(critic_fitness=CriticFitness(critic, buffer))
+        control.register(trainer)
+        draws.append((control.seed, float(control.rng.random()), torch.rand(2, generator=control.generator).tolist()))
+    assert draws[0] == draws[1] != draws[2]
+    assert [d[0] for d in draws] == [16, 16, 17]

@@ -229,3 +229,29 @@ def test_critic_fitness_rejects_bad_arguments_and_picks_the_chunk_by_dtype():
     assert CriticFitness(critic).chunk_size == 128
     assert CriticFitness(critic, dtype=torch.bfloat16).chunk_size == 512
     assert CriticFitness(critic, chunk_size=32, dtype=torch.bfloat16).chunk_size == 32
+
+
+def _stream(control):
+    """What a control draws next: its decision stream and its noise generator."""
+    return float(control.rng.random()), torch.rand(3, generator=control.generator).tolist()
+
+
+@pytest.mark.parametrize("cls", [GenerationControl, IndividualControl])
+def test_a_control_without_a_seed_takes_the_runs_seed(cls):
+    # the README's snippet: no seed= given, so the control must follow the trainer's seed
+    controls = []
+    for seed in (3, 3, 4):
+        trainer = make_erl_trainer(frames=100, seed=seed, **TINY)
+        controls.append(cls())
+        controls[-1].register(trainer)
+    draws = [_stream(c) for c in controls]
+    assert draws[0] == draws[1] != draws[2]
+    assert [c.seed for c in controls] == [14, 14, 15]  # the run's seed + 11, as the library's builder
+    built = make_erl_trainer(
+        frames=100, seed=3, control="generation" if cls is GenerationControl else "individual", **TINY
+    )
+    assert _stream(built.control) == draws[0]  # the same stream as make_erl_trainer(control=...)
+    trainer = make_erl_trainer(frames=100, seed=3, **TINY)
+    control = cls(seed=7)  # a seed given wins
+    control.register(trainer)
+    assert control.seed == 7 and _stream(control) == _stream(cls(seed=7))

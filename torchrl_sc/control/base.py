@@ -30,9 +30,23 @@ from torchrl_sc.modules import PopulationModule
 from torchrl_sc.population import Population
 from torchrl_sc.registry import population_evaluation
 
-__all__ = ["MIN_REAL_BUFFER", "ControlHook", "SurrogateControl", "agent_critic_fitness", "population_td"]
+__all__ = [
+    "MIN_REAL_BUFFER",
+    "RUN_SEED_OFFSET",
+    "ControlHook",
+    "SurrogateControl",
+    "agent_critic_fitness",
+    "population_td",
+    "run_seed",
+]
 
 _log = logging.getLogger(__name__)
+
+RUN_SEED_OFFSET = 11
+"""A control registered without ``seed=`` is seeded ``run_seed(trainer) + RUN_SEED_OFFSET``:
+the seed the library's builder gives the control of a run (``cfg.seed + 11``), so
+``make_erl_trainer(seed=s)`` plus ``GenerationControl().register(trainer)`` draws what
+``make_erl_trainer(seed=s, control="generation")`` draws."""
 
 # The authors' scripts force a real evaluation while the buffer holds <= 1,000 transitions
 # (an alias of the preset, kept for code that imports it).
@@ -82,7 +96,10 @@ class SurrogateControl(PopulationModule):
             ``sc/spearman`` (Eq. 6, Fig. 3). Not part of SC (the authors' scripts do not
             do it): its cost is timed apart (``time/accuracy``, ``sc/accuracy_time``) from
             the control's own surrogate work (``time/surrogate``, ``sc/eval_time``).
-        seed: seeds the control's own random stream.
+        seed: seeds the control's own random stream (GC's decisions, IC's candidate
+            noise). ``None``: when the control is registered on a trainer, the run's seed
+            + :data:`RUN_SEED_OFFSET` (:func:`run_seed`), so a seeded run is reproducible
+            without one; a control never registered draws from OS entropy.
         device: where the control's random generator draws (the candidates' noise of
             IC); draws are moved to the population's device either way, so this only
             saves a transfer (the library trainers pass theirs). Default CPU.
@@ -131,8 +148,9 @@ class SurrogateControl(PopulationModule):
         self.min_real_buffer = min_real_buffer
         self.elite_protection = bool(elite_protection)
         self.track_accuracy = bool(track_accuracy)
-        self.rng = np.random.default_rng(seed)
-        self.generator = torch.Generator(device=device or "cpu").manual_seed(int(self.rng.integers(2**62)))
+        self.seed = seed
+        self.generator = torch.Generator(device=device or "cpu")
+        self._seed(seed)
         self.surrogate_generations = 0
         self.real_generations = 0
         self.frames_saved = 0.0
@@ -142,6 +160,17 @@ class SurrogateControl(PopulationModule):
         self.last_spearman = float("nan")
         self.real_eval_frames: list[int] = []
         self.fallbacks = 0
+
+    def _seed(self, seed: int | None) -> None:
+        """(Re)start the control's streams from ``seed`` (``None``: OS entropy)."""
+        self.rng = np.random.default_rng(seed)
+        self.generator.manual_seed(int(self.rng.integers(2**62)))
+
+    def _seed_from(self, trainer: Any) -> None:
+        """A control given no ``seed`` takes ``run_seed(trainer) + RUN_SEED_OFFSET``."""
+        if self.seed is None:
+            self.seed = run_seed(trainer) + RUN_SEED_OFFSET
+            self._seed(self.seed)
 
     # ------------------------------------------------------------------ keys
     def _update_keys(self) -> None:
@@ -265,6 +294,27 @@ class SurrogateControl(PopulationModule):
         self.fallbacks = int(state.get("fallbacks", 0))
 
 
+def run_seed(trainer: Any) -> int:
+    """The seed of the run ``trainer`` trains: ``trainer.config.seed`` (the library
+    trainers, built from a :class:`~torchrl_sc.configs.train.TrainConfig`), else
+    ``trainer.seed``, else ``torch.initial_seed()``: a plain TorchRL ``Trainer`` has no seed,
+    and ``torch.manual_seed(s)`` (what seeds its modules and collector) makes this ``s``; a
+    script that never seeds torch gets torch's own random seed, reproducible as the rest
+    of that run is (not at all).
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> run_seed(SimpleNamespace(config=SimpleNamespace(seed=3)))
+        3
+        >>> run_seed(object()) == torch.initial_seed()
+        True
+    """
+    for seed in (getattr(getattr(trainer, "config", None), "seed", None), getattr(trainer, "seed", None)):
+        if isinstance(seed, int) and not isinstance(seed, bool):
+            return seed
+    return int(torch.initial_seed())
+
+
 def agent_critic_fitness(agent: Any, replay_buffer: Any, k: int | None = None) -> CriticFitness:
     """Eq. 5 on an RL agent's critic (TD3: both critics, ``agent.critics``) over the ``k``
     latest states of ``replay_buffer`` (``None``: :class:`CriticFitness`'s default): the
@@ -284,8 +334,9 @@ class ControlHook(TrainerHookBase):
     :class:`~torchrl_sc.trainers.hooks.EvolutionHook` with ``evaluator=``), a replay buffer
     (``trainer.replay_buffer``) and the agent's critic (``trainer.agent``) unless the control
     was given its ``critic_fitness``, plus what the control itself needs
-    (:meth:`SurrogateControl.attach`). It duck-types the trainer: this layer imports
-    nothing from :mod:`torchrl_sc.trainers`.
+    (:meth:`SurrogateControl.attach`). A control given no ``seed=`` takes the run's
+    (:func:`run_seed` + :data:`RUN_SEED_OFFSET`) here. It duck-types the trainer: this
+    layer imports nothing from :mod:`torchrl_sc.trainers`.
 
     Args:
         control: the control.
@@ -332,6 +383,7 @@ class ControlHook(TrainerHookBase):
         if control.template is None:
             control.set_actor(evaluation.population)
         self.evaluation = evaluation
+        control._seed_from(trainer)
         control.attach(trainer, self)
         evaluation.control = self
         if hasattr(trainer, "control"):  # HybridTrainer declares it
