@@ -20,7 +20,7 @@ import pytest
 import torchrl_sc
 from torchrl_sc.cli import main
 from torchrl_sc.configs.options import ConfigError
-from torchrl_sc.runfolder import run_lock_holder
+from torchrl_sc.runfolder import hold_run_lock, run_lock_holder
 from torchrl_sc.sweep import parse_sweep_args, read_run, sweep_status
 from torchrl_sc.sweep.grid import check_run_folders, check_same_sweep
 
@@ -344,6 +344,27 @@ def test_status_of_a_resumed_run_is_running_not_its_old_summary(tmp_path):
     assert (p.status, p.frames, p.fps) == ("running", 1000, 20.0)
     (run / "summary.json").write_text(json.dumps({"status": "completed", "frames": 10_000}))
     assert read_run(run, 0).status == "completed"  # a newer summary wins again
+
+
+def test_status_reads_the_run_folders_lock_not_file_times(tmp_path):
+    # an interrupted run whose train.log was written after its summary.json (the sweep's
+    # last lines) read 'running', with an ETA: its lock file says no process trains it
+    run = tmp_path / "Hopper-v5__erl__0"
+    (run / "scalars" / "time").mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"frames": 10_000}))
+    (run / "progress.csv").write_text("generation,frames,champion_return\n1,1000,12.5\n")
+    (run / "summary.json").write_text(json.dumps({"status": "interrupted", "frames": 1000}))
+    (run / "scalars" / "time" / "fps.csv").write_text("1000,20.0\n")
+    with hold_run_lock(run, "run_dir"):  # what train does: the lock file stays when it ends
+        assert read_run(run, 0).status == "running"
+    hour_ago = time.time() - 3600
+    os.utime(run / "summary.json", (hour_ago, hour_ago))
+    (run / "train.log").write_text("== sweep: interrupted\n")  # written after summary.json
+    assert read_run(run, 0).status == "interrupted"
+    (run / "summary.json").unlink()  # killed before it wrote one, its progress.csv fresh
+    assert read_run(run, 0).status == "stopped"
+    (tmp_path / "sweep.json").write_text(json.dumps({"runs": {run.name: {"options": ["frames=10000"]}}}))
+    assert sweep_status(tmp_path)[-1] == "1 runs: 1 stopped"  # no 'sweep: ... frames left' line: none runs
 
 
 def _sigterm_pending(pid: int) -> bool:

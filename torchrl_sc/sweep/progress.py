@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from torchrl_sc.runfolder import complete_lines, run_lock_holder
+from torchrl_sc.runfolder import LOCK_NAME, complete_lines, run_lock_holder
 
 __all__ = ["RunProgress", "format_table", "read_run"]
 
@@ -109,12 +109,13 @@ def read_run(run_dir: Path, budget: int, *, live: bool | None = None) -> RunProg
         budget: its frame budget (``config.json``'s ``frames`` wins when there is one).
 
     Keyword Args:
-        live: whether a process is running it; ``None`` (``sweep status``): ``running``
-            when a process holds the folder's lock (:mod:`torchrl_sc.runfolder`), else a
-            guess from the age of ``progress.csv`` and ``train.log`` (for runs of code
-            older than the lock: untouched for 10 minutes: ``stopped``; a run whose
-            ``summary.json`` is older than fresh activity in them was resumed and is
-            ``running``).
+        live: whether a process is running it; ``None`` (``sweep status``): read from
+            the folder's lock (:mod:`torchrl_sc.runfolder`; ``train`` leaves its lock file
+            when it ends): ``running`` exactly when a process holds it, whatever the files'
+            times. Only a folder without a lock file (a run of code older than the lock) is
+            guessed from the age of ``progress.csv`` and ``train.log``: untouched for 10
+            minutes: ``stopped``; a ``summary.json`` older than fresh activity in them: a
+            resumed run, ``running``.
 
     Examples:
         >>> read_run(Path("no/such/run"), 1000).status
@@ -123,8 +124,8 @@ def read_run(run_dir: Path, budget: int, *, live: bool | None = None) -> RunProg
     name = run_dir.name
     if not run_dir.is_dir():
         return RunProgress(name, "running" if live else "pending", 0, budget)
-    if live is None and run_lock_holder(run_dir) is not None:
-        live = True
+    if live is None and (run_dir / LOCK_NAME).exists():  # train of lock-aware code ran here: ask the lock
+        live = run_lock_holder(run_dir) is not None
     with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
         budget = int(json.loads((run_dir / "config.json").read_text())["frames"])
     rows = _progress_rows(run_dir / "progress.csv")
