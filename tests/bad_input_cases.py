@@ -56,6 +56,8 @@ CASES: list[tuple[str, list[str]]] = [
     ("zero k", ["sc.k=0"]),
     ("huge k (larger than the buffer)", ["sc.k=1e9"]),
     ("k larger than a small buffer", ["buffer_size=1000", "sc.k=5000"]),
+    ("SC warm-up threshold at the buffer's capacity", ["buffer_size=60000", "sc.min_real_buffer=60000"]),
+    ("SC warm-up threshold above the buffer's capacity", ["buffer_size=60000", "sc.min_real_buffer=70000"]),
     ("unknown candidates", ["sc.candidates=worst"]),
     ("unknown perturbation", ["sc.perturb=some"]),
     ("negative warm-up", ["sc.min_real_buffer=-1"]),

@@ -25,6 +25,7 @@ __all__ = [
     "Rule",
     "check",
     "check_buffer_size",
+    "check_min_real_buffer_within_buffer",
     "check_candidate_count",
     "check_candidates",
     "check_critic",
@@ -216,6 +217,24 @@ def check_k_within_buffer(k: Any, buffer_size: int) -> Any:
     if not (_is_int(k) and k <= buffer_size):
         raise _fail("sc.k", f"an integer <= buffer_size ({buffer_size})", k)
     return k
+
+
+def check_min_real_buffer_within_buffer(min_real_buffer: Any, buffer_size: int) -> Any:
+    """SC warms up once the buffer holds *more* than ``min_real_buffer`` transitions, and it
+    never holds more than ``buffer_size``: a threshold at or above the capacity would keep
+    every generation real without a word.
+
+    Examples:
+        >>> check_min_real_buffer_within_buffer(1000, 1_000_000)
+        1000
+        >>> check_min_real_buffer_within_buffer(60_000, 60_000)
+        Traceback (most recent call last):
+        ...
+        torchrl_sc.configs.checks.ConfigError: sc.min_real_buffer: must be an integer < buffer_size (60000), got 60000
+    """
+    if not (_is_int(min_real_buffer) and min_real_buffer < buffer_size):
+        raise _fail("sc.min_real_buffer", f"an integer < buffer_size ({buffer_size})", min_real_buffer)
+    return min_real_buffer
 
 
 def check_candidate_count(alpha: Any, pop_size: int) -> Any:

@@ -226,6 +226,8 @@ class TrainConfig:
         if sc.candidates is not None:
             checks.check_candidates(sc.candidates, self.family)
         need("sc.min_real_buffer", "sc.perturb", "sc.track_accuracy")
+        if self.algo.endswith(("-i", "-g")):
+            checks.check_min_real_buffer_within_buffer(sc.min_real_buffer, self.buffer_size)
         need(*(f"pderl.{f.name}" for f in fields(PDERLConfig)))
         need("cem.sigma_init", "cem.damp", "cem.damp_limit")
         if self.cem.parents is not None:
