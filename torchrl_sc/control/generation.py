@@ -29,8 +29,9 @@ class GenerationControl(SurrogateControl):
     evaluation that follows. Attached to a trainer (:meth:`register`), the real evaluation
     runs when it says so; with ``track_accuracy`` (the default) the population of a warm
     real generation is also scored by the surrogate, so that its accuracy
-    (``sc/spearman``, Eq. 6) is tracked over training, as in Fig. 3 — ``1 / x`` times the
-    control's own surrogate work at ``x = 0.6``, timed apart. After an evolution step
+    (``sc/spearman``, Eq. 6) is tracked over training, as in Fig. 3: tracking alone adds
+    ``(1 - x) / x`` times the control's own surrogate work (0.67x at ``x = 0.6``; SC plus
+    tracking is ``1 / x``), timed apart. After an evolution step
     driven by surrogate fitness, the recorded elite (best actor of the latest real
     evaluation) replaces the worst individual that is not a new elite (elite protection,
     :meth:`protect_elite`). The RL actor is synchronised only after real evaluations.
