@@ -5,7 +5,11 @@ other machines and other commits. :func:`record_session` appends one entry per s
 run folder's ``sessions.json`` (when it started, the commit and versions it ran, the frame
 count it started from, the host), so a report can name the code behind every curve and say
 when a run was resumed on different code. ``torchrl-sc train`` calls it at every start;
-``torchrl-sc sweep`` records :func:`source_commit` in ``sweep.json``.
+``torchrl-sc sweep`` records every invocation in ``sweep.json``'s ``history`` (its time and
+end, :func:`source_commit`, the dirty flag and the runs it started or resumed).
+:func:`session_ranges` turns a run's sessions into the frames each one wrote, and
+:func:`invocations` reads a sweep's history, so a report can say which commit wrote which
+frames of which run.
 
 Examples:
     >>> import tempfile
@@ -29,10 +33,25 @@ import os
 import platform
 import subprocess
 import time
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
 SESSIONS_FILE = "sessions.json"
+TIME_FORMAT = "%Y-%m-%dT%H:%M:%S%z"  # sessions.json's ``started``, sweep.json's ``time`` / ``ended``
+
+__all__ = [
+    "SESSIONS_FILE",
+    "TIME_FORMAT",
+    "invocations",
+    "is_dirty",
+    "parse_time",
+    "record_session",
+    "run_commits",
+    "session_ranges",
+    "source_commit",
+    "versions",
+]
 
 
 @functools.cache
@@ -100,7 +119,7 @@ def record_session(run_dir: str | Path, *, frames: int) -> dict[str, Any]:
     """
     run_dir = Path(run_dir)
     entry = {
-        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "started": time.strftime(TIME_FORMAT),
         "frames": int(frames),
         "commit": source_commit(),
         "versions": versions(),
@@ -123,3 +142,97 @@ def run_commits(run_dir: str | Path) -> list[str]:
         if c and c not in seen:
             seen.append(str(c))
     return seen
+
+
+def is_dirty(commit: str | None) -> bool:
+    """Whether a commit as :func:`source_commit` writes it had local changes (``+dirty``).
+
+    Examples:
+        >>> is_dirty("abc123+dirty"), is_dirty("abc123"), is_dirty(None)
+        (True, False, False)
+    """
+    return bool(commit) and str(commit).endswith("+dirty")
+
+
+def parse_time(text: Any) -> datetime | None:
+    """A :data:`TIME_FORMAT` time (``None`` for anything else).
+
+    Examples:
+        >>> parse_time("2026-12-17T14:32:26+0000").isoformat()
+        '2026-12-17T14:32:26+00:00'
+        >>> parse_time("yesterday") is None
+        True
+    """
+    try:
+        return datetime.strptime(str(text), TIME_FORMAT)
+    except ValueError:
+        return None
+
+
+def session_ranges(run_dir: str | Path, frames: int) -> list[dict[str, Any]]:
+    """The frames each session of the run in ``run_dir`` wrote, from its ``sessions.json``:
+    a session starts at its recorded ``frames`` (0, or the checkpoint it resumed from) and
+    its rows stand up to where the next session started (rows it wrote after its last
+    checkpoint were written again by the next one), the last one up to ``frames``, the
+    run's last logged frame. Empty without a readable ``sessions.json``.
+
+    Args:
+        run_dir: the run folder.
+        frames: the frames the run reached (its last ``progress.csv`` row).
+
+    Returns:
+        One dict per session: ``started`` (its time as recorded), ``commit``, ``from``,
+        ``to`` (frames).
+
+    Examples:
+        >>> import tempfile
+        >>> d = Path(tempfile.mkdtemp())
+        >>> _ = (d / "sessions.json").write_text('[{"frames": 0, "commit": "a"}, {"frames": 500, "commit": "b"}]')
+        >>> [(s["commit"], s["from"], s["to"]) for s in session_ranges(d, 900)]
+        [('a', 0, 500), ('b', 500, 900)]
+    """
+    sessions = _read_sessions(Path(run_dir))
+    out = []
+    for i, s in enumerate(sessions):
+        start = int(s.get("frames") or 0)
+        end = int(sessions[i + 1].get("frames") or 0) if i + 1 < len(sessions) else int(frames)
+        out.append({"started": s.get("started"), "commit": s.get("commit"), "from": start, "to": max(start, end)})
+    return out
+
+
+def invocations(sweep_dir: str | Path) -> list[dict[str, Any]]:
+    """Every recorded invocation of the sweep in ``sweep_dir``, oldest first, from
+    ``sweep.json``'s ``history``: ``time``, ``ended`` (``None`` where it was not recorded:
+    written by older code, or the invocation was killed), ``commit``, ``dirty``, ``runs``
+    (the names it started or resumed; ``None`` where not recorded). Empty without a
+    readable ``sweep.json``.
+
+    Args:
+        sweep_dir: the sweep folder.
+
+    Examples:
+        >>> import tempfile
+        >>> d = Path(tempfile.mkdtemp())
+        >>> _ = (d / "sweep.json").write_text('{"history": [{"time": "t0", "commit": "a+dirty"}]}')
+        >>> [(i["commit"], i["dirty"], i["runs"]) for i in invocations(d)]
+        [('a+dirty', True, None)]
+    """
+    try:
+        history = json.loads((Path(sweep_dir) / "sweep.json").read_text()).get("history") or []
+    except (OSError, ValueError, AttributeError):
+        return []
+    out = []
+    for h in history if isinstance(history, list) else []:
+        if not isinstance(h, dict):
+            continue
+        runs = h.get("runs")
+        out.append(
+            {
+                "time": h.get("time"),
+                "ended": h.get("ended"),
+                "commit": h.get("commit"),
+                "dirty": bool(h["dirty"]) if "dirty" in h else is_dirty(h.get("commit")),
+                "runs": [str(r) for r in runs] if isinstance(runs, list) else None,
+            }
+        )
+    return out

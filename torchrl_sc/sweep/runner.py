@@ -23,6 +23,7 @@ from typing import Any, TextIO
 import torchrl_sc
 from torchrl_sc.configs.checks import ConfigError
 from torchrl_sc.faults import one_line
+from torchrl_sc.provenance import TIME_FORMAT, is_dirty
 from torchrl_sc.runfolder import LOCK_NAME, hold_run_lock, run_lock_holder
 from torchrl_sc.sweep.grid import RunSpec, SweepPlan
 from torchrl_sc.sweep.progress import STALE_S, format_table, read_run
@@ -316,19 +317,63 @@ def _last_error(log: Path) -> str:
     return f": {errors[-1]}" if errors else ""
 
 
-def _write_sweep_json(plan: SweepPlan) -> None:
-    """``sweep.json``: this invocation's grid, plus every invocation's commit and command
-    (``history``: a sweep run over days may span commits)."""
+def _write_json(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+
+
+def _write_sweep_json(plan: SweepPlan) -> dict[str, Any]:
+    """``sweep.json``: this invocation's grid, plus every invocation in ``history`` (a sweep
+    run over days may span commits): its start ``time``, ``commit``, ``dirty`` flag and
+    ``command``, the ``runs`` it started or resumed (:func:`_record_started`) and when it
+    ``ended`` (:func:`_record_ended`; missing where the invocation was killed). The frames
+    each run advanced over are in the run's ``sessions.json``
+    (:func:`torchrl_sc.provenance.session_ranges`), which the report matches to the
+    invocation by run name and time. Returns this invocation's entry."""
     path = plan.sweep_dir / "sweep.json"
     meta = plan.to_json()
     try:
         history = list(json.loads(path.read_text()).get("history", []))
     except (OSError, ValueError, AttributeError, TypeError):
         history = []
-    history.append({"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "commit": meta["commit"], "command": meta["command"]})
-    tmp = path.with_name(".sweep.json.tmp")
-    tmp.write_text(json.dumps(meta | {"history": history}, indent=2))
-    os.replace(tmp, path)
+    entry = {
+        "time": time.strftime(TIME_FORMAT),
+        "commit": meta["commit"],
+        "dirty": is_dirty(meta["commit"]),
+        "command": meta["command"],
+        "runs": [],
+    }
+    _write_json(path, meta | {"history": [*history, entry]})
+    return entry
+
+
+def _update_invocation(plan: SweepPlan, entry: dict[str, Any]) -> None:
+    """Write ``entry`` (this invocation's, changed) over its copy in ``sweep.json``'s history
+    (the last one with its start time and commit); the rest of the file is kept."""
+    path = plan.sweep_dir / "sweep.json"
+    try:
+        data = json.loads(path.read_text())
+        history = list(data.get("history", []))
+    except (OSError, ValueError, AttributeError, TypeError):
+        return
+    for i in range(len(history) - 1, -1, -1):
+        h = history[i]
+        if isinstance(h, dict) and (h.get("time"), h.get("commit")) == (entry["time"], entry["commit"]):
+            history[i] = entry
+            _write_json(path, data | {"history": history})
+            return
+
+
+def _record_started(plan: SweepPlan, entry: dict[str, Any], name: str) -> None:
+    if name not in entry["runs"]:
+        entry["runs"].append(name)
+        _update_invocation(plan, entry)
+
+
+def _record_ended(plan: SweepPlan, entry: dict[str, Any]) -> None:
+    entry["ended"] = time.strftime(TIME_FORMAT)
+    _update_invocation(plan, entry)
 
 
 def start_order(runs: list[RunSpec]) -> list[RunSpec]:
@@ -363,7 +408,7 @@ def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
         print(f"error: backend: ray cannot start ({type(err).__name__}: {one_line(err, 300)})", file=sys.stderr)
         return 2
     plan.sweep_dir.mkdir(parents=True, exist_ok=True)
-    _write_sweep_json(plan)
+    invocation = _write_sweep_json(plan)
     queue, problems, states = [], [], {}
     for run in start_order(plan.runs):
         action = decide(plan.sweep_dir / run.name, retry_failed=plan.retry_failed)
@@ -438,6 +483,7 @@ def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
                     print(line, file=out, flush=True)
                     continue
                 backend.start(job)
+                _record_started(plan, invocation, run.name)
                 table_lines = 0
                 print(f"{job.action:>9} {run.name}  (log: {job.run_dir / 'train.log'})", file=out, flush=True)
             if stop and not backend.procs:
@@ -460,6 +506,7 @@ def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
         for s, handler in previous.items():
             signal.signal(s, handler)
         backend.close()
+        _record_ended(plan, invocation)
     if stop:
         print(f"resume with: {plan.resume_command()}", file=out, flush=True)
         return SIGNAL_EXIT[signal.Signals(stop[0])]
