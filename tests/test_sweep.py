@@ -163,6 +163,15 @@ def test_bad_input_is_refused_before_anything_is_written(tmp_path, capsys, args,
     assert not target.exists()
 
 
+def test_a_bare_sweep_prints_its_usage_and_starts_nothing(tmp_path, monkeypatch, capsys):
+    # it used to start training the demo job's grid under ./sweeps/grid
+    monkeypatch.chdir(tmp_path)
+    assert main(["sweep"]) == 2
+    out = capsys.readouterr().out
+    assert out.startswith("usage: torchrl-sc sweep ") and "experiments (experiment=NAME" in out
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_ray_missing_is_one_line(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # as if ray were not installed
     assert main(["sweep", "backend=ray", f"sweep_dir={tmp_path / 's'}"]) == 2

@@ -72,6 +72,9 @@ def sweep_status(sweep_dir: str | Path) -> list[str]:
 def sweep_command(args: list[str]) -> int:
     """``torchrl-sc sweep ...``: returns the exit code (2 on bad input, nothing written).
 
+    With no option at all it prints the usage (:func:`sweep_help`) and returns 2, as
+    ``torchrl-sc`` alone does: it never starts a grid nobody named.
+
     Examples:
         >>> sweep_command(["workers=two"])  # stderr: error: workers: must be an integer >= 1, got 'two'
         2
@@ -79,6 +82,9 @@ def sweep_command(args: list[str]) -> int:
     if any(a in ("-h", "--help", "help") for a in args):
         print(sweep_help())
         return 0
+    if not args:  # a sweep names its grid: a bare one would train train's defaults under sweeps/grid
+        print(sweep_help())
+        return 2
     if "experiment=list" in [a.replace(" ", "") for a in args]:
         print("\n".join(experiment_lines()))
         return 0
