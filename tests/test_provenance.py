@@ -78,3 +78,67 @@ def test_report_names_every_commit_of_a_sweeps_history(tmp_path):
         json.dumps({"commit": "ccc", "history": [{"commit": "aaa"}, {"commit": "bbb"}, {"commit": "ccc"}]})
     )
     assert _sweep_commits(tmp_path) == ["ccc", "aaa", "bbb"]
+
+
+# tiny runs with a checkpoint after every generation (as tests/test_sweep.py's)
+TINY = [
+    "env=Hopper-v5",
+    "pop_size=3",
+    "trials=1",
+    "test_episodes=1",
+    "buffer_size=600",
+    "batch_size=64",
+    "learning_starts=200",
+    "updates_per_frame=0.25",
+    "checkpoint_every=1gen",
+]
+
+
+def test_a_sweep_run_twice_records_both_invocations_and_which_frames_each_wrote(tmp_path, monkeypatch, capsys):
+    """Invocation 1 trains the run to the end; its later checkpoints are then lost and the
+    run marked interrupted (as a run killed after its first checkpoint would be, bar the
+    rows), so invocation 2 resumes it from the first checkpoint. sweep.json lists both,
+    with commit, dirty flag, the run each started and when each ended; the run's
+    sessions.json says where each session started; the report splits the frames by it."""
+    from torchrl_sc.cli import main
+    from torchrl_sc.report import write_report
+
+    monkeypatch.chdir(tmp_path)  # MuJoCo's log, if any, lands here
+    sweep_dir = tmp_path / "s"
+    args = ["sweep", f"sweep_dir={sweep_dir}", "algo=erl", "seed=0", "frames=600", "refresh=60", *TINY]
+    assert main(args) == 0
+    run = sweep_dir / "Hopper-v5__erl__0"
+    checkpoints = sorted((run / "checkpoints").glob("checkpoint-*"))
+    assert len(checkpoints) >= 2
+    for extra in checkpoints[1:]:
+        shutil.rmtree(extra)
+    summary = json.loads((run / "summary.json").read_text())
+    (run / "summary.json").write_text(json.dumps(summary | {"status": "interrupted"}))
+    assert main(args) == 0
+    assert "1 to resume" in capsys.readouterr().out
+
+    history = provenance.invocations(sweep_dir)
+    assert len(history) == 2
+    for h in history:
+        assert h["runs"] == ["Hopper-v5__erl__0"] and h["ended"] is not None
+        assert h["dirty"] == provenance.is_dirty(h["commit"])
+    raw = json.loads((sweep_dir / "sweep.json").read_text())["history"]
+    assert all({"time", "ended", "commit", "dirty", "command", "runs"} <= set(h) for h in raw)
+    sessions = json.loads((run / "sessions.json").read_text())
+    first = int(checkpoints[0].name.split("-")[-1])
+    assert [s["frames"] for s in sessions] == [0, first]
+    last = json.loads((run / "summary.json").read_text())["frames"]
+    ranges = provenance.session_ranges(run, last)
+    assert [(r["from"], r["to"]) for r in ranges] == [(0, first), (first, last)]
+
+    text = write_report(sweep_dir, tmp_path / "r", reps=100, points=10).read_text()
+    section = text.split("## Provenance: which code wrote which frames", 1)[1]
+    assert "`sweep.json` records 2 invocation(s) of the sweep:" in section
+    rows = [line for line in section.splitlines() if line.startswith("| `") and "Hopper-v5__erl__0" in line]
+    assert len(rows) == 2, section
+    for line, r, k in zip(rows, ranges, ("#1", "#2")):
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert cells[1:3] == ["Hopper-v5__erl__0", f"{r['from']:,}-{r['to']:,}"] and cells[4] == k
+        sha = str(r["commit"]).split("+")[0][:10]
+        assert cells[0].startswith(f"`{sha}`") if r["commit"] else cells[0] == "not recorded"
+    assert "- sweep folder: `../s` (relative to this report)" in text

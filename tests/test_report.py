@@ -5,6 +5,7 @@ whose answers are known, bad input, and an end-to-end report on a small sweep of
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import math
 import re
@@ -189,17 +190,32 @@ def test_synthetic_sweep_gives_the_known_frames_to_target(synthetic_sweep, tmp_p
     path = write_report(synthetic_sweep, tmp_path / "out", reps=200, points=20, commit="abc1234")
     text = path.read_text()
     assert "- code commit(s): `abc1234` (given with `commit=`, not recorded by the runs)" in text
-    section = "## Frames to reach a score"
+    assert "- sweep folder: `../sweep` (relative to this report)" in text  # no path of this machine
+    section = "## Frames to reach the paper's target"
+    # columns: group, n, running mean (seed-mean curve, per-seed mean, per seed), paper, raw
+    # (seed-mean curve, per seed), per-seed mean on the Tracker's CSV; here running = raw
     serl_i = _table_row(text, section, "serl-i")
-    assert serl_i[2] == "**0.250**" and serl_i[3] == "0.250, 0.250, n.r. (0)" and serl_i[4] == "0.786"
-    assert serl_i[5] == "**0.200**"  # ERL's final mean score, 2000, at 200k frames
+    assert serl_i[2] == "**0.250**" and serl_i[4] == "0.250, 0.250, n.r. (0)" and serl_i[5] == "0.786"
+    assert serl_i[3] == "2 of 3 seeds reached it" and serl_i[6] == "**0.250**"
     erl = _table_row(text, section, "erl")
-    assert erl[2] == "not reached by 0.400" and erl[5] == "**0.400**" and erl[4] == "2.519"
+    assert erl[2] == "not reached by 0.400" and erl[5] == "2.519" and erl[3] == "0 of 2 seeds reached it"
     # the unfinished seed shortens its group's mean curve to 200k; 0.02 * 130k = 2600
     g2 = _table_row(text, section, "serl-g sc.x=0.2")
-    assert g2[2] == "**0.130**" and g2[3] == "0.130, 0.130"
+    assert g2[2] == "**0.130**" and g2[4] == "0.130, 0.130" and g2[3] == "0.130"
+    # the Tracker's CSV has every 4th test: 40k, 80k, 120k, 160k (3200 >= 2500)
+    assert g2[8] == "0.160"
     g6 = _table_row(text, section, "serl-g sc.x=0.6")
-    assert g6[2] == "not reached by 0.400" and g6[3] == "n.r. (0.400)"
+    assert g6[2] == "not reached by 0.400" and g6[4] == "n.r. (0.400)"
+    # scores at 1/4 ... 4/4 of the 400k budget: the running mean at the last test by then
+    budget = "## Score at fixed budgets"
+    assert "| group | at 100k frames: mean [95% CI] | at 200k frames" in text
+    assert _table_row(text, budget, "serl-i")[1:] == [
+        f"{v:.1f} [{v:.1f}, {v:.1f}] (2 of 3 seeds got there)" for v in (1000.0, 2000.0, 3000.0, 4000.0)
+    ]
+    assert _table_row(text, budget, "serl-g sc.x=0.2")[3:] == [
+        "6000.0 [6000.0, 6000.0] (1 of 2 seeds got there)",
+        "8000.0 [8000.0, 8000.0] (1 of 2 seeds got there)",
+    ]
     final = _table_row(text, "## Final scores", "serl-i")
     assert final[2] == "4000.0 ± 0.0" and final[3].startswith("4000.0 [4000.0, 4000.0]") and final[4].startswith("1.00")
     g2 = _table_row(text, "## Final scores", "serl-g sc.x=0.2")
@@ -250,8 +266,9 @@ def test_every_panel_draws_each_seed_over_its_own_frames(tmp_path, monkeypatch):
     for ax in axes:
         seeds = sorted(float(line.get_xdata()[-1]) for line in ax.get_lines() if line.get_alpha() == 0.25)
         (mean,) = [line for line in ax.get_lines() if line.get_label().startswith("serl-g (n=2")]
-        assert seeds == [0.3, 0.9], ax.get_title()  # both seeds, each to its own last frame
-        assert float(mean.get_xdata()[-1]) == pytest.approx(0.3)  # the mean: the common frames only
+        assert seeds == [300, 900], ax.get_title()  # both seeds, each to its own last frame (in k)
+        assert float(mean.get_xdata()[-1]) == pytest.approx(300)  # the mean: the common frames only
+        assert ax.get_xlabel() == "frames (thousands)"
 
 
 def test_an_option_older_runs_lack_does_not_split_their_group():
@@ -384,14 +401,33 @@ def test_end_to_end_report_on_real_runs(real_sweep, tmp_path, capsys):
     text = (out / "report.md").read_text()
     for section in (
         "## Learning curves",
-        "## Frames to reach a score (Table 5 analogue)",
+        "## Frames to reach the paper's target (Table 5 analogue)",
+        "## Score at fixed budgets",
+        "## KS test on the areas under the learning curves (Table 4 analogue)",
         "## Final scores",
         "## SC diagnostics",
         "## Wall time and frames/s",
         "## FLOPs (Appendix C)",
         "the labels are swapped",
+        "## Provenance: which code wrote which frames",
     ):
         assert section in text, section
+    # the running mean the headline uses is over champion tests, not rows: in SERL-G's
+    # surrogate generations there is no test, and no final_score either
+    surrogate_rows = 0
+    for run in sorted((real_sweep / "serl-g").iterdir()):
+        with open(run / "progress.csv") as f:
+            rows = list(csv.DictReader(f))
+        tests = [float(r["champion_return"]) for r in rows if r["champion_return"]]
+        surrogate_rows += len(rows) - len(tests)
+        logged = [float(r["final_score"]) for r in rows if r["champion_return"]]
+        assert [r["final_score"] for r in rows if not r["champion_return"]] == [""] * (len(rows) - len(tests))
+        assert logged == pytest.approx([np.mean(tests[max(0, i - 9) : i + 1]) for i in range(len(tests))])
+    assert surrogate_rows > 0
+    # the tiny sweep's budget is 700 frames: budgets in plain frames, and Table 4's pairs
+    assert "| group | at 175 frames: mean [95% CI] | at 350 frames" in text
+    ks = {r[0]: r for r in (_table_row(text, "## KS test", p) for p in ("serl-i vs erl", "serl-g vs erl"))}
+    assert ks["serl-i vs erl"][1] == "2 / 2" and ks["serl-g vs erl"][1] == "2 / 2"
     assert "- runs: 6 in 3 groups; 5 finished, 1 unfinished" in text
     # the runs recorded their commit (sessions.json): commit= is not needed, not used
     recorded = source_commit()
@@ -422,3 +458,137 @@ def test_end_to_end_report_on_real_runs(real_sweep, tmp_path, capsys):
     # the counted FLOPs of a real run: frames x A_f + updates x b (2 A_f + 3 C_f + C_b + A_b) + surrogate
     row = _table_row(text, "FLOPs these runs spent", "Hopper-v5")  # first row: erl
     assert row[1] == "erl" and row[9] == "0.000e+00" and not math.isnan(float(row[11]))
+
+
+# ----------------------------------------------------------------------------- issue 23
+
+
+def _curve_run(root: Path, name: str, cfg: dict, frames: list[int], champion: list, final: list) -> Path:
+    """A finished run folder whose progress.csv logs ``champion`` / ``final`` (None: an
+    empty cell, as in a surrogate generation) at ``frames``."""
+    d = root / name
+    d.mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps(cfg))
+    blank = lambda v: "" if v is None else v
+    rows = [
+        {"frames": f, "updates": f, "real": int(c is not None), "champion_return": blank(c), "final_score": blank(s)}
+        for f, c, s in zip(frames, champion, final)
+    ]
+    _progress(d, rows)
+    (d / "summary.json").write_text(json.dumps({"status": "completed", "final_score": final[-1]}))
+    return d
+
+
+def test_the_headline_running_mean_is_over_tests_not_rows(tmp_path):
+    """Tests every other row (surrogate generations between them): 10 tests of 1,000, then
+    4,000s. The running mean of the last 10 tests is 1,000 + 300 (k - 10) at test k, so it
+    first reaches 2,500 at test 15 (row 29, 29k frames); a window of 10 rows would cross at
+    test 11 already. The raw test crosses at test 11 (21k); the authors' CSV (tests 4, 8,
+    12, 16, ...) at test 16 (31k)."""
+    tests = [1000.0] * 10 + [4000.0] * 20
+    hand = [float(np.mean(tests[max(0, k - 9) : k + 1])) for k in range(len(tests))]
+    assert hand[14] == 2500.0 and hand[13] < 2500.0
+    frames, champion, final = [], [], []
+    for k, (c, m) in enumerate(zip(tests, hand)):
+        frames += [(2 * k + 1) * 1000, (2 * k + 2) * 1000]
+        champion += [c, None]
+        final += [m, None]
+    root = tmp_path / "sweep"
+    for seed in (0, 1):
+        _curve_run(root, f"serl-g{seed}", _config("serl-g", seed), frames, champion, final)
+    text = write_report(root, tmp_path / "out", reps=100, points=20).read_text()
+    row = _table_row(text, "## Frames to reach the paper's target", "serl-g")
+    assert row[2] == "**0.029**" and row[3] == "0.029" and row[4] == "0.029, 0.029"
+    assert row[6] == "**0.021**" and row[8] == "0.031"
+    assert "over the last 10 champion *tests*, not rows" in text
+
+
+def test_scores_at_fixed_budgets_are_the_running_mean_at_the_last_test_by_then(tmp_path):
+    """Budgets 1/4 ... 4/4 of a 3,000-frame sweep; two seeds; no interpolation between tests."""
+    root = tmp_path / "sweep"
+    frames = [500, 1000, 1500, 2000, 2500, 3000]
+    _curve_run(root, "a", _config("erl", 0, frames=3000), frames, [1.0] * 6, [10.0, 20.0, None, 40.0, 50.0, 60.0])
+    _curve_run(root, "b", _config("erl", 1, frames=3000), frames, [1.0] * 6, [30.0, 40.0, 50.0, 60.0, 70.0, 80.0])
+    groups = group_runs(find_runs(root))
+    from torchrl_sc.report import analysis
+
+    t = analysis.budget_scores(groups, "Hopper-v5", reps=500)
+    assert t["budgets"] == [750, 1500, 2250, 3000]
+    cells = t["rows"][0]["cells"]
+    # at 750: a 10, b 30; at 1500: a 20 (its 1500 row has no test), b 50; at 2250: 40, 60
+    assert [c["values"] for c in cells] == [[10.0, 30.0], [20.0, 50.0], [40.0, 60.0], [60.0, 80.0]]
+    for c in cells:
+        mean, lo, hi = (float(a[0]) for a in stats.bootstrap_band(np.array(c["values"])[:, None], reps=500))
+        assert (c["mean"], c["low"], c["high"]) == (mean, lo, hi) == (np.mean(c["values"]), lo, hi)
+        assert min(c["values"]) <= lo <= mean <= hi <= max(c["values"])
+
+
+def test_ks_table_on_hand_made_curves_equals_scipys_test_on_the_areas(tmp_path):
+    from scipy.stats import ks_2samp
+
+    from torchrl_sc.report import analysis
+
+    root = tmp_path / "sweep"
+    frames = [1000, 2000, 3000, 4000]
+    curves = {
+        "erl": [[0, 10, 20, 30], [0, 20, 20, 20], [5, 5, 5, 5]],
+        "serl-g": [[0, 30, 60, 90], [0, 10, 20, 30], [10, 40, 40, 40]],
+        "serl-i": [[50, 60, 70, 80], [40, 40, 40, 40], [0, 100, 100, 100]],
+    }
+    for algo, runs in curves.items():
+        for seed, values in enumerate(runs):
+            fs = frames if (algo, seed) != ("serl-i", 2) else [*frames, 5000]  # a longer seed
+            vs = values if len(fs) == 4 else [*values, 1000]
+            _curve_run(root, f"{algo}{seed}", _config(algo, seed), fs, vs, vs)
+
+    def area(v):  # trapezoids over 1000-4000 frames, divided by the range
+        return sum((a + b) / 2 * 1000 for a, b in itertools.pairwise(v)) / 3000
+
+    rows = {
+        (r["method"].algo, r["baseline"].algo): r for r in analysis.ks_table(group_runs(find_runs(root)), "Hopper-v5")
+    }
+    assert list(rows) == [("serl-i", "erl"), ("serl-g", "erl"), ("serl-i", "serl-g")]
+    for (a, b), r in rows.items():
+        assert (r["low"], r["high"]) == (1000.0, 4000.0)  # the longer seed does not extend it
+        assert r["areas"] == [pytest.approx([area(v) for v in curves[a]]), pytest.approx([area(v) for v in curves[b]])]
+        assert r["p"] == pytest.approx(ks_2samp([area(v) for v in curves[a]], [area(v) for v in curves[b]]).pvalue)
+        assert r["min_p"] == pytest.approx(ks_2samp([0, 1, 2], [3, 4, 5]).pvalue)
+    assert stats.ks_min_pvalue(3, 3) == pytest.approx(0.1)  # exact two-sided KS, n = m = 3
+    text = write_report(root, tmp_path / "out", reps=100, points=20).read_text()
+    assert f"{ks_2samp([0, 1, 2], [3, 4, 5]).pvalue:.3g} for 3 against 3" in text
+    row = _table_row(text, "## KS test", "serl-i vs serl-g")
+    assert row[5] == f"{rows[('serl-i', 'serl-g')]['p']:.3g}" and row[2] == "1000-4000"
+
+
+def test_small_sweeps_get_their_own_frame_unit_and_a_far_target_squashes_nothing(tmp_path, monkeypatch):
+    from matplotlib.figure import Figure
+
+    from torchrl_sc.report import figures
+    from torchrl_sc.report.analysis import band
+
+    drawn: list[Figure] = []
+    monkeypatch.setattr(figures, "_save", lambda fig, path: drawn.append(fig) or path)
+    small = band([(np.array([0.0, 1500.0, 3000.0]), np.array([5.0, 20.0, 30.0]))] * 2, points=10, reps=100)
+    colour = figures.colours(["erl"])
+    figures.learning_curves(tmp_path / "c.png", "Hopper-v5", {"erl": small}, {"erl": small}, colour, target=2500.0)
+    for ax in drawn[0].axes:
+        assert ax.get_xlabel() == "frames" and ax.get_xlim()[1] < 3500
+        assert ax.get_ylim()[1] < 100  # the 2,500 target did not stretch the range
+        assert not [line for line in ax.get_lines() if line.get_label().startswith("paper's Table 5 target")]
+    assert any("far above these curves" in t.get_text() for t in drawn[0].axes[0].texts)
+    near = band([(np.array([0.0, 5e5, 1e6]), np.array([0.0, 2000.0, 2400.0]))] * 2, points=10, reps=100)
+    figures.learning_curves(tmp_path / "d.png", "Hopper-v5", {"erl": near}, {"erl": near}, colour, target=2500.0)
+    for ax in drawn[1].axes:
+        assert ax.get_xlabel() == "frames (millions)"
+        assert [line for line in ax.get_lines() if line.get_label() == "paper's Table 5 target (2500)"]
+
+
+def test_report_help_is_help(capsys):
+    from torchrl_sc.cli import main
+    from torchrl_sc.report.document import REPORT_OPTIONS
+
+    for flag in ("--help", "-h"):
+        assert main(["report", flag]) == 0
+        out = capsys.readouterr().out
+        assert out.startswith("usage: torchrl-sc report SWEEP_DIR") and "is not a folder" not in out
+        assert all(f"{key}=" in out for key in REPORT_OPTIONS)

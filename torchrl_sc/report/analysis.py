@@ -1,19 +1,30 @@
 """From groups of runs to the report's numbers: curves with bands, frames to a target,
-final scores with rliable's intervals, SC diagnostics, wall time and FLOPs. Plain data out
-(dicts and arrays), for :mod:`~torchrl_sc.report.figures` and
-:mod:`~torchrl_sc.report.document`.
+scores at fixed budgets, the KS test on the areas under the curves, final scores with
+rliable's intervals, SC diagnostics, wall time and FLOPs. Plain data out (dicts and
+arrays), for :mod:`~torchrl_sc.report.figures` and :mod:`~torchrl_sc.report.document`.
 
 Definitions (also in ``docs/reports.md``):
 
-* score curve: a run's champion test returns (``progress.csv``'s ``champion_return``: the
-  mean of 5 test episodes of each new champion, as the paper's Fig. 5), linearly
-  interpolated between tests, onto a grid of frames that every seed of the group has
-  reached (no extrapolation past a run's last frame; an unfinished run shortens its
-  group's mean curve to its own length);
-* frames to reach a score: the first logged frame at which the seed-mean of those curves
-  is ``>=`` the score (:func:`~torchrl_sc.report.stats.mean_curve_reach`); "not reached"
-  says up to which frame it was checked, and an unfinished group's "not reached" is
-  provisional;
+* running mean (the headline statistic, the authors' logged score): ``progress.csv``'s
+  ``final_score``, the mean of the last 10 champion tests (their ``Tracker``,
+  ``conv_size = 10``), written by the trainer next to each champion test. It runs over
+  the last 10 *tests*, not rows: a generation ranked by the surrogate logs no champion test
+  (an empty ``champion_return``, and an empty ``final_score``) and is not in any window;
+* raw champion test: ``champion_return``, the mean of 5 test episodes of each new champion;
+* a curve: one of those columns, linearly interpolated between its logged points, onto a
+  grid of frames that every seed of the group has reached (no extrapolation past a run's
+  last frame; an unfinished run shortens its group's mean curve to its own length);
+* frames to reach a score: the first logged frame at which the seed-mean curve is ``>=``
+  the score (:func:`~torchrl_sc.report.stats.mean_curve_reach`), and each seed's first
+  logged point ``>=`` it (:func:`~torchrl_sc.report.stats.first_reach`), with their mean
+  when every seed got there; "not reached" says up to which frame it was checked, and an
+  unfinished group's "not reached" is provisional;
+* score at a budget: each run's running mean at the last champion test at or before the
+  budget (:func:`~torchrl_sc.report.stats.value_at`), mean over seeds with a percentile
+  bootstrap 95% CI (:func:`~torchrl_sc.report.stats.bootstrap_band`);
+* area under a curve: the running-mean curve's mean over the frames both groups of a pair
+  cover (:func:`~torchrl_sc.report.stats.area_under`), one per run, compared by the
+  two-sample Kolmogorov-Smirnov test (:func:`~torchrl_sc.report.stats.ks_pvalue`);
 * final score: ``summary.json``'s ``final_score`` (mean of the last 10 champion tests) of
   a completed run; for an unfinished run the same running mean at its last logged row.
 """
@@ -27,10 +38,48 @@ from typing import Any
 import numpy as np
 
 import torchrl_sc.report.stats as stats
-from torchrl_sc.report.paper import TABLE5_FRAMES, TABLE5_TARGETS, env_name
+from torchrl_sc.report.paper import TABLE5_FRAMES, TABLE5_TARGETS, TRACKER_CSV_EVERY, env_name
 from torchrl_sc.report.runs import Group, Run
 
-__all__ = ["Band", "band", "final_score", "final_scores", "reach_table", "run_time", "scalar_band", "score_band"]
+__all__ = [
+    "BUDGET_FRACTIONS",
+    "KS_PAIRS",
+    "RAW",
+    "SCORE",
+    "Band",
+    "band",
+    "budget_scores",
+    "budgets",
+    "final_score",
+    "final_scores",
+    "ks_table",
+    "reach_table",
+    "run_time",
+    "scalar_band",
+    "score_band",
+]
+
+# the headline statistic: the running mean of the last 10 champion tests (the authors'
+# Tracker), as the trainer logs it; and the raw 5-episode champion test
+SCORE = "final_score"
+RAW = "champion_return"
+
+# the fixed budgets: these fractions of 1 M frames, or of the sweep's budget when smaller
+BUDGET_FRACTIONS = (0.25, 0.5, 0.75, 1.0)
+BUDGET_FULL = 1_000_000
+
+# Table 4's pairs (method, baseline), per family; CEM-RL's by analogy (Appendix D)
+KS_PAIRS = (
+    ("serl-i", "erl"),
+    ("serl-g", "erl"),
+    ("serl-i", "serl-g"),
+    ("spderl-i", "pderl"),
+    ("spderl-g", "pderl"),
+    ("spderl-i", "spderl-g"),
+    ("scemrl-i", "cemrl"),
+    ("scemrl-g", "cemrl"),
+    ("scemrl-i", "scemrl-g"),
+)
 
 
 @dataclass
@@ -105,45 +154,124 @@ def _millions(frames: float | None) -> float | None:
     return None if frames is None else frames / 1e6
 
 
+def _mean_or_none(frames: list[float | None]) -> float | None:
+    return _millions(float(np.mean(frames))) if frames and None not in frames else None
+
+
+def _reach(curves: list[tuple[np.ndarray, np.ndarray]], runs: list[Run], score: float) -> dict[str, Any]:
+    """Frames (millions) to ``score``: the seed-mean curve's, each seed's, their mean
+    (``None`` unless every seed reached it), and the same per-seed mean on the curve as the
+    authors' Tracker writes it to its CSV (every :data:`TRACKER_CSV_EVERY`-th point)."""
+    tested = [c for c in curves if c[1].size]  # a seed without a test yet has no curve to average
+    hit, horizon = stats.mean_curve_reach(tested, score)
+    per_seed = [stats.first_reach(f, v, score) for f, v in curves]
+    k = TRACKER_CSV_EVERY
+    written = [stats.first_reach(f[k - 1 :: k], v[k - 1 :: k], score) for f, v in curves]
+    return {
+        "frames": _millions(hit),
+        "horizon": _millions(horizon) if math.isfinite(horizon) else None,
+        "seeds": [_millions(s) for s in per_seed],
+        "seed_horizons": [r.frames / 1e6 for r in runs],
+        "seed_mean": _mean_or_none(per_seed),
+        "reached": sum(s is not None for s in per_seed),
+        "csv_seeds": [_millions(s) for s in written],
+        "csv_seed_mean": _mean_or_none(written),
+    }
+
+
 def reach_table(groups: list[Group], env: str) -> dict[str, Any]:
-    """The Table 5 analogue of ``env``: per group, frames (millions) for its seed-mean
-    champion curve to reach the paper's target and ERL's final mean score; each seed's
-    own frames; the paper's value.
+    """The Table 5 analogue of ``env``: per group, frames (millions) to the paper's target
+    on the running mean of the last 10 champion tests (the headline: the seed-mean curve's
+    crossing and the mean of the per-seed crossings) and on the raw 5-episode champion test
+    (second); the paper's value.
 
     Returns:
-        ``{"target", "erl_score", "erl_finished", "rows": [...]}``; ``target`` and
-        ``erl_score`` are ``None`` where the paper gives no target / there is no plain ERL
-        (or none of its runs has a score yet); each row's ``used`` counts the seeds in its
-        mean curve (those with a champion test).
+        ``{"target", "rows": [...]}``; ``target`` is ``None`` where the paper gives none
+        (then every row's ``running`` and ``raw`` are ``None``); each row's ``used`` counts
+        the seeds in its mean curve (those with a champion test).
     """
     name = env_name(env)
     target = TABLE5_TARGETS.get(name)
-    erl = _baseline(groups, env)
-    erl_score = None
-    if erl is not None:
-        scores = [final_score(r) for r in erl.runs]
-        scores = [s for s in scores if math.isfinite(s)]
-        erl_score = float(np.mean(scores)) if scores else None
     rows = []
     for g in (g for g in groups if g.env == env):
-        curves = [r.curve("champion_return") for r in g.runs]
-        tested = [c for c in curves if c[1].size]
-        row: dict[str, Any] = {"group": g, "paper": TABLE5_FRAMES.get(name, {}).get(g.label), "used": len(tested)}
-        for key, score in (("target", target), ("erl", erl_score)):
-            if score is None:
-                row[key] = None
-                continue
-            # a seed without a champion test yet (just started) has no curve to average
-            hit, horizon = stats.mean_curve_reach(tested, score)
-            per_seed = [stats.first_reach(f, v, score) for f, v in curves]
-            row[key] = {
-                "frames": _millions(hit),
-                "horizon": _millions(horizon) if math.isfinite(horizon) else None,
-                "seeds": [_millions(s) for s in per_seed],
-                "seed_horizons": [r.frames / 1e6 for r in g.runs],
-            }
+        row: dict[str, Any] = {"group": g, "paper": TABLE5_FRAMES.get(name, {}).get(g.label)}
+        row["used"] = sum(bool(r.curve(RAW)[1].size) for r in g.runs)
+        for key, column in (("running", SCORE), ("raw", RAW)):
+            row[key] = None if target is None else _reach([r.curve(column) for r in g.runs], g.runs, target)
         rows.append(row)
-    return {"target": target, "erl_score": erl_score, "erl_finished": erl is not None and erl.finished, "rows": rows}
+    return {"target": target, "rows": rows}
+
+
+def budgets(groups: list[Group], env: str) -> list[int]:
+    """The fixed budgets of ``env``: :data:`BUDGET_FRACTIONS` of 1 M frames, or of the
+    largest frame budget its runs were configured for when that is smaller.
+
+    Examples:
+        >>> from pathlib import Path
+        >>> budgets([Group("Hopper-v5", "erl", (), [Run(Path("r"), {"env": "Hopper-v5", "frames": 3000})])], "Hopper-v5")
+        [750, 1500, 2250, 3000]
+    """
+    top = max((r.budget for g in groups if g.env == env for r in g.runs), default=0)
+    full = min(BUDGET_FULL, top) if top > 0 else BUDGET_FULL
+    return [round(f * full) for f in BUDGET_FRACTIONS]
+
+
+def budget_scores(groups: list[Group], env: str, *, reps: int = 2000, seed: int = 0) -> dict[str, Any]:
+    """Each group's running mean of the last 10 champion tests at the fixed :func:`budgets`:
+    per run the value at its last test at or before the budget, then the mean over the
+    seeds that reached the budget with a percentile bootstrap 95% CI over seeds.
+
+    Returns:
+        ``{"budgets": [...], "rows": [{"group", "cells": [{"n", "mean", "low", "high",
+        "values"}, ...]}]}``; a cell no seed reached has ``n = 0`` and NaN statistics.
+    """
+    marks = budgets(groups, env)
+    rows = []
+    for g in (g for g in groups if g.env == env):
+        cells = []
+        for b in marks:
+            values = [v for v in (stats.value_at(*r.curve(SCORE), b) for r in g.runs) if math.isfinite(v)]
+            if values:
+                mean, lo, hi = (
+                    float(a[0]) for a in stats.bootstrap_band(np.array(values)[:, None], reps=reps, seed=seed)
+                )
+            else:
+                mean = lo = hi = math.nan
+            cells.append({"n": len(values), "mean": mean, "low": lo, "high": hi, "values": values})
+        rows.append({"group": g, "cells": cells})
+    return {"budgets": marks, "rows": rows}
+
+
+def ks_table(groups: list[Group], env: str) -> list[dict[str, Any]]:
+    """The Table 4 analogue of ``env``: for each of :data:`KS_PAIRS` whose two groups are in
+    the sweep (plain algorithms, no varied option), each run's area under its running-mean
+    curve over the frames every run of the pair covers (the latest first test to the
+    earliest last one), and the two-sample KS p-value of the two sets of areas, with the
+    smallest p-value samples of those sizes can give.
+
+    Returns:
+        One dict per pair: ``method``, ``baseline`` (groups), ``low`` / ``high`` (the
+        frame range), ``areas`` (two lists, per run, mean score over the range), ``p``,
+        ``min_p``; ``p`` is ``None`` where the pair shares no frame range.
+    """
+    plain = {g.algo: g for g in groups if g.env == env and not g.options}
+    out = []
+    for a, b in KS_PAIRS:
+        if a not in plain or b not in plain:
+            continue
+        runs = [*plain[a].runs, *plain[b].runs]
+        curves = [r.curve(SCORE) for r in runs]
+        row: dict[str, Any] = {"method": plain[a], "baseline": plain[b], "low": None, "high": None, "p": None}
+        row["areas"] = [[], []]
+        if all(v.size for _, v in curves):
+            low, high = max(float(f[0]) for f, _ in curves), min(float(f[-1]) for f, _ in curves)
+            if high > low:
+                areas = [stats.area_under(f, v, low, high) for f, v in curves]
+                row.update(low=low, high=high, areas=[areas[: len(plain[a].runs)], areas[len(plain[a].runs) :]])
+                row["p"] = stats.ks_pvalue(*row["areas"])
+        row["min_p"] = stats.ks_min_pvalue(len(plain[a].runs), len(plain[b].runs))
+        out.append(row)
+    return out
 
 
 def final_scores(groups: list[Group], env: str, *, reps: int = 2000, seed: int = 0) -> list[dict[str, Any]]:

@@ -16,7 +16,7 @@ from torchrl_sc.configs.checks import parse_int, split_command
 from torchrl_sc.report.runs import find_runs, group_runs
 from torchrl_sc.report.stats import RLIABLE_HINT, ReportDependencyError
 
-__all__ = ["REPORT_OPTIONS", "ReportError", "parse_report_args", "report_command", "write_report"]
+__all__ = ["REPORT_HELP", "REPORT_OPTIONS", "ReportError", "parse_report_args", "report_command", "write_report"]
 
 REPORT_OPTIONS = {
     "out": "folder for report.md and figures/ (default: SWEEP_DIR)",
@@ -26,6 +26,27 @@ REPORT_OPTIONS = {
     "commit": "the code's commit to name in the header where the runs did not record one",
     "title": "the report's title (default: the sweep folder's name)",
 }
+
+
+HELP_FLAGS = ("-h", "--help")
+
+
+def _help_text() -> str:
+    width = max(map(len, REPORT_OPTIONS))
+    options = "\n".join(f"  {key + '=':<{width + 1}}  {text}" for key, text in REPORT_OPTIONS.items())
+    return (
+        "usage: torchrl-sc report SWEEP_DIR [key=value ...]\n\n"
+        "Write SWEEP_DIR/report.md and its figures/*.png from the run folders (config.json +\n"
+        "progress.csv) under SWEEP_DIR: learning curves, frames to the paper's Table 5 target on\n"
+        "the running mean of the last 10 champion tests, scores at fixed budgets with bootstrap\n"
+        "CIs, the KS test on the areas under the curves (Table 4), final scores (rliable), SC\n"
+        "diagnostics, wall time, FLOPs (Appendix C) and which commit wrote which frames.\n"
+        "Definitions: docs/reports.md. Needs the report extra: pip install -e \".[report]\".\n\n"
+        f"options:\n{options}"
+    )
+
+
+REPORT_HELP = _help_text()
 
 
 class ReportError(ValueError):
@@ -156,7 +177,8 @@ def write_report(
 
 def report_command(args: list[str]) -> int:
     """``torchrl-sc report SWEEP_DIR [out=DIR] [key=value ...]``: write the report, print
-    where, return 0; or print a one-line error and return 2 (nothing written).
+    where, return 0; or print a one-line error and return 2 (nothing written);
+    ``--help`` (or ``-h``) prints the usage and the options and returns 0.
 
     Args:
         args: the command line after ``report``.
@@ -165,6 +187,9 @@ def report_command(args: list[str]) -> int:
         >>> report_command(["no/such/sweep"])  # stderr: error: sweep_dir: 'no/such/sweep' is not a folder
         2
     """
+    if args and args[0] in HELP_FLAGS:
+        print(REPORT_HELP)
+        return 0
     try:
         sweep_dir, options = parse_report_args(args)
         path = write_report(sweep_dir, **options)

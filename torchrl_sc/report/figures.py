@@ -14,7 +14,15 @@ from matplotlib.figure import Figure
 
 from torchrl_sc.report.analysis import Band
 
-__all__ = ["colours", "final_scores_figure", "flops_figure", "learning_curves", "rl_rates_figure", "sc_figure"]
+__all__ = [
+    "colours",
+    "final_scores_figure",
+    "flops_figure",
+    "frame_unit",
+    "learning_curves",
+    "rl_rates_figure",
+    "sc_figure",
+]
 
 _DPI = 110
 
@@ -32,6 +40,56 @@ def colours(labels: Sequence[str]) -> dict[str, Any]:
     return {label: cmap(i % 10) for i, label in enumerate(labels)}
 
 
+def frame_unit(largest: float) -> tuple[float, str]:
+    """``(scale, suffix)`` to write frame counts up to ``largest`` in: millions (``" M"``) from
+    1 M frames, thousands (``"k"``) from 10k, else plain frames (``""``).
+
+    Args:
+        largest: the largest frame count to show.
+
+    Examples:
+        >>> frame_unit(1_011_414), frame_unit(300_000), frame_unit(3_000)
+        ((1000000.0, ' M'), (1000.0, 'k'), (1.0, ''))
+    """
+    if largest >= 1e6:
+        return 1e6, " M"
+    if largest >= 1e4:
+        return 1e3, "k"
+    return 1.0, ""
+
+
+def _axis_name(scale: float) -> str:
+    return {1e6: "frames (millions)", 1e3: "frames (thousands)"}.get(scale, "frames")
+
+
+def _largest_frame(bands: Mapping[str, Band]) -> float:
+    return max([1.0, *(float(f[-1]) for b in bands.values() for f, v in b.seeds if v.size)])
+
+
+def _target_line(axes: Sequence[Any], target: float) -> bool:
+    """The paper's target as a dashed line on ``axes`` (sharing their y-range), only where
+    it does not squash the curves: when it lies within a quarter of the drawn range's span
+    of that range; else a note on the first panel says where it is. Returns whether it drew."""
+    lo, hi = axes[0].get_ylim()
+    margin = 0.25 * (hi - lo)
+    if lo - margin <= target <= hi + margin:
+        for ax in axes:
+            ax.axhline(target, color="k", ls="--", lw=1, label=f"paper's Table 5 target ({target:g})")
+        return True
+    above = target > hi
+    axes[0].text(
+        0.99,
+        0.98 if above else 0.02,
+        f"paper's target {target:g}: far {'above' if above else 'below'} these curves (not drawn)",
+        transform=axes[0].transAxes,
+        ha="right",
+        va="top" if above else "bottom",
+        fontsize=8,
+        color="0.3",
+    )
+    return False
+
+
 def _legend(ax: Any, **kwargs: Any) -> None:
     if ax.get_legend_handles_labels()[0]:  # matplotlib warns on a legend of nothing
         ax.legend(**kwargs)
@@ -43,26 +101,33 @@ def _save(fig: Figure, path: Path) -> Path:
 
 
 def _band_axes(
-    ax: Any, bands: Mapping[str, Band], colour: Mapping[str, Any], *, unfinished: Sequence[str] = ()
+    ax: Any,
+    bands: Mapping[str, Band],
+    colour: Mapping[str, Any],
+    *,
+    unfinished: Sequence[str] = (),
+    scale: float | None = None,
 ) -> None:
     """Seed mean over the seeds' common frames with its band, and every seed faintly over
-    its own frames (so a seed that ran further than the others stays visible)."""
+    its own frames (so a seed that ran further than the others stays visible); x in the unit
+    :func:`frame_unit` picks for the longest seed (or ``scale``)."""
+    scale = scale or frame_unit(_largest_frame(bands))[0]
     for label, b in bands.items():
         c = colour[label]
         for f, v in b.seeds:
             if v.size:
-                ax.plot(f / 1e6, v, color=c, alpha=0.25, lw=0.8)
+                ax.plot(f / scale, v, color=c, alpha=0.25, lw=0.8)
         n = len(b.seeds)
         count = f"n={b.used}" + (f" of {n}" if b.used < n else "")  # a just-started seed is not in the mean yet
         tag = f"{label} ({count}{', unfinished' if label in unfinished else ''})"
         if b.grid.size:
-            ax.plot(b.grid / 1e6, b.mean, color=c, lw=2, label=tag)
+            ax.plot(b.grid / scale, b.mean, color=c, lw=2, label=tag)
             if b.used > 1:
-                ax.fill_between(b.grid / 1e6, b.low, b.high, color=c, alpha=0.2, lw=0)
+                ax.fill_between(b.grid / scale, b.low, b.high, color=c, alpha=0.2, lw=0)
         elif any(v.size for _, v in b.seeds):
             ax.plot([], [], color=c, lw=2, label=f"{tag} (no common frames)")
     ax.grid(alpha=0.3)
-    ax.set_xlabel("frames (millions)")
+    ax.set_xlabel(_axis_name(scale))
     ax.set_xlim(left=0)
 
 
@@ -76,18 +141,21 @@ def learning_curves(
     target: float | None = None,
     unfinished: Sequence[str] = (),
 ) -> Path:
-    """Fig. 5 analogue for ``env``: champion test return (left) and running final score
-    (right) vs frames, seed mean with its 95% bootstrap band and each seed faintly."""
+    """Fig. 5 analogue for ``env``: the running mean of the last 10 champion tests (left, the
+    headline statistic) and the raw champion test return (right) vs frames, seed mean with
+    its 95% bootstrap band and each seed faintly; the paper's ``target`` as a dashed line
+    where it does not squash the curves (:func:`_target_line`)."""
     fig = Figure(figsize=(12, 4.6), layout="constrained")
     axes = fig.subplots(1, 2, sharey=True)
+    scale = frame_unit(max(_largest_frame(champion), _largest_frame(final)))[0]
     for ax, bands, title in (
-        (axes[0], champion, "champion test return (5 episodes per new champion)"),
-        (axes[1], final, "final score (mean of the last 10 champion tests)"),
+        (axes[0], final, "running mean of the last 10 champion tests (the authors' score; Table 5)"),
+        (axes[1], champion, "raw champion test return (5 episodes per new champion)"),
     ):
-        _band_axes(ax, bands, colour, unfinished=unfinished)
-        if target is not None:
-            ax.axhline(target, color="k", ls="--", lw=1, label=f"paper's Table 5 target ({target:g})")
+        _band_axes(ax, bands, colour, unfinished=unfinished, scale=scale)
         ax.set_title(title, fontsize=10)
+    if target is not None:  # after both panels are drawn: the shared y-range is the data's
+        _target_line(axes, target)
     axes[0].set_ylabel("return")
     _legend(axes[0], fontsize=8, loc="upper left")
     fig.suptitle(f"{env}: learning curves (mean over seeds, 95% bootstrap band; thin: single seeds)", fontsize=11)

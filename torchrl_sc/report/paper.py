@@ -8,13 +8,19 @@ each with its table or equation.
   target score, mean of 6 runs. Reacher's target is printed as ``5`` in the text copy; the
   sign was lost (Reacher's returns are negative) and it is ``-5``.
 * :data:`TABLE6`: Table 6, the symbols of Appendix C's FLOPs accounting (Walker, 3 M steps).
+* :data:`TRACKER_CSV_EVERY`: not a printed number but how the authors' logged curve was
+  written: their ``Tracker`` (``core/mod_utils.py`` of ShawK91/Evolutionary-Reinforcement-Learning
+  and Yuxing-Wang-THU/Surrogate-assisted-ERL) keeps the running mean of the last
+  ``conv_size = 10`` champion tests, is updated once per champion test (``SERL-G.py`` calls
+  ``frame_tracker.update`` only in generations with a test), and appends a row to its CSV
+  on every 4th update (``self.counter % 4 == 0``).
 """
 
 from __future__ import annotations
 
 from types import MappingProxyType
 
-__all__ = ["TABLE5_FRAMES", "TABLE5_TARGETS", "TABLE6", "env_name"]
+__all__ = ["TABLE5_FRAMES", "TABLE5_TARGETS", "TABLE6", "TRACKER_CSV_EVERY", "env_name"]
 
 # Table 5: the target score per environment (the paper's env names, gym -v2)
 TABLE5_TARGETS = MappingProxyType(
@@ -68,6 +74,9 @@ TABLE5_FRAMES = MappingProxyType(
         },
     }
 )
+
+# the authors' Tracker writes its CSV (the logged curve) on every 4th champion test
+TRACKER_CSV_EVERY = 4
 
 # Table 6 (Appendix C): T, n, n_c, b, k, G, G_s, A_f, C_f, A_b, C_b
 TABLE6 = MappingProxyType(

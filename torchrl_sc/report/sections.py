@@ -1,21 +1,24 @@
 """The sections of ``report.md``: markdown tables and embedded figures, one section per
-part of issue 16's report (learning curves, Table 5, final scores, SC diagnostics, wall
-time, FLOPs)."""
+part of the report (learning curves, Table 5 on the running mean, scores at fixed budgets,
+Table 4's KS test, final scores, SC diagnostics, wall time, FLOPs, provenance)."""
 
 from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+import torchrl_sc.provenance as provenance
 import torchrl_sc.report.analysis as analysis
 import torchrl_sc.report.figures as figures
+import torchrl_sc.report.stats as stats
 from torchrl_sc.report.accounting import UnknownEnvSizes, paper_flops, run_flops
-from torchrl_sc.report.paper import TABLE6, env_name
+from torchrl_sc.report.paper import TABLE6, TRACKER_CSV_EVERY, env_name
 from torchrl_sc.report.runs import Group
 
 __all__ = ["build_report", "table"]
@@ -109,7 +112,18 @@ def _not_started(root: Path, read: set[str]) -> tuple[list[str], int]:
     return [name for name in listed if name not in read], len(listed)
 
 
-def _header(root: Path, groups: list[Group], commits: list[str], commit_given: bool, title: str) -> str:
+def _relative(path: Path, out: Path) -> str:
+    """``path`` relative to the folder ``out`` the report is written in (``.`` for that
+    folder itself), so a report names no folder of the machine that wrote it.
+
+    Examples:
+        >>> _relative(Path("/a/sweep"), Path("/a/sweep")), _relative(Path("/a/sweep"), Path("/a/reports/r1"))
+        ('.', '../../sweep')
+    """
+    return Path(os.path.relpath(path.resolve(), out.resolve())).as_posix()
+
+
+def _header(root: Path, out: Path, groups: list[Group], commits: list[str], commit_given: bool, title: str) -> str:
     runs = [r for g in groups for r in g.runs]
     missing, listed = _not_started(root, {r.path.relative_to(root).as_posix() for r in runs})
     unfinished = [r for r in runs if not r.finished]
@@ -133,7 +147,7 @@ def _header(root: Path, groups: list[Group], commits: list[str], commit_given: b
     lines = [
         f"# {title}",
         "",
-        f"- sweep folder: `{root}`",
+        f"- sweep folder: `{_relative(root, out)}` (relative to this report)",
         f"- code commit(s): {commit}",
         f"- runs: {len(runs)} in {len(groups)} groups; {len(runs) - len(unfinished)} finished, "
         f"{len(unfinished)} unfinished (read as far as they go, marked below)",
@@ -163,38 +177,106 @@ def _curves(env: str, groups: list[Group], figs: Path, colour: dict, *, points: 
     return f"### {env}\n\n![{env} learning curves](figures/{name})"
 
 
+def _seed_mean(cell: dict[str, Any] | None, key: str = "seed_mean") -> str:
+    if cell is None:
+        return "n/a"
+    if cell[key] is not None:
+        return _m(cell[key])
+    seeds = cell["csv_seeds" if key == "csv_seed_mean" else "seeds"]
+    return f"{sum(s is not None for s in seeds)} of {len(seeds)} seeds reached it"
+
+
 def _reach_section(env: str, groups: list[Group]) -> str:
     t = analysis.reach_table(groups, env)
-    target = "no target in the paper" if t["target"] is None else f"{t['target']:g}"
-    erl = (
-        "no plain ERL group"
-        if t["erl_score"] is None
-        else f"{t['erl_score']:.1f}" + ("" if t["erl_finished"] else " (ERL unfinished: its score so far)")
-    )
+    if t["target"] is None:
+        return f"### {env}\n\nThe paper gives no target score for {env}: no Table 5 analogue."
     rows = []
     for row in t["rows"]:
         g = row["group"]
+        run, raw = row["running"], row["raw"]
         rows.append(
             [
                 g.label,
                 _n(row["used"], len(g.runs)),
-                _reach(row["target"], not g.finished),
-                _seed_reach(row["target"]),
+                _reach(run, not g.finished),
+                _seed_mean(run),
+                _seed_reach(run),
                 "n/a" if row["paper"] is None else f"{row['paper']:.3f}",
-                _reach(row["erl"], not g.finished),
-                _seed_reach(row["erl"]),
+                _reach(raw, not g.finished),
+                _seed_reach(raw),
+                _seed_mean(run, "csv_seed_mean"),
             ]
         )
     header = [
         "group",
         "n",
-        f"to target {target} (M)",
-        "per seed (M)",
+        f"running mean to {t['target']:g}: seed-mean curve (M)",
+        "running mean: mean of per-seed crossings (M)",
+        "running mean, per seed (M)",
         "paper, Table 5 (M)",
-        f"to ERL's final {erl} (M)",
-        "per seed (M)",
+        "raw champion test: seed-mean curve (M)",
+        "raw, per seed (M)",
+        f"running mean as the authors' Tracker writes it (every {TRACKER_CSV_EVERY}th test): mean of per-seed crossings (M)",
     ]
     return f"### {env}\n\n" + table(header, rows)
+
+
+def _ci(cell: dict[str, Any], runs: int) -> str:
+    if not cell["n"]:
+        return "not reached"
+    n = "" if cell["n"] == runs else f" ({cell['n']} of {runs} seeds got there)"
+    return f"{cell['mean']:.1f} [{cell['low']:.1f}, {cell['high']:.1f}]{n}"
+
+
+def _budget_section(env: str, groups: list[Group], *, reps: int, seed: int) -> str:
+    t = analysis.budget_scores(groups, env, reps=reps, seed=seed)
+    scale, unit = figures.frame_unit(max(t["budgets"]))
+    names = [f"{b / scale:g}{unit}" for b in t["budgets"]]
+    rows = []
+    for row in t["rows"]:
+        g = row["group"]
+        rows.append([g.label, *(_ci(c, len(g.runs)) for c in row["cells"])])
+    header = ["group", *(f"at {n} frames: mean [95% CI]" for n in names)]
+    return f"### {env}\n\n" + table(header, rows)
+
+
+def _pvalue(p: float | None) -> str:
+    return "n/a" if p is None else f"{p:.3g}"
+
+
+def _ks_section(env: str, groups: list[Group]) -> str:
+    rows = analysis.ks_table(groups, env)
+    if not rows:
+        return f"### {env}\n\nNo pair of Table 4 (an S-variant and its baseline, or the two S-variants) in this env."
+    body = []
+    for r in rows:
+        a, b = r["method"], r["baseline"]
+        if r["low"] is None:
+            span = "no common frames"
+        else:
+            scale, unit = figures.frame_unit(r["high"])
+            span = f"{r['low'] / scale:.4g}-{r['high'] / scale:.4g}{unit}"
+        body.append(
+            [
+                f"{a.label} vs {b.label}",
+                f"{len(a.runs)} / {len(b.runs)}",
+                span,
+                ", ".join(f"{x:.1f}" for x in r["areas"][0]) or "n/a",
+                ", ".join(f"{x:.1f}" for x in r["areas"][1]) or "n/a",
+                _pvalue(r["p"]),
+                _pvalue(r["min_p"]),
+            ]
+        )
+    header = [
+        "pair",
+        "runs",
+        "frames",
+        "area per run, first (mean score over the range)",
+        "area per run, second",
+        "KS p-value",
+        "smallest attainable p",
+    ]
+    return f"### {env}\n\n" + table(header, body)
 
 
 def _final_section(env: str, groups: list[Group], figs: Path, colour: dict, *, reps: int, seed: int) -> str:
@@ -441,6 +523,96 @@ def _flops_section(groups: list[Group], figs: Path) -> str:
     return "\n".join(lines)
 
 
+def _short(commit: str | None) -> str:
+    if not commit:
+        return "not recorded"
+    sha, _, rest = str(commit).partition("+")
+    return f"`{sha[:10]}`" + (f" +{rest}" if rest else "")
+
+
+def _invocation_of(name: str, started: Any, history: list[dict[str, Any]]) -> str:
+    """The invocation (``#k``, 1-based) of ``history`` that started the session of run
+    ``name`` at ``started``: the last one that began at or before it, had not ended by then,
+    and lists the run (``#k (by time)`` where it lists no runs: recorded by older code)."""
+    t = provenance.parse_time(started)
+    if t is None:
+        return "session time not recorded"
+    for k in range(len(history), 0, -1):
+        h = history[k - 1]
+        begun, ended = provenance.parse_time(h["time"]), provenance.parse_time(h["ended"])
+        if begun is None or begun > t or (ended is not None and ended < t):
+            continue
+        if h["runs"] is None:
+            return f"#{k} (by time)"
+        if name in h["runs"]:
+            return f"#{k}"
+    return "no recorded invocation (started by hand?)"
+
+
+def _provenance_section(root: Path, groups: list[Group]) -> str:
+    history = provenance.invocations(root)
+    lines = []
+    if history:
+        rows = [
+            [
+                f"#{k}",
+                h["time"] or "n/a",
+                h["ended"] or "not recorded",
+                _short(h["commit"]),
+                "yes" if h["dirty"] else "no",
+                "not recorded" if h["runs"] is None else (", ".join(h["runs"]) or "none"),
+            ]
+            for k, h in enumerate(history, 1)
+        ]
+        lines += [
+            f"`sweep.json` records {len(history)} invocation(s) of the sweep:",
+            "",
+            table(["invocation", "started", "ended", "commit", "dirty", "runs it started or resumed"], rows),
+            "",
+        ]
+    else:
+        lines += ["No `sweep.json` history here: no sweep invocation is recorded.", ""]
+    by_commit: dict[str, list[list[str]]] = {}
+    missing = []
+    for g in groups:
+        for r in g.runs:
+            rel = r.path.relative_to(root).as_posix()
+            ranges = provenance.session_ranges(r.path, r.frames)
+            if not ranges:
+                missing.append(rel)
+            for s in ranges:
+                by_commit.setdefault(str(s["commit"]), []).append(
+                    [
+                        _short(s["commit"]),
+                        rel,
+                        f"{s['from']:,}-{s['to']:,}",
+                        str(s["started"] or "n/a"),
+                        _invocation_of(rel, s["started"], history),
+                    ]
+                )
+    if by_commit:
+        lines += [
+            "Which commit wrote which frames of which run (each run's `sessions.json`: a session writes "
+            "from the frames it started at, 0 or its checkpoint's, to where the next session started, "
+            "the last one to the run's last row):",
+            "",
+            table(
+                ["commit", "run", "frames written", "session started", "invocation"],
+                [row for rows in by_commit.values() for row in rows],
+            ),
+            "",
+        ]
+    if missing:
+        runs = sum(len(g.runs) for g in groups)
+        who = f"All {runs} runs have" if len(missing) == runs else f"{len(missing)} of the {runs} runs have"
+        lines.append(
+            f"{who} no `sessions.json`, the trainer's record of each session's commit and starting frames "
+            f"({', '.join(missing)}), so which commit wrote which of their frames is not in these files"
+            + (": only the invocations above are." if history else ".")
+        )
+    return "\n".join(lines).rstrip()
+
+
 def build_report(
     root: Path,
     groups: list[Group],
@@ -459,19 +631,42 @@ def build_report(
     by_env = {env: [g for g in groups if g.env == env] for env in envs}
     kw = {"points": points, "reps": reps, "seed": seed}
     parts = [
-        _header(root, groups, commits, commit_given, title),
-        "## Learning curves (Fig. 5 analogue)\n\nChampion test return (mean of 5 test episodes of each new "
-        "champion) and final score (running mean of the last 10 champion tests) vs training frames. "
+        _header(root, figs.parent, groups, commits, commit_given, title),
+        "## Learning curves (Fig. 5 analogue)\n\nLeft: the running mean of the last 10 champion tests (the "
+        "authors' logged score, the final score's statistic); right: the raw champion test return (mean of "
+        "5 test episodes of each new champion); vs training frames. "
         "Mean over seeds where every seed has data, with a 95% bootstrap band over seeds; thin lines are "
         "single seeds, as far as each went.",
         *(_curves(env, gs, figs, colour, **kw) for env, gs in by_env.items()),
-        "## Frames to reach a score (Table 5 analogue)\n\nMillions of frames until the **seed-mean "
-        "champion curve** (interpolated onto the seeds' logged frames in their common range) first "
-        "reaches the paper's Table 5 target, and ERL's final mean score; per seed: the first logged "
-        'champion test at or above it. "not reached by F": not within the F million frames all seeds '
-        "have; for an unfinished group that is provisional. The paper's values are means over 6 runs "
-        "to 3-6 M frames.",
+        "## Frames to reach the paper's target (Table 5 analogue)\n\nMillions of frames until the "
+        "paper's Table 5 target is reached on **the running mean of the last 10 champion tests** (the "
+        "authors' logged score, their `Tracker`, and the curve Table 5 is read from): first the "
+        "**seed-mean curve**'s crossing (each seed's running mean interpolated onto the seeds' logged "
+        "frames in their common range, averaged, first frame `>=` the target), then the **mean of the "
+        "per-seed crossings** (each seed's first logged running mean `>=` the target; given when every "
+        "seed reached it). The running mean is over the last 10 champion *tests*, not rows: a generation "
+        "ranked by the surrogate has no test and is in no window. Second, labelled: the same on the raw "
+        "5-episode champion test (what earlier versions of this report headlined). Last: the per-seed "
+        "mean on the running mean sampled as the authors' `Tracker` writes its CSV, every 4th test. "
+        '"not reached by F": not within the F million frames all seeds have; for an unfinished group '
+        "that is provisional. The paper's values are means over 6 runs with 3-6 M frame budgets.",
         *(_reach_section(env, gs) for env, gs in by_env.items()),
+        "## Score at fixed budgets\n\nEach run's running mean of the last 10 champion tests at its last "
+        "test at or before the budget (1/4, 1/2, 3/4 and all of 1 M frames, or of the sweep's frame budget "
+        "when it is smaller); mean over the seeds that reached the budget with a 95% percentile bootstrap "
+        "CI over seeds (with 3 seeds it spans little more than the seeds' own range).",
+        *(_budget_section(env, gs, reps=reps, seed=seed) for env, gs in by_env.items()),
+        "## KS test on the areas under the learning curves (Table 4 analogue)\n\nPer run, the area under "
+        "its running-mean curve over the frames every run of the pair covers, divided by that range (the "
+        "curve's mean score there); the two-sample Kolmogorov-Smirnov test (`scipy.stats.ks_2samp`, "
+        "two-sided, exact for these sizes) on the two sets of areas, for each pair Table 4 reports that "
+        f"is in the sweep. With n runs per side the smallest p-value it can give is that of two sets that "
+        f"do not overlap: {stats.ks_min_pvalue(3, 3):.3g} for 3 against 3 (the last column gives it for "
+        f"each pair's sizes), so with 3 seeds no difference can be significant at the paper's 0.01 level. "
+        f"With the paper's 6 runs per side it is {stats.ks_min_pvalue(6, 6):.3g}; Table 4 prints p-values "
+        "many orders of magnitude below that, which a KS test on 6 against 6 areas cannot give: the "
+        "paper's test must have compared more than one value per run.",
+        *(_ks_section(env, gs) for env, gs in by_env.items()),
         "## Final scores\n\nFinal score per run: mean of its last 10 champion tests (unfinished: so far). "
         "IQM with a stratified bootstrap 95% CI and probability of improvement over plain ERL, "
         "P(X > Y) over all run pairs, with its CI (rliable; with fewer than 4 runs the IQM trims "
@@ -485,5 +680,6 @@ def build_report(
         "## Wall time and frames/s\n\nFrom `timing.json` (finished runs) or the latest `time/*` "
         "scalars (unfinished); the time shares are of the wall time.\n\n" + _time_section(groups),
         "## FLOPs (Appendix C)\n\n" + _flops_section(groups, figs),
+        "## Provenance: which code wrote which frames\n\n" + _provenance_section(root, groups),
     ]
     return "\n\n".join(parts) + "\n"

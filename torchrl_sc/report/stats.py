@@ -3,6 +3,9 @@
 * :func:`interpolate`: one run's logged curve on a frame grid, without extrapolation.
 * :func:`bootstrap_band`: mean over seeds and a percentile bootstrap band.
 * :func:`first_reach` / :func:`mean_curve_reach`: frames to reach a score (Table 5).
+* :func:`value_at`: a logged curve's value at a frame budget (the score at fixed budgets).
+* :func:`area_under` / :func:`ks_pvalue` / :func:`ks_min_pvalue`: areas under learning
+  curves and the two-sample Kolmogorov-Smirnov test on them (Table 4).
 * :func:`iqm_interval` / :func:`improvement_probability`: rliable's IQM with stratified
   bootstrap CIs and probability of improvement (Agarwal et al., NeurIPS 2021).
 """
@@ -17,13 +20,17 @@ import numpy as np
 
 __all__ = [
     "ReportDependencyError",
+    "area_under",
     "bootstrap_band",
     "common_grid",
     "first_reach",
     "improvement_probability",
     "interpolate",
     "iqm_interval",
+    "ks_min_pvalue",
+    "ks_pvalue",
     "mean_curve_reach",
+    "value_at",
 ]
 
 RLIABLE_HINT = 'the report needs rliable: pip install -e ".[report]"'
@@ -180,6 +187,99 @@ def mean_curve_reach(
         return None, float("nan")
     mean = np.mean([interpolate(f, v, grid) for f, v in runs], axis=0)
     return first_reach(grid, mean, target), float(grid[-1])
+
+
+def value_at(frames: Sequence[float], values: Sequence[float], budget: float) -> float:
+    """The last finite value logged at or before ``budget`` frames: what the run's log says
+    its score was once it had spent ``budget`` frames (no interpolation: a score between
+    two tests does not exist yet). NaN when the run never got to ``budget`` frames (its last
+    logged frame is below it) or logged nothing by then.
+
+    Args:
+        frames: increasing frame counts of the logged points.
+        values: the values there (NaN entries are skipped).
+        budget: the frame budget.
+
+    Examples:
+        >>> value_at([100, 200, 300], [1.0, float("nan"), 3.0], 250)
+        1.0
+        >>> value_at([100, 200], [1.0, 2.0], 201)
+        nan
+    """
+    x = np.asarray(frames, dtype=float)
+    y = np.asarray(values, dtype=float)
+    if x.size == 0 or x[-1] < budget:
+        return float("nan")
+    keep = np.isfinite(y) & (x <= budget)
+    return float(y[keep][-1]) if keep.any() else float("nan")
+
+
+def area_under(frames: Sequence[float], values: Sequence[float], low: float, high: float) -> float:
+    """Area under the linearly interpolated curve between ``low`` and ``high`` frames
+    (trapezoids over the logged frames in that range and its two ends), divided by
+    ``high - low``: the curve's mean score over the range, in the score's units. NaN when
+    the curve does not cover the range.
+
+    Args:
+        frames: increasing frame counts of the logged points.
+        values: the values there (NaN entries are skipped).
+        low: the range's first frame.
+        high: its last frame (> ``low``).
+
+    Examples:
+        >>> area_under([0, 100, 200], [0.0, 100.0, 100.0], 0, 200)
+        75.0
+        >>> area_under([0, 100], [0.0, 100.0], 50, 150)
+        nan
+    """
+    if not high > low:
+        raise ValueError(f"high must be > low, got low={low}, high={high}")
+    x = np.asarray(frames, dtype=float)
+    y = np.asarray(values, dtype=float)
+    x = x[np.isfinite(x) & np.isfinite(y)]
+    grid = np.unique(np.concatenate([[low, high], x[(x > low) & (x < high)]]))
+    curve = interpolate(frames, values, grid)
+    if not np.isfinite(curve).all():
+        return float("nan")
+    return float(np.sum((curve[1:] + curve[:-1]) / 2 * np.diff(grid)) / (high - low))
+
+
+def ks_pvalue(x: Sequence[float], y: Sequence[float]) -> float:
+    """The two-sample Kolmogorov-Smirnov test's p-value of samples ``x`` and ``y``
+    (``scipy.stats.ks_2samp``, two-sided, its default method: exact for small samples).
+
+    Args:
+        x: one value per run of the first method (e.g. areas under its runs' curves).
+        y: the same of the second method.
+
+    Examples:
+        >>> round(ks_pvalue([1.0, 2.0, 3.0], [4.0, 5.0, 6.0]), 3)
+        0.1
+    """
+    from scipy.stats import ks_2samp
+
+    a, b = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    if a.size == 0 or b.size == 0:
+        raise ValueError(f"x and y need one value each at least, got {a.size} and {b.size}")
+    return float(ks_2samp(a, b).pvalue)
+
+
+def ks_min_pvalue(n: int, m: int) -> float:
+    """The smallest p-value :func:`ks_pvalue` can give for samples of sizes ``n`` and ``m``:
+    that of two samples that do not overlap (every value of one above every value of the
+    other). With 3 runs per side no difference can be significant below this.
+
+    Args:
+        n: size of the first sample, >= 1.
+        m: size of the second, >= 1.
+
+    Examples:
+        >>> round(ks_min_pvalue(3, 3), 3), round(ks_min_pvalue(6, 6), 5)
+        (0.1, 0.00216)
+    """
+    if n < 1 or m < 1:
+        raise ValueError(f"n and m must be >= 1, got n={n}, m={m}")
+    return ks_pvalue(np.arange(n, dtype=float), np.arange(n, n + m, dtype=float))
 
 
 def _rliable() -> tuple[Any, Any]:
