@@ -1,3 +1,6 @@
+import subprocess
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -175,3 +178,44 @@ def test_the_policy_is_built_once_when_no_slot_changes_individual(monkeypatch):
     again = reused.evaluate(pop, trials=1)
     torch.testing.assert_close(again.returns, res.returns)
     assert 1 < len(builds) <= 5  # a new individual in a slot: at most one build per episode
+
+
+def test_as_a_context_manager_it_closes_the_env_it_built_and_not_a_given_one():
+    from torchrl.envs import GymEnv, SerialEnv
+
+    pop = Population.from_factory(lambda: make_actor(11, 3), 2)
+    with PopulationCollector("Hopper-v5", seed=0) as collector:
+        built = collector.env
+        assert collector.evaluate(pop, trials=1).frames > 0
+    assert collector.env is None and built.is_closed  # built here: closed at exit
+    given = SerialEnv(2, lambda: GymEnv("Hopper-v5"))
+    with PopulationCollector(given, seed=0) as collector:
+        collector.evaluate(pop, trials=1)
+    assert not given.is_closed and collector.env is given  # the creator closes it (or close_env=True)
+    collector.shutdown(close_env=True)
+    assert given.is_closed
+
+
+README_PARALLEL = """
+import sys, torch
+from torchrl.envs import GymEnv, ParallelEnv
+from torchrl_sc import Population, PopulationCollector, make_actor
+
+if __name__ == "__main__":
+    pop = Population.from_factory(lambda: make_actor(11, 3), n=2)
+    env = ParallelEnv(2, lambda: GymEnv("Hopper-v5"))
+    with PopulationCollector(env, seed=0) as collector:
+        result = collector.evaluate(pop, trials=1)  # 2 episodes, one per sub-env, in 2 processes
+    env.close()  # the collector closes only the envs it builds
+    print("frames", result.frames, flush=True)
+"""
+
+
+def test_the_readmes_parallel_env_pattern_exits(tmp_path):
+    # without env.close() the ParallelEnv's workers keep the script from ever exiting
+    script = tmp_path / "readme_parallel.py"
+    script.write_text(README_PARALLEL)
+    done = subprocess.run(
+        [sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=240, check=False
+    )
+    assert done.returncode == 0 and done.stdout.startswith("frames "), done.stdout + done.stderr[-2000:]

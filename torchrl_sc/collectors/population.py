@@ -76,7 +76,9 @@ class PopulationCollector:
             :class:`~torchrl_sc.envs.BatchedGymEnv`, the fast default), a batched TorchRL
             env (``SerialEnv`` / ``ParallelEnv`` of ``GymEnv``, ``GymEnv(id, num_envs=n)``,
             a ``TransformedEnv`` of one, a ``BatchedGymEnv``), or a factory
-            ``num_envs -> env`` of those. The collector closes only the envs it builds.
+            ``num_envs -> env`` of those. The collector closes only the envs it builds
+            (:meth:`shutdown`, or the end of a ``with`` block): close an env you hand in
+            yourself (``env.close()``).
 
     Keyword Args:
         num_envs: episodes run side by side (default: an env instance's batch size, else
@@ -153,12 +155,38 @@ class PopulationCollector:
         """The batched env in use (``None`` after :meth:`shutdown`)."""
         return None if self._driver is None else self._driver.env
 
-    def shutdown(self) -> None:
-        """Close the env if this collector built it; a later call builds a new one."""
-        if self._driver is not None and self._owned and not self._driver.env.is_closed:
+    def shutdown(self, close_env: bool | None = None) -> None:
+        """Close the env if this collector built it; a later call builds a new one.
+
+        An env handed in is the caller's to close (``env.close()``: a ``ParallelEnv``'s
+        worker processes otherwise keep the script from exiting), unless ``close_env=True``.
+
+        Args:
+            close_env: ``None`` (default): close only an env this collector built (from a
+                gymnasium id or a factory); ``True``: close a given env instance too
+                (after which this collector cannot run); ``False``: close nothing.
+        """
+        close = self._owned if close_env is None else bool(close_env)
+        if self._driver is not None and close and not self._driver.env.is_closed:
             self._driver.env.close()
-        if self._owned:
+        if self._owned and close:
             self._driver = None  # type: ignore[assignment]
+
+    def __enter__(self) -> PopulationCollector:
+        """``with PopulationCollector(...) as collector:`` calls :meth:`shutdown` at exit
+        (closing the env it built; a given env stays open for its creator to close).
+
+        Examples:
+            >>> from torchrl_sc.population import make_actor
+            >>> with PopulationCollector("Hopper-v5", seed=0) as collector:
+            ...     frames = collector.evaluate(Population.from_factory(lambda: make_actor(11, 3), 2)).frames
+            >>> collector.env is None
+            True
+        """
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.shutdown()
 
     # ------------------------------------------------------------------ public API
     def evaluate(
