@@ -90,6 +90,7 @@ TINY = [
     "batch_size=64",
     "learning_starts=200",
     "updates_per_frame=0.25",
+    "sc.min_real_buffer=100",
     "checkpoint_every=1gen",
 ]
 
