@@ -41,7 +41,7 @@ def _help_text() -> str:
         "the running mean of the last 10 champion tests, scores at fixed budgets with bootstrap\n"
         "CIs, the KS test on the areas under the curves (Table 4), final scores (rliable), SC\n"
         "diagnostics, wall time, FLOPs (Appendix C) and which commit wrote which frames.\n"
-        "Definitions: docs/reports.md. Needs the report extra: pip install -e \".[report]\".\n\n"
+        'Definitions: docs/reports.md. Needs the report extra: pip install -e ".[report]".\n\n'
         f"options:\n{options}"
     )
 
