@@ -143,3 +143,34 @@ def test_a_sweep_run_twice_records_both_invocations_and_which_frames_each_wrote(
         sha = str(r["commit"]).split("+")[0][:10]
         assert cells[0].startswith(f"`{sha}`") if r["commit"] else cells[0] == "not recorded"
     assert "- sweep folder: `../s` (relative to this report)" in text
+
+
+def test_sessions_are_matched_to_the_invocation_that_started_them(tmp_path):
+    """A legacy history entry (no runs, no end: it counts as ended when the next began)
+    matches by time only, a recorded one by run name and time; a session no invocation
+    lists is said to be started by hand."""
+    from torchrl_sc.report.runs import find_runs, group_runs
+    from torchrl_sc.report.sections import _provenance_section
+
+    history = [
+        {"time": "2026-01-01T10:00:00+0000", "commit": "aaa"},  # written by older code
+        {"time": "2026-01-01T12:00:00+0000", "ended": "2026-01-01T13:00:00+0000", "commit": "bbb+dirty", "runs": ["r"]},
+    ]
+    (tmp_path / "sweep.json").write_text(json.dumps({"history": history}))
+    for name, sessions in {
+        "r": [("2026-01-01T10:00:05+0000", 0, "aaa"), ("2026-01-01T12:00:03+0000", 400, "bbb+dirty")],
+        "q": [("2026-01-01T12:30:00+0000", 0, "ccc")],  # in #2's window, but #2 did not start q
+    }.items():
+        d = tmp_path / name
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps({"env": "Hopper-v5", "algo": "erl", "seed": len(name)}))
+        (d / "progress.csv").write_text("generation,frames,champion_return\n1,300,1.0\n2,900,2.0\n")
+        entries = [{"started": t, "frames": f, "commit": c} for t, f, c in sessions]
+        (d / "sessions.json").write_text(json.dumps(entries))
+    text = _provenance_section(tmp_path, group_runs(find_runs(tmp_path)))
+    assert "| #1 | 2026-01-01T10:00:00+0000 | not recorded | `aaa` | no | not recorded |" in text
+    assert "| #2 | 2026-01-01T12:00:00+0000 | 2026-01-01T13:00:00+0000 | `bbb` +dirty | yes | r |" in text
+    assert "| `aaa` | r | 0-400 | 2026-01-01T10:00:05+0000 | #1 (by time) |" in text
+    assert "| `bbb` +dirty | r | 400-900 | 2026-01-01T12:00:03+0000 | #2 |" in text
+    # #1 has no recorded end: it counts as ended when #2 began, so it did not start q either
+    assert "| `ccc` | q | 0-900 | 2026-01-01T12:30:00+0000 | no recorded invocation (started by hand?) |" in text

@@ -532,14 +532,18 @@ def _short(commit: str | None) -> str:
 
 def _invocation_of(name: str, started: Any, history: list[dict[str, Any]]) -> str:
     """The invocation (``#k``, 1-based) of ``history`` that started the session of run
-    ``name`` at ``started``: the last one that began at or before it, had not ended by then,
-    and lists the run (``#k (by time)`` where it lists no runs: recorded by older code)."""
+    ``name`` at ``started``: the last one that began at or before it, had not ended by then
+    (one without a recorded end counts as ended when the next one began), and lists the
+    run (``#k (by time)`` where it lists no runs: recorded by older code)."""
     t = provenance.parse_time(started)
     if t is None:
         return "session time not recorded"
     for k in range(len(history), 0, -1):
         h = history[k - 1]
-        begun, ended = provenance.parse_time(h["time"]), provenance.parse_time(h["ended"])
+        begun = provenance.parse_time(h["time"])
+        ended = provenance.parse_time(h["ended"])
+        if ended is None and k < len(history):
+            ended = provenance.parse_time(history[k]["time"])
         if begun is None or begun > t or (ended is not None and ended < t):
             continue
         if h["runs"] is None:
