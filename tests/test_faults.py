@@ -1,8 +1,11 @@
 """Faults during a run (issue 15, item 4): a NaN / inf critic, a NaN RL loss, an env that
 raises or returns NaN, gymnasium's ``module:EnvId`` ids, ``summary.json`` on failure."""
 
+import errno
 import json
 import math
+import re
+from pathlib import Path
 
 import pytest
 import scipy.stats
@@ -265,3 +268,93 @@ def test_divergence_keeps_the_last_good_checkpoint(tmp_path, capsys):
     assert 1 <= meta["generation"] < summary["generations"]
     agent = {k: v for k, v in checkpoint_tensors(ckpt).items() if k.startswith("agent.") and v.is_floating_point()}
     assert agent and all(torch.isfinite(v).all() for v in agent.values())
+
+
+# ----------------------------------------------------------------------------- a full disk
+DISK = ["algo=erl", "env=Hopper-v5", "frames=600", "pop_size=3", "trials=1", "test_episodes=1", "progress_bar=false"]
+
+
+def _only_run(folder):
+    (run,) = [p for p in folder.iterdir() if p.is_dir()]
+    return run
+
+
+def _check_failed_on_a_full_disk(tmp_path, capsys, rc, path_part):
+    from torchrl_sc.checkpoint import latest_checkpoint
+
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and len(err.splitlines()) == 1 and err.startswith("error: no space left for "), err
+    assert path_part in err, err
+    run = _only_run(tmp_path)
+    first = latest_checkpoint(run)  # the previous checkpoint, complete (verified)
+    assert json.loads((first / "manifest.json").read_text())["metadata"]["generation"] == 1
+    assert not [p for p in (run / "checkpoints").iterdir() if p.name.startswith(".")]  # nothing half-written
+    return run, err
+
+
+def test_too_little_space_for_a_checkpoint_stops_with_one_line_before_writing(tmp_path, capsys, monkeypatch):
+    import shutil
+
+    from torchrl_sc import checkpoint as ckpt_mod
+
+    real, calls = shutil.disk_usage, []
+
+    def disk_usage(path):  # room for the first checkpoint (generation 1), then 100 kB left
+        calls.append(path)
+        usage = real(path)
+        return usage if len(calls) == 1 else usage._replace(free=100_000)
+
+    monkeypatch.setattr(ckpt_mod.shutil, "disk_usage", disk_usage)
+    rc = main(["train", *DISK, "checkpoint_every=1gen", f"log_dir={tmp_path}"])
+    run, err = _check_failed_on_a_full_disk(tmp_path, capsys, rc, "/checkpoints/checkpoint-")
+    assert re.search(r"needs \d+\.\d MB, 0\.1 MB free", err), err
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["status"] == "failed" and summary["error"] == err.removeprefix("error: ")
+    monkeypatch.setattr(ckpt_mod.shutil, "disk_usage", real)  # space freed: the run resumes and ends
+    assert main(["train", f"resume={run}"]) == 0
+    assert json.loads((run / "summary.json").read_text())["status"] == "completed"
+
+
+def test_enospc_in_the_middle_of_a_checkpoint_write_keeps_the_previous_one(tmp_path, capsys, monkeypatch):
+    from torchrl_sc import checkpoint as ckpt_mod
+
+    real = ckpt_mod._fsync
+
+    def fsync(path):  # the device fills up while the second checkpoint is written (ext4: ENOSPC)
+        staged = [p for p in Path(path).parents if ".durable-" in p.name]
+        if staged and list(staged[0].parent.glob("checkpoint-*")):
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        real(path)
+
+    monkeypatch.setattr(ckpt_mod, "_fsync", fsync)
+    rc = main(["train", *DISK, "checkpoint_every=1gen", f"log_dir={tmp_path}"])
+    run, _ = _check_failed_on_a_full_disk(tmp_path, capsys, rc, "/checkpoints/checkpoint-")
+    assert json.loads((run / "summary.json").read_text())["status"] == "failed"
+
+
+@pytest.mark.parametrize("summary_fits", [True, False])
+def test_enospc_writing_a_log_stops_with_one_line(tmp_path, capsys, monkeypatch, summary_fits):
+    from torchrl_sc import cli
+    from torchrl_sc.checkpoint import ResumableCSVLogger
+
+    real = ResumableCSVLogger.log_scalar
+
+    def log_scalar(self, name, value, step=None):
+        if self.experiment is not None and len(list(Path(self.experiment.log_dir).glob("checkpoints/checkpoint-*"))):
+            path = Path(self.experiment.log_dir) / "scalars" / f"{name}.csv"
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real(self, name, value, step=step)
+
+    monkeypatch.setattr(ResumableCSVLogger, "log_scalar", log_scalar)
+    if not summary_fits:
+
+        def full(path, text):
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+        monkeypatch.setattr(cli, "_atomic_write", full)
+    rc = main(["train", *DISK, f"log_dir={tmp_path}"])  # the default 10min: the checkpoint after generation 1
+    run, _ = _check_failed_on_a_full_disk(tmp_path, capsys, rc, "/scalars/")
+    if summary_fits:
+        assert json.loads((run / "summary.json").read_text())["status"] == "failed"
+    else:
+        assert not (run / "summary.json").exists()

@@ -11,12 +11,14 @@ from pathlib import Path
 
 import pytest
 import torch
+from torchrl.checkpoint import Checkpoint
 
 from torchrl_sc import cli
-from torchrl_sc.checkpoint import CheckpointError, latest_checkpoint
+from torchrl_sc.checkpoint import CheckpointError, checkpoint_tensors, latest_checkpoint
 from torchrl_sc.configs.overrides import parse_overrides
 from torchrl_sc.provenance import source_commit
 from torchrl_sc.trainers.build import make_trainer
+from torchrl_sc.trainers.checkpointing import trainer_checkpoint
 from torchrl_sc.trainers.hybrid import HybridTrainer
 
 # tiny runs whose replay buffer wraps (capacity 600 < frames) and whose learning starts
@@ -139,15 +141,193 @@ def test_save_trainer_without_a_folder_is_an_error():
         trainer.save_trainer(force_save=True)
 
 
-def test_the_trainer_state_dict_holds_only_the_filled_replay_rows():
+def _tensors(value, prefix=""):
+    """Every tensor of a nested state (dicts, lists, TensorDicts), by a dotted path."""
+    if isinstance(value, torch.Tensor):
+        return {prefix: value}
+    if hasattr(value, "flatten_keys"):  # a TensorDict
+        return {f"{prefix}.{k}": v for k, v in value.flatten_keys(".").items()}
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, (list, tuple)) else ()
+    out = {}
+    for key, item in items:
+        out.update(_tensors(item, f"{prefix}.{key}"))
+    return out
+
+
+def test_the_trainer_state_dict_holds_only_the_filled_replay_rows(tmp_path):
     cfg = parse_overrides(["algo=erl", "env=Hopper-v5", "pop_size=3", "trials=1", "progress_bar=false"]).validate()
     trainer = make_trainer(cfg, run_dir=None)  # a 1e6-row buffer
     trainer._modules["replay_buffer"].extend(trainer.collector.collect())
     n = len(trainer.replay_buffer)
-    state = trainer.state_dict()  # TorchRL's Trainer.state_dict, through the registered hook
-    rows = state["replay_buffer"]["replay_buffer"]["rows"]
+    state = trainer.state_dict()  # what TorchRL's torch.save(trainer.state_dict()) saves
+    rows = state["replay_buffer"]["rows"]
     assert 0 < n < 5000 and all(v.shape[0] == n for v in rows.values() if isinstance(v, torch.Tensor))
+    # cloned, not views of the 1e6-row storage: the file holds the filled rows only
+    obs = rows["observation"]
+    assert obs.untyped_storage().nbytes() == obs.numel() * obs.element_size()
+    torch.save(state, tmp_path / "trainer.pt")
+    assert (tmp_path / "trainer.pt").stat().st_size < 3_000_000  # was 124 MB (the full-capacity storage)
     fresh = make_trainer(cfg, run_dir=None)
-    fresh._modules["replay_buffer"].load_state_dict(state["replay_buffer"])
+    fresh.load_state_dict(torch.load(tmp_path / "trainer.pt"))
     assert len(fresh.replay_buffer) == n and fresh.replay_buffer.write_count == n
     assert torch.equal(fresh.replay_buffer[:n]["observation"], trainer.replay_buffer[:n]["observation"])
+
+
+def test_the_trainer_state_dict_refuses_another_layout_in_one_line():
+    cfg = parse_overrides(["algo=erl", "env=Hopper-v5", "pop_size=3", "trials=1", "progress_bar=false"]).validate()
+    trainer = make_trainer(cfg, run_dir=None)
+    state = trainer.state_dict()
+    del state["generation_state"]
+    with pytest.raises(ValueError, match=r"^load_state_dict: the state lacks generation_state"):
+        trainer.load_state_dict(state)
+
+
+@pytest.mark.parametrize(
+    ("algo", "extra"),
+    [("serl-g", ["sc.min_real_buffer=200", "sc.k=500"]), pytest.param("cemrl", [], marks=pytest.mark.slow)],
+)
+def test_the_trainer_state_dict_round_trip_continues_exactly(tmp_path, algo, extra):
+    """``torch.save(trainer.state_dict())`` in the middle of a run, ``torch.load`` and
+    ``load_state_dict`` into a fresh trainer, train on: the same run as left alone
+    (generation counter, champion, population, agent, buffer, RNGs all restored)."""
+    cfg = _config(algo, tmp_path, 1500, extra).resolved()
+    alone = make_trainer(cfg, run_dir=None)
+    alone.train()
+    save_gen = max(2, 2 * alone.state.generation // 3)
+    saved = tmp_path / "trainer.pt"
+
+    first = make_trainer(cfg, run_dir=None)
+
+    def save_and_stop(batch):
+        if first.state.generation == save_gen:  # the end of a generation, as a checkpoint
+            torch.save(first.state_dict(), saved)
+            raise Killed("stopped after the save")
+
+    first.register_op("post_steps_log", save_and_stop)
+    with pytest.raises(Killed):
+        first.train()
+    fresh = make_trainer(cfg, run_dir=None)
+    fresh.load_state_dict(torch.load(saved))
+    assert fresh.state.generation == save_gen and int(fresh.collected_frames) == int(first.collected_frames) > 0
+    assert torch.equal(fresh.state.champion.flat(), first.state.champion.flat())
+    assert fresh.test_hook.champion_tests == first.test_hook.champion_tests
+    fresh.train()
+    skip = set(cli.TIMING_KEYS)
+    assert {k: v for k, v in cli.summarize(fresh, 1.0).items() if k not in skip} == {
+        k: v for k, v in cli.summarize(alone, 1.0).items() if k not in skip
+    }
+    a, b = _tensors(alone.state_dict()), _tensors(fresh.state_dict())
+    assert a.keys() == b.keys() and len(a) > 20
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_a_checkpoint_holds_the_adam_state_once_and_old_checkpoints_still_load(tmp_path):
+    cfg = _config("erl", tmp_path / "runs", 600, ["checkpoint_every=off"])
+    run_dir = Path(cli.train(cfg)["run_dir"])
+    path = latest_checkpoint(run_dir)
+    moments = [k for k in checkpoint_tensors(path) if k.endswith((".exp_avg", ".exp_avg_sq"))]
+    trainer = make_trainer(cfg.resolved(), run_dir=None)
+    n_params = sum(1 for _ in trainer.agent.loss.actor_network_params.values(True, True)) + sum(
+        1 for _ in trainer.agent.loss.value_network_params.values(True, True)
+    )
+    # once, under the agent (it was also under module.optimization_stepper: the same stepper)
+    assert len(moments) == 2 * n_params and all(k.startswith("agent.stepper.") for k in moments), moments
+    # a checkpoint of the earlier layout (the stepper stored again) loads, to the same state
+    old = trainer_checkpoint(trainer)
+    trainer.load_from_file(path)
+    old.register("module.optimization_stepper", trainer.agent.stepper)
+    old_path = old.save(tmp_path / "old" / "checkpoint-1")
+    assert "module.optimization_stepper" in Checkpoint.manifest(old_path)["components"]
+    fresh = make_trainer(cfg.resolved(), run_dir=None)
+    fresh.load_from_file(old_path)
+    a, b = _tensors(trainer.state_dict()), _tensors(fresh.state_dict())
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+def _snapshot(folder: Path) -> dict[str, tuple[bytes, int]]:
+    """Every file of a folder: its bytes and modification time."""
+    return {
+        str(p.relative_to(folder)): (p.read_bytes(), p.stat().st_mtime_ns) for p in folder.rglob("*") if p.is_file()
+    }
+
+
+def test_a_completed_run_is_never_changed_unless_extended(tmp_path, capsys):
+    cfg = _config("erl", tmp_path / "runs", 600, [])
+    run_dir = Path(cli.train(cfg)["run_dir"])
+    before = _snapshot(run_dir)
+    capsys.readouterr()
+    assert cli.main(["train", f"resume={run_dir}"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "is a completed run" in err and "frames=N (N > 600)" in err, err
+    assert cli.main(["train", f"resume={run_dir}", "frames=600"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "frames: with resume= it extends the run" in err, err
+    assert _snapshot(run_dir) == before  # nothing written, not even the lock file
+    # a larger budget extends it, saying so
+    old_rows = (run_dir / "progress.csv").read_text()
+    reached = json.loads((run_dir / "summary.json").read_text())["frames"]  # > 600: the last generation overshoots
+    more = reached + 300
+    assert cli.main(["train", f"resume={run_dir}", f"frames={more}"]) == 0
+    err = capsys.readouterr().err
+    assert f"resume: extending {run_dir} from frames=600 to frames={more} (it is at {reached})" in err, err
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["frames"] >= more
+    assert json.loads((run_dir / "config.json").read_text())["frames"] == more
+    rows = (run_dir / "progress.csv").read_text()
+    assert rows.startswith(old_rows) and len(rows) > len(old_rows)
+    # the extended run is then completed at its new budget, and refused again
+    assert cli.main(["train", f"resume={run_dir}"]) == 2 and "is a completed run" in capsys.readouterr().err
+
+
+def test_a_run_at_its_budget_without_summary_gets_its_summary_and_no_more_training(tmp_path):
+    cfg = _config("erl", tmp_path / "runs", 600, [])
+    run_dir = Path(cli.train(cfg)["run_dir"])
+    summary = json.loads((run_dir / "summary.json").read_text())
+    rows = (run_dir / "progress.csv").read_text()
+    (run_dir / "summary.json").unlink()  # killed between the final checkpoint and the summary
+    again = cli.train(resume=run_dir)
+    assert again["status"] == "completed" and again["frames"] == summary["frames"]
+    assert json.loads((run_dir / "summary.json").read_text()) == summary
+    assert (run_dir / "progress.csv").read_text() == rows  # not one more generation
+
+
+@pytest.mark.parametrize("kill_gen", [1, 2])
+def test_a_run_killed_early_resumes_or_starts_over(tmp_path, monkeypatch, capsys, kill_gen):
+    """Killed in its first generation (before any checkpoint): ``resume=`` starts it over.
+    Killed in its second: the checkpoint written after the first generation (whatever
+    ``checkpoint_every``, here the default ``10min``) resumes it. Both end as the run left
+    alone."""
+    frames = 900
+    alone = cli.train(_config("erl", tmp_path / "alone", frames, []))
+    killed = _config("erl", tmp_path / "killed", frames, [])
+    with monkeypatch.context() as m:
+        _kill_at(m, kill_gen)
+        with pytest.raises(Killed):
+            cli.train(killed)
+    run_dir = _run_dir(tmp_path / "killed")
+    assert not (run_dir / "summary.json").exists()
+    capsys.readouterr()
+    assert cli.main(["train", f"resume={run_dir}"]) == 0
+    err = capsys.readouterr().err
+    assert ("starting it over from its config.json" in err) == (kill_gen == 1), err
+    assert _files(run_dir) == _files(Path(alone["run_dir"]))
+    sessions = json.loads((run_dir / "sessions.json").read_text())
+    assert len(sessions) == (1 if kill_gen == 1 else 2)
+
+
+def test_run_dir_of_a_run_without_checkpoint_points_to_resume_which_works(tmp_path, monkeypatch, capsys):
+    killed = _config("erl", tmp_path / "killed", 300, [])
+    with monkeypatch.context() as m:
+        _kill_at(m, 1)
+        with pytest.raises(Killed):
+            cli.train(killed)
+    run_dir = _run_dir(tmp_path / "killed")
+    (run_dir / "train.log").write_text("a sweep's log\n")
+    assert cli.main(["train", f"run_dir={run_dir}", "frames=300"]) == 2
+    assert f"continue it with resume={run_dir}" in capsys.readouterr().err
+    assert cli.main(["train", f"resume={run_dir}"]) == 0
+    assert (run_dir / "train.log").read_text() == "a sweep's log\n"  # not the run's: kept
+    assert json.loads((run_dir / "summary.json").read_text())["status"] == "completed"

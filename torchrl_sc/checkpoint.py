@@ -22,11 +22,13 @@ mid-write included, leaves the previous complete checkpoint.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import math
 import os
 import re
+import shutil
 import time
 import uuid
 from collections.abc import Mapping
@@ -34,18 +36,23 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.checkpoint import Checkpoint
 from torchrl.record.loggers.csv import CSVLogger
+
+from torchrl_sc.faults import TrainingFault
 
 __all__ = [
     "CheckpointError",
     "CheckpointSchedule",
     "CompactReplayBuffer",
+    "DiskFullError",
     "DurableCheckpoint",
     "ResumableCSVLogger",
     "checkpoint_tensors",
+    "disk_full",
     "latest_checkpoint",
+    "state_bytes",
     "verify_checkpoint",
 ]
 
@@ -117,6 +124,81 @@ def verify_checkpoint(path: str | Path) -> Path:
     return root
 
 
+class DiskFullError(TrainingFault):
+    """No space left where the run writes (a checkpoint, a log, a model file): one line
+    naming the path and the space needed; the run stops as ``failed``, its previous
+    checkpoint intact.
+
+    Args:
+        path: where the write was going.
+
+    Keyword Args:
+        needed: bytes the write needs (``None``: unknown).
+        free: bytes free there (``None``: unknown).
+
+    Examples:
+        >>> print(DiskFullError("/runs/x/checkpoints", needed=5_400_000, free=1_000_000))
+        no space left for /runs/x/checkpoints: needs 5.4 MB, 1.0 MB free (the previous checkpoint is kept; free space, then resume=RUN_DIR)
+        >>> DiskFullError("/runs/x/progress.csv").status
+        'failed'
+    """
+
+    def __init__(self, path: str | Path, *, needed: int | None = None, free: int | None = None) -> None:
+        self.path, self.needed, self.free = Path(path), needed, free
+        need = f"needs {_mb(needed)}, " if needed is not None else ""
+        have = f"{_mb(free)} free" if free is not None else "the device is full"
+        super().__init__(
+            f"no space left for {path}: {need}{have} (the previous checkpoint is kept; free space, then resume=RUN_DIR)"
+        )
+
+
+def _mb(n: int | None) -> str:
+    return "?" if n is None else f"{n / 1e6:.1f} MB"
+
+
+_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+def disk_full(err: BaseException, path: str | Path | None = None) -> DiskFullError | None:
+    """``err`` as a :class:`DiskFullError` when it is an ``OSError`` of a full device or
+    quota (``ENOSPC``, ``EDQUOT``), naming its file (else ``path``); ``None`` otherwise.
+
+    Examples:
+        >>> disk_full(OSError(errno.ENOSPC, "No space left on device", "/runs/x/progress.csv")).path.name
+        'progress.csv'
+        >>> disk_full(OSError("other")) is None
+        True
+    """
+    if isinstance(err, DiskFullError):
+        return err
+    if not isinstance(err, OSError) or err.errno not in _FULL:
+        return None
+    where = err.filename or path or "the run folder"
+    free = None
+    with contextlib.suppress(OSError):
+        free = shutil.disk_usage(Path(where).parent if not Path(where).is_dir() else where).free
+    return DiskFullError(where, free=free)
+
+
+def state_bytes(value: Any) -> int:
+    """The bytes of every tensor in a state (dicts, lists, TensorDicts): what a
+    checkpoint's payload of it takes on disk, give or take its small JSON schema.
+
+    Examples:
+        >>> state_bytes({"w": torch.zeros(10), "more": [torch.zeros(2, dtype=torch.float64)], "n": 3})
+        56
+    """
+    if isinstance(value, torch.Tensor):
+        return value.numel() * value.element_size()
+    if isinstance(value, TensorDictBase):
+        return sum(state_bytes(v) for v in value.values(True, True))
+    if isinstance(value, Mapping):
+        return sum(state_bytes(v) for v in value.values())
+    if isinstance(value, (list, tuple)):
+        return sum(state_bytes(v) for v in value)
+    return 0
+
+
 class DurableCheckpoint(Checkpoint):
     """:class:`torchrl.checkpoint.Checkpoint` whose saves survive a crash or power loss,
     and whose damage is detected before use.
@@ -135,34 +217,65 @@ class DurableCheckpoint(Checkpoint):
         (['ckpt'], True)
     """
 
+    #: room kept on top of the payload's tensors (schemas, manifest, checksums, filesystem blocks)
+    SLACK_BYTES = 1 << 20
+
+    def expected_bytes(self) -> int:
+        """The space a save needs: every component's tensors, plus :attr:`SLACK_BYTES`
+        and 1%."""
+        payload = sum(state_bytes(c.state_dict()) for c in self.components.values())
+        return payload + payload // 100 + self.SLACK_BYTES
+
     def save(self, path: str | Path, **kwargs: Any) -> Path:  # type: ignore[override]
+        """Write the checkpoint at ``path``, atomically; first check the free space
+        against :meth:`expected_bytes` (a payload is written through a memory map, and a
+        full tmpfs answers that with SIGBUS, which cannot be caught).
+
+        Raises:
+            DiskFullError: not enough free space, or a write failed with ``ENOSPC`` /
+                ``EDQUOT``; nothing is left of this save, the previous checkpoint is intact.
+        """
         destination = Path(path).expanduser().absolute()
-        destination.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            destination.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise (disk_full(err, destination.parent) or err) from None
+        needed = self.expected_bytes()
+        free = shutil.disk_usage(destination.parent).free
+        if free < needed:
+            raise DiskFullError(destination, needed=needed, free=free)
         staged = destination.parent / f".{destination.name}.durable-{uuid.uuid4().hex}"
         try:
-            super().save(staged, **kwargs)
-            sums = {
-                str(f.relative_to(staged)): [f.stat().st_size, _sha256(f)]
-                for f in sorted(staged.rglob("*"))
-                if f.is_file()
-            }
-            (staged / CHECKSUMS).write_text(json.dumps(sums, indent=1))
-            for root, _dirs, files in os.walk(staged):
-                for name in files:
-                    _fsync(Path(root) / name)
-                _fsync(Path(root))
-            if destination.exists():  # the same step saved again: replace it whole
-                old = destination.parent / f".{destination.name}.old-{uuid.uuid4().hex}"
-                os.replace(destination, old)
-                os.replace(staged, destination)
-                Checkpoint._remove_path(old)
-            else:
-                os.replace(staged, destination)
-            _fsync(destination.parent)
+            self._save_staged(staged, destination, **kwargs)
+        except OSError as err:
+            full = disk_full(err, destination)
+            if full is None:
+                raise
+            raise DiskFullError(destination, needed=needed, free=full.free) from err
         finally:
             if staged.exists():
                 Checkpoint._remove_path(staged)
         return destination
+
+    def _save_staged(self, staged: Path, destination: Path, **kwargs: Any) -> None:
+        """Stage, checksum, fsync, rename into place (the previous checkpoint stays until then)."""
+        super().save(staged, **kwargs)
+        sums = {
+            str(f.relative_to(staged)): [f.stat().st_size, _sha256(f)] for f in sorted(staged.rglob("*")) if f.is_file()
+        }
+        (staged / CHECKSUMS).write_text(json.dumps(sums, indent=1))
+        for root, _dirs, files in os.walk(staged):
+            for name in files:
+                _fsync(Path(root) / name)
+            _fsync(Path(root))
+        if destination.exists():  # the same step saved again: replace it whole
+            old = destination.parent / f".{destination.name}.old-{uuid.uuid4().hex}"
+            os.replace(destination, old)
+            os.replace(staged, destination)
+            Checkpoint._remove_path(old)
+        else:
+            os.replace(staged, destination)
+        _fsync(destination.parent)
 
 
 class CompactReplayBuffer:
@@ -295,6 +408,7 @@ class CheckpointSchedule:
         self.every = every
         self.minutes = value if unit == "min" else None
         self.generations = int(value) if unit == "gen" and value is not None else None
+        self.off = value is None  # only at the end of the run and on a stop request
         self.last_time = time.monotonic()
         self.last_generation = 0
 

@@ -29,7 +29,7 @@ from torchrl_sc.configs.overrides import parse_overrides
 from torchrl_sc.configs.train import ALGOS, ConfigError, TrainConfig, _check_log_dir
 from torchrl_sc.faults import TrainingFault, one_line
 
-__all__ = ["error_exit", "eval_command", "main", "report_entry", "summarize", "train"]
+__all__ = ["ResumePlan", "error_exit", "eval_command", "main", "report_entry", "resume_plan", "summarize", "train"]
 
 USAGE = (
     "usage: torchrl-sc train [key=value ...] | torchrl-sc eval RUN_DIR [key=value ...]"
@@ -55,7 +55,9 @@ def _help() -> str:
         "  train      train one run; prints progress and a summary, writes logs to the run dir.",
         "             With no options it runs the demo job: " + " ".join(DEMO_JOB) + ";",
         "             with any option, unset options take the defaults below (Table 3 presets).",
-        "             train resume=RUN_DIR continues a run from its newest checkpoint;",
+        "             train resume=RUN_DIR continues a run from its newest checkpoint (one with no",
+        "             checkpoint yet starts over; a completed run is refused unless frames=N, a",
+        "             larger budget, is given with resume= to extend it);",
         "             train run_dir=DIR ... writes the new run into DIR (absent, or holding no run yet)",
         "             instead of {log_dir}/{env}__{algo}__{seed}__{time}.",
         "  eval       eval RUN_DIR [key=value ...]: test a saved actor of a run folder (its",
@@ -147,8 +149,9 @@ def error_exit(err: BaseException) -> tuple[int, str] | None:
     """The exit code and the one-line message of an error that ends ``torchrl-sc``:
     bad input (:class:`~torchrl_sc.configs.checks.ConfigError`, raised before anything
     is written; :class:`~torchrl_sc.checkpoint.CheckpointError`: a bad resume folder) exits 2, a fault during training
-    (:class:`~torchrl_sc.faults.TrainingFault`: an env failed, the RL agent diverged)
-    exits 1; ``None`` for anything else (a bug: its traceback is kept).
+    (:class:`~torchrl_sc.faults.TrainingFault`: an env failed, the RL agent diverged, no
+    space left: :class:`~torchrl_sc.checkpoint.DiskFullError`, as is an ``ENOSPC``
+    ``OSError``) exits 1; ``None`` for anything else (a bug: its traceback is kept).
 
     Examples:
         >>> error_exit(ConfigError("frames: must be an integer > 0, got -5"))
@@ -158,12 +161,15 @@ def error_exit(err: BaseException) -> tuple[int, str] | None:
     """
     if isinstance(err, ConfigError):  # before any import: bad input answers at once
         return 2, f"error: {one_line(err, 2000)}"
-    from torchrl_sc.checkpoint import CheckpointError
+    from torchrl_sc.checkpoint import CheckpointError, disk_full
 
     if isinstance(err, CheckpointError):
         return 2, f"error: {one_line(err, 2000)}"
     if isinstance(err, TrainingFault):
         return 1, f"error: {one_line(err, 2000)}"
+    full = disk_full(err)  # e.g. config.json or sessions.json on a full device
+    if full is not None:
+        return 1, f"error: {one_line(full, 2000)}"
     return None
 
 
@@ -217,15 +223,147 @@ def write_summary(run_dir: Path, summary: dict[str, Any]) -> None:
     _atomic_write(run_dir / "timing.json", json.dumps(timing, indent=2))
 
 
-def _resume_config(run_dir: Path) -> TrainConfig:
-    from torchrl_sc.checkpoint import CheckpointError, latest_checkpoint
+@dataclasses.dataclass(frozen=True)
+class ResumePlan:
+    """What ``train resume=RUN_DIR`` does with a run folder (:func:`resume_plan`).
 
-    latest_checkpoint(run_dir)  # a folder with a checkpoint, or a one-line error
+    Attributes:
+        cfg: the config to train with (the folder's ``config.json``, ``frames`` raised
+            when extending).
+        action: ``"resume"`` (from the newest checkpoint), ``"extend"`` (the same, to a
+            larger ``frames``), ``"finish"`` (the newest checkpoint already reached the
+            budget: write the summary, train no more), or ``"restart"`` (no checkpoint yet
+            and no results: start the run over from its ``config.json``).
+        note: the one line said about it (``None`` for a plain resume).
+    """
+
+    cfg: TrainConfig
+    action: str
+    note: str | None = None
+
+
+# what a run writes into its folder, all of it removed before a run without a checkpoint
+# starts over (config.json stays; a sweep's train.log and anything else are left alone)
+RUN_OUTPUTS = (
+    "progress.csv",
+    "sessions.json",
+    "timing.json",
+    "summary.json",
+    "eval.json",
+    "scalars",
+    "texts",
+    "videos",
+)
+
+
+def _checkpoint_frames(path: Path) -> int:
+    """The frames a checkpoint was taken at (its manifest; else its folder name)."""
+    from torchrl.checkpoint import Checkpoint
+
     try:
-        data = json.loads((run_dir / "config.json").read_text())
-    except (OSError, ValueError) as err:
-        raise CheckpointError(f"resume: {run_dir}/config.json cannot be read ({err})") from None
-    return TrainConfig.from_dict(data)
+        return int(Checkpoint.manifest(path)["metadata"]["frames"])
+    except Exception:
+        return int(path.name.rsplit("-", 1)[-1])
+
+
+def resume_plan(run_dir: str | Path, frames: int | None = None) -> ResumePlan:
+    """Decide what ``train resume=RUN_DIR [frames=N]`` does, reading only (nothing is
+    written, whatever the answer).
+
+    A run whose newest checkpoint reached its ``frames`` is finished: with a
+    ``summary.json`` saying ``completed`` it is never changed (a one-line error) unless a
+    larger ``frames`` is given to extend it; without one (stopped between the final
+    checkpoint and the summary) its summary is written and it trains no more. A folder
+    with a ``config.json``, no checkpoint yet and no ``summary.json`` (killed before its
+    first checkpoint) starts over.
+
+    Args:
+        run_dir: the run folder.
+        frames: a new, larger budget (``frames=`` given with ``resume=``), or ``None``.
+
+    Raises:
+        CheckpointError: not a run folder, ``config.json`` unreadable, a damaged newest
+            checkpoint, a completed run and no larger ``frames``; one line.
+        ConfigError: ``frames`` is not above the run's budget.
+
+    Examples:
+        >>> import tempfile
+        >>> try:
+        ...     resume_plan(tempfile.mkdtemp())
+        ... except ValueError as err:
+        ...     "has no checkpoint" in str(err)
+        True
+    """
+    from torchrl_sc.checkpoint import CHECKPOINT_DIR, CheckpointError, latest_checkpoint
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise CheckpointError(f"resume: {run_dir} is not a folder")
+    folder = run_dir / CHECKPOINT_DIR
+    has_checkpoint = folder.is_dir() and any(p.is_dir() and p.name.startswith("checkpoint-") for p in folder.iterdir())
+    summary_path = run_dir / "summary.json"
+    if not has_checkpoint and (summary_path.exists() or not (run_dir / "config.json").exists()):
+        latest_checkpoint(run_dir)  # the one-line "no checkpoint" error
+    if not (run_dir / "config.json").exists():
+        raise CheckpointError(f"resume: {run_dir} has no config.json (not a run folder)")
+    try:
+        cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
+    except (OSError, ValueError, TypeError) as err:
+        raise CheckpointError(f"resume: {run_dir}/config.json cannot be read ({one_line(err, 300)})") from None
+    if frames is not None:
+        if isinstance(frames, bool) or not isinstance(frames, int) or frames <= cfg.frames:
+            raise ConfigError(
+                f"frames: with resume= it extends the run, so it must be an integer > the run's frames={cfg.frames}, got {frames!r}"
+            )
+        cfg = dataclasses.replace(cfg, frames=frames).validate()
+    if not has_checkpoint:
+        return ResumePlan(
+            cfg,
+            "restart",
+            f"resume: {run_dir} has no checkpoint yet (stopped before its first) and no results; starting it over from its config.json",
+        )
+    latest = latest_checkpoint(run_dir)
+    reached = _checkpoint_frames(latest)
+    old_frames = int(json.loads((run_dir / "config.json").read_text()).get("frames", cfg.frames))
+    if frames is not None:
+        return ResumePlan(
+            cfg,
+            "extend",
+            f"resume: extending {run_dir} from frames={old_frames} to frames={frames} (it is at {reached})",
+        )
+    if reached < cfg.frames:
+        return ResumePlan(cfg, "resume")
+    try:
+        status = json.loads(summary_path.read_text()).get("status") if summary_path.exists() else None
+    except (OSError, ValueError):
+        status = None
+    if status == "completed":
+        raise CheckpointError(
+            f"resume: {run_dir} is a completed run ({reached} frames of frames={cfg.frames}) and is never changed; "
+            f"to train it further give a larger budget: torchrl-sc train resume={run_dir} frames=N (N > {cfg.frames})"
+        )
+    return ResumePlan(
+        cfg,
+        "finish",
+        f"resume: {run_dir} reached its frames={cfg.frames} at its last checkpoint; writing its summary, no more training",
+    )
+
+
+def _clear_outputs(run_dir: Path) -> None:
+    """Remove what a run that never reached a checkpoint wrote (:data:`RUN_OUTPUTS`, the
+    exported models, checkpoint staging folders), keeping ``config.json``."""
+    import shutil
+
+    from torchrl_sc.checkpoint import CHECKPOINT_DIR
+    from torchrl_sc.export import MODEL_FILES
+
+    models = [n for f in MODEL_FILES.values() for n in (f, f.replace(".pt", ".json"))]
+    for name in (*RUN_OUTPUTS, CHECKPOINT_DIR, *models):
+        path = run_dir / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
 
 
 def _check_run_dir(run_dir: Path) -> None:
@@ -241,11 +379,17 @@ def _check_run_dir(run_dir: Path) -> None:
 
 
 def train(
-    cfg: TrainConfig | None = None, *, resume: str | Path | None = None, run_dir: str | Path | None = None
+    cfg: TrainConfig | None = None,
+    *,
+    resume: str | Path | None = None,
+    run_dir: str | Path | None = None,
+    frames: int | None = None,
 ) -> dict[str, Any]:
     """Validate ``cfg``, train, write ``config.json`` / ``summary.json`` / ``timing.json``;
     return the summary. With ``resume=RUN_DIR`` (and no ``cfg``), continue that run from its
-    newest checkpoint in its own folder. ``run_dir``: the new run's folder instead of
+    newest checkpoint in its own folder (:func:`resume_plan`: a completed run is refused
+    unless ``frames``, a larger budget, extends it; a run with no checkpoint yet starts
+    over; each said in one line on stderr). ``run_dir``: the new run's folder instead of
     ``{log_dir}/{env}__{algo}__{seed}__{time}`` (``log_dir`` becomes its parent); it must not
     hold a run yet (what ``torchrl-sc sweep`` uses). SIGINT / SIGTERM stop the run at the end of the
     current generation with a checkpoint (a second one stops at once, keeping the previous
@@ -254,9 +398,13 @@ def train(
 
     if resume is not None and run_dir is not None:
         raise ConfigError("run_dir: give resume=RUN_DIR alone (the run continues in its own folder)")
+    if frames is not None and resume is None:
+        raise ConfigError("frames: the keyword extends a resumed run; for a new run give frames in the config")
+    plan: ResumePlan | None = None
     if resume is not None:
         run_dir = Path(resume).absolute()
-        cfg = _resume_config(run_dir)
+        plan = resume_plan(run_dir, frames)
+        cfg = plan.cfg
     if cfg is None:
         raise ValueError("train: give a config or resume=RUN_DIR")
     if resume is None and run_dir is not None:
@@ -275,10 +423,19 @@ def train(
                 f"log_dir: cannot create the run folder {str(run_dir)!r}: {err.strerror or err}"
             ) from None
     with hold_run_lock(run_dir, "resume" if resume is not None else "run_dir"):
-        if resume is None:
+        if plan is None:
             _check_run_dir(run_dir)  # again, now locked: a process may have started a run here meanwhile
             (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
-        summary = _train_in(run_dir, cfg, resumed=resume is not None)
+        else:
+            plan = resume_plan(run_dir, frames)  # again, now locked: what the last writer left
+            cfg = plan.cfg.validate().resolved()
+            if plan.note is not None:
+                print(plan.note, file=sys.stderr)
+            if plan.action == "restart":
+                _clear_outputs(run_dir)
+            if plan.action in ("restart", "extend") and frames is not None:
+                _atomic_write(run_dir / "config.json", json.dumps(plan.cfg.to_dict(), indent=2))
+        summary = _train_in(run_dir, cfg, resumed=plan is not None and plan.action != "restart")
     summary["run_dir"] = str(run_dir)
     summary["python"] = platform.python_version()
     return summary
@@ -286,7 +443,7 @@ def train(
 
 def _train_in(run_dir: Path, cfg: TrainConfig, *, resumed: bool) -> dict[str, Any]:
     """:func:`train`'s work in its locked run folder: build (and restore), train, summarise."""
-    from torchrl_sc.checkpoint import ResumableCSVLogger, latest_checkpoint
+    from torchrl_sc.checkpoint import ResumableCSVLogger, disk_full, latest_checkpoint
     from torchrl_sc.provenance import record_session
     from torchrl_sc.trainers.build import make_trainer
 
@@ -302,12 +459,20 @@ def _train_in(run_dir: Path, cfg: TrainConfig, *, resumed: bool) -> dict[str, An
     status, signal_name, error = "completed", None, None
     with trainer.stop_on_signal() as stop:
         try:
-            trainer.train()
+            if (
+                trainer.collected_frames < trainer.total_frames
+            ):  # else finished: TorchRL's loop would run one more generation
+                trainer.train()
         except KeyboardInterrupt:  # a second signal: stopped at once, the last checkpoint stays
             status = "interrupted"
-        except TrainingFault as err:  # an env failed / the RL agent diverged: keep what was done
+        except TrainingFault as err:  # an env failed / the RL agent diverged / no space: keep what was done
             status, error = err.status, one_line(err, 2000)
             fault = err
+        except OSError as err:  # a log or model file on a full device: one line, a failed run
+            full = disk_full(err, run_dir)
+            if full is None:
+                raise
+            status, error, fault = full.status, one_line(full, 2000), full
         if stop.requested:
             status, signal_name = "interrupted", stop.signal_name
     summary = {"status": status, **({"error": error} if error else {})}
@@ -317,7 +482,14 @@ def _train_in(run_dir: Path, cfg: TrainConfig, *, resumed: bool) -> dict[str, An
         summary["signal"] = signal_name
     if trainer.checkpointer is not None and trainer.checkpointer.last_path is not None:
         summary["checkpoint"] = str(trainer.checkpointer.last_path.relative_to(run_dir))
-    write_summary(run_dir, summary)  # the checkpoint is the last good one: no new one after a fault
+    try:
+        write_summary(run_dir, summary)  # the checkpoint is the last good one: no new one after a fault
+    except OSError as err:  # where it can be written: not on a full device
+        full = disk_full(err, run_dir / "summary.json")
+        if full is None:
+            raise
+        if error is None:
+            raise full from None
     if error is not None:
         raise fault
     return summary
@@ -391,12 +563,18 @@ def main(argv: list[str] | None = None) -> int:
     rest = job_overrides(rest)
     resume = [a.split("=", 1)[1] for a in rest if a.split("=", 1)[0].strip() == "resume"]
     run_dirs = [a.split("=", 1)[1] for a in rest if a.split("=", 1)[0].strip() == "run_dir"]
+    frames: int | None = None
     try:
         if resume:
-            others = [a for a in rest if a.split("=", 1)[0].strip() != "resume"]
-            if others or len(resume) > 1:
-                raise ConfigError("resume: give resume=RUN_DIR alone (the run continues with its own config.json)")
-            _resume_config(Path(resume[0]))
+            others = [a for a in rest if a.split("=", 1)[0].strip() not in ("resume", "frames")]
+            budgets = [a for a in rest if a.split("=", 1)[0].strip() == "frames"]
+            if others or len(resume) > 1 or len(budgets) > 1:
+                raise ConfigError(
+                    "resume: give resume=RUN_DIR alone (the run continues with its own config.json),"
+                    " or with frames=N to extend it to N frames"
+                )
+            frames = parse_overrides(budgets).frames if budgets else None
+            resume_plan(Path(resume[0]), frames)
             cfg = None
         else:
             if len(run_dirs) > 1 or (run_dirs and not run_dirs[0].strip()):
@@ -404,7 +582,9 @@ def main(argv: list[str] | None = None) -> int:
             if run_dirs:
                 _check_run_dir(Path(run_dirs[0]).absolute())
             cfg = parse_overrides([a for a in rest if a.split("=", 1)[0].strip() != "run_dir"]).validate()
-        summary = train(cfg, resume=resume[0] if resume else None, run_dir=run_dirs[0] if run_dirs else None)
+        summary = train(
+            cfg, resume=resume[0] if resume else None, run_dir=run_dirs[0] if run_dirs else None, frames=frames
+        )
     except Exception as err:
         code_line = error_exit(err)
         if code_line is None:

@@ -9,6 +9,8 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
+import torch
+from tensordict import TensorDictBase
 from torchrl.checkpoint import Checkpoint, CheckpointRotation, GlobalRNGState, StateDictCheckpointAdapter
 from torchrl.trainers import Trainer, TrainerHookBase
 
@@ -19,7 +21,7 @@ from torchrl_sc.checkpoint import (
     DurableCheckpoint,
 )
 
-__all__ = ["CheckpointHook", "trainer_checkpoint"]
+__all__ = ["CheckpointHook", "compact_state", "trainer_checkpoint", "trainer_components"]
 
 
 class _TrainerCounters:
@@ -60,39 +62,130 @@ class _GenerationStateView:
         self.state.load_state_dict(dict(state_dict), population=self.population)
 
 
+class _WithoutAgent:
+    """A hook whose state embeds the RL agent's (CEM-RL's critic stepper holds
+    ``{"agent": agent.state_dict(), ...}``), checkpointed without it: the agent is its own
+    component, stored once. Loading puts the agent's current state back in its place, so
+    the hook's own ``load_state_dict`` runs unchanged (a checkpoint written before this
+    view still holds the agent there and loads as it is)."""
+
+    def __init__(self, module: Any, agent: Any, keys: tuple[str, ...]) -> None:
+        self.module, self.agent, self.keys = module, agent, keys
+
+    def state_dict(self) -> dict[str, Any]:
+        return {k: v for k, v in self.module.state_dict().items() if k not in self.keys}
+
+    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
+        state = dict(state_dict)
+        for key in self.keys:
+            state.setdefault(key, self.agent.state_dict())
+        self.module.load_state_dict(state)
+
+
+def _agent_keys(module: Any, agent: Any) -> tuple[str, ...]:
+    """The keys of ``module``'s state that are the state of its attribute of the same name,
+    ``agent`` itself (the agent's state, stored again)."""
+    if agent is None:
+        return ()
+    keys = tuple(k for k, v in vars(module).items() if v is agent)
+    return tuple(k for k in keys if k in module.state_dict()) if keys else ()
+
+
+def trainer_components(trainer: Trainer) -> dict[str, Any]:
+    """What a library trainer's checkpoint (and :meth:`HybridTrainer.state_dict`) holds, by
+    component name, in load order (``rng`` last): each object has ``state_dict`` /
+    ``load_state_dict``. Every piece of state is in exactly one component: the RL agent's
+    optimisers are in ``agent`` only, not again under the stepper TorchRL registers as the
+    trainer's ``optimization_stepper`` module (nor, for CEM-RL, inside its critic stepper).
+
+    Args:
+        trainer: a :class:`~torchrl_sc.trainers.hybrid.HybridTrainer` (or a TorchRL trainer
+            the library's hooks were registered on).
+
+    Examples:
+        >>> from torchrl_sc import make_erl_trainer
+        >>> names = list(trainer_components(make_erl_trainer(env="Hopper-v5", frames=100, pop_size=3)))
+        >>> names[:5], names[-1], "module.optimization_stepper" in names
+        (['trainer', 'agent', 'replay_buffer', 'collector', 'generation_state'], 'rng', False)
+    """
+    out: dict[str, Any] = {"trainer": _TrainerCounters(trainer)}
+    agent = getattr(trainer, "agent", None)
+    if agent is not None:
+        out["agent"] = agent
+    rb = getattr(trainer, "replay_buffer", None)
+    if rb is not None:
+        out["replay_buffer"] = CompactReplayBuffer(rb)
+    out["collector"] = trainer.collector
+    state = getattr(trainer, "state", None)
+    if state is not None:
+        out["generation_state"] = _GenerationStateView(state, getattr(trainer, "population", None))
+    logger = getattr(trainer, "logger", None)
+    if logger is not None and callable(getattr(logger, "state_dict", None)):
+        out["logger"] = logger
+    stepper = getattr(agent, "stepper", None)
+    for name, module in trainer._modules.items():  # what the hooks registered (TorchRL's table)
+        if name == "replay_buffer" or not callable(getattr(module, "state_dict", None)):
+            continue
+        if stepper is not None and module is stepper:
+            continue  # the agent's own stepper: its optimisers are in the agent's state
+        keys = _agent_keys(module, agent)
+        out[f"module.{name}"] = _WithoutAgent(module, agent, keys) if keys else module
+    out["rng"] = GlobalRNGState()
+    return out
+
+
+def compact_state(value: Any) -> Any:
+    """``value`` (a state dict: nested dicts, lists, tensors, TensorDicts) with every
+    tensor that is a view into a larger storage cloned, so that :func:`torch.save` writes
+    only its own elements (it writes a view's whole storage: the replay buffer's filled
+    rows are views of its full-capacity storage) and the result keeps nothing else alive.
+    Other values are returned as they are.
+
+    Args:
+        value: the state to compact.
+
+    Examples:
+        >>> import torch
+        >>> big = torch.zeros(1000)
+        >>> state = compact_state({"rows": big[:3], "whole": big})
+        >>> state["rows"].untyped_storage().nbytes(), state["whole"] is big
+        (12, True)
+    """
+    if isinstance(value, torch.Tensor):
+        own = value.numel() * value.element_size()
+        return value.clone() if value.untyped_storage().nbytes() > own else value
+    if isinstance(value, TensorDictBase):
+        return value.apply(compact_state)
+    if isinstance(value, dict):  # dict, OrderedDict
+        return type(value)((k, compact_state(v)) for k, v in value.items())
+    if isinstance(value, Mapping):
+        return {k: compact_state(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [compact_state(v) for v in value]
+    if isinstance(value, tuple):
+        return tuple(compact_state(v) for v in value)
+    return value
+
+
 def trainer_checkpoint(trainer: Trainer) -> DurableCheckpoint:
-    """A :class:`DurableCheckpoint` of everything a library trainer needs to resume.
+    """A :class:`DurableCheckpoint` of everything a library trainer needs to resume
+    (:func:`trainer_components`).
 
     Each component is one consolidated TensorDict file plus its JSON schema (TorchRL's
     default writes a file per tensor: ~250 files for a small ERL run, and as many fsyncs)."""
     ckpt = DurableCheckpoint()
     ckpt.register_adapter(object, StateDictCheckpointAdapter("consolidated"))
-    ckpt.register("trainer", _TrainerCounters(trainer))
-    agent = getattr(trainer, "agent", None)
-    if agent is not None:
-        ckpt.register("agent", agent)
-    rb = getattr(trainer, "replay_buffer", None)
-    if rb is not None:
-        ckpt.register("replay_buffer", CompactReplayBuffer(rb))
-    ckpt.register("collector", trainer.collector)
-    state = getattr(trainer, "state", None)
-    if state is not None:
-        ckpt.register("generation_state", _GenerationStateView(state, getattr(trainer, "population", None)))
-    logger = getattr(trainer, "logger", None)
-    if logger is not None and callable(getattr(logger, "state_dict", None)):
-        ckpt.register("logger", logger)
-    for name, module in trainer._modules.items():  # what the hooks registered (TorchRL's table)
-        if name == "replay_buffer" or not callable(getattr(module, "state_dict", None)):
-            continue
-        ckpt.register(f"module.{name}", module)
-    ckpt.register("rng", GlobalRNGState())
+    for name, component in trainer_components(trainer).items():
+        ckpt.register(name, component)
     return ckpt
 
 
 class CheckpointHook(TrainerHookBase):
     """``post_steps_log`` (registered last): checkpoint the run at generation boundaries.
 
-    Writes ``RUN_DIR/checkpoints/checkpoint-<frames>`` when ``schedule`` says so; the
+    Writes ``RUN_DIR/checkpoints/checkpoint-<frames>`` when ``schedule`` says so, and
+    (unless it is ``"off"``) after a run's first generation, so that a run that fails
+    before its first period (10 minutes by default) can still be resumed; the
     trainer writes the final one itself (:meth:`HybridTrainer.train`). Keeps the newest
     ``keep_last``.
 
@@ -197,7 +290,8 @@ class CheckpointHook(TrainerHookBase):
         if trainer.collected_frames >= trainer.total_frames:
             return  # the run ends here: the trainer writes the final checkpoint
         generation = int(getattr(getattr(trainer, "state", None), "generation", 0))
-        if self.schedule.due(generation=generation):
+        first = self.last_path is None and not self.schedule.off  # a run's first generation: something to resume
+        if first or self.schedule.due(generation=generation):
             self.save()
 
     def register(self, trainer: Trainer, name: str = "checkpoint") -> None:

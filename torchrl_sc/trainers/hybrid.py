@@ -161,6 +161,50 @@ class HybridTrainer(Trainer):
         if self.checkpointer is not None:
             self.checkpointer.save()
 
+    def state_dict(self) -> dict[str, Any]:
+        """Everything the run needs to continue, by component, as a checkpoint holds it
+        (:func:`~torchrl_sc.trainers.checkpointing.trainer_components`: counters, agent,
+        the replay buffer's filled rows, collector and population, generation state and
+        champion, each hook's state, the logger's file sizes, the global RNGs), for
+        TorchRL's ``torch.save(trainer.state_dict(), path)``. Compact: tensors that are
+        views of a larger storage (the buffer's rows) are cloned, so the file holds only
+        the filled rows, not the buffer's full capacity, and the result keeps no storage
+        alive. Each piece of state appears once (the optimisers under ``agent`` only).
+
+        Examples:
+            >>> from torchrl_sc import make_erl_trainer
+            >>> trainer = make_erl_trainer(env="Hopper-v5", frames=100, pop_size=3, progress_bar=False)
+            >>> state = trainer.state_dict()
+            >>> state["trainer"]["collected_frames"], state["generation_state"]["generation"], list(state)[-1]
+            (0, 0, 'rng')
+        """
+        from torchrl_sc.trainers.checkpointing import compact_state, trainer_components
+
+        return {name: compact_state(c.state_dict()) for name, c in trainer_components(self).items()}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:  # type: ignore[override]
+        """Restore :meth:`state_dict` (e.g. from ``torch.load``) into this trainer, built
+        from the same options: every component, the global RNGs last; :meth:`train` then
+        continues exactly where the saved trainer was.
+
+        Raises:
+            ValueError: the state lacks a component of this trainer (another algorithm or
+                options, or TorchRL's own trainer layout): one line naming them; nothing is
+                loaded.
+        """
+        from torchrl_sc.trainers.checkpointing import trainer_components
+
+        components = trainer_components(self)
+        missing = [name for name in components if name not in state_dict]
+        if missing:
+            raise ValueError(
+                f"load_state_dict: the state lacks {', '.join(missing)} (a state of another algorithm or options?)"
+            )
+        for name, component in components.items():
+            if name != "rng":
+                component.load_state_dict(state_dict[name])
+        components["rng"].load_state_dict(state_dict["rng"])
+
     def save_trainer(self, force_save: bool = False) -> None:
         """Write a checkpoint now (at a generation boundary) through the registered
         :class:`~torchrl_sc.trainers.checkpointing.CheckpointHook`.
