@@ -51,10 +51,39 @@ from torchrl_sc.cli import main
 codes = []
 with contextlib.redirect_stdout(io.StringIO()) as out, contextlib.redirect_stderr(io.StringIO()) as err:
     for argv in (["--help"], ["sweep", "--help"], ["sweep", "experiment=list"], ["sweep", "status", {str(sweep)!r}],
-                 ["sweep", "status", "sweep_dir=/no/such/sweep"], ["sweep", "workers=two"]):
+                 ["sweep", "status", "sweep_dir=/no/such/sweep"], ["sweep", "workers=two"], ["sweep"]):
         codes.append(main(argv))
 heavy = [m for m in ("torch", "tensordict", "torchrl", "gymnasium", "mujoco") if m in sys.modules]
 print(codes, heavy, "Hopper-v5__erl__0  pending" in out.getvalue(), err.getvalue().count("error:"))
 """
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=True)
-    assert done.stdout.split("\n")[0] == "[0, 0, 0, 0, 2, 2] [] True 2", done.stdout + done.stderr
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=240, check=True)
+    assert done.stdout.split("\n")[0] == "[0, 0, 0, 0, 2, 2, 2] [] True 2", done.stdout + done.stderr
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads the peak RSS in /proc")
+def test_the_sweep_parent_checks_its_runs_without_importing_torch(tmp_path):
+    # every run's config is checked (env ids, devices: torch) in a short-lived child; the
+    # parent, which lives as long as the sweep, held 750-900 MB for it
+    script = f"""
+import sys
+from torchrl_sc.sweep.command import validated_plan
+from torchrl_sc.sweep.grid import check_run_folders, check_same_sweep
+from torchrl_sc.configs.options import ConfigError
+args = ["algo=erl,serl-g", "env=Hopper-v5", "seeds=2", "frames=3000", "sc.x=0.5", "sweep_dir={tmp_path / "s"}"]
+plan = validated_plan(args)
+check_same_sweep(plan), check_run_folders(plan)
+try:
+    validated_plan(["env=Hoper-v5", "sweep_dir={tmp_path / "t"}"])  # found by a check that needs gymnasium
+except ConfigError as err:
+    error = str(err)
+heavy = [m for m in ("torch", "tensordict", "torchrl", "gymnasium", "mujoco") if m in sys.modules]
+print([r.name for r in plan.runs], plan.budgets["Hopper-v5__serl-g__1"], plan.configs["Hopper-v5__serl-g__1"]["sc"]["x"])
+peak_mb = int(open("/proc/self/status").read().split("VmHWM:")[1].split()[0]) // 1024  # not ru_maxrss: exec keeps it
+print(heavy, peak_mb < 200, error)
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=240, check=True)
+    lines = done.stdout.splitlines()
+    names = ["Hopper-v5__erl__0", "Hopper-v5__erl__1", "Hopper-v5__serl-g__0", "Hopper-v5__serl-g__1"]
+    assert lines[0] == f"{names} 3000 0.5", done.stdout + done.stderr
+    assert lines[1].startswith("[] True env: unknown gymnasium id 'Hoper-v5'"), done.stdout + done.stderr
+    assert not (tmp_path / "s").exists() and not (tmp_path / "t").exists()  # checking writes nothing

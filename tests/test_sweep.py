@@ -173,6 +173,8 @@ def test_a_bare_sweep_prints_its_usage_and_starts_nothing(tmp_path, monkeypatch,
 
 
 def test_ray_missing_is_one_line(tmp_path, capsys, monkeypatch):
+    import torch  # noqa: F401  (loaded: the options are checked in this process, where ray is patched out)
+
     monkeypatch.setitem(sys.modules, "ray", None)  # as if ray were not installed
     assert main(["sweep", "backend=ray", f"sweep_dir={tmp_path / 's'}"]) == 2
     err = capsys.readouterr().err
@@ -269,6 +271,27 @@ def test_rerun_skips_completed_runs_and_refuses_another_grid(finished_sweep, cap
     check_run_folders(parse_sweep_args([f"sweep_dir={sweep_dir}", *SMALL, "device=auto"]))
     with pytest.raises(ConfigError, match=r"holds a run with threads=1, this grid gives it threads=2"):
         check_run_folders(parse_sweep_args([f"sweep_dir={sweep_dir}", *SMALL, "threads=2"]))
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads the peak RSS in /proc")
+def test_the_sweep_parent_never_imports_torch(finished_sweep, tmp_path):
+    # the parent starts and watches its runs for the sweep's whole length: it held the
+    # 750-900 MB of torch it imported only to check the options
+    sweep_dir, rc, _ = finished_sweep
+    assert rc == 0
+    script = f"""
+import contextlib, io, sys
+from torchrl_sc.cli import main
+with contextlib.redirect_stdout(io.StringIO()) as out:
+    rc = main(["sweep", "sweep_dir={sweep_dir}", *{SMALL!r}])
+peak_mb = int(open("/proc/self/status").read().split("VmHWM:")[1].split()[0]) // 1024
+heavy = [m for m in ("torch", "tensordict", "torchrl", "gymnasium", "mujoco") if m in sys.modules]
+print(rc, heavy, peak_mb < 200, "4 completed (skipped)" in out.getvalue())
+"""
+    done = subprocess.run(
+        [sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=300, check=False
+    )
+    assert done.stdout.splitlines()[-1:] == ["0 [] True True"], done.stdout + done.stderr[-2000:]
 
 
 def test_status_view_reads_the_folders(finished_sweep, capsys):

@@ -9,15 +9,25 @@
 from __future__ import annotations
 
 import json
+import pickle
+import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 from torchrl_sc.configs.options import ConfigError
 from torchrl_sc.sweep.experiments import experiment_lines
-from torchrl_sc.sweep.grid import SWEEP_OPTIONS, check_run_folders, check_same_sweep, option_dict, parse_sweep_args
+from torchrl_sc.sweep.grid import (
+    SWEEP_OPTIONS,
+    SweepPlan,
+    check_run_folders,
+    check_same_sweep,
+    option_dict,
+    parse_sweep_args,
+)
 from torchrl_sc.sweep.progress import format_table, read_run
 
-__all__ = ["sweep_command", "sweep_help", "sweep_status"]
+__all__ = ["sweep_command", "sweep_help", "sweep_status", "validated_plan"]
 
 
 def sweep_help() -> str:
@@ -69,11 +79,69 @@ def sweep_status(sweep_dir: str | Path) -> list[str]:
     return format_table(rows)
 
 
+_CHILD = "from torchrl_sc.sweep.command import _validation_child; _validation_child()"
+
+
+def validated_plan(args: list[str]) -> SweepPlan:
+    """:func:`~torchrl_sc.sweep.grid.parse_sweep_args` of ``args``, computed where torch
+    already is: in this process when it has imported torch, else in a short-lived child.
+
+    Checking every run's config imports torch, TorchRL and gymnasium (the env ids, the
+    devices), 750-900 MB that a sweep's parent would otherwise hold for the whole sweep
+    while it only starts and watches its runs; the child checks and exits and the parent
+    stays at ~100 MB. The plan, the messages and the exit codes are the same either way.
+
+    Raises:
+        ConfigError: the child's one-line error (bad input).
+        RuntimeError: the child failed otherwise (its output is on stderr).
+
+    Examples:
+        >>> [r.name for r in validated_plan(["algo=erl", "env=Hopper-v5", "seeds=2", "frames=3000"]).runs]
+        ['Hopper-v5__erl__0', 'Hopper-v5__erl__1']
+    """
+    if "torch" in sys.modules:
+        return parse_sweep_args(args)
+    from torchrl_sc.sweep.runner import _child_env  # the same torchrl_sc as this process
+
+    with tempfile.TemporaryDirectory(prefix="torchrl_sc_sweep_") as tmp:
+        result = Path(tmp) / "plan.pickle"
+        done = subprocess.run(
+            [sys.executable, "-c", _CHILD, str(result)],
+            input=json.dumps(list(args)),
+            capture_output=True,
+            text=True,
+            env=_child_env(),
+            check=False,
+        )
+        outcome = pickle.loads(result.read_bytes()) if result.is_file() else None
+    if outcome is None:
+        sys.stderr.write(done.stdout + done.stderr)
+        raise RuntimeError(f"sweep: checking the options in a child process failed (exit {done.returncode})")
+    sys.stderr.write(done.stderr)  # the checks' warnings, as if they had run here
+    kind, value = outcome
+    if kind == "error":
+        raise ConfigError(value)
+    return value
+
+
+def _validation_child() -> None:
+    """The child of :func:`validated_plan`: ``args`` as JSON on stdin; writes
+    ``("plan", plan)`` or ``("error", message)`` to the file named by ``argv[1]``."""
+    args = json.loads(sys.stdin.read())
+    try:
+        outcome: tuple[str, object] = ("plan", parse_sweep_args(args))
+    except ConfigError as err:
+        outcome = ("error", str(err))
+    Path(sys.argv[1]).write_bytes(pickle.dumps(outcome))
+
+
 def sweep_command(args: list[str]) -> int:
     """``torchrl-sc sweep ...``: returns the exit code (2 on bad input, nothing written).
 
     With no option at all it prints the usage (:func:`sweep_help`) and returns 2, as
-    ``torchrl-sc`` alone does: it never starts a grid nobody named.
+    ``torchrl-sc`` alone does: it never starts a grid nobody named. The options are checked
+    by :func:`validated_plan`, so a sweep started from the command line never imports
+    torch itself (its runs do, each in its own process).
 
     Examples:
         >>> sweep_command(["workers=two"])  # stderr: error: workers: must be an integer >= 1, got 'two'
@@ -95,7 +163,7 @@ def sweep_command(args: list[str]) -> int:
             # sweep_dir=SWEEP_DIR as well: how the sweep itself was started
             print("\n".join(sweep_status(args[1].removeprefix("sweep_dir="))))
             return 0
-        plan = parse_sweep_args(args)
+        plan = validated_plan(args)  # torch-free here: a child checks what needs torch
         check_same_sweep(plan)
         check_run_folders(plan)
     except ConfigError as err:
