@@ -77,6 +77,8 @@ surrogate = CriticFitness(critic, buffer, k=50_000)
 control = None
 if "--erl" not in sys.argv:
     if "--ic" in sys.argv:
+        # a plain Trainer has no agent to take the RL actor from: IC's register raises without
+        # rl_actor= (or with an actor that is not the population's architecture)
         control = IndividualControl(alpha=1.0, sigma=0.01, critic_fitness=surrogate, rl_actor=actor, seed=0)
     else:
         control = GenerationControl(x=0.6, critic_fitness=surrogate, seed=0)

@@ -383,8 +383,8 @@ class ControlHook(TrainerHookBase):
         if control.template is None:
             control.set_actor(evaluation.population)
         self.evaluation = evaluation
-        control._seed_from(trainer)
         control.attach(trainer, self)
+        control._seed_from(trainer)  # once attached: a register that raised leaves the control as it was
         evaluation.control = self
         if hasattr(trainer, "control"):  # HybridTrainer declares it
             trainer.control = control
