@@ -57,3 +57,53 @@ def test_compiled_ddpg_update_matches_eager():
         eager.loss.actor_network_params.values(True, True), fast.loss.actor_network_params.values(True, True)
     ):
         torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-6)
+
+
+def _manual_update(agent, batch, actor_clip):
+    """One DDPG update written out: the TorchRL loss, the summed backward, the critic's
+    gradient norm clipped at 10 and the actor's at ``actor_clip`` (PDERL's ddpg.py), both
+    Adam steps, then the soft target update."""
+    losses = agent.loss(batch)
+    (losses["loss_actor"] + losses["loss_value"]).backward()
+    torch.nn.utils.clip_grad_norm_(list(agent.loss.value_network_params.values(True, True)), 10.0)
+    torch.nn.utils.clip_grad_norm_(list(agent.loss.actor_network_params.values(True, True)), actor_clip)
+    agent.critic_optim.step()
+    agent.actor_optim.step()
+    agent.actor_optim.zero_grad(set_to_none=True)
+    agent.critic_optim.zero_grad(set_to_none=True)
+    agent.target_updater.step()
+
+
+@pytest.mark.parametrize("fast", [False, None])
+def test_actor_gradient_clipping_is_pderls(fast):
+    # a clip far below the actor's gradient norm, so that clipping changes Adam's steps
+    torch.manual_seed(0)
+    clipped = DDPGAgent(5, 2, actor_grad_clip=1e-4, fast=fast)
+    by_hand = DDPGAgent(5, 2, fast=False)
+    unclipped = DDPGAgent(5, 2, fast=fast)
+    by_hand.load_state_dict(clipped.state_dict())
+    unclipped.load_state_dict(clipped.state_dict())
+    for i in range(20):
+        batch = replay_batch(64, 5, 2, seed=i)
+        clipped.update(batch.clone())
+        unclipped.update(batch.clone())
+        _manual_update(by_hand, batch.clone(), 1e-4)
+    got, want = clipped.loss.actor_network_params, by_hand.loss.actor_network_params
+    free = unclipped.loss.actor_network_params
+    for key in want.keys(True, True):
+        torch.testing.assert_close(got.get(key), want.get(key), rtol=1e-4, atol=1e-6)
+    assert any(not torch.allclose(free.get(k), want.get(k), rtol=1e-4, atol=1e-6) for k in want.keys(True, True)), (
+        "the clip changed nothing: the test would pass without it"
+    )
+
+
+def test_pderl_family_clips_the_actor_and_erl_does_not():
+    from torchrl_sc.configs.overrides import parse_overrides
+    from torchrl_sc.trainers.build import make_trainer
+
+    clips = {}
+    for algo in ("pderl", "spderl-i", "erl", "serl-g"):
+        cfg = parse_overrides([f"algo={algo}", "env=Hopper-v5", "frames=100", "pop_size=3", "progress_bar=false"])
+        stepper = make_trainer(cfg.validate().resolved(), run_dir=None).agent.stepper
+        clips[algo] = (stepper.actor_grad_clip, stepper.critic_grad_clip)
+    assert clips == {"pderl": (10.0, 10.0), "spderl-i": (10.0, 10.0), "erl": (None, 10.0), "serl-g": (None, 10.0)}

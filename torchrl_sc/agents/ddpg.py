@@ -194,7 +194,8 @@ class DDPGOptimizationStepper(StepperParts, OptimizationStepper):
 
     The actor loss is computed by TorchRL with the critic's parameters detached, so the
     summed backward gives each network exactly its own gradient. The critic's gradient
-    norm is clipped (ERL: 10). Target networks are updated by the agent (or the trainer's
+    norm is clipped (ERL: 10), and the actor's where ``actor_grad_clip`` is set (PDERL:
+    10). Target networks are updated by the agent (or the trainer's
     ``post_optim`` hook) with :meth:`make_target_updater`'s
     :class:`~torchrl.objectives.SoftUpdate`.
 
@@ -204,6 +205,8 @@ class DDPGOptimizationStepper(StepperParts, OptimizationStepper):
 
     Keyword Args:
         critic_grad_clip: max gradient norm of the critic (``None``: no clipping).
+        actor_grad_clip: max gradient norm of the actor (``None``, ERL's: no clipping;
+            PDERL: 10).
         compile: run the update (loss, backward, clipping, both Adam steps) through
             ``torch.compile``, as TorchRL's sota scripts do. Opt-in: the first update
             compiles for minutes on a small CPU (cached in ``TORCHINDUCTOR_CACHE_DIR``).
@@ -224,21 +227,27 @@ class DDPGOptimizationStepper(StepperParts, OptimizationStepper):
         critic_optim: torch.optim.Optimizer,
         *,
         critic_grad_clip: float | None = TABLE2.critic_grad_clip,
+        actor_grad_clip: float | None = None,
         compile: bool = False,
     ) -> None:
         self.loss = loss
         self.actor_optim = actor_optim
         self.critic_optim = critic_optim
         self.critic_grad_clip = critic_grad_clip
+        self.actor_grad_clip = actor_grad_clip
         self._critic_params = list(loss.value_network_params.values(True, True))
+        self._actor_params = list(loss.actor_network_params.values(True, True))
         self.num_updates = 0
         self.compiled = bool(compile)
         self._update = torch.compile(self._eager_update) if compile else self._eager_update
 
     def _apply_gradients(self) -> None:
-        """Clip the critic's gradient norm (ERL), step both optimisers, drop the grads."""
+        """Clip the critic's gradient norm (ERL) and the actor's (PDERL), step both
+        optimisers, drop the grads."""
         if self.critic_grad_clip is not None:
             nn.utils.clip_grad_norm_(self._critic_params, self.critic_grad_clip)
+        if self.actor_grad_clip is not None:
+            nn.utils.clip_grad_norm_(self._actor_params, self.actor_grad_clip)
         self.critic_optim.step()
         self.actor_optim.step()
         self.actor_optim.zero_grad(set_to_none=True)
@@ -283,6 +292,7 @@ class DDPGAgent:
         critic_hidden: critic widths (Table 2: 400, 300; for ``"authors"``: the two
             streams' concatenated width, then the hidden layer's).
         critic_grad_clip: ERL clips the critic gradient norm at 10.
+        actor_grad_clip: PDERL also clips the actor's at 10 (``None``: ERL, no clipping).
         compile: ``torch.compile`` the update (:class:`DDPGOptimizationStepper`).
         fast: the stepper registered by a fast backend (:mod:`torchrl_sc.backends`):
             ``None`` (default) if one is registered, ``False`` never, ``True`` required.
@@ -322,6 +332,7 @@ class DDPGAgent:
         critic: CriticArch = "authors",
         critic_hidden: Sequence[int] = TABLE2.critic_hidden,
         critic_grad_clip: float | None = TABLE2.critic_grad_clip,
+        actor_grad_clip: float | None = None,
         compile: bool = False,
         fast: bool | None = None,
         device: torch.device | str | None = None,
@@ -341,7 +352,12 @@ class DDPGAgent:
         self.actor_optim = stepper_cls.make_optimizer(self.loss.actor_network_params.values(True, True), actor_lr)
         self.critic_optim = stepper_cls.make_optimizer(self.loss.value_network_params.values(True, True), critic_lr)
         self.stepper = stepper_cls(
-            self.loss, self.actor_optim, self.critic_optim, critic_grad_clip=critic_grad_clip, compile=compile
+            self.loss,
+            self.actor_optim,
+            self.critic_optim,
+            critic_grad_clip=critic_grad_clip,
+            actor_grad_clip=actor_grad_clip,
+            compile=compile,
         )
 
     def update(self, batch: TensorDictBase) -> TensorDictBase:

@@ -61,6 +61,9 @@ class Table2:
     ou_sigma: float = 0.2
     ou_scale: float = 0.3
     critic_grad_clip: float = 10.0
+    # PDERL's ddpg.py clips the actor's gradient norm at 10 as well (ERL and the SERL scripts
+    # clip only the critic's).
+    pderl_actor_grad_clip: float = 10.0
     # ERL starts gradient updates once the buffer holds more than 5 batches.
     learning_starts: int = 5 * 128
     # ERL's ratio of gradient updates to collected frames

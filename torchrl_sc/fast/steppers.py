@@ -104,6 +104,8 @@ class FusedDDPGStepper(_FusedMixin, DDPGOptimizationStepper):
     def _apply_gradients(self) -> None:
         if self.critic_grad_clip is not None:
             clip_grad_norm_(self._critic_params, self.critic_grad_clip)
+        if self.actor_grad_clip is not None:
+            clip_grad_norm_(self._actor_params, self.actor_grad_clip)
         optimizer_step(self.critic_optim)
         optimizer_step(self.actor_optim)
         self.actor_optim.zero_grad(set_to_none=True)

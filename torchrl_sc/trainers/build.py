@@ -24,6 +24,7 @@ from torchrl_sc.agents.ddpg import DDPGAgent
 from torchrl_sc.agents.td3 import TD3Agent
 from torchrl_sc.checkpoint import CHECKPOINT_DIR
 from torchrl_sc.collectors.population import GaussianNoise, OUNoise, PopulationCollector
+from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.configs.train import TrainConfig
 from torchrl_sc.control import GenerationControl, IndividualControl
 from torchrl_sc.devices import resolve_device
@@ -68,16 +69,19 @@ class Family:
             population when there is an agent).
         rl_explores: in the hybrid, the RL actor runs its own noisy episodes each
             generation and is synchronised into the population (ERL, PDERL; not CEM-RL).
+        actor_grad_clip: the DDPG actor's gradient-norm clip (PDERL's ``ddpg.py``: 10;
+            ``None``: ERL and the SERL scripts, which clip only the critic's).
     """
 
     agent: Literal["ddpg", "td3"]
     evolution: Literal["ga", "pderl", "cem"]
     rl_explores: bool
+    actor_grad_clip: float | None = None
 
 
 FAMILIES: dict[str, Family] = {
     "erl": Family("ddpg", "ga", rl_explores=True),
-    "pderl": Family("ddpg", "pderl", rl_explores=True),
+    "pderl": Family("ddpg", "pderl", rl_explores=True, actor_grad_clip=TABLE2.pderl_actor_grad_clip),
     "cem": Family("td3", "cem", rl_explores=False),
 }
 
@@ -205,7 +209,14 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
             device=device,
         )
         if agent_kind == "ddpg":
-            agent = DDPGAgent(obs_dim, action_dim, critic=cfg.critic, compile=cfg.compile, **shared)  # type: ignore[arg-type]
+            agent = DDPGAgent(
+                obs_dim,
+                action_dim,
+                critic=cfg.critic,
+                actor_grad_clip=family.actor_grad_clip,
+                compile=cfg.compile,
+                **shared,  # type: ignore[arg-type]
+            )
         else:
             agent = TD3Agent(
                 obs_dim,
