@@ -156,7 +156,9 @@ def _warm_middle_and_last(kinds: list[bool]) -> list[int]:
 
 
 @pytest.mark.usefixtures("keep_every_checkpoint")
-@pytest.mark.parametrize(("algo", "pick"), [("serl-g", _before_surrogate_and_real), ("spderl-i", _warm_middle_and_last)])
+@pytest.mark.parametrize(
+    ("algo", "pick"), [("serl-g", _before_surrogate_and_real), ("spderl-i", _warm_middle_and_last)]
+)
 def test_sc_runs_resume_exactly_from_sampled_generations(tmp_path, algo, pick):
     assert _check(algo, tmp_path, pick) == 2
 

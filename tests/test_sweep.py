@@ -34,6 +34,7 @@ TINY = [
     "batch_size=64",
     "learning_starts=200",
     "sc.k=500",
+    "sc.min_real_buffer=300",  # below buffer_size, or SC never warms up (refused)
     "updates_per_frame=0.25",
     "checkpoint_every=1gen",
     "eval_every=2",

@@ -461,12 +461,12 @@ class PopulationCollector:
         self._rng.bit_generator.state = state_dict["rng"]
         self.frames = int(state_dict["frames"])
         num_envs = state_dict.get("num_envs")
-        if num_envs is not None and self._fixed_num_envs is None and self._make_env is not None:
-            if self._driver is None or self._driver.num_envs != int(num_envs):
-                old = None if self._driver is None else self._driver.env
-                self._driver = env_driver(self._make_env(int(num_envs)))
-                if old is not None and not old.is_closed:
-                    old.close()
+        rebuildable = num_envs is not None and self._fixed_num_envs is None and self._make_env is not None
+        if rebuildable and (self._driver is None or self._driver.num_envs != int(num_envs)):
+            old = None if self._driver is None else self._driver.env
+            self._driver = env_driver(self._make_env(int(num_envs)))
+            if old is not None and not old.is_closed:
+                old.close()
 
 
 _COLUMNS = ("observation", "action", "next_observation", "reward", "done", "terminated", "truncated", "individual")
