@@ -268,6 +268,7 @@ def test_a_completed_run_is_never_changed_unless_extended(tmp_path, capsys):
     assert _snapshot(run_dir) == before  # nothing written, not even the lock file
     # a larger budget extends it, saying so
     old_rows = (run_dir / "progress.csv").read_text()
+    old_config = json.loads((run_dir / "config.json").read_text())
     reached = json.loads((run_dir / "summary.json").read_text())["frames"]  # > 600: the last generation overshoots
     more = reached + 300
     assert cli.main(["train", f"resume={run_dir}", f"frames={more}"]) == 0
@@ -275,7 +276,7 @@ def test_a_completed_run_is_never_changed_unless_extended(tmp_path, capsys):
     assert f"resume: extending {run_dir} from frames=600 to frames={more} (it is at {reached})" in err, err
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "completed" and summary["frames"] >= more
-    assert json.loads((run_dir / "config.json").read_text())["frames"] == more
+    assert json.loads((run_dir / "config.json").read_text()) == {**old_config, "frames": more}  # only the budget
     rows = (run_dir / "progress.csv").read_text()
     assert rows.startswith(old_rows) and len(rows) > len(old_rows)
     # the extended run is then completed at its new budget, and refused again
