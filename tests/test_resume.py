@@ -279,6 +279,9 @@ def test_a_completed_run_is_never_changed_unless_extended(tmp_path, capsys):
     assert json.loads((run_dir / "config.json").read_text()) == {**old_config, "frames": more}  # only the budget
     rows = (run_dir / "progress.csv").read_text()
     assert rows.startswith(old_rows) and len(rows) > len(old_rows)
+    # and it is the run started with that budget
+    straight = Path(cli.train(_config("erl", tmp_path / "straight", more, []))["run_dir"])
+    assert _files(run_dir) == _files(straight)
     # the extended run is then completed at its new budget, and refused again
     assert cli.main(["train", f"resume={run_dir}"]) == 2 and "is a completed run" in capsys.readouterr().err
 
