@@ -284,7 +284,8 @@ def resume_plan(run_dir: str | Path, frames: int | None = None) -> ResumePlan:
     Raises:
         CheckpointError: not a run folder, ``config.json`` unreadable, a damaged newest
             checkpoint, a completed run and no larger ``frames``; one line.
-        ConfigError: ``frames`` is not above the run's budget.
+        ConfigError: ``frames`` is not above the run's budget, or another process trains
+            in the folder.
 
     Examples:
         >>> import tempfile
@@ -295,10 +296,12 @@ def resume_plan(run_dir: str | Path, frames: int | None = None) -> ResumePlan:
         True
     """
     from torchrl_sc.checkpoint import CHECKPOINT_DIR, CheckpointError, latest_checkpoint
+    from torchrl_sc.runfolder import refuse_if_held
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise CheckpointError(f"resume: {run_dir} is not a folder")
+    refuse_if_held(run_dir, "resume")  # what it holds is another process's to change
     folder = run_dir / CHECKPOINT_DIR
     has_checkpoint = folder.is_dir() and any(p.is_dir() and p.name.startswith("checkpoint-") for p in folder.iterdir())
     summary_path = run_dir / "summary.json"

@@ -48,7 +48,7 @@ try:
 except ImportError:  # Windows
     fcntl = None  # type: ignore[assignment]
 
-__all__ = ["LOCK_NAME", "complete_lines", "hold_run_lock", "run_lock_holder"]
+__all__ = ["LOCK_NAME", "complete_lines", "hold_run_lock", "refuse_if_held", "run_lock_holder"]
 
 LOCK_NAME = ".train.lock"
 _warned: list[bool] = []
@@ -159,6 +159,35 @@ def run_lock_holder(run_dir: str | Path) -> int | None:
         return None
     finally:
         os.close(fd)
+
+
+def refuse_if_held(run_dir: str | Path, option: str) -> None:
+    """Raise :func:`hold_run_lock`'s one-line error when another process holds
+    ``run_dir``'s lock, without taking it (a check that must write nothing; this process's
+    own lock passes).
+
+    Args:
+        run_dir: the run folder.
+        option: the option that named it, for the error.
+
+    Raises:
+        ConfigError: another process trains there.
+
+    Examples:
+        >>> import tempfile
+        >>> d = tempfile.mkdtemp()
+        >>> refuse_if_held(d, "resume")
+        >>> with hold_run_lock(d, "resume"):
+        ...     refuse_if_held(d, "resume")  # this process's own lock
+    """
+    pid = run_lock_holder(run_dir)
+    if pid is None or pid == os.getpid():
+        return
+    raise ConfigError(
+        f"{option}: {str(Path(run_dir))!r} is being trained by another process"
+        + (f" (pid {pid})" if pid > 0 else "")
+        + "; one process at a time per run folder"
+    )
 
 
 def complete_lines(text: str) -> str:
