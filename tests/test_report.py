@@ -445,8 +445,16 @@ def test_end_to_end_report_on_real_runs(real_sweep, tmp_path, capsys):
         img = imread(out / rel)
         assert img.shape[0] > 300 and img.shape[1] > 800, rel
         assert float(np.std(img[..., :3])) > 0.05, f"{rel} looks blank"  # drawn on, not a flat colour
-    # Fig. 8's three rate panels and the RL actor's test return beside them: 17 in at 110 dpi
-    assert imread(out / "figures/rl_rates_Hopper-v5.png").shape[1] > 1800
+    # Fig. 8's three rate panels, the RL actor's test return and its frame share: 21 in at 110 dpi
+    assert imread(out / "figures/rl_rates_Hopper-v5.png").shape[1] > 2200
+    # the RL actor's share of the training frames at the end, by hand from progress.csv
+    row = _table_row(text, "RL actor by quarter", "erl")
+    shares = []
+    for run in sorted((real_sweep / "erl").iterdir()):
+        with open(run / "progress.csv") as f:
+            last = list(csv.DictReader(f))[-1]
+        shares.append(float(last["rl_frames"]) / float(last["frames"]))
+    assert row[-1].endswith(f"/ {100 * sum(shares) / len(shares):.1f}%") and 0 < sum(shares) < len(shares)
     # IC's kept candidates: the mean over its runs of each run's last-quarter mean, by hand
     per_run = []
     for run in sorted((real_sweep / "serl-i").iterdir()):

@@ -125,6 +125,30 @@ def score_band(group: Group, column: str = "champion_return", **kwargs: Any) -> 
     return band([r.curve(column) for r in group.runs], **kwargs)
 
 
+def rl_frame_share(run: Run) -> tuple[np.ndarray, np.ndarray]:
+    """``(frames, share)``: the RL actor's exploration frames over all training frames so
+    far, from ``progress.csv``'s cumulative ``rl_frames`` and ``frames``. With a replay
+    buffer that has not wrapped (1e6 rows, at most 1 M frames) it is the share of the
+    buffer's transitions the RL actor collected; the rest are the population's episodes.
+
+    Examples:
+        >>> class R:  # a run's progress.csv columns
+        ...     progress = {"frames": np.array([100.0, 300.0]), "rl_frames": np.array([10.0, 60.0])}
+        >>> rl_frame_share(R())[1].tolist()
+        [0.1, 0.2]
+    """
+    f, rl = run.progress.get("frames"), run.progress.get("rl_frames")
+    if f is None or rl is None:
+        return np.empty(0), np.empty(0)
+    keep = np.isfinite(f) & np.isfinite(rl) & (f > 0)
+    return f[keep], rl[keep] / f[keep]
+
+
+def rl_share_band(group: Group, **kwargs: Any) -> Band:
+    """:func:`band` of :func:`rl_frame_share` over the group's seeds."""
+    return band([rl_frame_share(r) for r in group.runs], **kwargs)
+
+
 def scalar_band(group: Group, name: str, **kwargs: Any) -> Band:
     """:func:`band` of a logged scalar (``scalars/<name>.csv``) over the group's seeds."""
     return band([r.scalar(name) for r in group.runs], **kwargs)

@@ -230,13 +230,16 @@ def rl_rates_figure(
     colour: Mapping[str, Any],
     *,
     returns: Mapping[str, Band] | None = None,
+    shares: Mapping[str, Band] | None = None,
     unfinished: Sequence[str] = (),
 ) -> Path:
     """Fig. 8 analogue: accumulated rates of the synchronised RL actor being an elite,
-    selected or discarded by the GA, vs frames; with ``returns``, a fourth panel of the RL
-    actor's own test return (what the GA was offered)."""
-    fig = Figure(figsize=(17 if returns else 13, 4.2), layout="constrained")
-    axes = fig.subplots(1, 4 if returns else 3)
+    selected or discarded by the GA, vs frames; with ``returns``, a panel of the RL actor's
+    own test return (what the GA was offered), with ``shares`` one of the RL actor's share
+    of the training frames (the replay buffer's data, while it has not wrapped)."""
+    extra = [p for p in (returns, shares) if p]
+    fig = Figure(figsize=(13 + 4 * len(extra), 4.2), layout="constrained")
+    axes = fig.subplots(1, 3 + len(extra))
     for ax, role in zip(axes, ("elite", "selected", "discarded")):
         _band_axes(ax, {label: r[role] for label, r in rates.items()}, colour, unfinished=unfinished)
         ax.set_title(f"RL actor {role}", fontsize=10)
@@ -249,6 +252,12 @@ def rl_rates_figure(
         _band_axes(axes[3], returns, colour, unfinished=unfinished)
         axes[3].set_title("RL actor test return (its test episodes each generation)", fontsize=10)
         axes[3].set_ylabel("return")
+    if shares:
+        ax = axes[-1]
+        _band_axes(ax, shares, colour, unfinished=unfinished)
+        ax.set_title("RL actor's share of the training frames (buffer)", fontsize=10)
+        ax.set_ylabel("rl_frames / frames")
+        ax.set_ylim(bottom=0)
     fig.suptitle(
         f"{env}: how the GA ranked the synchronised RL actor (Fig. 8; mean over seeds; thin: single seeds)", fontsize=11
     )

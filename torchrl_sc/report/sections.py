@@ -370,10 +370,42 @@ def _sc_section(env: str, groups: list[Group], figs: Path, colour: dict, *, poin
             for g in rl
         }
         returns = {g.label: analysis.score_band(g, "rl_return", **kw) for g in rl}
+        shares = {g.label: analysis.rl_share_band(g, **kw) for g in rl}
         name = f"rl_rates_{_slug(env)}.png"
-        figures.rl_rates_figure(figs / name, env, rates, colour, returns=returns, unfinished=unfinished)
-        out.append(f"![{env} RL actor rates](figures/{name})")
+        figures.rl_rates_figure(figs / name, env, rates, colour, returns=returns, shares=shares, unfinished=unfinished)
+        out += [_rl_actor_table(rl), f"![{env} RL actor rates](figures/{name})"]
     return "\n\n".join(out)
+
+
+def _rl_actor_table(groups: list[Group]) -> str:
+    """The RL actor by quarter of each run's frames: its noise-free test return (mean over
+    the quarter's generations, then over seeds) and its share of the training frames at the
+    quarter's end (the buffer's data while it has not wrapped), so that an RL actor that
+    stays weak in one hybrid and not in another can be read next to the data it learns from."""
+    rows = []
+    for g in groups:
+        quarters: list[list[float]] = [[] for _ in range(4)]
+        shares: list[list[float]] = [[] for _ in range(4)]
+        for r in g.runs:
+            f, v = r.curve("rl_return")
+            sf, sv = analysis.rl_frame_share(r)
+            if not f.size or not sf.size:
+                continue
+            edges = np.linspace(0.0, float(f[-1]), 5)
+            for q in range(4):
+                inside = (f > edges[q]) & (f <= edges[q + 1]) if q else (f <= edges[1])
+                if inside.any():
+                    quarters[q].append(float(np.mean(v[inside])))
+                upto = sv[sf <= edges[q + 1]]
+                if upto.size:
+                    shares[q].append(float(upto[-1]))
+        cells = [
+            f"{_num(float(np.mean(a)) if a else None, '.0f')} / {_num(100 * float(np.mean(b)) if b else None, '.1f')}%"
+            for a, b in zip(quarters, shares)
+        ]
+        rows.append([g.label, str(len(g.runs)), *cells])
+    head = ["group", "n", *(f"quarter {q}: RL test return / RL share of frames" for q in range(1, 5))]
+    return "RL actor by quarter of each run's frames (seed means):\n\n" + table(head, rows)
 
 
 def _time_section(groups: list[Group]) -> str:
