@@ -25,22 +25,10 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from torchrl_sc.trainers.build import ALGORITHMS
+
 FIXTURES = Path(__file__).resolve().parent / "fixtures" / "numbers"
-ALGOS = (
-    "erl",
-    "serl-g",
-    "serl-i",
-    "ddpg",
-    "ga",
-    "pderl",
-    "spderl-g",
-    "spderl-i",
-    "cemrl",
-    "scemrl-g",
-    "scemrl-i",
-    "td3",
-    "cem",
-)
+ALGOS = tuple(ALGORITHMS)  # the library's one catalogue of the 13 algorithms
 SEEDS = (0, 1)
 BACKENDS = {"fast": "fast=true", "core": "fast=false"}
 TINY = [
