@@ -37,3 +37,22 @@ def randomize_layer_norm(module: nn.Module, seed: int) -> None:
             if isinstance(m, nn.LayerNorm):
                 m.weight.copy_(1 + 0.3 * torch.randn(m.weight.shape, generator=g))
                 m.bias.copy_(0.2 * torch.randn(m.bias.shape, generator=g))
+
+
+# Tiny seeded runs that still reach every code path in a few thousand frames: 3 actors, one
+# episode each, a 600-row buffer that wraps, learning from 200 rows, SC warm after 200 rows
+# (below the buffer's capacity, or it would never warm up) over the 300 newest states.
+TINY_RUN = [
+    "env=Hopper-v5",
+    "pop_size=3",
+    "trials=1",
+    "test_episodes=1",
+    "buffer_size=600",
+    "batch_size=32",
+    "learning_starts=200",
+    "sc.min_real_buffer=200",
+    "sc.k=300",
+    "pderl.memory=200",
+    "cem.grad_actors=1",
+    "progress_bar=false",
+]

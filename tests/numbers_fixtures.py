@@ -25,28 +25,14 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from tests._helpers import TINY_RUN
 from torchrl_sc.trainers.build import ALGORITHMS
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures" / "numbers"
 ALGOS = tuple(ALGORITHMS)  # the library's one catalogue of the 13 algorithms
 SEEDS = (0, 1)
 BACKENDS = {"fast": "fast=true", "core": "fast=false"}
-TINY = [
-    "env=Hopper-v5",
-    "frames=2000",
-    "pop_size=3",
-    "trials=1",
-    "test_episodes=1",
-    "buffer_size=600",
-    "batch_size=32",
-    "learning_starts=200",
-    "sc.min_real_buffer=200",
-    "sc.k=300",
-    "pderl.memory=200",
-    "cem.grad_actors=1",
-    "progress_bar=false",
-    "checkpoint_every=off",
-]
+TINY = ["frames=2000", *TINY_RUN, "checkpoint_every=off"]
 # what changes from one run of the same seed to the next, or names the code rather than the numbers
 SUMMARY_SKIP = ("commit", "dirty", "run_dir", "checkpoint", "wall_time_s", "frames_per_s", "time_s", "time_share")
 SCALAR_SKIP = ("time/", "time_", "sc/eval_time", "sc/accuracy_time")

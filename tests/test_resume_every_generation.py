@@ -21,40 +21,15 @@ from pathlib import Path
 
 import pytest
 import torch
+from _helpers import TINY_RUN
 
 from torchrl_sc import cli
 from torchrl_sc.checkpoint import CHECKPOINT_DIR, checkpoint_tensors, latest_checkpoint
 from torchrl_sc.configs.overrides import parse_overrides
 from torchrl_sc.trainers import checkpointing
+from torchrl_sc.trainers.build import ALGORITHMS
 
-TINY = [
-    "env=Hopper-v5",
-    "pop_size=3",
-    "trials=1",
-    "test_episodes=1",
-    "buffer_size=600",
-    "batch_size=32",
-    "learning_starts=200",
-    "progress_bar=false",
-    "checkpoint_every=1gen",
-    "seed=5",
-]
-SC = ["sc.min_real_buffer=200", "sc.k=300"]
-EXTRA = {
-    "erl": [],
-    "serl-g": SC,
-    "serl-i": SC,
-    "ddpg": [],
-    "ga": [],
-    "pderl": ["pderl.memory=200"],
-    "spderl-g": ["pderl.memory=200", *SC],
-    "spderl-i": ["pderl.memory=200", *SC],
-    "cemrl": ["cem.grad_actors=1"],
-    "scemrl-g": ["cem.grad_actors=1", *SC],
-    "scemrl-i": ["cem.grad_actors=1", *SC],
-    "td3": [],
-    "cem": [],
-}
+TINY = [*TINY_RUN, "checkpoint_every=1gen", "seed=5"]
 FRAMES = 1500
 SKIP_SCALARS = ("time/", "time_", "sc/eval_time", "sc/accuracy_time")  # wall-clock scalars never repeat
 SKIP_TENSORS = ("logger.",)  # the scalar files' byte sizes: compared as files instead
@@ -100,7 +75,7 @@ def _generation_kinds(run_dir: Path) -> list[bool]:
 
 
 def _reference(algo: str, log_dir: Path) -> Path:
-    cfg = parse_overrides([f"algo={algo}", f"frames={FRAMES}", f"log_dir={log_dir}", *TINY, *EXTRA[algo]]).validate()
+    cfg = parse_overrides([f"algo={algo}", f"frames={FRAMES}", f"log_dir={log_dir}", *TINY]).validate()
     assert cli.train(cfg)["status"] == "completed"
     return _run_dir(log_dir)
 
@@ -165,7 +140,7 @@ def test_sc_runs_resume_exactly_from_sampled_generations(tmp_path, algo, pick):
 
 @pytest.mark.slow
 @pytest.mark.usefixtures("keep_every_checkpoint")
-@pytest.mark.parametrize("algo", list(EXTRA))
+@pytest.mark.parametrize("algo", list(ALGORITHMS))
 def test_every_algorithm_resumes_exactly_from_every_generation(tmp_path, algo):
     resumed = _check(algo, tmp_path, lambda kinds: list(range(1, len(kinds))))
     assert resumed == len(_generation_kinds(_run_dir(tmp_path / "reference"))) - 1
