@@ -39,14 +39,18 @@ SCALAR_SKIP = ("time/", "time_", "sc/eval_time", "sc/accuracy_time")
 
 
 def cpu() -> str:
-    """The CPU model (``/proc/cpuinfo``'s model name, else :func:`platform.processor`)."""
+    """The CPU, as far as it decides float rounding: ``/proc/cpuinfo``'s model name, family and
+    model numbers, and its vector extensions (two machines that both say "AMD EPYC" may be
+    different generations with different GEMM kernels); :func:`platform.processor` elsewhere."""
     try:
+        info: dict[str, str] = {}
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+            key, _, value = line.partition(":")
+            info.setdefault(key.strip(), value.strip())
     except OSError:
-        pass
-    return platform.processor() or platform.machine()
+        return platform.processor() or platform.machine()
+    simd = sorted(f for f in info.get("flags", "").split() if f.startswith(("avx", "amx", "fma")))
+    return f"{info.get('model name', '?')} (family {info.get('cpu family', '?')} model {info.get('model', '?')}; {' '.join(simd)})"
 
 
 def name(algo: str, seed: int, backend: str) -> str:
