@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"copied {len(runs)} run folders into {args.dst}")
     if args.no_report:
         return 0
-    from torchrl_sc.report import report_command
+    from torchrl_sc.lab.report import report_command
 
     return report_command([str(args.dst.absolute())])
 

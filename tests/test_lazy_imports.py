@@ -38,7 +38,7 @@ def test_every_public_name_is_its_modules_object(name):
 def test_unknown_names_and_subpackages():
     with pytest.raises(AttributeError, match="module 'torchrl_sc' has no attribute 'no_such_name'"):
         torchrl_sc.no_such_name  # noqa: B018
-    assert torchrl_sc.sweep is importlib.import_module("torchrl_sc.sweep")  # a subpackage, on first use
+    assert torchrl_sc.lab.sweep is importlib.import_module("torchrl_sc.lab.sweep")  # a subpackage, on first use
 
 
 def test_the_light_command_paths_do_not_import_torch(tmp_path):
@@ -66,8 +66,8 @@ def test_the_sweep_parent_checks_its_runs_without_importing_torch(tmp_path):
     # parent, which lives as long as the sweep, held 750-900 MB for it
     script = f"""
 import sys
-from torchrl_sc.sweep.command import validated_plan
-from torchrl_sc.sweep.grid import check_run_folders, check_same_sweep
+from torchrl_sc.lab.sweep.command import validated_plan
+from torchrl_sc.lab.sweep.grid import check_run_folders, check_same_sweep
 from torchrl_sc.configs.options import ConfigError
 args = ["algo=erl,serl-g", "env=Hopper-v5", "seeds=2", "frames=3000", "sc.x=0.5", "sweep_dir={tmp_path / "s"}"]
 plan = validated_plan(args)

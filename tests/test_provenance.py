@@ -1,5 +1,5 @@
 """Provenance: the commit behind a run, per session, and the report naming every commit a
-sweep ran on (``torchrl_sc.provenance``)."""
+sweep ran on (``torchrl_sc.lab.provenance``)."""
 
 from __future__ import annotations
 
@@ -9,11 +9,11 @@ import shutil
 import subprocess
 from pathlib import Path
 
-import torchrl_sc.provenance as provenance
-from torchrl_sc.provenance import record_session, run_commits, source_commit
-from torchrl_sc.report.document import _sweep_commits
+import torchrl_sc.lab.provenance as provenance
+from torchrl_sc.lab.provenance import record_session, run_commits, source_commit
+from torchrl_sc.lab.report.document import _sweep_commits
 
-ROOT = Path(provenance.__file__).resolve().parents[1]
+ROOT = Path(provenance.__file__).resolve().parents[2]  # torchrl_sc/lab/provenance.py
 
 
 def _git(*args: str, cwd: Path) -> str:
@@ -36,7 +36,7 @@ def test_a_repository_that_merely_encloses_the_package_is_not_its_source(tmp_pat
     """A venv inside some project's repository: site-packages sits in that work tree, but
     the installed package is not that repository's code."""
     repo = tmp_path / "project"
-    pkg = repo / ".venv" / "lib" / "site-packages" / "torchrl_sc"
+    pkg = repo / ".venv" / "lib" / "site-packages" / "torchrl_sc" / "lab"
     pkg.mkdir(parents=True)
     shutil.copy(provenance.__file__, pkg / "provenance.py")
     _git("init", "-q", cwd=repo)
@@ -49,12 +49,12 @@ def test_a_repository_that_merely_encloses_the_package_is_not_its_source(tmp_pat
     assert module.source_commit() is None
     # and the same file at the top of its own repository names that repository's HEAD
     own = tmp_path / "own"
-    (own / "torchrl_sc").mkdir(parents=True)
-    shutil.copy(provenance.__file__, own / "torchrl_sc" / "provenance.py")
+    (own / "torchrl_sc" / "lab").mkdir(parents=True)
+    shutil.copy(provenance.__file__, own / "torchrl_sc" / "lab" / "provenance.py")
     _git("init", "-q", cwd=own)
     _git("add", ".", cwd=own)
     _git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "x", cwd=own)
-    spec = importlib.util.spec_from_file_location("own_provenance", own / "torchrl_sc" / "provenance.py")
+    spec = importlib.util.spec_from_file_location("own_provenance", own / "torchrl_sc" / "lab" / "provenance.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     assert module.source_commit() == _git("rev-parse", "HEAD", cwd=own)
@@ -102,7 +102,7 @@ def test_a_sweep_run_twice_records_both_invocations_and_which_frames_each_wrote(
     with commit, dirty flag, the run each started and when each ended; the run's
     sessions.json says where each session started; the report splits the frames by it."""
     from torchrl_sc.cli import main
-    from torchrl_sc.report import write_report
+    from torchrl_sc.lab.report import write_report
 
     monkeypatch.chdir(tmp_path)  # MuJoCo's log, if any, lands here
     sweep_dir = tmp_path / "s"
@@ -149,8 +149,8 @@ def test_sessions_are_matched_to_the_invocation_that_started_them(tmp_path):
     """A legacy history entry (no runs, no end: it counts as ended when the next began)
     matches by time only, a recorded one by run name and time; a session no invocation
     lists is said to be started by hand."""
-    from torchrl_sc.report.runs import find_runs, group_runs
-    from torchrl_sc.report.sections import _provenance_section
+    from torchrl_sc.lab.report.runs import find_runs, group_runs
+    from torchrl_sc.lab.report.sections import _provenance_section
 
     history = [
         {"time": "2026-01-01T10:00:00+0000", "commit": "aaa"},  # written by older code

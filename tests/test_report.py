@@ -18,11 +18,11 @@ import pytest
 pytest.importorskip("rliable")
 pytest.importorskip("matplotlib")
 
-from torchrl_sc.provenance import source_commit
-from torchrl_sc.report import report_command, stats, write_report
-from torchrl_sc.report.accounting import erl_flops, paper_flops, surrogate_counts
-from torchrl_sc.report.paper import TABLE6
-from torchrl_sc.report.runs import Run, find_runs, group_runs
+from torchrl_sc.lab.provenance import source_commit
+from torchrl_sc.lab.report import report_command, stats, write_report
+from torchrl_sc.lab.report.accounting import erl_flops, paper_flops, surrogate_counts
+from torchrl_sc.lab.report.paper import TABLE6
+from torchrl_sc.lab.report.runs import Run, find_runs, group_runs
 
 # ----------------------------------------------------------------------------- statistics
 
@@ -250,8 +250,8 @@ def test_every_panel_draws_each_seed_over_its_own_frames(tmp_path, monkeypatch):
     frames, the seed's faint line does not (SC and Fig. 8 panels as well as the curves)."""
     from matplotlib.figure import Figure
 
-    from torchrl_sc.report import figures
-    from torchrl_sc.report.analysis import band
+    from torchrl_sc.lab.report import figures
+    from torchrl_sc.lab.report.analysis import band
 
     long, short = np.linspace(0, 900_000, 10), np.linspace(0, 300_000, 4)
     b = band([(long, np.full(10, 0.5)), (short, np.full(4, 0.25))], points=10, reps=100)
@@ -518,7 +518,7 @@ def test_scores_at_fixed_budgets_are_the_running_mean_at_the_last_test_by_then(t
     _curve_run(root, "a", _config("erl", 0, frames=3000), frames, [1.0] * 6, [10.0, 20.0, None, 40.0, 50.0, 60.0])
     _curve_run(root, "b", _config("erl", 1, frames=3000), frames, [1.0] * 6, [30.0, 40.0, 50.0, 60.0, 70.0, 80.0])
     groups = group_runs(find_runs(root))
-    from torchrl_sc.report import analysis
+    from torchrl_sc.lab.report import analysis
 
     t = analysis.budget_scores(groups, "Hopper-v5", reps=500)
     assert t["budgets"] == [750, 1500, 2250, 3000]
@@ -534,7 +534,7 @@ def test_scores_at_fixed_budgets_are_the_running_mean_at_the_last_test_by_then(t
 def test_ks_table_on_hand_made_curves_equals_scipys_test_on_the_areas(tmp_path):
     from scipy.stats import ks_2samp
 
-    from torchrl_sc.report import analysis
+    from torchrl_sc.lab.report import analysis
 
     root = tmp_path / "sweep"
     frames = [1000, 2000, 3000, 4000]
@@ -571,8 +571,8 @@ def test_ks_table_on_hand_made_curves_equals_scipys_test_on_the_areas(tmp_path):
 def test_small_sweeps_get_their_own_frame_unit_and_a_far_target_squashes_nothing(tmp_path, monkeypatch):
     from matplotlib.figure import Figure
 
-    from torchrl_sc.report import figures
-    from torchrl_sc.report.analysis import band
+    from torchrl_sc.lab.report import figures
+    from torchrl_sc.lab.report.analysis import band
 
     drawn: list[Figure] = []
     monkeypatch.setattr(figures, "_save", lambda fig, path: drawn.append(fig) or path)
@@ -593,7 +593,7 @@ def test_small_sweeps_get_their_own_frame_unit_and_a_far_target_squashes_nothing
 
 def test_report_help_is_help(capsys):
     from torchrl_sc.cli import main
-    from torchrl_sc.report.document import REPORT_OPTIONS
+    from torchrl_sc.lab.report.document import REPORT_OPTIONS
 
     for flag in ("--help", "-h"):
         assert main(["report", flag]) == 0

@@ -16,7 +16,7 @@ from torchrl.checkpoint import Checkpoint
 from torchrl_sc import cli
 from torchrl_sc.checkpoint import CheckpointError, checkpoint_tensors, latest_checkpoint
 from torchrl_sc.configs.overrides import parse_overrides
-from torchrl_sc.provenance import source_commit
+from torchrl_sc.lab.provenance import source_commit
 from torchrl_sc.trainers.build import make_trainer
 from torchrl_sc.trainers.checkpointing import trainer_checkpoint
 from torchrl_sc.trainers.hybrid import HybridTrainer

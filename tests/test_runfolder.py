@@ -1,4 +1,4 @@
-"""``torchrl_sc.runfolder``: one holder per run folder, released when the holder ends; a
+"""``torchrl_sc.lab.runfolder``: one holder per run folder, released when the holder ends; a
 filesystem without locks warns instead of failing; a reader never sees a half-written line."""
 
 from __future__ import annotations
@@ -10,9 +10,9 @@ import socket
 
 import pytest
 
-from torchrl_sc import runfolder
 from torchrl_sc.configs.checks import ConfigError
-from torchrl_sc.runfolder import complete_lines, hold_run_lock, run_lock_holder
+from torchrl_sc.lab import runfolder
+from torchrl_sc.lab.runfolder import complete_lines, hold_run_lock, run_lock_holder
 
 
 def test_a_second_holder_is_refused_until_the_first_lets_go(tmp_path):

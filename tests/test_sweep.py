@@ -20,9 +20,9 @@ import pytest
 import torchrl_sc
 from torchrl_sc.cli import main
 from torchrl_sc.configs.options import ConfigError
-from torchrl_sc.runfolder import hold_run_lock, run_lock_holder
-from torchrl_sc.sweep import parse_sweep_args, read_run, sweep_status
-from torchrl_sc.sweep.grid import check_run_folders, check_same_sweep
+from torchrl_sc.lab.runfolder import hold_run_lock, run_lock_holder
+from torchrl_sc.lab.sweep import parse_sweep_args, read_run, sweep_status
+from torchrl_sc.lab.sweep.grid import check_run_folders, check_same_sweep
 
 # tiny runs: a few generations of 3 actors, a checkpoint after every generation
 TINY = [
@@ -314,7 +314,7 @@ def test_status_view_reads_the_folders(finished_sweep, capsys):
 
 def test_report_on_the_sweep(finished_sweep, tmp_path, capsys):
     """``torchrl-sc sweep`` then ``torchrl-sc report``, end to end (the report is
-    :mod:`torchrl_sc.report`'s; here: that it reads a sweep folder as the sweep writes it)."""
+    :mod:`torchrl_sc.lab.report`'s; here: that it reads a sweep folder as the sweep writes it)."""
     pytest.importorskip("matplotlib")
     pytest.importorskip("rliable")
     sweep_dir, rc, _ = finished_sweep
@@ -501,7 +501,7 @@ def test_a_ray_task_gives_its_child_only_its_own_gpu(tmp_path, monkeypatch):
     RAY_EXPERIMENTAL_NOSET_CUDA_VISIBLE_DEVICES, which stops Ray from setting it (every child
     would then take cuda:0)."""
     ray = pytest.importorskip("ray")
-    from torchrl_sc.sweep.runner import _ray_child
+    from torchrl_sc.lab.sweep.runner import _ray_child
 
     monkeypatch.setenv("RAY_EXPERIMENTAL_NOSET_CUDA_VISIBLE_DEVICES", "1")
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0,1")  # what every worker would see unset
@@ -520,14 +520,14 @@ def test_a_ray_task_gives_its_child_only_its_own_gpu(tmp_path, monkeypatch):
 
 # ----------------------------------------------------------------------------- torchrl-sc report
 def test_report_is_imported_only_when_asked_for(tmp_path, capsys, monkeypatch):
-    monkeypatch.setitem(sys.modules, "torchrl_sc.report", None)  # as if the package could not be imported
+    monkeypatch.setitem(sys.modules, "torchrl_sc.lab.report", None)  # as if the package could not be imported
     assert main(["report", str(tmp_path)]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: report: cannot import torchrl_sc.report") and err.count("\n") == 1
+    assert err.startswith("error: report: cannot import torchrl_sc.lab.report") and err.count("\n") == 1
     calls = []
-    fake = type(sys)("torchrl_sc.report")
+    fake = type(sys)("torchrl_sc.lab.report")
     fake.report_command = lambda args: calls.append(args) or 0
-    monkeypatch.setitem(sys.modules, "torchrl_sc.report", fake)
+    monkeypatch.setitem(sys.modules, "torchrl_sc.lab.report", fake)
     assert main(["report", str(tmp_path), "out=x"]) == 0 and calls == [[str(tmp_path), "out=x"]]
 
 
@@ -555,7 +555,7 @@ def _hold_lock(run_dir: Path) -> subprocess.Popen:
     """Another process holding the run folder's lock, as a live ``train`` there does (an
     earlier sweep's child that outlived its driver)."""
     code = (
-        "import sys\nfrom torchrl_sc.runfolder import hold_run_lock\n"
+        "import sys\nfrom torchrl_sc.lab.runfolder import hold_run_lock\n"
         "with hold_run_lock(sys.argv[1], 'run_dir'):\n    print('held', flush=True)\n    sys.stdin.read()\n"
     )
     env = dict(os.environ, PYTHONPATH=ROOT)
@@ -567,7 +567,7 @@ def _hold_lock(run_dir: Path) -> subprocess.Popen:
 
 
 def test_a_run_folder_is_trained_by_one_process_at_a_time(finished_sweep, tmp_path, capsys):
-    from torchrl_sc.runfolder import run_lock_holder
+    from torchrl_sc.lab.runfolder import run_lock_holder
 
     sweep_dir = tmp_path / "s"
     fresh = sweep_dir / "Hopper-v5__erl__0"
@@ -624,7 +624,7 @@ def test_a_ray_sweep_checks_a_runs_device_where_it_runs(tmp_path):
     pytest.importorskip("ray")
     import torch
 
-    from torchrl_sc.sweep.runner import task_resources
+    from torchrl_sc.lab.sweep.runner import task_resources
 
     def plan(*options):
         return parse_sweep_args([f"sweep_dir={tmp_path / 's'}", "algo=erl", "frames=400", *TINY, *options])
@@ -651,7 +651,7 @@ def test_failed_runs_are_reported_not_retried(tmp_path):
     (the sweep exits 1 without starting anything); ``retry_failed=true`` would run it."""
     import io
 
-    from torchrl_sc.sweep.runner import Job, _outcome, decide, run_sweep
+    from torchrl_sc.lab.sweep.runner import Job, _outcome, decide, run_sweep
 
     plan = parse_sweep_args([f"sweep_dir={tmp_path / 's'}", "algo=erl", "frames=400", *TINY])
     run = tmp_path / "s" / "Hopper-v5__erl__0"

@@ -8,8 +8,8 @@ a short ERL run on Hopper-v5.
 ``torchrl-sc eval RUN_DIR [episodes=10] [seed=0] [actor=champion|rl|mean] [video=false]
 [device=cpu]`` tests a saved actor of a run folder (:mod:`torchrl_sc.evaluate`).
 
-``torchrl-sc sweep ...`` runs a grid of runs (:mod:`torchrl_sc.sweep`); ``torchrl-sc report
-SWEEP_DIR`` reports on one (:mod:`torchrl_sc.report`).
+``torchrl-sc sweep ...`` runs a grid of runs (:mod:`torchrl_sc.lab.sweep`); ``torchrl-sc report
+SWEEP_DIR`` reports on one (:mod:`torchrl_sc.lab.report`).
 """
 
 from __future__ import annotations
@@ -296,7 +296,7 @@ def resume_plan(run_dir: str | Path, frames: int | None = None) -> ResumePlan:
         True
     """
     from torchrl_sc.checkpoint import CHECKPOINT_DIR, CheckpointError, latest_checkpoint
-    from torchrl_sc.runfolder import refuse_if_held
+    from torchrl_sc.lab.runfolder import refuse_if_held
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -397,7 +397,7 @@ def train(
     hold a run yet (what ``torchrl-sc sweep`` uses). SIGINT / SIGTERM stop the run at the end of the
     current generation with a checkpoint (a second one stops at once, keeping the previous
     checkpoint); the summary's ``status`` says which (``completed``, ``interrupted``)."""
-    from torchrl_sc.runfolder import hold_run_lock
+    from torchrl_sc.lab.runfolder import hold_run_lock
 
     if resume is not None and run_dir is not None:
         raise ConfigError("run_dir: give resume=RUN_DIR alone (the run continues in its own folder)")
@@ -447,7 +447,7 @@ def train(
 def _train_in(run_dir: Path, cfg: TrainConfig, *, resumed: bool) -> dict[str, Any]:
     """:func:`train`'s work in its locked run folder: build (and restore), train, summarise."""
     from torchrl_sc.checkpoint import ResumableCSVLogger, disk_full, latest_checkpoint
-    from torchrl_sc.provenance import record_session
+    from torchrl_sc.lab.provenance import record_session
     from torchrl_sc.trainers.build import make_trainer
 
     run_name = run_dir.name
@@ -525,13 +525,13 @@ def job_overrides(options: list[str]) -> list[str]:
 
 
 def report_entry(args: list[str]) -> int:
-    """``torchrl-sc report SWEEP_DIR [...]``: :func:`torchrl_sc.report.report_command`,
+    """``torchrl-sc report SWEEP_DIR [...]``: :func:`torchrl_sc.lab.report.report_command`,
     imported only when asked for (it needs matplotlib and rliable); one line and exit code 2
     when it cannot be imported."""
     try:
-        from torchrl_sc.report import report_command
+        from torchrl_sc.lab.report import report_command
     except ImportError as err:
-        print(f"error: report: cannot import torchrl_sc.report ({one_line(err, 300)})", file=sys.stderr)
+        print(f"error: report: cannot import torchrl_sc.lab.report ({one_line(err, 300)})", file=sys.stderr)
         return 2
     return int(report_command(args))
 
@@ -543,7 +543,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if argv else 2
     command, rest = argv[0], argv[1:]
     if command == "sweep":
-        from torchrl_sc.sweep import sweep_command
+        from torchrl_sc.lab.sweep import sweep_command
 
         return sweep_command(rest)
     if command == "report":

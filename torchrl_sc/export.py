@@ -39,7 +39,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequ
 from torch import nn
 
 from torchrl_sc.population import Population, make_actor, make_actor_net
-from torchrl_sc.provenance import versions
+from torchrl_sc.versions import versions
 
 __all__ = [
     "ModelFileError",

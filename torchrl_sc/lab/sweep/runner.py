@@ -23,10 +23,10 @@ from typing import Any, TextIO
 import torchrl_sc
 from torchrl_sc.configs.checks import ConfigError
 from torchrl_sc.faults import one_line
-from torchrl_sc.provenance import TIME_FORMAT, is_dirty
-from torchrl_sc.runfolder import LOCK_NAME, hold_run_lock, run_lock_holder
-from torchrl_sc.sweep.grid import RunSpec, SweepPlan
-from torchrl_sc.sweep.progress import STALE_S, format_table, read_run
+from torchrl_sc.lab.provenance import TIME_FORMAT, is_dirty
+from torchrl_sc.lab.runfolder import LOCK_NAME, hold_run_lock, run_lock_holder
+from torchrl_sc.lab.sweep.grid import RunSpec, SweepPlan
+from torchrl_sc.lab.sweep.progress import STALE_S, format_table, read_run
 
 __all__ = ["Job", "LocalBackend", "RayBackend", "decide", "run_sweep"]
 
@@ -191,7 +191,7 @@ class LocalBackend:
 
 def task_resources(config: dict[str, Any]) -> tuple[int, int]:
     """``(num_cpus, num_gpus)`` of a run's Ray task, from its resolved config: its
-    ``threads``, and one GPU when its device is CUDA (:func:`~torchrl_sc.sweep.grid.ray_device`).
+    ``threads``, and one GPU when its device is CUDA (:func:`~torchrl_sc.lab.sweep.grid.ray_device`).
 
     Examples:
         >>> task_resources({"threads": 2, "device": "cuda"}), task_resources({"device": "cpu"})
@@ -329,7 +329,7 @@ def _write_sweep_json(plan: SweepPlan) -> dict[str, Any]:
     ``command``, the ``runs`` it started or resumed (:func:`_record_started`) and when it
     ``ended`` (:func:`_record_ended`; missing where the invocation was killed). The frames
     each run advanced over are in the run's ``sessions.json``
-    (:func:`torchrl_sc.provenance.session_ranges`), which the report matches to the
+    (:func:`torchrl_sc.lab.provenance.session_ranges`), which the report matches to the
     invocation by run name and time. Returns this invocation's entry."""
     path = plan.sweep_dir / "sweep.json"
     meta = plan.to_json()

@@ -1,6 +1,6 @@
 """The report's figures: matplotlib ``Figure`` objects rendered to PNG by the Agg canvas
 (no pyplot, no global backend state), from the plain data of
-:mod:`~torchrl_sc.report.analysis`. Colours follow the group's position in the sweep, so a
+:mod:`~torchrl_sc.lab.report.analysis`. Colours follow the group's position in the sweep, so a
 group has the same colour in every figure."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from torchrl_sc.report.analysis import Band
+from torchrl_sc.lab.report.analysis import Band
 
 __all__ = [
     "colours",

@@ -21,8 +21,8 @@ from torchrl_sc.configs.options import NESTED, ConfigError
 from torchrl_sc.configs.overrides import parse_overrides
 from torchrl_sc.configs.presets import env_preset
 from torchrl_sc.configs.train import TrainConfig
-from torchrl_sc.provenance import source_commit
-from torchrl_sc.sweep.experiments import EXPERIMENTS, PAPER_FRAMES, Experiment
+from torchrl_sc.lab.provenance import source_commit
+from torchrl_sc.lab.sweep.experiments import EXPERIMENTS, PAPER_FRAMES, Experiment
 
 __all__ = [
     "SWEEP_OPTIONS",

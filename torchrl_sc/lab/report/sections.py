@@ -13,13 +13,13 @@ from typing import Any
 
 import numpy as np
 
-import torchrl_sc.provenance as provenance
-import torchrl_sc.report.analysis as analysis
-import torchrl_sc.report.figures as figures
-import torchrl_sc.report.stats as stats
-from torchrl_sc.report.accounting import UnknownEnvSizes, paper_flops, run_flops
-from torchrl_sc.report.paper import TABLE6, TRACKER_CSV_EVERY, env_name
-from torchrl_sc.report.runs import Group
+import torchrl_sc.lab.provenance as provenance
+import torchrl_sc.lab.report.analysis as analysis
+import torchrl_sc.lab.report.figures as figures
+import torchrl_sc.lab.report.stats as stats
+from torchrl_sc.lab.report.accounting import UnknownEnvSizes, paper_flops, run_flops
+from torchrl_sc.lab.report.paper import TABLE6, TRACKER_CSV_EVERY, env_name
+from torchrl_sc.lab.report.runs import Group
 
 __all__ = ["build_report", "table"]
 

@@ -2,7 +2,7 @@
 
 :func:`write_report` is the Python API, :func:`report_command` the command line's (parse,
 validate everything, then write; bad input is one line and exit code 2, nothing written).
-The sections are built by :mod:`~torchrl_sc.report.sections`.
+The sections are built by :mod:`~torchrl_sc.lab.report.sections`.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from pathlib import Path
 from typing import Any
 
 from torchrl_sc.configs.checks import parse_int, split_command
-from torchrl_sc.report.runs import find_runs, group_runs
-from torchrl_sc.report.stats import RLIABLE_HINT, ReportDependencyError
+from torchrl_sc.lab.report.runs import find_runs, group_runs
+from torchrl_sc.lab.report.stats import RLIABLE_HINT, ReportDependencyError
 
 __all__ = ["REPORT_HELP", "REPORT_OPTIONS", "ReportError", "parse_report_args", "report_command", "write_report"]
 
@@ -134,7 +134,7 @@ def write_report(
         >>> write_report(tempfile.mkdtemp())
         Traceback (most recent call last):
         ...
-        torchrl_sc.report.document.ReportError: sweep_dir: no run folder (config.json + progress.csv) under ...
+        torchrl_sc.lab.report.document.ReportError: sweep_dir: no run folder (config.json + progress.csv) under ...
     """
     root = Path(sweep_dir)
     if not root.is_dir():
@@ -149,7 +149,7 @@ def write_report(
         if not isinstance(value, int) or isinstance(value, bool) or value < low:
             raise ReportError(f"{key}: must be an integer >= {low}, got {value!r}")
     _check_dependencies()
-    from torchrl_sc.report.sections import build_report  # matplotlib: only once the input is good
+    from torchrl_sc.lab.report.sections import build_report  # matplotlib: only once the input is good
 
     figures = out / "figures"
     try:

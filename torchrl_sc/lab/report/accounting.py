@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from torchrl_sc.report.paper import TABLE6
-from torchrl_sc.report.runs import Run
+from torchrl_sc.lab.report.paper import TABLE6
+from torchrl_sc.lab.report.runs import Run
 
 __all__ = [
     "UnknownEnvSizes",

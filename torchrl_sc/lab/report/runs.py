@@ -22,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from torchrl_sc.provenance import run_commits
-from torchrl_sc.runfolder import complete_lines
+from torchrl_sc.lab.provenance import run_commits
+from torchrl_sc.lab.runfolder import complete_lines
 
 _log = logging.getLogger(__name__)
 
@@ -153,7 +153,7 @@ class Run:
     @property
     def commits(self) -> list[str]:
         """The code's commits where the run recorded them: every session's from
-        ``sessions.json`` (:func:`torchrl_sc.provenance.record_session`), else a ``commit`` /
+        ``sessions.json`` (:func:`torchrl_sc.lab.provenance.record_session`), else a ``commit`` /
         ``git_commit`` in ``config.json``, ``summary.json`` or ``timing.json``."""
         found = run_commits(self.path)
         if found:

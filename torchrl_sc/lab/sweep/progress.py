@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from torchrl_sc.runfolder import LOCK_NAME, complete_lines, run_lock_holder
+from torchrl_sc.lab.runfolder import LOCK_NAME, complete_lines, run_lock_holder
 
 __all__ = ["RunProgress", "format_table", "read_run"]
 
@@ -110,7 +110,7 @@ def read_run(run_dir: Path, budget: int, *, live: bool | None = None) -> RunProg
 
     Keyword Args:
         live: whether a process is running it; ``None`` (``sweep status``): read from
-            the folder's lock (:mod:`torchrl_sc.runfolder`; ``train`` leaves its lock file
+            the folder's lock (:mod:`torchrl_sc.lab.runfolder`; ``train`` leaves its lock file
             when it ends): ``running`` exactly when a process holds it, whatever the files'
             times. Only a folder without a lock file (a run of code older than the lock) is
             guessed from the age of ``progress.csv`` and ``train.log``: untouched for 10

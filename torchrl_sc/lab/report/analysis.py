@@ -1,7 +1,7 @@
 """From groups of runs to the report's numbers: curves with bands, frames to a target,
 scores at fixed budgets, the KS test on the areas under the curves, final scores with
 rliable's intervals, SC diagnostics, wall time and FLOPs. Plain data out (dicts and
-arrays), for :mod:`~torchrl_sc.report.figures` and :mod:`~torchrl_sc.report.document`.
+arrays), for :mod:`~torchrl_sc.lab.report.figures` and :mod:`~torchrl_sc.lab.report.document`.
 
 Definitions (also in ``docs/reports.md``):
 
@@ -15,16 +15,16 @@ Definitions (also in ``docs/reports.md``):
   grid of frames that every seed of the group has reached (no extrapolation past a run's
   last frame; an unfinished run shortens its group's mean curve to its own length);
 * frames to reach a score: the first logged frame at which the seed-mean curve is ``>=``
-  the score (:func:`~torchrl_sc.report.stats.mean_curve_reach`), and each seed's first
-  logged point ``>=`` it (:func:`~torchrl_sc.report.stats.first_reach`), with their mean
+  the score (:func:`~torchrl_sc.lab.report.stats.mean_curve_reach`), and each seed's first
+  logged point ``>=`` it (:func:`~torchrl_sc.lab.report.stats.first_reach`), with their mean
   when every seed got there; "not reached" says up to which frame it was checked, and an
   unfinished group's "not reached" is provisional;
 * score at a budget: each run's running mean at the last champion test at or before the
-  budget (:func:`~torchrl_sc.report.stats.value_at`), mean over seeds with a percentile
-  bootstrap 95% CI (:func:`~torchrl_sc.report.stats.bootstrap_band`);
+  budget (:func:`~torchrl_sc.lab.report.stats.value_at`), mean over seeds with a percentile
+  bootstrap 95% CI (:func:`~torchrl_sc.lab.report.stats.bootstrap_band`);
 * area under a curve: the running-mean curve's mean over the frames both groups of a pair
-  cover (:func:`~torchrl_sc.report.stats.area_under`), one per run, compared by the
-  two-sample Kolmogorov-Smirnov test (:func:`~torchrl_sc.report.stats.ks_pvalue`);
+  cover (:func:`~torchrl_sc.lab.report.stats.area_under`), one per run, compared by the
+  two-sample Kolmogorov-Smirnov test (:func:`~torchrl_sc.lab.report.stats.ks_pvalue`);
 * final score: ``summary.json``'s ``final_score`` (mean of the last 10 champion tests) of
   a completed run; for an unfinished run the same running mean at its last logged row.
 """
@@ -37,9 +37,9 @@ from typing import Any
 
 import numpy as np
 
-import torchrl_sc.report.stats as stats
-from torchrl_sc.report.paper import TABLE5_FRAMES, TABLE5_TARGETS, TRACKER_CSV_EVERY, env_name
-from torchrl_sc.report.runs import Group, Run
+import torchrl_sc.lab.report.stats as stats
+from torchrl_sc.lab.report.paper import TABLE5_FRAMES, TABLE5_TARGETS, TRACKER_CSV_EVERY, env_name
+from torchrl_sc.lab.report.runs import Group, Run
 
 __all__ = [
     "BUDGET_FRACTIONS",

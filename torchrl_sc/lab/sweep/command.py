@@ -16,8 +16,8 @@ import tempfile
 from pathlib import Path
 
 from torchrl_sc.configs.options import ConfigError
-from torchrl_sc.sweep.experiments import experiment_lines
-from torchrl_sc.sweep.grid import (
+from torchrl_sc.lab.sweep.experiments import experiment_lines
+from torchrl_sc.lab.sweep.grid import (
     SWEEP_OPTIONS,
     SweepPlan,
     check_run_folders,
@@ -25,7 +25,7 @@ from torchrl_sc.sweep.grid import (
     option_dict,
     parse_sweep_args,
 )
-from torchrl_sc.sweep.progress import format_table, read_run
+from torchrl_sc.lab.sweep.progress import format_table, read_run
 
 __all__ = ["sweep_command", "sweep_help", "sweep_status", "validated_plan"]
 
@@ -79,11 +79,11 @@ def sweep_status(sweep_dir: str | Path) -> list[str]:
     return format_table(rows)
 
 
-_CHILD = "from torchrl_sc.sweep.command import _validation_child; _validation_child()"
+_CHILD = "from torchrl_sc.lab.sweep.command import _validation_child; _validation_child()"
 
 
 def validated_plan(args: list[str]) -> SweepPlan:
-    """:func:`~torchrl_sc.sweep.grid.parse_sweep_args` of ``args``, computed where torch
+    """:func:`~torchrl_sc.lab.sweep.grid.parse_sweep_args` of ``args``, computed where torch
     already is: in this process when it has imported torch, else in a short-lived child.
 
     Checking every run's config imports torch, TorchRL and gymnasium (the env ids, the
@@ -101,7 +101,7 @@ def validated_plan(args: list[str]) -> SweepPlan:
     """
     if "torch" in sys.modules:
         return parse_sweep_args(args)
-    from torchrl_sc.sweep.runner import _child_env  # the same torchrl_sc as this process
+    from torchrl_sc.lab.sweep.runner import _child_env  # the same torchrl_sc as this process
 
     with tempfile.TemporaryDirectory(prefix="torchrl_sc_sweep_") as tmp:
         result = Path(tmp) / "plan.pickle"
@@ -169,6 +169,6 @@ def sweep_command(args: list[str]) -> int:
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    from torchrl_sc.sweep.runner import run_sweep
+    from torchrl_sc.lab.sweep.runner import run_sweep
 
     return run_sweep(plan)

@@ -13,7 +13,7 @@ frames of which run.
 
 Examples:
     >>> import tempfile
-    >>> from torchrl_sc.provenance import record_session, run_commits
+    >>> from torchrl_sc.lab.provenance import record_session, run_commits
     >>> d = tempfile.mkdtemp()
     >>> entry = record_session(d, frames=0)
     >>> sorted(entry)
@@ -37,6 +37,8 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from torchrl_sc.versions import versions
+
 SESSIONS_FILE = "sessions.json"
 TIME_FORMAT = "%Y-%m-%dT%H:%M:%S%z"  # sessions.json's ``started``, sweep.json's ``time`` / ``ended``
 
@@ -50,7 +52,6 @@ __all__ = [
     "run_commits",
     "session_ranges",
     "source_commit",
-    "versions",
 ]
 
 
@@ -60,7 +61,7 @@ def source_commit() -> str | None:
     changes to tracked files), or ``None`` when the package is not a git checkout of its own
     (an installed wheel: a git repository that merely encloses ``site-packages`` is not
     taken for the source's)."""
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]  # torchrl_sc/lab/provenance.py -> the checkout
 
     def git(*args: str) -> str:
         return subprocess.run(
@@ -75,22 +76,6 @@ def source_commit() -> str | None:
     except (OSError, subprocess.SubprocessError):
         return None
     return head + ("+dirty" if dirty else "")
-
-
-def versions() -> dict[str, str]:
-    """The versions of ``torchrl_sc``, torch, TorchRL and tensordict that are running."""
-    import tensordict
-    import torch
-    import torchrl
-
-    import torchrl_sc
-
-    return {
-        "torchrl_sc": torchrl_sc.__version__,
-        "torch": torch.__version__,
-        "torchrl": torchrl.__version__,
-        "tensordict": tensordict.__version__,
-    }
 
 
 def _read_sessions(run_dir: Path) -> list[dict[str, Any]]:

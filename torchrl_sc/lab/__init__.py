@@ -1,0 +1,93 @@
+"""The lab: the experiment layer around the library, the runs rather than the algorithm.
+
+* :mod:`torchrl_sc.lab.sweep`: grids of training runs (algos x envs x seeds x any option),
+  one folder each, run as local processes or Ray tasks, resumable; the paper's experiments
+  as named presets (``torchrl-sc sweep``);
+* :mod:`torchrl_sc.lab.report`: a sweep's ``report.md`` and figures (``torchrl-sc report``;
+  the ``report`` extra);
+* :mod:`torchrl_sc.lab.provenance`: the commit, versions and sessions behind a run
+  (``sessions.json``, ``sweep.json``'s history);
+* :mod:`torchrl_sc.lab.runfolder`: one writer per run folder (its lock), readers of its
+  growing logs.
+
+The lab imports the core (``torchrl_sc.configs``, the trainers, ...); the core never imports
+the lab (``tests/test_lab_layer.py`` checks it), so the algorithm and its assembly stay
+usable without any of this. The command line (:mod:`torchrl_sc.cli`) is where the two meet.
+
+Every name below is imported on first use (PEP 562), as in :mod:`torchrl_sc`: the command
+line's light paths (``--help``, ``sweep status``, ``sweep experiment=list``) do not load torch.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # what static tools read; at run time the names load on first use (_EXPORTS)
+    from torchrl_sc.lab.provenance import record_session, run_commits, session_ranges, source_commit
+    from torchrl_sc.lab.report.document import ReportError, report_command, write_report
+    from torchrl_sc.lab.report.stats import ReportDependencyError
+    from torchrl_sc.lab.runfolder import complete_lines, hold_run_lock, run_lock_holder
+    from torchrl_sc.lab.sweep.command import sweep_command, sweep_status
+    from torchrl_sc.lab.sweep.experiments import EXPERIMENTS, Experiment
+    from torchrl_sc.lab.sweep.grid import RunSpec, SweepPlan, parse_sweep_args
+    from torchrl_sc.lab.sweep.progress import RunProgress, read_run
+    from torchrl_sc.lab.sweep.runner import run_sweep
+
+__all__ = [
+    "EXPERIMENTS",
+    "Experiment",
+    "ReportDependencyError",
+    "ReportError",
+    "RunProgress",
+    "RunSpec",
+    "SweepPlan",
+    "complete_lines",
+    "hold_run_lock",
+    "parse_sweep_args",
+    "read_run",
+    "record_session",
+    "report_command",
+    "run_commits",
+    "run_lock_holder",
+    "run_sweep",
+    "session_ranges",
+    "source_commit",
+    "sweep_command",
+    "sweep_status",
+    "write_report",
+]
+
+# the module that defines each public name (kept equal to the imports above by tests/test_lab_layer.py)
+_EXPORTS: dict[str, tuple[str, ...]] = {
+    "torchrl_sc.lab.provenance": ("record_session", "run_commits", "session_ranges", "source_commit"),
+    "torchrl_sc.lab.report.document": ("ReportError", "report_command", "write_report"),
+    "torchrl_sc.lab.report.stats": ("ReportDependencyError",),
+    "torchrl_sc.lab.runfolder": ("complete_lines", "hold_run_lock", "run_lock_holder"),
+    "torchrl_sc.lab.sweep.command": ("sweep_command", "sweep_status"),
+    "torchrl_sc.lab.sweep.experiments": ("EXPERIMENTS", "Experiment"),
+    "torchrl_sc.lab.sweep.grid": ("RunSpec", "SweepPlan", "parse_sweep_args"),
+    "torchrl_sc.lab.sweep.progress": ("RunProgress", "read_run"),
+    "torchrl_sc.lab.sweep.runner": ("run_sweep",),
+}
+_ORIGIN = {name: module for module, names in _EXPORTS.items() for name in names}
+
+
+def __getattr__(name: str) -> Any:
+    """Import a public name (or a subpackage, ``torchrl_sc.lab.sweep``) on first use."""
+    module = _ORIGIN.get(name)
+    if module is not None:
+        value = getattr(importlib.import_module(module), name)
+        globals()[name] = value  # later lookups skip this function
+        return value
+    if not name.startswith("_"):
+        try:
+            return importlib.import_module(f"{__name__}.{name}")
+        except ModuleNotFoundError as err:
+            if err.name != f"{__name__}.{name}":
+                raise
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})
