@@ -19,9 +19,10 @@ from collections.abc import Sequence
 
 import torch
 
-from torchrl_sc.configs.options import DEVICE_CHOICES
-
 __all__ = ["DEVICE_CHOICES", "check_device_name", "rand", "randint", "randn", "randperm", "resolve_device"]
+
+#: what the ``device`` option accepts (``cuda:N``: the N-th GPU)
+DEVICE_CHOICES = "cpu, cuda, cuda:N or auto"
 
 _PATTERN = re.compile(r"^(cpu|cuda|auto|cuda:\d+)$")
 

@@ -15,7 +15,6 @@ from torchrl_sc.configs.presets import CEMRL, TABLE2
 
 __all__ = [
     "ALGOS",
-    "DEVICE_CHOICES",
     "EVAL_OPTIONS",
     "FAMILY",
     "NESTED",
@@ -35,9 +34,6 @@ EVAL_OPTIONS = {
     "video_steps": "at most this many steps in the video, an integer >= 1 (default: the env's episode limit)",
     "device": "where the actor runs, e.g. cpu or cuda (default cpu; the envs run on the CPU)",
 }
-
-#: what the ``device`` option accepts (``cuda:N``: the N-th GPU)
-DEVICE_CHOICES = "cpu, cuda, cuda:N or auto"
 
 ALGOS: dict[str, str] = {
     "serl-i": "SERL-I: ERL + individual-based control, Alg. 3 (Wang et al., 2022)",

@@ -20,7 +20,6 @@ from typing import TYPE_CHECKING, Any
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.options import (
     ALGOS,
-    DEVICE_CHOICES,
     FAMILY,
     FAMILY_DEFAULTS,
     NESTED,
@@ -202,9 +201,11 @@ class TrainConfig:
         except ValueError as err:
             raise ConfigError(str(err)) from None
         need("threads")
+        # torch: once a config is checked for a run
+        from torchrl_sc.devices import DEVICE_CHOICES, check_device_name, resolve_device
+
         if not isinstance(self.device, str):
             raise ConfigError(f"device: must be {DEVICE_CHOICES}, got {self.device!r}")
-        from torchrl_sc.devices import check_device_name, resolve_device  # torch: once a config is checked for a run
 
         try:
             resolve_device(self.device) if device_here else check_device_name(self.device)
@@ -238,7 +239,7 @@ class TrainConfig:
         need("td3.policy_noise", "td3.noise_clip", "td3.explore_sigma", "td3.policy_delay")
         need("env")
         try:
-            check_env_id(self.env)
+            check_env_id(self.env, known=SUPPORTED_ENVS)
         except ValueError as err:
             raise ConfigError(str(err)) from None
         if self.logger in ("tensorboard", "wandb"):

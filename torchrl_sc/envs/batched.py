@@ -26,7 +26,6 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from torchrl_sc.configs.presets import SUPPORTED_ENVS
 from torchrl_sc.faults import EnvStepError, one_line
 
 __all__ = ["BatchedGymEnv", "check_env_id", "make_gym_env"]
@@ -42,15 +41,19 @@ def make_gym_env(env_id: str, **kwargs) -> gym.Env:
     return gym.make(env_id, **kwargs)
 
 
-def check_env_id(env_id: str) -> tuple[int, int]:
+def check_env_id(env_id: str, *, known: Sequence[str] = ("Hopper-v5",)) -> tuple[int, int]:
     """Validate that ``env_id`` is a registered gymnasium env with a continuous (Box)
     action space and a flat Box observation; return ``(obs_dim, action_dim)``.
 
     ``module:EnvId`` (gymnasium's way to name a user's own env) imports ``module`` first,
     which registers ``EnvId``, as ``gymnasium.make`` does.
 
+    Keyword Args:
+        known: ids to suggest first for a typo, and as examples when none is close (the
+            config passes the envs it has presets for).
+
     Raises:
-        ValueError: one line naming ``env`` and what is accepted (with the closest preset
+        ValueError: one line naming ``env`` and what is accepted (with the closest known
             or registered id for a typo).
 
     Examples:
@@ -75,7 +78,7 @@ def check_env_id(env_id: str) -> tuple[int, int]:
     if name not in gym.registry:
         where = f" (module {module!r} registered no such id)" if module else ""
         raise ValueError(
-            f"env: unknown gymnasium id {name!r}{where}; {_suggest(name)}(a registered id, or module:EnvId for your own env)"
+            f"env: unknown gymnasium id {name!r}{where}; {_suggest(name, known)}(a registered id, or module:EnvId for your own env)"
         )
     try:
         env = gym.make(env_id)
@@ -89,13 +92,13 @@ def check_env_id(env_id: str) -> tuple[int, int]:
         env.close()
 
 
-def _suggest(name: str) -> str:
-    """``did you mean 'X'? `` for the closest preset (else registered) id, or ``""``."""
-    for pool in (list(SUPPORTED_ENVS), list(gym.registry)):
+def _suggest(name: str, known: Sequence[str]) -> str:
+    """``did you mean 'X'? `` for the closest known (else registered) id, or examples."""
+    for pool in (list(known), list(gym.registry)):
         match = difflib.get_close_matches(name, pool, n=1, cutoff=0.75)
         if match:
             return f"did you mean {match[0]!r}? "
-    return "expected e.g. " + ", ".join(list(SUPPORTED_ENVS)[:6]) + " "
+    return "expected e.g. " + ", ".join(list(known)[:6]) + " "
 
 
 def _check_spaces(env_id: str, env: gym.Env) -> tuple[int, int]:
