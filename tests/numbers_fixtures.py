@@ -31,7 +31,7 @@ from torchrl_sc.trainers.build import ALGORITHMS
 FIXTURES = Path(__file__).resolve().parent / "fixtures" / "numbers"
 ALGOS = tuple(ALGORITHMS)  # the library's one catalogue of the 13 algorithms
 SEEDS = (0, 1)
-BACKENDS = {"fast": "fast=true", "core": "fast=false"}
+BACKENDS = {"fast": "backend=fast", "core": "backend=core"}
 TINY = ["frames=2000", *TINY_RUN, "checkpoint_every=off"]
 # what changes from one run of the same seed to the next, or names the code rather than the numbers
 SUMMARY_SKIP = ("commit", "dirty", "run_dir", "checkpoint", "wall_time_s", "frames_per_s", "time_s", "time_share")

@@ -74,13 +74,13 @@ def _manual_update(agent, batch, actor_clip):
     agent.target_updater.step()
 
 
-@pytest.mark.parametrize("fast", [False, None])
-def test_actor_gradient_clipping_is_pderls(fast):
+@pytest.mark.parametrize("backend", ["core", None])
+def test_actor_gradient_clipping_is_pderls(backend):
     # a clip far below the actor's gradient norm, so that clipping changes Adam's steps
     torch.manual_seed(0)
-    clipped = DDPGAgent(5, 2, actor_grad_clip=1e-4, fast=fast)
-    by_hand = DDPGAgent(5, 2, fast=False)
-    unclipped = DDPGAgent(5, 2, fast=fast)
+    clipped = DDPGAgent(5, 2, actor_grad_clip=1e-4, backend=backend)
+    by_hand = DDPGAgent(5, 2, backend="core")
+    unclipped = DDPGAgent(5, 2, backend=backend)
     by_hand.load_state_dict(clipped.state_dict())
     unclipped.load_state_dict(clipped.state_dict())
     for i in range(20):

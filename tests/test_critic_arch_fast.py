@@ -204,7 +204,7 @@ def test_default_ddpg_agent_runs_the_fused_update_on_the_authors_critic(monkeypa
 
 def test_fused_update_matches_the_torchrl_loss_update_for_the_authors_critic():
     torch.manual_seed(3)
-    ref, fused = DDPGAgent(OBS, ACT, fast=False), DDPGAgent(OBS, ACT, fast=True)
+    ref, fused = DDPGAgent(OBS, ACT, backend="core"), DDPGAgent(OBS, ACT, backend="fast")
     assert fused.stepper.fused and not ref.stepper.fused
     fused.load_state_dict(ref.state_dict())
     initial = {k: v.clone() for k, v in ref.loss.state_dict().items()}
@@ -236,7 +236,7 @@ def test_critic_fitness_kernel_path_matches_the_module_path(twin, monkeypatch):
         randomize_layer_norm(c, 20 + i)
     critic = critics if twin else critics[0]
     states = torch.randn(300, OBS)
-    slow = {dt: CriticFitness(critic, k=300, chunk_size=64, dtype=dt, fast=False) for dt in (None, torch.bfloat16)}
+    slow = {dt: CriticFitness(critic, k=300, chunk_size=64, dtype=dt, backend="core") for dt in (None, torch.bfloat16)}
     expected = {dt: f.evaluate(pop, states) for dt, f in slow.items()}
 
     def no_modules(*args, **kwargs):
@@ -244,8 +244,8 @@ def test_critic_fitness_kernel_path_matches_the_module_path(twin, monkeypatch):
 
     for c in critics:  # the kernel path never calls the critic modules
         monkeypatch.setattr(c, "forward", no_modules)
-    f32 = CriticFitness(critic, k=300, chunk_size=64, fast=True).evaluate(pop, states)
-    bf16 = CriticFitness(critic, k=300, chunk_size=64, dtype=torch.bfloat16, fast=True).evaluate(pop, states)
+    f32 = CriticFitness(critic, k=300, chunk_size=64, backend="fast").evaluate(pop, states)
+    bf16 = CriticFitness(critic, k=300, chunk_size=64, dtype=torch.bfloat16, backend="fast").evaluate(pop, states)
     monkeypatch.undo()
     torch.testing.assert_close(f32, expected[None], rtol=1e-5, atol=1e-6)
     spread = float(f32.max() - f32.min())

@@ -2,12 +2,14 @@
 kernels against autograd, the fused DDPG / TD3 steppers against the TorchRL losses (same
 parameters after N updates), LeanAdam against Adam, ForeachSoftUpdate against SoftUpdate,
 the surrogate's kernel path against the core's module path (fitness and ranking), the
-population's batched-matmul forward against vmap, and the one-time fallback warnings.
-Skipped when the backend is absent (``TORCHRL_SC_FAST=0``)."""
+population's batched-matmul forward against vmap, and the one-time fallback INFO lines.
+Skipped where ``torchrl_sc/fast/`` is deleted (CI's core step)."""
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import logging
 import warnings
 
 import pytest
@@ -39,6 +41,17 @@ def _fast_on():
 
 
 OBS, ACT = 11, 3
+
+
+@contextlib.contextmanager
+def _logs_once(caplog, match: str):
+    """One INFO line of ``torchrl_sc.fast`` matching ``match`` while the block runs."""
+    with caplog.at_level(logging.INFO, logger="torchrl_sc.fast"):
+        start = len(caplog.records)
+        yield
+    lines = [r.getMessage() for r in caplog.records[start:] if r.name == "torchrl_sc.fast"]
+    assert len([m for m in lines if match in m]) == 1, lines
+    assert all(r.levelno == logging.INFO for r in caplog.records[start:] if r.name == "torchrl_sc.fast")
 
 
 def _batch(n: int, seed: int) -> TensorDict:
@@ -162,7 +175,7 @@ def test_kernel_refuses_unsupported_architectures():
 def test_fused_update_matches_the_torchrl_loss_update(kind):
     torch.manual_seed(2)
     make = DDPGAgent if kind == "ddpg" else TD3Agent
-    ref, fused = make(OBS, ACT, fast=False), make(OBS, ACT, fast=True)
+    ref, fused = make(OBS, ACT, backend="core"), make(OBS, ACT, backend="fast")
     assert fused.stepper.fused and not ref.stepper.fused
     assert isinstance(fused.stepper, type(ref.stepper))  # a subclass of the core's stepper
     fused.load_state_dict(ref.state_dict())
@@ -262,7 +275,7 @@ def test_foreach_soft_update_is_soft_update():
     from torchrl.objectives import SoftUpdate
 
     torch.manual_seed(4)
-    ours_agent, ref_agent = DDPGAgent(OBS, ACT), DDPGAgent(OBS, ACT, fast=False)
+    ours_agent, ref_agent = DDPGAgent(OBS, ACT), DDPGAgent(OBS, ACT, backend="core")
     ref_agent.load_state_dict(ours_agent.state_dict())
     assert isinstance(ours_agent.target_updater, ForeachSoftUpdate)
     assert type(ref_agent.target_updater) is SoftUpdate
@@ -289,8 +302,8 @@ def test_critic_fitness_kernel_path_matches_the_module_path(twin):
     pop = Population.from_factory(lambda: make_actor(OBS, ACT), 6)
     critic = TD3Agent(OBS, ACT).critics if twin else DDPGAgent(OBS, ACT).critic
     states = torch.randn(300, OBS)
-    kernel = CriticFitness(critic, k=300, chunk_size=64, fast=True)
-    core = CriticFitness(critic, k=300, chunk_size=64, fast=False)
+    kernel = CriticFitness(critic, k=300, chunk_size=64, backend="fast")
+    core = CriticFitness(critic, k=300, chunk_size=64, backend="core")
     fitness = kernel.evaluate(pop, states)
     expected = core.evaluate(pop, states)
     torch.testing.assert_close(fitness, expected, rtol=1e-5, atol=1e-6)
@@ -303,7 +316,7 @@ def test_critic_fitness_kernel_path_matches_the_module_path(twin):
     torch.testing.assert_close(fitness[2], q.mean(), rtol=1e-5, atol=1e-6)
 
 
-def test_uncovered_networks_warn_once_and_run_the_core():
+def test_uncovered_networks_log_once_and_run_the_core(caplog):
     class Odd(nn.Module):
         def __init__(self):
             super().__init__()
@@ -312,13 +325,15 @@ def test_uncovered_networks_warn_once_and_run_the_core():
         def forward(self, x):
             return self.lin(x).sin()
 
-    with pytest.warns(fast.FastPathWarning, match="compile=True"):
+    with _logs_once(caplog, "compile=True"):
         agent = DDPGAgent(OBS, ACT, compile=True)
-    assert not agent.stepper.fused
+    assert not agent.stepper.fused and agent.backend == "core"
     pop = Population.from_factory(Odd, 3)
-    with pytest.warns(fast.FastPathWarning, match="torch.vmap"):
+    with _logs_once(caplog, "torch.vmap"):
         out = pop(torch.randn(OBS))
-    assert out.shape == (3, ACT)
+        pop(torch.randn(OBS))  # once per process
+    assert out.shape == (3, ACT) and pop.backend == "core"
+    assert Population.from_factory(lambda: make_actor(OBS, ACT), 3).backend == "fast"
     from tensordict.nn import TensorDictModule
 
     odd_critic = TensorDictModule(
@@ -328,9 +343,11 @@ def test_uncovered_networks_warn_once_and_run_the_core():
     )
     actors = Population.from_factory(lambda: make_actor(OBS, ACT), 3)
     states = torch.randn(20, OBS)
-    with pytest.warns(fast.FastPathWarning, match="module path"):
-        got = CriticFitness(odd_critic, k=20).evaluate(actors, states)
-    torch.testing.assert_close(got, CriticFitness(odd_critic, k=20, fast=False).evaluate(actors, states))
+    odd = CriticFitness(odd_critic, k=20)
+    with _logs_once(caplog, "module path"):
+        got = odd.evaluate(actors, states)
+    assert odd.backend == "core" and CriticFitness(make_critic(OBS, ACT), k=20).backend == "fast"
+    torch.testing.assert_close(got, CriticFitness(odd_critic, k=20, backend="core").evaluate(actors, states))
 
 
 @pytest.mark.parametrize("layer_norm", [True, False])
@@ -356,11 +373,11 @@ def test_batched_matmul_population_equals_vmap_forward_and_gradients(layer_norm)
         torch.testing.assert_close(grads[0].get(key), grads[1].get(key))
 
 
-def test_fused_path_follows_a_replaced_value_estimator():
+def test_fused_path_follows_a_replaced_value_estimator(caplog):
     from torchrl.objectives import ValueEstimators
 
     torch.manual_seed(7)
-    ref, fused = DDPGAgent(OBS, ACT, fast=False), DDPGAgent(OBS, ACT)
+    ref, fused = DDPGAgent(OBS, ACT, backend="core"), DDPGAgent(OBS, ACT)
     fused.load_state_dict(ref.state_dict())
     for agent in (ref, fused):  # a new discount after construction
         agent.loss.make_value_estimator(ValueEstimators.TD0, gamma=0.5)
@@ -370,7 +387,7 @@ def test_fused_path_follows_a_replaced_value_estimator():
     fused.loss.make_value_estimator(ValueEstimators.TDLambda, gamma=0.9, lmbda=0.9)
     assert fused.stepper.fused_actor_critic.unpack(batch) is None
     ref.loss.make_value_estimator(ValueEstimators.TDLambda, gamma=0.9, lmbda=0.9)
-    with pytest.warns(fast.FastPathWarning, match="this batch"):
+    with _logs_once(caplog, "this batch"):
         got = fused.update(batch.clone())
     torch.testing.assert_close(got["loss_value"], ref.update(batch.clone())["loss_value"])
 

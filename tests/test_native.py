@@ -218,7 +218,7 @@ def test_surrogate_is_the_same_with_and_without_the_native_kernel(dtype, arch, m
     pop = Population.from_factory(lambda: make_actor(11, 3), 6)
     critic = make_critic(11, 3, arch=arch)
     states = torch.randn(700, 11)
-    fitness = CriticFitness(critic, k=700, chunk_size=128, dtype=dtype, fast=True)
+    fitness = CriticFitness(critic, k=700, chunk_size=128, dtype=dtype, backend="fast")
     with_native = fitness.evaluate(pop, states=states)
     monkeypatch.setitem(native_lib._state, "lib", None)
     without = fitness.evaluate(pop, states=states)
@@ -530,7 +530,7 @@ def test_a_nan_in_the_critics_first_layer_gives_nan_fitness_with_the_kernels_as_
     with torch.no_grad():
         first.weight[0, 0] = float("nan")
     states = torch.randn(300, 11)
-    core = CriticFitness(critic, k=300, fast=False).evaluate(pop, states=states)
-    kernels = CriticFitness(critic, k=300, chunk_size=128, fast=True).evaluate(pop, states=states)
+    core = CriticFitness(critic, k=300, backend="core").evaluate(pop, states=states)
+    kernels = CriticFitness(critic, k=300, chunk_size=128, backend="fast").evaluate(pop, states=states)
     assert core.isnan().all()
     assert kernels.isnan().all()

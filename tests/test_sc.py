@@ -118,7 +118,7 @@ def test_ic_keeps_the_surrogates_top_n_minus_1_plus_the_elite():
     states = torch.randn(64, obs_dim)
     pop = Population.from_factory(lambda: make_actor(obs_dim, act_dim), n)
     rl_actor = make_actor(obs_dim, act_dim)
-    cf = CriticFitness(_analytic_critic(a_star), k=64, fast=False)  # a hand-made critic: the core path
+    cf = CriticFitness(_analytic_critic(a_star), k=64, backend="core")  # a hand-made critic: the core path
     cf.evaluation_memory = lambda replay_buffer=None: states  # fixed evaluation states
     ic = IndividualControl(alpha=1.0, sigma=0.5, critic_fitness=cf, rl_actor=rl_actor, actor=pop, seed=3)
     real_fitness = torch.arange(n, dtype=torch.float32)  # individual n-1 is the elite

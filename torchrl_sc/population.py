@@ -120,6 +120,9 @@ class Population:
     def __len__(self) -> int:
         return self.params.batch_size[0]
 
+    def __repr__(self) -> str:
+        return f"Population(n={len(self)}, template={type(self.template).__name__}, device={self.device}, backend={self.backend!r})"
+
     @property
     def n(self) -> int:
         """Population size."""
@@ -267,6 +270,15 @@ class Population:
 
     def _leaves(self) -> list[torch.Tensor]:
         return [self.params.get(k) for k in self._leaf_keys()]
+
+    @property
+    def backend(self) -> str:
+        """``"fast"`` when the forward runs the fast backend's batched matmuls for this
+        architecture, else ``"core"`` (``torch.vmap``); it follows the process's backend
+        (:mod:`torchrl_sc.backends`)."""
+        fast = backends.registered("population")
+        covers = getattr(fast, "covers", None)
+        return "fast" if fast is not None and (covers is None or covers(self.template)) else "core"
 
     # ------------------------------------------------------------------ forward
     def _call(self, params: TensorDictBase, obs: torch.Tensor) -> torch.Tensor:

@@ -212,7 +212,7 @@ class DDPGOptimizationStepper(StepperParts, OptimizationStepper):
             compiles for minutes on a small CPU (cached in ``TORCHINDUCTOR_CACHE_DIR``).
 
     Examples:
-        >>> agent = DDPGAgent(3, 1, fast=False)
+        >>> agent = DDPGAgent(3, 1, backend="core")
         >>> type(agent.stepper).__name__, agent.stepper.fused
         ('DDPGOptimizationStepper', False)
     """
@@ -294,8 +294,9 @@ class DDPGAgent:
         critic_grad_clip: ERL clips the critic gradient norm at 10.
         actor_grad_clip: PDERL also clips the actor's at 10 (``None``: ERL, no clipping).
         compile: ``torch.compile`` the update (:class:`DDPGOptimizationStepper`).
-        fast: the stepper registered by a fast backend (:mod:`torchrl_sc.backends`):
-            ``None`` (default) if one is registered, ``False`` never, ``True`` required.
+        backend: ``"fast"`` (the fast backend's fused update) or ``"core"`` (the TorchRL
+            loss); ``None`` (default): the process's (:mod:`torchrl_sc.backends`: fast when
+            installed). :attr:`backend` says which runs.
         device: where the networks, their targets and the optimiser states live (default
             CPU). The networks are initialised on the CPU and then moved, so a seed gives
             the same initial weights on every device; update batches must be there too.
@@ -334,12 +335,12 @@ class DDPGAgent:
         critic_grad_clip: float | None = TABLE2.critic_grad_clip,
         actor_grad_clip: float | None = None,
         compile: bool = False,
-        fast: bool | None = None,
+        backend: str | None = None,
         device: torch.device | str | None = None,
     ) -> None:
         checks.check("critic", critic)
         _check_rl(actor_lr=actor_lr, critic_lr=critic_lr, gamma=gamma, tau=tau)
-        stepper_cls = backends.resolve("ddpg_stepper", fast, DDPGOptimizationStepper)
+        stepper_cls = backends.resolve("ddpg_stepper", backend, DDPGOptimizationStepper)
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.device = torch.device(device if device is not None else "cpu")
         self.actor: TensorDictModule = make_actor(obs_dim, action_dim, layer_norm=layer_norm, out_scale=0.1)
@@ -359,6 +360,14 @@ class DDPGAgent:
             actor_grad_clip=actor_grad_clip,
             compile=compile,
         )
+
+    @property
+    def backend(self) -> str:
+        """``"fast"`` when its updates run the fast backend's fused path, else ``"core"``."""
+        return "fast" if self.stepper.fused else "core"
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(obs_dim={self.obs_dim}, action_dim={self.action_dim}, device={self.device}, backend={self.backend!r})"
 
     def update(self, batch: TensorDictBase) -> TensorDictBase:
         """One gradient update on ``batch`` (critic, actor, then target networks)."""

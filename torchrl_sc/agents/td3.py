@@ -109,7 +109,7 @@ class TD3Stepper(StepperParts, TD3OptimizationStepper):
         policy_delay: actor (and target) update every this many critic updates (TD3: 2).
 
     Examples:
-        >>> agent = TD3Agent(3, 1, fast=False)
+        >>> agent = TD3Agent(3, 1, backend="core")
         >>> type(agent.stepper).__name__, agent.stepper.policy_update_delay
         ('TD3Stepper', 2)
     """
@@ -178,8 +178,9 @@ class TD3Agent:
         policy_delay: delayed policy updates (2).
         layer_norm: actor LayerNorm (must match the population for parameter exchange).
         critic_hidden: critic widths (400, 300) of the ``concat(s, a)`` MLP.
-        fast: the stepper registered by a fast backend (:mod:`torchrl_sc.backends`):
-            ``None`` (default) if one is registered, ``False`` never, ``True`` required.
+        backend: ``"fast"`` (the fast backend's fused update) or ``"core"`` (the TorchRL
+            loss); ``None`` (default): the process's (:mod:`torchrl_sc.backends`: fast when
+            installed). :attr:`backend` says which runs.
         device: where the networks, their targets, the action spec and the optimiser
             states live (default CPU); initialised on the CPU, then moved.
 
@@ -213,13 +214,13 @@ class TD3Agent:
         policy_delay: int = CEMRL.policy_delay,
         layer_norm: bool = True,
         critic_hidden: Sequence[int] = TABLE2.critic_hidden,
-        fast: bool | None = None,
+        backend: str | None = None,
         device: torch.device | str | None = None,
     ) -> None:
         _check_rl(actor_lr=actor_lr, critic_lr=critic_lr, gamma=gamma, tau=tau)
         checks.check("td3.policy_noise", policy_noise)
         checks.check("td3.noise_clip", noise_clip)  # policy_delay: TD3Stepper's check
-        stepper_cls = backends.resolve("td3_stepper", fast, TD3Stepper)
+        stepper_cls = backends.resolve("td3_stepper", backend, TD3Stepper)
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.device = torch.device(device if device is not None else "cpu")
         self.actor: TensorDictModule = make_actor(obs_dim, action_dim, layer_norm=layer_norm).to(self.device)
@@ -250,6 +251,14 @@ class TD3Agent:
     def critic(self) -> BoundCritic:
         """The first critic (the one TD3's actor loss follows)."""
         return self.critics[0]
+
+    @property
+    def backend(self) -> str:
+        """``"fast"`` when its updates run the fast backend's fused path, else ``"core"``."""
+        return "fast" if self.stepper.fused else "core"
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(obs_dim={self.obs_dim}, action_dim={self.action_dim}, device={self.device}, backend={self.backend!r})"
 
     def update(self, batch: TensorDictBase) -> TensorDictBase:
         """One TD3 step on ``batch`` (critic; actor and targets every ``policy_delay``)."""

@@ -6,8 +6,8 @@ same :class:`Rule` of :data:`RULES`, so a bad value gives the same one line
 (``NAME: must be ACCEPTED, got VALUE``, a :class:`ConfigError`) whether it comes from the
 CLI or from code that composes the parts by hand, and no range is written twice. Rules
 whose range depends on another value (``cem.parents`` on the population size ...) are the
-``check_*`` functions below. This module imports nothing from the library, so every layer
-may use it.
+``check_*`` functions below. This module imports nothing from the library but
+:mod:`torchrl_sc.backends` (which imports nothing), so every layer may use it.
 """
 
 from __future__ import annotations
@@ -16,6 +16,8 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
+
+from torchrl_sc.backends import BACKENDS
 
 __all__ = [
     "CANDIDATES",
@@ -146,7 +148,7 @@ _RULES = [
     _flag("progress_bar"),
     _int("threads", 1),
     _flag("compile"),
-    Rule("fast", "true, false or None", lambda v: v is None or isinstance(v, bool)),
+    _choice("backend", BACKENDS, " or ".join(BACKENDS)),
     _flag("native_kernels"),
     Rule("env", "a gymnasium id", lambda v: isinstance(v, str) and bool(v)),
     _num("sc.x", 0, 1, closed="["),

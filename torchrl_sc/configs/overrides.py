@@ -15,6 +15,8 @@ __all__ = ["parse_overrides"]
 
 _TRUE = {"true", "1", "yes", "on"}
 _FALSE = {"false", "0", "no", "off"}
+# options of earlier versions and what replaced them (for the unknown-option error, not an alias)
+_RENAMED = {"fast": "backend=fast or backend=core"}
 
 
 def _parse_value(name: str, text: str, default: Any, annotation: str) -> Any:
@@ -67,6 +69,8 @@ def parse_overrides(args: list[str], base: TrainConfig | None = None) -> TrainCo
             g = nested_by_name[group][sub]
             nested_updates[group][g.name] = _parse_value(key, text.strip(), g.default, str(g.type))
             continue
+        if key in _RENAMED:
+            raise ConfigError(f"unknown option {key!r}; use {_RENAMED[key]} (torchrl-sc --help lists every option)")
         if key not in by_name:
             valid = list(by_name) + [f"{grp}.{n}" for grp, names in nested_by_name.items() for n in names]
             close = difflib.get_close_matches(key, valid, n=1, cutoff=0.6)

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from torchrl_sc import backends
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.options import (
     ALGOS,
@@ -48,13 +49,12 @@ __all__ = [
 ]
 
 
-def _fast_backend_installed() -> bool:
-    import importlib.util
-
+def _default_backend() -> str:
+    """The process's backend (:func:`torchrl_sc.backends.default`): fast where installed."""
     try:
-        return importlib.util.find_spec("torchrl_sc.fast") is not None
-    except ModuleNotFoundError:  # a finder that hides it (the test suite's TORCHRL_SC_FAST=0)
-        return False
+        return backends.default()
+    except ValueError as err:  # a bad TORCHRL_SC_BACKEND: the config's one line
+        raise ConfigError(str(err)) from None
 
 
 def _check_log_dir(log_dir: str) -> None:
@@ -131,9 +131,11 @@ class TrainConfig:
     compile: bool = _f(
         False, "torch.compile the DDPG update (ERL / PDERL families; first update compiles 1-2 min, cached)"
     )
-    fast: bool | None = _f(
-        None,
-        "the optional fast backend (torchrl_sc.fast: fused DDPG/TD3 updates, the surrogate's hand path, the population's batched matmuls; the same math, tested): true, false, or None (default) to use it when it is installed",
+    backend: str = field(
+        default_factory=_default_backend,
+        metadata={
+            "help": "fast (the default where torchrl_sc.fast is installed: fused DDPG/TD3 updates, the surrogate's hand path, the population's batched matmuls; the same math, tested) or core (TorchRL losses, torch.vmap; the default where it is not, or with TORCHRL_SC_BACKEND=core)"
+        },
     )
     native_kernels: bool = _f(
         False,
@@ -211,10 +213,14 @@ class TrainConfig:
             resolve_device(self.device) if device_here else check_device_name(self.device)
         except ValueError as err:
             raise ConfigError(str(err)) from None
-        need("compile", "fast", "native_kernels")
-        if (self.fast or self.native_kernels) and not _fast_backend_installed():
+        need("compile", "backend", "native_kernels")
+        if self.native_kernels and self.backend != "fast":
             raise ConfigError(
-                "fast: the optional backend torchrl_sc.fast is not installed; use fast=false (a resumed run keeps its backend)"
+                "native_kernels: the C kernels are part of the fast backend; use backend=fast or native_kernels=false"
+            )
+        if self.backend == "fast" and not backends.installed():
+            raise ConfigError(
+                "backend: must be fast or core, and fast needs torchrl_sc.fast, which is not installed here: use backend=core (a resumed run keeps its backend)"
             )
         sc = self.sc
         need("sc.x", "sc.alpha")
@@ -292,8 +298,6 @@ class TrainConfig:
             elite_fraction=preset.elite_fraction if self.elite_fraction is None else self.elite_fraction,
             trials=preset.trials if self.trials is None else self.trials,
             sync_period=preset.sync_period if self.sync_period is None else self.sync_period,
-            # recorded as decided, so a resumed run uses the same backend (or says it cannot)
-            fast=self.fast if self.fast is not None else _fast_backend_installed(),
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -315,10 +319,13 @@ class TrainConfig:
         if not isinstance(data, dict):
             raise ConfigError(f"config: must be a mapping of options, got {type(data).__name__}")
         known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
+        unknown = sorted(set(data) - known - ({"fast"} if "backend" not in data else set()))
         if unknown:
             raise ConfigError(f"config: unknown option {unknown[0]!r} (written by another version?)")
         values = dict(data)
+        if "fast" in values and "backend" not in values:  # a run folder of an earlier version
+            old = values.pop("fast")
+            values["backend"] = "core" if old is False else "fast" if old is True else backends.default()
         for group, kind in NESTED.items():
             if group in values:
                 sub = values[group]
@@ -337,5 +344,6 @@ class TrainConfig:
                 for g in fields(NESTED[f.name]):
                     lines.append(f"  {f.name + '.' + g.name + '=' + str(g.default):<26} {g.metadata['help']}")
                 continue
-            lines.append(f"  {f.name + '=' + str(f.default):<26} {f.metadata['help']}")
+            default = f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
+            lines.append(f"  {f.name + '=' + str(default):<26} {f.metadata['help']}")
         return lines

@@ -7,7 +7,8 @@ implementations in the core's extension points (:mod:`torchrl_sc.backends`), and
 :func:`disable` takes them out. Everything here computes what the core computes (tested
 equal in ``tests/test_fast_paths.py`` / ``tests/test_critic_arch.py`` /
 ``tests/test_native.py``); where a fast path does not cover a network, a loss or a batch it
-says so once with a :class:`FastPathWarning` and the core's implementation runs.
+says so once (an INFO line of the ``torchrl_sc.fast`` logger; the opt-in C kernels: a
+:class:`FastPathWarning`) and the core's implementation runs.
 
 * ``"ddpg_stepper"`` / ``"td3_stepper"``: :class:`~torchrl_sc.fast.steppers.FusedDDPGStepper`
   / :class:`~torchrl_sc.fast.steppers.FusedTD3Stepper`, subclasses of the core's steppers
@@ -23,11 +24,11 @@ Examples:
     >>> from torchrl_sc import DDPGAgent
     >>> was = torchrl_sc.fast.enabled()
     >>> torchrl_sc.fast.enable()
-    >>> DDPGAgent(3, 1).stepper.fused, DDPGAgent(3, 1, fast=False).stepper.fused
-    (True, False)
+    >>> DDPGAgent(3, 1).backend, DDPGAgent(3, 1, backend="core").backend
+    ('fast', 'core')
     >>> torchrl_sc.fast.disable()
-    >>> DDPGAgent(3, 1).stepper.fused
-    False
+    >>> DDPGAgent(3, 1).backend
+    'core'
     >>> if was: torchrl_sc.fast.enable()
 """
 
@@ -40,29 +41,33 @@ from torchrl_sc.fast.population import BatchedMatmulPopulation
 from torchrl_sc.fast.steppers import FusedDDPGStepper, FusedTD3Stepper
 from torchrl_sc.fast.surrogate import kernel_fitness
 
-__all__ = ["FastPathWarning", "disable", "enable", "enabled", "kernels_enabled"]
+__all__ = ["IMPLEMENTATIONS", "FastPathWarning", "disable", "enable", "enabled", "kernels_enabled"]
 
-_POPULATION = BatchedMatmulPopulation()
+#: what this backend puts in each slot of :mod:`torchrl_sc.backends`
+IMPLEMENTATIONS = {
+    "ddpg_stepper": FusedDDPGStepper,
+    "td3_stepper": FusedTD3Stepper,
+    "critic_fitness": kernel_fitness,
+    "population": BatchedMatmulPopulation(),
+}
 
 
 def enable(*, kernels: bool = False) -> None:
     """Register the fast implementations in the core's extension points (for everything
-    built or run from now on).
+    built or run from now on); :func:`torchrl_sc.backends.select` ``("fast")`` calls it.
 
     Keyword Args:
         kernels: also use the C kernels (:mod:`torchrl_sc.fast.native`); off by default.
     """
-    backends.register("ddpg_stepper", FusedDDPGStepper)
-    backends.register("td3_stepper", FusedTD3Stepper)
-    backends.register("critic_fitness", kernel_fitness)
-    backends.register("population", _POPULATION)
+    for slot, implementation in IMPLEMENTATIONS.items():
+        backends.register(slot, implementation)
     native.set_enabled(kernels)
 
 
 def disable() -> None:
     """Take the fast implementations out again (the C kernels too); agents and surrogates
     built earlier keep what they were built with."""
-    for slot in ("ddpg_stepper", "td3_stepper", "critic_fitness", "population"):
+    for slot in IMPLEMENTATIONS:
         backends.unregister(slot)
     native.set_enabled(False)
 

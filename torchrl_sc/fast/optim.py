@@ -14,7 +14,7 @@ import torch
 import torch.optim.optimizer as _optim_module
 from torchrl.objectives import SoftUpdate
 
-from torchrl_sc.fast._warn import warn_once
+from torchrl_sc.fast._warn import info_once
 from torchrl_sc.optim import make_adam
 
 __all__ = ["ForeachSoftUpdate", "LeanAdam", "clip_grad_norm_", "lean_adam", "optimizer_step"]
@@ -62,7 +62,7 @@ class LeanAdam(torch.optim.Adam):
             params = [p for p in group["params"]]
             states = [self.state.get(p) for p in params]
             if any(p.device.type != "cpu" for p in params):
-                warn_once("torchrl_sc.fast: LeanAdam's cached step is CPU only; the fused torch Adam step runs")
+                info_once("torchrl_sc.fast: LeanAdam's cached step is CPU only; the fused torch Adam step runs")
                 return None
             if any(
                 not st or "exp_avg" not in st or p.dtype != torch.float32 or p.device.type != "cpu"

@@ -5,7 +5,7 @@ over the stacked weights instead of :func:`torch.vmap` over a module call, whose
 dominates for the small actors and batches of population evaluation
 (``docs/performance.md``); with the native kernels on, a no-gradient forward is one call of
 :func:`torchrl_sc.fast.native.stacked_mlp`. Other architectures keep the core's vmap, with
-a one-time :class:`~torchrl_sc.fast.FastPathWarning`. Tested equal to the vmapped forward
+a one-time INFO line. Tested equal to the vmapped forward
 (``tests/test_fast_paths.py``).
 """
 
@@ -19,7 +19,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 import torchrl_sc.fast.native as native
-from torchrl_sc.fast._warn import warn_once
+from torchrl_sc.fast._warn import info_once
 
 __all__ = ["BatchedMatmulPopulation"]
 
@@ -45,12 +45,15 @@ class BatchedMatmulPopulation:
         if template not in self._plans:
             plan = self._plans[template] = _mlp_plan(template)
             if plan is None:
-                warn_once(
+                info_once(
                     f"torchrl_sc.fast: the population's actor ({type(template).__name__}) is not an nn.Sequential of "
                     "Linear / LayerNorm / Tanh-ReLU-ELU layers; its forward runs through torch.vmap",
-                    stacklevel=4,
                 )
         return self._plans[template]
+
+    def covers(self, template: nn.Module) -> bool:
+        """Whether :meth:`forward` runs ``template`` (else the core's vmap does)."""
+        return self.plan(template) is not None
 
     def forward(
         self, template: nn.Module, params: TensorDictBase, obs: torch.Tensor, *, per_individual: bool

@@ -22,7 +22,7 @@ from torchrl.objectives import SoftUpdate
 
 from torchrl_sc.agents.ddpg import DDPGOptimizationStepper
 from torchrl_sc.agents.td3 import TD3Stepper
-from torchrl_sc.fast._warn import warn_once
+from torchrl_sc.fast._warn import info_once
 from torchrl_sc.fast.fused import FusedActorCritic
 from torchrl_sc.fast.optim import ForeachSoftUpdate, clip_grad_norm_, lean_adam, optimizer_step
 
@@ -39,7 +39,7 @@ class _FusedMixin:
     def _init_fused(self, loss, critic_network: nn.Module, *, why_not: str = "") -> None:
         self._fused, reason = (None, why_not) if why_not else FusedActorCritic.from_loss(loss, critic_network)
         if self._fused is None:
-            warn_once(
+            info_once(
                 f"torchrl_sc.fast: the fused {self._name} update does not apply ({reason}); "
                 f"the TorchRL {self._name} loss runs instead"
             )
@@ -47,7 +47,7 @@ class _FusedMixin:
     def _parts(self, batch: TensorDictBase) -> tuple[torch.Tensor, ...] | None:
         parts = self._fused.unpack(batch) if self._fused is not None else None
         if parts is None and self._fused is not None:
-            warn_once(
+            info_once(
                 f"torchrl_sc.fast: the fused {self._name} update does not apply to this batch (not a flat [B] "
                 "batch, or the value estimator is no longer TD(0)); the TorchRL loss runs for it"
             )
@@ -89,7 +89,7 @@ class FusedDDPGStepper(_FusedMixin, DDPGOptimizationStepper):
     Examples:
         >>> import torchrl_sc.fast
         >>> from torchrl_sc import DDPGAgent
-        >>> DDPGAgent(3, 1, fast=True).stepper.fused if torchrl_sc.fast.enabled() else True
+        >>> DDPGAgent(3, 1, backend="fast").stepper.fused
         True
     """
 
@@ -165,7 +165,7 @@ class FusedTD3Stepper(_FusedMixin, TD3Stepper):
     Examples:
         >>> import torchrl_sc.fast
         >>> from torchrl_sc import TD3Agent
-        >>> TD3Agent(3, 1, fast=True).stepper.fused if torchrl_sc.fast.enabled() else True
+        >>> TD3Agent(3, 1, backend="fast").stepper.fused
         True
     """
 

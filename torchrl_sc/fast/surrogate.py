@@ -10,7 +10,7 @@ the first layer is folded into its activation pass, the last hidden layer (with 
 LayerNorm) and the one-output layer are one pass, and the actors run through the
 population's batched policy; the element-wise passes are native kernels when those are
 turned on (:mod:`torchrl_sc.fast.native`). Other critics, or renamed keys the kernels do
-not follow, keep the core's module path with a one-time warning. Tested equal to the core's
+not follow, keep the core's module path with a one-time INFO line. Tested equal to the core's
 fitness and ranking (``tests/test_fast_paths.py``, ``tests/test_critic_arch.py``).
 """
 
@@ -20,7 +20,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from torchrl_sc.fast._warn import warn_once
+from torchrl_sc.fast._warn import info_once
 from torchrl_sc.fast.functional import _ACT_NAMES
 from torchrl_sc.fast.kernel import MLPKernel
 from torchrl_sc.fast.native import bias_elu_, bias_elu_linear, first_layer
@@ -51,17 +51,15 @@ def kernel_fitness(fitness, population, states: torch.Tensor) -> torch.Tensor | 
     ``None`` (after a one-time warning) when a critic is not covered."""
     kernels = critic_kernels(fitness)
     if kernels is None:
-        warn_once(
+        info_once(
             "torchrl_sc.fast: the surrogate's kernel path does not cover this critic (not a Linear / LayerNorm / "
             "ELU-ReLU-Tanh MLP or TwoStreamCritic on (observation, action), or renamed keys); CriticFitness runs "
             "its module path",
-            stacklevel=4,
         )
         return None
     if states.device.type != "cpu":
-        warn_once(
+        info_once(
             "torchrl_sc.fast: the surrogate's kernel path runs on CPU only; CriticFitness runs its module path",
-            stacklevel=4,
         )
         return None
     n = len(population)
@@ -187,6 +185,15 @@ def shared_prefix_forward(
                 return bias_elu_linear(out, b, w_last, b_last, layer_norm=norm).view(m, rows, 1)
             h = _norm_act_(out, b, norm, layer.act, buffer("elu", tuple(out.shape), out.dtype))
     return h.view(m, rows, -1).float()
+
+
+def _covers(fitness) -> bool:
+    """Whether :func:`kernel_fitness` runs ``fitness``'s critics (CPU ones it covers)."""
+    kernels = critic_kernels(fitness)
+    return kernels is not None and all(w is None or w.device.type == "cpu" for _, ws in kernels for w in ws)
+
+
+kernel_fitness.covers = _covers  # type: ignore[attr-defined]
 
 
 def _activate_(act: type | None, h: torch.Tensor) -> None:

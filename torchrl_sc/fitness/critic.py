@@ -93,8 +93,9 @@ class CriticFitness(PopulationModule):
             pessimistic target, the default) or ``"mean"``.
         dtype: compute dtype of the critic (``torch.bfloat16``: the critic calls run under
             ``torch.autocast``); ``None`` keeps the critic's.
-        fast: the evaluator registered by a fast backend (:mod:`torchrl_sc.backends`):
-            ``None`` (default) if one is registered, ``False`` never, ``True`` required.
+        backend: ``"fast"`` (the fast backend's kernel path, for the critics it covers) or
+            ``"core"`` (the chunked module path); ``None`` (default): the process's
+            (:mod:`torchrl_sc.backends`: fast when installed). :attr:`backend` says which runs.
 
     Examples:
         >>> from tensordict.nn import TensorDictSequential
@@ -143,7 +144,7 @@ class CriticFitness(PopulationModule):
         chunk_size: int | None = None,
         twin_reduce: Literal["min", "mean"] = "min",
         dtype: torch.dtype | None = None,
-        fast: bool | None = None,
+        backend: str | None = None,
     ) -> None:
         super().__init__(actor=actor)
         checks.check("sc.k", k)  # the config's rule of k
@@ -160,7 +161,17 @@ class CriticFitness(PopulationModule):
         self.chunk_size = chunk_size if chunk_size is not None else (512 if dtype == torch.bfloat16 else 128)
         self.twin_reduce = twin_reduce
         self.dtype = dtype
-        self._fast = backends.resolve("critic_fitness", fast, None)
+        self._fast = backends.resolve("critic_fitness", backend, None)
+
+    @property
+    def backend(self) -> str:
+        """``"fast"`` when :meth:`evaluate` runs the fast backend's kernel path for these
+        critics (on the CPU), else ``"core"``."""
+        covers = getattr(self._fast, "covers", None)
+        return "fast" if self._fast is not None and (covers is None or covers(self)) else "core"
+
+    def extra_repr(self) -> str:
+        return f"k={self.k}, chunk_size={self.chunk_size}, critics={len(self.critics)}, backend={self.backend!r}"
 
     # ------------------------------------------------------------------ keys / actor
     def _update_keys(self) -> None:

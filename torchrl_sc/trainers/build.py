@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
+from torchrl_sc import backends
 from torchrl_sc.agents.ddpg import DDPGAgent
 from torchrl_sc.agents.td3 import TD3Agent
 from torchrl_sc.checkpoint import CHECKPOINT_DIR
@@ -128,31 +129,22 @@ def config_for(config: TrainConfig | None, algo: str, overrides: dict[str, Any])
     return cfg.validate().resolved()
 
 
-def select_backend(fast: bool | None, *, kernels: bool = False) -> bool:
-    """Turn the optional fast backend (:mod:`torchrl_sc.fast`) on or off for what is built
-    from now on; ``fast=None`` uses it when it is installed. Returns whether it is on.
+def select_backend(backend: str | None = None, *, kernels: bool = False) -> str:
+    """Run ``backend`` (``"fast"`` or ``"core"``; ``None``: the process default, fast when
+    installed) for what is built from now on (:func:`torchrl_sc.backends.select`). Returns
+    the backend selected.
 
     Raises:
-        ModuleNotFoundError: ``fast=True`` and the backend is not installed.
+        ValueError: an unknown name, or ``"fast"`` where ``torchrl_sc.fast`` is not installed.
 
     Examples:
         >>> from torchrl_sc import backends
         >>> before = backends.snapshot()
-        >>> select_backend(False), backends.registered("ddpg_stepper")
-        (False, None)
+        >>> select_backend("core"), backends.registered("ddpg_stepper")
+        ('core', None)
         >>> backends.restore(before)
     """
-    try:
-        import torchrl_sc.fast as backend
-    except ModuleNotFoundError:
-        if fast:
-            raise
-        return False
-    if fast is False:
-        backend.disable()
-        return False
-    backend.enable(kernels=kernels)
-    return True
+    return backends.select(backend, kernels=kernels)
 
 
 def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Path | None = None) -> HybridTrainer:
@@ -174,7 +166,7 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
     """
     cfg = config
     spec = ALGORITHMS[cfg.algo]
-    select_backend(cfg.fast, kernels=cfg.native_kernels)
+    select_backend(cfg.backend, kernels=cfg.native_kernels)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
