@@ -1,6 +1,6 @@
 """The fast backend's opt-in C kernels (torchrl_sc.fast.native) against PyTorch, their
 fallbacks, the switch, and the surrogate / update paths that use them. Skipped when the
-backend is absent (``TORCHRL_SC_FAST=0``)."""
+backend is deleted (CI's core step)."""
 
 import os
 import subprocess

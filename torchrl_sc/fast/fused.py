@@ -8,7 +8,7 @@ runs: the authors' two-stream critic with its LayerNorm (the default) and the te
 (:func:`~torchrl_sc.agents.ddpg.make_critic`). It reads and writes the loss's parameter
 TensorDicts (the same ``nn.Parameter`` objects the optimisers, target updaters, population
 sync and surrogate use), so the fused steppers (:mod:`torchrl_sc.fast.steppers`) are
-drop-in subclasses of the core's: ``fast=False`` runs the TorchRL loss instead, and the
+drop-in subclasses of the core's: ``backend="core"`` runs the TorchRL loss instead, and the
 tests check that both give the same parameters after the same updates.
 
 The critic runs through :class:`~torchrl_sc.fast.kernel.MLPKernel` (hand-written backward,
