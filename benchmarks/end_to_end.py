@@ -36,10 +36,11 @@ import torch
 from _common import add_device_argument, synchronize, use_device, write_result
 
 from torchrl_sc import TrainConfig, make_trainer
+from torchrl_sc.trainers.reporting import run_timings
 
 
 def per_frame_env_seconds(trainer, trials: int, repeats: int = 3) -> float:
-    collector = trainer.collector.evaluator
+    collector = trainer.collector.collector
     pop = trainer.population
     rates = []
     for _ in range(repeats):
@@ -72,8 +73,7 @@ def run(algo: str, frames: int, seed: int, device: str = "cpu") -> dict:
     trainer.train()
     synchronize()
     wall = time.perf_counter() - t0
-    st = trainer.state
-    timings = dict(st.timings)
+    timings = run_timings(trainer)
     # --- the parts, alone
     env_s = per_frame_env_seconds(trainer, cfg.trials or 1)
     upd_s = per_update_seconds(trainer)
@@ -102,7 +102,7 @@ def run(algo: str, frames: int, seed: int, device: str = "cpu") -> dict:
     pop_copy = trainer.population.clone()
     trainer.evolution.algorithm.step(pop_copy, torch.randn(len(pop_copy)))
     synchronize()
-    parts["evolution"] = (time.perf_counter() - t) * st.generation
+    parts["evolution"] = (time.perf_counter() - t) * trainer.generation
     total_parts = sum(parts.values())
     return {
         "algo": algo,
@@ -110,7 +110,7 @@ def run(algo: str, frames: int, seed: int, device: str = "cpu") -> dict:
         "frames": trainer.collected_frames,
         "test_frames": trainer.test_frames,
         "updates": trainer.updates_done,
-        "generations": st.generation,
+        "generations": trainer.generation,
         "frames_per_s": trainer.collected_frames / wall,
         "trainer_time_split_s": timings,
         "trainer_time_share": {k: v / wall for k, v in timings.items()},

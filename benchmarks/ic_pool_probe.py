@@ -57,7 +57,6 @@ def probe(run_dir: Path, trials: int | None, seed: int) -> dict:
     from torchrl_sc.control.base import agent_critic_fitness
     from torchrl_sc.control.individual import IndividualControl
     from torchrl_sc.fitness.rank import spearman
-    from torchrl_sc.registry import population_evaluation
     from torchrl_sc.trainers.build import make_control, make_trainer
 
     cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text())).validate().resolved()
@@ -71,7 +70,7 @@ def probe(run_dir: Path, trials: int | None, seed: int) -> dict:
     checkpoint = latest_checkpoint(run_dir)
     trainer = make_trainer(cfg, run_dir=None)
     trainer.load_from_file(checkpoint)
-    evaluation = population_evaluation(trainer)
+    ranking = trainer.ranking
     if own:
         control = trainer.control
     else:  # the IC this run's config would have built, on its critic and replay buffer (SERL-G: its surrogate)
@@ -79,22 +78,22 @@ def probe(run_dir: Path, trials: int | None, seed: int) -> dict:
         control.critic_fitness = getattr(trainer.control, "critic_fitness", None) or agent_critic_fitness(
             trainer.agent, trainer.replay_buffer, control.k
         )
-        control.set_actor(evaluation.population)
+        control.set_actor(ranking.population)
         control.rl_actor = trainer.agent.actor
     assert isinstance(control, IndividualControl), type(control)
-    champion = evaluation.state.champion
+    champion = ranking.record.champion
     if champion is None:
         raise SystemExit(f"error: run_dir: {run_dir}'s checkpoint has no real evaluation yet (no champion to protect)")
-    population = evaluation.population
+    population = ranking.population
     n = len(population)
-    # as IndividualControl.rank_generation: perturb the RL actor, or the champion ("best")
+    # as IndividualControl.forward: perturb the RL actor, or the champion ("best")
     candidates = control.make_candidates(population, control.rl_actor if control.candidates == "rl" else champion)
     pool = population.cat(candidates)
     trials = trials or cfg.trials
     t0 = time.perf_counter()
     q = control.surrogate(pool)
-    real = evaluation.evaluator.evaluate(pool, trials, store=False).fitness.to(q.device)
-    rl_real = float(evaluation.evaluator.rollout(trainer.agent.actor, trials, store=False).fitness[0])
+    real = ranking.collector.evaluate(pool, trials, store=False).fitness.to(q.device)
+    rl_real = float(ranking.collector.rollout(trainer.agent.actor, trials, store=False).fitness[0])
     seconds = time.perf_counter() - t0
     keep = n - 1 if control.elite_protection else n  # and the recorded elite joins them: Alg. 3, lines 5-7
     kept = torch.zeros(len(pool), dtype=torch.bool)

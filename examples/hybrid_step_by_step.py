@@ -16,16 +16,18 @@ from torchrl.trainers import ReplayBufferTrainer
 
 from torchrl_sc import (
     DDPGAgent,
+    EpisodeFitness,
     ERLGeneticAlgorithm,
     EvolutionHook,
-    GenerationCollector,
+    ExplorationHook,
+    GenerationClock,
     GenerationLogHook,
-    GenerationState,
     HybridTrainer,
     IndividualControl,
     OUNoise,
     Population,
     PopulationCollector,
+    RankHook,
     RLSyncHook,
     TestEpisodesHook,
     env_preset,
@@ -45,22 +47,13 @@ population = Population.from_factory(lambda: make_actor(obs_dim, act_dim), N)
 agent = DDPGAgent(obs_dim, act_dim)
 buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(1_000_000), batch_size=128)
 
-# 3. the data source: one iteration = population evaluation + one noisy RL episode
-state = GenerationState()
-collector = GenerationCollector(
-    state,
-    PopulationCollector(ENV, seed=SEED),
-    population=population,
-    trials=preset.trials,
-    rl_actor=agent.actor,
-    noise=OUNoise(act_dim),
-)
+# 3. the episodes of a generation run on one batched env; TorchRL's collector is a clock
+episodes = PopulationCollector(ENV, seed=SEED)
 
 # 4. TorchRL's Trainer (updates per generation = frames of the generation)
 trainer = HybridTrainer(
-    collector=collector,
+    collector=GenerationClock(episodes),
     total_frames=FRAMES,
-    state=state,
     loss_module=agent.loss,
     optimization_stepper=agent.stepper,
     replay_buffer=buffer,
@@ -69,23 +62,28 @@ trainer = HybridTrainer(
     learning_starts=5 * 128,
 )
 
-# 5. hooks: buffer, GA, target nets, RL -> population sync, tests, logging
+# 5. hooks, in the order they run: the ranking (TensorDictSequential(control?, EpisodeFitness)
+#    over the population TensorDict), the RL actor's noisy episode, the buffer, the GA on the
+#    ranked population, target nets, RL -> population sync, tests, logging
+RankHook(population, EpisodeFitness(episodes, population, trials=preset.trials)).register(trainer)
+ExplorationHook(episodes, agent.actor, noise=OUNoise(act_dim)).register(trainer)
 rb = ReplayBufferTrainer(buffer, batch_size=128)
 trainer.register_op("batch_process", rb.extend)
 trainer.register_op("process_optim_batch", rb.sample)
 trainer.register_op("post_optim", agent.target_updater.step)
-EvolutionHook(state, population, ERLGeneticAlgorithm(preset.elite_fraction)).register(trainer)
-RLSyncHook(state, population, agent.actor, preset.sync_period).register(trainer)
-tests = TestEpisodesHook(state, PopulationCollector(ENV, seed=SEED + 1), rl_actor=agent.actor)
+EvolutionHook(population, ERLGeneticAlgorithm(preset.elite_fraction)).register(trainer)
+RLSyncHook(population, agent.actor, preset.sync_period).register(trainer)
+tests = TestEpisodesHook(PopulationCollector(ENV, seed=SEED + 1), rl_actor=agent.actor)
 tests.register(trainer)
-GenerationLogHook(state, test_hook=tests).register(trainer)
+GenerationLogHook(test_hook=tests).register(trainer)
 
-# 6. SC: one call turns ERL into SERL-I (Alg. 3); GenerationControl(x=0.6) gives SERL-G
+# 6. SC: one call puts IC into the ranking and turns ERL into SERL-I (Alg. 3);
+#    GenerationControl(x=0.6) gives SERL-G
 if "--erl" not in sys.argv:
     IndividualControl(alpha=1.0, sigma=0.01, k=50_000).register(trainer)
 
 trainer.train()
 print(
-    f"generations {state.generation}, frames {trainer.collected_frames}, "
+    f"generations {trainer.generation}, frames {trainer.collected_frames}, "
     f"final score {tests.final_score:.1f} (mean of the last champion tests)"
 )

@@ -2,10 +2,11 @@
 
 Everything RL here is TorchRL's: the env, the Collector running the (noisy) RL actor,
 DDPGLoss, the replay buffer and ReplayBufferTrainer, SoftUpdate and the optimisation
-stepper. torchrl_sc adds the population: EvolutionHook ranks it each generation (real
-episodes on its own batched env) and evolves it, RLSyncHook copies the RL actor into it,
-and a control (GenerationControl: SERL-G, IndividualControl: SERL-I) lets the critic rank
-it instead. Run with
+stepper. torchrl_sc adds the population: RankHook ranks it each generation with
+TensorDictSequential(control?, EpisodeFitness) (real episodes on its own batched env),
+EvolutionHook evolves the ranked population, RLSyncHook copies the RL actor into it, and a
+control (GenerationControl: SERL-G, IndividualControl: SERL-I) joins the ranking so the
+critic ranks or preselects it. The library's own trainers are these same hooks. Run with
 
     python examples/sc_in_a_torchrl_trainer.py            # SERL-G, 5k frames on Hopper-v5
     python examples/sc_in_a_torchrl_trainer.py --erl      # the same trainer without SC
@@ -25,13 +26,14 @@ from torchrl.trainers import DefaultOptimizationStepper, ReplayBufferTrainer, Tr
 
 from torchrl_sc import (
     CriticFitness,
+    EpisodeFitness,
     ERLGeneticAlgorithm,
     EvolutionHook,
     GenerationControl,
-    GenerationState,
     IndividualControl,
     Population,
     PopulationCollector,
+    RankHook,
     RLSyncHook,
     make_actor,
     make_critic,
@@ -62,17 +64,19 @@ trainer = Trainer(
 )
 trainer.register_op("post_optim", SoftUpdate(loss, tau=0.005).step)
 
-# --- the hybrid: three hooks
-state = GenerationState()
+# --- the hybrid: four hooks
 population = Population.from_factory(lambda: make_actor(11, 3), N)
-# 1. rank the population (before the buffer's extend, so its episodes are stored) and evolve it
-EvolutionHook(state, population, ERLGeneticAlgorithm(0.3), evaluator=PopulationCollector(ENV, seed=0)).register(trainer)
+# 1. rank the population each generation: TensorDictSequential(control?, EpisodeFitness) over
+#    its TensorDict; before the buffer's extend, so its episodes are stored
+ranking = RankHook(population, EpisodeFitness(PopulationCollector(ENV, seed=0), population))
+ranking.register(trainer)
 rb = ReplayBufferTrainer(buffer, batch_size=128)
 trainer.register_op("batch_process", rb.extend)
 trainer.register_op("process_optim_batch", rb.sample)
-# 2. the RL actor into the population after real evaluations
-RLSyncHook(state, population, actor, period=1).register(trainer)
-# 3. SC: the critic ranks the population (GC) or preselects it (IC)
+# 2. evolve the ranked population, 3. the RL actor into it after real evaluations
+EvolutionHook(population, ERLGeneticAlgorithm(0.3)).register(trainer)
+RLSyncHook(population, actor, period=1).register(trainer)
+# 4. SC: the critic ranks the population (GC) or preselects it (IC)
 surrogate = CriticFitness(critic, buffer, k=50_000)
 control = None
 if "--erl" not in sys.argv:
@@ -85,9 +89,7 @@ if "--erl" not in sys.argv:
     control.register(trainer)
 
 trainer.train()
-summary = (
-    f"generations {state.generation}, frames {trainer.collected_frames}, best real fitness {state.champion_fitness:.1f}"
-)
+summary = f"generations {ranking.generation}, frames {trainer.collected_frames}, best real fitness {ranking.record.fitness:.1f}"
 if control is not None:
     summary += f", surrogate generations {control.surrogate_generations}, last Spearman {control.last_spearman:.2f}"
 print(summary)

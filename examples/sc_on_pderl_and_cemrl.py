@@ -44,7 +44,7 @@ def main(argv: list[str]) -> None:
         control.register(trainer)
         trainer.train()
         print(
-            f"S{name}-{'G' if generation else 'I'}: {trainer.state.generation} generations, "
+            f"S{name}-{'G' if generation else 'I'}: {trainer.generation} generations, "
             f"{trainer.collected_frames} frames, surrogate generations {control.surrogate_generations}, "
             f"preselections {getattr(control, 'preselections', 0)}, last Spearman {control.last_spearman:.2f}, "
             f"final score {trainer.test_hook.final_score:.1f}"

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from tests._helpers import TINY_RUN
-from torchrl_sc.trainers.build import ALGORITHMS
+from torchrl_sc.configs.algorithms import ALGORITHMS
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures" / "numbers"
 ALGOS = tuple(ALGORITHMS)  # the library's one catalogue of the 13 algorithms

@@ -25,7 +25,7 @@ def test_tracked_spearman_pairs_each_individual_with_itself(control):
     trainer.control.min_real_buffer = 150
     fitness_module = trainer.control.critic_fitness
     fitness_module.evaluate = lambda population, states=None: _score(population)
-    evaluator = trainer.collector.evaluator
+    evaluator = trainer.ranking.collector
     real_evaluate = evaluator.evaluate
 
     def evaluate(population, trials, *args, **kwargs):
@@ -34,7 +34,7 @@ def test_tracked_spearman_pairs_each_individual_with_itself(control):
 
     evaluator.evaluate = evaluate
     tracked = []
-    trainer.register_op("post_steps_log", lambda *a, **k: tracked.append(trainer.state.metrics.get("sc/spearman")))
+    trainer.register_op("post_steps_log", lambda *a, **k: tracked.append(trainer.ranking.metrics.get("sc/spearman")))
     trainer.train()
     values = [v for v in tracked if v is not None]
     assert len(values) >= 2, tracked

@@ -197,7 +197,7 @@ def test_sc_controls_attach_to_cemrl_unchanged(control):
     if control == "generation":
         assert ctrl.surrogate_generations >= 1
         # surrogate generations collect no frames and train nothing
-        assert trainer.updates_done <= round(0.25 * trainer.collected_frames) + trainer.state.generation
+        assert trainer.updates_done <= round(0.25 * trainer.collected_frames) + trainer.generation
     else:
         assert ctrl.preselections >= 1
     # the surrogate of the TD3 trainer reads both critics (min)

@@ -34,7 +34,6 @@ from torchrl_sc.trainers.cemrl import CEMRLActorHook, CEMRLCriticStepper
 from torchrl_sc.trainers.hooks import EvolutionHook, RLSyncHook
 from torchrl_sc.trainers.hybrid import HybridTrainer, PrefetchReplayBufferTrainer
 from torchrl_sc.trainers.reporting import TestEpisodesHook
-from torchrl_sc.trainers.state import GenerationState, PopulationEvaluation
 
 OBS, ACT = 3, 1
 
@@ -53,7 +52,7 @@ CONSTRUCTORS = {
         1,
         [
             lambda v: SepCEM(torch.zeros(3), population_size=v),
-            lambda v: EvolutionHook(GenerationState(), _pop(v), ERLGeneticAlgorithm(0.3)),
+            lambda v: EvolutionHook(_pop(v), ERLGeneticAlgorithm(0.3)),
             lambda v: ERLGeneticAlgorithm(0.3).step(_pop(v), torch.zeros(v)),
         ],
     ),
@@ -71,28 +70,26 @@ CONSTRUCTORS = {
     "trials": (
         0,
         [
-            lambda v: PopulationEvaluation(GenerationState(), None, _pop(2), trials=v),
             lambda v: EpisodeFitness(None, _pop(2), trials=v),
-            lambda v: EvolutionHook(GenerationState(), _pop(2), ERLGeneticAlgorithm(0.3), evaluator=object(), trials=v),
         ],
     ),
-    "sync_period": (0, [lambda v: RLSyncHook(GenerationState(), _pop(2), make_actor(OBS, ACT), v)]),
-    "test_episodes": (0, [lambda v: TestEpisodesHook(GenerationState(), None, episodes=v)]),
-    "eval_every": (0, [lambda v: TestEpisodesHook(GenerationState(), None, every=v)]),
+    "sync_period": (0, [lambda v: RLSyncHook(_pop(2), make_actor(OBS, ACT), v)]),
+    "test_episodes": (0, [lambda v: TestEpisodesHook(None, episodes=v)]),
+    "eval_every": (0, [lambda v: TestEpisodesHook(None, every=v)]),
     "critic": ("wide", [lambda v: DDPGAgent(OBS, ACT, critic=v)]),
-    "frames": (0, [lambda v: HybridTrainer(collector=None, total_frames=v, state=GenerationState())]),
+    "frames": (0, [lambda v: HybridTrainer(collector=None, total_frames=v)]),
     "updates_per_frame": (
         -1.0,
-        [lambda v: HybridTrainer(collector=None, total_frames=10, state=GenerationState(), updates_per_frame=v)],
+        [lambda v: HybridTrainer(collector=None, total_frames=10, updates_per_frame=v)],
     ),
     "learning_starts": (
         -1,
-        [lambda v: HybridTrainer(collector=None, total_frames=10, state=GenerationState(), learning_starts=v)],
+        [lambda v: HybridTrainer(collector=None, total_frames=10, learning_starts=v)],
     ),
     "batch_size": (
         0,
         [
-            lambda v: CEMRLActorHook(GenerationState(), _pop(4), None, None, 2, batch_size=v),
+            lambda v: CEMRLActorHook(_pop(4), None, None, 2, batch_size=v),
             lambda v: PrefetchReplayBufferTrainer(None, v),
         ],
     ),
@@ -138,7 +135,7 @@ RELATIONAL = {
         [
             lambda v: SepCEM(torch.zeros(3), population_size=10, gradient_slots=v),
             lambda v: CEMRLCriticStepper(None, _pop(10), v),
-            lambda v: CEMRLActorHook(GenerationState(), _pop(10), None, None, v),
+            lambda v: CEMRLActorHook(_pop(10), None, None, v),
         ],
     ),
     "sc.alpha": (0.05, [lambda v: IndividualControl(v).num_candidates(10)]),

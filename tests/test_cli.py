@@ -7,8 +7,9 @@ from dataclasses import fields
 import pytest
 
 from torchrl_sc.cli import DEMO_JOB, job_overrides, main
+from torchrl_sc.configs.algorithms import ALGORITHMS
 from torchrl_sc.configs.overrides import parse_overrides
-from torchrl_sc.configs.train import ALGOS, NESTED, ConfigError, TrainConfig
+from torchrl_sc.configs.train import NESTED, ConfigError, TrainConfig
 
 
 def test_help_documents_every_option(capsys):
@@ -20,8 +21,8 @@ def test_help_documents_every_option(capsys):
     for group, kind in NESTED.items():
         for f in fields(kind):
             assert f"{group}.{f.name}=" in out
-    assert len(ALGOS) == 13
-    for algo in ALGOS:
+    assert len(ALGORITHMS) == 13
+    for algo in ALGORITHMS:
         assert f"  {algo} " in out
 
 

@@ -116,7 +116,7 @@ def _assert_trainer_on(trainer, device: torch.device) -> None:
         assert _same(control.generator.device, device)
         _assert_on("evaluation memory", [control.critic_fitness.evaluation_memory()], device)
         assert control.critic_fitness.evaluate(trainer.population).device.type == "cpu"  # host-side ranking
-    assert _same(trainer.collector.evaluator.device, device)
+    assert _same(trainer.collector.collector.device, device)
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -180,14 +180,14 @@ def test_export_models_writes_the_champion_and_the_rl_actor(tmp_path):
     written = export_models(trainer, tmp_path)
     assert sorted(written) == ["champion", "rl"]
     champion = torch.load(written["champion"], weights_only=True)
-    for key, value in trainer.state.champion.params[0].flatten_keys(".").items():
+    for key, value in trainer.ranking.record.champion.params[0].flatten_keys(".").items():
         assert torch.equal(champion[key], value), key
     rl = load_actor(written["rl"])
     for key, value in trainer.agent.actor.state_dict().items():
         assert torch.equal(rl.state_dict()[key], value), key
     meta = load_spec(written["champion"])["metadata"]
     assert meta["source"] == "champion" and meta["algo"] == "erl"
-    assert meta["fitness"] == trainer.state.champion_fitness and meta["generation"] == trainer.state.generation
+    assert meta["fitness"] == trainer.ranking.record.fitness and meta["generation"] == trainer.generation
 
 
 def test_export_models_of_rl_alone_and_of_the_cem(tmp_path):

@@ -69,7 +69,7 @@ def test_gc_ranks_a_generation_for_real_when_the_critic_gives_nan():
     _nan_surrogate(gc)
     trainer.train()  # no "fitness must be finite" from the GA
     assert gc.fallbacks >= 1
-    assert gc.surrogate_generations == 0 and gc.real_generations == trainer.state.generation
+    assert gc.surrogate_generations == 0 and gc.real_generations == trainer.generation
     assert trainer._log_dict["sc/fallback"][-1] == gc.fallbacks
     assert "sc/spearman" not in trainer._log_dict  # never from NaN surrogate values
 
@@ -117,7 +117,7 @@ def test_ic_preselect_falls_back_without_touching_the_population():
 
 def _poison_critic_after(trainer, generation):
     def poison():
-        if trainer.state.generation == generation:
+        if trainer.generation == generation:
             with torch.no_grad():
                 for name, p in trainer.agent.loss.named_parameters():
                     if name.startswith(("value_network_params", "qvalue_network_params")):
@@ -138,7 +138,7 @@ def test_a_nan_rl_loss_stops_the_run_with_one_line_before_the_rl_sync(factory):
     with pytest.raises(TrainingDivergedError, match=r"^RL loss is NaN at update \d+: ") as info:
         trainer.train()
     assert "\n" not in str(info.value) and info.value.update == trainer._optim_count
-    assert trainer.state.generation == 2  # the first generation after the poisoning
+    assert trainer.generation == 2  # the first generation after the poisoning
     if trainer.population is not None:
         assert torch.isfinite(trainer.population.flat()).all()  # the NaN RL actor was never synced
 

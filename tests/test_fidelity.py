@@ -23,6 +23,7 @@ from torchrl_sc.configs.train import ConfigError, PDERLConfig, SCConfig, TrainCo
 from torchrl_sc.evolution.ga import rl_sync_slot
 from torchrl_sc.evolution.pderl import distillation_crossover
 from torchrl_sc.population import GeneticMemory
+from torchrl_sc.trainers.reporting import run_timings
 
 TINY = dict(env="Hopper-v5", pop_size=4, trials=1, batch_size=32, learning_starts=0, test_episodes=1)
 
@@ -85,15 +86,15 @@ def test_accuracy_tracking_is_timed_apart_and_can_be_switched_off(serl_g_run):
     control = trainer.control
     # the control's own surrogate work: one call per surrogate generation
     assert control.surrogate_calls == control.surrogate_generations
-    assert control.accuracy_time > 0 and trainer.state.timings["accuracy"] == pytest.approx(control.accuracy_time)
-    assert trainer.state.timings["surrogate"] == pytest.approx(control.eval_time)
+    assert control.accuracy_time > 0 and run_timings(trainer)["accuracy"] == pytest.approx(control.accuracy_time)
+    assert run_timings(trainer)["surrogate"] == pytest.approx(control.eval_time)
     assert not math.isnan(control.last_spearman)
     trainer_off = make_erl_trainer(
         control="generation", frames=2500, seed=1, progress_bar=False, **TINY, sc=SCConfig(track_accuracy=False)
     )
     trainer_off.control.x, trainer_off.control.min_real_buffer = 0.7, 200
     trainer_off.train()
-    assert trainer_off.control.accuracy_time == 0.0 and trainer_off.state.timings["accuracy"] == 0.0
+    assert trainer_off.control.accuracy_time == 0.0 and run_timings(trainer_off).get("accuracy", 0.0) == 0.0
     assert math.isnan(trainer_off.control.last_spearman)
     assert "sc/spearman" not in trainer_off._log_dict
     # same seed, same decisions: switching the tracking off changes nothing else
@@ -146,7 +147,7 @@ def test_pderl_syncs_from_the_first_generation_erl_after_learning_starts():
     for trainer in (pderl, erl):
         trainer.train()
         assert trainer.updates_done == 0
-    assert pderl.rl_sync.num_syncs == pderl.state.generation >= 1
+    assert pderl.rl_sync.num_syncs == pderl.generation >= 1
     assert erl.rl_sync.num_syncs == 0
 
 

@@ -99,7 +99,7 @@ def test_a_failed_checkpoint_write_keeps_the_previous_one(tmp_path, monkeypatch)
     assert [p.name for p in (tmp_path / "run" / "checkpoints").iterdir()] == [first.name]  # nothing half-written
     fresh = make_trainer(_cfg(tmp_path, "checkpoint_every=off").validate(), run_dir=None)
     fresh.load_from_file(tmp_path / "run")
-    assert fresh.state.generation == trainer.state.generation
+    assert fresh.generation == trainer.generation
 
 
 def test_a_truncated_checkpoint_is_a_one_line_error(tmp_path, capsys):

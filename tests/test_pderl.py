@@ -207,20 +207,22 @@ def test_sc_controls_attach_to_pderl_unchanged(control):
     mem = trainer.population.memory
     assert len(mem) == 4 and int(mem.count.min()) > 0  # every individual owns states
     # the recorded champion carries its own memory
-    assert trainer.state.champion.memory is not None and int(trainer.state.champion.memory.count[0]) > 0
+    assert (
+        trainer.ranking.record.champion.memory is not None and int(trainer.ranking.record.champion.memory.count[0]) > 0
+    )
 
 
 def test_pderl_rl_sync_brings_the_rl_actor_memory():
     trainer = make_pderl_trainer(**TINY, seed=4)
     trainer.train()
-    st = trainer.state
-    assert trainer.rl_sync.num_syncs >= 1
+    sync = trainer.rl_sync
+    assert sync.num_syncs >= 1
     rl_mem = trainer.population.memory.source_of(trainer.agent.actor)
     assert rl_mem is not None and int(rl_mem.count[0]) == min(
         trainer.config.pderl.memory, trainer.log_hook.total_rl_frames
     )
-    if st.rl_slot is not None:  # the last sync's slot holds the RL actor's states
-        assert torch.equal(trainer.population.memory.states[st.rl_slot], rl_mem.states[0])
+    if sync.synced_at == trainer.generation:  # the last generation's sync: its slot holds the RL actor's states
+        assert torch.equal(trainer.population.memory.states[sync.slot], rl_mem.states[0])
 
 
 def test_critic_is_a_module_usable_by_the_operators():

@@ -14,13 +14,14 @@ from torchrl.trainers import DefaultOptimizationStepper, ReplayBufferTrainer, Tr
 
 from torchrl_sc import (
     CriticFitness,
+    EpisodeFitness,
     ERLGeneticAlgorithm,
     EvolutionHook,
     GenerationControl,
-    GenerationState,
     IndividualControl,
     Population,
     PopulationCollector,
+    RankHook,
     RLSyncHook,
     make_actor,
     make_critic,
@@ -54,17 +55,17 @@ def _plain_trainer():
 
 def _hybrid(control_cls=None):
     trainer, actor, critic, buffer = _plain_trainer()
-    state, pop = GenerationState(), Population.from_factory(lambda: make_actor(11, 3), N)
-    # 1. evolution: ranks the population (real, or through a control) and evolves it;
+    pop = Population.from_factory(lambda: make_actor(11, 3), N)
+    # 1. the ranking: TensorDictSequential(control?, EpisodeFitness) over the population,
     #    registered before the replay buffer's extend so the population's transitions are stored
-    EvolutionHook(state, pop, ERLGeneticAlgorithm(0.3), evaluator=PopulationCollector("Hopper-v5", seed=0)).register(
-        trainer
-    )
+    ranking = RankHook(pop, EpisodeFitness(PopulationCollector("Hopper-v5", seed=0), pop))
+    ranking.register(trainer)
     rb = ReplayBufferTrainer(buffer, batch_size=32)
     trainer.register_op("batch_process", rb.extend)
     trainer.register_op("process_optim_batch", rb.sample)
-    # 2. the RL actor into the population after real evaluations
-    sync = RLSyncHook(state, pop, actor, period=1)
+    # 2. evolution on the ranked population, 3. the RL actor into it after real evaluations
+    EvolutionHook(pop, ERLGeneticAlgorithm(0.3)).register(trainer)
+    sync = RLSyncHook(pop, actor, period=1)
     sync.register(trainer)
     # 3. SC
     control = None
@@ -72,58 +73,63 @@ def _hybrid(control_cls=None):
         kw = {"rl_actor": actor} if control_cls is IndividualControl else {"x": 0.7}
         control = control_cls(critic_fitness=CriticFitness(critic, buffer, k=500), min_real_buffer=300, seed=0, **kw)
         control.register(trainer)
-    return trainer, state, pop, buffer, control, sync
+    return trainer, ranking, pop, buffer, control, sync
 
 
 def test_a_plain_trainer_becomes_erl():
-    trainer, state, pop, buffer, _, sync = _hybrid()
+    trainer, ranking, pop, buffer, _, sync = _hybrid()
     trainer.train()
-    assert state.generation >= 2 and state.ga is not None
+    assert ranking.generation >= 2 and trainer._modules["evolution"].result is not None
     # every frame counted once: the RL actor's (TorchRL's collector) and the population's
     assert trainer.collected_frames == len(buffer) >= FRAMES
-    assert trainer.collected_frames > 100 * state.generation  # the population's frames are in
+    assert trainer.collected_frames > 100 * ranking.generation  # the population's frames are in
+    assert ranking.record.champion is not None and ranking.record.generation >= 1
     assert sync.num_syncs >= 1 and len(pop) == N
 
 
 @pytest.mark.parametrize("control_cls", [GenerationControl, IndividualControl])
 def test_a_plain_trainer_becomes_serl(control_cls):
-    trainer, _state, pop, buffer, control, _ = _hybrid(control_cls)
+    trainer, ranking, pop, buffer, control, _ = _hybrid(control_cls)
     trainer.train()
     assert trainer.collected_frames == len(buffer)
     if control_cls is GenerationControl:
         assert control.surrogate_generations >= 1 and control.real_generations >= 1
     else:
         assert control.preselections >= 1 and control.surrogate_generations == 0
+    assert ranking.control is control and ranking.rank[0] is control and control.record is ranking.record
     assert len(pop) == N
 
 
 def test_hooks_that_cannot_work_raise_at_register():
     trainer, actor, critic, buffer = _plain_trainer()
-    state, pop = GenerationState(), Population.from_factory(lambda: make_actor(11, 3), N)
+    pop = Population.from_factory(lambda: make_actor(11, 3), N)
     ga = ERLGeneticAlgorithm(0.3)
-    with pytest.raises(TypeError, match="nothing on this trainer ranks the population"):
-        EvolutionHook(state, pop, ga).register(trainer)  # TorchRL's collector does not rank it
-    with pytest.raises(TypeError, match="register the EvolutionHook"):
-        RLSyncHook(state, pop, actor, period=1).register(trainer)
+    with pytest.raises(TypeError, match="register a RankHook"):
+        EvolutionHook(pop, ga).register(trainer)  # TorchRL's collector does not rank it
+    with pytest.raises(TypeError, match="register the RankHook and the EvolutionHook first"):
+        RLSyncHook(pop, actor, period=1).register(trainer)
     with pytest.raises(TypeError, match="nothing on this trainer ranks a population"):
         GenerationControl(critic_fitness=CriticFitness(critic, buffer)).register(trainer)
     rb = ReplayBufferTrainer(buffer, batch_size=32)
     trainer.register_op("batch_process", rb.extend)
     with pytest.raises(RuntimeError, match="before the replay buffer's extend"):
-        EvolutionHook(state, pop, ga, evaluator=PopulationCollector("Hopper-v5")).register(trainer)
+        RankHook(pop, EpisodeFitness(PopulationCollector("Hopper-v5"), pop)).register(trainer)
     trainer2, *_ = _plain_trainer()
     trainer2.replay_buffer = None
-    EvolutionHook(state, pop, ga, evaluator=PopulationCollector("Hopper-v5")).register(trainer2)
+    RankHook(pop, EpisodeFitness(PopulationCollector("Hopper-v5"), pop)).register(trainer2)
+    with pytest.raises(RuntimeError, match="already ranks a population"):
+        RankHook(pop, EpisodeFitness(PopulationCollector("Hopper-v5"), pop)).register(trainer2)
+    with pytest.raises(ValueError, match="ranks another population"):
+        EvolutionHook(Population.from_factory(lambda: make_actor(11, 3), N), ga).register(trainer2)
     with pytest.raises(TypeError, match=r"needs an RL agent .* and a replay buffer"):
         IndividualControl(rl_actor=actor).register(trainer2)
 
 
 def _with_evolution():
     trainer, actor, critic, buffer = _plain_trainer()
-    state, pop = GenerationState(), Population.from_factory(lambda: make_actor(11, 3), N)
-    EvolutionHook(state, pop, ERLGeneticAlgorithm(0.3), evaluator=PopulationCollector("Hopper-v5", seed=0)).register(
-        trainer
-    )
+    pop = Population.from_factory(lambda: make_actor(11, 3), N)
+    RankHook(pop, EpisodeFitness(PopulationCollector("Hopper-v5", seed=0), pop)).register(trainer)
+    EvolutionHook(pop, ERLGeneticAlgorithm(0.3)).register(trainer)
     return trainer, actor, critic, buffer
 
 

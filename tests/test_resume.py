@@ -47,7 +47,7 @@ def _kill_at(monkeypatch, generation: int) -> None:
     original = HybridTrainer.optim_steps
 
     def optim_steps(self, batch, **kwargs):
-        if self.state.generation == generation:
+        if self.generation == generation:
             raise Killed(f"killed in generation {generation}")
         return original(self, batch, **kwargs)
 
@@ -157,7 +157,9 @@ def _tensors(value, prefix=""):
 def test_the_trainer_state_dict_holds_only_the_filled_replay_rows(tmp_path):
     cfg = parse_overrides(["algo=erl", "env=Hopper-v5", "pop_size=3", "trials=1", "progress_bar=false"]).validate()
     trainer = make_trainer(cfg, run_dir=None)  # a 1e6-row buffer
-    trainer._modules["replay_buffer"].extend(trainer.collector.collect())
+    trainer._modules["replay_buffer"].extend(
+        trainer.ranking(next(iter(trainer.collector)))
+    )  # one generation's episodes
     n = len(trainer.replay_buffer)
     state = trainer.state_dict()  # what TorchRL's torch.save(trainer.state_dict()) saves
     rows = state["replay_buffer"]["rows"]
@@ -193,13 +195,13 @@ def test_the_trainer_state_dict_round_trip_continues_exactly(tmp_path, algo, ext
     cfg = _config(algo, tmp_path, 1500, extra).resolved()
     alone = make_trainer(cfg, run_dir=None)
     alone.train()
-    save_gen = max(2, 2 * alone.state.generation // 3)
+    save_gen = max(2, 2 * alone.generation // 3)
     saved = tmp_path / "trainer.pt"
 
     first = make_trainer(cfg, run_dir=None)
 
     def save_and_stop(batch):
-        if first.state.generation == save_gen:  # the end of a generation, as a checkpoint
+        if first.generation == save_gen:  # the end of a generation, as a checkpoint
             torch.save(first.state_dict(), saved)
             raise Killed("stopped after the save")
 
@@ -208,8 +210,8 @@ def test_the_trainer_state_dict_round_trip_continues_exactly(tmp_path, algo, ext
         first.train()
     fresh = make_trainer(cfg, run_dir=None)
     fresh.load_state_dict(torch.load(saved))
-    assert fresh.state.generation == save_gen and int(fresh.collected_frames) == int(first.collected_frames) > 0
-    assert torch.equal(fresh.state.champion.flat(), first.state.champion.flat())
+    assert fresh.generation == save_gen and int(fresh.collected_frames) == int(first.collected_frames) > 0
+    assert torch.equal(fresh.ranking.record.champion.flat(), first.ranking.record.champion.flat())
     assert fresh.test_hook.champion_tests == first.test_hook.champion_tests
     fresh.train()
     skip = set(cli.TIMING_KEYS)

@@ -25,9 +25,9 @@ from _helpers import TINY_RUN
 
 from torchrl_sc import cli
 from torchrl_sc.checkpoint import CHECKPOINT_DIR, checkpoint_tensors, latest_checkpoint
+from torchrl_sc.configs.algorithms import ALGORITHMS
 from torchrl_sc.configs.overrides import parse_overrides
 from torchrl_sc.trainers import checkpointing
-from torchrl_sc.trainers.build import ALGORITHMS
 
 TINY = [*TINY_RUN, "checkpoint_every=1gen", "seed=5"]
 FRAMES = 1500

@@ -118,9 +118,20 @@ def test_ic_keeps_the_surrogates_top_n_minus_1_plus_the_elite():
     states = torch.randn(64, obs_dim)
     pop = Population.from_factory(lambda: make_actor(obs_dim, act_dim), n)
     rl_actor = make_actor(obs_dim, act_dim)
-    cf = CriticFitness(_analytic_critic(a_star), k=64, backend="core")  # a hand-made critic: the core path
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(64))
+    rb.extend(TensorDict(observation=states, batch_size=[64]))  # 64 > min_real_buffer: the surrogate is warm
+    cf = CriticFitness(_analytic_critic(a_star), rb, k=64, backend="core")  # a hand-made critic: the core path
     cf.evaluation_memory = lambda replay_buffer=None: states  # fixed evaluation states
-    ic = IndividualControl(alpha=1.0, sigma=0.5, critic_fitness=cf, rl_actor=rl_actor, actor=pop, seed=3)
+    ic = IndividualControl(
+        alpha=1.0, sigma=0.5, critic_fitness=cf, rl_actor=rl_actor, actor=pop, min_real_buffer=10, seed=3
+    )
+    empty = TensorDictReplayBuffer(storage=LazyTensorStorage(64))
+    cold = IndividualControl(
+        critic_fitness=CriticFitness(_analytic_critic(a_star), empty, k=64), rl_actor=rl_actor, actor=pop
+    )
+    cold_out = cold(population_td(pop, fitness=torch.zeros(n), real=torch.ones(n, dtype=torch.bool)))
+    # a cold surrogate (an empty buffer) preselects nothing: the population goes to a real evaluation as it is
+    assert cold.last_preselection is None and cold_out["real"].all() and "candidate" not in cold_out.keys()
     real_fitness = torch.arange(n, dtype=torch.float32)  # individual n-1 is the elite
     td = population_td(pop, fitness=real_fitness, real=torch.ones(n, dtype=torch.bool))
 
@@ -149,7 +160,14 @@ def test_ic_keeps_the_surrogates_top_n_minus_1_plus_the_elite():
     assert torch.equal(out["candidate"], out["pool_index"] >= n)
     # without protection: the best n of the pool
     ic2 = IndividualControl(
-        alpha=1.0, sigma=0.5, critic_fitness=cf, rl_actor=rl_actor, actor=pop, elite_protection=False, seed=3
+        alpha=1.0,
+        sigma=0.5,
+        critic_fitness=cf,
+        rl_actor=rl_actor,
+        actor=pop,
+        elite_protection=False,
+        min_real_buffer=10,
+        seed=3,
     )
     ic2(population_td(pop))
     new2 = ic2.last_preselection.population
@@ -166,13 +184,14 @@ def _record(trainer):
     rows = []
 
     def after_gc(batch):
-        st = trainer.state
-        champ = st.champion.flat()[0] if st.champion is not None else None
+        record = trainer.ranking.record
+        champ = record.champion.flat()[0] if record.champion is not None else None
         present = champ is not None and any(torch.equal(champ, row) for row in trainer.population.flat())
-        rows.append(dict(real=st.real, elite_present=present, size=len(trainer.population)))
+        real = bool(trainer.ranking.td["real"].all())
+        rows.append(dict(real=real, elite_present=present, size=len(trainer.population)))
 
     def after_sync():
-        rows[-1]["synced"] = trainer.state.rl_slot is not None
+        rows[-1]["synced"] = trainer.rl_sync.synced_at == trainer.generation
 
     trainer.register_op("batch_process", after_gc)  # registered after the control's op
     trainer.register_op("post_steps", after_sync)  # after the RL sync hook

@@ -1,9 +1,10 @@
+from types import SimpleNamespace
+
 import pytest
 import torch
 
 from torchrl_sc import (
     GenerationControl,
-    GenerationState,
     IndividualControl,
     Population,
     RLSyncHook,
@@ -15,6 +16,7 @@ from torchrl_sc import (
     make_ga_trainer,
     make_pderl_trainer,
 )
+from torchrl_sc.control import population_td
 from torchrl_sc.evolution.ga import GAResult
 
 TINY = dict(
@@ -34,13 +36,14 @@ class _Recorder:
         self._frames = batch.numel()
 
     def post(self, batch):
-        st = self.trainer.state
+        t = self.trainer
+        synced = t.rl_sync is not None and t.rl_sync.synced_at == t.generation
         self.rows.append(
             dict(
                 frames=self._frames,
-                updates=self.trainer.updates_this_generation,
-                rl_slot=st.rl_slot,
-                elites=list(st.ga.elites) if st.ga else [],
+                updates=t.updates_this_generation,
+                rl_slot=t.rl_sync.slot if synced else None,
+                elites=list(t.evolution.result.elites) if t.evolution is not None and t.evolution.result else [],
                 pop_size=len(self.trainer.population) if self.trainer.population is not None else None,
                 buffer=len(self.trainer.replay_buffer) if self.trainer.replay_buffer is not None else None,
                 collected=self.trainer.collected_frames,
@@ -53,7 +56,7 @@ def test_erl_generation_invariants():
     rec = _Recorder(trainer)
     trainer.train()
     rows = rec.rows
-    assert len(rows) == trainer.state.generation >= 2
+    assert len(rows) == trainer.generation >= 2
     total = 0
     for row in rows:
         total += row["frames"]
@@ -85,28 +88,42 @@ def test_no_updates_before_learning_starts():
 def test_rl_sync_skips_elites_and_surrogate_generations():
     pop = Population.from_factory(lambda: make_actor(3, 1), 5)
     actor = make_actor(3, 1)
-    state = GenerationState(generation=1, fitness=torch.tensor([0.0, 5.0, 3.0, 1.0, 4.0]), real=True)
+    fitness = torch.tensor([0.0, 5.0, 3.0, 1.0, 4.0])
+    ranking = SimpleNamespace(
+        generation=1, td=population_td(pop, fitness=fitness, real=torch.ones(5, dtype=torch.bool))
+    )
     # slot 0 is the worst but now holds an elite copy: the last refilled slot (3) is replaced
-    state.ga = GAResult(elite_sources=[1], elites=[0], selected=[1, 4], discarded=[0, 2, 3], refilled=[2, 3])
-    hook = RLSyncHook(state, pop, actor, period=1)
+    evolution = SimpleNamespace(
+        result=GAResult(elite_sources=[1], elites=[0], selected=[1, 4], discarded=[0, 2, 3], refilled=[2, 3])
+    )
+    hook = RLSyncHook(pop, actor, period=1)
+    hook.ranking, hook.evolution = ranking, evolution  # what register() finds on a trainer
     before = pop.flat()
     hook()
-    assert state.rl_slot is None  # ERL: no sync before the first gradient update
+    assert hook.slot is None  # ERL: no sync before the first gradient update
     hook._count_update()  # what its post_optim op does after each update
     hook()
-    assert state.rl_slot == 3
+    assert (hook.slot, hook.synced_at, hook.num_syncs) == (3, 1, 1)
     after = pop.flat()
     assert torch.equal(after[0], before[0])
     assert not torch.equal(after[3], before[3])
+    # the next generation finds the copy where the ranking put it (IC: "pool_index")
+    nxt = population_td(pop, fitness=fitness, real=torch.ones(5, dtype=torch.bool))
+    assert hook.slot_in(nxt, 2) == 3 and hook.slot_in(nxt, 3) is None
+    nxt.set("pool_index", torch.tensor([4, 3, 0, 1, -1]))
+    assert hook.slot_in(nxt, 2) == 1
+    nxt.set("pool_index", torch.tensor([4, 2, 0, 1, -1]))
+    assert hook.slot_in(nxt, 2) is None  # preselection dropped it
     # after a surrogate-ranked generation nothing is synchronised
-    state.real = False
-    state.rl_slot = None
+    ranking.generation, ranking.td = 2, population_td(pop, fitness=fitness, real=torch.zeros(5, dtype=torch.bool))
     hook()
-    assert state.rl_slot is None
+    assert hook.num_syncs == 1
     # period: only every `period` generations
-    state.real, state.generation = True, 3
-    RLSyncHook(state, pop, actor, period=2, wait_for_learning=False)()
-    assert state.rl_slot is None
+    ranking.generation, ranking.td = 3, population_td(pop, fitness=fitness, real=torch.ones(5, dtype=torch.bool))
+    other = RLSyncHook(pop, actor, period=2, wait_for_learning=False)
+    other.ranking, other.evolution = ranking, evolution
+    other()
+    assert other.slot is None and other.num_syncs == 0
 
 
 def test_ddpg_and_ga_baselines_run():
@@ -129,27 +146,29 @@ def test_erl_learns_on_hopper_beyond_a_random_policy():
 
 
 def test_the_algorithm_table_covers_every_algo_and_family():
-    from torchrl_sc import ALGORITHMS, FAMILIES
-    from torchrl_sc.configs.train import ALGOS, FAMILY
+    from torchrl_sc import ALGORITHMS, FAMILIES, TrainConfig
 
-    assert sorted(ALGORITHMS) == sorted(ALGOS)
+    assert len(ALGORITHMS) == 13
     for algo, spec in ALGORITHMS.items():
-        assert spec.family in FAMILIES and FAMILY[algo] == spec.family, algo
+        assert spec.family in FAMILIES and TrainConfig(algo=algo).family == spec.family, algo
+        assert spec.description, algo
         assert (spec.control is not None) == algo.endswith(("-g", "-i")), algo
     # an S-variant is its family's factory with control=: the same table entry
     for factory, family in ((make_erl_trainer, "erl"), (make_pderl_trainer, "pderl"), (make_cemrl_trainer, "cem")):
         for control, cls in (("generation", GenerationControl), ("individual", IndividualControl)):
             trainer = factory(env="Hopper-v5", frames=100, pop_size=4, progress_bar=False, control=control)
-            assert ALGORITHMS[trainer.config.algo] == type(ALGORITHMS[trainer.config.algo])(family, control=control)
-            assert isinstance(trainer.control, cls) and trainer.collector.evaluation.control.control is trainer.control
+            spec = ALGORITHMS[trainer.config.algo]
+            assert (spec.family, spec.control, spec.population, spec.rl) == (family, control, True, True)
+            assert isinstance(trainer.control, cls) and trainer.ranking.control is trainer.control
+            assert trainer.ranking.rank[0] is trainer.control  # TensorDictSequential(control, EpisodeFitness)
     with pytest.raises(ValueError, match="control: must be None, 'generation' or 'individual'"):
         make_erl_trainer(env="Hopper-v5", frames=100, control="both")
 
 
 def test_a_trainer_declares_what_its_hooks_and_controls_need():
     trainer = make_pderl_trainer(env="Hopper-v5", frames=100, pop_size=4, progress_bar=False)
-    # every part is a declared attribute, filled by the hook's own register()
-    assert trainer.population is trainer.collector.population
+    # every hook is found in TorchRL's module table (register_module), nothing set on the trainer
+    assert trainer.population is trainer.ranking.population
     assert trainer.agent is not None and trainer.replay_buffer is not None
     assert trainer.evolution.population is trainer.population
     assert trainer.rl_sync is not None and trainer.test_hook is not None and trainer.log_hook is not None

@@ -29,10 +29,10 @@ if TYPE_CHECKING:  # what static tools read; at run time the names load on first
     from torchrl_sc.agents.td3 import TD3Agent, TD3Stepper
     from torchrl_sc.collectors.noise import GaussianNoise, OUNoise
     from torchrl_sc.collectors.population import EvaluationResult, PopulationCollector
+    from torchrl_sc.configs.algorithms import ALGORITHMS
     from torchrl_sc.configs.presets import CEMRL, ENV_PRESETS, TABLE2, env_preset
     from torchrl_sc.configs.train import ConfigError, SCConfig, TrainConfig
     from torchrl_sc.control import (
-        ControlHook,
         GenerationControl,
         IndividualControl,
         Preselection,
@@ -49,11 +49,12 @@ if TYPE_CHECKING:  # what static tools read; at run time the names load on first
     from torchrl_sc.fitness.critic import CriticFitness
     from torchrl_sc.fitness.episodes import EpisodeFitness
     from torchrl_sc.fitness.rank import spearman
+    from torchrl_sc.fitness.record import ChampionRecord
     from torchrl_sc.flops import backward_flops, forward_flops
     from torchrl_sc.memory import GeneticMemory
     from torchrl_sc.population import Population, make_actor, make_actor_net
-    from torchrl_sc.trainers.build import ALGORITHMS, FAMILIES, build_trainer, make_trainer, select_backend
-    from torchrl_sc.trainers.collector import GenerationCollector
+    from torchrl_sc.trainers.build import build_trainer, make_trainer, select_backend
+    from torchrl_sc.trainers.collector import GenerationClock
     from torchrl_sc.trainers.export import ExportHook, export_models
     from torchrl_sc.trainers.factories import (
         make_cem_trainer,
@@ -64,10 +65,11 @@ if TYPE_CHECKING:  # what static tools read; at run time the names load on first
         make_pderl_trainer,
         make_td3_trainer,
     )
+    from torchrl_sc.trainers.families import FAMILIES
     from torchrl_sc.trainers.hooks import EvolutionHook, LossCheckHook, RLSyncHook
     from torchrl_sc.trainers.hybrid import HybridTrainer, PrefetchReplayBufferTrainer
+    from torchrl_sc.trainers.ranking import ExplorationHook, RankHook
     from torchrl_sc.trainers.reporting import GenerationLogHook, TestEpisodesHook
-    from torchrl_sc.trainers.state import GenerationState, PopulationEvaluation
 
 __version__ = "0.1.0"
 
@@ -79,8 +81,8 @@ __all__ = [
     "FAMILIES",
     "TABLE2",
     "BatchedGymEnv",
+    "ChampionRecord",
     "ConfigError",
-    "ControlHook",
     "CriticArch",
     "CriticFitness",
     "DDPGAgent",
@@ -91,13 +93,13 @@ __all__ = [
     "EvalError",
     "EvaluationResult",
     "EvolutionHook",
+    "ExplorationHook",
     "ExportHook",
     "GAResult",
     "GaussianNoise",
-    "GenerationCollector",
+    "GenerationClock",
     "GenerationControl",
     "GenerationLogHook",
-    "GenerationState",
     "GeneticMemory",
     "HybridTrainer",
     "IndividualControl",
@@ -108,10 +110,10 @@ __all__ = [
     "PDERLGeneticAlgorithm",
     "Population",
     "PopulationCollector",
-    "PopulationEvaluation",
     "PrefetchReplayBufferTrainer",
     "Preselection",
     "RLSyncHook",
+    "RankHook",
     "SCConfig",
     "SepCEM",
     "SurrogateControl",
@@ -163,10 +165,10 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
     "torchrl_sc.agents.td3": ("TD3Agent", "TD3Stepper"),
     "torchrl_sc.collectors.noise": ("GaussianNoise", "OUNoise"),
     "torchrl_sc.collectors.population": ("EvaluationResult", "PopulationCollector"),
+    "torchrl_sc.configs.algorithms": ("ALGORITHMS",),
     "torchrl_sc.configs.presets": ("CEMRL", "ENV_PRESETS", "TABLE2", "env_preset"),
     "torchrl_sc.configs.train": ("ConfigError", "SCConfig", "TrainConfig"),
     "torchrl_sc.control": (
-        "ControlHook",
         "GenerationControl",
         "IndividualControl",
         "Preselection",
@@ -183,11 +185,13 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
     "torchrl_sc.fitness.critic": ("CriticFitness",),
     "torchrl_sc.fitness.episodes": ("EpisodeFitness",),
     "torchrl_sc.fitness.rank": ("spearman",),
+    "torchrl_sc.fitness.record": ("ChampionRecord",),
     "torchrl_sc.flops": ("backward_flops", "forward_flops"),
     "torchrl_sc.memory": ("GeneticMemory",),
     "torchrl_sc.population": ("Population", "make_actor", "make_actor_net"),
-    "torchrl_sc.trainers.build": ("ALGORITHMS", "FAMILIES", "build_trainer", "make_trainer", "select_backend"),
-    "torchrl_sc.trainers.collector": ("GenerationCollector",),
+    "torchrl_sc.trainers.build": ("build_trainer", "make_trainer", "select_backend"),
+    "torchrl_sc.trainers.families": ("FAMILIES",),
+    "torchrl_sc.trainers.collector": ("GenerationClock",),
     "torchrl_sc.trainers.export": ("ExportHook", "export_models"),
     "torchrl_sc.trainers.factories": (
         "make_cem_trainer",
@@ -200,8 +204,8 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
     ),
     "torchrl_sc.trainers.hooks": ("EvolutionHook", "LossCheckHook", "RLSyncHook"),
     "torchrl_sc.trainers.hybrid": ("HybridTrainer", "PrefetchReplayBufferTrainer"),
+    "torchrl_sc.trainers.ranking": ("ExplorationHook", "RankHook"),
     "torchrl_sc.trainers.reporting": ("GenerationLogHook", "TestEpisodesHook"),
-    "torchrl_sc.trainers.state": ("GenerationState", "PopulationEvaluation"),
 }
 _ORIGIN = {name: module for module, names in _EXPORTS.items() for name in names}
 

@@ -3,9 +3,9 @@
 A checkpoint is a :class:`torchrl.checkpoint.Checkpoint` directory (a JSON manifest and one
 TensorDict payload per component, no pickled code) holding everything the run needs to
 continue exactly where it stopped: every registered trainer module (population and genetic
-memories, evolution and SC state with their generators, the shared
-:class:`~torchrl_sc.trainers.state.GenerationState`, collectors' episode-seed streams and
-exploration noise, test history, log positions), the RL agent (networks, targets,
+memories, evolution and SC state with their generators, the ranking's champion record,
+collectors' episode-seed streams and exploration noise, test history, log positions), the
+RL agent (networks, targets,
 optimisers), the replay buffer's filled rows and write cursor, the trainer's counters and
 the process-global RNGs (python, numpy, torch).
 

@@ -24,9 +24,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from torchrl_sc.configs.algorithms import ALGORITHMS
 from torchrl_sc.configs.options import EVAL_OPTIONS
 from torchrl_sc.configs.overrides import parse_overrides
-from torchrl_sc.configs.train import ALGOS, ConfigError, TrainConfig, _check_log_dir
+from torchrl_sc.configs.train import ConfigError, TrainConfig, _check_log_dir
 from torchrl_sc.faults import TrainingFault, one_line
 
 __all__ = ["ResumePlan", "error_exit", "eval_command", "main", "report_entry", "resume_plan", "summarize", "train"]
@@ -63,13 +64,13 @@ def _help() -> str:
         "  eval       eval RUN_DIR [key=value ...]: test a saved actor of a run folder (its",
         "             champion.pt + champion.json ...), print mean +- std, write RUN_DIR/eval.json:",
         *[f"               {key}=  {text}" for key, text in EVAL_OPTIONS.items()],
-        "  sweep      sweep [experiment=NAME] [workers=N] [backend=local|ray] key=a,b ...: a grid of",
+        "  sweep      sweep [experiment=NAME] [workers=N] [runner=local|ray] key=a,b ...: a grid of",
         "             runs (every comma list is an axis), one folder each, resumable by running it",
         "             again; sweep status SWEEP_DIR prints its progress (torchrl-sc sweep --help).",
         "  report     report SWEEP_DIR [...]: report.md and figures of a sweep (torchrl-sc report --help).",
         "",
         "algorithms (algo=...):",
-        *[f"  {name:<9} {text}" for name, text in ALGOS.items()],
+        *[f"  {name:<9} {algo.description}" for name, algo in ALGORITHMS.items()],
         "",
         "options (key=value, defaults shown; None = from the paper's Table 3 for the env",
         "  or the algorithm family's default, see each option):",
@@ -177,10 +178,13 @@ def summarize(trainer: Any, wall_time: float) -> dict[str, Any]:
     """The summary of a :class:`~torchrl_sc.trainers.hybrid.HybridTrainer`, at the end of
     its run or in the middle of it (what it has done so far; ``wall_time``: seconds the run
     took, all sessions together)."""
-    st = trainer.state
+    from torchrl_sc.trainers.reporting import run_timings
+
+    spent = run_timings(trainer)
     hist = trainer.test_hook.history
-    timings = {k: round(v, 3) for k, v in st.timings.items()}
-    parts = sum(v for k, v in st.timings.items())
+    timings = {k: round(v, 3) for k, v in spent.items()}
+    parts = sum(spent.values())
+    evolution = trainer.evolution
     return {
         "algo": trainer.config.algo,
         "env": trainer.config.env,
@@ -189,7 +193,7 @@ def summarize(trainer: Any, wall_time: float) -> dict[str, Any]:
         "pop_frames": trainer.log_hook.total_pop_frames,
         "rl_frames": trainer.log_hook.total_rl_frames,
         "test_frames": int(trainer.test_frames),
-        "generations": st.generation,
+        "generations": trainer.generation,
         "updates": trainer.updates_done,
         # the headline: mean of the last champion tests (the authors' Tracker averages 10);
         # the maximum over tests is biased upwards and kept only for reference
@@ -200,11 +204,13 @@ def summarize(trainer: Any, wall_time: float) -> dict[str, Any]:
         "final_test_return": trainer.test_hook.champion_tests[-1] if trainer.test_hook.champion_tests else None,
         "final_rl_return": hist[-1].get("eval/rl_return") if hist else None,
         "final_mu_return": hist[-1].get("eval/mu_return") if hist else None,
-        "rl_selection": dict(st.rl_roles),
+        "rl_selection": dict(evolution.rl_roles)
+        if evolution is not None
+        else dict.fromkeys(("elite", "selected", "discarded"), 0),
         "wall_time_s": round(wall_time, 2),
         "frames_per_s": round(trainer.collected_frames / max(wall_time, 1e-9), 1),
         "time_s": timings,
-        "time_share": {k: round(v / max(wall_time, 1e-9), 3) for k, v in st.timings.items()},
+        "time_share": {k: round(v / max(wall_time, 1e-9), 3) for k, v in spent.items()},
         "untimed_s": round(wall_time - parts, 3),
     }
 

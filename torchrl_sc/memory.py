@@ -72,6 +72,12 @@ class GeneticMemory:
         out.states, out.count, out._sources = states, count, sources
         return out
 
+    def with_rows(self, states: torch.Tensor, count: torch.Tensor) -> GeneticMemory:
+        """A memory holding ``states`` ``[m, capacity, obs]`` and ``count`` ``[m]`` (not
+        copied) with this memory's registered sources: the memories of a population
+        TensorDict's ``"memory"`` entry (:func:`~torchrl_sc.control.base.population_td`)."""
+        return self._wrap(states, count, self._sources)
+
     def __len__(self) -> int:
         return self.states.shape[0]
 

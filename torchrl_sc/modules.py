@@ -10,6 +10,7 @@ actors' architecture that turns a population TensorDict's ``"params"`` into a
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import fields
 from typing import Any
 
@@ -20,7 +21,7 @@ from torch import nn
 
 from torchrl_sc.population import Population
 
-__all__ = ["KeyedModule", "PopulationModule"]
+__all__ = ["KeyedModule", "PopulationModule", "registered_module", "registered_modules"]
 
 
 class KeyedModule(TensorDictModuleBase):
@@ -87,7 +88,46 @@ class PopulationModule(KeyedModule):
         return self
 
     def population(self, tensordict: TensorDictBase) -> Population:
-        """The population held by ``tensordict``'s ``"params"``."""
+        """The population held by ``tensordict``'s ``"params"`` (and ``"memory"``, the
+        genetic memories, where the architecture's population keeps them)."""
         if self.template is None:
             raise RuntimeError(f"{type(self).__name__}: no actor architecture; pass actor= or call set_actor()")
-        return self.template.with_params(tensordict.get(self.tensor_keys.params))
+        population = self.template.with_params(tensordict.get(self.tensor_keys.params))
+        if self.template.memory is not None and "memory" in tensordict.keys():  # PDERL's genetic memories
+            memory = tensordict.get("memory")
+            population.memory = self.template.memory.with_rows(memory.get("states"), memory.get("count"))
+        return population
+
+
+def registered_modules(trainer: Any, predicate: Callable[[Any], bool]) -> list[Any]:
+    """The modules ``trainer`` registered (TorchRL's ``Trainer.register_module``) for which
+    ``predicate`` holds, in registration order: the hooks find each other this way, in the
+    one table TorchRL keeps of a trainer's modules (it has no public accessor:
+    ``Trainer._modules``).
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> trainer = SimpleNamespace(_modules={"a": 1, "b": "x", "c": 2})
+        >>> registered_modules(trainer, lambda m: isinstance(m, int))
+        [1, 2]
+    """
+    return [m for m in getattr(trainer, "_modules", {}).values() if predicate(m)]
+
+
+def registered_module(trainer: Any, predicate: Callable[[Any], bool]) -> Any | None:
+    """The one module ``trainer`` registered for which ``predicate`` holds, or ``None``
+    (:func:`registered_modules`).
+
+    Raises:
+        RuntimeError: more than one registered module matches.
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> trainer = SimpleNamespace(_modules={"a": 1, "b": "x"})
+        >>> registered_module(trainer, lambda m: isinstance(m, str))
+        'x'
+    """
+    found = registered_modules(trainer, predicate)
+    if len(found) > 1:
+        raise RuntimeError(f"this trainer has {len(found)} modules of one kind registered; expected one")
+    return found[0] if found else None

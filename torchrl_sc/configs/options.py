@@ -1,5 +1,5 @@
-"""The named option groups of a training run (SC, PDERL, sep-CEM, TD3), the algorithm table
-and the one error type of configuration checks.
+"""The named option groups of a training run (SC, PDERL, sep-CEM, TD3) and the one error
+type of configuration checks (the algorithm table is :mod:`torchrl_sc.configs.algorithms`).
 
 :class:`~torchrl_sc.configs.train.TrainConfig` holds one of each group as ``sc``, ``pderl``,
 ``cem`` and ``td3``; every default here comes from :mod:`torchrl_sc.configs.presets`.
@@ -14,9 +14,7 @@ from torchrl_sc.configs.checks import ConfigError
 from torchrl_sc.configs.presets import CEMRL, TABLE2
 
 __all__ = [
-    "ALGOS",
     "EVAL_OPTIONS",
-    "FAMILY",
     "NESTED",
     "CEMConfig",
     "ConfigError",
@@ -35,37 +33,6 @@ EVAL_OPTIONS = {
     "device": "where the actor runs, e.g. cpu or cuda (default cpu; the envs run on the CPU)",
 }
 
-ALGOS: dict[str, str] = {
-    "serl-i": "SERL-I: ERL + individual-based control, Alg. 3 (Wang et al., 2022)",
-    "serl-g": "SERL-G: ERL + generation-based control, Alg. 2 (Wang et al., 2022)",
-    "erl": "ERL: SSNE genetic algorithm + DDPG (Khadka & Tumer, NeurIPS 2018)",
-    "ddpg": "DDPG alone (Lillicrap et al., ICLR 2016), the paper's RL baseline",
-    "ga": "the ERL genetic algorithm alone, the paper's EA baseline",
-    "spderl-i": "SPDERL-I: PDERL + individual-based control (Wang et al., 2022, Section 5)",
-    "spderl-g": "SPDERL-G: PDERL + generation-based control (Wang et al., 2022, Section 5)",
-    "pderl": "PDERL: distillation crossover + proximal mutation + DDPG (Bodnar et al., AAAI 2020)",
-    "scemrl-i": "SCEM-RL-I: CEM-RL + individual-based control (Wang et al., 2022, Appendix D)",
-    "scemrl-g": "SCEM-RL-G: CEM-RL + generation-based control (Wang et al., 2022, Appendix D)",
-    "cemrl": "CEM-RL: sep-CEM + TD3, half the population takes gradient steps (Pourchot & Sigaud, ICLR 2019)",
-    "td3": "TD3 alone (Fujimoto et al., ICML 2018), CEM-RL's RL baseline",
-    "cem": "sep-CEM alone (CEM-RL's EA baseline)",
-}
-# Which hyperparameter family (Table 3 column / reference code) each algorithm uses.
-FAMILY: dict[str, str] = {
-    "serl-i": "erl",
-    "serl-g": "erl",
-    "erl": "erl",
-    "ddpg": "erl",
-    "ga": "erl",
-    "spderl-i": "pderl",
-    "spderl-g": "pderl",
-    "pderl": "pderl",
-    "scemrl-i": "cem",
-    "scemrl-g": "cem",
-    "cemrl": "cem",
-    "td3": "cem",
-    "cem": "cem",
-}
 # Family-dependent defaults of the shared RL settings (Table 2 for ERL / PDERL, CEM-RL's
 # es_grad.py for the CEM family).
 FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {

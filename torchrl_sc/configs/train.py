@@ -19,9 +19,8 @@ from typing import TYPE_CHECKING, Any
 
 from torchrl_sc import backends
 from torchrl_sc.configs import checks
+from torchrl_sc.configs.algorithms import ALGORITHMS
 from torchrl_sc.configs.options import (
-    ALGOS,
-    FAMILY,
     FAMILY_DEFAULTS,
     NESTED,
     CEMConfig,
@@ -37,8 +36,6 @@ if TYPE_CHECKING:
     import torch
 
 __all__ = [
-    "ALGOS",
-    "FAMILY",
     "NESTED",
     "CEMConfig",
     "ConfigError",
@@ -83,7 +80,7 @@ class TrainConfig:
         (5, 0.3)
     """
 
-    algo: str = _f("serl-i", "algorithm: " + ", ".join(ALGOS))
+    algo: str = _f("serl-i", "algorithm: " + ", ".join(ALGORITHMS))
     env: str = _f(
         "Hopper-v5", "gymnasium id with a continuous action space (presets: " + ", ".join(SUPPORTED_ENVS) + ")"
     )
@@ -151,7 +148,8 @@ class TrainConfig:
     @property
     def family(self) -> str:
         """``"erl"``, ``"pderl"`` or ``"cem"``: whose defaults and Table 3 column apply."""
-        return FAMILY.get(self.algo, "erl")
+        algorithm = ALGORITHMS.get(self.algo)
+        return algorithm.family if algorithm is not None else "erl"
 
     # ------------------------------------------------------------------ validation
     def validate(self, *, device_here: bool = True) -> TrainConfig:
@@ -176,11 +174,13 @@ class TrainConfig:
         def need_if_set(*names: str) -> None:  # None: resolved from the presets
             need(*(n for n in names if getattr(self, n) is not None))
 
-        if self.algo not in ALGOS:
+        if self.algo not in ALGORITHMS:
             low = str(self.algo).strip().lower()
-            close = [a for a in ALGOS if low and a.startswith(low)] or difflib.get_close_matches(low, list(ALGOS), n=1)
+            close = [a for a in ALGORITHMS if low and a.startswith(low)] or difflib.get_close_matches(
+                low, list(ALGORITHMS), n=1
+            )
             hint = f" (did you mean {' or '.join(repr(a) for a in close)}?)" if close else ""
-            raise ConfigError(f"algo: must be one of {', '.join(ALGOS)}, got {self.algo!r}{hint}")
+            raise ConfigError(f"algo: must be one of {', '.join(ALGORITHMS)}, got {self.algo!r}{hint}")
         need("frames", "seed", "pop_size")
         need_if_set("elite_fraction", "trials", "sync_period")
         need("mutation_prob", "layer_norm")

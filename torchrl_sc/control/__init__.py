@@ -8,18 +8,17 @@
   population is evaluated for real.
 
 Both are TensorDict modules over a population TensorDict (:func:`population_td`), usable
-in a :class:`~tensordict.nn.TensorDictSequential`, and attach to a trainer through
-:class:`ControlHook` (``control.register(trainer)``). Not attaching one gives the plain
-hybrid.
+in a :class:`~tensordict.nn.TensorDictSequential` before
+:class:`~torchrl_sc.fitness.episodes.EpisodeFitness`: the sequence every trainer ranks its
+population with (``control.register(trainer)`` puts the control in it). Not attaching one
+gives the plain hybrid.
 """
 
-from torchrl_sc.control.base import MIN_REAL_BUFFER, ControlHook, SurrogateControl, population_td
+from torchrl_sc.control.base import SurrogateControl, population_td
 from torchrl_sc.control.generation import GenerationControl
 from torchrl_sc.control.individual import IndividualControl, Preselection
 
 __all__ = [
-    "MIN_REAL_BUFFER",
-    "ControlHook",
     "GenerationControl",
     "IndividualControl",
     "Preselection",

@@ -4,8 +4,11 @@ record, the accuracy bookkeeping and the TensorDict-module protocol.
 A control is a :class:`~tensordict.nn.TensorDictModuleBase` over a *population
 TensorDict* ``[n]`` (:func:`population_td`): it reads the stacked ``"params"`` and writes
 ``"fitness"`` and a boolean ``"real"`` (keys renamable with :meth:`SurrogateControl.set_keys`,
-as TorchRL's objectives do). It is attached to a trainer by the thin :class:`ControlHook` adapter
-(:meth:`SurrogateControl.register`).
+as TorchRL's objectives do). A trainer ranks its population each generation through
+``TensorDictSequential(control, EpisodeFitness)`` (:class:`~torchrl_sc.trainers.ranking.RankHook`);
+:meth:`SurrogateControl.register` puts a control into that sequence. This layer imports
+nothing from :mod:`torchrl_sc.trainers`: it finds the ranking among the modules the trainer
+registered (:func:`~torchrl_sc.modules.registered_module`).
 """
 
 from __future__ import annotations
@@ -20,20 +23,17 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.trainers import TrainerHookBase
 
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.fitness.critic import CriticFitness
 from torchrl_sc.fitness.rank import spearman
-from torchrl_sc.modules import PopulationModule
+from torchrl_sc.fitness.record import ChampionRecord
+from torchrl_sc.modules import PopulationModule, registered_module
 from torchrl_sc.population import Population
-from torchrl_sc.registry import population_evaluation
 
 __all__ = [
-    "MIN_REAL_BUFFER",
     "RUN_SEED_OFFSET",
-    "ControlHook",
     "SurrogateControl",
     "agent_critic_fitness",
     "population_td",
@@ -48,15 +48,12 @@ the seed the library's builder gives the control of a run (``cfg.seed + 11``), s
 ``make_erl_trainer(seed=s)`` plus ``GenerationControl().register(trainer)`` draws what
 ``make_erl_trainer(seed=s, control="generation")`` draws."""
 
-# The authors' scripts force a real evaluation while the buffer holds <= 1,000 transitions
-# (an alias of the preset, kept for code that imports it).
-MIN_REAL_BUFFER = TABLE2.min_real_buffer
-
 
 def population_td(
     population: Population, fitness: torch.Tensor | None = None, real: torch.Tensor | None = None
 ) -> TensorDictBase:
-    """A population as a TensorDict ``[n]``: ``"params"``, and ``"fitness"`` / ``"real"``.
+    """A population as a TensorDict ``[n]``: ``"params"`` (and ``"memory"``: the genetic
+    memories' ``states`` / ``count``, where it has them), and ``"fitness"`` / ``"real"``.
 
     Examples:
         >>> from torchrl_sc.population import make_actor
@@ -66,6 +63,8 @@ def population_td(
     """
     n = len(population)
     td = TensorDict({"params": population.params}, batch_size=[n])
+    if population.memory is not None:  # PDERL: each individual's genetic memory travels with it
+        td.set("memory", TensorDict(states=population.memory.states, count=population.memory.count, batch_size=[n]))
     if fitness is not None:
         td.set("fitness", torch.as_tensor(fitness, dtype=torch.float32).reshape(n))
     if real is not None:
@@ -103,6 +102,12 @@ class SurrogateControl(PopulationModule):
         device: where the control's random generator draws (the candidates' noise of
             IC); draws are moved to the population's device either way, so this only
             saves a transfer (the library trainers pass theirs). Default CPU.
+
+    Attributes:
+        record: the :class:`~torchrl_sc.fitness.record.ChampionRecord` of the ranking the
+            control is part of (set by the ranking; ``None`` standalone): the elite that
+            elite protection keeps and, for IC's ``candidates="best"``, the candidates'
+            centre.
 
     Examples:
         >>> from torchrl_sc import GenerationControl, IndividualControl
@@ -160,6 +165,7 @@ class SurrogateControl(PopulationModule):
         self.last_spearman = float("nan")
         self.real_eval_frames: list[int] = []
         self.fallbacks = 0
+        self.record: ChampionRecord | None = None
 
     def _seed(self, seed: int | None) -> None:
         """(Re)start the control's streams from ``seed`` (``None``: OS entropy)."""
@@ -184,8 +190,12 @@ class SurrogateControl(PopulationModule):
         return 0 if rb is None else len(rb)
 
     def warm(self) -> bool:
-        """Whether the surrogate may be used (enough states in the buffer)."""
-        return self.critic_fitness is not None and self._buffer_len() > self.min_real_buffer
+        """Whether the surrogate may be used: its replay buffer holds more than
+        ``min_real_buffer`` transitions (a surrogate without a buffer, used on states it is
+        given, is always warm; in a trainer it evaluates on the trainer's buffer)."""
+        if self.critic_fitness is None:
+            return False
+        return self.critic_fitness.replay_buffer is None or self._buffer_len() > self.min_real_buffer
 
     def surrogate(
         self, population: Population, *, accuracy: bool = False, states: torch.Tensor | None = None
@@ -231,7 +241,9 @@ class SurrogateControl(PopulationModule):
         return True
 
     def metrics(self, surrogate_generation: bool) -> dict[str, float]:
-        """This generation's ``sc/*`` metrics."""
+        """This generation's ``sc/*`` metrics (``sc/real_frames_saved``: episodes the
+        surrogate generations saved, each counted at the mean frames of the real
+        evaluations before it)."""
         total = max(1, self.surrogate_generations + self.real_generations)
         return {
             "sc/surrogate_generation": int(surrogate_generation),
@@ -242,29 +254,69 @@ class SurrogateControl(PopulationModule):
             "sc/fallback": self.fallbacks,
         }
 
+    def count_frames(self, real: bool, frames: int) -> None:
+        """Book one ranked generation: a real one's ``frames``, or, for a surrogate one,
+        the frames it saved (the mean of the real evaluations so far)."""
+        if real:
+            self.real_eval_frames.append(int(frames))
+        elif self.real_eval_frames:
+            self.frames_saved += float(np.mean(self.real_eval_frames))
+
     # ------------------------------------------------------------------ attachment
-    def register(self, trainer: Any, name: str | None = None) -> ControlHook:
-        """Attach to ``trainer`` through a :class:`ControlHook` (returned); see there for
-        what the trainer needs."""
-        hook = ControlHook(self)
-        hook.register(trainer, name)
-        return hook
+    def register(self, trainer: Any) -> SurrogateControl:
+        """Rank ``trainer``'s population through this control from the next generation on
+        (ERL -> SERL-G / SERL-I, and likewise for PDERL and CEM-RL); returns the control.
 
-    def attach(self, trainer: Any, hook: ControlHook) -> None:
-        """What this control needs from ``trainer`` beyond the surrogate (called by
-        :meth:`ControlHook.register`; raises when it is missing)."""
+        The trainer needs a ranking this control can join (a module registered with a
+        ``set_control`` method: :class:`~torchrl_sc.trainers.ranking.RankHook`, which every
+        library trainer has), a replay buffer (``trainer.replay_buffer``) and the agent's
+        critic (``trainer.agent``) unless the control was given its ``critic_fitness``,
+        plus what the control itself needs (:meth:`attach`); :meth:`register` raises when
+        one is missing, before changing anything. The control's state is then saved with
+        the ranking's. A control given no ``seed=`` takes the run's (:func:`run_seed` +
+        :data:`RUN_SEED_OFFSET`).
 
-    def rank_generation(self, evaluation: Any) -> TensorDictBase | None:  # pragma: no cover - abstract
-        """Rank one generation of ``evaluation.population`` (a
-        :class:`~torchrl_sc.trainers.state.PopulationEvaluation`): decide, run the real
-        evaluation when needed, record the generation state; returns the real episodes'
-        transitions (``None`` for a surrogate generation)."""
-        raise NotImplementedError
+        Examples:
+            >>> from torchrl_sc import GenerationControl, make_erl_trainer
+            >>> trainer = make_erl_trainer(env="Hopper-v5", frames=100, pop_size=3, progress_bar=False)
+            >>> control = GenerationControl(0.6).register(trainer)  # ERL -> SERL-G
+            >>> trainer.control is control, control.seed == 0 + RUN_SEED_OFFSET
+            (True, True)
+        """
+        what = type(self).__name__
+        ranking = registered_module(trainer, lambda m: callable(getattr(m, "set_control", None)))
+        if ranking is None:
+            raise TypeError(
+                f"{what}.register: nothing on this trainer ranks a population: use a library trainer, "
+                "or register a RankHook(population, EpisodeFitness(...)) first"
+            )
+        if ranking.control is not None:
+            raise RuntimeError("this trainer already has a surrogate control attached")
+        replay_buffer = getattr(trainer, "replay_buffer", None)
+        critic_fitness = self.critic_fitness
+        if critic_fitness is None:
+            agent = getattr(trainer, "agent", None)
+            if agent is None or replay_buffer is None:
+                raise TypeError(
+                    f"{what}.register: the trainer needs an RL agent (trainer.agent) and a replay "
+                    "buffer (trainer.replay_buffer), or give the control its critic_fitness="
+                )
+        elif critic_fitness.replay_buffer is None and replay_buffer is None:
+            raise TypeError(f"{what}.register: critic_fitness has no replay buffer and neither has the trainer")
+        self.attach(trainer, ranking.population)  # raises before anything is changed
+        if critic_fitness is None:
+            self.critic_fitness = agent_critic_fitness(trainer.agent, replay_buffer, self.k)
+        elif critic_fitness.replay_buffer is None:
+            critic_fitness.replay_buffer = replay_buffer
+        if self.template is None:
+            self.set_actor(ranking.population)
+        self._seed_from(trainer)
+        ranking.set_control(self)
+        return self
 
-    def _real(self, evaluation: Any) -> TensorDictBase | None:
-        td = evaluation.real_evaluation()
-        self.real_eval_frames.append(evaluation.state.pop_frames)
-        return td
+    def attach(self, trainer: Any, population: Population) -> None:
+        """What this control needs from ``trainer`` beyond the surrogate, for ranking
+        ``population`` (called by :meth:`register`; raises when it is missing)."""
 
     # ------------------------------------------------------------------ state
     def get_extra_state(self) -> dict[str, Any]:
@@ -318,91 +370,6 @@ def run_seed(trainer: Any) -> int:
 def agent_critic_fitness(agent: Any, replay_buffer: Any, k: int | None = None) -> CriticFitness:
     """Eq. 5 on an RL agent's critic (TD3: both critics, ``agent.critics``) over the ``k``
     latest states of ``replay_buffer`` (``None``: :class:`CriticFitness`'s default): the
-    surrogate :class:`ControlHook` gives a control that has none."""
+    surrogate :meth:`SurrogateControl.register` gives a control that has none."""
     critics = getattr(agent, "critics", None) or agent.critic
     return CriticFitness(critics, replay_buffer, **({} if k is None else {"k": k}))
-
-
-class ControlHook(TrainerHookBase):
-    """The thin trainer adapter of a control (``control.register(trainer)`` builds one):
-    each generation's population ranking goes through the control.
-
-    The trainer needs what the control uses, and :meth:`register` raises when it is missing
-    instead of training the plain hybrid: a population ranking a control can steer (a
-    :class:`~torchrl_sc.trainers.state.PopulationEvaluation`: the library trainers'
-    collector has one; on a plain TorchRL trainer, an
-    :class:`~torchrl_sc.trainers.hooks.EvolutionHook` with ``evaluator=``), a replay buffer
-    (``trainer.replay_buffer``) and the agent's critic (``trainer.agent``) unless the control
-    was given its ``critic_fitness``, plus what the control itself needs
-    (:meth:`SurrogateControl.attach`). A control given no ``seed=`` takes the run's
-    (:func:`run_seed` + :data:`RUN_SEED_OFFSET`) here. It duck-types the trainer: this
-    layer imports nothing from :mod:`torchrl_sc.trainers`.
-
-    Args:
-        control: the control.
-
-    Examples:
-        >>> from torchrl_sc import GenerationControl, make_erl_trainer
-        >>> trainer = make_erl_trainer(env="Hopper-v5", frames=100, pop_size=3, progress_bar=False)
-        >>> hook = GenerationControl(0.6).register(trainer)  # ERL -> SERL-G
-        >>> type(hook).__name__, trainer.control is hook.control
-        ('ControlHook', True)
-    """
-
-    def __init__(self, control: SurrogateControl) -> None:
-        if not isinstance(control, SurrogateControl):
-            raise TypeError(
-                f"control: must be a SurrogateControl (GenerationControl, IndividualControl), got {type(control).__name__}"
-            )
-        self.control = control
-        self.evaluation: Any = None
-
-    def register(self, trainer: Any, name: str | None = None) -> None:
-        control, what = self.control, type(self.control).__name__
-        evaluation = population_evaluation(trainer)
-        if evaluation is None:
-            raise TypeError(
-                f"{what}.register: nothing on this trainer ranks a population: use a library trainer, "
-                "or register an EvolutionHook(..., evaluator=PopulationCollector(...)) first"
-            )
-        if getattr(evaluation, "control", None) is not None:
-            raise RuntimeError("this trainer already has a surrogate control attached")
-        replay_buffer = getattr(trainer, "replay_buffer", None)
-        if control.critic_fitness is None:
-            agent = getattr(trainer, "agent", None)
-            if agent is None or replay_buffer is None:
-                raise TypeError(
-                    f"{what}.register: the trainer needs an RL agent (trainer.agent) and a replay "
-                    "buffer (trainer.replay_buffer), or give the control its critic_fitness="
-                )
-            control.critic_fitness = agent_critic_fitness(agent, replay_buffer, control.k)
-        elif control.critic_fitness.replay_buffer is None:
-            if replay_buffer is None:
-                raise TypeError(f"{what}.register: critic_fitness has no replay buffer and neither has the trainer")
-            control.critic_fitness.replay_buffer = replay_buffer
-        if control.template is None:
-            control.set_actor(evaluation.population)
-        self.evaluation = evaluation
-        control.attach(trainer, self)
-        control._seed_from(trainer)  # once attached: a register that raised leaves the control as it was
-        evaluation.control = self
-        if hasattr(trainer, "control"):  # HybridTrainer declares it
-            trainer.control = control
-        trainer.register_module(name or type(control).__name__.replace("Control", "_control").lower(), self)
-
-    def evaluate_population(self, evaluation: Any) -> TensorDictBase | None:
-        """Rank this generation through the control; its surrogate work is timed apart
-        from the env (``surrogate``) and from accuracy tracking (``accuracy``)."""
-        control, st = self.control, evaluation.state
-        spent = (control.eval_time, control.accuracy_time)
-        td = control.rank_generation(evaluation)
-        st.timings["surrogate"] += control.eval_time - spent[0]
-        st.timings["accuracy"] += control.accuracy_time - spent[1]
-        st.metrics.update(control.metrics(not st.real))
-        return td
-
-    def state_dict(self) -> dict[str, Any]:
-        return self.control.state_dict()
-
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        self.control.load_state_dict(state_dict)

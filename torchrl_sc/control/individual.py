@@ -16,8 +16,8 @@ from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.control.base import SurrogateControl, population_td
 from torchrl_sc.devices import randn
 from torchrl_sc.fitness.critic import CriticFitness
+from torchrl_sc.modules import registered_module
 from torchrl_sc.population import Population
-from torchrl_sc.registry import attached
 
 __all__ = ["IndividualControl", "Preselection", "architecture_mismatch"]
 
@@ -280,7 +280,7 @@ class IndividualControl(SurrogateControl):
         self.last_preselection = Preselection(new, fit, candidates, f, kept, top)
         return self.last_preselection
 
-    def attach(self, trainer: Any, hook: Any) -> None:
+    def attach(self, trainer: Any, population: Population) -> None:
         """Check ``int(alpha * n)`` now; take the CEM's sampler (``"distribution"``) and
         the RL actor (``"rl"``) from the trainer where not given.
 
@@ -289,52 +289,30 @@ class IndividualControl(SurrogateControl):
                 agent (a plain TorchRL ``Trainer``): the control could never preselect.
             ValueError: the RL actor's parameters are not the population's architecture.
         """
-        population = hook.evaluation.population
         self.num_candidates(len(population))
-        if self.candidates == "distribution" and self.sampler is None:
-            algorithm = getattr(attached(trainer, "evolution"), "algorithm", None)
-            if not callable(getattr(algorithm, "sample", None)):
+        sampler = self.sampler
+        if self.candidates == "distribution" and sampler is None:
+            evolution = registered_module(
+                trainer, lambda m: callable(getattr(getattr(m, "algorithm", None), "sample", None))
+            )
+            if evolution is None:
                 raise TypeError(
                     "candidates='distribution' needs a trainer whose evolution samples a distribution (CEM)"
                 )
-            self.sampler = algorithm.sample
-        if self.rl_actor is None and getattr(trainer, "agent", None) is not None:
-            self.rl_actor = trainer.agent.actor
+            sampler = evolution.algorithm.sample
+        rl_actor = self.rl_actor
+        if rl_actor is None and getattr(trainer, "agent", None) is not None:
+            rl_actor = trainer.agent.actor
         if self.candidates == "rl":
-            if self.rl_actor is None:
+            if rl_actor is None:
                 raise TypeError(
                     "IndividualControl.register: candidates='rl' perturbs the RL actor and this trainer has no "
                     "trainer.agent to take it from: give rl_actor= (the actor your loss trains)"
                 )
-            mismatch = architecture_mismatch(population, self.rl_actor)
+            mismatch = architecture_mismatch(population, rl_actor)
             if mismatch is not None:
                 raise ValueError(f"IndividualControl.register: rl_actor: {mismatch}")
-
-    def rank_generation(self, evaluation: Any) -> TensorDictBase | None:
-        """Alg. 3 for one generation: once warm, preselect the population around the RL
-        actor (or the champion, or CEM samples), then evaluate it for real."""
-        st = evaluation.state
-        self.real_generations += 1
-        # "best": the champion of the latest real evaluation, as in the authors' SERL-I.py
-        base = st.champion if self.candidates != "rl" else self.rl_actor
-        if not (self.warm() and st.champion is not None and base is not None):
-            return self._real(evaluation)
-        pop = evaluation.population
-        elite = st.champion if self.elite_protection else None
-        pre = self.preselect(pop, self.make_candidates(pop, base), elite, score_elite=self.track_accuracy)
-        if not pre.fallback:
-            pop.assign(pre.population)  # parameters and, for PDERL, genetic memories
-        st.metrics["sc/kept_candidates"] = self.last_kept_candidates
-        # the RL actor's copy survives preselection only if its slot was kept
-        if st.rl_slot is not None:
-            hits = (pre.index == st.rl_slot).nonzero().flatten()
-            st.rl_slot = int(hits[0]) if len(hits) else None
-        td = self._real(evaluation)
-        if not pre.fallback:
-            st.surrogate_fitness = pre.fitness
-            if self.track_accuracy:
-                self.track_into(st.metrics, pre.fitness, st.fitness)
-        return td
+        self.sampler, self.rl_actor = sampler, rl_actor
 
     def forward(
         self,
@@ -343,11 +321,14 @@ class IndividualControl(SurrogateControl):
         elite: Population | None = None,
         center: Population | nn.Module | None = None,
     ) -> TensorDictBase:
-        """Preselect the population TensorDict ``[n]`` (see the class).
+        """Preselect the population TensorDict ``[n]`` (see the class) once the surrogate is
+        warm and there is an elite to protect (or protection is off); before that, mark it
+        for a real evaluation unchanged.
 
         Keyword Args:
             elite: the recorded elite (a one-individual :class:`Population`; default: the
-                best ``"real"`` ``"fitness"`` of the input, if any).
+                champion of :attr:`record` in a trainer, else the best ``"real"``
+                ``"fitness"`` of the input, if any).
             center: the actor the candidates perturb (default: :attr:`rl_actor` for
                 ``candidates="rl"``, the recorded elite for ``"best"``).
 
@@ -358,27 +339,32 @@ class IndividualControl(SurrogateControl):
         keys = self.tensor_keys
         population = self.population(tensordict)
         n = len(population)
-        if elite is None and keys.fitness in tensordict.keys(True):
-            real = tensordict.get(keys.real) if keys.real in tensordict.keys(True) else torch.ones(n, dtype=torch.bool)
-            fit = torch.where(real, tensordict.get(keys.fitness), torch.tensor(float("-inf")))
-            if torch.isfinite(fit).any():
-                elite = population[[int(torch.argmax(fit))]]
+        self.real_generations += 1
+        if elite is None:
+            elite = self._recorded_elite(tensordict, population)
         if center is None and self.candidates != "distribution":
             center = self.rl_actor if self.candidates == "rl" else elite
-            if center is None:
-                need = (
-                    "rl_actor= (at construction) or center="
-                    if self.candidates == "rl"
-                    else "real fitness in the input (an elite) or center="
-                )
-                raise ValueError(f"IndividualControl: candidates={self.candidates!r} needs {need}")
+        if center is None and self.candidates == "rl":
+            raise ValueError("IndividualControl: candidates='rl' needs rl_actor= (at construction) or center=")
+        if not (self.warm() and (elite is not None or not self.elite_protection)):
+            tensordict.set(keys.fitness, torch.full((n,), float("nan")))
+            tensordict.set(keys.real, torch.ones(n, dtype=torch.bool))
+            return tensordict
+        if center is None and self.candidates == "best":
+            raise ValueError(
+                "IndividualControl: candidates='best' needs real fitness in the input (an elite) or center="
+            )
         pre = self.preselect(
-            population, self.make_candidates(population, center), elite if self.elite_protection else None
+            population,
+            self.make_candidates(population, center),
+            elite if self.elite_protection else None,
+            score_elite=self.track_accuracy,
         )
         out = population_td(
             pre.population, fitness=torch.full((n,), float("nan")), real=torch.ones(n, dtype=torch.bool)
         )
-        out.set("surrogate_fitness", pre.fitness)
+        if not pre.fallback:
+            out.set("surrogate_fitness", pre.fitness)
         if keys.params != "params":
             out.rename_key_("params", keys.params)
         for default, key in (("fitness", keys.fitness), ("real", keys.real)):
@@ -388,3 +374,15 @@ class IndividualControl(SurrogateControl):
         out.set("pool_index", index)
         out.set("candidate", index >= n)
         return out
+
+    def _recorded_elite(self, tensordict: TensorDictBase, population: Population) -> Population | None:
+        """The elite: :attr:`record`'s champion in a trainer, else the input's best real one."""
+        if self.record is not None:
+            return self.record.champion
+        keys = self.tensor_keys
+        if keys.fitness not in tensordict.keys(True):
+            return None
+        n = len(population)
+        real = tensordict.get(keys.real) if keys.real in tensordict.keys(True) else torch.ones(n, dtype=torch.bool)
+        fit = torch.where(real, tensordict.get(keys.fitness), torch.tensor(float("-inf")))
+        return population[[int(torch.argmax(fit))]] if bool(torch.isfinite(fit).any()) else None

@@ -27,7 +27,7 @@ import torch
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import CEMRL, TABLE2
 from torchrl_sc.devices import randn
-from torchrl_sc.evolution.ga import GAResult
+from torchrl_sc.evolution.ga import GAResult, protect_elite
 from torchrl_sc.population import Population
 
 __all__ = ["SepCEM"]
@@ -199,14 +199,15 @@ class SepCEM:
         return top
 
     @torch.no_grad()
-    def step(self, population: Population, fitness: torch.Tensor) -> GAResult:
-        """``tell`` with the population's flat parameters, then overwrite it with ``ask``."""
+    def step(self, population: Population, fitness: torch.Tensor, *, protect: Population | None = None) -> GAResult:
+        """``tell`` with the population's flat parameters, then overwrite it with ``ask``;
+        ``protect``: an elite put back afterwards (:func:`~torchrl_sc.evolution.ga.protect_elite`)."""
         n = self.check_population(population)
         top = self.tell(population.flat(), fitness).tolist()
         population.set_flat(self.ask(n).to(torch.float32))
         rest = [i for i in range(n) if i not in top]
         free = list(range(n - 1, self.gradient_slots - 1, -1)) + list(range(self.gradient_slots))
-        return GAResult(
+        result = GAResult(
             elite_sources=top[:1],
             elites=[],
             selected=top,
@@ -214,6 +215,7 @@ class SepCEM:
             mutated=list(range(n)),
             replace_order=free,
         )
+        return protect_elite(population, fitness, result, protect)
 
     def mean_population(self, population: Population) -> Population:
         """The distribution's mean as a one-individual population (CEM-RL tests ``mu``)."""

@@ -58,6 +58,8 @@ class GAResult:
             the last one (:func:`rl_sync_slot`).
         replace_order: post-step slots in the order they should be overwritten by an
             outside copy (RL sync, elite protection); ``None``: worst fitness first.
+        protected: the slot where elite protection put the recorded elite back
+            (:func:`protect_elite`; ``None``: no protection this step).
 
     Examples:
         >>> res = GAResult(elite_sources=[2], elites=[0], selected=[1, 2], discarded=[0])
@@ -72,6 +74,7 @@ class GAResult:
     mutated: list[int] = field(default_factory=list)
     refilled: list[int] = field(default_factory=list)
     replace_order: list[int] | None = None
+    protected: int | None = None
 
     def role_of(self, index: int) -> str:
         """``"elite"``, ``"selected"`` or ``"discarded"`` for a pre-step index (ERL's RL
@@ -102,6 +105,30 @@ def replacement_slot(fitness: torch.Tensor, ga: GAResult | None, protected: Sequ
         if slot not in taken:
             return slot
     raise RuntimeError("every slot is protected (elites); nothing can be replaced")
+
+
+def protect_elite(
+    population: Population, fitness: torch.Tensor, result: GAResult, elite: Population | None
+) -> GAResult:
+    """Elite protection after an evolution step ranked by the surrogate (Section 4.2.3):
+    ``elite`` (the best actor of the latest real evaluation) replaces the individual at
+    :func:`replacement_slot` (the worst by ``fitness`` that holds no new elite of the
+    step), recorded as ``result.protected``. ``elite=None``: nothing is done. The evolution
+    steps call it with their ``protect=`` argument.
+
+    Examples:
+        >>> from torchrl_sc.population import make_actor
+        >>> pop = Population.from_factory(lambda: make_actor(3, 1), n=3)
+        >>> elite = Population.from_factory(lambda: make_actor(3, 1), n=1)
+        >>> res = GAResult(elite_sources=[2], elites=[0], selected=[1, 2], discarded=[0])
+        >>> protect_elite(pop, torch.tensor([0.0, 1.0, 2.0]), res, elite).protected
+        1
+    """
+    if elite is not None:
+        slot = replacement_slot(fitness, result)
+        population.replace(slot, elite)
+        result.protected = slot
+    return result
 
 
 def rl_sync_slot(fitness: torch.Tensor, ga: GAResult | None) -> int:
@@ -346,8 +373,10 @@ class ERLGeneticAlgorithm:
         return fitness
 
     @torch.no_grad()
-    def step(self, population: Population, fitness: torch.Tensor) -> GAResult:
-        """One generation of SSNE on ``population`` (in place), ranked by ``fitness``."""
+    def step(self, population: Population, fitness: torch.Tensor, *, protect: Population | None = None) -> GAResult:
+        """One generation of SSNE on ``population`` (in place), ranked by ``fitness``;
+        ``protect``: an elite put back afterwards (:func:`protect_elite`)."""
+        ranking = fitness
         fitness = self.check(population, fitness)
         n = len(population)
         params = population.params
@@ -407,7 +436,7 @@ class ERLGeneticAlgorithm:
             mutation_strength=self.mutation_strength,
             generator=self.generator,
         )
-        return GAResult(
+        result = GAResult(
             elite_sources=elites,
             elites=elite_slots,
             selected=selected,
@@ -415,6 +444,7 @@ class ERLGeneticAlgorithm:
             mutated=mask.nonzero().flatten().tolist(),
             refilled=refilled,
         )
+        return protect_elite(population, ranking, result, protect)
 
     def state_dict(self) -> dict:
         return {"generator": self.generator.get_state() if self.generator is not None else None}

@@ -33,7 +33,7 @@ from torch import nn
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.devices import rand, randn, randperm
-from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult
+from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult, protect_elite
 from torchrl_sc.optim import make_adam, stacked_params
 from torchrl_sc.population import GeneticMemory, Population
 
@@ -366,10 +366,14 @@ class PDERLGeneticAlgorithm(ERLGeneticAlgorithm):
         groups.sort(key=lambda g: g[1], reverse=True)
         return [g[0] for g in groups]
 
-    def step(self, population: Population, fitness: torch.Tensor) -> GAResult:  # type: ignore[override]
-        """One PDERL generation on ``population`` (in place), ranked by ``fitness``."""
+    def step(  # type: ignore[override]
+        self, population: Population, fitness: torch.Tensor, *, protect: Population | None = None
+    ) -> GAResult:
+        """One PDERL generation on ``population`` (in place), ranked by ``fitness``;
+        ``protect``: an elite put back afterwards (:func:`~torchrl_sc.evolution.ga.protect_elite`)."""
         if population.memory is None:
             raise ValueError("PDERL needs a population with a genetic memory (population.memory)")
+        ranking = fitness
         fitness = self.check(population, fitness)
         n = len(population)
         elites, selected, unselected = self.select(fitness)
@@ -409,7 +413,7 @@ class PDERLGeneticAlgorithm(ERLGeneticAlgorithm):
             batch_size=self.mutation_batch_size,
             generator=self.generator,
         )
-        return GAResult(
+        result = GAResult(
             elite_sources=elites,
             elites=elite_slots,
             selected=selected,
@@ -417,3 +421,4 @@ class PDERLGeneticAlgorithm(ERLGeneticAlgorithm):
             mutated=mutated.tolist(),
             refilled=list(pool),
         )
+        return protect_elite(population, ranking, result, protect)

@@ -28,8 +28,8 @@ class EpisodeFitness(PopulationModule):
     :class:`~torchrl_sc.collectors.population.PopulationCollector`.
 
     Reads ``"params"`` and, if present, ``"real"``: only the individuals marked real are
-    evaluated (all of them when the key is absent); writes their ``"fitness"`` and sets
-    ``"real"`` for them. :attr:`last_result` keeps the episodes' transitions (for a
+    evaluated (all of them when the key is absent); writes their ``"fitness"`` (in the
+    returns' precision, float64) and sets ``"real"`` for them. :attr:`last_result` keeps the episodes' transitions (for a
     replay buffer) and frame count.
 
     Args:
@@ -79,12 +79,13 @@ class EpisodeFitness(PopulationModule):
             return tensordict
         population = self.population(tensordict)
         self.last_result = self.collector.evaluate(population, self.trials, index=index)
-        fitness = (
-            tensordict.get(keys.fitness).clone()
-            if keys.fitness in tensordict.keys(True)
-            else torch.full((n,), float("nan"))
-        )
-        fitness[index] = self.last_result.fitness.to(fitness.dtype)
+        real_fitness = self.last_result.fitness  # float64 returns: kept exact, not rounded to float32
+        if keys.fitness in tensordict.keys(True):
+            fitness = tensordict.get(keys.fitness)
+            fitness = fitness.to(torch.promote_types(fitness.dtype, real_fitness.dtype), copy=True)
+        else:
+            fitness = torch.full((n,), float("nan"), dtype=real_fitness.dtype)
+        fitness[index] = real_fitness.to(fitness.dtype)
         tensordict.set(keys.fitness, fitness)
         tensordict.set(keys.real, real)
         return tensordict

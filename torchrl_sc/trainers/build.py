@@ -1,124 +1,42 @@
-"""The hybrid trainers, assembled from one table: which family (ERL, PDERL, CEM-RL), which
-parts (population, RL agent) and which SC control each algorithm uses.
-
-:data:`FAMILIES` says how a family is built (its RL agent and evolution step),
-:data:`ALGORITHMS` maps every ``algo`` of the CLI to a family, its parts and its control
-(``None``, ``"generation"``: GC, Alg. 2, or ``"individual"``: IC, Alg. 3), and
+"""The hybrid trainers, assembled from one table: :data:`~torchrl_sc.configs.algorithms.ALGORITHMS`
+says which family (ERL, PDERL, CEM-RL), which parts (population, RL agent) and which SC
+control each ``algo`` has; the family (:data:`~torchrl_sc.trainers.families.FAMILIES`) says
+how its agent, noise and evolution step are built and which hooks it adds;
 :func:`build_trainer` assembles a :class:`~torchrl_sc.trainers.hybrid.HybridTrainer` from
-hooks. The named factories (:mod:`~torchrl_sc.trainers.factories`) are one-liners over
-it: an S-variant is its family's factory with ``control=``.
+the hooks every family shares. The named factories (:mod:`~torchrl_sc.trainers.factories`)
+are one-liners over it: an S-variant is its family's factory with ``control=``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_sc import backends
-from torchrl_sc.agents.ddpg import DDPGAgent
-from torchrl_sc.agents.td3 import TD3Agent
 from torchrl_sc.checkpoint import CHECKPOINT_DIR
-from torchrl_sc.collectors.population import GaussianNoise, OUNoise, PopulationCollector
-from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.collectors.population import PopulationCollector
+from torchrl_sc.configs.algorithms import ALGORITHMS, Control
 from torchrl_sc.configs.train import TrainConfig
 from torchrl_sc.control import GenerationControl, IndividualControl
 from torchrl_sc.devices import resolve_device
 from torchrl_sc.envs.batched import check_env_id
-from torchrl_sc.evolution.cem import SepCEM
-from torchrl_sc.evolution.ga import ERLGeneticAlgorithm
-from torchrl_sc.evolution.pderl import PDERLGeneticAlgorithm
-from torchrl_sc.population import GeneticMemory, Population, make_actor
-from torchrl_sc.trainers.cemrl import CEMRLActorHook, CEMRLCriticStepper
+from torchrl_sc.fitness.episodes import EpisodeFitness
+from torchrl_sc.population import Population, make_actor
 from torchrl_sc.trainers.checkpointing import CheckpointHook
-from torchrl_sc.trainers.collector import GenerationCollector
+from torchrl_sc.trainers.collector import GenerationClock
 from torchrl_sc.trainers.export import export_models
-from torchrl_sc.trainers.hooks import EvolutionHook, LossCheckHook, RLSyncHook
+from torchrl_sc.trainers.families import FAMILIES
+from torchrl_sc.trainers.hooks import EvolutionHook, LossCheckHook
 from torchrl_sc.trainers.hybrid import HybridTrainer, PrefetchReplayBufferTrainer
-from torchrl_sc.trainers.pderl import GeneticMemoryHook
+from torchrl_sc.trainers.ranking import ExplorationHook, RankHook
 from torchrl_sc.trainers.reporting import GenerationLogHook, TestEpisodesHook
-from torchrl_sc.trainers.state import GenerationState
 
-__all__ = [
-    "ALGORITHMS",
-    "FAMILIES",
-    "Algorithm",
-    "Family",
-    "build_trainer",
-    "config_for",
-    "make_control",
-    "make_trainer",
-    "select_backend",
-]
-
-Control = Literal["generation", "individual"]
-
-
-@dataclass(frozen=True)
-class Family:
-    """How a hybrid family is built.
-
-    Attributes:
-        agent: ``"ddpg"`` (ERL, PDERL) or ``"td3"`` (CEM-RL).
-        evolution: ``"ga"`` (ERL's SSNE), ``"pderl"`` (PDERL's operators and genetic
-            memories) or ``"cem"`` (sep-CEM, with CEM-RL's gradient steps on part of the
-            population when there is an agent).
-        rl_explores: in the hybrid, the RL actor runs its own noisy episodes each
-            generation and is synchronised into the population (ERL, PDERL; not CEM-RL).
-        actor_grad_clip: the DDPG actor's gradient-norm clip (PDERL's ``ddpg.py``: 10;
-            ``None``: ERL and the SERL scripts, which clip only the critic's).
-    """
-
-    agent: Literal["ddpg", "td3"]
-    evolution: Literal["ga", "pderl", "cem"]
-    rl_explores: bool
-    actor_grad_clip: float | None = None
-
-
-FAMILIES: dict[str, Family] = {
-    "erl": Family("ddpg", "ga", rl_explores=True),
-    "pderl": Family("ddpg", "pderl", rl_explores=True, actor_grad_clip=TABLE2.pderl_actor_grad_clip),
-    "cem": Family("td3", "cem", rl_explores=False),
-}
-
-
-@dataclass(frozen=True)
-class Algorithm:
-    """One ``algo``: a family, its parts and its SC control.
-
-    Attributes:
-        family: a key of :data:`FAMILIES`.
-        population: evolve a population (``False``: the RL baseline alone).
-        rl: train an RL agent (``False``: the EA baseline alone).
-        control: ``None``, ``"generation"`` (GC) or ``"individual"`` (IC).
-    """
-
-    family: str
-    population: bool = True
-    rl: bool = True
-    control: Control | None = None
-
-
-ALGORITHMS: dict[str, Algorithm] = {
-    "erl": Algorithm("erl"),
-    "serl-g": Algorithm("erl", control="generation"),
-    "serl-i": Algorithm("erl", control="individual"),
-    "ddpg": Algorithm("erl", population=False),
-    "ga": Algorithm("erl", rl=False),
-    "pderl": Algorithm("pderl"),
-    "spderl-g": Algorithm("pderl", control="generation"),
-    "spderl-i": Algorithm("pderl", control="individual"),
-    "cemrl": Algorithm("cem"),
-    "scemrl-g": Algorithm("cem", control="generation"),
-    "scemrl-i": Algorithm("cem", control="individual"),
-    "td3": Algorithm("cem", population=False),
-    "cem": Algorithm("cem", rl=False),
-}
+__all__ = ["build_trainer", "config_for", "make_control", "make_trainer", "select_backend"]
 
 
 def config_for(config: TrainConfig | None, algo: str, overrides: dict[str, Any]) -> TrainConfig:
@@ -148,7 +66,12 @@ def select_backend(backend: str | None = None, *, kernels: bool = False) -> str:
 
 
 def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Path | None = None) -> HybridTrainer:
-    """Assemble the trainer of ``config.algo`` (:data:`ALGORITHMS`) from its parts.
+    """Assemble the trainer of ``config.algo`` (:data:`~torchrl_sc.configs.algorithms.ALGORITHMS`).
+
+    One generation's hooks, in the order they run: the ranking (``RankHook``:
+    ``TensorDictSequential(control?, EpisodeFitness)`` over the population), the RL actor's
+    exploration episode, the replay buffer, the family's hooks, the evolution step, then
+    after the updates the RL sync (or CEM-RL's actor steps), test episodes, log, checkpoint.
 
     Args:
         config: a validated, resolved :class:`~torchrl_sc.configs.train.TrainConfig`.
@@ -164,9 +87,11 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
         >>> type(build_trainer(cfg).control).__name__
         'GenerationControl'
     """
-    cfg = config
-    spec = ALGORITHMS[cfg.algo]
+    cfg, spec = config, ALGORITHMS[config.algo]
+    family = FAMILIES[spec.family]
     select_backend(cfg.backend, kernels=cfg.native_kernels)
+    # the networks' initialisation and the replay buffer's sampling draw from torch's global
+    # RNG, seeded here (the controls, the evolution and the noise have generators of their own)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
@@ -174,169 +99,73 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
     # move each step's observations to it and the actions back
     device = resolve_device(cfg.device)
     obs_dim, action_dim = check_env_id(cfg.env)
-    state = GenerationState()
-    evaluator = PopulationCollector(cfg.env, seed=cfg.seed, device=device)
+    episodes = PopulationCollector(cfg.env, seed=cfg.seed, device=device)
     tester = PopulationCollector(cfg.env, seed=cfg.seed + 1_000_003, device=device)
     assert cfg.batch_size is not None and cfg.learning_starts is not None
-
-    family = FAMILIES[spec.family]
-    agent_kind, evolution = family.agent, family.evolution
-    # the RL actor runs its own noisy episodes (and, in a hybrid, is synchronised into
-    # the population) except in CEM-RL, whose population members take the gradient steps
-    rl_explores = family.rl_explores or not spec.population
-    population = None
+    population = agent = replay_buffer = memory = noise = None
     if spec.population:
         population = Population.from_factory(
             lambda: make_actor(obs_dim, action_dim, layer_norm=cfg.layer_norm), cfg.pop_size, device=device
         )
-    agent: Any = None
-    replay_buffer = None
     if spec.rl:
-        shared = dict(
-            actor_lr=cfg.actor_lr,
-            critic_lr=cfg.critic_lr,
-            gamma=cfg.gamma,
-            tau=cfg.tau,
-            layer_norm=cfg.layer_norm,
-            device=device,
-        )
-        if agent_kind == "ddpg":
-            agent = DDPGAgent(
-                obs_dim,
-                action_dim,
-                critic=cfg.critic,
-                actor_grad_clip=family.actor_grad_clip,
-                compile=cfg.compile,
-                **shared,  # type: ignore[arg-type]
-            )
-        else:
-            agent = TD3Agent(
-                obs_dim,
-                action_dim,
-                policy_noise=cfg.td3.policy_noise,
-                noise_clip=cfg.td3.noise_clip,
-                policy_delay=cfg.td3.policy_delay,
-                **shared,  # type: ignore[arg-type]
-            )
+        agent = family.make_agent(cfg, obs_dim, action_dim, device)
         # no buffer-level batch size: every sample names its own (update batches, CEM-RL's
         # actor-step states), so TorchRL does not warn about conflicting sizes
         replay_buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size, device=device))
-    rl_memory = None
-    if population is not None and evolution == "pderl":
-        population.memory = GeneticMemory(cfg.pop_size, cfg.pderl.memory, obs_dim, device=device)
-        if agent is not None:
-            rl_memory = GeneticMemory(1, cfg.pderl.memory, obs_dim, device=device)
-            population.memory.register_source(agent.actor, rl_memory)
-    # the exploration noise is added on the CPU, to the actions the collector brought back
-    noise_gen = torch.Generator().manual_seed(cfg.seed + 7)
-    explorer = agent is not None and rl_explores
-    noise: Any = None
-    if explorer:
-        if agent_kind == "ddpg":
-            noise = OUNoise(action_dim, generator=noise_gen)
-        else:
-            noise = GaussianNoise(action_dim, sigma=cfg.td3.explore_sigma, generator=noise_gen)
-    collector = GenerationCollector(
-        state,
-        evaluator,
-        population=population,
-        trials=cfg.trials or 1,
-        rl_actor=agent.actor if explorer else None,
-        noise=noise,
-    )
-    stepper = agent.stepper if agent is not None else None
-    if agent is not None and population is not None and evolution == "cem":
-        stepper = CEMRLCriticStepper(agent, population, int(cfg.cem.grad_actors or 0))
+    if population is not None:
+        memory = family.add_memory(cfg, population, agent, obs_dim, device)
+    # the RL actor explores in ERL / PDERL and alone (DDPG, TD3); its noise is drawn on the CPU
+    explores = agent is not None and (family.rl_explores or population is None)
+    if explores:
+        noise = family.make_noise(cfg, action_dim, torch.Generator().manual_seed(cfg.seed + 7))
     trainer = HybridTrainer(
         config=cfg,
         population=population,
         agent=agent,
         run_dir=run_dir,
-        collector=collector,
+        collector=GenerationClock(episodes),
         total_frames=cfg.frames,
-        state=state,
         loss_module=agent.loss if agent is not None else None,
-        optimization_stepper=stepper,
+        optimization_stepper=family.make_stepper(cfg, agent, population) if agent is not None else None,
         replay_buffer=replay_buffer,
         updates_per_frame=cfg.updates_per_frame,
         learning_starts=cfg.learning_starts,
         logger=logger,
         progress_bar=cfg.progress_bar,
     )
-
-    # --- hooks, in the order they run within a stage
+    # --- the generation's episodes: the population's ranking, then the RL actor's (ERL's order)
+    if population is not None:
+        RankHook(population, EpisodeFitness(episodes, population, trials=cfg.trials or 1)).register(trainer)
+    if explores:
+        ExplorationHook(episodes, agent.actor, noise=noise).register(trainer)
     if replay_buffer is not None:
         rb_hook = PrefetchReplayBufferTrainer(replay_buffer, batch_size=cfg.batch_size)
         trainer.register_op("batch_process", rb_hook.extend)
         trainer.register_op("process_optim_batch", rb_hook.sample)
         trainer.register_module("replay_buffer", rb_hook)
-        if agent_kind == "ddpg":
-            trainer.register_op("post_optim", agent.target_updater.step)
+        family.agent_hooks(trainer, agent)
     if agent is not None:  # a NaN / inf RL loss stops the run before the RL sync
         LossCheckHook().register(trainer)
-        # TD3: the stepper moves the targets on its (delayed) actor steps
     mean_policy = None
     if population is not None:
-        gen = torch.Generator(device=device).manual_seed(cfg.seed + 3)
-        algorithm: Any
-        if evolution == "cem":
-            algorithm = SepCEM.from_population(
-                population,
-                sigma_init=cfg.cem.sigma_init,
-                damp=cfg.cem.damp,
-                damp_limit=cfg.cem.damp_limit,
-                parents=cfg.cem.parents,
-                antithetic=True,
-                elitism=cfg.cem.elitism,
-                gradient_slots=int(cfg.cem.grad_actors or 0) if agent is not None else 0,
-                generator=gen,
-            )
-            population.set_flat(algorithm.ask().to(torch.float32))
-
-            def mean_policy() -> Population:
-                return algorithm.mean_population(population)
-        elif evolution == "pderl":
-            assert agent is not None, "PDERL needs the RL critic"
-            algorithm = PDERLGeneticAlgorithm(
-                cfg.elite_fraction,  # type: ignore[arg-type]
-                agent.critic,
-                mutation_prob=cfg.mutation_prob,
-                mutation_magnitude=cfg.pderl.mutation_mag,
-                mutation_batch_size=cfg.pderl.mutation_batch,
-                distillation_epochs=cfg.pderl.distill_epochs,
-                crossover_batch_size=cfg.pderl.distill_batch,
-                genetic_actor_lr=cfg.pderl.distill_lr,
-                generator=gen,
-            )
-            GeneticMemoryHook(state, collector, population, rl_memory).register(trainer)
-        else:
-            algorithm = ERLGeneticAlgorithm(
-                cfg.elite_fraction,  # type: ignore[arg-type]
-                mutation_prob=cfg.mutation_prob,
-                generator=gen,
-            )
-        EvolutionHook(state, population, algorithm).register(trainer)
-        if agent is not None and evolution == "cem":
-            CEMRLActorHook(
-                state, population, agent, replay_buffer, int(cfg.cem.grad_actors or 0), batch_size=cfg.batch_size
-            ).register(trainer)
-        elif agent is not None and rl_explores:
-            # PDERL's agent.py syncs from the first generation; ERL / SERL once learning started
-            RLSyncHook(
-                state, population, agent.actor, cfg.sync_period or 1, wait_for_learning=evolution != "pderl"
-            ).register(trainer)
+        algorithm = family.make_evolution(
+            cfg, population, agent, torch.Generator(device=device).manual_seed(cfg.seed + 3)
+        )
+        family.extra_hooks(trainer, cfg, population, agent, memory, before=True)
+        EvolutionHook(population, algorithm).register(trainer)
+        family.extra_hooks(trainer, cfg, population, agent, memory, before=False)
+        mean_policy = family.mean_policy(algorithm, population)
     test_hook = TestEpisodesHook(
-        state,
         tester,
-        rl_actor=agent.actor if explorer else None,
+        rl_actor=agent.actor if explores else None,
         episodes=cfg.test_episodes,
         every=cfg.eval_every,
         mean_policy=mean_policy,
     )
     test_hook.register(trainer)
-    trainer.register_op("shutdown", tester.shutdown)  # the evaluator is the collector's (closed by TorchRL)
+    trainer.register_op("shutdown", tester.shutdown)  # the episodes' collector is the clock's (closed by TorchRL)
     csv_path = trainer.run_dir / "progress.csv" if trainer.run_dir is not None else None
-    GenerationLogHook(state, csv_path=csv_path, test_hook=test_hook).register(trainer)
+    GenerationLogHook(csv_path=csv_path, test_hook=test_hook).register(trainer)
     if spec.control is not None:
         make_control(cfg, spec.control).register(trainer)
     if trainer.run_dir is not None:  # last post_steps_log op: the generation is complete
@@ -370,7 +199,7 @@ def make_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Path
     the env's presets resolved.
 
     Examples:
-        >>> sorted(ALGORITHMS) == sorted(__import__("torchrl_sc").configs.train.ALGOS)
+        >>> make_trainer(TrainConfig(algo="ga", frames=100, pop_size=3, progress_bar=False)).agent is None
         True
     """
     if config.algo not in ALGORITHMS:

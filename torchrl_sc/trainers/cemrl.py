@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import defaultdict
 from typing import Any
 
 import torch
@@ -97,7 +98,6 @@ class CEMRLActorHook(TrainerHookBase):
     agent's own actor is then set to the first of them (the TD3 actor of ``sc.candidates=rl``).
 
     Args:
-        state: the shared generation state (timings).
         population: the population.
         agent: the :class:`~torchrl_sc.agents.td3.TD3Agent` (its first critic, detached).
         replay_buffer: the shared replay buffer.
@@ -109,7 +109,6 @@ class CEMRLActorHook(TrainerHookBase):
 
     def __init__(
         self,
-        state,
         population: Population,
         agent: TD3Agent,
         replay_buffer,
@@ -119,7 +118,6 @@ class CEMRLActorHook(TrainerHookBase):
     ) -> None:
         checks.check_grad_actors(grad_actors, len(population))
         checks.check("batch_size", batch_size)
-        self.state = state
         self.population = population
         self.agent = agent
         self.replay_buffer = replay_buffer
@@ -127,6 +125,8 @@ class CEMRLActorHook(TrainerHookBase):
         self.batch_size = batch_size
         self.trainer: Any = None
         self.actor_steps = 0
+        self.metrics: dict[str, float] = {}
+        self.timings: dict[str, float] = defaultdict(float)
 
     def _sample_states(self, m: int) -> torch.Tensor:
         """``m`` states drawn uniformly with replacement (CEM-RL's ``memory.sample``). A
@@ -184,23 +184,28 @@ class CEMRLActorHook(TrainerHookBase):
         )
 
     def __call__(self) -> None:
+        self.metrics = {}
         steps = self.trainer.updates_this_generation if self.trainer is not None else 0
         if not steps:
             return
         t0 = time.perf_counter()
         loss = self.train_actors(steps)
-        self.state.timings["updates"] += time.perf_counter() - t0
-        self.state.metrics["cem/actor_loss"] = loss
+        self.timings["updates"] += time.perf_counter() - t0
+        self.metrics["cem/actor_loss"] = loss
 
     def register(self, trainer: Trainer, name: str = "cem_actor_steps") -> None:
+        """On a :class:`~torchrl_sc.trainers.hybrid.HybridTrainer` (it reads how many critic
+        updates the generation made: ``updates_this_generation``)."""
+        if not isinstance(getattr(trainer, "updates_this_generation", None), int):
+            raise TypeError("CEMRLActorHook.register: needs a HybridTrainer (its per-generation update count)")
         self.trainer = trainer
-        if hasattr(trainer, "cem_actor_steps"):  # HybridTrainer declares it
-            trainer.cem_actor_steps = self
         trainer.register_op("post_steps", self)
         trainer.register_module(name, self)
 
     def state_dict(self) -> dict:
-        return {"actor_steps": self.actor_steps}
+        return {"actor_steps": self.actor_steps, "timings": dict(self.timings)}
 
     def load_state_dict(self, state_dict: dict) -> None:
         self.actor_steps = int(state_dict["actor_steps"])
+        self.timings.clear()
+        self.timings.update(state_dict["timings"])

@@ -25,41 +25,31 @@ __all__ = ["CheckpointHook", "compact_state", "trainer_checkpoint", "trainer_com
 
 
 class _TrainerCounters:
-    """The trainer's own counters (frames, updates, test frames, optimiser steps)."""
+    """The trainer's own counters: frames and TorchRL's optimiser steps, and on a
+    :class:`~torchrl_sc.trainers.hybrid.HybridTrainer` its updates and their seconds."""
 
     def __init__(self, trainer: Trainer) -> None:
         self.trainer = trainer
 
     def state_dict(self) -> dict[str, Any]:
         t = self.trainer
-        return {
+        out: dict[str, Any] = {
             "collected_frames": int(t.collected_frames),
-            "updates_done": int(getattr(t, "updates_done", 0)),
-            "test_frames": int(getattr(t, "test_frames", 0)),
             "optim_count": int(getattr(t, "_optim_count", 0)),
         }
+        if isinstance(getattr(t, "updates_done", None), int):
+            out["updates_done"] = int(t.updates_done)
+            out["timings"] = dict(t.timings)
+        return out
 
     def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
         t = self.trainer
         t.collected_frames = int(state_dict["collected_frames"])
-        if hasattr(t, "updates_done"):
-            t.updates_done = int(state_dict["updates_done"])
-            t.test_frames = int(state_dict["test_frames"])
         t._optim_count = int(state_dict["optim_count"])
-
-
-class _GenerationStateView:
-    """The shared :class:`GenerationState`, whose champion a fresh trainer rebuilds from
-    its population's architecture."""
-
-    def __init__(self, state: Any, population: Any) -> None:
-        self.state, self.population = state, population
-
-    def state_dict(self) -> dict[str, Any]:
-        return self.state.state_dict()
-
-    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
-        self.state.load_state_dict(dict(state_dict), population=self.population)
+        if "updates_done" in state_dict:
+            t.updates_done = int(state_dict["updates_done"])
+            t.timings.clear()
+            t.timings.update(state_dict["timings"])
 
 
 class _WithoutAgent:
@@ -106,7 +96,7 @@ def trainer_components(trainer: Trainer) -> dict[str, Any]:
         >>> from torchrl_sc import make_erl_trainer
         >>> names = list(trainer_components(make_erl_trainer(env="Hopper-v5", frames=100, pop_size=3)))
         >>> names[:5], names[-1], "module.optimization_stepper" in names
-        (['trainer', 'agent', 'replay_buffer', 'collector', 'generation_state'], 'rng', False)
+        (['trainer', 'agent', 'replay_buffer', 'collector', 'module.ranking'], 'rng', False)
     """
     out: dict[str, Any] = {"trainer": _TrainerCounters(trainer)}
     agent = getattr(trainer, "agent", None)
@@ -116,15 +106,16 @@ def trainer_components(trainer: Trainer) -> dict[str, Any]:
     if rb is not None:
         out["replay_buffer"] = CompactReplayBuffer(rb)
     out["collector"] = trainer.collector
-    state = getattr(trainer, "state", None)
-    if state is not None:
-        out["generation_state"] = _GenerationStateView(state, getattr(trainer, "population", None))
     logger = getattr(trainer, "logger", None)
     if logger is not None and callable(getattr(logger, "state_dict", None)):
         out["logger"] = logger
     stepper = getattr(agent, "stepper", None)
     for name, module in trainer._modules.items():  # what the hooks registered (TorchRL's table)
-        if name == "replay_buffer" or not callable(getattr(module, "state_dict", None)):
+        if (
+            name == "replay_buffer"
+            or isinstance(module, CheckpointHook)
+            or not callable(getattr(module, "state_dict", None))
+        ):
             continue
         if stepper is not None and module is stepper:
             continue  # the agent's own stepper: its optimisers are in the agent's state
@@ -245,7 +236,7 @@ class CheckpointHook(TrainerHookBase):
         if self.checkpoint is None:
             self.checkpoint = trainer_checkpoint(trainer)
         self._remove_stale_writes()
-        generation = int(getattr(getattr(trainer, "state", None), "generation", 0))
+        generation = int(getattr(trainer, "generation", 0))
         path = self.rotation.save(self.checkpoint, step=step, metadata={"frames": step, "generation": generation})
         if self.after_save is not None:
             self.after_save(trainer)
@@ -283,19 +274,18 @@ class CheckpointHook(TrainerHookBase):
             first = str(err).splitlines()[0] if str(err) else type(err).__name__
             raise CheckpointError(f"resume: {path} cannot be loaded ({first})") from err
         self.last_path, self.last_step = Path(path), int(trainer.collected_frames)
-        self.schedule.saved(int(getattr(getattr(trainer, "state", None), "generation", 0)))
+        self.schedule.saved(int(getattr(trainer, "generation", 0)))
 
     def __call__(self, batch: Any) -> None:
         trainer = self.trainer
         if trainer.collected_frames >= trainer.total_frames:
             return  # the run ends here: the trainer writes the final checkpoint
-        generation = int(getattr(getattr(trainer, "state", None), "generation", 0))
+        generation = int(getattr(trainer, "generation", 0))
         first = self.last_path is None and not self.schedule.off  # a run's first generation: something to resume
         if first or self.schedule.due(generation=generation):
             self.save()
 
     def register(self, trainer: Trainer, name: str = "checkpoint") -> None:
         self.trainer = trainer
-        if hasattr(trainer, "checkpointer"):  # HybridTrainer declares it
-            trainer.checkpointer = self
         trainer.register_op("post_steps_log", self)
+        trainer.register_module(name, self)  # found there (HybridTrainer.checkpointer); not saved itself

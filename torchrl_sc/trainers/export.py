@@ -26,7 +26,7 @@ def export_models(trainer: Any, run_dir: str | os.PathLike | None = None) -> dic
     ``run_dir`` (default ``trainer.run_dir``); return ``{actor name: weights path}``.
 
     * ``champion.pt``: the best individual of the latest real evaluation
-      (:attr:`~torchrl_sc.trainers.state.GenerationState.champion`); for RL alone (DDPG,
+      (the ranking's :class:`~torchrl_sc.fitness.record.ChampionRecord`); for RL alone (DDPG,
       TD3) the RL actor, which is that run's champion;
     * ``rl_actor.pt``: the RL agent's actor, when there is one;
     * ``cem_mean.pt``: the search distribution's mean (CEM family).
@@ -55,25 +55,26 @@ def export_models(trainer: Any, run_dir: str | os.PathLike | None = None) -> dic
         raise ValueError(f"run_dir: folder {str(folder)!r} does not exist")
     cfg = getattr(trainer, "config", None)
     env = getattr(cfg, "env", None)
-    state = trainer.state
+    ranking = trainer.ranking
+    record = ranking.record if ranking is not None else None
     common = {
         "algo": getattr(cfg, "algo", None),
         "seed": getattr(cfg, "seed", None),
-        "generation": int(state.generation),
+        "generation": int(trainer.generation),
         "frames": int(trainer.collected_frames),
     }
     written: dict[str, Path] = {}
     agent = getattr(trainer, "agent", None)
     population = getattr(trainer, "population", None)
-    if state.champion is not None:
+    if record is not None and record.champion is not None:
         meta = {
             **common,
             "source": "champion",
-            "fitness": state.champion_fitness,
-            "champion_generation": state.champion_generation,
+            "fitness": record.fitness,
+            "champion_generation": record.generation,
         }
         written["champion"] = save_population_member(
-            folder / MODEL_FILES["champion"], state.champion, 0, env=env, metadata=meta
+            folder / MODEL_FILES["champion"], record.champion, 0, env=env, metadata=meta
         )
     elif agent is not None and population is None:
         written["champion"] = save_actor(
@@ -124,13 +125,13 @@ class ExportHook(TrainerHookBase):
     def __call__(self, batch: TensorDictBase | None = None) -> None:
         trainer = self.trainer
         ended = trainer.collected_frames >= trainer.total_frames or bool(getattr(trainer, "_stop_training", False))
-        periodic = self.every is not None and trainer.state.generation % self.every == 0
+        periodic = self.every is not None and trainer.generation % self.every == 0
         if ended or periodic:
             self.written = export_models(trainer, self.run_dir)
 
     def register(self, trainer: Trainer, name: str = "export_models") -> None:
-        if not hasattr(trainer, "state"):
-            raise ValueError("ExportHook needs a HybridTrainer (it reads trainer.state, .agent, .population)")
+        if not isinstance(getattr(trainer, "generation", None), int):
+            raise ValueError("ExportHook needs a HybridTrainer (it reads its generation, ranking, agent, population)")
         if self.run_dir is None and getattr(trainer, "run_dir", None) is None:
             raise ValueError("run_dir: the trainer has no run_dir; pass one to ExportHook")
         self.trainer = trainer

@@ -9,8 +9,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from torchrl_sc.configs.algorithms import Control, Family, variant
 from torchrl_sc.configs.train import TrainConfig
-from torchrl_sc.trainers.build import Control, build_trainer, config_for
+from torchrl_sc.trainers.build import build_trainer, config_for
 from torchrl_sc.trainers.hybrid import HybridTrainer
 
 __all__ = [
@@ -24,13 +25,8 @@ __all__ = [
 ]
 
 
-_S_VARIANT = {"erl": "serl", "pderl": "spderl", "cem": "scemrl"}
-
-
-def _hybrid(name: str, family: str, config, control, logger, run_dir, overrides) -> HybridTrainer:
-    if control not in (None, "generation", "individual"):
-        raise ValueError(f"control: must be None, 'generation' or 'individual', got {control!r}")
-    algo = name if control is None else f"{_S_VARIANT[family]}-{control[0]}"
+def _hybrid(family: Family, config, control, logger, run_dir, overrides) -> HybridTrainer:
+    algo = variant(family, control)  # the table's entry for the family with that control
     return build_trainer(config_for(config, algo, overrides), logger=logger, run_dir=run_dir)
 
 
@@ -67,7 +63,7 @@ def make_erl_trainer(
         >>> make_erl_trainer(env="Hopper-v5", pop_size=3, progress_bar=False, control="individual").config.algo
         'serl-i'
     """
-    return _hybrid("erl", "erl", config, control, logger, run_dir, overrides)
+    return _hybrid("erl", config, control, logger, run_dir, overrides)
 
 
 def make_pderl_trainer(
@@ -90,7 +86,7 @@ def make_pderl_trainer(
         >>> int(trainer.population.memory.count.max()) > 0
         True
     """
-    return _hybrid("pderl", "pderl", config, control, logger, run_dir, overrides)
+    return _hybrid("pderl", config, control, logger, run_dir, overrides)
 
 
 def make_cemrl_trainer(
@@ -115,7 +111,7 @@ def make_cemrl_trainer(
         >>> trainer.cem_actor_steps.actor_steps > 0
         True
     """
-    return _hybrid("cemrl", "cem", config, control, logger, run_dir, overrides)
+    return _hybrid("cem", config, control, logger, run_dir, overrides)
 
 
 def make_ddpg_trainer(

@@ -1,190 +1,124 @@
-"""The hooks that make a TorchRL trainer a hybrid: the evolution step and the RL sync, and
+"""The hooks that make a TorchRL trainer a hybrid, after the ranking
+(:class:`~torchrl_sc.trainers.ranking.RankHook`): the evolution step and the RL sync, and
 the once-per-generation check that stops a diverged RL agent (:class:`LossCheckHook`).
 
-Both work on the library's :class:`~torchrl_sc.trainers.hybrid.HybridTrainer` and on a
-user's plain :class:`torchrl.trainers.Trainer` with TorchRL's own collector running the RL
-actor. On the latter, :class:`EvolutionHook` also ranks the population (``evaluator=``)
-and adds its transitions to the generation's batch, so that the trainer counts them and
-the replay buffer (registered after it) stores them; an SC control
-(``GenerationControl(...).register(trainer)``) then steers that ranking. Each hook raises
-at ``register`` when it cannot work there.
+They read the generation's ranked population TensorDict (``RankHook.td``) and find each
+other among the modules the trainer registered; they work on the library's
+:class:`~torchrl_sc.trainers.hybrid.HybridTrainer` and on a user's plain
+:class:`torchrl.trainers.Trainer` alike. Each raises at ``register`` when it cannot work
+there.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
+from collections import defaultdict
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
-from torchrl.trainers import ReplayBufferTrainer, Trainer, TrainerHookBase
+from torchrl.trainers import Trainer, TrainerHookBase
 
-from torchrl_sc.collectors.population import PopulationCollector
 from torchrl_sc.configs import checks
-from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, rl_sync_slot
+from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult, rl_sync_slot
 from torchrl_sc.faults import TrainingDivergedError
+from torchrl_sc.modules import registered_module
 from torchrl_sc.population import Population
-from torchrl_sc.registry import attach, attached, population_evaluation
-from torchrl_sc.trainers.state import GenerationState, PopulationEvaluation
+from torchrl_sc.trainers.ranking import RankHook, ranking_of
 
 __all__ = ["EvolutionHook", "LossCheckHook", "RLSyncHook"]
 
 
-def _registered_replay_extend(trainer: Trainer) -> bool:
-    """Whether a TorchRL ``ReplayBufferTrainer.extend`` is already a ``batch_process`` op
-    (reads TorchRL's op list: there is no public accessor)."""
-    ops = getattr(trainer, "_batch_process_ops", [])
-    # TorchRL wraps each op in a timing closure that keeps the op as ``__wrapped__``
-    return any(
-        isinstance(getattr(getattr(op, "__wrapped__", op), "__self__", None), ReplayBufferTrainer) for op, _ in ops
-    )
-
-
-def append_transitions(
-    batch: TensorDictBase, transitions: TensorDictBase | None, keys: list | None = None
-) -> TensorDictBase:
-    """One generation's batch: a TorchRL collector's ``batch`` (flattened) followed by the
-    population's ``transitions``, on ``keys`` (default: the entries both have), in
-    ``batch``'s dtypes and without dim names, so that every generation's batch has the
-    layout the replay buffer's storage took from the first one.
-
-    Examples:
-        >>> from tensordict import TensorDict
-        >>> rl = TensorDict(observation=torch.zeros(2, 3, 11), batch_size=[2, 3])
-        >>> pop = TensorDict(observation=torch.ones(5, 11), individual=torch.zeros(5), batch_size=[5])
-        >>> append_transitions(rl, pop).batch_size
-        torch.Size([11])
-    """
-    flat = batch.reshape(-1)
-    if keys is None:
-        if transitions is None:
-            raise ValueError("keys: needed when there are no transitions to take them from")
-        keys = [k for k in flat.keys(True, True) if k in transitions.keys(True, True)]
-    if not keys:
-        raise ValueError("the collector's batch and the population's transitions share no entries")
-    parts = [flat.select(*keys)]
-    if transitions is not None and transitions.numel():
-        ours = transitions.select(*keys)
-        for key in keys:
-            ours.set(key, ours.get(key).to(flat.get(key).dtype).reshape(-1, *flat.get(key).shape[1:]))
-        parts.append(ours)
-    out = torch.cat(parts, 0) if len(parts) > 1 else parts[0].clone()
-    out.names = None
-    return out
-
-
 class EvolutionHook(TrainerHookBase):
-    """``batch_process``: one step of the evolutionary algorithm on this generation's fitness.
+    """``batch_process``, after the ranking: one step of the evolutionary algorithm on this
+    generation's ranked population (:attr:`RankHook.td <torchrl_sc.trainers.ranking.RankHook.td>`).
 
-    On the library's trainers the collector ranks the population; on a user's TorchRL
-    trainer, give ``evaluator=`` and the hook ranks it first (real episodes, or through an
-    attached SC control) and returns the generation's batch with the population's
-    transitions appended. Register it *before* the replay buffer's ``extend`` so that they
-    are stored. Also keeps ERL's RL selection statistics: after a real evaluation, the role
-    the GA gave to the slot holding the RL actor's latest copy (elite / selected /
-    discarded, Fig. 8).
+    After a generation the surrogate ranked, and with the control's ``elite_protection``,
+    the step gets the recorded champion as ``protect=`` (Section 4.2.3: it is put back in
+    place of the worst individual that is not a new elite). Also keeps ERL's RL selection
+    statistics: after a real evaluation, the role the step gave to the slot holding the RL
+    actor's latest copy (elite / selected / discarded, Fig. 8). Register it after the
+    :class:`~torchrl_sc.trainers.ranking.RankHook`.
 
     Args:
-        state: the shared :class:`~torchrl_sc.trainers.state.GenerationState`.
         population: the population evolved in place.
-        algorithm: an object with ``step(population, fitness) -> GAResult`` (and, optionally,
-            ``check_population(population)``, called here: a population it cannot step
-            raises before any work).
+        algorithm: an object with ``step(population, fitness, *, protect=None) -> GAResult``
+            (and, optionally, ``check_population(population)``, called here: a population
+            it cannot step raises before any work).
 
-    Keyword Args:
-        evaluator: a :class:`~torchrl_sc.collectors.population.PopulationCollector`: rank
-            the population here (a trainer whose collector does not).
-        trials: episodes per individual with ``evaluator`` (Table 3).
+    Attributes:
+        result: the latest step's :class:`~torchrl_sc.evolution.ga.GAResult`.
+        rl_roles: how often the synchronised RL actor was ranked elite / selected /
+            discarded.
+        timings: accumulated ``evolution`` seconds.
 
     Raises:
         ConfigError: ``algorithm.check_population`` rejects ``population`` (e.g. the
             GAs' ``pop_size: must be an integer >= 2``).
-        RuntimeError / TypeError at :meth:`register`: nothing ranks the population (no
-            ``evaluator`` and a collector that does not), or both do, or the replay
-            buffer's ``extend`` runs before it.
+        TypeError / ValueError at :meth:`register`: no ranking registered before it, or one
+            that ranks another population.
 
     Examples:
-        >>> from torchrl_sc import ERLGeneticAlgorithm, PopulationCollector, make_actor
-        >>> state, pop = GenerationState(), Population.from_factory(lambda: make_actor(11, 3), 4)
-        >>> hook = EvolutionHook(state, pop, ERLGeneticAlgorithm(0.3), evaluator=PopulationCollector("Hopper-v5"))
-        >>> hook.evaluation.trials
-        1
+        >>> from torchrl_sc import ERLGeneticAlgorithm, make_actor
+        >>> pop = Population.from_factory(lambda: make_actor(11, 3), 4)
+        >>> EvolutionHook(pop, ERLGeneticAlgorithm(0.3)).rl_roles
+        {'elite': 0, 'selected': 0, 'discarded': 0}
     """
 
-    def __init__(
-        self,
-        state: GenerationState,
-        population: Population,
-        algorithm: ERLGeneticAlgorithm,
-        *,
-        evaluator: PopulationCollector | None = None,
-        trials: int = 1,
-    ) -> None:
+    def __init__(self, population: Population, algorithm: ERLGeneticAlgorithm) -> None:
         check_population = getattr(algorithm, "check_population", None)
         if check_population is not None:  # a population it cannot step: say so before any work
             check_population(population)
-        self.state = state
         self.population = population
         self.algorithm = algorithm
-        self.evaluation = (
-            PopulationEvaluation(state, evaluator, population, trials=trials) if evaluator is not None else None
-        )
-        self._keys: list | None = None  # the entries a generation's batch keeps (set by the first)
+        self.ranking: RankHook | None = None
+        self.trainer: Any = None
+        self.result: GAResult | None = None
+        self.rl_roles = {"elite": 0, "selected": 0, "discarded": 0}
+        self.timings: dict[str, float] = defaultdict(float)
 
-    def __call__(self, batch: TensorDictBase) -> TensorDictBase | None:
-        st = self.state
-        out = None
-        if self.evaluation is not None:
-            st.begin()
-            st.rl_frames = batch.numel()
-            transitions = self.evaluation()
-            if self._keys is None:
-                self._keys = [
-                    k for k in batch.keys(True, True) if transitions is not None and k in transitions.keys(True, True)
-                ]
-            out = append_transitions(batch, transitions, self._keys)
-        if st.fitness is None:
-            return out
+    def __call__(self, batch: TensorDictBase) -> None:
+        ranking = self.ranking
+        assert ranking is not None and ranking.td is not None, "register the EvolutionHook after a RankHook"
+        td = ranking.td
+        real = bool(td.get("real").all())
+        control = ranking.control
+        protect = ranking.record.champion if not real and control is not None and control.elite_protection else None
         t0 = time.perf_counter()
-        st.ga = self.algorithm.step(self.population, st.fitness)
-        if st.real and st.rl_slot is not None:
-            st.rl_roles[st.ga.role_of(st.rl_slot)] += 1
-        st.rl_slot = None  # the slot's content changed (or is an unchanged elite copy elsewhere)
-        st.timings["evolution"] += time.perf_counter() - t0
-        return out
+        self.result = self.algorithm.step(self.population, td.get("fitness"), protect=protect)
+        rl_sync = registered_module(self.trainer, lambda m: isinstance(m, RLSyncHook))
+        slot = rl_sync.slot_in(td, ranking.generation) if rl_sync is not None and real else None
+        if slot is not None:
+            self.rl_roles[self.result.role_of(slot)] += 1
+        self.timings["evolution"] += time.perf_counter() - t0
 
     def register(self, trainer: Trainer, name: str = "evolution") -> None:
-        feeding = population_evaluation(trainer)
-        if self.evaluation is None and feeding is None:
-            raise TypeError(
-                "EvolutionHook.register: nothing on this trainer ranks the population; pass "
-                "evaluator=PopulationCollector(...) (and trials=) so the hook evaluates it"
-            )
-        if self.evaluation is not None and feeding is not None:
-            raise RuntimeError(
-                "EvolutionHook.register: the trainer's collector already ranks a population; drop evaluator="
-            )
-        if feeding is not None and (feeding.population is not self.population or feeding.state is not self.state):
-            raise ValueError("EvolutionHook.register: the collector ranks another population or state than this hook's")
-        if self.evaluation is not None:
-            if _registered_replay_extend(trainer):
-                raise RuntimeError(
-                    "EvolutionHook.register: register it before the replay buffer's extend, "
-                    "so the population's transitions are stored"
-                )
-            attach(trainer, "population_evaluation", self.evaluation)
-        attach(trainer, "evolution", self)
-        if hasattr(trainer, "updates_done"):  # a HybridTrainer: it declares the slots
-            trainer.evolution = self
+        ranking = ranking_of(trainer)
+        if ranking is None:
+            raise TypeError("EvolutionHook.register: register a RankHook (which ranks the population) first")
+        if ranking.population is not self.population:
+            raise ValueError("EvolutionHook.register: the trainer ranks another population than this hook evolves")
+        self.ranking, self.trainer = ranking, trainer
         trainer.register_op("batch_process", self)
         trainer.register_module(name, self)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"algorithm": self.algorithm.state_dict()}
+        return {
+            "algorithm": self.algorithm.state_dict(),
+            "result": None if self.result is None else dataclasses.asdict(self.result),
+            "rl_roles": dict(self.rl_roles),
+            "timings": dict(self.timings),
+        }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         self.algorithm.load_state_dict(state_dict["algorithm"])
+        result = state_dict["result"]
+        self.result = None if result is None else GAResult(**result)
+        self.rl_roles.update(state_dict["rl_roles"])
+        self.timings.clear()
+        self.timings.update(state_dict["timings"])
 
 
 class RLSyncHook(TrainerHookBase):
@@ -198,7 +132,6 @@ class RLSyncHook(TrainerHookBase):
     ``post_optim``), without it (PDERL's ``agent.py``) from the first generation.
 
     Args:
-        state: the shared :class:`~torchrl_sc.trainers.state.GenerationState`.
         population: the population.
         actor: the RL actor.
         period: sync period in generations (Table 3).
@@ -206,9 +139,12 @@ class RLSyncHook(TrainerHookBase):
     Keyword Args:
         wait_for_learning: no sync before the trainer's first gradient update.
 
+    Attributes:
+        slot: the slot of the latest copy (``None`` before the first), made in generation
+            ``synced_at``.
+
     Raises:
-        TypeError at :meth:`register`: nothing on the trainer ranks this population
-            (register the :class:`EvolutionHook` first).
+        TypeError at :meth:`register`: no ranking and evolution registered before it.
 
     Examples:
         >>> from torchrl_sc import make_erl_trainer
@@ -219,7 +155,6 @@ class RLSyncHook(TrainerHookBase):
 
     def __init__(
         self,
-        state: GenerationState,
         population: Population,
         actor: TensorDictModule,
         period: int,
@@ -227,50 +162,69 @@ class RLSyncHook(TrainerHookBase):
         wait_for_learning: bool = True,
     ) -> None:
         checks.check("sync_period", period)
-        self.state = state
         self.population = population
         self.actor = actor
         self.period = period
         self.wait_for_learning = bool(wait_for_learning)
+        self.ranking: RankHook | None = None
+        self.evolution: EvolutionHook | None = None
         self.updates_seen = 0
         self.num_syncs = 0
+        self.slot: int | None = None
+        self.synced_at = 0
 
-    def target_slot(self) -> int:
-        """The slot the RL actor would replace now."""
-        return rl_sync_slot(self.state.fitness, self.state.ga)
+    def slot_in(self, td: TensorDictBase, generation: int) -> int | None:
+        """Where the copy made in the generation before ``generation`` is in the ranked
+        population TensorDict ``td`` (IC's preselection moves or drops it: ``"pool_index"``);
+        ``None`` when there was no copy then, or it was dropped."""
+        if self.slot is None or self.synced_at != generation - 1:
+            return None
+        if "pool_index" not in td.keys():
+            return self.slot
+        hits = (td.get("pool_index") == self.slot).nonzero().flatten()
+        return int(hits[0]) if len(hits) else None
 
     def _count_update(self) -> None:
         self.updates_seen += 1
 
     def __call__(self) -> None:
-        st = self.state
-        if not st.real or st.fitness is None or st.generation % self.period:
+        ranking, evolution = self.ranking, self.evolution
+        assert ranking is not None and evolution is not None
+        td = ranking.td
+        if td is None or not bool(td.get("real").all()) or ranking.generation % self.period:
             return
         if self.wait_for_learning and self.updates_seen == 0:
             return
-        slot = self.target_slot()
+        slot = rl_sync_slot(td.get("fitness"), evolution.result)
         self.population.replace(slot, self.actor)
-        st.rl_slot = slot
+        self.slot, self.synced_at = slot, ranking.generation
         self.num_syncs += 1
 
     def register(self, trainer: Trainer, name: str = "rl_sync") -> None:
-        feeding = population_evaluation(trainer)
-        if feeding is None or attached(trainer, "evolution") is None:
-            raise TypeError("RLSyncHook.register: register the EvolutionHook (which ranks the population) first")
-        if feeding.population is not self.population or feeding.state is not self.state:
-            raise ValueError("RLSyncHook.register: the trainer ranks another population or state than this hook's")
-        if hasattr(trainer, "updates_done"):  # a HybridTrainer: it declares the slots
-            trainer.rl_sync = self
+        ranking = ranking_of(trainer)
+        evolution = registered_module(trainer, lambda m: isinstance(m, EvolutionHook))
+        if ranking is None or evolution is None:
+            raise TypeError("RLSyncHook.register: register the RankHook and the EvolutionHook first")
+        if ranking.population is not self.population:
+            raise ValueError("RLSyncHook.register: the trainer ranks another population than this hook's")
+        self.ranking, self.evolution = ranking, evolution
         trainer.register_op("post_optim", self._count_update)
         trainer.register_op("post_steps", self)
         trainer.register_module(name, self)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"num_syncs": self.num_syncs, "updates_seen": self.updates_seen}
+        return {
+            "num_syncs": self.num_syncs,
+            "updates_seen": self.updates_seen,
+            "slot": self.slot,
+            "synced_at": self.synced_at,
+        }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         self.num_syncs = int(state_dict["num_syncs"])
-        self.updates_seen = int(state_dict.get("updates_seen", 0))
+        self.updates_seen = int(state_dict["updates_seen"])
+        self.slot = state_dict["slot"]
+        self.synced_at = int(state_dict["synced_at"])
 
 
 class LossCheckHook(TrainerHookBase):

@@ -2,20 +2,25 @@
 
 One trainer iteration is one *generation*. TorchRL's loop is::
 
-    for batch in collector:            # GenerationCollector: population eval + RL episode
-        batch_process hooks            # replay-buffer extend, evolution step (GA)
-        pre_steps_log hooks            # generation metrics
+    for batch in collector:            # GenerationClock: an empty batch per generation
+        batch_process hooks            # RankHook: TensorDictSequential(control?, EpisodeFitness)
+                                       #   ranks the population, appends its episodes;
+                                       # ExplorationHook: the RL actor's episode;
+                                       # replay-buffer extend; evolution step (GA / CEM)
+        pre_steps_log hooks
         optim_steps(batch)             # one gradient update per frame of this generation
         post_steps hooks               # sync the RL actor into the population
         post_steps_log hooks           # champion / RL actor test episodes, learning curve
 
 The generation's behaviour is assembled from :class:`~torchrl.trainers.TrainerHookBase`
-hooks (:mod:`~torchrl_sc.trainers.hooks`, :mod:`~torchrl_sc.trainers.reporting`, the
-family hooks, SC's :class:`~torchrl_sc.control.base.ControlHook`); the only change to
-TorchRL's ``Trainer`` (:class:`HybridTrainer`) is that the number of gradient updates
-follows the frames collected in each generation (ERL's ``frac_frames_train = 1``) instead
-of a fixed ``optim_steps_per_batch``. The same hooks also turn a user's plain TorchRL
-``Trainer`` into a hybrid (``docs/sc.md``).
+hooks (:mod:`~torchrl_sc.trainers.ranking`, :mod:`~torchrl_sc.trainers.hooks`,
+:mod:`~torchrl_sc.trainers.reporting`, the family hooks), each found through the
+trainer's registered modules; an SC control joins the ranking
+(``control.register(trainer)``). The only change to TorchRL's ``Trainer``
+(:class:`HybridTrainer`) is that the number of gradient updates follows the frames
+collected in each generation (ERL's ``frac_frames_train = 1``) instead of a fixed
+``optim_steps_per_batch``. The same hooks also turn a user's plain TorchRL ``Trainer``
+into a hybrid (``docs/sc.md``).
 
 ERL ranks, evolves, then runs the RL actor's exploration episode; here the exploration
 episode is collected together with the population's episodes, *before* the GA step. Neither
@@ -25,8 +30,9 @@ depends on the other's result, so the order does not change the algorithm.
 from __future__ import annotations
 
 import time
+from collections import defaultdict
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from tensordict import TensorDictBase
 from torchrl.data.replay_buffers.samplers import RandomSampler
@@ -35,13 +41,10 @@ from torchrl.trainers import ReplayBufferTrainer, Trainer
 from torchrl_sc.checkpoint import CompactReplayBuffer
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.modules import registered_module
 from torchrl_sc.population import Population
-from torchrl_sc.trainers.collector import GenerationCollector
-from torchrl_sc.trainers.state import GenerationState
-
-if TYPE_CHECKING:
-    from torchrl_sc.trainers.hooks import EvolutionHook, RLSyncHook
-    from torchrl_sc.trainers.reporting import GenerationLogHook, TestEpisodesHook
+from torchrl_sc.trainers.checkpointing import CheckpointHook
+from torchrl_sc.trainers.collector import GenerationClock
 
 __all__ = ["HybridTrainer", "PrefetchReplayBufferTrainer"]
 
@@ -56,10 +59,9 @@ class HybridTrainer(Trainer):
     :meth:`optim_steps` to pass it. Everything else is TorchRL's loop and hooks.
 
     Args:
-        collector: the :class:`GenerationCollector`.
+        collector: the :class:`~torchrl_sc.trainers.collector.GenerationClock`.
         total_frames: training-frame budget (the run stops after the generation that
             reaches it).
-        state: the shared :class:`GenerationState`.
 
     Keyword Args:
         loss_module, optimization_stepper, replay_buffer: the RL part (``None`` for EA alone).
@@ -84,15 +86,13 @@ class HybridTrainer(Trainer):
     was.
 
     Attributes:
-        state, population, agent, replay_buffer, config, run_dir: as given.
-        evolution: the :class:`EvolutionHook` (set when one registers).
-        rl_sync: the :class:`RLSyncHook`, test_hook: the :class:`TestEpisodesHook`,
-            log_hook: the :class:`GenerationLogHook`, control: the SC control
-            (:class:`~torchrl_sc.control.base.SurrogateControl`), genetic_memory,
-            cem_actor_steps: the family hooks; checkpointer: the
-            :class:`~torchrl_sc.trainers.checkpointing.CheckpointHook`; each ``None`` until registered.
-        updates_done: gradient updates so far; test_frames: frames of test episodes
-            (never counted in ``collected_frames``).
+        population, agent, replay_buffer, config, run_dir: as given.
+        updates_done: gradient updates so far; timings: seconds of them (``updates``).
+
+    The registered hooks are properties over TorchRL's module table (``None`` until
+    registered): :attr:`ranking`, :attr:`exploration`, :attr:`evolution`, :attr:`rl_sync`,
+    :attr:`test_hook`, :attr:`log_hook`, :attr:`genetic_memory`, :attr:`cem_actor_steps`,
+    :attr:`checkpointer`; :attr:`control` is the ranking's SC control.
 
     Examples:
         >>> from torchrl_sc import make_erl_trainer
@@ -101,12 +101,76 @@ class HybridTrainer(Trainer):
         ('HybridTrainer', True, True)
     """
 
+    def _hook(self, name: str) -> Any:
+        return self._modules.get(name)
+
+    @property
+    def ranking(self) -> Any:
+        """The :class:`~torchrl_sc.trainers.ranking.RankHook` (``None`` for RL alone)."""
+        return self._hook("ranking")
+
+    @property
+    def exploration(self) -> Any:
+        """The :class:`~torchrl_sc.trainers.ranking.ExplorationHook` (``None`` without RL episodes)."""
+        return self._hook("exploration")
+
+    @property
+    def evolution(self) -> Any:
+        """The :class:`~torchrl_sc.trainers.hooks.EvolutionHook`."""
+        return self._hook("evolution")
+
+    @property
+    def rl_sync(self) -> Any:
+        """The :class:`~torchrl_sc.trainers.hooks.RLSyncHook`."""
+        return self._hook("rl_sync")
+
+    @property
+    def test_hook(self) -> Any:
+        """The :class:`~torchrl_sc.trainers.reporting.TestEpisodesHook`."""
+        return self._hook("test_episodes")
+
+    @property
+    def log_hook(self) -> Any:
+        """The :class:`~torchrl_sc.trainers.reporting.GenerationLogHook`."""
+        return self._hook("generation_log")
+
+    @property
+    def genetic_memory(self) -> Any:
+        """PDERL's :class:`~torchrl_sc.trainers.pderl.GeneticMemoryHook`."""
+        return self._hook("genetic_memory")
+
+    @property
+    def cem_actor_steps(self) -> Any:
+        """CEM-RL's :class:`~torchrl_sc.trainers.cemrl.CEMRLActorHook`."""
+        return self._hook("cem_actor_steps")
+
+    @property
+    def checkpointer(self) -> Any:
+        """The :class:`~torchrl_sc.trainers.checkpointing.CheckpointHook`."""
+        return registered_module(self, lambda m: isinstance(m, CheckpointHook))
+
+    @property
+    def control(self) -> Any:
+        """The SC control the population is ranked through (``None``: the plain hybrid)."""
+        ranking = self.ranking
+        return ranking.control if ranking is not None else None
+
+    @property
+    def generation(self) -> int:
+        """Generations run so far (the collector's count)."""
+        return self.collector.generation
+
+    @property
+    def test_frames(self) -> int:
+        """Frames of test episodes (never counted in ``collected_frames``)."""
+        test_hook = self.test_hook
+        return test_hook.frames if test_hook is not None else 0
+
     def __init__(
         self,
         *,
-        collector: GenerationCollector,
+        collector: GenerationClock,
         total_frames: int,
-        state: GenerationState,
         loss_module: Any = None,
         optimization_stepper: Any = None,
         replay_buffer: Any = None,
@@ -135,25 +199,16 @@ class HybridTrainer(Trainer):
             save_trainer_interval=0,
             auto_log_optim_steps=False,
         )
-        self.state = state
         self.replay_buffer = replay_buffer
         self.population = population
         self.agent = agent
         self.config = config
         self.run_dir = Path(run_dir) if run_dir is not None else None
-        self.evolution: EvolutionHook | None = None
-        self.rl_sync: RLSyncHook | None = None
-        self.test_hook: TestEpisodesHook | None = None
-        self.log_hook: GenerationLogHook | None = None
-        self.control: Any = None
-        self.genetic_memory: Any = None
-        self.cem_actor_steps: Any = None
-        self.checkpointer: Any = None
         self.updates_per_frame = updates_per_frame
         self.learning_starts = learning_starts
         self.updates_done = 0
         self.updates_this_generation = 0
-        self.test_frames = 0  # test episodes: never added to collected_frames
+        self.timings: dict[str, float] = defaultdict(float)
 
     def train(self) -> None:
         """TorchRL's loop, then the final checkpoint (when a checkpointer is registered)."""
@@ -164,8 +219,8 @@ class HybridTrainer(Trainer):
     def state_dict(self) -> dict[str, Any]:
         """Everything the run needs to continue, by component, as a checkpoint holds it
         (:func:`~torchrl_sc.trainers.checkpointing.trainer_components`: counters, agent,
-        the replay buffer's filled rows, collector and population, generation state and
-        champion, each hook's state, the logger's file sizes, the global RNGs), for
+        the replay buffer's filled rows, each hook's state (the ranking's: population,
+        champion, control, episode seeds), the logger's file sizes, the global RNGs), for
         TorchRL's ``torch.save(trainer.state_dict(), path)``. Compact: tensors that are
         views of a larger storage (the buffer's rows) are cloned, so the file holds only
         the filled rows, not the buffer's full capacity, and the result keeps no storage
@@ -175,7 +230,7 @@ class HybridTrainer(Trainer):
             >>> from torchrl_sc import make_erl_trainer
             >>> trainer = make_erl_trainer(env="Hopper-v5", frames=100, pop_size=3, progress_bar=False)
             >>> state = trainer.state_dict()
-            >>> state["trainer"]["collected_frames"], state["generation_state"]["generation"], list(state)[-1]
+            >>> state["trainer"]["collected_frames"], state["collector"]["generation"], list(state)[-1]
             (0, 0, 'rng')
         """
         from torchrl_sc.trainers.checkpointing import compact_state, trainer_components
@@ -220,7 +275,6 @@ class HybridTrainer(Trainer):
     def load_from_file(self, file: str | Path, **kwargs: Any) -> HybridTrainer:  # type: ignore[override]
         """Restore a checkpoint: a ``checkpoint-*`` folder, or a run folder (its newest)."""
         from torchrl_sc.checkpoint import CHECKPOINT_DIR, latest_checkpoint
-        from torchrl_sc.trainers.checkpointing import CheckpointHook
 
         path = Path(file)
         if (path / CHECKPOINT_DIR).is_dir() or not (path / "manifest.json").exists():
@@ -246,7 +300,7 @@ class HybridTrainer(Trainer):
         if start is not None:
             start(num)
         super().optim_steps(batch, optim_steps_per_batch=num)
-        self.state.timings["updates"] += time.perf_counter() - t0
+        self.timings["updates"] += time.perf_counter() - t0
         self.updates_this_generation = num
         self.updates_done += num
 

@@ -15,7 +15,9 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.trainers import Trainer, TrainerHookBase
 
+from torchrl_sc.modules import registered_module
 from torchrl_sc.population import GeneticMemory, Population
+from torchrl_sc.trainers.ranking import ExplorationHook, ranking_of
 
 __all__ = ["GeneticMemoryHook"]
 
@@ -30,38 +32,42 @@ class GeneticMemoryHook(TrainerHookBase):
     population (``population.memory.register_source``).
 
     Args:
-        state: the shared generation state.
-        collector: the :class:`~torchrl_sc.trainers.hybrid.GenerationCollector`.
         population: the population (``population.memory`` set).
         rl_memory: the RL actor's one-row memory (``None``: no RL actor).
+
+    Raises:
+        TypeError at :meth:`register`: no ranking registered before it (with ``rl_memory``:
+            no exploration hook either).
     """
 
-    def __init__(self, state, collector, population: Population, rl_memory: GeneticMemory | None) -> None:
+    def __init__(self, population: Population, rl_memory: GeneticMemory | None) -> None:
         if population.memory is None:
             raise ValueError("GeneticMemoryHook needs a population with a genetic memory")
-        self.state = state
-        self.collector = collector
         self.population = population
         self.rl_memory = rl_memory
+        self.ranking: Any = None
+        self.exploration: Any = None
 
     def __call__(self, batch: TensorDictBase) -> None:
-        st = self.state
         memory = self.population.memory
         assert memory is not None
-        res = self.collector.last_evaluation
-        if st.real and st.pop_frames > 0 and res is not None and res.transitions is not None:
+        res = self.ranking.last_evaluation
+        if res is not None and res.transitions is not None:
             tr = res.transitions
             memory.push(tr.get("individual"), tr.get("observation"))
-            if st.champion is not None and st.champion_slot is not None:
-                st.champion.memory = memory[[st.champion_slot]]
-        roll = self.collector.last_rollout
-        if self.rl_memory is not None and st.rl_frames > 0 and roll is not None and roll.transitions is not None:
+            record = self.ranking.record
+            if record.champion is not None and record.slot is not None:
+                record.champion.memory = memory[[record.slot]]
+        roll = self.exploration.last_rollout if self.exploration is not None else None
+        if self.rl_memory is not None and roll is not None and roll.frames > 0 and roll.transitions is not None:
             obs = roll.transitions.get("observation")
             self.rl_memory.push(torch.zeros(obs.shape[0], dtype=torch.long), obs)
 
     def register(self, trainer: Trainer, name: str = "genetic_memory") -> None:
-        if hasattr(trainer, "genetic_memory"):  # HybridTrainer declares it
-            trainer.genetic_memory = self
+        self.ranking = ranking_of(trainer)
+        self.exploration = registered_module(trainer, lambda m: isinstance(m, ExplorationHook))
+        if self.ranking is None or (self.rl_memory is not None and self.exploration is None):
+            raise TypeError("GeneticMemoryHook.register: register the RankHook (and the ExplorationHook) first")
         trainer.register_op("batch_process", self)
         trainer.register_module(name, self)
 
@@ -79,8 +85,5 @@ class GeneticMemoryHook(TrainerHookBase):
         memory.states.copy_(state_dict["states"])
         memory.count.copy_(state_dict["count"])
         if self.rl_memory is not None:
-            self.rl_memory.states.copy_(state_dict["rl_states"])
-            self.rl_memory.count.copy_(state_dict["rl_count"])
-        if self.rl_memory is not None and "rl_states" in state_dict:
             self.rl_memory.states.copy_(state_dict["rl_states"])
             self.rl_memory.count.copy_(state_dict["rl_count"])

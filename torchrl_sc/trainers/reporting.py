@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import time
+from collections import defaultdict
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -17,10 +18,33 @@ from torchrl.trainers import Trainer, TrainerHookBase
 from torchrl_sc.collectors.population import PopulationCollector
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.modules import registered_module, registered_modules
 from torchrl_sc.population import Population
-from torchrl_sc.trainers.state import GenerationState
+from torchrl_sc.trainers.hooks import EvolutionHook
+from torchrl_sc.trainers.ranking import ExplorationHook, ranking_of
 
-__all__ = ["GenerationLogHook", "TestEpisodesHook"]
+__all__ = ["GenerationLogHook", "TestEpisodesHook", "run_timings"]
+
+TIMED = ("env", "surrogate", "accuracy", "updates", "evolution", "test", "logging")
+
+
+def run_timings(trainer: Any) -> dict[str, float]:
+    """Accumulated seconds of the run by stage (those of :data:`TIMED` that ran), summed
+    over the trainer's own (``trainer.timings``: its gradient updates) and its registered
+    hooks' ``timings``.
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> hook = SimpleNamespace(timings={"env": 1.5})
+        >>> run_timings(SimpleNamespace(timings={"updates": 2.0}, _modules={"a": hook}))["env"]
+        1.5
+    """
+    totals: dict[str, float] = {}
+    sources = [trainer, *registered_modules(trainer, lambda m: isinstance(getattr(m, "timings", None), dict))]
+    for source in sources:
+        for key, value in getattr(source, "timings", {}).items():
+            totals[key] = totals.get(key, 0.0) + float(value)
+    return totals
 
 
 class TestEpisodesHook(TrainerHookBase):
@@ -38,8 +62,10 @@ class TestEpisodesHook(TrainerHookBase):
     ``eval/final_score``: the mean of the latest ``final_window`` champion tests (the
     authors' ``Tracker`` averages the last 10), the run's headline score.
 
+    The champion is the trainer's :class:`~torchrl_sc.trainers.ranking.RankHook`'s record
+    (for RL alone, without a ranking, the RL actor is the champion).
+
     Args:
-        state: the shared :class:`GenerationState`.
         collector: a :class:`PopulationCollector` reserved for tests.
 
     Keyword Args:
@@ -62,7 +88,6 @@ class TestEpisodesHook(TrainerHookBase):
 
     def __init__(
         self,
-        state: GenerationState,
         collector: PopulationCollector,
         *,
         rl_actor: TensorDictModule | None = None,
@@ -75,23 +100,24 @@ class TestEpisodesHook(TrainerHookBase):
         checks.check("eval_every", every)
         if final_window < 1:
             raise ValueError(f"final_window must be >= 1, got {final_window}")
-        self.state = state
         self.collector = collector
         self.rl_actor = rl_actor
         self.episodes = episodes
         self.every = every
         self.mean_policy = mean_policy
         self.final_window = final_window
-        self.trainer: Any = None  # a HybridTrainer (its frame and update counts)
+        self.trainer: Any = None
+        self.generation = 0
+        self.frames = 0  # test-episode frames: never training frames
         self.history: list[dict[str, float]] = []
         self.champion_tests: list[float] = []
         self.tested_champion_generation = 0
         self.last: dict[str, float] = {}
+        self.timings: dict[str, float] = defaultdict(float)
 
     def due(self) -> bool:
-        st = self.state
         last_gen = self.trainer is not None and self.trainer.collected_frames >= self.trainer.total_frames
-        return st.generation % self.every == 0 or last_gen
+        return self.generation % self.every == 0 or last_gen
 
     @property
     def final_score(self) -> float | None:
@@ -109,31 +135,32 @@ class TestEpisodesHook(TrainerHookBase):
     def run(self) -> dict[str, float]:
         """Run the due test episodes now and return ``{metric: value}``: the champion's
         only if it has not been tested yet."""
-        st = self.state
+        ranking = ranking_of(self.trainer) if self.trainer is not None else None
+        record = ranking.record if ranking is not None else None
         out: dict[str, float] = {}
         t0 = time.perf_counter()
         frames = 0
-        if st.champion is not None and st.champion_generation > self.tested_champion_generation:
-            res = self.collector.evaluate(st.champion, self.episodes, store=False)
+        if record is not None and record.champion is not None and record.generation > self.tested_champion_generation:
+            res = self.collector.evaluate(record.champion, self.episodes, store=False)
             out["eval/champion_return"] = float(res.fitness[0])
-            self.tested_champion_generation = st.champion_generation
+            self.tested_champion_generation = record.generation
             frames += res.frames
         if self.rl_actor is not None:
             res = self.collector.rollout(self.rl_actor, self.episodes, store=False)
             out["eval/rl_return"] = float(res.fitness[0])
             frames += res.frames
-            if st.champion is None:  # RL alone: the RL actor is the champion
+            if record is None or record.champion is None:  # RL alone: the RL actor is the champion
                 out["eval/champion_return"] = out["eval/rl_return"]
         if self.mean_policy is not None:
             res = self.collector.evaluate(self.mean_policy(), self.episodes, store=False)
             out["eval/mu_return"] = float(res.fitness[0])
             frames += res.frames
-        st.timings["test"] += time.perf_counter() - t0
-        if self.trainer is not None:
-            self.trainer.test_frames += frames
+        self.timings["test"] += time.perf_counter() - t0
+        self.frames += frames
         return out
 
     def __call__(self, batch: TensorDictBase) -> dict[str, Any] | None:
+        self.generation += 1
         if not self.due():
             return None
         out = self.run()
@@ -142,7 +169,7 @@ class TestEpisodesHook(TrainerHookBase):
         if champ is not None:
             self.champion_tests.append(champ)
             out["eval/final_score"] = self.final_score  # type: ignore[assignment]
-        row = {"generation": self.state.generation, **out}
+        row = {"generation": self.generation, **out}
         if self.trainer is not None:
             row["frames"] = self.trainer.collected_frames
         self.history.append(row)
@@ -151,22 +178,27 @@ class TestEpisodesHook(TrainerHookBase):
         return dict(out)
 
     def register(self, trainer: Trainer, name: str = "test_episodes") -> None:
-        if hasattr(trainer, "updates_done"):  # a HybridTrainer: it declares the slots
-            self.trainer = trainer
-            trainer.test_hook = self
+        self.trainer = trainer
         trainer.register_op("post_steps_log", self)
         trainer.register_module(name, self)
 
     def state_dict(self) -> dict[str, Any]:
         return {
             "collector": self.collector.state_dict(),
+            "generation": self.generation,
+            "frames": self.frames,
             "champion_tests": list(self.champion_tests),
             "tested_champion_generation": self.tested_champion_generation,
             "history": list(self.history),
+            "timings": dict(self.timings),
         }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         self.collector.load_state_dict(state_dict["collector"])
+        self.generation = int(state_dict["generation"])
+        self.frames = int(state_dict["frames"])
+        self.timings.clear()
+        self.timings.update(state_dict["timings"])
         self.champion_tests = [float(v) for v in state_dict["champion_tests"]]
         self.tested_champion_generation = int(state_dict["tested_champion_generation"])
         self.history = list(state_dict["history"])
@@ -189,8 +221,10 @@ class GenerationLogHook(TrainerHookBase):
     progress bar shows the latest real ``best`` and, with a control, the surrogate
     generations' share ``sur``.
 
-    Args:
-        state: the shared :class:`GenerationState`.
+    It reads the generation from the trainer's hooks (found among its registered modules):
+    the ranking (:class:`~torchrl_sc.trainers.ranking.RankHook`: fitness, real or
+    surrogate, ``sc/*``), the exploration episodes, the evolution step (RL roles), the
+    other hooks' ``metrics`` and everyone's ``timings`` (:func:`run_timings`).
 
     Keyword Args:
         csv_path: where to write one row per generation (``None``: no file).
@@ -218,13 +252,12 @@ class GenerationLogHook(TrainerHookBase):
         "final_score",
     )
 
-    def __init__(
-        self, state: GenerationState, *, csv_path: str | Path | None = None, test_hook: TestEpisodesHook | None = None
-    ) -> None:
-        self.state = state
+    def __init__(self, *, csv_path: str | Path | None = None, test_hook: TestEpisodesHook | None = None) -> None:
         self.csv_path = Path(csv_path) if csv_path is not None else None
         self.test_hook = test_hook
-        self.trainer: Any = None  # a HybridTrainer (its frame and update counts)
+        self.trainer: Any = None
+        self.generation = 0
+        self.timings: dict[str, float] = defaultdict(float)
         self.t_start = time.perf_counter()
         self.total_pop_frames = 0
         self.total_rl_frames = 0
@@ -234,51 +267,61 @@ class GenerationLogHook(TrainerHookBase):
         self._resume_offset: int | None = None  # progress.csv's size at the loaded checkpoint
 
     def __call__(self, batch: TensorDictBase) -> dict[str, Any]:
-        st = self.state
         t0 = time.perf_counter()
-        self.total_pop_frames += st.pop_frames
-        self.total_rl_frames += st.rl_frames
+        self.generation += 1
         trainer = self.trainer
-        frames = trainer.collected_frames if trainer is not None else 0
+        ranking = ranking_of(trainer)
+        exploration = registered_module(trainer, lambda m: isinstance(m, ExplorationHook))
+        evolution = registered_module(trainer, lambda m: isinstance(m, EvolutionHook))
+        td = ranking.td if ranking is not None else None
+        real = td is None or bool(td.get("real").all())
+        self.total_pop_frames += ranking.frames if ranking is not None else 0
+        self.total_rl_frames += exploration.frames if exploration is not None else 0
+        frames = trainer.collected_frames
         elapsed = self.elapsed()
         metrics: dict[str, Any] = {
             "train/frames": frames,
-            "train/generation": st.generation,
+            "train/generation": self.generation,
             "train/pop_frames": self.total_pop_frames,
             "train/rl_frames": self.total_rl_frames,
-            "train/real": int(st.real),
+            "train/real": int(real),
             "time/total": elapsed,
             "time/fps": frames / max(elapsed, 1e-9),
+            # TorchRL's count of optimisation steps (no public accessor): one per gradient update
+            "train/updates": int(getattr(trainer, "_optim_count", 0)),
         }
-        if trainer is not None:
-            metrics["train/updates"] = trainer.updates_done
-        for key in ("env", "surrogate", "accuracy", "updates", "evolution", "test", "logging"):
-            metrics[f"time/{key}"] = st.timings.get(key, 0.0)
-        if st.fitness is not None and st.real:
-            self.last_real_best = float(st.fitness.max())
+        spent = run_timings(trainer)
+        for key in TIMED:
+            metrics[f"time/{key}"] = spent.get(key, 0.0)
+        if td is not None and real:
+            fitness = td.get("fitness")
+            self.last_real_best = float(fitness.max())
             metrics["pop/best_fitness"] = self.last_real_best
-            metrics["pop/mean_fitness"] = float(st.fitness.mean())
-        if st.surrogate_fitness is not None:
-            q = st.surrogate_fitness[torch.isfinite(st.surrogate_fitness)]  # IC: an unscored elite is NaN
+            metrics["pop/mean_fitness"] = float(fitness.mean())
+        if td is not None and "surrogate_fitness" in td.keys():
+            sf = td.get("surrogate_fitness")
+            q = sf[torch.isfinite(sf)]  # IC: an unscored elite is NaN
             if q.numel():
                 metrics["sc/best_q"] = float(q.max())
                 metrics["sc/mean_q"] = float(q.mean())
-        if st.rl_explore_return is not None:
-            metrics["rl/explore_return"] = st.rl_explore_return
-        metrics.update(st.metrics)
-        total_roles = sum(st.rl_roles.values())
+        if exploration is not None and exploration.explore_return is not None:
+            metrics["rl/explore_return"] = exploration.explore_return
+        for module in registered_modules(trainer, lambda m: isinstance(getattr(m, "metrics", None), dict)):
+            metrics.update(module.metrics)
+        roles = evolution.rl_roles if evolution is not None else {}
+        total_roles = sum(roles.values())
         if total_roles:
-            for role, count in st.rl_roles.items():
+            for role, count in roles.items():
                 metrics[f"rl/{role}_rate"] = count / total_roles
-        if trainer is not None and trainer.progress_bar:
+        if trainer.progress_bar:
             bar = trainer._pbar_str  # type: ignore[attr-defined]
-            bar["gen"] = st.generation
+            bar["gen"] = self.generation
             if self.last_real_best is not None:
                 bar["best"] = self.last_real_best
             if "sc/surrogate_share" in metrics:
                 bar["sur"] = float(metrics["sc/surrogate_share"])
         self._write_csv(metrics)
-        st.timings["logging"] += time.perf_counter() - t0
+        self.timings["logging"] += time.perf_counter() - t0
         return metrics
 
     def elapsed(self) -> float:
@@ -302,7 +345,7 @@ class GenerationLogHook(TrainerHookBase):
         tested = (
             self.test_hook is not None
             and self.test_hook.history
-            and self.test_hook.history[-1]["generation"] == self.state.generation
+            and self.test_hook.history[-1]["generation"] == self.test_hook.generation
         )
         test = last if tested else {}
         self._writer.writerow(
@@ -331,9 +374,7 @@ class GenerationLogHook(TrainerHookBase):
             self._writer = None
 
     def register(self, trainer: Trainer, name: str = "generation_log") -> None:
-        if hasattr(trainer, "updates_done"):  # a HybridTrainer: it declares the slots
-            self.trainer = trainer
-            trainer.log_hook = self
+        self.trainer = trainer
         trainer.register_op("post_steps_log", self)
         trainer.register_op("shutdown", self.close)
         trainer.register_module(name, self)
@@ -345,6 +386,8 @@ class GenerationLogHook(TrainerHookBase):
         if self.csv_path is not None and self.csv_path.exists():
             csv_size = self.csv_path.stat().st_size
         return {
+            "generation": self.generation,
+            "timings": dict(self.timings),
             "pop_frames": self.total_pop_frames,
             "rl_frames": self.total_rl_frames,
             "last_real_best": self.last_real_best,
@@ -355,6 +398,9 @@ class GenerationLogHook(TrainerHookBase):
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         """Restore the totals and the wall clock; ``progress.csv`` continues from the
         checkpoint's row (later rows, written by a killed run, are dropped)."""
+        self.generation = int(state_dict["generation"])
+        self.timings.clear()
+        self.timings.update(state_dict["timings"])
         self.total_pop_frames = int(state_dict["pop_frames"])
         self.total_rl_frames = int(state_dict["rl_frames"])
         self.last_real_best = state_dict.get("last_real_best")
