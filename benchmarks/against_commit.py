@@ -5,7 +5,7 @@ The older commit is checked out in a git worktree; every run is a separate proce
 checkout, or the worktree through ``PYTHONPATH``, the same virtual environment), and the
 variants alternate within each repeat so that both see the same machine state. Variants of
 this checkout: the fast backend with its C kernels, the fast backend without them (the
-default), the core alone (``fast=false``). The ratio is the median over repeats of
+default), the core alone (``backend=core``); the old commit runs with its own defaults. The ratio is the median over repeats of
 (this variant's frames/s / the old commit's frames/s in the same repeat); the quartiles of
 those paired ratios are recorded next to it (the machine's speed drifts by 10-30% over
 minutes, so many short repeats say more than a few long ones).
@@ -30,9 +30,9 @@ from _common import write_result
 
 ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = {
-    "fast+kernels": ["fast=true", "native_kernels=true"],
-    "fast": ["fast=true"],
-    "core": ["fast=false"],
+    "fast+kernels": ["backend=fast", "native_kernels=true"],
+    "fast": ["backend=fast"],
+    "core": ["backend=core"],
 }
 RUN = """
 import json, sys, time

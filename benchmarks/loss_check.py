@@ -2,7 +2,7 @@
 generation of DDPG updates: ``trainer.optim_steps`` of ``--updates`` updates with the hook
 registered and with it removed, alternated ``--repeats`` times; and the hook call alone.
 
-    python benchmarks/loss_check.py [--updates 1000] [--repeats 5] [--fast]
+    python benchmarks/loss_check.py [--updates 1000] [--repeats 5] [--backend fast|core]
 """
 
 from __future__ import annotations
@@ -30,10 +30,10 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--updates", type=int, default=1000)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--fast", action="store_true", help="the optional fast backend's fused stepper")
+    parser.add_argument("--backend", choices=("fast", "core"), default="core", help="the stepper's backend")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    trainer = make_ddpg_trainer(env="Hopper-v5", frames=10, learning_starts=0, progress_bar=False, fast=args.fast)
+    trainer = make_ddpg_trainer(env="Hopper-v5", frames=10, learning_starts=0, progress_bar=False, backend=args.backend)
     batch = replay_batch(5000, 11, 3, seed=0)
     trainer.replay_buffer.extend(batch)
     ops = trainer._post_optim_complete_log_ops

@@ -3,7 +3,7 @@ process and the same repeats (updates/s):
 
 * ``fast``: ``DDPGAgent`` / ``TD3Agent`` with the fast backend (``torchrl_sc.fast.enable()``:
   the fused steppers, LeanAdam, ForeachSoftUpdate; ``--kernels`` adds the C kernels);
-* ``core``: the same agents with ``fast=False``: TorchRL ``DDPGLoss`` / ``TD3Loss`` +
+* ``core``: the same agents with ``backend="core"``: TorchRL ``DDPGLoss`` / ``TD3Loss`` +
   OptimizationStepper + ``torch.optim.Adam(fused=True)`` + ``SoftUpdate``;
 * ``compiled``: the core DDPG update through ``torch.compile`` (``compile=True``; the
   first update compiles, excluded from the timing); TD3 has no compiled path;
@@ -186,15 +186,15 @@ def bench(kind: str, batch: int, n: int, repeats: int, data, critic: str, device
     size = data["s"].shape[0]
     if kind == "ddpg":
         agents = {
-            "fast": DDPGAgent(OBS, ACT, critic=critic, fast=True, device=device),
-            "core": DDPGAgent(OBS, ACT, critic=critic, fast=False, device=device),
-            "compiled": DDPGAgent(OBS, ACT, critic=critic, fast=False, compile=True, device=device),
+            "fast": DDPGAgent(OBS, ACT, critic=critic, backend="fast", device=device),
+            "core": DDPGAgent(OBS, ACT, critic=critic, backend="core", device=device),
+            "compiled": DDPGAgent(OBS, ACT, critic=critic, backend="core", compile=True, device=device),
         }
         hand = HandDDPG(twin=False, policy_delay=1, tau=0.001, critic=critic, device=device)
     else:
         agents = {
-            "fast": TD3Agent(OBS, ACT, fast=True, device=device),
-            "core": TD3Agent(OBS, ACT, fast=False, device=device),
+            "fast": TD3Agent(OBS, ACT, backend="fast", device=device),
+            "core": TD3Agent(OBS, ACT, backend="core", device=device),
         }
         hand = HandDDPG(twin=True, policy_delay=2, tau=0.005, device=device)
     assert agents["fast"].stepper.fused and not agents["core"].stepper.fused

@@ -167,7 +167,7 @@ def trained_critic(updates: int, critic: str, seed: int = 0, device: str = "cpu"
 
 def core_paths(critic, pop: Population, states: torch.Tensor, k: int):
     """The core's fitness (backend off) and ``torch.compile`` of its chunk function."""
-    core = CriticFitness(critic, k=k, fast=False)
+    core = CriticFitness(critic, k=k, backend="core")
     torchrl_sc.fast.disable()
     policy = pop.batched_policy()  # the core's vmapped actors
     n, chunk = len(pop), core.chunk_size
@@ -266,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
                     _core, compiled = core_paths(critic, pop, states, k)
                 for name in dtypes:
                     dtype = DTYPES[name]
-                    core_d = CriticFitness(critic, k=k, dtype=dtype, fast=False)
+                    core_d = CriticFitness(critic, k=k, dtype=dtype, backend="core")
                     t_ours = f_ours = None
                     if fast_ok:
                         ours = CriticFitness(critic, k=k, dtype=dtype)
@@ -324,8 +324,10 @@ def main(argv: list[str] | None = None) -> int:
     if "bf16" in dtypes:
         critic, states, pop = trained_critic(200 if args.quick else args.train_updates, args.critic, device=device)
         fast = None if fast_ok else False  # the reference path
-        f32 = CriticFitness(critic, k=states.shape[0], fast=fast).evaluate(pop, states=states)
-        bf = CriticFitness(critic, k=states.shape[0], dtype=torch.bfloat16, fast=fast).evaluate(pop, states=states)
+        f32 = CriticFitness(critic, k=states.shape[0], backend="fast" if fast else "core").evaluate(pop, states=states)
+        bf = CriticFitness(
+            critic, k=states.shape[0], dtype=torch.bfloat16, backend="fast" if fast else "core"
+        ).evaluate(pop, states=states)
         rho = spearman(bf, f32)
         print(f"bf16 vs fp32 ranking on a trained critic: Spearman {rho:.3f}")
     headline = max(cases, key=lambda r: (r["n"], r["k"], r["env"] == "Hopper-v5"))

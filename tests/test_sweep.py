@@ -72,6 +72,10 @@ def test_grid_expansion_and_names(tmp_path):
     # explicit seeds, a single value is no axis (not in the name)
     plan = parse_sweep_args(["algo=erl", "seed=3,7", "sc.x=0.2", f"sweep_dir={tmp_path / 's'}"])
     assert [r.name for r in plan.runs] == ["Hopper-v5__erl__3", "Hopper-v5__erl__7"]
+    # backend= is the training backend, an axis like any train option; runner= runs the runs
+    plan = parse_sweep_args(["algo=erl", "backend=fast,core", "runner=local", f"sweep_dir={tmp_path / 's'}"])
+    assert [r.name for r in plan.runs] == ["Hopper-v5__erl__0__backend=fast", "Hopper-v5__erl__0__backend=core"]
+    assert [plan.configs[r.name]["backend"] for r in plan.runs] == ["fast", "core"] and plan.runner == "local"
 
 
 def test_experiments_are_the_papers_grids(tmp_path, capsys):
@@ -130,12 +134,12 @@ def test_experiments_are_the_papers_grids(tmp_path, capsys):
     [
         (["workers=0"], "workers: must be an integer >= 1, got '0'"),
         (["workers=1.5"], "workers: must be an integer >= 1"),
-        (["backend=slurm"], "backend: must be local or ray, got 'slurm'"),
+        (["runner=slurm"], "runner: must be local or ray, got 'slurm'"),
         (["seeds=0"], "seeds: must be an integer >= 1"),
         (["refresh=0"], "refresh: must be a number of seconds > 0"),
         (["retry_failed=maybe"], "retry_failed: must be true or false"),
         (["experiment=paper"], "experiment: must be one of paper-main"),
-        (["address=ray://x:10001"], "address: only with backend=ray"),
+        (["address=ray://x:10001"], "address: only with runner=ray"),
         (["seeds=2", "seed=0,1"], "seeds: give seeds=N or seed=a,b,c, not both"),
         (["log_dir=elsewhere"], "log_dir: not a sweep option"),
         (["resume=somewhere"], "resume: not a sweep option"),
@@ -177,9 +181,9 @@ def test_ray_missing_is_one_line(tmp_path, capsys, monkeypatch):
     import torch  # noqa: F401  (loaded: the options are checked in this process, where ray is patched out)
 
     monkeypatch.setitem(sys.modules, "ray", None)  # as if ray were not installed
-    assert main(["sweep", "backend=ray", f"sweep_dir={tmp_path / 's'}"]) == 2
+    assert main(["sweep", "runner=ray", f"sweep_dir={tmp_path / 's'}"]) == 2
     err = capsys.readouterr().err
-    assert "backend: ray needs the 'ray' package" in err and err.count("\n") == 1
+    assert "runner: ray needs the 'ray' package" in err and err.count("\n") == 1
     assert not (tmp_path / "s").exists()
 
 
@@ -473,7 +477,7 @@ def test_sigterm_stops_the_runs_and_the_next_sweep_resumes_them(tmp_path, monkey
 
 
 # ----------------------------------------------------------------------------- Ray
-def test_ray_backend_on_a_local_instance(tmp_path, monkeypatch, capsys):
+def test_ray_runner_on_a_local_instance(tmp_path, monkeypatch, capsys):
     ray = pytest.importorskip("ray")
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([ROOT, os.environ.get("PYTHONPATH", "")]))
@@ -481,14 +485,14 @@ def test_ray_backend_on_a_local_instance(tmp_path, monkeypatch, capsys):
     try:
         sweep_dir = tmp_path / "s"
         rc = main(
-            ["sweep", "backend=ray", f"sweep_dir={sweep_dir}", "algo=erl,serl-i", "frames=400", "refresh=2", *TINY]
+            ["sweep", "runner=ray", f"sweep_dir={sweep_dir}", "algo=erl,serl-i", "frames=400", "refresh=2", *TINY]
         )
         assert ray.is_initialized()  # the sweep leaves the instance it was given running
     finally:
         ray.shutdown()
     out = capsys.readouterr().out
     assert rc == 0, out
-    assert "backend ray" in out
+    assert "runner ray" in out
     for name in ("Hopper-v5__erl__0", "Hopper-v5__serl-i__0"):
         summary = _summary(sweep_dir / name)
         assert summary["status"] == "completed" and summary["algo"] == name.split("__")[1]
@@ -629,16 +633,16 @@ def test_a_ray_sweep_checks_a_runs_device_where_it_runs(tmp_path):
     def plan(*options):
         return parse_sweep_args([f"sweep_dir={tmp_path / 's'}", "algo=erl", "frames=400", *TINY, *options])
 
-    ray = plan("backend=ray", "device=cuda,auto", "threads=2")
+    ray = plan("runner=ray", "device=cuda,auto", "threads=2")
     devices = {name: config["device"] for name, config in ray.configs.items()}
     assert devices == {"Hopper-v5__erl__0__device=cuda": "cuda", "Hopper-v5__erl__0__device=auto": "cpu"}
     resources = {name: task_resources(config) for name, config in ray.configs.items()}
     assert resources == {"Hopper-v5__erl__0__device=cuda": (2, 1), "Hopper-v5__erl__0__device=auto": (2, 0)}
-    with pytest.raises(ConfigError, match=r"device: with backend=ray each run's task sees its one GPU only; use cuda"):
-        plan("backend=ray", "device=cuda:1")
+    with pytest.raises(ConfigError, match=r"device: with runner=ray each run's task sees its one GPU only; use cuda"):
+        plan("runner=ray", "device=cuda:1")
     with pytest.raises(ConfigError, match=r"device: must be cpu, cuda, cuda:N or auto, got 'gpu'"):
-        plan("backend=ray", "device=gpu")
-    if not torch.cuda.is_available():  # the local backend runs here, so here is where it is checked
+        plan("runner=ray", "device=gpu")
+    if not torch.cuda.is_available():  # the local runner runs here, so here is where it is checked
         with pytest.raises(ConfigError, match=r"device: 'cuda' asked for, but CUDA is not available here"):
             plan("device=cuda")
     (local,) = plan("device=auto").configs.values()  # resolved on this machine

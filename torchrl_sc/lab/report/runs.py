@@ -39,7 +39,8 @@ BOOKKEEPING = frozenset(
         "checkpoint_every",
         "threads",
         "device",
-        "fast",
+        "backend",
+        "fast",  # run folders written before backend= replaced fast=
         "native_kernels",
         "compile",
     }

@@ -1,6 +1,6 @@
 """``torchrl-sc sweep``: a grid of training runs, one folder each, resumable.
 
-``torchrl-sc sweep [experiment=NAME] [sweep_dir=...] [workers=N] [backend=local|ray]
+``torchrl-sc sweep [experiment=NAME] [sweep_dir=...] [workers=N] [runner=local|ray]
 [address=...] [seeds=N] key=a,b ...`` (every comma list is a grid axis);
 ``torchrl-sc sweep status SWEEP_DIR`` prints the progress table and runs nothing;
 ``torchrl-sc sweep experiment=list`` lists the named experiments.
@@ -34,7 +34,7 @@ def sweep_help() -> str:
     """The ``torchrl-sc sweep --help`` text."""
     return "\n".join(
         [
-            "usage: torchrl-sc sweep [experiment=NAME] [sweep_dir=DIR] [workers=N] [backend=local|ray] key=a,b ...",
+            "usage: torchrl-sc sweep [experiment=NAME] [sweep_dir=DIR] [workers=N] [runner=local|ray] key=a,b ...",
             "       torchrl-sc sweep status SWEEP_DIR      (or sweep_dir=SWEEP_DIR: the progress table, from the files; runs nothing)",
             "",
             "Every train option is accepted (torchrl-sc --help); a comma list is a grid axis. One run",

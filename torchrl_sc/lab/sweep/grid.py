@@ -38,9 +38,9 @@ __all__ = [
 SWEEP_OPTIONS: dict[str, str] = {
     "experiment": "a named experiment (experiment=list shows them); the options below replace its values",
     "sweep_dir": "the sweep folder (default: sweeps/EXPERIMENT, or sweeps/grid without one)",
-    "workers": "runs at a time with backend=local, >= 1 (default 1)",
-    "backend": "local (subprocesses on this machine, default) or ray (one Ray task per run)",
-    "address": "backend=ray: the Ray cluster to join (default: start a local instance)",
+    "workers": "runs at a time with runner=local, >= 1 (default 1)",
+    "runner": "local (subprocesses on this machine, default) or ray (one Ray task per run)",
+    "address": "runner=ray: the Ray cluster to join (default: start a local instance)",
     "seeds": "seeds 0 .. N-1, N >= 1 (or seed=0,3,7); default: the experiment's, else 1",
     "refresh": "seconds between two progress tables, > 0 (default 30)",
     "retry_failed": "true: run failed / diverged runs again (from their checkpoint if any); default false",
@@ -92,7 +92,7 @@ class SweepPlan:
     blocks: list[dict[str, list[str]]]
     experiment: str | None = None
     workers: int = 1
-    backend: str = "local"
+    runner: str = "local"
     address: str | None = None
     refresh: float = 30.0
     retry_failed: bool = False
@@ -112,7 +112,7 @@ class SweepPlan:
             "grid": self.blocks,
             "sweep_options": {
                 "workers": self.workers,
-                "backend": self.backend,
+                "runner": self.runner,
                 "address": self.address,
                 "retry_failed": self.retry_failed,
             },
@@ -219,7 +219,7 @@ def _sweep_option(key: str, text: str) -> Any:
         if not value > 0 or value == float("inf"):
             raise bad("a number of seconds > 0")
         return value
-    if key == "backend":
+    if key == "runner":
         if text not in ("local", "ray"):
             raise bad("local or ray")
         return text
@@ -268,10 +268,10 @@ def parse_sweep_args(args: list[str]) -> SweepPlan:
             train[key] = _split(key, text)
     if "seeds" in sweep and "seed" in train:
         raise ConfigError("seeds: give seeds=N or seed=a,b,c, not both")
-    if "address" in sweep and sweep.get("backend", "local") != "ray":
-        raise ConfigError(f"address: only with backend=ray, got address={sweep['address']!r}")
-    if sweep.get("backend") == "ray" and importlib.util.find_spec("ray") is None:
-        raise ConfigError("backend: ray needs the 'ray' package (pip install 'torchrl_sc[ray]'); use backend=local")
+    if "address" in sweep and sweep.get("runner", "local") != "ray":
+        raise ConfigError(f"address: only with runner=ray, got address={sweep['address']!r}")
+    if sweep.get("runner") == "ray" and importlib.util.find_spec("ray") is None:
+        raise ConfigError("runner: ray needs the 'ray' package (pip install 'torchrl_sc[ray]'); use runner=local")
     experiment: Experiment | None = EXPERIMENTS.get(sweep.get("experiment", ""))
     seeds = sweep.get("seeds", experiment.seeds if experiment else 1)
     base = [{k: list(v) for k, v in b.items()} for b in experiment.blocks] if experiment else [{}]
@@ -299,7 +299,7 @@ def parse_sweep_args(args: list[str]) -> SweepPlan:
         blocks=blocks,
         experiment=sweep.get("experiment"),
         workers=sweep.get("workers", 1),
-        backend=sweep.get("backend", "local"),
+        runner=sweep.get("runner", "local"),
         address=sweep.get("address"),
         refresh=sweep.get("refresh", 30.0),
         retry_failed=sweep.get("retry_failed", False),
@@ -322,16 +322,16 @@ def ray_device(device: str) -> str:
         ('cpu', 'cuda:0')
     """
     if device.startswith("cuda:") and device != "cuda:0":
-        raise ConfigError(f"device: with backend=ray each run's task sees its one GPU only; use cuda, got {device!r}")
+        raise ConfigError(f"device: with runner=ray each run's task sees its one GPU only; use cuda, got {device!r}")
     return "cpu" if device == "auto" else device
 
 
 def _validate_runs(plan: SweepPlan) -> None:
     """Every run's options through TrainConfig's checks (and its resolved config and budget).
 
-    With ``backend=ray`` a run's device is checked where its task runs (the driver may have
+    With ``runner=ray`` a run's device is checked where its task runs (the driver may have
     no GPU, its workers do): here only its spelling, and :func:`ray_device`."""
-    on_ray = plan.backend == "ray"
+    on_ray = plan.runner == "ray"
     checked: dict[tuple[str, ...], tuple[dict[str, Any], int]] = {}
     for run in plan.runs:
         key = tuple(o for o in run.overrides if not o.startswith("seed="))

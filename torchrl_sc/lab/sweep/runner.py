@@ -1,9 +1,9 @@
-"""Running a sweep: which runs to start, skip or resume, and the two backends.
+"""Running a sweep: which runs to start, skip or resume, and the two runners.
 
 Every run is the same child process, ``python -m torchrl_sc.cli train run_dir=RUN ...``
 for a fresh start or ``... train resume=RUN`` for a run with a checkpoint, its stdout and
-stderr appended to ``RUN/train.log``. The local backend starts ``workers`` of them at a
-time; the Ray backend runs each inside a Ray task (``num_cpus=threads``, ``num_gpus=1`` on
+stderr appended to ``RUN/train.log``. The local runner starts ``workers`` of them at a
+time; the Ray runner runs each inside a Ray task (``num_cpus=threads``, ``num_gpus=1`` on
 CUDA), so the run folders must be on a filesystem every Ray worker sees.
 """
 
@@ -28,7 +28,7 @@ from torchrl_sc.lab.runfolder import LOCK_NAME, hold_run_lock, run_lock_holder
 from torchrl_sc.lab.sweep.grid import RunSpec, SweepPlan
 from torchrl_sc.lab.sweep.progress import STALE_S, format_table, read_run
 
-__all__ = ["Job", "LocalBackend", "RayBackend", "decide", "run_sweep"]
+__all__ = ["Job", "LocalRunner", "RayRunner", "decide", "run_sweep"]
 
 STOP_FILE = ".stop"  # in the sweep folder: asks the Ray tasks' children to stop (SIGTERM)
 SIGNAL_EXIT = {signal.SIGINT: 130, signal.SIGTERM: 143}
@@ -155,7 +155,7 @@ def _open_log(job: Job) -> TextIO:
     return log
 
 
-class LocalBackend:
+class LocalRunner:
     """Child processes on this machine, ``workers`` at a time, each in its own session so a
     terminal's Ctrl-C reaches the sweep only (which then sends SIGTERM to each child)."""
 
@@ -222,7 +222,7 @@ def _ray_child(command: list[str], log_path: str, stop_path: str, env_extra: dic
     return proc.returncode
 
 
-class RayBackend:
+class RayRunner:
     """One Ray task per run (``num_cpus=threads``, ``num_gpus=1`` when the run's device is
     CUDA); Ray's scheduler decides how many run at once. ``address``: an existing cluster,
     else a local instance. A stop asks every task's child to checkpoint and exit through
@@ -403,9 +403,9 @@ def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
     out = out or sys.stdout
     tty = out.isatty()
     try:
-        backend: LocalBackend | RayBackend = RayBackend(plan) if plan.backend == "ray" else LocalBackend(plan.workers)
+        pool: LocalRunner | RayRunner = RayRunner(plan) if plan.runner == "ray" else LocalRunner(plan.workers)
     except Exception as err:  # Ray cannot start or reach the cluster: nothing was written
-        print(f"error: backend: ray cannot start ({type(err).__name__}: {one_line(err, 300)})", file=sys.stderr)
+        print(f"error: runner: ray cannot start ({type(err).__name__}: {one_line(err, 300)})", file=sys.stderr)
         return 2
     plan.sweep_dir.mkdir(parents=True, exist_ok=True)
     invocation = _write_sweep_json(plan)
@@ -433,8 +433,8 @@ def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
         f"sweep {plan.sweep_dir}: {len(plan.runs)} runs; {done} completed (skipped), "
         f"{counts['resume']} to resume, {counts['fresh']} to start, {failed} failed earlier"
         + (f", {busy} in use by another process" if busy else "")
-        + f"; backend {plan.backend}"
-        + (f", {plan.workers} at a time" if plan.backend == "local" else ""),
+        + f"; runner {plan.runner}"
+        + (f", {plan.workers} at a time" if plan.runner == "local" else ""),
         file=out,
         flush=True,
     )
@@ -450,7 +450,7 @@ def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
                 flush=True,
             )
         stop.append(signum)
-        backend.stop()  # a second signal goes on too: the children stop at once
+        pool.stop()  # a second signal goes on too: the children stop at once
 
     previous = {s: signal.signal(s, on_signal) for s in SIGNAL_EXIT}
     table_lines, last_table = 0, 0.0
@@ -459,7 +459,7 @@ def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
         nonlocal table_lines, last_table
         rows = []
         for run in plan.runs:
-            live = run.name in backend.procs
+            live = run.name in pool.procs
             row = read_run(plan.sweep_dir / run.name, plan.budgets.get(run.name, 0), live=live)
             if not live and run.name in states and states[run.name] not in ("completed",):
                 row.status = states[run.name]
@@ -472,8 +472,8 @@ def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
         table_lines, last_table = (0 if final else len(lines)), time.monotonic()
 
     try:
-        while queue or backend.procs:
-            while queue and not stop and len(backend.procs) < backend.slots:
+        while queue or pool.procs:
+            while queue and not stop and len(pool.procs) < pool.slots:
                 run, _ = queue.pop(0)
                 job, state, line = _next_job(plan, run)
                 if job is None:
@@ -482,13 +482,13 @@ def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
                         problems.append(line)
                     print(line, file=out, flush=True)
                     continue
-                backend.start(job)
+                pool.start(job)
                 _record_started(plan, invocation, run.name)
                 table_lines = 0
                 print(f"{job.action:>9} {run.name}  (log: {job.run_dir / 'train.log'})", file=out, flush=True)
-            if stop and not backend.procs:
+            if stop and not pool.procs:
                 break
-            for job, rc in backend.poll():
+            for job, rc in pool.poll():
                 status, problem = _outcome(job, rc)
                 if status == "interrupted" and not stop:  # stopped by someone else: not done
                     problem = f"{job.run.name}: interrupted (a signal from outside the sweep); running the sweep again resumes it"
@@ -505,7 +505,7 @@ def run_sweep(plan: SweepPlan, *, out: TextIO | None = None) -> int:
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
-        backend.close()
+        pool.close()
         _record_ended(plan, invocation)
     if stop:
         print(f"resume with: {plan.resume_command()}", file=out, flush=True)
