@@ -1,4 +1,4 @@
-"""Issue 14 item 6: every value is checked by one rule (torchrl_sc/configs/checks.py).
+"""Every value is checked by one rule (torchrl_sc/configs/checks.py), once.
 
 A public constructor that takes a value the config also checks gives the very error the
 config gives for it (so its range cannot be a second copy that drifts), and no module but
@@ -23,10 +23,13 @@ from torchrl_sc import (
     TrainConfig,
     make_actor,
     make_critic,
+    make_trainer,
 )
 from torchrl_sc.collectors.noise import GaussianNoise
 from torchrl_sc.configs import checks
+from torchrl_sc.configs.algorithms import ALGORITHMS
 from torchrl_sc.configs.checks import RULES, ConfigError
+from torchrl_sc.configs.presets import SUPPORTED_ENVS
 from torchrl_sc.evolution.cem import SepCEM
 from torchrl_sc.evolution.pderl import PDERLGeneticAlgorithm
 from torchrl_sc.fitness.episodes import EpisodeFitness
@@ -233,3 +236,53 @@ def test_rule_messages_name_the_value_and_the_range():
         assert rule.message(-7) == f"{name}: must be {rule.accepted}, got -7"
     with pytest.raises(ConfigError, match=r"^cem\.parents: must be an integer in \[1, pop_size=4\], got 5$"):
         checks.check_parents(5, 4)
+
+
+def test_the_config_walks_once_and_the_library_path_checks_nothing_again(monkeypatch):
+    """A validated config is not walked again (validate() is a no-op on it), and building
+    every algorithm's trainer from it runs no rule: the constructors on the library's own
+    path pass the config's values through (checks.validated_by_config)."""
+    configs = [TrainConfig(algo=a, frames=200, pop_size=4, progress_bar=False).validate() for a in ALGORITHMS]
+    assert all(c.validated for c in configs)
+
+    def checked_again(rule, value):
+        raise AssertionError(f"{rule.name} checked again ({value!r})")
+
+    monkeypatch.setattr(checks.Rule, "check", checked_again)
+    for cfg in configs:
+        assert cfg.validate() is cfg
+        trainer = make_trainer(cfg)
+        assert trainer.config.algo == cfg.algo and trainer.config.validated
+        trainer.shutdown()
+
+
+def test_a_changed_or_copied_config_is_validated_again():
+    cfg = TrainConfig(frames=200, progress_bar=False).validate()
+    copy = dataclasses.replace(cfg, pop_size=1)
+    assert cfg.validated and not copy.validated
+    with pytest.raises(ConfigError, match=r"^pop_size: must be an integer >= 2, got 1$"):
+        make_trainer(copy)
+    cfg.pop_size = 1  # a field changed after validate()
+    assert not cfg.validated
+    with pytest.raises(ConfigError, match=r"^pop_size: must be an integer >= 2, got 1$"):
+        make_trainer(cfg)
+
+
+def test_parts_built_by_hand_still_check_and_relations_pass_through_only_inside_the_build():
+    with pytest.raises(ConfigError, match=r"^elite_fraction: "):
+        ERLGeneticAlgorithm(elite_fraction=2.0)
+    with pytest.raises(ConfigError, match=r"^cem.parents: "):
+        checks.check_parents(9, 4)
+    with checks.validated_by_config():
+        assert checks.check_parents(9, 4) == 9 and checks.check("pop_size", 1) == 1
+    with pytest.raises(ConfigError, match=r"^cem.parents: "):
+        checks.check_parents(9, 4)
+
+
+@pytest.mark.parametrize("algo", list(ALGORITHMS))
+def test_the_presets_a_validated_config_resolves_to_are_valid(algo):
+    """resolved() keeps a validated config validated: the presets it fills in pass the rules."""
+    for env in SUPPORTED_ENVS:
+        resolved = TrainConfig(algo=algo, env=env, progress_bar=False).validate().resolved()
+        assert resolved.validated
+        dataclasses.replace(resolved).validate()  # an unmarked copy, walked: no error

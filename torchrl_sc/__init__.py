@@ -53,7 +53,7 @@ if TYPE_CHECKING:  # what static tools read; at run time the names load on first
     from torchrl_sc.flops import backward_flops, forward_flops
     from torchrl_sc.memory import GeneticMemory
     from torchrl_sc.population import Population, make_actor, make_actor_net
-    from torchrl_sc.trainers.build import build_trainer, make_trainer, select_backend
+    from torchrl_sc.trainers.build import make_trainer, select_backend
     from torchrl_sc.trainers.collector import GenerationClock
     from torchrl_sc.trainers.export import ExportHook, export_models
     from torchrl_sc.trainers.factories import (
@@ -125,7 +125,6 @@ __all__ = [
     "TrainingFault",
     "TwoStreamCritic",
     "backward_flops",
-    "build_trainer",
     "distillation_crossover",
     "env_preset",
     "evaluate_run",
@@ -189,7 +188,7 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
     "torchrl_sc.flops": ("backward_flops", "forward_flops"),
     "torchrl_sc.memory": ("GeneticMemory",),
     "torchrl_sc.population": ("Population", "make_actor", "make_actor_net"),
-    "torchrl_sc.trainers.build": ("build_trainer", "make_trainer", "select_backend"),
+    "torchrl_sc.trainers.build": ("make_trainer", "select_backend"),
     "torchrl_sc.trainers.families": ("FAMILIES",),
     "torchrl_sc.trainers.collector": ("GenerationClock",),
     "torchrl_sc.trainers.export": ("ExportHook", "export_models"),

@@ -6,16 +6,21 @@ same :class:`Rule` of :data:`RULES`, so a bad value gives the same one line
 (``NAME: must be ACCEPTED, got VALUE``, a :class:`ConfigError`) whether it comes from the
 CLI or from code that composes the parts by hand, and no range is written twice. Rules
 whose range depends on another value (``cem.parents`` on the population size ...) are the
-``check_*`` functions below. This module imports nothing from the library but
+``check_*`` functions below. The config walks once: the parts the library builds from a
+validated config are built inside :func:`validated_by_config`, where the constructors'
+checks pass their values through. This module imports nothing from the library but
 :mod:`torchrl_sc.backends` (which imports nothing), so every layer may use it.
 """
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 from torchrl_sc.backends import BACKENDS
 
@@ -36,7 +41,44 @@ __all__ = [
     "check_parents",
     "parse_int",
     "split_command",
+    "validated_by_config",
 ]
+
+_BY_CONFIG: ContextVar[bool] = ContextVar("torchrl_sc_validated_by_config", default=False)
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+@contextmanager
+def validated_by_config() -> Iterator[None]:
+    """Build parts from values that :meth:`~torchrl_sc.configs.train.TrainConfig.validate`
+    has checked: inside, :func:`check` and the ``check_*`` relations return their value
+    unchecked, so the config walks once and the constructors on the library's own path do
+    not check it again. Outside (a part a user builds by hand) every constructor checks.
+
+    Examples:
+        >>> with validated_by_config():
+        ...     check("pop_size", 1)  # trusted: the config checked it
+        1
+        >>> check("pop_size", 1)
+        Traceback (most recent call last):
+        ...
+        torchrl_sc.configs.checks.ConfigError: pop_size: must be an integer >= 2, got 1
+    """
+    token = _BY_CONFIG.set(True)
+    try:
+        yield
+    finally:
+        _BY_CONFIG.reset(token)
+
+
+def _relation(fn: _F) -> _F:
+    """A ``check_*`` relation: its first argument back, unchecked inside :func:`validated_by_config`."""
+
+    @functools.wraps(fn)
+    def checked(value: Any, *args: Any, **kwargs: Any) -> Any:
+        return value if _BY_CONFIG.get() else fn(value, *args, **kwargs)
+
+    return checked  # type: ignore[return-value]
 
 
 class ConfigError(ValueError):
@@ -190,13 +232,14 @@ def check(name: str, value: Any) -> Any:
         ...
         torchrl_sc.configs.checks.ConfigError: pop_size: must be an integer >= 2, got 1
     """
-    return RULES[name].check(value)
+    return value if _BY_CONFIG.get() else RULES[name].check(value)
 
 
 def _fail(name: str, accepted: str, value: Any) -> ConfigError:
     return ConfigError(f"{name}: must be {accepted}, got {value!r}")
 
 
+@_relation
 def check_buffer_size(buffer_size: Any, batch_size: int) -> Any:
     """``buffer_size`` holds at least one batch.
 
@@ -209,6 +252,7 @@ def check_buffer_size(buffer_size: Any, batch_size: int) -> Any:
     return buffer_size
 
 
+@_relation
 def check_k_within_buffer(k: Any, buffer_size: int) -> Any:
     """The evaluation memory (the newest ``k`` states of the buffer) fits in the buffer.
 
@@ -221,6 +265,7 @@ def check_k_within_buffer(k: Any, buffer_size: int) -> Any:
     return k
 
 
+@_relation
 def check_min_real_buffer_within_buffer(min_real_buffer: Any, buffer_size: int) -> Any:
     """SC warms up once the buffer holds *more* than ``min_real_buffer`` transitions, and it
     never holds more than ``buffer_size``: a threshold at or above the capacity would keep
@@ -239,8 +284,10 @@ def check_min_real_buffer_within_buffer(min_real_buffer: Any, buffer_size: int) 
     return min_real_buffer
 
 
+@_relation
 def check_candidate_count(alpha: Any, pop_size: int) -> Any:
-    """IC makes ``int(alpha * pop_size)`` candidates: at least one.
+    """IC makes ``int(alpha * pop_size)`` candidates: at least one (``alpha`` itself is
+    ``check("sc.alpha", alpha)``'s).
 
     Examples:
         >>> check_candidate_count(0.05, 10)
@@ -248,12 +295,12 @@ def check_candidate_count(alpha: Any, pop_size: int) -> Any:
         ...
         torchrl_sc.configs.checks.ConfigError: sc.alpha: must be a number with int(alpha * pop_size) >= 1 (pop_size=10), got 0.05
     """
-    check("sc.alpha", alpha)
     if int(alpha * pop_size) < 1:
         raise _fail("sc.alpha", f"a number with int(alpha * pop_size) >= 1 (pop_size={pop_size})", alpha)
     return alpha
 
 
+@_relation
 def check_candidates(candidates: Any, family: str | None = None) -> Any:
     """Where IC's candidates come from: ``family``'s choices (:data:`CANDIDATES`), or any
     family's when ``family`` is ``None`` (a control built by hand).
@@ -273,6 +320,7 @@ def check_candidates(candidates: Any, family: str | None = None) -> Any:
     return candidates
 
 
+@_relation
 def check_critic(critic: Any, family: str | None = None) -> Any:
     """A critic architecture of :data:`CRITIC_ARCHS`; the CEM-RL family takes ``"text"``
     only (TD3's twin critics).
@@ -288,6 +336,7 @@ def check_critic(critic: Any, family: str | None = None) -> Any:
     return check("critic", critic)
 
 
+@_relation
 def check_parents(parents: Any, pop_size: int) -> Any:
     """sep-CEM's parents: between 1 and the population size.
 
@@ -300,6 +349,7 @@ def check_parents(parents: Any, pop_size: int) -> Any:
     return parents
 
 
+@_relation
 def check_grad_actors(grad_actors: Any, pop_size: int) -> Any:
     """CEM-RL's gradient actors: at least one individual is left without gradients.
 

@@ -152,8 +152,15 @@ class TrainConfig:
         return algorithm.family if algorithm is not None else "erl"
 
     # ------------------------------------------------------------------ validation
+    @property
+    def validated(self) -> bool:
+        """``True`` when :meth:`validate` passed on exactly these values (a field changed
+        since, or a :func:`dataclasses.replace` copy, is not validated)."""
+        return self.__dict__.get("_validated_as") == dataclasses.asdict(self)
+
     def validate(self, *, device_here: bool = True) -> TrainConfig:
         """Check every value; raise :class:`ConfigError` (one line) on the first bad one.
+        Once per config: a config already :attr:`validated` is returned as it is.
 
         Each value is checked by its rule of :mod:`torchrl_sc.configs.checks`, the one the
         constructors that take it use too.
@@ -163,6 +170,8 @@ class TrainConfig:
                 available, ``cuda:N`` visible). ``False`` checks its spelling only, for a run
                 that is placed elsewhere (a sweep's Ray task, checked again where it runs).
         """
+        if self.validated:
+            return self
         from torchrl_sc.envs.batched import check_env_id
 
         def need(*names: str) -> None:
@@ -256,6 +265,8 @@ class TrainConfig:
                 raise ConfigError(
                     f"logger: {self.logger} needs the '{package}' package (pip install 'torchrl_sc[{package}]'); use csv or none"
                 )
+        if device_here:  # a spelling-only check (a run placed elsewhere) is checked again there
+            self.__dict__["_validated_as"] = dataclasses.asdict(self)
         return self
 
     @property
@@ -288,7 +299,7 @@ class TrainConfig:
         )
         from torchrl_sc.devices import resolve_device
 
-        return dataclasses.replace(
+        out = dataclasses.replace(
             self,
             device=str(resolve_device(self.device)) if device_here else self.device,
             sc=sc,
@@ -299,6 +310,9 @@ class TrainConfig:
             trials=preset.trials if self.trials is None else self.trials,
             sync_period=preset.sync_period if self.sync_period is None else self.sync_period,
         )
+        if self.validated and device_here:  # the presets' values are valid (tests/test_checks.py)
+            out.__dict__["_validated_as"] = dataclasses.asdict(out)
+        return out
 
     def to_dict(self) -> dict[str, Any]:
         """Every field, the option groups as nested dicts (``config.json``)."""

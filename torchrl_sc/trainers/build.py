@@ -2,14 +2,15 @@
 says which family (ERL, PDERL, CEM-RL), which parts (population, RL agent) and which SC
 control each ``algo`` has; the family (:data:`~torchrl_sc.trainers.families.FAMILIES`) says
 how its agent, noise and evolution step are built and which hooks it adds;
-:func:`build_trainer` assembles a :class:`~torchrl_sc.trainers.hybrid.HybridTrainer` from
-the hooks every family shares. The named factories (:mod:`~torchrl_sc.trainers.factories`)
+:func:`make_trainer` validates the config once and assembles a
+:class:`~torchrl_sc.trainers.hybrid.HybridTrainer` from the hooks every family shares. The named factories (:mod:`~torchrl_sc.trainers.factories`)
 are one-liners over it: an S-variant is its family's factory with ``control=``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +21,8 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl_sc import backends
 from torchrl_sc.checkpoint import CHECKPOINT_DIR
 from torchrl_sc.collectors.population import PopulationCollector
-from torchrl_sc.configs.algorithms import ALGORITHMS, Control
+from torchrl_sc.configs import checks
+from torchrl_sc.configs.algorithms import ALGORITHMS, Algorithm, Control
 from torchrl_sc.configs.train import TrainConfig
 from torchrl_sc.control import GenerationControl, IndividualControl
 from torchrl_sc.devices import resolve_device
@@ -30,21 +32,19 @@ from torchrl_sc.population import Population, make_actor
 from torchrl_sc.trainers.checkpointing import CheckpointHook
 from torchrl_sc.trainers.collector import GenerationClock
 from torchrl_sc.trainers.export import export_models
-from torchrl_sc.trainers.families import FAMILIES
+from torchrl_sc.trainers.families import FAMILIES, Family
 from torchrl_sc.trainers.hooks import EvolutionHook, LossCheckHook
 from torchrl_sc.trainers.hybrid import HybridTrainer, PrefetchReplayBufferTrainer
 from torchrl_sc.trainers.ranking import ExplorationHook, RankHook
 from torchrl_sc.trainers.reporting import GenerationLogHook, TestEpisodesHook
 
-__all__ = ["build_trainer", "config_for", "make_control", "make_trainer", "select_backend"]
+__all__ = ["config_for", "make_control", "make_trainer", "select_backend"]
 
 
 def config_for(config: TrainConfig | None, algo: str, overrides: dict[str, Any]) -> TrainConfig:
-    """``config`` (default ``TrainConfig()``) for ``algo`` with ``overrides``, validated and
-    with the env's presets resolved."""
-    cfg = config or TrainConfig()
-    cfg = dataclasses.replace(cfg, algo=algo, **overrides)
-    return cfg.validate().resolved()
+    """``config`` (default ``TrainConfig()``) for ``algo`` with ``overrides`` (validated by
+    :func:`make_trainer`)."""
+    return dataclasses.replace(config or TrainConfig(), algo=algo, **overrides)
 
 
 def select_backend(backend: str | None = None, *, kernels: bool = False) -> str:
@@ -65,8 +65,13 @@ def select_backend(backend: str | None = None, *, kernels: bool = False) -> str:
     return backends.select(backend, kernels=kernels)
 
 
-def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Path | None = None) -> HybridTrainer:
-    """Assemble the trainer of ``config.algo`` (:data:`~torchrl_sc.configs.algorithms.ALGORITHMS`).
+def make_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Path | None = None) -> HybridTrainer:
+    """The trainer of ``config.algo`` (any key of :data:`~torchrl_sc.configs.algorithms.ALGORITHMS`).
+
+    The config is validated once (:meth:`~torchrl_sc.configs.train.TrainConfig.validate`; a
+    config validated before is not walked again) and its env's presets resolved; the parts
+    are built inside :func:`~torchrl_sc.configs.checks.validated_by_config`, so their
+    constructors do not check the values again.
 
     One generation's hooks, in the order they run: the ranking (``RankHook``:
     ``TensorDictSequential(control?, EpisodeFitness)`` over the population), the RL actor's
@@ -74,20 +79,71 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
     after the updates the RL sync (or CEM-RL's actor steps), test episodes, log, checkpoint.
 
     Args:
-        config: a validated, resolved :class:`~torchrl_sc.configs.train.TrainConfig`.
+        config: the run's :class:`~torchrl_sc.configs.train.TrainConfig`.
 
     Keyword Args:
         logger: a ``torchrl.record.loggers`` logger (``None``: no metric logger).
         run_dir: folder for ``progress.csv``, ``checkpoints/`` and the exported models
-            (``champion.pt`` ...: :func:`~torchrl_sc.trainers.export.export_models`, written with every
-            checkpoint); ``None``: no files.
+            (``champion.pt`` ...: :func:`~torchrl_sc.trainers.export.export_models`, written with
+            every checkpoint); ``None``: no files.
+
+    Raises:
+        ConfigError: the first bad value (one line), before anything is built.
 
     Examples:
-        >>> cfg = TrainConfig(algo="serl-g", frames=100, pop_size=4, progress_bar=False).validate().resolved()
-        >>> type(build_trainer(cfg).control).__name__
+        >>> cfg = TrainConfig(algo="serl-g", frames=100, pop_size=4, progress_bar=False)
+        >>> type(make_trainer(cfg).control).__name__
         'GenerationControl'
+        >>> make_trainer(TrainConfig(algo="ga", frames=100, pop_size=3, progress_bar=False)).agent is None
+        True
     """
-    cfg, spec = config, ALGORITHMS[config.algo]
+    cfg = config.validate().resolved()
+    with checks.validated_by_config():
+        return _assemble(cfg, logger, run_dir)
+
+
+@dataclass
+class _Parts:
+    """What one algorithm's trainer is made of (``None`` where it has no such part)."""
+
+    episodes: PopulationCollector
+    tester: PopulationCollector
+    population: Population | None = None
+    agent: Any = None
+    replay_buffer: TensorDictReplayBuffer | None = None
+    memory: Any = None
+    noise: Any = None
+
+    @classmethod
+    def of(cls, cfg: TrainConfig, spec: Algorithm, family: Family, device: torch.device) -> _Parts:
+        obs_dim, action_dim = check_env_id(cfg.env)
+        parts = cls(
+            PopulationCollector(cfg.env, seed=cfg.seed, device=device),
+            PopulationCollector(cfg.env, seed=cfg.seed + 1_000_003, device=device),
+        )
+        if spec.population:
+            parts.population = Population.from_factory(
+                lambda: make_actor(obs_dim, action_dim, layer_norm=cfg.layer_norm), cfg.pop_size, device=device
+            )
+        if spec.rl:
+            parts.agent = family.make_agent(cfg, obs_dim, action_dim, device)
+            # no buffer-level batch size: every sample names its own (update batches, CEM-RL's
+            # actor-step states), so TorchRL does not warn about conflicting sizes
+            parts.replay_buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size, device=device))
+        if parts.population is not None:
+            parts.memory = family.add_memory(cfg, parts.population, parts.agent, obs_dim, device)
+        if parts.explores(family):  # its noise is drawn on the CPU
+            parts.noise = family.make_noise(cfg, action_dim, torch.Generator().manual_seed(cfg.seed + 7))
+        return parts
+
+    def explores(self, family: Family) -> bool:
+        """The RL actor explores in ERL / PDERL and alone (DDPG, TD3)."""
+        return self.agent is not None and (family.rl_explores or self.population is None)
+
+
+def _assemble(cfg: TrainConfig, logger: Any, run_dir: str | Path | None) -> HybridTrainer:
+    """:func:`make_trainer`'s assembly of a validated, resolved ``cfg``."""
+    spec = ALGORITHMS[cfg.algo]
     family = FAMILIES[spec.family]
     select_backend(cfg.backend, kernels=cfg.native_kernels)
     # the networks' initialisation and the replay buffer's sampling draw from torch's global
@@ -98,48 +154,40 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
     # one device for every tensor built here; the envs stay on the CPU and the collectors
     # move each step's observations to it and the actions back
     device = resolve_device(cfg.device)
-    obs_dim, action_dim = check_env_id(cfg.env)
-    episodes = PopulationCollector(cfg.env, seed=cfg.seed, device=device)
-    tester = PopulationCollector(cfg.env, seed=cfg.seed + 1_000_003, device=device)
-    assert cfg.batch_size is not None and cfg.learning_starts is not None
-    population = agent = replay_buffer = memory = noise = None
-    if spec.population:
-        population = Population.from_factory(
-            lambda: make_actor(obs_dim, action_dim, layer_norm=cfg.layer_norm), cfg.pop_size, device=device
-        )
-    if spec.rl:
-        agent = family.make_agent(cfg, obs_dim, action_dim, device)
-        # no buffer-level batch size: every sample names its own (update batches, CEM-RL's
-        # actor-step states), so TorchRL does not warn about conflicting sizes
-        replay_buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size, device=device))
-    if population is not None:
-        memory = family.add_memory(cfg, population, agent, obs_dim, device)
-    # the RL actor explores in ERL / PDERL and alone (DDPG, TD3); its noise is drawn on the CPU
-    explores = agent is not None and (family.rl_explores or population is None)
-    if explores:
-        noise = family.make_noise(cfg, action_dim, torch.Generator().manual_seed(cfg.seed + 7))
+    parts = _Parts.of(cfg, spec, family, device)
+    agent = parts.agent
     trainer = HybridTrainer(
         config=cfg,
-        population=population,
+        population=parts.population,
         agent=agent,
         run_dir=run_dir,
-        collector=GenerationClock(episodes),
+        collector=GenerationClock(parts.episodes),
         total_frames=cfg.frames,
         loss_module=agent.loss if agent is not None else None,
-        optimization_stepper=family.make_stepper(cfg, agent, population) if agent is not None else None,
-        replay_buffer=replay_buffer,
+        optimization_stepper=family.make_stepper(cfg, agent, parts.population) if agent is not None else None,
+        replay_buffer=parts.replay_buffer,
         updates_per_frame=cfg.updates_per_frame,
         learning_starts=cfg.learning_starts,
         logger=logger,
         progress_bar=cfg.progress_bar,
     )
+    _register_generation(trainer, cfg, spec, family, parts, device)
+    return trainer
+
+
+def _register_generation(
+    trainer: HybridTrainer, cfg: TrainConfig, spec: Algorithm, family: Family, parts: _Parts, device: torch.device
+) -> None:
+    """One generation's hooks, in the order :func:`make_trainer` lists them."""
+    population, agent, explores = parts.population, parts.agent, parts.explores(family)
     # --- the generation's episodes: the population's ranking, then the RL actor's (ERL's order)
     if population is not None:
-        RankHook(population, EpisodeFitness(episodes, population, trials=cfg.trials or 1)).register(trainer)
+        RankHook(population, EpisodeFitness(parts.episodes, population, trials=cfg.trials or 1)).register(trainer)
     if explores:
-        ExplorationHook(episodes, agent.actor, noise=noise).register(trainer)
-    if replay_buffer is not None:
-        rb_hook = PrefetchReplayBufferTrainer(replay_buffer, batch_size=cfg.batch_size)
+        ExplorationHook(parts.episodes, agent.actor, noise=parts.noise).register(trainer)
+    if parts.replay_buffer is not None:
+        assert cfg.batch_size is not None  # resolved
+        rb_hook = PrefetchReplayBufferTrainer(parts.replay_buffer, batch_size=cfg.batch_size)
         trainer.register_op("batch_process", rb_hook.extend)
         trainer.register_op("process_optim_batch", rb_hook.sample)
         trainer.register_module("replay_buffer", rb_hook)
@@ -151,19 +199,19 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
         algorithm = family.make_evolution(
             cfg, population, agent, torch.Generator(device=device).manual_seed(cfg.seed + 3)
         )
-        family.extra_hooks(trainer, cfg, population, agent, memory, before=True)
+        family.extra_hooks(trainer, cfg, population, agent, parts.memory, before=True)
         EvolutionHook(population, algorithm).register(trainer)
-        family.extra_hooks(trainer, cfg, population, agent, memory, before=False)
+        family.extra_hooks(trainer, cfg, population, agent, parts.memory, before=False)
         mean_policy = family.mean_policy(algorithm, population)
     test_hook = TestEpisodesHook(
-        tester,
+        parts.tester,
         rl_actor=agent.actor if explores else None,
         episodes=cfg.test_episodes,
         every=cfg.eval_every,
         mean_policy=mean_policy,
     )
     test_hook.register(trainer)
-    trainer.register_op("shutdown", tester.shutdown)  # the episodes' collector is the clock's (closed by TorchRL)
+    trainer.register_op("shutdown", parts.tester.shutdown)  # the episodes' collector is the clock's
     csv_path = trainer.run_dir / "progress.csv" if trainer.run_dir is not None else None
     GenerationLogHook(csv_path=csv_path, test_hook=test_hook).register(trainer)
     if spec.control is not None:
@@ -173,7 +221,6 @@ def build_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Pat
         CheckpointHook(trainer.run_dir / CHECKPOINT_DIR, every=cfg.checkpoint_every, after_save=export_models).register(
             trainer
         )
-    return trainer
 
 
 def make_control(cfg: TrainConfig, control: Control) -> GenerationControl | IndividualControl:
@@ -192,16 +239,3 @@ def make_control(cfg: TrainConfig, control: Control) -> GenerationControl | Indi
     return IndividualControl(
         cfg.sc.alpha, cfg.sc.sigma, candidates=cfg.sc.candidates or "rl", perturb=cfg.sc.perturb, **common
     )
-
-
-def make_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Path | None = None) -> HybridTrainer:
-    """The trainer for ``config.algo`` (any key of :data:`ALGORITHMS`), validated and with
-    the env's presets resolved.
-
-    Examples:
-        >>> make_trainer(TrainConfig(algo="ga", frames=100, pop_size=3, progress_bar=False)).agent is None
-        True
-    """
-    if config.algo not in ALGORITHMS:
-        raise ValueError(f"algo: must be one of {', '.join(ALGORITHMS)}, got {config.algo!r}")
-    return build_trainer(config.validate().resolved(), logger=logger, run_dir=run_dir)

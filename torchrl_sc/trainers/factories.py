@@ -1,4 +1,4 @@
-"""The named trainer factories: one line each over :func:`~torchrl_sc.trainers.build.build_trainer`.
+"""The named trainer factories: one line each over :func:`~torchrl_sc.trainers.build.make_trainer`.
 
 An S-variant is its family's factory with ``control=``: ``make_erl_trainer(control="generation")``
 is SERL-G, ``make_pderl_trainer(control="individual")`` SPDERL-I, and so on.
@@ -11,7 +11,7 @@ from typing import Any
 
 from torchrl_sc.configs.algorithms import Control, Family, variant
 from torchrl_sc.configs.train import TrainConfig
-from torchrl_sc.trainers.build import build_trainer, config_for
+from torchrl_sc.trainers.build import config_for, make_trainer
 from torchrl_sc.trainers.hybrid import HybridTrainer
 
 __all__ = [
@@ -27,7 +27,7 @@ __all__ = [
 
 def _hybrid(family: Family, config, control, logger, run_dir, overrides) -> HybridTrainer:
     algo = variant(family, control)  # the table's entry for the family with that control
-    return build_trainer(config_for(config, algo, overrides), logger=logger, run_dir=run_dir)
+    return make_trainer(config_for(config, algo, overrides), logger=logger, run_dir=run_dir)
 
 
 def make_erl_trainer(
@@ -125,7 +125,7 @@ def make_ddpg_trainer(
         >>> trainer.population is None, trainer.agent is not None
         (True, True)
     """
-    return build_trainer(config_for(config, "ddpg", overrides), logger=logger, run_dir=run_dir)
+    return make_trainer(config_for(config, "ddpg", overrides), logger=logger, run_dir=run_dir)
 
 
 def make_ga_trainer(
@@ -139,7 +139,7 @@ def make_ga_trainer(
         >>> trainer.agent is None, trainer.replay_buffer is None, len(trainer.population)
         (True, True, 4)
     """
-    return build_trainer(config_for(config, "ga", overrides), logger=logger, run_dir=run_dir)
+    return make_trainer(config_for(config, "ga", overrides), logger=logger, run_dir=run_dir)
 
 
 def make_td3_trainer(
@@ -153,7 +153,7 @@ def make_td3_trainer(
         >>> make_td3_trainer(env="Hopper-v5", frames=100, progress_bar=False).config.batch_size  # CEM-RL's
         100
     """
-    return build_trainer(config_for(config, "td3", overrides), logger=logger, run_dir=run_dir)
+    return make_trainer(config_for(config, "td3", overrides), logger=logger, run_dir=run_dir)
 
 
 def make_cem_trainer(
@@ -166,4 +166,4 @@ def make_cem_trainer(
         >>> make_cem_trainer(env="Hopper-v5", frames=100, pop_size=4, progress_bar=False).agent is None
         True
     """
-    return build_trainer(config_for(config, "cem", overrides), logger=logger, run_dir=run_dir)
+    return make_trainer(config_for(config, "cem", overrides), logger=logger, run_dir=run_dir)
