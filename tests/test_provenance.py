@@ -150,7 +150,7 @@ def test_sessions_are_matched_to_the_invocation_that_started_them(tmp_path):
     matches by time only, a recorded one by run name and time; a session no invocation
     lists is said to be started by hand."""
     from torchrl_sc.lab.report.runs import find_runs, group_runs
-    from torchrl_sc.lab.report.sections import _provenance_section
+    from torchrl_sc.lab.report.sections.provenance import provenance_section
 
     history = [
         {"time": "2026-01-01T10:00:00+0000", "commit": "aaa"},  # written by older code
@@ -167,7 +167,7 @@ def test_sessions_are_matched_to_the_invocation_that_started_them(tmp_path):
         (d / "progress.csv").write_text("generation,frames,champion_return\n1,300,1.0\n2,900,2.0\n")
         entries = [{"started": t, "frames": f, "commit": c} for t, f, c in sessions]
         (d / "sessions.json").write_text(json.dumps(entries))
-    text = _provenance_section(tmp_path, group_runs(find_runs(tmp_path)))
+    text = provenance_section(tmp_path, group_runs(find_runs(tmp_path)))
     assert "| #1 | 2026-01-01T10:00:00+0000 | not recorded | `aaa` | no | not recorded |" in text
     assert "| #2 | 2026-01-01T12:00:00+0000 | 2026-01-01T13:00:00+0000 | `bbb` +dirty | yes | r |" in text
     assert "| `aaa` | r | 0-400 | 2026-01-01T10:00:05+0000 | #1 (by time) |" in text

@@ -1,4 +1,4 @@
-"""``torchrl-sc report``: a sweep's ``report.md`` and figures (issue 16).
+"""``torchrl-sc report``: a sweep's ``report.md`` and figures.
 
 :func:`write_report` (Python) and :func:`report_command` (``torchrl-sc report SWEEP_DIR
 [out=DIR] [key=value ...]``); the statistics are pure functions in

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from torchrl_sc.configs.checks import parse_int, split_command
-from torchrl_sc.lab.report.runs import find_runs, group_runs
+from torchrl_sc.lab.report.runs import Run, find_runs, group_runs
 from torchrl_sc.lab.report.stats import RLIABLE_HINT, ReportDependencyError
 
 __all__ = ["REPORT_HELP", "REPORT_OPTIONS", "ReportError", "parse_report_args", "report_command", "write_report"]
@@ -98,6 +98,27 @@ def _sweep_commits(sweep_dir: Path) -> list[str]:
     return list(dict.fromkeys(found))
 
 
+def _checked_input(root: Path, out_dir: str | Path | None, **numbers: int) -> list[Run]:
+    """The runs under ``root``, once :func:`write_report`'s input is checked.
+
+    Raises:
+        ReportError: as :func:`write_report` says.
+    """
+    if not root.is_dir():
+        raise ReportError(f"sweep_dir: {str(root)!r} is not a folder")
+    runs = find_runs(root)
+    if not runs:
+        raise ReportError(f"sweep_dir: no run folder (config.json + progress.csv) under {str(root)!r}")
+    out = Path(out_dir) if out_dir is not None else root
+    if out.exists() and not out.is_dir():
+        raise ReportError(f"out: {str(out)!r} exists and is not a folder")
+    low = {"reps": 100, "points": 10, "seed": 0}
+    for key, value in numbers.items():
+        if not isinstance(value, int) or isinstance(value, bool) or value < low[key]:
+            raise ReportError(f"{key}: must be an integer >= {low[key]}, got {value!r}")
+    return runs
+
+
 def write_report(
     sweep_dir: str | Path,
     out_dir: str | Path | None = None,
@@ -137,17 +158,8 @@ def write_report(
         torchrl_sc.lab.report.document.ReportError: sweep_dir: no run folder (config.json + progress.csv) under ...
     """
     root = Path(sweep_dir)
-    if not root.is_dir():
-        raise ReportError(f"sweep_dir: {str(root)!r} is not a folder")
-    runs = find_runs(root)
-    if not runs:
-        raise ReportError(f"sweep_dir: no run folder (config.json + progress.csv) under {str(root)!r}")
+    runs = _checked_input(root, out_dir, reps=reps, points=points, seed=seed)
     out = Path(out_dir) if out_dir is not None else root
-    if out.exists() and not out.is_dir():
-        raise ReportError(f"out: {str(out)!r} exists and is not a folder")
-    for key, value, low in (("reps", reps, 100), ("points", points, 10), ("seed", seed, 0)):
-        if not isinstance(value, int) or isinstance(value, bool) or value < low:
-            raise ReportError(f"{key}: must be an integer >= {low}, got {value!r}")
     _check_dependencies()
     from torchrl_sc.lab.report.sections import build_report  # matplotlib: only once the input is good
 
