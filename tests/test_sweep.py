@@ -505,13 +505,13 @@ def test_a_ray_task_gives_its_child_only_its_own_gpu(tmp_path, monkeypatch):
     RAY_EXPERIMENTAL_NOSET_CUDA_VISIBLE_DEVICES, which stops Ray from setting it (every child
     would then take cuda:0)."""
     ray = pytest.importorskip("ray")
-    from torchrl_sc.lab.sweep.runner import _ray_child
+    from torchrl_sc.lab.sweep.ray_tasks import ray_child
 
     monkeypatch.setenv("RAY_EXPERIMENTAL_NOSET_CUDA_VISIBLE_DEVICES", "1")
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0,1")  # what every worker would see unset
     ray.init(num_cpus=2, num_gpus=2, include_dashboard=False, log_to_driver=False)
     try:
-        task = ray.remote(num_cpus=1, num_gpus=1)(_ray_child)
+        task = ray.remote(num_cpus=1, num_gpus=1)(ray_child)
         code = "import os, time; time.sleep(2); print('visible', os.environ.get('CUDA_VISIBLE_DEVICES'))"
         logs = [tmp_path / f"{i}.log" for i in range(2)]
         refs = [task.remote(["python", "-c", code], str(log), str(tmp_path / ".stop"), {}) for log in logs]
@@ -628,7 +628,7 @@ def test_a_ray_sweep_checks_a_runs_device_where_it_runs(tmp_path):
     pytest.importorskip("ray")
     import torch
 
-    from torchrl_sc.lab.sweep.runner import task_resources
+    from torchrl_sc.lab.sweep.ray_tasks import task_resources
 
     def plan(*options):
         return parse_sweep_args([f"sweep_dir={tmp_path / 's'}", "algo=erl", "frames=400", *TINY, *options])
@@ -655,7 +655,8 @@ def test_failed_runs_are_reported_not_retried(tmp_path):
     (the sweep exits 1 without starting anything); ``retry_failed=true`` would run it."""
     import io
 
-    from torchrl_sc.lab.sweep.runner import Job, _outcome, decide, run_sweep
+    from torchrl_sc.lab.sweep.jobs import Job
+    from torchrl_sc.lab.sweep.runner import _outcome, decide, run_sweep
 
     plan = parse_sweep_args([f"sweep_dir={tmp_path / 's'}", "algo=erl", "frames=400", *TINY])
     run = tmp_path / "s" / "Hopper-v5__erl__0"

@@ -18,6 +18,8 @@ It needs ``fcntl`` (Linux, macOS); where that is missing (Windows) nothing is lo
 
 **Readers** (``sweep status``, ``torchrl-sc report``) read its CSV logs while lines are
 being appended: :func:`complete_lines` drops a last line the writer has not finished.
+:func:`has_checkpoint` and :func:`summary_status` say how far a run got (what a sweep and
+``train resume=`` decide on); :func:`clear_run_outputs` empties a folder whose run starts over.
 
 Examples:
     >>> import tempfile
@@ -34,6 +36,7 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import socket
 import time
@@ -48,9 +51,33 @@ try:
 except ImportError:  # Windows
     fcntl = None  # type: ignore[assignment]
 
-__all__ = ["LOCK_NAME", "complete_lines", "hold_run_lock", "refuse_if_held", "run_lock_holder"]
+__all__ = [
+    "CHECKPOINTS",
+    "LOCK_NAME",
+    "RUN_OUTPUTS",
+    "clear_run_outputs",
+    "complete_lines",
+    "has_checkpoint",
+    "hold_run_lock",
+    "refuse_if_held",
+    "run_lock_holder",
+    "summary_status",
+]
 
 LOCK_NAME = ".train.lock"
+CHECKPOINTS = "checkpoints"  # torchrl_sc.checkpoint.CHECKPOINT_DIR, named here without importing torch
+# what a run writes into its folder, all of it removed before a run without a checkpoint
+# starts over (config.json stays; a sweep's train.log and anything else are left alone)
+RUN_OUTPUTS = (
+    "progress.csv",
+    "sessions.json",
+    "timing.json",
+    "summary.json",
+    "eval.json",
+    "scalars",
+    "texts",
+    "videos",
+)
 _warned: list[bool] = []
 
 
@@ -194,3 +221,44 @@ def complete_lines(text: str) -> str:
     """``text`` up to its last newline: what a writer has finished of a log it appends to
     (a line cut inside its last field would otherwise parse, with a truncated number)."""
     return text[: text.rfind("\n") + 1]
+
+
+def has_checkpoint(run_dir: str | Path) -> bool:
+    """Whether ``run_dir`` holds a checkpoint (a ``checkpoints/checkpoint-*`` folder).
+
+    Examples:
+        >>> has_checkpoint("no/such/run")
+        False
+    """
+    folder = Path(run_dir) / CHECKPOINTS
+    return folder.is_dir() and any(p.is_dir() and p.name.startswith("checkpoint-") for p in folder.iterdir())
+
+
+def summary_status(run_dir: str | Path) -> str | None:
+    """The ``status`` its ``summary.json`` records (``completed``, ``interrupted``,
+    ``failed``, ``diverged``), or ``None`` without a readable one.
+
+    Examples:
+        >>> summary_status("no/such/run") is None
+        True
+    """
+    try:
+        return str(json.loads((Path(run_dir) / "summary.json").read_text()).get("status"))
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def clear_run_outputs(run_dir: str | Path) -> None:
+    """Remove what a run that never reached a checkpoint wrote (:data:`RUN_OUTPUTS`, the
+    exported models, checkpoint staging folders), keeping ``config.json``."""
+    import shutil
+
+    from torchrl_sc.export import MODEL_FILES
+
+    models = [n for f in MODEL_FILES.values() for n in (f, f.replace(".pt", ".json"))]
+    for name in (*RUN_OUTPUTS, CHECKPOINTS, *models):
+        path = Path(run_dir) / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()

@@ -18,16 +18,17 @@ from pathlib import Path
 from torchrl_sc.configs.options import ConfigError
 from torchrl_sc.lab.sweep.experiments import experiment_lines
 from torchrl_sc.lab.sweep.grid import (
-    SWEEP_OPTIONS,
     SweepPlan,
     check_run_folders,
     check_same_sweep,
     option_dict,
     parse_sweep_args,
 )
+from torchrl_sc.lab.sweep.jobs import child_env
+from torchrl_sc.lab.sweep.options import SWEEP_OPTIONS
 from torchrl_sc.lab.sweep.progress import format_table, read_run
 
-__all__ = ["sweep_command", "sweep_help", "sweep_status", "validated_plan"]
+__all__ = ["sweep_command", "sweep_help", "sweep_status", "validated_plan", "validation_child"]
 
 
 def sweep_help() -> str:
@@ -79,7 +80,7 @@ def sweep_status(sweep_dir: str | Path) -> list[str]:
     return format_table(rows)
 
 
-_CHILD = "from torchrl_sc.lab.sweep.command import _validation_child; _validation_child()"
+_CHILD = "from torchrl_sc.lab.sweep.command import validation_child; validation_child()"
 
 
 def validated_plan(args: list[str]) -> SweepPlan:
@@ -101,7 +102,6 @@ def validated_plan(args: list[str]) -> SweepPlan:
     """
     if "torch" in sys.modules:
         return parse_sweep_args(args)
-    from torchrl_sc.lab.sweep.runner import _child_env  # the same torchrl_sc as this process
 
     with tempfile.TemporaryDirectory(prefix="torchrl_sc_sweep_") as tmp:
         result = Path(tmp) / "plan.pickle"
@@ -110,7 +110,7 @@ def validated_plan(args: list[str]) -> SweepPlan:
             input=json.dumps(list(args)),
             capture_output=True,
             text=True,
-            env=_child_env(),
+            env=child_env(),  # the same torchrl_sc as this process
             check=False,
         )
         outcome = pickle.loads(result.read_bytes()) if result.is_file() else None
@@ -124,7 +124,7 @@ def validated_plan(args: list[str]) -> SweepPlan:
     return value
 
 
-def _validation_child() -> None:
+def validation_child() -> None:
     """The child of :func:`validated_plan`: ``args`` as JSON on stdin; writes
     ``("plan", plan)`` or ``("error", message)`` to the file named by ``argv[1]``."""
     args = json.loads(sys.stdin.read())

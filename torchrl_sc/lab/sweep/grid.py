@@ -8,7 +8,6 @@ whose one line names the option, the accepted range and the run.
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import itertools
 import json
 from collections.abc import Iterable
@@ -23,9 +22,9 @@ from torchrl_sc.configs.presets import env_preset
 from torchrl_sc.configs.train import TrainConfig
 from torchrl_sc.lab.provenance import source_commit
 from torchrl_sc.lab.sweep.experiments import EXPERIMENTS, PAPER_FRAMES, Experiment
+from torchrl_sc.lab.sweep.options import read_args
 
 __all__ = [
-    "SWEEP_OPTIONS",
     "RunSpec",
     "SweepPlan",
     "check_run_folders",
@@ -35,22 +34,6 @@ __all__ = [
     "run_name",
 ]
 
-SWEEP_OPTIONS: dict[str, str] = {
-    "experiment": "a named experiment (experiment=list shows them); the options below replace its values",
-    "sweep_dir": "the sweep folder (default: sweeps/EXPERIMENT, or sweeps/grid without one)",
-    "workers": "runs at a time with runner=local, >= 1 (default 1)",
-    "runner": "local (subprocesses on this machine, default) or ray (one Ray task per run)",
-    "address": "runner=ray: the Ray cluster to join (default: start a local instance)",
-    "seeds": "seeds 0 .. N-1, N >= 1 (or seed=0,3,7); default: the experiment's, else 1",
-    "refresh": "seconds between two progress tables, > 0 (default 30)",
-    "retry_failed": "true: run failed / diverged runs again (from their checkpoint if any); default false",
-}
-# options a sweep sets itself for every run
-_RESERVED = {
-    "log_dir": "the sweep sets each run's folder (use sweep_dir=)",
-    "run_dir": "the sweep sets each run's folder (use sweep_dir=)",
-    "resume": "a sweep resumes its unfinished runs by itself (run the same sweep command again)",
-}
 NAME_KEYS = ("env", "algo", "seed")  # always in a run's name, in this order
 
 
@@ -190,88 +173,9 @@ def _paper_only(blocks: list[dict[str, list[str]]]) -> bool:
     return all(b.get("frames") == [PAPER_FRAMES] for b in blocks)
 
 
-def _split(key: str, text: str) -> list[str]:
-    values = [v.strip() for v in text.split(",")]
-    if not text.strip() or any(not v for v in values):
-        raise ConfigError(f"{key}: empty value in {text!r}; give key=value or key=a,b,c (comma-separated grid values)")
-    if len(set(values)) != len(values):
-        raise ConfigError(f"{key}: a value is listed twice in {text!r}")
-    return values
-
-
-def _sweep_option(key: str, text: str) -> Any:
-    def bad(accepted: str) -> ConfigError:
-        return ConfigError(f"{key}: must be {accepted}, got {text!r}")
-
-    if key in ("workers", "seeds"):
-        try:
-            value = float(text)
-        except ValueError:
-            raise bad("an integer >= 1") from None
-        if not value.is_integer() or value < 1:
-            raise bad("an integer >= 1")
-        return int(value)
-    if key == "refresh":
-        try:
-            value = float(text)
-        except ValueError:
-            raise bad("a number of seconds > 0") from None
-        if not value > 0 or value == float("inf"):
-            raise bad("a number of seconds > 0")
-        return value
-    if key == "runner":
-        if text not in ("local", "ray"):
-            raise bad("local or ray")
-        return text
-    if key == "retry_failed":
-        if text.lower() not in ("true", "false", "1", "0", "yes", "no", "on", "off"):
-            raise bad("true or false")
-        return text.lower() in ("true", "1", "yes", "on")
-    if key == "experiment":
-        if text not in EXPERIMENTS:
-            raise bad(f"one of {', '.join(EXPERIMENTS)} (experiment=list describes them)")
-        return text
-    if not text.strip():
-        raise bad("a non-empty value")
-    return text
-
-
-def parse_sweep_args(args: list[str]) -> SweepPlan:
-    """Parse and validate ``torchrl-sc sweep`` options; nothing is written.
-
-    Raises:
-        ConfigError: one line naming the bad option (for a train option: and the run).
-
-    Examples:
-        >>> plan = parse_sweep_args(["algo=erl,serl-g", "env=Hopper-v5", "seeds=2", "frames=3000"])
-        >>> [r.name for r in plan.runs]
-        ['Hopper-v5__erl__0', 'Hopper-v5__erl__1', 'Hopper-v5__serl-g__0', 'Hopper-v5__serl-g__1']
-        >>> parse_sweep_args(["workers=0"])
-        Traceback (most recent call last):
-        ...
-        torchrl_sc.configs.checks.ConfigError: workers: must be an integer >= 1, got '0'
-    """
-    sweep: dict[str, Any] = {}
-    train: dict[str, list[str]] = {}
-    for arg in args:
-        if "=" not in arg:
-            raise ConfigError(f"sweep option {arg!r}: expected key=value or key=a,b (torchrl-sc sweep --help)")
-        key, text = (s.strip() for s in arg.split("=", 1))
-        key = key.lstrip("+")
-        if key in sweep or key in train:
-            raise ConfigError(f"{key}: given twice; list grid values once, comma-separated ({key}=a,b)")
-        if key in _RESERVED:
-            raise ConfigError(f"{key}: not a sweep option: {_RESERVED[key]}")
-        if key in SWEEP_OPTIONS:
-            sweep[key] = _sweep_option(key, text)
-        else:
-            train[key] = _split(key, text)
-    if "seeds" in sweep and "seed" in train:
-        raise ConfigError("seeds: give seeds=N or seed=a,b,c, not both")
-    if "address" in sweep and sweep.get("runner", "local") != "ray":
-        raise ConfigError(f"address: only with runner=ray, got address={sweep['address']!r}")
-    if sweep.get("runner") == "ray" and importlib.util.find_spec("ray") is None:
-        raise ConfigError("runner: ray needs the 'ray' package (pip install 'torchrl_sc[ray]'); use runner=local")
+def _grid_blocks(sweep: dict[str, Any], train: dict[str, list[str]]) -> list[dict[str, list[str]]]:
+    """The grid's blocks: the experiment's (or one), the command line's train options over
+    them, the seeds, env and algo filled in, every value canonical."""
     experiment: Experiment | None = EXPERIMENTS.get(sweep.get("experiment", ""))
     seeds = sweep.get("seeds", experiment.seeds if experiment else 1)
     base = [{k: list(v) for k, v in b.items()} for b in experiment.blocks] if experiment else [{}]
@@ -291,6 +195,26 @@ def parse_sweep_args(args: list[str]) -> SweepPlan:
             if len(set(canon)) != len(canon):
                 raise ConfigError(f"{key}: a value is listed twice in {','.join(values)!r}")
             block[key] = canon
+    return blocks
+
+
+def parse_sweep_args(args: list[str]) -> SweepPlan:
+    """Parse and validate ``torchrl-sc sweep`` options; nothing is written.
+
+    Raises:
+        ConfigError: one line naming the bad option (for a train option: and the run).
+
+    Examples:
+        >>> plan = parse_sweep_args(["algo=erl,serl-g", "env=Hopper-v5", "seeds=2", "frames=3000"])
+        >>> [r.name for r in plan.runs]
+        ['Hopper-v5__erl__0', 'Hopper-v5__erl__1', 'Hopper-v5__serl-g__0', 'Hopper-v5__serl-g__1']
+        >>> parse_sweep_args(["workers=0"])
+        Traceback (most recent call last):
+        ...
+        torchrl_sc.configs.checks.ConfigError: workers: must be an integer >= 1, got '0'
+    """
+    sweep, train = read_args(args)
+    blocks = _grid_blocks(sweep, train)
     sweep_dir = Path(sweep.get("sweep_dir") or Path("sweeps") / (sweep.get("experiment") or "grid")).expanduser()
     runs = expand_grid(blocks)
     plan = SweepPlan(

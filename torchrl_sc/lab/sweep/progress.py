@@ -101,6 +101,27 @@ def _last_activity(run_dir: Path) -> float | None:
     return max(times) if times else None
 
 
+def _run_status(run_dir: Path, live: bool | None, summary: dict | None, status: str | None) -> tuple[bool, str]:
+    """``(running, status)`` of :func:`read_run`'s folder, ``status`` being its
+    ``summary.json``'s (``None`` without one)."""
+    activity = _last_activity(run_dir)
+    fresh = activity is not None and time.time() - activity < STALE_S
+    resumed = (  # its summary.json is the previous session's until it ends again
+        live is None
+        and summary is not None
+        and status != "completed"
+        and fresh
+        and activity > (run_dir / "summary.json").stat().st_mtime
+    )
+    if live or resumed:
+        return True, "running"
+    if status is None:
+        status = (
+            "running" if live is None and fresh else ("stopped" if (run_dir / "config.json").exists() else "pending")
+        )
+    return False, status
+
+
 def read_run(run_dir: Path, budget: int, *, live: bool | None = None) -> RunProgress:
     """Read one run folder.
 
@@ -138,23 +159,9 @@ def read_run(run_dir: Path, budget: int, *, live: bool | None = None) -> RunProg
         frames = max(frames, int(summary.get("frames") or 0))
     except (OSError, ValueError, TypeError, AttributeError):
         summary = None
-    activity = _last_activity(run_dir)
-    fresh = activity is not None and time.time() - activity < STALE_S
-    resumed = (  # its summary.json is the previous session's until it ends again
-        live is None
-        and summary is not None
-        and status != "completed"
-        and fresh
-        and activity > (run_dir / "summary.json").stat().st_mtime
-    )
-    if live or resumed:
-        status = "running"
-    elif status is None:
-        status = (
-            "running" if live is None and fresh else ("stopped" if (run_dir / "config.json").exists() else "pending")
-        )
+    running, status = _run_status(run_dir, live, summary, status)
     fps = None
-    if not (live or resumed) and summary is not None:
+    if not running and summary is not None:
         try:
             fps = float(json.loads((run_dir / "timing.json").read_text())["frames_per_s"])
         except (OSError, ValueError, KeyError, TypeError):
