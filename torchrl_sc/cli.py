@@ -30,7 +30,17 @@ from torchrl_sc.configs.overrides import parse_overrides
 from torchrl_sc.configs.train import ConfigError, TrainConfig, _check_log_dir
 from torchrl_sc.faults import TrainingFault, one_line
 
-__all__ = ["ResumePlan", "error_exit", "eval_command", "main", "report_entry", "resume_plan", "summarize", "train"]
+__all__ = [
+    "ResumePlan",
+    "error_exit",
+    "eval_command",
+    "main",
+    "report_entry",
+    "resume_plan",
+    "summarize",
+    "train",
+    "train_command",
+]
 
 USAGE = (
     "usage: torchrl-sc train [key=value ...] | torchrl-sc eval RUN_DIR [key=value ...]"
@@ -248,20 +258,6 @@ class ResumePlan:
     note: str | None = None
 
 
-# what a run writes into its folder, all of it removed before a run without a checkpoint
-# starts over (config.json stays; a sweep's train.log and anything else are left alone)
-RUN_OUTPUTS = (
-    "progress.csv",
-    "sessions.json",
-    "timing.json",
-    "summary.json",
-    "eval.json",
-    "scalars",
-    "texts",
-    "videos",
-)
-
-
 def _checkpoint_frames(path: Path) -> int:
     """The frames a checkpoint was taken at (its manifest; else its folder name)."""
     from torchrl.checkpoint import Checkpoint
@@ -301,18 +297,30 @@ def resume_plan(run_dir: str | Path, frames: int | None = None) -> ResumePlan:
         ...     "has no checkpoint" in str(err)
         True
     """
-    from torchrl_sc.checkpoint import CHECKPOINT_DIR, CheckpointError, latest_checkpoint
-    from torchrl_sc.lab.runfolder import refuse_if_held
+    from torchrl_sc.checkpoint import CheckpointError, latest_checkpoint
+    from torchrl_sc.lab.runfolder import has_checkpoint, refuse_if_held
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise CheckpointError(f"resume: {run_dir} is not a folder")
     refuse_if_held(run_dir, "resume")  # what it holds is another process's to change
-    folder = run_dir / CHECKPOINT_DIR
-    has_checkpoint = folder.is_dir() and any(p.is_dir() and p.name.startswith("checkpoint-") for p in folder.iterdir())
-    summary_path = run_dir / "summary.json"
-    if not has_checkpoint and (summary_path.exists() or not (run_dir / "config.json").exists()):
+    checkpointed = has_checkpoint(run_dir)
+    if not checkpointed and ((run_dir / "summary.json").exists() or not (run_dir / "config.json").exists()):
         latest_checkpoint(run_dir)  # the one-line "no checkpoint" error
+    cfg = _resume_config(run_dir, frames)
+    if not checkpointed:
+        return ResumePlan(
+            cfg,
+            "restart",
+            f"resume: {run_dir} has no checkpoint yet (stopped before its first) and no results; starting it over from its config.json",
+        )
+    return _checkpointed_plan(run_dir, cfg, frames)
+
+
+def _resume_config(run_dir: Path, frames: int | None) -> TrainConfig:
+    """The run's ``config.json``, ``frames`` raised to a larger budget when given."""
+    from torchrl_sc.checkpoint import CheckpointError
+
     if not (run_dir / "config.json").exists():
         raise CheckpointError(f"resume: {run_dir} has no config.json (not a run folder)")
     try:
@@ -325,14 +333,16 @@ def resume_plan(run_dir: str | Path, frames: int | None = None) -> ResumePlan:
                 f"frames: with resume= it extends the run, so it must be an integer > the run's frames={cfg.frames}, got {frames!r}"
             )
         cfg = dataclasses.replace(cfg, frames=frames).validate()
-    if not has_checkpoint:
-        return ResumePlan(
-            cfg,
-            "restart",
-            f"resume: {run_dir} has no checkpoint yet (stopped before its first) and no results; starting it over from its config.json",
-        )
-    latest = latest_checkpoint(run_dir)
-    reached = _checkpoint_frames(latest)
+    return cfg
+
+
+def _checkpointed_plan(run_dir: Path, cfg: TrainConfig, frames: int | None) -> ResumePlan:
+    """:func:`resume_plan` of a run folder with a checkpoint: extend, resume or finish it, or
+    refuse a completed run."""
+    from torchrl_sc.checkpoint import CheckpointError, latest_checkpoint
+    from torchrl_sc.lab.runfolder import summary_status
+
+    reached = _checkpoint_frames(latest_checkpoint(run_dir))
     old_frames = int(json.loads((run_dir / "config.json").read_text()).get("frames", cfg.frames))
     if frames is not None:
         return ResumePlan(
@@ -342,11 +352,7 @@ def resume_plan(run_dir: str | Path, frames: int | None = None) -> ResumePlan:
         )
     if reached < cfg.frames:
         return ResumePlan(cfg, "resume")
-    try:
-        status = json.loads(summary_path.read_text()).get("status") if summary_path.exists() else None
-    except (OSError, ValueError):
-        status = None
-    if status == "completed":
+    if summary_status(run_dir) == "completed":
         raise CheckpointError(
             f"resume: {run_dir} is a completed run ({reached} frames of frames={cfg.frames}) and is never changed; "
             f"to train it further give a larger budget: torchrl-sc train resume={run_dir} frames=N (N > {cfg.frames})"
@@ -356,23 +362,6 @@ def resume_plan(run_dir: str | Path, frames: int | None = None) -> ResumePlan:
         "finish",
         f"resume: {run_dir} reached its frames={cfg.frames} at its last checkpoint; writing its summary, no more training",
     )
-
-
-def _clear_outputs(run_dir: Path) -> None:
-    """Remove what a run that never reached a checkpoint wrote (:data:`RUN_OUTPUTS`, the
-    exported models, checkpoint staging folders), keeping ``config.json``."""
-    import shutil
-
-    from torchrl_sc.checkpoint import CHECKPOINT_DIR
-    from torchrl_sc.export import MODEL_FILES
-
-    models = [n for f in MODEL_FILES.values() for n in (f, f.replace(".pt", ".json"))]
-    for name in (*RUN_OUTPUTS, CHECKPOINT_DIR, *models):
-        path = run_dir / name
-        if path.is_dir():
-            shutil.rmtree(path)
-        elif path.exists():
-            path.unlink()
 
 
 def _check_run_dir(run_dir: Path) -> None:
@@ -409,45 +398,59 @@ def train(
         raise ConfigError("run_dir: give resume=RUN_DIR alone (the run continues in its own folder)")
     if frames is not None and resume is None:
         raise ConfigError("frames: the keyword extends a resumed run; for a new run give frames in the config")
-    plan: ResumePlan | None = None
     if resume is not None:
         run_dir = Path(resume).absolute()
-        plan = resume_plan(run_dir, frames)
-        cfg = plan.cfg
-    if cfg is None:
+        cfg = resume_plan(run_dir, frames).cfg.validate().resolved()
+    elif cfg is None:
         raise ValueError("train: give a config or resume=RUN_DIR")
-    if resume is None and run_dir is not None:
+    else:
+        cfg, run_dir = _new_run_folder(cfg, run_dir)
+    with hold_run_lock(run_dir, "resume" if resume is not None else "run_dir"):
+        if resume is None:
+            _check_run_dir(run_dir)  # again, now locked: a process may have started a run here meanwhile
+            (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+            resumed = False
+        else:
+            cfg, resumed = _resume_locked(run_dir, frames)
+        summary = _train_in(run_dir, cfg, resumed=resumed)
+    summary["run_dir"] = str(run_dir)
+    summary["python"] = platform.python_version()
+    return summary
+
+
+def _new_run_folder(cfg: TrainConfig, run_dir: str | Path | None) -> tuple[TrainConfig, Path]:
+    """The resolved config and the created folder of a new run (``run_dir``, or a new
+    ``{log_dir}/{env}__{algo}__{seed}__{time}``)."""
+    if run_dir is not None:
         run_dir = Path(run_dir).absolute()
         _check_run_dir(run_dir)
         cfg = dataclasses.replace(cfg, log_dir=str(run_dir.parent))
     cfg = cfg.validate().resolved()
-    if resume is None:
-        if run_dir is None:
-            _, run_dir = _run_dir(cfg)
-        run_dir = Path(run_dir).absolute()  # the checkpointer's paths are absolute: a relative log_dir must match them
-        try:  # never over a run: _run_dir picks a new name, _check_run_dir refused a used folder
-            run_dir.mkdir(parents=True, exist_ok=run_dir.is_dir())
-        except OSError as err:
-            raise ConfigError(
-                f"log_dir: cannot create the run folder {str(run_dir)!r}: {err.strerror or err}"
-            ) from None
-    with hold_run_lock(run_dir, "resume" if resume is not None else "run_dir"):
-        if plan is None:
-            _check_run_dir(run_dir)  # again, now locked: a process may have started a run here meanwhile
-            (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
-        else:
-            plan = resume_plan(run_dir, frames)  # again, now locked: what the last writer left
-            cfg = plan.cfg.validate().resolved()
-            if plan.note is not None:
-                print(plan.note, file=sys.stderr)
-            if plan.action == "restart":
-                _clear_outputs(run_dir)
-            if plan.action in ("restart", "extend") and frames is not None:
-                _atomic_write(run_dir / "config.json", json.dumps(plan.cfg.to_dict(), indent=2))
-        summary = _train_in(run_dir, cfg, resumed=plan is not None and plan.action != "restart")
-    summary["run_dir"] = str(run_dir)
-    summary["python"] = platform.python_version()
-    return summary
+    if run_dir is None:
+        _, run_dir = _run_dir(cfg)
+    run_dir = Path(run_dir).absolute()  # the checkpointer's paths are absolute: a relative log_dir must match them
+    try:  # never over a run: _run_dir picks a new name, _check_run_dir refused a used folder
+        run_dir.mkdir(parents=True, exist_ok=run_dir.is_dir())
+    except OSError as err:
+        raise ConfigError(f"log_dir: cannot create the run folder {str(run_dir)!r}: {err.strerror or err}") from None
+    return cfg, run_dir
+
+
+def _resume_locked(run_dir: Path, frames: int | None) -> tuple[TrainConfig, bool]:
+    """:func:`train`'s resume, in the locked folder: decide again (on what the last writer
+    left), say it, clear or rewrite what it says; ``(config, whether to restore the newest
+    checkpoint)``."""
+    from torchrl_sc.lab.runfolder import clear_run_outputs
+
+    plan = resume_plan(run_dir, frames)
+    cfg = plan.cfg.validate().resolved()
+    if plan.note is not None:
+        print(plan.note, file=sys.stderr)
+    if plan.action == "restart":
+        clear_run_outputs(run_dir)
+    if plan.action in ("restart", "extend") and frames is not None:
+        _atomic_write(run_dir / "config.json", json.dumps(plan.cfg.to_dict(), indent=2))
+    return cfg, plan.action != "restart"
 
 
 def _train_in(run_dir: Path, cfg: TrainConfig, *, resumed: bool) -> dict[str, Any]:
@@ -564,36 +567,48 @@ def main(argv: list[str] | None = None) -> int:
         hint = f" (did you mean {close[0]!r}?)" if close else ""
         print(f"error: unknown command {command!r}{hint}; {USAGE}", file=sys.stderr)
         return 2
+    return train_command(rest)
+
+
+def _train_args(rest: list[str]) -> dict[str, Any]:
+    """:func:`train`'s arguments from ``torchrl-sc train``'s options, all checked (a resume
+    decided, reading only); nothing is written.
+
+    Raises:
+        ConfigError: bad options.
+        CheckpointError: a bad resume folder.
+    """
+    resume = [a.split("=", 1)[1] for a in rest if a.split("=", 1)[0].strip() == "resume"]
+    run_dirs = [a.split("=", 1)[1] for a in rest if a.split("=", 1)[0].strip() == "run_dir"]
+    if resume:
+        others = [a for a in rest if a.split("=", 1)[0].strip() not in ("resume", "frames")]
+        budgets = [a for a in rest if a.split("=", 1)[0].strip() == "frames"]
+        if others or len(resume) > 1 or len(budgets) > 1:
+            raise ConfigError(
+                "resume: give resume=RUN_DIR alone (the run continues with its own config.json),"
+                " or with frames=N to extend it to N frames"
+            )
+        frames = parse_overrides(budgets).frames if budgets else None
+        resume_plan(Path(resume[0]), frames)
+        return {"cfg": None, "resume": resume[0], "run_dir": None, "frames": frames}
+    if len(run_dirs) > 1 or (run_dirs and not run_dirs[0].strip()):
+        raise ConfigError("run_dir: give one non-empty run_dir=PATH")
+    if run_dirs:
+        _check_run_dir(Path(run_dirs[0]).absolute())
+    cfg = parse_overrides([a for a in rest if a.split("=", 1)[0].strip() != "run_dir"]).validate()
+    return {"cfg": cfg, "resume": None, "run_dir": run_dirs[0] if run_dirs else None, "frames": None}
+
+
+def train_command(rest: list[str]) -> int:
+    """``torchrl-sc train [key=value ...]``: trains, prints the summary and returns the exit
+    code (0; 2 on bad input, 1 on a fault in training, 130 / 143 when a signal stopped it)."""
     if any(a in ("-h", "--help") for a in rest):
         print(_help())
         return 0
     if not rest:
         print("demo job: " + " ".join(DEMO_JOB) + "  (give any option for the paper presets)")
-    rest = job_overrides(rest)
-    resume = [a.split("=", 1)[1] for a in rest if a.split("=", 1)[0].strip() == "resume"]
-    run_dirs = [a.split("=", 1)[1] for a in rest if a.split("=", 1)[0].strip() == "run_dir"]
-    frames: int | None = None
     try:
-        if resume:
-            others = [a for a in rest if a.split("=", 1)[0].strip() not in ("resume", "frames")]
-            budgets = [a for a in rest if a.split("=", 1)[0].strip() == "frames"]
-            if others or len(resume) > 1 or len(budgets) > 1:
-                raise ConfigError(
-                    "resume: give resume=RUN_DIR alone (the run continues with its own config.json),"
-                    " or with frames=N to extend it to N frames"
-                )
-            frames = parse_overrides(budgets).frames if budgets else None
-            resume_plan(Path(resume[0]), frames)
-            cfg = None
-        else:
-            if len(run_dirs) > 1 or (run_dirs and not run_dirs[0].strip()):
-                raise ConfigError("run_dir: give one non-empty run_dir=PATH")
-            if run_dirs:
-                _check_run_dir(Path(run_dirs[0]).absolute())
-            cfg = parse_overrides([a for a in rest if a.split("=", 1)[0].strip() != "run_dir"]).validate()
-        summary = train(
-            cfg, resume=resume[0] if resume else None, run_dir=run_dirs[0] if run_dirs else None, frames=frames
-        )
+        summary = train(**_train_args(job_overrides(rest)))
     except Exception as err:
         code_line = error_exit(err)
         if code_line is None:
