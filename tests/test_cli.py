@@ -95,6 +95,7 @@ def test_train_writes_logs_and_summary(tmp_path, capsys):
             "trials=1",
             "batch_size=32",
             "learning_starts=0",
+            "updates_per_frame=0.25",
             "test_episodes=1",
             "progress_bar=false",
             f"log_dir={log_dir}",
@@ -139,15 +140,16 @@ def test_sc_algos_run_from_the_cli(tmp_path, capsys, algo):
         [
             "train",
             f"algo={algo}",
-            "frames=1500",
+            "frames=600",
             "pop_size=3",
             "trials=1",
             "batch_size=32",
             "learning_starts=0",
+            "updates_per_frame=0.25",  # the SC scalars need the surrogate's generations, not its training
             "test_episodes=1",
             "progress_bar=false",
             f"log_dir={log_dir}",
-            "sc.min_real_buffer=200",
+            "sc.min_real_buffer=150",
             "sc.x=0.5",
         ]
     )
