@@ -335,7 +335,7 @@ def test_enospc_in_the_middle_of_a_checkpoint_write_keeps_the_previous_one(tmp_p
 @pytest.mark.parametrize("summary_fits", [True, False])
 def test_enospc_writing_a_log_stops_with_one_line(tmp_path, capsys, monkeypatch, summary_fits):
     from torchrl_sc import cli
-    from torchrl_sc.checkpoint import ResumableCSVLogger
+    from torchrl_sc.logs import ResumableCSVLogger
 
     real = ResumableCSVLogger.log_scalar
 

@@ -21,8 +21,6 @@ mid-write included, leaves the previous complete checkpoint.
 
 from __future__ import annotations
 
-import contextlib
-import errno
 import hashlib
 import json
 import math
@@ -38,19 +36,15 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.checkpoint import Checkpoint
-from torchrl.record.loggers.csv import CSVLogger
 
-from torchrl_sc.faults import TrainingFault
+from torchrl_sc.files import DiskFullError, disk_full
 
 __all__ = [
     "CheckpointError",
     "CheckpointSchedule",
     "CompactReplayBuffer",
-    "DiskFullError",
     "DurableCheckpoint",
-    "ResumableCSVLogger",
     "checkpoint_tensors",
-    "disk_full",
     "latest_checkpoint",
     "state_bytes",
     "verify_checkpoint",
@@ -122,62 +116,6 @@ def verify_checkpoint(path: str | Path) -> Path:
         if _sha256(file) != digest:
             raise CheckpointError(f"resume: {root} is damaged ({name} differs from what was written)")
     return root
-
-
-class DiskFullError(TrainingFault):
-    """No space left where the run writes (a checkpoint, a log, a model file): one line
-    naming the path and the space needed; the run stops as ``failed``, its previous
-    checkpoint intact.
-
-    Args:
-        path: where the write was going.
-
-    Keyword Args:
-        needed: bytes the write needs (``None``: unknown).
-        free: bytes free there (``None``: unknown).
-
-    Examples:
-        >>> print(DiskFullError("/runs/x/checkpoints", needed=5_400_000, free=1_000_000))
-        no space left for /runs/x/checkpoints: needs 5.4 MB, 1.0 MB free (the previous checkpoint is kept; free space, then resume=RUN_DIR)
-        >>> DiskFullError("/runs/x/progress.csv").status
-        'failed'
-    """
-
-    def __init__(self, path: str | Path, *, needed: int | None = None, free: int | None = None) -> None:
-        self.path, self.needed, self.free = Path(path), needed, free
-        need = f"needs {_mb(needed)}, " if needed is not None else ""
-        have = f"{_mb(free)} free" if free is not None else "the device is full"
-        super().__init__(
-            f"no space left for {path}: {need}{have} (the previous checkpoint is kept; free space, then resume=RUN_DIR)"
-        )
-
-
-def _mb(n: int | None) -> str:
-    return "?" if n is None else f"{n / 1e6:.1f} MB"
-
-
-_FULL = (errno.ENOSPC, errno.EDQUOT)
-
-
-def disk_full(err: BaseException, path: str | Path | None = None) -> DiskFullError | None:
-    """``err`` as a :class:`DiskFullError` when it is an ``OSError`` of a full device or
-    quota (``ENOSPC``, ``EDQUOT``), naming its file (else ``path``); ``None`` otherwise.
-
-    Examples:
-        >>> disk_full(OSError(errno.ENOSPC, "No space left on device", "/runs/x/progress.csv")).path.name
-        'progress.csv'
-        >>> disk_full(OSError("other")) is None
-        True
-    """
-    if isinstance(err, DiskFullError):
-        return err
-    if not isinstance(err, OSError) or err.errno not in _FULL:
-        return None
-    where = err.filename or path or "the run folder"
-    free = None
-    with contextlib.suppress(OSError):
-        free = shutil.disk_usage(Path(where).parent if not Path(where).is_dir() else where).free
-    return DiskFullError(where, free=free)
 
 
 def state_bytes(value: Any) -> int:
@@ -330,57 +268,6 @@ class CompactReplayBuffer:
             rb.storage.set(torch.arange(n), TensorDict(rows, batch_size=[n]))
         state["_storage"] = rb.storage.state_dict()  # as just written, at full capacity
         rb.load_state_dict(state)
-
-
-class ResumableCSVLogger(CSVLogger):
-    """TorchRL's :class:`~torchrl.record.loggers.csv.CSVLogger` whose files resume exactly.
-
-    Its checkpoint state is the size of every scalar file; loading truncates each file back
-    to it, so the rows a killed run wrote after its last checkpoint are not duplicated when
-    the resumed run writes them again.
-
-    Examples:
-        >>> import tempfile
-        >>> with tempfile.TemporaryDirectory() as tmp:
-        ...     log = ResumableCSVLogger("run", log_dir=tmp)
-        ...     log.log_scalar("r", 1.0, step=1)
-        ...     state = log.state_dict()
-        ...     log.log_scalar("r", 2.0, step=2)
-        ...     log.load_state_dict(state)
-        ...     open(f"{tmp}/run/scalars/r.csv").read()
-        '1,1.0\\n'
-    """
-
-    def _create_experiment(self) -> Any:
-        experiment = super()._create_experiment()
-        for name in ("videos", "texts"):  # made empty up front; add_video / add_text make them when used
-            with contextlib.suppress(OSError):  # rmdir: only when empty
-                (Path(experiment.log_dir) / name).rmdir()
-        return experiment
-
-    def _checkpoint_state(self) -> dict[str, Any]:
-        sizes = {}
-        for path, handle in self.experiment.files.items():
-            handle.flush()
-            sizes[os.path.relpath(path, self.experiment.log_dir)] = os.path.getsize(path)
-        return {"sizes": sizes}
-
-    def _load_checkpoint_state(self, state_dict: Mapping[str, Any]) -> None:
-        sizes = dict(state_dict.get("sizes", {}))
-        for folder in ("scalars", "texts"):
-            root = Path(self.experiment.log_dir) / folder
-            for path in root.glob("**/*") if root.is_dir() else ():
-                if not path.is_file():
-                    continue
-                rel = os.path.relpath(path, self.experiment.log_dir)
-                handle = self.experiment.files.pop(str(path), None)
-                if handle is not None:
-                    handle.close()
-                if rel in sizes:
-                    with open(path, "r+") as f:
-                        f.truncate(int(sizes[rel]))
-                else:  # written after the checkpoint only
-                    path.unlink()
 
 
 class CheckpointSchedule:

@@ -161,7 +161,7 @@ def error_exit(err: BaseException) -> tuple[int, str] | None:
     bad input (:class:`~torchrl_sc.configs.checks.ConfigError`, raised before anything
     is written; :class:`~torchrl_sc.checkpoint.CheckpointError`: a bad resume folder) exits 2, a fault during training
     (:class:`~torchrl_sc.faults.TrainingFault`: an env failed, the RL agent diverged, no
-    space left: :class:`~torchrl_sc.checkpoint.DiskFullError`, as is an ``ENOSPC``
+    space left: :class:`~torchrl_sc.files.DiskFullError`, as is an ``ENOSPC``
     ``OSError``) exits 1; ``None`` for anything else (a bug: its traceback is kept).
 
     Examples:
@@ -172,7 +172,8 @@ def error_exit(err: BaseException) -> tuple[int, str] | None:
     """
     if isinstance(err, ConfigError):  # before any import: bad input answers at once
         return 2, f"error: {one_line(err, 2000)}"
-    from torchrl_sc.checkpoint import CheckpointError, disk_full
+    from torchrl_sc.checkpoint import CheckpointError
+    from torchrl_sc.files import disk_full
 
     if isinstance(err, CheckpointError):
         return 2, f"error: {one_line(err, 2000)}"
@@ -455,8 +456,10 @@ def _resume_locked(run_dir: Path, frames: int | None) -> tuple[TrainConfig, bool
 
 def _train_in(run_dir: Path, cfg: TrainConfig, *, resumed: bool) -> dict[str, Any]:
     """:func:`train`'s work in its locked run folder: build (and restore), train, summarise."""
-    from torchrl_sc.checkpoint import ResumableCSVLogger, disk_full, latest_checkpoint
+    from torchrl_sc.checkpoint import latest_checkpoint
+    from torchrl_sc.files import disk_full
     from torchrl_sc.lab.provenance import record_session
+    from torchrl_sc.logs import ResumableCSVLogger
     from torchrl_sc.trainers.build import make_trainer
 
     run_name = run_dir.name

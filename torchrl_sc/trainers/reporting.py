@@ -3,7 +3,6 @@ generation's metrics, progress bar and ``progress.csv``."""
 
 from __future__ import annotations
 
-import csv
 import time
 from collections import defaultdict
 from collections.abc import Callable
@@ -18,6 +17,7 @@ from torchrl.trainers import Trainer, TrainerHookBase
 from torchrl_sc.collectors.population import PopulationCollector
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.logs import ProgressCSV
 from torchrl_sc.modules import registered_module, registered_modules
 from torchrl_sc.population import Population
 from torchrl_sc.trainers.hooks import EvolutionHook
@@ -216,9 +216,9 @@ class GenerationLogHook(TrainerHookBase):
     ``rl/discarded_rate``, ``time/{env,surrogate,accuracy,updates,evolution,test,logging,total}``
     (accumulated seconds) and ``time/fps``.
 
-    The CSV row has the same split: ``real`` (1 / 0), ``best_fitness`` (real, empty in a
-    surrogate generation) and ``best_q`` (surrogate, empty where none was computed). The
-    progress bar shows the latest real ``best`` and, with a control, the surrogate
+    The CSV row (:class:`~torchrl_sc.logs.ProgressCSV`) has the same split:
+    ``real`` (1 / 0), ``best_fitness`` (real, empty in a surrogate generation) and ``best_q``
+    (surrogate, empty where none was computed). The progress bar shows the latest real ``best`` and, with a control, the surrogate
     generations' share ``sur``.
 
     It reads the generation from the trainer's hooks (found among its registered modules):
@@ -233,27 +233,13 @@ class GenerationLogHook(TrainerHookBase):
     Examples:
         >>> from torchrl_sc import make_erl_trainer
         >>> trainer = make_erl_trainer(env="Hopper-v5", frames=100, pop_size=3, progress_bar=False)
-        >>> trainer.log_hook.CSV_FIELDS[:6]
-        ('generation', 'frames', 'pop_frames', 'rl_frames', 'updates', 'real')
+        >>> trainer.train()
+        >>> trainer.log_hook.generation >= 1, trainer.log_hook.csv is None  # no run folder: no progress.csv
+        (True, True)
     """
 
-    CSV_FIELDS = (
-        "generation",
-        "frames",
-        "pop_frames",
-        "rl_frames",
-        "updates",
-        "real",
-        "best_fitness",
-        "best_q",
-        "champion_return",
-        "rl_return",
-        "mu_return",
-        "final_score",
-    )
-
     def __init__(self, *, csv_path: str | Path | None = None, test_hook: TestEpisodesHook | None = None) -> None:
-        self.csv_path = Path(csv_path) if csv_path is not None else None
+        self.csv = ProgressCSV(csv_path) if csv_path is not None else None
         self.test_hook = test_hook
         self.trainer: Any = None
         self.generation = 0
@@ -262,9 +248,6 @@ class GenerationLogHook(TrainerHookBase):
         self.total_pop_frames = 0
         self.total_rl_frames = 0
         self.last_real_best: float | None = None
-        self._csv_file = None
-        self._writer: csv.DictWriter | None = None
-        self._resume_offset: int | None = None  # progress.csv's size at the loaded checkpoint
 
     def __call__(self, batch: TensorDictBase) -> dict[str, Any]:
         t0 = time.perf_counter()
@@ -314,12 +297,7 @@ class GenerationLogHook(TrainerHookBase):
             for role, count in roles.items():
                 metrics[f"rl/{role}_rate"] = count / total_roles
         if trainer.progress_bar:
-            bar = trainer._pbar_str  # type: ignore[attr-defined]
-            bar["gen"] = self.generation
-            if self.last_real_best is not None:
-                bar["best"] = self.last_real_best
-            if "sc/surrogate_share" in metrics:
-                bar["sur"] = float(metrics["sc/surrogate_share"])
+            self._show(trainer._pbar_str, metrics)  # type: ignore[attr-defined]
         self._write_csv(metrics)
         self.timings["logging"] += time.perf_counter() - t0
         return metrics
@@ -328,50 +306,24 @@ class GenerationLogHook(TrainerHookBase):
         """Wall-clock seconds of the run so far, over all its sessions (resumes included)."""
         return time.perf_counter() - self.t_start
 
+    def _show(self, bar: dict[str, Any], metrics: dict[str, Any]) -> None:
+        """The progress bar's generation, latest real ``best`` and surrogate share ``sur``."""
+        bar["gen"] = self.generation
+        if self.last_real_best is not None:
+            bar["best"] = self.last_real_best
+        if "sc/surrogate_share" in metrics:
+            bar["sur"] = float(metrics["sc/surrogate_share"])
+
     def _write_csv(self, metrics: dict[str, Any]) -> None:
-        if self.csv_path is None:
+        if self.csv is None:
             return
-        if self._writer is None:
-            self.csv_path.parent.mkdir(parents=True, exist_ok=True)
-            resuming = self._resume_offset is not None
-            if resuming:  # drop what a killed run wrote after its checkpoint, then append
-                with open(self.csv_path, "r+") as f:
-                    f.truncate(self._resume_offset)
-            self._csv_file = open(self.csv_path, "a" if resuming else "w", newline="")  # noqa: SIM115
-            self._writer = csv.DictWriter(self._csv_file, fieldnames=self.CSV_FIELDS)
-            if not resuming:
-                self._writer.writeheader()
-        last = self.test_hook.last if self.test_hook is not None else {}
-        tested = (
-            self.test_hook is not None
-            and self.test_hook.history
-            and self.test_hook.history[-1]["generation"] == self.test_hook.generation
-        )
-        test = last if tested else {}
-        self._writer.writerow(
-            {
-                "generation": metrics["train/generation"],
-                "frames": metrics["train/frames"],
-                "pop_frames": metrics["train/pop_frames"],
-                "rl_frames": metrics["train/rl_frames"],
-                "updates": metrics.get("train/updates", 0),
-                "real": metrics["train/real"],
-                "best_fitness": metrics.get("pop/best_fitness", ""),
-                "best_q": metrics.get("sc/best_q", ""),
-                "champion_return": test.get("eval/champion_return", ""),
-                "rl_return": test.get("eval/rl_return", ""),
-                "mu_return": test.get("eval/mu_return", ""),
-                "final_score": test.get("eval/final_score", ""),
-            }
-        )
-        assert self._csv_file is not None
-        self._csv_file.flush()
+        hook = self.test_hook
+        tested = hook is not None and hook.history and hook.history[-1]["generation"] == hook.generation
+        self.csv.write(metrics, hook.last if tested else {})  # type: ignore[union-attr]
 
     def close(self) -> None:
-        if self._csv_file is not None:
-            self._csv_file.close()
-            self._csv_file = None
-            self._writer = None
+        if self.csv is not None:
+            self.csv.close()
 
     def register(self, trainer: Trainer, name: str = "generation_log") -> None:
         self.trainer = trainer
@@ -380,11 +332,7 @@ class GenerationLogHook(TrainerHookBase):
         trainer.register_module(name, self)
 
     def state_dict(self) -> dict[str, Any]:
-        if self._csv_file is not None:
-            self._csv_file.flush()
-        csv_size = None
-        if self.csv_path is not None and self.csv_path.exists():
-            csv_size = self.csv_path.stat().st_size
+        csv_size = self.csv.size() if self.csv is not None else None
         return {
             "generation": self.generation,
             "timings": dict(self.timings),
@@ -405,6 +353,5 @@ class GenerationLogHook(TrainerHookBase):
         self.total_rl_frames = int(state_dict["rl_frames"])
         self.last_real_best = state_dict.get("last_real_best")
         self.t_start = time.perf_counter() - float(state_dict.get("elapsed", 0.0))
-        self.close()
-        size = state_dict.get("csv_size")
-        self._resume_offset = None if size is None else int(size)
+        if self.csv is not None:
+            self.csv.resume(state_dict.get("csv_size"))
