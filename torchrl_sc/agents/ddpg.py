@@ -45,6 +45,7 @@ __all__ = [
     "DDPGOptimizationStepper",
     "StepperParts",
     "TwoStreamCritic",
+    "check_rl_settings",
     "make_critic",
 ]
 
@@ -167,10 +168,18 @@ def make_critic(
     return ValueOperator(net, in_keys=["observation", "action"])
 
 
-def _check_rl(**values: float) -> None:
-    """The config's rules of the shared RL settings (``actor_lr``, ``critic_lr``, ``gamma``,
-    ``tau``): a bad one raises before any network is built."""
-    for name, value in values.items():
+def check_rl_settings(*, actor_lr: float, critic_lr: float, gamma: float, tau: float) -> None:
+    """The config's rules of the RL settings every agent shares (DDPG, TD3): a bad one
+    raises :class:`~torchrl_sc.configs.checks.ConfigError` before any network is built.
+
+    Examples:
+        >>> check_rl_settings(actor_lr=1e-4, critic_lr=1e-3, gamma=0.99, tau=0.001)
+        >>> check_rl_settings(actor_lr=1e-4, critic_lr=1e-3, gamma=1.5, tau=0.001)
+        Traceback (most recent call last):
+        ...
+        torchrl_sc.configs.checks.ConfigError: gamma: must be a number in (0, 1], got 1.5
+    """
+    for name, value in (("actor_lr", actor_lr), ("critic_lr", critic_lr), ("gamma", gamma), ("tau", tau)):
         checks.check(name, value)
 
 
@@ -339,7 +348,7 @@ class DDPGAgent:
         device: torch.device | str | None = None,
     ) -> None:
         checks.check("critic", critic)
-        _check_rl(actor_lr=actor_lr, critic_lr=critic_lr, gamma=gamma, tau=tau)
+        check_rl_settings(actor_lr=actor_lr, critic_lr=critic_lr, gamma=gamma, tau=tau)
         stepper_cls = backends.resolve("ddpg_stepper", backend, DDPGOptimizationStepper)
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.device = torch.device(device if device is not None else "cpu")

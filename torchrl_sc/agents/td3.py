@@ -33,7 +33,7 @@ from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
 from torchrl_sc import backends
-from torchrl_sc.agents.ddpg import StepperParts, _check_rl, make_critic
+from torchrl_sc.agents.ddpg import StepperParts, check_rl_settings, make_critic
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import CEMRL, TABLE2
 from torchrl_sc.population import make_actor
@@ -217,7 +217,7 @@ class TD3Agent:
         backend: str | None = None,
         device: torch.device | str | None = None,
     ) -> None:
-        _check_rl(actor_lr=actor_lr, critic_lr=critic_lr, gamma=gamma, tau=tau)
+        check_rl_settings(actor_lr=actor_lr, critic_lr=critic_lr, gamma=gamma, tau=tau)
         checks.check("td3.policy_noise", policy_noise)
         checks.check("td3.noise_clip", noise_clip)  # policy_delay: TD3Stepper's check
         stepper_cls = backends.resolve("td3_stepper", backend, TD3Stepper)
