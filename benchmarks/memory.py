@@ -122,9 +122,9 @@ def child(capacity: int, device: str = "cpu") -> dict:
         )
 
     def column() -> torch.Tensor:
-        from torchrl_sc.fitness.critic import _storage_column
+        from torchrl_sc.fitness.critic import storage_column
 
-        return _storage_column(rb.storage, "observation")
+        return storage_column(rb.storage, "observation")
 
     def eval_memory_check(label: str) -> dict:
         gc.collect()

@@ -1,1 +1,46 @@
-"""Surrogate fitness (Eq. 5) and rank correlation (Eq. 6)."""
+"""Fitness of a population: the surrogate (:class:`CriticFitness`, Eq. 5), real episodes
+(:class:`EpisodeFitness`), the champion of a real evaluation (:class:`ChampionRecord`) and
+the rank correlation of the two (:func:`spearman`, Eq. 6).
+
+The names load on first use (PEP 562), so ``torchrl_sc.fitness.rank`` does not import the
+envs that :class:`EpisodeFitness` runs on.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from torchrl_sc.fitness.critic import CriticFitness, latest_indices, storage_column
+    from torchrl_sc.fitness.episodes import EpisodeFitness
+    from torchrl_sc.fitness.rank import rankdata, spearman
+    from torchrl_sc.fitness.record import ChampionRecord
+
+_ORIGIN = {
+    "CriticFitness": "critic",
+    "latest_indices": "critic",
+    "storage_column": "critic",
+    "EpisodeFitness": "episodes",
+    "rankdata": "rank",
+    "spearman": "rank",
+    "ChampionRecord": "record",
+}
+__all__ = [
+    "ChampionRecord",
+    "CriticFitness",
+    "EpisodeFitness",
+    "latest_indices",
+    "rankdata",
+    "spearman",
+    "storage_column",
+]
+
+
+def __getattr__(name: str) -> Any:
+    """Import a public name from its module on first use."""
+    if name not in _ORIGIN:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_ORIGIN[name]}"), name)
+    globals()[name] = value  # later lookups skip this function
+    return value

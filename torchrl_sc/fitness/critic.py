@@ -28,7 +28,7 @@ from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.modules import PopulationModule
 from torchrl_sc.population import Population
 
-__all__ = ["CriticFitness", "latest_indices"]
+__all__ = ["CriticFitness", "latest_indices", "storage_column"]
 
 
 def latest_indices(write_count: int, size: int, capacity: int, k: int) -> tuple[torch.Tensor | slice, int]:
@@ -190,7 +190,7 @@ class CriticFitness(PopulationModule):
             raise ValueError("replay_buffer: is empty, no states to evaluate on")
         storage = rb.storage
         index, _ = latest_indices(int(rb.write_count), size, int(storage.max_size), self.k)
-        column = _storage_column(storage, self.tensor_keys.observation)
+        column = storage_column(storage, self.tensor_keys.observation)
         return column[index]
 
     # ------------------------------------------------------------------ surrogate fitness
@@ -245,8 +245,19 @@ class CriticFitness(PopulationModule):
         return (total / states.shape[0]).to("cpu", torch.float32)
 
 
-def _storage_column(storage, key: str) -> torch.Tensor:
-    """One column of a TorchRL tensor storage, without materialising the other keys."""
+def storage_column(storage, key: str) -> torch.Tensor:
+    """One column (``key``) of a TorchRL replay buffer's storage, all of its rows up to
+    the capacity, without materialising the other keys: a view of a tensor storage's
+    TensorDict (the rows past ``len(storage)`` are not data yet), else the filled rows of
+    another storage, indexed whole.
+
+    Examples:
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10))
+        >>> _ = rb.extend(TensorDict(observation=torch.ones(4, 3), action=torch.zeros(4, 1), batch_size=[4]))
+        >>> storage_column(rb.storage, "observation").shape
+        torch.Size([10, 3])
+    """
     data = getattr(storage, "_storage", None)
     if isinstance(data, TensorDictBase):
         return data.get(key)

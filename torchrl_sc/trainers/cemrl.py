@@ -32,7 +32,7 @@ from torchrl_sc.agents.td3 import TD3Agent
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import CEMRL
 from torchrl_sc.faults import TrainingDivergedError
-from torchrl_sc.fitness.critic import _storage_column
+from torchrl_sc.fitness.critic import storage_column
 from torchrl_sc.optim import make_adam, stacked_params
 from torchrl_sc.population import Population
 
@@ -133,7 +133,7 @@ class CEMRLActorHook(TrainerHookBase):
         TorchRL tensor storage is read directly: the buffer's own ``sample`` is built for
         its configured batch size and would copy every key of the transitions."""
         rb = self.replay_buffer
-        column = _storage_column(rb.storage, "observation") if hasattr(rb, "storage") else None
+        column = storage_column(rb.storage, "observation") if hasattr(rb, "storage") else None
         if column is None or not isinstance(column, torch.Tensor):
             return rb.sample(batch_size=m).get("observation")
         idx = torch.randint(len(rb), (m,))
