@@ -13,12 +13,9 @@ through MuJoCo's offscreen renderer (``MUJOCO_GL=egl``, else ``osmesa``), into
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import os
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -26,8 +23,10 @@ import torch
 
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.options import EVAL_OPTIONS
-from torchrl_sc.export import MODEL_FILES, ModelFileError, _atomic_write, load_actor, load_spec
+from torchrl_sc.export import MODEL_FILES, ModelFileError, load_actor, load_spec
 from torchrl_sc.faults import one_line
+from torchrl_sc.files import atomic_write
+from torchrl_sc.video import missing_writer, probe_backends, record_episode
 
 __all__ = ["EvalError", "VideoUnavailable", "evaluate_run", "format_result", "parse_eval_args", "video_backend"]
 
@@ -84,30 +83,6 @@ def parse_eval_args(args: list[str]) -> tuple[str, dict[str, Any]]:
 
 
 # ----------------------------------------------------------------------------- video
-# run in a fresh process (PyOpenGL binds its platform once per process); one line out, and
-# os._exit skips the GL objects' __del__ noise of a failed start
-_PROBE = """
-import os, sys
-try:
-    import gymnasium as gym
-    env = gym.make({env!r}, render_mode="rgb_array", width=16, height=16)
-    env.reset(seed=0)
-    frame = env.render()
-    assert frame.shape == (16, 16, 3) and frame.any(), "the rendered frame is blank"
-except BaseException as err:
-    print((type(err).__name__ + ": " + str(err)).splitlines()[0][:200], flush=True)
-    os._exit(1)
-os._exit(0)
-"""
-
-
-def _writer_missing() -> str | None:
-    for module, package in (("imageio", "imageio"), ("imageio_ffmpeg", "imageio-ffmpeg")):
-        if importlib.util.find_spec(module) is None:
-            return package
-    return None
-
-
 def video_backend(env_id: str) -> str:
     """The ``MUJOCO_GL`` backend that renders ``env_id`` offscreen here (``$MUJOCO_GL`` if
     set, else the first of ``egl``, ``osmesa`` that works), checked in a fresh process.
@@ -123,95 +98,20 @@ def video_backend(env_id: str) -> str:
         ...     str(err).startswith("video=true")
         True
     """
-    package = _writer_missing()
+    package = missing_writer()
     if package is not None:
         raise VideoUnavailable(
             f"video=true needs an mp4 writer: {package} is not installed (pip install 'torchrl_sc[video]')"
         )
     chosen = os.environ.get("MUJOCO_GL")
-    backends = [chosen] if chosen else ["egl", "osmesa"]
-    failures = []
-    for backend in backends:
-        env = {**os.environ, "MUJOCO_GL": backend}
-        if backend in ("egl", "osmesa"):
-            env["PYOPENGL_PLATFORM"] = backend
-        try:
-            proc = subprocess.run(
-                [sys.executable, "-c", _PROBE.format(env=env_id)],
-                env=env,
-                capture_output=True,
-                text=True,
-                timeout=300,
-                check=False,
-            )
-        except subprocess.TimeoutExpired:
-            failures.append(f"MUJOCO_GL={backend}: timed out")
-            continue
-        if proc.returncode == 0:
-            return backend
-        lines = [line.strip() for line in (proc.stdout + proc.stderr).splitlines() if line.strip()]
-        failures.append(f"MUJOCO_GL={backend}: {lines[0] if lines else f'exit code {proc.returncode}'}")
+    backend, failures = probe_backends(env_id, [chosen] if chosen else ["egl", "osmesa"])
+    if backend is not None:
+        return backend
     raise VideoUnavailable(
         "video=true: MuJoCo cannot render offscreen here ("
         + "; ".join(failures)
         + "); install EGL (Debian: libegl1 + libgl1-mesa-dri) or OSMesa (libosmesa6), or use video=false"
     )
-
-
-class _Mp4Sink:
-    """What :class:`~torchrl.record.VideoRecorder` logs to: writes its ``[1, T, C, H, W]``
-    uint8 video as one mp4 (imageio's ffmpeg writer), atomically."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.frames = 0
-
-    def log_video(self, name: str, video: torch.Tensor, step: int | None = None, **kwargs: Any) -> None:
-        import imageio.v2 as iio
-
-        frames = video.reshape(-1, *video.shape[-3:]).permute(0, 2, 3, 1).contiguous().numpy()
-        tmp = self.path.with_name(f".{self.path.stem}.tmp.mp4")
-        try:
-            writer = iio.get_writer(
-                tmp, fps=kwargs.get("fps", 30), codec="libx264", macro_block_size=2, ffmpeg_log_level="error"
-            )
-            with writer:
-                for frame in frames:
-                    writer.append_data(frame)
-            os.replace(tmp, self.path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
-        self.frames = len(frames)
-
-
-def _record(weights: Path, env_id: str, path: Path, *, seed: int, max_steps: int, backend: str) -> dict[str, Any]:
-    """One episode of the actor on a pixel GymEnv through a VideoRecorder -> ``path``."""
-    os.environ["MUJOCO_GL"] = backend
-    if backend in ("egl", "osmesa"):
-        os.environ.setdefault("PYOPENGL_PLATFORM", backend)
-    from torchrl.envs import Compose, DoubleToFloat, GymEnv, TransformedEnv
-    from torchrl.record import VideoRecorder
-
-    policy = load_actor(weights, env_bounds=True)
-    sink = _Mp4Sink(path)
-    base = GymEnv(env_id, from_pixels=True, pixels_only=False)
-    fps = int(base._env.metadata.get("render_fps", 30))  # the gymnasium env it wraps: real time
-    recorder = VideoRecorder(sink, tag=path.stem, in_keys=["pixels"], skip=1, fps=fps)
-    env = TransformedEnv(base, Compose(DoubleToFloat(in_keys=["observation"]), recorder))
-    try:
-        env.set_seed(seed)
-        with torch.no_grad():
-            td = env.rollout(max_steps, policy, break_when_any_done=True)
-        recorder.dump()
-    finally:
-        env.close()
-    return {
-        "path": str(path),
-        "frames": sink.frames,
-        "steps": int(td.numel()),
-        "return": float(td["next", "reward"].sum()),
-    }
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -288,6 +188,36 @@ def evaluate_run(
     folder = Path(run_dir)
     if not folder.is_dir():
         raise EvalError(f"run_dir: {str(run_dir)!r} is not a folder")
+    weights, spec, policy = _load_model(folder, actor, dev)
+    env_id = spec["env"]["id"]
+    backend = video_backend(env_id) if video else None
+    result: dict[str, Any] = {
+        "actor": actor,
+        "model": weights.name,
+        "sha256": spec.get("sha256"),
+        "env": env_id,
+        "episodes": episodes,
+        "seed": seed,
+        **_test_episodes(policy, env_id, episodes, seed, dev),
+        "device": str(dev),
+        "video": None,
+    }
+    if backend is not None:
+        (folder / "videos").mkdir(exist_ok=True)
+        steps = video_steps or (spec["env"].get("max_episode_steps") or 1000)
+        path = folder / "videos" / f"{weights.stem}__seed{seed}.mp4"
+        try:
+            result["video"] = record_episode(weights, env_id, path, seed=seed, max_steps=steps, backend=backend)
+        except Exception as err:  # the probe passed, but this process cannot render
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise VideoUnavailable(f"video=true: rendering failed in this process ({first})") from None
+    _store(folder / "eval.json", actor, result)
+    return result
+
+
+def _load_model(folder: Path, actor: str, dev: torch.device) -> tuple[Path, dict[str, Any], Any]:
+    """``(weights file, spec, policy)`` of ``actor`` in the run folder, its spec naming an
+    env whose sizes are the weights' (else one :class:`EvalError` naming the file)."""
     weights = folder / MODEL_FILES[actor]
     if not weights.is_file():
         present = [name for name, file in MODEL_FILES.items() if (folder / file).is_file()]
@@ -302,8 +232,12 @@ def evaluate_run(
     if env_id is None:
         raise EvalError(f"{weights.with_suffix('.json')}: its spec names no env to evaluate on")
     _check_env_matches(weights, spec, env_id)
-    backend = video_backend(env_id) if video else None
+    return weights, spec, policy
 
+
+def _test_episodes(policy: Any, env_id: str, episodes: int, seed: int, dev: torch.device) -> dict[str, Any]:
+    """``episodes`` test episodes of ``policy`` side by side (no noise, not stored): the
+    result's ``mean``, ``std`` (population std), ``returns``, ``lengths``, ``episode_seeds``."""
     from torchrl_sc.collectors.population import PopulationCollector
 
     collector = PopulationCollector(env_id, seed=seed, device=dev)
@@ -314,32 +248,13 @@ def evaluate_run(
     returns = res.returns[0].tolist()
     mean = sum(returns) / len(returns)
     std = math.sqrt(sum((r - mean) ** 2 for r in returns) / len(returns))
-    result: dict[str, Any] = {
-        "actor": actor,
-        "model": weights.name,
-        "sha256": spec.get("sha256"),
-        "env": env_id,
-        "episodes": episodes,
-        "seed": seed,
+    return {
         "mean": mean,
         "std": std,
         "returns": returns,
         "lengths": res.lengths[0].tolist(),
         "episode_seeds": res.seeds[0].tolist(),
-        "device": str(dev),
-        "video": None,
     }
-    if backend is not None:
-        (folder / "videos").mkdir(exist_ok=True)
-        steps = video_steps or (spec["env"].get("max_episode_steps") or 1000)
-        path = folder / "videos" / f"{weights.stem}__seed{seed}.mp4"
-        try:
-            result["video"] = _record(weights, env_id, path, seed=seed, max_steps=steps, backend=backend)
-        except Exception as err:  # the probe passed, but this process cannot render
-            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            raise VideoUnavailable(f"video=true: rendering failed in this process ({first})") from None
-    _store(folder / "eval.json", actor, result)
-    return result
 
 
 def _check_env_matches(weights: Path, spec: dict[str, Any], env_id: str) -> None:
@@ -388,7 +303,7 @@ def _store(path: Path, actor: str, result: dict[str, Any]) -> None:
         except (OSError, UnicodeDecodeError, json.JSONDecodeError):
             data = {}
     data[actor] = result
-    _atomic_write(path, lambda f: f.write(json.dumps(data, indent=2).encode()))
+    atomic_write(path, lambda f: f.write(json.dumps(data, indent=2).encode()))
 
 
 def format_result(result: dict[str, Any]) -> str:

@@ -26,9 +26,9 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import io
 import json
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -38,7 +38,9 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 
-from torchrl_sc.population import Population, make_actor, make_actor_net
+from torchrl_sc.architecture import actor_architecture, actor_keys, as_net, check_architecture
+from torchrl_sc.files import atomic_write
+from torchrl_sc.population import Population, make_actor
 from torchrl_sc.versions import versions
 
 __all__ = [
@@ -70,42 +72,6 @@ class ModelFileError(ValueError):
 
 
 # ----------------------------------------------------------------------------- helpers
-def _as_net(module: nn.Module) -> nn.Module:
-    return module.module if isinstance(module, TensorDictModule) else module
-
-
-def _infer_architecture(net: nn.Module) -> dict[str, Any]:
-    """The :func:`make_actor_net` arguments that rebuild ``net``; raises if none do."""
-    linears = [m for m in net.modules() if isinstance(m, nn.Linear)]
-    if not linears:
-        raise ValueError("actor: must be a make_actor / make_actor_net network (no Linear layer found)")
-    arch = {
-        "obs_dim": int(linears[0].in_features),
-        "action_dim": int(linears[-1].out_features),
-        "hidden": [int(m.out_features) for m in linears[:-1]],
-        "layer_norm": any(isinstance(m, nn.LayerNorm) for m in net.modules()),
-    }
-    with torch.device("meta"):
-        rebuilt = make_actor_net(
-            arch["obs_dim"], arch["action_dim"], hidden=arch["hidden"], layer_norm=arch["layer_norm"]
-        )
-    if repr(rebuilt) != repr(net):
-        raise ValueError(
-            "actor: must have the architecture of torchrl_sc.population.make_actor_net "
-            "(Linear [+ LayerNorm] + Tanh layers); this one cannot be rebuilt from a spec"
-        )
-    return arch
-
-
-def _check_given(arch: dict[str, Any], **given: Any) -> None:
-    for name, value in given.items():
-        if value is None:
-            continue
-        want = list(value) if name == "hidden" else value
-        if want != arch[name]:
-            raise ValueError(f"{name}: the actor has {name}={arch[name]!r}, got {want!r}")
-
-
 @functools.lru_cache(maxsize=32)
 def _env_info(env_id: str) -> tuple[int, int, tuple[float, ...], tuple[float, ...], int | None]:
     """``(obs_dim, action_dim, low, high, max_episode_steps)`` of a gymnasium id."""
@@ -122,22 +88,6 @@ def _env_info(env_id: str) -> tuple[int, int, tuple[float, ...], tuple[float, ..
     finally:
         env.close()
     return obs_dim, action_dim, low, high, steps
-
-
-def _atomic_write(path: Path, write: Any) -> None:
-    """``write(file_object)`` into a temporary file next to ``path``, then rename it."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp's 0600 would make the run's files private
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _spec_path(path: Path) -> Path:
@@ -191,26 +141,15 @@ def _write(
         "versions": versions(),
         "metadata": json.loads(meta_text),
     }
-    _atomic_write(path, lambda f: f.write(blob))
-    _atomic_write(_spec_path(path), lambda f: f.write(json.dumps(spec, indent=2).encode()))
+    atomic_write(path, lambda f: f.write(blob))
+    atomic_write(_spec_path(path), lambda f: f.write(json.dumps(spec, indent=2).encode()))
     return path
 
 
 def _serialise(weights: dict[str, torch.Tensor]) -> bytes:
-    import io
-
     buf = io.BytesIO()
     torch.save(weights, buf)
     return buf.getvalue()
-
-
-def _keys_of(module: nn.Module | None) -> tuple[str, str]:
-    if isinstance(module, TensorDictModule):
-        in_key, out_key = module.in_keys[0], module.out_keys[0]
-        if not (isinstance(in_key, str) and isinstance(out_key, str)):
-            raise ValueError(f"actor: keys must be strings to export, got {in_key!r} -> {out_key!r}")
-        return in_key, out_key
-    return "observation", "action"
 
 
 # ----------------------------------------------------------------------------- saving
@@ -260,13 +199,13 @@ def save_actor(
     if not isinstance(actor, nn.Module):
         raise ValueError(f"actor: must be a torch.nn.Module, got {type(actor).__name__}")
     path = _check_path(path)
-    net = _as_net(actor)
-    arch = _infer_architecture(net)
-    _check_given(arch, obs_dim=obs_dim, action_dim=action_dim, hidden=hidden, layer_norm=layer_norm)
+    net = as_net(actor)
+    arch = actor_architecture(net)
+    check_architecture(arch, obs_dim=obs_dim, action_dim=action_dim, hidden=hidden, layer_norm=layer_norm)
     weights = {k: v.detach().to("cpu", copy=True).contiguous() for k, v in net.state_dict().items()}
     if any(v.is_meta for v in weights.values()):
         raise ValueError("actor: has no weights (meta tensors); export a population member instead")
-    return _write(path, weights, arch, keys=_keys_of(actor), env=env, metadata=metadata)
+    return _write(path, weights, arch, keys=actor_keys(actor), env=env, metadata=metadata)
 
 
 def save_population_member(
@@ -306,10 +245,10 @@ def save_population_member(
     if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < len(population):
         raise ValueError(f"index: must be an integer in [0, {len(population) - 1}], got {index!r}")
     path = _check_path(path)
-    arch = _infer_architecture(population.template)
+    arch = actor_architecture(population.template)
     row: TensorDictBase = population.params[index].flatten_keys(".")
     weights = {str(k): v.detach().to("cpu", copy=True).contiguous() for k, v in row.items()}
-    return _write(path, weights, arch, keys=_keys_of(population._wrapper), env=env, metadata=metadata)
+    return _write(path, weights, arch, keys=actor_keys(population._wrapper), env=env, metadata=metadata)
 
 
 # ----------------------------------------------------------------------------- loading
@@ -370,6 +309,22 @@ class _ToBounds(nn.Module):
         return self.offset + self.scale * action.clamp(-1.0, 1.0)
 
 
+def _read_weights(weights_path: Path, sha256: str | None) -> dict[str, torch.Tensor]:
+    """The ``state_dict`` in ``weights_path``, checked against its spec's ``sha256``."""
+    if not weights_path.is_file():
+        raise ModelFileError(f"{weights_path}: no such file (the weights named by its spec)")
+    blob = weights_path.read_bytes()
+    if sha256 is not None and hashlib.sha256(blob).hexdigest() != sha256:
+        raise ModelFileError(f"{weights_path}: checksum differs from its spec's sha256 (corrupt or replaced file)")
+    try:
+        weights = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises several types for a bad file
+        raise ModelFileError(f"{weights_path}: not a readable weights file ({type(err).__name__})") from None
+    if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
+        raise ModelFileError(f"{weights_path}: must hold a state_dict (a dict of tensors)")
+    return weights
+
+
 def load_actor(
     path: str | os.PathLike, *, device: torch.device | str = "cpu", env_bounds: bool = False
 ) -> TensorDictModuleBase:
@@ -405,19 +360,7 @@ def load_actor(
     """
     spec = load_spec(path)
     weights_path = _resolve(path).with_name(spec.get("weights", _resolve(path).name))
-    if not weights_path.is_file():
-        raise ModelFileError(f"{weights_path}: no such file (the weights named by its spec)")
-    blob = weights_path.read_bytes()
-    if spec.get("sha256") is not None and hashlib.sha256(blob).hexdigest() != spec["sha256"]:
-        raise ModelFileError(f"{weights_path}: checksum differs from its spec's sha256 (corrupt or replaced file)")
-    import io
-
-    try:
-        weights = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises several types for a bad file
-        raise ModelFileError(f"{weights_path}: not a readable weights file ({type(err).__name__})") from None
-    if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
-        raise ModelFileError(f"{weights_path}: must hold a state_dict (a dict of tensors)")
+    weights = _read_weights(weights_path, spec.get("sha256"))
     arch = spec["architecture"]
     try:
         actor = make_actor(

@@ -27,13 +27,10 @@ from torch import nn
 
 from torchrl_sc import backends
 from torchrl_sc.actors import make_actor, make_actor_net
+from torchrl_sc.architecture import as_net
 from torchrl_sc.memory import GeneticMemory
 
 __all__ = ["GeneticMemory", "Population", "make_actor", "make_actor_net"]
-
-
-def _as_net(module: nn.Module) -> nn.Module:
-    return module.module if isinstance(module, TensorDictModule) else module
 
 
 class Population:
@@ -64,7 +61,7 @@ class Population:
         if params.batch_size[0] < 1:
             raise ValueError("params must hold at least one individual (n >= 1)")
         self._wrapper = template if isinstance(template, TensorDictModule) else None
-        net = copy.deepcopy(_as_net(template))
+        net = copy.deepcopy(as_net(template))
         reference = TensorDict.from_module(net)
         expected = set(reference.keys(True, True))
         got = set(params.keys(True, True))
@@ -102,18 +99,15 @@ class Population:
         """
         if not isinstance(n, int) or n < 1:
             raise ValueError(f"n must be an integer >= 1, got {n!r}")
-        modules = [factory() for _ in range(n)]
-        params = TensorDict.from_modules(*[_as_net(m) for m in modules]).data.clone()
-        if device is not None:
-            params = params.to(device)
-        return cls(modules[0], params)
+        population = cls.from_modules(*[factory() for _ in range(n)])
+        return population.to(device) if device is not None else population
 
     @classmethod
     def from_modules(cls, *modules: nn.Module) -> Population:
         """Stack the parameters of existing modules (all of one architecture)."""
         if not modules:
             raise ValueError("from_modules needs at least one module")
-        params = TensorDict.from_modules(*[_as_net(m) for m in modules]).data.clone()
+        params = TensorDict.from_modules(*[as_net(m) for m in modules]).data.clone()
         return cls(modules[0], params)
 
     # ------------------------------------------------------------------ basic protocol
@@ -122,11 +116,6 @@ class Population:
 
     def __repr__(self) -> str:
         return f"Population(n={len(self)}, template={type(self.template).__name__}, device={self.device}, backend={self.backend!r})"
-
-    @property
-    def n(self) -> int:
-        """Population size."""
-        return len(self)
 
     @property
     def device(self) -> torch.device:
@@ -193,7 +182,7 @@ class Population:
             new = source.params
             source_memory = source.memory
         elif isinstance(source, nn.Module):
-            new = TensorDict.from_module(_as_net(source)).data
+            new = TensorDict.from_module(as_net(source)).data
             if self.memory is not None:
                 source_memory = self.memory.source_of(source)
         else:
