@@ -18,11 +18,11 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.envs import EnvBase
 
-from torchrl_sc.collectors.drivers import EnvDriver, env_driver, env_name
+from torchrl_sc.collectors.drivers import EnvDriver, env_driver
+from torchrl_sc.collectors.loop import EpisodeBook, PolicyFn, run_episodes
 from torchrl_sc.collectors.noise import GaussianNoise, OUNoise
 from torchrl_sc.configs import checks
 from torchrl_sc.envs.batched import BatchedGymEnv
-from torchrl_sc.faults import EnvStepError, NonFiniteRewardError, TrainingDivergedError, one_line
 from torchrl_sc.population import Population
 
 __all__ = ["EvaluationResult", "GaussianNoise", "OUNoise", "PopulationCollector"]
@@ -61,7 +61,6 @@ class EvaluationResult:
     frames: int
 
 
-PolicyFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 EnvFactory = Callable[[int], EnvBase]
 
 
@@ -282,12 +281,8 @@ class PopulationCollector:
         noise: OUNoise | GaussianNoise | None,
         who: Callable[[int], int] | None = None,
     ) -> EvaluationResult:
-        """All ``num_policies * trials`` episodes on the driver's numpy step buffers.
-
-        Per step: one policy call on the observations of all ``B`` slots, actions clipped
-        to ``[-1, 1]`` and mapped onto the bounds straight into the env's action buffer,
-        the running slots stepped, returns and lengths added in numpy; whole ``[B]`` rows
-        are recorded with the mask of the slots that stepped and compacted once at the end.
+        """All ``num_policies * trials`` episodes, each with its own seed drawn here, on
+        the driver's numpy step buffers (:func:`~torchrl_sc.collectors.loop.run_episodes`).
 
         ``who``: policy index -> population index (``None``: one actor), for the one-line
         errors of a failed step (:mod:`torchrl_sc.faults`).
@@ -299,147 +294,21 @@ class PopulationCollector:
             self._driver = env_driver(self._make_env(self._fixed_num_envs or 1))  # type: ignore[misc]
         total = num_policies * trials
         self._get_env(total)
-        driver = self._driver
-        B = driver.num_envs
         seeds = self._rng.integers(0, 2**31 - 1, size=total).astype(np.int64)
-        returns = np.zeros(total, dtype=np.float64)
-        lengths = np.zeros(total, dtype=np.int64)
-        owner_of_episode = np.arange(total, dtype=np.int64) // trials
-        slot_episode = np.full(B, -1, dtype=np.int64)
-        # a finished slot keeps its last individual (its action is not used): the policy's
-        # slot -> individual map then changes only when a slot starts an episode of another
-        # individual, and the population's policy is not rebuilt every time an episode ends
-        slot_owner = np.zeros(B, dtype=np.int64)
-        next_episode = 0
-
-        def assign(free: np.ndarray) -> np.ndarray:
-            """Give waiting episodes to ``free`` slots (in order); return the slots reset."""
-            nonlocal next_episode
-            take = free[: max(0, min(free.size, total - next_episode))]
-            slot_episode[take] = np.arange(next_episode, next_episode + take.size)
-            slot_owner[take] = owner_of_episode[slot_episode[take]]
-            next_episode += take.size
-            return take
-
-        slots = assign(np.arange(B))
-        driver.reset(slots, seeds[slot_episode[slots]])
-        if noise is not None:
-            noise.reset(B)
-        rows: dict[str, list[np.ndarray]] = {k: [] for k in _COLUMNS if k != "done"} | {"stepped": []}
-        obs_buf = torch.from_numpy(driver.obs)
-        action_buf, center, half = driver.action, driver.center, driver.half
-        on_cpu = self.device.type == "cpu"
-        while True:
-            stepped = slot_episode >= 0
-            act = np.flatnonzero(stepped)
-            if act.size == 0:
-                break
-            obs = obs_buf.clone()  # the policy and the stored transitions get their own copy
-            owner = slot_owner.copy()
-            action = policy(obs if on_cpu else obs.to(self.device), torch.from_numpy(owner))
-            if not on_cpu:
-                action = action.cpu()
-            if noise is not None:
-                action = action + noise.sample(torch.from_numpy(stepped)).to(action.dtype)
-            if half is None:  # bounds [-1, 1]: the clipped action goes straight to the env
-                taken = np.clip(action.numpy(), -1.0, 1.0, out=action_buf)
-            else:
-                taken = np.clip(action.numpy(), -1.0, 1.0).astype(np.float32, copy=False)
-                np.multiply(taken, half, out=action_buf)
-                action_buf += center
-            # a diverged actor, not the env's fault (MuJoCo would go on with NaN); cheap check first
-            finite = np.isfinite(action_buf).all(-1) if not np.isfinite(action_buf.sum()) else None
-            if finite is not None and not finite[act].all():
-                slot = int(act[~finite[act]][0])
-                problem = "got a non-finite action (the actor's parameters or its observation hold NaN / inf)"
-                raise self._step_error(problem, driver.env, slot, slot_episode, lengths, seeds, trials, who)
-            try:
-                driver.step(act)
-            except Exception as err:
-                slot = err.sub_env if isinstance(err, EnvStepError) and err.sub_env is not None else None
-                if slot is None and act.size == 1:
-                    slot = int(act[0])
-                raise self._step_error(err, driver.env, slot, slot_episode, lengths, seeds, trials, who) from err
-            ep = slot_episode[act]
-            reward = driver.reward[act]
-            if not np.isfinite(reward.sum()) and not np.isfinite(reward).all():
-                slot = int(act[~np.isfinite(reward)][0])
-                problem = f"returned a non-finite reward ({float(driver.reward[slot])})"
-                raise self._step_error(problem, driver.env, slot, slot_episode, lengths, seeds, trials, who)
-            returns[ep] += reward
-            lengths[ep] += 1
-            done = driver.terminated[act] | driver.truncated[act]
-            if store:
-                rows["observation"].append(obs.numpy())  # already this step's own copy
-                rows["action"].append(taken.copy() if taken is action_buf else taken)
-                for key, value in (
-                    ("next_observation", driver.obs),
-                    ("reward", driver.reward),
-                    ("terminated", driver.terminated),
-                    ("truncated", driver.truncated),
-                ):
-                    rows[key].append(value.copy())
-                rows["individual"].append(owner)
-                rows["stepped"].append(stepped)
-            if done.any():
-                finished = act[done]
-                slot_episode[finished] = -1
-                slots = assign(finished)
-                if slots.size:
-                    driver.reset(slots, seeds[slot_episode[slots]])
-                    if noise is not None:
-                        mask = np.zeros(B, dtype=bool)
-                        mask[slots] = True
-                        noise.reset(B, torch.from_numpy(mask))
-
-        transitions = _to_transitions(rows) if store else None
+        book = EpisodeBook(num_policies, trials, seeds, self._driver.num_envs, who)
+        transitions = run_episodes(self._driver, policy, book, store=store, noise=noise, device=self.device)
+        frames = int(book.lengths.sum())
         if store:
-            self.frames += int(lengths.sum())
+            self.frames += frames
         shape = (num_policies, trials)
-        returns_t = torch.from_numpy(returns).view(shape)
-        lengths_t = torch.from_numpy(lengths).view(shape)
+        returns = torch.from_numpy(book.returns).view(shape)
         return EvaluationResult(
-            fitness=returns_t.mean(1),
-            returns=returns_t,
-            lengths=lengths_t,
+            fitness=returns.mean(1),
+            returns=returns,
+            lengths=torch.from_numpy(book.lengths).view(shape),
             seeds=torch.from_numpy(seeds).view(shape),
             transitions=transitions,
-            frames=int(lengths.sum()),
-        )
-
-    @staticmethod
-    def _step_error(
-        problem: BaseException | str,
-        env: EnvBase,
-        slot: int | None,
-        slot_episode: np.ndarray,
-        lengths: np.ndarray,
-        seeds: np.ndarray,
-        trials: int,
-        who: Callable[[int], int] | None,
-    ) -> EnvStepError:
-        """The one-line error of a failed step: the env, who stepped it, which step."""
-        name = env_name(env)
-        if isinstance(problem, BaseException):
-            inner = problem.__cause__ if isinstance(problem, EnvStepError) and problem.__cause__ else problem
-            what = f"raised {type(inner).__name__}: {one_line(inner, 200)}"
-        else:
-            what = problem
-        if slot is None:
-            return EnvStepError(f"env {name!r} {what} (in a step of the batched env; sub-env unknown)", env_id=name)
-        episode = int(slot_episode[slot])
-        individual = who(episode // trials) if who is not None else None
-        step = int(lengths[episode]) + 1
-        actor = "the actor" if who is None else f"individual {individual}"
-        if isinstance(problem, str) and "action" in problem:
-            return TrainingDivergedError(f"{actor} {problem} at step {step} of its episode on env {name!r}")
-        cls = NonFiniteRewardError if isinstance(problem, str) else EnvStepError
-        return cls(
-            f"env {name!r} {what} for {actor} at step {step} of its episode (reset seed {int(seeds[episode])})",
-            env_id=name,
-            individual=individual,
-            step=step,
-            sub_env=slot,
+            frames=frames,
         )
 
     # ------------------------------------------------------------------ state
@@ -467,29 +336,3 @@ class PopulationCollector:
             self._driver = env_driver(self._make_env(int(num_envs)))
             if old is not None and not old.is_closed:
                 old.close()
-
-
-_COLUMNS = ("observation", "action", "next_observation", "reward", "done", "terminated", "truncated", "individual")
-
-
-def _to_transitions(rows: dict[str, list[np.ndarray]]) -> TensorDictBase:
-    """The recorded ``[B]`` rows of the slots that stepped, as one flat TorchRL TensorDict."""
-    keep = np.concatenate(rows.pop("stepped"))
-    cols = {k: torch.from_numpy(np.concatenate(v, 0)[keep]) for k, v in rows.items()}
-    for key in ("reward", "terminated", "truncated"):
-        cols[key] = cols[key][:, None]
-    n = cols["observation"].shape[0]
-    nxt = TensorDict(
-        {
-            "observation": cols["next_observation"],
-            "reward": cols["reward"],
-            "done": cols["terminated"] | cols["truncated"],
-            "terminated": cols["terminated"],
-            "truncated": cols["truncated"],
-        },
-        batch_size=[n],
-    )
-    return TensorDict(
-        {"observation": cols["observation"], "action": cols["action"], "individual": cols["individual"], "next": nxt},
-        batch_size=[n],
-    )
