@@ -20,7 +20,7 @@ from torchrl_sc import (
     make_trainer,
 )
 from torchrl_sc.devices import rand, randint, randn, randperm, resolve_device
-from torchrl_sc.evolution.ga import crossover_rows, ssne_mutate
+from torchrl_sc.evolution.operators import crossover_rows, ssne_mutate
 
 DEVICES = [
     "cpu",

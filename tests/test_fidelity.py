@@ -20,8 +20,8 @@ from torchrl_sc import (
     population_td,
 )
 from torchrl_sc.configs.train import ConfigError, PDERLConfig, SCConfig, TrainConfig
+from torchrl_sc.evolution.distillation import distillation_crossover
 from torchrl_sc.evolution.ga import rl_sync_slot
-from torchrl_sc.evolution.pderl import distillation_crossover
 from torchrl_sc.population import GeneticMemory
 from torchrl_sc.trainers.reporting import run_timings
 

@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from torchrl_sc import ERLGeneticAlgorithm, Population, make_actor
-from torchrl_sc.evolution.ga import crossover_rows, num_elites, ssne_mutate
+from torchrl_sc.evolution.ga import num_elites
+from torchrl_sc.evolution.operators import crossover_rows, ssne_mutate
 
 
 def _pop(n=10, obs=6, act=2):

@@ -4,13 +4,8 @@ from tensordict import TensorDict
 from torch import nn
 
 from torchrl_sc import GenerationControl, IndividualControl, make_pderl_trainer
-from torchrl_sc.evolution.pderl import (
-    PDERLGeneticAlgorithm,
-    distillation_crossover,
-    proximal_mutation,
-    proximal_scale,
-    q_filter_targets,
-)
+from torchrl_sc.evolution.distillation import distillation_crossover, q_filter_targets
+from torchrl_sc.evolution.pderl import PDERLGeneticAlgorithm, proximal_mutation, proximal_scale
 from torchrl_sc.population import GeneticMemory, Population, make_actor
 
 OBS, ACT = 5, 2

@@ -42,8 +42,9 @@ if TYPE_CHECKING:  # what static tools read; at run time the names load on first
     from torchrl_sc.envs.batched import BatchedGymEnv
     from torchrl_sc.evaluate import EvalError, evaluate_run
     from torchrl_sc.evolution.cem import SepCEM
+    from torchrl_sc.evolution.distillation import distillation_crossover
     from torchrl_sc.evolution.ga import ERLGeneticAlgorithm, GAResult
-    from torchrl_sc.evolution.pderl import PDERLGeneticAlgorithm, distillation_crossover, proximal_mutation
+    from torchrl_sc.evolution.pderl import PDERLGeneticAlgorithm, proximal_mutation
     from torchrl_sc.export import ModelFileError, load_actor, load_spec, save_actor, save_population_member
     from torchrl_sc.faults import EnvStepError, NonFiniteRewardError, TrainingDivergedError, TrainingFault
     from torchrl_sc.fitness.critic import CriticFitness
@@ -177,8 +178,9 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
     "torchrl_sc.envs.batched": ("BatchedGymEnv",),
     "torchrl_sc.evaluate": ("EvalError", "evaluate_run"),
     "torchrl_sc.evolution.cem": ("SepCEM",),
+    "torchrl_sc.evolution.distillation": ("distillation_crossover",),
     "torchrl_sc.evolution.ga": ("ERLGeneticAlgorithm", "GAResult"),
-    "torchrl_sc.evolution.pderl": ("PDERLGeneticAlgorithm", "distillation_crossover", "proximal_mutation"),
+    "torchrl_sc.evolution.pderl": ("PDERLGeneticAlgorithm", "proximal_mutation"),
     "torchrl_sc.export": ("ModelFileError", "load_actor", "load_spec", "save_actor", "save_population_member"),
     "torchrl_sc.faults": ("EnvStepError", "NonFiniteRewardError", "TrainingDivergedError", "TrainingFault"),
     "torchrl_sc.fitness.critic": ("CriticFitness",),

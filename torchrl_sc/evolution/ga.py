@@ -8,12 +8,12 @@ everyone but the new elites.
 
 All parameter work is batched over individuals: elite copies and clones are one indexed
 gather/scatter per leaf, crossover runs on all pairs at once, mutation on all individuals
-at once. Only the bookkeeping of *indices* (ten integers) is Python, as in the reference.
+at once (the operators: :mod:`torchrl_sc.evolution.operators`). Only the bookkeeping of
+*indices* (ten integers) is Python, as in the reference.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -22,17 +22,17 @@ from tensordict import TensorDictBase
 
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import TABLE2
-from torchrl_sc.devices import rand, randint, randn, randperm
+from torchrl_sc.devices import rand, randperm
+from torchrl_sc.evolution.operators import crossover_rows, draw_below, ssne_mutate
 from torchrl_sc.population import Population
 
 __all__ = [
     "ERLGeneticAlgorithm",
     "GAResult",
-    "crossover_rows",
     "num_elites",
+    "protect_elite",
     "replacement_slot",
     "rl_sync_slot",
-    "ssne_mutate",
 ]
 
 
@@ -151,132 +151,6 @@ def rl_sync_slot(fitness: torch.Tensor, ga: GAResult | None) -> int:
     return ga.refilled[-1] if ga.refilled else ga.elites[-1]
 
 
-def _randint(
-    high: int, size: tuple[int, ...], generator: torch.Generator | None, device: torch.device | None = None
-) -> torch.Tensor:
-    # ``fastrand.pcg32bounded(high)`` draws from [0, high); high == 0 means "no draws".
-    # Drawn on the generator's device, returned on ``device`` (default: the generator's).
-    if high <= 0:
-        return torch.zeros(size, dtype=torch.long, device=device if device is not None else _gen_device(generator))
-    return randint(high, size, generator=generator, device=device)
-
-
-def _gen_device(generator: torch.Generator | None) -> torch.device:
-    return generator.device if generator is not None else torch.device("cpu")
-
-
-def crossover_rows(a: TensorDictBase, b: TensorDictBase, *, generator: torch.Generator | None = None) -> None:
-    """ERL's ``crossover_inplace`` on a batch of pairs, in place.
-
-    For each pair and each leaf, ``c ~ U{0, .., 2R-1}`` (weights, ``R`` rows) or
-    ``U{0, .., R-1}`` (1-D leaves) exchange events are drawn; each picks a random row and a
-    random receiver, which gets the other parent's row. The reference applies the events
-    one after the other; once a row has been exchanged both parents hold the same row, so
-    only the *first* event that touches a row matters. This is computed for all rows,
-    pairs and events at once, which gives the same distribution of outcomes.
-
-    Args:
-        a, b: parameter TensorDicts of batch size ``[P]`` (pair ``p`` is ``a[p], b[p]``).
-
-    Keyword Args:
-        generator: the random stream, on any device (the draws are moved to the parameters').
-    """
-    num_pairs = a.batch_size[0]
-    for key in a.keys(True, True):
-        wa, wb = a.get(key), b.get(key)
-        dev = wa.device  # the draws are moved to the parameters' device
-        rows = wa.shape[1]
-        max_events = 2 * rows if wa.ndim >= 3 else rows
-        counts = _randint(max_events, (num_pairs,), generator, dev)
-        event_rows = _randint(rows, (num_pairs, max_events), generator, dev)
-        a_receives = rand((num_pairs, max_events), generator=generator, device=dev) < 0.5
-        valid = torch.arange(max_events, device=dev) < counts[:, None]
-        # hit[p, e, r]: event e of pair p is valid and touches row r
-        hit = valid[..., None] & (event_rows[..., None] == torch.arange(rows, device=dev))
-        touched = hit.any(1)  # [P, R]
-        first = hit.to(torch.uint8).argmax(1)  # first event touching each row
-        a_first = torch.gather(a_receives, 1, first) & touched
-        b_first = ~torch.gather(a_receives, 1, first) & touched
-        shape = (num_pairs, rows) + (1,) * (wa.ndim - 2)
-        a_first, b_first = a_first.view(shape), b_first.view(shape)
-        new_a = torch.where(a_first, wb, wa)
-        new_b = torch.where(b_first, wa, wb)
-        wa.copy_(new_a)
-        wb.copy_(new_b)
-
-
-def ssne_mutate(
-    params: TensorDictBase,
-    mask: torch.Tensor,
-    *,
-    mutation_frac: float = 0.1,
-    mutation_strength: float = TABLE2.mutation_strength,
-    super_mutation_prob: float = 0.05,
-    super_mutation_strength: float = 10.0,
-    reset_prob: float = 0.05,
-    weight_limit: float = 1e6,
-    generator: torch.Generator | None = None,
-) -> None:
-    """ERL's ``mutate_inplace`` for the individuals where ``mask`` is true, in place.
-
-    For each weight matrix (2-D leaf per individual; biases and LayerNorm are left alone as
-    in ERL), with probability ``U(0, 1) * 2`` (so about 3/4 of the time):
-    ``m ~ U{0, .., ceil(mutation_frac * N) - 1}`` entries are drawn with replacement; each is
-    super-mutated ``w += N(0, (10 |w|)^2)`` with probability 0.05, reset ``w = N(0, 1)`` with
-    probability 0.05, else ``w += N(0, (0.1 |w|)^2)``; then clamped to ``±weight_limit``.
-    An entry drawn twice is mutated twice, in draw order (applied in rounds of first,
-    second, ... occurrence, each round batched over all individuals).
-
-    Args:
-        params: stacked parameters, batch size ``[n]``.
-        mask: ``[n]`` boolean, which individuals to mutate.
-    """
-    n = params.batch_size[0]
-    mask = mask.to(torch.bool)
-    if not mask.any():
-        return
-    for key in sorted(params.keys(True, True), key=str):
-        w = params.get(key)
-        if w.ndim != 3:
-            continue
-        numel = w[0].numel()
-        dev = w.device  # the draws are moved to the parameters' device
-        max_mut = math.ceil(mutation_frac * numel)
-        tensor_prob = rand(n, generator=generator, device=dev) * 2
-        active = mask.to(dev) & (rand(n, generator=generator, device=dev) < tensor_prob)
-        counts = _randint(max_mut, (n,), generator, dev)
-        entries = _randint(numel, (n, max_mut), generator, dev)
-        kind = rand((n, max_mut), generator=generator, device=dev)
-        noise = randn((n, max_mut), generator=generator, device=dev)
-        valid = active[:, None] & (torch.arange(max_mut, device=dev) < counts[:, None])
-        if not valid.any():
-            continue
-        flat_index = (torch.arange(n, device=dev)[:, None] * numel + entries)[valid]
-        kind, noise = kind[valid], noise[valid]
-        # occurrence rank of each draw among draws of the same entry (draw order kept)
-        order = torch.sort(flat_index, stable=True).indices
-        sorted_idx = flat_index[order]
-        new_group = torch.ones_like(sorted_idx, dtype=torch.bool)
-        new_group[1:] = sorted_idx[1:] != sorted_idx[:-1]
-        pos = torch.arange(len(sorted_idx), device=dev)
-        group_start = torch.cummax(torch.where(new_group, pos, 0), 0).values
-        rank = torch.empty_like(pos)
-        rank[order] = pos - group_start
-        flat_w = w.view(-1)
-        for r in range(int(rank.max()) + 1):
-            sel = rank == r
-            idx, k, z = flat_index[sel], kind[sel], noise[sel]
-            cur = flat_w[idx]
-            super_mut = cur + z * super_mutation_strength * cur.abs()
-            normal = cur + z * mutation_strength * cur.abs()
-            new = torch.where(
-                k < super_mutation_prob,
-                super_mut,
-                torch.where(k < super_mutation_prob + reset_prob, z, normal),
-            )
-            flat_w[idx] = new.clamp(-weight_limit, weight_limit)
-
-
 class ERLGeneticAlgorithm:
     """The SSNE genetic algorithm of ERL, as an ask/tell-free ``step(population, fitness)``.
 
@@ -344,7 +218,7 @@ class ERLGeneticAlgorithm:
         return checks.check("pop_size", len(population))
 
     def _choice(self, options: list[int]) -> int:
-        return options[int(_randint(len(options), (1,), self.generator))]
+        return options[int(draw_below(len(options), (1,), self.generator))]
 
     def select(self, fitness: torch.Tensor) -> tuple[list[int], list[int], list[int]]:
         """Rank, elites and tournament selection of ``n = len(fitness)`` individuals:
@@ -353,7 +227,7 @@ class ERLGeneticAlgorithm:
         elite_count = num_elites(n, self.elite_fraction)
         rank = torch.argsort(fitness, descending=True, stable=True).tolist()
         elites = rank[:elite_count]
-        draws = _randint(n, (n - elite_count, self.tournament_size), self.generator)
+        draws = draw_below(n, (n - elite_count, self.tournament_size), self.generator)
         winners = draws.min(1).values.tolist()
         selected = sorted({rank[w] for w in winners})
         if len(selected) % 2:
@@ -372,79 +246,86 @@ class ERLGeneticAlgorithm:
             raise ValueError("fitness must be finite")
         return fitness
 
+    @staticmethod
+    def elite_slots(elites: list[int], pool: list[int], offspring: list[int]) -> list[int]:
+        """The slot each elite is copied into: the next free (unselected) slot of ``pool``,
+        else the next selected one of ``offspring`` (both lists are consumed in place)."""
+        return [pool.pop(0) if pool else offspring.pop(0) for _ in elites]
+
+    def mutation_mask(self, n: int, elite_slots: list[int]) -> torch.Tensor:
+        """``[n]`` which individuals to mutate: each with probability ``mutation_prob``,
+        never a new elite's slot (drawn on the generator's device)."""
+        mask = rand(n, generator=self.generator) < self.mutation_prob
+        mask[torch.tensor(elite_slots, dtype=torch.long, device=mask.device)] = False
+        return mask
+
     @torch.no_grad()
     def step(self, population: Population, fitness: torch.Tensor, *, protect: Population | None = None) -> GAResult:
         """One generation of SSNE on ``population`` (in place), ranked by ``fitness``;
         ``protect``: an elite put back afterwards (:func:`protect_elite`)."""
         ranking = fitness
         fitness = self.check(population, fitness)
-        n = len(population)
         params = population.params
         elites, selected, unselected = self.select(fitness)
-        discarded = list(unselected)
-        offspring = list(selected)
-        pool = list(unselected)
-
-        # Elitism: copy each elite into a free (unselected, else selected) slot. Sources are
-        # gathered before any write, so no elite is overwritten before it is copied.
-        elite_slots = [pool.pop(0) if pool else offspring.pop(0) for _ in elites]
+        offspring, pool = list(selected), list(unselected)
+        # Elitism: copy each elite into a free slot. Sources are gathered before any write,
+        # so no elite is overwritten before it is copied.
+        elite_slots = self.elite_slots(elites, pool, offspring)
         params[torch.tensor(elite_slots)] = params[torch.tensor(elites)].clone()
-
-        # Refill the remaining unselected slots: pairs cloned from (new elite, offspring)
-        # and crossed over. With an odd count the reference pairs the last slot with a
-        # duplicate slot; here that duplicate's second result is dropped.
-        refilled = list(pool)
-        if pool:
-            dest_a = pool[0::2]
-            dest_b = pool[1::2]
-            if len(dest_b) < len(dest_a):
-                dest_b.append(self._choice(pool))
-                refilled.append(dest_b[-1])  # the reference appends it to ``unselects``
-                keep_last_b = False
-            else:
-                keep_last_b = True
-            src_a = [self._choice(elite_slots) for _ in dest_a]
-            src_b = [self._choice(offspring) if offspring else self._choice(elite_slots) for _ in dest_b]
-            child_a = params[torch.tensor(src_a)].clone()
-            child_b = params[torch.tensor(src_b)].clone()
-            crossover_rows(child_a, child_b, generator=self.generator)
-            params[torch.tensor(dest_a)] = child_a
-            if not keep_last_b:
-                dest_b, child_b = dest_b[:-1], child_b[:-1]
-            if dest_b:
-                params[torch.tensor(dest_b)] = child_b
-
-        # Optional crossover among selected pairs (ERL: crossover_prob = 0).
-        if self.crossover_prob > 0 and len(offspring) >= 2:
-            pa, pb = offspring[0::2], offspring[1::2]
-            m = min(len(pa), len(pb))
-            do = (rand(m, generator=self.generator) < self.crossover_prob).tolist()
-            pa = [p for p, d in zip(pa[:m], do) if d]
-            pb = [p for p, d in zip(pb[:m], do) if d]
-            if pa:
-                ca, cb = params[torch.tensor(pa)].clone(), params[torch.tensor(pb)].clone()
-                crossover_rows(ca, cb, generator=self.generator)
-                params[torch.tensor(pa)] = ca
-                params[torch.tensor(pb)] = cb
-
-        # Mutate everyone but the new elites.
-        mask = rand(n, generator=self.generator) < self.mutation_prob  # on the generator's device
-        mask[torch.tensor(elite_slots, dtype=torch.long, device=mask.device)] = False
-        ssne_mutate(
-            params,
-            mask,
-            mutation_strength=self.mutation_strength,
-            generator=self.generator,
-        )
+        refilled = self._refill(params, pool, elite_slots, offspring)
+        if self.crossover_prob > 0 and len(offspring) >= 2:  # ERL: crossover_prob = 0
+            self._cross_selected(params, offspring)
+        mask = self.mutation_mask(len(population), elite_slots)  # everyone but the new elites
+        ssne_mutate(params, mask, mutation_strength=self.mutation_strength, generator=self.generator)
         result = GAResult(
             elite_sources=elites,
             elites=elite_slots,
             selected=selected,
-            discarded=discarded,
+            discarded=list(unselected),
             mutated=mask.nonzero().flatten().tolist(),
             refilled=refilled,
         )
         return protect_elite(population, ranking, result, protect)
+
+    def _refill(
+        self, params: TensorDictBase, pool: list[int], elite_slots: list[int], offspring: list[int]
+    ) -> list[int]:
+        """Refill the ``pool`` slots with pairs cloned from (new elite, offspring) and
+        crossed over; returns the refilled slots in the reference's ``unselects`` order.
+        With an odd count the reference pairs the last slot with a duplicate slot (appended
+        to ``unselects``); here that duplicate's second result is dropped."""
+        refilled = list(pool)
+        if not pool:
+            return refilled
+        dest_a, dest_b = pool[0::2], pool[1::2]
+        keep_last_b = len(dest_b) >= len(dest_a)
+        if not keep_last_b:
+            dest_b.append(self._choice(pool))
+            refilled.append(dest_b[-1])
+        src_a = [self._choice(elite_slots) for _ in dest_a]
+        src_b = [self._choice(offspring) if offspring else self._choice(elite_slots) for _ in dest_b]
+        child_a = params[torch.tensor(src_a)].clone()
+        child_b = params[torch.tensor(src_b)].clone()
+        crossover_rows(child_a, child_b, generator=self.generator)
+        params[torch.tensor(dest_a)] = child_a
+        if not keep_last_b:
+            dest_b, child_b = dest_b[:-1], child_b[:-1]
+        if dest_b:
+            params[torch.tensor(dest_b)] = child_b
+        return refilled
+
+    def _cross_selected(self, params: TensorDictBase, offspring: list[int]) -> None:
+        """ERL's optional crossover of the selected pairs, each with ``crossover_prob``."""
+        pa, pb = offspring[0::2], offspring[1::2]
+        m = min(len(pa), len(pb))
+        do = (rand(m, generator=self.generator) < self.crossover_prob).tolist()
+        pa = [p for p, d in zip(pa[:m], do) if d]
+        pb = [p for p, d in zip(pb[:m], do) if d]
+        if pa:
+            ca, cb = params[torch.tensor(pa)].clone(), params[torch.tensor(pb)].clone()
+            crossover_rows(ca, cb, generator=self.generator)
+            params[torch.tensor(pa)] = ca
+            params[torch.tensor(pb)] = cb
 
     def state_dict(self) -> dict:
         return {"generator": self.generator.get_state() if self.generator is not None else None}
