@@ -110,7 +110,7 @@ def test_batched_actor_steps_equal_one_actor_at_a_time():
     agent = TD3Agent(4, 2)
     pop = Population.from_factory(lambda: make_actor(4, 2), 4)
     obs = torch.randn(3 * 16, 4)
-    hook = CEMRLActorHook(None, pop.clone(), agent, _FixedBuffer(obs), grad_actors=3, batch_size=16)
+    hook = CEMRLActorHook(pop.clone(), agent, _FixedBuffer(obs), grad_actors=3, batch_size=16)
     hook.train_actors(5)
     # reference: each actor alone, its own Adam, on its own slice of the same batch
     for i in range(3):
@@ -138,7 +138,7 @@ def test_a_diverged_actor_phase_raises_and_leaves_the_population_alone():
     agent = TD3Agent(4, 2)
     pop = Population.from_factory(lambda: make_actor(4, 2), 4)
     before = pop.params.clone()
-    hook = CEMRLActorHook(None, pop, agent, _FixedBuffer(torch.randn(2 * 8, 4)), grad_actors=2, batch_size=8)
+    hook = CEMRLActorHook(pop, agent, _FixedBuffer(torch.randn(2 * 8, 4)), grad_actors=2, batch_size=8)
     hook.train_actors(3)  # finite: no error, the actors moved
     assert not torch.equal(pop.params[0]["0", "weight"], before[0]["0", "weight"])
     moved = pop.params.clone()
