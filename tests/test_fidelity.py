@@ -191,7 +191,8 @@ def test_ic_with_too_few_candidates_or_no_actor_to_perturb_fails_clearly():
     with pytest.raises(ValueError, match=r"rl_actor= .* or center="):
         ic(population_td(pop))
     ic.critic_fitness.evaluation_memory = lambda replay_buffer=None: torch.randn(32, 4)
-    out = ic(population_td(pop), center=make_actor(4, 2))
+    # warm (no replay buffer) and an elite in the input (the last real fitness): it preselects
+    out = ic(population_td(pop, fitness=torch.arange(10.0)), center=make_actor(4, 2))
     assert out.batch_size == (10,) and ic.last_preselection.kept.shape == (20,)
 
 
