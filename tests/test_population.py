@@ -1,5 +1,5 @@
-import contextlib
 import copy
+import logging
 
 import pytest
 import torch
@@ -90,7 +90,7 @@ def test_state_dict_roundtrip_and_bad_params():
         Population.from_factory(lambda: make_actor(3, 1), 0)
 
 
-def test_any_architecture_runs_through_vmap():
+def test_any_architecture_runs_through_vmap(caplog):
     class Odd(torch.nn.Module):
         def __init__(self):
             super().__init__()
@@ -100,14 +100,12 @@ def test_any_architecture_runs_through_vmap():
             return self.lin(x).sin()
 
     pop = Population.from_factory(Odd, 4)
-    # the fast backend, when on, says once that it does not cover this actor
-    covered = (
-        contextlib.nullcontext()
-        if backends.registered("population") is None
-        else pytest.warns(RuntimeWarning, match="runs through torch.vmap")
-    )
-    with covered:
+    with caplog.at_level(logging.INFO, logger="torchrl_sc.fast"):
         assert pop(torch.randn(3)).shape == (4, 2)
+        assert pop(torch.randn(3)).shape == (4, 2)
+    # the fast backend, when on, says once (an INFO line) that it does not cover this actor
+    said = [r for r in caplog.records if "(Odd) is not an nn.Sequential" in r.getMessage()]
+    assert len(said) == (0 if backends.registered("population") is None else 1)
     x = torch.randn(2, 3)
     assert torch.equal(pop.batched_policy([1, 1])(x), pop(x, [1, 1], per_individual=True))
     ref = torch.stack([pop.individual(i)(x[0]) for i in range(4)])
