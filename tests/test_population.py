@@ -91,7 +91,7 @@ def test_state_dict_roundtrip_and_bad_params():
 
 
 def test_any_architecture_runs_through_vmap(caplog):
-    class Odd(torch.nn.Module):
+    class SineActor(torch.nn.Module):  # a name no other test uses: the notice is once per process
         def __init__(self):
             super().__init__()
             self.lin = torch.nn.Linear(3, 2)
@@ -99,12 +99,12 @@ def test_any_architecture_runs_through_vmap(caplog):
         def forward(self, x):
             return self.lin(x).sin()
 
-    pop = Population.from_factory(Odd, 4)
+    pop = Population.from_factory(SineActor, 4)
     with caplog.at_level(logging.INFO, logger="torchrl_sc.fast"):
         assert pop(torch.randn(3)).shape == (4, 2)
         assert pop(torch.randn(3)).shape == (4, 2)
     # the fast backend, when on, says once (an INFO line) that it does not cover this actor
-    said = [r for r in caplog.records if "(Odd) is not an nn.Sequential" in r.getMessage()]
+    said = [r for r in caplog.records if "(SineActor) is not an nn.Sequential" in r.getMessage()]
     assert len(said) == (0 if backends.registered("population") is None else 1)
     x = torch.randn(2, 3)
     assert torch.equal(pop.batched_policy([1, 1])(x), pop(x, [1, 1], per_individual=True))
