@@ -8,7 +8,7 @@
 * :mod:`torchrl_sc.lab.provenance`: the commit, versions and sessions behind a run
   (``sessions.json``, ``sweep.json``'s history);
 * :mod:`torchrl_sc.lab.runfolder`: one writer per run folder (its lock), readers of its
-  growing logs.
+  growing logs, how far a run got (its checkpoints, its summary's status).
 
 The lab imports the core (``torchrl_sc.configs``, the trainers, ...); the core never imports
 the lab (``tests/test_lab_layer.py`` checks it), so the algorithm and its assembly stay
