@@ -179,8 +179,8 @@ def test_the_trainer_state_dict_refuses_another_layout_in_one_line():
     cfg = parse_overrides(["algo=erl", "env=Hopper-v5", "pop_size=3", "trials=1", "progress_bar=false"]).validate()
     trainer = make_trainer(cfg, run_dir=None)
     state = trainer.state_dict()
-    del state["generation_state"]
-    with pytest.raises(ValueError, match=r"^load_state_dict: the state lacks generation_state"):
+    del state["module.ranking"]
+    with pytest.raises(ValueError, match=r"^load_state_dict: the state lacks module.ranking"):
         trainer.load_state_dict(state)
 
 
