@@ -8,8 +8,10 @@ import pytest
 
 from torchrl_sc.cli import DEMO_JOB, job_overrides, main
 from torchrl_sc.configs.algorithms import ALGORITHMS
+from torchrl_sc.configs.checks import ConfigError
+from torchrl_sc.configs.options import NESTED
 from torchrl_sc.configs.overrides import parse_overrides
-from torchrl_sc.configs.train import NESTED, ConfigError, TrainConfig
+from torchrl_sc.configs.train import TrainConfig
 
 
 def test_help_documents_every_option(capsys):

@@ -19,7 +19,9 @@ from torchrl_sc import (
     make_pderl_trainer,
     population_td,
 )
-from torchrl_sc.configs.train import ConfigError, PDERLConfig, SCConfig, TrainConfig
+from torchrl_sc.configs.checks import ConfigError
+from torchrl_sc.configs.options import PDERLConfig, SCConfig
+from torchrl_sc.configs.train import TrainConfig
 from torchrl_sc.evolution.distillation import distillation_crossover
 from torchrl_sc.evolution.ga import rl_sync_slot
 from torchrl_sc.population import GeneticMemory

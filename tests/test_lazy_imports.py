@@ -68,7 +68,7 @@ def test_the_sweep_parent_checks_its_runs_without_importing_torch(tmp_path):
 import sys
 from torchrl_sc.lab.sweep.command import validated_plan
 from torchrl_sc.lab.sweep.grid import check_run_folders, check_same_sweep
-from torchrl_sc.configs.options import ConfigError
+from torchrl_sc.configs.checks import ConfigError
 args = ["algo=erl,serl-g", "env=Hopper-v5", "seeds=2", "frames=3000", "sc.x=0.5", "sweep_dir={tmp_path / "s"}"]
 plan = validated_plan(args)
 check_same_sweep(plan), check_run_folders(plan)

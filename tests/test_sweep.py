@@ -19,7 +19,7 @@ import pytest
 
 import torchrl_sc
 from torchrl_sc.cli import main
-from torchrl_sc.configs.options import ConfigError
+from torchrl_sc.configs.checks import ConfigError
 from torchrl_sc.lab.runfolder import hold_run_lock, run_lock_holder
 from torchrl_sc.lab.sweep import parse_sweep_args, read_run, sweep_status
 from torchrl_sc.lab.sweep.grid import check_run_folders, check_same_sweep

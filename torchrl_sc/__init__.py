@@ -30,8 +30,10 @@ if TYPE_CHECKING:  # what static tools read; at run time the names load on first
     from torchrl_sc.collectors.noise import GaussianNoise, OUNoise
     from torchrl_sc.collectors.population import EvaluationResult, PopulationCollector
     from torchrl_sc.configs.algorithms import ALGORITHMS
+    from torchrl_sc.configs.checks import ConfigError
+    from torchrl_sc.configs.options import SCConfig
     from torchrl_sc.configs.presets import CEMRL, ENV_PRESETS, TABLE2, env_preset
-    from torchrl_sc.configs.train import ConfigError, SCConfig, TrainConfig
+    from torchrl_sc.configs.train import TrainConfig
     from torchrl_sc.control import (
         GenerationControl,
         IndividualControl,
@@ -167,7 +169,9 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
     "torchrl_sc.collectors.population": ("EvaluationResult", "PopulationCollector"),
     "torchrl_sc.configs.algorithms": ("ALGORITHMS",),
     "torchrl_sc.configs.presets": ("CEMRL", "ENV_PRESETS", "TABLE2", "env_preset"),
-    "torchrl_sc.configs.train": ("ConfigError", "SCConfig", "TrainConfig"),
+    "torchrl_sc.configs.checks": ("ConfigError",),
+    "torchrl_sc.configs.options": ("SCConfig",),
+    "torchrl_sc.configs.train": ("TrainConfig",),
     "torchrl_sc.control": (
         "GenerationControl",
         "IndividualControl",

@@ -25,9 +25,10 @@ from pathlib import Path
 from typing import Any
 
 from torchrl_sc.configs.algorithms import ALGORITHMS
+from torchrl_sc.configs.checks import ConfigError
 from torchrl_sc.configs.options import EVAL_OPTIONS
 from torchrl_sc.configs.overrides import parse_overrides
-from torchrl_sc.configs.train import ConfigError, TrainConfig, _check_log_dir
+from torchrl_sc.configs.train import TrainConfig, check_log_dir
 from torchrl_sc.faults import TrainingFault, one_line
 
 __all__ = [
@@ -374,7 +375,7 @@ def _check_run_dir(run_dir: Path) -> None:
         raise ConfigError(
             f"run_dir: {str(run_dir)!r} already holds a run; continue it with resume={run_dir} (a run folder is never reused)"
         )
-    _check_log_dir(str(run_dir))
+    check_log_dir(str(run_dir))
 
 
 def train(

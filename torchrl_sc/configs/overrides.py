@@ -8,7 +8,8 @@ import difflib
 from dataclasses import fields
 from typing import Any
 
-from torchrl_sc.configs.options import NESTED, ConfigError
+from torchrl_sc.configs.checks import ConfigError
+from torchrl_sc.configs.options import NESTED
 from torchrl_sc.configs.train import TrainConfig
 
 __all__ = ["parse_overrides"]

@@ -20,30 +20,22 @@ from typing import TYPE_CHECKING, Any
 from torchrl_sc import backends
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.algorithms import ALGORITHMS
+from torchrl_sc.configs.checks import ConfigError
 from torchrl_sc.configs.options import (
     FAMILY_DEFAULTS,
     NESTED,
     CEMConfig,
-    ConfigError,
     PDERLConfig,
     SCConfig,
     TD3Config,
-    _f,
+    option,
 )
 from torchrl_sc.configs.presets import SUPPORTED_ENVS, TABLE2, env_preset
 
 if TYPE_CHECKING:
     import torch
 
-__all__ = [
-    "NESTED",
-    "CEMConfig",
-    "ConfigError",
-    "PDERLConfig",
-    "SCConfig",
-    "TD3Config",
-    "TrainConfig",
-]
+__all__ = ["TrainConfig", "check_log_dir"]
 
 
 def _default_backend() -> str:
@@ -54,8 +46,15 @@ def _default_backend() -> str:
         raise ConfigError(str(err)) from None
 
 
-def _check_log_dir(log_dir: str) -> None:
-    """``log_dir`` must be a writable folder, or creatable in one; reads only."""
+def check_log_dir(log_dir: str) -> None:
+    """``log_dir`` must be a writable folder, or creatable in one; reads only.
+
+    Raises:
+        ConfigError: one line naming ``log_dir`` (a file in the way, or no write permission).
+
+    Examples:
+        >>> check_log_dir("/tmp/torchrl_sc_doctest/runs")  # creatable: no error, nothing created
+    """
     path = Path(log_dir).expanduser()
     probe = path
     while not probe.exists():  # the nearest existing ancestor must be a writable folder
@@ -80,52 +79,56 @@ class TrainConfig:
         (5, 0.3)
     """
 
-    algo: str = _f("serl-i", "algorithm: " + ", ".join(ALGORITHMS))
-    env: str = _f(
+    algo: str = option("serl-i", "algorithm: " + ", ".join(ALGORITHMS))
+    env: str = option(
         "Hopper-v5", "gymnasium id with a continuous action space (presets: " + ", ".join(SUPPORTED_ENVS) + ")"
     )
-    frames: int = _f(
+    frames: int = option(
         20_000, "training-frame budget (population + RL exploration episodes; test episodes excluded), > 0"
     )
-    seed: int = _f(0, "random seed, >= 0")
-    pop_size: int = _f(TABLE2.population_size, "population size n, >= 2 (Table 2: 10)")
-    elite_fraction: float | None = _f(None, "elite fraction in (0, 1) (default: Table 3 for the env)")
-    trials: int | None = _f(None, "episodes per individual per real evaluation, >= 1 (default: Table 3)")
-    sync_period: int | None = _f(
+    seed: int = option(0, "random seed, >= 0")
+    pop_size: int = option(TABLE2.population_size, "population size n, >= 2 (Table 2: 10)")
+    elite_fraction: float | None = option(None, "elite fraction in (0, 1) (default: Table 3 for the env)")
+    trials: int | None = option(None, "episodes per individual per real evaluation, >= 1 (default: Table 3)")
+    sync_period: int | None = option(
         None, "copy the RL actor into the population every this many generations, >= 1 (default: Table 3)"
     )
-    mutation_prob: float = _f(TABLE2.mutation_prob, "probability that a non-elite is mutated, in [0, 1] (Table 2: 0.9)")
-    layer_norm: bool = _f(True, "LayerNorm in the actor's hidden layers (authors' code: true)")
-    critic: str | None = _f(
+    mutation_prob: float = option(
+        TABLE2.mutation_prob, "probability that a non-elite is mutated, in [0, 1] (Table 2: 0.9)"
+    )
+    layer_norm: bool = option(True, "LayerNorm in the actor's hidden layers (authors' code: true)")
+    critic: str | None = option(
         None,
         "critic: authors (state and action embedded apart, 200 + 200, ELU, then 300 + LayerNorm, ELU: the authors' code, Table 6's FLOPs) or text (concat(s, a) -> 400 -> 300, ELU: Section 5.2) (default: authors for the ERL and PDERL families, text for CEM-RL)",
     )
-    buffer_size: int = _f(TABLE2.buffer_size, "replay buffer capacity, >= batch_size (Table 2: 1e6)")
-    batch_size: int | None = _f(None, "RL batch size, >= 1 (default: Table 2's 128; CEM-RL 100)")
-    actor_lr: float | None = _f(None, "RL actor learning rate, > 0 (default: Table 2's 5e-5; CEM-RL 1e-3)")
-    critic_lr: float | None = _f(None, "critic learning rate, > 0 (default: Table 2's 5e-4; CEM-RL 1e-3)")
-    gamma: float = _f(TABLE2.gamma, "discount in (0, 1] (Table 2: 0.99)")
-    tau: float | None = _f(None, "target-network soft-update weight in (0, 1] (default: Table 2's 0.001; CEM-RL 0.005)")
-    updates_per_frame: float = _f(TABLE2.updates_per_frame, "gradient updates per collected frame, >= 0 (ERL: 1)")
-    learning_starts: int | None = _f(
+    buffer_size: int = option(TABLE2.buffer_size, "replay buffer capacity, >= batch_size (Table 2: 1e6)")
+    batch_size: int | None = option(None, "RL batch size, >= 1 (default: Table 2's 128; CEM-RL 100)")
+    actor_lr: float | None = option(None, "RL actor learning rate, > 0 (default: Table 2's 5e-5; CEM-RL 1e-3)")
+    critic_lr: float | None = option(None, "critic learning rate, > 0 (default: Table 2's 5e-4; CEM-RL 1e-3)")
+    gamma: float = option(TABLE2.gamma, "discount in (0, 1] (Table 2: 0.99)")
+    tau: float | None = option(
+        None, "target-network soft-update weight in (0, 1] (default: Table 2's 0.001; CEM-RL 0.005)"
+    )
+    updates_per_frame: float = option(TABLE2.updates_per_frame, "gradient updates per collected frame, >= 0 (ERL: 1)")
+    learning_starts: int | None = option(
         None,
         "no updates until the buffer holds more transitions than this, >= 0 (default: ERL's 5 * 128; CEM-RL 10000)",
     )
-    test_episodes: int = _f(TABLE2.test_episodes, "test episodes of the champion and RL actor, >= 1 (paper: 5)")
-    eval_every: int = _f(1, "run test episodes every this many generations, >= 1")
-    logger: str = _f("csv", "metric logger: csv, tensorboard, wandb or none")
-    log_dir: str = _f("runs", "parent folder of the run directory {env}__{algo}__{seed}__{time}")
-    progress_bar: bool = _f(True, "show a tqdm progress bar")
-    checkpoint_every: str = _f(
+    test_episodes: int = option(TABLE2.test_episodes, "test episodes of the champion and RL actor, >= 1 (paper: 5)")
+    eval_every: int = option(1, "run test episodes every this many generations, >= 1")
+    logger: str = option("csv", "metric logger: csv, tensorboard, wandb or none")
+    log_dir: str = option("runs", "parent folder of the run directory {env}__{algo}__{seed}__{time}")
+    progress_bar: bool = option(True, "show a tqdm progress bar")
+    checkpoint_every: str = option(
         "10min",
         "checkpoint period into RUN_DIR/checkpoints: N min (wall clock), N gen (generations) or off; a checkpoint is also written at the end and on SIGINT / SIGTERM (resume with resume=RUN_DIR)",
     )
-    threads: int = _f(1, "torch intra-op threads, >= 1 (1 is fastest for these small networks on 2 cores)")
-    device: str = _f(
+    threads: int = option(1, "torch intra-op threads, >= 1 (1 is fastest for these small networks on 2 cores)")
+    device: str = option(
         "cpu",
         "where the population, RL agent, replay buffer, surrogate and evolution run: cpu, cuda, cuda:N or auto (cuda when available, else cpu); the envs always run on the CPU, one observation/action transfer per step",
     )
-    compile: bool = _f(
+    compile: bool = option(
         False, "torch.compile the DDPG update (ERL / PDERL families; first update compiles 1-2 min, cached)"
     )
     backend: str = field(
@@ -134,7 +137,7 @@ class TrainConfig:
             "help": "fast (the default where torchrl_sc.fast is installed: fused DDPG/TD3 updates, the surrogate's hand path, the population's batched matmuls; the same math, tested) or core (TorchRL losses, torch.vmap; the default where it is not, or with TORCHRL_SC_BACKEND=core)"
         },
     )
-    native_kernels: bool = _f(
+    native_kernels: bool = option(
         False,
         "with the fast backend: its C kernels too (built with the system C compiler on first use; docs/performance.md)",
     )
@@ -203,7 +206,7 @@ class TrainConfig:
         need("updates_per_frame")
         need_if_set("learning_starts")
         need("test_episodes", "eval_every", "logger", "log_dir")
-        _check_log_dir(self.log_dir)
+        check_log_dir(self.log_dir)
         need("progress_bar")
         from torchrl_sc.checkpoint import CheckpointSchedule
 

@@ -15,7 +15,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from torchrl_sc.configs.options import ConfigError
+from torchrl_sc.configs.checks import ConfigError
 from torchrl_sc.lab.sweep.experiments import experiment_lines
 from torchrl_sc.lab.sweep.grid import (
     SweepPlan,

@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from torchrl_sc.configs.checks import check
-from torchrl_sc.configs.options import NESTED, ConfigError
+from torchrl_sc.configs.checks import ConfigError, check
+from torchrl_sc.configs.options import NESTED
 from torchrl_sc.configs.overrides import parse_overrides
 from torchrl_sc.configs.presets import env_preset
 from torchrl_sc.configs.train import TrainConfig

@@ -6,7 +6,7 @@ from __future__ import annotations
 import importlib.util
 from typing import Any
 
-from torchrl_sc.configs.options import ConfigError
+from torchrl_sc.configs.checks import ConfigError
 from torchrl_sc.lab.sweep.experiments import EXPERIMENTS
 
 __all__ = ["RESERVED", "SWEEP_OPTIONS", "read_args"]
