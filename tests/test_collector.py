@@ -196,7 +196,8 @@ def test_as_a_context_manager_it_closes_the_env_it_built_and_not_a_given_one():
     assert given.is_closed
 
 
-README_PARALLEL = """
+# docs/python-api.md "The population collector over any batched env", as a script
+PARALLEL_PATTERN = """
 import sys, torch
 from torchrl.envs import GymEnv, ParallelEnv
 from torchrl_sc import Population, PopulationCollector, make_actor
@@ -211,10 +212,10 @@ if __name__ == "__main__":
 """
 
 
-def test_the_readmes_parallel_env_pattern_exits(tmp_path):
+def test_the_documented_parallel_env_pattern_exits(tmp_path):
     # without env.close() the ParallelEnv's workers keep the script from ever exiting
-    script = tmp_path / "readme_parallel.py"
-    script.write_text(README_PARALLEL)
+    script = tmp_path / "parallel_pattern.py"
+    script.write_text(PARALLEL_PATTERN)
     done = subprocess.run(
         [sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=240, check=False
     )
