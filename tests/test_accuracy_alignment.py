@@ -10,7 +10,14 @@ import pytest
 from torchrl_sc import make_erl_trainer
 
 TINY = dict(
-    env="Hopper-v5", pop_size=5, trials=1, batch_size=32, learning_starts=0, test_episodes=1, progress_bar=False
+    env="Hopper-v5",
+    pop_size=5,
+    trials=1,
+    batch_size=32,
+    learning_starts=0,
+    updates_per_frame=0.1,  # the pairing, not the learning: few updates
+    test_episodes=1,
+    progress_bar=False,
 )
 
 

@@ -165,7 +165,7 @@ def test_without_a_compiler_it_warns_once_and_falls_back(tmp_path):
     assert "using PyTorch ops instead" in message
 
 
-@pytest.mark.parametrize("how", ["default", "env"])
+@pytest.mark.parametrize("how", ["default", pytest.param("env", marks=pytest.mark.slow)])
 def test_kernels_are_off_by_default_and_the_env_switch_keeps_them_off(tmp_path, how):
     proc = _run(
         f"""
@@ -184,6 +184,7 @@ def test_kernels_are_off_by_default_and_the_env_switch_keeps_them_off(tmp_path, 
     assert not (tmp_path / "cache").exists()  # nothing was compiled
 
 
+@pytest.mark.slow  # compiles the C kernels in a child process (~20 s on a quiet 2-core machine)
 @needs_native
 def test_compiled_library_is_cached_and_reused(tmp_path):
     code = """
@@ -458,7 +459,15 @@ def test_narrower_vector_builds_give_the_same_results(flags, tmp_path, monkeypat
     assert (native.bias_elu_linear(h, bias, w, None).double() - expected).abs().max() < 2e-4
 
 
-@pytest.mark.parametrize("cc", ["/bin/false", "no-such-cc", "empty-output"])
+# no-such-cc is also test_without_a_compiler_it_warns_once_and_falls_back's case
+@pytest.mark.parametrize(
+    "cc",
+    [
+        pytest.param("/bin/false", marks=pytest.mark.slow),
+        pytest.param("no-such-cc", marks=pytest.mark.slow),
+        "empty-output",
+    ],
+)
 def test_a_failed_compiler_probe_leaves_no_files_warns_once_and_falls_back(cc, tmp_path):
     if cc == "empty-output":  # "succeeds" without writing a library
         script = tmp_path / "fake-cc"
