@@ -22,7 +22,7 @@ from _common import add_device_argument, use_device, write_result
 from learning import random_policy_returns
 
 from torchrl_sc import make_erl_trainer
-from torchrl_sc.cli import summarize
+from torchrl_sc.lab.training import summarize
 
 
 def main() -> int:

@@ -24,7 +24,7 @@ import torch
 from _common import add_device_argument, use_device, write_result
 
 from torchrl_sc import PopulationCollector, TrainConfig, make_trainer
-from torchrl_sc.cli import summarize
+from torchrl_sc.lab.training import summarize
 
 
 def random_policy_returns(env: str, episodes: int, seed: int) -> list[float]:

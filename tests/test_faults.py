@@ -237,16 +237,16 @@ def test_cli_divergence_exits_1_with_a_diverged_summary(tmp_path, capsys):
 
 
 def test_an_existing_run_folder_is_never_reused(tmp_path, monkeypatch):
-    from torchrl_sc.cli import _run_dir
     from torchrl_sc.configs.train import TrainConfig
+    from torchrl_sc.lab.training import new_run_dir
 
     monkeypatch.setattr("time.strftime", lambda fmt: "20260101-000000")
     cfg = TrainConfig(env=CUSTOM + "CustomPoint-v0", log_dir=str(tmp_path))
-    name, first = _run_dir(cfg)
+    name, first = new_run_dir(cfg)
     assert name == "tests._custom_env-CustomPoint-v0__serl-i__0__20260101-000000"  # no ':' in a folder name
     first.mkdir()
     (first / "summary.json").write_text("{}")
-    _, second = _run_dir(cfg)
+    _, second = new_run_dir(cfg)
     assert second.name == name + "-2" and not second.exists()
     assert (first / "summary.json").read_text() == "{}"
 
@@ -334,7 +334,7 @@ def test_enospc_in_the_middle_of_a_checkpoint_write_keeps_the_previous_one(tmp_p
 
 @pytest.mark.parametrize("summary_fits", [True, False])
 def test_enospc_writing_a_log_stops_with_one_line(tmp_path, capsys, monkeypatch, summary_fits):
-    from torchrl_sc import cli
+    from torchrl_sc.lab import training
     from torchrl_sc.logs import ResumableCSVLogger
 
     real = ResumableCSVLogger.log_scalar
@@ -351,7 +351,7 @@ def test_enospc_writing_a_log_stops_with_one_line(tmp_path, capsys, monkeypatch,
         def full(path, text):
             raise OSError(errno.ENOSPC, "No space left on device", str(path))
 
-        monkeypatch.setattr(cli, "_atomic_write", full)
+        monkeypatch.setattr(training, "_atomic_write", full)
     rc = main(["train", *DISK, f"log_dir={tmp_path}"])  # the default 10min: the checkpoint after generation 1
     run, _ = _check_failed_on_a_full_disk(tmp_path, capsys, rc, "/scalars/")
     if summary_fits:

@@ -17,6 +17,7 @@ from torchrl_sc import cli
 from torchrl_sc.checkpoint import CheckpointError, checkpoint_tensors, latest_checkpoint
 from torchrl_sc.configs.overrides import parse_overrides
 from torchrl_sc.lab.provenance import source_commit
+from torchrl_sc.lab.training import TIMING_KEYS, summarize
 from torchrl_sc.trainers.build import make_trainer
 from torchrl_sc.trainers.checkpointing import trainer_checkpoint
 from torchrl_sc.trainers.hybrid import HybridTrainer
@@ -214,9 +215,9 @@ def test_the_trainer_state_dict_round_trip_continues_exactly(tmp_path, algo, ext
     assert torch.equal(fresh.ranking.record.champion.flat(), first.ranking.record.champion.flat())
     assert fresh.test_hook.champion_tests == first.test_hook.champion_tests
     fresh.train()
-    skip = set(cli.TIMING_KEYS)
-    assert {k: v for k, v in cli.summarize(fresh, 1.0).items() if k not in skip} == {
-        k: v for k, v in cli.summarize(alone, 1.0).items() if k not in skip
+    skip = set(TIMING_KEYS)
+    assert {k: v for k, v in summarize(fresh, 1.0).items() if k not in skip} == {
+        k: v for k, v in summarize(alone, 1.0).items() if k not in skip
     }
     a, b = _tensors(alone.state_dict()), _tensors(fresh.state_dict())
     assert a.keys() == b.keys() and len(a) > 20

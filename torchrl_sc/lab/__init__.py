@@ -8,7 +8,10 @@
 * :mod:`torchrl_sc.lab.provenance`: the commit, versions and sessions behind a run
   (``sessions.json``, ``sweep.json``'s history);
 * :mod:`torchrl_sc.lab.runfolder`: one writer per run folder (its lock), readers of its
-  growing logs, how far a run got (its checkpoints, its summary's status).
+  growing logs, how far a run got (its checkpoints, its summary's status);
+* :mod:`torchrl_sc.lab.training`: one training run's folder and life (``torchrl-sc train``):
+  its name, what ``resume=`` does with it (:func:`resume_plan`), ``summary.json`` and
+  ``timing.json`` (:func:`summarize`).
 
 The lab imports the core (``torchrl_sc.configs``, the trainers, ...); the core never imports
 the lab (``tests/test_lab_layer.py`` checks it), so the algorithm and its assembly stay
@@ -33,12 +36,15 @@ if TYPE_CHECKING:  # what static tools read; at run time the names load on first
     from torchrl_sc.lab.sweep.grid import RunSpec, SweepPlan, parse_sweep_args
     from torchrl_sc.lab.sweep.progress import RunProgress, read_run
     from torchrl_sc.lab.sweep.runner import run_sweep
+    from torchrl_sc.lab.training import TIMING_KEYS, ResumePlan, resume_plan, summarize, write_summary
 
 __all__ = [
     "EXPERIMENTS",
+    "TIMING_KEYS",
     "Experiment",
     "ReportDependencyError",
     "ReportError",
+    "ResumePlan",
     "RunProgress",
     "RunSpec",
     "SweepPlan",
@@ -48,14 +54,17 @@ __all__ = [
     "read_run",
     "record_session",
     "report_command",
+    "resume_plan",
     "run_commits",
     "run_lock_holder",
     "run_sweep",
     "session_ranges",
     "source_commit",
+    "summarize",
     "sweep_command",
     "sweep_status",
     "write_report",
+    "write_summary",
 ]
 
 # the module that defines each public name (kept equal to the imports above by tests/test_lab_layer.py)
@@ -69,6 +78,7 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
     "torchrl_sc.lab.sweep.grid": ("RunSpec", "SweepPlan", "parse_sweep_args"),
     "torchrl_sc.lab.sweep.progress": ("RunProgress", "read_run"),
     "torchrl_sc.lab.sweep.runner": ("run_sweep",),
+    "torchrl_sc.lab.training": ("TIMING_KEYS", "ResumePlan", "resume_plan", "summarize", "write_summary"),
 }
 _ORIGIN = {name: module for module, names in _EXPORTS.items() for name in names}
 
