@@ -27,7 +27,15 @@ from torchrl_sc.evolution.ga import rl_sync_slot
 from torchrl_sc.population import GeneticMemory
 from torchrl_sc.trainers.reporting import run_timings
 
-TINY = dict(env="Hopper-v5", pop_size=4, trials=1, batch_size=32, learning_starts=0, test_episodes=1)
+TINY = dict(
+    env="Hopper-v5",
+    pop_size=4,
+    trials=1,
+    batch_size=32,
+    learning_starts=0,
+    updates_per_frame=0.25,  # what these tests check needs updates, not many of them
+    test_episodes=1,
+)
 
 
 def _serl_g(tmp_path, **kw):

@@ -176,7 +176,14 @@ def test_ic_keeps_the_surrogates_top_n_minus_1_plus_the_elite():
 
 
 TINY = dict(
-    env="Hopper-v5", pop_size=4, trials=1, batch_size=32, learning_starts=0, test_episodes=1, progress_bar=False
+    env="Hopper-v5",
+    pop_size=4,
+    trials=1,
+    batch_size=32,
+    learning_starts=0,
+    updates_per_frame=0.25,  # what these tests check needs updates, not many of them
+    test_episodes=1,
+    progress_bar=False,
 )
 
 
