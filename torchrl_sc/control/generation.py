@@ -61,9 +61,11 @@ class GenerationControl(SurrogateControl):
 
         >>> from torchrl_sc import make_erl_trainer
         >>> trainer = make_erl_trainer(env="Hopper-v5", frames=1_500, pop_size=3, trials=1,
-        ...                            progress_bar=False)
+        ...                            updates_per_frame=0.25, progress_bar=False)
         >>> _ = GenerationControl(x=0.6).register(trainer)
         >>> trainer.train()
+        >>> trainer.control is trainer.ranking.control  # the ranking module runs it
+        True
     """
 
     def __init__(self, x: float = TABLE2.gc_x, critic_fitness: CriticFitness | None = None, **kwargs: Any) -> None:
