@@ -31,6 +31,7 @@ TINY = [
     "buffer_size=600",
     "batch_size=64",
     "learning_starts=200",
+    "updates_per_frame=0.25",  # updates, their Adam state and the sampling RNG are resumed all the same
     "progress_bar=false",
 ]
 
@@ -87,7 +88,7 @@ def _run_dir(log_dir: Path) -> Path:
 @pytest.mark.parametrize(
     ("algo", "extra"),
     [
-        ("erl", []),
+        pytest.param("erl", [], marks=pytest.mark.slow),  # ERL's kill and resume: also the killed-early test's
         ("serl-g", ["sc.min_real_buffer=200", "sc.k=500"]),
         pytest.param("cemrl", [], marks=pytest.mark.slow),
         pytest.param("serl-i", ["sc.min_real_buffer=200", "sc.k=500"], marks=pytest.mark.slow),
