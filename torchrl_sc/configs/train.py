@@ -17,8 +17,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import torchrl_sc.configs.checks as checks
 from torchrl_sc import backends
-from torchrl_sc.configs import checks
 from torchrl_sc.configs.algorithms import ALGORITHMS
 from torchrl_sc.configs.checks import ConfigError
 from torchrl_sc.configs.options import (
