@@ -20,19 +20,19 @@ from torchrl_sc import (
     ERLGeneticAlgorithm,
     EvolutionHook,
     ExplorationHook,
-    GenerationClock,
     GenerationLogHook,
     HybridTrainer,
     IndividualControl,
-    OUNoise,
     Population,
     PopulationCollector,
     RankHook,
     RLSyncHook,
     TestEpisodesHook,
-    env_preset,
     make_actor,
 )
+from torchrl_sc.collectors.noise import OUNoise
+from torchrl_sc.configs.presets import env_preset
+from torchrl_sc.trainers.collector import GenerationClock
 
 ENV, FRAMES, SEED, N = "Hopper-v5", 3_000, 0, 10
 torch.manual_seed(SEED)

@@ -14,12 +14,12 @@ from torchrl_sc import (
     DDPGAgent,
     ERLGeneticAlgorithm,
     IndividualControl,
-    OUNoise,
     Population,
     PopulationCollector,
     make_actor,
     population_td,
 )
+from torchrl_sc.collectors.noise import OUNoise
 
 torch.manual_seed(0)
 torch.set_num_threads(1)  # small networks: one thread is fastest

@@ -8,13 +8,9 @@ import torch
 from torchrl.envs import StepCounter, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_sc import (
-    BatchedGymEnv,
-    OUNoise,
-    Population,
-    PopulationCollector,
-    make_actor,
-)
+from torchrl_sc import Population, PopulationCollector, make_actor
+from torchrl_sc.collectors.noise import OUNoise
+from torchrl_sc.envs.batched import BatchedGymEnv
 
 
 def _gym_return(actor, env_id, seed, **make_kwargs):

@@ -20,7 +20,8 @@ from torchrl.envs import (
     TransformedEnv,
 )
 
-from torchrl_sc import BatchedGymEnv, Population, PopulationCollector, make_actor
+from torchrl_sc import Population, PopulationCollector, make_actor
+from torchrl_sc.envs.batched import BatchedGymEnv
 
 HOPPER = partial(GymEnv, "Hopper-v5")
 

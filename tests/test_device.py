@@ -9,18 +9,10 @@ import pytest
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_sc import (
-    ConfigError,
-    GeneticMemory,
-    Population,
-    PopulationCollector,
-    SepCEM,
-    TrainConfig,
-    make_actor,
-    make_trainer,
-)
+from torchrl_sc import ConfigError, Population, PopulationCollector, SepCEM, TrainConfig, make_actor, make_trainer
 from torchrl_sc.devices import rand, randint, randn, randperm, resolve_device
 from torchrl_sc.evolution.operators import crossover_rows, ssne_mutate
+from torchrl_sc.memory import GeneticMemory
 
 DEVICES = [
     "cpu",

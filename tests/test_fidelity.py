@@ -10,7 +10,6 @@ import torch
 from torchrl_sc import (
     CriticFitness,
     ERLGeneticAlgorithm,
-    GAResult,
     IndividualControl,
     Population,
     make_actor,
@@ -23,7 +22,7 @@ from torchrl_sc.configs.checks import ConfigError
 from torchrl_sc.configs.options import PDERLConfig, SCConfig
 from torchrl_sc.configs.train import TrainConfig
 from torchrl_sc.evolution.distillation import distillation_crossover
-from torchrl_sc.evolution.ga import rl_sync_slot
+from torchrl_sc.evolution.ga import GAResult, rl_sync_slot
 from torchrl_sc.population import GeneticMemory
 from torchrl_sc.trainers.reporting import run_timings
 

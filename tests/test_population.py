@@ -5,7 +5,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_sc import Population, backends, make_actor, make_actor_net
+from torchrl_sc import Population, backends, make_actor
+from torchrl_sc.population import make_actor_net
 
 
 @pytest.mark.parametrize("layer_norm", [True, False])

@@ -146,7 +146,8 @@ def test_erl_learns_on_hopper_beyond_a_random_policy():
 
 
 def test_the_algorithm_table_covers_every_algo_and_family():
-    from torchrl_sc import ALGORITHMS, FAMILIES, TrainConfig
+    from torchrl_sc import ALGORITHMS, TrainConfig
+    from torchrl_sc.trainers.families import FAMILIES
 
     assert len(ALGORITHMS) == 13
     for algo, spec in ALGORITHMS.items():
