@@ -57,6 +57,8 @@ if TYPE_CHECKING:  # what static tools read; at run time the names load on first
     from torchrl_sc.trainers.ranking import ExplorationHook, RankHook
     from torchrl_sc.trainers.reporting import GenerationLogHook, TestEpisodesHook
 
+__version__ = "0.1.0"
+
 __all__ = [
     "ALGORITHMS",
     "ConfigError",

@@ -175,17 +175,27 @@ class TrainConfig:
         """
         if self.validated:
             return self
-        from torchrl_sc.envs.batched import check_env_id
+        self._check_algo()
+        self._check_training()
+        self._check_device_and_backend(device_here)
+        self._check_groups()
+        self._check_env_and_logger()
+        if device_here:  # a spelling-only check (a run placed elsewhere) is checked again there
+            self.__dict__["_validated_as"] = dataclasses.asdict(self)
+        return self
 
-        def need(*names: str) -> None:
-            for name in names:
-                group, _, leaf = name.rpartition(".")
-                owner = getattr(self, group) if group else self
-                checks.check(name, getattr(owner, leaf))
+    # validate()'s steps, in the order a bad value is reported
 
-        def need_if_set(*names: str) -> None:  # None: resolved from the presets
-            need(*(n for n in names if getattr(self, n) is not None))
+    def _need(self, *names: str) -> None:
+        for name in names:
+            group, _, leaf = name.rpartition(".")
+            owner = getattr(self, group) if group else self
+            checks.check(name, getattr(owner, leaf))
 
+    def _need_if_set(self, *names: str) -> None:  # None: resolved from the presets
+        self._need(*(n for n in names if getattr(self, n) is not None))
+
+    def _check_algo(self) -> None:
         if self.algo not in ALGORITHMS:
             low = str(self.algo).strip().lower()
             close = [a for a in ALGORITHMS if low and a.startswith(low)] or difflib.get_close_matches(
@@ -193,39 +203,43 @@ class TrainConfig:
             )
             hint = f" (did you mean {' or '.join(repr(a) for a in close)}?)" if close else ""
             raise ConfigError(f"algo: must be one of {', '.join(ALGORITHMS)}, got {self.algo!r}{hint}")
-        need("frames", "seed", "pop_size")
-        need_if_set("elite_fraction", "trials", "sync_period")
-        need("mutation_prob", "layer_norm")
+
+    def _check_training(self) -> None:
+        """The population, the RL settings and the run's bookkeeping (log folder, checkpoints)."""
+        self._need("frames", "seed", "pop_size")
+        self._need_if_set("elite_fraction", "trials", "sync_period")
+        self._need("mutation_prob", "layer_norm")
         if self.critic is not None:
             checks.check_critic(self.critic, self.family)
-        need_if_set("batch_size")
+        self._need_if_set("batch_size")
         checks.check_buffer_size(self.buffer_size, self.batch_size or FAMILY_DEFAULTS[self.family]["batch_size"])
-        need_if_set("actor_lr", "critic_lr")
-        need("gamma")
-        need_if_set("tau")
-        need("updates_per_frame")
-        need_if_set("learning_starts")
-        need("test_episodes", "eval_every", "logger", "log_dir")
+        self._need_if_set("actor_lr", "critic_lr")
+        self._need("gamma")
+        self._need_if_set("tau")
+        self._need("updates_per_frame")
+        self._need_if_set("learning_starts")
+        self._need("test_episodes", "eval_every", "logger", "log_dir")
         check_log_dir(self.log_dir)
-        need("progress_bar")
+        self._need("progress_bar")
         from torchrl_sc.checkpoint import CheckpointSchedule
 
         try:
             CheckpointSchedule(self.checkpoint_every)
         except ValueError as err:
             raise ConfigError(str(err)) from None
-        need("threads")
+        self._need("threads")
+
+    def _check_device_and_backend(self, device_here: bool) -> None:
         # torch: once a config is checked for a run
         from torchrl_sc.devices import DEVICE_CHOICES, check_device_name, resolve_device
 
         if not isinstance(self.device, str):
             raise ConfigError(f"device: must be {DEVICE_CHOICES}, got {self.device!r}")
-
         try:
             resolve_device(self.device) if device_here else check_device_name(self.device)
         except ValueError as err:
             raise ConfigError(str(err)) from None
-        need("compile", "backend", "native_kernels")
+        self._need("compile", "backend", "native_kernels")
         if self.native_kernels and self.backend != "fast":
             raise ConfigError(
                 "native_kernels: the C kernels are part of the fast backend; use backend=fast or native_kernels=false"
@@ -234,28 +248,35 @@ class TrainConfig:
             raise ConfigError(
                 "backend: must be fast or core, and fast needs torchrl_sc.fast, which is not installed here: use backend=core (a resumed run keeps its backend)"
             )
-        sc = self.sc
-        need("sc.x", "sc.alpha")
+
+    def _check_groups(self) -> None:
+        """``sc.``, ``pderl.``, ``cem.``, ``td3.``: each value, and the ranges that depend on another."""
+        sc, surrogate = self.sc, self.algo.endswith(("-i", "-g"))
+        self._need("sc.x", "sc.alpha")
         if self.algo.endswith("-i"):
             checks.check_candidate_count(sc.alpha, self.pop_size)
-        need("sc.sigma", "sc.k")
-        if self.algo.endswith(("-i", "-g")):
+        self._need("sc.sigma", "sc.k")
+        if surrogate:
             checks.check_k_within_buffer(sc.k, self.buffer_size)
-        need("sc.elite_protection")
+        self._need("sc.elite_protection")
         if sc.candidates is not None:
             checks.check_candidates(sc.candidates, self.family)
-        need("sc.min_real_buffer", "sc.perturb", "sc.track_accuracy")
-        if self.algo.endswith(("-i", "-g")):
+        self._need("sc.min_real_buffer", "sc.perturb", "sc.track_accuracy")
+        if surrogate:
             checks.check_min_real_buffer_within_buffer(sc.min_real_buffer, self.buffer_size)
-        need(*(f"pderl.{f.name}" for f in fields(PDERLConfig)))
-        need("cem.sigma_init", "cem.damp", "cem.damp_limit")
+        self._need(*(f"pderl.{f.name}" for f in fields(PDERLConfig)))
+        self._need("cem.sigma_init", "cem.damp", "cem.damp_limit")
         if self.cem.parents is not None:
             checks.check_parents(self.cem.parents, self.pop_size)
         if self.cem.grad_actors is not None:
             checks.check_grad_actors(self.cem.grad_actors, self.pop_size)
-        need("cem.elitism")
-        need("td3.policy_noise", "td3.noise_clip", "td3.explore_sigma", "td3.policy_delay")
-        need("env")
+        self._need("cem.elitism")
+        self._need("td3.policy_noise", "td3.noise_clip", "td3.explore_sigma", "td3.policy_delay")
+
+    def _check_env_and_logger(self) -> None:
+        from torchrl_sc.envs.batched import check_env_id
+
+        self._need("env")
         try:
             check_env_id(self.env, known=SUPPORTED_ENVS)
         except ValueError as err:
@@ -268,9 +289,6 @@ class TrainConfig:
                 raise ConfigError(
                     f"logger: {self.logger} needs the '{package}' package (pip install 'torchrl_sc[{package}]'); use csv or none"
                 )
-        if device_here:  # a spelling-only check (a run placed elsewhere) is checked again there
-            self.__dict__["_validated_as"] = dataclasses.asdict(self)
-        return self
 
     @property
     def torch_device(self) -> torch.device:
