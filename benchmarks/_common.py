@@ -54,11 +54,14 @@ def machine_info() -> dict[str, Any]:
     import torch
     import torchrl
 
+    from torchrl_sc.versions import cpu
+
     device = _DEVICE or "cpu"
     info = {
         "device": device,
         "platform": platform.platform(),
         "python": platform.python_version(),
+        "cpu": cpu(),
         "cpu_count": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
         "torch": torch.__version__,

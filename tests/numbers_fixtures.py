@@ -18,7 +18,6 @@ Record (from the repository root, on the commit whose numbers are the reference)
 from __future__ import annotations
 
 import json
-import platform
 import subprocess
 import sys
 import tempfile
@@ -27,6 +26,7 @@ from typing import Any
 
 from tests._helpers import TINY_RUN
 from torchrl_sc.configs.algorithms import ALGORITHMS
+from torchrl_sc.versions import cpu
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures" / "numbers"
 ALGOS = tuple(ALGORITHMS)  # the library's one catalogue of the 13 algorithms
@@ -36,21 +36,6 @@ TINY = ["frames=2000", *TINY_RUN, "checkpoint_every=off"]
 # what changes from one run of the same seed to the next, or names the code rather than the numbers
 SUMMARY_SKIP = ("commit", "dirty", "run_dir", "checkpoint", "wall_time_s", "frames_per_s", "time_s", "time_share")
 SCALAR_SKIP = ("time/", "time_", "sc/eval_time", "sc/accuracy_time")
-
-
-def cpu() -> str:
-    """The CPU, as far as it decides float rounding: ``/proc/cpuinfo``'s model name, family and
-    model numbers, and its vector extensions (two machines that both say "AMD EPYC" may be
-    different generations with different GEMM kernels); :func:`platform.processor` elsewhere."""
-    try:
-        info: dict[str, str] = {}
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            info.setdefault(key.strip(), value.strip())
-    except OSError:
-        return platform.processor() or platform.machine()
-    simd = sorted(f for f in info.get("flags", "").split() if f.startswith(("avx", "amx", "fma")))
-    return f"{info.get('model name', '?')} (family {info.get('cpu family', '?')} model {info.get('model', '?')}; {' '.join(simd)})"
 
 
 def name(algo: str, seed: int, backend: str) -> str:

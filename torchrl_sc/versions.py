@@ -12,7 +12,10 @@ Examples:
 
 from __future__ import annotations
 
-__all__ = ["versions"]
+import platform
+from pathlib import Path
+
+__all__ = ["cpu", "versions"]
 
 
 def versions() -> dict[str, str]:
@@ -29,3 +32,25 @@ def versions() -> dict[str, str]:
         "torchrl": torchrl.__version__,
         "tensordict": tensordict.__version__,
     }
+
+
+def cpu() -> str:
+    """The CPU, as far as it decides speed and float rounding: ``/proc/cpuinfo``'s model
+    name, family and model numbers, and its vector extensions (two machines that both say
+    "AMD EPYC" may be different generations with different GEMM kernels);
+    :func:`platform.processor` where there is no ``/proc/cpuinfo``.
+
+    Examples:
+        >>> isinstance(cpu(), str) and len(cpu()) > 0
+        True
+    """
+    try:
+        info: dict[str, str] = {}
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            info.setdefault(key.strip(), value.strip())
+    except OSError:
+        return platform.processor() or platform.machine()
+    simd = sorted(f for f in info.get("flags", "").split() if f.startswith(("avx", "amx", "fma")))
+    model = f"{info.get('model name', '?')} (family {info.get('cpu family', '?')} model {info.get('model', '?')}"
+    return f"{model}; {' '.join(simd)})"
