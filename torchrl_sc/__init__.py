@@ -20,8 +20,9 @@ torch; ``from torchrl_sc import DDPGAgent`` imports the module that defines it, 
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from torchrl_sc.lazy import lazy_names
 
 if TYPE_CHECKING:  # what static tools read; at run time the names load on first use (_EXPORTS)
     from torchrl_sc.agents.ddpg import DDPGAgent, make_critic
@@ -140,21 +141,4 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
 _ORIGIN = {name: module for module, names in _EXPORTS.items() for name in names}
 
 
-def __getattr__(name: str) -> Any:
-    """Import a public name (or a subpackage, ``torchrl_sc.trainers``) on first use."""
-    module = _ORIGIN.get(name)
-    if module is not None:
-        value = getattr(importlib.import_module(module), name)
-        globals()[name] = value  # later lookups skip this function
-        return value
-    if not name.startswith("_"):
-        try:
-            return importlib.import_module(f"{__name__}.{name}")
-        except ModuleNotFoundError as err:
-            if err.name != f"{__name__}.{name}":
-                raise
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *__all__})
+__getattr__, __dir__ = lazy_names(__name__, _ORIGIN, __all__, subpackages=True)

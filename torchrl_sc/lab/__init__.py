@@ -23,8 +23,9 @@ line's light paths (``--help``, ``sweep status``, ``sweep experiment=list``) do 
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from torchrl_sc.lazy import lazy_names
 
 if TYPE_CHECKING:  # what static tools read; at run time the names load on first use (_EXPORTS)
     from torchrl_sc.lab.provenance import record_session, run_commits, session_ranges, source_commit
@@ -83,21 +84,4 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
 _ORIGIN = {name: module for module, names in _EXPORTS.items() for name in names}
 
 
-def __getattr__(name: str) -> Any:
-    """Import a public name (or a subpackage, ``torchrl_sc.lab.sweep``) on first use."""
-    module = _ORIGIN.get(name)
-    if module is not None:
-        value = getattr(importlib.import_module(module), name)
-        globals()[name] = value  # later lookups skip this function
-        return value
-    if not name.startswith("_"):
-        try:
-            return importlib.import_module(f"{__name__}.{name}")
-        except ModuleNotFoundError as err:
-            if err.name != f"{__name__}.{name}":
-                raise
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *__all__})
+__getattr__, __dir__ = lazy_names(__name__, _ORIGIN, __all__, subpackages=True)
