@@ -32,6 +32,19 @@ from torchrl_sc.trainers.pderl import GeneticMemoryHook
 __all__ = ["CEMRL", "ERL", "FAMILIES", "PDERL", "Family"]
 
 
+def rl_settings(cfg: TrainConfig, device: torch.device) -> dict[str, Any]:
+    """The RL agent's settings both agents take from a resolved config (learning rates,
+    discount, soft-update weight, LayerNorm, device)."""
+    return dict(
+        actor_lr=cfg.actor_lr,
+        critic_lr=cfg.critic_lr,
+        gamma=cfg.gamma,
+        tau=cfg.tau,
+        layer_norm=cfg.layer_norm,
+        device=device,
+    )
+
+
 class Family:
     """What a hybrid family builds; the defaults are ERL's.
 
@@ -99,12 +112,7 @@ class ERL(Family):
             critic=cfg.critic,
             actor_grad_clip=self.actor_grad_clip,
             compile=cfg.compile,
-            actor_lr=cfg.actor_lr,  # type: ignore[arg-type]
-            critic_lr=cfg.critic_lr,  # type: ignore[arg-type]
-            gamma=cfg.gamma,
-            tau=cfg.tau,  # type: ignore[arg-type]
-            layer_norm=cfg.layer_norm,
-            device=device,
+            **rl_settings(cfg, device),
         )
 
     def make_noise(self, cfg: TrainConfig, action_dim: int, generator: torch.Generator) -> OUNoise:
@@ -198,12 +206,7 @@ class CEMRL(Family):
             policy_noise=cfg.td3.policy_noise,
             noise_clip=cfg.td3.noise_clip,
             policy_delay=cfg.td3.policy_delay,
-            actor_lr=cfg.actor_lr,  # type: ignore[arg-type]
-            critic_lr=cfg.critic_lr,  # type: ignore[arg-type]
-            gamma=cfg.gamma,
-            tau=cfg.tau,  # type: ignore[arg-type]
-            layer_norm=cfg.layer_norm,
-            device=device,
+            **rl_settings(cfg, device),
         )
 
     def make_noise(self, cfg: TrainConfig, action_dim: int, generator: torch.Generator) -> GaussianNoise:
