@@ -348,10 +348,10 @@ def test_enospc_writing_a_log_stops_with_one_line(tmp_path, capsys, monkeypatch,
     monkeypatch.setattr(ResumableCSVLogger, "log_scalar", log_scalar)
     if not summary_fits:
 
-        def full(path, text):
+        def full(path, write):
             raise OSError(errno.ENOSPC, "No space left on device", str(path))
 
-        monkeypatch.setattr(training, "_atomic_write", full)
+        monkeypatch.setattr(training, "atomic_write", full)
     rc = main(["train", *DISK, f"log_dir={tmp_path}"])  # the default 10min: the checkpoint after generation 1
     run, _ = _check_failed_on_a_full_disk(tmp_path, capsys, rc, "/scalars/")
     if summary_fits:

@@ -23,6 +23,7 @@ from typing import Any
 from torchrl_sc.configs.checks import ConfigError
 from torchrl_sc.configs.train import TrainConfig, check_log_dir
 from torchrl_sc.faults import TrainingFault, one_line
+from torchrl_sc.files import atomic_write
 from torchrl_sc.lab.runfolder import clear_run_outputs, has_checkpoint, hold_run_lock, refuse_if_held, summary_status
 
 __all__ = [
@@ -84,18 +85,17 @@ def summarize(trainer: Any, wall_time: float) -> dict[str, Any]:
     }
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+def _text(text: str) -> Any:
+    """An :func:`~torchrl_sc.files.atomic_write` writer of ``text``."""
+    return lambda f: f.write(text.encode())
 
 
 def write_summary(run_dir: Path, summary: dict[str, Any]) -> None:
     """``summary.json`` (results and ``status``) and ``timing.json`` (wall-clock figures)."""
     result = {k: v for k, v in summary.items() if k not in TIMING_KEYS and k != "run_dir"}
     timing = {k: summary[k] for k in TIMING_KEYS if k in summary}
-    _atomic_write(run_dir / "summary.json", json.dumps(result, indent=2))
-    _atomic_write(run_dir / "timing.json", json.dumps(timing, indent=2))
+    atomic_write(run_dir / "summary.json", _text(json.dumps(result, indent=2)))
+    atomic_write(run_dir / "timing.json", _text(json.dumps(timing, indent=2)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -292,7 +292,7 @@ def _resume_locked(run_dir: Path, frames: int | None) -> tuple[TrainConfig, bool
     if plan.action == "restart":
         clear_run_outputs(run_dir)
     if plan.action in ("restart", "extend") and frames is not None:
-        _atomic_write(run_dir / "config.json", json.dumps(plan.cfg.to_dict(), indent=2))
+        atomic_write(run_dir / "config.json", _text(json.dumps(plan.cfg.to_dict(), indent=2)))
     return cfg, plan.action != "restart"
 
 
