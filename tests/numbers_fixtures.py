@@ -13,6 +13,7 @@ worktree of the commit whose numbers are the reference, on an otherwise idle mac
 Record (from the repository root, on the commit whose numbers are the reference)::
 
     python -m tests.numbers_fixtures            # ~10-20 min on 2 cores
+    python -m tests.numbers_fixtures fast       # one backend's fixtures only (the other's stand)
 """
 
 from __future__ import annotations
@@ -87,13 +88,23 @@ def main() -> None:
 
     torch.set_num_threads(1)
     FIXTURES.mkdir(parents=True, exist_ok=True)
+    backends = sys.argv[1:] or list(BACKENDS)
+    unknown = sorted(set(backends) - set(BACKENDS))
+    if unknown:
+        raise SystemExit(f"backends must be among {sorted(BACKENDS)}, got {unknown}")
+    meta_file = FIXTURES / "meta.json"
+    meta = json.loads(meta_file.read_text()) if meta_file.exists() else {}
+    if meta.get("cpu") not in (None, cpu()) and set(backends) != set(BACKENDS):
+        raise SystemExit(f"the other backend's fixtures were recorded on {meta['cpu']!r}, this CPU is {cpu()!r}")
     for algo in ALGOS:
         for seed in SEEDS:
-            for backend in BACKENDS:
+            for backend in backends:
                 files = run_files(algo, seed, backend)
                 (FIXTURES / f"{name(algo, seed, backend)}.json").write_text(json.dumps(files, indent=1, sort_keys=True))
                 print(f"recorded {name(algo, seed, backend)}", flush=True)
-    meta = {"commit": commit(), "cpu": cpu(), "torch": torch.__version__, "python": sys.version.split()[0]}
+    recorded = meta.get("recorded", {b: meta.get("commit") for b in BACKENDS if meta.get("commit")})
+    recorded.update({b: commit() for b in backends})
+    meta = {"commit": commit(), "recorded": recorded, "cpu": cpu(), "torch": torch.__version__, "python": sys.version.split()[0]}
     (FIXTURES / "meta.json").write_text(json.dumps(meta, indent=1))
     print(f"meta: {meta}")
 

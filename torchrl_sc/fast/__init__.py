@@ -10,10 +10,10 @@ equal in ``tests/test_fast_paths.py`` / ``tests/test_critic_arch.py`` /
 says so once (an INFO line of the ``torchrl_sc.fast`` logger; the opt-in C kernels: a
 :class:`FastPathWarning`) and the core's implementation runs.
 
-* ``"ddpg_stepper"`` / ``"td3_stepper"``: :class:`~torchrl_sc.fast.steppers.FusedDDPGStepper`
-  / :class:`~torchrl_sc.fast.steppers.FusedTD3Stepper`, subclasses of the core's steppers
-  (with :class:`~torchrl_sc.fast.optim.LeanAdam` and
-  :class:`~torchrl_sc.fast.optim.ForeachSoftUpdate`);
+* ``"ddpg_stepper"`` / ``"td3_stepper"``: :class:`~torchrl_sc.fast.steppers.LeanDDPGStepper`
+  / :class:`~torchrl_sc.fast.steppers.LeanTD3Stepper`, subclasses of the core's steppers
+  running the lean update (:mod:`torchrl_sc.fast.lean`: flat buffers, hand-written passes,
+  :class:`~torchrl_sc.fast.steppers.LeanSoftUpdate`);
 * ``"critic_fitness"``: :func:`~torchrl_sc.fast.surrogate.kernel_fitness`;
 * ``"population"``: :class:`~torchrl_sc.fast.population.BatchedMatmulPopulation`;
 * ``kernels=True`` also turns on :mod:`torchrl_sc.fast.native` (compiled with the system C
@@ -38,15 +38,15 @@ import torchrl_sc.fast.native as native
 from torchrl_sc import backends
 from torchrl_sc.fast._warn import FastPathWarning
 from torchrl_sc.fast.population import BatchedMatmulPopulation
-from torchrl_sc.fast.steppers import FusedDDPGStepper, FusedTD3Stepper
+from torchrl_sc.fast.steppers import LeanDDPGStepper, LeanTD3Stepper
 from torchrl_sc.fast.surrogate import kernel_fitness
 
 __all__ = ["IMPLEMENTATIONS", "FastPathWarning", "disable", "enable", "enabled", "kernels_enabled"]
 
 #: what this backend puts in each slot of :mod:`torchrl_sc.backends`
 IMPLEMENTATIONS = {
-    "ddpg_stepper": FusedDDPGStepper,
-    "td3_stepper": FusedTD3Stepper,
+    "ddpg_stepper": LeanDDPGStepper,
+    "td3_stepper": LeanTD3Stepper,
     "critic_fitness": kernel_fitness,
     "population": BatchedMatmulPopulation(),
 }
@@ -74,7 +74,7 @@ def disable() -> None:
 
 def enabled() -> bool:
     """Whether :func:`enable` is in effect."""
-    return backends.registered("ddpg_stepper") is FusedDDPGStepper
+    return backends.registered("ddpg_stepper") is LeanDDPGStepper
 
 
 def kernels_enabled() -> bool:

@@ -1,34 +1,12 @@
-"""Hand-written forward and backward passes of small MLPs, for the hot gradient updates.
+"""The layers of a small MLP critic, read from its module: what the surrogate's hand path
+(:mod:`torchrl_sc.fast.surrogate`) runs.
 
-The DDPG / TD3 updates of ERL, PDERL and CEM-RL run one small-batch update per env frame
-(ERL) or several (CEM-RL), so on a CPU their cost is dominated by per-op overhead rather
-than by FLOPs: autograd bookkeeping, ``TensorDict`` plumbing and module calls cost as much
-as the matmuls themselves (``docs/performance.md``). :class:`MLPKernel` runs a critic made
-of ``Linear`` layers, LayerNorms and ELU / ReLU / Tanh activations (both critics of
-:func:`~torchrl_sc.agents.ddpg.make_critic`: the authors' two-stream critic with its
-LayerNorm, and the text's ``400-300`` ELU MLP) as a fixed sequence of ``addmm`` / ``bmm`` /
-``native_layer_norm`` calls with its own backward pass, which
-
-* computes weight gradients only for the rows that need them (the DDPG update evaluates the
-  critic on the replayed actions and on the actor's actions in *one* call, but only the
-  first half of the rows contributes to the critic's gradient, only the second half to the
-  actor's: :meth:`MLPKernel.backward`'s ``weight_rows`` / ``input_rows``);
-* evaluates a stack of critics (TD3's twin critics, ``[2, ...]`` parameters) with batched
-  matrix products;
-* runs a LayerNorm between a ``Linear`` and its activation as ``aten.native_layer_norm``
-  (with its affine for one network; by hand for a stack, whose affine is per network) and
-  ``native_layer_norm_backward``, its weight / bias gradients from the same rows as the
-  ``Linear``'s, and a two-stream first layer as two products on the input's column blocks;
-* adds the bias and applies ELU in one pass after the product
-  (:func:`torchrl_sc.fast.native.bias_elu_`, a C kernel when the kernels are turned on), or
-  as ``max(z, exp(min(z, 0)) - 1)`` (:func:`~torchrl_sc.fast.functional.elu`): the same
-  function (max abs. deviation ~6e-8 from :func:`torch.nn.functional.elu`), without
-  torch's ELU kernel's slow ``expm1``.
-
-The TorchRL losses (``DDPGLoss`` / ``TD3Loss``) stay the specification: the fused steppers
-(:mod:`torchrl_sc.fast.steppers`) read and write the losses' own parameter TensorDicts, and
-tests check each fused update against the core's TorchRL loss path
-(``tests/test_fast_paths.py``, ``tests/test_critic_arch.py``).
+:class:`MLPKernel` describes a critic made of ``Linear`` layers, LayerNorms and ELU / ReLU
+/ Tanh activations (both critics of :func:`~torchrl_sc.agents.ddpg.make_critic`: the
+authors' two-stream critic with its LayerNorm, and the text's ``400-300`` ELU MLP) as
+:class:`KernelLayer` s and looks their parameters up in the network's parameter
+TensorDict; one network (``weight [out, in]``) or a stack (``[m, out, in]``). The RL
+update's passes are :mod:`torchrl_sc.fast.lean`'s.
 """
 
 from __future__ import annotations
@@ -41,10 +19,11 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from torchrl_sc.agents.ddpg import TwoStreamCritic
-from torchrl_sc.fast.functional import _ACTS
-from torchrl_sc.fast.native import bias_elu_
 
-__all__ = ["ForwardCache", "KernelLayer", "MLPKernel", "two_stream_layers"]
+__all__ = ["ACT_NAMES", "KernelLayer", "MLPKernel", "two_stream_layers"]
+
+#: activation module -> the name the native kernels and the surrogate use
+ACT_NAMES: dict[type | None, str | None] = {nn.ELU: "elu", nn.Tanh: "tanh", nn.ReLU: "relu", None: None}
 
 
 class KernelLayer(NamedTuple):
@@ -126,11 +105,6 @@ def _unwrap(module: nn.Module, found: Callable[[nn.Module], bool]) -> tuple[nn.M
     return module, prefix
 
 
-def _sequential(module: nn.Module) -> tuple[nn.Sequential, tuple[str, ...]] | None:
-    """The ``nn.Sequential`` inside a TensorDictModule / ValueOperator (or the module itself)."""
-    return _unwrap(module, lambda m: isinstance(m, nn.Sequential))  # type: ignore[return-value]
-
-
 def _sequential_layers(seq: nn.Sequential) -> list[KernelLayer] | None:
     """``Linear [-> LayerNorm] [-> activation]`` groups of ``seq``, or ``None``."""
     layers: list[dict] = []
@@ -149,7 +123,7 @@ def _sequential_layers(seq: nn.Sequential) -> list[KernelLayer] | None:
         ):
             last["norm"] = ((name, "weight"), (name, "bias"), layer.eps)
         elif (
-            type(layer) in _ACTS
+            type(layer) in ACT_NAMES
             and last is not None
             and "act" not in last
             and not getattr(layer, "inplace", False)
@@ -161,54 +135,16 @@ def _sequential_layers(seq: nn.Sequential) -> list[KernelLayer] | None:
     return [KernelLayer(**layer) for layer in layers] or None
 
 
-def _mm(h: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """``h @ w.T`` for one network (``w [out, in]``) or a stack (``w [m, out, in]``)."""
-    return torch.bmm(h, w.transpose(1, 2)) if w.ndim == 3 else h @ w.t()
-
-
-def _mm_t(g: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """``g @ w`` (the backward of :func:`_mm`) for one network or a stack."""
-    return torch.bmm(g, w) if w.ndim == 3 else g @ w
-
-
-def _linear(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
-    if b is None:
-        return _mm(h, w)
-    return torch.baddbmm(b.unsqueeze(-2), h, w.transpose(1, 2)) if w.ndim == 3 else torch.addmm(b, h, w.t())
-
-
-def _weight_grad(gz: torch.Tensor, hin: torch.Tensor) -> torch.Tensor:
-    return torch.bmm(gz.transpose(1, 2), hin) if gz.ndim == 3 else gz.t() @ hin
-
-
-def _cat_bias(
-    b: torch.Tensor | None, b2: torch.Tensor | None, w: torch.Tensor, w2: torch.Tensor
-) -> torch.Tensor | None:
-    """The two streams' biases as one (zeros for a stream without one)."""
-    if b is None and b2 is None:
-        return None
-    b = b if b is not None else w.new_zeros(w.shape[:-1])
-    b2 = b2 if b2 is not None else w2.new_zeros(w2.shape[:-1])
-    return torch.cat([b, b2], -1)
-
-
-class ForwardCache(NamedTuple):
-    """What :meth:`MLPKernel.backward` needs from a :meth:`MLPKernel.forward`."""
-
-    activations: list[torch.Tensor]  # each layer's input, then the output
-    norms: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]  # layer -> LayerNorm input, mean, rstd
-
-
 class MLPKernel:
-    """Forward and backward of a ``Linear`` / ``LayerNorm`` / activation MLP, computed by hand.
+    """The layers of a ``Linear`` / ``LayerNorm`` / activation MLP and their parameters.
 
     Built from a module with :meth:`from_module`: an ``nn.Sequential`` of ``Linear [->
     LayerNorm] [-> ELU(alpha=1) / ReLU / Tanh]`` groups (the text critic), the authors'
     two-stream critic (:class:`~torchrl_sc.agents.ddpg.TwoStreamCritic`,
     :func:`two_stream_layers`), or a module that describes itself with a
     ``kernel_layers()`` method returning :class:`KernelLayer` s, possibly
-    inside TensorDictModule / ValueOperator wrappers; ``None`` otherwise (callers then keep
-    the autograd path). Works on one network (``weight [out, in]``) or a stack of them
+    inside TensorDictModule / ValueOperator wrappers; ``None`` otherwise (callers then run
+    the module). Works on one network (``weight [out, in]``) or a stack of them
     (``weight [m, out, in]``, TD3's twin critics) and reads the parameters from the
     network's parameter TensorDict (``loss.value_network_params`` ...).
 
@@ -221,10 +157,10 @@ class MLPKernel:
         >>> critic = make_critic(11, 3)  # the authors' critic: state / action streams, LayerNorm
         >>> kernel = MLPKernel.from_module(critic)
         >>> params = TensorDict.from_module(critic)
-        >>> obs, action = torch.randn(5, 11), torch.randn(5, 3)
-        >>> q, cache = kernel.forward(kernel.weights(params), torch.cat([obs, action], -1))
-        >>> torch.allclose(q, critic.module(obs, action), atol=1e-5)
-        True
+        >>> [layer.act.__name__ if layer.act else None for layer in kernel.layers]
+        ['ELU', 'ELU', None]
+        >>> [tuple(w.shape) for w in kernel.weights(params)[:4]]
+        [(200, 11), (200,), (200, 3), (200,)]
     """
 
     def __init__(self, layers: Sequence[KernelLayer]) -> None:
@@ -293,158 +229,3 @@ class MLPKernel:
         if layer.norm is not None:
             gamma, beta = weights[self._start[i + 1] - 2], weights[self._start[i + 1] - 1]
         return w, b, w2, b2, gamma, beta
-
-    def forward(
-        self, weights: list[torch.Tensor | None], x: torch.Tensor, *, save: bool = True
-    ) -> tuple[torch.Tensor, ForwardCache | None]:
-        """Output for inputs ``x`` (``[B, in]``, or ``[m, B, in]`` for stacked weights; a
-        2-D ``x`` is shared by all ``m`` networks) and what the backward needs (``None``
-        when ``save=False``). No autograd graph is built."""
-        cache = ForwardCache([], {}) if save else None
-        h = x
-        with torch.no_grad():
-            for i, layer in enumerate(self.layers):
-                w, b, w2, b2, gamma, beta = self.layer_weights(weights, i)
-                if cache is not None:
-                    cache.activations.append(h)
-                stacked = w.ndim == 3
-                if stacked and h.ndim == 2:
-                    h = h.expand(w.shape[0], *h.shape)
-                if w2 is not None:  # two streams on the input's column blocks, concatenated
-                    k = w.shape[-1]
-                    h, b = torch.cat([_mm(h[..., :k], w), _mm(h[..., k:], w2)], -1), _cat_bias(b, b2, w, w2)
-                elif layer.act is nn.ELU and layer.norm is None:
-                    h = _mm(h, w)  # the bias is added in the ELU pass
-                else:
-                    h, b = _linear(h, w, b), None
-                if layer.norm is not None:
-                    z, eps = h, layer.norm[2]
-                    if stacked:  # native_layer_norm's affine is one vector: the stack's by hand
-                        h, mean, rstd = torch.ops.aten.native_layer_norm(z, [z.shape[-1]], None, None, eps)
-                        h = torch.addcmul(beta.unsqueeze(-2), h, gamma.unsqueeze(-2))
-                    else:
-                        h, mean, rstd = torch.ops.aten.native_layer_norm(z, [z.shape[-1]], gamma, beta, eps)
-                    if cache is not None:
-                        cache.norms[i] = (z, mean, rstd)
-                if layer.act is nn.ELU:  # bias (if not added yet) + ELU in one pass (torchrl_sc.fast.native)
-                    bias_elu_(h, None if b is None else b.unsqueeze(-2) if stacked else b)
-                    continue
-                if b is not None:
-                    h = h + (b.unsqueeze(-2) if stacked else b)
-                if layer.act is not None:
-                    h = _ACTS[layer.act][0](h)
-        if cache is not None:
-            cache.activations.append(h)
-        return h, cache
-
-    def backward(
-        self,
-        weights: list[torch.Tensor | None],
-        cache: ForwardCache,
-        grad_out: torch.Tensor,
-        *,
-        weight_rows: int | None = None,
-        input_rows: slice | None = None,
-        input_cols: slice | None = None,
-        weight_grads: bool = True,
-    ) -> tuple[list[torch.Tensor | None], torch.Tensor | None]:
-        """Gradients of ``sum(out * grad_out)`` for a :meth:`forward` with ``save=True``.
-
-        Args:
-            weights, cache: as passed to / returned by :meth:`forward`.
-            grad_out: gradient w.r.t. the output, same shape.
-
-        Keyword Args:
-            weight_rows: only the first ``weight_rows`` rows (along the batch dim) count
-                towards the weight gradients (``None``: all rows).
-            input_rows, input_cols: rows / input columns whose input gradient is returned
-                (``None`` rows: no input gradient; ``input_cols`` a slice with step 1).
-            weight_grads: ``False`` computes only the input gradient.
-
-        Returns:
-            the weight gradients (same layout as ``weights``; ``None`` when not computed) and
-            the input gradient (or ``None``).
-        """
-        grads: list[torch.Tensor | None] = [None] * self._start[-1]
-        # without weight gradients only the input rows are carried through the layers
-        sel = slice(None) if weight_grads or input_rows is None else input_rows
-        g = grad_out if weight_grads else grad_out[..., sel, :]
-        if self.layers[-1].act is not None:  # the activations' backward may write in place
-            g = g.clone()
-        rows = slice(None) if weight_rows is None else slice(0, weight_rows)
-        acts = cache.activations
-        with torch.no_grad():
-            for i in range(len(self.layers) - 1, -1, -1):
-                layer, s = self.layers[i], self._start[i]
-                w, _, w2, _, gamma, _ = self.layer_weights(weights, i)
-                if layer.act is not None:
-                    g = _ACTS[layer.act][1](g, acts[i + 1][..., sel, :])
-                if layer.norm is not None:
-                    z, mean, rstd = (t[..., sel, :] for t in cache.norms[i])
-                    end = self._start[i + 1]
-                    g, d_gamma, d_beta = self._layer_norm_backward(
-                        g, z, mean, rstd, gamma, weights[end - 1], rows, weight_grads
-                    )
-                    if weight_grads:
-                        grads[end - 2], grads[end - 1] = d_gamma, d_beta
-                if weight_grads:
-                    gz, hin = g[..., rows, :], acts[i][..., rows, :]
-                    if w.ndim == 3 and hin.ndim == 2:
-                        hin = hin.expand(w.shape[0], *hin.shape)
-                    parts = [(s, gz, hin)]
-                    if w2 is not None:  # each stream from its own input columns and outputs
-                        k, o = w.shape[-1], w.shape[-2]
-                        parts = [(s, gz[..., :o], hin[..., :k]), (s + 2, gz[..., o:], hin[..., k:])]
-                    for slot, gp, hp in parts:
-                        grads[slot] = _weight_grad(gp, hp)
-                        if weights[slot + 1] is not None:
-                            grads[slot + 1] = gp.sum(-2)
-                if i > 0:
-                    g = _mm_t(g, w)
-            if input_rows is None:
-                return grads, None
-            gx = self._input_grad(weights, g[..., input_rows, :] if weight_grads else g, input_cols)
-        return grads, gx
-
-    @staticmethod
-    def _layer_norm_backward(g, z, mean, rstd, gamma, beta, rows: slice, weight_grads: bool) -> tuple:
-        """A LayerNorm's input gradient and, with ``weight_grads``, its affine gradients from
-        the ``rows`` only (else ``None``); ``gamma [m, C]`` for a stack of networks. When
-        every row of one network counts, aten's one pass gives all three."""
-        stacked = gamma.ndim == 2
-        if weight_grads and not stacked and rows == slice(None):
-            return torch.ops.aten.native_layer_norm_backward(
-                g, z, [z.shape[-1]], mean, rstd, gamma, beta, [True, True, True]
-            )
-        d_gamma = d_beta = None
-        if weight_grads:
-            xhat = (z[..., rows, :] - mean[..., rows, :]).mul_(rstd[..., rows, :])
-            d_gamma, d_beta = (g[..., rows, :] * xhat).sum(-2), g[..., rows, :].sum(-2)
-        g_in = torch.ops.aten.native_layer_norm_backward(
-            g * gamma.unsqueeze(-2) if stacked else g,
-            z,
-            [z.shape[-1]],
-            mean,
-            rstd,
-            None if stacked else gamma,
-            None,
-            [True, False, False],
-        )[0]
-        return g_in, d_gamma, d_beta
-
-    def _input_grad(self, weights: list, g: torch.Tensor, cols: slice | None) -> torch.Tensor:
-        """The gradient w.r.t. the input columns ``cols`` from the first layer's output
-        gradient ``g`` (for two streams, only the streams those columns feed)."""
-        w, _, w2, _, _, _ = self.layer_weights(weights, 0)
-        if w2 is None:
-            return _mm_t(g, w if cols is None else w[..., cols])
-        k, o = w.shape[-1], w.shape[-2]
-        start, stop, step = (cols or slice(None)).indices(k + w2.shape[-1])
-        if step != 1:
-            raise ValueError(f"input_cols must be a slice with step 1, got {cols!r}")
-        parts = []
-        if start < k:
-            parts.append(_mm_t(g[..., :o], w[..., start : min(stop, k)]))
-        if stop > k:
-            parts.append(_mm_t(g[..., o:], w2[..., max(start - k, 0) : stop - k]))
-        return parts[0] if len(parts) == 1 else torch.cat(parts, -1)

@@ -1,14 +1,12 @@
-"""Fused DDPG / TD3 steppers: subclasses of the core's TorchRL steppers that run the same
-losses on the same parameters through :class:`~torchrl_sc.fast.fused.FusedActorCritic`
-(hand-written critic backward, the critic evaluated on replayed and actor actions in one
-call, for the authors' two-stream critic with its state part once,
-:class:`~torchrl_sc.fast.paired.PairedCriticPass`; the twin critics as batched matmuls), with :class:`~torchrl_sc.fast.optim.LeanAdam`
-and :class:`~torchrl_sc.fast.optim.ForeachSoftUpdate`.
+"""Lean DDPG / TD3 steppers: subclasses of the core's TorchRL steppers that run the same
+losses on the same parameters through :mod:`torchrl_sc.fast.lean` (flat parameter,
+gradient and Adam buffers; hand-written passes; one fused Adam call per network, one norm
+per clip, one ``lerp_`` for all target networks).
 
 Registered by :func:`torchrl_sc.fast.enable` for the agents' ``"ddpg_stepper"`` /
-``"td3_stepper"`` slots. Where the fused path does not cover the networks, the loss or a
-batch, they warn once (:class:`~torchrl_sc.fast.FastPathWarning`) and run the parent's
-TorchRL path.
+``"td3_stepper"`` slots. Where the lean path does not cover the networks, the loss, the
+optimisers or a batch, they say so once (an INFO line of the ``torchrl_sc.fast`` logger)
+and run the parent's TorchRL path, on the same parameters and optimiser states.
 """
 
 from __future__ import annotations
@@ -19,72 +17,154 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.objectives import SoftUpdate
+from torchrl.objectives.value import TD0Estimator
 
 from torchrl_sc.agents.ddpg import DDPGOptimizationStepper
 from torchrl_sc.agents.td3 import TD3Stepper
 from torchrl_sc.fast._warn import info_once
-from torchrl_sc.fast.fused import FusedActorCritic
-from torchrl_sc.fast.optim import ForeachSoftUpdate, clip_grad_norm_, lean_adam, optimizer_step
+from torchrl_sc.fast.lean import FlatLayout, LeanNet, clip_flat_, flat_adam_
+from torchrl_sc.optim import make_adam
 
-__all__ = ["FusedDDPGStepper", "FusedTD3Stepper"]
+__all__ = ["LeanDDPGStepper", "LeanSoftUpdate", "LeanTD3Stepper"]
 
 
-class _FusedMixin:
-    """What the fused DDPG and TD3 steppers share: building the fused pieces, the lean
-    optimiser and target updater, the warnings when they do not apply."""
+class LeanSoftUpdate(SoftUpdate):
+    """TorchRL's :class:`~torchrl.objectives.SoftUpdate` (``target <- lerp(target, source,
+    1 - eps)``) as one ``lerp_`` over the loss's flat buffers
+    (:class:`~torchrl_sc.fast.lean.FlatLayout`, once a lean stepper built them); the
+    parent's step otherwise. ``tau`` / ``eps``, ``init_`` and ``state_dict`` are the parent's.
 
-    _fused: FusedActorCritic | None = None
+    Examples:
+        >>> from torchrl_sc import DDPGAgent
+        >>> agent = DDPGAgent(3, 1, backend="fast")
+        >>> type(agent.target_updater).__name__
+        'LeanSoftUpdate'
+        >>> agent.target_updater.step()
+    """
+
+    @torch.no_grad()
+    def step(self) -> None:
+        layout = self.loss_module.__dict__.get("_torchrl_sc_flat")
+        if not self.initialized or layout is None or not layout.intact():
+            return super().step()
+        layout.targets.lerp_(layout.params, 1 - self.eps)
+
+
+class _Lean:
+    """What both lean steppers share: the layout, the passes, the batch unpacking."""
+
     _name = ""
+    _critic_key = ""
 
-    def _init_fused(self, loss, critic_network: nn.Module, *, why_not: str = "") -> None:
-        self._fused, reason = (None, why_not) if why_not else FusedActorCritic.from_loss(loss, critic_network)
-        if self._fused is None:
+    def _init_lean(self, loss, *, why_not: str = "") -> None:
+        self._nets = None
+        reason = why_not or self._why_not(loss)
+        if not reason:
+            layout = FlatLayout.of(loss)
+            critic = getattr(loss, self._critic_key)
+            obs_dim = self._obs_dim(loss)
+            nets = {
+                "actor": LeanNet.from_module(loss.actor_network, loss.actor_network_params, layout),
+                "target_actor": LeanNet.from_module(loss.actor_network, loss.target_actor_network_params, None),
+                "critic": LeanNet.from_module(critic, getattr(loss, f"{self._critic_key}_params"), layout, shared_cols=obs_dim),
+                "target_critic": LeanNet.from_module(critic, getattr(loss, f"target_{self._critic_key}_params"), None),
+            }
+            if any(net is None for net in nets.values()):
+                reason = "the actor or the critic is not a Linear / LayerNorm / ELU-ReLU-Tanh MLP or TwoStreamCritic"
+            else:
+                self._layout, self._nets, self._obs_dim_ = layout, nets, obs_dim
+        if reason:
             info_once(
-                f"torchrl_sc.fast: the fused {self._name} update does not apply ({reason}); "
+                f"torchrl_sc.fast: the lean {self._name} update does not apply ({reason}); "
                 f"the TorchRL {self._name} loss runs instead"
             )
 
-    def _parts(self, batch: TensorDictBase) -> tuple[torch.Tensor, ...] | None:
-        parts = self._fused.unpack(batch) if self._fused is not None else None
-        if parts is None and self._fused is not None:
+    def _why_not(self, loss) -> str:
+        critic = getattr(loss, self._critic_key)
+        if list(loss.actor_network.in_keys) != ["observation"] or list(loss.actor_network.out_keys) != ["action"]:
+            return "the actor's keys are not observation -> action"
+        if list(critic.in_keys) != ["observation", "action"]:
+            return "the critic's keys are not (observation, action)"
+        if getattr(loss, "loss_function", "l2") != "l2" or not isinstance(getattr(loss, "_value_estimator", None), TD0Estimator):
+            return "the loss is not an l2 loss with TD(0) targets"
+        if getattr(loss, "target_actor_network_params", None) is None:
+            return "the loss has no target networks"
+        params = [*loss.actor_network_params.values(True, True), *getattr(loss, f"{self._critic_key}_params").values(True, True)]
+        if len({(p.dtype, p.device) for p in params}) != 1:
+            return "the parameters do not share one dtype and device"
+        return ""
+
+    @staticmethod
+    def _obs_dim(loss) -> int:
+        net = loss.actor_network
+        while not isinstance(net, nn.Sequential):
+            net = net.module
+        return next(m for m in net if isinstance(m, nn.Linear)).in_features
+
+    def _unpack(self, batch: TensorDictBase) -> tuple[torch.Tensor, ...] | None:
+        """``(obs, action, next_obs, reward, terminated)`` of a flat ``[B]`` batch, or
+        ``None`` (then the TorchRL loss runs) for another layout, an estimator that is no
+        longer TD(0) or a layout someone replaced tensors of."""
+        if self._nets is None:
+            return None
+        loss = self.loss
+        if batch.batch_dims != 1 or not isinstance(loss.value_estimator, TD0Estimator) or not self._layout.intact():
             info_once(
-                f"torchrl_sc.fast: the fused {self._name} update does not apply to this batch (not a flat [B] "
-                "batch, or the value estimator is no longer TD(0)); the TorchRL loss runs for it"
+                f"torchrl_sc.fast: the lean {self._name} update does not apply to this batch (not a flat [B] batch, "
+                "the value estimator is no longer TD(0), or a parameter tensor was replaced); the TorchRL loss runs"
             )
-        return parts
+            return None
+        return (
+            batch.get("observation"),
+            batch.get("action"),
+            batch.get(("next", "observation")),
+            batch.get(("next", "reward")),
+            batch.get(("next", "terminated")),
+        )
+
+    def _td_target(self, next_obs, next_action, reward, terminated) -> torch.Tensor:
+        """``r + gamma * (1 - terminated) * Q'(s', a')`` (min over stacked critics), as
+        TorchRL's ``td0_return_estimate``; ``[B, 1]``."""
+        critic = self._nets["target_critic"]
+        x = [next_obs, next_action] if len(critic.streams) == 2 else torch.cat([next_obs, next_action], -1)
+        q2, _ = critic.forward(x, save=False)
+        if q2.ndim == 3:
+            q2 = q2.min(0).values
+        gamma = float(self.loss.value_estimator.gamma)
+        return torch.addcmul(reward, (~terminated).to(q2.dtype), q2, value=gamma)
+
+    def _adam(self, name: str, optimizer: torch.optim.Optimizer) -> None:
+        if not flat_adam_(self._layout, name, optimizer):
+            raise RuntimeError(f"the lean update needs a plain torch.optim.Adam with one group for the {name}")
 
     @staticmethod
     def make_optimizer(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Optimizer:
-        """:class:`~torchrl_sc.fast.optim.LeanAdam` (fused Adam without per-step set-up)."""
-        return lean_adam(params, lr)
+        """The core's fused Adam (:func:`~torchrl_sc.optim.make_adam`); the lean path runs
+        its rule on the flat buffers, with its ``lr`` / ``betas`` / ``eps`` and state."""
+        return make_adam(params, lr)
 
     @staticmethod
     def make_target_updater(loss, tau: float) -> SoftUpdate:
-        """:class:`~torchrl_sc.fast.optim.ForeachSoftUpdate` (one foreach lerp)."""
-        return ForeachSoftUpdate(loss, tau=tau)
-
-    @property
-    def fused_actor_critic(self) -> FusedActorCritic | None:
-        """The fused path's pieces (``None`` when the TorchRL loss path runs)."""
-        return self._fused
+        """:class:`LeanSoftUpdate` (one ``lerp_`` over the flat buffers)."""
+        return LeanSoftUpdate(loss, tau=tau)
 
     @property
     def fused(self) -> bool:  # type: ignore[override]
-        """Whether updates run through the fused path."""
-        return self._fused is not None
+        """Whether updates run through the lean path."""
+        return self._nets is not None
 
-    def load_state_dict(self, state_dict: dict) -> None:
-        super().load_state_dict(state_dict)  # type: ignore[misc]
-        if self._fused is not None:  # in case a tensor was replaced
-            self._fused.clear_cache()
+    @property
+    def layout(self) -> FlatLayout | None:
+        """The loss's :class:`~torchrl_sc.fast.lean.FlatLayout` (``None`` when the TorchRL path runs)."""
+        return self._layout if self._nets is not None else None
 
 
-class FusedDDPGStepper(_FusedMixin, DDPGOptimizationStepper):
-    """:class:`~torchrl_sc.agents.ddpg.DDPGOptimizationStepper` with ``DDPGLoss`` +
-    backward + clipping + both Adam steps fused (the same math: the actor loss sees the
+class LeanDDPGStepper(_Lean, DDPGOptimizationStepper):
+    """:class:`~torchrl_sc.agents.ddpg.DDPGOptimizationStepper` with ``DDPGLoss`` + backward
+    + clipping + both Adam steps as the lean path (the same math: the actor loss sees the
     critic before this update's critic step, as in the summed backward).
 
-    ``compile=True`` compiles the parent's TorchRL-loss update instead (with a warning).
+    ``compile=True`` compiles the parent's TorchRL-loss update instead (said once).
 
     Examples:
         >>> import torchrl_sc.fast
@@ -93,74 +173,69 @@ class FusedDDPGStepper(_FusedMixin, DDPGOptimizationStepper):
         True
     """
 
-    _name = "DDPG"
+    _name, _critic_key = "DDPG", "value_network"
 
     def __init__(self, loss, actor_optim, critic_optim, **kwargs) -> None:
         super().__init__(loss, actor_optim, critic_optim, **kwargs)
-        self._init_fused(
-            loss, loss.value_network, why_not="compile=True compiles the TorchRL loss" if self.compiled else ""
-        )
+        self._init_lean(loss, why_not="compile=True compiles the TorchRL loss" if self.compiled else "")
 
-    def _apply_gradients(self) -> None:
+    @torch.no_grad()
+    def _lean_update(self, parts: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+        layout = self._layout
+        q, q_actor, diff = self._gradients(parts)
         if self.critic_grad_clip is not None:
-            clip_grad_norm_(self._critic_params, self.critic_grad_clip)
+            clip_flat_(layout.groups["critic"][1], self.critic_grad_clip)
         if self.actor_grad_clip is not None:
-            clip_grad_norm_(self._actor_params, self.actor_grad_clip)
-        optimizer_step(self.critic_optim)
-        optimizer_step(self.actor_optim)
-        self.actor_optim.zero_grad(set_to_none=True)
-        self.critic_optim.zero_grad(set_to_none=True)
-
-    def _fused_update(self, parts: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
-        f, loss = self._fused, self.loss
-        obs, action, next_obs, reward, terminated = parts
-        batch = obs.shape[0]
-        with torch.no_grad():
-            next_action = f.actor_inference(loss.target_actor_network_params, next_obs)
-            target = f.td_target(loss.target_value_network_params, next_obs, next_action, reward, terminated)
-        actor_action, actor_cache = f.actor_forward(loss.actor_network_params, obs)
-        weights = f.critic_weights(loss.value_network_params)
-        paired = f.paired if f.paired is not None and f.paired.applies(weights) else None
-        if paired is not None:  # two-stream critic: its state stream once for both halves
-            q_all, cache = paired.forward(weights, obs, action, actor_action)
-        else:
-            x = torch.cat([torch.cat([obs, action], -1), torch.cat([obs, actor_action.detach()], -1)])
-            q_all, cache = f.critic.forward(weights, x)
-        q, q_actor = q_all[:batch], q_all[batch:]
-        diff = q - target
-        grad_q = torch.cat([diff * (2.0 / batch), torch.full_like(q_actor, -1.0 / batch)])
-        if paired is not None:
-            grads, grad_x = paired.backward(weights, cache, grad_q)
-        else:
-            grads, grad_x = f.critic.backward(
-                weights,
-                cache,
-                grad_q,
-                weight_rows=batch,
-                input_rows=slice(batch, None),
-                input_cols=slice(f.obs_dim, None),
-            )
-        f.set_grads(weights, grads)
-        f.actor_backward(loss.actor_network_params, actor_action, actor_cache, grad_x)
-        self._apply_gradients()
+            clip_flat_(layout.groups["actor"][1], self.actor_grad_clip)
+        self._adam("critic", self.critic_optim)
+        self._adam("actor", self.actor_optim)
         td_error = diff.squeeze(-1).pow(2)
         return -q_actor.mean(), td_error.mean(), q.squeeze(-1), td_error
 
+    @torch.no_grad()
+    def _gradients(self, parts: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+        """Both networks' gradients of ``DDPGLoss`` into the flat buffer; returns ``Q(s, a)``,
+        ``Q(s, pi(s))`` and ``Q(s, a) - y``."""
+        nets = self._nets
+        obs, action, next_obs, reward, terminated = parts
+        batch = obs.shape[0]
+        next_action, _ = nets["target_actor"].forward(next_obs, save=False)
+        target = self._td_target(next_obs, next_action, reward, terminated)
+        actor_action, actor_saved = nets["actor"].forward(obs)
+        critic = nets["critic"]
+        if len(critic.streams) == 2:  # two-stream: the state stream on the replayed observations once
+            x = [obs, torch.cat([action, actor_action])]
+        else:
+            x = torch.cat([torch.cat([obs, obs]), torch.cat([action, actor_action])], -1)
+        q_all, saved = critic.forward(x, shared_rows=batch)
+        q, q_actor = q_all[:batch], q_all[batch:]
+        diff = q - target
+        grad_q = torch.cat([diff * (2.0 / batch), torch.full_like(q_actor, -1.0 / batch)])
+        grad_action = nets["critic"].backward(
+            saved,
+            grad_q,
+            weight_rows=slice(0, batch),
+            input_rows=slice(batch, None),
+            input_cols=slice(self._obs_dim_, None),
+        )
+        nets["actor"].backward(actor_saved, grad_action)
+        return q, q_actor, diff
+
     def step(self, trainer, sub_batch: TensorDictBase) -> TensorDictBase:
-        parts = self._parts(sub_batch)
+        parts = self._unpack(sub_batch)
         if parts is None:
             return super().step(trainer, sub_batch)
-        loss_actor, loss_value, pred_value, td_error = self._fused_update(parts)
+        loss_actor, loss_value, pred_value, td_error = self._lean_update(parts)
         sub_batch.set(self.loss.tensor_keys.priority, td_error, inplace=True)  # as DDPGLoss does
         self.num_updates += 1
         return TensorDict(loss_actor=loss_actor, loss_value=loss_value, pred_value=pred_value)
 
 
-class FusedTD3Stepper(_FusedMixin, TD3Stepper):
-    """:class:`~torchrl_sc.agents.td3.TD3Stepper` with fused critic and actor steps
-    (``TD3Loss``'s value and actor losses on the same parameters, hand-written critic
-    backward, the twin critics as batched matmuls, the actor loss evaluating only the first
-    critic, which is all ``TD3Loss`` uses of it).
+class LeanTD3Stepper(_Lean, TD3Stepper):
+    """:class:`~torchrl_sc.agents.td3.TD3Stepper` with lean critic and actor steps
+    (``TD3Loss``'s value and actor losses on the same parameters: target smoothing noise
+    drawn first, as ``TD3Loss``, the twin critics as batched products, the actor loss
+    through the first critic only, which is all ``TD3Loss`` uses of it).
 
     Examples:
         >>> import torchrl_sc.fast
@@ -169,66 +244,79 @@ class FusedTD3Stepper(_FusedMixin, TD3Stepper):
         True
     """
 
-    _name = "TD3"
+    _name, _critic_key = "TD3", "qvalue_network"
 
     def __init__(self, optimizer_actor, optimizer_critic, target_updater: SoftUpdate, **kwargs) -> None:
         super().__init__(optimizer_actor, optimizer_critic, target_updater, **kwargs)
-        self._init_fused(self.loss, self.loss.qvalue_network)
+        self._init_lean(self.loss)
+        if self._nets is not None:
+            self._first_critic = self._nets["critic"].first()
 
-    def _clip(self, trainer, optimizer: torch.optim.Optimizer) -> None:
+    def _clip(self, trainer, name: str) -> None:
         clip_norm = getattr(trainer, "clip_norm", None)
         if clip_norm is None:
             return
-        params = list(self._params(optimizer))
+        grads = self._layout.groups[name][1]
         if getattr(trainer, "clip_grad_norm", True):
-            clip_grad_norm_(params, clip_norm)
+            clip_flat_(grads, clip_norm)
         else:
-            torch.nn.utils.clip_grad_value_(params, clip_norm)
+            grads.clamp_(-clip_norm, clip_norm)
 
-    def fused_critic_step(self, parts: tuple[torch.Tensor, ...], trainer=None) -> tuple[torch.Tensor, torch.Tensor]:
+    @torch.no_grad()
+    def lean_critic_step(self, parts: tuple[torch.Tensor, ...], trainer=None) -> tuple[torch.Tensor, torch.Tensor]:
         """``TD3Loss.value_loss`` (target smoothing, clipped double-Q, summed MSE of both
         critics) + backward + critic Adam step. Returns the loss and the per-sample TD
         error ``[2, B]``."""
-        f, loss = self._fused, self.loss
+        loss, nets = self.loss, self._nets
         obs, action, next_obs, reward, terminated = parts
         noise = (torch.randn_like(action) * loss.policy_noise).clamp(-loss.noise_clip, loss.noise_clip)
-        with torch.no_grad():
-            next_action = f.actor_inference(loss.target_actor_network_params, next_obs)
-            next_action = (next_action + noise).clamp(loss.min_action, loss.max_action)
-            target = f.td_target(loss.target_qvalue_network_params, next_obs, next_action, reward, terminated)
-        weights = f.critic_weights(loss.qvalue_network_params)
-        q, cache = f.critic.forward(weights, torch.cat([obs, action], -1))
+        next_action, _ = nets["target_actor"].forward(next_obs, save=False)
+        next_action = (next_action + noise).clamp(loss.min_action, loss.max_action)
+        target = self._td_target(next_obs, next_action, reward, terminated)
+        q, saved = nets["critic"].forward(torch.cat([obs, action], -1))
         diff = q - target  # [2, B, 1]
-        grads, _ = f.critic.backward(weights, cache, diff * (2.0 / obs.shape[0]))
-        f.set_grads(weights, grads)
-        self._clip(trainer, self.optimizer_critic)
-        optimizer_step(self.optimizer_critic)
-        self.optimizer_critic.zero_grad(set_to_none=self.zero_grad_set_to_none)
+        nets["critic"].backward(saved, diff * (2.0 / obs.shape[0]))
+        self._clip(trainer, "critic")
+        self._adam("critic", self.optimizer_critic)
         td_error = diff.squeeze(-1).pow(2)
         return td_error.mean(-1).sum(), td_error
 
-    def fused_actor_step(self, obs: torch.Tensor, trainer=None) -> torch.Tensor:
+    @torch.no_grad()
+    def lean_actor_step(self, obs: torch.Tensor, trainer=None) -> torch.Tensor:
         """``TD3Loss.actor_loss`` (``-Q_1(s, pi(s))`` with the critic detached) + backward +
         actor Adam step."""
-        f, loss = self._fused, self.loss
-        actor_action, actor_cache = f.actor_forward(loss.actor_network_params, obs)
-        weights = f.first_critic_weights(loss.qvalue_network_params)
-        q, grad_x = f.action_gradient(weights, obs, actor_action, -1.0 / obs.shape[0])
-        f.actor_backward(loss.actor_network_params, actor_action, actor_cache, grad_x)
-        self._clip(trainer, self.optimizer_actor)
-        optimizer_step(self.optimizer_actor)
-        self.optimizer_actor.zero_grad(set_to_none=self.zero_grad_set_to_none)
+        actor = self._nets["actor"]
+        actor_action, actor_saved = actor.forward(obs)
+        q, grad_action = self._action_gradient(obs, actor_action)
+        actor.backward(actor_saved, grad_action)
+        self._clip(trainer, "actor")
+        self._adam("actor", self.optimizer_actor)
         return -q.mean()
 
+    def _action_gradient(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``Q_1(obs, action)`` and ``d(-sum_rows mean_B Q_1) / d action`` with the critic
+        fixed; ``[..., B, d]`` inputs, the outputs keep the leading dims."""
+        lead, batch = obs.shape[:-1], obs.shape[-2]
+        x = torch.cat([obs, action.detach()], -1).reshape(-1, obs.shape[-1] + action.shape[-1])
+        q, saved = self._first_critic.forward(x)
+        grad = self._first_critic.backward(
+            saved,
+            torch.full_like(q, -1.0 / batch),
+            weight_rows=None,
+            input_rows=slice(None),
+            input_cols=slice(self._obs_dim_, None),
+        )
+        return q.reshape(*lead, 1), grad.reshape(*lead, -1)
+
     def step(self, trainer, sub_batch: TensorDictBase) -> TensorDictBase:
-        parts = self._parts(sub_batch)
+        parts = self._unpack(sub_batch)
         if parts is None:
             return super().step(trainer, sub_batch)
         self._update_counter += 1
-        q_loss, td_error = self.fused_critic_step(parts, trainer)
+        q_loss, td_error = self.lean_critic_step(parts, trainer)
         actor_loss = q_loss.new_zeros(())
         if self._update_counter % self.policy_update_delay == 0:
-            actor_loss = self.fused_actor_step(parts[0], trainer)
+            actor_loss = self.lean_actor_step(parts[0], trainer)
         replay_buffer = getattr(trainer, "replay_buffer", None)
         if replay_buffer is not None and hasattr(replay_buffer, "update_tensordict_priority"):
             sub_batch.set(self.loss.tensor_keys.priority, td_error.max(0)[0])
@@ -236,22 +324,19 @@ class FusedTD3Stepper(_FusedMixin, TD3Stepper):
         if self._update_counter % self.policy_update_delay == 0:
             self.actor_updates += 1
             self.target_updater.step()
-        return TensorDict(
-            {self.critic_loss_key: q_loss.detach(), self.actor_loss_key: actor_loss.detach()}, batch_size=[]
-        )
+        return TensorDict({self.critic_loss_key: q_loss, self.actor_loss_key: actor_loss}, batch_size=[])
 
     def critic_step(self, batch: TensorDictBase) -> torch.Tensor:
-        parts = self._parts(batch)
+        parts = self._unpack(batch)
         if parts is None:
             return super().critic_step(batch)
-        loss, _ = self.fused_critic_step(parts)
-        return loss.detach()
+        loss, _ = self.lean_critic_step(parts)
+        return loss
 
     def policy_backward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        if self._fused is None:
+        if self._nets is None or not self._layout.intact():
             return super().policy_backward(obs, action)
-        # loss = -sum_i mean_b Q(s, pi_i(s)): d loss / d Q = -1 / batch, critic fixed
-        weights = self._fused.first_critic_weights(self.loss.qvalue_network_params)
-        q, grad_action = self._fused.action_gradient(weights, obs, action, -1.0 / obs.shape[-2])
+        with torch.no_grad():
+            q, grad_action = self._action_gradient(obs, action)
         action.backward(grad_action)
         return q

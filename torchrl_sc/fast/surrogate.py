@@ -21,8 +21,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from torchrl_sc.fast._warn import info_once
-from torchrl_sc.fast.functional import _ACT_NAMES
-from torchrl_sc.fast.kernel import MLPKernel
+from torchrl_sc.fast.kernel import ACT_NAMES, MLPKernel
 from torchrl_sc.fast.native import bias_elu_, bias_elu_linear, first_layer
 
 __all__ = ["critic_kernels", "kernel_fitness", "shared_prefix_forward"]
@@ -157,11 +156,11 @@ def shared_prefix_forward(
             _activate_(first.act, hs)
             base = (b0b if b0b is not None else w0b.new_zeros(w0b.shape[0])).reshape(1, -1)
             h = buffer("z0", (m * rows, w0b.shape[0]), hidden)
-            first_layer(base, per, w0b, _ACT_NAMES[first.act], h)
+            first_layer(base, per, w0b, ACT_NAMES[first.act], h)
         else:
             base = torch.addmm(b0, shared, w0[:, :split].t()) if b0 is not None else shared @ w0[:, :split].t()
             h = buffer("z0", (m * rows, w0.shape[0]), hidden if first.norm is None else torch.float32)
-            first_layer(base, per, w0[:, split:], None if first.norm else _ACT_NAMES[first.act], h)
+            first_layer(base, per, w0[:, split:], None if first.norm else ACT_NAMES[first.act], h)
             if first.norm is not None:
                 h = _norm_act_(h, None, (gamma0, beta0, first.norm[2]), first.act, buffer("elu0", h.shape, h.dtype))
                 h = h.to(hidden)
