@@ -41,6 +41,12 @@ from torchrl_sc.fast.kernel import ACT_NAMES, MLPKernel
 __all__ = ["FlatLayout", "LeanNet", "clip_flat_", "flat_adam_"]
 
 _LOG2E = 1.4426950408889634
+# the aten backward ops as resolved overloads: ``torch.ops.aten.<op>(...)`` resolves the
+# overload in Python on every call, which costs more than a small op itself
+_ELU_BACKWARD = torch.ops.aten.elu_backward.default
+_TANH_BACKWARD = torch.ops.aten.tanh_backward.default
+_RELU_BACKWARD = torch.ops.aten.threshold_backward.default
+_LN_BACKWARD = torch.ops.aten.native_layer_norm_backward.default
 
 
 def _act_(z: torch.Tensor, act: str | None) -> torch.Tensor:
@@ -61,11 +67,11 @@ def _act_(z: torch.Tensor, act: str | None) -> torch.Tensor:
 def _act_backward(g: torch.Tensor, out: torch.Tensor, act: str | None) -> torch.Tensor:
     """The gradient through ``act`` from its output ``out``."""
     if act == "elu":
-        return torch.ops.aten.elu_backward(g, 1.0, 1, 1, True, out)
+        return _ELU_BACKWARD(g, 1.0, 1, 1, True, out)
     if act == "tanh":
-        return torch.ops.aten.tanh_backward(g, out)
+        return _TANH_BACKWARD(g, out)
     if act == "relu":
-        return torch.ops.aten.threshold_backward(g, out, 0)
+        return _RELU_BACKWARD(g, out, 0)
     return g
 
 
@@ -422,10 +428,10 @@ class LeanNet:
         if layer.norm is not None:
             gamma, beta, _, _, eps = layer.norm
             if gamma.ndim == 2:  # a stack: native_layer_norm's affine is one vector
-                y, mean, rstd = torch.ops.aten.native_layer_norm(z, [z.shape[-1]], None, None, eps)
+                y, mean, rstd = torch.native_layer_norm(z, [z.shape[-1]], None, None, eps)
                 y = torch.addcmul(beta.unsqueeze(1), y, gamma.unsqueeze(1))
             else:
-                y, mean, rstd = torch.ops.aten.native_layer_norm(z, [z.shape[-1]], gamma, beta, eps)
+                y, mean, rstd = torch.native_layer_norm(z, [z.shape[-1]], gamma, beta, eps)
             norm, z = (z, mean, rstd), y
         out = _act_(z, layer.act)
         return out, ((norm, out) if save else None)
@@ -499,21 +505,21 @@ class LeanNet:
                 xhat = (z[..., rows, :] - mean[..., rows, :]).mul_(rstd[..., rows, :])
                 torch.sum(g[..., rows, :] * xhat, -2, out=g_gamma)
                 torch.sum(g[..., rows, :], -2, out=g_beta)
-            return torch.ops.aten.native_layer_norm_backward(
+            return _LN_BACKWARD(
                 g * gamma.unsqueeze(1), z, shape, mean, rstd, None, None, [True, False, False]
             )[0]
         if rows == slice(None):
-            gz, dg, db = torch.ops.aten.native_layer_norm_backward(
+            gz, dg, db = _LN_BACKWARD(
                 g, z, shape, mean, rstd, gamma, beta, [True, True, True]
             )
             g_gamma.copy_(dg), g_beta.copy_(db)
             return gz
         if rows is not None:
-            _, dg, db = torch.ops.aten.native_layer_norm_backward(
+            _, dg, db = _LN_BACKWARD(
                 g[rows], z[rows], shape, mean[rows], rstd[rows], gamma, beta, [False, True, True]
             )
             g_gamma.copy_(dg), g_beta.copy_(db)
-        return torch.ops.aten.native_layer_norm_backward(g, z, shape, mean, rstd, gamma, beta, [True, False, False])[0]
+        return _LN_BACKWARD(g, z, shape, mean, rstd, gamma, beta, [True, False, False])[0]
 
     def backward(
         self,
