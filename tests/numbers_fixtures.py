@@ -104,7 +104,13 @@ def main() -> None:
                 print(f"recorded {name(algo, seed, backend)}", flush=True)
     recorded = meta.get("recorded", {b: meta.get("commit") for b in BACKENDS if meta.get("commit")})
     recorded.update({b: commit() for b in backends})
-    meta = {"commit": commit(), "recorded": recorded, "cpu": cpu(), "torch": torch.__version__, "python": sys.version.split()[0]}
+    meta = {
+        "commit": commit(),
+        "recorded": recorded,
+        "cpu": cpu(),
+        "torch": torch.__version__,
+        "python": sys.version.split()[0],
+    }
     (FIXTURES / "meta.json").write_text(json.dumps(meta, indent=1))
     print(f"meta: {meta}")
 

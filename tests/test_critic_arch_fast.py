@@ -1,6 +1,7 @@
-"""Every fast path on the authors' two-stream critic (the fused DDPG update's hand-written
-kernel, the surrogate's shared-prefix kernel and the native last-layer pass) against
-autograd / the TorchRL loss / the core's module path. Skipped without the fast backend."""
+"""Every fast path on the authors' two-stream critic (the lean DDPG update's hand-written
+passes, its paired pass with the state stream shared, the surrogate's shared-prefix kernel
+and the native last-layer pass) against autograd / the TorchRL loss / the core's module
+path. Skipped without the fast backend."""
 
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ from torchrl_sc.agents.ddpg import DDPGAgent, TwoStreamCritic, make_critic
 from torchrl_sc.fast import _native_lib as native_lib
 from torchrl_sc.fast import native
 from torchrl_sc.fast.kernel import MLPKernel
-from torchrl_sc.fast.paired import PairedCriticPass
+from torchrl_sc.fast.lean import FlatLayout, LeanNet
 from torchrl_sc.fast.surrogate import shared_prefix_forward
 from torchrl_sc.fitness.critic import CriticFitness
 from torchrl_sc.fitness.rank import spearman
@@ -38,7 +39,7 @@ def _q(critic: nn.Module, obs: torch.Tensor, action: torch.Tensor) -> torch.Tens
     return critic(td).get("state_action_value")
 
 
-# ---------------------------------------------------------------------------- update kernel
+# ---------------------------------------------------------------------------- lean passes
 class _CatSequential(nn.Sequential):
     """A Sequential on ``cat(inputs)``: a text-style critic with LayerNorms."""
 
@@ -72,124 +73,148 @@ def _batch(n: int, seed: int) -> TensorDict:
     return replay_batch(n, OBS, ACT, seed=seed, done_rate=0.1)
 
 
+def _flat(module: nn.Module) -> tuple[TensorDict, list[torch.Tensor], FlatLayout]:
+    """``module``'s parameter TensorDict, its tensors and a flat layout holding them (the
+    lean passes write their weight gradients there)."""
+    params = TensorDict.from_module(module)
+    tensors = list(params.values(True, True))
+    return params, tensors, FlatLayout({"critic": (tensors, None)})
+
+
 @pytest.mark.parametrize("name", list(CRITICS))
-def test_kernel_matches_autograd_on_selected_rows_and_columns(name):
+def test_lean_net_matches_autograd_on_selected_rows_and_columns(name):
+    """The lean passes of each critic: forward = the module; weight gradients of every
+    parameter from the first B rows; the action gradient of the last B rows; input
+    gradients across both streams' columns."""
     torch.manual_seed(1)
     critic = CRITICS[name]()
     randomize_layer_norm(critic, 1)
-    kernel = MLPKernel.from_module(critic)
-    params = TensorDict.from_module(critic)
-    weights = kernel.weights(params)
+    params, tensors, layout = _flat(critic)
+    # every parameter, once, in the critic's description (all layers have biases)
+    keys = [key for layer in MLPKernel.from_module(critic).layers for key in layer.param_keys()]
+    assert sorted(keys) == sorted(params.keys(True, True))
+    net = LeanNet.from_module(critic, params, layout)
     b = 9
     x = torch.randn(2 * b, OBS + ACT)
     grad_q = torch.randn(2 * b, 1)
-    q, cache = kernel.forward(weights, x)
     xr = x.clone().requires_grad_(True)
     qr = _q(critic, xr[:, :OBS], xr[:, OBS:])
-    torch.testing.assert_close(q, qr, rtol=1e-5, atol=1e-6)
-    # weight gradients from the first b rows, for exactly the critic's own parameters
-    keys = [key for layer in kernel.layers for key in layer.param_keys()]
-    assert sorted(keys) == sorted(params.keys(True, True))  # every parameter, once (all have biases)
-    grads, grad_x = kernel.backward(
-        weights, cache, grad_q, weight_rows=b, input_rows=slice(b, None), input_cols=slice(OBS, None)
-    )
-    ref_w = torch.autograd.grad((qr[:b] * grad_q[:b]).sum(), [params.get(k) for k in keys], retain_graph=True)
-    for ours, ref in zip(grads, ref_w, strict=True):
-        torch.testing.assert_close(ours, ref, rtol=1e-4, atol=1e-6)
+    layout.grads.fill_(float("nan"))
+    with torch.no_grad():
+        q, saved = net.forward(x)
+        grad_x = net.backward(
+            saved, grad_q, weight_rows=slice(0, b), input_rows=slice(b, None), input_cols=slice(OBS, None)
+        )
+    torch.testing.assert_close(q, qr.detach(), rtol=1e-5, atol=1e-6)
+    ref_w = torch.autograd.grad((qr[:b] * grad_q[:b]).sum(), tensors, retain_graph=True)
+    for p, ref in zip(tensors, ref_w, strict=True):
+        torch.testing.assert_close(layout.grad(p), ref, rtol=1e-4, atol=1e-6)
     # the action gradient (the actor loss's) from the last b rows
     ref_x = torch.autograd.grad((qr * grad_q).sum(), xr)[0]
     torch.testing.assert_close(grad_x, ref_x[b:, OBS:], rtol=1e-4, atol=1e-7)
-    _, only_x = kernel.backward(
-        weights, cache, grad_q, input_rows=slice(b, None), input_cols=slice(OBS, None), weight_grads=False
-    )
+    with torch.no_grad():
+        before = layout.grads.clone()
+        _, saved = net.forward(x)
+        only_x = net.backward(saved, grad_q, weight_rows=None, input_rows=slice(b, None), input_cols=slice(OBS, None))
+        _, saved = net.forward(x)
+        across = net.backward(saved, grad_q, weight_rows=None, input_rows=slice(None), input_cols=slice(OBS - 2, None))
+    assert torch.equal(layout.grads, before)  # weight_rows=None: no weight gradients written
     torch.testing.assert_close(only_x, ref_x[b:, OBS:], rtol=1e-4, atol=1e-7)
-    _, across = kernel.backward(weights, cache, grad_q, input_rows=slice(None), input_cols=slice(OBS - 2, None))
     torch.testing.assert_close(across, ref_x[:, OBS - 2 :], rtol=1e-4, atol=1e-7)  # both streams' columns
 
 
-def test_kernel_runs_a_stack_of_authors_critics_like_each_alone():
+def test_lean_net_runs_a_stack_of_authors_critics_like_each_alone():
+    """Two authors' critics stacked (``[2, ...]`` parameters, the LayerNorm's affine by
+    hand): each network's output, weight gradients (from the first rows) and action
+    gradient are that critic's alone."""
     torch.manual_seed(2)
     critics = [make_critic(OBS, ACT) for _ in range(2)]
     for i, c in enumerate(critics):
         randomize_layer_norm(c, 10 + i)
-    kernel = MLPKernel.from_module(critics[0])
-    weights = kernel.weights(torch.stack([TensorDict.from_module(c) for c in critics]).contiguous())
+    stacked = torch.stack([TensorDict.from_module(c) for c in critics]).contiguous()
+    tensors = list(stacked.values(True, True))
+    layout = FlatLayout({"critic": (tensors, None)})
+    net = LeanNet.from_module(critics[0], stacked, layout)
     x = torch.randn(9, OBS + ACT)
-    q, cache = kernel.forward(weights, x)
     grad_q = torch.randn(2, 9, 1)
-    grads, grad_x = kernel.backward(weights, cache, grad_q, input_rows=slice(None), input_cols=slice(OBS, None))
+    with torch.no_grad():
+        q, saved = net.forward(x)
+        grad_x = net.backward(
+            saved, grad_q, weight_rows=slice(0, 5), input_rows=slice(None), input_cols=slice(OBS, None)
+        )
     for i, critic in enumerate(critics):
         xr = x.clone().requires_grad_(True)
         qi = _q(critic, xr[:, :OBS], xr[:, OBS:])
-        torch.testing.assert_close(q[i], qi, rtol=1e-5, atol=1e-6)
-        ref = torch.autograd.grad((qi * grad_q[i]).sum(), [*critic.parameters(), xr])
-        for ours, r in zip(grads, ref[:-1]):
-            torch.testing.assert_close(ours[i], r, rtol=1e-4, atol=1e-6)
-    ref_x = sum(
-        torch.autograd.grad((_q(c, xr[:, :OBS], xr[:, OBS:]) * grad_q[i]).sum(), xr)[0]
-        for i, c in enumerate(critics)
-        for xr in [x.clone().requires_grad_(True)]
-    )
-    torch.testing.assert_close(grad_x.sum(0), ref_x[:, OBS:], rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(q[i], qi.detach(), rtol=1e-5, atol=1e-6)
+        ref = torch.autograd.grad((qi[:5] * grad_q[i, :5]).sum(), list(critic.parameters()), retain_graph=True)
+        for t, r in zip(tensors, ref, strict=True):
+            torch.testing.assert_close(layout.grad(t)[i], r, rtol=1e-4, atol=1e-6)
+        ref_x = torch.autograd.grad((qi * grad_q[i]).sum(), xr)[0]
+        torch.testing.assert_close(grad_x[i], ref_x[:, OBS:], rtol=1e-4, atol=1e-7)
 
 
 @pytest.mark.parametrize("name", ["authors", "authors_no_norm"])
-@pytest.mark.parametrize("use_native", [False, True])
-def test_paired_pass_is_the_critic_on_both_halves_with_its_gradients(name, use_native, monkeypatch):
-    native.set_enabled(True)  # conftest restores the session's setting
-    if use_native and not native.available():
-        pytest.skip("no C compiler on this machine")
-    if not use_native:
-        monkeypatch.setitem(native_lib._state, "lib", None)
+def test_paired_pass_is_the_critic_on_both_halves_with_its_gradients(name):
+    """The DDPG update's paired pass (the state stream on the B replayed observations,
+    shared by both action sets): the critic on both halves, the weight gradients of the
+    first, the action gradient of the second; the same as the unshared ``[2B]`` pass."""
     torch.manual_seed(4)
     critic = CRITICS[name]()
     randomize_layer_norm(critic, 4)
-    kernel = MLPKernel.from_module(critic)
-    paired = PairedCriticPass.from_kernel(kernel)
-    params = TensorDict.from_module(critic)
-    weights = kernel.weights(params)
+    params, tensors, layout = _flat(critic)
+    net = LeanNet.from_module(critic, params, layout, shared_cols=OBS)
     b = 7
     obs, action = torch.randn(b, OBS), torch.randn(b, ACT)
-    actor_action = torch.randn(b, ACT, requires_grad=True)
+    actor_action = torch.randn(b, ACT)
     grad_q = torch.randn(2 * b, 1)
-    q, cache = paired.forward(weights, obs, action, actor_action)
-    x = torch.cat([torch.cat([obs, action], -1), torch.cat([obs, actor_action.detach()], -1)])
-    q_ref = _q(critic, x[:, :OBS], x[:, OBS:].clone().requires_grad_(True))
-    torch.testing.assert_close(q, q_ref, rtol=1e-5, atol=1e-6)
-    grads, grad_a = paired.backward(weights, cache, grad_q)
-    keys = [key for layer in kernel.layers for key in layer.param_keys()]
-    ref_w = torch.autograd.grad((q_ref[:b] * grad_q[:b]).sum(), [params.get(k) for k in keys])
-    for ours, ref in zip(grads, ref_w, strict=True):
-        torch.testing.assert_close(ours, ref, rtol=1e-4, atol=1e-6)
-    a_req = actor_action.detach().clone().requires_grad_(True)
+    kw = dict(weight_rows=slice(0, b), input_rows=slice(b, None), input_cols=slice(OBS, None))
+    with torch.no_grad():
+        q, saved = net.forward([obs, torch.cat([action, actor_action])], shared_rows=b)
+        grad_a = net.backward(saved, grad_q, **kw)
+    grads = layout.grads.clone()
+    x = torch.cat([torch.cat([obs, action], -1), torch.cat([obs, actor_action], -1)])
+    q_ref = _q(critic, x[:, :OBS], x[:, OBS:])
+    torch.testing.assert_close(q, q_ref.detach(), rtol=1e-5, atol=1e-6)
+    ref_w = torch.autograd.grad((q_ref[:b] * grad_q[:b]).sum(), tensors)
+    for p, ref in zip(tensors, ref_w, strict=True):
+        torch.testing.assert_close(layout.grad(p), ref, rtol=1e-4, atol=1e-6)
+    a_req = actor_action.clone().requires_grad_(True)
     ref_a = torch.autograd.grad((_q(critic, obs, a_req) * grad_q[b:]).sum(), a_req)[0]
     torch.testing.assert_close(grad_a, ref_a, rtol=1e-4, atol=1e-7)
-    # and the kernel's one [2B] call gives the same (what the fused update ran before)
-    _, kernel_cache = kernel.forward(weights, x)
-    kernel_grads, kernel_a = kernel.backward(
-        weights, kernel_cache, grad_q, weight_rows=b, input_rows=slice(b, None), input_cols=slice(OBS, None)
-    )
-    for ours, ref in zip(grads, kernel_grads, strict=True):
-        torch.testing.assert_close(ours, ref, rtol=1e-4, atol=1e-6)
-    torch.testing.assert_close(grad_a, kernel_a, rtol=1e-4, atol=1e-7)
+    # and the unshared [2B] pass gives the same
+    layout.grads.zero_()
+    with torch.no_grad():
+        q2, saved = net.forward(x)
+        grad_a2 = net.backward(saved, grad_q, **kw)
+    torch.testing.assert_close(q2, q, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(layout.grads, grads, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(grad_a2, grad_a, rtol=1e-4, atol=1e-7)
 
 
-def test_paired_pass_only_for_two_stream_critics_and_the_ddpg_update_uses_it(monkeypatch):
-    assert PairedCriticPass.from_kernel(MLPKernel.from_module(_ln_sequential_critic())) is None
-    assert DDPGAgent(OBS, ACT, critic="text").stepper.fused_actor_critic.paired is None
-    agent = DDPGAgent(OBS, ACT)
-    fused = agent.stepper.fused_actor_critic
-    assert fused.paired is not None
+@pytest.mark.parametrize("arch", ["authors", "text"])
+def test_the_ddpg_update_shares_the_state_stream_of_two_stream_critics_only(arch, monkeypatch):
+    """One critic pass per DDPG update on ``[2B]`` rows: the authors' critic gets its
+    state stream's B observations once (per-stream inputs), the text critic the whole
+    ``[2B, obs + act]`` input."""
+    agent = DDPGAgent(OBS, ACT, critic=arch)
+    net = agent.stepper._nets["critic"]
+    assert len(net.streams) == (2 if arch == "authors" else 1)
     calls = []
-    monkeypatch.setattr(
-        fused.paired, "backward", lambda *a: calls.append(1) or PairedCriticPass.backward(fused.paired, *a)
-    )
+    real = net.forward
+    monkeypatch.setattr(net, "forward", lambda x, **kw: calls.append((x, kw)) or real(x, **kw))
     agent.update(_batch(16, seed=1))
-    assert calls == [1]
+    assert len(calls) == 1 and calls[0][1]["shared_rows"] == 16
+    x = calls[0][0]
+    if arch == "authors":
+        assert [tuple(t.shape) for t in x] == [(16, OBS), (32, ACT)]
+    else:
+        assert isinstance(x, torch.Tensor) and x.shape == (32, OBS + ACT)
 
 
-# ---------------------------------------------------------------------------- fused update
-def test_default_ddpg_agent_runs_the_fused_update_on_the_authors_critic(monkeypatch):
+# ---------------------------------------------------------------------------- lean update
+def test_default_ddpg_agent_runs_the_lean_update_on_the_authors_critic(monkeypatch):
+    """The default DDPG agent (authors' critic) updates through the lean path: the
+    TorchRL loss never runs."""
     agent = DDPGAgent(OBS, ACT)
     assert agent.stepper.fused is True
     assert isinstance(agent.critic.module, TwoStreamCritic)
@@ -202,28 +227,30 @@ def test_default_ddpg_agent_runs_the_fused_update_on_the_authors_critic(monkeypa
     assert torch.isfinite(out["loss_value"]) and out["pred_value"].shape == (32,)
 
 
-def test_fused_update_matches_the_torchrl_loss_update_for_the_authors_critic():
+def test_lean_update_matches_the_torchrl_loss_update_for_the_authors_critic():
+    """20 lean updates on the authors' critic (its LayerNorm included) give the TorchRL
+    loss update's outputs and parameters (float32)."""
     torch.manual_seed(3)
-    ref, fused = DDPGAgent(OBS, ACT, backend="core"), DDPGAgent(OBS, ACT, backend="fast")
-    assert fused.stepper.fused and not ref.stepper.fused
-    fused.load_state_dict(ref.state_dict())
+    ref, lean = DDPGAgent(OBS, ACT, backend="core"), DDPGAgent(OBS, ACT, backend="fast")
+    assert lean.stepper.fused and not ref.stepper.fused
+    lean.load_state_dict(ref.state_dict())
     initial = {k: v.clone() for k, v in ref.loss.state_dict().items()}
     for i in range(20):
         batch = _batch(64, seed=i)
-        out_ref, out_fused = ref.update(batch.clone()), fused.update(batch.clone())
+        out_ref, out_lean = ref.update(batch.clone()), lean.update(batch.clone())
         for key in out_ref.keys(True, True):
-            torch.testing.assert_close(out_fused[key], out_ref[key], rtol=1e-5, atol=1e-6)
-    sd_ref, sd_fused = ref.loss.state_dict(), fused.loss.state_dict()
+            torch.testing.assert_close(out_lean[key], out_ref[key], rtol=1e-5, atol=1e-6)
+    sd_ref, sd_lean = ref.loss.state_dict(), lean.loss.state_dict()
     assert {k for k in sd_ref if "norm" in k}  # the LayerNorm's gamma / beta (and their targets) are in there
     # Adam turns float rounding of near-zero gradients into steps of up to lr: after 20
-    # updates the [2B] kernel call and the paired pass both end 0.4-9e-6 (abs.) away from
-    # the TorchRL loss depending on the seed (seeds 0-3, with and without the C kernels),
-    # so 1e-6 passed by the seed's luck; one update's gradients are compared at 1e-4 rel.
-    # in test_paired_pass_is_the_critic_on_both_halves_with_its_gradients
+    # float32 updates a few elements end up to ~1e-5 (abs.) away from the TorchRL loss's,
+    # depending on the seed; one update's gradients are compared at 1e-4 rel. in
+    # test_paired_pass_is_the_critic_on_both_halves_with_its_gradients, and the float64
+    # run (rounding only) at 1e-6 in tests/test_lean.py
     for key, value in sd_ref.items():
-        torch.testing.assert_close(sd_fused[key], value, rtol=1e-5, atol=2e-5)
+        torch.testing.assert_close(sd_lean[key], value, rtol=1e-5, atol=2e-5)
     # every actor, critic, LayerNorm and target parameter moved (the comparison is not vacuous)
-    assert all(not torch.equal(sd_fused[key], value) for key, value in initial.items() if "params" in key)
+    assert all(not torch.equal(sd_lean[key], value) for key, value in initial.items() if "params" in key)
 
 
 # ---------------------------------------------------------------------------- surrogate

@@ -1,6 +1,6 @@
 """The fast backend's opt-in C kernels (torchrl_sc.fast.native) against PyTorch, their
-fallbacks, the switch, and the surrogate / update paths that use them. Skipped when the
-backend is deleted (CI's core step)."""
+fallbacks, the switch, the surrogate / population paths that use them, and the lean
+update's passes, which do not. Skipped when the backend is deleted (CI's core step)."""
 
 import os
 import subprocess
@@ -18,7 +18,7 @@ fast = pytest.importorskip("torchrl_sc.fast")
 from torchrl_sc.agents.ddpg import make_critic
 from torchrl_sc.fast import _native_lib as native_lib
 from torchrl_sc.fast import native
-from torchrl_sc.fast.kernel import MLPKernel
+from torchrl_sc.fast.lean import FlatLayout, LeanNet
 from torchrl_sc.fitness.critic import CriticFitness
 from torchrl_sc.population import Population, make_actor
 
@@ -232,21 +232,34 @@ def test_surrogate_is_the_same_with_and_without_the_native_kernel(dtype, arch, m
 
 
 @pytest.mark.parametrize("arch", ["authors", "text"])
-def test_update_kernel_forward_is_the_same_with_and_without_the_native_kernel(arch, monkeypatch):
+def test_lean_passes_are_the_same_with_and_without_the_native_kernels(arch, monkeypatch):
+    """The lean update's passes do not use the C kernels: with and without them, one
+    critic or a stack, the same outputs and gradients (and the critic module's Q)."""
     critic = make_critic(11, 3, arch=arch)
-    kernel = MLPKernel.from_module(critic)
-    weights = kernel.weights(TensorDict.from_module(critic))
-    stacked = [torch.stack([w, w * 0.5]) for w in weights]
-    x = torch.randn(256, 14)
-    out, cache = kernel.forward(weights, x)
-    out2, _ = kernel.forward(stacked, x)
+    params = TensorDict.from_module(critic)
+    tensors = list(params.values(True, True))
+    stacked = torch.stack([params.detach(), params.detach() * 0.5]).contiguous()
+    layout = FlatLayout({"one": (tensors, None), "stack": (list(stacked.values(True, True)), None)})
+    nets = [LeanNet.from_module(critic, params, layout), LeanNet.from_module(critic, stacked, layout)]
+    x, g = torch.randn(256, 14), torch.randn(2, 256, 1)
+
+    def run():
+        outs = []
+        with torch.no_grad():
+            for net, grad in zip(nets, (g[0], g)):
+                out, saved = net.forward(x)
+                gx = net.backward(saved, grad, input_rows=slice(None), input_cols=slice(11, None))
+                outs += [out, gx]
+        return [*outs, layout.grads.clone()]
+
+    with_native = run()
     monkeypatch.setitem(native_lib._state, "lib", None)
-    ref, ref_cache = kernel.forward(weights, x)
-    ref2, _ = kernel.forward(stacked, x)
-    assert torch.allclose(out, ref, atol=1e-6) and torch.allclose(out2, ref2, atol=1e-6)
-    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(cache.activations, ref_cache.activations))
+    without = run()
+    assert all(torch.equal(a, b) for a, b in zip(with_native, without, strict=True))
+    assert with_native[-1].abs().sum() > 0
     with torch.no_grad():
-        assert torch.allclose(out, _q(critic, x[:, :11], x[:, 11:]), atol=1e-5)
+        assert torch.allclose(with_native[0], _q(critic, x[:, :11], x[:, 11:]), atol=1e-5)
+    torch.testing.assert_close(with_native[2][0], with_native[0], rtol=1e-5, atol=1e-6)  # the stack's first: the critic
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         native.bias_elu_(torch.randn(2, 3), None)  # the fallback never warns

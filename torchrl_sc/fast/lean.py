@@ -130,7 +130,7 @@ class FlatLayout:
                 offset += n
             self.ranges[name] = region = slice(start, offset)
             self.steps[name] = steps = torch.zeros(len(params), **kw)
-            self.groups[name] = tuple(buf[region] for buf in self._buffers()) + (steps, steps[0])
+            self.groups[name] = (*(buf[region] for buf in self._buffers()), steps, steps[0])
         self._ptrs = [(t, t.data_ptr()) for t in self._members]
 
     def _buffers(self) -> tuple[torch.Tensor, ...]:
@@ -195,8 +195,8 @@ class FlatLayout:
 def flat_adam_(layout: FlatLayout, name: str, optimizer: torch.optim.Optimizer) -> bool:
     """One Adam step (``torch.optim.Adam``'s fused rule, its ``lr`` / ``betas`` / ``eps``
     read from ``optimizer`` now) on group ``name`` of ``layout``: one ``_fused_adam_`` call
-    over the flat buffer. ``False`` (nothing done) where the optimiser's settings are not
-    plain Adam on one group, or the parameters are not on the CPU (the fused CPU kernel)."""
+    over the flat buffer (torch has the fused kernel for the CPU and CUDA). ``False``
+    (nothing done) where the optimiser is not plain Adam on one parameter group."""
     if len(optimizer.param_groups) != 1 or not isinstance(optimizer, torch.optim.Adam):
         return False
     group = optimizer.param_groups[0]
@@ -378,7 +378,9 @@ class LeanNet:
             ]
 
     @classmethod
-    def from_module(cls, module: nn.Module, params, layout: FlatLayout | None, *, shared_cols: int = 0) -> LeanNet | None:
+    def from_module(
+        cls, module: nn.Module, params, layout: FlatLayout | None, *, shared_cols: int = 0
+    ) -> LeanNet | None:
         """The passes of ``module`` (the architectures :meth:`MLPKernel.from_module
         <torchrl_sc.fast.kernel.MLPKernel.from_module>` reads) with the tensors of
         ``params`` (its parameter TensorDict, e.g. ``loss.value_network_params``, or the
@@ -505,19 +507,13 @@ class LeanNet:
                 xhat = (z[..., rows, :] - mean[..., rows, :]).mul_(rstd[..., rows, :])
                 torch.sum(g[..., rows, :] * xhat, -2, out=g_gamma)
                 torch.sum(g[..., rows, :], -2, out=g_beta)
-            return _LN_BACKWARD(
-                g * gamma.unsqueeze(1), z, shape, mean, rstd, None, None, [True, False, False]
-            )[0]
+            return _LN_BACKWARD(g * gamma.unsqueeze(1), z, shape, mean, rstd, None, None, [True, False, False])[0]
         if rows == slice(None):
-            gz, dg, db = _LN_BACKWARD(
-                g, z, shape, mean, rstd, gamma, beta, [True, True, True]
-            )
+            gz, dg, db = _LN_BACKWARD(g, z, shape, mean, rstd, gamma, beta, [True, True, True])
             g_gamma.copy_(dg), g_beta.copy_(db)
             return gz
         if rows is not None:
-            _, dg, db = _LN_BACKWARD(
-                g[rows], z[rows], shape, mean[rows], rstd[rows], gamma, beta, [False, True, True]
-            )
+            _, dg, db = _LN_BACKWARD(g[rows], z[rows], shape, mean[rows], rstd[rows], gamma, beta, [False, True, True])
             g_gamma.copy_(dg), g_beta.copy_(db)
         return _LN_BACKWARD(g, z, shape, mean, rstd, gamma, beta, [True, False, False])[0]
 

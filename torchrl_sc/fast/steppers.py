@@ -22,6 +22,7 @@ from torchrl.objectives.value import TD0Estimator
 from torchrl_sc.agents.ddpg import DDPGOptimizationStepper
 from torchrl_sc.agents.td3 import TD3Stepper
 from torchrl_sc.fast._warn import info_once
+from torchrl_sc.fast.kernel import MLPKernel
 from torchrl_sc.fast.lean import FlatLayout, LeanNet, clip_flat_, flat_adam_
 from torchrl_sc.optim import make_adam
 
@@ -59,20 +60,24 @@ class _Lean:
     def _init_lean(self, loss, *, why_not: str = "") -> None:
         self._nets = None
         reason = why_not or self._why_not(loss)
-        if not reason:
+        if not reason and (
+            MLPKernel.from_module(loss.actor_network) is None
+            or MLPKernel.from_module(getattr(loss, self._critic_key)) is None
+        ):
+            reason = "the actor or the critic is not a Linear / LayerNorm / ELU-ReLU-Tanh MLP or TwoStreamCritic"
+        if not reason:  # the layout moves the loss's tensors: only once the passes are known to apply
             layout = FlatLayout.of(loss)
             critic = getattr(loss, self._critic_key)
             obs_dim = self._obs_dim(loss)
             nets = {
                 "actor": LeanNet.from_module(loss.actor_network, loss.actor_network_params, layout),
                 "target_actor": LeanNet.from_module(loss.actor_network, loss.target_actor_network_params, None),
-                "critic": LeanNet.from_module(critic, getattr(loss, f"{self._critic_key}_params"), layout, shared_cols=obs_dim),
+                "critic": LeanNet.from_module(
+                    critic, getattr(loss, f"{self._critic_key}_params"), layout, shared_cols=obs_dim
+                ),
                 "target_critic": LeanNet.from_module(critic, getattr(loss, f"target_{self._critic_key}_params"), None),
             }
-            if any(net is None for net in nets.values()):
-                reason = "the actor or the critic is not a Linear / LayerNorm / ELU-ReLU-Tanh MLP or TwoStreamCritic"
-            else:
-                self._layout, self._nets, self._obs_dim_ = layout, nets, obs_dim
+            self._layout, self._nets, self._obs_dim_ = layout, nets, obs_dim
         if reason:
             info_once(
                 f"torchrl_sc.fast: the lean {self._name} update does not apply ({reason}); "
@@ -85,11 +90,16 @@ class _Lean:
             return "the actor's keys are not observation -> action"
         if list(critic.in_keys) != ["observation", "action"]:
             return "the critic's keys are not (observation, action)"
-        if getattr(loss, "loss_function", "l2") != "l2" or not isinstance(getattr(loss, "_value_estimator", None), TD0Estimator):
+        if getattr(loss, "loss_function", "l2") != "l2" or not isinstance(
+            getattr(loss, "_value_estimator", None), TD0Estimator
+        ):
             return "the loss is not an l2 loss with TD(0) targets"
         if getattr(loss, "target_actor_network_params", None) is None:
             return "the loss has no target networks"
-        params = [*loss.actor_network_params.values(True, True), *getattr(loss, f"{self._critic_key}_params").values(True, True)]
+        params = [
+            *loss.actor_network_params.values(True, True),
+            *getattr(loss, f"{self._critic_key}_params").values(True, True),
+        ]
         if len({(p.dtype, p.device) for p in params}) != 1:
             return "the parameters do not share one dtype and device"
         return ""
@@ -108,10 +118,16 @@ class _Lean:
         if self._nets is None:
             return None
         loss = self.loss
-        if batch.batch_dims != 1 or not isinstance(loss.value_estimator, TD0Estimator) or not self._layout.intact():
+        if (
+            batch.batch_dims != 1
+            or not isinstance(loss.value_estimator, TD0Estimator)
+            or not self._layout.intact()
+            or loss._maybe_get_priority_weight(batch) is not None
+        ):
             info_once(
                 f"torchrl_sc.fast: the lean {self._name} update does not apply to this batch (not a flat [B] batch, "
-                "the value estimator is no longer TD(0), or a parameter tensor was replaced); the TorchRL loss runs"
+                "prioritized-replay weights, the value estimator no longer TD(0), or a parameter tensor replaced); "
+                "the TorchRL loss runs"
             )
             return None
         return (
