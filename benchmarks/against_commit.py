@@ -154,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
             "repeats": args.repeats,
             "results": results,
         }
-        name = "against_commit" + ("_concurrent" if args.concurrent else "") + ("_quick" if args.quick else "")
+        name = f"against_{old[:7]}" + ("_concurrent" if args.concurrent else "") + ("_quick" if args.quick else "")
         path = write_result(name, payload)
         print(f"wrote {path}")
         for algo, res in results.items():

@@ -303,7 +303,7 @@ class DDPGAgent:
         critic_grad_clip: ERL clips the critic gradient norm at 10.
         actor_grad_clip: PDERL also clips the actor's at 10 (``None``: ERL, no clipping).
         compile: ``torch.compile`` the update (:class:`DDPGOptimizationStepper`).
-        backend: ``"fast"`` (the fast backend's fused update) or ``"core"`` (the TorchRL
+        backend: ``"fast"`` (the fast backend's lean update) or ``"core"`` (the TorchRL
             loss); ``None`` (default): the process's (:mod:`torchrl_sc.backends`: fast when
             installed). :attr:`backend` says which runs.
         device: where the networks, their targets and the optimiser states live (default

@@ -178,7 +178,7 @@ class TD3Agent:
         policy_delay: delayed policy updates (2).
         layer_norm: actor LayerNorm (must match the population for parameter exchange).
         critic_hidden: critic widths (400, 300) of the ``concat(s, a)`` MLP.
-        backend: ``"fast"`` (the fast backend's fused update) or ``"core"`` (the TorchRL
+        backend: ``"fast"`` (the fast backend's lean update) or ``"core"`` (the TorchRL
             loss); ``None`` (default): the process's (:mod:`torchrl_sc.backends`: fast when
             installed). :attr:`backend` says which runs.
         device: where the networks, their targets, the action spec and the optimiser
