@@ -314,6 +314,14 @@ def _weight_grad_into(gw: torch.Tensor, g: torch.Tensor, h: torch.Tensor) -> Non
         torch.mm(g.t(), h, out=gw)
 
 
+def _rows(t: torch.Tensor, rows: slice) -> torch.Tensor:
+    """``t[..., rows, :]``, without an op when ``rows`` is all of them."""
+    return t if rows == _ALL else t[..., rows, :]
+
+
+_ALL = slice(None)
+
+
 def _input_grad(g: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """``g @ w`` (``w [out, in]`` or ``[m, out, in]``)."""
     if w.shape[-1] <= _NARROW:  # as the product with w's transpose, made contiguous
@@ -441,6 +449,7 @@ class LeanNet:
     def _shared(self, s: _Stream, shared_rows: int) -> bool:
         return bool(shared_rows) and s.cols.stop <= self.shared_cols
 
+    @torch.no_grad()
     def forward(
         self, x: torch.Tensor | Sequence[torch.Tensor], *, save: bool = True, shared_rows: int = 0
     ) -> tuple[torch.Tensor, _Saved | None]:
@@ -517,6 +526,7 @@ class LeanNet:
             g_gamma.copy_(dg), g_beta.copy_(db)
         return _LN_BACKWARD(g, z, shape, mean, rstd, gamma, beta, [True, False, False])[0]
 
+    @torch.no_grad()
     def backward(
         self,
         saved: _Saved,
@@ -541,7 +551,7 @@ class LeanNet:
             layer = self.layers[i]
             gz = self._through(layer, g, saved.layers[i], rows)
             if rows is not None:
-                _weight_grad_(layer, gz[..., rows, :], layer_outs[i - 1][..., rows, :])
+                _weight_grad_(layer, _rows(gz, rows), _rows(layer_outs[i - 1], rows))
             g = _input_grad(gz, layer.w)
         stream_grads = []
         if self.layers:
@@ -550,12 +560,11 @@ class LeanNet:
             for s, (_, h) in zip(self.streams, saved.streams):
                 w_block, _, gw = s.block
                 if rows is not None:
-                    hr = h[..., rows, :]
-                    _weight_grad_into(gw, gz[..., rows, :], hr)
+                    _weight_grad_into(gw, _rows(gz, rows), _rows(h, rows))
                 n = h.shape[-2]  # a shared stream: its (first-half) rows only
                 stream_grads.append(_input_grad(gz[..., :n, :] if n != gz.shape[-2] else gz, w_block))
             if rows is not None and nxt.gb is not None:
-                torch.sum(gz[..., rows, :], -2, out=nxt.gb)
+                torch.sum(_rows(gz, rows), -2, out=nxt.gb)
         else:
             stream_grads = [g]
         parts = []
@@ -563,7 +572,7 @@ class LeanNet:
         for s, entry, gs, xs in zip(self.streams, saved.streams, stream_grads, saved.inputs):
             gz = self._through(s.layer, gs, entry, rows)
             if rows is not None:
-                _weight_grad_(s.layer, gz[..., rows, :], xs[..., rows, :])
+                _weight_grad_(s.layer, _rows(gz, rows), _rows(xs, rows))
             lo, hi = max(cols.start, s.cols.start), min(cols.stop, s.cols.stop)
             if input_rows is None or lo >= hi:
                 continue
