@@ -196,7 +196,27 @@ def flat_adam_(layout: FlatLayout, name: str, optimizer: torch.optim.Optimizer) 
     """One Adam step (``torch.optim.Adam``'s fused rule, its ``lr`` / ``betas`` / ``eps``
     read from ``optimizer`` now) on group ``name`` of ``layout``: one ``_fused_adam_`` call
     over the flat buffer (torch has the fused kernel for the CPU and CUDA). ``False``
-    (nothing done) where the optimiser is not plain Adam on one parameter group."""
+    (nothing done) where the optimiser is not plain Adam on one parameter group.
+
+    Args:
+        layout: the loss's :class:`FlatLayout` (its gradient buffer holds the gradients).
+        name: the group, ``"actor"`` or ``"critic"``.
+        optimizer: that group's :class:`torch.optim.Adam` (its state becomes views of the
+            layout's moment buffers on first use, or again after a ``load_state_dict``).
+
+    Examples:
+        >>> from torchrl_sc import DDPGAgent
+        >>> agent = DDPGAgent(3, 1, backend="core")
+        >>> layout = FlatLayout.of(agent.loss)
+        >>> layout.grads.fill_(1.0)[:0].shape
+        torch.Size([0])
+        >>> before = layout.params.clone()
+        >>> flat_adam_(layout, "critic", agent.critic_optim)
+        True
+        >>> step = before[layout.ranges["critic"]] - layout.params[layout.ranges["critic"]]
+        >>> round(float(step.mean()), 6), agent.critic_optim.param_groups[0]["lr"]  # Adam's first step: lr
+        (0.0005, 0.0005)
+    """
     if len(optimizer.param_groups) != 1 or not isinstance(optimizer, torch.optim.Adam):
         return False
     group = optimizer.param_groups[0]
@@ -230,7 +250,18 @@ def flat_adam_(layout: FlatLayout, name: str, optimizer: torch.optim.Optimizer) 
 def clip_flat_(grads: torch.Tensor, max_norm: float) -> None:
     """:func:`torch.nn.utils.clip_grad_norm_` on one flat gradient buffer: scale by
     ``max_norm / (norm + 1e-6)`` when that is below 1 (the factor in float32, as torch
-    computes it; on the CPU one host read, elsewhere the clamped factor without a sync)."""
+    computes it; on the CPU one host read, elsewhere the clamped factor without a sync).
+
+    Args:
+        grads: the flat gradients (e.g. ``layout.groups["critic"][1]``), clipped in place.
+        max_norm: the largest total 2-norm.
+
+    Examples:
+        >>> g = torch.full((4,), 10.0)  # norm 20
+        >>> clip_flat_(g, 1.0)
+        >>> round(float(g.norm()), 4)
+        1.0
+    """
     total = torch.linalg.vector_norm(grads)
     if grads.device.type != "cpu":
         grads.mul_(torch.clamp(max_norm / (total + 1e-6), max=1.0))
