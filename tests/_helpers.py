@@ -1,5 +1,8 @@
 """What several test files build: replay batches and critics with a non-trivial LayerNorm."""
 
+import contextlib
+import logging
+
 import torch
 from tensordict import TensorDict
 from torch import nn
@@ -56,3 +59,15 @@ TINY_RUN = [
     "cem.grad_actors=1",
     "progress_bar=false",
 ]
+
+
+@contextlib.contextmanager
+def logs_once(caplog, match: str, logger: str = "torchrl_sc.fast"):
+    """Exactly one INFO line of ``logger`` matching ``match`` while the block runs (and no
+    line of it above INFO)."""
+    with caplog.at_level(logging.INFO, logger=logger):
+        start = len(caplog.records)
+        yield
+    lines = [r.getMessage() for r in caplog.records[start:] if r.name == logger]
+    assert len([m for m in lines if match in m]) == 1, lines
+    assert all(r.levelno == logging.INFO for r in caplog.records[start:] if r.name == logger)

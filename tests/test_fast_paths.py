@@ -7,9 +7,6 @@ fallback INFO lines. Skipped where ``torchrl_sc/fast/`` is deleted (CI's core st
 
 from __future__ import annotations
 
-import contextlib
-import logging
-
 import pytest
 import torch
 from tensordict import TensorDict
@@ -17,7 +14,7 @@ from torch import nn
 
 fast = pytest.importorskip("torchrl_sc.fast")
 
-from _helpers import replay_batch
+from _helpers import logs_once, replay_batch
 
 from torchrl_sc import DDPGAgent, TD3Agent
 from torchrl_sc.agents.ddpg import make_critic
@@ -37,17 +34,6 @@ def _fast_on():
 
 
 OBS, ACT = 11, 3
-
-
-@contextlib.contextmanager
-def _logs_once(caplog, match: str):
-    """One INFO line of ``torchrl_sc.fast`` matching ``match`` while the block runs."""
-    with caplog.at_level(logging.INFO, logger="torchrl_sc.fast"):
-        start = len(caplog.records)
-        yield
-    lines = [r.getMessage() for r in caplog.records[start:] if r.name == "torchrl_sc.fast"]
-    assert len([m for m in lines if match in m]) == 1, lines
-    assert all(r.levelno == logging.INFO for r in caplog.records[start:] if r.name == "torchrl_sc.fast")
 
 
 def _batch(n: int, seed: int) -> TensorDict:
@@ -143,11 +129,11 @@ def test_uncovered_networks_log_once_and_run_the_core(caplog):
         def forward(self, x):
             return self.lin(x).sin()
 
-    with _logs_once(caplog, "compile=True"):
+    with logs_once(caplog, "compile=True"):
         agent = DDPGAgent(OBS, ACT, compile=True)
     assert not agent.stepper.fused and agent.backend == "core"
     pop = Population.from_factory(Odd, 3)
-    with _logs_once(caplog, "torch.vmap"):
+    with logs_once(caplog, "torch.vmap"):
         out = pop(torch.randn(OBS))
         pop(torch.randn(OBS))  # once per process
     assert out.shape == (3, ACT) and pop.backend == "core"
@@ -162,7 +148,7 @@ def test_uncovered_networks_log_once_and_run_the_core(caplog):
     actors = Population.from_factory(lambda: make_actor(OBS, ACT), 3)
     states = torch.randn(20, OBS)
     odd = CriticFitness(odd_critic, k=20)
-    with _logs_once(caplog, "module path"):
+    with logs_once(caplog, "module path"):
         got = odd.evaluate(actors, states)
     assert odd.backend == "core" and CriticFitness(make_critic(OBS, ACT), k=20).backend == "fast"
     torch.testing.assert_close(got, CriticFitness(odd_critic, k=20, backend="core").evaluate(actors, states))
@@ -211,7 +197,7 @@ def test_lean_path_follows_a_replaced_value_estimator(caplog, monkeypatch):
     # an estimator the lean path does not implement: the TorchRL loss runs instead
     lean.loss.make_value_estimator(ValueEstimators.TDLambda, gamma=0.9, lmbda=0.9)
     ref.loss.make_value_estimator(ValueEstimators.TDLambda, gamma=0.9, lmbda=0.9)
-    with _logs_once(caplog, "this batch"):
+    with logs_once(caplog, "this batch"):
         assert lean.stepper._unpack(batch) is None
         got = lean.update(batch.clone())
     assert calls == [1]

@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import io
-import logging
 
 import pytest
 import torch
@@ -21,7 +20,7 @@ from torchrl.objectives import SoftUpdate
 
 fast = pytest.importorskip("torchrl_sc.fast")
 
-from _helpers import randomize_layer_norm, replay_batch
+from _helpers import logs_once, randomize_layer_norm, replay_batch
 
 import torchrl_sc.fast.steppers as steppers
 from torchrl_sc import DDPGAgent, TD3Agent
@@ -57,17 +56,6 @@ def float64():
     """Agents, modules and batches built in the test are float64 (restored afterwards)."""
     with _default_dtype(torch.float64):
         yield
-
-
-@contextlib.contextmanager
-def _logs_once(caplog, match: str):
-    """One INFO line of ``torchrl_sc.fast`` matching ``match`` while the block runs."""
-    with caplog.at_level(logging.INFO, logger="torchrl_sc.fast"):
-        start = len(caplog.records)
-        yield
-    lines = [r.getMessage() for r in caplog.records[start:] if r.name == "torchrl_sc.fast"]
-    assert len([m for m in lines if match in m]) == 1, lines
-    assert all(r.levelno == logging.INFO for r in caplog.records[start:] if r.name == "torchrl_sc.fast")
 
 
 def _batch(n: int, seed: int) -> TensorDict:
@@ -508,7 +496,7 @@ def test_a_replaced_tensor_breaks_the_layout_and_the_torchrl_path_takes_over(kin
     method = "forward" if kind == "ddpg" else "value_loss"
     real = getattr(lean.loss, method)
     monkeypatch.setattr(lean.loss, method, lambda *a, **k: calls.append(1) or real(*a, **k))
-    with _logs_once(caplog, "a parameter tensor replaced"):
+    with logs_once(caplog, "a parameter tensor replaced"):
         _train([core, lean], 12, 32, first_seed=4)
     assert len(calls) == 12
     _assert_agents_close(lean, core, 1e-6)
@@ -522,7 +510,7 @@ def test_prioritized_replay_weights_send_the_batch_to_the_torchrl_loss(kind, flo
     by) runs the TorchRL loss, said once, and trains like the core's on the same batches."""
     core, lean = _twins(DDPGAgent if kind == "ddpg" else TD3Agent, seed=10)
     key = lean.loss.tensor_keys.priority_weight
-    with _logs_once(caplog, "prioritized-replay weights"):
+    with logs_once(caplog, "prioritized-replay weights"):
         for i in range(6):
             batch = _batch(32, seed=100 + i)
             batch.set(key, torch.rand(32, generator=torch.Generator().manual_seed(i)) * 2)
@@ -742,7 +730,7 @@ def test_unsupported_networks_log_once_and_run_the_torchrl_loss(caplog, monkeypa
         return loss, stepper_cls(loss, *optims), updater
 
     ref_loss, ref, ref_updater = build(DDPGOptimizationStepper)
-    with _logs_once(caplog, "not a Linear / LayerNorm / ELU-ReLU-Tanh MLP or TwoStreamCritic"):
+    with logs_once(caplog, "not a Linear / LayerNorm / ELU-ReLU-Tanh MLP or TwoStreamCritic"):
         loss, stepper, updater = build(LeanDDPGStepper)
         assert not stepper.fused and stepper.layout is None
         calls = []
