@@ -14,6 +14,7 @@ Record (from the repository root, on the commit whose numbers are the reference)
 
     python -m tests.numbers_fixtures            # ~10-20 min on 2 cores
     python -m tests.numbers_fixtures fast       # one backend's fixtures only (the other's stand)
+    python -m tests.numbers_fixtures scemrl-g   # one algorithm's (both backends)
 """
 
 from __future__ import annotations
@@ -88,22 +89,26 @@ def main() -> None:
 
     torch.set_num_threads(1)
     FIXTURES.mkdir(parents=True, exist_ok=True)
-    backends = sys.argv[1:] or list(BACKENDS)
-    unknown = sorted(set(backends) - set(BACKENDS))
+    backends = [a for a in sys.argv[1:] if a in BACKENDS] or list(BACKENDS)
+    algos = [a for a in sys.argv[1:] if a in ALGOS] or list(ALGOS)
+    unknown = sorted(set(sys.argv[1:]) - set(BACKENDS) - set(ALGOS))
     if unknown:
-        raise SystemExit(f"backends must be among {sorted(BACKENDS)}, got {unknown}")
+        raise SystemExit(f"arguments must be backends {sorted(BACKENDS)} or algorithms {list(ALGOS)}, got {unknown}")
     meta_file = FIXTURES / "meta.json"
     meta = json.loads(meta_file.read_text()) if meta_file.exists() else {}
-    if meta.get("cpu") not in (None, cpu()) and set(backends) != set(BACKENDS):
+    if meta.get("cpu") not in (None, cpu()) and (set(backends) != set(BACKENDS) or set(algos) != set(ALGOS)):
         raise SystemExit(f"the other backend's fixtures were recorded on {meta['cpu']!r}, this CPU is {cpu()!r}")
-    for algo in ALGOS:
+    for algo in algos:
         for seed in SEEDS:
             for backend in backends:
                 files = run_files(algo, seed, backend)
                 (FIXTURES / f"{name(algo, seed, backend)}.json").write_text(json.dumps(files, indent=1, sort_keys=True))
                 print(f"recorded {name(algo, seed, backend)}", flush=True)
     recorded = meta.get("recorded", {b: meta.get("commit") for b in BACKENDS if meta.get("commit")})
-    recorded.update({b: commit() for b in backends})
+    if set(algos) == set(ALGOS):
+        recorded.update({b: commit() for b in backends})
+    else:  # some algorithms' fixtures only: say which
+        recorded.update({f"{a}/{b}": commit() for a in algos for b in backends})
     meta = {
         "commit": commit(),
         "recorded": recorded,

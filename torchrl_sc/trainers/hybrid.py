@@ -292,7 +292,7 @@ class HybridTrainer(Trainer):
             return
         if len(self.replay_buffer) <= self.learning_starts:
             return
-        num = round(batch.numel() * self.updates_per_frame)
+        num = round(batch.batch_size.numel() * self.updates_per_frame)  # numel() of a 0-row batch is 1
         if num <= 0:
             return
         t0 = time.perf_counter()
@@ -353,6 +353,8 @@ class PrefetchReplayBufferTrainer(ReplayBufferTrainer):
         )
 
     def extend(self, batch: TensorDictBase) -> TensorDictBase:
+        if batch.batch_size.numel() == 0:  # a generation without frames: nothing to store
+            return batch
         self._queue.clear()
         return super().extend(batch)
 

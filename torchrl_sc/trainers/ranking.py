@@ -213,10 +213,11 @@ class RankHook(TrainerHookBase):
                 self._keys = [k for k in batch.keys(True, True) if k in transitions.keys(True, True)]
         if transitions is None and not batch.keys():
             # a surrogate generation of a trainer without RL exploration (SCEM-RL-G) collects
-            # nothing: an empty batch of the usual layout, so nothing is counted
+            # nothing: an empty batch of the usual layout, with TorchRL's collector mask (also
+            # empty) so that its loop counts 0 frames (a TensorDict's numel() is at least 1)
             if self._empty is None:
                 raise RuntimeError("the first generation must be evaluated for real")
-            return self._empty.clone()
+            return self._empty.clone().set(("collector", "mask"), torch.zeros(0, dtype=torch.bool))
         out = append_transitions(batch, transitions, self._keys)
         if self._empty is None:
             self._empty = out[:0].clone()
