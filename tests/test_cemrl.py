@@ -191,13 +191,23 @@ def test_sc_controls_attach_to_cemrl_unchanged(control):
     else:
         ctrl = IndividualControl(candidates="distribution", min_real_buffer=200, seed=0)
     ctrl.register(trainer)
+    rows = []
+    trainer.register_op(
+        "post_steps_log",
+        lambda batch: rows.append(
+            (bool(trainer.ranking.td.get("real").all()), batch.batch_size.numel(), trainer.updates_this_generation)
+        ),
+    )
     trainer.train()
     assert ctrl.real_generations >= 1
     assert len(trainer.population) == 4
     if control == "generation":
         assert ctrl.surrogate_generations >= 1
-        # surrogate generations collect no frames and train nothing
-        assert trainer.updates_done <= round(0.25 * trainer.collected_frames) + trainer.generation
+        # surrogate generations collect no frames and train nothing (no phantom frame or
+        # update from a 0-row TensorDict's numel() of 1), and the frame count is exact
+        assert [(f, u) for real, f, u in rows if not real] == [(0, 0)] * ctrl.surrogate_generations
+        assert trainer.collected_frames == sum(f for _, f, _ in rows)
+        assert all(u == round(0.25 * f) for real, f, u in rows if real)
     else:
         assert ctrl.preselections >= 1
     # the surrogate of the TD3 trainer reads both critics (min)
