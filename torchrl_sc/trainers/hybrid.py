@@ -353,9 +353,9 @@ class PrefetchReplayBufferTrainer(ReplayBufferTrainer):
         )
 
     def extend(self, batch: TensorDictBase) -> TensorDictBase:
+        self._queue.clear()  # on every call, rows or not (which rows the next batches draw)
         if batch.batch_size.numel() == 0:  # a generation without frames: nothing to store
             return batch
-        self._queue.clear()
         return super().extend(batch)
 
     def state_dict(self) -> dict[str, Any]:
