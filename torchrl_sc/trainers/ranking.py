@@ -314,7 +314,8 @@ class ExplorationHook(TrainerHookBase):
         self.last_rollout = res
         self.frames = res.frames
         self.explore_return = float(res.fitness.mean())
-        if not batch.keys():
+        if not batch.keys() or not batch.batch_size.numel():
+            # the generation clock, or a surrogate generation's 0 rows (with their collector mask)
             return res.transitions
         return torch.cat([batch, res.transitions], 0)
 
