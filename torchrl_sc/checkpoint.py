@@ -267,6 +267,13 @@ class CompactReplayBuffer:
         if n:
             rb.storage.set(torch.arange(n), TensorDict(rows, batch_size=[n]))
         state["_storage"] = rb.storage.state_dict()  # as just written, at full capacity
+        rng = state.get("_rng")
+        generator = getattr(rb, "_rng", None)  # TorchRL's attribute (set_rng has no getter)
+        if rng is not None and generator is not None:
+            # into the buffer's own generator: TorchRL's load would replace it by a new one,
+            # and the generator may be shared (a trainer's TorchRNG)
+            generator.set_state(rng[0])
+            state["_rng"] = None
         rb.load_state_dict(state)
 
 

@@ -1,7 +1,7 @@
-"""Which device a run uses, and random draws that work with a generator on any device.
+"""Which device a run uses, its random streams, and draws that work with a generator on any device.
 
-Everything a trainer builds lives on one device (issue 14: population, RL agent, replay
-buffer, surrogate, evolution operators); the envs run on the CPU and the population
+Everything a trainer builds lives on one device (population, RL agent, replay buffer,
+surrogate, evolution operators); the envs run on the CPU and the population
 collector moves each step's observations there and the actions back, once per step.
 :func:`resolve_device` turns the ``device`` option (``cpu``, ``cuda``, ``cuda:N``,
 ``auto``) into a :class:`torch.device` once.
@@ -10,16 +10,34 @@ The draw helpers (:func:`rand`, :func:`randn`, :func:`randint`, :func:`randperm`
 on the generator's own device (a :class:`torch.Generator` only draws on its device) and
 return the result on ``device``: with a CPU generator and ``device="cpu"`` they are the
 plain ``torch.rand(..., generator=g)`` calls, so CPU runs keep their numbers.
+
+A run draws from generators it owns, never from torch's global RNG: :class:`TorchRNG` is
+the stream of the parts that have no generator of their own (initial weights, replay
+sampling, TD3's target noise), and :func:`drawing_from` runs code that can only draw from
+the global RNG (``nn.Linear``'s initialisation, TorchRL's ``TD3Loss``) on a generator
+instead, leaving the global RNG as it was.
 """
 
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from typing import Any
 
 import torch
 
-__all__ = ["DEVICE_CHOICES", "check_device_name", "rand", "randint", "randn", "randperm", "resolve_device"]
+__all__ = [
+    "DEVICE_CHOICES",
+    "TorchRNG",
+    "check_device_name",
+    "drawing_from",
+    "rand",
+    "randint",
+    "randn",
+    "randperm",
+    "resolve_device",
+]
 
 #: what the ``device`` option accepts (``cuda:N``: the N-th GPU)
 DEVICE_CHOICES = "cpu, cuda, cuda:N or auto"
@@ -165,3 +183,105 @@ def randperm(
     """
     out = torch.randperm(n, generator=generator, device=_draw_device(generator, device))
     return out if device is None else out.to(device)
+
+
+def _global_state(device: torch.device) -> torch.Tensor:
+    if device.type == "cpu":
+        return torch.get_rng_state()
+    return torch.get_device_module(device).get_rng_state(device)
+
+
+def _set_global_state(device: torch.device, state: torch.Tensor) -> None:
+    if device.type == "cpu":
+        torch.set_rng_state(state)
+    else:
+        torch.get_device_module(device).set_rng_state(state, device)
+
+
+@contextmanager
+def drawing_from(generator: torch.Generator | None) -> Iterator[None]:
+    """Run the block's draws from torch's global RNG of ``generator``'s device from
+    ``generator`` instead: the generator advances by what the block drew, and the global
+    RNG is left as it was. For code that takes no generator (``nn.Linear``'s
+    initialisation, TorchRL's ``TD3Loss`` target noise). ``None``: the block draws from the
+    global RNG as usual.
+
+    Args:
+        generator: the stream to draw from, or ``None``.
+
+    Examples:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> before = torch.get_rng_state()
+        >>> with drawing_from(g):
+        ...     w = torch.nn.Linear(3, 2).weight
+        >>> torch.equal(torch.get_rng_state(), before)
+        True
+        >>> _ = torch.manual_seed(0)
+        >>> torch.equal(w, torch.nn.Linear(3, 2).weight)
+        True
+    """
+    if generator is None:
+        yield
+        return
+    device = generator.device
+    saved = _global_state(device)
+    _set_global_state(device, generator.get_state())
+    try:
+        yield
+    finally:
+        generator.set_state(_global_state(device))
+        _set_global_state(device, saved)
+
+
+class TorchRNG:
+    """The torch random stream of one run's parts that have no generator of their own:
+    the networks' initial weights (drawn on the CPU), the replay buffer's sampling and TD3's
+    target-policy noise (drawn on the run's device). On a CPU run both are one generator,
+    the stream ``torch.manual_seed(seed)`` gives the global RNG, drawn from in the same order,
+    so a run seeded this way has the numbers of one seeded through the global RNG; elsewhere
+    the device's own generator is seeded with ``seed`` too. Checkpointed as one component
+    (``state_dict`` / ``load_state_dict`` set the generators' states in place, so every
+    part holding them follows).
+
+    Args:
+        seed: the seed of both generators.
+        device: the run's device (default: the CPU).
+
+    Examples:
+        >>> rng = TorchRNG(0)
+        >>> rng.cpu is rng.device_generator
+        True
+        >>> state = rng.state_dict(); a = torch.rand(2, generator=rng.cpu)
+        >>> rng.load_state_dict(state); torch.equal(a, torch.rand(2, generator=rng.cpu))
+        True
+    """
+
+    def __init__(self, seed: int, device: torch.device | str | None = None) -> None:
+        self.device = torch.device(device if device is not None else "cpu")
+        self.cpu = torch.Generator().manual_seed(seed)
+        self.device_generator = (
+            self.cpu if self.device.type == "cpu" else torch.Generator(device=self.device).manual_seed(seed)
+        )
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(device={self.device})"
+
+    def state_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"cpu": self.cpu.get_state()}
+        if self.device_generator is not self.cpu:
+            out["device"] = self.device_generator.get_state()
+        return out
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        if "cpu" not in state_dict:
+            raise ValueError(
+                f"TorchRNG.load_state_dict: not a run's own streams (keys {', '.join(sorted(state_dict))}): "
+                "a state of torch's global RNG, written before runs drew from their own"
+            )
+        if ("device" in state_dict) != (self.device_generator is not self.cpu):
+            raise ValueError(
+                f"TorchRNG.load_state_dict: the state is of a run on another kind of device than {self.device}"
+            )
+        self.cpu.set_state(state_dict["cpu"])
+        if "device" in state_dict:
+            self.device_generator.set_state(state_dict["device"])

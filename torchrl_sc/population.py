@@ -28,6 +28,7 @@ from torch import nn
 from torchrl_sc import backends
 from torchrl_sc.actors import make_actor, make_actor_net
 from torchrl_sc.architecture import as_net
+from torchrl_sc.devices import drawing_from
 from torchrl_sc.memory import GeneticMemory
 
 __all__ = ["GeneticMemory", "Population", "make_actor", "make_actor_net"]
@@ -85,7 +86,12 @@ class Population:
     # ------------------------------------------------------------------ construction
     @classmethod
     def from_factory(
-        cls, factory: Callable[[], nn.Module], n: int, *, device: torch.device | str | None = None
+        cls,
+        factory: Callable[[], nn.Module],
+        n: int,
+        *,
+        device: torch.device | str | None = None,
+        generator: torch.Generator | None = None,
     ) -> Population:
         """Build ``n`` independently initialised individuals from ``factory()``.
 
@@ -96,10 +102,20 @@ class Population:
         Keyword Args:
             device: where the stacked parameters live (default: where ``factory`` puts
                 them); initialised there, then moved: a seed gives the same weights anywhere.
+            generator: a CPU :class:`torch.Generator` the initial weights are drawn from
+                (:func:`~torchrl_sc.devices.drawing_from`; default: torch's global RNG).
+
+        Examples:
+            >>> g = torch.Generator().manual_seed(0)
+            >>> pop = Population.from_factory(lambda: make_actor(4, 2), 3, generator=g)
+            >>> again = Population.from_factory(lambda: make_actor(4, 2), 3, generator=torch.Generator().manual_seed(0))
+            >>> (pop.flat() == again.flat()).all().item(), len(pop)
+            (True, 3)
         """
         if not isinstance(n, int) or n < 1:
             raise ValueError(f"n must be an integer >= 1, got {n!r}")
-        population = cls.from_modules(*[factory() for _ in range(n)])
+        with drawing_from(generator):
+            population = cls.from_modules(*[factory() for _ in range(n)])
         return population.to(device) if device is not None else population
 
     @classmethod

@@ -35,6 +35,7 @@ from torchrl.trainers import OptimizationStepper, Trainer
 from torchrl_sc import backends
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.devices import drawing_from
 from torchrl_sc.optim import make_adam
 from torchrl_sc.population import make_actor
 
@@ -45,6 +46,7 @@ __all__ = [
     "DDPGOptimizationStepper",
     "StepperParts",
     "TwoStreamCritic",
+    "check_init_generator",
     "check_rl_settings",
     "make_critic",
 ]
@@ -183,6 +185,17 @@ def check_rl_settings(*, actor_lr: float, critic_lr: float, gamma: float, tau: f
         checks.check(name, value)
 
 
+def check_init_generator(generator: torch.Generator | None) -> None:
+    """A generator for the initial weights must draw on the CPU, where the networks are built.
+
+    Examples:
+        >>> check_init_generator(torch.Generator())
+    """
+    if generator is not None and (not isinstance(generator, torch.Generator) or generator.device.type != "cpu"):
+        where = generator.device if isinstance(generator, torch.Generator) else type(generator).__name__
+        raise ValueError(f"generator: must be a CPU torch.Generator (the networks are built on the CPU), got {where}")
+
+
 class StepperParts:
     """What an agent builds for its stepper: the optimisers and the target updater. A
     backend's stepper subclass overrides these (e.g. a leaner Adam)."""
@@ -309,6 +322,8 @@ class DDPGAgent:
         device: where the networks, their targets and the optimiser states live (default
             CPU). The networks are initialised on the CPU and then moved, so a seed gives
             the same initial weights on every device; update batches must be there too.
+        generator: a CPU :class:`torch.Generator` the initial weights are drawn from
+            (default: torch's global RNG).
 
     Attributes:
         actor: the RL actor (TensorDictModule ``observation -> action``).
@@ -346,14 +361,17 @@ class DDPGAgent:
         compile: bool = False,
         backend: str | None = None,
         device: torch.device | str | None = None,
+        generator: torch.Generator | None = None,
     ) -> None:
         checks.check("critic", critic)
         check_rl_settings(actor_lr=actor_lr, critic_lr=critic_lr, gamma=gamma, tau=tau)
+        check_init_generator(generator)
         stepper_cls = backends.resolve("ddpg_stepper", backend, DDPGOptimizationStepper)
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.device = torch.device(device if device is not None else "cpu")
-        self.actor: TensorDictModule = make_actor(obs_dim, action_dim, layer_norm=layer_norm, out_scale=0.1)
-        self.critic = make_critic(obs_dim, action_dim, arch=critic, hidden=critic_hidden)
+        with drawing_from(generator):
+            self.actor: TensorDictModule = make_actor(obs_dim, action_dim, layer_norm=layer_norm, out_scale=0.1)
+            self.critic = make_critic(obs_dim, action_dim, arch=critic, hidden=critic_hidden)
         self.actor.to(self.device)
         self.critic.to(self.device)
         self.loss = DDPGLoss(self.actor, self.critic, delay_actor=True, delay_value=True)

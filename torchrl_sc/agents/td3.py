@@ -33,9 +33,10 @@ from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
 from torchrl_sc import backends
-from torchrl_sc.agents.ddpg import StepperParts, check_rl_settings, make_critic
+from torchrl_sc.agents.ddpg import StepperParts, check_init_generator, check_rl_settings, make_critic
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import CEMRL, TABLE2
+from torchrl_sc.devices import drawing_from
 from torchrl_sc.population import make_actor
 
 __all__ = ["TD3_DEFAULTS", "BoundCritic", "TD3Agent", "TD3Stepper"]
@@ -107,6 +108,9 @@ class TD3Stepper(StepperParts, TD3OptimizationStepper):
 
     Keyword Args:
         policy_delay: actor (and target) update every this many critic updates (TD3: 2).
+        generator: the :class:`torch.Generator` (on the networks' device) that the target
+            policy smoothing noise is drawn from; ``TD3Loss`` takes none, so its losses run
+            inside :func:`~torchrl_sc.devices.drawing_from` (default ``None``: torch's global RNG).
 
     Examples:
         >>> agent = TD3Agent(3, 1, backend="core")
@@ -124,10 +128,12 @@ class TD3Stepper(StepperParts, TD3OptimizationStepper):
         target_updater: SoftUpdate,
         *,
         policy_delay: int = CEMRL.policy_delay,
+        generator: torch.Generator | None = None,
     ) -> None:
         checks.check("td3.policy_delay", policy_delay)
         super().__init__(optimizer_actor, optimizer_critic, policy_update_delay=policy_delay)
         self.target_updater = target_updater
+        self.generator = generator
         self.actor_updates = 0
         self.loss: TD3Loss = target_updater.loss_module
 
@@ -136,7 +142,8 @@ class TD3Stepper(StepperParts, TD3OptimizationStepper):
         return self._update_counter
 
     def step(self, trainer, sub_batch: TensorDictBase) -> TensorDictBase:
-        out = super().step(trainer, sub_batch)
+        with drawing_from(self.generator):
+            out = super().step(trainer, sub_batch)
         if self._update_counter % self.policy_update_delay == 0:
             self.actor_updates += 1
             self.target_updater.step()
@@ -145,7 +152,8 @@ class TD3Stepper(StepperParts, TD3OptimizationStepper):
     def critic_step(self, batch: TensorDictBase) -> torch.Tensor:
         """One critic-only Adam step on ``TD3Loss.value_loss`` (CEM-RL's
         ``critic.update``); returns the loss. The target networks are not moved."""
-        loss, _ = self.loss.value_loss(batch)
+        with drawing_from(self.generator):
+            loss, _ = self.loss.value_loss(batch)
         self.optimizer_critic.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer_critic.step()
@@ -183,6 +191,11 @@ class TD3Agent:
             installed). :attr:`backend` says which runs.
         device: where the networks, their targets, the action spec and the optimiser
             states live (default CPU); initialised on the CPU, then moved.
+        generator: a CPU :class:`torch.Generator` the initial weights are drawn from
+            (default: torch's global RNG).
+        noise_generator: a :class:`torch.Generator` on ``device`` that the target policy
+            smoothing noise is drawn from (:class:`TD3Stepper`; on another device than the
+            CPU also ``TD3Loss``'s resampled second critic; default: torch's global RNG).
 
     Attributes:
         actor, loss (:class:`~torchrl.objectives.TD3Loss`), target_updater, stepper
@@ -216,34 +229,50 @@ class TD3Agent:
         critic_hidden: Sequence[int] = TABLE2.critic_hidden,
         backend: str | None = None,
         device: torch.device | str | None = None,
+        generator: torch.Generator | None = None,
+        noise_generator: torch.Generator | None = None,
     ) -> None:
         check_rl_settings(actor_lr=actor_lr, critic_lr=critic_lr, gamma=gamma, tau=tau)
         checks.check("td3.policy_noise", policy_noise)
         checks.check("td3.noise_clip", noise_clip)  # policy_delay: TD3Stepper's check
+        check_init_generator(generator)
         stepper_cls = backends.resolve("td3_stepper", backend, TD3Stepper)
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.device = torch.device(device if device is not None else "cpu")
-        self.actor: TensorDictModule = make_actor(obs_dim, action_dim, layer_norm=layer_norm).to(self.device)
-        # CEM-RL's critic is the 400-300 MLP on concat(s, a) (its TD3 code), not ERL's two streams
-        critic = make_critic(obs_dim, action_dim, arch="text", hidden=critic_hidden).to(self.device)
-        spec = Bounded(-1.0, 1.0, shape=(action_dim,), device=self.device)
-        self.loss = TD3Loss(
-            self.actor,
-            critic,
-            action_spec=spec,
-            num_qvalue_nets=2,
-            policy_noise=policy_noise,
-            noise_clip=noise_clip,
-            loss_function="l2",
-            delay_actor=True,
-            delay_qvalue=True,
-        )
+        if noise_generator is not None and noise_generator.device.type != self.device.type:
+            raise ValueError(
+                f"noise_generator: must draw on the agent's device ({self.device}), got one on {noise_generator.device}"
+            )
+        # TD3Loss draws too (it resamples its second critic, on the agent's device)
+        second_critic = noise_generator if self.device.type != "cpu" else None
+        with drawing_from(generator), drawing_from(second_critic):
+            self.actor: TensorDictModule = make_actor(obs_dim, action_dim, layer_norm=layer_norm).to(self.device)
+            # CEM-RL's critic is the 400-300 MLP on concat(s, a) (its TD3 code), not ERL's two streams
+            critic = make_critic(obs_dim, action_dim, arch="text", hidden=critic_hidden).to(self.device)
+            spec = Bounded(-1.0, 1.0, shape=(action_dim,), device=self.device)
+            self.loss = TD3Loss(
+                self.actor,
+                critic,
+                action_spec=spec,
+                num_qvalue_nets=2,
+                policy_noise=policy_noise,
+                noise_clip=noise_clip,
+                loss_function="l2",
+                delay_actor=True,
+                delay_qvalue=True,
+            )
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma, device=self.device)
         self.target_updater = stepper_cls.make_target_updater(self.loss, tau)
         self.actor_lr = actor_lr
         self.actor_optim = stepper_cls.make_optimizer(self.loss.actor_network_params.values(True, True), actor_lr)
         self.critic_optim = stepper_cls.make_optimizer(self.loss.qvalue_network_params.values(True, True), critic_lr)
-        self.stepper = stepper_cls(self.actor_optim, self.critic_optim, self.target_updater, policy_delay=policy_delay)
+        self.stepper = stepper_cls(
+            self.actor_optim,
+            self.critic_optim,
+            self.target_updater,
+            policy_delay=policy_delay,
+            generator=noise_generator,
+        )
         self.critics = [BoundCritic(self.loss.qvalue_network, self.loss.qvalue_network_params[i]) for i in range(2)]
         self._shim = _Shim(self.loss)
 

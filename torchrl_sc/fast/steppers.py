@@ -285,7 +285,8 @@ class LeanTD3Stepper(_Lean, TD3Stepper):
         error ``[2, B]``."""
         loss, nets = self.loss, self._nets
         obs, action, next_obs, reward, terminated = parts
-        noise = (torch.randn_like(action) * loss.policy_noise).clamp(-loss.noise_clip, loss.noise_clip)
+        noise = torch.randn(action.shape, generator=self.generator, dtype=action.dtype, device=action.device)
+        noise = (noise * loss.policy_noise).clamp(-loss.noise_clip, loss.noise_clip)
         next_action, _ = nets["target_actor"].forward(next_obs, save=False)
         next_action = (next_action + noise).clamp(loss.min_action, loss.max_action)
         target = self._td_target(next_obs, next_action, reward, terminated)

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
@@ -25,7 +24,7 @@ from torchrl_sc.configs import checks
 from torchrl_sc.configs.algorithms import ALGORITHMS, Algorithm, Control
 from torchrl_sc.configs.train import TrainConfig
 from torchrl_sc.control import GenerationControl, IndividualControl
-from torchrl_sc.devices import resolve_device
+from torchrl_sc.devices import TorchRNG, resolve_device
 from torchrl_sc.envs.batched import check_env_id
 from torchrl_sc.fitness.episodes import EpisodeFitness
 from torchrl_sc.population import Population, make_actor
@@ -78,6 +77,11 @@ def make_trainer(config: TrainConfig, *, logger: Any = None, run_dir: str | Path
     exploration episode, the replay buffer, the family's hooks, the evolution step, then
     after the updates the RL sync (or CEM-RL's actor steps), test episodes, log, checkpoint.
 
+    The trainer draws from generators of its own, all seeded from ``config.seed``
+    (:attr:`~torchrl_sc.trainers.hybrid.HybridTrainer.rng`: initial weights, replay sampling,
+    TD3's noise), never from torch's or NumPy's global RNG, which building and training it
+    leave as they were.
+
     Args:
         config: the run's :class:`~torchrl_sc.configs.train.TrainConfig`.
 
@@ -115,21 +119,27 @@ class _Parts:
     noise: Any = None
 
     @classmethod
-    def of(cls, cfg: TrainConfig, spec: Algorithm, family: Family, device: torch.device) -> _Parts:
+    def of(cls, cfg: TrainConfig, spec: Algorithm, family: Family, rng: TorchRNG) -> _Parts:
         obs_dim, action_dim = check_env_id(cfg.env)
+        device = rng.device
         parts = cls(
             PopulationCollector(cfg.env, seed=cfg.seed, device=device),
             PopulationCollector(cfg.env, seed=cfg.seed + 1_000_003, device=device),
         )
         if spec.population:
             parts.population = Population.from_factory(
-                lambda: make_actor(obs_dim, action_dim, layer_norm=cfg.layer_norm), cfg.pop_size, device=device
+                lambda: make_actor(obs_dim, action_dim, layer_norm=cfg.layer_norm),
+                cfg.pop_size,
+                device=device,
+                generator=rng.cpu,
             )
         if spec.rl:
-            parts.agent = family.make_agent(cfg, obs_dim, action_dim, device)
+            parts.agent = family.make_agent(cfg, obs_dim, action_dim, rng)
             # no buffer-level batch size: every sample names its own (update batches, CEM-RL's
             # actor-step states), so TorchRL does not warn about conflicting sizes
-            parts.replay_buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size, device=device))
+            parts.replay_buffer = TensorDictReplayBuffer(
+                storage=LazyTensorStorage(cfg.buffer_size, device=device), generator=rng.device_generator
+            )
         if parts.population is not None:
             parts.memory = family.add_memory(cfg, parts.population, parts.agent, obs_dim, device)
         if parts.explores(family):  # its noise is drawn on the CPU
@@ -146,15 +156,15 @@ def _assemble(cfg: TrainConfig, logger: Any, run_dir: str | Path | None) -> Hybr
     spec = ALGORITHMS[cfg.algo]
     family = FAMILIES[spec.family]
     select_backend(cfg.backend, kernels=cfg.native_kernels)
-    # the networks' initialisation and the replay buffer's sampling draw from torch's global
-    # RNG, seeded here (the controls, the evolution and the noise have generators of their own)
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     # one device for every tensor built here; the envs stay on the CPU and the collectors
     # move each step's observations to it and the actions back
     device = resolve_device(cfg.device)
-    parts = _Parts.of(cfg, spec, family, device)
+    # the run's own random streams, never torch's global RNG: the initial weights, the
+    # replay sampling and TD3's noise draw from rng; the controls, the evolution, the
+    # exploration noise and the envs have generators of their own, seeded from cfg.seed too
+    rng = TorchRNG(cfg.seed, device)
+    parts = _Parts.of(cfg, spec, family, rng)
     agent = parts.agent
     trainer = HybridTrainer(
         config=cfg,
@@ -170,6 +180,7 @@ def _assemble(cfg: TrainConfig, logger: Any, run_dir: str | Path | None) -> Hybr
         learning_starts=cfg.learning_starts,
         logger=logger,
         progress_bar=cfg.progress_bar,
+        rng=rng,
     )
     _register_generation(trainer, cfg, spec, family, parts, device)
     return trainer

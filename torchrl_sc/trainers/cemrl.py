@@ -105,6 +105,8 @@ class CEMRLActorHook(TrainerHookBase):
 
     Keyword Args:
         batch_size: states per actor per step (CEM-RL: 100).
+        generator: the CPU :class:`torch.Generator` the states' rows are drawn from
+            (default: torch's global RNG).
     """
 
     def __init__(
@@ -115,6 +117,7 @@ class CEMRLActorHook(TrainerHookBase):
         grad_actors: int,
         *,
         batch_size: int = CEMRL.batch_size,
+        generator: torch.Generator | None = None,
     ) -> None:
         checks.check_grad_actors(grad_actors, len(population))
         checks.check("batch_size", batch_size)
@@ -123,6 +126,7 @@ class CEMRLActorHook(TrainerHookBase):
         self.replay_buffer = replay_buffer
         self.grad_actors = grad_actors
         self.batch_size = batch_size
+        self.generator = generator
         self.trainer: Any = None
         self.actor_steps = 0
         self.metrics: dict[str, float] = {}
@@ -136,7 +140,7 @@ class CEMRLActorHook(TrainerHookBase):
         column = storage_column(rb.storage, "observation") if hasattr(rb, "storage") else None
         if column is None or not isinstance(column, torch.Tensor):
             return rb.sample(batch_size=m).get("observation")
-        idx = torch.randint(len(rb), (m,))
+        idx = torch.randint(len(rb), (m,), generator=self.generator)
         return column[idx]
 
     def train_actors(self, steps: int) -> float:

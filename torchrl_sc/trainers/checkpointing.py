@@ -121,7 +121,8 @@ def trainer_components(trainer: Trainer) -> dict[str, Any]:
             continue  # the agent's own stepper: its optimisers are in the agent's state
         keys = _agent_keys(module, agent)
         out[f"module.{name}"] = _WithoutAgent(module, agent, keys) if keys else module
-    out["rng"] = GlobalRNGState()
+    rng = getattr(trainer, "rng", None)  # the library's trainers' own streams, else the global RNG
+    out["rng"] = rng if rng is not None else GlobalRNGState()
     return out
 
 

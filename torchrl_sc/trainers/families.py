@@ -20,6 +20,7 @@ from torchrl_sc.agents.td3 import TD3Agent
 from torchrl_sc.collectors.noise import GaussianNoise, OUNoise
 from torchrl_sc.configs.presets import TABLE2
 from torchrl_sc.configs.train import TrainConfig
+from torchrl_sc.devices import TorchRNG
 from torchrl_sc.evolution.cem import SepCEM
 from torchrl_sc.evolution.ga import ERLGeneticAlgorithm
 from torchrl_sc.evolution.pderl import PDERLGeneticAlgorithm
@@ -32,16 +33,18 @@ from torchrl_sc.trainers.pderl import GeneticMemoryHook
 __all__ = ["CEMRL", "ERL", "FAMILIES", "PDERL", "Family"]
 
 
-def rl_settings(cfg: TrainConfig, device: torch.device) -> dict[str, Any]:
+def rl_settings(cfg: TrainConfig, rng: TorchRNG) -> dict[str, Any]:
     """The RL agent's settings both agents take from a resolved config (learning rates,
-    discount, soft-update weight, LayerNorm, device)."""
+    discount, soft-update weight, LayerNorm), its device and the generator of its initial
+    weights (``rng``'s)."""
     return dict(
         actor_lr=cfg.actor_lr,
         critic_lr=cfg.critic_lr,
         gamma=cfg.gamma,
         tau=cfg.tau,
         layer_norm=cfg.layer_norm,
-        device=device,
+        device=rng.device,
+        generator=rng.cpu,
     )
 
 
@@ -56,8 +59,8 @@ class Family:
 
     rl_explores = True
 
-    def make_agent(self, cfg: TrainConfig, obs_dim: int, action_dim: int, device: torch.device) -> Any:
-        """The RL agent, on ``device``."""
+    def make_agent(self, cfg: TrainConfig, obs_dim: int, action_dim: int, rng: TorchRNG) -> Any:
+        """The RL agent, on ``rng.device``, drawing from ``rng``."""
         raise NotImplementedError
 
     def make_noise(self, cfg: TrainConfig, action_dim: int, generator: torch.Generator) -> Any:
@@ -105,14 +108,14 @@ class ERL(Family):
     actor_grad_clip: float | None = None  # ERL and the authors' SERL scripts clip only the critic's
     wait_for_learning = True  # ERL / SERL sync only once the agent has made a gradient update
 
-    def make_agent(self, cfg: TrainConfig, obs_dim: int, action_dim: int, device: torch.device) -> DDPGAgent:
+    def make_agent(self, cfg: TrainConfig, obs_dim: int, action_dim: int, rng: TorchRNG) -> DDPGAgent:
         return DDPGAgent(
             obs_dim,
             action_dim,
             critic=cfg.critic,
             actor_grad_clip=self.actor_grad_clip,
             compile=cfg.compile,
-            **rl_settings(cfg, device),
+            **rl_settings(cfg, rng),
         )
 
     def make_noise(self, cfg: TrainConfig, action_dim: int, generator: torch.Generator) -> OUNoise:
@@ -199,14 +202,15 @@ class CEMRL(Family):
 
     rl_explores = False
 
-    def make_agent(self, cfg: TrainConfig, obs_dim: int, action_dim: int, device: torch.device) -> TD3Agent:
+    def make_agent(self, cfg: TrainConfig, obs_dim: int, action_dim: int, rng: TorchRNG) -> TD3Agent:
         return TD3Agent(
             obs_dim,
             action_dim,
             policy_noise=cfg.td3.policy_noise,
             noise_clip=cfg.td3.noise_clip,
             policy_delay=cfg.td3.policy_delay,
-            **rl_settings(cfg, device),
+            noise_generator=rng.device_generator,
+            **rl_settings(cfg, rng),
         )
 
     def make_noise(self, cfg: TrainConfig, action_dim: int, generator: torch.Generator) -> GaussianNoise:
@@ -239,9 +243,14 @@ class CEMRL(Family):
     ) -> None:
         if not before and agent is not None:
             grad_actors = int(cfg.cem.grad_actors or 0)
-            CEMRLActorHook(population, agent, trainer.replay_buffer, grad_actors, batch_size=cfg.batch_size).register(
-                trainer
-            )
+            CEMRLActorHook(
+                population,
+                agent,
+                trainer.replay_buffer,
+                grad_actors,
+                batch_size=cfg.batch_size,
+                generator=trainer.rng.cpu,
+            ).register(trainer)
 
     def mean_policy(self, algorithm: SepCEM, population: Population) -> Callable[[], Population]:
         return lambda: algorithm.mean_population(population)

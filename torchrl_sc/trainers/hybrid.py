@@ -41,6 +41,7 @@ from torchrl.trainers import ReplayBufferTrainer, Trainer
 from torchrl_sc.checkpoint import CompactReplayBuffer
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import TABLE2
+from torchrl_sc.devices import TorchRNG
 from torchrl_sc.modules import registered_module
 from torchrl_sc.population import Population
 from torchrl_sc.trainers.checkpointing import CheckpointHook
@@ -76,6 +77,9 @@ class HybridTrainer(Trainer):
         learning_starts: no updates while the buffer holds at most this many transitions
             (ERL: ``5 * batch_size``).
         logger, progress_bar: as in TorchRL.
+        rng: the :class:`~torchrl_sc.devices.TorchRNG` its parts draw from, checkpointed
+            with them (``None``: parts that draw from torch's global RNG, whose state the
+            checkpoints then hold).
 
     Checkpoints: with a :class:`~torchrl_sc.trainers.checkpointing.CheckpointHook` registered (the
     builder registers one when given a ``run_dir``), :meth:`train` writes a final
@@ -86,7 +90,7 @@ class HybridTrainer(Trainer):
     was.
 
     Attributes:
-        population, agent, replay_buffer, config, run_dir: as given.
+        population, agent, replay_buffer, config, run_dir, rng: as given.
         updates_done: gradient updates so far; timings: seconds of them (``updates``).
 
     The registered hooks are properties over TorchRL's module table (``None`` until
@@ -182,6 +186,7 @@ class HybridTrainer(Trainer):
         learning_starts: int = 0,
         logger: Any = None,
         progress_bar: bool = True,
+        rng: TorchRNG | None = None,
     ) -> None:
         checks.check("frames", total_frames)
         checks.check("updates_per_frame", updates_per_frame)
@@ -203,6 +208,7 @@ class HybridTrainer(Trainer):
         self.population = population
         self.agent = agent
         self.config = config
+        self.rng = rng
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.updates_per_frame = updates_per_frame
         self.learning_starts = learning_starts
