@@ -11,6 +11,13 @@ Usage::
 
     python benchmarks/snapshot_sweep.py runs/hopper-1m benchmarks/results/paper/hopper-1m
 
+``--restore`` goes the other way, for a sweep that outlives its machine: the completed runs
+of a results folder are copied into a (new) sweep folder, so that the sweep run there skips
+them and starts the others (their checkpoints were never committed; a run that did not
+complete starts over)::
+
+    python benchmarks/snapshot_sweep.py --restore benchmarks/results/paper/walker2d-1m runs/walker2d-1m
+
 Run it with the working directory outside the repository if mujoco is imported (it writes
 ``MUJOCO_LOG.TXT`` into the working directory); the report itself does not step envs.
 """
@@ -18,6 +25,7 @@ Run it with the working directory outside the repository if mujoco is imported (
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import sys
 from pathlib import Path
@@ -58,12 +66,46 @@ def snapshot(src: Path, dst: Path) -> list[Path]:
     return runs
 
 
+def _completed(run: Path) -> bool:
+    try:
+        return json.loads((run / "summary.json").read_text()).get("status") == "completed"
+    except (OSError, ValueError):
+        return False
+
+
+def restore(results: Path, sweep_dir: Path) -> list[Path]:
+    """Copy the completed runs of the results folder ``results`` into ``sweep_dir`` (their
+    small outputs: what :func:`snapshot` copied); returns the run folders written. A run
+    folder already in ``sweep_dir`` is left alone."""
+    if not results.is_dir():
+        raise SystemExit(f"error: results: {results} is not a folder")
+    runs = sorted(p for p in results.iterdir() if p.is_dir() and _completed(p))
+    written = []
+    for run in runs:
+        out = sweep_dir / run.name
+        if out.exists():
+            print(f"kept {out} (already there)")
+            continue
+        shutil.copytree(run, out)
+        written.append(out)
+    return written
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("src", type=Path, help="the sweep folder (with sweep.json)")
     parser.add_argument("dst", type=Path, help="the results folder to copy into")
     parser.add_argument("--no-report", action="store_true", help="copy only")
+    parser.add_argument(
+        "--restore",
+        action="store_true",
+        help="copy the completed runs of src (a results folder) into dst (a sweep folder)",
+    )
     args = parser.parse_args(argv)
+    if args.restore:
+        written = restore(args.src.absolute(), args.dst.absolute())
+        print(f"restored {len(written)} completed run folders into {args.dst}")
+        return 0
     runs = snapshot(args.src.absolute(), args.dst.absolute())
     print(f"copied {len(runs)} run folders into {args.dst}")
     if args.no_report:
