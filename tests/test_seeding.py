@@ -44,7 +44,14 @@ def _train(algo: str, backend: str, *, disturb: bool) -> torch.Tensor:
 
 
 @pytest.mark.parametrize(
-    ("algo", "backend"), [("serl-g", "fast"), ("erl", "core"), ("cemrl", "fast"), ("scemrl-i", "core")]
+    ("algo", "backend"),
+    [
+        ("serl-g", "fast"),
+        ("cemrl", "fast"),
+        ("td3", "core"),
+        pytest.param("erl", "core", marks=pytest.mark.slow),
+        pytest.param("scemrl-i", "core", marks=pytest.mark.slow),
+    ],
 )
 def test_draws_from_the_global_rngs_do_not_change_a_run(algo, backend):
     # DDPG and TD3 (its target noise), sampling, initial weights, both backends; on the old
