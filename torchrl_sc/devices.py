@@ -204,7 +204,8 @@ def drawing_from(generator: torch.Generator | None) -> Iterator[None]:
     ``generator`` instead: the generator advances by what the block drew, and the global
     RNG is left as it was. For code that takes no generator (``nn.Linear``'s
     initialisation, TorchRL's ``TD3Loss`` target noise). ``None``: the block draws from the
-    global RNG as usual.
+    global RNG as usual. The block must not draw from ``generator`` itself (its state on the
+    way out is the global RNG's), nor nest another block on the same generator.
 
     Args:
         generator: the stream to draw from, or ``None``.
