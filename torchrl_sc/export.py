@@ -248,7 +248,7 @@ def save_population_member(
     arch = actor_architecture(population.template)
     row: TensorDictBase = population.params[index].flatten_keys(".")
     weights = {str(k): v.detach().to("cpu", copy=True).contiguous() for k, v in row.items()}
-    return _write(path, weights, arch, keys=actor_keys(population._wrapper), env=env, metadata=metadata)
+    return _write(path, weights, arch, keys=population.io_keys, env=env, metadata=metadata)
 
 
 # ----------------------------------------------------------------------------- loading

@@ -27,7 +27,7 @@ from torch import nn
 
 from torchrl_sc import backends
 from torchrl_sc.actors import make_actor, make_actor_net
-from torchrl_sc.architecture import as_net
+from torchrl_sc.architecture import actor_keys, as_net
 from torchrl_sc.devices import drawing_from
 from torchrl_sc.memory import GeneticMemory
 
@@ -129,6 +129,17 @@ class Population:
     # ------------------------------------------------------------------ basic protocol
     def __len__(self) -> int:
         return self.params.batch_size[0]
+
+    @property
+    def io_keys(self) -> tuple[str, str]:
+        """``(observation_key, action_key)`` that :meth:`individual` reads and writes (a bare
+        network template: ``"observation"``, ``"action"``).
+
+        Examples:
+            >>> Population.from_factory(lambda: make_actor(4, 2), 2).io_keys
+            ('observation', 'action')
+        """
+        return actor_keys(self._wrapper)
 
     def __repr__(self) -> str:
         return f"Population(n={len(self)}, template={type(self.template).__name__}, device={self.device}, backend={self.backend!r})"
