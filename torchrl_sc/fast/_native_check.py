@@ -17,6 +17,14 @@ def self_check(lib: ctypes.CDLL, stacked: Callable, act_codes: dict) -> None:
     Raises:
         RuntimeError: a kernel disagrees with PyTorch.
     """
+    _check_bias_elu(lib)
+    _check_layer_norm_tanh(lib)
+    _check_elu_backward(lib)
+    gen = _check_critic_layers(lib, act_codes)
+    _check_stacked_mlp(lib, stacked, gen)
+
+
+def _check_bias_elu(lib: ctypes.CDLL) -> None:
     z = torch.linspace(-100.0, 100.0, 4002, dtype=torch.float64).reshape(3, 1, -1)
     z = z + torch.tensor([0.0, 0.3, -0.7], dtype=torch.float64).view(3, 1, 1) * 1e-3
     bias = torch.linspace(-2.0, 2.0, z.shape[-1], dtype=torch.float64)
@@ -30,6 +38,9 @@ def self_check(lib: ctypes.CDLL, stacked: Callable, act_codes: dict) -> None:
         err = ((h.double() - expected).abs() / expected.abs().clamp_min(1.0)).max().item()
         if not err <= tol:
             raise RuntimeError(f"self-check failed for {dtype}: relative error {err:.2e} > {tol:.0e}")
+
+
+def _check_layer_norm_tanh(lib: ctypes.CDLL) -> None:
     h = torch.linspace(-30.0, 30.0, 2 * 3 * 70).reshape(2, 3, 70) ** 3 / 100  # wide range, tanh saturates
     w, b = torch.linspace(-3.0, 3.0, 140).reshape(2, 70), torch.linspace(-1.0, 1.0, 140).reshape(2, 70)
     for apply_tanh in (1, 0):
@@ -40,12 +51,19 @@ def self_check(lib: ctypes.CDLL, stacked: Callable, act_codes: dict) -> None:
         err = ((out.double() - expected).abs() / expected.abs().clamp_min(1.0)).max().item()
         if not err <= 1e-5:
             raise RuntimeError(f"self-check failed for layer_norm_tanh: relative error {err:.2e} > 1e-05")
+
+
+def _check_elu_backward(lib: ctypes.CDLL) -> None:
     g, y = torch.linspace(-2.0, 2.0, 37), torch.nn.functional.elu(torch.linspace(-5.0, 5.0, 37))
     expected = torch.ops.aten.elu_backward(g, 1.0, 1, 1, True, y)
     lib.torchrl_sc_elu_backward_f32(g.data_ptr(), y.data_ptr(), 37)
     if not torch.allclose(g, expected, atol=1e-6):
         raise RuntimeError("self-check failed for elu_backward")
-    # the critic's first and last layers, and a stack of MLPs, on widths with partial vectors
+
+
+def _check_critic_layers(lib: ctypes.CDLL, act_codes: dict) -> torch.Generator:
+    """The critic's first and last layers, on widths with partial vectors; returns the
+    generator, drawn on by the stacked-MLP check."""
     gen = torch.Generator().manual_seed(0)
     base, x, wx = (torch.randn(*shape, generator=gen) for shape in ((5, 37), (15, 3), (3, 37)))
     expected = torch.nn.functional.elu((x.double() @ wx.double()).view(3, 5, 37) + base.double()).view(15, 37)
@@ -89,6 +107,11 @@ def self_check(lib: ctypes.CDLL, stacked: Callable, act_codes: dict) -> None:
             raise RuntimeError(
                 f"self-check failed for the critic's first / last layer in {dtype}: {err:.2e}, {err_q:.2e}"
             )
+    return gen
+
+
+def _check_stacked_mlp(lib: ctypes.CDLL, stacked: Callable, gen: torch.Generator) -> None:
+    """A stack of MLPs, on widths with partial vectors."""
     layers = []
     for k, n, norm, act in ((7, 21, True, "tanh"), (21, 3, False, "relu")):
         w, b = torch.randn(2, n, k, generator=gen) / k**0.5, torch.randn(2, n, generator=gen)
