@@ -69,6 +69,29 @@ def _compile(compiler: str, flags: list[str], cache: Path, path: Path) -> str:
             os.unlink(tmp)
 
 
+_P, _I64 = ctypes.c_void_p, ctypes.c_int64
+# each exported function's argument types and return type
+_SIGNATURES: dict[str, tuple[list, object]] = {
+    "torchrl_sc_bias_elu_f32": ([_P, _P] + [_I64] * 4, None),
+    "torchrl_sc_bias_elu_bf16": ([_P, _P] + [_I64] * 4, None),
+    "torchrl_sc_bias_elu_dot_f32": ([_P, _P] + [_I64] * 3 + [_P, _P, ctypes.c_float, _P, ctypes.c_float, _P], None),
+    "torchrl_sc_bias_elu_dot_bf16": ([_P, _P] + [_I64] * 3 + [_P, _P, ctypes.c_float, _P, ctypes.c_float, _P], None),
+    "torchrl_sc_layer_norm_tanh_f32": ([_P] * 3 + [_I64] * 3 + [ctypes.c_float, ctypes.c_int], None),
+    "torchrl_sc_first_layer_f32": ([_P, _P, _I64, _P, _I64, _P, _I64, _I64, ctypes.c_int], None),
+    "torchrl_sc_first_layer_bf16": ([_P, _P, _I64, _P, _I64, _P, _I64, _I64, ctypes.c_int], None),
+    "torchrl_sc_elu_backward_f32": ([_P, _P, _I64], None),
+    "torchrl_sc_mlp_pack_f32": ([_P, _I64, _I64] + [_P] * 3, None),
+    "torchrl_sc_mlp_f32": ([_P, _I64, _I64, _P] + [_I64] * 3 + [_P] * 6, ctypes.c_int),
+}
+
+
+def _library_path(cache: Path, source: bytes, compiler: str, flags: list[str]) -> Path:
+    """Where the library built from ``source`` with ``compiler`` and ``flags`` on this CPU is cached."""
+    parts = [source, compiler.encode(), " ".join(flags).encode(), _cpu_flags().encode(), platform.machine().encode()]
+    key = hashlib.sha256(b"\0".join(parts)).hexdigest()[:16]
+    return cache / f"activations-{key}.so"
+
+
 def load() -> ctypes.CDLL:
     """Compile (or find in the cache) and load the library, its functions typed."""
     source = _SOURCE.read_bytes()
@@ -79,18 +102,7 @@ def load() -> ctypes.CDLL:
     cache.mkdir(parents=True, exist_ok=True)
     errors = []
     for flags in _FLAG_SETS:
-        key = hashlib.sha256(
-            b"\0".join(
-                [
-                    source,
-                    compiler.encode(),
-                    " ".join(flags).encode(),
-                    _cpu_flags().encode(),
-                    platform.machine().encode(),
-                ]
-            )
-        ).hexdigest()[:16]
-        path = cache / f"activations-{key}.so"
+        path = _library_path(cache, source, compiler, flags)
         if not path.exists():
             error = _compile(compiler, flags, cache, path)
             if error:
@@ -99,47 +111,8 @@ def load() -> ctypes.CDLL:
         lib = ctypes.CDLL(str(path))
         if lib.torchrl_sc_abi_version() != ABI_VERSION:
             raise RuntimeError(f"{path} is not this version's library")
-        for name in ("torchrl_sc_bias_elu_f32", "torchrl_sc_bias_elu_bf16"):
+        for name, (argtypes, restype) in _SIGNATURES.items():
             fn = getattr(lib, name)
-            fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p] + [ctypes.c_int64] * 4
-            fn.restype = None
-        for name in ("torchrl_sc_bias_elu_dot_f32", "torchrl_sc_bias_elu_dot_bf16"):
-            fn = getattr(lib, name)
-            fn.argtypes = (
-                [ctypes.c_void_p, ctypes.c_void_p]
-                + [ctypes.c_int64] * 3
-                + [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_float, ctypes.c_void_p, ctypes.c_float, ctypes.c_void_p]
-            )
-            fn.restype = None
-        fn = lib.torchrl_sc_layer_norm_tanh_f32
-        fn.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int64] * 3 + [ctypes.c_float, ctypes.c_int]
-        fn.restype = None
-        for name in ("torchrl_sc_first_layer_f32", "torchrl_sc_first_layer_bf16"):
-            fn = getattr(lib, name)
-            fn.argtypes = [
-                ctypes.c_void_p,
-                ctypes.c_void_p,
-                ctypes.c_int64,
-                ctypes.c_void_p,
-                ctypes.c_int64,
-                ctypes.c_void_p,
-                ctypes.c_int64,
-                ctypes.c_int64,
-                ctypes.c_int,
-            ]
-            fn.restype = None
-        fn = lib.torchrl_sc_elu_backward_f32
-        fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64]
-        fn.restype = None
-        fn = lib.torchrl_sc_mlp_pack_f32
-        fn.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 3
-        fn.restype = None
-        fn = lib.torchrl_sc_mlp_f32
-        fn.argtypes = (
-            [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p]
-            + [ctypes.c_int64] * 3
-            + [ctypes.c_void_p] * 6
-        )
-        fn.restype = ctypes.c_int
+            fn.argtypes, fn.restype = argtypes, restype
         return lib
     raise RuntimeError("compilation failed: " + " | ".join(errors))
