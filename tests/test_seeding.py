@@ -135,6 +135,8 @@ def test_bad_generators_are_refused_by_name():
         DDPGAgent(5, 2, generator=np.random.default_rng(0))  # type: ignore[arg-type]
     with pytest.raises(ValueError, match=r"^generator: must be a CPU torch\.Generator"):
         TD3Agent(5, 2, generator=0)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"^generator: must be a CPU torch\.Generator"):
+        Population.from_factory(lambda: make_actor(5, 2), 2, generator="seed")  # type: ignore[arg-type]
 
 
 def test_torch_rng_state_round_trip_and_device_mismatch():

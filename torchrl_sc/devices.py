@@ -31,6 +31,7 @@ __all__ = [
     "DEVICE_CHOICES",
     "TorchRNG",
     "check_device_name",
+    "check_init_generator",
     "drawing_from",
     "rand",
     "randint",
@@ -196,6 +197,18 @@ def _set_global_state(device: torch.device, state: torch.Tensor) -> None:
         torch.set_rng_state(state)
     else:
         torch.get_device_module(device).set_rng_state(state, device)
+
+
+def check_init_generator(generator: torch.Generator | None) -> None:
+    """A generator of initial weights must draw on the CPU, where the networks are built
+    (``torch.nn`` layers draw from the CPU's global RNG, which :func:`drawing_from` swaps).
+
+    Examples:
+        >>> check_init_generator(torch.Generator())
+    """
+    if generator is not None and (not isinstance(generator, torch.Generator) or generator.device.type != "cpu"):
+        where = generator.device if isinstance(generator, torch.Generator) else type(generator).__name__
+        raise ValueError(f"generator: must be a CPU torch.Generator (the networks are built on the CPU), got {where}")
 
 
 @contextmanager

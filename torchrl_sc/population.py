@@ -28,7 +28,7 @@ from torch import nn
 from torchrl_sc import backends
 from torchrl_sc.actors import make_actor, make_actor_net
 from torchrl_sc.architecture import actor_keys, as_net
-from torchrl_sc.devices import drawing_from
+from torchrl_sc.devices import check_init_generator, drawing_from
 from torchrl_sc.memory import GeneticMemory
 
 __all__ = ["GeneticMemory", "Population", "make_actor", "make_actor_net"]
@@ -114,6 +114,7 @@ class Population:
         """
         if not isinstance(n, int) or n < 1:
             raise ValueError(f"n must be an integer >= 1, got {n!r}")
+        check_init_generator(generator)
         with drawing_from(generator):
             population = cls.from_modules(*[factory() for _ in range(n)])
         return population.to(device) if device is not None else population

@@ -35,7 +35,7 @@ from torchrl.trainers import OptimizationStepper, Trainer
 from torchrl_sc import backends
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import TABLE2
-from torchrl_sc.devices import drawing_from
+from torchrl_sc.devices import check_init_generator, drawing_from
 from torchrl_sc.optim import make_adam
 from torchrl_sc.population import make_actor
 
@@ -46,7 +46,6 @@ __all__ = [
     "DDPGOptimizationStepper",
     "StepperParts",
     "TwoStreamCritic",
-    "check_init_generator",
     "check_rl_settings",
     "make_critic",
 ]
@@ -183,17 +182,6 @@ def check_rl_settings(*, actor_lr: float, critic_lr: float, gamma: float, tau: f
     """
     for name, value in (("actor_lr", actor_lr), ("critic_lr", critic_lr), ("gamma", gamma), ("tau", tau)):
         checks.check(name, value)
-
-
-def check_init_generator(generator: torch.Generator | None) -> None:
-    """A generator for the initial weights must draw on the CPU, where the networks are built.
-
-    Examples:
-        >>> check_init_generator(torch.Generator())
-    """
-    if generator is not None and (not isinstance(generator, torch.Generator) or generator.device.type != "cpu"):
-        where = generator.device if isinstance(generator, torch.Generator) else type(generator).__name__
-        raise ValueError(f"generator: must be a CPU torch.Generator (the networks are built on the CPU), got {where}")
 
 
 class StepperParts:

@@ -33,10 +33,10 @@ from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
 from torchrl_sc import backends
-from torchrl_sc.agents.ddpg import StepperParts, check_init_generator, check_rl_settings, make_critic
+from torchrl_sc.agents.ddpg import StepperParts, check_rl_settings, make_critic
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import CEMRL, TABLE2
-from torchrl_sc.devices import drawing_from
+from torchrl_sc.devices import check_init_generator, drawing_from
 from torchrl_sc.population import make_actor
 
 __all__ = ["TD3_DEFAULTS", "BoundCritic", "TD3Agent", "TD3Stepper"]
