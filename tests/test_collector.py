@@ -208,6 +208,7 @@ if __name__ == "__main__":
 """
 
 
+@pytest.mark.slow  # a script with two ParallelEnv workers, each importing torch: ~20-35 s
 def test_the_documented_parallel_env_pattern_exits(tmp_path):
     # without env.close() the ParallelEnv's workers keep the script from ever exiting
     script = tmp_path / "parallel_pattern.py"

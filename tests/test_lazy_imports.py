@@ -60,6 +60,7 @@ print(codes, heavy, "Hopper-v5__erl__0  pending" in out.getvalue(), err.getvalue
     assert done.stdout.split("\n")[0] == "[0, 0, 0, 0, 2, 2, 2] [] True 2", done.stdout + done.stderr
 
 
+@pytest.mark.slow  # ~15-25 s; test_sweep's finished sweep checks the parent's imports in the default tier
 @pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads the peak RSS in /proc")
 def test_the_sweep_parent_checks_its_runs_without_importing_torch(tmp_path):
     # every run's config is checked (env ids, devices: torch) in a short-lived child; the

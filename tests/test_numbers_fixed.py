@@ -4,8 +4,9 @@ byte for byte. A change that must not change any run's numbers (a redesign, a re
 faster path) keeps this green; a change that does move them re-records the fixtures and
 says why in its commit.
 
-The default tier runs two (GC on the ERL family with the fast backend, IC on the PDERL
-family with the core); ``slow`` runs all 52."""
+The default tier runs two (GC with the fast backend, IC with the core: the core step of CI,
+where the fast backend is deleted, runs the second; the PDERL family's took 24 s, SERL-I's
+less); ``slow`` runs all 52."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import pytest
 from tests import numbers_fixtures as nf
 
 META = nf.FIXTURES / "meta.json"
-SAMPLE = [("serl-g", 0, "fast"), ("spderl-i", 1, "core")]
+SAMPLE = [("serl-g", 0, "fast"), ("serl-i", 1, "core")]
 ALL = [(a, s, b) for a in nf.ALGOS for s in nf.SEEDS for b in nf.BACKENDS]
 
 

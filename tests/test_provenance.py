@@ -9,6 +9,8 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import pytest
+
 import torchrl_sc.lab.provenance as provenance
 from torchrl_sc.lab.provenance import record_session, run_commits, source_commit
 from torchrl_sc.lab.report.document import _sweep_commits
@@ -95,6 +97,7 @@ TINY = [
 ]
 
 
+@pytest.mark.slow  # two sweeps of a real run, ~20-30 s
 def test_a_sweep_run_twice_records_both_invocations_and_which_frames_each_wrote(tmp_path, monkeypatch, capsys):
     """Invocation 1 trains the run to the end; its later checkpoints are then lost and the
     run marked interrupted (as a run killed after its first checkpoint would be, bar the

@@ -89,7 +89,8 @@ def _run_dir(log_dir: Path) -> Path:
     ("algo", "extra"),
     [
         pytest.param("erl", [], marks=pytest.mark.slow),  # ERL's kill and resume: also the killed-early test's
-        ("serl-g", ["sc.min_real_buffer=200", "sc.k=500"]),
+        # ~12-24 s; test_resume_every_generation resumes SERL-G from checkpoints in the default tier
+        pytest.param("serl-g", ["sc.min_real_buffer=200", "sc.k=500"], marks=pytest.mark.slow),
         pytest.param("cemrl", [], marks=pytest.mark.slow),
         pytest.param("serl-i", ["sc.min_real_buffer=200", "sc.k=500"], marks=pytest.mark.slow),
         pytest.param("pderl", ["pderl.memory=200"], marks=pytest.mark.slow),

@@ -411,6 +411,7 @@ def _sigterm_pending(pid: int) -> bool:
     return any(mask & (1 << (signal.SIGTERM - 1)) for mask in masks)
 
 
+@pytest.mark.slow  # five processes, ~40 s: the single-run signal tests (test_interrupts) stay in the default tier
 @pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads a signal's pending bit in /proc")
 def test_sigterm_stops_the_runs_and_the_next_sweep_resumes_them(tmp_path, monkeypatch, capsys):
     """SIGTERM to a sweep: both running children checkpoint and exit, the sweep exits 143
@@ -477,6 +478,7 @@ def test_sigterm_stops_the_runs_and_the_next_sweep_resumes_them(tmp_path, monkey
 
 
 # ----------------------------------------------------------------------------- Ray
+@pytest.mark.slow  # starts a Ray instance, ~20-35 s
 def test_ray_runner_on_a_local_instance(tmp_path, monkeypatch, capsys):
     ray = pytest.importorskip("ray")
     monkeypatch.chdir(tmp_path)
@@ -500,6 +502,7 @@ def test_ray_runner_on_a_local_instance(tmp_path, monkeypatch, capsys):
     assert not (sweep_dir / ".stop").exists()
 
 
+@pytest.mark.slow  # starts a Ray instance
 def test_a_ray_task_gives_its_child_only_its_own_gpu(tmp_path, monkeypatch):
     """Two one-GPU tasks on a node of two (declared) GPUs: each child sees its own, also with
     RAY_EXPERIMENTAL_NOSET_CUDA_VISIBLE_DEVICES, which stops Ray from setting it (every child
