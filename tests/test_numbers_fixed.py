@@ -4,9 +4,8 @@ byte for byte. A change that must not change any run's numbers (a redesign, a re
 faster path) keeps this green; a change that does move them re-records the fixtures and
 says why in its commit.
 
-The default tier runs two (GC with the fast backend, IC with the core: the core step of CI,
-where the fast backend is deleted, runs the second; the PDERL family's took 24 s, SERL-I's
-less); ``slow`` runs all 52."""
+The default tier runs two (GC with the fast backend, IC with the core; SERL-I's IC run is
+the shorter one: the PDERL family's took 24 s); ``slow`` runs all 52."""
 
 from __future__ import annotations
 
