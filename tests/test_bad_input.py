@@ -6,7 +6,6 @@ import pytest
 from tests.bad_input_cases import CASES, DOC, argv, prepared, render, run, snapshot
 from torchrl_sc.cli import main
 
-
 #: what each case printed in this process (stderr line with <tmp>, exit code): the docs
 #: table test reuses it instead of running every case a second time
 PRINTED: dict[str, tuple[str, int]] = {}
