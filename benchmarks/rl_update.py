@@ -32,7 +32,9 @@ number of aten ops one fast update dispatches (views included) and how many are 
 
 ``--device`` (default ``auto``: cuda when present) is where every network, optimizer state,
 replay tensor and sampled batch lives; clocks are read after a GPU sync and the device (and
-the GPU's name) is in the JSON's machine info. On CUDA, ``--kernels`` is skipped (the fast
+the GPU's name) is in the JSON's machine info. On CUDA, ``fast`` replays each lean update as
+a CUDA graph (the lean steppers' default there) and ``fast_eager`` is the same update with
+``cuda_graph = False``; the GEMM bound and the op count come from the eager one. On CUDA, ``--kernels`` is skipped (the fast
 backend's C kernels run on CPU only; one printed line, listed under ``skipped``).
 
     python benchmarks/rl_update.py            # several minutes (compiles once)
@@ -354,6 +356,12 @@ def bench(
         }
         hand = HandDDPG(twin=True, policy_delay=2, tau=0.005, device=device)
     assert agents["fast"].stepper.fused and not agents["core"].stepper.fused
+    if on_cuda():  # "fast" replays the lean update as a CUDA graph; "fast_eager" launches its ops
+        make = DDPGAgent if kind == "ddpg" else TD3Agent
+        agents["fast_eager"] = make(
+            OBS, ACT, **({"critic": critic} if kind == "ddpg" else {}), backend="fast", device=device
+        )
+        agents["fast_eager"].stepper.cuda_graph = False
 
     def agent_step(agent):
         def step():
@@ -384,7 +392,8 @@ def bench(
         for name in names[i % len(names) :] + names[: i % len(names)]:  # rotated order
             rates[name].append(measure_rate := measures[name](n))
             del measure_rate
-        bounds.append(gemm_bound(steps["fast"], 2 if kind == "td3" else 1))  # TD3: an actor step every 2
+        # the ops of the eager lean update (a graph's replay dispatches none); TD3: an actor step every 2
+        bounds.append(gemm_bound(steps["fast_eager" if "fast_eager" in steps else "fast"], 2 if kind == "td3" else 1))
 
     def paired(a: str, b: str) -> float:
         return statistics.median(x / y for x, y in zip(rates[a], rates[b]))

@@ -247,14 +247,20 @@ def flat_adam_(layout: FlatLayout, name: str, optimizer: torch.optim.Optimizer) 
     return True
 
 
-def clip_flat_(grads: torch.Tensor, max_norm: float) -> None:
+def clip_flat_(grads: torch.Tensor, max_norm: float, *, sync_free: bool | None = None) -> None:
     """:func:`torch.nn.utils.clip_grad_norm_` on one flat gradient buffer: scale by
     ``max_norm / (norm + 1e-6)`` when that is below 1 (the factor in float32, as torch
-    computes it; on the CPU one host read, elsewhere the clamped factor without a sync).
+    computes it).
 
     Args:
         grads: the flat gradients (e.g. ``layout.groups["critic"][1]``), clipped in place.
         max_norm: the largest total 2-norm.
+
+    Keyword Args:
+        sync_free: ``True``: the factor clamped to 1 on the device, the product always
+            taken (no host read: what a CUDA graph can capture); ``False``: the norm read
+            on the host, no product when nothing is clipped. The same numbers either way.
+            ``None`` (default): ``False`` on the CPU, ``True`` elsewhere.
 
     Examples:
         >>> g = torch.full((4,), 10.0)  # norm 20
@@ -263,15 +269,15 @@ def clip_flat_(grads: torch.Tensor, max_norm: float) -> None:
         1.0
     """
     total = torch.linalg.vector_norm(grads)
-    if grads.device.type != "cpu":
-        grads.mul_(torch.clamp(max_norm / (total + 1e-6), max=1.0))
+    if sync_free if sync_free is not None else grads.device.type != "cpu":  # a true division, as on the host
+        grads.mul_(torch.full_like(total, max_norm).div_(total.add_(1e-6)).clamp_(max=1.0))
         return
     if grads.dtype == torch.float32:  # torch's float32 arithmetic, on the host
         coef = float(np.float32(max_norm) / (np.float32(total.item()) + np.float32(1e-6)))
     elif grads.dtype == torch.float64:
         coef = max_norm / (total.item() + 1e-6)
     else:
-        coef = (max_norm / (total + 1e-6)).item()
+        coef = torch.full_like(total, max_norm).div_(total.add_(1e-6)).item()
     if coef < 1.0:
         grads.mul_(coef)
 

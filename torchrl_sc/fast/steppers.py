@@ -3,6 +3,10 @@ losses on the same parameters through :mod:`torchrl_sc.fast.lean` (flat paramete
 gradient and Adam buffers; hand-written passes; one fused Adam call per network, one norm
 per clip, one ``lerp_`` for all target networks).
 
+On a CUDA device each lean update replays as one CUDA graph
+(:mod:`torchrl_sc.fast.graphs`; ``cuda_graph = False`` for eager updates), the same
+updates in the same order (docs/performance.md, "The GPU path").
+
 Registered by :func:`torchrl_sc.fast.enable` for the agents' ``"ddpg_stepper"`` /
 ``"td3_stepper"`` slots. Where the lean path does not cover the networks, the loss, the
 optimisers or a batch, they say so once (an INFO line of the ``torchrl_sc.fast`` logger)
@@ -22,6 +26,7 @@ from torchrl.objectives.value import TD0Estimator
 from torchrl_sc.agents.ddpg import DDPGOptimizationStepper
 from torchrl_sc.agents.td3 import TD3Stepper
 from torchrl_sc.fast._warn import info_once
+from torchrl_sc.fast.graphs import GraphedUpdates
 from torchrl_sc.fast.kernel import MLPKernel
 from torchrl_sc.fast.lean import FlatLayout, LeanNet, clip_flat_, flat_adam_
 from torchrl_sc.optim import make_adam
@@ -51,14 +56,16 @@ class LeanSoftUpdate(SoftUpdate):
         layout.targets.lerp_(layout.params, 1 - self.eps)
 
 
-class _Lean:
-    """What both lean steppers share: the layout, the passes, the batch unpacking."""
+class _Lean(GraphedUpdates):
+    """What both lean steppers share: the layout, the passes, the batch unpacking (and,
+    from :class:`~torchrl_sc.fast.graphs.GraphedUpdates`, the CUDA-graph replay)."""
 
     _name = ""
     _critic_key = ""
 
     def _init_lean(self, loss, *, why_not: str = "") -> None:
         self._nets = None
+        self._init_graphs()
         reason = why_not or self._why_not(loss)
         if not reason and (
             MLPKernel.from_module(loss.actor_network) is None
@@ -146,8 +153,7 @@ class _Lean:
         q2, _ = critic.forward(x, save=False)
         if q2.ndim == 3:
             q2 = q2.min(0).values
-        gamma = float(self.loss.value_estimator.gamma)
-        return torch.addcmul(reward, (~terminated).to(q2.dtype), q2, value=gamma)
+        return torch.addcmul(reward, (~terminated).to(q2.dtype), q2, value=self._gamma())
 
     def _adam(self, name: str, optimizer: torch.optim.Optimizer) -> None:
         if not flat_adam_(self._layout, name, optimizer):
@@ -195,8 +201,11 @@ class LeanDDPGStepper(_Lean, DDPGOptimizationStepper):
         super().__init__(loss, actor_optim, critic_optim, **kwargs)
         self._init_lean(loss, why_not="compile=True compiles the TorchRL loss" if self.compiled else "")
 
+    def _optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"critic": self.critic_optim, "actor": self.actor_optim}
+
     @torch.no_grad()
-    def _lean_update(self, parts: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+    def _lean_update(self, *parts: torch.Tensor) -> tuple[torch.Tensor, ...]:
         layout = self._layout
         q, q_actor, diff = self._gradients(parts)
         if self.critic_grad_clip is not None:
@@ -241,7 +250,10 @@ class LeanDDPGStepper(_Lean, DDPGOptimizationStepper):
         parts = self._unpack(sub_batch)
         if parts is None:
             return super().step(trainer, sub_batch)
-        loss_actor, loss_value, pred_value, td_error = self._lean_update(parts)
+        settings = (self.critic_grad_clip, self.actor_grad_clip)
+        loss_actor, loss_value, pred_value, td_error = self._graphed(
+            self._lean_update, ("critic", "actor"), settings, *parts
+        )
         sub_batch.set(self.loss.tensor_keys.priority, td_error, inplace=True)  # as DDPGLoss does
         self.num_updates += 1
         return TensorDict(loss_actor=loss_actor, loss_value=loss_value, pred_value=pred_value)
@@ -268,12 +280,20 @@ class LeanTD3Stepper(_Lean, TD3Stepper):
         if self._nets is not None:
             self._first_critic = self._nets["critic"].first()
 
-    def _clip(self, trainer, name: str) -> None:
-        clip_norm = getattr(trainer, "clip_norm", None)
+    def _optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"critic": self.optimizer_critic, "actor": self.optimizer_actor}
+
+    @staticmethod
+    def _clip_settings(trainer) -> tuple:
+        """The trainer's ``(clip_norm, clip_grad_norm)`` (no trainer: no clipping)."""
+        return getattr(trainer, "clip_norm", None), getattr(trainer, "clip_grad_norm", True)
+
+    def _clip(self, name: str) -> None:
+        clip_norm, by_norm = self._clip_now
         if clip_norm is None:
             return
         grads = self._layout.groups[name][1]
-        if getattr(trainer, "clip_grad_norm", True):
+        if by_norm:
             clip_flat_(grads, clip_norm)
         else:
             grads.clamp_(-clip_norm, clip_norm)
@@ -282,18 +302,24 @@ class LeanTD3Stepper(_Lean, TD3Stepper):
     def lean_critic_step(self, parts: tuple[torch.Tensor, ...], trainer=None) -> tuple[torch.Tensor, torch.Tensor]:
         """``TD3Loss.value_loss`` (target smoothing, clipped double-Q, summed MSE of both
         critics) + backward + critic Adam step. Returns the loss and the per-sample TD
-        error ``[2, B]``."""
-        loss, nets = self.loss, self._nets
-        obs, action, next_obs, reward, terminated = parts
+        error ``[2, B]``. The smoothing noise is drawn first, as ``TD3Loss`` does, and
+        outside the update's CUDA graph (where one runs), from :attr:`generator`."""
+        loss, action = self.loss, parts[1]
         noise = torch.randn(action.shape, generator=self.generator, dtype=action.dtype, device=action.device)
         noise = (noise * loss.policy_noise).clamp(-loss.noise_clip, loss.noise_clip)
+        self._clip_now = self._clip_settings(trainer)
+        return self._graphed(self._critic_update, ("critic",), self._clip_now, *parts, noise)
+
+    @torch.no_grad()
+    def _critic_update(self, obs, action, next_obs, reward, terminated, noise) -> tuple[torch.Tensor, torch.Tensor]:
+        loss, nets = self.loss, self._nets
         next_action, _ = nets["target_actor"].forward(next_obs, save=False)
         next_action = (next_action + noise).clamp(loss.min_action, loss.max_action)
         target = self._td_target(next_obs, next_action, reward, terminated)
         q, saved = nets["critic"].forward(torch.cat([obs, action], -1))
         diff = q - target  # [2, B, 1]
         nets["critic"].backward(saved, diff * (2.0 / obs.shape[0]))
-        self._clip(trainer, "critic")
+        self._clip("critic")
         self._adam("critic", self.optimizer_critic)
         td_error = diff.squeeze(-1).pow(2)
         return td_error.mean(-1).sum(), td_error
@@ -302,11 +328,16 @@ class LeanTD3Stepper(_Lean, TD3Stepper):
     def lean_actor_step(self, obs: torch.Tensor, trainer=None) -> torch.Tensor:
         """``TD3Loss.actor_loss`` (``-Q_1(s, pi(s))`` with the critic detached) + backward +
         actor Adam step."""
+        self._clip_now = self._clip_settings(trainer)
+        return self._graphed(self._actor_update, ("actor",), self._clip_now, obs)
+
+    @torch.no_grad()
+    def _actor_update(self, obs: torch.Tensor) -> torch.Tensor:
         actor = self._nets["actor"]
         actor_action, actor_saved = actor.forward(obs)
         q, grad_action = self._action_gradient(obs, actor_action)
         actor.backward(actor_saved, grad_action)
-        self._clip(trainer, "actor")
+        self._clip("actor")
         self._adam("actor", self.optimizer_actor)
         return -q.mean()
 
