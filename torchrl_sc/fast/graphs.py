@@ -89,7 +89,8 @@ class GraphedUpdates:
         """
         if not self._graph_applies():
             return fn(*args)
-        layout, optims = self._layout, {g: self._optimizers()[g] for g in groups}
+        layout, every = self._layout, self._optimizers()
+        optims = {g: every[g] for g in groups}
         for group, optimizer in optims.items():
             if not layout.bound(group, optimizer):
                 layout.bind_optimizer(group, optimizer)

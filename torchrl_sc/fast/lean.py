@@ -268,18 +268,26 @@ def clip_flat_(grads: torch.Tensor, max_norm: float, *, sync_free: bool | None =
         >>> round(float(g.norm()), 4)
         1.0
     """
+    if sync_free is None:
+        sync_free = grads.device.type != "cpu"
     total = torch.linalg.vector_norm(grads)
-    if sync_free if sync_free is not None else grads.device.type != "cpu":  # a true division, as on the host
-        grads.mul_(torch.full_like(total, max_norm).div_(total.add_(1e-6)).clamp_(max=1.0))
+    if sync_free:
+        grads.mul_(_clip_factor(total, max_norm).clamp_(max=1.0))
         return
     if grads.dtype == torch.float32:  # torch's float32 arithmetic, on the host
         coef = float(np.float32(max_norm) / (np.float32(total.item()) + np.float32(1e-6)))
     elif grads.dtype == torch.float64:
         coef = max_norm / (total.item() + 1e-6)
     else:
-        coef = torch.full_like(total, max_norm).div_(total.add_(1e-6)).item()
+        coef = _clip_factor(total, max_norm).item()
     if coef < 1.0:
         grads.mul_(coef)
+
+
+def _clip_factor(total: torch.Tensor, max_norm: float) -> torch.Tensor:
+    """``max_norm / (total + 1e-6)`` on the device, as a true division (what the host forms
+    compute; ``max_norm / tensor`` would multiply by a reciprocal); ``total`` is consumed."""
+    return torch.full_like(total, max_norm).div_(total.add_(1e-6))
 
 
 class _Layer(NamedTuple):
