@@ -38,6 +38,7 @@ import statistics
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -99,6 +100,21 @@ class FunctionalStep:
         return loss_actor.detach(), loss_value.detach()
 
 
+def _remove_new(folder: Path, before: set[Path] | None) -> None:
+    """Remove what was added under ``folder`` since ``before`` (``None``: it did not exist;
+    then the folder goes, with its parent if that is left empty)."""
+    if before is None:
+        shutil.rmtree(folder, ignore_errors=True)
+        if folder.parent.is_dir() and not any(folder.parent.iterdir()):
+            folder.parent.rmdir()
+        return
+    for path in sorted(set(folder.rglob("*")) - before, key=lambda p: len(p.parts), reverse=True):
+        if path.is_dir():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true")
@@ -118,7 +134,13 @@ def main(argv: list[str] | None = None) -> int:
 
     cache = tempfile.mkdtemp(prefix="compile_whole_step_")
     os.environ["TORCHINDUCTOR_CACHE_DIR"] = cache  # a cold compile, removed at the end
+    import torch._inductor.codecache as codecache
     import torch._inductor.config as inductor_config
+
+    # the C++ headers inductor precompiles live outside TORCHINDUCTOR_CACHE_DIR (in
+    # ``$TMPDIR/torchinductor_$USER``): what this run adds there is removed at the end too
+    headers = Path(codecache._HEADER_DIR)
+    headers_before = set(headers.rglob("*")) if headers.exists() else None
 
     steps, compile_s = {}, {}
     probe = rows()
@@ -156,6 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         inductor_config.cpp_wrapper = False
         shutil.rmtree(cache, ignore_errors=True)
+        _remove_new(headers, headers_before)
 
     def paired(a: str, b: str) -> float:
         return statistics.median(x / y for x, y in zip(ms[a], ms[b]))

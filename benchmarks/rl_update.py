@@ -52,6 +52,7 @@ import copy
 import itertools
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -471,6 +472,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         for child in against:
             child.close(root)
+        shutil.rmtree(tmp, ignore_errors=True)  # the worktrees' parent folder
     payload = {
         "ratio": out["ddpg"]["ratio"],
         "ratio_definition": f"DDPG updates/s of the fast backend / of the core TorchRL update (same nets: the "
