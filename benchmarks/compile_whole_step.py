@@ -160,10 +160,8 @@ def main(argv: list[str] | None = None) -> int:
             steps[name] = step
             print(f"{name}: compiled in {compile_s[name]:.1f} s; first losses equal the eager form's", flush=True)
         steps["eager"] = FunctionalStep(agent, compiled=False)
-        steps["lean"] = lambda *batch: agent.update(td_batch(data, torch.randint(size, (BATCH,), generator=gen)))
-        runners = {
-            name: (step if name == "lean" else (lambda step=step: step(*rows()))) for name, step in steps.items()
-        }
+        runners = {name: (lambda step=step: step(*rows())) for name, step in steps.items()}
+        runners["lean"] = lambda: agent.update(td_batch(data, torch.randint(size, (BATCH,), generator=gen)))
         for runner in runners.values():  # warm-up
             for _ in range(20):
                 runner()
