@@ -47,7 +47,7 @@ from rl_update import ACT, OBS, make_data, td_batch
 
 from torchrl_sc import DDPGAgent
 
-BATCH, GAMMA, TAU, CLIP = 128, 0.99, 0.001, 10.0
+BATCH = 128
 
 
 def actor(p: list[torch.Tensor], s: torch.Tensor) -> torch.Tensor:
@@ -65,38 +65,43 @@ def critic(p: list[torch.Tensor], s: torch.Tensor, a: torch.Tensor) -> torch.Ten
     return F.linear(F.elu(h), p[8], p[9])
 
 
-def losses(A, C, TA, TC, s, a, r, s2, term):
+def losses(A, C, TA, TC, s, a, r, s2, term, gamma: float):
     """``DDPGLoss``'s two losses: the TD(0) value loss and ``-Q(s, pi(s))`` with the critic
     detached (the actor's loss moves the actor only)."""
     with torch.no_grad():
-        y = r + GAMMA * (1 - term) * critic(TC, s2, actor(TA, s2))
+        y = r + gamma * (1 - term) * critic(TC, s2, actor(TA, s2))
     loss_value = (critic(C, s, a) - y).pow(2).mean()
     loss_actor = -critic([c.detach() for c in C], s, actor(A, s)).mean()
     return loss_actor, loss_value
 
 
 class FunctionalStep:
-    """One DDPG update on parameter lists taken from ``agent`` (copies: the agent is not moved)."""
+    """One DDPG update on parameter lists taken from ``agent`` (copies: the agent is not moved),
+    with the agent's gamma, learning rates, critic clip and soft-update rate."""
 
     def __init__(self, agent: DDPGAgent, compiled: bool) -> None:
         self.A = [p.detach().clone().requires_grad_() for p in agent.loss.actor_network.module.parameters()]
         self.C = [p.detach().clone().requires_grad_() for p in agent.loss.value_network.module.parameters()]
         self.TA = [p.detach().clone() for p in self.A]
         self.TC = [p.detach().clone() for p in self.C]
-        self.opt_a = torch.optim.Adam(self.A, lr=1e-4, fused=True)
-        self.opt_c = torch.optim.Adam(self.C, lr=1e-3, fused=True)
+        stepper = agent.stepper
+        self.opt_a = torch.optim.Adam(self.A, lr=stepper.actor_optim.param_groups[0]["lr"], fused=True)
+        self.opt_c = torch.optim.Adam(self.C, lr=stepper.critic_optim.param_groups[0]["lr"], fused=True)
+        self.gamma = float(agent.loss.value_estimator.gamma)
+        self.clip = stepper.critic_grad_clip
+        self.tau = 1 - agent.target_updater.eps
         self.fn = torch.compile(losses, fullgraph=True) if compiled else losses
 
     def __call__(self, s, a, r, s2, term) -> tuple[torch.Tensor, torch.Tensor]:
-        loss_actor, loss_value = self.fn(self.A, self.C, self.TA, self.TC, s, a, r, s2, term)
+        loss_actor, loss_value = self.fn(self.A, self.C, self.TA, self.TC, s, a, r, s2, term, self.gamma)
         self.opt_a.zero_grad(set_to_none=False)
         self.opt_c.zero_grad(set_to_none=False)
         (loss_actor + loss_value).backward()
-        torch.nn.utils.clip_grad_norm_(self.C, CLIP, foreach=True)
+        torch.nn.utils.clip_grad_norm_(self.C, self.clip, foreach=True)
         self.opt_c.step()
         self.opt_a.step()
         with torch.no_grad():
-            torch._foreach_lerp_(self.TA + self.TC, self.A + self.C, TAU)
+            torch._foreach_lerp_(self.TA + self.TC, self.A + self.C, self.tau)
         return loss_actor.detach(), loss_value.detach()
 
 
