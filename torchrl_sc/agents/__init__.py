@@ -3,6 +3,7 @@
 
 from torchrl_sc.agents.ddpg import (
     CRITIC_ARCHS,
+    AgentParts,
     CriticArch,
     DDPGAgent,
     DDPGOptimizationStepper,
@@ -16,6 +17,7 @@ from torchrl_sc.agents.td3 import TD3_DEFAULTS, BoundCritic, TD3Agent, TD3Steppe
 __all__ = [
     "CRITIC_ARCHS",
     "TD3_DEFAULTS",
+    "AgentParts",
     "BoundCritic",
     "CriticArch",
     "DDPGAgent",

@@ -41,6 +41,7 @@ from torchrl_sc.population import make_actor
 
 __all__ = [
     "CRITIC_ARCHS",
+    "AgentParts",
     "CriticArch",
     "DDPGAgent",
     "DDPGOptimizationStepper",
@@ -188,6 +189,9 @@ class StepperParts:
     """What an agent builds for its stepper: the optimisers and the target updater. A
     backend's stepper subclass overrides these (e.g. a leaner Adam)."""
 
+    #: whether updates run through a fused path (a backend's subclass sets it)
+    fused: bool = False
+
     @staticmethod
     def make_optimizer(params: Iterable[torch.Tensor], lr: float) -> torch.optim.Optimizer:
         """The optimiser the agent builds for this stepper (:func:`~torchrl_sc.optim.make_adam`)."""
@@ -226,9 +230,6 @@ class DDPGOptimizationStepper(StepperParts, OptimizationStepper):
         >>> type(agent.stepper).__name__, agent.stepper.fused
         ('DDPGOptimizationStepper', False)
     """
-
-    #: whether updates run through a fused path (a backend's subclass sets it)
-    fused: bool = False
 
     def __init__(
         self,
@@ -288,7 +289,34 @@ class DDPGOptimizationStepper(StepperParts, OptimizationStepper):
         self.num_updates = int(state_dict["num_updates"])
 
 
-class DDPGAgent:
+class AgentParts:
+    """What both agents share once built: which backend runs their updates, their repr and
+    their checkpoint (the loss's parameters and targets, the stepper's optimisers and
+    counters). A subclass sets ``obs_dim``, ``action_dim``, ``device``, ``loss`` and ``stepper``."""
+
+    obs_dim: int
+    action_dim: int
+    device: torch.device
+    loss: LossModule
+    stepper: OptimizationStepper
+
+    @property
+    def backend(self) -> str:
+        """``"fast"`` when its updates run the fast backend's fused path, else ``"core"``."""
+        return "fast" if self.stepper.fused else "core"
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(obs_dim={self.obs_dim}, action_dim={self.action_dim}, device={self.device}, backend={self.backend!r})"
+
+    def state_dict(self) -> dict:
+        return {"loss": self.loss.state_dict(), "stepper": self.stepper.state_dict()}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.loss.load_state_dict(state_dict["loss"])
+        self.stepper.load_state_dict(state_dict["stepper"])
+
+
+class DDPGAgent(AgentParts):
     """DDPG as used in ERL and SERL (Table 2), built from TorchRL parts.
 
     Args:
@@ -376,23 +404,8 @@ class DDPGAgent:
             compile=compile,
         )
 
-    @property
-    def backend(self) -> str:
-        """``"fast"`` when its updates run the fast backend's fused path, else ``"core"``."""
-        return "fast" if self.stepper.fused else "core"
-
-    def __repr__(self) -> str:
-        return f"{type(self).__name__}(obs_dim={self.obs_dim}, action_dim={self.action_dim}, device={self.device}, backend={self.backend!r})"
-
     def update(self, batch: TensorDictBase) -> TensorDictBase:
         """One gradient update on ``batch`` (critic, actor, then target networks)."""
         out = self.stepper.step(None, batch)
         self.target_updater.step()
         return out
-
-    def state_dict(self) -> dict:
-        return {"loss": self.loss.state_dict(), "stepper": self.stepper.state_dict()}
-
-    def load_state_dict(self, state_dict: dict) -> None:
-        self.loss.load_state_dict(state_dict["loss"])
-        self.stepper.load_state_dict(state_dict["stepper"])

@@ -33,7 +33,7 @@ from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
 from torchrl.trainers.algorithms.td3 import TD3OptimizationStepper
 
 from torchrl_sc import backends
-from torchrl_sc.agents.ddpg import StepperParts, check_rl_settings, make_critic
+from torchrl_sc.agents.ddpg import AgentParts, StepperParts, check_rl_settings, make_critic
 from torchrl_sc.configs import checks
 from torchrl_sc.configs.presets import CEMRL, TABLE2
 from torchrl_sc.devices import check_init_generator, drawing_from
@@ -118,9 +118,6 @@ class TD3Stepper(StepperParts, TD3OptimizationStepper):
         ('TD3Stepper', 2)
     """
 
-    #: whether updates run through a fused path (a backend's subclass sets it)
-    fused: bool = False
-
     def __init__(
         self,
         optimizer_actor: torch.optim.Optimizer,
@@ -173,7 +170,7 @@ class TD3Stepper(StepperParts, TD3OptimizationStepper):
         return q.detach()
 
 
-class TD3Agent:
+class TD3Agent(AgentParts):
     """TD3 built from TorchRL parts, with CEM-RL's settings.
 
     Args:
@@ -281,14 +278,6 @@ class TD3Agent:
         """The first critic (the one TD3's actor loss follows)."""
         return self.critics[0]
 
-    @property
-    def backend(self) -> str:
-        """``"fast"`` when its updates run the fast backend's fused path, else ``"core"``."""
-        return "fast" if self.stepper.fused else "core"
-
-    def __repr__(self) -> str:
-        return f"{type(self).__name__}(obs_dim={self.obs_dim}, action_dim={self.action_dim}, device={self.device}, backend={self.backend!r})"
-
     def update(self, batch: TensorDictBase) -> TensorDictBase:
         """One TD3 step on ``batch`` (critic; actor and targets every ``policy_delay``)."""
         return self.stepper.step(self._shim, batch)
@@ -314,10 +303,3 @@ class TD3Agent:
         """Load ``params`` (one actor's, unbatched) into the agent's actor (CEM-RL: the
         latest gradient-trained population member is "the TD3 actor")."""
         self._copy_policy(self.loss.actor_network_params, params)
-
-    def state_dict(self) -> dict:
-        return {"loss": self.loss.state_dict(), "stepper": self.stepper.state_dict()}
-
-    def load_state_dict(self, state_dict: dict) -> None:
-        self.loss.load_state_dict(state_dict["loss"])
-        self.stepper.load_state_dict(state_dict["stepper"])
