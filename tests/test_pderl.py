@@ -146,6 +146,39 @@ def test_proximal_mutation_steps_are_smaller_for_more_sensitive_parameters():
     assert torch.equal(pop.params["bias"], before["bias"])
 
 
+def test_proximal_scale_with_a_mask_equals_each_individual_alone():
+    # padded rows, masked: the same sensitivities as each individual on its own states alone
+    pop = _pop(n=3, capacity=64)
+    own = [5, 17, 32]
+    states = torch.randn(3, 32, OBS)
+    mask = torch.arange(32) < torch.tensor(own)[:, None]
+    garbage = torch.where(mask[..., None], states, torch.randn_like(states) * 100)
+    batched = proximal_scale(pop, pop.params, garbage, mask)
+    for i, b in enumerate(own):
+        alone = proximal_scale(pop, pop.params[[i]], states[[i], :b])
+        for key in alone.keys(True, True):
+            torch.testing.assert_close(batched.get(key)[i], alone.get(key)[0])
+
+
+def test_proximal_mutation_batch_is_each_individuals_own():
+    # PDERL: min(batch_size, len(own memory)) states per individual. A linear actor on
+    # constant states x has sensitivity b * |x_j| over b states: rows holding 4 states
+    # take steps 8x those of rows holding 64 (batch 32), whatever the other rows hold
+    n = 200
+    pop = Population.from_factory(lambda: nn.Linear(3, 2), n)
+    pop.memory = GeneticMemory(n, 64, 3)
+    x = torch.tensor([1.0, 1.0, 1.0])
+    small = torch.arange(n) % 2 == 0
+    owner = torch.cat([torch.arange(n)[small].repeat(4), torch.arange(n)[~small].repeat(64)])
+    pop.memory.push(owner, x.expand(len(owner), 3))
+    before = pop.params.clone()
+    proximal_mutation(pop, list(range(n)), magnitude=0.05, batch_size=32, generator=torch.Generator().manual_seed(0))
+    dw = (pop.params["weight"] - before["weight"]).abs()
+    half_normal = 0.05 * (2 / torch.pi) ** 0.5
+    torch.testing.assert_close(dw[small].mean() / half_normal, torch.tensor(1 / 4), rtol=0.1, atol=0)
+    torch.testing.assert_close(dw[~small].mean() / half_normal, torch.tensor(1 / 32), rtol=0.1, atol=0)
+
+
 def test_pderl_step_invariants():
     pop = _pop(n=10, capacity=300)
     critic = PreferenceCritic(pop.clone(), 0, 1)

@@ -43,7 +43,12 @@ def _weight_keys(params: TensorDictBase) -> list:
     return [k for k in sorted(params.keys(True, True), key=str) if params.get(k).ndim == 3]
 
 
-def proximal_scale(population: Population, params: TensorDictBase, states: torch.Tensor) -> TensorDictBase:
+def proximal_scale(
+    population: Population,
+    params: TensorDictBase,
+    states: torch.Tensor,
+    mask: torch.Tensor | None = None,
+) -> TensorDictBase:
     """Per-parameter sensitivity of each individual's outputs (PDERL's ``safe_mutate``):
     ``s_j = sqrt(sum_o (sum_b d pi(s_b)_o / d theta_j)^2)``, set to 1 where it is 0 and
     clamped below at 0.01, for the weight matrices.
@@ -52,20 +57,27 @@ def proximal_scale(population: Population, params: TensorDictBase, states: torch
         population: supplies the architecture.
         params: stacked parameters ``[m]``.
         states: ``[m, B, obs_dim]``, each individual's own states.
+        mask: ``[m, B]`` bool, the states each individual's sum over ``b`` counts (default:
+            all). Individuals with fewer states than ``B`` are padded and masked, so each
+            sums over its own batch, as PDERL mutates one individual at a time.
 
     Returns:
         A TensorDict ``[m]`` with one scale tensor per weight matrix.
     """
     keys = _weight_keys(params)
 
-    def summed_output(p: TensorDictBase, obs: torch.Tensor) -> torch.Tensor:
+    if mask is None:
+        mask = torch.ones(states.shape[:2], dtype=torch.bool, device=states.device)
+    weight = mask.to(states.dtype)[..., None]  # x * 1.0 is exact: unmasked sums are unchanged
+
+    def summed_output(p: TensorDictBase, obs: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         with p.to_module(population.template):
-            return population.template(obs).sum(0)
+            return (population.template(obs) * w).sum(0)
 
-    def jac(p: TensorDictBase, obs: torch.Tensor) -> TensorDictBase:
-        return torch.func.jacrev(summed_output)(p, obs)
+    def jac(p: TensorDictBase, obs: torch.Tensor, w: torch.Tensor) -> TensorDictBase:
+        return torch.func.jacrev(summed_output)(p, obs, w)
 
-    jacobian = torch.vmap(jac)(params, states)  # leaves [m, out, *shape]
+    jacobian = torch.vmap(jac)(params, states, weight)  # leaves [m, out, *shape]
     out = {}
     for key in keys:
         j = jacobian.get(key)
@@ -103,10 +115,15 @@ def proximal_mutation(
     slots = slots[population.memory.count[slots] > 0]
     if not len(slots):
         return
-    batch = int(min(batch_size, int(population.memory.count[slots].min())))
+    # PDERL: min(batch_size, count) of each individual's own states. ``sample`` puts a row's
+    # states first, without replacement, then pads a shorter row with repeats; the mask
+    # leaves the padding out of that row's sum (one batched Jacobian for all of them)
+    own = population.memory.count[slots].clamp(max=batch_size)
+    batch = int(own.max())
     states = population.memory.sample(slots, batch, generator)
+    mask = torch.arange(batch, device=own.device) < own[:, None]
     params = population.params[slots]
-    scale = proximal_scale(population, params, states)
+    scale = proximal_scale(population, params, states, mask)
     with torch.no_grad():
         for key in scale.keys(True, True):
             s = scale.get(key)
