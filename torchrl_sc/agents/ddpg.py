@@ -292,7 +292,13 @@ class DDPGOptimizationStepper(StepperParts, OptimizationStepper):
 class AgentParts:
     """What both agents share once built: which backend runs their updates, their repr and
     their checkpoint (the loss's parameters and targets, the stepper's optimisers and
-    counters). A subclass sets ``obs_dim``, ``action_dim``, ``device``, ``loss`` and ``stepper``."""
+    counters). A subclass sets ``obs_dim``, ``action_dim``, ``device``, ``loss`` and ``stepper``.
+
+    Examples:
+        >>> agent = DDPGAgent(3, 1, backend="core")
+        >>> agent.backend, sorted(agent.state_dict())
+        ('core', ['loss', 'stepper'])
+    """
 
     obs_dim: int
     action_dim: int
