@@ -17,7 +17,10 @@ member for real (``trials`` episodes each, test episodes: nothing is stored). Th
 - Spearman's rho (Eq. 6) over the whole, unfiltered pool (Fig. 3's quantity), over the kept
   members (what the run's ``sc/spearman`` logs for IC: a range the surrogate already
   filtered) and within the GA population and the candidates;
-- per member: surrogate fitness, real return, whether it is a candidate, whether kept.
+- per member: surrogate fitness, real return, whether it is a candidate, whether kept, and
+  ``copy_of``: the first member with bit-identical parameters (itself when none is earlier).
+  The GA's elite copies and the clones its draw left unmutated are such copies; their real
+  returns differ only by the test episodes' noise.
 
 The run is not continued and its folder is not written to (the trainer is built without a
 run folder). Result: ``benchmarks/results/paper/<sweep>/ic_pool_probe/<run>__<frames>.json``
@@ -47,6 +50,19 @@ from _common import RESULTS, write_result
 
 def _round(values, digits: int) -> list[float]:
     return [round(float(v), digits) for v in values]
+
+
+def copy_of(flat) -> list[int]:
+    """For each row of ``flat`` (``[members, num_params]``), the index of the first row equal
+    to it bit for bit.
+
+    Examples:
+        >>> import torch
+        >>> copy_of(torch.tensor([[1.0, 2.0], [3.0, 4.0], [1.0, 2.0], [3.0, 4.5]]))
+        [0, 1, 0, 3]
+    """
+    first: dict[bytes, int] = {}
+    return [first.setdefault(row.numpy().tobytes(), i) for i, row in enumerate(flat.detach().cpu())]
 
 
 def probe(run_dir: Path, trials: int | None, seed: int) -> dict:
@@ -132,6 +148,7 @@ def probe(run_dir: Path, trials: int | None, seed: int) -> dict:
             "real": _round(real, 2),
             "candidate": is_candidate.tolist(),
             "kept": kept.tolist(),
+            "copy_of": copy_of(pool.flat()),
         },
         "seconds": round(seconds, 1),
     }

@@ -69,6 +69,11 @@ def test_probe_on_a_tiny_serl_i_run(probe, tmp_path, monkeypatch):
     assert r["ratio"] == pytest.approx(kept_mean / oracle_mean, abs=1e-3) and r["ratio"] <= 1 + 1e-9
     assert r["random_mean_real"] == pytest.approx(sum(m["real"]) / (n + c), rel=0.05)  # a random n - 1: the pool mean
     assert r["spearman_pool"] == pytest.approx(spearmanr(m["surrogate"], m["real"]).statistic, abs=0.02)
+    # copies of one network (elite copies, unmutated clones) score the same under the surrogate;
+    # the perturbed candidates are copies of nothing
+    assert len(m["copy_of"]) == n + c and all(j <= i for i, j in enumerate(m["copy_of"]))
+    assert all(m["surrogate"][j] == m["surrogate"][i] for i, j in enumerate(m["copy_of"]))
+    assert m["copy_of"][n:] == list(range(n, n + c))
     after = {str(p.relative_to(run)): p.stat().st_mtime_ns for p in run.rglob("*") if p.is_file()}
     assert after == before  # the run is read, not continued
     # the figure of a folder of probes: one panel each, drawn on
@@ -102,3 +107,11 @@ def _write(path: Path, payload: dict) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(payload))
     return path
+
+
+def test_copy_of_finds_bit_identical_members(probe):
+    import torch
+
+    flat = torch.tensor([[1.0, 2.0], [3.0, 4.0], [1.0, 2.0], [3.0, 4.0 + 1e-6], [1.0, 2.0]])
+    assert probe.copy_of(flat) == [0, 1, 0, 3, 0]
+    assert probe.copy_of(torch.zeros(0, 3)) == []
