@@ -3,9 +3,9 @@
 The lean-update issue asks for ``torch.compile`` of the whole step as a baseline to beat.
 ``rl_update.py``'s ``compiled`` path compiles the core's TorchRL update (``DDPGLoss`` on
 TensorDicts, backward, clipping, both Adam steps); this script gives ``torch.compile`` its
-best case instead: the same networks (the authors' two-stream critic with LayerNorm, the
-actor with LayerNorm + tanh; Hopper sizes, batch 128) written as plain functions of
-parameter lists, no TensorDict, the loss and its backward one inductor graph
+best case instead: the agent's own networks (the authors' two-stream critic with LayerNorm,
+the actor with LayerNorm + tanh; Hopper sizes, batch 128) called on parameter lists through
+``torch.func.functional_call``, no TensorDict, the loss and its backward one inductor graph
 (``fullgraph=True``; AOTAutograd compiles the backward), and the rest as the fastest eager
 ops torch has: ``clip_grad_norm_(foreach=True)``, ``Adam(fused=True)``, one
 ``_foreach_lerp_`` for the targets. Paths, in the same process, every repeat, order
@@ -18,8 +18,9 @@ rotated:
   (the graph's kernels called from generated C++ instead of Python).
 
 Every path draws its batches from the same pre-filled tensors. Before timing, the functional
-step's first losses are checked against the eager form's (compilation must not change the
-math beyond float reassociation). Compilation runs in a temporary cache directory that is
+step's first losses are checked against the agent's TorchRL ``DDPGLoss`` on the same batch
+(the functional form computes the library's losses), and each compiled step's against the
+eager form's (compilation must not change the math beyond float reassociation). Compilation runs in a temporary cache directory that is
 removed at the end (a cold compile, timed; nothing left behind). One thread.
 
     python benchmarks/compile_whole_step.py            # ~5-10 minutes on a 2-core CPU (two compiles)
@@ -41,38 +42,36 @@ import time
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 from _common import write_result
 from rl_update import ACT, OBS, make_data, td_batch
+from torch.func import functional_call
 
 from torchrl_sc import DDPGAgent
 
 BATCH = 128
 
 
-def actor(p: list[torch.Tensor], s: torch.Tensor) -> torch.Tensor:
-    """The authors' actor: ``11 -> 64 -> 64 -> 3``, LayerNorm + tanh after each hidden layer."""
-    h = torch.tanh(F.layer_norm(F.linear(s, p[0], p[1]), (p[0].shape[0],), p[2], p[3], 1e-6))
-    h = torch.tanh(F.layer_norm(F.linear(h, p[4], p[5]), (p[4].shape[0],), p[6], p[7], 1e-6))
-    return torch.tanh(F.linear(h, p[8], p[9]))
+def make_losses(actor: torch.nn.Module, critic: torch.nn.Module):
+    """``DDPGLoss``'s two losses as a function of parameter lists, on the agent's own networks
+    (``functional_call``: the modules' structure, the lists' values): the TD(0) value loss and
+    ``-Q(s, pi(s))`` with the critic detached (the actor's loss moves the actor only)."""
+    actor_names = [name for name, _ in actor.named_parameters()]
+    critic_names = [name for name, _ in critic.named_parameters()]
 
+    def pi(p, s):
+        return functional_call(actor, dict(zip(actor_names, p)), (s,))
 
-def critic(p: list[torch.Tensor], s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-    """The authors' two-stream critic (``TwoStreamCritic``): ``cat(elu(Ws s), elu(Wa a))`` ->
-    400 -> 300 + LayerNorm -> ELU -> 1."""
-    h = torch.cat([F.elu(F.linear(s, p[0], p[1])), F.elu(F.linear(a, p[2], p[3]))], -1)
-    h = F.layer_norm(F.linear(h, p[4], p[5]), (p[4].shape[0],), p[6], p[7], 1e-5)
-    return F.linear(F.elu(h), p[8], p[9])
+    def q(p, s, a):
+        return functional_call(critic, dict(zip(critic_names, p)), (s, a))
 
+    def losses(A, C, TA, TC, s, a, r, s2, term, gamma: float):
+        with torch.no_grad():
+            y = r + gamma * (1 - term) * q(TC, s2, pi(TA, s2))
+        loss_value = (q(C, s, a) - y).pow(2).mean()
+        loss_actor = -q([c.detach() for c in C], s, pi(A, s)).mean()
+        return loss_actor, loss_value
 
-def losses(A, C, TA, TC, s, a, r, s2, term, gamma: float):
-    """``DDPGLoss``'s two losses: the TD(0) value loss and ``-Q(s, pi(s))`` with the critic
-    detached (the actor's loss moves the actor only)."""
-    with torch.no_grad():
-        y = r + gamma * (1 - term) * critic(TC, s2, actor(TA, s2))
-    loss_value = (critic(C, s, a) - y).pow(2).mean()
-    loss_actor = -critic([c.detach() for c in C], s, actor(A, s)).mean()
-    return loss_actor, loss_value
+    return losses
 
 
 class FunctionalStep:
@@ -90,6 +89,7 @@ class FunctionalStep:
         self.gamma = float(agent.loss.value_estimator.gamma)
         self.clip = stepper.critic_grad_clip
         self.tau = 1 - agent.target_updater.eps
+        losses = make_losses(agent.loss.actor_network.module, agent.loss.value_network.module)
         self.fn = torch.compile(losses, fullgraph=True) if compiled else losses
 
     def __call__(self, s, a, r, s2, term) -> tuple[torch.Tensor, torch.Tensor]:
@@ -148,10 +148,18 @@ def main(argv: list[str] | None = None) -> int:
     headers_before = set(headers.rglob("*")) if headers.exists() else None
 
     steps, compile_s = {}, {}
-    probe = rows()
+    probe_idx = torch.randint(size, (BATCH,), generator=gen)
+    probe = tuple(data[k][probe_idx] for k in ("s", "a", "r", "s2", "term"))
+    with torch.no_grad():  # the library's losses on the same batch, before anything steps
+        core = agent.loss(td_batch(data, probe_idx))
+    core_losses = [float(core["loss_actor"]), float(core["loss_value"])]
     try:
         reference = FunctionalStep(agent, compiled=False)
         ref_losses = [float(x) for x in reference(*probe)]
+        for want, have in zip(core_losses, ref_losses):
+            if abs(have - want) > 1e-5 * max(1.0, abs(want)):
+                raise SystemExit(f"the functional step's losses {ref_losses} differ from DDPGLoss's {core_losses}")
+        print(f"functional step: first losses {ref_losses} equal DDPGLoss's", flush=True)
         for name, cpp_wrapper in (("inductor", False), ("inductor_cpp_wrapper", True)):
             torch._dynamo.reset()
             inductor_config.cpp_wrapper = cpp_wrapper
@@ -205,7 +213,9 @@ def main(argv: list[str] | None = None) -> int:
         "ms_per_update_per_repeat": ms,
         "compile_s": compile_s,
         "torch": torch.__version__,
-        "nets": "authors' two-stream critic (11 | 3 -> 200 + 200 -> 300 + LayerNorm -> 1), actor 11 -> 64 -> 64 -> 3",
+        "nets": "the agent's own (functional_call): authors' two-stream critic (11 | 3 -> 200 + 200 -> 300 + "
+        "LayerNorm -> 1), actor 11 -> 64 -> 64 -> 3",
+        "losses_checked": {"DDPGLoss": core_losses, "functional_eager": ref_losses},
         "batch": BATCH,
         "updates_per_repeat": n,
         "repeats": repeats,
