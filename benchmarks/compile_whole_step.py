@@ -20,8 +20,8 @@ rotated:
 Every path draws its batches from the same pre-filled tensors. Before timing, the functional
 step's first losses are checked against the agent's TorchRL ``DDPGLoss`` on the same batch
 (the functional form computes the library's losses), and each compiled step's against the
-eager form's (compilation must not change the math beyond float reassociation). Compilation runs in a temporary cache directory that is
-removed at the end (a cold compile, timed; nothing left behind). One thread.
+eager form's (compilation must not change the math beyond float reassociation).
+Compilation runs in a temporary cache directory that is removed at the end (a cold compile, timed; nothing left behind). One thread.
 
     python benchmarks/compile_whole_step.py            # ~5-10 minutes on a 2-core CPU (two compiles)
     python benchmarks/compile_whole_step.py --quick
@@ -105,6 +105,12 @@ class FunctionalStep:
         return loss_actor.detach(), loss_value.detach()
 
 
+def _check_losses(got: list[float], want: list[float], what: str) -> None:
+    """Exit with one line when ``got`` differs from ``want`` beyond float reassociation."""
+    if any(abs(g - w) > 1e-5 * max(1.0, abs(w)) for g, w in zip(got, want)):
+        raise SystemExit(f"{what}: first losses {got} differ from {want}")
+
+
 def _remove_new(folder: Path, before: set[Path] | None) -> None:
     """Remove what was added under ``folder`` since ``before`` (``None``: it did not exist;
     then the folder goes, with its parent if that is left empty)."""
@@ -156,9 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         reference = FunctionalStep(agent, compiled=False)
         ref_losses = [float(x) for x in reference(*probe)]
-        for want, have in zip(core_losses, ref_losses):
-            if abs(have - want) > 1e-5 * max(1.0, abs(want)):
-                raise SystemExit(f"the functional step's losses {ref_losses} differ from DDPGLoss's {core_losses}")
+        _check_losses(ref_losses, core_losses, "functional step vs DDPGLoss")
         print(f"functional step: first losses {ref_losses} equal DDPGLoss's", flush=True)
         for name, cpp_wrapper in (("inductor", False), ("inductor_cpp_wrapper", True)):
             torch._dynamo.reset()
@@ -167,9 +171,7 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             got = [float(x) for x in step(*probe)]  # the first call compiles
             compile_s[name] = time.perf_counter() - t0
-            for want, have in zip(ref_losses, got):
-                if abs(have - want) > 1e-5 * max(1.0, abs(want)):
-                    raise SystemExit(f"{name}: first losses {got} differ from the eager form's {ref_losses}")
+            _check_losses(got, ref_losses, f"{name} vs the eager form")
             steps[name] = step
             print(f"{name}: compiled in {compile_s[name]:.1f} s; first losses equal the eager form's", flush=True)
         steps["eager"] = FunctionalStep(agent, compiled=False)

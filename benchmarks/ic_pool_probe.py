@@ -42,6 +42,10 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -52,7 +56,7 @@ def _round(values, digits: int) -> list[float]:
     return [round(float(v), digits) for v in values]
 
 
-def copy_of(flat) -> list[int]:
+def copy_of(flat: torch.Tensor) -> list[int]:
     """For each row of ``flat`` (``[members, num_params]``), the index of the first row equal
     to it bit for bit.
 
