@@ -230,6 +230,36 @@ def test_synthetic_sweep_gives_the_known_frames_to_target(synthetic_sweep, tmp_p
     assert len(times) == 2 and all("| 100 |" in line for line in times), times
 
 
+def test_each_family_is_compared_with_its_own_plain_hybrid(tmp_path):
+    # finals: ERL 2000, SERL-I 4000, PDERL 8000, SPDERL-I 4000: SPDERL-I is above ERL and
+    # below PDERL, so the probability tells which reference it was compared with
+    root = tmp_path / "sweep"
+    for seed in (0, 1):
+        for algo, slope in (("erl", 0.005), ("serl-i", 0.01), ("pderl", 0.02), ("spderl-i", 0.01)):
+            _fake_run(root, f"{algo}{seed}", _config(algo, seed), slope, 400_000, finished=True)
+    text = write_report(root, tmp_path / "out", reps=100, points=20).read_text()
+    assert "| P(improvement over ERL / PDERL) [95% CI] |" in text
+    final = "## Final scores"
+    assert _table_row(text, final, "serl-i")[4].startswith("1.00")
+    assert _table_row(text, final, "spderl-i")[4].startswith("0.00")  # vs PDERL, not ERL
+    assert _table_row(text, final, "erl")[4] == _table_row(text, final, "pderl")[4] == "—"  # references
+    # the PDERL family alone: its own reference, named as such in the column and the figure
+    for seed in (0, 1):
+        for algo in ("erl", "serl-i"):
+            shutil.rmtree(root / f"{algo}{seed}")
+    text = write_report(root, tmp_path / "out2", reps=100, points=20).read_text()
+    assert (
+        "| P(improvement over PDERL) [95% CI] |" in text
+        and "over ERL" not in text.split(final, 1)[1].split("## SC diagnostics", 1)[0]
+    )
+    assert _table_row(text, final, "spderl-i")[4].startswith("0.00")
+    # no reference in the sweep: nothing to compare with
+    for seed in (0, 1):
+        shutil.rmtree(root / f"pderl{seed}")
+    text = write_report(root, tmp_path / "out3", reps=100, points=20).read_text()
+    assert _table_row(text, final, "spderl-i")[4] == "—"
+
+
 def test_the_header_names_the_runs_a_stopped_sweep_has_not_started(tmp_path):
     root = tmp_path / "sweep"
     _fake_run(root, "Hopper-v5__erl__0", _config("erl", 0), 0.005, 100_000, finished=True)

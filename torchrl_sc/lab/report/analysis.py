@@ -170,8 +170,11 @@ def final_score_at(run: Run) -> tuple[float, int]:
     return (float(v[-1]), int(f[-1])) if v.size else (math.nan, run.frames)
 
 
-def _baseline(groups: list[Group], env: str) -> Group | None:
-    return next((g for g in groups if g.env == env and g.baseline), None)
+def _reference(groups: list[Group], env: str, group: Group) -> Group | None:
+    """``group``'s reference in ``env`` (its family's plain hybrid, :attr:`Group.reference`),
+    ``None`` where the sweep has none, or where ``group`` is the reference itself."""
+    ref = next((g for g in groups if g.env == env and g.baseline and g.algo == group.reference), None)
+    return None if ref is group else ref
 
 
 def _millions(frames: float | None) -> float | None:
@@ -298,23 +301,40 @@ def ks_table(groups: list[Group], env: str) -> list[dict[str, Any]]:
     return out
 
 
+_HYBRID_NAMES = {"erl": "ERL", "pderl": "PDERL", "cemrl": "CEM-RL"}
+
+
+def reference_names(groups: list[Group]) -> str:
+    """The names of the references ``groups`` are compared with (:attr:`Group.reference`),
+    in the paper's order, joined by " / ".
+
+    Examples:
+        >>> reference_names([Group("Hopper-v5", a, (), []) for a in ("spderl-g", "serl-i", "pderl")])
+        'ERL / PDERL'
+    """
+    refs = {g.reference for g in groups}
+    return " / ".join(name for algo, name in _HYBRID_NAMES.items() if algo in refs)
+
+
 def final_scores(groups: list[Group], env: str, *, reps: int = 2000, seed: int = 0) -> list[dict[str, Any]]:
     """Final scores of ``env``'s groups: per run (with the frames it reached: an unfinished
     run's score is its running one, at fewer frames), mean, std, IQM with its stratified
-    bootstrap 95% CI, and the probability of improvement over plain ERL with its CI
-    (rliable)."""
-    erl = _baseline(groups, env)
-    erl_scores = [s for s in (final_score(r) for r in erl.runs) if math.isfinite(s)] if erl else []
+    bootstrap 95% CI, and the probability of improvement over its family's plain hybrid
+    (``reference``: ERL, PDERL or CEM-RL, :attr:`Group.reference`; ``None`` for that hybrid
+    itself and where the sweep lacks it) with its CI (rliable)."""
     out = []
     for g in (g for g in groups if g.env == env):
         scored = [(s, f) for s, f in map(final_score_at, g.runs) if math.isfinite(s)]
         scores = [s for s, _ in scored]
-        row: dict[str, Any] = {"group": g, "scores": scores, "frames": [f for _, f in scored], "iqm": None, "poi": None}
+        ref = _reference(groups, env, g)
+        row: dict[str, Any] = {"group": g, "scores": scores, "frames": [f for _, f in scored], "iqm": None}
+        row.update(reference=ref, poi=None)
         if scores:
             row["mean"], row["std"] = float(np.mean(scores)), float(np.std(scores, ddof=1)) if len(scores) > 1 else 0.0
             row["iqm"] = stats.iqm_interval(scores, reps=reps, seed=seed)
-            if erl_scores and g is not erl:
-                row["poi"] = stats.improvement_probability(scores, erl_scores, reps=reps, seed=seed)
+            ref_scores = [s for s in (final_score(r) for r in ref.runs) if math.isfinite(s)] if ref else []
+            if ref_scores:
+                row["poi"] = stats.improvement_probability(scores, ref_scores, reps=reps, seed=seed)
         out.append(row)
     return out
 

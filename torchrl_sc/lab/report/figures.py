@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
+import torchrl_sc.lab.report.analysis as analysis
 from torchrl_sc.lab.report.analysis import Band
 
 __all__ = [
@@ -164,7 +165,8 @@ def learning_curves(
 
 def final_scores_figure(path: Path, env: str, rows: Sequence[Mapping[str, Any]], colour: Mapping[str, Any]) -> Path:
     """IQM of the final scores with stratified bootstrap 95% CIs and the runs (left), and
-    the probability of improvement over ERL with its CI (right)."""
+    the probability of improvement over the family's plain hybrid with its CI (right; rows
+    of :func:`~torchrl_sc.lab.report.analysis.final_scores`)."""
     fig = Figure(figsize=(11, 1.4 + 0.55 * max(2, len(rows))), layout="constrained")
     left, right = fig.subplots(1, 2, gridspec_kw={"width_ratios": [3, 2]})
     labels = [r["group"].label for r in rows]
@@ -176,7 +178,8 @@ def final_scores_figure(path: Path, env: str, rows: Sequence[Mapping[str, Any]],
             left.errorbar(m, yi, xerr=[[m - lo], [hi - m]], fmt="o", color=c, ms=8, capsize=4, lw=2)
             left.scatter(r["scores"], [yi - 0.2] * len(r["scores"]), color=c, marker="x", s=25, alpha=0.7)
         if r["group"].baseline:
-            right.text(0.25, yi, "ERL: the baseline", ha="center", va="center", fontsize=8, color="0.35")
+            name = analysis.reference_names([r["group"]])
+            right.text(0.25, yi, f"{name}: the baseline", ha="center", va="center", fontsize=8, color="0.35")
         if r["poi"] is not None:
             p, lo, hi = r["poi"]
             right.errorbar(p, yi, xerr=[[p - lo], [hi - p]], fmt="s", color=c, ms=7, capsize=4, lw=2)
@@ -187,10 +190,11 @@ def final_scores_figure(path: Path, env: str, rows: Sequence[Mapping[str, Any]],
     left.set_xlabel("final score: IQM, 95% stratified bootstrap CI (x: single runs)")
     right.axvline(0.5, color="k", ls="--", lw=1)
     right.set_xlim(-0.02, 1.02)
-    right.set_xlabel("P(score > ERL's score), 95% CI")
+    names = analysis.reference_names([r["group"] for r in rows])
+    right.set_xlabel(f"P(score > {names}'s score), 95% CI")
     if not any(r["poi"] is not None for r in rows):
-        erl = next((r for r in rows if r["group"].baseline), None)
-        why = "no plain ERL group to compare with" if erl is None else "ERL has no final score yet"
+        refs = [r for r in rows if r["group"].baseline]
+        why = f"no plain {names} group to compare with" if not refs else f"{names} has no final score yet"
         right.text(0.5, 0.5, why, ha="center", va="center", transform=right.transAxes)
     fig.suptitle(f"{env}: final scores (rliable)", fontsize=11)
     return _save(fig, path)

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from torchrl_sc.configs.algorithms import ALGORITHMS, variant
 from torchrl_sc.lab.provenance import run_commits
 from torchrl_sc.lab.runfolder import complete_lines
 
@@ -246,9 +247,24 @@ class Group:
         return all(r.finished for r in self.runs)
 
     @property
+    def reference(self) -> str:
+        """The ``algo`` whose plain group this group's final scores are compared with: its
+        family's hybrid without SC, as Table 4 pairs them (ERL for ERL, SERL-G/I, DDPG and the
+        GA; PDERL for SPDERL-G/I; CEM-RL for SCEM-RL-G/I, TD3 and sep-CEM). An ``algo`` outside
+        the algorithm table is compared with ERL.
+
+        Examples:
+            >>> Group("Hopper-v5", "spderl-i", (), []).reference, Group("Hopper-v5", "td3", (), []).reference
+            ('pderl', 'cemrl')
+        """
+        spec = ALGORITHMS.get(self.algo)
+        return variant(spec.family, None) if spec else "erl"
+
+    @property
     def baseline(self) -> bool:
-        """Plain ERL: the reference of "ERL's final mean score" and of improvement."""
-        return self.algo == "erl" and not self.options
+        """A family's plain hybrid (ERL, PDERL or CEM-RL, without options): the reference of
+        its family's probability of improvement (:attr:`reference`)."""
+        return self.algo == self.reference and not self.options
 
 
 def find_runs(sweep_dir: str | Path) -> list[Run]:

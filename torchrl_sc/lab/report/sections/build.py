@@ -48,8 +48,9 @@ _BUDGETS = (
 )
 _FINAL = (
     "## Final scores\n\nFinal score per run: mean of its last 10 champion tests (unfinished: so far). "
-    "IQM with a stratified bootstrap 95% CI and probability of improvement over plain ERL, "
-    "P(X > Y) over all run pairs, with its CI (rliable; with fewer than 4 runs the IQM trims "
+    "IQM with a stratified bootstrap 95% CI and probability of improvement over the family's plain "
+    "hybrid (ERL for SERL-G/I, DDPG and the GA; PDERL for SPDERL-G/I; CEM-RL for SCEM-RL-G/I, TD3 and "
+    "sep-CEM), P(X > Y) over all run pairs, with its CI (rliable; with fewer than 4 runs the IQM trims "
     "nothing and is the mean)."
 )
 _SC = (

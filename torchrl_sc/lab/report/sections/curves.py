@@ -51,7 +51,7 @@ def final_section(env: str, groups: list[Group], figs: Path, colour: dict, *, re
         "n",
         "mean ± std",
         "IQM [95% CI]",
-        "P(improvement over ERL) [95% CI]",
+        f"P(improvement over {analysis.reference_names(groups)}) [95% CI]",
         "runs (at frames)",
         "status",
     ]
