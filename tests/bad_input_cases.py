@@ -62,6 +62,7 @@ CASES: list[tuple[str, list[str]]] = [
     ("SC warm-up threshold above the buffer's capacity", ["buffer_size=60000", "sc.min_real_buffer=70000"]),
     ("unknown candidates", ["sc.candidates=worst"]),
     ("unknown perturbation", ["sc.perturb=some"]),
+    ("unknown PDERL pairing", ["algo=pderl", "pderl.pairing=slot"]),
     ("negative warm-up", ["sc.min_real_buffer=-1"]),
     ("non-boolean elite protection", ["sc.elite_protection=2"]),
     ("PDERL memory of 1", ["algo=pderl", "pderl.memory=1"]),

@@ -114,6 +114,7 @@ CONSTRUCTORS = {
     "pderl.mutation_batch": (0, [lambda v: PDERLGeneticAlgorithm(0.3, _critic(), mutation_batch_size=v)]),
     "pderl.distill_lr": (0.0, [lambda v: PDERLGeneticAlgorithm(0.3, _critic(), genetic_actor_lr=v)]),
     "pderl.mutation_mag": (-1.0, [lambda v: PDERLGeneticAlgorithm(0.3, _critic(), mutation_magnitude=v)]),
+    "pderl.pairing": ("slot", [lambda v: PDERLGeneticAlgorithm(0.3, _critic(), pairing=v)]),
     "cem.sigma_init": (0.0, [lambda v: SepCEM(torch.zeros(3), sigma_init=v)]),
     "cem.damp": (-1.0, [lambda v: SepCEM(torch.zeros(3), damp=v)]),
     "cem.damp_limit": (0.0, [lambda v: SepCEM(torch.zeros(3), damp_limit=v)]),

@@ -204,6 +204,51 @@ def test_fitness_pairs_rank_by_fitness_sum():
     assert pairs == [(1, 2), (1, 0), (2, 0)]
 
 
+@pytest.mark.parametrize("pairing", ["actor", "reference"])
+def test_pairing_ranks_a_new_elites_slot_by_its_rule(pairing, monkeypatch):
+    # every selection with both elites selected: "actor" pairs the best elite with its own
+    # copy first (a child of one actor), "reference" ranks the copy's slot by the fitness
+    # of the individual it overwrote, as PDERL's sort_groups_by_fitness(new_elitists +
+    # offsprings, fitness_evals), so its first pair is two different actors
+    import torchrl_sc.evolution.pderl as pderl_module
+
+    seen = []
+
+    def spy(population, fitter, weaker, critic, **kw):
+        seen.append(list(zip(fitter, weaker)))
+        return distillation_crossover(population, fitter, weaker, critic, **kw)
+
+    monkeypatch.setattr(pderl_module, "distillation_crossover", spy)
+    fitness = torch.tensor([3.0, 9.0, 1.0, 7.0, 0.0, 5.0, 2.0, 8.0, 4.0, 6.0])
+    checked = 0
+    for seed in range(12):
+        pop = _pop(n=10, capacity=40, seed=seed)
+        ga = PDERLGeneticAlgorithm(
+            0.2,
+            PreferenceCritic(pop.clone(), 0, 1),
+            distillation_epochs=1,
+            pairing=pairing,
+            generator=torch.Generator().manual_seed(seed),
+        )
+        seen.clear()
+        res = ga.step(pop, fitness)
+        assert res.elite_sources == [1, 7]
+        if not (set(res.elite_sources) <= set(res.selected)) or not seen:
+            continue
+        checked += 1
+        slots = res.elites + [s for s in res.selected if s not in res.elites]  # new elites + offspring
+        if pairing == "actor":
+            slot_fitness = fitness.clone()
+            slot_fitness[res.elites] = fitness[res.elite_sources]
+            expected = PDERLGeneticAlgorithm.fitness_pairs(slots, slot_fitness)
+            assert expected[0] == (res.elites[0], 1)  # the best elite's copy and itself
+        else:
+            expected = PDERLGeneticAlgorithm.fitness_pairs(slots, fitness.double())
+            assert expected[0] == (1, 7)  # the two elites, as selected: different actors
+        assert seen[0] == [expected[i % len(expected)] for i in range(len(seen[0]))]
+    assert checked >= 3
+
+
 TINY = dict(
     env="Hopper-v5",
     frames=800,

@@ -207,6 +207,7 @@ _RULES = [
     _num("pderl.distill_lr", 0),
     _int("pderl.mutation_batch", 1),
     _num("pderl.mutation_mag", 0),
+    _choice("pderl.pairing", ("actor", "reference"), "actor or reference"),
     _num("cem.sigma_init", 0),
     _num("cem.damp", 0),
     _num("cem.damp_limit", 0),

@@ -121,6 +121,10 @@ class PDERLConfig:
         TABLE2.mutation_batch_size, "proximal mutation batch of own states, >= 1 (Table 2: 256)"
     )
     mutation_mag: float = option(TABLE2.mutation_mag, "proximal mutation magnitude, > 0 (PDERL: 0.05)")
+    pairing: str = option(
+        "actor",
+        "distillation pairs ranked with a new elite's slot at: actor (the elite's own fitness) or reference (PDERL's code: the overwritten individual's)",
+    )
 
 
 @dataclass

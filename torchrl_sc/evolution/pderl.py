@@ -24,6 +24,8 @@ mutated individual come from one ``vmap(jacrev(...))``.
 
 from __future__ import annotations
 
+from typing import Literal
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
@@ -138,9 +140,10 @@ class PDERLGeneticAlgorithm(ERLGeneticAlgorithm):
     Ranking, elites and tournament selection are ERL's (:meth:`select`). Each elite is
     copied, with its genetic memory, into a free slot; the remaining unselected slots are
     filled, in turn, by distillation children of the pairs of (new elites + selected)
-    ranked by the sum of their fitness (``distil_type="fitness"``); everyone but the new
-    elites is proximally mutated with probability ``mutation_prob``. PDERL's
-    ``crossover_prob`` is 0, so selected individuals are not crossed.
+    ranked by the sum of their fitness (``distil_type="fitness"``; which fitness a new
+    elite's slot has there is ``pairing``); everyone but the new elites is proximally mutated
+    with probability ``mutation_prob``. PDERL's ``crossover_prob`` is 0, so selected
+    individuals are not crossed.
 
     Args:
         elite_fraction: as in :class:`ERLGeneticAlgorithm` (Table 3); the population size
@@ -152,6 +155,11 @@ class PDERLGeneticAlgorithm(ERLGeneticAlgorithm):
         mutation_magnitude: PDERL's ``mut_mag`` (0.05).
         mutation_batch_size, distillation_epochs, crossover_batch_size, genetic_actor_lr:
             Table 2 (256, 12, 128, 1e-3).
+        pairing: the fitness a new elite's slot is ranked by when pairing: ``"actor"``
+            (default) the elite's own, so an elite's copy and the elite itself (when it was
+            also selected) can be paired, a child of one actor; ``"reference"`` PDERL's code,
+            ``fitness_evals[slot]``: the fitness of the individual the copy overwrote
+            (``docs/pderl.md``, difference 1, with what each does to the pairs).
         generator: a :class:`torch.Generator`.
 
     Examples:
@@ -176,6 +184,7 @@ class PDERLGeneticAlgorithm(ERLGeneticAlgorithm):
         distillation_epochs: int = TABLE2.distillation_epochs,
         crossover_batch_size: int = TABLE2.crossover_batch_size,
         genetic_actor_lr: float = TABLE2.genetic_actor_lr,
+        pairing: Literal["actor", "reference"] = "actor",
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__(elite_fraction, mutation_prob=mutation_prob, generator=generator)
@@ -185,6 +194,8 @@ class PDERLGeneticAlgorithm(ERLGeneticAlgorithm):
         checks.check("pderl.distill_batch", crossover_batch_size)
         checks.check("pderl.mutation_mag", mutation_magnitude)
         checks.check("pderl.distill_lr", genetic_actor_lr)
+        checks.check("pderl.pairing", pairing)
+        self.pairing = pairing
         self.critic = critic
         self.mutation_magnitude = mutation_magnitude
         self.mutation_batch_size = mutation_batch_size
@@ -206,6 +217,28 @@ class PDERLGeneticAlgorithm(ERLGeneticAlgorithm):
         groups.sort(key=lambda g: g[1], reverse=True)
         return [g[0] for g in groups]
 
+    def distillation_pairs(
+        self, fitness: torch.Tensor, elites: list[int], elite_slots: list[int], offspring: list[int]
+    ) -> list[tuple[int, int]]:
+        """The parent pairs of the distillation children, ``(fitter, weaker)`` slots by
+        decreasing fitness sum (:meth:`fitness_pairs`), of the new elites' slots
+        (``elite_slots``, copies of ``elites``) and the selected ``offspring``, after the
+        elites were copied. A new elite's slot is ranked by the elite's own fitness
+        (``pairing="actor"``) or by the fitness of the individual it overwrote
+        (``"reference"``, PDERL's ``sort_groups_by_fitness(new_elitists + offsprings, fitness_evals)``).
+
+        Examples:
+            >>> from torchrl_sc.agents.ddpg import make_critic
+            >>> fitness = torch.tensor([5.0, 1.0, 4.0, 0.0])  # 0 is the elite, copied to slot 3
+            >>> [PDERLGeneticAlgorithm(0.25, make_critic(3, 1), pairing=p).distillation_pairs(fitness, [0], [3], [0, 2])[0]
+            ...  for p in ("actor", "reference")]
+            [(3, 0), (0, 2)]
+        """
+        slot_fitness = fitness.clone()
+        if self.pairing == "actor":  # what each slot now holds; "reference": what it held
+            slot_fitness[torch.tensor(elite_slots)] = fitness[torch.tensor(elites)]
+        return self.fitness_pairs(elite_slots + offspring, slot_fitness)
+
     def step(  # type: ignore[override]
         self, population: Population, fitness: torch.Tensor, *, protect: Population | None = None
     ) -> GAResult:
@@ -219,12 +252,8 @@ class PDERLGeneticAlgorithm(ERLGeneticAlgorithm):
         offspring, pool = list(selected), list(unselected)
         elite_slots = self.elite_slots(elites, pool, offspring)
         population.replace(elite_slots, population[elites])
-        # fitness of what each slot now holds (the reference reads the overwritten
-        # individual's fitness for a new elite's slot; see docs/pderl.md)
-        slot_fitness = fitness.clone()
-        slot_fitness[torch.tensor(elite_slots)] = fitness[torch.tensor(elites)]
         self.last_distillation = None
-        pairs = self.fitness_pairs(elite_slots + offspring, slot_fitness) if pool else []
+        pairs = self.distillation_pairs(fitness, elites, elite_slots, offspring) if pool else []
         if pairs:
             chosen = [pairs[i % len(pairs)] for i in range(len(pool))]
             children, self.last_distillation = distillation_crossover(

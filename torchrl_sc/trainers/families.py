@@ -176,6 +176,7 @@ class PDERL(ERL):
             distillation_epochs=cfg.pderl.distill_epochs,
             crossover_batch_size=cfg.pderl.distill_batch,
             genetic_actor_lr=cfg.pderl.distill_lr,
+            pairing=cfg.pderl.pairing,  # type: ignore[arg-type]
             generator=generator,
         )
 
