@@ -4,11 +4,13 @@ PDERL's code (``pderl.pairing=reference``).
 PDERL fills each unselected slot with the distillation child of a pair of (new elites +
 selected), the pairs ranked by their fitness sum. After the elites are copied, a new elite's
 slot holds the elite, and the elite itself usually stays where it was (a tournament of 3
-over 10 selects the best individual ~92% of the time). The two rules rank that slot by:
+over 10, drawn 8 times, selects the best individual at least once with probability
+1 - (1 - 0.271)^8 = 0.92). The two rules rank that slot by:
 
 * ``actor`` (this library's default, ``docs/pderl.md`` difference 1): the elite's own
   fitness, so the best elite's copy and the elite itself are the top pair: a child of one
-  actor, a copy of the elite before mutation;
+  actor, a near-copy of the elite (only the distillation loss's ``mean(pi^2)`` term moves
+  it) before mutation;
 * ``reference`` (PDERL's ``SSNE.epoch``, ``sort_groups_by_fitness(new_elitists + offsprings,
   fitness_evals)``): the fitness of the individual the copy overwrote (an unselected one,
   low), so the copies' pairs rank last.
@@ -16,8 +18,9 @@ over 10 selects the best individual ~92% of the time). The two rules rank that s
 Each trial draws a fitness (standard normal, ``n = 10``), runs the library's own
 ``PDERLGeneticAlgorithm`` selection, elite copies and ``distillation_pairs`` (no network is
 trained: the pairs do not depend on it) and records, per child: whether its two parents are
-one actor (an elite's copy and the elite, or the selected list's duplicate entry), whether
-both are elites; per generation: the distinct pairs of different actors among its children.
+one actor, and which way (an elite's copy and the elite, or one slot twice: the selected
+list's duplicated entry), whether both are elites; per generation: the distinct pairs of
+different actors among its children.
 
 Ratio first: distinct pairs of different actors per generation, ``actor`` over
 ``reference``. Writes ``benchmarks/results/pderl_pairing.json``.
@@ -47,7 +50,7 @@ def measure(pairing: str, trials: int, n: int, elite_fraction: float, seed: int)
     ga = PDERLGeneticAlgorithm(
         elite_fraction, make_critic(3, 1), pairing=pairing, generator=torch.Generator().manual_seed(seed + 1)
     )  # type: ignore[arg-type]
-    children = one_actor = elite_pairs = distinct = generations = 0
+    children = one_slot = copy_and_elite = elite_pairs = distinct = generations = 0
     for _ in range(trials):
         fitness = torch.randn(n, generator=gen, dtype=torch.float64)
         elites, selected, unselected = ga.select(fitness)
@@ -59,16 +62,20 @@ def measure(pairing: str, trials: int, n: int, elite_fraction: float, seed: int)
         for slot, elite in zip(slots, elites):
             actor[slot] = elite
         pairs = ga.distillation_pairs(fitness, elites, slots, offspring)
-        chosen = [tuple(sorted((actor[a], actor[b]))) for a, b in (pairs[i % len(pairs)] for i in range(len(pool)))]
+        slot_pairs = [pairs[i % len(pairs)] for i in range(len(pool))]
+        chosen = [tuple(sorted((actor[a], actor[b]))) for a, b in slot_pairs]
         generations += 1
         children += len(chosen)
-        one_actor += sum(a == b for a, b in chosen)
+        one_slot += sum(a == b for a, b in slot_pairs)
+        copy_and_elite += sum(a != b and actor[a] == actor[b] for a, b in slot_pairs)
         elite_pairs += sum(a != b and {a, b} <= set(elites) for a, b in chosen)
         distinct += len({c for c in chosen if c[0] != c[1]})
     return {
         "generations_with_children": generations,
         "children_per_generation": children / generations,
-        "share_children_of_one_actor": one_actor / children,
+        "share_children_of_one_actor": (one_slot + copy_and_elite) / children,
+        "share_children_of_an_elites_copy_and_the_elite": copy_and_elite / children,
+        "share_children_of_one_slot_twice": one_slot / children,
         "share_children_of_two_elites": elite_pairs / children,
         "distinct_pairs_of_different_actors_per_generation": distinct / generations,
     }
@@ -86,7 +93,9 @@ def main() -> None:
     for rule, r in rows.items():
         print(
             f"{rule:9s}: {r['children_per_generation']:.2f} children/generation, "
-            f"{r['share_children_of_one_actor']:.1%} of one actor, {r['share_children_of_two_elites']:.1%} of two elites, "
+            f"{r['share_children_of_one_actor']:.1%} of one actor ({r['share_children_of_an_elites_copy_and_the_elite']:.1%} "
+            f"an elite's copy and the elite, {r['share_children_of_one_slot_twice']:.1%} one slot twice), "
+            f"{r['share_children_of_two_elites']:.1%} of two elites, "
             f"{r[key]:.2f} distinct pairs of different actors per generation"
         )
     path = write_result(

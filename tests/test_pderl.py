@@ -4,6 +4,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from torchrl_sc import GenerationControl, IndividualControl, make_pderl_trainer
+from torchrl_sc.configs.options import PDERLConfig
 from torchrl_sc.evolution.distillation import distillation_crossover, q_filter_targets
 from torchrl_sc.evolution.pderl import PDERLGeneticAlgorithm, proximal_mutation, proximal_scale
 from torchrl_sc.population import GeneticMemory, Population, make_actor
@@ -204,12 +205,24 @@ def test_fitness_pairs_rank_by_fitness_sum():
     assert pairs == [(1, 2), (1, 0), (2, 0)]
 
 
+def _reference_pairs(genomes, fitness):
+    """PDERL's ``sort_groups_by_fitness`` and the swap before ``distilation_crossover``,
+    restated from its code (``core/mod_neuro_evo.py``): ``(fitter, weaker)`` by decreasing sum."""
+    groups = []
+    for i, first in enumerate(genomes):
+        for second in genomes[i + 1 :]:
+            pair = (second, first) if fitness[first] < fitness[second] else (first, second)
+            groups.append((*pair, fitness[first] + fitness[second]))
+    groups.sort(key=lambda g: g[2], reverse=True)
+    return [(a, b) if not fitness[a] < fitness[b] else (b, a) for a, b, _ in groups]
+
+
 @pytest.mark.parametrize("pairing", ["actor", "reference"])
 def test_pairing_ranks_a_new_elites_slot_by_its_rule(pairing, monkeypatch):
-    # every selection with both elites selected: "actor" pairs the best elite with its own
-    # copy first (a child of one actor), "reference" ranks the copy's slot by the fitness
-    # of the individual it overwrote, as PDERL's sort_groups_by_fitness(new_elitists +
-    # offsprings, fitness_evals), so its first pair is two different actors
+    # "reference" pairs as PDERL's SSNE.epoch: sort_groups_by_fitness(new_elitists +
+    # offsprings, fitness_evals), a new elite's slot at the fitness of what it overwrote;
+    # "actor" ranks that slot at the elite's own fitness, so when the best elite was also
+    # selected its first pair is the elite and its own copy (a child of one actor)
     import torchrl_sc.evolution.pderl as pderl_module
 
     seen = []
@@ -219,8 +232,8 @@ def test_pairing_ranks_a_new_elites_slot_by_its_rule(pairing, monkeypatch):
         return distillation_crossover(population, fitter, weaker, critic, **kw)
 
     monkeypatch.setattr(pderl_module, "distillation_crossover", spy)
-    fitness = torch.tensor([3.0, 9.0, 1.0, 7.0, 0.0, 5.0, 2.0, 8.0, 4.0, 6.0])
-    checked = 0
+    fitness = [3.0, 9.0, 1.0, 7.0, 0.0, 5.0, 2.0, 8.0, 4.0, 6.0]
+    both_selected = 0
     for seed in range(12):
         pop = _pop(n=10, capacity=40, seed=seed)
         ga = PDERLGeneticAlgorithm(
@@ -231,22 +244,25 @@ def test_pairing_ranks_a_new_elites_slot_by_its_rule(pairing, monkeypatch):
             generator=torch.Generator().manual_seed(seed),
         )
         seen.clear()
-        res = ga.step(pop, fitness)
-        assert res.elite_sources == [1, 7]
-        if not (set(res.elite_sources) <= set(res.selected)) or not seen:
-            continue
-        checked += 1
-        slots = res.elites + [s for s in res.selected if s not in res.elites]  # new elites + offspring
+        res = ga.step(pop, torch.tensor(fitness))
+        assert res.elite_sources == [1, 7] and len(seen) == 1
+        genomes = res.elites + [s for s in res.selected if s not in res.elites]  # new elites + offspring
+        slot_fitness = list(fitness)
         if pairing == "actor":
-            slot_fitness = fitness.clone()
-            slot_fitness[res.elites] = fitness[res.elite_sources]
-            expected = PDERLGeneticAlgorithm.fitness_pairs(slots, slot_fitness)
-            assert expected[0] == (res.elites[0], 1)  # the best elite's copy and itself
-        else:
-            expected = PDERLGeneticAlgorithm.fitness_pairs(slots, fitness.double())
-            assert expected[0] == (1, 7)  # the two elites, as selected: different actors
+            for slot, elite in zip(res.elites, res.elite_sources):
+                slot_fitness[slot] = fitness[elite]
+        expected = _reference_pairs(genomes, slot_fitness)
         assert seen[0] == [expected[i % len(expected)] for i in range(len(seen[0]))]
-    assert checked >= 3
+        if 1 in res.selected and 7 in res.selected:
+            both_selected += 1
+            assert seen[0][0] == ((res.elites[0], 1) if pairing == "actor" else (1, 7))
+    assert both_selected >= 3
+
+
+def test_the_pairing_option_reaches_the_trainers_ga():
+    assert make_pderl_trainer(**TINY, seed=0).evolution.algorithm.pairing == "actor"
+    trainer = make_pderl_trainer(**TINY, seed=0, pderl=PDERLConfig(pairing="reference"))
+    assert trainer.evolution.algorithm.pairing == "reference"
 
 
 TINY = dict(

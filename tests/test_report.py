@@ -240,8 +240,11 @@ def test_each_family_is_compared_with_its_own_plain_hybrid(tmp_path):
     text = write_report(root, tmp_path / "out", reps=100, points=20).read_text()
     assert "| P(improvement over ERL / PDERL) [95% CI] |" in text
     final = "## Final scores"
-    assert _table_row(text, final, "serl-i")[4].startswith("1.00")
+    assert _table_row(text, final, "serl-i")[4].startswith("1.00") and _table_row(text, final, "serl-i")[4].endswith(
+        " vs ERL"
+    )
     assert _table_row(text, final, "spderl-i")[4].startswith("0.00")  # vs PDERL, not ERL
+    assert _table_row(text, final, "spderl-i")[4].endswith(" vs PDERL")
     assert _table_row(text, final, "erl")[4] == _table_row(text, final, "pderl")[4] == "—"  # references
     # the PDERL family alone: its own reference, named as such in the column and the figure
     for seed in (0, 1):
@@ -252,7 +255,7 @@ def test_each_family_is_compared_with_its_own_plain_hybrid(tmp_path):
         "| P(improvement over PDERL) [95% CI] |" in text
         and "over ERL" not in text.split(final, 1)[1].split("## SC diagnostics", 1)[0]
     )
-    assert _table_row(text, final, "spderl-i")[4].startswith("0.00")
+    assert _table_row(text, final, "spderl-i")[4] == "0.00 [0.00, 0.00]"  # one reference: not named per row
     # no reference in the sweep: nothing to compare with
     for seed in (0, 1):
         shutil.rmtree(root / f"pderl{seed}")

@@ -227,6 +227,12 @@ class PDERLGeneticAlgorithm(ERLGeneticAlgorithm):
         (``pairing="actor"``) or by the fitness of the individual it overwrote
         (``"reference"``, PDERL's ``sort_groups_by_fitness(new_elitists + offsprings, fitness_evals)``).
 
+        Args:
+            fitness: ``[n]`` the generation's fitness (float64, as :meth:`check` returns it).
+            elites: the elites' slots before copying, best first.
+            elite_slots: the slot each elite was copied into (:meth:`elite_slots`).
+            offspring: the selected slots that were not given to an elite.
+
         Examples:
             >>> from torchrl_sc.agents.ddpg import make_critic
             >>> fitness = torch.tensor([5.0, 1.0, 4.0, 0.0])  # 0 is the elite, copied to slot 3

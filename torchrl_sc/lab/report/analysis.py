@@ -308,12 +308,16 @@ def reference_names(groups: list[Group]) -> str:
     """The names of the references ``groups`` are compared with (:attr:`Group.reference`),
     in the paper's order, joined by " / ".
 
+    Args:
+        groups: the groups of one env (their references need not be in the sweep).
+
     Examples:
         >>> reference_names([Group("Hopper-v5", a, (), []) for a in ("spderl-g", "serl-i", "pderl")])
         'ERL / PDERL'
     """
     refs = {g.reference for g in groups}
-    return " / ".join(name for algo, name in _HYBRID_NAMES.items() if algo in refs)
+    known = [name for algo, name in _HYBRID_NAMES.items() if algo in refs]
+    return " / ".join(known + sorted(r.upper() for r in refs - set(_HYBRID_NAMES)))
 
 
 def final_scores(groups: list[Group], env: str, *, reps: int = 2000, seed: int = 0) -> list[dict[str, Any]]:

@@ -191,10 +191,17 @@ def final_scores_figure(path: Path, env: str, rows: Sequence[Mapping[str, Any]],
     right.axvline(0.5, color="k", ls="--", lw=1)
     right.set_xlim(-0.02, 1.02)
     names = analysis.reference_names([r["group"] for r in rows])
-    right.set_xlabel(f"P(score > {names}'s score), 95% CI")
+    mixed = " / " in names
+    right.set_xlabel(f"P(score > {'its family hybrid' if mixed else names}'s score), 95% CI")
     if not any(r["poi"] is not None for r in rows):
         refs = [r for r in rows if r["group"].baseline]
-        why = f"no plain {names} group to compare with" if not refs else f"{names} has no final score yet"
+        unscored = analysis.reference_names([r["group"] for r in refs if not r["scores"]])
+        if not refs:
+            why = f"no plain {names} group to compare with"
+        elif unscored:
+            why = f"{unscored} has no final score yet"
+        else:
+            why = f"no scored group to compare with {names}"
         right.text(0.5, 0.5, why, ha="center", va="center", transform=right.transAxes)
     fig.suptitle(f"{env}: final scores (rliable)", fontsize=11)
     return _save(fig, path)
