@@ -140,7 +140,9 @@ def _run(code: str, env: dict) -> subprocess.CompletedProcess:
         capture_output=True,
         text=True,
         env={**os.environ, "PYTHONPATH": path, **env},
-        timeout=120,
+        # a hang guard, not a speed check: beside two training runs, with the suite's
+        # process group deprioritised, importing torch and compiling took over 120 s
+        timeout=600,
     )
 
 
