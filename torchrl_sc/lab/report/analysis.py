@@ -320,19 +320,23 @@ def reference_names(groups: list[Group]) -> str:
     return " / ".join(known + sorted(r.upper() for r in refs - set(_HYBRID_NAMES)))
 
 
+def mixed_references(groups: list[Group]) -> bool:
+    """Whether ``groups`` are compared with more than one reference (a mixed-family sweep)."""
+    return len({g.reference for g in groups}) > 1
+
+
 def final_scores(groups: list[Group], env: str, *, reps: int = 2000, seed: int = 0) -> list[dict[str, Any]]:
     """Final scores of ``env``'s groups: per run (with the frames it reached: an unfinished
     run's score is its running one, at fewer frames), mean, std, IQM with its stratified
     bootstrap 95% CI, and the probability of improvement over its family's plain hybrid
-    (``reference``: ERL, PDERL or CEM-RL, :attr:`Group.reference`; ``None`` for that hybrid
-    itself and where the sweep lacks it) with its CI (rliable)."""
+    (ERL, PDERL or CEM-RL, :attr:`Group.reference`; ``None`` for that hybrid itself and
+    where the sweep lacks it) with its CI (rliable)."""
     out = []
     for g in (g for g in groups if g.env == env):
         scored = [(s, f) for s, f in map(final_score_at, g.runs) if math.isfinite(s)]
         scores = [s for s, _ in scored]
         ref = _reference(groups, env, g)
-        row: dict[str, Any] = {"group": g, "scores": scores, "frames": [f for _, f in scored], "iqm": None}
-        row.update(reference=ref, poi=None)
+        row: dict[str, Any] = {"group": g, "scores": scores, "frames": [f for _, f in scored], "iqm": None, "poi": None}
         if scores:
             row["mean"], row["std"] = float(np.mean(scores)), float(np.std(scores, ddof=1)) if len(scores) > 1 else 0.0
             row["iqm"] = stats.iqm_interval(scores, reps=reps, seed=seed)

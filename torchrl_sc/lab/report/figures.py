@@ -191,7 +191,7 @@ def final_scores_figure(path: Path, env: str, rows: Sequence[Mapping[str, Any]],
     right.axvline(0.5, color="k", ls="--", lw=1)
     right.set_xlim(-0.02, 1.02)
     names = analysis.reference_names([r["group"] for r in rows])
-    mixed = " / " in names
+    mixed = analysis.mixed_references([r["group"] for r in rows])
     right.set_xlabel(f"P(score > {'its family hybrid' if mixed else names}'s score), 95% CI")
     if not any(r["poi"] is not None for r in rows):
         refs = [r for r in rows if r["group"].baseline]

@@ -31,7 +31,7 @@ def final_section(env: str, groups: list[Group], figs: Path, colour: dict, *, re
     name = f"final_scores_{slug(env)}.png"
     figures.final_scores_figure(figs / name, env, rows, colour)
     body = []
-    mixed = " / " in analysis.reference_names(groups)  # then each cell names its reference
+    mixed = analysis.mixed_references(groups)  # then each cell names its reference
     for r in rows:
         iqm = "n/a" if r["iqm"] is None else f"{r['iqm'][0]:.1f} [{r['iqm'][1]:.1f}, {r['iqm'][2]:.1f}]"
         poi = "—" if r["poi"] is None else f"{r['poi'][0]:.2f} [{r['poi'][1]:.2f}, {r['poi'][2]:.2f}]"
