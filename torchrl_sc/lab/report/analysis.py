@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 import torchrl_sc.lab.report.stats as stats
+from torchrl_sc.configs.algorithms import ALGORITHMS
 from torchrl_sc.lab.report.paper import TABLE5_FRAMES, TABLE5_TARGETS, TRACKER_CSV_EVERY, env_name
 from torchrl_sc.lab.report.runs import Group, Run
 
@@ -301,12 +302,10 @@ def ks_table(groups: list[Group], env: str) -> list[dict[str, Any]]:
     return out
 
 
-_HYBRID_NAMES = {"erl": "ERL", "pderl": "PDERL", "cemrl": "CEM-RL"}
-
-
 def reference_names(groups: list[Group]) -> str:
     """The names of the references ``groups`` are compared with (:attr:`Group.reference`),
-    in the paper's order, joined by " / ".
+    as the paper writes them (:attr:`~torchrl_sc.configs.algorithms.Algorithm.name`), in the
+    algorithm table's order (ERL, PDERL, CEM-RL), joined by " / ".
 
     Args:
         groups: the groups of one env (their references need not be in the sweep).
@@ -316,8 +315,7 @@ def reference_names(groups: list[Group]) -> str:
         'ERL / PDERL'
     """
     refs = {g.reference for g in groups}
-    known = [name for algo, name in _HYBRID_NAMES.items() if algo in refs]
-    return " / ".join(known + sorted(r.upper() for r in refs - set(_HYBRID_NAMES)))
+    return " / ".join(algo.name for key, algo in ALGORITHMS.items() if key in refs)
 
 
 def mixed_references(groups: list[Group]) -> bool:
