@@ -230,6 +230,48 @@ def test_synthetic_sweep_gives_the_known_frames_to_target(synthetic_sweep, tmp_p
     assert len(times) == 2 and all("| 100 |" in line for line in times), times
 
 
+def _glance(text: str, env: str = "Hopper-v5") -> dict[str, dict[str, str]]:
+    """The at-a-glance table of ``env``: {row name: {column name: cell}}."""
+    body = text.split("## At a glance", 1)[1].split(f"### {env}", 1)[1].split("\n## ", 1)[0]
+    lines = [
+        [c.strip() for c in line.strip().strip("|").split("|")] for line in body.splitlines() if line.startswith("|")
+    ]
+    columns = lines[0][1:]
+    return {row[0]: dict(zip(columns, row[1:])) for row in lines[2:]}
+
+
+def test_the_glance_table_repeats_each_sections_numbers(synthetic_sweep, tmp_path):
+    text = write_report(synthetic_sweep, tmp_path / "out", reps=200, points=20).read_text()
+    glance = _glance(text)
+    columns = ["ERL", "serl-g sc.x=0.2 (1 of 2 unfinished)", "serl-g sc.x=0.6", "SERL-I (1 of 3 unfinished)"]
+    assert list(glance["the paper's Table 5, 6 runs (M)"]) == columns
+    assert glance["seeds"] == dict(zip(columns, ["0, 1", "0, 1", "0", "0, 1, 2"]))  # the groups' sizes differ
+    labels = ["erl", "serl-g sc.x=0.2", "serl-g sc.x=0.6", "serl-i"]
+    reach, budget, final = "## Frames to reach", "## Score at fixed budgets", "## Final scores"
+    for column, label in zip(columns, labels):
+        r, b, f = (_table_row(text, s, label) for s in (reach, budget, final))
+        assert glance["**frames to 2,500, running mean, seed-mean curve (M)**"][column] == r[2]
+        assert glance["the paper's Table 5, 6 runs (M)"][column] == r[5]
+        assert glance["second: frames to 2,500, raw champion test, seed-mean curve (M)"][column] == r[6].strip("*")
+        scores = [glance[f"score at {k}k frames, mean [95% bootstrap CI]"][column] for k in (100, 200, 300, 400)]
+        assert scores == b[1:]
+        assert glance["final score (at 0.200-0.400 M), mean ± std"][column] == f[2]
+        assert glance["P(improvement over ERL) [95% CI]"][column] == f[4]
+    # the per-seed crossings, with their mean where every seed reached the target
+    assert glance["frames to 2,500, running mean, per seed (M)"]["serl-g sc.x=0.2 (1 of 2 unfinished)"] == (
+        "0.130, 0.130 (mean 0.130)"
+    )
+    assert glance["frames to 2,500, running mean, per seed (M)"][columns[3]] == "0.250, 0.250, n.r. (0)"
+    # KS against the family's plain hybrid: plain groups only (the KS section's pair)
+    ks = glance["Table 4 analogue: KS p-value of the areas under the curves, vs ERL"]
+    # (a SERL-I seed without a test yet: no frames every run covers, no p-value, in both tables)
+    assert ks[columns[3]] == _table_row(text, "## KS test", "serl-i vs erl")[5] == "n/a"
+    assert ks["ERL"] == ks["serl-g sc.x=0.6"] == "-"
+    # FLOPs per million frames: the runs' own counts, not the paper's
+    flops = glance["FLOPs per million frames (Appendix C convention)"]
+    assert all(re.fullmatch(r"\d+\.\d T", v) for v in flops.values()), flops
+
+
 def test_each_family_is_compared_with_its_own_plain_hybrid(tmp_path):
     # finals: ERL 2000, SERL-I 4000, PDERL 8000, SPDERL-I 4000: SPDERL-I is above ERL and
     # below PDERL, so the probability tells which reference it was compared with
@@ -246,6 +288,10 @@ def test_each_family_is_compared_with_its_own_plain_hybrid(tmp_path):
     assert _table_row(text, final, "spderl-i")[4].startswith("0.00")  # vs PDERL, not ERL
     assert _table_row(text, final, "spderl-i")[4].endswith(" vs PDERL")
     assert _table_row(text, final, "erl")[4] == _table_row(text, final, "pderl")[4] == "—"  # references
+    glance = _glance(text)
+    ks = glance["Table 4 analogue: KS p-value of the areas under the curves, vs ERL / PDERL"]
+    assert ks["SPDERL-I"] == "0.333 vs PDERL" and ks["SERL-I"] == "0.333 vs ERL" and ks["PDERL"] == "-"
+    assert glance["P(improvement over ERL / PDERL) [95% CI]"]["SPDERL-I"] == _table_row(text, final, "spderl-i")[4]
     # the PDERL family alone: its own reference, named as such in the column and the figure
     for seed in (0, 1):
         for algo in ("erl", "serl-i"):

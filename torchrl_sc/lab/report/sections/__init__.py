@@ -1,6 +1,8 @@
 """The sections of ``report.md``: markdown tables and embedded figures, one module per topic.
 
 * :mod:`~torchrl_sc.lab.report.sections.header`: the sweep folder, commits, groups and status;
+* :mod:`~torchrl_sc.lab.report.sections.glance`: the headline numbers of every section, one
+  column per group (what the README's Results tables copy);
 * :mod:`~torchrl_sc.lab.report.sections.curves`: learning curves and final scores;
 * :mod:`~torchrl_sc.lab.report.sections.statistics`: Table 5 on the running mean, scores at
   fixed budgets, Table 4's KS test;

@@ -12,6 +12,7 @@ from torchrl_sc.lab.report.runs import Group
 from torchrl_sc.lab.report.sections.costs import flops_section, time_section
 from torchrl_sc.lab.report.sections.curves import curves_section, final_section
 from torchrl_sc.lab.report.sections.diagnostics import sc_section
+from torchrl_sc.lab.report.sections.glance import glance_section
 from torchrl_sc.lab.report.sections.header import header
 from torchrl_sc.lab.report.sections.provenance import provenance_section
 from torchrl_sc.lab.report.sections.statistics import budget_section, ks_section, reach_section
@@ -19,6 +20,14 @@ from torchrl_sc.lab.report.sections.statistics import budget_section, ks_section
 __all__ = ["build_report"]
 
 
+_GLANCE = (
+    "## At a glance\n\nPer env, the headline number of each section below, one column per group "
+    "(the README's Results tables are this table): frames to the paper's target on the running mean "
+    "of the last 10 champion tests, the score at fixed budgets (that running mean at the last test by "
+    "each budget), the KS test against the family's plain hybrid, the final score, the probability "
+    "of improvement over that hybrid and the FLOPs per million frames (the mean over runs). Each "
+    "number is defined in its section."
+)
 _CURVES = (
     "## Learning curves (Fig. 5 analogue)\n\nLeft: the running mean of the last 10 champion tests (the "
     "authors' logged score, the final score's statistic); right: the raw champion test return (mean of "
@@ -99,6 +108,7 @@ def build_report(
     kw = {"points": points, "reps": reps, "seed": seed}
     boot = {"reps": reps, "seed": seed}
     per_env: list[tuple[str, Callable[[str, list[Group]], str]]] = [  # a heading, then one section per env
+        (_GLANCE, lambda env, gs: glance_section(env, gs, **boot)),
         (_CURVES, lambda env, gs: curves_section(env, gs, figs, colour, **kw)),
         (_REACH, reach_section),
         (_BUDGETS, lambda env, gs: budget_section(env, gs, **boot)),

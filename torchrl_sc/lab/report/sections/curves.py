@@ -8,7 +8,16 @@ import torchrl_sc.lab.report.analysis as analysis
 import torchrl_sc.lab.report.figures as figures
 from torchrl_sc.lab.report.paper import env_name
 from torchrl_sc.lab.report.runs import Group
-from torchrl_sc.lab.report.sections.markdown import group_status, millions, seeds_used, slug, table
+from torchrl_sc.lab.report.sections.markdown import (
+    final_mean_cell,
+    group_status,
+    improvement_cell,
+    iqm_cell,
+    millions,
+    seeds_used,
+    slug,
+    table,
+)
 
 __all__ = ["curves_section", "final_section"]
 
@@ -33,17 +42,15 @@ def final_section(env: str, groups: list[Group], figs: Path, colour: dict, *, re
     body = []
     mixed = analysis.mixed_references(groups)  # then each cell names its reference
     for r in rows:
-        iqm = "n/a" if r["iqm"] is None else f"{r['iqm'][0]:.1f} [{r['iqm'][1]:.1f}, {r['iqm'][2]:.1f}]"
-        poi = "—" if r["poi"] is None else f"{r['poi'][0]:.2f} [{r['poi'][1]:.2f}, {r['poi'][2]:.2f}]"
+        poi = improvement_cell(r)
         if mixed and r["poi"] is not None:
             poi += f" vs {analysis.reference_names([r['group']])}"
-        mean = "n/a" if not r["scores"] else f"{r['mean']:.1f}" + (f" ± {r['std']:.1f}" if len(r["scores"]) > 1 else "")
         body.append(
             [
                 r["group"].label,
                 seeds_used(len(r["scores"]), len(r["group"].runs)),
-                mean,
-                iqm,
+                final_mean_cell(r),
+                iqm_cell(r),
                 poi,
                 ", ".join(f"{s:.1f} ({millions(f / 1e6)} M)" for s, f in zip(r["scores"], r["frames"])),
                 group_status(r["group"]),

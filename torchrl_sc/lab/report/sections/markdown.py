@@ -8,7 +8,23 @@ from typing import Any
 
 from torchrl_sc.lab.report.runs import Group
 
-__all__ = ["duration", "group_status", "millions", "num", "seeds_used", "slug", "table"]
+__all__ = [
+    "budget_cell",
+    "duration",
+    "final_mean_cell",
+    "group_status",
+    "improvement_cell",
+    "iqm_cell",
+    "millions",
+    "num",
+    "pvalue_cell",
+    "reach_cell",
+    "seed_mean_cell",
+    "seed_reach_cell",
+    "seeds_used",
+    "slug",
+    "table",
+]
 
 
 def table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
@@ -56,3 +72,70 @@ def group_status(group: Group) -> str:
     if done == len(group.runs):
         return "finished"
     return f"{len(group.runs) - done} of {len(group.runs)} unfinished"
+
+
+# the cells of the analysis' rows (torchrl_sc.lab.report.analysis), shared by the sections and the
+# at-a-glance table
+
+
+def seed_mean_cell(cell: dict[str, Any] | None, key: str = "seed_mean") -> str:
+    """A reach cell's mean of the per-seed crossings (``key``: ``"csv_seed_mean"`` for the
+    Tracker's sampled curve), or how many seeds reached the target."""
+    if cell is None:
+        return "n/a"
+    if cell[key] is not None:
+        return millions(cell[key])
+    seeds = cell["csv_seeds" if key == "csv_seed_mean" else "seeds"]
+    return f"{sum(s is not None for s in seeds)} of {len(seeds)} seeds reached it"
+
+
+def reach_cell(cell: dict[str, Any] | None, unfinished: bool) -> str:
+    """A :func:`~torchrl_sc.lab.report.analysis.reach_table` cell's seed-mean-curve crossing
+    (bold), or how far the curve got without one."""
+    if cell is None:
+        return "n/a"
+    if cell["frames"] is not None:
+        return f"**{millions(cell['frames'])}**"
+    if cell["horizon"] is None:
+        return "no common frames"
+    return f"not reached by {millions(cell['horizon'])}" + (" (unfinished)" if unfinished else "")
+
+
+def seed_reach_cell(cell: dict[str, Any] | None) -> str:
+    """A reach cell's crossing of each seed (``n.r. (F)``: not reached in its F million frames)."""
+    if cell is None:
+        return "n/a"
+    return ", ".join(
+        millions(f) if f is not None else f"n.r. ({millions(h)})" for f, h in zip(cell["seeds"], cell["seed_horizons"])
+    )
+
+
+def budget_cell(cell: dict[str, Any], runs: int) -> str:
+    """A :func:`~torchrl_sc.lab.report.analysis.budget_scores` cell: mean [CI], and how many
+    of the group's ``runs`` seeds got to the budget when not all did."""
+    if not cell["n"]:
+        return "not reached"
+    n = "" if cell["n"] == runs else f" ({cell['n']} of {runs} seeds got there)"
+    return f"{cell['mean']:.1f} [{cell['low']:.1f}, {cell['high']:.1f}]{n}"
+
+
+def pvalue_cell(p: float | None) -> str:
+    """A KS p-value (``n/a``: the pair shares no frames)."""
+    return "n/a" if p is None else f"{p:.3g}"
+
+
+def iqm_cell(row: dict[str, Any]) -> str:
+    """A :func:`~torchrl_sc.lab.report.analysis.final_scores` row's IQM with its CI."""
+    return "n/a" if row["iqm"] is None else f"{row['iqm'][0]:.1f} [{row['iqm'][1]:.1f}, {row['iqm'][2]:.1f}]"
+
+
+def improvement_cell(row: dict[str, Any]) -> str:
+    """A final-scores row's probability of improvement over its reference, with its CI."""
+    return "—" if row["poi"] is None else f"{row['poi'][0]:.2f} [{row['poi'][1]:.2f}, {row['poi'][2]:.2f}]"
+
+
+def final_mean_cell(row: dict[str, Any]) -> str:
+    """A final-scores row's mean ± std (the mean alone for one run)."""
+    if not row["scores"]:
+        return "n/a"
+    return f"{row['mean']:.1f}" + (f" ± {row['std']:.1f}" if len(row["scores"]) > 1 else "")
