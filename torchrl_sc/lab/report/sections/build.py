@@ -25,7 +25,7 @@ _GLANCE = (
     "(the README's Results tables are this table): frames to the paper's target on the running mean "
     "of the last 10 champion tests, the score at fixed budgets (that running mean at the last test by "
     "each budget), the KS test against the family's plain hybrid, the final score, the probability "
-    "of improvement over that hybrid and the FLOPs per million frames (the mean over runs). Each "
+    "of improvement over that hybrid and the FLOPs per million frames (the FLOPs figure's bars). Each "
     "number is defined in its section."
 )
 _CURVES = (

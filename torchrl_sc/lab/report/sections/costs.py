@@ -13,7 +13,7 @@ from torchrl_sc.lab.report.paper import TABLE6
 from torchrl_sc.lab.report.runs import Group
 from torchrl_sc.lab.report.sections.markdown import duration, num, table
 
-__all__ = ["flops_section", "time_section"]
+__all__ = ["flops_per_million", "flops_section", "group_flops", "time_section"]
 
 
 def time_section(groups: list[Group]) -> str:
@@ -125,25 +125,42 @@ def _group_row(g: Group, m: dict[str, float], n: int) -> list[str]:
     ]
 
 
+def group_flops(group: Group) -> tuple[dict[str, float] | None, int, list[str]]:
+    """The FLOPs ``group``'s runs spent (:func:`~torchrl_sc.lab.report.accounting.run_flops`),
+    each quantity the mean over its counted runs (``None`` where none was counted: the
+    CEM-RL family, or no env sizes), how many runs were counted, and why a run was left out."""
+    counted, unknown = [], []
+    for r in group.runs:
+        try:
+            c = run_flops(r)
+        except UnknownEnvSizes as err:
+            unknown.append(str(err))
+            continue
+        if c is not None:
+            counted.append(c)
+    if not counted:
+        return None, 0, unknown
+    return {k: float(np.mean([c[k] for c in counted])) for k in counted[0]}, len(counted), unknown
+
+
+def flops_per_million(group: Group) -> float | None:
+    """``group``'s FLOPs per million training frames: its mean total over its mean frames,
+    the height of its bar in the FLOPs figure (``None`` where nothing was counted)."""
+    m, _, _ = group_flops(group)
+    return m["total"] / max(m["frames"], 1.0) * 1e6 if m else None
+
+
 def _counted(groups: list[Group]) -> tuple[list[list[str]], list[tuple[str, dict[str, float]]], list[str]]:
     """The FLOPs the runs spent: the table's rows, the figure's bars (one per group, the
     means over its counted runs) and why a run was left out."""
     per_group, bars, unknown = [], [], []
     for g in groups:
-        counted = []
-        for r in g.runs:
-            try:
-                c = run_flops(r)
-            except UnknownEnvSizes as err:
-                unknown.append(str(err))
-                continue
-            if c is not None:
-                counted.append(c)
-        if not counted:
+        m, n, left_out = group_flops(g)
+        unknown += left_out
+        if m is None:
             continue
-        m = {k: float(np.mean([c[k] for c in counted])) for k in counted[0]}
         bars.append((f"{g.label} ({g.env})", m))
-        per_group.append(_group_row(g, m, len(counted)))
+        per_group.append(_group_row(g, m, n))
     return per_group, bars, unknown
 
 

@@ -6,13 +6,11 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
-
 import torchrl_sc.lab.report.analysis as analysis
 import torchrl_sc.lab.report.figures as figures
 from torchrl_sc.configs.algorithms import ALGORITHMS
-from torchrl_sc.lab.report.accounting import UnknownEnvSizes, run_flops
 from torchrl_sc.lab.report.runs import Group
+from torchrl_sc.lab.report.sections.costs import flops_per_million
 from torchrl_sc.lab.report.sections.markdown import (
     budget_cell,
     final_mean_cell,
@@ -46,18 +44,9 @@ def _per_seed(cell: dict[str, Any] | None) -> str:
     return seed_reach_cell(cell)
 
 
-def _flops_per_million(group: Group) -> str:
-    """The mean over the group's counted runs of FLOPs per million frames (Appendix C's
-    convention, :func:`~torchrl_sc.lab.report.accounting.run_flops`)."""
-    per_run = []
-    for run in group.runs:
-        try:
-            counted = run_flops(run)
-        except UnknownEnvSizes:
-            continue
-        if counted is not None and counted["frames"] > 0:
-            per_run.append(counted["total"] / counted["frames"] * 1e6)
-    return f"{np.mean(per_run) / 1e12:.1f} T" if per_run else "n/a"
+def _flops(group: Group) -> str:
+    per_million = flops_per_million(group)
+    return "n/a" if per_million is None else f"{per_million / 1e12:.1f} T"
 
 
 def _ks_cells(groups: list[Group], env: str, mixed: bool) -> list[str]:
@@ -136,5 +125,5 @@ def glance_section(env: str, groups: list[Group], *, reps: int, seed: int) -> st
             ),
         ]
     )
-    rows.append(["FLOPs per million frames (Appendix C convention)", *(_flops_per_million(g) for g in groups)])
+    rows.append(["FLOPs per million frames (Appendix C convention)", *(_flops(g) for g in groups)])
     return f"### {env}\n\n" + table([corner, *(group_name(g) for g in groups)], rows)
