@@ -319,9 +319,12 @@ def test_the_header_names_the_runs_a_stopped_sweep_has_not_started(tmp_path):
     text = write_report(root, tmp_path / "out", reps=100, points=10).read_text()
     header = text.split("## Learning curves", 1)[0]
     assert "- runs: 2 in 2 groups; 1 finished, 1 unfinished" in header
-    assert "- not started yet: 2 of the 4 runs `sweep.json` lists (Hopper-v5__erl__1, Hopper-v5__serl-i__1)" in header
+    assert (
+        "- not here: 2 of the 4 runs `sweep.json` lists have no readable run folder (not started yet, or left "
+        "out of a snapshot while running): Hopper-v5__erl__1, Hopper-v5__serl-i__1"
+    ) in header
     (root / "sweep.json").write_text(json.dumps({"runs": {n: {} for n in names[:2]}}))
-    assert "not started" not in write_report(root, tmp_path / "out2", reps=100, points=10).read_text()
+    assert "not here" not in write_report(root, tmp_path / "out2", reps=100, points=10).read_text()
 
 
 def test_every_panel_draws_each_seed_over_its_own_frames(tmp_path, monkeypatch):

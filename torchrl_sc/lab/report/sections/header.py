@@ -73,7 +73,10 @@ def header(root: Path, out: Path, groups: list[Group], commits: list[str], commi
         f"- runs: {len(runs)} in {len(groups)} groups; {len(runs) - len(unfinished)} finished, "
         f"{len(unfinished)} unfinished (read as far as they go, marked below)",
         *(
-            [f"- not started yet: {len(missing)} of the {listed} runs `sweep.json` lists ({', '.join(missing)})"]
+            [
+                f"- not here: {len(missing)} of the {listed} runs `sweep.json` lists have no readable run "
+                f"folder (not started yet, or left out of a snapshot while running): {', '.join(missing)}"
+            ]
             if missing
             else []
         ),
