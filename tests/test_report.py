@@ -151,9 +151,7 @@ def _fake_run(root: Path, name: str, cfg: dict, slope: float, last: int, *, fini
             f.write(f"{last + 10_000},{last + 10_000},1,,{slope * (last + 10_000)},{str(slope * (last + 10_000))[:2]}")
 
 
-@pytest.fixture
-def synthetic_sweep(tmp_path) -> Path:
-    root = tmp_path / "sweep"
+def _synthetic_sweep(root: Path) -> Path:
     # ERL: 0.005 per frame to 400k (final 2000); SERL-I: 0.01 per frame (target 2500 at 250k)
     for seed in (0, 1):
         _fake_run(root / "erl", f"erl{seed}", _config("erl", seed), 0.005, 400_000, finished=True)
@@ -169,6 +167,19 @@ def synthetic_sweep(tmp_path) -> Path:
     return root
 
 
+@pytest.fixture
+def synthetic_sweep(tmp_path) -> Path:
+    return _synthetic_sweep(tmp_path / "sweep")
+
+
+@pytest.fixture(scope="module")
+def synthetic_report(tmp_path_factory) -> tuple[Path, str]:
+    """The synthetic sweep and its report (written once for the tests that only read it)."""
+    tmp = tmp_path_factory.mktemp("synthetic")
+    root = _synthetic_sweep(tmp / "sweep")
+    return root, write_report(root, tmp / "out", reps=200, points=20, commit="abc1234").read_text()
+
+
 def _table_row(text: str, section: str, group: str) -> list[str]:
     body = text.split(section, 1)[1]
     for line in body.splitlines():
@@ -178,7 +189,8 @@ def _table_row(text: str, section: str, group: str) -> list[str]:
     raise AssertionError(f"no row {group!r} after {section!r}")
 
 
-def test_synthetic_sweep_gives_the_known_frames_to_target(synthetic_sweep, tmp_path):
+def test_synthetic_sweep_gives_the_known_frames_to_target(synthetic_report):
+    synthetic_sweep, text = synthetic_report
     groups = group_runs(find_runs(synthetic_sweep))
     assert [(g.label, g.seeds) for g in groups] == [
         ("erl", [0, 1]),
@@ -187,8 +199,6 @@ def test_synthetic_sweep_gives_the_known_frames_to_target(synthetic_sweep, tmp_p
         ("serl-i", [0, 1, 2]),
     ]
     assert groups[1].runs[1].status == "interrupted" and groups[1].runs[1].frames == 200_000
-    path = write_report(synthetic_sweep, tmp_path / "out", reps=200, points=20, commit="abc1234")
-    text = path.read_text()
     assert "- code commit(s): `abc1234` (given with `commit=`, not recorded by the runs)" in text
     assert "- sweep folder: `../sweep` (relative to this report)" in text  # no path of this machine
     section = "## Frames to reach the paper's target"
@@ -240,8 +250,8 @@ def _glance(text: str, env: str = "Hopper-v5") -> dict[str, dict[str, str]]:
     return {row[0]: dict(zip(columns, row[1:])) for row in lines[2:]}
 
 
-def test_the_glance_table_repeats_each_sections_numbers(synthetic_sweep, tmp_path):
-    text = write_report(synthetic_sweep, tmp_path / "out", reps=200, points=20).read_text()
+def test_the_glance_table_repeats_each_sections_numbers(synthetic_report):
+    text = synthetic_report[1]
     glance = _glance(text)
     columns = ["ERL", "serl-g sc.x=0.2 (1 of 2 unfinished)", "serl-g sc.x=0.6", "SERL-I (1 of 3 unfinished)"]
     assert list(glance["the paper's Table 5, 6 runs (M)"]) == columns
