@@ -42,16 +42,13 @@ def final_section(env: str, groups: list[Group], figs: Path, colour: dict, *, re
     body = []
     mixed = analysis.mixed_references(groups)  # then each cell names its reference
     for r in rows:
-        poi = improvement_cell(r)
-        if mixed and r["poi"] is not None:
-            poi += f" vs {analysis.reference_names([r['group']])}"
         body.append(
             [
                 r["group"].label,
                 seeds_used(len(r["scores"]), len(r["group"].runs)),
                 final_mean_cell(r),
                 iqm_cell(r),
-                poi,
+                improvement_cell(r, mixed),
                 ", ".join(f"{s:.1f} ({millions(f / 1e6)} M)" for s, f in zip(r["scores"], r["frames"])),
                 group_status(r["group"]),
             ]

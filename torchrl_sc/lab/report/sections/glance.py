@@ -16,6 +16,7 @@ from torchrl_sc.lab.report.sections.markdown import (
     final_mean_cell,
     improvement_cell,
     millions,
+    paper_cell,
     pvalue_cell,
     reach_cell,
     seed_reach_cell,
@@ -95,7 +96,7 @@ def glance_section(env: str, groups: list[Group], *, reps: int, seed: int) -> st
             [f"frames to {t}, running mean, per seed (M)", *(_per_seed(c["running"]) for c in cells)],
             [
                 "the paper's Table 5, 6 runs (M)",
-                *("n/a" if c["paper"] is None else f"{c['paper']:.3f}" for c in cells),
+                *(paper_cell(c["paper"]) for c in cells),
             ],
             [
                 f"second: frames to {t}, raw champion test, seed-mean curve (M)",
@@ -118,11 +119,7 @@ def glance_section(env: str, groups: list[Group], *, reps: int, seed: int) -> st
     rows.append(
         [
             f"P(improvement over {refs}) [95% CI]",
-            *(
-                improvement_cell(r)
-                + (f" vs {analysis.reference_names([r['group']])}" if mixed and r["poi"] is not None else "")
-                for r in finals
-            ),
+            *(improvement_cell(r, mixed) for r in finals),
         ]
     )
     rows.append(["FLOPs per million frames (Appendix C convention)", *(_flops(g) for g in groups)])

@@ -6,6 +6,7 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
+import torchrl_sc.lab.report.analysis as analysis
 from torchrl_sc.lab.report.runs import Group
 
 __all__ = [
@@ -17,6 +18,7 @@ __all__ = [
     "iqm_cell",
     "millions",
     "num",
+    "paper_cell",
     "pvalue_cell",
     "reach_cell",
     "seed_mean_cell",
@@ -129,9 +131,18 @@ def iqm_cell(row: dict[str, Any]) -> str:
     return "n/a" if row["iqm"] is None else f"{row['iqm'][0]:.1f} [{row['iqm'][1]:.1f}, {row['iqm'][2]:.1f}]"
 
 
-def improvement_cell(row: dict[str, Any]) -> str:
-    """A final-scores row's probability of improvement over its reference, with its CI."""
-    return "—" if row["poi"] is None else f"{row['poi'][0]:.2f} [{row['poi'][1]:.2f}, {row['poi'][2]:.2f}]"
+def improvement_cell(row: dict[str, Any], named: bool = False) -> str:
+    """A final-scores row's probability of improvement over its reference, with its CI;
+    ``named``: followed by " vs REFERENCE" (a sweep with more than one reference)."""
+    if row["poi"] is None:
+        return "—"
+    cell = f"{row['poi'][0]:.2f} [{row['poi'][1]:.2f}, {row['poi'][2]:.2f}]"
+    return cell + (f" vs {analysis.reference_names([row['group']])}" if named else "")
+
+
+def paper_cell(frames: float | None) -> str:
+    """Table 5's frames (millions) for a reach row (``n/a``: the paper gives none)."""
+    return "n/a" if frames is None else f"{frames:.3f}"
 
 
 def final_mean_cell(row: dict[str, Any]) -> str:

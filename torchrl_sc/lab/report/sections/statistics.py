@@ -9,6 +9,7 @@ from torchrl_sc.lab.report.paper import TRACKER_CSV_EVERY
 from torchrl_sc.lab.report.runs import Group
 from torchrl_sc.lab.report.sections.markdown import (
     budget_cell,
+    paper_cell,
     pvalue_cell,
     reach_cell,
     seed_mean_cell,
@@ -35,7 +36,7 @@ def reach_section(env: str, groups: list[Group]) -> str:
                 reach_cell(run, not g.finished),
                 seed_mean_cell(run),
                 seed_reach_cell(run),
-                "n/a" if row["paper"] is None else f"{row['paper']:.3f}",
+                paper_cell(row["paper"]),
                 reach_cell(raw, not g.finished),
                 seed_reach_cell(raw),
                 seed_mean_cell(run, "csv_seed_mean"),
