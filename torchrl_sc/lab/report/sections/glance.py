@@ -21,6 +21,7 @@ from torchrl_sc.lab.report.sections.markdown import (
     reach_cell,
     seed_reach_cell,
     table,
+    versus,
 )
 
 __all__ = ["glance_section", "group_name"]
@@ -60,7 +61,7 @@ def _ks_cells(groups: list[Group], env: str, mixed: bool) -> list[str]:
         if row is None:
             cells.append("-")
             continue
-        cells.append(pvalue_cell(row["p"]) + (f" vs {analysis.reference_names([g])}" if mixed else ""))
+        cells.append(pvalue_cell(row["p"]) + versus(g, mixed))
     return cells
 
 
@@ -100,7 +101,7 @@ def glance_section(env: str, groups: list[Group], *, reps: int, seed: int) -> st
             ],
             [
                 f"second: frames to {t}, raw champion test, seed-mean curve (M)",
-                *(reach_cell(c["raw"], not c["group"].finished).strip("*") for c in cells),
+                *(reach_cell(c["raw"], not c["group"].finished, bold=False) for c in cells),
             ],
         ]
     budget = analysis.budget_scores(groups, env, reps=reps, seed=seed)

@@ -26,6 +26,7 @@ __all__ = [
     "seeds_used",
     "slug",
     "table",
+    "versus",
 ]
 
 
@@ -91,13 +92,13 @@ def seed_mean_cell(cell: dict[str, Any] | None, key: str = "seed_mean") -> str:
     return f"{sum(s is not None for s in seeds)} of {len(seeds)} seeds reached it"
 
 
-def reach_cell(cell: dict[str, Any] | None, unfinished: bool) -> str:
+def reach_cell(cell: dict[str, Any] | None, unfinished: bool, *, bold: bool = True) -> str:
     """A :func:`~torchrl_sc.lab.report.analysis.reach_table` cell's seed-mean-curve crossing
     (bold), or how far the curve got without one."""
     if cell is None:
         return "n/a"
     if cell["frames"] is not None:
-        return f"**{millions(cell['frames'])}**"
+        return f"**{millions(cell['frames'])}**" if bold else millions(cell["frames"])
     if cell["horizon"] is None:
         return "no common frames"
     return f"not reached by {millions(cell['horizon'])}" + (" (unfinished)" if unfinished else "")
@@ -136,8 +137,13 @@ def improvement_cell(row: dict[str, Any], named: bool = False) -> str:
     ``named``: followed by " vs REFERENCE" (a sweep with more than one reference)."""
     if row["poi"] is None:
         return "—"
-    cell = f"{row['poi'][0]:.2f} [{row['poi'][1]:.2f}, {row['poi'][2]:.2f}]"
-    return cell + (f" vs {analysis.reference_names([row['group']])}" if named else "")
+    return f"{row['poi'][0]:.2f} [{row['poi'][1]:.2f}, {row['poi'][2]:.2f}]" + versus(row["group"], named)
+
+
+def versus(group: Group, named: bool) -> str:
+    """`` vs REFERENCE`` (``group``'s reference, :attr:`Group.reference`) where ``named`` (a
+    sweep with more than one reference), else nothing: the suffix of a cell compared with it."""
+    return f" vs {analysis.reference_names([group])}" if named else ""
 
 
 def paper_cell(frames: float | None) -> str:
