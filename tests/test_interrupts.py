@@ -43,12 +43,18 @@ def test_a_signal_stops_at_the_generation_end_with_a_checkpoint(tmp_path, sig, c
         text=True,
     )
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:  # wait for two generations
+        # wait for two generations, so that the handler is installed and a generation ended
+        # (a signal sent before the handler is installed kills the process: returncode -sig);
+        # on a quiet machine ~10 s, on one whose cores other runs hold it can take minutes
+        deadline = time.monotonic() + 600
+        while time.monotonic() < deadline and proc.poll() is None:
             runs = list(log_dir.glob("*/progress.csv")) if log_dir.is_dir() else []
             if runs and len(runs[0].read_text().splitlines()) >= 3:
                 break
             time.sleep(0.1)
+        else:
+            _out, err = proc.communicate(timeout=10) if proc.poll() is not None else ("", "")
+            pytest.fail(f"the run wrote no two generations within 600 s (returncode {proc.poll()}): {err[-2000:]}")
         proc.send_signal(sig)
         _out, err = proc.communicate(timeout=120)
     finally:
