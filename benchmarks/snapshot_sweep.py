@@ -12,9 +12,9 @@ Usage::
     python benchmarks/snapshot_sweep.py runs/hopper-1m benchmarks/results/paper/hopper-1m
 
 ``--restore`` goes the other way, for a sweep that outlives its machine: the completed runs
-of a results folder are copied into a (new) sweep folder, so that the sweep run there skips
-them and starts the others (their checkpoints were never committed; a run that did not
-complete starts over)::
+of a results folder (and its ``sweep.json``, whose history the sweep then goes on) are
+copied into a (new) sweep folder, so that the sweep run there skips them and starts the
+others (their checkpoints were never committed; a run that did not complete starts over)::
 
     python benchmarks/snapshot_sweep.py --restore benchmarks/results/paper/walker2d-1m runs/walker2d-1m
 
@@ -75,11 +75,17 @@ def _completed(run: Path) -> bool:
 
 def restore(results: Path, sweep_dir: Path) -> list[Path]:
     """Copy the completed runs of the results folder ``results`` into ``sweep_dir`` (their
-    small outputs: what :func:`snapshot` copied); returns the run folders written. A run
-    folder already in ``sweep_dir`` is left alone."""
+    small outputs: what :func:`snapshot` copied), and its ``sweep.json`` where ``sweep_dir``
+    has none, so that the sweep run there checks its grid against it and appends its
+    invocation to the same ``history`` (without it the next snapshot's ``sweep.json`` would
+    list only the invocations since the restore); returns the run folders written. A run
+    folder or ``sweep.json`` already in ``sweep_dir`` is left alone."""
     if not results.is_dir():
         raise SystemExit(f"error: results: {results} is not a folder")
     runs = sorted(p for p in results.iterdir() if p.is_dir() and _completed(p))
+    sweep_dir.mkdir(parents=True, exist_ok=True)
+    if (results / "sweep.json").is_file() and not (sweep_dir / "sweep.json").exists():
+        shutil.copy2(results / "sweep.json", sweep_dir / "sweep.json")
     written = []
     for run in runs:
         out = sweep_dir / run.name
