@@ -14,6 +14,7 @@ import pytest
 import torchrl_sc.lab.provenance as provenance
 from torchrl_sc.lab.provenance import record_session, run_commits, source_commit
 from torchrl_sc.lab.report.document import _sweep_commits
+from torchrl_sc.versions import cpu
 
 ROOT = Path(provenance.__file__).resolve().parents[2]  # torchrl_sc/lab/provenance.py
 
@@ -67,6 +68,7 @@ def test_sessions_accumulate_and_commits_are_distinct_in_order(tmp_path, monkeyp
         monkeypatch.setattr(provenance, "source_commit", lambda c=commit: c)
         entry = record_session(tmp_path, frames=frames)
         assert entry["commit"] == commit and entry["versions"]["torchrl_sc"]
+        assert entry["cpu"] == cpu()  # floats round per CPU: which one ran
     sessions = json.loads((tmp_path / "sessions.json").read_text())
     assert [s["frames"] for s in sessions] == [0, 5000, 9000]
     assert run_commits(tmp_path) == ["aaa", "bbb+dirty"]

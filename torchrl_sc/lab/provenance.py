@@ -3,8 +3,9 @@
 A learning run over a million frames spans sessions (SIGTERM, then ``resume=``), possibly on
 other machines and other commits. :func:`record_session` appends one entry per session to the
 run folder's ``sessions.json`` (when it started, the commit and versions it ran, the frame
-count it started from, the host), so a report can name the code behind every curve and say
-when a run was resumed on different code. ``torchrl-sc train`` calls it at every start;
+count it started from, the host and its CPU: floats round differently on another CPU, so a
+run resumed on one is no longer the seeded run bit for bit), so a report can name the code
+behind every curve and say when a run was resumed on different code or another CPU. ``torchrl-sc train`` calls it at every start;
 ``torchrl-sc sweep`` records every invocation in ``sweep.json``'s ``history`` (its time and
 end, :func:`source_commit`, the dirty flag and the runs it started or resumed).
 :func:`session_ranges` turns a run's sessions into the frames each one wrote, and
@@ -17,7 +18,7 @@ Examples:
     >>> d = tempfile.mkdtemp()
     >>> entry = record_session(d, frames=0)
     >>> sorted(entry)
-    ['commit', 'frames', 'host', 'python', 'started', 'versions']
+    ['commit', 'cpu', 'frames', 'host', 'python', 'started', 'versions']
     >>> _ = record_session(d, frames=5000)
     >>> [s["frames"] for s in json.load(open(f"{d}/sessions.json"))]
     [0, 5000]
@@ -37,7 +38,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from torchrl_sc.versions import versions
+from torchrl_sc.versions import cpu, versions
 
 SESSIONS_FILE = "sessions.json"
 TIME_FORMAT = "%Y-%m-%dT%H:%M:%S%z"  # sessions.json's ``started``, sweep.json's ``time`` / ``ended``
@@ -110,6 +111,7 @@ def record_session(run_dir: str | Path, *, frames: int) -> dict[str, Any]:
         "versions": versions(),
         "python": platform.python_version(),
         "host": platform.node(),
+        "cpu": cpu(),
     }
     sessions = [*_read_sessions(run_dir), entry]
     tmp = run_dir / f".{SESSIONS_FILE}.tmp"
