@@ -1,7 +1,12 @@
-"""What several test files build: replay batches and critics with a non-trivial LayerNorm."""
+"""What several test files build: replay batches, critics with a non-trivial LayerNorm, and
+the scripts of ``benchmarks/`` as modules."""
 
 import contextlib
+import importlib
 import logging
+import sys
+from pathlib import Path
+from types import ModuleType
 
 import torch
 from tensordict import TensorDict
@@ -71,3 +76,14 @@ def logs_once(caplog, match: str, logger: str = "torchrl_sc.fast"):
     lines = [r.getMessage() for r in caplog.records[start:] if r.name == logger]
     assert len([m for m in lines if match in m]) == 1, lines
     assert all(r.levelno == logging.INFO for r in caplog.records[start:] if r.name == logger)
+
+
+def benchmark_script(name: str) -> ModuleType:
+    """The script ``benchmarks/{name}.py`` imported as a module (``benchmarks/`` is not a
+    package; its folder is on ``sys.path`` only while it imports)."""
+    folder = str(Path(__file__).resolve().parents[1] / "benchmarks")
+    sys.path.insert(0, folder)
+    try:
+        return importlib.import_module(name)
+    finally:
+        sys.path.remove(folder)

@@ -5,16 +5,14 @@ figures follow from the per-member numbers it writes, and the run folder is left
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import pytest
+from _helpers import benchmark_script
 from scipy.stats import spearmanr
 
 from torchrl_sc.cli import train
 from torchrl_sc.configs.overrides import parse_overrides
-
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 TINY = [
     "env=Hopper-v5",
@@ -34,12 +32,7 @@ TINY = [
 
 @pytest.fixture(scope="module")
 def probe():
-    sys.path.insert(0, str(BENCHMARKS))
-    try:
-        import ic_pool_probe
-    finally:
-        sys.path.remove(str(BENCHMARKS))
-    return ic_pool_probe
+    return benchmark_script("ic_pool_probe")
 
 
 def test_probe_on_a_tiny_serl_i_run(probe, tmp_path, monkeypatch):

@@ -5,22 +5,15 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import pytest
-
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+from _helpers import benchmark_script
 
 
 @pytest.fixture(scope="module")
 def snap():
-    sys.path.insert(0, str(BENCHMARKS))
-    try:
-        import snapshot_sweep
-    finally:
-        sys.path.remove(str(BENCHMARKS))
-    return snapshot_sweep
+    return benchmark_script("snapshot_sweep")
 
 
 def _run(folder: Path, status: str) -> None:
