@@ -5,9 +5,10 @@ other machines and other commits. :func:`record_session` appends one entry per s
 run folder's ``sessions.json`` (when it started, the commit and versions it ran, the frame
 count it started from, the host and its CPU: floats round differently on another CPU, so a
 run resumed on one is no longer the seeded run bit for bit), so a report can name the code
-behind every curve and say when a run was resumed on different code or another CPU. ``torchrl-sc train`` calls it at every start;
-``torchrl-sc sweep`` records every invocation in ``sweep.json``'s ``history`` (its time and
-end, :func:`source_commit`, the dirty flag and the runs it started or resumed).
+behind every curve and say when a run was resumed on different code or another CPU.
+``torchrl-sc train`` calls it at every start; ``torchrl-sc sweep`` records every invocation
+in ``sweep.json``'s ``history`` (its time and end, :func:`source_commit`, the dirty flag and
+the runs it started or resumed).
 :func:`session_ranges` turns a run's sessions into the frames each one wrote, and
 :func:`invocations` reads a sweep's history, so a report can say which commit wrote which
 frames of which run.
